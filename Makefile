@@ -1,0 +1,42 @@
+# Every target sets itself up: a fresh clone needs only python3 (3.11+) and make.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+OUT ?= out
+
+.PHONY: help setup test lint typecheck unit demo bench clean
+
+help:
+	@echo "make demo   - fly a scenario and write its report, log and plot under $(OUT)/"
+	@echo "make test   - lint, type-check and run the whole test suite (about 10 min)"
+	@echo "make bench  - run the performance benchmarks (writes bench-results.json)"
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+lint: $(STAMP)
+	$(BIN)/ruff check companion sitl tests benchmarks
+	$(BIN)/ruff format --check companion sitl tests benchmarks
+
+typecheck: $(STAMP)
+	$(BIN)/mypy
+
+unit: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test: lint typecheck unit
+
+demo: $(STAMP)
+	$(BIN)/companion demo --out $(OUT)
+
+bench: $(STAMP)
+	$(BIN)/python -m benchmarks --json bench-results.json
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache .mypy_cache .ruff_cache .hypothesis

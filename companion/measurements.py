@@ -1,0 +1,40 @@
+"""Timestamped sensor samples: what the core consumes from any shell (daemon, SITL, replay).
+
+Times are seconds on the companion's one time base (``t_s``); the shells convert autopilot and
+camera clocks to it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """One IMU sample: body rates and specific force (what an accelerometer reads), FRD."""
+
+    t_s: float
+    gyro_frd_rad_s: NDArray[np.float64]
+    accel_frd_m_s2: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class BaroSample:
+    """One barometer sample: static pressure and temperature."""
+
+    t_s: float
+    pressure_pa: float
+    temperature_c: float
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera image with the instant its exposure was taken (middle of exposure)."""
+
+    camera_id: int
+    t_exposure_s: float
+    image: NDArray[np.uint8]  # mono8, shape (height, width)
+    seq: int = 0

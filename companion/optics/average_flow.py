@@ -1,0 +1,182 @@
+"""The derotated average optical flow of one aperture from tracked bearing pairs (eq 8–12).
+
+Each tracked point gives its bearing at two exposure instants, in the body frame of each. Both are
+turned into the inertial frame with the attitude at their own instant, which removes the
+rotational flow exactly, however large the rotation between frames (the paper's ``Ω × p`` term is
+its first-order form). What is left is the translational flow of eq 7 in the inertial frame,
+
+    f(q) = −(⟨q, η⟩ / d) π_q v = −π_q M q,   M = v ηᵀ / d,
+
+a field linear in the 3×3 matrix ``M``. ``M`` is fitted to the points by least squares weighted by
+the solid angle each point stands for, with gross outliers rejected by least median of squares
+then a reweighted refit (the paper's "least-squares estimation of motion parameters"). The cap
+integral ``∫ π_q M q dA`` is then taken in closed form from the cap's moments, so points lost to
+the image border or to outliers do not bias the integral, and ``ŵ = R̂t Λ⁻¹ R̂tᵀ ∫ π_q M q dA``
+(eq 11), which is ``v/d`` when ``η̂ = η`` and ``R̂t Λ⁻¹ Λ̂ R̂tᵀ v/d`` otherwise (eq 12).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from companion.errors import EstimationError
+from companion.geometry import Mat3, Vec3
+from companion.optics.aperture import Aperture, cap_first_moment, cap_third_moment
+
+MIN_POINTS = 8
+_SAMPLE_SIZE = 5  # points per hypothesis: 10 independent equations for the model's 8 dof
+_HYPOTHESES = 48  # P(no all-inlier sample) < 1e-5 at 25 % outliers
+_MISFIT_FLOOR = 0.02
+
+
+@dataclass(frozen=True)
+class AverageFlow:
+    """One aperture's derotated average flow ``ŵ`` (NED, 1/s) and how it was obtained."""
+
+    w_ned_1_s: Vec3
+    points_given: int
+    points_used: int
+    inliers: int
+    residual_rms_1_s: float
+    inlier_mask: NDArray[np.bool_]
+
+    @property
+    def inlier_ratio(self) -> float:
+        """Inliers over the finite points given."""
+        return self.inliers / self.points_used if self.points_used else 0.0
+
+
+def _design_matrices(m_ned: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per point the 3×9 matrix ``A_k`` with ``f_k = A_k vec(M)`` (row-major vec)."""
+    n = m_ned.shape[0]
+    proj = np.eye(3)[None, :, :] - m_ned[:, :, None] * m_ned[:, None, :]
+    return np.asarray(-(proj[:, :, :, None] * m_ned[:, None, None, :]).reshape(n, 3, 9))
+
+
+def _weighted_fit(
+    A: NDArray[np.float64], f: NDArray[np.float64], weights: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Weighted least-squares ``vec(M)``, minimum-norm along the unobservable ``M + cI``."""
+    sw = np.sqrt(weights)[:, None, None]
+    Aw = (A * sw).reshape(-1, 9)
+    fw = (f * sw[:, :, 0]).reshape(-1)
+    sol, *_ = np.linalg.lstsq(Aw, fw, rcond=1e-10)
+    return np.asarray(sol)
+
+
+def _residual_norms(
+    A: NDArray[np.float64], f: NDArray[np.float64], vec_m: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    return np.asarray(np.linalg.norm(A @ vec_m - f, axis=-1))
+
+
+def _least_median_fit(
+    A: NDArray[np.float64], f: NDArray[np.float64], rng: np.random.Generator
+) -> NDArray[np.float64]:
+    """The hypothesis from random minimal samples with the least median residual."""
+    n = A.shape[0]
+    idx = np.argsort(rng.random((_HYPOTHESES, n)), axis=1)[:, :_SAMPLE_SIZE]
+    As = A[idx].reshape(_HYPOTHESES, -1, 9)
+    fs = f[idx].reshape(_HYPOTHESES, -1)
+    AtA = np.einsum("hki,hkj->hij", As, As) + 1e-12 * np.eye(9)
+    Atf = np.einsum("hki,hk->hi", As, fs)
+    # the null direction M + cI is fixed by a tiny ridge: it does not change any flow
+    sols = np.linalg.solve(AtA, Atf[:, :, None])[:, :, 0]
+    pred = np.einsum("nki,hi->hnk", A, sols)
+    r2 = np.sum((pred - f[None]) ** 2, axis=-1)
+    best = int(np.argmin(np.median(r2, axis=1)))
+    return np.asarray(sols[best])
+
+
+def cap_flow_integral_ned(aperture: Aperture, M_ned: Mat3) -> Vec3:
+    """``∫_cap π_q M q dA`` in closed form (NED), for the flow field ``f(q) = −π_q M q``."""
+    R = aperture.R_cap_to_ned
+    M_cap = R.T @ M_ned @ R
+    integral_cap = M_cap @ cap_first_moment(aperture.theta0_rad) - np.einsum(
+        "ijk,jk->i", cap_third_moment(aperture.theta0_rad), M_cap
+    )
+    return np.asarray(R @ integral_cap)
+
+
+def average_flow(
+    aperture: Aperture,
+    bearings0_body: ArrayLike,
+    bearings1_body: ArrayLike,
+    R_body1_to_body0: ArrayLike,
+    dt_s: float,
+    R_body1_to_ned: ArrayLike,
+    weights: ArrayLike | None = None,
+    rng: np.random.Generator | None = None,
+) -> AverageFlow:
+    """Derotated average flow ``ŵ`` of eq 10–12 from bearing pairs of one aperture.
+
+    ``bearings0_body``/``bearings1_body``: (N, 3) unit vectors at the first and second exposure,
+    each in the body frame at its own instant. ``R_body1_to_body0``: the body's rotation between
+    the exposures (a vector in body-1 coordinates, expressed in body-0). ``R_body1_to_ned``: the
+    attitude at the second exposure. ``weights``: solid angle each point stands for (default
+    equal, right for points sampled uniformly in solid angle). ``rng`` seeds the outlier search
+    (default: a fixed seed, so the estimator is a deterministic function of its inputs).
+    The result holds ``v/d`` at the midpoint of the two exposures.
+    """
+    if not dt_s > 0.0 or not np.isfinite(dt_s):
+        raise EstimationError(f"time between exposures must be positive, got {dt_s}")
+    p0 = np.asarray(bearings0_body, dtype=np.float64)
+    p1 = np.asarray(bearings1_body, dtype=np.float64)
+    if p0.ndim != 2 or p0.shape[1] != 3 or p0.shape != p1.shape:
+        raise EstimationError(f"bearings must be two (N, 3) arrays, got {p0.shape} and {p1.shape}")
+    n_given = p0.shape[0]
+    w_all = np.ones(n_given) if weights is None else np.asarray(weights, dtype=np.float64)
+    if w_all.shape != (n_given,):
+        raise EstimationError(f"weights must have shape ({n_given},), got {w_all.shape}")
+    R1 = np.asarray(R_body1_to_ned, dtype=np.float64)
+    R0 = R1 @ np.asarray(R_body1_to_body0, dtype=np.float64).T
+
+    finite = np.all(np.isfinite(p0), axis=1) & np.all(np.isfinite(p1), axis=1)
+    finite &= np.isfinite(w_all) & (w_all > 0.0)
+    n0 = np.linalg.norm(p0, axis=1)
+    n1 = np.linalg.norm(p1, axis=1)
+    finite &= (n0 > 0.5) & (n1 > 0.5)
+    n_used = int(np.count_nonzero(finite))
+    if n_used < MIN_POINTS:
+        raise EstimationError(f"only {n_used} usable points in the aperture (need {MIN_POINTS})")
+
+    q0 = (p0[finite] / n0[finite, None]) @ R0.T
+    q1 = (p1[finite] / n1[finite, None]) @ R1.T
+    # the chord q1 − q0 is exactly tangent to the sphere at the midpoint direction
+    mid = q0 + q1
+    mid /= np.linalg.norm(mid, axis=1, keepdims=True)
+    f = (q1 - q0) / dt_s
+    w = w_all[finite]
+    A = _design_matrices(mid)
+
+    vec_m = _least_median_fit(A, f, rng if rng is not None else np.random.default_rng(0x5EED))
+    r = _residual_norms(A, f, vec_m)
+    # classical LMedS threshold, floored at the model's own misfit: the first-order flow model
+    # departs from finite inter-frame motion by a few parts in a hundred of the flow
+    sigma = 1.4826 * (1.0 + 5.0 / max(n_used - 8, 1)) * float(np.sqrt(np.median(r**2)))
+    threshold = max(2.5 * sigma, _MISFIT_FLOOR * float(np.median(np.linalg.norm(f, axis=1))), 1e-12)
+    inliers = r <= threshold
+    for _ in range(2):
+        vec_m = _weighted_fit(A[inliers], f[inliers], w[inliers])
+        r = _residual_norms(A, f, vec_m)
+        refined = r <= threshold
+        if np.array_equal(refined, inliers) or np.count_nonzero(refined) < MIN_POINTS:
+            break
+        inliers = refined
+
+    M = vec_m.reshape(3, 3)
+    w_ned = aperture.lambda_inverse_ned() @ cap_flow_integral_ned(aperture, M)
+    mask = np.zeros(n_given, dtype=bool)
+    mask[np.flatnonzero(finite)[inliers]] = True
+    rms = float(np.sqrt(np.mean(r[inliers] ** 2))) if np.any(inliers) else float("nan")
+    return AverageFlow(
+        w_ned_1_s=np.asarray(w_ned, dtype=np.float64),
+        points_given=n_given,
+        points_used=n_used,
+        inliers=int(np.count_nonzero(inliers)),
+        residual_rms_1_s=rms,
+        inlier_mask=mask,
+    )

@@ -1,0 +1,1 @@
+"""A lightweight physics SITL: vehicle, emulated autopilot on MAVLink, textured world, cameras."""
