@@ -1,0 +1,1 @@
+"""Performance benchmarks (``make bench``): medians and p99 measured in one process run."""
