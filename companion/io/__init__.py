@@ -1,0 +1,1 @@
+"""Shells' I/O: links, autopilot adapters and camera sources."""
