@@ -7,6 +7,8 @@ Euler angles are the aerospace z-y-x sequence (yaw, then pitch, then roll).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -35,6 +37,16 @@ def unit(x: ArrayLike) -> NDArray[np.float64]:
     if np.any(n == 0.0):
         raise ValueError("cannot normalise a zero vector")
     return v / n
+
+
+def cross3(a: NDArray[np.float64], b: NDArray[np.float64]) -> Vec3:
+    """``a × b`` for two 3-vectors (``np.cross`` costs ten times more on vectors this small)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def norm3(a: NDArray[np.float64]) -> float:
+    """Euclidean norm of a 3-vector."""
+    return math.sqrt(float(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]))
 
 
 def skew(x: ArrayLike) -> Mat3:

@@ -15,7 +15,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from companion.control.terrain import FlowGains
-from companion.geometry import E3, GRAVITY_M_S2, Vec3, projector, unit
+from companion.geometry import E3, GRAVITY_M_S2, Vec3, cross3, norm3, projector, unit
+
+_AT_REST_1_S = 1e-9
 
 
 @dataclass(frozen=True)
@@ -34,10 +36,11 @@ def combine_apertures(w_hat_ned: Sequence[ArrayLike], eta_hat_ned: Sequence[Arra
         raise ValueError("need one flow per observation direction, at least one")
     W = np.array([np.asarray(w, dtype=np.float64) for w in w_hat_ned])
     H = unit(np.array([np.asarray(e, dtype=np.float64) for e in eta_hat_ned]))
-    s = (np.linalg.norm(W, axis=1)[:, None] * H).sum(axis=0)
-    if np.linalg.norm(s) < 1e-12:
-        raise ValueError("no flow in any aperture: β is undefined (the vehicle is not moving)")
-    beta = unit(s)
+    weights = np.linalg.norm(W, axis=1)
+    if weights.max() < _AT_REST_1_S:
+        weights = np.ones_like(weights)  # eq 30 is undefined at rest: the mean direction instead
+    s = (weights[:, None] * H).sum(axis=0)
+    beta = unit(s) if np.linalg.norm(s) > 1e-12 * weights.max() else H[0]  # opposite apertures
     w_beta = (H @ beta) @ W
     w_perp = float(beta @ w_beta)
     return CombinedFlow(beta, w_beta, w_perp, projector(beta) @ w_beta)
@@ -70,7 +73,7 @@ def parallel_thrust(
     v = np.asarray(v_ned_m_s, dtype=np.float64)
     return np.asarray(
         k_v * (P @ v - np.asarray(v_ref_ned_m_s, dtype=np.float64))
-        - mass_kg * (P @ np.cross(np.asarray(omega_v_ned_rad_s, dtype=np.float64), v))
+        - mass_kg * (P @ cross3(np.asarray(omega_v_ned_rad_s, dtype=np.float64), v))
         + mass_kg * GRAVITY_M_S2 * (P @ E3)
     )
 
@@ -84,9 +87,9 @@ def normal_thrust_multi(
 ) -> float:
     """``u⊥ = kP(‖w∥β‖ − ω*) + kD w⊥β − m⟨Ωv × v − g e3, β⟩`` (eq 35)."""
     v = np.asarray(v_ned_m_s, dtype=np.float64)
-    turn = np.cross(np.asarray(omega_v_ned_rad_s, dtype=np.float64), v) - GRAVITY_M_S2 * E3
+    turn = cross3(np.asarray(omega_v_ned_rad_s, dtype=np.float64), v) - GRAVITY_M_S2 * E3
     return (
-        gains.k_p * (float(np.linalg.norm(combined.w_par_ned_1_s)) - gains.omega_star_1_s)
+        gains.k_p * (norm3(combined.w_par_ned_1_s) - gains.omega_star_1_s)
         + gains.k_d * combined.w_perp_1_s
         - mass_kg * float(turn @ combined.beta_ned)
     )
@@ -131,14 +134,14 @@ class ReferenceVelocity:
         divided by ``dt``.
         """
         beta = unit(beta_ned)
-        v_star = float(np.linalg.norm(self.v_ref_ned_m_s))
-        projected = projector(beta) @ self.v_ref_ned_m_s
-        if np.linalg.norm(projected) < 1e-9 * v_star:
+        v_star = norm3(self.v_ref_ned_m_s)
+        projected = self.v_ref_ned_m_s - float(beta @ self.v_ref_ned_m_s) * beta
+        if norm3(projected) < 1e-9 * v_star:
             return ReferenceVelocity(self.v_ref_ned_m_s, np.zeros(3))  # β along vr: keep going
-        v_new = v_star * unit(projected)
-        axis = np.cross(self.v_ref_ned_m_s, v_new)
-        s = float(np.linalg.norm(axis)) / v_star**2
+        v_new = v_star * projected / norm3(projected)
+        axis = cross3(self.v_ref_ned_m_s, v_new)
+        s = norm3(axis) / v_star**2
         c = float(self.v_ref_ned_m_s @ v_new) / v_star**2
         angle = float(np.arctan2(s, c))
-        omega = unit(axis) * (angle / dt_s) if s > 1e-15 and dt_s > 0.0 else np.zeros(3)
+        omega = axis / norm3(axis) * (angle / dt_s) if s > 1e-15 and dt_s > 0.0 else np.zeros(3)
         return ReferenceVelocity(v_new, omega)

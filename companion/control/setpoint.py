@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from companion.geometry import GRAVITY_M_S2, Quat, Vec3, quat_to_rotation, rotation_to_quat, unit
+from companion.geometry import GRAVITY_M_S2, Quat, Vec3, cross3, norm3, quat_to_rotation, rotation_to_quat
 
 
 class ThrustCurve(enum.Enum):
@@ -111,20 +111,21 @@ def limit_thrust_vector(u_ned_n: ArrayLike, model: ThrustModel) -> tuple[Vec3, b
 
 def attitude_from_thrust_direction(z_body_ned: ArrayLike, yaw_rad: float) -> Quat:
     """The attitude whose body z axis is ``z_body_ned`` and whose heading is ``yaw_rad``."""
-    z_b = unit(z_body_ned)
+    z = np.asarray(z_body_ned, dtype=np.float64)
+    z_b = z / norm3(z)
     x_c = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
-    y_b = np.cross(z_b, x_c)
-    if np.linalg.norm(y_b) < 1e-9:  # thrust axis horizontal along the heading: not reachable here
+    y_b = cross3(z_b, x_c)
+    if norm3(y_b) < 1e-9:  # thrust axis horizontal along the heading: not reachable here
         y_b = np.array([-math.sin(yaw_rad), math.cos(yaw_rad), 0.0])
-    y_b = unit(y_b)
-    x_b = np.cross(y_b, z_b)
+    y_b = y_b / norm3(y_b)
+    x_b = cross3(y_b, z_b)
     return rotation_to_quat(np.column_stack([x_b, y_b, z_b]))
 
 
 def thrust_vector_to_setpoint(u_ned_n: ArrayLike, yaw_rad: float, model: ThrustModel) -> AttitudeSetpoint:
     """``u`` (N, NED) and a commanded yaw → attitude quaternion and normalized thrust, limited."""
     u, tilt_limited, thrust_limited = limit_thrust_vector(u_ned_n, model)
-    thrust = float(np.linalg.norm(u))
+    thrust = norm3(u)
     q = attitude_from_thrust_direction(u, yaw_rad)
     if model.autopilot_tilt_compensation:
         thrust *= float(u[2]) / thrust  # the autopilot will divide by cos(tilt) again

@@ -60,3 +60,9 @@ def test_that_the_reference_velocity_stays_orthogonal_to_beta_without_turning_ab
         assert abs(ref.v_ref_ned_m_s @ beta) < 1e-12  # ⟨vr, β⟩ = 0
         assert abs(ref.omega_v_ned_rad_s @ beta) < 1e-9 * max(1.0, np.linalg.norm(ref.omega_v_ned_rad_s))
         assert np.linalg.norm(ref.v_ref_ned_m_s) == pytest.approx(0.5, rel=1e-12)
+
+
+def test_that_beta_at_rest_is_the_mean_observation_direction() -> None:
+    c = combine_apertures([np.zeros(3), np.zeros(3)], [E[2], E[0]])
+    np.testing.assert_allclose(c.beta_ned, unit(E[0] + E[2]))
+    assert np.linalg.norm(c.w_beta_ned_1_s) == 0.0
