@@ -12,27 +12,24 @@ from companion.errors import CompanionError
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from companion.demo import run_demo
+    from companion.demo import DEMO_SCENARIO, run_demo
 
     out = Path(args.out)
-    figures = run_demo(out)
-    print("closed-loop model of the laws with ideal flows (no camera, no autopilot): 25 % ramp")
-    print(f"  d* = {figures['d_star_m']:.3f} m")
+    print(f"flying {DEMO_SCENARIO} in the SITL (lockstep): simulated vehicle and ArduPilot inner loop,")
+    print("the law fed exact flows from the world geometry (the camera pipeline is not built yet)")
+    r = run_demo(out)
     print(
-        f"  known normal (15):   final d = {figures['known_normal_final_d_m']:.3f} m, "
-        f"min d = {figures['known_normal_min_d_m']:.3f} m"
+        f"  {r['duration_s']:.0f} s flown at {r['realtime_factor']:.0f}× real time, "
+        f"{'COLLIDED' if r['collided'] else 'no collision'}, min clearance {r['min_clearance_m']:.3f} m"
     )
     print(
-        f"  unknown normal (21): final d = {figures['unknown_normal_final_d_m']:.3f} m, "
-        f"min d = {figures['unknown_normal_min_d_m']:.3f} m, "
-        f"Lemma 1 χd* = {figures['lemma1_chi_d_star_m']:.3f} m"
+        f"  on the ramp: d = {r['final_d_m']:.3f} m; d* = {r['d_star_m']:.3f} m; "
+        f"Lemma 1 predicts χd* = {r['lemma1_chi_d_star_m']:.3f} m for an unknown slope"
     )
-    print(
-        f"  kD/kP = {figures['kd_over_kp']:.3f} within (25): "
-        f"({figures['lemma1_kd_over_kp_low']:.4f}, {figures['lemma1_kd_over_kp_high']:.3f})"
-    )
-    print(f"wrote {out / 'demo-report.json'} and {out / 'demo-ramp.png'}")
-    return 0
+    low, high = r["lemma1_kd_over_kp_bounds"]
+    print(f"  kD/kP = {r['gains']['k_d'] / r['gains']['k_p']:.3f}, inside (25): ({low:.4f}, {high:.3f})")
+    print(f"wrote {out / 'demo-report.json'} and {out / 'demo-flight.png'}")
+    return 1 if r["collided"] else 0
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -76,6 +76,26 @@ class LawConfig:
         return FlowGains(self.k_p, self.k_d, self.v_star_m_s / self.d_star_m)
 
 
+def forward_error_integral(
+    integral_m: Vec3 | None,
+    v_ned_m_s: Vec3,
+    reference: ReferenceVelocity,
+    beta_ned: Vec3,
+    dt_s: float,
+    config: LawConfig,
+) -> Vec3:
+    """``∫ (π_β v − vr) dt`` kept orthogonal to ``β`` and bounded so ``‖k_vi ∫‖ ≤ vi_max_n``."""
+    integral = np.zeros(3) if integral_m is None else integral_m
+    if config.k_vi <= 0.0:
+        return integral
+    P = projector(beta_ned)
+    integral = P @ (integral + (P @ v_ned_m_s - reference.v_ref_ned_m_s) * dt_s)
+    size = float(np.linalg.norm(integral)) * config.k_vi
+    if size > config.vi_max_n:
+        integral = integral * (config.vi_max_n / size)
+    return np.asarray(integral)
+
+
 @dataclass(frozen=True)
 class LawOutput:
     """The setpoint and what explains it."""
@@ -136,14 +156,8 @@ class TerrainFollower:
         u = thrust_vector(combined, v, reference, cfg.gains, cfg.k_v, self.thrust_model.mass_kg)
         if cfg.drag_1_s > 0.0:
             u = u - self.thrust_model.mass_kg * cfg.drag_1_s * v  # thrust that cancels m k v of drag
-        integral = self.v_err_integral_m if self.v_err_integral_m is not None else np.zeros(3)
-        if cfg.k_vi > 0.0:
-            P = projector(combined.beta_ned)
-            integral = P @ (integral + (P @ v - reference.v_ref_ned_m_s) * dt)
-            size = float(np.linalg.norm(integral)) * cfg.k_vi
-            if size > cfg.vi_max_n:
-                integral *= cfg.vi_max_n / size
-            u = u + cfg.k_vi * integral
+        integral = forward_error_integral(self.v_err_integral_m, v, reference, combined.beta_ned, dt, cfg)
+        u = u + cfg.k_vi * integral
         w_par_norm = float(np.linalg.norm(combined.w_par_ned_1_s))
         z = self.z_1_s if self.z_1_s is not None else w_par_norm
         if cfg.k_d2 > 0.0:

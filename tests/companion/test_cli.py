@@ -19,17 +19,17 @@ def test_that_help_lists_the_commands(capsys: pytest.CaptureFixture[str]) -> Non
     assert "demo" in capsys.readouterr().out
 
 
-def test_that_the_demo_writes_its_report_and_plot(tmp_path: Path) -> None:
+def test_that_the_demo_flies_and_writes_its_report_and_plot(tmp_path: Path) -> None:
     result = subprocess.run(
         [sys.executable, "-m", "companion.cli", "demo", "--out", str(tmp_path)],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=300,
         check=False,
     )
     assert result.returncode == 0, result.stderr
-    assert "ideal flows" in result.stdout  # it says what it is
+    assert "exact flows" in result.stdout  # it says what it is
     report = json.loads((tmp_path / "demo-report.json").read_text())
-    assert abs(report["known_normal_final_d_m"] - report["d_star_m"]) < 0.01 * report["d_star_m"]
-    assert abs(report["unknown_normal_final_d_m"] - report["lemma1_chi_d_star_m"]) < 0.01 * report["d_star_m"]
-    assert (tmp_path / "demo-ramp.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not report["collided"]
+    assert abs(report["final_d_m"] - report["lemma1_chi_d_star_m"]) < 0.02 * report["d_star_m"]
+    assert (tmp_path / "demo-flight.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -429,7 +429,8 @@ def test_that_arming_modes_attitude_targets_and_guid_timeout_work_over_udp(
             failsafes = [e for e in driver.ap.events if e.kind is EventKind.FAILSAFE]
     assert failsafes, "no GUID_TIMEOUT fallback"
     print(f"ArduPilot GUID_TIMEOUT fired {failsafes[0].t_s - last:.4f} s after the last target")
-    assert 3.0 <= failsafes[0].t_s - last <= 3.1
+    # the driver stamps a datagram with its loop's start, up to one 1 ms period before it was sent
+    assert 3.0 - 2e-3 <= failsafes[0].t_s - last <= 3.1
     d = driver.demand()  # level at the attitude target's heading (40°), not the vehicle's (YAW0)
     assert d.kind is DemandKind.LEVEL_HOLD and d.yaw_rad == pytest.approx(math.radians(40.0))
     assert abs(d.yaw_rad - YAW0) > 0.1

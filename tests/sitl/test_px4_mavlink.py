@@ -395,7 +395,8 @@ def test_that_arming_offboard_setpoints_and_the_loss_failsafe_work_over_udp(
         time.sleep(0.01)
     assert failsafes, "no offboard-loss failsafe"
     print(f"PX4 offboard-loss failsafe fired {failsafes[0].t_s - last:.4f} s after the last setpoint")
-    assert 1.0 <= failsafes[0].t_s - last <= 1.1
+    # the driver stamps a datagram with its loop's start, up to one 1 ms period before it was sent
+    assert 1.0 - 2e-3 <= failsafes[0].t_s - last <= 1.1
     with driver.lock:
         assert driver.ap.mode is Px4Mode.ALTCTL
     assert driver.demand().kind is DemandKind.LEVEL_HOLD

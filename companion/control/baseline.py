@@ -1,0 +1,100 @@
+"""The approach of earlier optic-flow work, for comparison: a height estimate into a linear PD.
+
+Height is estimated as ``ρ = ‖v∥‖/‖w∥‖`` (forward speed over forward flow, as in Garratt and
+Chahl, 2008, and the paper's section 7.2.1) and regulated by a linear PD along the aperture's
+axis, with ``ρ̇ = −w⊥ ρ`` from the divergent flow. Its gains are the paper's law linearised at
+``d*`` (``kP ω*/d*`` and ``kD/d*``), so both behave the same near the set point and differ only in
+large transients, where the nonlinear law's ``1/d`` terms give it the no-collision guarantee.
+The forward loop is the same as the paper's law's (eq 34 with the same integral and drag terms).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from companion.control.law import LawConfig, LawOutput, forward_error_integral
+from companion.control.multi_aperture import ReferenceVelocity, combine_apertures, parallel_thrust
+from companion.control.setpoint import ThrustModel, thrust_vector_to_setpoint
+from companion.geometry import E3, GRAVITY_M_S2, Vec3, norm3
+
+_RHO_MAX_FACTOR = 10.0  # ρ is clipped to 10 d*: with no forward flow it is unbounded
+
+
+def height_estimate_m(w_par_norm_1_s: float, v_par_norm_m_s: float, d_star_m: float) -> float:
+    """``ρ = ‖v∥‖/‖w∥‖``, clipped to ``[0, 10 d*]`` where the flow vanishes."""
+    rho_max = _RHO_MAX_FACTOR * d_star_m
+    if w_par_norm_1_s <= v_par_norm_m_s / rho_max:
+        return rho_max
+    return v_par_norm_m_s / w_par_norm_1_s
+
+
+def linear_normal_thrust(
+    rho_m: float, w_perp_1_s: float, axis_ned: ArrayLike, config: LawConfig, mass_kg: float
+) -> float:
+    """``u⊥ = m g⟨e3, η̂⟩ + (kP ω*/d*)(d* − ρ) + (kD/d*) w⊥ ρ``: the linear PD on ``ρ``."""
+    d_star = config.d_star_m
+    k_p_lin = config.k_p * (config.v_star_m_s / d_star) / d_star
+    k_d_lin = config.k_d / d_star
+    return (
+        mass_kg * GRAVITY_M_S2 * float(E3 @ np.asarray(axis_ned, dtype=np.float64))
+        + k_p_lin * (d_star - rho_m)
+        + k_d_lin * w_perp_1_s * rho_m
+    )
+
+
+@dataclass(frozen=True)
+class LinearBaseline:
+    """The baseline's state, with the same ``step`` contract as ``TerrainFollower``."""
+
+    config: LawConfig
+    thrust_model: ThrustModel
+    forward_ned: Vec3
+    reference: ReferenceVelocity | None = None
+    t_last_s: float | None = None
+    v_err_integral_m: Vec3 | None = None
+
+    @staticmethod
+    def engage(config: LawConfig, thrust_model: ThrustModel, forward_ned: ArrayLike) -> LinearBaseline:
+        """A baseline whose reference velocity starts along ``forward_ned``."""
+        return LinearBaseline(config, thrust_model, np.asarray(forward_ned, dtype=np.float64))
+
+    def step(
+        self,
+        t_s: float,
+        w_hat_ned: Sequence[ArrayLike],
+        axes_ned: Sequence[ArrayLike],
+        v_ned_m_s: ArrayLike,
+        yaw_rad: float,
+        v_star_m_s: float | None = None,
+    ) -> tuple[LinearBaseline, LawOutput]:
+        """One update from the first aperture only (earlier work used one camera looking down)."""
+        combined = combine_apertures(w_hat_ned[:1], axes_ned[:1])
+        beta = combined.beta_ned
+        dt = 0.0 if self.t_last_s is None else t_s - self.t_last_s
+        if self.reference is None:
+            reference = ReferenceVelocity.start(self.forward_ned, beta, self.config.v_star_m_s)
+        else:
+            reference = self.reference.advance(beta, dt) if dt > 0.0 else self.reference
+        if v_star_m_s is not None:
+            reference = ReferenceVelocity(
+                reference.v_ref_ned_m_s * (v_star_m_s / norm3(reference.v_ref_ned_m_s)),
+                reference.omega_v_ned_rad_s,
+            )
+        cfg = self.config
+        m = self.thrust_model.mass_kg
+        v = np.asarray(v_ned_m_s, dtype=np.float64)
+        v_par = v - float(v @ beta) * beta
+        rho = height_estimate_m(norm3(combined.w_par_ned_1_s), norm3(v_par), cfg.d_star_m)
+        u = parallel_thrust(v, reference.v_ref_ned_m_s, reference.omega_v_ned_rad_s, beta, cfg.k_v, m)
+        u = u + linear_normal_thrust(rho, combined.w_perp_1_s, beta, cfg, m) * beta
+        if cfg.drag_1_s > 0.0:
+            u = u - m * cfg.drag_1_s * v
+        integral = forward_error_integral(self.v_err_integral_m, v, reference, beta, dt, cfg)
+        u = u + cfg.k_vi * integral
+        setpoint = thrust_vector_to_setpoint(u, yaw_rad, self.thrust_model)
+        out = LawOutput(u, setpoint, combined, rho, reference.v_ref_ned_m_s)
+        return replace(self, reference=reference, t_last_s=t_s, v_err_integral_m=integral), out

@@ -1,0 +1,270 @@
+"""The ``companion-sitl`` command: fly scenarios, check them, list them."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from companion.errors import CompanionError
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "configs" / "scenarios"
+
+
+def _resolve(name: str) -> Path:
+    """A scenario path, or the name of a shipped scenario (``ramp-25`` → configs/scenarios/ramp-25.yaml)."""
+    p = Path(name)
+    if p.exists() or p.suffix in (".yaml", ".yml"):
+        return p
+    shipped = SCENARIO_DIR / f"{name}.yaml"
+    return shipped if shipped.exists() else p
+
+
+class _Progress:
+    """One progress line on stderr, rewritten in place while a flight runs."""
+
+    def __init__(self, label: str, enabled: bool) -> None:
+        self.label = label
+        self.enabled = enabled
+        self.t0 = time.perf_counter()
+
+    def __call__(self, fraction: float) -> None:
+        if self.enabled:
+            elapsed = time.perf_counter() - self.t0
+            print(
+                f"\r{self.label}: {100 * fraction:5.1f} %  ({elapsed:.1f} s)",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    def done(self) -> None:
+        if self.enabled:
+            print(file=sys.stderr)
+
+
+def _fly(args: argparse.Namespace) -> int:
+    from sitl.lockstep import baseline_controller, fly
+    from sitl.plot import plot_flight
+    from sitl.scenario import load_scenario
+
+    if args.measurement != "oracle":
+        raise CompanionError(
+            "--measurement rendered needs the perception pipeline (camera model, tracker, EKF), "
+            "which is not built yet; fly with --measurement oracle"
+        )
+    if not args.lockstep:
+        raise CompanionError(
+            "real-time flight against a daemon is `companion-sitl serve` (not built yet); "
+            "use --lockstep to fly in one process as fast as the CPU allows"
+        )
+    scenario = load_scenario(_resolve(args.scenario))
+    progress = _Progress(scenario.name, enabled=not args.quiet and sys.stderr.isatty())
+    make = baseline_controller if args.controller == "baseline" else None
+    result = fly(
+        scenario, make, measurement=args.measurement, progress=progress, controller_name=args.controller
+    )
+    progress.done()
+    r = result.report
+    print(
+        f"{r['scenario']}: {r['duration_s']:.1f} s flown ({r['realtime_factor']:.0f}× real time), "
+        f"{'COLLIDED' if r['collided'] else 'no collision'}, min clearance {r['min_clearance_m']:.3f} m, "
+        f"final d {r['final_d_m']:.3f} m (d* {r['d_star_m']:.3f} m), "
+        f"pseudo-distance {r['final_pseudo_d_m']:.3f} m (true {r['final_true_pseudo_d_m']:.3f} m), "
+        f"RMS error {r['rms_d_err_m']:.3f} m"
+    )
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(r, indent=2) + "\n")
+        print(f"report: {args.report}")
+    if args.plot:
+        plot_flight(result, scenario, Path(args.plot))
+        print(f"plot: {args.plot}")
+    return 1 if r["collided"] else 0
+
+
+def _address(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import asyncio
+    import signal
+
+    from sitl.scenario import load_scenario
+    from sitl.serve import RealTimeSitl, open_endpoint
+
+    scenario = load_scenario(_resolve(args.scenario))
+    with open_endpoint(scenario, args.companion, args.bind) as endpoint:
+        sitl = RealTimeSitl(scenario, endpoint)
+        host, port = endpoint.local_address
+        peer = endpoint.peer or ("?", 0)
+        print(
+            f"{scenario.name}: {scenario.autopilot.flavour.value} autopilot on udp {host}:{port}, "
+            f"sending to {peer[0]}:{peer[1]} until a peer speaks",
+            flush=True,
+        )
+
+        async def main() -> None:
+            stop = asyncio.Event()
+            loop = asyncio.get_running_loop()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, stop.set)
+            status = None if args.quiet else (lambda line: print(line, flush=True))
+            await sitl.run(args.duration, stop, status)
+
+        asyncio.run(main())
+        report = sitl.report()
+    print(
+        f"{report['duration_s']:.1f} s in real time, {'COLLIDED' if report['collided'] else 'no collision'}, "
+        f"min clearance {report['min_clearance_m']:.3f} m, {report['late_steps']} late physics steps"
+    )
+    if args.report:
+        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
+        print(f"report: {args.report}")
+    return 1 if report["collided"] else 0
+
+
+def _check(args: argparse.Namespace) -> int:
+    from sitl.scenario import load_scenario
+
+    for name in args.scenarios:
+        s = load_scenario(_resolve(name))
+        print(
+            f"{name}: ok ({s.name}, {s.controller.law.value}, {len(s.controller.apertures)} aperture(s), "
+            f"{s.duration_s:.0f} s, {s.autopilot.flavour.value})"
+        )
+    return 0
+
+
+def _table(args: argparse.Namespace) -> int:
+    from sitl.lockstep import baseline_controller, fly
+    from sitl.scenario import load_scenario
+
+    paths = sorted(SCENARIO_DIR.glob("*.yaml"))
+    rows = [
+        "| scenario | law | d* (m) | final d (m) | final pseudo-d, true (m) | min clearance (m) "
+        "| RMS d − d* (m) | baseline: final d (m) | baseline: min clearance (m) | baseline: RMS (m) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for k, path in enumerate(paths):
+        scenario = load_scenario(path)
+        if not args.quiet and sys.stderr.isatty():
+            print(f"\r[{k + 1}/{len(paths)}] {scenario.name:32s}", end="", file=sys.stderr, flush=True)
+        r = fly(scenario).report
+        b = fly(scenario, baseline_controller, controller_name="baseline").report
+
+        def final(rep: dict[str, Any]) -> str:
+            return "**collided**" if rep["collided"] else f"{rep['final_d_m']:.3f}"
+
+        rows.append(
+            f"| {r['scenario']} | {r['law']} | {r['d_star_m']:.2f} | {final(r)} | "
+            f"{r['final_true_pseudo_d_m']:.3f} | {r['min_clearance_m']:.3f} | {r['rms_d_err_m']:.3f} | "
+            f"{final(b)} | {b['min_clearance_m']:.3f} | {b['rms_d_err_m']:.3f} |"
+        )
+    if not args.quiet and sys.stderr.isatty():
+        print(file=sys.stderr)
+    text = "\n".join(rows) + "\n"
+    if args.out:
+        Path(args.out).write_text(text)
+        print(f"wrote {args.out}")
+    else:
+        print(text, end="")
+    return 0
+
+
+def _list(_args: argparse.Namespace) -> int:
+    from sitl.scenario import load_scenario
+
+    for path in sorted(SCENARIO_DIR.glob("*.yaml")):
+        s = load_scenario(path)
+        print(f"{path.stem:28s} {s.description}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``companion-sitl``."""
+    parser = argparse.ArgumentParser(
+        prog="companion-sitl",
+        description="The lightweight physics SITL: fly the companion's laws over textured terrain.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    fly = sub.add_parser("fly", help="fly one scenario and report how it went")
+    fly.add_argument("scenario", help="a scenario YAML file, or the name of one in configs/scenarios/")
+    fly.add_argument(
+        "--lockstep", action="store_true", help="one process, simulated time, as fast as possible"
+    )
+    fly.add_argument(
+        "--measurement",
+        choices=["oracle", "rendered"],
+        default="oracle",
+        help="oracle: exact flows from the world geometry; rendered: the perception on images",
+    )
+    fly.add_argument(
+        "--controller",
+        choices=["law", "baseline"],
+        default="law",
+        help="law: the paper's nonlinear law; baseline: height ρ = |v|/|w| into a linear PD",
+    )
+    fly.add_argument("--report", metavar="OUT.json", help="write the JSON report here")
+    fly.add_argument("--plot", metavar="OUT.png", help="write a plot of the flight here")
+    fly.add_argument("--quiet", action="store_true", help="no progress line")
+    fly.set_defaults(func=_fly)
+    serve = sub.add_parser(
+        "serve", help="run a scenario in real time with an emulated autopilot on MAVLink/UDP"
+    )
+    serve.add_argument("scenario", help="a scenario YAML file, or the name of one in configs/scenarios/")
+    serve.add_argument(
+        "--companion",
+        type=_address,
+        metavar="HOST:PORT",
+        help="where to send MAVLink until a peer speaks (default 127.0.0.1:14540 PX4, :14550 ArduPilot)",
+    )
+    serve.add_argument(
+        "--bind",
+        type=_address,
+        default=("127.0.0.1", 0),
+        metavar="HOST:PORT",
+        help="local address of the autopilot's socket (default 127.0.0.1, any port)",
+    )
+    serve.add_argument(
+        "--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGINT)"
+    )
+    serve.add_argument("--report", metavar="OUT.json", help="write the run's report here")
+    serve.add_argument("--quiet", action="store_true", help="no status line each second")
+    serve.set_defaults(func=_serve)
+    check = sub.add_parser("check", help="validate scenario files")
+    check.add_argument("scenarios", nargs="+", metavar="SCENARIO")
+    check.set_defaults(func=_check)
+    table = sub.add_parser(
+        "table", help="fly every shipped scenario (oracle flows) and print a markdown table"
+    )
+    table.add_argument("--out", metavar="FILE.md", help="write the table here instead of printing it")
+    table.add_argument("--quiet", action="store_true", help="no progress line")
+    table.set_defaults(func=_table)
+    lst = sub.add_parser("list", help="list the shipped scenarios")
+    lst.set_defaults(func=_list)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: a ``CompanionError`` becomes one clear line on stderr and exit code 2."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except CompanionError as exc:
+        print(f"companion-sitl: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

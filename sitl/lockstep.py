@@ -1,0 +1,355 @@
+"""The lockstep runner: one process, simulated time, as fast as the CPU allows.
+
+Each physics step (400 Hz): wind → the emulated autopilot's inner loop → vehicle; at the
+controller's rate the controller gets an observation and returns an attitude setpoint, which the
+inner loop receives after its transport delay. The true clearance to the terrain is checked at
+every step; touching the terrain (within the vehicle's radius) ends the flight as a collision.
+
+In lockstep the setpoint reaches the inner loop directly as a ``ControlDemand`` with the thrust
+semantics the flavour gives it (PX4: normalized thrust; ArduPilot: throttle, as with
+``GUID_OPTIONS`` bit 3, with its angle boost), not as MAVLink bytes: the MAVLink side is flown
+by ``companion-sitl serve`` and its tests.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.control.baseline import LinearBaseline
+from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
+from companion.control.multi_aperture import pseudo_distance
+from companion.control.setpoint import AttitudeSetpoint, ThrustModel
+from companion.geometry import E3, Vec3, euler_to_quat
+from companion.optics.aperture import Aperture
+from sitl.flight_controller import FlightController, FlightControllerParams
+from sitl.interfaces import ControlDemand, DemandKind, TruthState
+from sitl.oracle import OracleFlow
+from sitl.scenario import AutopilotFlavour, Scenario
+from sitl.vehicle import Vehicle, VehicleParams, VehicleState
+from sitl.wind import Wind, WindParams
+from sitl.world import World
+
+PHYSICS_RATE_HZ = 400.0
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a lockstep controller is given at its update instant."""
+
+    t_s: float
+    truth: TruthState
+
+
+@dataclass(frozen=True)
+class ControllerOutput:
+    """A controller's answer: the setpoint and, for the report, what explains it."""
+
+    setpoint: AttitudeSetpoint
+    pseudo_distance_m: float = float("nan")
+    telemetry: dict[str, float] = field(default_factory=dict)
+
+
+class LockstepController(Protocol):
+    """The small interface any controller flown in lockstep meets."""
+
+    def update(self, obs: Observation) -> ControllerOutput:
+        """One update at ``obs.t_s``."""
+        ...
+
+
+def aperture_axes(scenario: Scenario) -> list[Vec3]:
+    """The inertial observation directions of the scenario's apertures (heading at engagement)."""
+    psi = scenario.yaw_rad
+    named = {
+        "down": E3,
+        "up": -E3,
+        "forward": np.array([math.cos(psi), math.sin(psi), 0.0]),
+        "right": np.array([-math.sin(psi), math.cos(psi), 0.0]),
+        "left": np.array([math.sin(psi), -math.cos(psi), 0.0]),
+    }
+    axes = []
+    for spec in scenario.controller.apertures:
+        d = spec.direction
+        axes.append(named[d] if isinstance(d, str) else np.asarray(d, dtype=np.float64) / np.linalg.norm(d))
+    return axes
+
+
+def flight_controller_params(scenario: Scenario) -> FlightControllerParams:
+    """The emulated inner loop's parameters for the scenario's flavour and overrides."""
+    ap = scenario.autopilot
+    base = (
+        FlightControllerParams.px4()
+        if ap.flavour is AutopilotFlavour.PX4
+        else FlightControllerParams.ardupilot()
+    )
+    if ap.true_hover_throttle is not None:
+        base = replace(
+            base, thrust_curve=replace(base.thrust_curve, true_hover_throttle=ap.true_hover_throttle)
+        )
+    if ap.believed_hover_throttle is not None:
+        base = replace(base, believed_hover_throttle=ap.believed_hover_throttle)
+    if ap.angle_boost is not None:
+        base = replace(base, angle_boost=ap.angle_boost)
+    return base
+
+
+def vehicle_params(scenario: Scenario) -> VehicleParams:
+    """The vehicle's parameters with the scenario's overrides."""
+    spec = scenario.vehicle
+    overrides = {
+        k: v
+        for k, v in spec.model_dump().items()
+        if v is not None and k in VehicleParams.__dataclass_fields__
+    }
+    return replace(VehicleParams(), **overrides)
+
+
+def companion_thrust_model(
+    scenario: Scenario, fc: FlightControllerParams, vehicle: VehicleParams
+) -> ThrustModel:
+    """What the companion believes of the vehicle: its configured mass and hover throttle."""
+    c = scenario.controller
+    return ThrustModel(
+        mass_kg=c.mass_kg if c.mass_kg is not None else vehicle.mass_kg,
+        hover_throttle=c.hover_throttle
+        if c.hover_throttle is not None
+        else fc.thrust_curve.true_hover_throttle,
+        tilt_max_rad=math.radians(c.tilt_max_deg),
+        autopilot_tilt_compensation=fc.angle_boost,
+    )
+
+
+class OracleController:
+    """The paper's laws fed with exact flows from the world geometry (``--measurement oracle``).
+
+    Velocity and position are the true ones. For the known-normal law the aperture is realigned
+    each update on the true normal of the facet its nominal direction sees (the paper's "the
+    profile of the terrain η(t) is known"). With ``baseline`` the linear height PD of
+    ``companion.control.baseline`` flies instead, on the first aperture.
+    """
+
+    def __init__(
+        self, scenario: Scenario, world: World, thrust_model: ThrustModel, baseline: bool = False
+    ) -> None:
+        c = scenario.controller
+        self.scenario = scenario
+        self.world = world
+        self.config = LawConfig(
+            c.law,
+            c.v_star_m_s,
+            c.d_star_m,
+            c.k_p,
+            c.k_d,
+            c.k_v,
+            c.k_d2,
+            c.k_z_1_s,
+            c.k_vi,
+            c.vi_max_n,
+            c.drag_1_s,
+        )
+        self.axes = aperture_axes(scenario)
+        self.theta0 = [math.radians(a.theta0_deg) for a in c.apertures]
+        self.apertures = [Aperture.around(a, t) for a, t in zip(self.axes, self.theta0, strict=True)]
+        self.oracle = OracleFlow(world, self.apertures)
+        forward = np.array([math.cos(scenario.yaw_rad), math.sin(scenario.yaw_rad), 0.0])
+        engage = LinearBaseline.engage if baseline else TerrainFollower.engage
+        self.follower: TerrainFollower | LinearBaseline = engage(self.config, thrust_model, forward)
+        self.rng = np.random.default_rng(scenario.seed + 1)
+        self.last: LawOutput | None = None
+        self._known: dict[int | None, tuple[Aperture, OracleFlow]] = {}
+
+    def _known_normal_oracle(self, p: NDArray[np.float64]) -> tuple[Aperture, OracleFlow]:
+        facet = self.world.facet_along(p, self.axes[0])
+        if facet not in self._known:
+            eta = self.axes[0] if facet is None else -self.world.facets[facet].normal_ned
+            aperture = Aperture.around(eta, self.theta0[0])
+            self._known[facet] = (aperture, OracleFlow(self.world, [aperture]))
+        return self._known[facet]
+
+    def update(self, obs: Observation) -> ControllerOutput:
+        """Exact flows → the law → the setpoint."""
+        p, v = obs.truth.p_ned_m, obs.truth.v_ned_m_s
+        if self.config.kind is LawKind.KNOWN_NORMAL:
+            aperture, oracle = self._known_normal_oracle(p)
+            flows = oracle.flows(p, v)
+            axes = [aperture.axis_ned]
+        else:
+            flows = self.oracle.flows(p, v)
+            axes = self.axes
+        c = self.scenario.controller
+        if c.flow_noise_max_1_s > 0.0:
+            flows = [w + self.rng.uniform(-c.flow_noise_max_1_s, c.flow_noise_max_1_s, 3) for w in flows]
+        v_star = None
+        if c.forward_speed_swing_m_s > 0.0:
+            v_star = c.v_star_m_s + c.forward_speed_swing_m_s * math.sin(
+                2 * math.pi * obs.t_s / c.forward_speed_period_s
+            )
+        self.follower, out = self.follower.step(obs.t_s, flows, axes, v, self.scenario.yaw_rad, v_star)
+        self.last = out
+        return ControllerOutput(out.setpoint, out.pseudo_distance_m)
+
+
+@dataclass
+class FlightLog:
+    """Samples at the controller's rate, for the report and the plots."""
+
+    t_s: list[float] = field(default_factory=list)
+    p_ned_m: list[NDArray[np.float64]] = field(default_factory=list)
+    v_ned_m_s: list[NDArray[np.float64]] = field(default_factory=list)
+    d_m: list[float] = field(default_factory=list)
+    true_pseudo_d_m: list[float] = field(default_factory=list)
+    pseudo_d_m: list[float] = field(default_factory=list)
+    clearance_m: list[float] = field(default_factory=list)
+    thrust_norm: list[float] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class FlightResult:
+    """A flown scenario: its report (the JSON of DESIGN.md) and its samples."""
+
+    report: dict[str, Any]
+    log: FlightLog
+
+
+def baseline_controller(scenario: Scenario, world: World, thrust_model: ThrustModel) -> OracleController:
+    """The linear height PD baseline of earlier optic-flow work, on exact flows."""
+    return OracleController(scenario, world, thrust_model, baseline=True)
+
+
+def fly(
+    scenario: Scenario,
+    make_controller: Callable[[Scenario, World, ThrustModel], LockstepController] | None = None,
+    measurement: str = "oracle",
+    progress: Callable[[float], None] | None = None,
+    controller_name: str = "law",
+) -> FlightResult:
+    """Fly ``scenario`` in lockstep with the controller ``make_controller`` builds (default: oracle)."""
+    world = World.from_dict(scenario.world)
+    vp = vehicle_params(scenario)
+    fcp = flight_controller_params(scenario)
+    thrust_model = companion_thrust_model(scenario, fcp, vp)
+    controller = (make_controller or OracleController)(scenario, world, thrust_model)
+    dt = 1.0 / PHYSICS_RATE_HZ
+    init = scenario.initial
+    vn, ve, vd = init.v_ned_m_s
+    state = replace(VehicleState.hovering(vp, init.p_ned_m, scenario.yaw_rad), v_ned_m_s=(vn, ve, vd))
+    vehicle = Vehicle(vp, state, dt_s=dt)
+    rng = np.random.default_rng(scenario.seed)
+    fc = FlightController(fcp, vp, rng, dt_s=dt, initial_throttle=fcp.thrust_curve.true_hover_throttle)
+    fc.command(
+        ControlDemand(
+            DemandKind.ATTITUDE_THROTTLE,
+            euler_to_quat(0.0, 0.0, scenario.yaw_rad),
+            throttle=fcp.thrust_curve.true_hover_throttle,
+        ),
+        0.0,
+    )
+    w = scenario.wind
+    wind = Wind(WindParams.isotropic(w.mean_ned_m_s, w.gust_std_m_s, w.gust_correlation_time_s), rng, dt_s=dt)
+    axes = aperture_axes(scenario)
+    axes_array = np.array(axes)
+    radius = scenario.vehicle.radius_m
+    ctrl_period = 1.0 / scenario.controller.rate_hz
+    n_steps = round(scenario.duration_s / dt)
+    t_next_ctrl = 0.0
+    t_next_clearance = 0.0
+    log = FlightLog()
+    events: list[dict[str, Any]] = []
+    min_clearance = math.inf
+    collided = False
+    setpoints = 0
+    last_pseudo = float("nan")
+    wall0 = time.perf_counter()
+    for _ in range(n_steps):
+        t = vehicle.t_s
+        if t + 1e-9 >= t_next_ctrl:
+            truth = vehicle.truth()
+            out = controller.update(Observation(t, truth))
+            sp = out.setpoint
+            fc.command(
+                ControlDemand(DemandKind.ATTITUDE_THROTTLE, sp.q_body_to_ned, throttle=sp.thrust_norm), t
+            )
+            setpoints += 1
+            last_pseudo = out.pseudo_distance_m
+            p = truth.p_ned_m
+            facets, rho = world.raycast(np.broadcast_to(p, axes_array.shape), axes_array)
+            rho = np.where(facets >= 0, rho, np.inf)
+            log.t_s.append(t)
+            log.p_ned_m.append(p)
+            log.v_ned_m_s.append(truth.v_ned_m_s)
+            log.d_m.append(float(world.distance_to_plane(p, int(facets[0]))) if facets[0] >= 0 else math.inf)
+            log.true_pseudo_d_m.append(
+                pseudo_distance(list(rho), axes) if np.all(np.isfinite(rho)) else math.inf
+            )
+            log.pseudo_d_m.append(last_pseudo)
+            log.clearance_m.append(world.clearance(p))
+            log.thrust_norm.append(sp.thrust_norm)
+            t_next_ctrl += ctrl_period
+            if progress is not None and setpoints % 25 == 0:
+                progress(t / scenario.duration_s)
+        thrust, torque = fc.step(vehicle)
+        vehicle.step(thrust, torque, wind.step())
+        if vehicle.t_s + 1e-12 < t_next_clearance:
+            continue
+        clearance = world.clearance((vehicle.pn, vehicle.pe, vehicle.pd)) - radius
+        # clearance is 1-Lipschitz in position: the next check comes before the vehicle could
+        # have closed 1 % of it, so min_clearance is exact to 1 % and no contact is missed
+        speed = math.sqrt(vehicle.vn**2 + vehicle.ve**2 + vehicle.vd**2) + 0.05
+        t_next_clearance = vehicle.t_s + max(dt, min(0.05, 0.01 * max(clearance, 0.0) / speed))
+        min_clearance = min(min_clearance, clearance)
+        if clearance <= 0.0:
+            collided = True
+            events.append(
+                {"t_s": vehicle.t_s, "event": "collision", "p_ned_m": [vehicle.pn, vehicle.pe, vehicle.pd]}
+            )
+            break
+        if not math.isfinite(vehicle.pd):
+            events.append({"t_s": vehicle.t_s, "event": "diverged"})
+            collided = True
+            break
+    wall = time.perf_counter() - wall0
+    flown = vehicle.t_s
+    t_arr = np.array(log.t_s)
+    d_arr = np.array(log.d_m)
+    settled = t_arr >= scenario.settle_time_s
+    d_star = scenario.controller.d_star_m
+    rms = float(np.sqrt(np.mean((d_arr[settled] - d_star) ** 2))) if np.any(settled) else float("nan")
+    c = scenario.controller
+    report: dict[str, Any] = {
+        "scenario": scenario.name,
+        "measurement": measurement,
+        "controller": controller_name,
+        "flavour": scenario.autopilot.flavour.value,
+        "law": c.law.value,
+        "duration_s": flown,
+        "collided": collided,
+        "min_clearance_m": float(min_clearance + radius),
+        "vehicle_radius_m": radius,
+        "d_star_m": d_star,
+        "final_d_m": float(d_arr[-1]) if d_arr.size else float("nan"),
+        "final_true_pseudo_d_m": float(log.true_pseudo_d_m[-1]) if log.true_pseudo_d_m else float("nan"),
+        "final_pseudo_d_m": float(last_pseudo),
+        "rms_d_err_m": rms,
+        "settle_after_s": scenario.settle_time_s,
+        "gains": {
+            "k_p": c.k_p,
+            "k_d": c.k_d,
+            "k_v": c.k_v,
+            "k_vi": c.k_vi,
+            "k_d2": c.k_d2,
+            "drag_1_s": c.drag_1_s,
+            "omega_star_1_s": c.v_star_m_s / d_star,
+        },
+        "setpoints": setpoints,
+        "realtime_factor": flown / wall if wall > 0 else float("inf"),
+        "faults": scenario.faults,
+        "events": events,
+    }
+    return FlightResult(report, log)

@@ -1,0 +1,116 @@
+"""``companion-sitl serve`` as a separate process, flown by an independent pymavlink client."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from pymavlink import mavutil
+
+from companion.geometry import euler_to_quat
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
+GUIDED_NOGPS = 20
+PX4_OFFBOARD = 6
+
+
+def start_serve(
+    tmp_path: Path, flavour: str, duration_s: float
+) -> tuple[subprocess.Popen[str], object, Path]:
+    scenario = tmp_path / "hover.yaml"
+    scenario.write_text(
+        (SCENARIOS / "exp-flat-floor.yaml").read_text() + f"autopilot: {{flavour: {flavour}}}\n"
+    )
+    conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=1, source_component=191)
+    port = conn.port.getsockname()[1]
+    report = tmp_path / "report.json"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sitl.cli",
+            "serve",
+            str(scenario),
+            "--companion",
+            f"127.0.0.1:{port}",
+            "--duration",
+            str(duration_s),
+            "--report",
+            str(report),
+            "--quiet",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert conn.wait_heartbeat(timeout=10.0) is not None, "no heartbeat from the SITL"
+    return proc, conn, report
+
+
+def finish(proc: subprocess.Popen[str]) -> None:
+    try:
+        out, err = proc.communicate(timeout=30.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    assert proc.returncode == 0, err + out
+
+
+def wait_ack(conn, command: int, timeout_s: float = 3.0) -> int:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        msg = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)
+        if msg is not None and msg.command == command:
+            return int(msg.result)
+    raise AssertionError(f"no ack for command {command}")
+
+
+def stream_level_setpoints(conn, throttle: float, seconds: float, yaw_rad: float = 0.0) -> None:
+    q = euler_to_quat(0.0, 0.0, yaw_rad)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        conn.mav.set_attitude_target_send(0, 1, 1, 0b111, list(q), 0.0, 0.0, 0.0, throttle)
+        conn.recv_match(blocking=True, timeout=0.05)  # keep draining the autopilot's stream
+
+
+def test_that_ardupilot_guided_nogps_holds_then_falls_back_after_guid_timeout(tmp_path: Path) -> None:
+    proc, conn, report_path = start_serve(tmp_path, "ardupilot", duration_s=9.0)
+    try:
+        conn.mav.param_set_send(1, 1, b"GUID_OPTIONS", 8.0, mavutil.mavlink.MAV_PARAM_TYPE_INT32)
+        conn.mav.command_long_send(1, 1, 176, 0, 1, GUIDED_NOGPS, 0, 0, 0, 0, 0)
+        assert wait_ack(conn, 176) == 0
+        stream_level_setpoints(conn, throttle=0.365, seconds=3.0)  # the true hover throttle
+    finally:
+        conn.close()
+    finish(proc)
+    report = json.loads(report_path.read_text())
+    assert not report["collided"]
+    assert abs(-report["final_p_ned_m"][2] - 1.0) < 0.3  # held its height (started at 1 m)
+    kinds = [(e.get("kind"), e.get("mode")) for e in report["events"]]
+    assert ("mode_change", "GUIDED_NOGPS") in kinds
+    failsafes = [e for e in report["events"] if e.get("kind") == "failsafe"]
+    assert failsafes, report["events"]
+
+
+def test_that_px4_offboard_is_taken_and_lost_after_com_of_loss_t(tmp_path: Path) -> None:
+    proc, conn, report_path = start_serve(tmp_path, "px4", duration_s=7.0)
+    try:
+        stream_level_setpoints(conn, throttle=0.5, seconds=1.3)  # PX4 wants > 2 Hz for 1 s first
+        conn.mav.command_long_send(1, 1, 176, 0, 1, PX4_OFFBOARD, 0, 0, 0, 0, 0)
+        result = wait_ack(conn, 176)
+        stream_level_setpoints(conn, throttle=0.5, seconds=2.0)
+    finally:
+        conn.close()
+    finish(proc)
+    assert result == 0
+    report = json.loads(report_path.read_text())
+    assert not report["collided"]
+    assert abs(-report["final_p_ned_m"][2] - 1.0) < 0.5
+    modes = [e.get("mode") for e in report["events"] if e.get("kind") == "mode_change"]
+    assert "OFFBOARD" in modes
+    assert any(e.get("kind") == "failsafe" for e in report["events"])
+    assert math.isfinite(report["min_clearance_m"])
