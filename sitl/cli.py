@@ -8,7 +8,10 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from sitl.mavlink_autopilot import HomePosition
 
 from companion.errors import CompanionError
 
@@ -98,12 +101,14 @@ def _serve(args: argparse.Namespace) -> int:
     import asyncio
     import signal
 
+    from companion.io.frame_stream import FrameStreamServer
     from sitl.scenario import load_scenario
     from sitl.serve import RealTimeSitl, open_endpoint
 
     scenario = load_scenario(_resolve(args.scenario))
     with open_endpoint(scenario, args.companion, args.bind) as endpoint:
-        sitl = RealTimeSitl(scenario, endpoint)
+        frames = FrameStreamServer("127.0.0.1", args.frames_port) if args.frames_port is not None else None
+        sitl = RealTimeSitl(scenario, endpoint, frames=frames)
         host, port = endpoint.local_address
         peer = endpoint.peer or ("?", 0)
         print(
@@ -113,12 +118,20 @@ def _serve(args: argparse.Namespace) -> int:
         )
 
         async def main() -> None:
+            if frames is not None:
+                await frames.start()
+                names = ", ".join(c.name for c in sitl.rig.cameras) if sitl.rig else ""
+                print(f"camera frames ({names}) on tcp 127.0.0.1:{frames.port}", flush=True)
             stop = asyncio.Event()
             loop = asyncio.get_running_loop()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, stop.set)
             status = None if args.quiet else (lambda line: print(line, flush=True))
-            await sitl.run(args.duration, stop, status)
+            try:
+                await sitl.run(args.duration, stop, status)
+            finally:
+                if frames is not None:
+                    await frames.close()
 
         asyncio.run(main())
         report = sitl.report()
@@ -130,6 +143,58 @@ def _serve(args: argparse.Namespace) -> int:
         Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
         print(f"report: {args.report}")
     return 1 if report["collided"] else 0
+
+
+def _home(text: str) -> HomePosition:
+    from sitl.mavlink_autopilot import HomePosition
+
+    try:
+        lat, lon, alt = (float(x) for x in text.split(",")[:3])
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected LAT,LON,ALT in degrees and metres, got {text!r}"
+        ) from None
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        raise argparse.ArgumentTypeError(f"latitude or longitude out of range in {text!r}")
+    return HomePosition(lat, lon, alt)
+
+
+def _cameras(args: argparse.Namespace) -> int:
+    import asyncio
+    import signal
+
+    from companion.io.frame_stream import FrameStreamServer
+    from sitl.external_cameras import ExternalCameras, load_world_and_cameras
+
+    world, cameras = load_world_and_cameras(str(_resolve(args.world)))
+    frames = FrameStreamServer("127.0.0.1", args.frames_port)
+    tool = ExternalCameras(world, cameras, args.pose, frames, home=args.home)
+
+    async def main() -> None:
+        await frames.start()
+        names = ", ".join(c.name for c in tool.rig.cameras)
+        print(f"camera frames ({names}) on tcp 127.0.0.1:{frames.port}; pose from {args.pose}", flush=True)
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        try:
+            await tool.run(
+                args.duration, stop, None if args.quiet else (lambda line: print(line, flush=True))
+            )
+        finally:
+            await frames.close()
+
+    asyncio.run(main())
+    report = tool.report()
+    print(
+        f"{report['poses']} poses, {report['frames_sent']} frames, "
+        f"min clearance {report['min_clearance_m']:.3f} m"
+    )
+    if args.report:
+        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
+        print(f"report: {args.report}")
+    return 0 if report["poses"] else 1
 
 
 def _check(args: argparse.Namespace) -> int:
@@ -235,11 +300,46 @@ def build_parser() -> argparse.ArgumentParser:
         help="local address of the autopilot's socket (default 127.0.0.1, any port)",
     )
     serve.add_argument(
+        "--frames-port",
+        type=int,
+        metavar="PORT",
+        help="render the scenario's cameras and stream them on this TCP port (0: any free port)",
+    )
+    serve.add_argument(
         "--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGINT)"
     )
     serve.add_argument("--report", metavar="OUT.json", help="write the run's report here")
     serve.add_argument("--quiet", action="store_true", help="no status line each second")
     serve.set_defaults(func=_serve)
+    cams = sub.add_parser(
+        "cameras", help="render our cameras of our world from the pose an external autopilot SITL reports"
+    )
+    cams.add_argument("world", help="a scenario, or a world YAML (shapes/facets, optional cameras)")
+    cams.add_argument(
+        "--pose",
+        required=True,
+        metavar="URL",
+        help="the simulator's MAVLink: udpin://HOST:PORT, udpout://HOST:PORT or tcp://HOST:PORT",
+    )
+    cams.add_argument(
+        "--home",
+        type=_home,
+        metavar="LAT,LON,ALT",
+        help="the simulator's home (its --home), for when it sends no HOME_POSITION; write --home=LAT,... if LAT < 0",
+    )
+    cams.add_argument(
+        "--frames-port",
+        type=int,
+        default=0,
+        metavar="PORT",
+        help="stream the frames on this TCP port (default: any free port, printed)",
+    )
+    cams.add_argument(
+        "--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGINT)"
+    )
+    cams.add_argument("--report", metavar="OUT.json", help="write what was seen here")
+    cams.add_argument("--quiet", action="store_true", help="no status line each second")
+    cams.set_defaults(func=_cameras)
     check = sub.add_parser("check", help="validate scenario files")
     check.add_argument("scenarios", nargs="+", metavar="SCENARIO")
     check.set_defaults(func=_check)

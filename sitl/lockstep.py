@@ -13,6 +13,7 @@ by ``companion-sitl serve`` and its tests.
 
 from __future__ import annotations
 
+import heapq
 import math
 import time
 from collections.abc import Callable
@@ -27,11 +28,14 @@ from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
 from companion.control.multi_aperture import pseudo_distance
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.geometry import E3, Vec3, euler_to_quat
+from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
+from sitl.camera_rig import CameraRig
 from sitl.flight_controller import FlightController, FlightControllerParams
 from sitl.interfaces import ControlDemand, DemandKind, TruthState
 from sitl.oracle import OracleFlow
 from sitl.scenario import AutopilotFlavour, Scenario
+from sitl.sensors import Barometer, BaroParams, Imu, ImuParams
 from sitl.vehicle import Vehicle, VehicleParams, VehicleState
 from sitl.wind import Wind, WindParams
 from sitl.world import World
@@ -41,10 +45,17 @@ PHYSICS_RATE_HZ = 400.0
 
 @dataclass(frozen=True)
 class Observation:
-    """What a lockstep controller is given at its update instant."""
+    """What a lockstep controller is given at its update instant.
+
+    ``truth`` is for oracle controllers and the report only; a controller that stands for the
+    product must use ``frames``, ``imu`` and ``baro`` (what arrived since its last update).
+    """
 
     t_s: float
     truth: TruthState
+    frames: tuple[Frame, ...] = ()
+    imu: tuple[ImuSample, ...] = ()
+    baro: tuple[BaroSample, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -229,8 +240,14 @@ def fly(
     measurement: str = "oracle",
     progress: Callable[[float], None] | None = None,
     controller_name: str = "law",
+    render: bool = False,
+    sensors: bool = False,
 ) -> FlightResult:
-    """Fly ``scenario`` in lockstep with the controller ``make_controller`` builds (default: oracle)."""
+    """Fly ``scenario`` in lockstep with the controller ``make_controller`` builds (default: oracle).
+
+    ``render`` renders the scenario's cameras and hands each frame to the controller once its
+    latency has passed; ``sensors`` runs the IMU and barometer models likewise.
+    """
     world = World.from_dict(scenario.world)
     vp = vehicle_params(scenario)
     fcp = flight_controller_params(scenario)
@@ -266,12 +283,38 @@ def fly(
     collided = False
     setpoints = 0
     last_pseudo = float("nan")
+    rig = CameraRig.for_scenario(scenario, world) if render else None
+    imu = Imu(ImuParams(), np.random.default_rng(scenario.seed + 3)) if sensors else None
+    baro = Barometer(BaroParams(), np.random.default_rng(scenario.seed + 4)) if sensors else None
+    in_flight: list[tuple[float, int, Frame]] = []  # (delivery time, order, frame)
+    frames_rendered = 0
     wall0 = time.perf_counter()
     for _ in range(n_steps):
         t = vehicle.t_s
+        truth_now: TruthState | None = None
+        if rig is not None and t + 1e-9 >= rig.next_exposure_s():
+            truth_now = vehicle.truth()
+            for index, timing in rig.due(t):
+                rendered = rig.render(index, timing, truth_now.p_ned_m, truth_now.q_body_to_ned)
+                heapq.heappush(in_flight, (timing.t_delivery_s, frames_rendered, rendered.frame))
+                frames_rendered += 1
+        if imu is not None and baro is not None:
+            truth_now = truth_now or vehicle.truth()
+            imu.push(truth_now)
+            baro.push(truth_now)
         if t + 1e-9 >= t_next_ctrl:
-            truth = vehicle.truth()
-            out = controller.update(Observation(t, truth))
+            truth = truth_now or vehicle.truth()
+            arrived = []
+            while in_flight and in_flight[0][0] <= t + 1e-9:
+                arrived.append(heapq.heappop(in_flight)[2])
+            obs = Observation(
+                t,
+                truth,
+                tuple(arrived),
+                tuple(imu.ready(t)) if imu is not None else (),
+                tuple(baro.ready(t)) if baro is not None else (),
+            )
+            out = controller.update(obs)
             sp = out.setpoint
             fc.command(
                 ControlDemand(DemandKind.ATTITUDE_THROTTLE, sp.q_body_to_ned, throttle=sp.thrust_norm), t
@@ -348,6 +391,7 @@ def fly(
             "omega_star_1_s": c.v_star_m_s / d_star,
         },
         "setpoints": setpoints,
+        "frames_rendered": frames_rendered,
         "realtime_factor": flown / wall if wall > 0 else float("inf"),
         "faults": scenario.faults,
         "events": events,

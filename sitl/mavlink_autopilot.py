@@ -397,6 +397,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             mav2.MAVLINK_MSG_ID_SIMSTATE: self._msg_simstate,
             mav2.MAVLINK_MSG_ID_SIM_STATE: self._msg_sim_state,
             mav2.MAVLINK_MSG_ID_AHRS2: self._msg_ahrs2,
+            mav2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: self._msg_hil_state_quaternion,
             mav2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._msg_autopilot_version,
         }
         self._handlers: dict[str, Callable[[MavMessage, float], None]] = {
@@ -1124,6 +1125,35 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             float(v[2]),
             round(lat * 1e7),
             round(lon * 1e7),
+        )
+
+    def _msg_hil_state_quaternion(self, t_s: float) -> MavMessage | None:
+        """HIL_STATE_QUATERNION: the simulator's ground truth (PX4 SITL streams it on request)."""
+        if self._truth is None:
+            return None
+        q, _ = self._true_attitude()
+        w = self._truth.omega_frd_rad_s
+        v = self._truth.v_ned_m_s
+        f = self._truth.specific_force_frd_m_s2
+        lat, lon, alt = ned_to_global(self._home, self._truth.p_ned_m)
+        speed_cm_s = round(100.0 * float(np.linalg.norm(v)))
+        return self._enc.hil_state_quaternion_encode(
+            self._boot_us(t_s),
+            [float(c) for c in q],
+            float(w[0]),
+            float(w[1]),
+            float(w[2]),
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round(alt * 1e3),
+            round(float(v[0]) * 100.0),
+            round(float(v[1]) * 100.0),
+            round(float(v[2]) * 100.0),
+            speed_cm_s,
+            speed_cm_s,
+            round(float(f[0]) / GRAVITY_M_S2 * 1e3),
+            round(float(f[1]) / GRAVITY_M_S2 * 1e3),
+            round(float(f[2]) / GRAVITY_M_S2 * 1e3),
         )
 
     def _msg_ahrs2(self, t_s: float) -> MavMessage | None:

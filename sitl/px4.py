@@ -200,7 +200,11 @@ _POSITION_RATES_HZ: dict[int, float] = {
 _STREAMABLE = frozenset(
     set(_DEFAULT_RATES_HZ)
     | set(_POSITION_RATES_HZ)
-    | {_F.MAVLINK_MSG_ID_SCALED_IMU, _F.MAVLINK_MSG_ID_SCALED_PRESSURE}
+    | {
+        _F.MAVLINK_MSG_ID_SCALED_IMU,
+        _F.MAVLINK_MSG_ID_SCALED_PRESSURE,
+        _F.MAVLINK_MSG_ID_HIL_STATE_QUATERNION,
+    }
 )
 _IMU_RATE_HZ = 200.0  # IMU_INTEG_RATE: sensor_combined and the attitude estimate update at this rate
 _FAST_MESSAGES = frozenset(

@@ -56,6 +56,21 @@ class WindSpec(_Strict):
     gust_correlation_time_s: float = Field(default=2.0, gt=0.0)
 
 
+class CameraSpec(_Strict):
+    """One camera on the vehicle: mount, resolution, field of view, rate, timing, noise."""
+
+    name: str = "cam"
+    mount: Literal["down", "forward"] = "down"
+    width_px: int = Field(default=160, ge=16, le=4096)
+    height_px: int = Field(default=120, ge=16, le=4096)
+    hfov_deg: float = Field(default=70.0, gt=1.0, lt=170.0)
+    rate_hz: float = Field(default=25.0, gt=0.0, le=500.0)
+    latency_s: float = Field(default=0.04, ge=0.0, le=1.0)
+    timestamp_jitter_s: float = Field(default=0.001, ge=0.0, le=0.1)
+    pixel_noise_std_grey: float = Field(default=2.0, ge=0.0, le=64.0)
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+
 class InitialState(_Strict):
     """Where the flight starts: engaged at once, at this position, velocity and heading."""
 
@@ -117,6 +132,7 @@ class Scenario(_Strict):
     wind: WindSpec = WindSpec()
     initial: InitialState
     controller: ControllerSpec
+    cameras: list[CameraSpec] = Field(default_factory=list)  # none: down and forward, 160×120
     faults: list[dict[str, Any]] = Field(default_factory=list)
     expect: dict[str, float] = Field(default_factory=dict)  # documented targets, checked by tests
 

@@ -13,6 +13,7 @@ the loopback frame stream (``companion.io.frame_stream``) stamped with their exp
 from __future__ import annotations
 
 import asyncio
+import heapq
 import math
 import time
 from collections.abc import Callable
@@ -21,8 +22,10 @@ from typing import Any
 
 import numpy as np
 
+from companion.io.frame_stream import FrameStreamServer, StreamFrame
 from companion.measurements import BaroSample, ImuSample
 from sitl.ardupilot import ArduPilotCopter, CopterMode
+from sitl.camera_rig import CameraRig
 from sitl.flight_controller import FlightController
 from sitl.lockstep import PHYSICS_RATE_HZ, flight_controller_params, vehicle_params
 from sitl.mavlink_autopilot import MavlinkAutopilot
@@ -65,9 +68,11 @@ class RealTimeSitl:
         scenario: Scenario,
         endpoint: UdpEndpoint,
         clock: Callable[[], float] = time.monotonic,
+        frames: FrameStreamServer | None = None,
     ) -> None:
         self.scenario = scenario
         self.endpoint = endpoint
+        self.frames = frames
         self.clock = clock
         self.dt = 1.0 / PHYSICS_RATE_HZ
         rng = np.random.default_rng(scenario.seed)
@@ -95,6 +100,8 @@ class RealTimeSitl:
         self.stats = ServeStats()
         self._last_imu: ImuSample | None = None
         self._last_baro: BaroSample | None = None
+        self.rig = CameraRig.for_scenario(scenario, self.world) if frames is not None else None
+        self._in_flight: list[tuple[float, int, StreamFrame]] = []  # (delivery wall time, order, frame)
 
     def sim_time_s(self) -> float:
         """Simulated time: seconds since the run started, on the wall clock."""
@@ -114,6 +121,16 @@ class RealTimeSitl:
         t_ap = self.t0_wall + t
         self.endpoint.pump(self.autopilot, t_ap, truth, self._last_imu, self._last_baro)
         self.fc.command(self.autopilot.demand(t_ap), t)
+        if self.rig is not None and t + 1e-9 >= self.rig.next_exposure_s():
+            for index, timing in self.rig.due(t):
+                rendered = self.rig.render(index, timing, truth.p_ned_m, truth.q_body_to_ned)
+                # stamped on CLOCK_MONOTONIC, the base every process on this machine shares
+                wire = StreamFrame(
+                    index, timing.seq, round((self.t0_wall + timing.t_stamp_s) * 1e9), rendered.frame.image
+                )
+                heapq.heappush(
+                    self._in_flight, (self.t0_wall + timing.t_delivery_s, timing.seq * 16 + index, wire)
+                )
         if self.stats.collided:
             return
         thrust, torque = self.fc.step(self.vehicle)
@@ -140,6 +157,10 @@ class RealTimeSitl:
                 behind += 1
             if behind > 1:
                 self.stats.late_steps += behind - 1
+            wall = self.clock()
+            while self.frames is not None and self._in_flight and self._in_flight[0][0] <= wall:
+                self.frames.publish(heapq.heappop(self._in_flight)[2])
+                self.stats.frames_sent += 1
             if status is not None and now >= next_status:
                 next_status += 1.0
                 v = self.vehicle
@@ -164,6 +185,7 @@ class RealTimeSitl:
             "final_p_ned_m": [v.pn, v.pe, v.pd],
             "final_clearance_m": self.world.clearance((v.pn, v.pe, v.pd)),
             "late_steps": self.stats.late_steps,
+            "frames_sent": self.stats.frames_sent,
             "steps": self.stats.steps,
             "link": {"sent_to": list(self.endpoint.peer) if self.endpoint.peer else None},
             "events": self.stats.events + [e.as_dict() for e in self.autopilot.events],

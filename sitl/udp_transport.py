@@ -1,9 +1,10 @@
 """A small non-blocking UDP endpoint for the emulated autopilot's MAVLink bytes.
 
-It binds one local address, answers whoever sent the last datagram (or a fixed remote until
-someone speaks, as PX4 SITL sends to 14540 and ArduPilot's ``--out`` does), packs outgoing frames
-into datagrams of at most ``max_datagram_bytes`` and never blocks or raises on a dead peer: send
-errors are counted. ``pump`` moves one round of bytes between a socket and an autopilot.
+It binds one local address and sends to every peer that has spoken to it, up to ``MAX_PEERS``
+most recent (a daemon and a camera renderer, say: real SITLs have several outputs), or to a fixed
+remote until someone speaks (as PX4 SITL sends to 14540 and ArduPilot's ``--out`` does). It packs
+outgoing frames into datagrams of at most ``max_datagram_bytes`` and never blocks or raises on a
+dead peer: send errors are counted. ``pump`` moves one round of bytes between a socket and an autopilot.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from sitl.mavlink_autopilot import EmulatedAutopilot
 
 Address = tuple[str, int]
 SAFE_DATAGRAM_BYTES = 1400  # below the usual path MTU; loopback would take far more
+MAX_PEERS = 4
 
 
 class UdpEndpoint:
@@ -44,7 +46,8 @@ class UdpEndpoint:
             raise ConfigError("UdpEndpoint", "local", f"cannot bind {local[0]}:{local[1]}: {exc}") from exc
         self._selector = selectors.DefaultSelector()
         self._selector.register(self._sock, selectors.EVENT_READ)
-        self._peer: Address | None = remote
+        self._peers: list[Address] = [] if remote is None else [remote]  # most recent last
+        self._heard = False
         self._max_datagram_bytes = max_datagram_bytes
         self.datagrams_received = 0
         self.datagrams_sent = 0
@@ -58,8 +61,13 @@ class UdpEndpoint:
 
     @property
     def peer(self) -> Address | None:
-        """Where ``send`` goes: the last sender, or the fixed remote before anyone spoke."""
-        return self._peer
+        """The last sender, or the fixed remote before anyone spoke."""
+        return self._peers[-1] if self._peers else None
+
+    @property
+    def peers(self) -> tuple[Address, ...]:
+        """Where ``send`` goes: the most recent senders, or the fixed remote before anyone spoke."""
+        return tuple(self._peers)
 
     def fileno(self) -> int:
         """The socket's descriptor (for an event loop's reader)."""
@@ -80,14 +88,26 @@ class UdpEndpoint:
             except OSError:  # e.g. ECONNREFUSED reported for an earlier send; the rest next time
                 self.send_errors += 1
                 break
-            self._peer = (str(addr[0]), int(addr[1]))
+            self._remember((str(addr[0]), int(addr[1])))
             self.datagrams_received += 1
             out.append(data)
         return out
 
+    def _remember(self, addr: Address) -> None:
+        """Make ``addr`` the most recent peer (the fixed remote is forgotten once anyone speaks)."""
+        if not self._heard:
+            self._peers.clear()
+            self._heard = True
+        if self._peers and self._peers[-1] == addr:
+            return
+        if addr in self._peers:
+            self._peers.remove(addr)
+        self._peers.append(addr)
+        del self._peers[:-MAX_PEERS]
+
     def send(self, frames: Iterable[bytes]) -> int:
-        """Send ``frames`` to the peer, packed into datagrams; the number of datagrams sent."""
-        if self._peer is None:
+        """Send ``frames`` to every peer, packed into datagrams; the number of datagrams sent."""
+        if not self._peers:
             return 0
         sent = 0
         chunk = bytearray()
@@ -101,15 +121,17 @@ class UdpEndpoint:
         return sent
 
     def _send_datagram(self, data: bytes) -> int:
-        """One sendto; 1 if it went, 0 (and a counted error) if not."""
-        assert self._peer is not None
-        try:
-            self._sock.sendto(data, self._peer)
-        except OSError:  # no listener yet, buffer full: UDP drops, and so do we
-            self.send_errors += 1
-            return 0
-        self.datagrams_sent += 1
-        return 1
+        """One sendto to each peer; the number that went (a failure is counted, never raised)."""
+        sent = 0
+        for peer in self._peers:
+            try:
+                self._sock.sendto(data, peer)
+            except OSError:  # no listener yet, buffer full: UDP drops, and so do we
+                self.send_errors += 1
+                continue
+            self.datagrams_sent += 1
+            sent += 1
+        return sent
 
     def pump(
         self,

@@ -437,4 +437,4 @@ def test_that_arming_modes_attitude_targets_and_guid_timeout_work_over_udp(
     with driver.lock:
         assert driver.ap.mode is CopterMode.GUIDED_NOGPS and driver.ap.armed
     beat = wait_for(conn, lambda m: m.get_type() == "HEARTBEAT", 1.5)
-    assert beat.custom_mode == 20 and beat.base_mode & mav2.MAV_MODE_FLAG_SAFETY_ARMED
+    assert beat.custom_mode == 20 and beat.base_mode & mav2.MAV_MODE_FLAG_SAFETY_ARMED  # unchanged

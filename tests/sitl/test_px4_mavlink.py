@@ -400,8 +400,9 @@ def test_that_arming_offboard_setpoints_and_the_loss_failsafe_work_over_udp(
     with driver.lock:
         assert driver.ap.mode is Px4Mode.ALTCTL
     assert driver.demand().kind is DemandKind.LEVEL_HOLD
-    beat = wait_for(conn, lambda m: m.get_type() == "HEARTBEAT", 1.5)
-    assert beat.custom_mode == 2 << 16 and beat.system_status == mav2.MAV_STATE_CRITICAL
+    # heartbeats queued before the failsafe may still be in the socket: wait for one that says it
+    beat = wait_for(conn, lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == 2 << 16, 3.0)
+    assert beat.system_status == mav2.MAV_STATE_CRITICAL
 
 
 def test_that_mavsdk_connects_arms_runs_offboard_and_stops_cleanly() -> None:

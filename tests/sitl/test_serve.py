@@ -114,3 +114,67 @@ def test_that_px4_offboard_is_taken_and_lost_after_com_of_loss_t(tmp_path: Path)
     assert "OFFBOARD" in modes
     assert any(e.get("kind") == "failsafe" for e in report["events"])
     assert math.isfinite(report["min_clearance_m"])
+
+
+def test_that_serve_streams_both_cameras_at_rate_with_their_latency(tmp_path: Path) -> None:
+    """Frames of the down and forward cameras, 25 Hz each, stamped at exposure on CLOCK_MONOTONIC."""
+    import asyncio
+    import re
+
+    from companion.io.frame_stream import FrameStreamClient
+
+    scenario = tmp_path / "cams.yaml"
+    scenario.write_text((SCENARIOS / "exp-flat-floor.yaml").read_text())
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-u",
+            "-m",
+            "sitl.cli",
+            "serve",
+            str(scenario),
+            "--companion",
+            "127.0.0.1:9",
+            "--frames-port",
+            "0",
+            "--duration",
+            "6",
+            "--quiet",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        port = None
+        deadline = time.monotonic() + 20.0
+        while port is None and time.monotonic() < deadline:
+            line = proc.stdout.readline() if proc.stdout else ""
+            m = re.search(r"camera frames .* on tcp 127\.0\.0\.1:(\d+)", line)
+            port = int(m.group(1)) if m else None
+        assert port is not None, "serve did not announce its frame stream"
+
+        async def receive() -> list[tuple[float, int, int, tuple[int, int]]]:
+            got = []
+            async with FrameStreamClient("127.0.0.1", port, read_timeout_s=2.0) as client:
+                end = time.monotonic() + 2.0
+                async for frame in client:
+                    got.append(
+                        (time.monotonic(), frame.camera_id, frame.seq, frame.image.shape, frame.t_exposure_s)
+                    )
+                    if time.monotonic() > end:
+                        break
+            return got
+
+        frames = asyncio.run(asyncio.wait_for(receive(), timeout=15.0))
+    finally:
+        proc.wait(timeout=30.0)
+    for cam in (0, 1):
+        mine = [f for f in frames if f[1] == cam]
+        assert 40 <= len(mine) <= 56, len(mine)  # 25 Hz over 2 s (±3 frames of start/stop slack)
+        assert all(f[3] == (120, 160) for f in mine)
+        seqs = [f[2] for f in mine]
+        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+        age = sorted(arrived - t_exp for arrived, *_, t_exp in mine)
+        median_age = age[len(age) // 2]
+        assert 0.035 < median_age < 0.080, median_age  # configured latency 40 ms, plus delivery

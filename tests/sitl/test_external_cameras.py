@@ -1,0 +1,114 @@
+"""``companion-sitl cameras`` against our SITL standing in for PX4 / ArduPilot SITL."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from companion.errors import CompanionError
+from companion.io.frame_stream import FrameStreamClient
+from sitl.external_cameras import pymavlink_address
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_that_pose_urls_are_parsed_or_refused_clearly() -> None:
+    assert pymavlink_address("udpout://127.0.0.1:14550") == "udpout:127.0.0.1:14550"
+    assert pymavlink_address("tcp://localhost:5760") == "tcp:localhost:5760"
+    with pytest.raises(CompanionError, match="expected udpin://HOST:PORT"):
+        pymavlink_address("serial:/dev/ttyS0")
+
+
+@pytest.mark.parametrize(
+    ("flavour", "extra"),
+    [("ardupilot", ["--home=-35.363262,149.165237,584"]), ("px4", [])],
+)
+def test_that_the_cameras_follow_the_external_pose_and_stream(
+    tmp_path: Path, flavour: str, extra: list[str]
+) -> None:
+    scenario = tmp_path / "hover.yaml"
+    scenario.write_text(
+        (SCENARIOS / "exp-flat-floor.yaml").read_text() + f"autopilot: {{flavour: {flavour}}}\n"
+    )
+    port = free_udp_port()
+    serve = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sitl.cli",
+            "serve",
+            str(scenario),
+            "--companion",
+            "127.0.0.1:9",
+            "--bind",
+            f"127.0.0.1:{port}",
+            "--duration",
+            "14",
+            "--quiet",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    report = tmp_path / "cams.json"
+    cams = subprocess.Popen(
+        [
+            sys.executable,
+            "-u",
+            "-m",
+            "sitl.cli",
+            "cameras",
+            str(scenario),
+            "--pose",
+            f"udpout://127.0.0.1:{port}",
+            "--duration",
+            "8",
+            "--report",
+            str(report),
+            "--quiet",
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = cams.stdout.readline() if cams.stdout else ""
+        m = re.search(r"on tcp 127\.0\.0\.1:(\d+)", line)
+        assert m, line
+
+        async def receive() -> list[int]:
+            got: list[int] = []
+            async with FrameStreamClient("127.0.0.1", int(m.group(1)), read_timeout_s=5.0) as client:
+                end = time.monotonic() + 3.0
+                async for frame in client:
+                    got.append(frame.camera_id)
+                    if time.monotonic() > end:
+                        break
+            return got
+
+        cameras_seen = asyncio.run(asyncio.wait_for(receive(), timeout=20.0))
+        _, err = cams.communicate(timeout=30.0)
+        assert cams.returncode == 0, err
+    finally:
+        serve.wait(timeout=30.0)
+    r = json.loads(report.read_text())
+    # the SITL hovers at (0, 0, -1) over the floor at 0: the tool must see exactly that
+    assert r["last_p_ned_m"] == pytest.approx([0.0, 0.0, -1.0], abs=0.05)
+    assert r["last_clearance_m"] == pytest.approx(1.0, abs=0.05)
+    assert r["poses"] > 100
+    assert cameras_seen.count(0) > 40 and cameras_seen.count(1) > 40  # 25 Hz each over ~3 s
