@@ -325,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--home",
         type=_home,
         metavar="LAT,LON,ALT",
-        help="the simulator's home (its --home), for when it sends no HOME_POSITION; write --home=LAT,... if LAT < 0",
+        help="the simulator's home (its --home) when it sends no HOME_POSITION (write --home=... if LAT < 0)",
     )
     cams.add_argument(
         "--frames-port",
