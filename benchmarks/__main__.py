@@ -1,14 +1,25 @@
-"""``python -m benchmarks [--json FILE]``: run every benchmark in one process and report."""
+"""``python -m benchmarks [--json FILE]``: run every benchmark in one process and report.
+
+Figures from one process run, so the ratios between them hold on a noisy machine. Single-threaded
+on purpose (OpenCV and BLAS to one thread): the vehicle computer is small.
+"""
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
-import sys
-from pathlib import Path
+import os
 
-from benchmarks import bench_core
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+
+from benchmarks import bench_core, bench_sitl  # noqa: E402
 
 
 def main() -> int:
@@ -16,15 +27,24 @@ def main() -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
     parser.add_argument("--json", type=Path, help="write the results to this JSON file")
     args = parser.parse_args()
+    cv2.setNumThreads(1)
+    print("core stages …", file=sys.stderr, flush=True)
     timings = bench_core.run()
     print(f"{'stage':32s} {'median ms':>10s} {'p99 ms':>10s}")
     for t in timings:
         print(f"{t.name:32s} {t.median_ms:10.3f} {t.p99_ms:10.3f}")
+    print("SITL real-time factors (lockstep flights) …", file=sys.stderr, flush=True)
+    factors = bench_sitl.run()
+    for key, value in factors.items():
+        print(f"{key:32s} {value:10.1f}×")
     if args.json:
         result = {
             "machine": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
             "python": sys.version.split()[0],
+            "opencv": cv2.__version__,
             "stages": [t.as_dict() for t in timings],
+            **factors,
         }
         args.json.write_text(json.dumps(result, indent=2) + "\n")
         print(f"wrote {args.json}")

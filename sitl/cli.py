@@ -225,6 +225,11 @@ def _table(args: argparse.Namespace) -> int:
             print(f"\r[{k + 1}/{len(paths)}] {scenario.name:32s}", end="", file=sys.stderr, flush=True)
         r = fly(scenario).report
         b = fly(scenario, baseline_controller, controller_name="baseline").report
+        if args.reports:
+            out = Path(args.reports)
+            out.mkdir(parents=True, exist_ok=True)
+            (out / f"{scenario.name}.json").write_text(json.dumps(r, indent=2) + "\n")
+            (out / f"{scenario.name}.baseline.json").write_text(json.dumps(b, indent=2) + "\n")
 
         def final(rep: dict[str, Any]) -> str:
             return "**collided**" if rep["collided"] else f"{rep['final_d_m']:.3f}"
@@ -347,6 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
         "table", help="fly every shipped scenario (oracle flows) and print a markdown table"
     )
     table.add_argument("--out", metavar="FILE.md", help="write the table here instead of printing it")
+    table.add_argument("--reports", metavar="DIR", help="also write each flight's JSON report into DIR")
     table.add_argument("--quiet", action="store_true", help="no progress line")
     table.set_defaults(func=_table)
     lst = sub.add_parser("list", help="list the shipped scenarios")
