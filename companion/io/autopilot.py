@@ -1,0 +1,68 @@
+"""The autopilot adapter interface: one contract for PX4 (MAVSDK) and ArduPilot (pymavlink).
+
+The daemon talks to whichever autopilot the config names through this interface only: connect
+and wait for health, engage (take control in the autopilot's offboard/guided mode after streaming
+setpoints first where the autopilot needs that), send attitude + thrust setpoints, release
+control into a hold mode, and report what it knows of the autopilot's state. Every wait has a
+timeout and raises ``AutopilotError`` with a message for the operator.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+from typing import Protocol
+
+from companion.control.setpoint import AttitudeSetpoint
+from companion.errors import CompanionError
+
+
+class AutopilotError(CompanionError):
+    """The autopilot refused, did not answer in time, or cannot do what the companion needs."""
+
+
+class HoldMode(enum.Enum):
+    """What the companion asks for when it hands control back."""
+
+    ALTITUDE_HOLD = "altitude_hold"  # PX4 ALTCTL, ArduCopter ALT_HOLD: no position needed
+    LAND = "land"
+
+
+@dataclass(frozen=True)
+class AutopilotState:
+    """What the adapter knows of the autopilot now (``t_s`` on the companion's clock)."""
+
+    t_s: float
+    connected: bool
+    armed: bool
+    mode: str  # the autopilot's own name for its mode, e.g. "OFFBOARD", "GUIDED_NOGPS"
+    engaged: bool  # the companion's setpoints are being obeyed
+    last_heartbeat_s: float | None
+
+
+class AutopilotAdapter(Protocol):
+    """One autopilot, as the daemon sees it."""
+
+    async def connect(self, timeout_s: float) -> None:
+        """Connect and wait until the autopilot is healthy enough to be engaged."""
+        ...
+
+    async def engage(self, first: AttitudeSetpoint, timeout_s: float) -> None:
+        """Take control (offboard / guided) starting from ``first``; raise if refused."""
+        ...
+
+    async def send_setpoint(self, setpoint: AttitudeSetpoint) -> None:
+        """Send one attitude + normalized thrust setpoint (thrust semantics handled here)."""
+        ...
+
+    async def release(self, hold: HoldMode, timeout_s: float) -> None:
+        """Hand control back to the autopilot in ``hold``; raise if it does not take it."""
+        ...
+
+    def state(self) -> AutopilotState:
+        """The latest known state."""
+        ...
+
+    async def close(self) -> None:
+        """Release every resource (sockets, threads); safe to call twice."""
+        ...
