@@ -55,22 +55,33 @@ def _fly(args: argparse.Namespace) -> int:
     from sitl.plot import plot_flight
     from sitl.scenario import load_scenario
 
-    if args.measurement != "oracle":
-        raise CompanionError(
-            "--measurement rendered needs the perception pipeline (camera model, tracker, EKF), "
-            "which is not built yet; fly with --measurement oracle"
-        )
     if not args.lockstep:
         raise CompanionError(
-            "real-time flight against a daemon is `companion-sitl serve` (not built yet); "
+            "real-time flight against a daemon is `companion-sitl serve` with the daemon; "
             "use --lockstep to fly in one process as fast as the CPU allows"
         )
     scenario = load_scenario(_resolve(args.scenario))
     progress = _Progress(scenario.name, enabled=not args.quiet and sys.stderr.isatty())
-    make = baseline_controller if args.controller == "baseline" else None
-    result = fly(
-        scenario, make, measurement=args.measurement, progress=progress, controller_name=args.controller
-    )
+    if args.measurement == "rendered":
+        if args.controller == "baseline":
+            raise CompanionError("the baseline flies on exact flows only: use --measurement oracle with it")
+        from sitl.perception import PRE_ROLL_S, PipelineController
+
+        result = fly(
+            scenario,
+            PipelineController,
+            measurement="rendered",
+            progress=progress,
+            controller_name="pipeline",
+            render=True,
+            sensors=True,
+            pre_roll_s=PRE_ROLL_S,
+        )
+    else:
+        make = baseline_controller if args.controller == "baseline" else None
+        result = fly(
+            scenario, make, measurement=args.measurement, progress=progress, controller_name=args.controller
+        )
     progress.done()
     r = result.report
     print(

@@ -27,7 +27,7 @@ from companion.control.baseline import LinearBaseline
 from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
 from companion.control.multi_aperture import pseudo_distance
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
-from companion.geometry import E3, Vec3, euler_to_quat
+from companion.geometry import E3, GRAVITY_M_S2, Vec3, euler_to_quat
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from sitl.camera_rig import CameraRig
@@ -56,6 +56,7 @@ class Observation:
     frames: tuple[Frame, ...] = ()
     imu: tuple[ImuSample, ...] = ()
     baro: tuple[BaroSample, ...] = ()
+    at_rest: bool = False  # the pre-flight rest phase: the vehicle is known to be still
 
 
 @dataclass(frozen=True)
@@ -242,11 +243,14 @@ def fly(
     controller_name: str = "law",
     render: bool = False,
     sensors: bool = False,
+    pre_roll_s: float = 0.0,
 ) -> FlightResult:
     """Fly ``scenario`` in lockstep with the controller ``make_controller`` builds (default: oracle).
 
     ``render`` renders the scenario's cameras and hands each frame to the controller once its
-    latency has passed; ``sensors`` runs the IMU and barometer models likewise.
+    latency has passed; ``sensors`` runs the IMU and barometer models likewise. ``pre_roll_s``
+    first runs the sensors that long with the vehicle at rest at its start (before take-off),
+    the controller told so, then flies from ``t = 0``.
     """
     world = World.from_dict(scenario.world)
     vp = vehicle_params(scenario)
@@ -289,6 +293,26 @@ def fly(
     in_flight: list[tuple[float, int, Frame]] = []  # (delivery time, order, frame)
     frames_rendered = 0
     wall0 = time.perf_counter()
+    if pre_roll_s > 0.0 and imu is not None and baro is not None:
+        start = vehicle.truth()
+        rest = replace(
+            start,
+            v_ned_m_s=np.zeros(3),
+            omega_frd_rad_s=np.zeros(3),
+            specific_force_frd_m_s2=np.array([0.0, 0.0, -GRAVITY_M_S2]),
+        )
+        n_pre = round(pre_roll_s / dt)
+        t_pre_ctrl = -pre_roll_s
+        for k in range(n_pre):
+            t = -pre_roll_s + k * dt
+            truth_k = replace(rest, t_s=t)
+            imu.push(truth_k)
+            baro.push(truth_k)
+            if t + 1e-9 >= t_pre_ctrl:
+                controller.update(
+                    Observation(t, truth_k, (), tuple(imu.ready(t)), tuple(baro.ready(t)), True)
+                )
+                t_pre_ctrl += ctrl_period
     for _ in range(n_steps):
         t = vehicle.t_s
         truth_now: TruthState | None = None

@@ -1,0 +1,319 @@
+"""The core: frames, IMU and barometer samples in; an attitude + thrust setpoint and its explanation out.
+
+``Pipeline.step`` is synchronous, deterministic and does no I/O: time comes in with the samples.
+Per step, in time order:
+1. the IMU and barometer samples go to the EKF (``companion.estimation``);
+2. each camera's new frame is tracked against that camera's previous one, for every aperture it
+   hosts (``companion.optics.tracker``), with the attitudes at the two exposure instants taken from
+   the EKF's state history (camera latency compensated by the exposure stamps);
+3. each aperture's bearing pairs give its derotated average flow ``ŵi`` (eq 10–12);
+4. the configured law turns the apertures' latest flows and the EKF's velocity into a thrust
+   vector and a setpoint (``companion.control.law``).
+When a flow cannot be measured (no previous frame, no texture, out of view) that aperture is
+reported and left out; when no aperture has a fresh flow, or the estimate is not ready, there is
+no setpoint and the guard state says why — the shell holds or hands back, never flies on stale data.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from companion.control.law import LawConfig, LawOutput, TerrainFollower
+from companion.control.setpoint import AttitudeSetpoint, ThrustModel
+from companion.errors import EstimationError
+from companion.estimation import Ekf, EkfConfig, attitude_from_gravity
+from companion.geometry import Vec3, quat_to_rotation
+from companion.measurements import BaroSample, Frame, ImuSample
+from companion.optics.aperture import Aperture
+from companion.optics.average_flow import AverageFlow, average_flow
+from companion.optics.camera import CameraModel
+from companion.optics.tracker import ApertureTracks, TrackerConfig, TrackStatus, track_pair
+
+
+class GuardState(enum.Enum):
+    """Whether the pipeline's setpoint can be flown, and if not, why."""
+
+    INITIALISING = "initialising"  # the EKF has not started, or is resting before flight
+    NO_FLOW = "no_flow"  # no aperture has a fresh flow: no setpoint
+    DEGRADED = "degraded"  # some apertures have no fresh flow: flown on the others
+    OK = "ok"
+
+
+@dataclass(frozen=True)
+class ApertureConfig:
+    """An aperture hosted by one camera: its inertial axis and half-angle."""
+
+    camera: int
+    aperture: Aperture
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Everything the core needs, fixed at engagement (axes are inertial: set from the heading then)."""
+
+    cameras: tuple[CameraModel, ...]
+    apertures: tuple[ApertureConfig, ...]
+    law: LawConfig
+    thrust_model: ThrustModel
+    yaw_rad: float
+    ekf: EkfConfig = field(default_factory=EkfConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    max_flow_age_s: float = 0.25  # a flow older than this is not flown on
+
+    def __post_init__(self) -> None:
+        for a in self.apertures:
+            if not 0 <= a.camera < len(self.cameras):
+                raise ValueError(f"an aperture names camera {a.camera}, but there are {len(self.cameras)}")
+        if not self.apertures:
+            raise ValueError("the pipeline needs at least one aperture")
+
+
+@dataclass(frozen=True)
+class ApertureTelemetry:
+    """One aperture's latest measurement."""
+
+    status: str
+    t_s: float  # the flow's instant (midpoint of the exposures), nan if none
+    w_ned_1_s: tuple[float, float, float]
+    points: int
+    inliers: int
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """What explains a setpoint: per-aperture flows, β, pseudo-distance, EKF state, guard state."""
+
+    t_s: float
+    guard: GuardState
+    reason: str
+    apertures: tuple[ApertureTelemetry, ...]
+    beta_ned: tuple[float, float, float] | None
+    pseudo_distance_m: float
+    q_body_to_ned: tuple[float, float, float, float]
+    v_ned_m_s: tuple[float, float, float]
+    down_m: float
+
+
+@dataclass(frozen=True)
+class PipelineInputs:
+    """What arrived since the last step, on the companion's time base."""
+
+    t_s: float
+    frames: Sequence[Frame] = ()
+    imu: Sequence[ImuSample] = ()
+    baro: Sequence[BaroSample] = ()
+
+
+@dataclass(frozen=True)
+class PipelineOutput:
+    """The setpoint to send now (None: nothing safe to send) and its telemetry."""
+
+    setpoint: AttitudeSetpoint | None
+    telemetry: Telemetry
+    law: LawOutput | None = None
+
+
+@dataclass
+class _CameraMemory:
+    image: NDArray[np.uint8]
+    t_exposure_s: float
+    R_body_to_ned: NDArray[np.float64]
+
+
+class Pipeline:
+    """The companion's core; one instance per engagement."""
+
+    def __init__(self, config: PipelineConfig, forward_ned: ArrayLike) -> None:
+        self.config = config
+        self.follower = TerrainFollower.engage(config.law, config.thrust_model, forward_ned)
+        self.ekf: Ekf | None = None
+        self._cameras: dict[int, _CameraMemory] = {}
+        self._flows: list[tuple[float, AverageFlow] | None] = [None] * len(config.apertures)
+        self._status: list[str] = [TrackStatus.NO_PREVIOUS_FRAME.value] * len(config.apertures)
+        self._by_camera: dict[int, list[int]] = {}
+        for i, a in enumerate(config.apertures):
+            self._by_camera.setdefault(a.camera, []).append(i)
+        self._directions = [
+            a.aperture.sample_directions_ned(config.tracker.n_points) for a in config.apertures
+        ]
+        self.frames_rejected = 0
+
+    # -------------------------------------------------------------------------------- estimation
+    def _start_ekf(self, first: ImuSample) -> None:
+        q0 = attitude_from_gravity(first.accel_frd_m_s2, self.config.yaw_rad)
+        self.ekf = Ekf(self.config.ekf, first.t_s, q0)
+
+    def _estimate(self, inputs: PipelineInputs, at_rest: bool) -> None:
+        events: list[tuple[float, int, ImuSample | BaroSample]] = [(s.t_s, 0, s) for s in inputs.imu]
+        events += [(b.t_s, 1, b) for b in inputs.baro]
+        events.sort(key=lambda e: (e[0], e[1]))
+        for _, kind, sample in events:
+            if kind == 0:
+                assert isinstance(sample, ImuSample)
+                if self.ekf is None:
+                    if not (np.all(np.isfinite(sample.accel_frd_m_s2)) and np.isfinite(sample.t_s)):
+                        continue
+                    self._start_ekf(sample)
+                    continue
+                self.ekf.step_imu(sample, at_rest=at_rest)
+            elif self.ekf is not None:
+                assert isinstance(sample, BaroSample)
+                self.ekf.update_baro(sample)
+
+    # -------------------------------------------------------------------------------- perception
+    def _track(self, frame: Frame) -> None:
+        cfg = self.config
+        if not 0 <= frame.camera_id < len(cfg.cameras) or self.ekf is None:
+            self.frames_rejected += 1
+            return
+        camera = cfg.cameras[frame.camera_id]
+        t_exp = camera.exposure_time_s(frame.t_exposure_s)
+        history = self.ekf.history
+        if not history.covers(t_exp):
+            self.frames_rejected += 1
+            return
+        R1 = quat_to_rotation(history.attitude_at(t_exp))
+        prev = self._cameras.get(frame.camera_id)
+        self._cameras[frame.camera_id] = _CameraMemory(frame.image, t_exp, R1)
+        indices = self._by_camera.get(frame.camera_id, [])
+        if (
+            prev is None
+            or not indices
+            or not t_exp > prev.t_exposure_s
+            or not history.covers(prev.t_exposure_s)
+        ):
+            return
+        try:
+            tracks = track_pair(
+                camera,
+                [cfg.apertures[i].aperture for i in indices],
+                prev.image,
+                prev.R_body_to_ned,
+                frame.image,
+                R1,
+                t0_s=prev.t_exposure_s,
+                t1_s=t_exp,
+                config=cfg.tracker,
+                directions_ned=[self._directions[i] for i in indices],
+            )
+        except (EstimationError, ValueError):
+            self.frames_rejected += 1
+            return
+        dR = history.rotation_between(prev.t_exposure_s, t_exp)
+        for i, tr in zip(indices, tracks, strict=True):
+            self._measure(i, tr, dR, R1)
+
+    def _measure(
+        self, i: int, tracks: ApertureTracks, dR: NDArray[np.float64], R1: NDArray[np.float64]
+    ) -> None:
+        if not tracks.usable:
+            self._status[i] = tracks.status.value
+            return
+        try:
+            flow = average_flow(
+                self.config.apertures[i].aperture,
+                tracks.bearings0_body,
+                tracks.bearings1_body,
+                dR,
+                tracks.dt_s,
+                R1,
+                weights=tracks.weights_sr,
+            )
+        except EstimationError:
+            self._status[i] = "too_few_points"
+            return
+        self._flows[i] = (0.5 * (tracks.t0_s + tracks.t1_s), flow)
+        self._status[i] = "ok"
+
+    # -------------------------------------------------------------------------------- the core
+    def step(self, inputs: PipelineInputs, at_rest: bool = False) -> PipelineOutput:
+        """Fold in what arrived, and compute the setpoint for ``inputs.t_s`` if it is safe to."""
+        self._estimate(inputs, at_rest)
+        for frame in sorted(inputs.frames, key=lambda f: f.t_exposure_s):
+            self._track(frame)
+        t = inputs.t_s
+        if self.ekf is None or at_rest:
+            return PipelineOutput(
+                None, self._telemetry(t, GuardState.INITIALISING, "estimator starting", None)
+            )
+        fresh = [
+            (i, f)
+            for i, f in enumerate(self._flows)
+            if f is not None and t - f[0] <= self.config.max_flow_age_s
+        ]
+        if not fresh:
+            return PipelineOutput(
+                None, self._telemetry(t, GuardState.NO_FLOW, "no fresh flow in any aperture", None)
+            )
+        state = self.ekf.state()
+        w = [f[1].w_ned_1_s for _, f in fresh]
+        axes = [self.config.apertures[i].aperture.axis_ned for i, _ in fresh]
+        self.follower, out = self.follower.step(t, w, axes, state.v_ned_m_s, self.config.yaw_rad)
+        guard = GuardState.OK if len(fresh) == len(self._flows) else GuardState.DEGRADED
+        reason = (
+            ""
+            if guard is GuardState.OK
+            else "apertures without a fresh flow: "
+            + ", ".join(str(i) for i in range(len(self._flows)) if i not in {j for j, _ in fresh})
+        )
+        return PipelineOutput(out.setpoint, self._telemetry(t, guard, reason, out), out)
+
+    def _telemetry(self, t: float, guard: GuardState, reason: str, out: LawOutput | None) -> Telemetry:
+        apertures = []
+        for i, f in enumerate(self._flows):
+            if f is None:
+                apertures.append(ApertureTelemetry(self._status[i], math.nan, (math.nan,) * 3, 0, 0))
+            else:
+                t_f, flow = f
+                w = flow.w_ned_1_s
+                apertures.append(
+                    ApertureTelemetry(
+                        self._status[i],
+                        t_f,
+                        (float(w[0]), float(w[1]), float(w[2])),
+                        flow.points_used,
+                        flow.inliers,
+                    )
+                )
+        if self.ekf is not None:
+            s = self.ekf.state()
+            q = tuple(float(c) for c in s.q_body_to_ned)
+            v = tuple(float(c) for c in s.v_ned_m_s)
+            down = float(s.down_m)
+        else:
+            q, v, down = (math.nan,) * 4, (math.nan,) * 3, math.nan
+        beta = None if out is None else tuple(float(c) for c in out.combined.beta_ned)
+        return Telemetry(
+            t_s=t,
+            guard=guard,
+            reason=reason,
+            apertures=tuple(apertures),
+            beta_ned=beta,  # type: ignore[arg-type]
+            pseudo_distance_m=math.nan if out is None else out.pseudo_distance_m,
+            q_body_to_ned=q,  # type: ignore[arg-type]
+            v_ned_m_s=v,  # type: ignore[arg-type]
+            down_m=down,
+        )
+
+
+def axis_from_heading(name: str | Sequence[float], yaw_rad: float) -> Vec3:
+    """An aperture's inertial axis: ``down``, ``forward`` … at the heading of engagement, or a vector."""
+    named = {
+        "down": np.array([0.0, 0.0, 1.0]),
+        "up": np.array([0.0, 0.0, -1.0]),
+        "forward": np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0]),
+        "right": np.array([-math.sin(yaw_rad), math.cos(yaw_rad), 0.0]),
+        "left": np.array([math.sin(yaw_rad), -math.cos(yaw_rad), 0.0]),
+    }
+    if isinstance(name, str):
+        if name not in named:
+            raise ValueError(f"unknown aperture direction {name!r} (expected one of {', '.join(named)})")
+        return named[name]
+    v = np.asarray(name, dtype=np.float64)
+    return np.asarray(v / np.linalg.norm(v))

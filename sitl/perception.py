@@ -1,0 +1,97 @@
+"""The product's pipeline flown in lockstep on rendered images (``--measurement rendered``).
+
+``PipelineController`` builds the companion's ``Pipeline`` from a scenario — camera calibration
+equal to the SITL's true cameras (a perfectly calibrated vehicle), each aperture hosted by the
+camera whose optical axis is nearest to it at engagement — and feeds it only what the vehicle would
+have: rendered frames (stamped at exposure, with jitter), IMU and barometer samples after their
+latencies. The truth in the observation is not used. While the pipeline has no safe setpoint the
+controller holds level at the hover throttle it believes, as the daemon's guard would.
+
+Before the flight the scenario runs ``PRE_ROLL_S`` of simulated time with the vehicle at rest
+(as on the ground before take-off), which lets the EKF pin its gyro and accelerometer biases: with
+drag as the only velocity sensor, a bias left unknown would bias the velocity, hence the distance.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from companion.control.law import LawConfig
+from companion.control.setpoint import ThrustModel, thrust_vector_to_setpoint
+from companion.geometry import E3, GRAVITY_M_S2, quat_to_rotation
+from companion.optics.aperture import Aperture
+from companion.optics.camera import CameraModel as CompanionCamera
+from companion.pipeline import (
+    ApertureConfig,
+    Pipeline,
+    PipelineConfig,
+    PipelineInputs,
+    Telemetry,
+    axis_from_heading,
+)
+from sitl.camera_rig import CameraRig
+from sitl.lockstep import ControllerOutput, Observation
+from sitl.scenario import Scenario
+from sitl.world import World
+
+PRE_ROLL_S = 5.0
+
+
+def host_camera(axis_ned: np.ndarray, cameras: list[CompanionCamera], yaw_rad: float) -> int:
+    """The camera whose optical axis (at the level attitude of engagement) is nearest to ``axis_ned``."""
+    R_level = quat_to_rotation(np.array([math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2)]))
+    best, best_cos = 0, -2.0
+    for i, cam in enumerate(cameras):
+        optical_ned = R_level @ cam.R_cam_to_body[:, 2]
+        c = float(optical_ned @ axis_ned)
+        if c > best_cos:
+            best, best_cos = i, c
+    return best
+
+
+class PipelineController:
+    """The companion's pipeline as a lockstep controller."""
+
+    def __init__(self, scenario: Scenario, world: World, thrust_model: ThrustModel) -> None:
+        c = scenario.controller
+        rig = CameraRig.for_scenario(scenario, world)
+        cameras = [CompanionCamera.from_parameters(cam) for cam in rig.cameras]
+        apertures = []
+        for spec in c.apertures:
+            axis = axis_from_heading(spec.direction, scenario.yaw_rad)
+            aperture = Aperture.around(axis, math.radians(spec.theta0_deg))
+            apertures.append(ApertureConfig(host_camera(axis, cameras, scenario.yaw_rad), aperture))
+        law = LawConfig(
+            c.law,
+            c.v_star_m_s,
+            c.d_star_m,
+            c.k_p,
+            c.k_d,
+            c.k_v,
+            c.k_d2,
+            c.k_z_1_s,
+            c.k_vi,
+            c.vi_max_n,
+            c.drag_1_s,
+        )
+        self.config = PipelineConfig(tuple(cameras), tuple(apertures), law, thrust_model, scenario.yaw_rad)
+        forward = np.array([math.cos(scenario.yaw_rad), math.sin(scenario.yaw_rad), 0.0])
+        self.pipeline = Pipeline(self.config, forward)
+        self.thrust_model = thrust_model
+        self.hold = thrust_vector_to_setpoint(
+            thrust_model.mass_kg * GRAVITY_M_S2 * E3, scenario.yaw_rad, thrust_model
+        )
+        self.guard_counts: dict[str, int] = {}
+        self.last_telemetry: Telemetry | None = None
+
+    def update(self, obs: Observation) -> ControllerOutput:
+        """Frames and samples in, the pipeline's setpoint out (a level hold when it has none)."""
+        out = self.pipeline.step(PipelineInputs(obs.t_s, obs.frames, obs.imu, obs.baro), at_rest=obs.at_rest)
+        self.last_telemetry = out.telemetry
+        key = out.telemetry.guard.value
+        self.guard_counts[key] = self.guard_counts.get(key, 0) + 1
+        if out.setpoint is None:
+            return ControllerOutput(self.hold, math.nan)
+        return ControllerOutput(out.setpoint, out.telemetry.pseudo_distance_m)

@@ -1,0 +1,121 @@
+"""The core pipeline: guard states, flows from rendered frames, determinism.
+
+Frames come from the SITL's renderer and samples from its sensor models; the pipeline sees only
+those (no truth).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.control.law import LawConfig, LawKind
+from companion.control.setpoint import ThrustModel
+from companion.geometry import GRAVITY_M_S2
+from companion.measurements import BaroSample, Frame, ImuSample
+from companion.optics.aperture import Aperture
+from companion.optics.camera import CameraModel as CompanionCamera
+from companion.pipeline import ApertureConfig, GuardState, Pipeline, PipelineConfig, PipelineInputs
+from sitl.camera import CameraModel as SitlCamera
+from sitl.render import Renderer
+from sitl.world import flat_ground
+
+D_STAR, V = 1.5, 0.3
+LAW = LawConfig(LawKind.KNOWN_NORMAL, V, D_STAR, k_p=22.5, k_d=7.2, k_v=10.0)
+MODEL = ThrustModel(mass_kg=3.0, hover_throttle=0.365)
+SITL_CAM = SitlCamera.from_hfov(160, 120, math.radians(70.0), mount="down", name="down")
+CAMERA = CompanionCamera.from_parameters(SITL_CAM)
+RENDERER = Renderer(flat_ground(seed=4), SITL_CAM, rng=np.random.default_rng(0))
+
+
+def config() -> PipelineConfig:
+    aperture = Aperture.around([0.0, 0.0, 1.0], math.radians(20.0))
+    return PipelineConfig((CAMERA,), (ApertureConfig(0, aperture),), LAW, MODEL, yaw_rad=0.0)
+
+
+def imu_at(t: float) -> ImuSample:
+    return ImuSample(t, np.zeros(3), np.array([0.0, 0.0, -GRAVITY_M_S2]))
+
+
+def flight_inputs(n_frames: int, black: bool = False) -> list[PipelineInputs]:
+    """Level flight at 0.3 m/s, 1.5 m over the floor: 5 s at rest, then 25 Hz frames, 200 Hz IMU."""
+    out = []
+    t = -5.0
+    while t < 0.0:  # at rest
+        out.append(
+            PipelineInputs(
+                t,
+                imu=[imu_at(t + k / 200) for k in range(8)],
+                baro=[BaroSample(t, 101325.0 - 12.0 * 1.5, 15.0)],
+            )
+        )
+        t += 0.04
+    for k in range(n_frames):
+        t = k * 0.04
+        p = np.array([V * t, 0.0, -1.5])
+        image = np.zeros((120, 160), np.uint8) if black else RENDERER.render(p, np.array([1.0, 0, 0, 0]))
+        out.append(
+            PipelineInputs(
+                t,
+                frames=[Frame(0, t, image, k)],
+                imu=[imu_at(t + j / 200) for j in range(8)],
+                baro=[BaroSample(t, 101325.0 - 12.0 * 1.5, 15.0)],
+            )
+        )
+    return out
+
+
+def run(inputs: list[PipelineInputs]) -> list:
+    p = Pipeline(config(), [1.0, 0.0, 0.0])
+    return [p.step(i, at_rest=i.t_s < 0.0) for i in inputs]
+
+
+def test_that_without_samples_it_is_initialising_and_sends_nothing() -> None:
+    out = Pipeline(config(), [1.0, 0.0, 0.0]).step(PipelineInputs(0.0))
+    assert out.setpoint is None and out.telemetry.guard is GuardState.INITIALISING
+
+
+def test_that_at_rest_it_sends_nothing() -> None:
+    outs = run(flight_inputs(0))
+    assert all(o.setpoint is None and o.telemetry.guard is GuardState.INITIALISING for o in outs)
+
+
+def test_that_rendered_frames_give_the_flow_and_a_setpoint() -> None:
+    outs = run(flight_inputs(12))
+    last = outs[-1]
+    assert last.telemetry.guard is GuardState.OK and last.setpoint is not None
+    w = np.array(last.telemetry.apertures[0].w_ned_1_s)
+    # the flow of eq 10 is v/d: 0.2 1/s forward, nothing else (the estimator sees the true motion)
+    np.testing.assert_allclose(w, [V / 1.5, 0.0, 0.0], atol=0.01)
+    assert last.telemetry.apertures[0].inliers > 150
+
+
+def test_that_black_frames_give_no_flow_and_no_setpoint() -> None:
+    last = run(flight_inputs(8, black=True))[-1]
+    assert last.setpoint is None and last.telemetry.guard is GuardState.NO_FLOW
+    assert last.telemetry.apertures[0].status == "low_texture"
+
+
+def test_that_a_frame_from_an_unknown_camera_is_dropped_and_counted() -> None:
+    p = Pipeline(config(), [1.0, 0.0, 0.0])
+    p.step(PipelineInputs(0.0, imu=[imu_at(0.0), imu_at(0.005)]))
+    p.step(PipelineInputs(0.01, frames=[Frame(3, 0.0, np.zeros((120, 160), np.uint8))]))
+    assert p.frames_rejected == 1
+
+
+def test_that_the_pipeline_is_deterministic() -> None:
+    inputs = flight_inputs(6)
+    a, b = run(inputs), run(inputs)
+    sa = [o.setpoint for o in a if o.setpoint is not None]
+    sb = [o.setpoint for o in b if o.setpoint is not None]
+    assert sa and len(sa) == len(sb)
+    for x, y in zip(sa, sb, strict=True):
+        assert np.array_equal(x.q_body_to_ned, y.q_body_to_ned) and x.thrust_norm == y.thrust_norm
+
+
+def test_that_a_bad_config_is_refused() -> None:
+    aperture = Aperture.around([0.0, 0.0, 1.0], math.radians(20.0))
+    with pytest.raises(ValueError, match="camera 2"):
+        PipelineConfig((CAMERA,), (ApertureConfig(2, aperture),), LAW, MODEL, yaw_rad=0.0)
