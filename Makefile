@@ -11,7 +11,7 @@ help:
 	@echo "make demo   - fly a scenario and write its report, log and plot under $(OUT)/"
 	@echo "make test   - lint, type-check and run the whole test suite (about 10 min)"
 	@echo "make bench  - run the performance benchmarks (writes bench-results.json)"
-	@echo "make scenarios - fly every shipped scenario, write $(OUT)/scenarios.md and $(OUT)/reports/"
+	@echo "make scenarios - fly every shipped scenario (oracle, baseline, rendered), write $(OUT)/scenarios.md and reports"
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -40,7 +40,7 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks --json bench-results.json
 
 scenarios: $(STAMP)
-	$(BIN)/companion-sitl table --out $(OUT)/scenarios.md --reports $(OUT)/reports
+	$(BIN)/companion-sitl table --rendered --out $(OUT)/scenarios.md --reports $(OUT)/reports
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache .mypy_cache .ruff_cache .hypothesis

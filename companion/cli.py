@@ -32,6 +32,35 @@ def _demo(args: argparse.Namespace) -> int:
     return 1 if r["collided"] else 0
 
 
+def _check_config(args: argparse.Namespace) -> int:
+    import math
+
+    from companion.config import load_config
+    from companion.control.terrain import lemma1_gain_bounds, steepest_guaranteed_slope_rad
+
+    cfg = load_config(args.file)
+    law = cfg.law
+    print(f"{args.file}: ok")
+    print(
+        f"  law {law.kind.value}: v* = {law.v_star_m_s} m/s, d* = {law.d_star_m} m, "
+        f"ω* = {law.v_star_m_s / law.d_star_m:.3f} 1/s, kD/kP = {law.k_d / law.k_p:.3f}"
+    )
+    print(
+        f"  {cfg.autopilot.flavour.value} on {cfg.autopilot.url}; {len(cfg.cameras)} camera(s), "
+        f"{len(cfg.apertures)} aperture(s); engage {cfg.engage.trigger.value}"
+    )
+    for i, a in enumerate(cfg.apertures):
+        theta0 = math.radians(a.theta0_deg)
+        steepest = steepest_guaranteed_slope_rad(theta0, law.k_p, law.k_d)
+        low, high = lemma1_gain_bounds(steepest, theta0)
+        print(
+            f"  aperture {i} ({a.direction} on {a.camera}, θ0 = {a.theta0_deg}°): no-collision guarantee "
+            f"(Lemma 1, eq 25) for unknown slopes up to {math.degrees(steepest):.1f}° "
+            f"(there {low:.4f} < kD/kP < {high:.3f})"
+        )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``companion``."""
     parser = argparse.ArgumentParser(
@@ -43,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="run the demonstration and write its report and plot")
     demo.add_argument("--out", default="out", help="directory for the report and plot (default: out)")
     demo.set_defaults(func=_demo)
+    check = sub.add_parser("check-config", help="validate a configuration and report its guarantees")
+    check.add_argument("file", help="the companion's YAML configuration")
+    check.set_defaults(func=_check_config)
     return parser
 
 

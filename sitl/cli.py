@@ -225,35 +225,51 @@ def _table(args: argparse.Namespace) -> int:
     from sitl.scenario import load_scenario
 
     paths = sorted(SCENARIO_DIR.glob("*.yaml"))
-    rows = [
-        "| scenario | law | d* (m) | final d (m) | final pseudo-d, true (m) | min clearance (m) "
-        "| RMS d − d* (m) | baseline: final d (m) | baseline: min clearance (m) | baseline: RMS (m) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
+    groups = ["oracle", "baseline"] + (["rendered"] if args.rendered else [])
+    head = "| scenario | law | d* (m) |" + "".join(
+        f" {g}: final d (m) | {g}: min clearance (m) | {g}: RMS d − d* (m) |" for g in groups
+    )
+    rows = [head, "|---|---|---|" + "---|---|---|" * len(groups)]
+
+    def cells(rep: dict[str, Any]) -> str:
+        final = "**collided**" if rep["collided"] else f"{rep['final_d_m']:.3f}"
+        return f" {final} | {rep['min_clearance_m']:.3f} | {rep['rms_d_err_m']:.3f} |"
+
     for k, path in enumerate(paths):
         scenario = load_scenario(path)
         if not args.quiet and sys.stderr.isatty():
             print(f"\r[{k + 1}/{len(paths)}] {scenario.name:32s}", end="", file=sys.stderr, flush=True)
-        r = fly(scenario).report
-        b = fly(scenario, baseline_controller, controller_name="baseline").report
+        reports = {
+            "oracle": fly(scenario).report,
+            "baseline": fly(scenario, baseline_controller, controller_name="baseline").report,
+        }
+        if args.rendered:
+            from sitl.perception import PRE_ROLL_S, PipelineController
+
+            reports["rendered"] = fly(
+                scenario,
+                PipelineController,
+                measurement="rendered",
+                controller_name="pipeline",
+                render=True,
+                sensors=True,
+                pre_roll_s=PRE_ROLL_S,
+            ).report
         if args.reports:
             out = Path(args.reports)
             out.mkdir(parents=True, exist_ok=True)
-            (out / f"{scenario.name}.json").write_text(json.dumps(r, indent=2) + "\n")
-            (out / f"{scenario.name}.baseline.json").write_text(json.dumps(b, indent=2) + "\n")
-
-        def final(rep: dict[str, Any]) -> str:
-            return "**collided**" if rep["collided"] else f"{rep['final_d_m']:.3f}"
-
+            for group, rep in reports.items():
+                (out / f"{scenario.name}.{group}.json").write_text(json.dumps(rep, indent=2) + "\n")
+        r = reports["oracle"]
         rows.append(
-            f"| {r['scenario']} | {r['law']} | {r['d_star_m']:.2f} | {final(r)} | "
-            f"{r['final_true_pseudo_d_m']:.3f} | {r['min_clearance_m']:.3f} | {r['rms_d_err_m']:.3f} | "
-            f"{final(b)} | {b['min_clearance_m']:.3f} | {b['rms_d_err_m']:.3f} |"
+            f"| {r['scenario']} | {r['law']} | {r['d_star_m']:.2f} |"
+            + "".join(cells(reports[g]) for g in groups)
         )
     if not args.quiet and sys.stderr.isatty():
         print(file=sys.stderr)
     text = "\n".join(rows) + "\n"
     if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(text)
         print(f"wrote {args.out}")
     else:
@@ -364,6 +380,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     table.add_argument("--out", metavar="FILE.md", help="write the table here instead of printing it")
     table.add_argument("--reports", metavar="DIR", help="also write each flight's JSON report into DIR")
+    table.add_argument(
+        "--rendered",
+        action="store_true",
+        help="also fly each scenario on rendered images (the product pipeline)",
+    )
     table.add_argument("--quiet", action="store_true", help="no progress line")
     table.set_defaults(func=_table)
     lst = sub.add_parser("list", help="list the shipped scenarios")

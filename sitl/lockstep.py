@@ -250,7 +250,8 @@ def fly(
     ``render`` renders the scenario's cameras and hands each frame to the controller once its
     latency has passed; ``sensors`` runs the IMU and barometer models likewise. ``pre_roll_s``
     first runs the sensors that long with the vehicle at rest at its start (before take-off),
-    the controller told so, then flies from ``t = 0``.
+    the controller told so, then flies from ``t = 0`` starting at rest (the scenario's initial
+    velocity is not used then).
     """
     world = World.from_dict(scenario.world)
     vp = vehicle_params(scenario)
@@ -259,7 +260,8 @@ def fly(
     controller = (make_controller or OracleController)(scenario, world, thrust_model)
     dt = 1.0 / PHYSICS_RATE_HZ
     init = scenario.initial
-    vn, ve, vd = init.v_ned_m_s
+    # after a rest phase the flight starts at rest: a vehicle cannot be still, then already moving
+    vn, ve, vd = init.v_ned_m_s if pre_roll_s <= 0.0 else (0.0, 0.0, 0.0)
     state = replace(VehicleState.hovering(vp, init.p_ned_m, scenario.yaw_rad), v_ned_m_s=(vn, ve, vd))
     vehicle = Vehicle(vp, state, dt_s=dt)
     rng = np.random.default_rng(scenario.seed)

@@ -1,0 +1,237 @@
+"""The companion's configuration: one YAML file, typed and validated, with one clear error per bad field.
+
+Sections: ``vehicle`` (what the companion believes of the airframe), ``cameras`` (calibration,
+mount, where frames come from), ``apertures`` (which camera, which direction, half-angle),
+``law`` (which of the paper's laws, its set points and gains), ``autopilot`` (flavour, link,
+ids, what the adapter may change), ``engage`` (what starts terrain following), ``guard``
+(reactions to bad inputs), ``record`` (the MCAP log). Unknown fields are refused.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from companion.control.law import LawConfig, LawKind
+from companion.control.setpoint import ThrustCurve, ThrustModel
+from companion.errors import ConfigError
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class VehicleConfig(_Strict):
+    """What the companion believes of the vehicle (used by the thrust model and the EKF)."""
+
+    mass_kg: float = Field(gt=0.0, le=100.0)
+    hover_throttle: float = Field(gt=0.0, lt=1.0)
+    thrust_curve: ThrustCurve = ThrustCurve.LINEAR
+    throttle_min: float = Field(default=0.05, ge=0.0, lt=1.0)
+    throttle_max: float = Field(default=0.9, gt=0.0, le=1.0)
+    tilt_max_deg: float = Field(default=35.0, gt=0.0, lt=90.0)
+    rotor_drag_1_s: float = Field(default=0.39, ge=0.0, le=5.0)
+    vertical_drag_1_s: float = Field(default=0.36, ge=0.0, le=5.0)
+
+
+class CameraConfig(_Strict):
+    """One camera: calibration, mount, latency, and the source of its frames."""
+
+    name: str
+    source: str  # v4l2:///dev/video0, sitl://127.0.0.1:PORT, mcap://LOG.mcap
+    width_px: int = Field(ge=16, le=4096)
+    height_px: int = Field(ge=16, le=4096)
+    hfov_deg: float | None = Field(default=None, gt=1.0, lt=170.0)
+    fx_px: float | None = Field(default=None, gt=0.0)
+    fy_px: float | None = Field(default=None, gt=0.0)
+    cx_px: float | None = None
+    cy_px: float | None = None
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    mount: Literal["down", "forward"] = "down"
+    latency_s: float = Field(default=0.0, ge=0.0, le=1.0)  # stamp minus exposure
+    rate_hz: float = Field(default=25.0, gt=0.0, le=500.0)
+
+    @model_validator(mode="after")
+    def _focal_length_given_once(self) -> CameraConfig:
+        if (self.hfov_deg is None) == (self.fx_px is None):
+            raise ValueError("give either hfov_deg or fx_px (and fy_px, cx_px, cy_px)")
+        return self
+
+
+class ApertureConfigSpec(_Strict):
+    """One observation cap, hosted by a named camera."""
+
+    camera: str
+    direction: Literal["down", "forward", "up", "left", "right"] | tuple[float, float, float]
+    theta0_deg: float = Field(default=20.0, gt=0.0, lt=90.0)
+
+
+class LawSection(_Strict):
+    """The law flown: which one, its set points and gains (kP, kD in N·s; kv in N·s/m)."""
+
+    kind: LawKind
+    v_star_m_s: float = Field(gt=0.0, le=20.0)
+    d_star_m: float = Field(gt=0.0, le=100.0)
+    k_p: float = Field(gt=0.0)
+    k_d: float = Field(gt=0.0)
+    k_v: float = Field(gt=0.0)
+    k_vi: float = Field(default=0.0, ge=0.0)
+    vi_max_n: float = Field(default=5.0, ge=0.0)
+    k_d2: float = Field(default=0.0, ge=0.0)
+    k_z_1_s: float = Field(default=1.0, gt=0.0)
+    drag_feedforward: bool = True  # feed forward the vehicle's rotor drag (vehicle.rotor_drag_1_s)
+
+
+class AutopilotFlavour(enum.Enum):
+    """Which autopilot is on the other end."""
+
+    PX4 = "px4"
+    ARDUPILOT = "ardupilot"
+
+
+class AutopilotSection(_Strict):
+    """The autopilot and the MAVLink link to it."""
+
+    flavour: AutopilotFlavour
+    url: str  # udpin://0.0.0.0:14540, udpout://…, tcp://…, serial:///dev/ttyAMA0:921600
+    system_id: int = Field(default=1, ge=1, le=255)
+    component_id: int = Field(default=1, ge=0, le=255)
+    own_component_id: int = Field(default=191, ge=1, le=255)
+    allow_set_guid_options: bool = False  # ArduPilot: may the adapter set GUID_OPTIONS bit 3
+    signing_key_file: Path | None = None
+    setpoint_rate_hz: float = Field(default=50.0, ge=5.0, le=200.0)
+
+
+class EngageTrigger(enum.Enum):
+    """What starts terrain following."""
+
+    AT_START = "at_start"  # once healthy (SITL and tests)
+    MODE = "mode"  # when the pilot selects the autopilot's offboard/guided mode
+    COMMAND = "command"  # on a MAVLink command from the GCS
+
+
+class EngageSection(_Strict):
+    """Engagement: trigger, and where "forward" points."""
+
+    trigger: EngageTrigger = EngageTrigger.AT_START
+    forward: Literal["heading"] | float = "heading"  # heading at engagement, or a fixed yaw in degrees
+
+
+class GuardReaction(enum.Enum):
+    """What the guard does about a bad input."""
+
+    HOLD = "hold"  # level at hover thrust (climb rate 0 where the autopilot does it)
+    CLIMB = "climb"  # climb at guard.climb_rate_m_s
+    HAND_BACK = "hand_back"  # release control to the autopilot's hold mode
+
+
+class GuardSection(_Strict):
+    """Limits and reactions."""
+
+    stale_camera_s: float = Field(default=0.3, gt=0.0)
+    stale_imu_s: float = Field(default=0.1, gt=0.0)
+    min_clearance_m: float = Field(default=0.3, ge=0.0)
+    no_flow: GuardReaction = GuardReaction.HOLD
+    stale_input: GuardReaction = GuardReaction.HAND_BACK
+    low_clearance: GuardReaction = GuardReaction.CLIMB
+    climb_rate_m_s: float = Field(default=0.5, gt=0.0, le=5.0)
+    hand_back_after_s: float = Field(default=2.0, gt=0.0)  # a reaction lasting longer hands back
+
+
+class RecordSection(_Strict):
+    """The flight log."""
+
+    directory: Path = Path("logs")
+    max_bytes: int = Field(default=2_000_000_000, ge=1_000_000)
+    chunk_duration_s: float = Field(default=0.5, gt=0.0, le=5.0)
+
+
+class CompanionConfig(_Strict):
+    """The whole configuration."""
+
+    vehicle: VehicleConfig
+    cameras: list[CameraConfig] = Field(min_length=1)
+    apertures: list[ApertureConfigSpec] = Field(min_length=1)
+    law: LawSection
+    autopilot: AutopilotSection
+    engage: EngageSection = EngageSection()
+    guard: GuardSection = GuardSection()
+    record: RecordSection = RecordSection()
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> CompanionConfig:
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f"camera names must be unique, got {names}")
+        for i, a in enumerate(self.apertures):
+            if a.camera not in names:
+                raise ValueError(f"apertures[{i}] names camera {a.camera!r}; the cameras are {names}")
+        if self.law.kind is not LawKind.MULTI_APERTURE and len(self.apertures) != 1:
+            raise ValueError(
+                f"law {self.law.kind.value} takes exactly one aperture, got {len(self.apertures)}"
+            )
+        if not self.vehicle.throttle_min < self.vehicle.hover_throttle < self.vehicle.throttle_max:
+            raise ValueError("vehicle: need throttle_min < hover_throttle < throttle_max")
+        return self
+
+    def thrust_model(self, autopilot_tilt_compensation: bool) -> ThrustModel:
+        """The thrust model from the vehicle section."""
+        v = self.vehicle
+        return ThrustModel(
+            mass_kg=v.mass_kg,
+            hover_throttle=v.hover_throttle,
+            curve=v.thrust_curve,
+            throttle_min=v.throttle_min,
+            throttle_max=v.throttle_max,
+            tilt_max_rad=math.radians(v.tilt_max_deg),
+            autopilot_tilt_compensation=autopilot_tilt_compensation,
+        )
+
+    def law_config(self) -> LawConfig:
+        """The law's configuration."""
+        s = self.law
+        drag = self.vehicle.rotor_drag_1_s if s.drag_feedforward else 0.0
+        return LawConfig(
+            s.kind, s.v_star_m_s, s.d_star_m, s.k_p, s.k_d, s.k_v, s.k_d2, s.k_z_1_s, s.k_vi, s.vi_max_n, drag
+        )
+
+
+def _field_path(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def config_from_dict(data: Any, source: str = "<config>") -> CompanionConfig:
+    """Validate ``data``; the first bad field is named in the ``ConfigError``."""
+    if not isinstance(data, dict):
+        raise ConfigError(source, "", f"a configuration must be a mapping, got {type(data).__name__}")
+    try:
+        return CompanionConfig.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        msg = str(first["msg"]).removeprefix("Value error, ")
+        return_field = _field_path(tuple(first["loc"]))
+        raise ConfigError(source, return_field, msg) from None
+
+
+def load_config(path: str | Path) -> CompanionConfig:
+    """Read and validate a configuration file."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError(str(p), "", f"cannot read the configuration: {exc.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise ConfigError(str(p), where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
+    return config_from_dict(data, str(p))

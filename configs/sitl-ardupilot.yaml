@@ -1,0 +1,27 @@
+# The companion against the SITL substitute's emulated ardupilot (companion-sitl serve ... --frames-port 5600).
+# The vehicle is the SITL's default 3 kg frame; the law and gains are those of configs/scenarios/exp-ramp-25.yaml.
+vehicle:
+  mass_kg: 3.0
+  hover_throttle: 0.365
+  tilt_max_deg: 35
+  rotor_drag_1_s: 0.39
+  vertical_drag_1_s: 0.36
+cameras:
+  - {name: down, source: "sitl://127.0.0.1:5600", width_px: 160, height_px: 120, hfov_deg: 70, mount: down, rate_hz: 25}
+  - {name: forward, source: "sitl://127.0.0.1:5600", width_px: 160, height_px: 120, hfov_deg: 70, mount: forward, rate_hz: 25}
+apertures:
+  - {camera: down, direction: down, theta0_deg: 20}
+law:
+  kind: unknown_normal
+  v_star_m_s: 0.3
+  d_star_m: 1.5
+  k_p: 22.5
+  k_d: 7.2
+  k_v: 10.0
+  k_vi: 5.0
+autopilot:
+  flavour: ardupilot
+  url: "udpin://127.0.0.1:14550"
+  allow_set_guid_options: true  # the SITL: let the adapter set GUID_OPTIONS bit 3 (thrust as throttle)
+engage: {trigger: at_start}
+record: {directory: out/logs}

@@ -1,0 +1,40 @@
+# Example for a real ArduCopter vehicle (0.85 kg, two 640×480 cameras on V4L2, telemetry on a UART).
+# Calibrate the cameras (OpenCV) and measure their latency (companion tune latency) before flying.
+vehicle:
+  mass_kg: 0.85
+  hover_throttle: 0.39  # MOT_THST_HOVER
+  tilt_max_deg: 25
+  rotor_drag_1_s: 0.35  # fit from a constant-tilt flight: g·tan(tilt)/speed
+  vertical_drag_1_s: 0.3
+cameras:
+  - name: down
+    source: "v4l2:///dev/video0"
+    width_px: 640
+    height_px: 480
+    fx_px: 457.0
+    fy_px: 457.0
+    cx_px: 319.5
+    cy_px: 239.5
+    distortion: [-0.28, 0.07, 0.0, 0.0, 0.0]
+    mount: down
+    latency_s: 0.045
+  - {name: forward, source: "v4l2:///dev/video2", width_px: 640, height_px: 480, hfov_deg: 70, mount: forward, latency_s: 0.045}
+apertures:
+  - {camera: down, direction: down, theta0_deg: 20}
+  - {camera: forward, direction: forward, theta0_deg: 20}
+law:
+  kind: multi_aperture
+  v_star_m_s: 0.4
+  d_star_m: 0.8
+  k_p: 3.1
+  k_d: 1.6
+  k_v: 3.0
+  k_vi: 1.5
+autopilot:
+  flavour: ardupilot
+  url: "serial:///dev/ttyAMA0:921600"
+  allow_set_guid_options: false  # set GUID_OPTIONS = 8 yourself; the companion refuses to engage otherwise
+  signing_key_file: /etc/companion/mavlink.key
+engage: {trigger: mode}
+guard: {min_clearance_m: 0.3, no_flow: hold, stale_input: hand_back, low_clearance: climb}
+record: {directory: /var/lib/companion/logs, max_bytes: 8000000000}

@@ -1,0 +1,65 @@
+"""The companion's configuration: shipped files load, each bad field is named, guarantees reported."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from companion.config import config_from_dict, load_config
+from companion.errors import ConfigError
+
+CONFIGS = sorted((Path(__file__).resolve().parents[2] / "configs").glob("*.yaml"))
+SITL = next(p for p in CONFIGS if p.name == "sitl-ardupilot.yaml")
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
+def test_that_every_shipped_config_loads(path: Path) -> None:
+    cfg = load_config(path)
+    assert cfg.law.d_star_m > 0 and cfg.cameras
+
+
+@pytest.mark.parametrize(
+    ("edit", "field", "words"),
+    [
+        (lambda d: d["vehicle"].update(mass_kg=0), "vehicle.mass_kg", "greater than 0"),
+        (lambda d: d["law"].update(kp=1), "law.kp", "Extra inputs"),
+        (lambda d: d["cameras"][0].pop("hfov_deg"), "cameras[0]", "hfov_deg or fx_px"),
+        (lambda d: d["apertures"][0].update(camera="rear"), "", "names camera 'rear'"),
+        (lambda d: d["autopilot"].update(flavour="inav"), "autopilot.flavour", "px4"),
+        (lambda d: d["apertures"].append({"camera": "forward", "direction": "forward"}), "", "exactly one"),
+    ],
+)
+def test_that_a_bad_field_is_named(edit, field: str, words: str) -> None:
+    d = yaml.safe_load(SITL.read_text())
+    edit(d)
+    with pytest.raises(ConfigError) as exc:
+        config_from_dict(d, "test.yaml")
+    assert exc.value.field == field and words in str(exc.value)
+
+
+def test_that_check_config_reports_the_steepest_guaranteed_slope() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "companion.cli", "check-config", str(SITL)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
+    assert "unknown slopes up to 67.9°" in out  # kD/kP = 0.32, θ0 = 20°: the upper bound of (25)
+
+
+def test_that_a_broken_file_is_one_clear_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("vehicle: {mass_kg: [\n")
+    r = subprocess.run(
+        [sys.executable, "-m", "companion.cli", "check-config", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert r.returncode == 2 and "not valid YAML" in r.stderr and "Traceback" not in r.stderr

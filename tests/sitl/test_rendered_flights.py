@@ -1,0 +1,46 @@
+"""The product's pipeline flown on rendered images, a fast subset of the shipped scenarios.
+
+The full set runs with ``make scenarios`` (``companion-sitl table --rendered``).
+"""
+
+from __future__ import annotations
+
+import math
+from functools import cache
+from pathlib import Path
+
+from companion.control.terrain import lemma1_chi
+from sitl.lockstep import FlightResult, fly
+from sitl.perception import PRE_ROLL_S, PipelineController
+from sitl.scenario import load_scenario
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
+
+
+@cache
+def rendered(name: str) -> FlightResult:
+    return fly(
+        load_scenario(SCENARIOS / f"{name}.yaml"),
+        PipelineController,
+        measurement="rendered",
+        controller_name="pipeline",
+        render=True,
+        sensors=True,
+        pre_roll_s=PRE_ROLL_S,
+    )
+
+
+def test_that_the_flat_floor_settles_within_3_percent_of_d_star() -> None:
+    r = rendered("exp-flat-floor").report
+    assert not r["collided"]
+    assert abs(r["final_d_m"] - r["d_star_m"]) <= 0.03 * r["d_star_m"]
+    assert r["frames_rendered"] == 2 * 25 * 60 + 2  # two cameras at 25 Hz, both ends included
+
+
+def test_that_the_unknown_ramp_settles_within_10_percent_of_chi_d_star() -> None:
+    scenario = load_scenario(SCENARIOS / "exp-ramp-25.yaml")
+    c = scenario.controller
+    target = lemma1_chi(math.atan(0.25), math.radians(20.0), c.k_p, c.k_d) * c.d_star_m
+    r = rendered("exp-ramp-25").report
+    assert not r["collided"]
+    assert abs(r["final_d_m"] - target) <= 0.10 * target
