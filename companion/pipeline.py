@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from companion.control.law import LawConfig, LawOutput, TerrainFollower
+from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.errors import EstimationError
 from companion.estimation import Ekf, EkfConfig, attitude_from_gravity
@@ -65,6 +65,7 @@ class PipelineConfig:
     ekf: EkfConfig = field(default_factory=EkfConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     max_flow_age_s: float = 0.25  # a flow older than this is not flown on
+    min_coverage: float = 0.5  # inliers over the cap's sampled directions below which a flow is not used
 
     def __post_init__(self) -> None:
         for a in self.apertures:
@@ -108,6 +109,7 @@ class PipelineInputs:
     frames: Sequence[Frame] = ()
     imu: Sequence[ImuSample] = ()
     baro: Sequence[BaroSample] = ()
+    known_normal_ned: Vec3 | None = None  # the terrain's normal, for the known-normal law (eq 15)
 
 
 @dataclass(frozen=True)
@@ -228,6 +230,11 @@ class Pipeline:
         except EstimationError:
             self._status[i] = "too_few_points"
             return
+        # a cap mostly seeing nothing (sky, the image border) is taken to see nothing: extrapolating
+        # the flow model fitted on a corner of the cap over all of it is ill-conditioned
+        if flow.inliers < self.config.min_coverage * tracks.n_sampled:
+            self._status[i] = "partial_view"
+            return
         self._flows[i] = (0.5 * (tracks.t0_s + tracks.t1_s), flow)
         self._status[i] = "ok"
 
@@ -254,6 +261,11 @@ class Pipeline:
         state = self.ekf.state()
         w = [f[1].w_ned_1_s for _, f in fresh]
         axes = [self.config.apertures[i].aperture.axis_ned for i, _ in fresh]
+        normal = inputs.known_normal_ned
+        if self.config.law.kind is LawKind.KNOWN_NORMAL and normal is not None:
+            # eq 10 around the known normal, from the flow model fitted on the observed cap
+            around = Aperture.around(normal, self.config.apertures[0].aperture.theta0_rad)
+            w, axes = [fresh[0][1][1].around(around)], [around.axis_ned]
         self.follower, out = self.follower.step(t, w, axes, state.v_ned_m_s, self.config.yaw_rad)
         guard = GuardState.OK if len(fresh) == len(self._flows) else GuardState.DEGRADED
         reason = (

@@ -4,7 +4,9 @@
 equal to the SITL's true cameras (a perfectly calibrated vehicle), each aperture hosted by the
 camera whose optical axis is nearest to it at engagement — and feeds it only what the vehicle would
 have: rendered frames (stamped at exposure, with jitter), IMU and barometer samples after their
-latencies. The truth in the observation is not used. While the pipeline has no safe setpoint the
+latencies. The truth in the observation is used for one thing only: the known-normal law
+(eq 15) is told the normal of the facet under its aperture, the paper's premise that the
+terrain's profile is known. While the pipeline has no safe setpoint the
 controller holds level at the hover throttle it believes, as the daemon's guard would.
 
 Before the flight the scenario runs ``PRE_ROLL_S`` of simulated time with the vehicle at rest
@@ -18,7 +20,7 @@ import math
 
 import numpy as np
 
-from companion.control.law import LawConfig
+from companion.control.law import LawConfig, LawKind
 from companion.control.setpoint import ThrustModel, thrust_vector_to_setpoint
 from companion.geometry import E3, GRAVITY_M_S2, quat_to_rotation
 from companion.optics.aperture import Aperture
@@ -84,11 +86,19 @@ class PipelineController:
             thrust_model.mass_kg * GRAVITY_M_S2 * E3, scenario.yaw_rad, thrust_model
         )
         self.guard_counts: dict[str, int] = {}
+        self.world = world
+        self.known_normal = c.law is LawKind.KNOWN_NORMAL
         self.last_telemetry: Telemetry | None = None
 
     def update(self, obs: Observation) -> ControllerOutput:
         """Frames and samples in, the pipeline's setpoint out (a level hold when it has none)."""
-        out = self.pipeline.step(PipelineInputs(obs.t_s, obs.frames, obs.imu, obs.baro), at_rest=obs.at_rest)
+        normal = None
+        if self.known_normal:
+            # the paper's premise for eq 15: the terrain's profile is known (here, from the world)
+            facet = self.world.facet_along(obs.truth.p_ned_m, self.config.apertures[0].aperture.axis_ned)
+            normal = None if facet is None else -self.world.facets[facet].normal_ned
+        inputs = PipelineInputs(obs.t_s, obs.frames, obs.imu, obs.baro, normal)
+        out = self.pipeline.step(inputs, at_rest=obs.at_rest)
         self.last_telemetry = out.telemetry
         key = out.telemetry.guard.value
         self.guard_counts[key] = self.guard_counts.get(key, 0) + 1

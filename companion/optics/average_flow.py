@@ -42,6 +42,11 @@ class AverageFlow:
     inliers: int
     residual_rms_1_s: float
     inlier_mask: NDArray[np.bool_]
+    M_ned_1_s: Mat3  # the fitted flow model f(q) = −π_q M q (M = v ηᵀ/d for a plane), up to M + cI
+
+    def around(self, aperture: Aperture) -> Vec3:
+        """The flow of eq 10–11 for another cap, from the same fitted model (e.g. the known normal's)."""
+        return np.asarray(aperture.lambda_inverse_ned() @ cap_flow_integral_ned(aperture, self.M_ned_1_s))
 
     @property
     def inlier_ratio(self) -> float:
@@ -179,4 +184,5 @@ def average_flow(
         inliers=int(np.count_nonzero(inliers)),
         residual_rms_1_s=rms,
         inlier_mask=mask,
+        M_ned_1_s=M,
     )
