@@ -32,6 +32,10 @@ MOUNTS: dict[str, NDArray[np.float64]] = {
     "down": np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
     # optical axis body +x (forward), image right = body right, image down = body down
     "forward": np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
+    # optical axis body +y (right), image right = body backward, image down = body down
+    "right": np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]]),
+    # optical axis body −y (left), image right = body forward, image down = body down
+    "left": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),
 }
 DEFAULT_POINTS = 210  # points per aperture, as in the paper
 _FOV_MARGIN = 1.05  # bearings up to 5 % beyond the image's undistorted radius are still projected
@@ -54,7 +58,7 @@ _FIELDS = (
 
 
 def mount_rotation(name: str) -> NDArray[np.float64]:
-    """``R_body_to_cam`` of a standard mount: "down" (optical axis body +z) or "forward" (body +x)."""
+    """``R_body_to_cam`` of a standard mount: "down" (optical axis body +z), "forward", "right", "left"."""
     if name not in MOUNTS:
         raise ValueError(f"unknown mount {name!r} (known: {', '.join(MOUNTS)})")
     return MOUNTS[name].copy()

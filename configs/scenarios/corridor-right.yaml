@@ -20,3 +20,7 @@ controller:
   k_v: 10.0
   k_vi: 5.0
   drag_1_s: 0.37  # what the companion believes; the true rotor drag is 0.39 in-plane, 0.36 axial
+cameras:
+  - {name: down, mount: down, hfov_deg: 70}
+  - {name: left, mount: left, hfov_deg: 70}
+  - {name: right, mount: right, hfov_deg: 70}
