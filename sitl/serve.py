@@ -115,8 +115,11 @@ class RealTimeSitl:
         self.baro.push(truth)
         imu = self.imu.ready(t)
         baro = self.baro.ready(t)
-        self._last_imu = imu[-1] if imu else self._last_imu
-        self._last_baro = baro[-1] if baro else self._last_baro
+        # samples are stamped on physics time; the autopilot's clock is the wall clock
+        if imu:
+            self._last_imu = replace(imu[-1], t_s=self.t0_wall + imu[-1].t_s)
+        if baro:
+            self._last_baro = replace(baro[-1], t_s=self.t0_wall + baro[-1].t_s)
         # the autopilot's clock is the wall clock; physics time is offset by the run's start
         t_ap = self.t0_wall + t
         self.endpoint.pump(self.autopilot, t_ap, truth, self._last_imu, self._last_baro)

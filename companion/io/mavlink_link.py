@@ -1,0 +1,799 @@
+"""The companion's MAVLink link: pymavlink transports chosen by URL, driven by asyncio.
+
+``MavlinkLink(url)`` opens ``udpin://HOST:PORT`` (listen; answer whoever speaks),
+``udpout://HOST:PORT`` (send there), ``tcp://HOST:PORT`` or ``serial:///dev/ttyX:BAUD`` (needs
+pyserial) with pymavlink's transports, and encodes and parses MAVLink 2 itself (the
+``ardupilotmega`` dialect), so nothing depends on pymavlink's global dialect. While open it sends
+a HEARTBEAT at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER, TIMESYNC requests at ``timesync_rate_hz``
+(and answers the autopilot's own), and asks for each configured stream with
+MAV_CMD_SET_MESSAGE_INTERVAL, asking again while a stream does not arrive. Only frames from the
+configured autopilot system/component pass; others are counted and dropped, as are malformed
+frames and (with a signing key) unsigned or badly signed ones. The streams are decoded into
+``ImuSample``/``BaroSample``/``AttitudeSample`` stamped on the companion's clock through TIMESYNC
+(samples arriving before the first TIMESYNC round trip are dropped and counted).
+
+Reading never blocks the event loop: a reader on the transport's file descriptor drains what is
+waiting. Units assumed for RAW_IMU/SCALED_IMU are ArduPilot's (mG, mrad/s), for HIGHRES_IMU SI.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import enum
+import hashlib
+import hmac
+import logging
+import math
+import struct
+import time
+from collections import deque
+from collections.abc import AsyncIterator, Callable, Sequence
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any
+from urllib.parse import urlsplit
+
+import numpy as np
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+from companion.errors import CompanionError, ConfigError
+from companion.geometry import GRAVITY_M_S2, euler_to_quat
+from companion.io.timesync import NS_PER_S, TimesyncConfig, TimesyncEstimator, TimesyncStats
+from companion.measurements import BaroSample, ImuSample
+
+log = logging.getLogger(__name__)
+
+Msg = Any  # a pymavlink message object (the dialect is untyped)
+Clock = Callable[[], float]
+
+COMPANION_COMPONENT_ID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+HEARTBEAT_PERIOD_S = 1.0
+STREAM_CHECK_PERIOD_S = 0.5
+SIGNING_EPOCH_UNIX_S = 1420070400  # MAVLink 2 signing timestamps count 10 µs since 2015-01-01
+_MAX_READS_PER_WAKE = 256
+_READ_BYTES = 65535
+_ENCODE_ERRORS = (struct.error, mav2.MAVError, TypeError, ValueError, OverflowError)
+
+
+class LinkError(CompanionError):
+    """The link cannot be opened, or a message cannot be sent or was not answered in time."""
+
+
+class LinkTimeoutError(LinkError, TimeoutError):
+    """An awaited message did not arrive in time."""
+
+
+class TransportKind(enum.Enum):
+    """How the link reaches the autopilot."""
+
+    UDP_IN = "udpin"
+    UDP_OUT = "udpout"
+    TCP = "tcp"
+    SERIAL = "serial"
+
+
+@dataclass(frozen=True)
+class LinkUrl:
+    """A parsed link URL: ``host``/``port`` for the network kinds, ``device``/``baud`` for serial."""
+
+    kind: TransportKind
+    host: str = ""
+    port: int = 0
+    device: str = ""
+    baud: int = 0
+
+    @property
+    def is_datagram(self) -> bool:
+        """Whether each read is one whole datagram (UDP) rather than a byte stream."""
+        return self.kind in (TransportKind.UDP_IN, TransportKind.UDP_OUT)
+
+
+def parse_link_url(url: str) -> LinkUrl:
+    """``udpin://H:P``, ``udpout://H:P``, ``tcp://H:P`` or ``serial:///dev/X:BAUD``; ConfigError otherwise."""
+    scheme, sep, rest = url.partition("://")
+    try:
+        kind = TransportKind(scheme)
+    except ValueError:
+        kind = None
+    if not sep or kind is None:
+        raise ConfigError("link url", url, "expected udpin://, udpout://, tcp:// or serial://")
+    if kind is TransportKind.SERIAL:
+        device, _, baud = rest.rpartition(":")
+        if not device.startswith("/") or not baud.isdigit() or int(baud) <= 0:
+            raise ConfigError("link url", url, "expected serial:///dev/DEVICE:BAUD")
+        return LinkUrl(kind, device=device, baud=int(baud))
+    try:
+        parts = urlsplit(f"//{rest}")
+        host, port = parts.hostname, parts.port
+    except ValueError as exc:
+        raise ConfigError("link url", url, f"bad host:port ({exc})") from exc
+    if not host or port is None or parts.path or (port == 0 and kind is not TransportKind.UDP_IN):
+        raise ConfigError("link url", url, f"expected {scheme}://HOST:PORT")
+    return LinkUrl(kind, host=host, port=port)
+
+
+class StreamMessage(enum.IntEnum):
+    """Messages the link can ask for at an interval and decode (MAVLink message ids)."""
+
+    SCALED_IMU = mav2.MAVLINK_MSG_ID_SCALED_IMU
+    RAW_IMU = mav2.MAVLINK_MSG_ID_RAW_IMU
+    SCALED_PRESSURE = mav2.MAVLINK_MSG_ID_SCALED_PRESSURE
+    ATTITUDE = mav2.MAVLINK_MSG_ID_ATTITUDE
+    ATTITUDE_QUATERNION = mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+    HIGHRES_IMU = mav2.MAVLINK_MSG_ID_HIGHRES_IMU
+
+
+@dataclass(frozen=True)
+class StreamRequest:
+    """One stream to request with MAV_CMD_SET_MESSAGE_INTERVAL."""
+
+    message: StreamMessage
+    rate_hz: float
+
+    def __post_init__(self) -> None:
+        """Reject rates the autopilot cannot be asked for."""
+        if not (math.isfinite(self.rate_hz) and 0.0 < self.rate_hz <= 1000.0):
+            raise ConfigError("StreamRequest", "rate_hz", f"must be in (0, 1000], got {self.rate_hz!r}")
+
+
+# ArduPilot caps HIGHRES_IMU near 50 Hz: its IMU at ≥ 100 Hz comes as RAW_IMU (or SCALED_IMU).
+ARDUPILOT_STREAMS = (
+    StreamRequest(StreamMessage.RAW_IMU, 200.0),
+    StreamRequest(StreamMessage.ATTITUDE_QUATERNION, 100.0),
+    StreamRequest(StreamMessage.SCALED_PRESSURE, 20.0),
+)
+PX4_STREAMS = (
+    StreamRequest(StreamMessage.HIGHRES_IMU, 200.0),
+    StreamRequest(StreamMessage.ATTITUDE_QUATERNION, 100.0),
+    StreamRequest(StreamMessage.SCALED_PRESSURE, 20.0),
+)
+
+
+@dataclass(frozen=True)
+class AttitudeSample:
+    """The autopilot's attitude estimate (body → NED, w x y z) and body rates (FRD)."""
+
+    t_s: float
+    q_body_to_ned: NDArray[np.float64]
+    omega_frd_rad_s: NDArray[np.float64]
+
+
+Sample = ImuSample | BaroSample | AttitudeSample
+
+
+@dataclass(frozen=True)
+class StreamStats:
+    """What arrived of one requested stream."""
+
+    message: str
+    requested_hz: float
+    received: int
+    rate_hz: float  # over the last couple of seconds; 0 when nothing arrived lately
+    requests: int  # SET_MESSAGE_INTERVAL sent (the first and every re-request)
+    last_ack_result: int | None
+
+
+@dataclass(frozen=True)
+class LinkStats:
+    """Counters of the link's traffic."""
+
+    frames_received: int  # every decoded frame, before filtering
+    frames_accepted: int  # from the autopilot, passed on
+    frames_malformed: int
+    frames_unknown: int  # valid frames of message ids the dialect does not know
+    frames_foreign: int  # from another system/component
+    frames_bad_signature: int  # unsigned or badly signed while signing is on
+    frames_sent: int
+    send_errors: int
+    heartbeats_sent: int
+    samples_unsynced: int  # decoded before any TIMESYNC estimate, dropped
+    samples_invalid: int  # non-finite values, dropped
+    samples_stale: int  # autopilot time not newer than the stream's previous sample, dropped
+    samples_overflowed: int  # oldest dropped from a full sample queue
+    callback_errors: int
+    streams: tuple[StreamStats, ...]
+    timesync: TimesyncStats
+    timesync_offset_s: float | None
+
+
+@dataclass
+class _Stream:
+    """Book-keeping of one requested stream."""
+
+    request: StreamRequest
+    received: int = 0
+    requests: int = 0
+    last_request_s: float = -math.inf
+    last_arrival_s: float = -math.inf
+    last_ack: int | None = None
+    last_stamp_s: float = -math.inf  # the autopilot time of the last sample decoded from it
+    arrivals: deque[float] = field(default_factory=lambda: deque(maxlen=2000))
+
+
+class _MAVLink(mav2.MAVLink):
+    """pymavlink's MAVLink 2 codec, checking a signature before it trusts the frame's timestamp.
+
+    pymavlink records a stream's timestamp before comparing signatures, so one forged frame with a
+    future timestamp would make every genuine frame of that stream look replayed; here a frame
+    whose signature does not match changes nothing.
+    """
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        """Signature first, then the replay check of pymavlink (timestamps must increase per stream)."""
+        signing = self.signing
+        h = hashlib.sha256()
+        h.update(signing.secret_key)
+        h.update(msgbuf[:-6])
+        if not hmac.compare_digest(h.digest()[:6], bytes(msgbuf[-6:])):
+            return False
+        tlow, thigh = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
+        timestamp = tlow + (thigh << 32)
+        stream_key = (msgbuf[-13], srcSystem, srcComponent)
+        last = signing.stream_timestamps.get(stream_key)
+        if last is not None and timestamp <= last:
+            return False  # replayed
+        if last is None and timestamp + 6000 * 1000 < signing.timestamp:
+            return False  # a new stream more than a minute old
+        signing.stream_timestamps[stream_key] = timestamp
+        signing.timestamp = max(signing.timestamp, timestamp)
+        return True
+
+
+def _bad_signature(msg: Msg) -> bool:
+    """Whether a BAD_DATA message is a signing rejection."""
+    return "signature" in str(getattr(msg, "reason", "")).lower()
+
+
+def _finite(*values: float) -> bool:
+    """All finite."""
+    return all(math.isfinite(v) for v in values)
+
+
+class MavlinkLink:
+    """An async MAVLink 2 link to one autopilot (``async with MavlinkLink(url) as link``)."""
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        source_system: int = 1,
+        source_component: int = COMPANION_COMPONENT_ID,
+        target_system: int = 1,
+        target_component: int = 1,
+        streams: Sequence[StreamRequest] = ARDUPILOT_STREAMS,
+        signing_key: bytes | None = None,
+        signing_link_id: int = 0,
+        clock: Clock = time.monotonic,
+        timesync_rate_hz: float = 10.0,
+        timesync: TimesyncConfig | None = None,
+        sample_queue_size: int = 4096,
+        open_timeout_s: float = 5.0,
+    ) -> None:
+        self.url = parse_link_url(url)
+        for name, value in (
+            ("source_system", source_system),
+            ("source_component", source_component),
+            ("target_system", target_system),
+            ("target_component", target_component),
+        ):
+            if not 1 <= value <= 255:
+                raise ConfigError("MavlinkLink", name, f"must be in 1..255, got {value}")
+        if signing_key is not None and len(signing_key) != 32:
+            raise ConfigError("MavlinkLink", "signing_key", f"must be 32 bytes, got {len(signing_key)}")
+        if not 1.0 <= timesync_rate_hz <= 10.0:
+            raise ConfigError(
+                "MavlinkLink", "timesync_rate_hz", f"must be in [1, 10], got {timesync_rate_hz}"
+            )
+        self.source_system = source_system
+        self.source_component = source_component
+        self.target_system = target_system
+        self.target_component = target_component
+        self._clock = clock
+        self._timesync_period_s = 1.0 / timesync_rate_hz
+        self._open_timeout_s = open_timeout_s
+        self._signing_key = signing_key
+        self._signing_link_id = signing_link_id
+        self.timesync = TimesyncEstimator(timesync)
+        self._streams = {int(r.message): _Stream(r) for r in streams}
+        self._queue: asyncio.Queue[Sample] = asyncio.Queue(maxsize=sample_queue_size)
+        self._sample_callbacks: list[Callable[[Sample], None]] = []
+        self._msg_callbacks: list[Callable[[Msg], None]] = []
+        self._waiters: list[tuple[Callable[[Msg], bool], asyncio.Future[Msg]]] = []
+        self._conn: Any = None
+        self._mav: Any = None
+        self._fd: int | None = None
+        self._runner: asyncio.Task[None] | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.last_heartbeat: Msg | None = None
+        self.last_heartbeat_s: float | None = None
+        self._n = dict.fromkeys(
+            (
+                "received",
+                "accepted",
+                "malformed",
+                "unknown",
+                "foreign",
+                "bad_signature",
+                "sent",
+                "send_errors",
+                "heartbeats",
+                "unsynced",
+                "stale",
+                "invalid",
+                "overflowed",
+                "callback_errors",
+            ),
+            0,
+        )
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def __aenter__(self) -> MavlinkLink:
+        await self.open()
+        return self
+
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        await self.close()
+
+    async def open(self) -> None:
+        """Open the transport, start reading and the periodic senders."""
+        if self._conn is not None:
+            return
+        self._loop = asyncio.get_running_loop()
+        try:
+            self._conn = await asyncio.wait_for(asyncio.to_thread(self._open_transport), self._open_timeout_s)
+        except TimeoutError as exc:
+            raise LinkError(f"{self._url_text()}: not open after {self._open_timeout_s:g} s") from exc
+        except (OSError, ValueError, ImportError) as exc:
+            raise LinkError(f"{self._url_text()}: cannot open: {exc}") from exc
+        self._mav = _MAVLink(self._conn, srcSystem=self.source_system, srcComponent=self.source_component)
+        self._mav.robust_parsing = True
+        if self._signing_key is not None:
+            s = self._mav.signing
+            s.secret_key = self._signing_key
+            s.sign_outgoing = True
+            s.allow_unsigned_callback = None  # every unsigned frame is rejected
+            s.link_id = self._signing_link_id
+            s.timestamp = int(max(time.time() - SIGNING_EPOCH_UNIX_S, 0.0) * 100_000)
+        fd = getattr(self._conn, "fd", None)
+        if fd is None:
+            self._conn.close()
+            self._conn = None
+            raise LinkError(f"{self._url_text()}: the transport has no file descriptor to watch")
+        self._fd = int(fd)
+        self._loop.add_reader(self._fd, self._on_readable)
+        self._runner = asyncio.create_task(self._run(), name=f"mavlink-link {self._url_text()}")
+
+    async def close(self) -> None:
+        """Stop the senders and the reader and close the transport; safe to call twice."""
+        runner, self._runner = self._runner, None
+        if runner is not None:
+            runner.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await asyncio.wait_for(runner, timeout=2.0)
+        if self._fd is not None and self._loop is not None:
+            self._loop.remove_reader(self._fd)
+            self._fd = None
+        for _, fut in self._waiters:
+            if not fut.done():
+                fut.set_exception(LinkError("link closed"))
+        self._waiters.clear()
+        if self._conn is not None:
+            with contextlib.suppress(OSError):
+                self._conn.close()
+            self._conn = None
+
+    def _url_text(self) -> str:
+        """The URL for messages."""
+        u = self.url
+        where = f"{u.device}:{u.baud}" if u.kind is TransportKind.SERIAL else f"{u.host}:{u.port}"
+        return f"{u.kind.value}://{where}"
+
+    def _open_transport(self) -> Any:
+        """pymavlink's transport for the URL (blocking: runs in a thread)."""
+        from pymavlink import mavutil
+
+        u, sys_id, comp = self.url, self.source_system, self.source_component
+        if u.kind is TransportKind.UDP_IN:
+            return mavutil.mavudp(
+                f"{u.host}:{u.port}", input=True, source_system=sys_id, source_component=comp
+            )
+        if u.kind is TransportKind.UDP_OUT:
+            return mavutil.mavudp(
+                f"{u.host}:{u.port}", input=False, source_system=sys_id, source_component=comp
+            )
+        if u.kind is TransportKind.TCP:
+            return mavutil.mavtcp(
+                f"{u.host}:{u.port}", source_system=sys_id, source_component=comp, retries=0
+            )
+        return mavutil.mavserial(u.device, baud=u.baud, source_system=sys_id, source_component=comp)
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """The bound ``(host, port)`` of a network transport (the real port when bound to 0)."""
+        port = getattr(self._conn, "port", None)
+        try:
+            host, number = port.getsockname()[:2]  # type: ignore[union-attr]
+        except (AttributeError, OSError):
+            return None
+        return str(host), int(number)
+
+    @property
+    def mav(self) -> Any:
+        """The MAVLink 2 encoder (``link.mav.heartbeat_encode(...)`` builds messages to ``send``)."""
+        if self._mav is None:
+            raise LinkError("link not open")
+        return self._mav
+
+    def now_s(self) -> float:
+        """The companion's clock."""
+        return self._clock()
+
+    # ------------------------------------------------------------------ sending
+
+    def send(self, msg: Msg) -> None:
+        """Encode and send one message (signed when a key is set); transport errors are counted."""
+        if self._mav is None:
+            raise LinkError("link not open")
+        try:
+            self._mav.send(msg)
+        except _ENCODE_ERRORS as exc:
+            raise LinkError(f"cannot encode {msg.get_type()}: {exc}") from exc
+        except OSError:
+            self._n["send_errors"] += 1
+            return
+        self._n["sent"] += 1
+
+    def command_long(self, command: int, *params: float, confirmation: int = 0) -> None:
+        """Send a COMMAND_LONG to the autopilot (missing parameters 0)."""
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        self.send(
+            self.mav.command_long_encode(self.target_system, self.target_component, command, confirmation, *p)
+        )
+
+    # ------------------------------------------------------------------ waiting for messages
+
+    async def wait_for(self, predicate: Callable[[Msg], bool], timeout_s: float, what: str = "") -> Msg:
+        """The first accepted message from the autopilot satisfying ``predicate`` within ``timeout_s``."""
+        fut = self._expect(predicate)
+        try:
+            return await asyncio.wait_for(fut, timeout_s)
+        except TimeoutError as exc:
+            raise LinkTimeoutError(f"no {what or 'matching message'} within {timeout_s:g} s") from exc
+        finally:
+            self._forget(fut)
+
+    async def request(
+        self,
+        msg: Msg | Callable[[int], Msg],
+        reply: Callable[[Msg], bool],
+        timeout_s: float,
+        attempts: int = 3,
+        what: str = "",
+    ) -> Msg:
+        """Send ``msg`` (or ``msg(attempt)``) until a reply satisfies ``reply``; ``timeout_s`` in all."""
+        per_attempt_s = timeout_s / max(attempts, 1)
+        for attempt in range(max(attempts, 1)):
+            fut = self._expect(reply)
+            try:
+                self.send(msg(attempt) if callable(msg) else msg)
+                return await asyncio.wait_for(fut, per_attempt_s)
+            except TimeoutError:
+                continue
+            finally:
+                self._forget(fut)
+        raise LinkTimeoutError(f"no {what or 'reply'} within {timeout_s:g} s ({attempts} attempts)")
+
+    def _expect(self, predicate: Callable[[Msg], bool]) -> asyncio.Future[Msg]:
+        """Register a waiter before sending what it answers."""
+        if self._loop is None:
+            raise LinkError("link not open")
+        fut: asyncio.Future[Msg] = self._loop.create_future()
+        self._waiters.append((predicate, fut))
+        return fut
+
+    def _forget(self, fut: asyncio.Future[Msg]) -> None:
+        """Drop a waiter."""
+        self._waiters = [(p, f) for p, f in self._waiters if f is not fut]
+
+    def subscribe(self, callback: Callable[[Msg], None]) -> Callable[[], None]:
+        """Call ``callback`` with every accepted message; returns the unsubscribe function."""
+        self._msg_callbacks.append(callback)
+
+        def unsubscribe() -> None:
+            if callback in self._msg_callbacks:
+                self._msg_callbacks.remove(callback)
+
+        return unsubscribe
+
+    def on_sample(self, callback: Callable[[Sample], None]) -> Callable[[], None]:
+        """Call ``callback`` with every decoded sample; returns the unsubscribe function."""
+        self._sample_callbacks.append(callback)
+
+        def unsubscribe() -> None:
+            if callback in self._sample_callbacks:
+                self._sample_callbacks.remove(callback)
+
+        return unsubscribe
+
+    async def samples(self, timeout_s: float = 1.0) -> AsyncIterator[Sample]:
+        """Decoded samples in arrival order; raises LinkTimeoutError after ``timeout_s`` of silence."""
+        while True:
+            try:
+                yield await asyncio.wait_for(self._queue.get(), timeout_s)
+            except TimeoutError as exc:
+                raise LinkTimeoutError(f"no sample within {timeout_s:g} s") from exc
+
+    # ------------------------------------------------------------------ stats
+
+    @property
+    def stats(self) -> LinkStats:
+        """Counters and stream rates now."""
+        now = self._clock()
+        n = self._n
+        offset = self.timesync.offset_ns
+        return LinkStats(
+            frames_received=n["received"],
+            frames_accepted=n["accepted"],
+            frames_malformed=n["malformed"],
+            frames_unknown=n["unknown"],
+            frames_foreign=n["foreign"],
+            frames_bad_signature=n["bad_signature"],
+            frames_sent=n["sent"],
+            send_errors=n["send_errors"],
+            heartbeats_sent=n["heartbeats"],
+            samples_unsynced=n["unsynced"],
+            samples_invalid=n["invalid"],
+            samples_stale=n["stale"],
+            samples_overflowed=n["overflowed"],
+            callback_errors=n["callback_errors"],
+            streams=tuple(self._stream_stats(s, now) for s in self._streams.values()),
+            timesync=self.timesync.stats,
+            timesync_offset_s=None if offset is None else offset / NS_PER_S,
+        )
+
+    @staticmethod
+    def _stream_stats(s: _Stream, now_s: float, window_s: float = 2.0) -> StreamStats:
+        """One stream's figures; the rate over the arrivals of the last ``window_s``."""
+        recent = [t for t in s.arrivals if t >= now_s - window_s]
+        rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) >= 3 else 0.0
+        return StreamStats(
+            s.request.message.name, s.request.rate_hz, s.received, rate, s.requests, s.last_ack
+        )
+
+    # ------------------------------------------------------------------ periodic senders
+
+    async def _run(self) -> None:
+        """The heartbeat, TIMESYNC and stream-supervision loops."""
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self._every(HEARTBEAT_PERIOD_S, self._send_heartbeat))
+            tg.create_task(self._every(self._timesync_period_s, self._send_timesync_request))
+            tg.create_task(self._every(STREAM_CHECK_PERIOD_S, self._supervise_streams))
+
+    async def _every(self, period_s: float, action: Callable[[], None]) -> None:
+        """Run ``action`` now and every ``period_s`` (a failing action is logged, never fatal)."""
+        while True:
+            try:
+                action()
+            except LinkError as exc:
+                log.warning("%s: %s", self._url_text(), exc)
+            await asyncio.sleep(period_s)
+
+    def _send_heartbeat(self) -> None:
+        """HEARTBEAT as an onboard controller."""
+        self.send(
+            self.mav.heartbeat_encode(
+                mav2.MAV_TYPE_ONBOARD_CONTROLLER, mav2.MAV_AUTOPILOT_INVALID, 0, 0, mav2.MAV_STATE_ACTIVE
+            )
+        )
+        self._n["heartbeats"] += 1
+
+    def _send_timesync_request(self) -> None:
+        """A TIMESYNC request: tc1 = 0, ts1 = companion time in ns."""
+        ts1 = round(self._clock() * NS_PER_S)
+        self.timesync.on_request_sent(ts1)
+        self.send(self.mav.timesync_encode(0, ts1))
+
+    def _supervise_streams(self) -> None:
+        """Ask for every stream not arriving (at first, then while silent for 3 intervals, ≥ 1.5 s)."""
+        now = self._clock()
+        for s in self._streams.values():
+            patience_s = max(3.0 / s.request.rate_hz, 1.5)
+            if now - max(s.last_arrival_s, s.last_request_s) < patience_s:
+                continue
+            interval_us = 1e6 / s.request.rate_hz
+            self.command_long(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, float(s.request.message), interval_us)
+            s.requests += 1
+            s.last_request_s = now
+
+    # ------------------------------------------------------------------ receiving
+
+    def _on_readable(self) -> None:
+        """Drain what the transport holds now (runs on the event loop; never raises)."""
+        for _ in range(_MAX_READS_PER_WAKE):
+            conn = self._conn
+            if conn is None:
+                return
+            try:
+                data = conn.recv(_READ_BYTES)
+            except Exception as exc:  # a transport failing on hostile or vanished peers
+                self._n["send_errors"] += 1
+                log.debug("%s: read failed: %s", self._url_text(), exc)
+                return
+            if not data:
+                return
+            self.feed(bytes(data) if not isinstance(data, str) else data.encode("latin-1"))
+
+    def feed(self, data: bytes) -> None:
+        """Parse bytes read from the transport (one datagram for UDP); bad frames are counted."""
+        mav = self._mav
+        if mav is None:
+            return
+        try:
+            msgs = mav.parse_buffer(data) or []
+        except Exception:  # pymavlink on hostile bytes: anything but a message is a bad frame
+            self._n["malformed"] += 1
+            self._reset_parser()
+            return
+        if self.url.is_datagram and mav.buf_len() > 0:  # a frame cut at the end of the datagram
+            self._n["malformed"] += 1
+            self._reset_parser()
+        for msg in msgs:
+            try:
+                self._handle(msg)
+            except Exception:  # a well-formed frame with values our decoding cannot take
+                self._n["malformed"] += 1
+                log.debug("%s: dropped a frame", self._url_text(), exc_info=True)
+
+    def _reset_parser(self) -> None:
+        """Forget partly parsed bytes (the signing state stays)."""
+        mav = self._mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mav2.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
+
+    def _handle(self, msg: Msg) -> None:
+        """Filter one parsed message, then answer, decode and dispatch it."""
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self._n["bad_signature" if _bad_signature(msg) else "malformed"] += 1
+            return
+        self._n["received"] += 1
+        if mtype.startswith("UNKNOWN_"):
+            self._n["unknown"] += 1
+            return
+        if (msg.get_srcSystem(), msg.get_srcComponent()) != (self.target_system, self.target_component):
+            self._n["foreign"] += 1
+            return
+        self._n["accepted"] += 1
+        now = self._clock()
+        msg_id = msg.get_msgId()
+        stream = self._streams.get(msg_id)
+        if stream is not None:
+            stream.received += 1
+            stream.last_arrival_s = now
+            stream.arrivals.append(now)
+            sample = self._decode(msg) if self._advances(stream, msg) else None
+            if sample is not None:
+                self._deliver(sample)
+        if mtype == "HEARTBEAT":
+            self.last_heartbeat, self.last_heartbeat_s = msg, now
+        elif mtype == "TIMESYNC":
+            self._on_timesync(msg, now)
+        elif mtype == "COMMAND_ACK" and msg.command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self._on_interval_ack(msg)
+        for predicate, fut in list(self._waiters):
+            if not fut.done() and self._matches(predicate, msg):
+                fut.set_result(msg)
+        for callback in list(self._msg_callbacks):
+            try:
+                callback(msg)
+            except Exception:
+                self._n["callback_errors"] += 1
+                log.exception("message callback failed")
+
+    def _matches(self, predicate: Callable[[Msg], bool], msg: Msg) -> bool:
+        """A waiter's predicate, false when it cannot judge the message."""
+        try:
+            return bool(predicate(msg))
+        except (AttributeError, TypeError, ValueError):
+            return False
+
+    def _on_timesync(self, msg: Msg, now_s: float) -> None:
+        """Answer the autopilot's request; feed answers to ours to the estimator."""
+        now_ns = round(now_s * NS_PER_S)
+        if msg.tc1 == 0:
+            self.send(self.mav.timesync_encode(now_ns, msg.ts1))
+        else:
+            self.timesync.on_response(int(msg.ts1), int(msg.tc1), now_ns)
+
+    def _on_interval_ack(self, msg: Msg) -> None:
+        """Record the result of a SET_MESSAGE_INTERVAL (ArduPilot does not say which message)."""
+        for s in self._streams.values():
+            if s.requests > 0:
+                s.last_ack = int(msg.result)
+
+    def _advances(self, stream: _Stream, msg: Msg) -> bool:
+        """Whether the stamp is newer than the stream's last (a jump back > 1 s, a reboot, is taken)."""
+        t_ap_s = msg.time_usec * 1e-6 if hasattr(msg, "time_usec") else msg.time_boot_ms * 1e-3
+        if stream.last_stamp_s - 1.0 < t_ap_s <= stream.last_stamp_s:
+            self._n["stale"] += 1
+            return False
+        stream.last_stamp_s = t_ap_s
+        return True
+
+    def _decode(self, msg: Msg) -> Sample | None:
+        """A stream message as a sample on the companion's clock (None: not stamped or not finite)."""
+        mtype = msg.get_type()
+        if mtype in ("RAW_IMU", "SCALED_IMU"):
+            t_ap_s = msg.time_usec * 1e-6 if mtype == "RAW_IMU" else msg.time_boot_ms * 1e-3
+            accel = np.array([msg.xacc, msg.yacc, msg.zacc], dtype=np.float64) * (GRAVITY_M_S2 / 1000.0)
+            gyro = np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=np.float64) * 1e-3
+            return self._imu(t_ap_s, gyro, accel)
+        if mtype == "HIGHRES_IMU":
+            accel = np.array([msg.xacc, msg.yacc, msg.zacc], dtype=np.float64)
+            gyro = np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=np.float64)
+            return self._imu(msg.time_usec * 1e-6, gyro, accel)
+        if mtype == "SCALED_PRESSURE":
+            pressure_pa, temp_c = float(msg.press_abs) * 100.0, float(msg.temperature) / 100.0
+            if not (_finite(pressure_pa, temp_c) and pressure_pa > 0.0):
+                self._n["invalid"] += 1
+                return None
+            t = self._stamp(msg.time_boot_ms * 1e-3)
+            return None if t is None else BaroSample(t, pressure_pa, temp_c)
+        if mtype == "ATTITUDE_QUATERNION":
+            q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=np.float64)
+            omega = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=np.float64)
+            return self._attitude(msg.time_boot_ms * 1e-3, q, omega)
+        if mtype == "ATTITUDE":
+            if not _finite(msg.roll, msg.pitch, msg.yaw):
+                self._n["invalid"] += 1
+                return None
+            q = euler_to_quat(float(msg.roll), float(msg.pitch), float(msg.yaw))
+            omega = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=np.float64)
+            return self._attitude(msg.time_boot_ms * 1e-3, q, omega)
+        return None
+
+    def _stamp(self, t_autopilot_s: float) -> float | None:
+        """An autopilot time on the companion's clock, None (counted) before any TIMESYNC estimate."""
+        if not self.timesync.has_estimate:
+            self._n["unsynced"] += 1
+            return None
+        return self.timesync.autopilot_to_companion_s(t_autopilot_s)
+
+    def _imu(self, t_ap_s: float, gyro: NDArray[np.float64], accel: NDArray[np.float64]) -> ImuSample | None:
+        """An ImuSample if the values are finite and the time can be stamped."""
+        if not (np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
+            self._n["invalid"] += 1
+            return None
+        t = self._stamp(t_ap_s)
+        return None if t is None else ImuSample(t, gyro, accel)
+
+    def _attitude(
+        self, t_ap_s: float, q: NDArray[np.float64], omega: NDArray[np.float64]
+    ) -> AttitudeSample | None:
+        """An AttitudeSample if the quaternion is finite and near unit length and the time stamps."""
+        norm = float(np.linalg.norm(q))
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(omega)) and abs(norm - 1.0) < 0.01):
+            self._n["invalid"] += 1
+            return None
+        t = self._stamp(t_ap_s)
+        return None if t is None else AttitudeSample(t, q / norm, omega)
+
+    def _deliver(self, sample: Sample) -> None:
+        """Queue a sample (dropping the oldest when full) and call the sample callbacks."""
+        if self._queue.full():
+            self._queue.get_nowait()
+            self._n["overflowed"] += 1
+        self._queue.put_nowait(sample)
+        for callback in list(self._sample_callbacks):
+            try:
+                callback(sample)
+            except Exception:
+                self._n["callback_errors"] += 1
+                log.exception("sample callback failed")
