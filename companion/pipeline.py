@@ -226,12 +226,13 @@ class Pipeline:
                 tracks.dt_s,
                 R1,
                 weights=tracks.weights_sr,
+                empty_bearings0_body=tracks.empty_bearings0_body,
+                empty_weights_sr=tracks.empty_weights_sr,
             )
         except EstimationError:
             self._status[i] = "too_few_points"
             return
-        # a cap mostly seeing nothing (sky, the image border) is taken to see nothing: extrapolating
-        # the flow model fitted on a corner of the cap over all of it is ill-conditioned
+        # a cap mostly empty is taken to see nothing: the model fitted on a corner of it is not trusted
         if flow.inliers < self.config.min_coverage * tracks.n_sampled:
             self._status[i] = "partial_view"
             return

@@ -115,6 +115,8 @@ def average_flow(
     R_body1_to_ned: ArrayLike,
     weights: ArrayLike | None = None,
     rng: np.random.Generator | None = None,
+    empty_bearings0_body: ArrayLike | None = None,
+    empty_weights_sr: ArrayLike | None = None,
 ) -> AverageFlow:
     """Derotated average flow ``ŵ`` of eq 10–12 from bearing pairs of one aperture.
 
@@ -124,7 +126,10 @@ def average_flow(
     attitude at the second exposure. ``weights``: solid angle each point stands for (default
     equal, right for points sampled uniformly in solid angle). ``rng`` seeds the outlier search
     (default: a fixed seed, so the estimator is a deterministic function of its inputs).
-    The result holds ``v/d`` at the midpoint of the two exposures.
+    ``empty_bearings0_body`` (body frame at the first exposure) and ``empty_weights_sr``: directions
+    of the cap known to see nothing (in view, no texture: sky, a black background); they are taken
+    out of the cap integral, as a surface at infinity, so the model is integrated only where it was
+    observed. The result holds ``v/d`` at the midpoint of the two exposures.
     """
     if not dt_s > 0.0 or not np.isfinite(dt_s):
         raise EstimationError(f"time between exposures must be positive, got {dt_s}")
@@ -173,7 +178,15 @@ def average_flow(
         inliers = refined
 
     M = vec_m.reshape(3, 3)
-    w_ned = aperture.lambda_inverse_ned() @ cap_flow_integral_ned(aperture, M)
+    integral = cap_flow_integral_ned(aperture, M)
+    if empty_bearings0_body is not None and empty_weights_sr is not None:
+        qe = np.asarray(empty_bearings0_body, dtype=np.float64).reshape(-1, 3) @ R0.T
+        we = np.asarray(empty_weights_sr, dtype=np.float64).reshape(-1)
+        if qe.shape[0] == we.shape[0] and qe.shape[0] > 0:
+            mq = qe @ M.T  # M q for each empty direction
+            flow = mq - qe * np.sum(qe * mq, axis=1, keepdims=True)  # π_q M q
+            integral = integral - we @ flow
+    w_ned = aperture.lambda_inverse_ned() @ integral
     mask = np.zeros(n_given, dtype=bool)
     mask[np.flatnonzero(finite)[inliers]] = True
     rms = float(np.sqrt(np.mean(r[inliers] ** 2))) if np.any(inliers) else float("nan")

@@ -154,6 +154,9 @@ class ApertureTracks:
     n_consistent: int  # of which passed the forward–backward check (= K)
     median_min_eigenvalue: float  # over the points in view (NaN if none): the texture seen
     median_fb_error_px: float  # over the tracked points (NaN if none)
+    # directions in view with no texture (sky, a blank surface), body frame at t0, and their solid angle
+    empty_bearings0_body: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    empty_weights_sr: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
 
     @property
     def dt_s(self) -> float:
@@ -373,6 +376,7 @@ def track_pair(
         n_tex = int(np.count_nonzero(textured[sl]))
         n_trk = int(np.count_nonzero(tracked[sl]))
         keep = np.flatnonzero(consistent[sl]) + sl.start
+        empty = np.flatnonzero(~textured[sl]) + sl.start
         n_ok = int(keep.size)
         if k < cfg.min_points:
             status = TrackStatus.OUT_OF_VIEW
@@ -402,6 +406,8 @@ def track_pair(
                 n_consistent=n_ok,
                 median_min_eigenvalue=float(np.median(min_eig[sl])) if k else math.nan,
                 median_fb_error_px=float(np.median(fb_sl)) if fb_sl.size else math.nan,
+                empty_bearings0_body=b0[empty],
+                empty_weights_sr=w0[empty],
             )
         )
     return tuple(out)

@@ -155,3 +155,35 @@ def test_that_the_estimate_is_deterministic() -> None:
     a = average_flow(aperture, p0, p1, np.eye(3), 0.04, np.eye(3))
     b = average_flow(aperture, p0, p1, np.eye(3), 0.04, np.eye(3))
     assert np.array_equal(a.w_ned_1_s, b.w_ned_1_s)
+
+
+def test_that_directions_seeing_nothing_are_left_out_of_the_integral() -> None:
+    """Half the cap sees the plane, half sees sky: ŵ is the flow integrated over the half seen."""
+    from tests.companion.optics.test_aperture import cap_quadrature
+
+    aperture = Aperture.around([1.0, 0.0, 0.2], THETA0)  # looking forward, slightly down
+    eta = unit(np.array([1.0, 0.0, 0.0]))  # a wall ahead
+    d0, dt, v = 3.0, 0.04, np.array([0.4, 0.1, -0.05])
+    q_all = aperture.sample_directions_ned(210)
+    seen = q_all @ aperture.R_cap_to_ned[:, 1] > 0.0  # one half of the cap
+    P = q_all[seen] * (d0 / (q_all[seen] @ eta))[:, None]
+    q1 = unit(P - v * dt)
+    est = average_flow(
+        aperture,
+        q_all[seen],
+        q1,
+        np.eye(3),
+        dt,
+        np.eye(3),
+        empty_bearings0_body=q_all[~seen],
+        empty_weights_sr=np.full(int((~seen).sum()), aperture.area_sr / 210),
+    )
+    q_cap, w = cap_quadrature(THETA0, n=96)
+    q = q_cap @ aperture.R_cap_to_ned.T
+    half = q @ aperture.R_cap_to_ned[:, 1] > 0.0
+    d_mid = d0 - float(eta @ v) * dt / 2.0
+    flow = (q @ eta / d_mid)[:, None] * (v - q * (q @ v)[:, None])  # π_q v ⟨q, η⟩/d
+    expected = aperture.lambda_inverse_ned() @ (w[half] @ flow[half])
+    assert np.linalg.norm(est.w_ned_1_s - expected) <= 0.02 * np.linalg.norm(v / d0)
+    full = average_flow(aperture, q_all[seen], q1, np.eye(3), dt, np.eye(3))
+    assert np.linalg.norm(full.w_ned_1_s - expected) > 0.2 * np.linalg.norm(v / d0)  # the half matters
