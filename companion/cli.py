@@ -61,6 +61,25 @@ def _check_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+
+    from companion.config import load_config
+    from companion.daemon import Daemon
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s", stream=sys.stderr)
+    cfg = load_config(args.config)
+    daemon = Daemon(cfg, Path(args.config).read_text(), log_path=Path(args.log) if args.log else None)
+    code = asyncio.run(daemon.run())
+    print(
+        f"log: {daemon.log_path}; {daemon.state.setpoints_sent} setpoints sent"
+        + (f"; stopped: {daemon.state.exit_reason}" if daemon.state.exit_reason else ""),
+        file=sys.stderr,
+    )
+    return code
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``companion``."""
     parser = argparse.ArgumentParser(
@@ -72,6 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="run the demonstration and write its report and plot")
     demo.add_argument("--out", default="out", help="directory for the report and plot (default: out)")
     demo.set_defaults(func=_demo)
+    run = sub.add_parser("run", help="run the companion: connect, engage, follow the terrain, hand back")
+    run.add_argument("--config", required=True, help="the companion's YAML configuration")
+    run.add_argument("--log", help="the flight log (default: record.directory/flight-DATE.mcap)")
+    run.set_defaults(func=_run)
     check = sub.add_parser("check-config", help="validate a configuration and report its guarantees")
     check.add_argument("file", help="the companion's YAML configuration")
     check.set_defaults(func=_check_config)

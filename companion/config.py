@@ -99,6 +99,7 @@ class AutopilotSection(_Strict):
 
     flavour: AutopilotFlavour
     url: str  # udpin://0.0.0.0:14540, udpout://…, tcp://…, serial:///dev/ttyAMA0:921600
+    mavsdk_url: str | None = None  # PX4: MAVSDK's own connection, when it differs from the sensor link
     system_id: int = Field(default=1, ge=1, le=255)
     component_id: int = Field(default=1, ge=0, le=255)
     own_component_id: int = Field(default=191, ge=1, le=255)
@@ -120,6 +121,7 @@ class EngageSection(_Strict):
 
     trigger: EngageTrigger = EngageTrigger.AT_START
     forward: Literal["heading"] | float = "heading"  # heading at engagement, or a fixed yaw in degrees
+    rest_s: float = Field(default=0.0, ge=0.0, le=60.0)  # estimator at rest first: only if truly still
 
 
 class GuardReaction(enum.Enum):
