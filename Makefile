@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out
 
-.PHONY: help setup test lint typecheck unit demo bench scenarios clean
+.PHONY: help setup test lint typecheck unit systemd-tools demo bench scenarios clean
 
 help:
 	@echo "make demo   - fly a scenario and write its report, log and plot under $(OUT)/"
@@ -28,8 +28,12 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-unit: $(STAMP)
+unit: $(STAMP) systemd-tools
 	$(BIN)/python -m pytest -q
+
+# the unit's test needs systemd-analyze; Debian machines have it, others get it here
+systemd-tools:
+	@command -v systemd-analyze >/dev/null || (apt-get update -qq && apt-get install -y -qq systemd >/dev/null)
 
 test: lint typecheck unit
 

@@ -1,0 +1,134 @@
+"""End to end: ``companion-sitl serve`` and ``companion run`` as two processes over loopback.
+
+Per flavour (PX4 through MAVSDK, ArduPilot through pymavlink): the daemon engages, follows the
+25 % ramp for over 30 s of real time, is stopped with SIGTERM, hands control back and exits 0; the
+vehicle never touches the ramp, settles within 5 % of the lockstep flight of the same scenario,
+the setpoints arrive at ≥ 30 Hz, and the log is complete and readable.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from functools import cache
+from pathlib import Path
+
+import pytest
+import yaml
+
+from companion.record import log_info
+from sitl.lockstep import fly
+from sitl.perception import PRE_ROLL_S, PipelineController
+from sitl.scenario import scenario_from_dict
+
+ROOT = Path(__file__).resolve().parents[2]
+FLIGHT_S = 62.0  # 5 s rest, ~20 s to the ramp at 0.3 m/s, then over 30 s on it
+
+
+def free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def scenario_dict(flavour: str) -> dict:
+    d = yaml.safe_load((ROOT / "configs" / "scenarios" / "exp-ramp-25.yaml").read_text())
+    d["name"] = f"e2e-ramp-{flavour}"
+    d["initial"]["v_ned_m_s"] = [0.0, 0.0, 0.0]  # hovering still when the companion starts
+    d["autopilot"] = {"flavour": flavour}
+    return d
+
+
+@cache
+def lockstep_final_d(flavour: str) -> float:
+    d = scenario_dict(flavour)
+    d["duration_s"] = FLIGHT_S - 5.0
+    r = fly(
+        scenario_from_dict(d), PipelineController, render=True, sensors=True, pre_roll_s=PRE_ROLL_S
+    ).report
+    return float(r["final_d_m"])
+
+
+def fly_daemon(tmp_path: Path, flavour: str) -> tuple[dict, Path, str]:
+    udp_sitl, tcp_frames = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    mavsdk = free_port(socket.SOCK_DGRAM)
+    scenario = tmp_path / "ramp.yaml"
+    scenario.write_text(yaml.safe_dump(scenario_dict(flavour)))
+    cfg = yaml.safe_load((ROOT / "configs" / f"sitl-{flavour}.yaml").read_text())
+    for cam in cfg["cameras"]:
+        cam["source"] = f"sitl://127.0.0.1:{tcp_frames}"
+    cfg["autopilot"]["url"] = f"udpout://127.0.0.1:{udp_sitl}"
+    if flavour == "px4":
+        cfg["autopilot"]["mavsdk_url"] = f"udpin://127.0.0.1:{mavsdk}"
+    cfg["engage"] = {"trigger": "at_start", "rest_s": 5.0}
+    config = tmp_path / "companion.yaml"
+    config.write_text(yaml.safe_dump(cfg))
+    report, flight_log = tmp_path / "sitl.json", tmp_path / "flight.mcap"
+    sitl = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sitl.cli",
+            "serve",
+            str(scenario),
+            "--bind",
+            f"127.0.0.1:{udp_sitl}",
+            "--frames-port",
+            str(tcp_frames),
+            "--companion",
+            f"127.0.0.1:{mavsdk}",
+            "--report",
+            str(report),
+            "--quiet",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        time.sleep(1.5)
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "companion.cli", "run", "--config", str(config), "--log", str(flight_log)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        time.sleep(FLIGHT_S)
+        daemon.send_signal(signal.SIGTERM)
+        _, err = daemon.communicate(timeout=30.0)
+        assert daemon.returncode == 0, err
+        time.sleep(1.5)  # the autopilot flies on in its hold mode
+    finally:
+        sitl.send_signal(signal.SIGINT)
+        sitl.communicate(timeout=30.0)
+    return json.loads(report.read_text()), flight_log, err
+
+
+@pytest.mark.parametrize(
+    ("flavour", "engaged_mode", "hold_mode"),
+    [("ardupilot", "GUIDED_NOGPS", "ALT_HOLD"), ("px4", "OFFBOARD", "ALTCTL")],
+)
+def test_that_the_daemon_follows_the_ramp_and_hands_back(
+    tmp_path: Path, flavour: str, engaged_mode: str, hold_mode: str
+) -> None:
+    report, flight_log, err = fly_daemon(tmp_path, flavour)
+    assert not report["collided"], report["events"]
+    modes = [(e.get("mode"), e.get("source")) for e in report["events"] if e.get("kind") == "mode_change"]
+    assert (engaged_mode, "gcs") in modes and modes[-1] == (hold_mode, "gcs"), modes
+    assert not [e for e in report["events"] if e.get("kind") == "failsafe"], report["events"]
+    x_final = report["final_p_ned_m"][0]
+    assert x_final > 6.0 + 0.3 * 25.0  # over 25 s on the ramp (it starts at x = 6 m)
+    expected = lockstep_final_d(flavour)
+    assert abs(report["final_clearance_m"] - expected) <= 0.05 * expected, (
+        report["final_clearance_m"],
+        expected,
+    )
+    info = log_info(str(flight_log))
+    assert info.complete
+    rates = {c.topic: c.rate_hz for c in info.channels}
+    assert rates["/setpoint"] >= 30.0 and rates["/camera/0/image"] > 20.0
+    assert "released: control handed back" in err
