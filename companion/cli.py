@@ -12,24 +12,39 @@ from companion.errors import CompanionError
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from companion.demo import DEMO_SCENARIO, run_demo
+    from companion.demo import DEMO_SCENARIO, run_demo, run_two_process_demo
 
     out = Path(args.out)
-    print(f"flying {DEMO_SCENARIO} in the SITL (lockstep): simulated vehicle and ArduPilot inner loop,")
-    print("the law fed exact flows from the world geometry (the camera pipeline is not built yet)")
-    r = run_demo(out)
+    if args.lockstep:
+        print(
+            f"flying {DEMO_SCENARIO} in the SITL, lockstep, one process: the law fed exact flows "
+            "from the world's geometry"
+        )
+        r = run_demo(out)
+        print(
+            f"  {r['duration_s']:.0f} s flown at {r['realtime_factor']:.0f}× real time, "
+            f"{'COLLIDED' if r['collided'] else 'no collision'}, min clearance {r['min_clearance_m']:.3f} m, "
+            f"on the ramp d = {r['final_d_m']:.3f} m (Lemma 1: χd* = {r['lemma1_chi_d_star_m']:.3f} m)"
+        )
+        print(f"wrote {out / 'demo-report.json'} and {out / 'demo-flight.png'}")
+        return 1 if r["collided"] else 0
     print(
-        f"  {r['duration_s']:.0f} s flown at {r['realtime_factor']:.0f}× real time, "
-        f"{'COLLIDED' if r['collided'] else 'no collision'}, min clearance {r['min_clearance_m']:.3f} m"
+        f"flying {DEMO_SCENARIO} in real time: companion-sitl serve (vehicle, ArduCopter on MAVLink, cameras)"
     )
     print(
-        f"  on the ramp: d = {r['final_d_m']:.3f} m; d* = {r['d_star_m']:.3f} m; "
-        f"Lemma 1 predicts χd* = {r['lemma1_chi_d_star_m']:.3f} m for an unknown slope"
+        f"and companion run (the daemon, on the rendered images) as two processes, for {args.seconds:.0f} s"
     )
-    low, high = r["lemma1_kd_over_kp_bounds"]
-    print(f"  kD/kP = {r['gains']['k_d'] / r['gains']['k_p']:.3f}, inside (25): ({low:.4f}, {high:.3f})")
-    print(f"wrote {out / 'demo-report.json'} and {out / 'demo-flight.png'}")
-    return 1 if r["collided"] else 0
+    r = run_two_process_demo(out, args.seconds)
+    sent = next((line for line in r["daemon_log_tail"] if "setpoints sent" in line), "")
+    print(
+        f"  {'COLLIDED' if r['collided'] else 'no collision'}, min clearance {r['min_clearance_m']:.3f} m, "
+        f"final clearance {r['final_clearance_m']:.3f} m on the ramp (Lemma 1: χd* = "
+        f"{r['lemma1_chi_d_star_m']:.3f} m), daemon exit code {r['daemon_exit_code']}"
+    )
+    modes = [e["mode"] for e in r["events"] if e.get("kind") == "mode_change"]
+    print(f"  autopilot modes: {' → '.join(['ALT_HOLD', *modes])}; {sent.strip()}")
+    print(f"wrote {r['log']} (the flight log: open it in Foxglove), {r['plot']}, {out / 'demo-report.json'}")
+    return 1 if r["collided"] or r["daemon_exit_code"] != 0 else 0
 
 
 def _check_config(args: argparse.Namespace) -> int:
@@ -89,7 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"companion {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     demo = sub.add_parser("demo", help="run the demonstration and write its report and plot")
-    demo.add_argument("--out", default="out", help="directory for the report and plot (default: out)")
+    demo.add_argument("--out", default="out", help="directory for the log, report and plot (default: out)")
+    demo.add_argument("--seconds", type=float, default=60.0, help="real-time flight length (default 60 s)")
+    demo.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="fly in one process on exact flows instead (seconds, not a minute)",
+    )
     demo.set_defaults(func=_demo)
     run = sub.add_parser("run", help="run the companion: connect, engage, follow the terrain, hand back")
     run.add_argument("--config", required=True, help="the companion's YAML configuration")

@@ -1,24 +1,195 @@
-"""``companion demo``: fly the 25 % ramp in the SITL and write its report and plot.
+"""``companion demo``: the SITL and the companion as two processes, flying the 25 % ramp in real time.
 
-The vehicle, the emulated ArduPilot inner loop and the terrain are simulated; the law is fed the
-exact average flows of the world's geometry (``--measurement oracle``), because the perception
-pipeline (camera model, tracker, EKF) is not built yet. The demo says so when it runs.
+``companion-sitl serve`` runs the vehicle, an emulated ArduCopter on MAVLink/UDP and the rendered
+cameras on the loopback frame stream; ``companion run`` connects to it, rests its estimator, engages
+GUIDED_NOGPS, follows the ramp on the images, and hands back to ALT_HOLD when stopped with SIGTERM.
+The demo then writes a plot from the flight log (what the companion saw and did) and the SITL's
+report (what really happened). ``--lockstep`` flies the same scenario in one process instead,
+as fast as the CPU allows.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import signal
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 from typing import Any
 
-from companion.control.terrain import lemma1_chi, lemma1_gain_bounds
+import yaml
 
+from companion.control.terrain import lemma1_chi
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIO = ROOT / "configs" / "scenarios" / "exp-ramp-25.yaml"
+CONFIG = ROOT / "configs" / "sitl-ardupilot.yaml"
 DEMO_SCENARIO = "exp-ramp-25"
 
 
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _chi_d_star() -> float:
+    c = yaml.safe_load(SCENARIO.read_text())["controller"]
+    return lemma1_chi(math.atan(0.25), math.radians(20.0), c["k_p"], c["k_d"]) * c["d_star_m"]
+
+
+def run_two_process_demo(out: Path, flight_s: float, progress: bool = True) -> dict[str, Any]:
+    """Serve + run over loopback for ``flight_s``; SIGTERM; report, log and plot under ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    udp, tcp = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
+    scenario = yaml.safe_load(SCENARIO.read_text())
+    scenario["initial"]["v_ned_m_s"] = [0.0, 0.0, 0.0]  # hovering still when the companion starts
+    scenario["autopilot"] = {"flavour": "ardupilot"}
+    (out / "demo-scenario.yaml").write_text(yaml.safe_dump(scenario))
+    cfg = yaml.safe_load(CONFIG.read_text())
+    for cam in cfg["cameras"]:
+        cam["source"] = f"sitl://127.0.0.1:{tcp}"
+    cfg["autopilot"]["url"] = f"udpout://127.0.0.1:{udp}"
+    cfg["engage"] = {"trigger": "at_start", "rest_s": 5.0}
+    (out / "demo-companion.yaml").write_text(yaml.safe_dump(cfg))
+    report_path, log_path = out / "demo-sitl-report.json", out / "demo-flight.mcap"
+    sitl = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sitl.cli",
+            "serve",
+            str(out / "demo-scenario.yaml"),
+            "--bind",
+            f"127.0.0.1:{udp}",
+            "--frames-port",
+            str(tcp),
+            "--companion",
+            "127.0.0.1:9",
+            "--report",
+            str(report_path),
+            "--quiet",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    daemon: subprocess.Popen[str] | None = None
+    try:
+        time.sleep(1.5)
+        daemon = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "companion.cli",
+                "run",
+                "--config",
+                str(out / "demo-companion.yaml"),
+                "--log",
+                str(log_path),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        start = time.monotonic()
+        while (elapsed := time.monotonic() - start) < flight_s:
+            if daemon.poll() is not None:
+                break
+            if progress:
+                print(f"\r  flying: {elapsed:5.1f} / {flight_s:.0f} s", end="", file=sys.stderr, flush=True)
+            time.sleep(0.5)
+        if progress:
+            print(file=sys.stderr)
+        if daemon.poll() is None:
+            daemon.send_signal(signal.SIGTERM)
+        _, daemon_err = daemon.communicate(timeout=30.0)
+        time.sleep(1.0)
+    finally:
+        if daemon is not None and daemon.poll() is None:
+            daemon.kill()
+        sitl.send_signal(signal.SIGINT)
+        try:
+            sitl.communicate(timeout=30.0)
+        except subprocess.TimeoutExpired:
+            sitl.kill()
+    report: dict[str, Any] = json.loads(report_path.read_text())
+    report["daemon_exit_code"] = daemon.returncode if daemon is not None else None
+    report["daemon_log_tail"] = daemon_err.strip().splitlines()[-6:]
+    report["lemma1_chi_d_star_m"] = _chi_d_star()
+    plot_demo(report, log_path, out / "demo-flight.png")
+    (out / "demo-report.json").write_text(
+        json.dumps({k: v for k, v in report.items() if k != "trajectory"}, indent=2) + "\n"
+    )
+    report["log"], report["plot"] = str(log_path), str(out / "demo-flight.png")
+    return report
+
+
+def plot_demo(report: dict[str, Any], log_path: Path, out: Path) -> None:
+    """The flight on one page: the true path over the ramp; distance, speed and thrust from the log."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from companion.record import read_log
+
+    traj = np.array(report["trajectory"]) if report["trajectory"] else np.zeros((0, 5))
+    tel_t, pseudo, speed, sp_t, thrust = [], [], [], [], []
+    from companion.control.setpoint import AttitudeSetpoint
+    from companion.record.schemas import TelemetryRecord
+
+    for rec in read_log(str(log_path)):
+        if isinstance(rec.value, TelemetryRecord):
+            v = rec.value.values
+            tel_t.append(rec.log_time_ns * 1e-9)
+            pd = v.get("pseudo_distance_m", float("nan"))
+            pseudo.append(float(pd) if isinstance(pd, int | float) else float("nan"))
+            speed.append(float(np.linalg.norm(np.array(v.get("v_ned_m_s", [np.nan] * 3), dtype=float))))
+        elif isinstance(rec.value, AttitudeSetpoint):
+            sp_t.append(rec.log_time_ns * 1e-9)
+            thrust.append(float(rec.value.thrust_norm))
+    t0 = min(tel_t[0] if tel_t else 0.0, sp_t[0] if sp_t else 0.0)
+    fig, axes = plt.subplots(4, 1, figsize=(9, 10), gridspec_kw={"height_ratios": [2, 1.3, 1, 1]})
+    ax = axes[0]
+    xs = np.linspace(
+        min(-1.0, traj[:, 1].min() if len(traj) else 0.0), max(10.0, traj[:, 1].max() if len(traj) else 10.0)
+    )
+    ax.fill_between(xs, np.where(xs < 6.0, 0.0, 0.25 * (xs - 6.0)), -1.0, color="0.8")
+    if len(traj):
+        ax.plot(traj[:, 1], -traj[:, 3], "b-", label="vehicle (SITL truth)")
+    ax.set_xlabel("north (m)")
+    ax.set_ylabel("height (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title("make demo: SITL + companion daemon over loopback, 25 % ramp, real time")
+    ax.legend(loc="upper left")
+    ax = axes[1]
+    if len(traj):
+        ax.plot(traj[:, 0] - traj[0, 0], traj[:, 4], label="true clearance (SITL)")
+    ax.plot(np.array(tel_t) - t0, pseudo, ".", ms=2, label="companion's pseudo-distance")
+    ax.axhline(1.5, color="k", ls="--", lw=0.8, label="d*")
+    ax.axhline(report["lemma1_chi_d_star_m"], color="r", ls=":", lw=0.8, label="χ d* (Lemma 1)")
+    ax.set_ylim(0.0, 3.0)
+    ax.set_ylabel("m")
+    ax.legend(fontsize=7, loc="upper right")
+    axes[2].plot(np.array(tel_t) - t0, speed, label="EKF speed")
+    axes[2].axhline(0.3, color="k", ls="--", lw=0.8, label="v*")
+    axes[2].set_ylabel("m/s")
+    axes[2].legend(fontsize=7)
+    axes[3].plot(np.array(sp_t) - t0, thrust)
+    axes[3].set_ylabel("thrust setpoint")
+    axes[3].set_xlabel("time (s)")
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+
+
 def run_demo(out_dir: Path) -> dict[str, Any]:
-    """Fly the demo scenario in lockstep; write ``demo-report.json`` and ``demo-flight.png``."""
+    """The lockstep variant: fly the demo scenario in one process; report and plot."""
     from sitl.cli import SCENARIO_DIR
     from sitl.lockstep import fly
     from sitl.plot import plot_flight
@@ -27,12 +198,8 @@ def run_demo(out_dir: Path) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     scenario = load_scenario(SCENARIO_DIR / f"{DEMO_SCENARIO}.yaml")
     result = fly(scenario)
-    c = scenario.controller
-    slope = math.atan(0.25)
-    theta0 = math.radians(c.apertures[0].theta0_deg)
     report = dict(result.report)
-    report["lemma1_chi_d_star_m"] = lemma1_chi(slope, theta0, c.k_p, c.k_d) * c.d_star_m
-    report["lemma1_kd_over_kp_bounds"] = list(lemma1_gain_bounds(slope, theta0))
+    report["lemma1_chi_d_star_m"] = _chi_d_star()
     (out_dir / "demo-report.json").write_text(json.dumps(report, indent=2) + "\n")
     plot_flight(result, scenario, out_dir / "demo-flight.png")
     return report

@@ -58,6 +58,7 @@ class ServeStats:
     min_clearance_m: float = math.inf
     collided: bool = False
     events: list[dict[str, Any]] = field(default_factory=list)
+    trajectory: list[list[float]] = field(default_factory=list)  # [t, north, east, down, clearance] at 5 Hz
 
 
 class RealTimeSitl:
@@ -141,6 +142,9 @@ class RealTimeSitl:
         self.stats.steps += 1
         clearance = self.world.clearance((self.vehicle.pn, self.vehicle.pe, self.vehicle.pd)) - self.radius
         self.stats.min_clearance_m = min(self.stats.min_clearance_m, clearance + self.radius)
+        if self.stats.steps % 80 == 0:
+            v = self.vehicle
+            self.stats.trajectory.append([v.t_s, v.pn, v.pe, v.pd, clearance + self.radius])
         if clearance <= 0.0:
             self.stats.collided = True
             self.stats.events.append({"t_s": self.vehicle.t_s, "event": "collision"})
@@ -192,6 +196,7 @@ class RealTimeSitl:
             "steps": self.stats.steps,
             "link": {"sent_to": list(self.endpoint.peer) if self.endpoint.peer else None},
             "events": self.stats.events + [e.as_dict() for e in self.autopilot.events],
+            "trajectory": self.stats.trajectory,
         }
 
 

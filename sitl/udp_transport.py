@@ -1,8 +1,8 @@
 """A small non-blocking UDP endpoint for the emulated autopilot's MAVLink bytes.
 
-It binds one local address and sends to every peer that has spoken to it, up to ``MAX_PEERS``
-most recent (a daemon and a camera renderer, say: real SITLs have several outputs), or to a fixed
-remote until someone speaks (as PX4 SITL sends to 14540 and ArduPilot's ``--out`` does). It packs
+It binds one local address and sends to a fixed remote if given (as PX4 SITL always sends to
+14540 and ArduPilot's ``--out`` does) and to every peer that has spoken to it, up to ``MAX_PEERS``
+most recent (a daemon, MAVSDK and a camera renderer, say: real SITLs have several outputs). It packs
 outgoing frames into datagrams of at most ``max_datagram_bytes`` and never blocks or raises on a
 dead peer: send errors are counted. ``pump`` moves one round of bytes between a socket and an autopilot.
 """
@@ -46,8 +46,8 @@ class UdpEndpoint:
             raise ConfigError("UdpEndpoint", "local", f"cannot bind {local[0]}:{local[1]}: {exc}") from exc
         self._selector = selectors.DefaultSelector()
         self._selector.register(self._sock, selectors.EVENT_READ)
-        self._peers: list[Address] = [] if remote is None else [remote]  # most recent last
-        self._heard = False
+        self._remote = remote  # always sent to, as a SITL's configured output is
+        self._peers: list[Address] = []  # those heard from, most recent last
         self._max_datagram_bytes = max_datagram_bytes
         self.datagrams_received = 0
         self.datagrams_sent = 0
@@ -62,12 +62,13 @@ class UdpEndpoint:
     @property
     def peer(self) -> Address | None:
         """The last sender, or the fixed remote before anyone spoke."""
-        return self._peers[-1] if self._peers else None
+        return self._peers[-1] if self._peers else self._remote
 
     @property
     def peers(self) -> tuple[Address, ...]:
-        """Where ``send`` goes: the most recent senders, or the fixed remote before anyone spoke."""
-        return tuple(self._peers)
+        """Where ``send`` goes: the fixed remote (if any) and the most recent senders."""
+        fixed = () if self._remote is None or self._remote in self._peers else (self._remote,)
+        return fixed + tuple(self._peers)
 
     def fileno(self) -> int:
         """The socket's descriptor (for an event loop's reader)."""
@@ -94,10 +95,7 @@ class UdpEndpoint:
         return out
 
     def _remember(self, addr: Address) -> None:
-        """Make ``addr`` the most recent peer (the fixed remote is forgotten once anyone speaks)."""
-        if not self._heard:
-            self._peers.clear()
-            self._heard = True
+        """Make ``addr`` the most recent peer."""
         if self._peers and self._peers[-1] == addr:
             return
         if addr in self._peers:
@@ -107,7 +105,7 @@ class UdpEndpoint:
 
     def send(self, frames: Iterable[bytes]) -> int:
         """Send ``frames`` to every peer, packed into datagrams; the number of datagrams sent."""
-        if not self._peers:
+        if not self.peers:
             return 0
         sent = 0
         chunk = bytearray()
@@ -123,7 +121,7 @@ class UdpEndpoint:
     def _send_datagram(self, data: bytes) -> int:
         """One sendto to each peer; the number that went (a failure is counted, never raised)."""
         sent = 0
-        for peer in self._peers:
+        for peer in self.peers:
             try:
                 self._sock.sendto(data, peer)
             except OSError:  # no listener yet, buffer full: UDP drops, and so do we

@@ -21,7 +21,7 @@ def test_that_help_lists_the_commands(capsys: pytest.CaptureFixture[str]) -> Non
 
 def test_that_the_demo_flies_and_writes_its_report_and_plot(tmp_path: Path) -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "companion.cli", "demo", "--out", str(tmp_path)],
+        [sys.executable, "-m", "companion.cli", "demo", "--lockstep", "--out", str(tmp_path)],
         capture_output=True,
         text=True,
         timeout=300,
