@@ -203,11 +203,27 @@ class CompanionConfig(_Strict):
         )
 
 
-def _field_path(loc: tuple[int | str, ...]) -> str:
+def field_path(loc: tuple[int | str, ...]) -> str:
+    """A pydantic error location as a dotted path: ``("cameras", 0, "fx_px")`` → ``cameras[0].fx_px``."""
     out = ""
     for part in loc:
         out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
     return out
+
+
+def read_yaml(path: str | Path, what: str) -> Any:
+    """The YAML document in ``path``; a missing file or bad YAML is a ``ConfigError`` naming the line."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError(str(p), "", f"cannot read the {what}: {exc.strerror}") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise ConfigError(str(p), where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
 
 
 def config_from_dict(data: Any, source: str = "<config>") -> CompanionConfig:
@@ -219,21 +235,10 @@ def config_from_dict(data: Any, source: str = "<config>") -> CompanionConfig:
     except ValidationError as exc:
         first = exc.errors()[0]
         msg = str(first["msg"]).removeprefix("Value error, ")
-        return_field = _field_path(tuple(first["loc"]))
+        return_field = field_path(tuple(first["loc"]))
         raise ConfigError(source, return_field, msg) from None
 
 
 def load_config(path: str | Path) -> CompanionConfig:
     """Read and validate a configuration file."""
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ConfigError(str(p), "", f"cannot read the configuration: {exc.strerror}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        raise ConfigError(str(p), where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
-    return config_from_dict(data, str(p))
+    return config_from_dict(read_yaml(path, "configuration"), str(path))

@@ -208,6 +208,7 @@ class DaemonState:
     guard_reason: str = ""
     setpoints_sent: int = 0
     exit_reason: str = ""
+    pseudo_distance_m: float = math.nan
 
 
 class Daemon:
@@ -233,6 +234,7 @@ class Daemon:
         self.thrust_model: ThrustModel | None = None
         self.hold: AttitudeSetpoint | None = None
         self.engaged_at_s = math.inf
+        self.link: Any = None
         self.first_setpoint = asyncio.Event()
 
     def t_ns(self) -> int:
@@ -240,10 +242,15 @@ class Daemon:
         return round(self.clock() * 1e9)
 
     def event(self, kind: str, message: str, severity: Severity = Severity.INFO) -> None:
-        """Log an event to the journal and the flight log."""
+        """Log an event to the journal and the flight log, and tell the GCS (STATUSTEXT)."""
         log.log(logging.WARNING if severity >= Severity.WARNING else logging.INFO, "%s: %s", kind, message)
         if self.recorder is not None:
             self.recorder.write_event(kind, message, self.t_ns(), severity)
+        if self.link is not None:
+            # MAV_SEVERITY: 3 error, 4 warning, 6 info
+            level = 3 if severity >= Severity.ERROR else (4 if severity >= Severity.WARNING else 6)
+            with contextlib.suppress(Exception):
+                self.link.mav.statustext_send(level, f"companion {kind}: {message}"[:50].encode())
 
     # ------------------------------------------------------------------ inputs
     def on_sample(self, sample: Any) -> None:
@@ -300,6 +307,7 @@ class Daemon:
                 for t_att, q in att:
                     self.pipeline.ekf.update_autopilot_attitude(t_att, q)
             out = self.pipeline.step(PipelineInputs(self.clock(), frames, imu, baro), at_rest=at_rest)
+            s.pseudo_distance_m = out.telemetry.pseudo_distance_m
             if out.setpoint is not None:
                 s.setpoint, s.setpoint_t_s = out.setpoint, self.clock()
                 self.first_setpoint.set()
@@ -322,7 +330,10 @@ class Daemon:
         s, g = self.state, self.cfg.guard
         fresh, why = self.inputs_fresh()
         now = self.clock()
-        if fresh and s.setpoint is not None and now - s.setpoint_t_s <= g.stale_camera_s:
+        too_close = s.pseudo_distance_m < g.min_clearance_m  # nan compares False
+        if too_close:
+            why = f"estimated distance {s.pseudo_distance_m:.2f} m below the floor {g.min_clearance_m} m"
+        if fresh and not too_close and s.setpoint is not None and now - s.setpoint_t_s <= g.stale_camera_s:
             if s.guard_since_s is not None:
                 self.event("guard_cleared", f"after {now - s.guard_since_s:.2f} s")
             s.guard_since_s = None
@@ -332,7 +343,7 @@ class Daemon:
             s.guard_since_s, s.guard_reason = now, reason
             self.event("guard", reason, Severity.WARNING)
         assert self.hold is not None and self.thrust_model is not None
-        reaction = g.stale_input if not fresh else g.no_flow
+        reaction = g.low_clearance if too_close else (g.stale_input if not fresh else g.no_flow)
         if reaction is GuardReaction.CLIMB:
             # a small upward push above hover: the autopilot's own damping limits the climb rate
             m = self.thrust_model.mass_kg
@@ -421,6 +432,7 @@ class Daemon:
                 clock=self.clock,
             ) as link:
                 link.on_sample(self.on_sample)
+                self.link = link
                 if ap.flavour is AutopilotFlavour.ARDUPILOT:
                     self.adapter = ArduPilotAdapter(
                         link,

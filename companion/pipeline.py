@@ -267,7 +267,11 @@ class Pipeline:
             # eq 10 around the known normal, from the flow model fitted on the observed cap
             around = Aperture.around(normal, self.config.apertures[0].aperture.theta0_rad)
             w, axes = [fresh[0][1][1].around(around)], [around.axis_ned]
-        self.follower, out = self.follower.step(t, w, axes, state.v_ned_m_s, self.config.yaw_rad)
+        try:
+            follower, out = self.follower.step(t, w, axes, state.v_ned_m_s, self.config.yaw_rad)
+        except ValueError as exc:  # a non-finite estimate reached the law: fly nothing on it
+            return PipelineOutput(None, self._telemetry(t, GuardState.NO_FLOW, f"law refused: {exc}", None))
+        self.follower = follower
         guard = GuardState.OK if len(fresh) == len(self._flows) else GuardState.DEGRADED
         reason = (
             ""

@@ -11,9 +11,9 @@ import math
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from companion.config import field_path, read_yaml
 from companion.control.law import LawKind
 from companion.errors import ConfigError
 
@@ -147,13 +147,6 @@ class Scenario(_Strict):
         return math.radians(self.initial.yaw_deg)
 
 
-def _field_path(loc: tuple[int | str, ...]) -> str:
-    out = ""
-    for part in loc:
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
-    return out
-
-
 def scenario_from_dict(data: Any, source: str = "<scenario>") -> Scenario:
     """Validate ``data`` as a scenario; the first bad field is named in the ``ConfigError``."""
     if not isinstance(data, dict):
@@ -162,7 +155,7 @@ def scenario_from_dict(data: Any, source: str = "<scenario>") -> Scenario:
         scenario = Scenario.model_validate(data)
     except ValidationError as exc:
         first = exc.errors()[0]
-        raise ConfigError(source, _field_path(tuple(first["loc"])), first["msg"]) from None
+        raise ConfigError(source, field_path(tuple(first["loc"])), first["msg"]) from None
     from sitl.world import World
 
     try:
@@ -174,15 +167,4 @@ def scenario_from_dict(data: Any, source: str = "<scenario>") -> Scenario:
 
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario YAML file."""
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ConfigError(str(p), "", f"cannot read the scenario: {exc.strerror}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        raise ConfigError(str(p), where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
-    return scenario_from_dict(data, str(p))
+    return scenario_from_dict(read_yaml(path, "scenario"), str(path))

@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import ArrayLike
 
-from companion.control.law import LawConfig, LawOutput, forward_error_integral
+from companion.control.law import LawConfig, LawOutput, forward_error_integral, next_reference
 from companion.control.multi_aperture import ReferenceVelocity, combine_apertures, parallel_thrust
 from companion.control.setpoint import ThrustModel, thrust_vector_to_setpoint
 from companion.geometry import E3, GRAVITY_M_S2, Vec3, norm3
@@ -75,15 +75,9 @@ class LinearBaseline:
         combined = combine_apertures(w_hat_ned[:1], axes_ned[:1])
         beta = combined.beta_ned
         dt = 0.0 if self.t_last_s is None else t_s - self.t_last_s
-        if self.reference is None:
-            reference = ReferenceVelocity.start(self.forward_ned, beta, self.config.v_star_m_s)
-        else:
-            reference = self.reference.advance(beta, dt) if dt > 0.0 else self.reference
-        if v_star_m_s is not None:
-            reference = ReferenceVelocity(
-                reference.v_ref_ned_m_s * (v_star_m_s / norm3(reference.v_ref_ned_m_s)),
-                reference.omega_v_ned_rad_s,
-            )
+        reference = next_reference(
+            self.reference, self.forward_ned, beta, dt, self.config.v_star_m_s, v_star_m_s
+        )
         cfg = self.config
         m = self.thrust_model.mass_kg
         v = np.asarray(v_ned_m_s, dtype=np.float64)

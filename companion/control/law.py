@@ -96,6 +96,28 @@ def forward_error_integral(
     return np.asarray(integral)
 
 
+def next_reference(
+    reference: ReferenceVelocity | None,
+    forward_ned: Vec3,
+    beta_ned: Vec3,
+    dt_s: float,
+    v_star_m_s: float,
+    v_star_override_m_s: float | None = None,
+) -> ReferenceVelocity:
+    """The reference velocity for this update: started along ``forward``, then turned with ``β``.
+
+    ``v_star_override_m_s`` rescales it for this update (a forward speed that varies, Remark 2).
+    """
+    if reference is None:
+        reference = ReferenceVelocity.start(forward_ned, beta_ned, v_star_m_s)
+    elif dt_s > 0.0:
+        reference = reference.advance(beta_ned, dt_s)
+    if v_star_override_m_s is not None:
+        scale = v_star_override_m_s / float(np.linalg.norm(reference.v_ref_ned_m_s))
+        reference = ReferenceVelocity(reference.v_ref_ned_m_s * scale, reference.omega_v_ned_rad_s)
+    return reference
+
+
 @dataclass(frozen=True)
 class LawOutput:
     """The setpoint and what explains it."""
@@ -142,15 +164,9 @@ class TerrainFollower:
         if self.config.kind is not LawKind.MULTI_APERTURE and len(w_hat_ned) != 1:
             raise ValueError(f"law {self.config.kind.value} takes one aperture, got {len(w_hat_ned)}")
         dt = 0.0 if self.t_last_s is None else t_s - self.t_last_s
-        if self.reference is None:
-            reference = ReferenceVelocity.start(self.forward_ned, combined.beta_ned, self.config.v_star_m_s)
-        else:
-            reference = self.reference.advance(combined.beta_ned, dt) if dt > 0.0 else self.reference
-        if v_star_m_s is not None:
-            reference = ReferenceVelocity(
-                reference.v_ref_ned_m_s * (v_star_m_s / float(np.linalg.norm(reference.v_ref_ned_m_s))),
-                reference.omega_v_ned_rad_s,
-            )
+        reference = next_reference(
+            self.reference, self.forward_ned, combined.beta_ned, dt, self.config.v_star_m_s, v_star_m_s
+        )
         cfg = self.config
         v = np.asarray(v_ned_m_s, dtype=np.float64)
         u = thrust_vector(combined, v, reference, cfg.gains, cfg.k_v, self.thrust_model.mass_kg)
