@@ -135,3 +135,63 @@ def test_that_the_daemon_follows_the_ramp_and_hands_back(
     rates = {c.topic: c.rate_hz for c in info.channels}
     assert rates["/setpoint"] >= 30.0 and rates["/camera/0/image"] > 20.0
     assert "released: control handed back" in err
+
+
+def test_that_kill_9_mid_flight_leaves_the_autopilot_in_charge_and_a_readable_log(tmp_path: Path) -> None:
+    """The SITL's GUID_TIMEOUT failsafe takes over, and the log reads back to within 1 s of the kill."""
+    udp_sitl, tcp_frames = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    scenario = tmp_path / "ramp.yaml"
+    scenario.write_text(yaml.safe_dump(scenario_dict("ardupilot")))
+    cfg = yaml.safe_load((ROOT / "configs" / "sitl-ardupilot.yaml").read_text())
+    for cam in cfg["cameras"]:
+        cam["source"] = f"sitl://127.0.0.1:{tcp_frames}"
+    cfg["autopilot"]["url"] = f"udpout://127.0.0.1:{udp_sitl}"
+    cfg["engage"] = {"trigger": "at_start", "rest_s": 3.0}
+    config = tmp_path / "companion.yaml"
+    config.write_text(yaml.safe_dump(cfg))
+    report, flight_log = tmp_path / "sitl.json", tmp_path / "flight.mcap"
+    sitl = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sitl.cli",
+            "serve",
+            str(scenario),
+            "--bind",
+            f"127.0.0.1:{udp_sitl}",
+            "--frames-port",
+            str(tcp_frames),
+            "--companion",
+            "127.0.0.1:9",
+            "--report",
+            str(report),
+            "--quiet",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        time.sleep(1.5)
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "companion.cli", "run", "--config", str(config), "--log", str(flight_log)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        time.sleep(15.0)  # connected, rested, engaged, flying
+        t_kill = time.monotonic()
+        daemon.kill()
+        daemon.wait(timeout=10.0)
+        time.sleep(5.0)  # GUID_TIMEOUT is 3 s
+    finally:
+        sitl.send_signal(signal.SIGINT)
+        sitl.communicate(timeout=30.0)
+    r = json.loads(report.read_text())
+    assert not r["collided"]
+    modes = [e.get("mode") for e in r["events"] if e.get("kind") == "mode_change"]
+    assert "GUIDED_NOGPS" in modes
+    assert any(e.get("kind") == "failsafe" for e in r["events"]), r["events"]
+    info = log_info(str(flight_log))
+    assert not info.complete  # cut by the kill, recovered
+    last_s = max(c.last_ns for c in info.channels if c.messages) * 1e-9
+    assert t_kill - last_s < 1.0, t_kill - last_s  # the log's clock is this machine's CLOCK_MONOTONIC

@@ -34,7 +34,7 @@ def test_that_the_flat_floor_settles_within_3_percent_of_d_star() -> None:
     r = rendered("exp-flat-floor").report
     assert not r["collided"]
     assert abs(r["final_d_m"] - r["d_star_m"]) <= 0.03 * r["d_star_m"]
-    assert r["frames_rendered"] == 2 * 25 * 60 + 2  # two cameras at 25 Hz, both ends included
+    assert r["frames_rendered"] == 2 * 25 * 60  # two cameras at 25 Hz over t in [0, 60)
 
 
 def test_that_the_unknown_ramp_settles_within_10_percent_of_chi_d_star() -> None:
