@@ -34,7 +34,7 @@ def _demo(args: argparse.Namespace) -> int:
     print(
         f"and companion run (the daemon, on the rendered images) as two processes, for {args.seconds:.0f} s"
     )
-    r = run_two_process_demo(out, args.seconds)
+    r = run_two_process_demo(out, args.seconds, progress=sys.stderr.isatty())
     sent = next((line for line in r["daemon_log_tail"] if "setpoints sent" in line), "")
     print(
         f"  {'COLLIDED' if r['collided'] else 'no collision'}, min clearance {r['min_clearance_m']:.3f} m, "
