@@ -3,9 +3,9 @@
 ``Pipeline.step`` is synchronous, deterministic and does no I/O: time comes in with the samples.
 Per step, in time order:
 1. the IMU and barometer samples go to the EKF (``companion.estimation``);
-2. each camera's new frame is tracked against that camera's previous one, for every aperture it
-   hosts (``companion.optics.tracker``), with the attitudes at the two exposure instants taken from
-   the EKF's state history (camera latency compensated by the exposure stamps);
+2. each camera's new frame is tracked against that camera's frame ``baseline_frames`` periods
+   back, for every aperture it hosts (``companion.optics.tracker``), with the attitudes at the
+   two exposure instants taken from the EKF's state history (latency compensated by the stamps);
 3. each aperture's bearing pairs give its derotated average flow ``ŵi`` (eq 10–12);
 4. the configured law turns the apertures' latest flows and the EKF's velocity into a thrust
    vector and a setpoint (``companion.control.law``).
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -63,9 +64,13 @@ class PipelineConfig:
     thrust_model: ThrustModel
     yaw_rad: float
     ekf: EkfConfig = field(default_factory=EkfConfig)
-    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    # the tracker searches the motion of baseline_frames periods (0.04 rad per period, as its default)
+    tracker: TrackerConfig = field(default_factory=lambda: TrackerConfig(max_flow_rad=0.16))
     max_flow_age_s: float = 0.25  # a flow older than this is not flown on
     min_coverage: float = 0.5  # inliers over the cap's sampled directions below which a flow is not used
+    # track against the frame this many periods back (0.16 s at 25 Hz): at d* = 5 m on 160×120 images a
+    # frame moves ~0.5 px, so LK's ~0.05 px error is 10 % a point; four periods make it a few %
+    baseline_frames: int = 4
 
     def __post_init__(self) -> None:
         for a in self.apertures:
@@ -135,7 +140,7 @@ class Pipeline:
         self.config = config
         self.follower = TerrainFollower.engage(config.law, config.thrust_model, forward_ned)
         self.ekf: Ekf | None = None
-        self._cameras: dict[int, _CameraMemory] = {}
+        self._cameras: dict[int, deque[_CameraMemory]] = {}
         self._flows: list[tuple[float, AverageFlow] | None] = [None] * len(config.apertures)
         self._status: list[str] = [TrackStatus.NO_PREVIOUS_FRAME.value] * len(config.apertures)
         self._by_camera: dict[int, list[int]] = {}
@@ -181,8 +186,9 @@ class Pipeline:
             self.frames_rejected += 1
             return
         R1 = quat_to_rotation(history.attitude_at(t_exp))
-        prev = self._cameras.get(frame.camera_id)
-        self._cameras[frame.camera_id] = _CameraMemory(frame.image, t_exp, R1)
+        memory = self._cameras.setdefault(frame.camera_id, deque(maxlen=max(1, cfg.baseline_frames)))
+        prev = memory[0] if memory else None  # the oldest kept: baseline_frames periods back
+        memory.append(_CameraMemory(frame.image, t_exp, R1))
         indices = self._by_camera.get(frame.camera_id, [])
         if (
             prev is None
