@@ -52,7 +52,7 @@ class CameraConfig(_Strict):
     cx_px: float | None = None
     cy_px: float | None = None
     distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
-    mount: Literal["down", "forward", "right", "left"] = "down"
+    mount: Literal["down", "forward", "right", "left", "forward_down"] = "down"
     latency_s: float = Field(default=0.0, ge=0.0, le=1.0)  # stamp minus exposure
     rate_hz: float = Field(default=25.0, gt=0.0, le=500.0)
 

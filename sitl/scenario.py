@@ -60,7 +60,7 @@ class CameraSpec(_Strict):
     """One camera on the vehicle: mount, resolution, field of view, rate, timing, noise."""
 
     name: str = "cam"
-    mount: Literal["down", "forward", "right", "left"] = "down"
+    mount: Literal["down", "forward", "right", "left", "forward_down"] = "down"
     width_px: int = Field(default=160, ge=16, le=4096)
     height_px: int = Field(default=120, ge=16, le=4096)
     hfov_deg: float = Field(default=70.0, gt=1.0, lt=170.0)

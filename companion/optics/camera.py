@@ -36,6 +36,10 @@ MOUNTS: dict[str, NDArray[np.float64]] = {
     "right": np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]]),
     # optical axis body −y (left), image right = body forward, image down = body down
     "left": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),
+    # the forward mount pitched 45° down: optical axis between body +x and +z
+    "forward_down": np.array(
+        [[0.0, 1.0, 0.0], [-math.sqrt(0.5), 0.0, math.sqrt(0.5)], [math.sqrt(0.5), 0.0, math.sqrt(0.5)]]
+    ),
 }
 DEFAULT_POINTS = 210  # points per aperture, as in the paper
 _FOV_MARGIN = 1.05  # bearings up to 5 % beyond the image's undistorted radius are still projected

@@ -21,3 +21,7 @@ controller:
   k_v: 10.0
   k_vi: 5.0
   drag_1_s: 0.37  # what the companion believes; the true rotor drag is 0.39 in-plane, 0.36 axial
+cameras:  # the third aperture needs a camera that sees 45° forward-down
+  - {name: down, mount: down, hfov_deg: 70}
+  - {name: forward, mount: forward, hfov_deg: 70}
+  - {name: forward_down, mount: forward_down, hfov_deg: 70}
