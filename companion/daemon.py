@@ -208,6 +208,7 @@ class DaemonState:
     guard_reason: str = ""
     setpoints_sent: int = 0
     exit_reason: str = ""
+    failed: bool = False  # stopped by a failure (not a signal or a deliberate hand-back): exit 3
     pseudo_distance_m: float = math.nan
 
 
@@ -279,6 +280,8 @@ class Daemon:
                     self.recorder.write_frame(frame, self.t_ns())
                 if self.stop.is_set():
                     return
+        except CompanionError as exc:  # the frames stop: the guard sees a stale camera and reacts
+            self.event("camera_lost", str(exc), Severity.ERROR)
         finally:
             await source.close()
 
@@ -383,7 +386,11 @@ class Daemon:
                 self.state.exit_reason = "guard hand-back"
                 self.stop.set()
                 return
-            await self.adapter.send_setpoint(sp)
+            try:
+                await self.adapter.send_setpoint(sp)
+            except (AutopilotError, ValueError) as exc:  # one bad send must not end the flight
+                self.event("setpoint_refused", str(exc), Severity.WARNING)
+                continue
             self.state.setpoints_sent += 1
             if self.recorder is not None:
                 self.recorder.write_setpoint(sp, self.t_ns())
@@ -460,7 +467,7 @@ class Daemon:
                 with contextlib.suppress(Exception):
                     await self.adapter.close()
             self.recorder.close()
-        return 0
+        return 3 if self.state.failed else 0
 
     async def fly(self, link: Any) -> None:
         """Wait for healthy inputs, engage, fly, and hand back when told to stop."""
@@ -515,6 +522,7 @@ class Daemon:
                     "not_ready", f"inputs never became healthy: {self.inputs_fresh()[1]}", Severity.ERROR
                 )
                 self.state.exit_reason = "inputs never healthy"
+                self.state.failed = True
                 self.stop.set()
                 return
             await asyncio.sleep(0.05)
@@ -534,6 +542,8 @@ class Daemon:
                 await asyncio.wait_for(self.first_setpoint.wait(), timeout=5.0)
             if self.state.setpoint is None:
                 self.event("not_ready", "the pipeline gave no setpoint: no flow seen", Severity.ERROR)
+                self.state.exit_reason = "no flow seen"
+                self.state.failed = True
                 self.stop.set()
                 return
             if self.cfg.engage.trigger is not EngageTrigger.AT_START:
@@ -542,7 +552,14 @@ class Daemon:
                 )
                 self.stop.set()
                 return
-            await self.adapter.engage(self.state.setpoint, timeout_s=5.0)
+            try:
+                await self.adapter.engage(self.state.setpoint, timeout_s=5.0)
+            except AutopilotError as exc:
+                self.event("engage_refused", str(exc), Severity.ERROR)
+                self.state.exit_reason = f"engage refused: {exc}"
+                self.state.failed = True
+                self.stop.set()
+                return
             self.state.engaged = True
             self.engaged_at_s = self.clock()
             self.event("engaged", f"heading {math.degrees(yaw):.1f}°")

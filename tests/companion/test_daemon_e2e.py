@@ -195,3 +195,65 @@ def test_that_kill_9_mid_flight_leaves_the_autopilot_in_charge_and_a_readable_lo
     assert not info.complete  # cut by the kill, recovered
     last_s = max(c.last_ns for c in info.channels if c.messages) * 1e-9
     assert t_kill - last_s < 1.0, t_kill - last_s  # the log's clock is this machine's CLOCK_MONOTONIC
+
+
+def test_that_engaging_without_guid_options_is_refused_clearly(tmp_path: Path) -> None:
+    """ArduPilot reads thrust as a climb rate without GUID_OPTIONS bit 3: refuse, say why, exit 3."""
+    udp_sitl, tcp_frames = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    scenario = tmp_path / "ramp.yaml"
+    scenario.write_text(yaml.safe_dump(scenario_dict("ardupilot")))
+    cfg = yaml.safe_load((ROOT / "configs" / "sitl-ardupilot.yaml").read_text())
+    for cam in cfg["cameras"]:
+        cam["source"] = f"sitl://127.0.0.1:{tcp_frames}"
+    cfg["autopilot"]["url"] = f"udpout://127.0.0.1:{udp_sitl}"
+    cfg["autopilot"]["allow_set_guid_options"] = False
+    cfg["engage"] = {"trigger": "at_start", "rest_s": 1.0}
+    config = tmp_path / "companion.yaml"
+    config.write_text(yaml.safe_dump(cfg))
+    report = tmp_path / "sitl.json"
+    sitl = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sitl.cli",
+            "serve",
+            str(scenario),
+            "--bind",
+            f"127.0.0.1:{udp_sitl}",
+            "--frames-port",
+            str(tcp_frames),
+            "--companion",
+            "127.0.0.1:9",
+            "--report",
+            str(report),
+            "--quiet",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        time.sleep(1.5)
+        daemon = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "companion.cli",
+                "run",
+                "--config",
+                str(config),
+                "--log",
+                str(tmp_path / "f.mcap"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60.0,
+            check=False,
+        )
+    finally:
+        sitl.send_signal(signal.SIGINT)
+        sitl.communicate(timeout=30.0)
+    assert daemon.returncode == 3, daemon.stderr
+    assert "GUID_OPTIONS" in daemon.stderr and "Traceback" not in daemon.stderr
+    r = json.loads(report.read_text())
+    assert not [e for e in r["events"] if e.get("kind") == "mode_change"]  # never took control
