@@ -153,13 +153,6 @@ def camera_models(cfg: CompanionConfig) -> list[CameraModel]:
     return out
 
 
-def host_camera(axis_ned: np.ndarray, cameras: list[CameraModel], yaw_rad: float) -> int:
-    """The camera whose optical axis (level, at the heading of engagement) is nearest to ``axis_ned``."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    R_level = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return int(np.argmax([float((R_level @ cam.R_cam_to_body[:, 2]) @ axis_ned) for cam in cameras]))
-
-
 def build_pipeline(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: float) -> Pipeline:
     """The core for this engagement: apertures fixed in NED at the heading of engagement."""
     cameras = camera_models(cfg)
