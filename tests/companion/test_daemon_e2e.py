@@ -14,6 +14,9 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
@@ -53,21 +56,34 @@ def lockstep_final_d(flavour: str) -> float:
     return float(r["final_d_m"])
 
 
-def fly_daemon(tmp_path: Path, flavour: str) -> tuple[dict, Path, str]:
+@dataclass(frozen=True)
+class Rig:
+    """A running SITL and the files of one flight."""
+
+    config: Path
+    report: Path
+    log: Path
+
+
+@contextmanager
+def sitl_running(tmp_path: Path, flavour: str, rest_s: float, **autopilot: object) -> Iterator[Rig]:
+    """The ramp scenario served in real time, and a companion config pointing at it."""
     udp_sitl, tcp_frames = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
-    mavsdk = free_port(socket.SOCK_DGRAM)
     scenario = tmp_path / "ramp.yaml"
     scenario.write_text(yaml.safe_dump(scenario_dict(flavour)))
     cfg = yaml.safe_load((ROOT / "configs" / f"sitl-{flavour}.yaml").read_text())
     for cam in cfg["cameras"]:
         cam["source"] = f"sitl://127.0.0.1:{tcp_frames}"
     cfg["autopilot"]["url"] = f"udpout://127.0.0.1:{udp_sitl}"
-    if flavour == "px4":
+    companion = "127.0.0.1:9"  # nobody listens: the daemon's link is heard as a peer
+    if flavour == "px4":  # MAVSDK listens where PX4 SITL sends
+        mavsdk = free_port(socket.SOCK_DGRAM)
         cfg["autopilot"]["mavsdk_url"] = f"udpin://127.0.0.1:{mavsdk}"
-    cfg["engage"] = {"trigger": "at_start", "rest_s": 5.0}
-    config = tmp_path / "companion.yaml"
-    config.write_text(yaml.safe_dump(cfg))
-    report, flight_log = tmp_path / "sitl.json", tmp_path / "flight.mcap"
+        companion = f"127.0.0.1:{mavsdk}"
+    cfg["autopilot"].update(autopilot)
+    cfg["engage"] = {"trigger": "at_start", "rest_s": rest_s}
+    rig = Rig(tmp_path / "companion.yaml", tmp_path / "sitl.json", tmp_path / "flight.mcap")
+    rig.config.write_text(yaml.safe_dump(cfg))
     sitl = subprocess.Popen(
         [
             sys.executable,
@@ -80,9 +96,9 @@ def fly_daemon(tmp_path: Path, flavour: str) -> tuple[dict, Path, str]:
             "--frames-port",
             str(tcp_frames),
             "--companion",
-            f"127.0.0.1:{mavsdk}",
+            companion,
             "--report",
-            str(report),
+            str(rig.report),
             "--quiet",
         ],
         stdout=subprocess.DEVNULL,
@@ -91,21 +107,28 @@ def fly_daemon(tmp_path: Path, flavour: str) -> tuple[dict, Path, str]:
     )
     try:
         time.sleep(1.5)
+        yield rig
+    finally:
+        sitl.send_signal(signal.SIGINT)
+        sitl.communicate(timeout=30.0)
+
+
+def daemon_command(rig: Rig) -> list[str]:
+    """``companion run`` on the rig's config and log."""
+    return [sys.executable, "-m", "companion.cli", "run", "--config", str(rig.config), "--log", str(rig.log)]
+
+
+def fly_daemon(tmp_path: Path, flavour: str) -> tuple[dict, Path, str]:
+    with sitl_running(tmp_path, flavour, rest_s=5.0) as rig:
         daemon = subprocess.Popen(
-            [sys.executable, "-m", "companion.cli", "run", "--config", str(config), "--log", str(flight_log)],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
+            daemon_command(rig), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
         )
         time.sleep(FLIGHT_S)
         daemon.send_signal(signal.SIGTERM)
         _, err = daemon.communicate(timeout=30.0)
         assert daemon.returncode == 0, err
         time.sleep(1.5)  # the autopilot flies on in its hold mode
-    finally:
-        sitl.send_signal(signal.SIGINT)
-        sitl.communicate(timeout=30.0)
-    return json.loads(report.read_text()), flight_log, err
+    return json.loads(rig.report.read_text()), rig.log, err
 
 
 @pytest.mark.parametrize(
@@ -139,53 +162,14 @@ def test_that_the_daemon_follows_the_ramp_and_hands_back(
 
 def test_that_kill_9_mid_flight_leaves_the_autopilot_in_charge_and_a_readable_log(tmp_path: Path) -> None:
     """The SITL's GUID_TIMEOUT failsafe takes over, and the log reads back to within 1 s of the kill."""
-    udp_sitl, tcp_frames = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
-    scenario = tmp_path / "ramp.yaml"
-    scenario.write_text(yaml.safe_dump(scenario_dict("ardupilot")))
-    cfg = yaml.safe_load((ROOT / "configs" / "sitl-ardupilot.yaml").read_text())
-    for cam in cfg["cameras"]:
-        cam["source"] = f"sitl://127.0.0.1:{tcp_frames}"
-    cfg["autopilot"]["url"] = f"udpout://127.0.0.1:{udp_sitl}"
-    cfg["engage"] = {"trigger": "at_start", "rest_s": 3.0}
-    config = tmp_path / "companion.yaml"
-    config.write_text(yaml.safe_dump(cfg))
-    report, flight_log = tmp_path / "sitl.json", tmp_path / "flight.mcap"
-    sitl = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sitl.cli",
-            "serve",
-            str(scenario),
-            "--bind",
-            f"127.0.0.1:{udp_sitl}",
-            "--frames-port",
-            str(tcp_frames),
-            "--companion",
-            "127.0.0.1:9",
-            "--report",
-            str(report),
-            "--quiet",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        time.sleep(1.5)
-        daemon = subprocess.Popen(
-            [sys.executable, "-m", "companion.cli", "run", "--config", str(config), "--log", str(flight_log)],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
+    with sitl_running(tmp_path, "ardupilot", rest_s=3.0) as rig:
+        daemon = subprocess.Popen(daemon_command(rig), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         time.sleep(15.0)  # connected, rested, engaged, flying
         t_kill = time.monotonic()
         daemon.kill()
         daemon.wait(timeout=10.0)
         time.sleep(5.0)  # GUID_TIMEOUT is 3 s
-    finally:
-        sitl.send_signal(signal.SIGINT)
-        sitl.communicate(timeout=30.0)
+    report, flight_log = rig.report, rig.log
     r = json.loads(report.read_text())
     assert not r["collided"]
     modes = [e.get("mode") for e in r["events"] if e.get("kind") == "mode_change"]
@@ -199,60 +183,11 @@ def test_that_kill_9_mid_flight_leaves_the_autopilot_in_charge_and_a_readable_lo
 
 def test_that_engaging_without_guid_options_is_refused_clearly(tmp_path: Path) -> None:
     """ArduPilot reads thrust as a climb rate without GUID_OPTIONS bit 3: refuse, say why, exit 3."""
-    udp_sitl, tcp_frames = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
-    scenario = tmp_path / "ramp.yaml"
-    scenario.write_text(yaml.safe_dump(scenario_dict("ardupilot")))
-    cfg = yaml.safe_load((ROOT / "configs" / "sitl-ardupilot.yaml").read_text())
-    for cam in cfg["cameras"]:
-        cam["source"] = f"sitl://127.0.0.1:{tcp_frames}"
-    cfg["autopilot"]["url"] = f"udpout://127.0.0.1:{udp_sitl}"
-    cfg["autopilot"]["allow_set_guid_options"] = False
-    cfg["engage"] = {"trigger": "at_start", "rest_s": 1.0}
-    config = tmp_path / "companion.yaml"
-    config.write_text(yaml.safe_dump(cfg))
-    report = tmp_path / "sitl.json"
-    sitl = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sitl.cli",
-            "serve",
-            str(scenario),
-            "--bind",
-            f"127.0.0.1:{udp_sitl}",
-            "--frames-port",
-            str(tcp_frames),
-            "--companion",
-            "127.0.0.1:9",
-            "--report",
-            str(report),
-            "--quiet",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        time.sleep(1.5)
+    with sitl_running(tmp_path, "ardupilot", rest_s=1.0, allow_set_guid_options=False) as rig:
         daemon = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "companion.cli",
-                "run",
-                "--config",
-                str(config),
-                "--log",
-                str(tmp_path / "f.mcap"),
-            ],
-            capture_output=True,
-            text=True,
-            timeout=60.0,
-            check=False,
+            daemon_command(rig), capture_output=True, text=True, timeout=60.0, check=False
         )
-    finally:
-        sitl.send_signal(signal.SIGINT)
-        sitl.communicate(timeout=30.0)
+    report = rig.report
     assert daemon.returncode == 3, daemon.stderr
     assert "GUID_OPTIONS" in daemon.stderr and "Traceback" not in daemon.stderr
     r = json.loads(report.read_text())
