@@ -230,6 +230,27 @@ class FlightResult:
     log: FlightLog
 
 
+def build_plant(
+    scenario: Scenario,
+    vp: VehicleParams,
+    fcp: FlightControllerParams,
+    rng: np.random.Generator,
+    dt_s: float,
+    start_at_rest: bool = False,
+) -> tuple[Vehicle, FlightController, Wind]:
+    """The vehicle hovering at the scenario's start, its inner loop already flying, and the wind."""
+    init = scenario.initial
+    vn, ve, vd = (0.0, 0.0, 0.0) if start_at_rest else init.v_ned_m_s
+    state = replace(VehicleState.hovering(vp, init.p_ned_m, scenario.yaw_rad), v_ned_m_s=(vn, ve, vd))
+    vehicle = Vehicle(vp, state, dt_s=dt_s)
+    fc = FlightController(fcp, vp, rng, dt_s=dt_s, initial_throttle=fcp.thrust_curve.true_hover_throttle)
+    w = scenario.wind
+    wind = Wind(
+        WindParams.isotropic(w.mean_ned_m_s, w.gust_std_m_s, w.gust_correlation_time_s), rng, dt_s=dt_s
+    )
+    return vehicle, fc, wind
+
+
 def baseline_controller(scenario: Scenario, world: World, thrust_model: ThrustModel) -> OracleController:
     """The linear height PD baseline of earlier optic-flow work, on exact flows."""
     return OracleController(scenario, world, thrust_model, baseline=True)
@@ -259,13 +280,9 @@ def fly(
     thrust_model = companion_thrust_model(scenario, fcp, vp)
     controller = (make_controller or OracleController)(scenario, world, thrust_model)
     dt = 1.0 / PHYSICS_RATE_HZ
-    init = scenario.initial
-    # after a rest phase the flight starts at rest: a vehicle cannot be still, then already moving
-    vn, ve, vd = init.v_ned_m_s if pre_roll_s <= 0.0 else (0.0, 0.0, 0.0)
-    state = replace(VehicleState.hovering(vp, init.p_ned_m, scenario.yaw_rad), v_ned_m_s=(vn, ve, vd))
-    vehicle = Vehicle(vp, state, dt_s=dt)
     rng = np.random.default_rng(scenario.seed)
-    fc = FlightController(fcp, vp, rng, dt_s=dt, initial_throttle=fcp.thrust_curve.true_hover_throttle)
+    # after a rest phase the flight starts at rest: a vehicle cannot be still, then already moving
+    vehicle, fc, wind = build_plant(scenario, vp, fcp, rng, dt, start_at_rest=pre_roll_s > 0.0)
     fc.command(
         ControlDemand(
             DemandKind.ATTITUDE_THROTTLE,
@@ -274,8 +291,6 @@ def fly(
         ),
         0.0,
     )
-    w = scenario.wind
-    wind = Wind(WindParams.isotropic(w.mean_ned_m_s, w.gust_std_m_s, w.gust_correlation_time_s), rng, dt_s=dt)
     axes = aperture_axes(scenario)
     axes_array = np.array(axes)
     radius = scenario.vehicle.radius_m

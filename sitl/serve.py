@@ -26,15 +26,12 @@ from companion.io.frame_stream import FrameStreamServer, StreamFrame
 from companion.measurements import BaroSample, ImuSample
 from sitl.ardupilot import ArduPilotCopter, CopterMode
 from sitl.camera_rig import CameraRig
-from sitl.flight_controller import FlightController
-from sitl.lockstep import PHYSICS_RATE_HZ, flight_controller_params, vehicle_params
+from sitl.lockstep import PHYSICS_RATE_HZ, build_plant, flight_controller_params, vehicle_params
 from sitl.mavlink_autopilot import MavlinkAutopilot
 from sitl.px4 import Px4Autopilot, Px4Mode
 from sitl.scenario import AutopilotFlavour, Scenario
 from sitl.sensors import Barometer, BaroParams, Imu, ImuParams
 from sitl.udp_transport import Address, UdpEndpoint
-from sitl.vehicle import Vehicle, VehicleState
-from sitl.wind import Wind, WindParams
 from sitl.world import World
 
 DEFAULT_COMPANION_PORT = {AutopilotFlavour.PX4: 14540, AutopilotFlavour.ARDUPILOT: 14550}
@@ -84,17 +81,7 @@ class RealTimeSitl:
         fcp = flight_controller_params(scenario)
         if isinstance(self.autopilot, ArduPilotCopter):
             fcp = replace(fcp, angle_boost=self.autopilot.angle_boost_enabled)
-        init = scenario.initial
-        vn, ve, vd = init.v_ned_m_s
-        state = replace(VehicleState.hovering(vp, init.p_ned_m, scenario.yaw_rad), v_ned_m_s=(vn, ve, vd))
-        self.vehicle = Vehicle(vp, state, dt_s=self.dt)
-        self.fc = FlightController(
-            fcp, vp, rng, dt_s=self.dt, initial_throttle=fcp.thrust_curve.true_hover_throttle
-        )
-        w = scenario.wind
-        self.wind = Wind(
-            WindParams.isotropic(w.mean_ned_m_s, w.gust_std_m_s, w.gust_correlation_time_s), rng, self.dt
-        )
+        self.vehicle, self.fc, self.wind = build_plant(scenario, vp, fcp, rng, self.dt)
         self.imu = Imu(ImuParams(), rng)
         self.baro = Barometer(BaroParams(), rng)
         self.radius = scenario.vehicle.radius_m
