@@ -42,7 +42,7 @@ class GuardState(enum.Enum):
 
     INITIALISING = "initialising"  # the EKF has not started, or is resting before flight
     NO_FLOW = "no_flow"  # no aperture has a fresh flow: no setpoint
-    DEGRADED = "degraded"  # some apertures have no fresh flow: flown on the others
+    DEGRADED = "degraded"  # some apertures have no fresh flow, or are seen in part: flown on the others
     OK = "ok"
 
 
@@ -67,7 +67,9 @@ class PipelineConfig:
     # the tracker searches the motion of baseline_frames periods (0.04 rad per period, as its default)
     tracker: TrackerConfig = field(default_factory=lambda: TrackerConfig(max_flow_rad=0.16))
     max_flow_age_s: float = 0.25  # a flow older than this is not flown on
-    min_coverage: float = 0.5  # inliers over the cap's sampled directions below which a flow is not used
+    # inliers over the cap's sampled directions below which a flow is not used; in a multi-aperture
+    # law a cap whose inliers and in-view textureless directions reach it is used as a partial view
+    min_coverage: float = 0.5
     # track against the frame this many periods back (0.16 s at 25 Hz): at d* = 5 m on 160×120 images a
     # frame moves ~0.5 px, so LK's ~0.05 px error is 10 % a point; four periods make it a few %
     baseline_frames: int = 4
@@ -139,10 +141,12 @@ class Pipeline:
     def __init__(self, config: PipelineConfig, forward_ned: ArrayLike) -> None:
         self.config = config
         self.follower = TerrainFollower.engage(config.law, config.thrust_model, forward_ned)
+        self._multi_aperture = config.law.kind is LawKind.MULTI_APERTURE and len(config.apertures) > 1
         self.ekf: Ekf | None = None
         self._cameras: dict[int, deque[_CameraMemory]] = {}
         self._flows: list[tuple[float, AverageFlow] | None] = [None] * len(config.apertures)
         self._status: list[str] = [TrackStatus.NO_PREVIOUS_FRAME.value] * len(config.apertures)
+        self._partial: list[bool] = [False] * len(config.apertures)
         self._by_camera: dict[int, list[int]] = {}
         for i, a in enumerate(config.apertures):
             self._by_camera.setdefault(a.camera, []).append(i)
@@ -238,12 +242,19 @@ class Pipeline:
         except EstimationError:
             self._status[i] = "too_few_points"
             return
-        # a cap mostly empty is taken to see nothing: the model fitted on a corner of it is not trusted
-        if flow.inliers < self.config.min_coverage * tracks.n_sampled:
+        needed = self.config.min_coverage * tracks.n_sampled
+        partial = flow.inliers < needed
+        # A cap mostly empty is taken to see nothing. In a multi-aperture law, dropping a cap takes
+        # all of it as empty, so one whose untextured part is what makes it short (an obstacle's top
+        # edge against the sky) is kept, that part taken as empty: it adds to the others' view
+        # (``step`` never flies on partial views alone). With one aperture, dropping it triggers
+        # the guard, which is safer than a flow underestimated over an untextured surface.
+        if partial and not (self._multi_aperture and flow.inliers + tracks.empty_weights_sr.size >= needed):
             self._status[i] = "partial_view"
             return
         self._flows[i] = (0.5 * (tracks.t0_s + tracks.t1_s), flow)
-        self._status[i] = "ok"
+        self._partial[i] = partial
+        self._status[i] = "partial" if partial else "ok"
 
     # -------------------------------------------------------------------------------- the core
     def step(self, inputs: PipelineInputs, at_rest: bool = False) -> PipelineOutput:
@@ -265,6 +276,10 @@ class Pipeline:
             return PipelineOutput(
                 None, self._telemetry(t, GuardState.NO_FLOW, "no fresh flow in any aperture", None)
             )
+        if all(self._partial[i] for i, _ in fresh):
+            return PipelineOutput(
+                None, self._telemetry(t, GuardState.NO_FLOW, "only partial views: no cap is seen whole", None)
+            )
         state = self.ekf.state()
         w = [f[1].w_ned_1_s for _, f in fresh]
         axes = [self.config.apertures[i].aperture.axis_ned for i, _ in fresh]
@@ -278,13 +293,16 @@ class Pipeline:
         except ValueError as exc:  # a non-finite estimate reached the law: fly nothing on it
             return PipelineOutput(None, self._telemetry(t, GuardState.NO_FLOW, f"law refused: {exc}", None))
         self.follower = follower
-        guard = GuardState.OK if len(fresh) == len(self._flows) else GuardState.DEGRADED
-        reason = (
-            ""
-            if guard is GuardState.OK
-            else "apertures without a fresh flow: "
-            + ", ".join(str(i) for i in range(len(self._flows)) if i not in {j for j, _ in fresh})
-        )
+        used = {i for i, _ in fresh}
+        missing = [str(i) for i in range(len(self._flows)) if i not in used]
+        partial = [str(i) for i in sorted(used) if self._partial[i]]
+        reasons = []
+        if missing:
+            reasons.append("apertures without a fresh flow: " + ", ".join(missing))
+        if partial:
+            reasons.append("apertures seen in part: " + ", ".join(partial))
+        guard = GuardState.DEGRADED if reasons else GuardState.OK
+        reason = "; ".join(reasons)
         return PipelineOutput(out.setpoint, self._telemetry(t, guard, reason, out), out)
 
     def _telemetry(self, t: float, guard: GuardState, reason: str, out: LawOutput | None) -> Telemetry:

@@ -39,8 +39,14 @@ def imu_at(t: float) -> ImuSample:
     return ImuSample(t, np.zeros(3), np.array([0.0, 0.0, -GRAVITY_M_S2]))
 
 
-def flight_inputs(n_frames: int, black: bool = False) -> list[PipelineInputs]:
-    """Level flight at 0.3 m/s, 1.5 m over the floor: 5 s at rest, then 25 Hz frames, 200 Hz IMU."""
+def flight_inputs(
+    n_frames: int, black: bool = False, black_columns: tuple[int, ...] = ()
+) -> list[PipelineInputs]:
+    """Level flight at 0.3 m/s, 1.5 m over the floor: 5 s at rest, then 25 Hz frames, 200 Hz IMU.
+
+    ``black_columns``: one frame per camera per instant, camera ``k`` with its image columns left
+    of ``black_columns[k]`` black (a surface with no texture over part of its view).
+    """
     out = []
     t = -5.0
     while t < 0.0:  # at rest
@@ -56,10 +62,17 @@ def flight_inputs(n_frames: int, black: bool = False) -> list[PipelineInputs]:
         t = k * 0.04
         p = np.array([V * t, 0.0, -1.5])
         image = np.zeros((120, 160), np.uint8) if black else RENDERER.render(p, np.array([1.0, 0, 0, 0]))
+        frames = [Frame(0, t, image, k)]
+        if black_columns:
+            frames = []
+            for camera, columns in enumerate(black_columns):
+                masked = image.copy()
+                masked[:, :columns] = 0
+                frames.append(Frame(camera, t, masked, k))
         out.append(
             PipelineInputs(
                 t,
-                frames=[Frame(0, t, image, k)],
+                frames=frames,
                 imu=[imu_at(t + j / 200) for j in range(8)],
                 baro=[BaroSample(t, 101325.0 - 12.0 * 1.5, 15.0)],
             )
@@ -119,3 +132,40 @@ def test_that_a_bad_config_is_refused() -> None:
     aperture = Aperture.around([0.0, 0.0, 1.0], math.radians(20.0))
     with pytest.raises(ValueError, match="camera 2"):
         PipelineConfig((CAMERA,), (ApertureConfig(2, aperture),), LAW, MODEL, yaw_rad=0.0)
+
+
+def two_aperture_run(black_columns: tuple[int, int], kind: LawKind = LawKind.MULTI_APERTURE) -> list:
+    """Two down cameras, one aperture each (the cap is the disc of ~42 px radius at the image centre)."""
+    aperture = Aperture.around([0.0, 0.0, 1.0], math.radians(20.0))
+    law = LawConfig(kind, V, D_STAR, k_p=22.5, k_d=7.2, k_v=10.0)
+    cfg = PipelineConfig(
+        (CAMERA, CAMERA), (ApertureConfig(0, aperture), ApertureConfig(1, aperture)), law, MODEL, yaw_rad=0.0
+    )
+    p = Pipeline(cfg, [1.0, 0.0, 0.0])
+    return [p.step(i, at_rest=i.t_s < 0.0) for i in flight_inputs(12, black_columns=black_columns)]
+
+
+def test_that_a_cap_seen_in_part_adds_to_a_whole_one_in_a_multi_aperture_law() -> None:
+    # camera 1 sees texture on only the right ~40 % of its cap: too few inliers for a whole view,
+    # but the rest is seen, empty; it is flown on beside camera 0's whole view, the guard says so
+    last = two_aperture_run((0, 90))[-1]
+    whole, part = last.telemetry.apertures
+    assert last.setpoint is not None and last.telemetry.guard is GuardState.DEGRADED
+    assert "seen in part: 1" in last.telemetry.reason
+    assert whole.status == "ok" and part.status == "partial"
+    assert part.inliers < 0.5 * 210 <= whole.inliers
+    # the empty part counts as nothing seen: the flow is a part of the whole cap's, in its direction
+    w_whole, w_part = np.array(whole.w_ned_1_s), np.array(part.w_ned_1_s)
+    assert 0.25 * w_whole[0] < w_part[0] < 0.6 * w_whole[0]  # about 40 % of the cap is textured
+
+
+def test_that_partial_views_alone_are_never_flown() -> None:
+    last = two_aperture_run((90, 90))[-1]
+    assert last.setpoint is None and last.telemetry.guard is GuardState.NO_FLOW
+    assert "only partial views" in last.telemetry.reason
+
+
+def test_that_one_aperture_seen_in_part_is_dropped() -> None:
+    last = run(flight_inputs(12, black_columns=(90,)))[-1]
+    assert last.setpoint is None and last.telemetry.guard is GuardState.NO_FLOW
+    assert last.telemetry.apertures[0].status == "partial_view"

@@ -18,9 +18,12 @@ SCENARIOS = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
 
 
 @cache
-def rendered(name: str) -> FlightResult:
+def rendered(name: str, duration_s: float | None = None) -> FlightResult:
+    scenario = load_scenario(SCENARIOS / f"{name}.yaml")
+    if duration_s is not None:
+        scenario = scenario.model_copy(update={"duration_s": duration_s})
     return fly(
-        load_scenario(SCENARIOS / f"{name}.yaml"),
+        scenario,
         PipelineController,
         measurement="rendered",
         controller_name="pipeline",
@@ -44,3 +47,10 @@ def test_that_the_unknown_ramp_settles_within_10_percent_of_chi_d_star() -> None
     r = rendered("exp-ramp-25").report
     assert not r["collided"]
     assert abs(r["final_d_m"] - target) <= 0.10 * target
+
+
+def test_that_the_corner_is_climbed_with_clearance_over_0_3_d_star() -> None:
+    # the obstacle's face is at x = 6 m, reached after ~15 s at 0.4 m/s; 20 s is over its edge
+    r = rendered("exp-corner-climb", duration_s=20.0).report
+    assert not r["collided"]
+    assert r["min_clearance_m"] > 0.3 * r["d_star_m"], r["min_clearance_m"]
