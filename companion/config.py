@@ -109,40 +109,62 @@ class AutopilotSection(_Strict):
 
 
 class EngageTrigger(enum.Enum):
-    """What starts terrain following."""
+    """What starts terrain following (the companion never arms, and never engages by surprise)."""
 
-    AT_START = "at_start"  # once healthy (SITL and tests)
-    MODE = "mode"  # when the pilot selects the autopilot's offboard/guided mode
-    COMMAND = "command"  # on a MAVLink command from the GCS
+    AT_START = "at_start"  # once healthy, then exit when control ends (SITL and tests only)
+    MODE = "mode"  # the pilot or a GCS selects the autopilot's companion mode (OFFBOARD, GUIDED_NOGPS)
+    RC = "rc"  # an RC channel above engage.rc_threshold_us: the companion switches the mode itself
+    COMMAND = "command"  # MAV_CMD_NAV_GUIDED_ENABLE (92) from the GCS to the companion: 1 on, 0 off
 
 
 class EngageSection(_Strict):
-    """Engagement: trigger, and where "forward" points."""
+    """Engagement: trigger, the RC switch (trigger ``rc``), and where "forward" points."""
 
-    trigger: EngageTrigger = EngageTrigger.AT_START
+    trigger: EngageTrigger = EngageTrigger.MODE
     forward: Literal["heading"] | float = "heading"  # heading at engagement, or a fixed yaw in degrees
     rest_s: float = Field(default=0.0, ge=0.0, le=60.0)  # estimator at rest first: only if truly still
+    rc_channel: int | None = Field(default=None, ge=1, le=18)  # RC_CHANNELS chanN_raw, trigger rc only
+    rc_threshold_us: int = Field(default=1700, ge=1000, le=2000)  # above: engage; below: hand back
+
+    @model_validator(mode="after")
+    def _rc_needs_a_channel(self) -> EngageSection:
+        if self.trigger is EngageTrigger.RC and self.rc_channel is None:
+            raise ValueError("trigger rc needs rc_channel: the RC channel (1-18) of the engage switch")
+        if isinstance(self.forward, float) and not math.isfinite(self.forward):
+            raise ValueError(f"forward must be 'heading' or a finite yaw in degrees, got {self.forward}")
+        return self
 
 
 class GuardReaction(enum.Enum):
     """What the guard does about a bad input."""
 
-    HOLD = "hold"  # level at hover thrust (climb rate 0 where the autopilot does it)
-    CLIMB = "climb"  # climb at guard.climb_rate_m_s
-    HAND_BACK = "hand_back"  # release control to the autopilot's hold mode
+    HOLD = "hold"  # level at hover thrust at the heading of engagement
+    CLIMB = "climb"  # level, thrust for a steady climb at guard.climb_rate_m_s (vehicle.vertical_drag_1_s)
+    HAND_BACK = "hand_back"  # release control to the autopilot's hold mode now (link loss: stop sending)
 
 
 class GuardSection(_Strict):
-    """Limits and reactions."""
+    """Limits, and the reaction to each cause (hold and climb hand back once they last hand_back_after_s).
 
-    stale_camera_s: float = Field(default=0.3, gt=0.0)
-    stale_imu_s: float = Field(default=0.1, gt=0.0)
+    The pilot or a GCS changing the mode always ends control at once: setpoints stop (no reaction
+    to configure: holding or climbing would fight them). On link loss (no autopilot HEARTBEAT for
+    ``link_loss_s``) ``hand_back`` stops sending so that the autopilot's own failsafe acts (PX4
+    COM_OF_LOSS_T / COM_OBL_RC_ACT, ArduCopter GUID_TIMEOUT); ``hold`` and ``climb`` keep sending
+    blind (for a link that only lost its receive side) until ``hand_back_after_s``.
+    """
+
+    stale_camera_s: float = Field(default=0.3, gt=0.0, le=5.0)
+    stale_imu_s: float = Field(default=0.1, gt=0.0, le=5.0)
     min_clearance_m: float = Field(default=0.3, ge=0.0)
-    no_flow: GuardReaction = GuardReaction.HOLD
-    stale_input: GuardReaction = GuardReaction.HAND_BACK
-    low_clearance: GuardReaction = GuardReaction.CLIMB
+    # no HEARTBEAT from the autopilot this long; both send it at 1 Hz, so less would fire on jitter
+    link_loss_s: float = Field(default=2.0, ge=1.5, le=10.0)
+    no_flow: GuardReaction = GuardReaction.HOLD  # no fresh flow: no texture, too few inliers, out of view
+    stale_input: GuardReaction = GuardReaction.HAND_BACK  # IMU or camera older than its limit
+    low_clearance: GuardReaction = GuardReaction.CLIMB  # estimated distance below min_clearance_m
+    non_finite: GuardReaction = GuardReaction.HAND_BACK  # NaN/inf in the estimate or the setpoint
+    link_loss: GuardReaction = GuardReaction.HAND_BACK
     climb_rate_m_s: float = Field(default=0.5, gt=0.0, le=5.0)
-    hand_back_after_s: float = Field(default=2.0, gt=0.0)  # a reaction lasting longer hands back
+    hand_back_after_s: float = Field(default=2.0, gt=0.0)  # a hold or climb lasting longer hands back
 
 
 class RecordSection(_Strict):

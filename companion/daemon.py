@@ -1,31 +1,76 @@
 """``companion run``: the asyncio shell that flies the core on the vehicle (or against the SITL).
 
-Tasks, in one ``TaskGroup``: one per camera (frames in), the MAVLink link's samples (IMU, baro,
-the autopilot's attitude; the link runs its own reader), the pipeline (a step per frame period),
-the setpoint sender (at the configured rate, only fresh setpoints), engagement, and health
-(systemd ``READY=1``, ``WATCHDOG=1`` only while every input is fresh, ``STATUS=``). Every wait
-has a timeout. SIGTERM/SIGINT hand control back to the autopilot (altitude hold, else land),
-close the log, and exit 0. Nothing is armed; engagement needs healthy inputs, and a setpoint
-computed from stale data is never sent: the guard sends a level hold instead, and hands back if
-that lasts.
+Tasks, in one ``TaskGroup``: one per camera (frames in), the MAVLink link's samples and messages
+(IMU, baro, the autopilot's attitude, RC_CHANNELS, commands addressed to the companion; the link
+runs its own reader), the pipeline (a step per frame period), engagement (the trigger, then the
+setpoints at the configured rate while engaged) and health (systemd ``READY=1``, ``WATCHDOG=1``
+only while every input is fresh, ``STATUS=``). Every wait has a timeout. SIGTERM/SIGINT hand
+control back to the autopilot (altitude hold, else land), close the log, and exit 0.
+
+Engagement (``engage.trigger``): the companion arms nothing and engages nothing by surprise.
+
+- ``at_start``: as soon as the inputs are healthy and the core gives setpoints (SITL, tests); the
+  daemon exits when control ends (0, or 3 after a failure or a link loss).
+- ``mode``: the pilot or a GCS selects the autopilot's companion mode (PX4 OFFBOARD, ArduCopter
+  GUIDED_NOGPS or GUIDED) and the daemon takes over, with no mode request of its own. PX4 accepts
+  OFFBOARD only while setpoints already stream (> 2 Hz for about 1 s), so while the daemon waits,
+  healthy, it streams a level hold at the current heading and hover thrust, as companions do
+  before MAVSDK's ``offboard.start()``; it never asks for OFFBOARD itself, and the stream stops
+  while the inputs are unhealthy, so that PX4 refuses the switch.
+- ``rc``: RC channel ``engage.rc_channel`` of RC_CHANNELS (requested at 10 Hz) rising above
+  ``engage.rc_threshold_us``: the daemon switches the mode itself, as ``at_start`` does; falling
+  below it (or no RC_CHANNELS for 1 s) hands back.
+- ``command``: MAV_CMD_NAV_GUIDED_ENABLE (92, "hand control over to an external controller") in a
+  COMMAND_LONG or COMMAND_INT addressed to the companion's component: param1 = 1 engages
+  (COMMAND_ACK IN_PROGRESS, then ACCEPTED or FAILED), 0 hands back (ACCEPTED; under every
+  trigger); refused with DENIED and a STATUSTEXT saying why when the inputs are not healthy.
+
+``mode`` and ``rc`` fire on an edge: after a disengagement, or at a start with the switch already
+up or the mode already selected, the trigger must go off and on again. Engaging needs healthy
+inputs (fresh IMU and camera, a fresh finite setpoint from the core, the autopilot's HEARTBEAT,
+the vehicle armed, the estimated clearance above the floor); a refusal is an event and a
+STATUSTEXT, and under ``mode`` the daemon hands the mode it cannot fly back to the autopilot's
+hold mode. The forward direction is the heading at the moment of engagement (or the config's
+fixed yaw): the core runs from the moment the inputs are healthy, and is rebuilt at engagement at
+that heading (keeping its estimator) when the heading has moved.
+
+Control ends the moment the autopilot leaves its companion mode (the pilot, a GCS, a failsafe)
+or disarms: setpoints stop at once, without grace, except that the ArduPilot adapter trusts its
+own accepted mode request for ``ENGAGE_CONFIRM_S`` (2.5 s) while the 1 Hz HEARTBEAT may still
+show the mode before it (PX4's ``engage`` returns only once a HEARTBEAT shows OFFBOARD). Every
+end is a ``disengaged`` event; then the daemon waits for the trigger again (``at_start``: exits).
+
+The guard, every period while engaged, in this order, each cause with its configured reaction
+(``guard.*``): link loss (no autopilot HEARTBEAT for ``link_loss_s``), stale IMU, stale camera,
+non-finite values (estimate or setpoint), estimated clearance below ``min_clearance_m``, no fresh
+setpoint from the core (no texture, too few inliers, out of view). ``hold`` sends a level hover
+setpoint at the heading of engagement, ``climb`` a level one with the thrust of a steady climb at
+``climb_rate_m_s``, ``hand_back`` releases to the autopilot's hold mode at once (on link loss it
+stops sending, so that the autopilot's own failsafe acts); a hold or climb lasting
+``hand_back_after_s`` hands back. Each is logged and sent as STATUSTEXT, and a setpoint computed
+from stale or non-finite data is never sent. After a link loss the daemon stays disengaged when
+the HEARTBEAT returns (and hands a companion mode still selected back to the hold mode).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import enum
 import logging
 import math
 import os
 import signal
 import socket
 import time
-from collections.abc import AsyncIterator, Callable
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.config import AutopilotFlavour, CompanionConfig, EngageTrigger, GuardReaction
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel, thrust_vector_to_setpoint
@@ -33,6 +78,7 @@ from companion.errors import CompanionError
 from companion.estimation import EkfConfig
 from companion.geometry import E3, GRAVITY_M_S2, quat_to_rotation, rotation_to_euler
 from companion.io.autopilot import AutopilotAdapter, AutopilotError, HoldMode
+from companion.io.camera_source import CameraSource, open_camera_source
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel, mount_rotation
@@ -40,82 +86,6 @@ from companion.pipeline import ApertureConfig, Pipeline, PipelineConfig, Pipelin
 from companion.record import Recorder, Severity
 
 log = logging.getLogger("companion")
-
-
-class CameraSource(Protocol):
-    """Frames of one or more cameras, stamped at exposure on the companion's clock."""
-
-    def frames(self) -> AsyncIterator[Frame]:
-        """Frames as they arrive (raises on a source that cannot be opened)."""
-        ...
-
-    async def close(self) -> None:
-        """Release the device or connection."""
-        ...
-
-
-class SitlCameraSource:
-    """The SITL's loopback frame stream (``sitl://HOST:PORT``), camera ids in config order."""
-
-    def __init__(self, host: str, port: int, camera_ids: dict[int, int]) -> None:
-        from companion.io.frame_stream import FrameStreamClient
-
-        self._client = FrameStreamClient(host, port, read_timeout_s=2.0)
-        self._ids = camera_ids  # stream camera id → config camera index
-
-    async def frames(self) -> AsyncIterator[Frame]:
-        """The stream's frames, re-numbered to the config's cameras; others are dropped."""
-        async for frame in self._client:
-            index = self._ids.get(frame.camera_id)
-            if index is not None:
-                yield Frame(index, frame.t_exposure_s, frame.image, frame.seq)
-
-    async def close(self) -> None:
-        """Close the connection."""
-        await self._client.aclose()
-
-
-class V4l2CameraSource:
-    """A V4L2 camera through OpenCV; each read runs off the event loop with a timeout."""
-
-    def __init__(
-        self, device: str, index: int, width: int, height: int, rate_hz: float, clock: Callable[[], float]
-    ) -> None:
-        import cv2
-
-        self._cap = cv2.VideoCapture(device, cv2.CAP_V4L2)
-        if not self._cap.isOpened():
-            raise CompanionError(
-                f"camera {device}: cannot open it (is it connected, and readable by this user?)"
-            )
-        self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
-        self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
-        self._cap.set(cv2.CAP_PROP_FPS, rate_hz)
-        self._index, self._clock, self._period = index, clock, 1.0 / rate_hz
-        self._seq = 0
-
-    def _read(self) -> tuple[float, Any] | None:
-        import cv2
-
-        ok, image = self._cap.read()
-        t = self._clock()  # the capture instant; the config's latency maps it to the exposure
-        if not ok or image is None:
-            return None
-        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-        return t, grey
-
-    async def frames(self) -> AsyncIterator[Frame]:
-        """Frames until the device fails; a read slower than 5 periods is an error."""
-        while True:
-            got = await asyncio.wait_for(asyncio.to_thread(self._read), timeout=5 * self._period + 0.5)
-            if got is None:
-                raise CompanionError("camera read failed")
-            self._seq += 1
-            yield Frame(self._index, got[0], np.ascontiguousarray(got[1], dtype=np.uint8), self._seq)
-
-    async def close(self) -> None:
-        """Release the device."""
-        self._cap.release()
 
 
 def camera_models(cfg: CompanionConfig) -> list[CameraModel]:
@@ -183,6 +153,65 @@ def sd_notify(message: str) -> None:
         s.sendall(message.encode())
 
 
+ENGAGE_COMMAND = mav2.MAV_CMD_NAV_GUIDED_ENABLE  # 92: "hand control over to an external controller"
+RC_STREAM_HZ = 10.0
+RC_STALE_S = 1.0  # an RC_CHANNELS reading older than this counts as the switch off
+RC_NOT_RECEIVED = (0, 0xFFFF)  # chanN_raw of a channel the receiver does not have
+RE_HEADING_RAD = math.radians(2.0)  # the core is rebuilt at engagement when the heading moved more
+START_TIMEOUT_S = 30.0  # at_start: the inputs must be healthy this soon
+FIRST_SETPOINT_TIMEOUT_S = 5.0  # at_start: and the core give a setpoint this soon after its rest
+ENGAGE_TIMEOUT_S = 5.0
+RELEASE_TIMEOUT_S = 3.0
+STATUSTEXT_CHUNK = 50  # bytes of text in one STATUSTEXT
+
+
+class GuardCause(enum.Enum):
+    """Why the guard acts, in the order it checks (each has a configured reaction)."""
+
+    LINK_LOSS = "link_loss"  # no HEARTBEAT from the autopilot for guard.link_loss_s
+    STALE_IMU = "stale_imu"
+    STALE_CAMERA = "stale_camera"
+    NON_FINITE = "non_finite"  # NaN/inf in the estimate or the setpoint
+    LOW_CLEARANCE = "low_clearance"  # estimated distance below guard.min_clearance_m
+    NO_FLOW = "no_flow"  # no fresh setpoint from the core: no texture, too few inliers, out of view
+
+
+class Disengagement(enum.Enum):
+    """Why control ended."""
+
+    MODE_TAKEN = "mode_taken"  # the pilot, a GCS or a failsafe changed the mode, or the vehicle disarmed
+    TRIGGER_OFF = "trigger_off"  # the RC switch went down, or the GCS's disengage command
+    GUARD = "guard"  # a guard reaction handed back
+    LINK_LOSS = "link_loss"  # no HEARTBEAT: setpoints stopped, the autopilot's failsafe acts
+    STOPPED = "stopped"  # SIGTERM / SIGINT
+
+
+@dataclass(frozen=True)
+class EngageRequest:
+    """A trigger that fired."""
+
+    source: str  # what asked, for the log
+    request_mode: bool  # the daemon switches the mode itself (False: the pilot or a GCS already did)
+    command: Any = None  # the GCS's COMMAND_LONG/INT to acknowledge when done (trigger command)
+
+
+def setpoint_is_finite(sp: AttitudeSetpoint) -> bool:
+    """A unit, finite quaternion and a finite thrust in 0..1."""
+    q = np.asarray(sp.q_body_to_ned, dtype=np.float64)
+    return (
+        q.shape == (4,)
+        and bool(np.all(np.isfinite(q)))
+        and abs(float(np.linalg.norm(q)) - 1.0) < 1e-3
+        and math.isfinite(sp.thrust_norm)
+        and 0.0 <= sp.thrust_norm <= 1.0
+    )
+
+
+def heading_rad(q_body_to_ned: np.ndarray) -> float:
+    """The yaw of an attitude."""
+    return rotation_to_euler(quat_to_rotation(q_body_to_ned))[2]
+
+
 @dataclass
 class DaemonState:
     """What the tasks share (one event loop: no locks needed)."""
@@ -196,9 +225,14 @@ class DaemonState:
     last_attitude_q: np.ndarray | None = None
     setpoint: AttitudeSetpoint | None = None
     setpoint_t_s: float = -math.inf
+    pipeline_reason: str = ""  # why the core gave no setpoint (its telemetry's reason)
+    estimate_finite: bool = True
     engaged: bool = False
     guard_since_s: float | None = None
+    guard_cause: GuardCause | None = None
     guard_reason: str = ""
+    rc_us: int | None = None  # the engage switch's channel, as RC_CHANNELS last said
+    rc_t_s: float = -math.inf
     setpoints_sent: int = 0
     exit_reason: str = ""
     failed: bool = False  # stopped by a failure (not a signal or a deliberate hand-back): exit 3
@@ -206,7 +240,7 @@ class DaemonState:
 
 
 class Daemon:
-    """One run of the companion: connect, engage, fly, hand back."""
+    """One run of the companion: connect, wait for the trigger, engage, fly, hand back."""
 
     def __init__(
         self,
@@ -224,12 +258,20 @@ class Daemon:
         self.log_path = log_path or directory / time.strftime("flight-%Y%m%d-%H%M%S.mcap")
         self.recorder: Recorder | None = None
         self.pipeline: Pipeline | None = None
+        # the core at a heading (tests stand a fake in); None: build_pipeline with the thrust model
+        self.pipeline_factory: Callable[[float], Pipeline] | None = None
+        self.rest_until_s = -math.inf
         self.adapter: AutopilotAdapter | None = None
         self.thrust_model: ThrustModel | None = None
         self.hold: AttitudeSetpoint | None = None
         self.engaged_at_s = math.inf
         self.link: Any = None
-        self.first_setpoint = asyncio.Event()
+        self.commands: deque[Any] = deque(maxlen=16)  # engage commands from the GCS, not yet answered
+        self.disengage_command: Any = None  # the GCS's disengage command, answered after the hand-back
+        self.trigger_seen_off = False  # mode and rc fire on an edge: seen off since the last engagement
+        self.ready_announced = False
+        self.release_after_link_loss = False
+        self._statustext_id = 0
 
     def t_ns(self) -> int:
         """Now on the companion's clock, in ns, for the log."""
@@ -243,8 +285,16 @@ class Daemon:
         if self.link is not None:
             # MAV_SEVERITY: 3 error, 4 warning, 6 info
             level = 3 if severity >= Severity.ERROR else (4 if severity >= Severity.WARNING else 6)
+            text = f"companion {kind}: {message}".encode("ascii", "replace")[: STATUSTEXT_CHUNK * 4]
+            # MAVLink 2 STATUSTEXT takes 50 bytes; longer texts go in chunks sharing an id, the last
+            # one shorter than 50 bytes (an empty one when the text fills the chunks exactly)
+            self._statustext_id = self._statustext_id % 0xFFFF + 1 if len(text) > STATUSTEXT_CHUNK else 0
+            chunks = [text[i : i + STATUSTEXT_CHUNK] for i in range(0, len(text), STATUSTEXT_CHUNK)]
+            if len(text) > STATUSTEXT_CHUNK and len(text) % STATUSTEXT_CHUNK == 0:
+                chunks.append(b"")
             with contextlib.suppress(Exception):
-                self.link.mav.statustext_send(level, f"companion {kind}: {message}"[:50].encode())
+                for seq, chunk in enumerate(chunks):
+                    self.link.mav.statustext_send(level, chunk, self._statustext_id, seq)
 
     # ------------------------------------------------------------------ inputs
     def on_sample(self, sample: Any) -> None:
@@ -262,6 +312,28 @@ class Daemon:
             q = np.asarray(sample.q_body_to_ned, dtype=np.float64)
             self.state.attitude.append((float(sample.t_s), q))
             self.state.last_attitude_q = q
+
+    def on_message(self, msg: Any) -> None:
+        """A message from the autopilot: the engage switch's channel from RC_CHANNELS."""
+        channel = self.cfg.engage.rc_channel
+        if channel is None or msg.get_type() != "RC_CHANNELS":
+            return
+        value = int(getattr(msg, f"chan{channel}_raw"))
+        self.state.rc_us = value if channel <= msg.chancount else RC_NOT_RECEIVED[1]
+        self.state.rc_t_s = self.clock()
+
+    def on_command(self, msg: Any) -> None:
+        """A COMMAND_LONG/INT addressed to the companion: the engage command is queued, others refused."""
+        if msg.command != ENGAGE_COMMAND:
+            self.ack(msg, mav2.MAV_RESULT_UNSUPPORTED)
+            return
+        self.commands.append(msg)
+
+    def ack(self, msg: Any, result: int, progress: int = 0) -> None:
+        """Answer a GCS command."""
+        if self.link is not None:
+            with contextlib.suppress(CompanionError, OSError):
+                self.link.ack_command(msg, result, progress)
 
     async def camera_task(self, source: CameraSource) -> None:
         """Frames in, recorded, queued for the pipeline."""
@@ -288,105 +360,203 @@ class Daemon:
             return False, f"camera stale ({now - self.state.last_frame_s:.2f} s)"
         return True, ""
 
-    async def pipeline_task(self, rest_until_s: float) -> None:
+    def link_alive(self) -> tuple[bool, str]:
+        """Whether the autopilot's HEARTBEAT is fresher than ``guard.link_loss_s``."""
+        if self.adapter is None:
+            return False, "no autopilot adapter"
+        st = self.adapter.state()
+        last = st.last_heartbeat_s
+        if last is None:
+            return False, "no HEARTBEAT from the autopilot yet"
+        age = self.clock() - last
+        if not st.connected or age > self.cfg.guard.link_loss_s:
+            return False, f"no HEARTBEAT from the autopilot for {age:.2f} s"
+        return True, ""
+
+    def make_pipeline(self, yaw_rad: float) -> Pipeline:
+        """The core with its apertures fixed in NED at ``yaw_rad``."""
+        if self.pipeline_factory is not None:
+            return self.pipeline_factory(yaw_rad)
+        assert self.thrust_model is not None
+        return build_pipeline(self.cfg, self.thrust_model, yaw_rad)
+
+    def forward_yaw(self) -> float:
+        """Forward: the config's fixed yaw, else the heading now."""
+        forward = self.cfg.engage.forward
+        if isinstance(forward, float):
+            return math.radians(forward)
+        q = self.state.last_attitude_q
+        return heading_rad(q) if q is not None else 0.0
+
+    def level_setpoint(self, yaw_rad: float, up_accel_m_s2: float = 0.0) -> AttitudeSetpoint:
+        """Level at ``yaw_rad`` with the thrust of hover plus ``up_accel_m_s2``."""
+        assert self.thrust_model is not None
+        m = self.thrust_model.mass_kg
+        return thrust_vector_to_setpoint(m * (GRAVITY_M_S2 + up_accel_m_s2) * E3, yaw_rad, self.thrust_model)
+
+    def climb_setpoint(self) -> AttitudeSetpoint:
+        """Level with the thrust of a steady climb at ``guard.climb_rate_m_s`` against the vertical drag.
+
+        Open loop (the estimate may be what went wrong): the extra acceleration the vehicle model's
+        vertical drag takes at that rate (0.5 1/s when the model has none).
+        """
+        drag_1_s = self.cfg.vehicle.vertical_drag_1_s or 0.5
+        return self.level_setpoint(self.cfg_yaw(), drag_1_s * self.cfg.guard.climb_rate_m_s)
+
+    def start_pipeline_when_healthy(self) -> None:
+        """Start the core (at the forward heading now) once the inputs are healthy; it runs from then."""
+        if self.pipeline is not None or self.thrust_model is None:
+            return
+        if not self.inputs_fresh()[0] or self.state.last_attitude_q is None:
+            return
+        yaw = self.forward_yaw()
+        self.pipeline = self.make_pipeline(yaw)
+        self.hold = self.level_setpoint(yaw)
+        self.rest_until_s = self.clock() + self.cfg.engage.rest_s
+        log.info("core started at heading %.1f°", math.degrees(yaw))
+
+    async def pipeline_task(self) -> None:
         """Step the core once per camera period with what arrived."""
         period = 1.0 / max(c.rate_hz for c in self.cfg.cameras)
         while not self.stop.is_set():
             await asyncio.sleep(period)
-            if self.pipeline is None:
-                continue
-            s = self.state
-            imu, baro, frames, att = s.imu, s.baro, s.frames, s.attitude
-            s.imu, s.baro, s.frames, s.attitude = [], [], [], []
-            at_rest = self.clock() < rest_until_s
-            if self.pipeline.ekf is not None:
-                for t_att, q in att:
-                    self.pipeline.ekf.update_autopilot_attitude(t_att, q)
-            out = self.pipeline.step(PipelineInputs(self.clock(), frames, imu, baro), at_rest=at_rest)
-            s.pseudo_distance_m = out.telemetry.pseudo_distance_m
-            if out.setpoint is not None:
-                s.setpoint, s.setpoint_t_s = out.setpoint, self.clock()
-                self.first_setpoint.set()
-            if self.recorder is not None:
-                tel = out.telemetry
-                self.recorder.write_telemetry(
-                    {
-                        "guard": tel.guard.value,
-                        "reason": tel.reason,
-                        "pseudo_distance_m": tel.pseudo_distance_m,
-                        "v_ned_m_s": list(tel.v_ned_m_s),
-                        "down_m": tel.down_m,
-                        "apertures": [a.__dict__ for a in tel.apertures],
-                    },
-                    self.t_ns(),
-                )
+            self.pipeline_step()
 
-    def choose_setpoint(self) -> AttitudeSetpoint:
-        """The fresh setpoint of the core, or the guard's reaction."""
-        s, g = self.state, self.cfg.guard
-        fresh, why = self.inputs_fresh()
-        now = self.clock()
-        too_close = s.pseudo_distance_m < g.min_clearance_m  # nan compares False
-        if too_close:
-            why = f"estimated distance {s.pseudo_distance_m:.2f} m below the floor {g.min_clearance_m} m"
-        if fresh and not too_close and s.setpoint is not None and now - s.setpoint_t_s <= g.stale_camera_s:
+    def pipeline_step(self) -> None:
+        """One step of the core on what arrived since the last (dropped while the core has not started)."""
+        s = self.state
+        imu, baro, frames, att = s.imu, s.baro, s.frames, s.attitude
+        s.imu, s.baro, s.frames, s.attitude = [], [], [], []
+        pipeline = self.pipeline
+        if pipeline is None:
+            return
+        at_rest = self.clock() < self.rest_until_s
+        if pipeline.ekf is not None:
+            for t_att, q in att:
+                pipeline.ekf.update_autopilot_attitude(t_att, q)
+        out = pipeline.step(PipelineInputs(self.clock(), frames, imu, baro), at_rest=at_rest)
+        tel = out.telemetry
+        s.pseudo_distance_m = tel.pseudo_distance_m
+        s.pipeline_reason = tel.reason
+        estimate = (*tel.q_body_to_ned, *tel.v_ned_m_s)
+        s.estimate_finite = not tel.reason.startswith("law refused") and (
+            pipeline.ekf is None or all(math.isfinite(x) for x in estimate)
+        )
+        if out.setpoint is not None:
+            s.setpoint, s.setpoint_t_s = out.setpoint, self.clock()
+        if self.recorder is not None:
+            self.recorder.write_telemetry(
+                {
+                    "guard": tel.guard.value,
+                    "reason": tel.reason,
+                    "pseudo_distance_m": tel.pseudo_distance_m,
+                    "v_ned_m_s": list(tel.v_ned_m_s),
+                    "down_m": tel.down_m,
+                    "apertures": [a.__dict__ for a in tel.apertures],
+                },
+                self.t_ns(),
+            )
+
+    def reaction(self, cause: GuardCause) -> GuardReaction:
+        """The configured reaction to ``cause``."""
+        g = self.cfg.guard
+        return {
+            GuardCause.LINK_LOSS: g.link_loss,
+            GuardCause.STALE_IMU: g.stale_input,
+            GuardCause.STALE_CAMERA: g.stale_input,
+            GuardCause.NON_FINITE: g.non_finite,
+            GuardCause.LOW_CLEARANCE: g.low_clearance,
+            GuardCause.NO_FLOW: g.no_flow,
+        }[cause]
+
+    def guard_check(self) -> tuple[GuardCause, str] | None:
+        """The first thing wrong, in the guard's order; None when the core's setpoint may be flown."""
+        s, g, now = self.state, self.cfg.guard, self.clock()
+        alive, why = self.link_alive()
+        if not alive:
+            return GuardCause.LINK_LOSS, why
+        if now - s.last_imu_s > g.stale_imu_s:
+            return GuardCause.STALE_IMU, f"IMU stale ({now - s.last_imu_s:.2f} s)"
+        if now - s.last_frame_s > g.stale_camera_s:
+            return GuardCause.STALE_CAMERA, f"camera stale ({now - s.last_frame_s:.2f} s)"
+        sp = s.setpoint
+        if not s.estimate_finite or (sp is not None and not setpoint_is_finite(sp)):
+            return GuardCause.NON_FINITE, "non-finite estimate or setpoint" + (
+                f" ({s.pipeline_reason})" if s.pipeline_reason else ""
+            )
+        if s.pseudo_distance_m < g.min_clearance_m:  # nan compares False
+            return GuardCause.LOW_CLEARANCE, (
+                f"estimated distance {s.pseudo_distance_m:.2f} m below the floor {g.min_clearance_m} m"
+            )
+        if sp is None or now - s.setpoint_t_s > g.stale_camera_s:
+            return GuardCause.NO_FLOW, f"no fresh setpoint from the core ({s.pipeline_reason or 'no flow'})"
+        return None
+
+    def choose_setpoint(self) -> AttitudeSetpoint | None:
+        """The core's fresh setpoint, or the guard's reaction (None: hand back now)."""
+        s, g, now = self.state, self.cfg.guard, self.clock()
+        found = self.guard_check()
+        if found is None:
             if s.guard_since_s is not None:
                 self.event("guard_cleared", f"after {now - s.guard_since_s:.2f} s")
-            s.guard_since_s = None
+            s.guard_since_s, s.guard_cause = None, None
+            assert s.setpoint is not None
             return s.setpoint
-        reason = why or "no fresh setpoint from the pipeline"
+        cause, why = found
+        assert self.hold is not None
+        if cause is GuardCause.NO_FLOW and s.setpoint is None and now - self.engaged_at_s <= g.stale_camera_s:
+            return self.hold  # the core, rebuilt at the heading of engagement, has not stepped yet
+        reaction = self.reaction(cause)
         if s.guard_since_s is None:
-            s.guard_since_s, s.guard_reason = now, reason
-            self.event("guard", reason, Severity.WARNING)
-        assert self.hold is not None and self.thrust_model is not None
-        reaction = g.low_clearance if too_close else (g.stale_input if not fresh else g.no_flow)
-        if reaction is GuardReaction.CLIMB:
-            # a small upward push above hover: the autopilot's own damping limits the climb rate
-            m = self.thrust_model.mass_kg
-            return thrust_vector_to_setpoint(
-                m * (GRAVITY_M_S2 + 0.5 * g.climb_rate_m_s) * E3, self.cfg_yaw(), self.thrust_model
-            )
-        return self.hold
+            s.guard_since_s = now
+        since = s.guard_since_s
+        if cause is not s.guard_cause:
+            s.guard_cause, s.guard_reason = cause, why
+            self.event("guard", f"{reaction.value} on {cause.value}: {why}", Severity.WARNING)
+        if reaction is GuardReaction.HAND_BACK:
+            return None
+        if now - since > g.hand_back_after_s:
+            s.guard_reason = f"{reaction.value} for {now - since:.1f} s on {cause.value}: {why}"
+            return None
+        return self.climb_setpoint() if reaction is GuardReaction.CLIMB else self.hold
 
     def cfg_yaw(self) -> float:
         """The commanded heading."""
         return self.pipeline.config.yaw_rad if self.pipeline is not None else 0.0
 
-    async def setpoint_task(self) -> None:
-        """Send setpoints at the configured rate while engaged; hand back if the guard lasts."""
-        period = 1.0 / self.cfg.autopilot.setpoint_rate_hz
+    async def send(self, sp: AttitudeSetpoint) -> bool:
+        """Send one setpoint and record it; a refused one is an event (one bad send ends nothing)."""
         assert self.adapter is not None
-        while not self.stop.is_set():
-            await asyncio.sleep(period)
-            if not self.state.engaged:
-                continue
-            if not self.adapter.state().engaged and self.clock() - self.engaged_at_s > 3.0:
-                self.event(
-                    "disengaged",
-                    f"the autopilot left control mode ({self.adapter.state().mode})",
-                    Severity.WARNING,
-                )
-                self.state.engaged = False
-                continue
-            sp = self.choose_setpoint()
-            since = self.state.guard_since_s
-            if since is not None and self.clock() - since > self.cfg.guard.hand_back_after_s:
-                self.event(
-                    "hand_back",
-                    f"guard for {self.clock() - since:.1f} s: {self.state.guard_reason}",
-                    Severity.WARNING,
-                )
-                self.state.exit_reason = "guard hand-back"
-                self.stop.set()
-                return
-            try:
-                await self.adapter.send_setpoint(sp)
-            except (AutopilotError, ValueError) as exc:  # one bad send must not end the flight
-                self.event("setpoint_refused", str(exc), Severity.WARNING)
-                continue
-            self.state.setpoints_sent += 1
-            if self.recorder is not None:
-                self.recorder.write_setpoint(sp, self.t_ns())
+        try:
+            await self.adapter.send_setpoint(sp)
+        except (AutopilotError, ValueError) as exc:
+            self.event("setpoint_refused", str(exc), Severity.WARNING)
+            return False
+        self.state.setpoints_sent += 1
+        if self.recorder is not None:
+            self.recorder.write_setpoint(sp, self.t_ns())
+        return True
+
+    async def control_step(self) -> tuple[Disengagement, str] | None:
+        """One period while engaged: end on a mode change or the trigger, else fly the guard's choice."""
+        assert self.adapter is not None
+        st = self.adapter.state()
+        if self.link_alive()[0] and not st.engaged:
+            said = getattr(self.adapter, "disengage_reason", "")
+            return Disengagement.MODE_TAKEN, (
+                f"the autopilot left control mode: {st.mode}{'' if st.armed else ', disarmed'}"
+                + (f" ({said})" if said else "")
+            )
+        off = self.trigger_off()
+        if off:
+            return Disengagement.TRIGGER_OFF, off
+        sp = self.choose_setpoint()
+        if sp is None:
+            cause = self.state.guard_cause
+            kind = Disengagement.LINK_LOSS if cause is GuardCause.LINK_LOSS else Disengagement.GUARD
+            return kind, self.state.guard_reason
+        await self.send(sp)
+        return None
 
     async def health_task(self) -> None:
         """systemd watchdog and status while the inputs are fresh."""
@@ -396,8 +566,9 @@ class Daemon:
             if fresh:
                 sd_notify("WATCHDOG=1")
             mode = self.adapter.state().mode if self.adapter else "?"
+            waiting = f"waiting for {self.cfg.engage.trigger.value}"
             sd_notify(
-                f"STATUS={'engaged' if self.state.engaged else 'waiting'}, {mode}, "
+                f"STATUS={'engaged' if self.state.engaged else waiting}, {mode}, "
                 f"{self.state.setpoints_sent} setpoints{'' if fresh else ', ' + why}"
             )
             if self.recorder is not None:
@@ -407,7 +578,13 @@ class Daemon:
     async def run(self) -> int:
         """Connect, engage on the trigger, fly until told to stop, hand back. Exit code."""
         from companion.io.ardupilot import ArduPilotAdapter, ArduPilotConfig
-        from companion.io.mavlink_link import ARDUPILOT_STREAMS, PX4_STREAMS, MavlinkLink
+        from companion.io.mavlink_link import (
+            ARDUPILOT_STREAMS,
+            PX4_STREAMS,
+            MavlinkLink,
+            StreamMessage,
+            StreamRequest,
+        )
 
         cfg = self.cfg
         loop = asyncio.get_running_loop()
@@ -420,7 +597,11 @@ class Daemon:
         self.recorder.write_config(self.config_text, self.t_ns())
         key = cfg.autopilot.signing_key_file.read_bytes() if cfg.autopilot.signing_key_file else None
         ap = cfg.autopilot
-        streams = PX4_STREAMS if ap.flavour is AutopilotFlavour.PX4 else ARDUPILOT_STREAMS
+        streams: tuple[StreamRequest, ...] = (
+            PX4_STREAMS if ap.flavour is AutopilotFlavour.PX4 else ARDUPILOT_STREAMS
+        )
+        if cfg.engage.trigger is EngageTrigger.RC:
+            streams = (*streams, StreamRequest(StreamMessage.RC_CHANNELS, RC_STREAM_HZ))
         try:
             async with MavlinkLink(
                 ap.url,
@@ -432,6 +613,8 @@ class Daemon:
                 clock=self.clock,
             ) as link:
                 link.on_sample(self.on_sample)
+                link.subscribe(self.on_message)
+                link.on_command(self.on_command)
                 self.link = link
                 if ap.flavour is AutopilotFlavour.ARDUPILOT:
                     self.adapter = ArduPilotAdapter(
@@ -463,14 +646,13 @@ class Daemon:
         return 3 if self.state.failed else 0
 
     async def fly(self, link: Any) -> None:
-        """Wait for healthy inputs, engage, fly, and hand back when told to stop."""
-        cfg = self.cfg
+        """Run the tasks until told to stop, and hand back if still engaged."""
         sources = self.open_sources()
-        rest_s = cfg.engage.rest_s
         async with asyncio.TaskGroup() as tg:
             tasks = [tg.create_task(self.camera_task(source)) for source in sources]
             tasks.append(tg.create_task(self.health_task()))
-            tasks.append(tg.create_task(self.engage_when_ready(rest_s)))
+            tasks.append(tg.create_task(self.pipeline_task()))
+            tasks.append(tg.create_task(self.engagement_task()))
             await self.stop.wait()
             for task in tasks:
                 task.cancel()
@@ -478,96 +660,287 @@ class Daemon:
             await self.hand_back()
 
     def open_sources(self) -> list[CameraSource]:
-        """One source per distinct URL (a SITL stream carries several cameras)."""
+        """One source per distinct URL (a SITL stream or a log carries several cameras)."""
         by_url: dict[str, list[int]] = {}
         for i, c in enumerate(self.cfg.cameras):
             by_url.setdefault(c.source, []).append(i)
-        sources: list[CameraSource] = []
-        for url, indices in by_url.items():
-            if url.startswith("sitl://"):
-                host, _, port = url.removeprefix("sitl://").rpartition(":")
-                sources.append(SitlCameraSource(host, int(port), {k: i for k, i in enumerate(indices)}))
-            elif url.startswith("v4l2://"):
-                c = self.cfg.cameras[indices[0]]
-                sources.append(
-                    V4l2CameraSource(
-                        url.removeprefix("v4l2://"),
-                        indices[0],
-                        c.width_px,
-                        c.height_px,
-                        c.rate_hz,
-                        self.clock,
-                    )
-                )
+        return [
+            open_camera_source(url, [(i, self.cfg.cameras[i]) for i in indices], self.clock)
+            for url, indices in by_url.items()
+        ]
+
+    # ------------------------------------------------------------------ engagement
+    def ready_to_engage(self) -> tuple[bool, str]:
+        """Whether engaging now is safe, and if not, why (for the refusal's STATUSTEXT)."""
+        s, g, now = self.state, self.cfg.guard, self.clock()
+        if self.adapter is None:
+            return False, "no autopilot"
+        alive, why = self.link_alive()
+        if not alive:
+            return False, why
+        if not self.adapter.state().armed:
+            return False, "the vehicle is not armed (the companion arms nothing)"
+        fresh, why = self.inputs_fresh()
+        if not fresh:
+            return False, why
+        if self.pipeline is None or s.last_attitude_q is None:
+            return False, "the core has not started (no attitude from the autopilot yet)"
+        if now < self.rest_until_s:
+            return False, f"the estimator rests for {self.rest_until_s - now:.1f} s more"
+        sp = s.setpoint
+        if sp is None or now - s.setpoint_t_s > g.stale_camera_s:
+            return False, f"no setpoint from the core: {s.pipeline_reason or 'no flow seen'}"
+        if not s.estimate_finite or not setpoint_is_finite(sp):
+            return False, "non-finite estimate or setpoint"
+        if s.pseudo_distance_m < g.min_clearance_m:
+            return (
+                False,
+                f"estimated distance {s.pseudo_distance_m:.2f} m below the floor {g.min_clearance_m} m",
+            )
+        return True, ""
+
+    def rc_switch(self) -> tuple[bool, str]:
+        """Whether the engage switch is up, and its reading for the log (stale or missing: down)."""
+        s, e, now = self.state, self.cfg.engage, self.clock()
+        if s.rc_us is None or now - s.rc_t_s > RC_STALE_S:
+            return False, f"no RC_CHANNELS for {now - s.rc_t_s:.1f} s"
+        if s.rc_us in RC_NOT_RECEIVED:
+            return False, f"RC channel {e.rc_channel} not received"
+        up = s.rc_us >= e.rc_threshold_us
+        return up, f"RC channel {e.rc_channel} at {s.rc_us} µs ({'≥' if up else '<'} {e.rc_threshold_us} µs)"
+
+    def command_while_waiting(self, msg: Any) -> EngageRequest | None:
+        """Answer an engage command while not engaged; the request when it may engage."""
+        p1, trigger = msg.param1, self.cfg.engage.trigger
+        if p1 == 0.0:
+            self.ack(msg, mav2.MAV_RESULT_ACCEPTED)  # nothing engaged: nothing to hand back
+            return None
+        if p1 != 1.0:
+            self.ack(msg, mav2.MAV_RESULT_DENIED)
+            self.event("command_refused", f"param1 {p1}: 1 engages, 0 hands back", Severity.WARNING)
+            return None
+        if trigger is not EngageTrigger.COMMAND:
+            self.ack(msg, mav2.MAV_RESULT_DENIED)
+            self.event("engage_refused", f"the engage trigger is {trigger.value}", Severity.WARNING)
+            return None
+        ok, why = self.ready_to_engage()
+        if not ok:
+            self.ack(msg, mav2.MAV_RESULT_DENIED)
+            self.event("engage_refused", why, Severity.WARNING)
+            return None
+        self.ack(msg, mav2.MAV_RESULT_IN_PROGRESS)
+        return EngageRequest(f"GCS command from {msg.get_srcSystem()}/{msg.get_srcComponent()}", True, msg)
+
+    def poll_trigger(self) -> EngageRequest | None:
+        """The trigger, checked once while not engaged (commands answered, edges tracked)."""
+        assert self.adapter is not None
+        trigger = self.cfg.engage.trigger
+        request = self.command_while_waiting(self.commands.popleft()) if self.commands else None
+        if trigger is EngageTrigger.AT_START:
+            return EngageRequest("at start", True) if self.ready_to_engage()[0] else None
+        if trigger is EngageTrigger.MODE:
+            st = self.adapter.state()
+            if not st.in_control_mode:
+                self.trigger_seen_off = True
+                return None
+            if not self.trigger_seen_off:
+                return None
+            self.trigger_seen_off = False
+            return EngageRequest(f"{st.mode} selected by the pilot or a GCS", request_mode=False)
+        if trigger is EngageTrigger.RC:
+            up, reading = self.rc_switch()
+            if not up:
+                self.trigger_seen_off = True
+                return None
+            if not self.trigger_seen_off:
+                return None
+            self.trigger_seen_off = False
+            return EngageRequest(reading, request_mode=True)
+        return request
+
+    def trigger_off(self) -> str:
+        """Why the trigger now asks to hand back ('' while it does not), checked while engaged."""
+        while self.commands:
+            msg = self.commands.popleft()
+            if msg.param1 == 1.0:
+                self.ack(msg, mav2.MAV_RESULT_ACCEPTED)  # engaged already
+            elif msg.param1 == 0.0:
+                self.ack(msg, mav2.MAV_RESULT_IN_PROGRESS)
+                self.disengage_command = msg
+                return f"GCS command from {msg.get_srcSystem()}/{msg.get_srcComponent()}"
             else:
-                raise CompanionError(
-                    f"camera source {url!r}: expected sitl://HOST:PORT or v4l2:///dev/videoN"
-                )
-        return sources
+                self.ack(msg, mav2.MAV_RESULT_DENIED)
+        if self.cfg.engage.trigger is EngageTrigger.RC:
+            up, reading = self.rc_switch()
+            if not up:
+                return reading
+        return ""
 
-    async def engage_when_ready(self, rest_s: float) -> None:
-        """Engage on the trigger once inputs are healthy, after the estimator's rest."""
-        assert self.adapter is not None and self.thrust_model is not None
-        deadline = self.clock() + 30.0
-        while not self.inputs_fresh()[0] or self.state.last_attitude_q is None:
-            if self.clock() > deadline:
-                self.event(
-                    "not_ready", f"inputs never became healthy: {self.inputs_fresh()[1]}", Severity.ERROR
-                )
-                self.state.exit_reason = "inputs never healthy"
-                self.state.failed = True
-                self.stop.set()
-                return
-            await asyncio.sleep(0.05)
-        _, _, yaw = rotation_to_euler(quat_to_rotation(self.state.last_attitude_q))
-        if isinstance(self.cfg.engage.forward, float):
-            yaw = math.radians(self.cfg.engage.forward)
-        self.pipeline = build_pipeline(self.cfg, self.thrust_model, yaw)
-        self.hold = thrust_vector_to_setpoint(
-            self.thrust_model.mass_kg * GRAVITY_M_S2 * E3, yaw, self.thrust_model
-        )
-        rest_until = self.clock() + rest_s
-        async with asyncio.TaskGroup() as tg:
-            tg.create_task(self.pipeline_task(rest_until))
-            await asyncio.sleep(rest_s)
-            # wait for the core's first setpoint
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.first_setpoint.wait(), timeout=5.0)
-            if self.state.setpoint is None:
-                self.event("not_ready", "the pipeline gave no setpoint: no flow seen", Severity.ERROR)
-                self.state.exit_reason = "no flow seen"
-                self.state.failed = True
-                self.stop.set()
-                return
-            if self.cfg.engage.trigger is not EngageTrigger.AT_START:
-                self.event(
-                    "engage", f"trigger {self.cfg.engage.trigger.value} is not built yet", Severity.ERROR
-                )
-                self.stop.set()
-                return
-            try:
-                await self.adapter.engage(self.state.setpoint, timeout_s=5.0)
-            except AutopilotError as exc:
-                self.event("engage_refused", str(exc), Severity.ERROR)
-                self.state.exit_reason = f"engage refused: {exc}"
-                self.state.failed = True
-                self.stop.set()
-                return
-            self.state.engaged = True
-            self.engaged_at_s = self.clock()
-            self.event("engaged", f"heading {math.degrees(yaw):.1f}°")
-            tg.create_task(self.setpoint_task())
-            await self.stop.wait()
+    async def prestream(self) -> None:
+        """PX4 under ``mode``: a level hold at the current heading while ready, so OFFBOARD can be taken."""
+        assert self.adapter is not None
+        if self.cfg.engage.trigger is not EngageTrigger.MODE or not self.adapter.mode_needs_setpoints_first:
+            return
+        q = self.state.last_attitude_q
+        if q is None or self.thrust_model is None or not self.ready_to_engage()[0]:
+            return
+        await self.send(self.level_setpoint(heading_rad(q)))
 
-    async def hand_back(self) -> None:
-        """Release control: altitude hold, else land."""
+    async def engage(self, request: EngageRequest) -> bool:
+        """Engage on ``request`` if healthy: the core at the heading now, the adapter takes control."""
+        assert self.adapter is not None and self.pipeline is not None
+        ok, why = self.ready_to_engage()
+        if not ok:
+            await self.refuse(request, why)
+            return False
+        yaw = self.forward_yaw()
+        if abs(math.remainder(yaw - self.pipeline.config.yaw_rad, math.tau)) > RE_HEADING_RAD:
+            rebuilt = self.make_pipeline(yaw)
+            rebuilt.ekf = self.pipeline.ekf  # the estimator does not depend on the heading
+            self.pipeline, self.state.setpoint, self.state.setpoint_t_s = rebuilt, None, -math.inf
+        yaw = self.pipeline.config.yaw_rad  # within RE_HEADING_RAD of the heading now
+        self.hold = self.level_setpoint(yaw)
+        first = self.state.setpoint or self.hold
+        try:
+            await self.adapter.engage(first, ENGAGE_TIMEOUT_S, request_mode=request.request_mode)
+        except AutopilotError as exc:
+            await self.refuse(request, str(exc))
+            return False
+        s = self.state
+        s.engaged, s.guard_since_s, s.guard_cause = True, None, None
+        self.engaged_at_s = self.clock()
+        if request.command is not None:
+            self.ack(request.command, mav2.MAV_RESULT_ACCEPTED)
+        self.event("engaged", f"{request.source}; heading {math.degrees(yaw):.1f}°")
+        return True
+
+    async def refuse(self, request: EngageRequest, why: str) -> None:
+        """Say no: event and STATUSTEXT; a companion mode selected for us goes back to the hold mode."""
+        self.event("engage_refused", why, Severity.ERROR)
+        if request.command is not None:
+            self.ack(request.command, mav2.MAV_RESULT_FAILED)
+        if not request.request_mode and self.adapter is not None and self.adapter.state().in_control_mode:
+            await self.hand_back()
+        if self.cfg.engage.trigger is EngageTrigger.AT_START:
+            self.state.exit_reason = f"engage refused: {why}"
+            self.state.failed = True
+
+    async def fly_engaged(self) -> tuple[Disengagement, str]:
+        """Setpoints at the configured rate until control ends; why it ended."""
+        period = 1.0 / self.cfg.autopilot.setpoint_rate_hz
+        while not self.stop.is_set():
+            ended = await self.control_step()
+            if ended is not None:
+                return ended
+            await asyncio.sleep(period)
+        return Disengagement.STOPPED, "stopped by a signal"
+
+    async def after_disengage(self, why: Disengagement, detail: str) -> None:
+        """Log the end, hand back where the trigger or the guard asked, and wait for the trigger again."""
+        s = self.state
+        s.engaged, s.guard_since_s, s.guard_cause = False, None, None
+        self.engaged_at_s = math.inf
+        self.trigger_seen_off, self.ready_announced = False, False
+        self.event("disengaged", f"{why.value}: {detail}; setpoints stopped", Severity.WARNING)
+        released = False
+        if why in (Disengagement.TRIGGER_OFF, Disengagement.GUARD):
+            released = await self.hand_back()
+            # a stale IMU is often the first sign of a lost link: hand back properly when it returns
+            self.release_after_link_loss = not released and not self.link_alive()[0]
+        elif why is Disengagement.LINK_LOSS:
+            self.release_after_link_loss = True
+            self.event(
+                "link_lost",
+                "the autopilot's own failsafe takes over (PX4 offboard loss, ArduCopter GUID_TIMEOUT)",
+                Severity.ERROR,
+            )
+        if self.disengage_command is not None:
+            self.ack(self.disengage_command, mav2.MAV_RESULT_ACCEPTED if released else mav2.MAV_RESULT_FAILED)
+            self.disengage_command = None
+        if self.cfg.engage.trigger is EngageTrigger.AT_START:
+            self.state.exit_reason = f"{why.value}: {detail}"
+            self.state.failed = why is Disengagement.LINK_LOSS
+
+    async def release_when_link_returns(self) -> None:
+        """After a link loss: stay disengaged, and hand a companion mode still selected back."""
+        if not self.release_after_link_loss or self.adapter is None or not self.link_alive()[0]:
+            return
+        self.release_after_link_loss = False
+        st = self.adapter.state()
+        self.event("link_back", f"HEARTBEAT again ({st.mode}); disengaged until the trigger engages again")
+        if st.in_control_mode:
+            await self.hand_back()
+
+    def start_failed(self, t0_s: float) -> bool:
+        """``at_start``: whether the inputs or the core's first setpoint are too late (then stop, exit 3)."""
+        now = self.clock()
+        if self.cfg.engage.trigger is not EngageTrigger.AT_START:
+            return False
+        if self.pipeline is None and now - t0_s > START_TIMEOUT_S:
+            why = f"inputs never became healthy: {self.inputs_fresh()[1] or 'no attitude from the autopilot'}"
+        elif self.pipeline is not None and now > self.rest_until_s + FIRST_SETPOINT_TIMEOUT_S:
+            ready, why = self.ready_to_engage()
+            if ready:
+                return False
+        else:
+            return False
+        self.event("not_ready", why, Severity.ERROR)
+        self.state.exit_reason, self.state.failed = why, True
+        self.stop.set()
+        return True
+
+    def link_component(self) -> int:
+        """The companion's own MAVLink component id (where the GCS sends the engage command)."""
+        return self.cfg.autopilot.own_component_id
+
+    def announce_readiness(self) -> None:
+        """One ``ready`` event (and STATUSTEXT) when the daemon can be engaged, again after each end."""
+        if self.ready_announced or not self.ready_to_engage()[0]:
+            return
+        self.ready_announced = True
+        e = self.cfg.engage
+        how = {
+            EngageTrigger.AT_START: "engaging",
+            EngageTrigger.MODE: "select the autopilot's companion mode",
+            EngageTrigger.RC: f"RC channel {e.rc_channel} above {e.rc_threshold_us} µs",
+            EngageTrigger.COMMAND: f"command {ENGAGE_COMMAND} to component {self.link_component()}",
+        }[e.trigger]
+        self.event("ready", f"trigger {e.trigger.value}: {how}")
+
+    async def engagement_task(self) -> None:
+        """Wait for the trigger, engage, fly, and after each end wait again (``at_start``: stop)."""
+        assert self.adapter is not None
+        period = 1.0 / self.cfg.autopilot.setpoint_rate_hz
+        t0 = self.clock()
+        while not self.stop.is_set():
+            self.start_pipeline_when_healthy()
+            if self.start_failed(t0):
+                return
+            await self.release_when_link_returns()
+            request = self.poll_trigger()
+            if request is None:
+                self.announce_readiness()
+                await self.prestream()
+            else:
+                if await self.engage(request):
+                    why, detail = await self.fly_engaged()
+                    if why is Disengagement.STOPPED:
+                        return  # fly() hands back
+                    await self.after_disengage(why, detail)
+                if self.cfg.engage.trigger is EngageTrigger.AT_START:
+                    self.stop.set()
+                    return
+            await asyncio.sleep(period)
+
+    async def hand_back(self) -> bool:
+        """Release control: altitude hold, else land; whether the autopilot took either."""
         assert self.adapter is not None
         for hold in (HoldMode.ALTITUDE_HOLD, HoldMode.LAND):
             try:
-                await self.adapter.release(hold, timeout_s=3.0)
+                await self.adapter.release(hold, timeout_s=RELEASE_TIMEOUT_S)
                 self.event("released", f"control handed back ({hold.value})")
                 self.state.engaged = False
-                return
+                return True
             except AutopilotError as exc:
                 self.event("release_refused", str(exc), Severity.WARNING)
         self.event(
@@ -575,3 +948,4 @@ class Daemon:
             "the autopilot took neither hold nor land; its failsafe will act",
             Severity.ERROR,
         )
+        return False

@@ -35,6 +35,22 @@ autopilot:
   url: "serial:///dev/ttyAMA0:921600"
   allow_set_guid_options: false  # set GUID_OPTIONS = 8 yourself; the companion refuses to engage otherwise
   signing_key_file: /etc/companion/mavlink.key
+# Engage when the pilot or the GCS selects GUIDED_NOGPS (or GUIDED); any other mode ends control at once.
+# Or an RC switch (the companion switches the mode itself): {trigger: rc, rc_channel: 7, rc_threshold_us: 1700}
+# or the GCS: {trigger: command} (MAV_CMD_NAV_GUIDED_ENABLE, param1 1/0, to component 191).
+# Never at_start on a vehicle: it engages as soon as the inputs are healthy.
 engage: {trigger: mode}
-guard: {min_clearance_m: 0.3, no_flow: hold, stale_input: hand_back, low_clearance: climb}
+# Reactions: hold (level, hover thrust), climb (level, climb_rate_m_s), hand_back (ALT_HOLD, else land).
+# A hold or climb lasting hand_back_after_s hands back; link loss (no HEARTBEAT for link_loss_s)
+# with hand_back stops the setpoints so that the autopilot's own failsafe acts.
+guard:
+  min_clearance_m: 0.3
+  no_flow: hold  # no texture, too few inliers, out of view
+  stale_input: hand_back  # IMU older than stale_imu_s (0.1 s), camera than stale_camera_s (0.3 s)
+  low_clearance: climb
+  non_finite: hand_back
+  link_loss: hand_back
+  link_loss_s: 2.0
+  climb_rate_m_s: 0.5
+  hand_back_after_s: 2.0
 record: {directory: /var/lib/companion/logs, max_bytes: 8000000000}

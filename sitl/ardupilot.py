@@ -5,13 +5,13 @@ MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_TYPE_QUADROTOR and the copter mode number as cu
 no request only HEARTBEAT goes out (plus PARAM_VALUE, STATUSTEXT and its own TIMESYNC request
 every 10 s); REQUEST_DATA_STREAM groups set the rates of RAW_SENSORS (RAW_IMU, SCALED_PRESSURE),
 EXTENDED_STATUS (SYS_STATUS), POSITION (GLOBAL_POSITION_INT, LOCAL_POSITION_NED, only with a
-position estimate), EXTRA1 (ATTITUDE, SIMSTATE, AHRS2), EXTRA2 (VFR_HUD) and EXTRA3
-(SYSTEM_TIME); ATTITUDE_QUATERNION, HIGHRES_IMU, SCALED_IMU and SIM_STATE come only through
-MAV_CMD_SET_MESSAGE_INTERVAL, acknowledged with result 0, with HIGHRES_IMU capped at 50 Hz
-whatever is asked and everything else at the 400 Hz main loop; intervals set that way survive
-later stream requests. TIMESYNC requests are answered with tc1 = boot time in ns and ts1 echoed.
-SET_ATTITUDE_TARGET is obeyed in GUIDED and GUIDED_NOGPS only: thrust is a climb-rate demand
-((t − 0.5)·2·WPNAV_SPEED_UP above 0.5, (0.5 − t)·2·WPNAV_SPEED_DN down below) unless
+position estimate), RC_CHANNELS (RC_CHANNELS), EXTRA1 (ATTITUDE, SIMSTATE, AHRS2), EXTRA2
+(VFR_HUD) and EXTRA3 (SYSTEM_TIME); ATTITUDE_QUATERNION, HIGHRES_IMU, SCALED_IMU and SIM_STATE
+come only through MAV_CMD_SET_MESSAGE_INTERVAL, acknowledged with result 0, with HIGHRES_IMU
+capped at 50 Hz whatever is asked and everything else at the 400 Hz main loop; intervals set
+that way survive later stream requests. TIMESYNC requests are answered with tc1 = boot time in
+ns and ts1 echoed. SET_ATTITUDE_TARGET is obeyed in GUIDED and GUIDED_NOGPS only: thrust is a
+climb-rate demand ((t − 0.5)·2·WPNAV_SPEED_UP above 0.5, (0.5 − t)·2·WPNAV_SPEED_DN down below) unless
 GUID_OPTIONS bit 3 makes it throttle; it is dropped when THROTTLE_IGNORE is set, when the
 quaternion is not unit length (|‖q‖² − 1| ≥ 1e-3) or when only some body rates are given. After
 GUID_TIMEOUT without a target the guided angle controller levels at the attitude target's heading
@@ -26,8 +26,8 @@ POSHOLD, BRAKE, RTL and GUIDED without a target hold level at the heading of ent
 rate 0 (no position loop; RTL does not fly home); STABILIZE holds level at MOT_THST_HOVER (centred
 sticks); LAND descends at LAND_SPEED at any height; body-rate-only attitude targets and body-rate
 feed-forward are ignored (the inner loop takes attitude demands only); rejected targets are just
-dropped; no takeoff gating by the land detector; streams RC_CHANNELS and RAW_CONTROLLER and most
-EXTENDED_STATUS/EXTRA3 members are not sent.
+dropped; no takeoff gating by the land detector; RC_CHANNELS_RAW, SERVO_OUTPUT_RAW (the rest of
+the RC_CHANNELS group), RAW_CONTROLLER and most EXTENDED_STATUS/EXTRA3 members are not sent.
 """
 
 from __future__ import annotations
@@ -172,6 +172,7 @@ _F = mav2
 STREAM_GROUPS: dict[int, tuple[int, ...]] = {
     _F.MAV_DATA_STREAM_RAW_SENSORS: (_F.MAVLINK_MSG_ID_RAW_IMU, _F.MAVLINK_MSG_ID_SCALED_PRESSURE),
     _F.MAV_DATA_STREAM_EXTENDED_STATUS: (_F.MAVLINK_MSG_ID_SYS_STATUS,),
+    _F.MAV_DATA_STREAM_RC_CHANNELS: (_F.MAVLINK_MSG_ID_RC_CHANNELS,),
     _F.MAV_DATA_STREAM_POSITION: (
         _F.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
         _F.MAVLINK_MSG_ID_LOCAL_POSITION_NED,

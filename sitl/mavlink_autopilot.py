@@ -11,9 +11,23 @@ Simplifications shared by both flavours: the estimator is the truth (attitude, r
 the optional position noise is the only estimation error), sensor messages repeat the latest
 sample handed in (or read the truth perfectly when none was), the magnetometer reads a fixed
 Earth field, the battery never drains, there is no land detector (disarming is always accepted,
-the vehicle never auto-disarms), one link only, and the whole parameter list goes out at once on
+the vehicle never auto-disarms), and the whole parameter list goes out at once on
 PARAM_REQUEST_LIST. The bundled pymavlink dialect has no TIMESYNC ``target_*`` extension fields,
 so timesync replies carry none.
+
+One link: every frame goes to every peer of the UDP endpoint (a companion, MAVSDK, a GCS). Frames
+addressed to another system or to another component of this one (a GCS's COMMAND_LONG to the
+companion, the companion's COMMAND_ACK back) and the STATUSTEXT of the other components of this
+system are forwarded on that same link, as MAVLink routing forwards them (the real autopilots send
+them only to the link where the target was heard; here the sender gets its own frame back, and
+drops it). Broadcast messages of other components (their HEARTBEAT) are not forwarded.
+
+The pilot's RC: 16 channels, sticks centred (1500 µs on 1–4), switches low (1000 µs on 5–16),
+17–18 unused; ``pilot_set_rc`` moves one; RC_CHANNELS carries them, at a requested interval or
+(ArduPilot) in the RC_CHANNELS stream group. RC_CHANNELS_OVERRIDE from the GCS (system 255, as
+ArduPilot's default MAV_GCS_SYSID) overrides channels for 3 s (ArduPilot's RC_OVERRIDE_TIME),
+with the message's "ignore" and "release" values; the RC values move nothing else (no stick or
+mode-switch input is emulated).
 """
 
 from __future__ import annotations
@@ -40,6 +54,10 @@ AUTOPILOT_SYSTEM_ID = 1
 AUTOPILOT_COMPONENT_ID = 1
 HEARTBEAT_PERIOD_S = 1.0
 FORCE_ARM_MAGIC = 21196
+GCS_SYSTEM_ID = 255  # ArduPilot's MAV_GCS_SYSID default: the only sender of RC overrides
+RC_CHANNELS_RECEIVED = 16
+RC_OVERRIDE_TIME_S = 3.0  # ArduPilot's RC_OVERRIDE_TIME default
+RC_UNUSED = 0xFFFF  # UINT16_MAX: channel not received / override field ignored
 
 EARTH_RADIUS_M = 6378100.0  # ArduPilot's RADIUS_OF_EARTH (its LOCATION_SCALING_FACTOR)
 EARTH_FIELD_NED_GAUSS = (0.21, 0.01, 0.43)  # a mid-latitude field; what the magnetometer reads
@@ -240,6 +258,7 @@ class LinkStats:
     frames_unknown: int
     setpoints_accepted: int
     setpoints_rejected: int
+    frames_forwarded: int = 0  # addressed to another component or system, sent on
 
 
 @dataclass(frozen=True)
@@ -379,6 +398,9 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         self._setpoints_accepted = 0
         self._setpoints_rejected = 0
         self._hold_yaw_rad = 0.0
+        self._frames_forwarded = 0
+        self._rc_us = [1500] * 4 + [1000] * (RC_CHANNELS_RECEIVED - 4) + [RC_UNUSED] * 2
+        self._rc_override: dict[int, tuple[int, float]] = {}  # channel index -> (µs, time set)
         self._builders: dict[int, Callable[[float], MavMessage | None]] = {
             mav2.MAVLINK_MSG_ID_SYS_STATUS: self._msg_sys_status,
             mav2.MAVLINK_MSG_ID_ATTITUDE: self._msg_attitude,
@@ -399,6 +421,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             mav2.MAVLINK_MSG_ID_AHRS2: self._msg_ahrs2,
             mav2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: self._msg_hil_state_quaternion,
             mav2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._msg_autopilot_version,
+            mav2.MAVLINK_MSG_ID_RC_CHANNELS: self._msg_rc_channels,
         }
         self._handlers: dict[str, Callable[[MavMessage, float], None]] = {
             "COMMAND_LONG": self._on_command_long,
@@ -410,6 +433,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             "PARAM_SET": self._on_param_set,
             "SET_ATTITUDE_TARGET": self._on_attitude_target,
             "REQUEST_DATA_STREAM": self._on_request_data_stream,
+            "RC_CHANNELS_OVERRIDE": self._on_rc_channels_override,
         }
         self._refresh_schedule(None)
 
@@ -438,6 +462,8 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             self._frames_received += 1
             if (msg.get_srcSystem(), msg.get_srcComponent()) == (AUTOPILOT_SYSTEM_ID, AUTOPILOT_COMPONENT_ID):
                 continue  # our own frames reflected back
+            if self._forward(msg):
+                continue
             handler = self._handlers.get(mtype)
             if handler is None:
                 continue
@@ -502,6 +528,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             frames_unknown=self._frames_unknown,
             setpoints_accepted=self._setpoints_accepted,
             setpoints_rejected=self._setpoints_rejected,
+            frames_forwarded=self._frames_forwarded,
         )
 
     @property
@@ -526,6 +553,22 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         """Arming or disarming from the RC transmitter; True if accepted."""
         self._advance(t_s)
         return self._request_arm(arm, False, t_s, ChangeSource.PILOT) == mav2.MAV_RESULT_ACCEPTED
+
+    def pilot_set_rc(self, channel: int, pwm_us: int, t_s: float) -> None:
+        """Move RC ``channel`` (1–18) of the pilot's transmitter to ``pwm_us`` (800–2200 µs)."""
+        self._advance(t_s)
+        if not 1 <= channel <= len(self._rc_us):
+            raise ConfigError("pilot_set_rc", "channel", f"must be in 1..{len(self._rc_us)}, got {channel}")
+        if not 800 <= pwm_us <= 2200:
+            raise ConfigError("pilot_set_rc", "pwm_us", f"must be in 800..2200 µs, got {pwm_us}")
+        self._rc_us[channel - 1] = int(pwm_us)
+
+    def rc_us(self, channel: int, t_s: float) -> int:
+        """What RC_CHANNELS reports for ``channel`` (1–18) at ``t_s``: an unexpired override, else the RC."""
+        override = self._rc_override.get(channel - 1)
+        if override is not None and t_s - override[1] <= RC_OVERRIDE_TIME_S:
+            return override[0]
+        return self._rc_us[channel - 1]
 
     # ------------------------------------------------------------------ flavour hooks
 
@@ -592,6 +635,10 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
     def _system_status(self) -> int:
         """HEARTBEAT ``system_status``."""
         return mav2.MAV_STATE_ACTIVE if self._armed else mav2.MAV_STATE_STANDBY
+
+    def _rc_present(self) -> bool:
+        """Whether the pilot's RC receiver is modelled (RC_CHANNELS is sent only then)."""
+        return True
 
     # ------------------------------------------------------------------ state changes
 
@@ -760,6 +807,34 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
     def _addressed_to_me(target_system: int, target_component: int) -> bool:
         """Whether a targeted message is for this autopilot (or broadcast)."""
         return target_system in (0, AUTOPILOT_SYSTEM_ID) and target_component in (0, AUTOPILOT_COMPONENT_ID)
+
+    def _forward(self, msg: MavMessage) -> bool:
+        """Send on a frame addressed to someone else (True: it is not ours to handle)."""
+        fields = msg.get_fieldnames()
+        if "target_system" in fields:
+            target_system = msg.target_system
+            target_component = msg.target_component if "target_component" in fields else 0
+            if target_system in (0, AUTOPILOT_SYSTEM_ID) and target_component in (0, AUTOPILOT_COMPONENT_ID):
+                return False
+        elif msg.get_type() != "STATUSTEXT" or msg.get_srcSystem() != AUTOPILOT_SYSTEM_ID:
+            return False
+        self._pending.append(bytes(msg.get_msgbuf()))
+        self._frames_forwarded += 1
+        return True
+
+    def _on_rc_channels_override(self, msg: MavMessage, t_s: float) -> None:
+        """RC_CHANNELS_OVERRIDE from the GCS: 1–8 UINT16_MAX ignore, 0 release; 9–18 0/UINT16_MAX ignore."""
+        if msg.get_srcSystem() != GCS_SYSTEM_ID or not self._addressed_to_me(
+            msg.target_system, msg.target_component
+        ):
+            return
+        for i in range(len(self._rc_us)):
+            value = int(getattr(msg, f"chan{i + 1}_raw"))
+            release = value == 0 if i < 8 else value == RC_UNUSED - 1
+            if release:
+                self._rc_override.pop(i, None)
+            elif value not in (0, RC_UNUSED):
+                self._rc_override[i] = (value, t_s)
 
     def _ack(self, command: int, result: int, msg: MavMessage) -> None:
         """Queue the COMMAND_ACK of ``command`` to the sender of ``msg``, then any follow-ups."""
@@ -1165,6 +1240,13 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         if self._noise is None:
             lat = lon = 0.0
         return self._enc.ahrs2_encode(roll, pitch, yaw, alt, round(lat * 1e7), round(lon * 1e7))
+
+    def _msg_rc_channels(self, t_s: float) -> MavMessage | None:
+        """RC_CHANNELS: the pilot's channels with any override (not sent without an RC receiver)."""
+        if not self._rc_present():
+            return None
+        values = [self.rc_us(c, t_s) for c in range(1, len(self._rc_us) + 1)]
+        return self._enc.rc_channels_encode(self._boot_ms(t_s), RC_CHANNELS_RECEIVED, *values, 255)
 
     def _msg_autopilot_version(self, t_s: float) -> MavMessage:
         """AUTOPILOT_VERSION with the flavour's capabilities and version."""

@@ -25,7 +25,10 @@ signal alive; Position, Hold and Return modes hold level at the heading of entry
 0 (no position loop, Return does not fly home); Stabilized/Manual/Acro hold level with centred
 sticks at MPC_THR_HOVER; Takeoff and Mission are refused; force-arming over MAVLink runs the
 checks like PX4 does for external commands, which are only "attitude estimate settled
-(``ekf_settle_s`` after boot)" and "the current mode can run"; REQUEST_DATA_STREAM is ignored.
+(``ekf_settle_s`` after boot)" and "the current mode can run"; REQUEST_DATA_STREAM is ignored;
+RC_CHANNELS goes out only at a requested interval (whether PX4's onboard instance streams it by
+default is not emulated) and not at all without ``rc_available``; RC_CHANNELS_OVERRIDE is taken
+as ArduPilot takes it (3 s timeout), where PX4 makes it an RC input of its own.
 """
 
 from __future__ import annotations
@@ -204,6 +207,7 @@ _STREAMABLE = frozenset(
         _F.MAVLINK_MSG_ID_SCALED_IMU,
         _F.MAVLINK_MSG_ID_SCALED_PRESSURE,
         _F.MAVLINK_MSG_ID_HIL_STATE_QUATERNION,
+        _F.MAVLINK_MSG_ID_RC_CHANNELS,
     }
 )
 _IMU_RATE_HZ = 200.0  # IMU_INTEG_RATE: sensor_combined and the attitude estimate update at this rate
@@ -456,6 +460,10 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
             self._system_status(),
             3,
         )
+
+    def _rc_present(self) -> bool:
+        """The pilot's transmitter, when ``rc_available`` models one."""
+        return self._rc_available
 
     def _system_status(self) -> int:
         """STANDBY disarmed, ACTIVE armed, CRITICAL armed in a failsafe."""

@@ -9,6 +9,11 @@ default) ArduCopter divides the throttle by cos(tilt) itself: ``angle_boost_enab
 so the companion's thrust model (``ThrustModel.autopilot_tilt_compensation``) does not do it
 twice; the adapter sends ``thrust_norm`` unchanged. After GUID_TIMEOUT (3 s by default) without
 a target ArduCopter levels and holds its climb rate at 0, so setpoints must keep streaming.
+ArduCopter obeys SET_ATTITUDE_TARGET in GUIDED too: a GUIDED the pilot or a GCS selected is taken
+over like GUIDED_NOGPS (``engage(..., request_mode=False)``); the adapter itself asks for
+GUIDED_NOGPS, which needs no position. Leaving both, or disarming, disengages at the next HEARTBEAT
+(ArduCopter sends it at 1 Hz), except in the ``ENGAGE_CONFIRM_S`` after the adapter's own mode
+request, while the HEARTBEAT may still show the mode before it.
 
 The adapter does not own the link unless ``owns_link`` is set; the link's own tasks (heartbeat,
 TIMESYNC, streams) run while it is open.
@@ -86,6 +91,7 @@ class ArduCopterMode(enum.IntEnum):
 
 
 HOLD_MODES = {HoldMode.ALTITUDE_HOLD: ArduCopterMode.ALT_HOLD, HoldMode.LAND: ArduCopterMode.LAND}
+CONTROL_MODES = frozenset({ArduCopterMode.GUIDED_NOGPS, ArduCopterMode.GUIDED})  # obey attitude targets
 
 
 @dataclass(frozen=True)
@@ -140,6 +146,11 @@ class ArduPilotAdapter:
 
     # ------------------------------------------------------------------ the contract
 
+    @property
+    def mode_needs_setpoints_first(self) -> bool:
+        """ArduCopter enters GUIDED_NOGPS without setpoints (it holds level, climb rate 0, until one)."""
+        return False
+
     async def connect(self, timeout_s: float) -> None:
         """Wait for an ArduCopter HEARTBEAT, read GUID_OPTIONS and ATC_ANGLE_BOOST, wait for TIMESYNC."""
         deadline = self._clock() + timeout_s
@@ -165,20 +176,26 @@ class ArduPilotAdapter:
                 raise AutopilotError(f"no TIMESYNC answer from the autopilot within {timeout_s:g} s")
             await asyncio.sleep(0.02)
 
-    async def engage(self, first: AttitudeSetpoint, timeout_s: float) -> None:
-        """Check GUID_OPTIONS bit 3 (set it if allowed), send ``first``, switch to GUIDED_NOGPS (acked)."""
+    async def engage(self, first: AttitudeSetpoint, timeout_s: float, *, request_mode: bool = True) -> None:
+        """Check GUID_OPTIONS bit 3 (set it if allowed), send ``first``, switch to GUIDED_NOGPS (acked).
+
+        Without ``request_mode``: take over the GUIDED_NOGPS or GUIDED the pilot or a GCS selected.
+        """
         deadline = self._clock() + timeout_s
         state = self.state()
         if not state.connected:
             raise AutopilotError("cannot engage: no HEARTBEAT from the autopilot lately")
         if not state.armed:
             raise AutopilotError("cannot engage: the vehicle is not armed (the companion never arms it)")
+        if not request_mode and not state.in_control_mode:
+            raise AutopilotError(f"cannot take over: the autopilot is in {state.mode}, not GUIDED_NOGPS")
         setpoint_msg = self._setpoint_message(first)
         await self._ensure_thrust_is_throttle(deadline)
         self._link.send(setpoint_msg)
         self.setpoints_sent += 1
-        await self._set_mode(ArduCopterMode.GUIDED_NOGPS, self._left(deadline))
-        self._engaged, self._engage_confirmed = True, False
+        if request_mode:
+            await self._set_mode(ArduCopterMode.GUIDED_NOGPS, self._left(deadline))
+        self._engaged, self._engage_confirmed = True, not request_mode
         self._engaged_at_s = self._clock()
         self.disengage_reason = ""
         await self.send_setpoint(first)
@@ -205,7 +222,8 @@ class ArduPilotAdapter:
         if self._engaged and not self._engage_confirmed and now - self._engaged_at_s > ENGAGE_CONFIRM_S:
             self._disengage(f"HEARTBEAT still shows {mode} {ENGAGE_CONFIRM_S:g} s after GUIDED_NOGPS")
         engaged = self._engaged and connected and armed
-        return AutopilotState(now, connected, armed, mode, engaged, self._heartbeat_s)
+        in_control = connected and hb is not None and hb.custom_mode in CONTROL_MODES
+        return AutopilotState(now, connected, armed, mode, engaged, self._heartbeat_s, in_control)
 
     async def close(self) -> None:
         """Stop listening (and close the link when the adapter owns it); safe to call twice."""
@@ -373,7 +391,7 @@ class ArduPilotAdapter:
             if msg.autopilot != mav2.MAV_AUTOPILOT_ARDUPILOTMEGA:
                 return
             self._heartbeat, self._heartbeat_s = msg, self._clock()
-            in_guided = msg.custom_mode == ArduCopterMode.GUIDED_NOGPS
+            in_guided = msg.custom_mode in CONTROL_MODES
             if self._engaged and in_guided:
                 self._engage_confirmed = True
             elif self._engaged and self._engage_confirmed:

@@ -2,9 +2,10 @@
 
 The daemon talks to whichever autopilot the config names through this interface only: connect
 and wait for health, engage (take control in the autopilot's offboard/guided mode after streaming
-setpoints first where the autopilot needs that), send attitude + thrust setpoints, release
-control into a hold mode, and report what it knows of the autopilot's state. Every wait has a
-timeout and raises ``AutopilotError`` with a message for the operator.
+setpoints first where the autopilot needs that, or take over once the pilot or a GCS has selected
+that mode), send attitude + thrust setpoints, release control into a hold mode, and report what
+it knows of the autopilot's state. Every wait has a timeout and raises ``AutopilotError`` with a
+message for the operator.
 """
 
 from __future__ import annotations
@@ -38,17 +39,31 @@ class AutopilotState:
     mode: str  # the autopilot's own name for its mode, e.g. "OFFBOARD", "GUIDED_NOGPS"
     engaged: bool  # the companion's setpoints are being obeyed
     last_heartbeat_s: float | None
+    in_control_mode: bool = False  # in its companion mode (OFFBOARD, GUIDED_NOGPS), whoever chose it
 
 
 class AutopilotAdapter(Protocol):
     """One autopilot, as the daemon sees it."""
 
+    @property
+    def mode_needs_setpoints_first(self) -> bool:
+        """Whether the autopilot accepts its companion mode only while setpoints already stream.
+
+        PX4 takes OFFBOARD only after > 2 Hz of setpoints for about 1 s, so a companion waiting for
+        the pilot to select it must stream a hold first; ArduCopter enters GUIDED_NOGPS without.
+        """
+        ...
+
     async def connect(self, timeout_s: float) -> None:
         """Connect and wait until the autopilot is healthy enough to be engaged."""
         ...
 
-    async def engage(self, first: AttitudeSetpoint, timeout_s: float) -> None:
-        """Take control (offboard / guided) starting from ``first``; raise if refused."""
+    async def engage(self, first: AttitudeSetpoint, timeout_s: float, *, request_mode: bool = True) -> None:
+        """Take control starting from ``first``; raise if refused.
+
+        ``request_mode``: switch to the companion mode (offboard / guided) and wait for it; without,
+        take over a companion mode the pilot or a GCS has already selected (raise if it is not).
+        """
         ...
 
     async def send_setpoint(self, setpoint: AttitudeSetpoint) -> None:

@@ -8,7 +8,10 @@ a HEARTBEAT at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER, TIMESYNC requests at ``times
 (and answers the autopilot's own), and asks for each configured stream with
 MAV_CMD_SET_MESSAGE_INTERVAL, asking again while a stream does not arrive. Only frames from the
 configured autopilot system/component pass; others are counted and dropped, as are malformed
-frames and (with a signing key) unsigned or badly signed ones. The streams are decoded into
+frames and (with a signing key) unsigned or badly signed ones, with one exception: a COMMAND_LONG
+or COMMAND_INT addressed to the companion's own system and component (a GCS's, routed by the
+autopilot) goes to the ``on_command`` callbacks, to be answered with ``ack_command``. RC_CHANNELS
+can be requested like a stream (it carries no sample; ``subscribe`` sees it). The streams are decoded into
 ``ImuSample``/``BaroSample``/``AttitudeSample`` stamped on the companion's clock through TIMESYNC
 (samples arriving before the first TIMESYNC round trip are dropped and counted).
 
@@ -123,6 +126,7 @@ class StreamMessage(enum.IntEnum):
     ATTITUDE = mav2.MAVLINK_MSG_ID_ATTITUDE
     ATTITUDE_QUATERNION = mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
     HIGHRES_IMU = mav2.MAVLINK_MSG_ID_HIGHRES_IMU
+    RC_CHANNELS = mav2.MAVLINK_MSG_ID_RC_CHANNELS  # the pilot's switches (no sample is decoded)
 
 
 @dataclass(frozen=True)
@@ -185,6 +189,7 @@ class LinkStats:
     frames_unknown: int  # valid frames of message ids the dialect does not know
     frames_foreign: int  # from another system/component
     frames_bad_signature: int  # unsigned or badly signed while signing is on
+    commands_received: int  # COMMAND_LONG/INT addressed to the companion, from anyone
     frames_sent: int
     send_errors: int
     heartbeats_sent: int
@@ -300,6 +305,7 @@ class MavlinkLink:
         self._queue: asyncio.Queue[Sample] = asyncio.Queue(maxsize=sample_queue_size)
         self._sample_callbacks: list[Callable[[Sample], None]] = []
         self._msg_callbacks: list[Callable[[Msg], None]] = []
+        self._command_callbacks: list[Callable[[Msg], None]] = []
         self._waiters: list[tuple[Callable[[Msg], bool], asyncio.Future[Msg]]] = []
         self._conn: Any = None
         self._mav: Any = None
@@ -316,6 +322,7 @@ class MavlinkLink:
                 "unknown",
                 "foreign",
                 "bad_signature",
+                "commands",
                 "sent",
                 "send_errors",
                 "heartbeats",
@@ -448,6 +455,19 @@ class MavlinkLink:
             return
         self._n["sent"] += 1
 
+    def ack_command(self, command_msg: Msg, result: int, progress: int = 0, result_param2: int = 0) -> None:
+        """COMMAND_ACK of ``command_msg`` (from ``on_command``) to whoever sent it."""
+        self.send(
+            self.mav.command_ack_encode(
+                command_msg.command,
+                result,
+                progress,
+                result_param2,
+                command_msg.get_srcSystem(),
+                command_msg.get_srcComponent(),
+            )
+        )
+
     def command_long(self, command: int, *params: float, confirmation: int = 0) -> None:
         """Send a COMMAND_LONG to the autopilot (missing parameters 0)."""
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
@@ -510,6 +530,20 @@ class MavlinkLink:
 
         return unsubscribe
 
+    def on_command(self, callback: Callable[[Msg], None]) -> Callable[[], None]:
+        """Call ``callback`` with every COMMAND_LONG/COMMAND_INT addressed to this system and component.
+
+        From any sender (a GCS's command reaches the companion routed by the autopilot); broadcast
+        commands (target component 0) are not passed: the autopilot answers those.
+        """
+        self._command_callbacks.append(callback)
+
+        def unsubscribe() -> None:
+            if callback in self._command_callbacks:
+                self._command_callbacks.remove(callback)
+
+        return unsubscribe
+
     def on_sample(self, callback: Callable[[Sample], None]) -> Callable[[], None]:
         """Call ``callback`` with every decoded sample; returns the unsubscribe function."""
         self._sample_callbacks.append(callback)
@@ -543,6 +577,7 @@ class MavlinkLink:
             frames_unknown=n["unknown"],
             frames_foreign=n["foreign"],
             frames_bad_signature=n["bad_signature"],
+            commands_received=n["commands"],
             frames_sent=n["sent"],
             send_errors=n["send_errors"],
             heartbeats_sent=n["heartbeats"],
@@ -666,6 +701,18 @@ class MavlinkLink:
         self._n["received"] += 1
         if mtype.startswith("UNKNOWN_"):
             self._n["unknown"] += 1
+            return
+        if mtype in ("COMMAND_LONG", "COMMAND_INT") and (msg.target_system, msg.target_component) == (
+            self.source_system,
+            self.source_component,
+        ):
+            self._n["commands"] += 1
+            for callback in list(self._command_callbacks):
+                try:
+                    callback(msg)
+                except Exception:
+                    self._n["callback_errors"] += 1
+                    log.exception("command callback failed")
             return
         if (msg.get_srcSystem(), msg.get_srcComponent()) != (self.target_system, self.target_component):
             self._n["foreign"] += 1

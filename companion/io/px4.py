@@ -8,6 +8,13 @@ degrees (one more conversion, gimbal-lock prone), re-sends the last setpoint at 
 (so a stalled companion would keep PX4 in OFFBOARD on a stale setpoint and PX4's offboard-loss
 failsafe would never fire), and its ``stop()`` asks for AUTO.LOITER, which PX4 refuses without a
 position estimate (GPS-denied). Here the daemon's own stream is PX4's only proof of life.
+
+PX4 accepts OFFBOARD only after > 2 Hz of setpoints for about a second (the PX4 user guide,
+"Offboard Mode"), whoever asks for it: ``engage`` pre-streams for ``prestream_s`` before its own
+request, and a daemon waiting for the pilot to select OFFBOARD streams a hold itself
+(``mode_needs_setpoints_first``) and then takes over with ``engage(..., request_mode=False)``.
+Leaving OFFBOARD (the pilot, a GCS, a failsafe) or disarming disengages at the first HEARTBEAT
+that shows it; ``engage`` returns only once a HEARTBEAT shows OFFBOARD, so there is no window.
 """
 
 from __future__ import annotations
@@ -192,6 +199,11 @@ class Px4Adapter:
 
     # ------------------------------------------------------------------ the adapter contract
 
+    @property
+    def mode_needs_setpoints_first(self) -> bool:
+        """PX4 takes OFFBOARD only while setpoints stream (> 2 Hz for about 1 s)."""
+        return True
+
     async def connect(self, timeout_s: float) -> None:
         """Open ``url``, wait for PX4's heartbeat, then for attitude health and arming readiness."""
         if self._closed:
@@ -243,8 +255,11 @@ class Px4Adapter:
         await self._wait_until(self._healthy, deadline, "PX4 is not healthy")
         self.connect_time_s = timeout_s - (deadline - self._clock())
 
-    async def engage(self, first: AttitudeSetpoint, timeout_s: float) -> None:
-        """Stream ``first`` for ``prestream_s``, switch to OFFBOARD, and wait until PX4 shows it."""
+    async def engage(self, first: AttitudeSetpoint, timeout_s: float, *, request_mode: bool = True) -> None:
+        """Stream ``first`` for ``prestream_s``, switch to OFFBOARD, and wait until PX4 shows it.
+
+        Without ``request_mode``: take over the OFFBOARD the pilot or a GCS selected (raise if not in it).
+        """
         self._require_connected("engage")
         if self._mode is Px4Mode.OFFBOARD and self._engaged:
             await self.send_setpoint(first)
@@ -252,6 +267,13 @@ class Px4Adapter:
         if not self._armed:
             raise AutopilotError("PX4 is disarmed: the companion arms nothing; arm and take off first")
         _check_setpoint(first)
+        if not request_mode:
+            if self._mode is not Px4Mode.OFFBOARD:
+                raise AutopilotError(f"cannot take over: PX4 is in {self._mode.value}, not OFFBOARD")
+            await self.send_setpoint(first)
+            self._engaged = True
+            self.engage_time_s = 0.0
+            return
         self._last_setpoint = first
         t_start = self._clock()
         outcome = await self._command_while_streaming(
@@ -296,13 +318,15 @@ class Px4Adapter:
         now = self._clock()
         beat = self._last_heartbeat_s
         alive = self._connected and beat is not None and now - beat <= self._timeouts.heartbeat_s
+        offboard = alive and self._mode is Px4Mode.OFFBOARD
         return AutopilotState(
             t_s=now,
             connected=alive,
             armed=self._armed,
             mode=self._mode.value,
-            engaged=alive and self._engaged and self._mode is Px4Mode.OFFBOARD,
+            engaged=offboard and self._engaged and self._armed,
             last_heartbeat_s=beat,
+            in_control_mode=offboard,
         )
 
     async def close(self) -> None:
@@ -416,6 +440,8 @@ class Px4Adapter:
     def _on_heartbeat(self, fields: dict[str, Any]) -> None:
         self._mode = Px4Mode.from_custom_mode(int(fields["custom_mode"]))
         self._armed = bool(int(fields["base_mode"]) & MAV_MODE_FLAG_SAFETY_ARMED)
+        if self._engaged and (self._mode is not Px4Mode.OFFBOARD or not self._armed):
+            self._engaged = False  # taken back: a later OFFBOARD is not ours until engage() again
         self._last_heartbeat_s = self._clock()
         self._heartbeats += 1
 

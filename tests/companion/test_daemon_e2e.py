@@ -3,16 +3,21 @@
 Per flavour (PX4 through MAVSDK, ArduPilot through pymavlink): the daemon engages, follows the
 25 % ramp for over 30 s of real time, is stopped with SIGTERM, hands control back and exits 0; the
 vehicle never touches the ramp, settles near the lockstep flight of the same scenario (see below),
-the setpoints arrive at ≥ 30 Hz, and the log is complete and readable.
+the setpoints arrive at ≥ 30 Hz, and the log is complete and readable. Then engagement by ``mode``
+from a ground station (a pymavlink connection to the SITL, whose emulated ArduCopter routes
+between it and the daemon): the GCS selects GUIDED_NOGPS, the daemon takes over, and the GCS's
+ALT_HOLD mid-flight ends control at once.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -22,8 +27,10 @@ from pathlib import Path
 
 import pytest
 import yaml
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.record import log_info
+from companion.record import EventRecord, log_info, read_log
 from sitl.lockstep import fly
 from sitl.perception import PRE_ROLL_S, PipelineController
 from sitl.scenario import scenario_from_dict
@@ -63,10 +70,13 @@ class Rig:
     config: Path
     report: Path
     log: Path
+    sitl_port: int
 
 
 @contextmanager
-def sitl_running(tmp_path: Path, flavour: str, rest_s: float, **autopilot: object) -> Iterator[Rig]:
+def sitl_running(
+    tmp_path: Path, flavour: str, rest_s: float, trigger: str = "at_start", **autopilot: object
+) -> Iterator[Rig]:
     """The ramp scenario served in real time, and a companion config pointing at it."""
     udp_sitl, tcp_frames = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
     scenario = tmp_path / "ramp.yaml"
@@ -81,8 +91,8 @@ def sitl_running(tmp_path: Path, flavour: str, rest_s: float, **autopilot: objec
         cfg["autopilot"]["mavsdk_url"] = f"udpin://127.0.0.1:{mavsdk}"
         companion = f"127.0.0.1:{mavsdk}"
     cfg["autopilot"].update(autopilot)
-    cfg["engage"] = {"trigger": "at_start", "rest_s": rest_s}
-    rig = Rig(tmp_path / "companion.yaml", tmp_path / "sitl.json", tmp_path / "flight.mcap")
+    cfg["engage"] = {"trigger": trigger, "rest_s": rest_s}
+    rig = Rig(tmp_path / "companion.yaml", tmp_path / "sitl.json", tmp_path / "flight.mcap", udp_sitl)
     rig.config.write_text(yaml.safe_dump(cfg))
     sitl = subprocess.Popen(
         [
@@ -192,3 +202,107 @@ def test_that_engaging_without_guid_options_is_refused_clearly(tmp_path: Path) -
     assert "GUID_OPTIONS" in daemon.stderr and "Traceback" not in daemon.stderr
     r = json.loads(report.read_text())
     assert not [e for e in r["events"] if e.get("kind") == "mode_change"]  # never took control
+
+
+class Lines:
+    """A process's stderr, read line by line in a thread (the test waits for what the daemon says)."""
+
+    def __init__(self, proc: subprocess.Popen[str]) -> None:
+        assert proc.stderr is not None
+        self._stream, self.lines, self._lock = proc.stderr, [], threading.Lock()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        for line in self._stream:
+            with self._lock:
+                self.lines.append(line)
+
+    def wait_for(self, words: str, timeout_s: float) -> float:
+        """Wait until a line holds ``words``; the time it was seen."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                if any(words in line for line in self.lines):
+                    return time.monotonic()
+            time.sleep(0.02)
+        raise AssertionError(f"the daemon never said {words!r}: {''.join(self.lines)[-3000:]}")
+
+    def text(self) -> str:
+        self._thread.join(timeout=10.0)
+        return "".join(self.lines)
+
+
+def gcs_set_mode(gcs: mavutil.mavfile, mode: int) -> int:
+    """DO_SET_MODE from the GCS to the autopilot; the result of its COMMAND_ACK.
+
+    The SITL sends the GCS everything (the daemon's 300 Hz of streams too), faster than pymavlink
+    parses it: what queued up is dropped first, so that the answer is not behind seconds of it.
+    """
+    with contextlib.suppress(BlockingIOError):
+        while gcs.port.recv(65535):
+            pass
+    gcs.mav.command_long_send(
+        1, 1, mav2.MAV_CMD_DO_SET_MODE, 0, mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode, 0, 0, 0, 0, 0
+    )
+    ack = gcs.recv_match(type="COMMAND_ACK", condition="COMMAND_ACK.command==176", blocking=True, timeout=3.0)
+    assert ack is not None, "no COMMAND_ACK from the autopilot"
+    return int(ack.result)
+
+
+def test_that_a_gcs_engages_by_mode_and_its_mode_change_mid_flight_disengages_at_once(tmp_path: Path) -> None:
+    """ArduPilot, trigger ``mode``: nothing is sent until the GCS selects GUIDED_NOGPS; ALT_HOLD ends it."""
+    with sitl_running(tmp_path, "ardupilot", rest_s=2.0, trigger="mode") as rig:
+        gcs = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{rig.sitl_port}",
+            source_system=255,
+            source_component=190,
+            dialect="ardupilotmega",
+        )
+        daemon = subprocess.Popen(
+            daemon_command(rig), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        )
+        lines = Lines(daemon)
+        try:
+            gcs.mav.heartbeat_send(mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0, 0)  # a peer now
+            lines.wait_for("ready: trigger mode", 25.0)
+            time.sleep(1.0)  # ready, waiting: nothing goes out
+            t_select = time.monotonic()
+            assert gcs_set_mode(gcs, 20) == mav2.MAV_RESULT_ACCEPTED  # GUIDED_NOGPS
+            t_engaged = lines.wait_for("engaged: GUIDED_NOGPS selected", 3.0)
+            time.sleep(6.0)
+            t_mode = time.monotonic()
+            assert gcs_set_mode(gcs, 2) == mav2.MAV_RESULT_ACCEPTED  # ALT_HOLD
+            t_disengaged = lines.wait_for("disengaged: mode_taken", 3.0)
+            time.sleep(1.0)
+            daemon.send_signal(signal.SIGTERM)
+            daemon.wait(timeout=20.0)
+        finally:
+            if daemon.poll() is None:
+                daemon.kill()
+            gcs.close()
+        err = lines.text()
+    print(
+        f"engaged {t_engaged - t_select:.2f} s after GUIDED_NOGPS, disengaged {t_disengaged - t_mode:.2f} s "
+        "after ALT_HOLD (the autopilot's HEARTBEAT is 1 Hz)"
+    )
+    assert daemon.returncode == 0 and "Traceback" not in err, err[-3000:]
+    assert t_engaged - t_select < 2.0 and t_disengaged - t_mode < 2.0  # the next HEARTBEAT, no grace
+    assert "released" not in err  # the GCS has it: not fought, not handed back again
+    report = json.loads(rig.report.read_text())
+    assert not report["collided"]
+    modes = [(e["mode"], e["source"]) for e in report["events"] if e.get("kind") == "mode_change"]
+    assert modes == [("GUIDED_NOGPS", "gcs"), ("ALT_HOLD", "gcs")], modes  # the GCS's two, none by the daemon
+    setpoints, events = [], {}
+    for record in read_log(rig.log):
+        if record.topic == "/setpoint":
+            setpoints.append(record.log_time_ns * 1e-9)
+        elif isinstance(record.value, EventRecord):
+            events.setdefault(record.value.kind, record.log_time_ns * 1e-9)
+    assert {"ready", "engaged", "disengaged"} <= set(events), events
+    assert events["ready"] < setpoints[0]  # nothing before the GCS selected the mode
+    assert setpoints[0] >= events["engaged"] - 0.1 and setpoints[-1] <= events["disengaged"]
+    rate = len(setpoints) / (setpoints[-1] - setpoints[0])
+    assert rate >= 30.0 and setpoints[-1] - setpoints[0] > 5.0, rate
+    x0, x_final = scenario_dict("ardupilot")["initial"]["p_ned_m"][0], report["final_p_ned_m"][0]
+    assert x_final - x0 > 1.0  # it flew forward while engaged

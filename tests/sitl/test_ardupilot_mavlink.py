@@ -19,6 +19,9 @@ from sitl.interfaces import DemandKind, TruthState
 from sitl.mavlink_autopilot import ChangeSource, EventKind, PositionNoise, global_to_ned
 from sitl.udp_transport import UdpEndpoint
 from tests.sitl.mavlink_clients import (
+    HOVER as HOVER_TRUTH,
+)
+from tests.sitl.mavlink_clients import (
     YAW0,
     Client,
     RealTimeDriver,
@@ -321,6 +324,78 @@ def test_that_parameters_answer_by_name_and_index_and_list() -> None:
     )
     with pytest.raises(ConfigError, match="GUID_OPTONS"):
         ArduPilotCopter(params={"GUID_OPTONS": 8})
+
+
+def rc_values(msgs: list[Any]) -> list[int]:
+    """Channels 1–18 of the one RC_CHANNELS among ``msgs``."""
+    (rc,) = [m for m in msgs if m.get_type() == "RC_CHANNELS"]
+    assert rc.chancount == 16
+    return [getattr(rc, f"chan{i}_raw") for i in range(1, 19)]
+
+
+def test_that_rc_channels_carry_the_pilots_switches_in_their_group_or_at_an_interval() -> None:
+    ap = ArduPilotCopter(boot_t_s=-5.0)
+    client = Client()
+    assert "RC_CHANNELS" not in counts_over(ap, client, 0.0, 1.0, 0.01)  # not without a request
+    ap.receive(request_stream(client, mav2.MAV_DATA_STREAM_RC_CHANNELS, 5), 1.0)
+    assert counts_over(ap, client, 1.0, 2.0, 0.01)["RC_CHANNELS"] == 5
+    ap.receive(client.command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, 65, 1e5), 2.0)
+    assert counts_over(ap, client, 2.0, 3.0, 0.01)["RC_CHANNELS"] == 10
+    ap.pilot_set_rc(7, 1900, 3.0)
+    values = rc_values(step(ap, client, 3.1))
+    assert values[:4] == [1500] * 4 and values[6] == 1900 and values[4] == 1000 and values[16:] == [65535] * 2
+    with pytest.raises(ConfigError, match="channel"):
+        ap.pilot_set_rc(19, 1500, 3.1)
+    with pytest.raises(ConfigError, match="pwm_us"):
+        ap.pilot_set_rc(7, 3000, 3.1)
+
+
+def test_that_a_gcs_rc_override_holds_for_rc_override_time_and_is_released_by_0() -> None:
+    ap = ArduPilotCopter(boot_t_s=-5.0)
+    gcs = Client()  # system 255: ArduPilot's MAV_GCS_SYSID
+    ap.receive(gcs.command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, 65, 1e5), 0.0)
+    ignore = [65535] * 8 + [0] * 10
+    override = list(ignore)
+    override[6], override[9] = 1950, 1200  # channels 7 and 10
+    ap.receive(gcs.frame(gcs.enc.rc_channels_override_encode(1, 1, *override)), 0.0)
+    values = rc_values(step(ap, gcs, 0.1))
+    assert values[6] == 1950 and values[9] == 1200 and values[7] == 1000
+    assert rc_values(step(ap, gcs, 2.9))[6] == 1950
+    assert rc_values(step(ap, gcs, 3.2))[6] == 1000  # RC_OVERRIDE_TIME = 3 s without a refresh
+    ap.receive(gcs.frame(gcs.enc.rc_channels_override_encode(1, 1, *override)), 3.2)
+    release = list(ignore)
+    release[6] = 0
+    ap.receive(gcs.frame(gcs.enc.rc_channels_override_encode(1, 1, *release)), 3.25)
+    values = rc_values(step(ap, gcs, 3.31))
+    assert values[6] == 1000 and values[9] == 1200  # 7 released, 10 still overridden
+    other = mav2.MAVLink(None, srcSystem=42, srcComponent=1)
+    frame = bytes(other.rc_channels_override_encode(1, 1, *override[:6], 1111, *override[7:]).pack(other))
+    ap.receive(frame, 3.3)
+    assert rc_values(step(ap, gcs, 3.45))[6] == 1000  # only the GCS's system overrides
+
+
+def test_that_frames_for_the_companion_are_forwarded_not_answered_and_its_replies_go_back() -> None:
+    """Routing on the one link: the GCS's command to component 191 and the companion's ack and text."""
+    ap = ArduPilotCopter(boot_t_s=-5.0)
+    gcs = Client()
+    companion = mav2.MAVLink(None, srcSystem=1, srcComponent=191)
+    step(ap, gcs, 0.0)
+    to_companion = gcs.frame(gcs.enc.command_long_encode(1, 191, 92, 0, 1, 0, 0, 0, 0, 0, 0))
+    ap.receive(to_companion, 0.1)
+    out = ap.outgoing(0.1, HOVER_TRUTH)
+    assert to_companion in out  # the very frame, source 255/190 kept
+    assert not [m for m in gcs.decode(out) if m.get_type() == "COMMAND_ACK"]  # not the autopilot's to ack
+    ack = bytes(companion.command_ack_encode(92, 0, 0, 0, 255, 190).pack(companion))
+    text = bytes(companion.statustext_encode(4, b"companion engaged").pack(companion))
+    beat = bytes(companion.heartbeat_encode(18, 8, 0, 0, 4).pack(companion))
+    for frame in (ack, text, beat):
+        ap.receive(frame, 0.2)
+    out = ap.outgoing(0.2, HOVER_TRUTH)
+    assert ack in out and text in out and beat not in out  # broadcasts of other components stay
+    assert ap.stats.frames_forwarded == 3
+    ap.receive(gcs.command(mav2.MAV_CMD_DO_SET_MODE, CUSTOM, float(CopterMode.GUIDED_NOGPS)), 0.3)
+    assert acks(step(ap, gcs, 0.3), mav2.MAV_CMD_DO_SET_MODE) == [mav2.MAV_RESULT_ACCEPTED]  # ours: handled
+    assert ap.mode is CopterMode.GUIDED_NOGPS and ap.events[-1].source is ChangeSource.GCS
 
 
 # --------------------------------------------------------------------------- real time over UDP

@@ -267,6 +267,19 @@ def test_that_the_pilot_takes_the_mode_back_and_modes_needing_position_are_refus
     assert status.onboard_control_sensors_health & mav2.MAV_SYS_STATUS_PREARM_CHECK
 
 
+def test_that_rc_channels_go_out_only_on_request_and_only_with_an_rc_receiver() -> None:
+    ap, client = armed_px4()
+    assert not [m for m in step(ap, client, 1.0) if m.get_type() == "RC_CHANNELS"]
+    ap.receive(client.command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, 65, 2e5), 1.0)
+    assert acks(step(ap, client, 1.0), mav2.MAV_CMD_SET_MESSAGE_INTERVAL) == [mav2.MAV_RESULT_ACCEPTED]
+    ap.pilot_set_rc(8, 1800, 1.0)
+    (rc,) = [m for m in step(ap, client, 1.2) if m.get_type() == "RC_CHANNELS"]
+    assert rc.chan8_raw == 1800 and rc.chan1_raw == 1500
+    no_rc = Px4Autopilot(boot_t_s=-10.0, rc_available=False)
+    no_rc.receive(client.command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, 65, 2e5), 1.0)
+    assert not [m for t in (1.0, 1.2, 1.4) for m in step(no_rc, client, t) if m.get_type() == "RC_CHANNELS"]
+
+
 def test_that_malformed_bytes_are_dropped_and_counted_never_raised() -> None:
     ap, client = armed_px4()
     rng = np.random.default_rng(7)

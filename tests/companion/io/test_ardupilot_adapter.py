@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.control.setpoint import AttitudeSetpoint
 from companion.geometry import euler_to_quat
@@ -17,6 +19,8 @@ from companion.io.ardupilot import ArduPilotAdapter, ArduPilotConfig
 from companion.io.autopilot import AutopilotError, HoldMode
 from companion.io.mavlink_link import MavlinkLink
 from sitl.ardupilot import ArduPilotCopter, CopterMode
+from sitl.interfaces import DemandKind
+from sitl.mavlink_autopilot import ChangeSource, EventKind
 from sitl.px4 import Px4Autopilot, Px4Mode
 from sitl.udp_transport import UdpEndpoint
 from tests.companion.io.test_mavlink_link import finish_sitl, run, start_sitl
@@ -154,3 +158,65 @@ def test_that_connect_times_out_with_a_clear_message_when_nobody_answers() -> No
                 await ArduPilotAdapter(link).connect(timeout_s=0.5)
 
     run(body())
+
+
+def test_that_a_guided_nogps_the_pilot_selected_is_taken_over_without_a_mode_request() -> None:
+    ap = ArduPilotCopter(boot_t_s=0.0, mode=CopterMode.ALT_HOLD, armed=True, params={"GUID_OPTIONS": 8})
+
+    async def body(link: MavlinkLink, driver: RealTimeDriver) -> None:
+        adapter = ArduPilotAdapter(link)
+        await adapter.connect(timeout_s=3.0)
+        assert not adapter.state().in_control_mode
+        with pytest.raises(AutopilotError, match="cannot take over: the autopilot is in ALT_HOLD"):
+            await adapter.engage(LEVEL, timeout_s=2.0, request_mode=False)
+        with driver.lock:
+            assert ap.pilot_set_mode(CopterMode.GUIDED_NOGPS, driver.now())
+        await link.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == 20, 2.5)
+        assert adapter.state().in_control_mode and not adapter.state().engaged
+        await adapter.engage(LEVEL, timeout_s=2.0, request_mode=False)
+        assert adapter.state().engaged
+        await asyncio.sleep(0.1)
+        assert driver.demand().kind is DemandKind.ATTITUDE_THROTTLE  # obeyed
+        with driver.lock:
+            assert ap.pilot_set_mode(CopterMode.ALT_HOLD, driver.now())
+        await link.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == 2, 2.5)
+        state = adapter.state()
+        assert not state.engaged and not state.in_control_mode and "ALT_HOLD" in adapter.disengage_reason
+        await adapter.close()
+
+    in_process(ap, body)
+    modes = [(e.mode, e.source) for e in ap.events if e.kind is EventKind.MODE_CHANGE]
+    assert modes == [("GUIDED_NOGPS", ChangeSource.PILOT), ("ALT_HOLD", ChangeSource.PILOT)]  # none by us
+
+
+def test_that_a_gcs_command_reaches_the_companion_through_the_autopilot_and_its_ack_comes_back() -> None:
+    """The emulator routes on its one link: GCS → autopilot → companion's ``on_command``, and back."""
+    ap = ArduPilotCopter(boot_t_s=0.0, mode=CopterMode.ALT_HOLD, armed=True)
+
+    async def body(link: MavlinkLink, driver: RealTimeDriver) -> None:
+        got: list[object] = []
+        link.on_command(lambda m: (got.append(m), link.ack_command(m, mav2.MAV_RESULT_ACCEPTED)))
+        await ArduPilotAdapter(link).connect(timeout_s=3.0)
+        sitl_port = driver.endpoint.local_address[1]
+        gcs = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{sitl_port}", source_system=255, source_component=190, dialect="ardupilotmega"
+        )
+        try:
+            gcs.mav.heartbeat_send(mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            await asyncio.sleep(0.1)
+            gcs.mav.command_long_send(1, 191, mav2.MAV_CMD_NAV_GUIDED_ENABLE, 0, 1, 0, 0, 0, 0, 0, 0)
+            ack = await asyncio.to_thread(
+                gcs.recv_match,
+                type="COMMAND_ACK",
+                blocking=True,
+                timeout=3.0,
+                condition="COMMAND_ACK.command==92",
+            )
+        finally:
+            gcs.close()
+        assert len(got) == 1 and got[0].param1 == 1.0  # type: ignore[attr-defined]
+        assert ack is not None and ack.result == mav2.MAV_RESULT_ACCEPTED and ack.get_srcComponent() == 191
+        assert ack.target_system == 255 and ack.target_component == 190
+        assert link.stats.commands_received == 1
+
+    in_process(ap, body)

@@ -19,7 +19,7 @@ from companion.io.autopilot import AutopilotAdapter, AutopilotError, HoldMode
 from companion.io.px4 import Px4Adapter, Px4Mode
 from sitl.interfaces import DemandKind
 from sitl.lockstep import flight_controller_params
-from sitl.mavlink_autopilot import EventKind
+from sitl.mavlink_autopilot import ChangeSource, EventKind
 from sitl.px4 import Px4Autopilot
 from sitl.px4 import Px4Mode as SitlMode
 from sitl.scenario import load_scenario
@@ -261,3 +261,50 @@ def test_that_bad_setpoints_are_refused_before_they_reach_px4() -> None:
 )
 def test_that_heartbeat_custom_modes_decode_to_px4_modes(custom_mode: int, mode: Px4Mode) -> None:
     assert Px4Mode.from_custom_mode(custom_mode) is mode
+
+
+def test_that_an_offboard_the_pilot_selects_after_our_prestream_is_taken_over_and_lost_to_the_pilot() -> None:
+    """Mode trigger: stream a hold (PX4 refuses OFFBOARD before), the pilot selects it, take over."""
+    port = free_udp_port()
+    ap = Px4Autopilot(boot_t_s=-10.0, mode=SitlMode.ALTCTL, armed=True)
+    driver = RealTimeDriver(ap, UdpEndpoint(remote=("127.0.0.1", port)))
+    hold = level(0.3, 0.5)
+
+    async def fly() -> None:
+        async with Px4Adapter(f"udpin://127.0.0.1:{port}") as adapter:
+            await adapter.connect(timeout_s=5.0)
+            assert adapter.mode_needs_setpoints_first
+            with driver.lock:
+                assert not ap.pilot_set_mode(SitlMode.OFFBOARD, driver.now())  # nothing streams yet
+            with pytest.raises(AutopilotError, match="cannot take over: PX4 is in ALTCTL"):
+                await adapter.engage(hold, timeout_s=2.0, request_mode=False)
+            await stream(adapter, hold, 1.2)  # the daemon's hold while it waits
+            with driver.lock:
+                assert ap.pilot_set_mode(SitlMode.OFFBOARD, driver.now())
+            async with asyncio.timeout(2.5):
+                while not adapter.state().in_control_mode:
+                    await stream(adapter, hold, 0.05)
+            assert not adapter.state().engaged  # selected, not yet ours
+            await adapter.engage(level(0.3, 0.42), timeout_s=2.0, request_mode=False)
+            assert adapter.state().engaged
+            await stream(adapter, level(0.3, 0.42), 0.3)
+            assert driver.demand().throttle == pytest.approx(0.42, abs=1e-6)
+            with driver.lock:
+                assert ap.pilot_set_mode(SitlMode.ALTCTL, driver.now())
+            async with asyncio.timeout(2.5):
+                while adapter.state().engaged:
+                    await stream(adapter, level(0.3, 0.42), 0.05)
+            with driver.lock:  # still streaming: the pilot may select OFFBOARD again ...
+                assert ap.pilot_set_mode(SitlMode.OFFBOARD, driver.now())
+            async with asyncio.timeout(2.5):
+                while not adapter.state().in_control_mode:
+                    await stream(adapter, hold, 0.05)
+            assert not adapter.state().engaged  # ... but it is not ours until engage() again
+
+    try:
+        asyncio.run(asyncio.wait_for(fly(), timeout=20.0))
+        with driver.lock:
+            events = [(e.kind, e.mode, e.source) for e in ap.events]
+    finally:
+        driver.stop()
+    assert not [e for e in events if e[0] is EventKind.MODE_CHANGE and e[2] is not ChangeSource.PILOT]
