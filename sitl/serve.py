@@ -184,6 +184,7 @@ class RealTimeSitl:
             "link": {"sent_to": list(self.endpoint.peer) if self.endpoint.peer else None},
             "events": self.stats.events + [e.as_dict() for e in self.autopilot.events],
             "trajectory": self.stats.trajectory,
+            "t0_wall_s": self.t0_wall,  # the wall-clock instant of t = 0: events' t_s minus it is sim time
         }
 
 

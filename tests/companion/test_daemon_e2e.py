@@ -53,14 +53,30 @@ def scenario_dict(flavour: str) -> dict:
     return d
 
 
+SETTLED_WINDOW_S = 5.0  # the settled clearance: its mean over the last 5 s of terrain following
+
+
 @cache
-def lockstep_final_d(flavour: str) -> float:
+def lockstep_settled_clearance(flavour: str) -> float:
+    """The lockstep flight's mean clearance over its last ``SETTLED_WINDOW_S`` (it follows to the end)."""
     d = scenario_dict(flavour)
     d["duration_s"] = FLIGHT_S - 5.0
-    r = fly(
-        scenario_from_dict(d), PipelineController, render=True, sensors=True, pre_roll_s=PRE_ROLL_S
-    ).report
-    return float(r["final_d_m"])
+    log = fly(scenario_from_dict(d), PipelineController, render=True, sensors=True, pre_roll_s=PRE_ROLL_S).log
+    t_end = log.t_s[-1]
+    window = [c for t, c in zip(log.t_s, log.clearance_m, strict=True) if t > t_end - SETTLED_WINDOW_S]
+    return sum(window) / len(window)
+
+
+def settled_clearance(report: dict, hold_mode: str) -> float:
+    """The served flight's mean clearance over the ``SETTLED_WINDOW_S`` before control was handed back.
+
+    After the hand-back the autopilot's hold mode levels off while the vehicle coasts on up the
+    ramp, so the clearance at the end of the run is not the terrain follower's.
+    """
+    t_back = max(e["t_s"] for e in report["events"] if e.get("mode") == hold_mode) - report["t0_wall_s"]
+    window = [p[4] for p in report["trajectory"] if t_back - SETTLED_WINDOW_S <= p[0] < t_back]
+    assert len(window) >= 0.8 * 5.0 * SETTLED_WINDOW_S, len(window)  # the trajectory is at 5 Hz
+    return sum(window) / len(window)
 
 
 @dataclass(frozen=True)
@@ -155,14 +171,9 @@ def test_that_the_daemon_follows_the_ramp_and_hands_back(
     assert not [e for e in report["events"] if e.get("kind") == "failsafe"], report["events"]
     x_final = report["final_p_ned_m"][0]
     assert x_final > 6.0 + 0.3 * 25.0  # over 25 s on the ramp (it starts at x = 6 m)
-    expected = lockstep_final_d(flavour)
-    # issue 5 asks 5 %; measured here: ArduPilot +3.9 %, PX4 −6.6 % (real-time scheduling on a
-    # shared 2-core machine moves it by a few %): the suite checks 10 % so that CI is not flaky,
-    # and the figures are reported against the 5 % target
-    assert abs(report["final_clearance_m"] - expected) <= 0.10 * expected, (
-        report["final_clearance_m"],
-        expected,
-    )
+    expected = lockstep_settled_clearance(flavour)
+    settled = settled_clearance(report, hold_mode)
+    assert abs(settled - expected) <= 0.05 * expected, (settled, expected)
     info = log_info(str(flight_log))
     assert info.complete
     rates = {c.topic: c.rate_hz for c in info.channels}
