@@ -1,16 +1,31 @@
-"""SITL speed: real-time factors of lockstep flights, oracle and with rendered cameras (one core)."""
+"""SITL speed: real-time factors of lockstep flights, oracle and with rendered cameras (one core).
+
+``python -m benchmarks.bench_sitl`` also prints where an oracle flight's time goes, in ms of wall
+time per simulated second: the plant (inner loop + vehicle + wind, 400 Hz, in chunks), the
+controller's updates (the law on exact flows, its ray cast included) and the rest (the runner's
+report and clearance checks, its loop).
+"""
 
 from __future__ import annotations
 
 import copy
+import math
+import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import yaml
 
-from sitl.lockstep import fly
-from sitl.scenario import scenario_from_dict
+from companion.control.setpoint import ThrustModel
+from companion.geometry import euler_to_quat
+from sitl.flight_controller import FlightController, FlightControllerParams
+from sitl.interfaces import ControlDemand, DemandKind
+from sitl.lockstep import ControllerOutput, Observation, OracleController, fly
+from sitl.scenario import Scenario, scenario_from_dict
+from sitl.vehicle import Vehicle, VehicleParams, VehicleState
+from sitl.wind import Wind, WindParams
+from sitl.world import World
 
 SCENARIO = Path(__file__).resolve().parent.parent / "configs" / "scenarios" / "exp-flat-floor.yaml"
 
@@ -40,6 +55,62 @@ def realtime_factor(duration_s: float, size: tuple[int, int] | None, runs: int) 
     return float(np.median(factors))
 
 
+def plant_us_per_step(chunk: int, steps: int = 40_000) -> float:
+    """Wall µs per 400 Hz plant step (inner loop + vehicle + wind) advanced ``chunk`` steps a call."""
+    vp = VehicleParams()
+    vehicle = Vehicle(vp, VehicleState.hovering(vp, (0.0, 0.0, -10.0)))
+    fc = FlightController(FlightControllerParams.ardupilot(), vp, np.random.default_rng(0))
+    q = euler_to_quat(math.radians(3.0), math.radians(-8.0), math.radians(20.0))
+    fc.reset(ControlDemand(DemandKind.ATTITUDE_CLIMB_RATE, q_body_to_ned=q, climb_rate_m_s=0.3), vehicle)
+    wind = Wind(WindParams.isotropic((2.0, 1.0, 0.0), 0.8, 3.0), np.random.default_rng(1))
+    fc.advance(vehicle, wind, chunk)
+    t0 = time.perf_counter()
+    done = 0
+    while done < steps:
+        done += fc.advance(vehicle, wind, chunk)
+    return (time.perf_counter() - t0) / done * 1e6
+
+
+class _TimedOracle:
+    """The oracle controller, timing its updates."""
+
+    def __init__(self, scenario: Scenario, world: World, thrust_model: ThrustModel) -> None:
+        self.inner = OracleController(scenario, world, thrust_model)
+        self.spent_s = 0.0
+
+    def update(self, obs: Observation) -> ControllerOutput:
+        """The oracle's update, timed."""
+        t0 = time.perf_counter()
+        out = self.inner.update(obs)
+        self.spent_s += time.perf_counter() - t0
+        return out
+
+
+def breakdown_ms_per_sim_s(duration_s: float = 60.0) -> dict[str, float]:
+    """Wall ms per simulated second of an oracle flight: total, plant, controller, the rest."""
+    timed: list[_TimedOracle] = []
+
+    def make(scenario: Scenario, world: World, thrust_model: ThrustModel) -> _TimedOracle:
+        timed.append(_TimedOracle(scenario, world, thrust_model))
+        return timed[-1]
+
+    scenario = scenario_from_dict(_scenario(duration_s, None))
+    fly(scenario, make)  # warm-up (compiled kernels loaded)
+    t0 = time.perf_counter()
+    report = fly(scenario, make).report
+    wall = time.perf_counter() - t0
+    flown = report["duration_s"]
+    plant = plant_us_per_step(400) * 400.0 / 1e3
+    total = wall / flown * 1e3
+    controller = timed[-1].spent_s / flown * 1e3
+    return {
+        "total": total,
+        "plant": plant,
+        "controller": controller,
+        "rest": total - plant - controller,
+    }
+
+
 def run() -> dict[str, float]:
     """The SITL's real-time factors: oracle flight, and two cameras at 160×120 and 640×480, 25 Hz."""
     cv2.setNumThreads(1)
@@ -51,7 +122,12 @@ def run() -> dict[str, float]:
 
 
 def main() -> None:
-    """Print the factors."""
+    """Print the factors, the plant's cost per step and the oracle flight's breakdown."""
+    cv2.setNumThreads(1)
+    for chunk in (1, 16, 400):
+        print(f"plant, {chunk:3d} steps a call  {plant_us_per_step(chunk):8.2f} µs/step")
+    for key, value in breakdown_ms_per_sim_s().items():
+        print(f"oracle flight {key:10s} {value:8.2f} ms per simulated s")
     for key, value in run().items():
         print(f"{key:20s} {value:8.1f}×")
 

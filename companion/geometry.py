@@ -202,3 +202,70 @@ def angle_between(a: ArrayLike, b: ArrayLike) -> float:
     u = unit(a)
     v = unit(b)
     return float(np.arctan2(np.linalg.norm(np.cross(u, v)), np.dot(u, v)))
+
+
+# --- the same on float tuples, for the hot paths (numpy costs 1–5 µs a call on a 3-vector) ---------
+
+Float3 = tuple[float, float, float]
+Float4 = tuple[float, float, float, float]
+
+
+def float3(x: ArrayLike) -> Float3:
+    """``x`` as a tuple of three Python floats (a tuple passes through nearly free)."""
+    if isinstance(x, tuple):
+        a, b, c = x
+        return (float(a), float(b), float(c))
+    a, b, c = np.asarray(x, dtype=np.float64).tolist()
+    return (a, b, c)
+
+
+def dot3f(a: Float3, b: Float3) -> float:
+    """``⟨a, b⟩`` of two float 3-tuples."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def cross3f(a: Float3, b: Float3) -> Float3:
+    """``a × b`` of two float 3-tuples."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def norm3f(a: Float3) -> float:
+    """Euclidean norm of a float 3-tuple."""
+    return math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+
+
+def unit3f(a: Float3) -> Float3:
+    """``a/‖a‖`` of a float 3-tuple; a zero vector is refused, as by ``unit``."""
+    n = norm3f(a)
+    if n == 0.0:
+        raise ValueError("cannot normalise a zero vector")
+    return (a[0] / n, a[1] / n, a[2] / n)
+
+
+def reject3f(x: Float3, n: Float3) -> Float3:
+    """``π_n x = x − ⟨n, x⟩ n``: ``x`` without its component along the unit vector ``n``."""
+    k = dot3f(n, x)
+    return (x[0] - k * n[0], x[1] - k * n[1], x[2] - k * n[2])
+
+
+def quat_from_axes(x_axis: Float3, y_axis: Float3, z_axis: Float3) -> Float4:
+    """The unit quaternion (w ≥ 0) of the rotation whose columns are the three axes (Shepperd)."""
+    (m00, m10, m20), (m01, m11, m21), (m02, m12, m22) = x_axis, y_axis, z_axis
+    tr = m00 + m11 + m22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s)
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        q = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s)
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        q = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
+    w, x, y, z = q
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        n = -n
+    return (w / n, x / n, y / n, z / n)

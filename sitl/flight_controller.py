@@ -13,7 +13,9 @@ where the real ones read their EKF; the attitude error is one rotation vector (n
 tilt/heading priority, no PX4 yaw weight); ArduPilot's vertical position/acceleration cascade is
 folded into one velocity PI loop with a feed-forward from the believed hover throttle; no hover
 throttle learning (``MOT_HOVER_LEARN``), no battery sag, no motor mixing or saturation priority
-beyond clipping each axis. The hot path is plain floats and ``math`` (about 4–6 µs a step).
+beyond clipping each axis. The loop's state lives in a float64 array stepped by the numba kernels
+of ``sitl.plant_kernels``; ``FlightController.advance`` runs many steps of inner loop, wind and
+vehicle in one kernel call between the events that need Python.
 """
 
 from __future__ import annotations
@@ -25,14 +27,25 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from companion.errors import ConfigError
 from companion.geometry import GRAVITY_M_S2
+from sitl import plant_kernels as pk
 from sitl.interfaces import ControlDemand, DemandKind
-from sitl.vehicle import DEFAULT_DT_S, ZERO3, Float3, VehicleParams
+from sitl.vehicle import DEFAULT_DT_S, ZERO3, Float3, Vehicle, VehicleParams
+from sitl.wind import Wind
 
 _NOISE_BLOCK = 1024
 _DEG = math.pi / 180.0
+_KIND_CODE = {
+    DemandKind.MOTORS_OFF: pk.K_MOTORS_OFF,
+    DemandKind.ATTITUDE_THROTTLE: pk.K_ATTITUDE_THROTTLE,
+    DemandKind.ATTITUDE_CLIMB_RATE: pk.K_ATTITUDE_CLIMB_RATE,
+    DemandKind.LEVEL_HOLD: pk.K_LEVEL_HOLD,
+    DemandKind.LAND: pk.K_LAND,
+}
+_KIND_OF_CODE = {code: kind for kind, code in _KIND_CODE.items()}
 
 
 class Flavour(enum.Enum):
@@ -45,16 +58,26 @@ class Flavour(enum.Enum):
 class BodyState(Protocol):
     """What the inner loop reads of the vehicle each step (``sitl.vehicle.Vehicle`` has these)."""
 
-    t_s: float
-    qw: float
-    qx: float
-    qy: float
-    qz: float
-    wx: float
-    wy: float
-    wz: float
-    pd: float
-    vd: float
+    @property
+    def t_s(self) -> float: ...
+    @property
+    def qw(self) -> float: ...
+    @property
+    def qx(self) -> float: ...
+    @property
+    def qy(self) -> float: ...
+    @property
+    def qz(self) -> float: ...
+    @property
+    def wx(self) -> float: ...
+    @property
+    def wy(self) -> float: ...
+    @property
+    def wz(self) -> float: ...
+    @property
+    def pd(self) -> float: ...
+    @property
+    def vd(self) -> float: ...
 
 
 @dataclass(frozen=True)
@@ -279,52 +302,19 @@ def _alpha(cutoff_hz: float, dt_s: float) -> float:
     return dt_s / (dt_s + rc)
 
 
-def _sqrt_controller(error: float, p: float, accel_max: float, dt: float) -> float:
-    """ArduPilot's ``sqrt_controller``: linear ``p·error`` near zero, constant deceleration beyond."""
-    if accel_max <= 0.0:
-        rate = p * error
-    else:
-        linear = accel_max / (p * p)
-        if error > linear:
-            rate = math.sqrt(2.0 * accel_max * (error - 0.5 * linear))
-        elif error < -linear:
-            rate = -math.sqrt(2.0 * accel_max * (-error - 0.5 * linear))
-        else:
-            rate = p * error
-    lim = abs(error) / dt
-    return -lim if rate < -lim else (lim if rate > lim else rate)
-
-
-class _Axis:
-    """The mutable state and constants of one rate-PID axis."""
-
-    __slots__ = ("a_d", "a_e", "a_t", "d", "d_f", "dm", "err", "ff", "i", "imax", "integ", "p", "prev", "tgt")
-
-    def __init__(self, pid: RatePid, dt_s: float) -> None:
-        self.p, self.i, self.d, self.ff, self.imax = pid.p, pid.i, pid.d, pid.ff, pid.imax
-        self.a_t = _alpha(pid.target_filter_hz, dt_s)
-        self.a_e = _alpha(pid.error_filter_hz, dt_s)
-        self.a_d = _alpha(pid.d_filter_hz, dt_s)
-        self.dm = pid.d_on_measurement
-        self.reset()
-
-    def reset(self) -> None:
-        """Zero the filters and the integrator."""
-        self.tgt = self.err = self.d_f = self.prev = self.integ = 0.0
-
-    def update(self, target: float, measured: float, dt: float) -> float:
-        """One PID step; the normalised actuator demand (unclipped)."""
-        tgt = self.tgt + self.a_t * (target - self.tgt)
-        self.tgt = tgt
-        err = self.err + self.a_e * ((tgt - measured) - self.err)
-        self.err = err
-        src = -measured if self.dm else err
-        self.d_f += self.a_d * ((src - self.prev) / dt - self.d_f)
-        self.prev = src
-        integ = self.integ + self.i * err * dt
-        imax = self.imax
-        self.integ = -imax if integ < -imax else (imax if integ > imax else integ)
-        return self.p * err + self.integ + self.d * self.d_f + self.ff * tgt
+def _axis_params(pid: RatePid, dt_s: float) -> list[float]:
+    """One rate-PID axis as the kernel's constants (``plant_kernels.AP_*`` order)."""
+    return [
+        pid.p,
+        pid.i,
+        pid.d,
+        pid.ff,
+        pid.imax,
+        _alpha(pid.target_filter_hz, dt_s),
+        _alpha(pid.error_filter_hz, dt_s),
+        _alpha(pid.d_filter_hz, dt_s),
+        1.0 if pid.d_on_measurement else 0.0,
+    ]
 
 
 class FlightController:
@@ -338,7 +328,8 @@ class FlightController:
 
     It starts with the motors off; with ``initial_throttle`` it starts armed instead (a start in
     the air), holding the attitude it finds at its first step at that throttle until a demand
-    acts. ``reset`` starts it flying a given demand at once.
+    acts. ``reset`` starts it flying a given demand at once. ``advance`` flies the vehicle in the
+    wind for many steps at once, exactly as ``step`` + ``Vehicle.step`` + ``Wind.step`` would.
     """
 
     def __init__(
@@ -354,51 +345,44 @@ class FlightController:
         self.params = params
         self._rng = rng
         self._dt = dt_s
-        self._weight = vehicle.weight_n
-        self._max_tq = tuple(float(v) for v in vehicle.max_torque_frd_nm)
         curve = params.thrust_curve
-        self._e = curve.expo
-        self._thr_scale = vehicle.weight_n / curve.fraction(curve.true_hover_throttle)
-        self._hb = params.believed_hover_throttle
-        self._tc = params.input_tc_s
-        self._acc = tuple(float(v) for v in params.shaping_accel_max_rad_s2)
-        self._kp = tuple(float(v) for v in params.angle_p)
-        self._sqrt_p = params.angle_p_sqrt_limited
-        self._rmax = tuple(float(v) for v in params.rate_max_rad_s)
-        self._a_g = _alpha(params.gyro_filter_hz, dt_s)
-        self._axes = (
-            _Axis(params.rate_roll, dt_s),
-            _Axis(params.rate_pitch, dt_s),
-            _Axis(params.rate_yaw, dt_s),
-        )
-        self._boost = params.angle_boost
-        self._climb_boost = params.climb_tilt_compensation
-        self._noise_std = params.climb_rate_noise_std_m_s
-        self._climb_acc = params.climb_accel_max_m_s2
-        self._leash = params.climb_pos_error_max_m
-        self._climb_kpos = params.climb_pos_p_1_s
-        self._climb_kp = params.climb_p_1_s
-        self._climb_ki = params.climb_i_1_s2
-        self._noise: list[float] = []
-        self._noise_i = _NOISE_BLOCK
-        self._pending: collections.deque[tuple[float, ControlDemand]] = collections.deque()
-        # current demand
-        self.kind = DemandKind.MOTORS_OFF
-        self._qd = (1.0, 0.0, 0.0, 0.0)
-        self._throttle = 0.0
-        self._climb_cmd = 0.0
-        # shaped attitude target and its body rates
-        self._qt = (1.0, 0.0, 0.0, 0.0)
-        self._wt = [0.0, 0.0, 0.0]
-        self._gyro = [0.0, 0.0, 0.0]
-        # vertical loop
-        self._v_tgt = 0.0
-        self._z_tgt = 0.0  # NED down of the altitude target
-        self._climb_i = 0.0
-        self._throttle_out = 0.0
-        self._no_descent_s = 0.0
+        c = np.zeros(pk.FP_N)
+        c[pk.Q_DT] = dt_s
+        c[pk.Q_MAX_TQ : pk.Q_MAX_TQ + 3] = vehicle.max_torque_frd_nm
+        c[pk.Q_EXPO] = curve.expo
+        c[pk.Q_THR_SCALE] = vehicle.weight_n / curve.fraction(curve.true_hover_throttle)
+        c[pk.Q_HB] = params.believed_hover_throttle
+        c[pk.Q_TC] = params.input_tc_s
+        c[pk.Q_ACC : pk.Q_ACC + 3] = params.shaping_accel_max_rad_s2
+        c[pk.Q_KP : pk.Q_KP + 3] = params.angle_p
+        c[pk.Q_SQRT_P] = 1.0 if params.angle_p_sqrt_limited else 0.0
+        c[pk.Q_RMAX : pk.Q_RMAX + 3] = params.rate_max_rad_s
+        c[pk.Q_A_G] = _alpha(params.gyro_filter_hz, dt_s)
+        c[pk.Q_BOOST] = 1.0 if params.angle_boost else 0.0
+        c[pk.Q_CLIMB_BOOST] = 1.0 if params.climb_tilt_compensation else 0.0
+        c[pk.Q_NOISE_STD] = params.climb_rate_noise_std_m_s
+        c[pk.Q_CLIMB_ACC] = params.climb_accel_max_m_s2
+        c[pk.Q_LEASH] = params.climb_pos_error_max_m
+        c[pk.Q_CLIMB_KPOS] = params.climb_pos_p_1_s
+        c[pk.Q_CLIMB_KP] = params.climb_p_1_s
+        c[pk.Q_CLIMB_KI] = params.climb_i_1_s2
+        c[pk.Q_LAND_DETECT] = params.land_detect_s
+        for i, pid in enumerate((params.rate_roll, params.rate_pitch, params.rate_yaw)):
+            start = pk.Q_AXIS + i * pk.AXIS_PARAM_N
+            c[start : start + pk.AXIS_PARAM_N] = _axis_params(pid, dt_s)
+        self._p = c
+        s = np.zeros(pk.FS_N)
+        s[pk.F_KIND] = pk.K_MOTORS_OFF
+        s[pk.F_QD] = 1.0  # the demanded attitude and the target start level
+        s[pk.F_QT] = 1.0
+        s[pk.F_NOISE_I] = _NOISE_BLOCK  # used up: the first sample draws a block
+        self._s = s
+        self._noise = np.empty(0)
+        # (due time, demand as plant_kernels.D_* floats), in the order commanded
+        self._pending: collections.deque[tuple[float, NDArray[np.float64]]] = collections.deque()
+        self._no_demand = np.zeros(pk.DEMAND_N)  # the kernel's argument when none is queued
         self._start_throttle = initial_throttle
-        self.landed = False
+        self._body = np.zeros(pk.VS_N)  # the state of a body that is not a ``Vehicle``
 
     @property
     def dt_s(self) -> float:
@@ -406,18 +390,29 @@ class FlightController:
         return self._dt
 
     @property
+    def kind(self) -> DemandKind:
+        """The kind of the demand being flown (``MOTORS_OFF`` once disarmed)."""
+        return _KIND_OF_CODE[int(self._s[pk.F_KIND])]
+
+    @property
+    def landed(self) -> bool:
+        """Whether ``LAND`` has detected the touch-down and disarmed."""
+        return self._s.item(pk.F_LANDED) != 0.0
+
+    @property
     def throttle_out(self) -> float:
         """The normalised throttle sent to the motors at the last step (after boost, clipped)."""
-        return self._throttle_out
+        return self._s.item(pk.F_THROTTLE_OUT)
 
     @property
     def attitude_target(self) -> tuple[float, float, float, float]:
         """The shaped attitude target (w, x, y, z) the attitude P loop tracks."""
-        return self._qt
+        w, x, y, z = self._s[pk.F_QT : pk.F_QT + 4].tolist()
+        return (w, x, y, z)
 
     def command(self, demand: ControlDemand, t_s: float) -> None:
         """Queue ``demand``, received at ``t_s``; it acts after ``demand_delay_s``."""
-        self._pending.append((t_s + self.params.demand_delay_s, demand))
+        self._pending.append((t_s + self.params.demand_delay_s, self._demand_row(demand)))
 
     def reset(self, demand: ControlDemand, body: BodyState, throttle: float | None = None) -> None:
         """Start already flying ``demand`` (no delay) from the state ``body``, loops at rest.
@@ -431,59 +426,40 @@ class FlightController:
     def _start(self, demand: ControlDemand, body: BodyState, throttle: float | None) -> None:
         """Arm straight into ``demand`` with the motors at ``throttle`` (default the true hover)."""
         self._start_throttle = None
-        self.kind = DemandKind.MOTORS_OFF
-        self._throttle_out = self.params.thrust_curve.true_hover_throttle if throttle is None else throttle
-        self._apply(demand, body)
+        s = self._s
+        s[pk.F_KIND] = pk.K_MOTORS_OFF
+        s[pk.F_THROTTLE_OUT] = self.params.thrust_curve.true_hover_throttle if throttle is None else throttle
+        pk.apply_demand(s, self._p, self._demand_row(demand), self._body_state(body))
 
-    def _apply(self, demand: ControlDemand, body: BodyState) -> None:
-        """Make ``demand`` the current one (bumpless where the autopilots are)."""
+    def _demand_row(self, demand: ControlDemand) -> NDArray[np.float64]:
+        """``demand`` as the kernels queue it (``plant_kernels.D_*``): what it asks of each loop."""
         kind = demand.kind
-        was_off = self.kind is DemandKind.MOTORS_OFF
-        was_climb = self.kind in (DemandKind.ATTITUDE_CLIMB_RATE, DemandKind.LEVEL_HOLD, DemandKind.LAND)
+        q = (1.0, 0.0, 0.0, 0.0)
+        has_q = True
         if kind in (DemandKind.LEVEL_HOLD, DemandKind.LAND):
             h = 0.5 * demand.yaw_rad
-            self._qd = (math.cos(h), 0.0, 0.0, math.sin(h))
-        elif kind is not DemandKind.MOTORS_OFF:
-            w, x, y, z = (float(v) for v in demand.q_body_to_ned)
+            q = (math.cos(h), 0.0, 0.0, math.sin(h))
+        elif kind is DemandKind.MOTORS_OFF:
+            has_q = False
+        else:
+            w, x, y, z = np.asarray(demand.q_body_to_ned, dtype=np.float64).tolist()
             n = math.sqrt(w * w + x * x + y * y + z * z)
-            if n > 0.0 and math.isfinite(n):
-                self._qd = (w / n, x / n, y / n, z / n)
-        self._throttle = float(demand.throttle)
+            has_q = n > 0.0 and math.isfinite(n)
+            if has_q:
+                q = (w / n, x / n, y / n, z / n)
         if kind is DemandKind.LEVEL_HOLD:
-            self._climb_cmd = 0.0
+            climb = 0.0
         elif kind is DemandKind.LAND:
             rate = float(demand.climb_rate_m_s)
-            self._climb_cmd = rate if rate < 0.0 else -self.params.land_speed_m_s
+            climb = rate if rate < 0.0 else -self.params.land_speed_m_s
         else:
-            self._climb_cmd = float(demand.climb_rate_m_s)
-        is_climb = kind in (DemandKind.ATTITUDE_CLIMB_RATE, DemandKind.LEVEL_HOLD, DemandKind.LAND)
-        if is_climb and not was_climb:
-            # as ArduPilot's init_z_controller: start from the present throttle and climb rate
-            self._climb_i = self._throttle_out - self._hb
-            self._v_tgt = -body.vd
-            self._z_tgt = body.pd
-            self._no_descent_s = 0.0
-        if was_off and kind is not DemandKind.MOTORS_OFF:
-            # arming: the target starts at the present attitude, the loops from rest
-            self._qt = (body.qw, body.qx, body.qy, body.qz)
-            self._wt = [0.0, 0.0, 0.0]
-            for ax in self._axes:
-                ax.reset()
-            self.landed = False
-        self.kind = kind
+            climb = float(demand.climb_rate_m_s)
+        # in the order of D_KIND, D_Q (4), D_HAS_Q, D_THROTTLE, D_CLIMB_CMD
+        row = (_KIND_CODE[kind], *q, 1.0 if has_q else 0.0, float(demand.throttle), climb)
+        return np.array(row, dtype=np.float64)
 
-    def _noise_sample(self) -> float:
-        """One standard normal from the pre-drawn block."""
-        if self._noise_i >= _NOISE_BLOCK:
-            self._noise = self._rng.standard_normal(_NOISE_BLOCK).tolist()
-            self._noise_i = 0
-        n = self._noise[self._noise_i]
-        self._noise_i += 1
-        return n
-
-    def step(self, body: BodyState) -> tuple[float, Float3]:
-        """One inner-loop step on the state ``body``: the thrust (N) and body torque (N·m) to hold."""
-        dt = self._dt
+    def _begin_step(self, body: BodyState) -> None:
+        """A step's Python part, before its kernel: arm at the first step, apply due demands, draw noise."""
         if self._start_throttle is not None:
             hold = ControlDemand(
                 DemandKind.ATTITUDE_THROTTLE,
@@ -492,147 +468,88 @@ class FlightController:
             )
             self._start(hold, body, self._start_throttle)
         pending = self._pending
-        while pending and pending[0][0] <= body.t_s + 1e-9:
-            self._apply(pending.popleft()[1], body)
-        qw, qx, qy, qz = body.qw, body.qx, body.qy, body.qz
-        g = self._gyro
-        a_g = self._a_g
-        g[0] += a_g * (body.wx - g[0])
-        g[1] += a_g * (body.wy - g[1])
-        g[2] += a_g * (body.wz - g[2])
-        kind = self.kind
-        if kind is DemandKind.MOTORS_OFF:
-            self._qt = (qw, qx, qy, qz)
-            self._wt = [0.0, 0.0, 0.0]
-            for ax in self._axes:
-                ax.reset()
-            self._throttle_out = 0.0
-            return 0.0, ZERO3
+        s = self._s
+        if pending:
+            t = body.t_s
+            if pending[0][0] <= t + 1e-9:
+                b = self._body_state(body)
+                while pending and pending[0][0] <= t + 1e-9:
+                    pk.apply_demand(s, self._p, pending.popleft()[1], b)
+        if s[pk.F_NOISE_I] >= self._noise.shape[0] and pk.needs_noise(s, self._p):
+            self._noise = self._rng.standard_normal(_NOISE_BLOCK)
+            s[pk.F_NOISE_I] = 0.0
 
-        # --- input shaping: move the target toward the demand (ArduPilot input_quaternion)
-        dw, dx, dy, dz = self._qd
-        tw, tx, ty, tz = self._qt
-        wt = self._wt
-        tc = self._tc
-        if tc > 0.0:
-            # error rotation conj(target) ⊗ demand, as a rotation vector in the target frame
-            ew = tw * dw + tx * dx + ty * dy + tz * dz
-            ex = tw * dx - tx * dw - ty * dz + tz * dy
-            ey = tw * dy + tx * dz - ty * dw - tz * dx
-            ez = tw * dz - tx * dy + ty * dx - tz * dw
-            if ew < 0.0:
-                ew, ex, ey, ez = -ew, -ex, -ey, -ez
-            s = math.sqrt(ex * ex + ey * ey + ez * ez)
-            k = 2.0 * math.atan2(s, ew) / s if s > 1e-12 else 2.0
-            p_tc = 1.0 / tc
-            acc = self._acc
-            errors = (ex * k, ey * k, ez * k)
-            for i in (0, 1, 2):
-                a = acc[i]
-                desired = _sqrt_controller(errors[i], p_tc, a, dt)
-                if a > 0.0:
-                    lo = wt[i] - a * dt
-                    hi = wt[i] + a * dt
-                    desired = lo if desired < lo else (hi if desired > hi else desired)
-                wt[i] = desired
-            # integrate the target by its body rates (exact exponential)
-            ox, oy, oz = wt
-            rate = math.sqrt(ox * ox + oy * oy + oz * oz)
-            half = 0.5 * rate * dt
-            if half > 1e-12:
-                cw = math.cos(half)
-                sn = math.sin(half) / rate
-                rx, ry, rz = ox * sn, oy * sn, oz * sn
-                tw, tx, ty, tz = (
-                    tw * cw - tx * rx - ty * ry - tz * rz,
-                    tw * rx + tx * cw + ty * rz - tz * ry,
-                    tw * ry - tx * rz + ty * cw + tz * rx,
-                    tw * rz + tx * ry - ty * rx + tz * cw,
-                )
-                inv = 1.0 / math.sqrt(tw * tw + tx * tx + ty * ty + tz * tz)
-                tw, tx, ty, tz = tw * inv, tx * inv, ty * inv, tz * inv
-        else:
-            tw, tx, ty, tz = dw, dx, dy, dz
-        self._qt = (tw, tx, ty, tz)
+    def _body_state(self, body: BodyState) -> NDArray[np.float64]:
+        """``body`` as a vehicle state array (the vehicle's own, or a copy of what is read)."""
+        if isinstance(body, Vehicle):
+            return body._s
+        b = self._body
+        b[pk.V_T] = body.t_s
+        b[pk.V_QW : pk.V_QZ + 1] = (body.qw, body.qx, body.qy, body.qz)
+        b[pk.V_WX : pk.V_WZ + 1] = (body.wx, body.wy, body.wz)
+        b[pk.V_PD] = body.pd
+        b[pk.V_VD] = body.vd
+        return b
 
-        # --- attitude P: error conj(q) ⊗ target as a body rotation vector, plus feed-forward
-        ew = qw * tw + qx * tx + qy * ty + qz * tz
-        ex = qw * tx - qx * tw - qy * tz + qz * ty
-        ey = qw * ty + qx * tz - qy * tw - qz * tx
-        ez = qw * tz - qx * ty + qy * tx - qz * tw
-        if ew < 0.0:
-            ew, ex, ey, ez = -ew, -ex, -ey, -ez
-        s = math.sqrt(ex * ex + ey * ey + ez * ez)
-        k = 2.0 * math.atan2(s, ew) / s if s > 1e-12 else 2.0
-        kp = self._kp
-        rmax = self._rmax
-        axes = self._axes
-        max_tq = self._max_tq
-        torque = [0.0, 0.0, 0.0]
-        acc = self._acc
-        errors = (ex * k, ey * k, ez * k)
-        if self._sqrt_p and tc > 0.0:
-            # ArduPilot limits the correction's deceleration to half the shaping acceleration
-            rate_sp = [_sqrt_controller(errors[i], kp[i], 0.5 * acc[i], dt) + wt[i] for i in (0, 1, 2)]
-        else:
-            rate_sp = [kp[i] * errors[i] + wt[i] for i in (0, 1, 2)]
-        for i in (0, 1, 2):
-            r_sp = rate_sp[i]
-            lim = rmax[i]
-            if lim > 0.0:
-                r_sp = -lim if r_sp < -lim else (lim if r_sp > lim else r_sp)
-            u = axes[i].update(r_sp, g[i], dt)
-            u = -1.0 if u < -1.0 else (1.0 if u > 1.0 else u)
-            torque[i] = u * max_tq[i]
+    def step(self, body: BodyState) -> tuple[float, Float3]:
+        """One inner-loop step on the state ``body``: the thrust (N) and body torque (N·m) to hold."""
+        self._begin_step(body)
+        thrust, tx, ty, tz = pk.fc_step(self._s, self._p, self._body_state(body), self._noise)
+        return thrust, (tx, ty, tz)
 
-        # --- collective: throttle directly, or the vertical velocity loop
-        cos_tgt = 1.0 - 2.0 * (tx * tx + ty * ty)
-        cos_tgt = 0.1 if cos_tgt < 0.1 else cos_tgt
-        if kind is DemandKind.ATTITUDE_THROTTLE:
-            thr = self._throttle
-            if self._boost:
-                cos_act = 1.0 - 2.0 * (qx * qx + qy * qy)
-                inverted = min(max(10.0 * cos_act, 0.0), 1.0)
-                thr = thr * inverted / cos_tgt
-        else:
-            thr = self._climb_loop(body.pd, body.vd, cos_tgt, dt)
-        thr = 0.0 if thr < 0.0 else (1.0 if thr > 1.0 else thr)
-        self._throttle_out = thr
-        e_x = self._e
-        thrust = self._thr_scale * ((1.0 - e_x) * thr + e_x * thr * thr)
-        return thrust, (torque[0], torque[1], torque[2])
+    def advance(
+        self,
+        vehicle: Vehicle,
+        wind: Wind,
+        n_steps: int,
+        stop_before_s: float = math.inf,
+        stop_after_s: float = math.inf,
+        stop_beyond_m: float = math.inf,
+        origin_ned_m: Float3 = ZERO3,
+    ) -> int:
+        """Fly ``vehicle`` in ``wind`` for up to ``n_steps`` steps; the number of steps flown.
 
-    def _climb_loop(self, pd: float, vd: float, cos_tgt: float, dt: float) -> float:
-        """Altitude P → climb-rate PI with believed-hover feed-forward; also runs the land detector."""
-        v_meas = -vd
-        if self._noise_std > 0.0:
-            v_meas += self._noise_std * self._noise_sample()
-        cmd = self._climb_cmd
-        step = self._climb_acc * dt
-        dv = cmd - self._v_tgt
-        dv = -step if dv < -step else (step if dv > step else dv)
-        v_tgt = self._v_tgt + dv
-        self._v_tgt = v_tgt
-        # the altitude target moves with the shaped climb rate, kept within a leash of the vehicle
-        z_tgt = self._z_tgt - v_tgt * dt
-        leash = self._leash
-        z_tgt = pd - leash if z_tgt < pd - leash else (pd + leash if z_tgt > pd + leash else z_tgt)
-        self._z_tgt = z_tgt
-        err = v_tgt + self._climb_kpos * (pd - z_tgt) - v_meas
-        hb = self._hb
-        scale = hb / GRAVITY_M_S2  # throttle per m/s² as the autopilot believes
-        thr = hb + scale * (self._climb_kp * err + dv / dt) + self._climb_i
-        if self._climb_boost:
-            thr /= cos_tgt
-        # integrate unless saturated in the same direction (anti-windup)
-        if not ((thr >= 1.0 and err > 0.0) or (thr <= 0.0 and err < 0.0)):
-            self._climb_i += scale * self._climb_ki * err * dt
-        if self.kind is DemandKind.LAND:
-            if v_meas > 0.5 * cmd:  # not descending at half the asked rate
-                self._no_descent_s += dt
-                if self._no_descent_s >= self.params.land_detect_s:
-                    self.landed = True
-                    self.kind = DemandKind.MOTORS_OFF
-            else:
-                self._no_descent_s = 0.0
-        return thr
+        Each step is ``vehicle.step(*self.step(vehicle), wind.step())``, bit for bit, with the same
+        draws from the generators. At least one step is flown; it stops before a later step that
+        starts at ``t`` with ``t + 1e-9 ≥ stop_before_s`` (a caller's event due at that step), and
+        after a step that ends at ``t`` with ``t + 1e-12 ≥ stop_after_s`` or with the vehicle not
+        within ``stop_beyond_m`` of ``origin_ned_m`` (``plant_kernels.beyond``; also when the state
+        is not finite).
+        """
+        on, oe, od = (float(x) for x in origin_ned_m)
+        done = 0
+        while done < n_steps:
+            if done > 0 and vehicle.t_s + 1e-9 >= stop_before_s:
+                break
+            self._begin_step(vehicle)
+            wind.refill()
+            pending = self._pending
+            due, demand = pending[0] if pending else (math.inf, self._no_demand)
+            next_due = pending[1][0] if len(pending) > 1 else math.inf
+            k, ended, applied = pk.advance(
+                n_steps - done,
+                stop_before_s,
+                stop_after_s,
+                on,
+                oe,
+                od,
+                stop_beyond_m,
+                due,
+                demand,
+                next_due,
+                vehicle._s,
+                vehicle._buf,
+                vehicle._p,
+                self._s,
+                self._p,
+                self._noise,
+                wind._s,
+                wind._p,
+                wind._block,
+            )
+            if applied:
+                pending.popleft()
+            done += k
+            if ended:
+                break
+        return done

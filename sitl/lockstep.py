@@ -1,9 +1,12 @@
 """The lockstep runner: one process, simulated time, as fast as the CPU allows.
 
-Each physics step (400 Hz): wind → the emulated autopilot's inner loop → vehicle; at the
+Each physics step (400 Hz): the emulated autopilot's inner loop → wind → vehicle; at the
 controller's rate the controller gets an observation and returns an attitude setpoint, which the
-inner loop receives after its transport delay. The true clearance to the terrain is checked at
-every step; touching the terrain (within the vehicle's radius) ends the flight as a collision.
+inner loop receives after its transport delay. Without cameras or sensors (which sample the truth
+every step) the physics runs in chunks of steps between those events, in one compiled call each
+(``FlightController.advance``), the same steps bit for bit. The true clearance to the terrain is
+checked at every controller update and whenever the vehicle has moved 1 % of the last clearance;
+touching the terrain (within the vehicle's radius) ends the flight as a collision.
 
 In lockstep the setpoint reaches the inner loop directly as a ``ControlDemand`` with the thrust
 semantics the flavour gives it (PX4: normalized thrust; ArduPilot: throttle, as with
@@ -30,13 +33,14 @@ from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.geometry import E3, GRAVITY_M_S2, Vec3, euler_to_quat
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
+from sitl import plant_kernels as pk
 from sitl.camera_rig import CameraRig
 from sitl.flight_controller import FlightController, FlightControllerParams
 from sitl.interfaces import ControlDemand, DemandKind, TruthState
 from sitl.oracle import OracleFlow
 from sitl.scenario import AutopilotFlavour, Scenario
 from sitl.sensors import Barometer, BaroParams, Imu, ImuParams
-from sitl.vehicle import Vehicle, VehicleParams, VehicleState
+from sitl.vehicle import Float3, Vehicle, VehicleParams, VehicleState
 from sitl.wind import Wind, WindParams
 from sitl.world import World
 
@@ -66,6 +70,9 @@ class ControllerOutput:
     setpoint: AttitudeSetpoint
     pseudo_distance_m: float = float("nan")
     telemetry: dict[str, float] = field(default_factory=dict)
+    # the facet hit and range along each of ``aperture_axes`` from the update's true position, when
+    # the controller cast those rays anyway (the oracle): the runner's report reuses them
+    axis_hits: tuple[NDArray[np.intp], NDArray[np.float64]] | None = None
 
 
 class LockstepController(Protocol):
@@ -169,31 +176,39 @@ class OracleController:
         self.axes = aperture_axes(scenario)
         self.theta0 = [math.radians(a.theta0_deg) for a in c.apertures]
         self.apertures = [Aperture.around(a, t) for a, t in zip(self.axes, self.theta0, strict=True)]
-        self.oracle = OracleFlow(world, self.apertures)
+        # every cast also probes the aperture axes: the known-normal law's facet, and the report's
+        self.oracle = OracleFlow(world, self.apertures, probes_ned=self.axes)
         forward = np.array([math.cos(scenario.yaw_rad), math.sin(scenario.yaw_rad), 0.0])
         engage = LinearBaseline.engage if baseline else TerrainFollower.engage
         self.follower: TerrainFollower | LinearBaseline = engage(self.config, thrust_model, forward)
         self.rng = np.random.default_rng(scenario.seed + 1)
         self.last: LawOutput | None = None
         self._known: dict[int | None, tuple[Aperture, OracleFlow]] = {}
+        self._facet = world.facet_along(np.asarray(scenario.initial.p_ned_m, dtype=np.float64), self.axes[0])
 
-    def _known_normal_oracle(self, p: NDArray[np.float64]) -> tuple[Aperture, OracleFlow]:
-        facet = self.world.facet_along(p, self.axes[0])
+    def _known_normal_oracle(self, facet: int | None) -> tuple[Aperture, OracleFlow]:
+        """The aperture realigned on ``facet``'s true normal (the nominal one off the terrain)."""
         if facet not in self._known:
             eta = self.axes[0] if facet is None else -self.world.facets[facet].normal_ned
             aperture = Aperture.around(eta, self.theta0[0])
-            self._known[facet] = (aperture, OracleFlow(self.world, [aperture]))
+            self._known[facet] = (aperture, OracleFlow(self.world, [aperture], probes_ned=self.axes))
         return self._known[facet]
 
     def update(self, obs: Observation) -> ControllerOutput:
         """Exact flows → the law → the setpoint."""
         p, v = obs.truth.p_ned_m, obs.truth.v_ned_m_s
         if self.config.kind is LawKind.KNOWN_NORMAL:
-            aperture, oracle = self._known_normal_oracle(p)
-            flows = oracle.flows(p, v)
+            # cast with the aperture of the facet seen last; recast if the axis now sees another
+            aperture, oracle = self._known_normal_oracle(self._facet)
+            flows, facets, ranges = oracle.flows_and_probes(p, v)
+            facet = int(facets[0]) if facets[0] >= 0 else None
+            if facet != self._facet:
+                self._facet = facet
+                aperture, oracle = self._known_normal_oracle(facet)
+                flows, facets, ranges = oracle.flows_and_probes(p, v)
             axes = [aperture.axis_ned]
         else:
-            flows = self.oracle.flows(p, v)
+            flows, facets, ranges = self.oracle.flows_and_probes(p, v)
             axes = self.axes
         c = self.scenario.controller
         if c.flow_noise_max_1_s > 0.0:
@@ -205,7 +220,7 @@ class OracleController:
             )
         self.follower, out = self.follower.step(obs.t_s, flows, axes, v, self.scenario.yaw_rad, v_star)
         self.last = out
-        return ControllerOutput(out.setpoint, out.pseudo_distance_m)
+        return ControllerOutput(out.setpoint, out.pseudo_distance_m, axis_hits=(facets, ranges))
 
 
 @dataclass
@@ -249,6 +264,42 @@ def build_plant(
         WindParams.isotropic(w.mean_ned_m_s, w.gust_std_m_s, w.gust_correlation_time_s), rng, dt_s=dt_s
     )
     return vehicle, fc, wind
+
+
+class _ClearanceWatch:
+    """The flight's clearance checks, scheduled so that no contact is missed.
+
+    Clearance is 1-Lipschitz in position: the next check comes after the step that takes the
+    vehicle 1 % of the clearance away from where it was checked (``FlightController.advance``
+    stops there), so between checks the clearance stays above 99 % of the last one: the minimum
+    is exact to 1 % and no contact is missed.
+    """
+
+    def __init__(self, world: World, radius_m: float) -> None:
+        self.world = world
+        self.radius_m = radius_m
+        self.min_m = math.inf  # the smallest clearance seen, less the vehicle's radius
+        self.last_m = math.inf  # the clearance at the last check (to the vehicle's centre)
+        self.origin_ned_m: Float3 = (0.0, 0.0, 0.0)
+        self.within_m = 0.0  # the next check is due once the vehicle is this far from the origin
+
+    def due(self, vehicle: Vehicle) -> bool:
+        """Whether the vehicle has moved far enough for the next check (or is not finite)."""
+        on, oe, od = self.origin_ned_m
+        return pk.beyond(vehicle.pn, vehicle.pe, vehicle.pd, on, oe, od, self.within_m)
+
+    def check(self, t_s: float, p_ned_m: Float3) -> dict[str, Any] | None:
+        """Check the clearance at ``p_ned_m``; the event ending the flight (collision, divergence) or None."""
+        self.last_m = self.world.clearance(p_ned_m)
+        clearance = self.last_m - self.radius_m
+        self.origin_ned_m = p_ned_m
+        self.within_m = 0.01 * max(clearance, 0.0)
+        self.min_m = min(self.min_m, clearance)
+        if clearance <= 0.0:
+            return {"t_s": t_s, "event": "collision", "p_ned_m": list(p_ned_m)}
+        if not math.isfinite(p_ned_m[2]):
+            return {"t_s": t_s, "event": "diverged"}
+        return None
 
 
 def baseline_controller(scenario: Scenario, world: World, thrust_model: ThrustModel) -> OracleController:
@@ -297,16 +348,16 @@ def fly(
     ctrl_period = 1.0 / scenario.controller.rate_hz
     n_steps = round(scenario.duration_s / dt)
     t_next_ctrl = 0.0
-    t_next_clearance = 0.0
+    watch = _ClearanceWatch(world, radius)
     log = FlightLog()
     events: list[dict[str, Any]] = []
-    min_clearance = math.inf
-    collided = False
     setpoints = 0
     last_pseudo = float("nan")
     rig = CameraRig.for_scenario(scenario, world) if render else None
     imu = Imu(ImuParams(), np.random.default_rng(scenario.seed + 3)) if sensors else None
     baro = Barometer(BaroParams(), np.random.default_rng(scenario.seed + 4)) if sensors else None
+    # cameras and sensors sample the truth every step; without them the plant runs in chunks
+    step_by_step = rig is not None or imu is not None
     in_flight: list[tuple[float, int, Frame]] = []  # (delivery time, order, frame)
     frames_rendered = 0
     wall0 = time.perf_counter()
@@ -330,7 +381,8 @@ def fly(
                     Observation(t, truth_k, (), tuple(imu.ready(t)), tuple(baro.ready(t)), True)
                 )
                 t_pre_ctrl += ctrl_period
-    for _ in range(n_steps):
+    steps = 0
+    while steps < n_steps:
         t = vehicle.t_s
         truth_now: TruthState | None = None
         if rig is not None and t + 1e-9 >= rig.next_exposure_s():
@@ -363,41 +415,43 @@ def fly(
             setpoints += 1
             last_pseudo = out.pseudo_distance_m
             p = truth.p_ned_m
-            facets, rho = world.raycast(np.broadcast_to(p, axes_array.shape), axes_array)
-            rho = np.where(facets >= 0, rho, np.inf)
+            if out.axis_hits is not None:
+                facets, rho = out.axis_hits
+            else:
+                facets, rho = world.raycast(np.broadcast_to(p, axes_array.shape), axes_array)
+            hit = facets.tolist()
+            rho_m = [r if f >= 0 else math.inf for f, r in zip(hit, rho.tolist(), strict=True)]
             log.t_s.append(t)
             log.p_ned_m.append(p)
             log.v_ned_m_s.append(truth.v_ned_m_s)
-            log.d_m.append(float(world.distance_to_plane(p, int(facets[0]))) if facets[0] >= 0 else math.inf)
+            log.d_m.append(float(world.distance_to_plane(p, hit[0])) if hit[0] >= 0 else math.inf)
             log.true_pseudo_d_m.append(
-                pseudo_distance(list(rho), axes) if np.all(np.isfinite(rho)) else math.inf
+                pseudo_distance(rho_m, axes) if all(map(math.isfinite, rho_m)) else math.inf
             )
             log.pseudo_d_m.append(last_pseudo)
-            log.clearance_m.append(world.clearance(p))
+            # the report's clearance sample is a clearance check too
+            pn, pe, pd = p.tolist()
+            stop = watch.check(t, (pn, pe, pd))
+            log.clearance_m.append(watch.last_m)
             log.thrust_norm.append(sp.thrust_norm)
             t_next_ctrl += ctrl_period
             if progress is not None and setpoints % 25 == 0:
                 progress(t / scenario.duration_s)
-        thrust, torque = fc.step(vehicle)
-        vehicle.step(thrust, torque, wind.step())
-        if vehicle.t_s + 1e-12 < t_next_clearance:
+            if stop is not None:
+                events.append(stop)
+                break
+        n = 1 if step_by_step else n_steps - steps
+        steps += fc.advance(
+            vehicle, wind, n, t_next_ctrl, stop_beyond_m=watch.within_m, origin_ned_m=watch.origin_ned_m
+        )
+        if not watch.due(vehicle):
             continue
-        clearance = world.clearance((vehicle.pn, vehicle.pe, vehicle.pd)) - radius
-        # clearance is 1-Lipschitz in position: the next check comes before the vehicle could
-        # have closed 1 % of it, so min_clearance is exact to 1 % and no contact is missed
-        speed = math.sqrt(vehicle.vn**2 + vehicle.ve**2 + vehicle.vd**2) + 0.05
-        t_next_clearance = vehicle.t_s + max(dt, min(0.05, 0.01 * max(clearance, 0.0) / speed))
-        min_clearance = min(min_clearance, clearance)
-        if clearance <= 0.0:
-            collided = True
-            events.append(
-                {"t_s": vehicle.t_s, "event": "collision", "p_ned_m": [vehicle.pn, vehicle.pe, vehicle.pd]}
-            )
+        stop = watch.check(vehicle.t_s, (vehicle.pn, vehicle.pe, vehicle.pd))
+        if stop is not None:
+            events.append(stop)
             break
-        if not math.isfinite(vehicle.pd):
-            events.append({"t_s": vehicle.t_s, "event": "diverged"})
-            collided = True
-            break
+    collided = any(e["event"] in ("collision", "diverged") for e in events)
+    min_clearance = watch.min_m
     wall = time.perf_counter() - wall0
     flown = vehicle.t_s
     t_arr = np.array(log.t_s)

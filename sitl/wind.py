@@ -4,6 +4,8 @@ A first-order Gauss–Markov process is the simplest Dryden-like gust model: exp
 autocorrelation ``σ² exp(−|τ|/T)`` (Dryden's longitudinal spectrum, with ``T = L/V``). It is
 discretised exactly, ``x ← φ x + σ √(1 − φ²) n`` with ``φ = exp(−dt/T)``, and starts from its
 stationary distribution, so its statistics do not depend on the step or the time since start.
+The step itself is the numba kernel ``sitl.plant_kernels.wind_step``; the normals are drawn here,
+in blocks, from the injected generator.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.errors import ConfigError
+from sitl import plant_kernels as pk
 from sitl.vehicle import DEFAULT_DT_S, ZERO3, Float3
 
 _BLOCK = 1024  # normals drawn per call to the generator (one draw per call costs ~1 µs)
@@ -57,7 +60,7 @@ class WindParams:
 class Wind:
     """The wind at a fixed step: ``step()`` advances it by ``dt_s`` and returns the new NED vector."""
 
-    __slots__ = ("_a", "_block", "_dt", "_i", "_mean", "_phi", "_rng", "_x", "params", "wind_ned_m_s")
+    __slots__ = ("_block", "_dt", "_p", "_rng", "_s", "params")
 
     def __init__(self, params: WindParams, rng: np.random.Generator, dt_s: float = DEFAULT_DT_S) -> None:
         if not (math.isfinite(dt_s) and dt_s > 0.0):
@@ -65,16 +68,21 @@ class Wind:
         self.params = params
         self._rng = rng
         self._dt = dt_s
-        self._mean = tuple(float(v) for v in params.mean_ned_m_s)
-        self._phi = tuple(math.exp(-dt_s / T) for T in params.correlation_time_ned_s)
-        self._a = tuple(
-            s * math.sqrt(1.0 - p * p) for s, p in zip(params.gust_std_ned_m_s, self._phi, strict=True)
-        )
-        self._block: list[list[float]] = []
-        self._i = _BLOCK
-        x0 = self._normals()
-        self._x = [s * n for s, n in zip(params.gust_std_ned_m_s, x0, strict=True)]
-        self.wind_ned_m_s: Float3 = self._total()
+        phi = [math.exp(-dt_s / T) for T in params.correlation_time_ned_s]
+        c = np.zeros(pk.WP_N)
+        c[pk.WP_PHI : pk.WP_PHI + 3] = phi
+        c[pk.WP_A : pk.WP_A + 3] = [
+            s * math.sqrt(1.0 - p * p) for s, p in zip(params.gust_std_ned_m_s, phi, strict=True)
+        ]
+        c[pk.WP_MEAN : pk.WP_MEAN + 3] = params.mean_ned_m_s
+        self._p = c
+        self._s = np.zeros(pk.WS_N)
+        self._block = np.empty((0, 3))
+        self.refill()
+        # the gusts start from their stationary distribution
+        self._s[pk.W_X : pk.W_X + 3] = np.array(params.gust_std_ned_m_s, dtype=np.float64) * self._block[0]
+        self._s[pk.W_I] = 1.0
+        self._s[pk.W_W : pk.W_W + 3] = c[pk.WP_MEAN : pk.WP_MEAN + 3] + self._s[pk.W_X : pk.W_X + 3]
 
     @property
     def dt_s(self) -> float:
@@ -84,30 +92,22 @@ class Wind:
     @property
     def gust_ned_m_s(self) -> Float3:
         """The gust part alone (the wind minus its mean)."""
-        return (self._x[0], self._x[1], self._x[2])
+        x, y, z = self._s[pk.W_X : pk.W_X + 3].tolist()
+        return (x, y, z)
 
-    def _normals(self) -> list[float]:
-        """Three standard normals from the pre-drawn block."""
-        if self._i >= _BLOCK:
-            self._block = self._rng.standard_normal((_BLOCK, 3)).tolist()
-            self._i = 0
-        n = self._block[self._i]
-        self._i += 1
-        return n
+    @property
+    def wind_ned_m_s(self) -> Float3:
+        """The wind (NED, m/s) of the last step: mean plus gust."""
+        x, y, z = self._s[pk.W_W : pk.W_W + 3].tolist()
+        return (x, y, z)
 
-    def _total(self) -> Float3:
-        """Mean plus gust as a tuple."""
-        m, x = self._mean, self._x
-        return (m[0] + x[0], m[1] + x[1], m[2] + x[2])
+    def refill(self) -> None:
+        """Draw the next block of normals if the present one is used up (as the next step needs)."""
+        if self._s[pk.W_I] >= self._block.shape[0]:
+            self._block = self._rng.standard_normal((_BLOCK, 3))
+            self._s[pk.W_I] = 0.0
 
     def step(self) -> Float3:
         """Advance the gusts by one step and return the wind (NED, m/s)."""
-        n = self._normals()
-        x, p, a = self._x, self._phi, self._a
-        x[0] = p[0] * x[0] + a[0] * n[0]
-        x[1] = p[1] * x[1] + a[1] * n[1]
-        x[2] = p[2] * x[2] + a[2] * n[2]
-        m = self._mean
-        w = (m[0] + x[0], m[1] + x[1], m[2] + x[2])
-        self.wind_ned_m_s = w
-        return w
+        self.refill()
+        return pk.wind_step(self._s, self._p, self._block)

@@ -11,15 +11,15 @@ The forward loop is the same as the paper's law's (eq 34 with the same integral 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from companion.control.law import LawConfig, LawOutput, forward_error_integral, next_reference
-from companion.control.multi_aperture import ReferenceVelocity, combine_apertures, parallel_thrust
+from companion.control.law import LawConfig, LawOutput, forward_corrections, next_reference
+from companion.control.multi_aperture import ReferenceVelocity, combine_apertures, parallel_thrust_floats
 from companion.control.setpoint import ThrustModel, thrust_vector_to_setpoint
-from companion.geometry import E3, GRAVITY_M_S2, Vec3, norm3
+from companion.geometry import GRAVITY_M_S2, Vec3, float3, norm3f, reject3f
 
 _RHO_MAX_FACTOR = 10.0  # ρ is clipped to 10 d*: with no forward flow it is unbounded
 
@@ -40,7 +40,7 @@ def linear_normal_thrust(
     k_p_lin = config.k_p * (config.v_star_m_s / d_star) / d_star
     k_d_lin = config.k_d / d_star
     return (
-        mass_kg * GRAVITY_M_S2 * float(E3 @ np.asarray(axis_ned, dtype=np.float64))
+        mass_kg * GRAVITY_M_S2 * float3(axis_ned)[2]
         + k_p_lin * (d_star - rho_m)
         + k_d_lin * w_perp_1_s * rho_m
     )
@@ -73,22 +73,24 @@ class LinearBaseline:
     ) -> tuple[LinearBaseline, LawOutput]:
         """One update from the first aperture only (earlier work used one camera looking down)."""
         combined = combine_apertures(w_hat_ned[:1], axes_ned[:1])
-        beta = combined.beta_ned
         dt = 0.0 if self.t_last_s is None else t_s - self.t_last_s
         reference = next_reference(
-            self.reference, self.forward_ned, beta, dt, self.config.v_star_m_s, v_star_m_s
+            self.reference, self.forward_ned, combined.beta_ned, dt, self.config.v_star_m_s, v_star_m_s
         )
         cfg = self.config
         m = self.thrust_model.mass_kg
-        v = np.asarray(v_ned_m_s, dtype=np.float64)
-        v_par = v - float(v @ beta) * beta
-        rho = height_estimate_m(norm3(combined.w_par_ned_1_s), norm3(v_par), cfg.d_star_m)
-        u = parallel_thrust(v, reference.v_ref_ned_m_s, reference.omega_v_ned_rad_s, beta, cfg.k_v, m)
-        u = u + linear_normal_thrust(rho, combined.w_perp_1_s, beta, cfg, m) * beta
-        if cfg.drag_1_s > 0.0:
-            u = u - m * cfg.drag_1_s * v
-        integral = forward_error_integral(self.v_err_integral_m, v, reference, beta, dt, cfg)
-        u = u + cfg.k_vi * integral
+        v = float3(v_ned_m_s)
+        beta = float3(combined.beta_ned)
+        w_par_norm = norm3f(combined.w_par_ned_1_s.tolist())
+        rho = height_estimate_m(w_par_norm, norm3f(reject3f(v, beta)), cfg.d_star_m)
+        v_ref, omega_v = reference.v_ref_ned_m_s.tolist(), reference.omega_v_ned_rad_s.tolist()
+        ux, uy, uz = parallel_thrust_floats(v, v_ref, omega_v, beta, cfg.k_v, m)
+        u_perp = linear_normal_thrust(rho, combined.w_perp_1_s, beta, cfg, m)
+        u = (ux + u_perp * beta[0], uy + u_perp * beta[1], uz + u_perp * beta[2])
+        u, integral = forward_corrections(u, v, beta, reference, self.v_err_integral_m, dt, cfg, m)
         setpoint = thrust_vector_to_setpoint(u, yaw_rad, self.thrust_model)
-        out = LawOutput(u, setpoint, combined, rho, reference.v_ref_ned_m_s)
-        return replace(self, reference=reference, t_last_s=t_s, v_err_integral_m=integral), out
+        out = LawOutput(np.array(u), setpoint, combined, rho, reference.v_ref_ned_m_s)
+        state = LinearBaseline(
+            cfg, self.thrust_model, self.forward_ned, reference, t_last_s=t_s, v_err_integral_m=integral
+        )
+        return state, out

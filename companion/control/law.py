@@ -17,9 +17,10 @@ The object is a pure state machine: time and measurements come in, nothing is re
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -29,11 +30,11 @@ from companion.control.multi_aperture import (
     ReferenceVelocity,
     combine_apertures,
     pseudo_distance_from_flow,
-    thrust_vector,
+    thrust_vector_floats,
 )
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel, thrust_vector_to_setpoint
 from companion.control.terrain import FlowGains, divergence_filter_step
-from companion.geometry import Vec3, projector
+from companion.geometry import Float3, Vec3, float3, norm3f, reject3f
 
 
 class LawKind(enum.Enum):
@@ -70,7 +71,7 @@ class LawConfig:
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be finite and ≥ 0, got {value!r}")
 
-    @property
+    @functools.cached_property
     def gains(self) -> FlowGains:
         """``kP``, ``kD`` and ``ω* = v*/d*``."""
         return FlowGains(self.k_p, self.k_d, self.v_star_m_s / self.d_star_m)
@@ -78,9 +79,9 @@ class LawConfig:
 
 def forward_error_integral(
     integral_m: Vec3 | None,
-    v_ned_m_s: Vec3,
+    v_ned_m_s: ArrayLike,
     reference: ReferenceVelocity,
-    beta_ned: Vec3,
+    beta_ned: ArrayLike,
     dt_s: float,
     config: LawConfig,
 ) -> Vec3:
@@ -88,12 +89,16 @@ def forward_error_integral(
     integral = np.zeros(3) if integral_m is None else integral_m
     if config.k_vi <= 0.0:
         return integral
-    P = projector(beta_ned)
-    integral = P @ (integral + (P @ v_ned_m_s - reference.v_ref_ned_m_s) * dt_s)
-    size = float(np.linalg.norm(integral)) * config.k_vi
+    beta = float3(beta_ned)
+    vx, vy, vz = reject3f(float3(v_ned_m_s), beta)
+    rx, ry, rz = reference.v_ref_ned_m_s.tolist()
+    ix, iy, iz = integral.tolist()
+    i = reject3f((ix + (vx - rx) * dt_s, iy + (vy - ry) * dt_s, iz + (vz - rz) * dt_s), beta)
+    size = norm3f(i) * config.k_vi
     if size > config.vi_max_n:
-        integral = integral * (config.vi_max_n / size)
-    return np.asarray(integral)
+        scale = config.vi_max_n / size
+        i = (i[0] * scale, i[1] * scale, i[2] * scale)
+    return np.array(i)
 
 
 def next_reference(
@@ -113,9 +118,35 @@ def next_reference(
     elif dt_s > 0.0:
         reference = reference.advance(beta_ned, dt_s)
     if v_star_override_m_s is not None:
-        scale = v_star_override_m_s / float(np.linalg.norm(reference.v_ref_ned_m_s))
-        reference = ReferenceVelocity(reference.v_ref_ned_m_s * scale, reference.omega_v_ned_rad_s)
+        vx, vy, vz = reference.v_ref_ned_m_s.tolist()
+        scale = v_star_override_m_s / norm3f((vx, vy, vz))
+        v_ref = np.array((vx * scale, vy * scale, vz * scale))
+        reference = ReferenceVelocity(v_ref, reference.omega_v_ned_rad_s)
     return reference
+
+
+def forward_corrections(
+    u_ned_n: Float3,
+    v_ned_m_s: Float3,
+    beta_ned: Float3,
+    reference: ReferenceVelocity,
+    integral_m: Vec3 | None,
+    dt_s: float,
+    config: LawConfig,
+    mass_kg: float,
+) -> tuple[Float3, Vec3]:
+    """``u − m k v + k_vi ∫(π_β v − vr) dt``: the drag feed-forward and integral action beyond eq 34.
+
+    Returns the corrected thrust and the updated integral (``forward_error_integral``).
+    """
+    ux, uy, uz = u_ned_n
+    if config.drag_1_s > 0.0:
+        k = mass_kg * config.drag_1_s  # thrust that cancels m k v of drag
+        ux, uy, uz = ux - k * v_ned_m_s[0], uy - k * v_ned_m_s[1], uz - k * v_ned_m_s[2]
+    integral = forward_error_integral(integral_m, v_ned_m_s, reference, beta_ned, dt_s, config)
+    ix, iy, iz = integral.tolist()
+    k_vi = config.k_vi
+    return (ux + k_vi * ix, uy + k_vi * iy, uz + k_vi * iz), integral
 
 
 @dataclass(frozen=True)
@@ -168,24 +199,30 @@ class TerrainFollower:
             self.reference, self.forward_ned, combined.beta_ned, dt, self.config.v_star_m_s, v_star_m_s
         )
         cfg = self.config
-        v = np.asarray(v_ned_m_s, dtype=np.float64)
-        u = thrust_vector(combined, v, reference, cfg.gains, cfg.k_v, self.thrust_model.mass_kg)
-        if cfg.drag_1_s > 0.0:
-            u = u - self.thrust_model.mass_kg * cfg.drag_1_s * v  # thrust that cancels m k v of drag
-        integral = forward_error_integral(self.v_err_integral_m, v, reference, combined.beta_ned, dt, cfg)
-        u = u + cfg.k_vi * integral
-        w_par_norm = float(np.linalg.norm(combined.w_par_ned_1_s))
+        m = self.thrust_model.mass_kg
+        v = float3(v_ned_m_s)
+        beta = float3(combined.beta_ned)
+        w_par_norm = norm3f(combined.w_par_ned_1_s.tolist())
+        v_ref, omega_v = reference.v_ref_ned_m_s.tolist(), reference.omega_v_ned_rad_s.tolist()
+        u = thrust_vector_floats(
+            beta, combined.w_perp_1_s, w_par_norm, v, v_ref, omega_v, cfg.gains, cfg.k_v, m
+        )
+        (ux, uy, uz), integral = forward_corrections(u, v, beta, reference, self.v_err_integral_m, dt, cfg, m)
         z = self.z_1_s if self.z_1_s is not None else w_par_norm
         if cfg.k_d2 > 0.0:
             # eq 27's extra damping term, along β
-            u = u - cfg.k_d2 * w_par_norm**2 * (z - w_par_norm) * combined.beta_ned
+            k = cfg.k_d2 * (w_par_norm * w_par_norm) * (z - w_par_norm)
+            ux, uy, uz = ux - k * beta[0], uy - k * beta[1], uz - k * beta[2]
             z = divergence_filter_step(z, w_par_norm, cfg.k_z_1_s, dt) if dt > 0.0 else z
-        setpoint = thrust_vector_to_setpoint(u, yaw_rad, self.thrust_model)
+        u = (ux, uy, uz)
         out = LawOutput(
-            u_ned_n=u,
-            setpoint=setpoint,
+            u_ned_n=np.array(u),
+            setpoint=thrust_vector_to_setpoint(u, yaw_rad, self.thrust_model),
             combined=combined,
             pseudo_distance_m=pseudo_distance_from_flow(combined, v),
             v_ref_ned_m_s=reference.v_ref_ned_m_s,
         )
-        return replace(self, reference=reference, z_1_s=z, t_last_s=t_s, v_err_integral_m=integral), out
+        state = TerrainFollower(
+            cfg, self.thrust_model, self.forward_ned, reference, z, t_last_s=t_s, v_err_integral_m=integral
+        )
+        return state, out

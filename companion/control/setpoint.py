@@ -15,7 +15,19 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from companion.geometry import GRAVITY_M_S2, Quat, Vec3, cross3, norm3, quat_to_rotation, rotation_to_quat
+from companion.geometry import (
+    GRAVITY_M_S2,
+    Float3,
+    Float4,
+    Quat,
+    Vec3,
+    cross3f,
+    float3,
+    norm3f,
+    quat_from_axes,
+    quat_to_rotation,
+    unit3f,
+)
 
 
 class ThrustCurve(enum.Enum):
@@ -82,15 +94,14 @@ class AttitudeSetpoint:
         return self.tilt_limited or self.thrust_limited
 
 
-def limit_thrust_vector(u_ned_n: ArrayLike, model: ThrustModel) -> tuple[Vec3, bool, bool]:
+def _limit_thrust(u: Float3, model: ThrustModel) -> tuple[Float3, bool, bool]:
     """``u`` saturated with vertical priority: ``(u_limited, tilt_limited, thrust_limited)``."""
-    u = np.asarray(u_ned_n, dtype=np.float64)
-    if not np.all(np.isfinite(u)):
+    ux, uy, uz = u
+    if not (math.isfinite(ux) and math.isfinite(uy) and math.isfinite(uz)):
         raise ValueError(f"thrust vector is not finite: {u}")
     t_min = model.thrust_n(model.throttle_min)
     t_max = model.thrust_n(model.throttle_max)
     thrust_limited = False
-    uz = float(u[2])
     # a quadrotor cannot pull down: below the minimum thrust the vertical part is raised to it
     if uz < max(t_min, 1e-6 * t_max):
         uz = max(t_min, 1e-6 * t_max)
@@ -98,39 +109,50 @@ def limit_thrust_vector(u_ned_n: ArrayLike, model: ThrustModel) -> tuple[Vec3, b
     if uz > t_max:
         uz = t_max
         thrust_limited = True
-    h = u[:2].copy()
-    h_norm = float(np.linalg.norm(h))
+    h_norm = math.sqrt(ux * ux + uy * uy)
     h_max_tilt = uz * math.tan(model.tilt_max_rad)
     h_max_thrust = math.sqrt(max(t_max * t_max - uz * uz, 0.0))
     tilt_limited = h_norm > h_max_tilt
     if h_norm > min(h_max_tilt, h_max_thrust):
         thrust_limited = thrust_limited or h_norm > h_max_thrust
-        h *= min(h_max_tilt, h_max_thrust) / h_norm
-    return np.array([h[0], h[1], uz]), tilt_limited, thrust_limited
+        scale = min(h_max_tilt, h_max_thrust) / h_norm
+        ux, uy = ux * scale, uy * scale
+    return (ux, uy, uz), tilt_limited, thrust_limited
+
+
+def limit_thrust_vector(u_ned_n: ArrayLike, model: ThrustModel) -> tuple[Vec3, bool, bool]:
+    """``u`` saturated with vertical priority: ``(u_limited, tilt_limited, thrust_limited)``."""
+    u, tilt_limited, thrust_limited = _limit_thrust(float3(u_ned_n), model)
+    return np.array(u), tilt_limited, thrust_limited
+
+
+def _attitude(z_body_ned: Float3, yaw_rad: float) -> Float4:
+    """The attitude whose body z axis is ``z_body_ned`` and whose heading is ``yaw_rad``."""
+    z_b = unit3f(z_body_ned)
+    cos_yaw, sin_yaw = math.cos(yaw_rad), math.sin(yaw_rad)
+    y_b = cross3f(z_b, (cos_yaw, sin_yaw, 0.0))
+    y_norm = norm3f(y_b)
+    if y_norm < 1e-9:  # thrust axis horizontal along the heading: not reachable here
+        y_b = (-sin_yaw, cos_yaw, 0.0)
+        y_norm = norm3f(y_b)
+    y_b = (y_b[0] / y_norm, y_b[1] / y_norm, y_b[2] / y_norm)
+    return quat_from_axes(cross3f(y_b, z_b), y_b, z_b)
 
 
 def attitude_from_thrust_direction(z_body_ned: ArrayLike, yaw_rad: float) -> Quat:
     """The attitude whose body z axis is ``z_body_ned`` and whose heading is ``yaw_rad``."""
-    z = np.asarray(z_body_ned, dtype=np.float64)
-    z_b = z / norm3(z)
-    x_c = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
-    y_b = cross3(z_b, x_c)
-    if norm3(y_b) < 1e-9:  # thrust axis horizontal along the heading: not reachable here
-        y_b = np.array([-math.sin(yaw_rad), math.cos(yaw_rad), 0.0])
-    y_b = y_b / norm3(y_b)
-    x_b = cross3(y_b, z_b)
-    return rotation_to_quat(np.column_stack([x_b, y_b, z_b]))
+    return np.array(_attitude(float3(z_body_ned), yaw_rad))
 
 
 def thrust_vector_to_setpoint(u_ned_n: ArrayLike, yaw_rad: float, model: ThrustModel) -> AttitudeSetpoint:
     """``u`` (N, NED) and a commanded yaw → attitude quaternion and normalized thrust, limited."""
-    u, tilt_limited, thrust_limited = limit_thrust_vector(u_ned_n, model)
-    thrust = norm3(u)
-    q = attitude_from_thrust_direction(u, yaw_rad)
+    u, tilt_limited, thrust_limited = _limit_thrust(float3(u_ned_n), model)
+    thrust = norm3f(u)
+    q = _attitude(u, yaw_rad)
     if model.autopilot_tilt_compensation:
-        thrust *= float(u[2]) / thrust  # the autopilot will divide by cos(tilt) again
+        thrust *= u[2] / thrust  # the autopilot will divide by cos(tilt) again
     throttle = min(max(model.throttle(thrust), 0.0), 1.0)
-    return AttitudeSetpoint(q, throttle, tilt_limited, thrust_limited)
+    return AttitudeSetpoint(np.array(q), throttle, tilt_limited, thrust_limited)
 
 
 def setpoint_to_thrust_vector(setpoint: AttitudeSetpoint, model: ThrustModel) -> Vec3:

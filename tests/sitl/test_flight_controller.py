@@ -6,6 +6,8 @@ goes out at ``t0``; *first visible change* is when the angle has moved by 0.05°
 *rise* is 10 → 90 % of the step, *overshoot* the peak beyond the final value, *settling* the last
 time the response is outside ±2 % of the step, all from ``t0``. Crossing times are interpolated
 linearly between 400 Hz samples. Each figure must be within 20 % of the measured one.
+The last tests check that ``FlightController.advance`` (many steps in one compiled call, as the
+lockstep runner flies) is the same plant, bit for bit, as stepping it one step at a time.
 """
 
 from __future__ import annotations
@@ -14,9 +16,11 @@ import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from companion.geometry import GRAVITY_M_S2, euler_to_quat
 from sitl.flight_controller import (
@@ -26,7 +30,10 @@ from sitl.flight_controller import (
     climb_rate_from_thrust,
 )
 from sitl.interfaces import ControlDemand, DemandKind
+from sitl.lockstep import fly
+from sitl.scenario import scenario_from_dict
 from sitl.vehicle import Vehicle, VehicleParams, VehicleState
+from sitl.wind import Wind, WindParams
 
 G = GRAVITY_M_S2
 VISIBLE_RAD = math.radians(0.05)
@@ -391,3 +398,136 @@ def test_that_the_thrust_curve_puts_the_weight_at_the_true_hover_throttle() -> N
     assert curve.thrust_n(1.0, 29.4) == pytest.approx(29.4 / curve.fraction(0.42))
     ap = FlightControllerParams.ardupilot().thrust_curve
     assert ap.accel_per_throttle_m_s2(0.365) == pytest.approx(26.5, rel=0.005)
+
+
+def _gusty_plant(flavour: str, seed: int) -> tuple[Vehicle, FlightController, Wind, np.random.Generator]:
+    """A vehicle 2 m above a floor, its inner loop armed, and gusts drawing from the same generator."""
+    vp = VehicleParams()
+    rng = np.random.default_rng(seed)
+    v = Vehicle(vp, VehicleState.hovering(vp, (0.0, 0.0, -2.0)), ground_down_m=0.0)
+    fc = FlightController(getattr(FlightControllerParams, flavour)(), vp, rng, initial_throttle=0.37)
+    wind = Wind(WindParams.isotropic((1.0, -0.5, 0.0), 0.8, 1.5), rng)
+    return v, fc, wind, rng
+
+
+# every kind of demand, some at instants that are not on the 400 Hz grid; LAND ends disarmed
+_DEMANDS = [
+    (0.3, ControlDemand(DemandKind.ATTITUDE_CLIMB_RATE, euler_to_quat(0.05, -0.1, 0.3), climb_rate_m_s=0.4)),
+    (1.1013, ControlDemand(DemandKind.ATTITUDE_THROTTLE, euler_to_quat(-0.1, 0.0, 0.2), throttle=0.4)),
+    (2.0, ControlDemand(DemandKind.LEVEL_HOLD, yaw_rad=-0.2)),
+    (2.9, ControlDemand(DemandKind.LAND, climb_rate_m_s=-0.8)),
+]
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_that_advancing_in_chunks_equals_stepping_one_at_a_time_bit_for_bit(flavour: str) -> None:
+    duration_s = 8.0  # > 1024 steps: the noise blocks of the inner loop and the wind are redrawn
+    one, fc1, wind1, rng1 = _gusty_plant(flavour, seed=5)
+    states = {}
+    i = 0
+    while one.t_s < duration_s - 1e-9:
+        while i < len(_DEMANDS) and _DEMANDS[i][0] <= one.t_s + 1e-9:
+            fc1.command(_DEMANDS[i][1], _DEMANDS[i][0])
+            i += 1
+        one.step(*fc1.step(one), wind1.step())
+        states[round(one.t_s * 400)] = one.state()
+    assert fc1.landed  # the flight went through every mode
+
+    chunked, fc2, wind2, rng2 = _gusty_plant(flavour, seed=5)
+    sizes = [1, 7, 400, 3000, 2]  # chunk limits, cycled
+    i = chunks = 0
+    while chunked.t_s < duration_s - 1e-9:
+        while i < len(_DEMANDS) and _DEMANDS[i][0] <= chunked.t_s + 1e-9:
+            fc2.command(_DEMANDS[i][1], _DEMANDS[i][0])
+            i += 1
+        n_left = round((duration_s - chunked.t_s) * 400)
+        next_demand = _DEMANDS[i][0] if i < len(_DEMANDS) else math.inf
+        p = (chunked.pn, chunked.pe, chunked.pd)
+        k = fc2.advance(
+            chunked,
+            wind2,
+            min(sizes[chunks % len(sizes)], n_left),
+            stop_before_s=next_demand,
+            stop_beyond_m=0.05 if chunks % 3 == 0 else math.inf,
+            origin_ned_m=p,
+        )
+        assert k >= 1
+        chunks += 1
+        assert chunked.state() == states[round(chunked.t_s * 400)]
+    assert chunks > 10
+    assert chunked.state() == one.state()
+    assert (fc2.throttle_out, fc2.attitude_target, fc2.kind) == (
+        fc1.throttle_out,
+        fc1.attitude_target,
+        fc1.kind,
+    )
+    assert wind2.wind_ned_m_s == wind1.wind_ned_m_s
+    # the same draws from the shared generator, in the same order
+    assert rng2.bit_generator.state == rng1.bit_generator.state
+
+
+def test_that_advance_stops_at_the_events_it_is_given() -> None:
+    v, fc, wind, _ = _gusty_plant("ardupilot", seed=1)
+    # before the step that starts at 0.1 s (the caller's event), after the one ending at 0.2 s
+    assert fc.advance(v, wind, 10_000, stop_before_s=0.1) == 40
+    assert v.t_s == pytest.approx(0.1)
+    assert fc.advance(v, wind, 10_000, stop_after_s=0.2) == 40
+    assert v.t_s == pytest.approx(0.2)
+    # at least one step even with the event already due; never more than asked
+    assert fc.advance(v, wind, 10_000, stop_before_s=0.0) == 1
+    assert fc.advance(v, wind, 3) == 3
+    # after the step that leaves a 1 mm ball, and not before
+    fc.command(ControlDemand(DemandKind.ATTITUDE_THROTTLE, throttle=0.45), v.t_s)
+    origin = (v.pn, v.pe, v.pd)
+    n = fc.advance(v, wind, 10_000, stop_beyond_m=1e-3, origin_ned_m=origin)
+    assert 1 < n < 10_000
+    assert math.dist((v.pn, v.pe, v.pd), origin) >= 1e-3
+
+
+@dataclass
+class _Body:
+    """A body state that is not a ``Vehicle`` (what ``BodyState`` asks for)."""
+
+    t_s: float
+    qw: float
+    qx: float
+    qy: float
+    qz: float
+    wx: float
+    wy: float
+    wz: float
+    pd: float
+    vd: float
+
+
+def test_that_any_body_state_gives_the_same_step_as_the_vehicle() -> None:
+    params = FlightControllerParams.ardupilot()
+    vp = VehicleParams()
+    q = euler_to_quat(0.1, -0.05, 0.4)
+    v = Vehicle(
+        vp, VehicleState(q_body_to_ned=tuple(q), omega_frd_rad_s=(0.2, -0.1, 0.3), v_ned_m_s=(0, 0, 0.4))
+    )
+    demand = ControlDemand(DemandKind.ATTITUDE_CLIMB_RATE, euler_to_quat(0.0, 0.1, 0.0), climb_rate_m_s=0.5)
+    outputs = []
+    for body in (v, _Body(v.t_s, v.qw, v.qx, v.qy, v.qz, v.wx, v.wy, v.wz, v.pd, v.vd)):
+        fc = FlightController(params, vp, np.random.default_rng(2))
+        fc.reset(demand, body)
+        outputs.append([fc.step(body) for _ in range(3)])
+    assert outputs[0] == outputs[1]
+
+
+def test_that_a_lockstep_flight_in_chunks_is_the_flight_stepped_one_at_a_time() -> None:
+    """The runner's fast path: without sensors it advances in chunks, with them step by step."""
+    path = Path(__file__).resolve().parents[2] / "configs" / "scenarios" / "fig11-corner-a.yaml"
+    spec = yaml.safe_load(path.read_text())
+    spec["duration_s"] = 6.0
+    spec["wind"] = {"mean_ned_m_s": [0.5, -0.3, 0.0], "gust_std_m_s": 0.6, "gust_correlation_time_s": 1.0}
+    scenario = scenario_from_dict(spec)
+    chunked = fly(scenario)
+    stepped = fly(scenario, sensors=True)  # the exact-flow controller ignores the sensors
+    for name in ("t_s", "d_m", "pseudo_d_m", "clearance_m", "thrust_norm"):
+        assert getattr(chunked.log, name) == getattr(stepped.log, name), name
+    np.testing.assert_array_equal(chunked.log.p_ned_m, stepped.log.p_ned_m)
+    np.testing.assert_array_equal(chunked.log.v_ned_m_s, stepped.log.v_ned_m_s)
+    for key in ("duration_s", "min_clearance_m", "final_d_m", "setpoints", "collided"):
+        assert chunked.report[key] == stepped.report[key], key

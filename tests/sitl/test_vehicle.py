@@ -215,3 +215,14 @@ def test_that_bad_params_name_the_field(change: dict[str, object], field: str) -
 def test_that_the_step_must_be_at_least_250_hz(dt_s: float) -> None:
     with pytest.raises(ConfigError, match="dt_s"):
         Vehicle(VehicleParams(), dt_s=dt_s)
+
+
+def test_that_the_state_is_read_only_and_truth_is_a_copy() -> None:
+    params = VehicleParams()
+    v = Vehicle(params, VehicleState.hovering(params, (1.0, 2.0, -3.0)))
+    with pytest.raises(AttributeError):
+        v.pd = 0.0  # type: ignore[misc]
+    truth = v.truth()
+    truth.p_ned_m[:] = 0.0
+    truth.q_body_to_ned[:] = 0.0
+    assert (v.pn, v.pe, v.pd, v.qw) == (1.0, 2.0, -3.0, 1.0)

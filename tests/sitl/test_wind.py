@@ -71,3 +71,21 @@ def test_that_bad_wind_params_name_the_field(kwargs: dict[str, object], field: s
     with pytest.raises(ConfigError) as err:
         WindParams(**kwargs)  # type: ignore[arg-type]
     assert err.value.field == field
+
+
+def test_that_the_gusts_take_the_generators_normals_in_order() -> None:
+    """Seeded runs stay reproducible: three normals a step, from blocks of the injected generator."""
+    std, tau = (1.2, 0.8, 0.4), (3.0, 2.0, 1.0)
+    params = WindParams(mean_ned_m_s=(4.0, -1.0, 0.0), gust_std_ned_m_s=std, correlation_time_ned_s=tau)
+    steps = 2500  # more than one block of 1024
+    wind = _series(params, seed=9, seconds=steps * DT_S)
+    rng = np.random.default_rng(9)
+    blocks = np.concatenate([rng.standard_normal((1024, 3)) for _ in range(3)])
+    phi = np.array([math.exp(-DT_S / t) for t in tau])
+    a = np.array([s * math.sqrt(1.0 - p * p) for s, p in zip(std, phi, strict=True)])
+    x = np.array(std) * blocks[0]
+    expected = []
+    for k in range(1, steps + 1):
+        x = phi * x + a * blocks[k]
+        expected.append(np.array(params.mean_ned_m_s) + x)
+    np.testing.assert_array_equal(wind, np.array(expected))
