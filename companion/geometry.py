@@ -106,20 +106,10 @@ def quat_to_rotation(q: ArrayLike) -> Mat3:
 def rotation_to_quat(R: ArrayLike) -> Quat:
     """The unit quaternion (w ≥ 0) of the rotation matrix ``R`` (Shepperd's method)."""
     m = np.asarray(R, dtype=np.float64)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0.0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    return quat_normalize(q)
+    if not np.all(np.isfinite(m)):
+        raise ValueError(f"not a valid rotation: {m}")
+    x, y, z = (tuple(m[:, k].tolist()) for k in range(3))
+    return np.array(quat_from_axes(x, y, z))
 
 
 def rotvec_to_rotation(rotvec: ArrayLike) -> Mat3:
