@@ -3,7 +3,8 @@
 ``python -m benchmarks.bench_sitl`` also prints where an oracle flight's time goes, in ms of wall
 time per simulated second: the plant (inner loop + vehicle + wind, 400 Hz, in chunks), the
 controller's updates (the law on exact flows, its ray cast included) and the rest (the runner's
-report and clearance checks, its loop).
+report and clearance checks, its loop); and the µs per call of the world queries and of the
+pseudo-distance that an update makes.
 """
 
 from __future__ import annotations
@@ -11,21 +12,25 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 import yaml
 
+from companion.control.multi_aperture import pseudo_distance
 from companion.control.setpoint import ThrustModel
-from companion.geometry import euler_to_quat
+from companion.geometry import euler_to_quat, float3
+from companion.optics.aperture import Aperture
 from sitl.flight_controller import FlightController, FlightControllerParams
 from sitl.interfaces import ControlDemand, DemandKind
-from sitl.lockstep import ControllerOutput, Observation, OracleController, fly
+from sitl.lockstep import ControllerOutput, Observation, OracleController, aperture_axes, fly
+from sitl.oracle import OracleFlow
 from sitl.scenario import Scenario, scenario_from_dict
 from sitl.vehicle import Vehicle, VehicleParams, VehicleState
 from sitl.wind import Wind, WindParams
-from sitl.world import World
+from sitl.world import World, room_corner
 
 SCENARIO = Path(__file__).resolve().parent.parent / "configs" / "scenarios" / "exp-flat-floor.yaml"
 
@@ -111,11 +116,47 @@ def breakdown_ms_per_sim_s(duration_s: float = 60.0) -> dict[str, float]:
     }
 
 
+def _best_us(fn: Callable[[], object], n: int = 2000, repeats: int = 5) -> float:
+    """The best of ``repeats`` mean wall µs per call of ``fn`` over ``n`` calls."""
+    for _ in range(50):
+        fn()
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / n * 1e6)
+    return best
+
+
+def world_queries_us() -> dict[str, float]:
+    """µs per call of an oracle update's queries: its ray cast (aperture rays and probe), clearance, ρ → d."""
+    scenario = scenario_from_dict(_scenario(60.0, None))
+    flat = World.from_dict(scenario.world)
+    corner = room_corner(front_x_m=6.0, side_y_m=3.0, front_height_m=1.5)
+    axis = aperture_axes(scenario)[0]
+    theta0 = math.radians(scenario.controller.apertures[0].theta0_deg)
+    # the rays an update casts: the aperture's quadrature and the probe along its axis
+    dirs = OracleFlow(flat, [Aperture.around(axis, theta0)], probes_ned=[axis])._all_dirs
+    p, q = np.array([0.3, 0.1, -1.5]), np.array([4.0, 1.0, -1.0])
+    axes = [float3(a) for a in (np.eye(3)[2], np.eye(3)[0], np.eye(3)[1])]
+    return {
+        f"raycast, {len(dirs)} rays, flat floor": _best_us(lambda: flat.raycast(p, dirs)),
+        f"raycast, {len(dirs)} rays, corner ({len(corner)} facets)": _best_us(
+            lambda: corner.raycast(q, dirs)
+        ),
+        "clearance, flat floor": _best_us(lambda: flat.clearance((0.3, 0.1, -1.5))),
+        f"clearance, corner ({len(corner)} facets)": _best_us(lambda: corner.clearance((4.0, 1.0, -1.0))),
+        "pseudo_distance, 1 aperture": _best_us(lambda: pseudo_distance([1.5], axes[:1])),
+        "pseudo_distance, 3 apertures": _best_us(lambda: pseudo_distance([1.5, 2.0, 3.0], axes)),
+    }
+
+
 def run() -> dict[str, float]:
     """The SITL's real-time factors: oracle flight, and two cameras at 160×120 and 640×480, 25 Hz."""
     cv2.setNumThreads(1)
     return {
-        "sitl_rtf_oracle": realtime_factor(60.0, None, runs=3),
+        "sitl_rtf_oracle": realtime_factor(60.0, None, runs=5),
         "sitl_rtf_160": realtime_factor(20.0, (160, 120), runs=2),
         "sitl_rtf_640": realtime_factor(10.0, (640, 480), runs=2),
     }
@@ -128,6 +169,8 @@ def main() -> None:
         print(f"plant, {chunk:3d} steps a call  {plant_us_per_step(chunk):8.2f} µs/step")
     for key, value in breakdown_ms_per_sim_s().items():
         print(f"oracle flight {key:10s} {value:8.2f} ms per simulated s")
+    for key, value in world_queries_us().items():
+        print(f"{key:40s} {value:8.2f} µs/call")
     for key, value in run().items():
         print(f"{key:20s} {value:8.1f}×")
 

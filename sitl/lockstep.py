@@ -30,7 +30,7 @@ from companion.control.baseline import LinearBaseline
 from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
 from companion.control.multi_aperture import pseudo_distance
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
-from companion.geometry import E3, GRAVITY_M_S2, Vec3, euler_to_quat
+from companion.geometry import E3, GRAVITY_M_S2, Vec3, euler_to_quat, float3
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from sitl import plant_kernels as pk
@@ -344,6 +344,7 @@ def fly(
     )
     axes = aperture_axes(scenario)
     axes_array = np.array(axes)
+    axes_f = [float3(a) for a in axes]  # for the report's pseudo-distance, on float 3-tuples
     radius = scenario.vehicle.radius_m
     ctrl_period = 1.0 / scenario.controller.rate_hz
     n_steps = round(scenario.duration_s / dt)
@@ -415,23 +416,24 @@ def fly(
             setpoints += 1
             last_pseudo = out.pseudo_distance_m
             p = truth.p_ned_m
+            pn, pe, pd = p.tolist()
+            p_f = (pn, pe, pd)
             if out.axis_hits is not None:
                 facets, rho = out.axis_hits
             else:
-                facets, rho = world.raycast(np.broadcast_to(p, axes_array.shape), axes_array)
+                facets, rho = world.raycast(p, axes_array)
             hit = facets.tolist()
             rho_m = [r if f >= 0 else math.inf for f, r in zip(hit, rho.tolist(), strict=True)]
             log.t_s.append(t)
             log.p_ned_m.append(p)
             log.v_ned_m_s.append(truth.v_ned_m_s)
-            log.d_m.append(float(world.distance_to_plane(p, hit[0])) if hit[0] >= 0 else math.inf)
+            log.d_m.append(world.distance_to_plane(p_f, hit[0]) if hit[0] >= 0 else math.inf)
             log.true_pseudo_d_m.append(
-                pseudo_distance(rho_m, axes) if all(map(math.isfinite, rho_m)) else math.inf
+                pseudo_distance(rho_m, axes_f) if all(map(math.isfinite, rho_m)) else math.inf
             )
             log.pseudo_d_m.append(last_pseudo)
             # the report's clearance sample is a clearance check too
-            pn, pe, pd = p.tolist()
-            stop = watch.check(t, (pn, pe, pd))
+            stop = watch.check(t, p_f)
             log.clearance_m.append(watch.last_m)
             log.thrust_norm.append(sp.thrust_norm)
             t_next_ctrl += ctrl_period

@@ -22,10 +22,30 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion.errors import ConfigError
+from sitl import world_kernels as wk
 
 DEFAULT_CONTRAST = 0.25
 DEFAULT_MEAN_GREY = 128.0
-_EDGE_TOL_M = 1e-9
+_EDGE_TOL_M = wk.EDGE_TOL_M  # a ray this close outside a facet's edge still hits it
+
+
+def _point(p_ned: ArrayLike) -> tuple[float, float, float]:
+    """``p_ned`` (a point ``[x, y, z]``) as three Python floats (a tuple of floats passes nearly free)."""
+    if type(p_ned) is tuple and len(p_ned) == 3:
+        x, y, z = p_ned
+        return float(x), float(y), float(z)
+    p = np.asarray(p_ned, dtype=np.float64)
+    if p.shape != (3,):
+        raise ValueError(f"expected a point [x, y, z], got shape {p.shape}")
+    x, y, z = p.tolist()
+    return x, y, z
+
+
+def _kernel_array(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``a`` as the kernels take it: C-contiguous and writable (one compiled version for all callers)."""
+    if a.flags.c_contiguous and a.flags.writeable:
+        return a
+    return np.array(a, dtype=np.float64, order="C")
 
 
 def _facet_seed(seed: int, index: int) -> int:
@@ -46,6 +66,7 @@ class Facet:
     offset_m: float = field(init=False, repr=False)  # the plane is normal_ned · x = offset_m
     axes_uv_ned: NDArray[np.float64] = field(init=False, repr=False)  # rows: u and v axes in NED
     polygon_uv_m: NDArray[np.float64] = field(init=False, repr=False)  # (n, 2), counter-clockwise
+    _plane: tuple[float, float, float, float] = field(init=False, repr=False)  # normal, offset: floats
 
     def __post_init__(self) -> None:
         v = np.array(self.vertices_ned, dtype=np.float64)
@@ -87,6 +108,8 @@ class Facet:
         object.__setattr__(self, "offset_m", float(n @ v[0]))
         object.__setattr__(self, "axes_uv_ned", axes)
         object.__setattr__(self, "polygon_uv_m", poly)
+        nx, ny, nz = n.tolist()
+        object.__setattr__(self, "_plane", (nx, ny, nz, self.offset_m))
 
     @classmethod
     def with_normal(
@@ -114,7 +137,9 @@ class Facet:
 
     def signed_distance(self, p_ned: ArrayLike) -> float:
         """Orthogonal distance from ``p_ned`` to the facet's plane, positive on the free side."""
-        return float(self.normal_ned @ np.asarray(p_ned, dtype=np.float64)) - self.offset_m
+        x, y, z = _point(p_ned)
+        nx, ny, nz, offset = self._plane
+        return (x * nx + y * ny + z * nz) - offset
 
     def to_uv(self, points_ned: ArrayLike) -> NDArray[np.float64]:
         """The facet's 2-D coordinates (metres) of points (projected onto its plane)."""
@@ -134,21 +159,16 @@ class Facet:
 
 @dataclass(frozen=True, eq=False)
 class World:
-    """Terrain as a tuple of facets, with the geometric queries the SITL and the oracle need."""
+    """Terrain as a tuple of facets, with the geometric queries the SITL and the oracle need.
+
+    The queries run in ``sitl.world_kernels``, on the facets packed into a table of planes and
+    (u, v) axes and a table of edges (columns ``FT_*`` and ``ET_*`` of that module).
+    """
 
     facets: tuple[Facet, ...]
-    _normals: NDArray[np.float64] = field(init=False, repr=False)
-    _offsets: NDArray[np.float64] = field(init=False, repr=False)
-    _axes_flat: NDArray[np.float64] = field(init=False, repr=False)
-    _axes_origin: NDArray[np.float64] = field(init=False, repr=False)
-    _edge_facet: NDArray[np.intp] = field(init=False, repr=False)
-    _edge_starts: NDArray[np.intp] = field(init=False, repr=False)
-    _edge_a_uv: NDArray[np.float64] = field(init=False, repr=False)
-    _edge_d_uv: NDArray[np.float64] = field(init=False, repr=False)
-    _edge_len2: NDArray[np.float64] = field(init=False, repr=False)
-    _edge_in_uv: NDArray[np.float64] = field(init=False, repr=False)
-    _edge_in_ned: NDArray[np.float64] = field(init=False, repr=False)
-    _edge_k: NDArray[np.float64] = field(init=False, repr=False)
+    _facet_table: NDArray[np.float64] = field(init=False, repr=False)  # (F, FT_N)
+    _edge_table: NDArray[np.float64] = field(init=False, repr=False)  # (E, ET_N), facet by facet
+    _edge_starts: NDArray[np.intp] = field(init=False, repr=False)  # (F + 1,): facet f's edge rows
 
     def __post_init__(self) -> None:
         facets = tuple(self.facets)
@@ -156,45 +176,32 @@ class World:
             if not isinstance(f, Facet):
                 raise TypeError(f"facets[{i}] is not a Facet")
         object.__setattr__(self, "facets", facets)
-        nf = len(facets)
-        normals = np.array([f.normal_ned for f in facets]).reshape(nf, 3)
-        offsets = np.array([f.offset_m for f in facets], dtype=np.float64)
-        axes = np.array([f.axes_uv_ned for f in facets]).reshape(nf, 2, 3)
-        origins = np.array([f.vertices_ned[0] for f in facets]).reshape(nf, 3)
-        axes_origin = np.einsum("fij,fj->fi", axes, origins).reshape(2 * nf)
-        edge_facet: list[int] = []
-        starts: list[int] = []
-        a_uv: list[NDArray[np.float64]] = []
-        d_uv: list[NDArray[np.float64]] = []
-        in_uv: list[NDArray[np.float64]] = []
-        in_ned: list[NDArray[np.float64]] = []
-        k: list[float] = []
+        table = np.zeros((len(facets), wk.FT_N))
+        edge_rows: list[NDArray[np.float64]] = []
+        starts = [0]
         for i, f in enumerate(facets):
-            starts.append(len(edge_facet))
+            table[i, wk.FT_NX : wk.FT_NZ + 1] = f.normal_ned
+            table[i, wk.FT_OFFSET] = f.offset_m
+            table[i, wk.FT_UX : wk.FT_UZ + 1] = f.axes_uv_ned[0]
+            table[i, wk.FT_VX : wk.FT_VZ + 1] = f.axes_uv_ned[1]
+            table[i, [wk.FT_U0, wk.FT_V0]] = f.axes_uv_ned @ f.vertices_ned[0]
             poly = f.polygon_uv_m
             d = np.roll(poly, -1, axis=0) - poly
             inward = np.column_stack([-d[:, 1], d[:, 0]]) / np.linalg.norm(d, axis=1)[:, None]
-            ned_in = inward @ f.axes_uv_ned
-            for j in range(len(poly)):
-                edge_facet.append(i)
-                a_uv.append(poly[j])
-                d_uv.append(d[j])
-                in_uv.append(inward[j])
-                in_ned.append(ned_in[j])
-                k.append(float(ned_in[j] @ f.vertices_ned[j]))
-        object.__setattr__(self, "_normals", normals)
-        object.__setattr__(self, "_offsets", offsets)
-        object.__setattr__(self, "_axes_flat", axes.reshape(2 * nf, 3))
-        object.__setattr__(self, "_axes_origin", axes_origin)
-        object.__setattr__(self, "_edge_facet", np.array(edge_facet, dtype=np.intp))
+            in_ned = inward @ f.axes_uv_ned
+            rows = np.zeros((len(poly), wk.ET_N))
+            rows[:, [wk.ET_AU, wk.ET_AV]] = poly
+            rows[:, [wk.ET_DU, wk.ET_DV]] = d
+            rows[:, wk.ET_LEN2] = np.einsum("ij,ij->i", d, d)
+            rows[:, [wk.ET_IU, wk.ET_IV]] = inward
+            rows[:, wk.ET_IX : wk.ET_IZ + 1] = in_ned
+            rows[:, wk.ET_K] = np.einsum("ij,ij->i", in_ned, f.vertices_ned)
+            edge_rows.append(rows)
+            starts.append(starts[-1] + len(poly))
+        edges = np.vstack(edge_rows) if edge_rows else np.zeros((0, wk.ET_N))
+        object.__setattr__(self, "_facet_table", table)
+        object.__setattr__(self, "_edge_table", np.ascontiguousarray(edges))
         object.__setattr__(self, "_edge_starts", np.array(starts, dtype=np.intp))
-        object.__setattr__(self, "_edge_a_uv", np.array(a_uv, dtype=np.float64).reshape(-1, 2))
-        d_arr = np.array(d_uv, dtype=np.float64).reshape(-1, 2)
-        object.__setattr__(self, "_edge_d_uv", d_arr)
-        object.__setattr__(self, "_edge_len2", np.einsum("ij,ij->i", d_arr, d_arr))
-        object.__setattr__(self, "_edge_in_uv", np.array(in_uv, dtype=np.float64).reshape(-1, 2))
-        object.__setattr__(self, "_edge_in_ned", np.array(in_ned, dtype=np.float64).reshape(-1, 3))
-        object.__setattr__(self, "_edge_k", np.array(k, dtype=np.float64))
 
     def __len__(self) -> int:
         return len(self.facets)
@@ -206,32 +213,29 @@ class World:
         """Orthogonal distance from ``p_ned`` to facet ``facet_index``'s plane, positive on its free side."""
         return self.facets[facet_index].signed_distance(p_ned)
 
-    def _facet_distances(self, p: NDArray[np.float64]) -> NDArray[np.float64]:
-        """True Euclidean distance from ``p`` to every facet polygon (F,)."""
-        plane = self._normals @ p - self._offsets
-        uv = (self._axes_flat @ p - self._axes_origin).reshape(-1, 2)
-        rel = uv[self._edge_facet] - self._edge_a_uv
-        signed = np.einsum("ij,ij->i", rel, self._edge_in_uv)
-        t = np.clip(np.einsum("ij,ij->i", rel, self._edge_d_uv) / self._edge_len2, 0.0, 1.0)
-        off = rel - t[:, None] * self._edge_d_uv
-        dist_edge = np.sqrt(np.einsum("ij,ij->i", off, off))
-        inside = np.minimum.reduceat(signed, self._edge_starts) >= 0.0
-        in_plane = np.where(inside, 0.0, np.minimum.reduceat(dist_edge, self._edge_starts))
-        return np.asarray(np.hypot(plane, in_plane), dtype=np.float64)
+    def _facet_distances(self, p_ned: ArrayLike) -> NDArray[np.float64]:
+        """True Euclidean distance from ``p_ned`` to every facet polygon (F,)."""
+        x, y, z = _point(p_ned)
+        return np.asarray(
+            wk.facet_distances(x, y, z, self._facet_table, self._edge_table, self._edge_starts),
+            dtype=np.float64,
+        )
 
     def clearance(self, p_ned: ArrayLike) -> float:
         """True minimum distance from ``p_ned`` to any facet polygon (not its plane); inf if no facets."""
+        x, y, z = _point(p_ned)
         if not self.facets:
             return math.inf
-        return float(np.min(self._facet_distances(np.asarray(p_ned, dtype=np.float64))))
+        _, d = wk.nearest_facet(x, y, z, self._facet_table, self._edge_table, self._edge_starts)
+        return float(d)
 
     def nearest_facet(self, p_ned: ArrayLike) -> tuple[int, float]:
         """The facet nearest to ``p_ned`` and the distance to it (−1, inf if no facets)."""
+        x, y, z = _point(p_ned)
         if not self.facets:
             return -1, math.inf
-        d = self._facet_distances(np.asarray(p_ned, dtype=np.float64))
-        i = int(np.argmin(d))
-        return i, float(d[i])
+        i, d = wk.nearest_facet(x, y, z, self._facet_table, self._edge_table, self._edge_starts)
+        return int(i), float(d)
 
     def collides(self, p_ned: ArrayLike, radius_m: float) -> bool:
         """Whether a sphere of ``radius_m`` centred at ``p_ned`` touches any facet."""
@@ -240,29 +244,34 @@ class World:
     def raycast(
         self, origins_ned: ArrayLike, directions_ned: ArrayLike
     ) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
-        """First facet hit by each ray (from its free side) and the range in metres; −1 and inf for no hit."""
+        """First facet hit by each ray (from its free side) and the range in metres; −1 and inf for no hit.
+
+        One origin ``(3,)`` for all the rays ``(n, 3)`` (or for one ray ``(3,)``), or an origin a
+        ray. A ray hits a facet it meets against the facet's normal (coming from its free side),
+        inside the polygon or within ``_EDGE_TOL_M`` of its edges; a ray starting on a facet's plane
+        and heading into it hits it at range 0.
+        """
         d = np.asarray(directions_ned, dtype=np.float64)
-        d = np.atleast_2d(d)
-        o = np.broadcast_to(np.asarray(origins_ned, dtype=np.float64), d.shape)
-        n_rays = d.shape[0]
-        if not self.facets:
-            return np.full(n_rays, -1, dtype=np.intp), np.full(n_rays, np.inf)
-        d = d / np.linalg.norm(d, axis=1, keepdims=True)
-        denom = d @ self._normals.T
-        num = self._offsets[None, :] - o @ self._normals.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = num / denom
-        ok = (denom < -1e-12) & (t >= 0.0)
-        t = np.where(ok, t, np.inf)
-        te = t[:, self._edge_facet]
-        with np.errstate(invalid="ignore"):
-            s = (o @ self._edge_in_ned.T - self._edge_k[None, :]) + te * (d @ self._edge_in_ned.T)
-        s = np.where(np.isfinite(te), s, -np.inf)
-        inside = np.minimum.reduceat(s, self._edge_starts, axis=1) >= -_EDGE_TOL_M
-        t = np.where(inside, t, np.inf)
-        idx = np.argmin(t, axis=1)
-        rng = t[np.arange(n_rays), idx]
-        idx = np.where(np.isfinite(rng), idx, -1).astype(np.intp)
+        if d.ndim == 1:
+            d = d.reshape(1, -1)
+        if d.ndim != 2 or d.shape[1] != 3:
+            raise ValueError(f"directions_ned must be (n, 3) or (3,), got shape {d.shape}")
+        o = np.asarray(origins_ned, dtype=np.float64)
+        if o.shape in ((3,), (1, 3)):
+            o = o.reshape(1, 3)  # one origin for all the rays
+        elif o.shape != d.shape:
+            o = np.broadcast_to(o, d.shape)  # a ValueError if it does not broadcast
+        idx = np.empty(d.shape[0], dtype=np.intp)
+        rng = np.empty(d.shape[0], dtype=np.float64)
+        wk.raycast(
+            _kernel_array(o),
+            _kernel_array(d),
+            self._facet_table,
+            self._edge_table,
+            self._edge_starts,
+            idx,
+            rng,
+        )
         return idx, rng
 
     def facet_along(self, p_ned: ArrayLike, direction_ned: ArrayLike) -> int | None:

@@ -28,7 +28,6 @@ from companion.geometry import (
     float3,
     norm3f,
     reject3f,
-    unit,
     unit3f,
 )
 
@@ -79,9 +78,17 @@ def combine_apertures(w_hat_ned: Sequence[ArrayLike], eta_hat_ned: Sequence[Arra
 
 def pseudo_distance(rho_m: Sequence[float], eta_hat_ned: Sequence[ArrayLike]) -> float:
     """``d = ‖Σ η̂i/ρi‖⁻¹`` (below eq 31), from the distances ``ρi`` along each direction."""
-    H = unit(np.array([np.asarray(e, dtype=np.float64) for e in eta_hat_ned]))
-    inv = np.array([1.0 / r for r in rho_m])
-    return float(1.0 / np.linalg.norm(inv @ H))
+    if len(rho_m) == 0:
+        raise ValueError("need at least one distance and its direction")
+    sx = sy = sz = 0.0
+    for r, e in zip(rho_m, eta_hat_ned, strict=True):
+        hx, hy, hz = unit3f(float3(e))
+        k = 1.0 / r
+        sx += k * hx
+        sy += k * hy
+        sz += k * hz
+    s_norm = norm3f((sx, sy, sz))
+    return 1.0 / s_norm if s_norm != 0.0 else math.inf  # Σ = 0: opposite directions at equal ranges
 
 
 def pseudo_distance_from_flow(combined: CombinedFlow, v_ned_m_s: ArrayLike) -> float:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from numpy.typing import NDArray
 
 from companion.errors import ConfigError
 from sitl.world import (
@@ -210,6 +211,185 @@ def test_that_clearance_is_a_true_minimum_distance_to_the_polygons(
     i, d = world.nearest_facet(p)
     assert d == pytest.approx(c)
     assert World((world.facets[i],)).clearance(p) == pytest.approx(c)
+
+
+# --- the kernels against straightforward references written here (3-D, from the vertices) ---------
+
+EDGE_TOL_M = 1e-9  # the world's edge tolerance for rays, restated
+
+
+def _random_world(gen: np.random.Generator, n_facets: int) -> World:
+    """Convex polygons (3 to 7 vertices on a circle) in random planes, some crossing each other."""
+    facets = []
+    while len(facets) < n_facets:
+        n = gen.normal(size=3)
+        n /= np.linalg.norm(n)
+        a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(n, a)
+        angles = np.sort(gen.uniform(0.0, 2.0 * math.pi, int(gen.integers(3, 8))))
+        if np.min(np.diff(np.append(angles, angles[0] + 2.0 * math.pi))) < 0.05:
+            continue  # nearly repeated vertices
+        centre, r = gen.normal(size=3) * 2.0, gen.uniform(0.5, 3.0)
+        v = centre + r * (np.cos(angles)[:, None] * a + np.sin(angles)[:, None] * b)
+        facets.append(Facet.with_normal(v, n))
+    return World(tuple(facets))
+
+
+def _inward_normals(f: Facet) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    """(start vertex, unit inward normal in the facet's plane) of each edge."""
+    v, n = f.vertices_ned, f.normal_ned
+    out = []
+    for j in range(len(v)):
+        inward = np.cross(n, v[(j + 1) % len(v)] - v[j])
+        out.append((v[j], inward / np.linalg.norm(inward)))
+    return out
+
+
+def _reference_raycast(
+    world: World, origins: NDArray[np.float64], directions: NDArray[np.float64]
+) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """The nearest facet met against its normal (cos < −1e-12) at t ≥ 0, within the edge tolerance."""
+    d = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    o = np.broadcast_to(origins, d.shape)
+    best = np.full(len(d), np.inf)
+    idx = np.full(len(d), -1, dtype=np.intp)
+    for i, f in enumerate(world.facets):
+        cos = d @ f.normal_ned
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (f.offset_m - o @ f.normal_ned) / cos
+        x = o + t[:, None] * d
+        inside = np.ones(len(d), dtype=bool)
+        for a, inward in _inward_normals(f):
+            inside &= (x - a) @ inward >= -EDGE_TOL_M
+        hit = (cos < -1e-12) & (t >= 0.0) & inside & (t < best)
+        best = np.where(hit, t, best)
+        idx = np.where(hit, i, idx)
+    return idx, best
+
+
+def _reference_distance(f: Facet, p: NDArray[np.float64]) -> float:
+    """Distance from ``p`` to the polygon: to the plane if ``p`` projects inside, else to the nearest edge."""
+    h = float(f.normal_ned @ p) - f.offset_m
+    q = p - h * f.normal_ned
+    if all(float((q - a) @ inward) >= 0.0 for a, inward in _inward_normals(f)):
+        return abs(h)
+    v = f.vertices_ned
+    dists = []
+    for j in range(len(v)):
+        a, ab = v[j], v[(j + 1) % len(v)] - v[j]
+        t = min(max(float((p - a) @ ab) / float(ab @ ab), 0.0), 1.0)
+        dists.append(float(np.linalg.norm(p - a - t * ab)))
+    return min(dists)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_that_raycasts_on_random_worlds_match_a_brute_force_reference(seed: int) -> None:
+    gen = np.random.default_rng(seed)
+    world = _random_world(gen, int(gen.integers(1, 9)))
+    origin = gen.normal(size=3) * 3.0
+    # rays in all directions, and rays toward points scattered around the facets
+    centres = np.array([f.vertices_ned.mean(axis=0) for f in world.facets])
+    near = centres[gen.integers(0, len(centres), 1500)] + gen.normal(size=(1500, 3)) * 1.5
+    d = np.vstack([gen.normal(size=(1500, 3)), near - origin])
+    idx, rng = world.raycast(origin, d)
+    ref_idx, ref_rng = _reference_raycast(world, origin, d)
+    assert 0.03 < float(np.mean(ref_idx >= 0)) < 0.97  # the set has hits and misses
+    np.testing.assert_array_equal(idx, ref_idx)
+    hit = ref_idx >= 0
+    np.testing.assert_allclose(rng[hit], ref_rng[hit], rtol=1e-12, atol=1e-12)
+    assert np.all(np.isinf(rng[~hit]))
+    # one origin a ray, and the same origin repeated: the same answers, bit for bit
+    origins = gen.normal(size=(len(d), 3)) * 3.0
+    idx_o, rng_o = world.raycast(origins, d)
+    ref_idx_o, ref_rng_o = _reference_raycast(world, origins, d)
+    np.testing.assert_array_equal(idx_o, ref_idx_o)
+    np.testing.assert_allclose(rng_o[ref_idx_o >= 0], ref_rng_o[ref_idx_o >= 0], rtol=1e-12, atol=1e-12)
+    idx_r, rng_r = world.raycast(np.tile(origin, (len(d), 1)), d)
+    np.testing.assert_array_equal(idx_r, idx)
+    np.testing.assert_array_equal(rng_r, rng)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_that_rays_grazing_edges_and_vertices_hit_within_the_edge_tolerance_only(seed: int) -> None:
+    gen = np.random.default_rng(100 + seed)
+    world = _random_world(gen, 1)
+    f = world.facets[0]
+    v = f.vertices_ned
+    origin = v.mean(axis=0) + 2.0 * f.normal_ned + 0.3 * (v[0] - v.mean(axis=0))
+    targets, expect_hit = [], []
+    for (a, inward), b in zip(_inward_normals(f), np.roll(v, -1, axis=0), strict=True):
+        for s in (0.0, 0.3, 1.0):  # a vertex, along the edge
+            point = a + s * (b - a)
+            for outside_m, hit in ((0.0, True), (0.3 * EDGE_TOL_M, True), (1e-8, False), (1e-6, False)):
+                targets.append(point - outside_m * inward)
+                # past a vertex a point just outside one edge may be outside the next one too
+                expect_hit.append(hit)
+    d = np.array(targets) - origin
+    idx, rng = world.raycast(origin, d)
+    np.testing.assert_array_equal(idx >= 0, expect_hit)
+    np.testing.assert_allclose(rng[idx >= 0], np.linalg.norm(d, axis=1)[idx >= 0], rtol=1e-12)
+    ref_idx, _ = _reference_raycast(world, origin, d)
+    np.testing.assert_array_equal(idx, ref_idx)
+    # from behind the facet the same rays hit nothing: a facet is seen from its free side only
+    behind = origin - 4.0 * f.normal_ned
+    back_d = np.array(targets) - behind
+    assert np.all(world.raycast(behind, back_d)[0] == -1)
+    assert np.all(world.raycast(behind, -back_d)[0] == -1)  # the facet is not in front either
+
+
+def test_that_rays_parallel_to_a_facet_or_without_a_direction_hit_nothing() -> None:
+    world = flat_ground()
+    on_plane = np.array([1.0, 2.0, 0.0])
+    above = np.array([1.0, 2.0, -1.0])
+    along = np.array([[1.0, 0.0, 0.0], [0.3, -0.7, 0.0], [0.0, 0.0, 0.0], [math.nan, 0.0, 1.0]])
+    for o in (on_plane, above):
+        idx, rng = world.raycast(o, along)
+        assert idx.tolist() == [-1, -1, -1, -1] and np.all(np.isinf(rng))
+    # from a point on the plane a ray into the solid hits at range 0, one into the free space misses
+    idx, rng = world.raycast(on_plane, [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    assert idx.tolist() == [0, -1] and rng[0] == 0.0
+    # a crease: a ray at the floor/wall line of a room corner hits one of them at the true range
+    corner = room_corner(front_x_m=5.0, side_y_m=3.0)
+    idx, rng = corner.raycast([0.0, 0.0, -1.0], [[5.0, 1.0, 1.0], [5.0, 3.0, 1.0]])
+    assert {corner.facets[int(i)].name for i in idx} <= {"floor", "front", "side"}
+    np.testing.assert_allclose(rng, [math.sqrt(27.0), math.sqrt(35.0)], rtol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_that_clearance_and_the_nearest_facet_on_random_worlds_match_a_brute_force_reference(
+    seed: int,
+) -> None:
+    gen = np.random.default_rng(200 + seed)
+    world = _random_world(gen, int(gen.integers(1, 9)))
+    points = [*(gen.normal(size=(300, 3)) * 3.0)]
+    # and points above the facets' vertices and edges, where the nearest feature changes
+    for f in world.facets:
+        for a, b in zip(f.vertices_ned, np.roll(f.vertices_ned, -1, axis=0), strict=True):
+            points += [a + 0.5 * f.normal_ned, 0.5 * (a + b) - 0.2 * f.normal_ned, a.copy()]
+    for p in points:
+        ref = [_reference_distance(f, p) for f in world.facets]
+        np.testing.assert_allclose(world._facet_distances(p), ref, rtol=0.0, atol=1e-12)
+        assert world.clearance(p) == pytest.approx(min(ref), abs=1e-12)
+        i, d = world.nearest_facet(p)
+        assert d == world.clearance(p)
+        assert ref[i] == pytest.approx(min(ref), abs=1e-12)
+
+
+def test_that_queries_on_an_empty_world_or_a_non_finite_point_say_so() -> None:
+    empty = World(())
+    assert empty.clearance([0.0, 0.0, 0.0]) == math.inf
+    assert empty.nearest_facet([0.0, 0.0, 0.0]) == (-1, math.inf)
+    idx, rng = empty.raycast([0.0, 0.0, 0.0], np.eye(3))
+    assert idx.tolist() == [-1, -1, -1] and np.all(np.isinf(rng))
+    world = room_corner(front_x_m=5.0, side_y_m=3.0)
+    assert math.isnan(world.clearance([0.0, math.nan, -1.0]))
+    assert math.isnan(world.nearest_facet((0.0, 0.0, math.nan))[1])
+    assert world.raycast([0.0, 0.0, math.nan], [0.0, 0.0, 1.0])[0].tolist() == [-1]
+    with pytest.raises(ValueError):
+        world.raycast(np.zeros((2, 3)), np.ones((3, 3)))
+    with pytest.raises(ValueError):
+        world.clearance([0.0, 0.0])
 
 
 def test_that_a_world_round_trips_through_a_plain_dict() -> None:
