@@ -220,7 +220,7 @@ EDGE_TOL_M = 1e-9  # the world's edge tolerance for rays, restated
 
 def _random_world(gen: np.random.Generator, n_facets: int) -> World:
     """Convex polygons (3 to 7 vertices on a circle) in random planes, some crossing each other."""
-    facets = []
+    facets: list[Facet] = []
     while len(facets) < n_facets:
         n = gen.normal(size=3)
         n /= np.linalg.norm(n)
