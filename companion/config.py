@@ -159,7 +159,9 @@ class GuardSection(_Strict):
     # no HEARTBEAT from the autopilot this long; both send it at 1 Hz, so less would fire on jitter
     link_loss_s: float = Field(default=2.0, ge=1.5, le=10.0)
     no_flow: GuardReaction = GuardReaction.HOLD  # no fresh flow: no texture, too few inliers, out of view
-    stale_input: GuardReaction = GuardReaction.HAND_BACK  # IMU or camera older than its limit
+    # IMU or camera older than its limit: hold level (the hold uses no estimate) and resume when they
+    # are fresh again, hand back if it lasts hand_back_after_s; a scheduling hiccup must not end a flight
+    stale_input: GuardReaction = GuardReaction.HOLD
     low_clearance: GuardReaction = GuardReaction.CLIMB  # estimated distance below min_clearance_m
     non_finite: GuardReaction = GuardReaction.HAND_BACK  # NaN/inf in the estimate or the setpoint
     link_loss: GuardReaction = GuardReaction.HAND_BACK
