@@ -110,7 +110,8 @@ class RealTimeSitl:
             self._last_baro = replace(baro[-1], t_s=self.t0_wall + baro[-1].t_s)
         # the autopilot's clock is the wall clock; physics time is offset by the run's start
         t_ap = self.t0_wall + t
-        self.endpoint.pump(self.autopilot, t_ap, truth, self._last_imu, self._last_baro)
+        # the truth too (ATTITUDE, ATTITUDE_QUATERNION, SIMSTATE stamp time_boot_ms from it)
+        self.endpoint.pump(self.autopilot, t_ap, replace(truth, t_s=t_ap), self._last_imu, self._last_baro)
         self.fc.command(self.autopilot.demand(t_ap), t)
         if self.rig is not None and t + 1e-9 >= self.rig.next_exposure_s():
             for index, timing in self.rig.due(t):

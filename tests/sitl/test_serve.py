@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import subprocess
@@ -178,3 +179,26 @@ def test_that_serve_streams_both_cameras_at_rate_with_their_latency(tmp_path: Pa
         age = sorted(arrived - t_exp for arrived, *_, t_exp in mine)
         median_age = age[len(age) // 2]
         assert 0.035 < median_age < 0.080, median_age  # configured latency 40 ms, plus delivery
+
+
+def test_that_served_attitude_messages_carry_the_autopilots_boot_time(tmp_path: Path) -> None:
+    """ATTITUDE / ATTITUDE_QUATERNION stamps advance with the autopilot's clock, as IMU samples do.
+
+    (They were stamped with physics time against a wall-clock boot: always 0, so a companion
+    dropped all but the first as stale.)
+    """
+    proc, conn, _ = start_serve(tmp_path, "ardupilot", duration_s=4.0)
+    try:
+        conn.mav.command_long_send(1, 1, 511, 0, 31, 20_000, 0, 0, 0, 0, 0)  # ATTITUDE_QUATERNION at 50 Hz
+        stamps: list[int] = []
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            msg = conn.recv_match(type="ATTITUDE_QUATERNION", blocking=True, timeout=0.2)
+            if msg is not None:
+                stamps.append(int(msg.time_boot_ms))
+    finally:
+        conn.close()
+    finish(proc)
+    assert len(stamps) > 20, stamps
+    assert all(b > a for a, b in itertools.pairwise(stamps)), stamps[:10]
+    assert 500 < stamps[-1] - stamps[0] < 2500  # about the 2 s they were received over
