@@ -5,18 +5,19 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out
 
-.PHONY: help setup test lint typecheck unit systemd-tools demo bench scenarios clean
+.PHONY: help setup test lint typecheck unit systemd-tools demo bench scenarios campaign clean
 
 help:
 	@echo "make demo   - fly a scenario and write its report, log and plot under $(OUT)/"
 	@echo "make test   - lint, type-check and run the whole test suite (about 10 min)"
 	@echo "make bench  - run the performance benchmarks (writes bench-results.json)"
 	@echo "make scenarios - fly every shipped scenario (oracle, baseline, rendered), write $(OUT)/scenarios.md and reports"
+	@echo "make campaign - the gain search of configs/tune/ramp-gains.yaml (400 SITL flights), ranked under $(OUT)/tune/"
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,ray]'
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -45,6 +46,9 @@ bench: $(STAMP)
 
 scenarios: $(STAMP)
 	$(BIN)/companion-sitl table --rendered --out $(OUT)/scenarios.md --reports $(OUT)/reports
+
+campaign: $(STAMP)
+	$(BIN)/companion tune gains configs/tune/ramp-gains.yaml --out $(OUT)/tune/ramp-gains
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache .mypy_cache .ruff_cache .hypothesis

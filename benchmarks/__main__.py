@@ -19,7 +19,7 @@ from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 
-from benchmarks import bench_core, bench_sitl  # noqa: E402
+from benchmarks import bench_core, bench_plot, bench_replay, bench_sitl  # noqa: E402
 
 
 def main() -> int:
@@ -37,6 +37,12 @@ def main() -> int:
     factors = bench_sitl.run()
     for key, value in factors.items():
         print(f"{key:32s} {value:10.1f}×")
+    print("companion plot of a 60 s flight log …", file=sys.stderr, flush=True)
+    plot = bench_plot.run()
+    print(f"{'plot_60s_s':32s} {plot['plot_60s_s']:10.2f} s (issue: < 10 s)")
+    print("companion replay of a 60 s flight (recorded in lockstep first) …", file=sys.stderr, flush=True)
+    replayed = bench_replay.run()
+    print(f"{'replay_60s_s':32s} {replayed['replay_60s_s']:10.2f} s (issue: < 10 s)")
     if args.json:
         result = {
             "machine": platform.platform(),
@@ -45,6 +51,8 @@ def main() -> int:
             "opencv": cv2.__version__,
             "stages": [t.as_dict() for t in timings],
             **factors,
+            **plot,
+            **replayed,
         }
         args.json.write_text(json.dumps(result, indent=2) + "\n")
         print(f"wrote {args.json}")

@@ -43,7 +43,12 @@ def _demo(args: argparse.Namespace) -> int:
     )
     modes = [e["mode"] for e in r["events"] if e.get("kind") == "mode_change"]
     print(f"  autopilot modes: {' → '.join(['ALT_HOLD', *modes])}; {sent.strip()}")
-    print(f"wrote {r['log']} (the flight log: open it in Foxglove), {r['plot']}, {out / 'demo-report.json'}")
+    print(f"wrote {r['log']} (the flight log: open it in Foxglove; companion log info {r['log']})")
+    if r["plot"] is not None:
+        print(f"  {r['plot']} (companion plot of the flight log), {r['sitl_plot']} (the SITL's side view)")
+    else:
+        print(f"  no plot: {r.get('plot_error', '')}")
+    print(f"  {out / 'demo-report.json'} (the SITL's report)")
     return 1 if r["collided"] or r["daemon_exit_code"] != 0 else 0
 
 
@@ -95,6 +100,151 @@ def _run(args: argparse.Namespace) -> int:
     return code
 
 
+def _replay(args: argparse.Namespace) -> int:
+    import json
+
+    from companion.replay import replay, stderr_progress
+
+    tty = sys.stderr.isatty()
+    summary = replay(
+        args.log,
+        config_path=args.config,
+        settings=args.set or (),
+        out_path=args.out,
+        progress=stderr_progress() if tty else None,
+    )
+    if tty:
+        print(file=sys.stderr)
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary.as_dict(), indent=2) + "\n")
+    _emit(summary.format())
+    as_recorded = args.config is None and not args.set
+    return 1 if as_recorded and not summary.identical else 0
+
+
+def _emit(text: str) -> None:
+    """Print for ``plot`` and ``log``; a reader that went away (``| head``) ends the output quietly."""
+    import os
+
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from companion.plot import plot_log
+
+    result = plot_log(args.log, args.out)
+    _emit(
+        f"wrote {result.path} ({result.width_px}×{result.height_px} px)"
+        + "".join(f"\n  note: {note}" for note in result.notes)
+    )
+    return 0
+
+
+def _log_info(args: argparse.Namespace) -> int:
+    import json
+
+    from companion.logtools import describe, format_report, report_json
+
+    report = describe(args.log, gap_factor=args.gap_factor)
+    _emit(json.dumps(report_json(report), indent=2) if args.json else format_report(report))
+    return 0
+
+
+def _log_recover(args: argparse.Namespace) -> int:
+    from companion.logtools import recover
+
+    _emit(recover(args.log, args.out).format())
+    return 0
+
+
+def _tune_latency(args: argparse.Namespace) -> int:
+    from companion.tune.latency import LatencyError, LatencyOptions, estimate_latency
+
+    lo_ms, hi_ms = args.window_ms
+    try:
+        options = LatencyOptions(window_s=(lo_ms / 1e3, hi_ms / 1e3))
+    except ValueError as exc:
+        raise LatencyError(f"--window-ms {lo_ms:g} {hi_ms:g}: {exc}") from None
+    tty = sys.stderr.isatty()
+
+    def progress(frames: int, imu_samples: int) -> None:
+        print(
+            f"\r{args.log}: {frames} frames, {imu_samples} IMU samples", end="", file=sys.stderr, flush=True
+        )
+
+    report = estimate_latency(
+        args.log,
+        camera=args.camera,
+        config_path=args.config,
+        options=options,
+        progress=progress if tty else None,
+    )
+    if tty:
+        print(file=sys.stderr)
+    note = f"; log {report.log_note}" if report.log_note else ""
+    lines = [
+        f"{report.path}: {report.frames} frames, {report.imu_samples} IMU samples "
+        f"over {report.duration_s:.1f} s{note}"
+    ]
+    for result in report.cameras:
+        if isinstance(result, LatencyError):
+            lines.append(f"  {result}")
+        else:
+            lines += [f"  {result.summary()}", f"    {result.config_line()}"]
+    _emit("\n".join(lines))
+    return 0 if report.ok else 2
+
+
+def _tune_gains(args: argparse.Namespace) -> int:
+    from companion.tune.gains import (
+        Progress,
+        iter_summary,
+        load_spec,
+        make_runner,
+        plan_campaign,
+        run_campaign,
+        write_outputs,
+    )
+
+    spec = load_spec(args.spec)
+    plan = plan_campaign(spec, Path(args.spec).parent, args.spec)
+    runner = make_runner(args.ray, args.workers)
+    print(
+        f"{spec.name}: {len(plan.candidates)} candidates × {len(plan.variations)} variations = "
+        f"{len(plan.jobs)} lockstep flights (oracle flows) on {runner.name}",
+        file=sys.stderr,
+    )
+    progress = Progress(len(plan.jobs), label=spec.name)
+    result = run_campaign(plan, runner, progress, held_back=not args.no_held_back)
+    paths = write_outputs(result, Path(args.out) if args.out else Path("out") / "tune" / spec.name)
+    print("\n".join([*iter_summary(result), f"wrote {', '.join(map(str, paths))}"]))
+    held_back_ok = not any(h.metrics.collided for h in result.held_back)
+    return 0 if result.best is not None and held_back_ok else 1
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
+    return value
+
+
+def _positive_factor(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 1.0:
+        raise argparse.ArgumentTypeError(f"must be above 1, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``companion``."""
     parser = argparse.ArgumentParser(
@@ -119,6 +269,101 @@ def build_parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check-config", help="validate a configuration and report its guarantees")
     check.add_argument("file", help="the companion's YAML configuration")
     check.set_defaults(func=_check_config)
+    rep = sub.add_parser(
+        "replay",
+        help="feed a flight log's recorded inputs through the core again, with changed settings if asked",
+        description="Feed the frames, IMU, barometer and autopilot attitude that each step of the\n"
+        "core consumed in a recorded flight through the same core again, and say how far the new\n"
+        "run departs from the recorded one (setpoints, flows per aperture, pseudo-distance).\n"
+        "With the recorded settings every output is bit for bit the recorded one; a cut log is\n"
+        "replayed up to the cut. Exit code 1 if, with the recorded settings, an output differs\n"
+        "(2 for a bad log or setting).",
+        epilog="examples:\n"
+        "  companion replay flight.mcap\n"
+        "  companion replay flight.mcap --set law.k_p=30 --set law.d_star_m=2 --out tuned.mcap\n"
+        "  companion replay flight.mcap --set cameras[0].latency_s=0.02",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    rep.add_argument("log", metavar="LOG.mcap", help="a flight log recorded by companion run")
+    rep.add_argument("--config", help="replay with this configuration instead of the one the log recorded")
+    rep.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override one config field (dotted path, VALUE read as YAML), e.g. law.k_p=12; repeatable",
+    )
+    rep.add_argument(
+        "--out",
+        metavar="NEW.mcap",
+        help="write a new log: every recorded message, and the replay's outputs on /replay/…",
+    )
+    rep.add_argument("--json", metavar="FILE", help="also write the summary as JSON")
+    rep.set_defaults(func=_replay)
+    plot = sub.add_parser("plot", help="draw a flight log's figures (speed, flows, distance, β, …) as a PNG")
+    plot.add_argument("log", help="the flight log (MCAP)")
+    plot.add_argument("--out", help="the PNG to write (default: beside the log, LOG.png)")
+    plot.set_defaults(func=_plot)
+    logs = sub.add_parser("log", help="flight log tools: info, recover")
+    log_sub = logs.add_subparsers(dest="log_command", metavar="LOG_COMMAND", required=True)
+    info = log_sub.add_parser("info", help="channels, rates, duration, events, gaps, damage of a log")
+    info.add_argument("log", help="the flight log (MCAP)")
+    info.add_argument("--json", action="store_true", help="print JSON instead of text")
+    info.add_argument(
+        "--gap-factor",
+        type=_positive_factor,
+        default=5.0,
+        help="a gap is a silence longer than this many periods of its channel (default 5)",
+    )
+    info.set_defaults(func=_log_info)
+    rec = log_sub.add_parser("recover", help="rewrite everything readable of a cut log into a complete MCAP")
+    rec.add_argument("log", help="the damaged flight log (MCAP)")
+    rec.add_argument("out", help="the complete MCAP to write")
+    rec.set_defaults(func=_log_recover)
+    tune = sub.add_parser("tune", help="offline tuning from flight logs")
+    tune_sub = tune.add_subparsers(dest="tune_command", metavar="TUNE_COMMAND", required=True)
+    latency = tune_sub.add_parser(
+        "latency",
+        help="each camera's latency (stamp minus exposure) from the rotation its frames see against the gyro",
+        description="Estimate each camera's latency_s from a log recorded while the vehicle was rotated "
+        "(a wiggle about each axis, in hand or in flight, a few tens of °/s at 1–3 Hz, in front of "
+        "texture) and print the config line to use.",
+    )
+    latency.add_argument("log", metavar="LOG.mcap", help="the flight log (MCAP) with frames and IMU samples")
+    latency.add_argument("--camera", help="calibrate only this camera (its name or index)")
+    latency.add_argument(
+        "--window-ms",
+        nargs=2,
+        type=float,
+        default=(-50.0, 150.0),
+        metavar=("A", "B"),
+        help="the latencies searched, in ms (default -50 150)",
+    )
+    latency.add_argument("--config", help="the cameras' config, when the log holds none (or to override it)")
+    latency.set_defaults(func=_tune_latency)
+    gains = tune_sub.add_parser(
+        "gains",
+        help="rank candidate gains over SITL flights of a spec's variations (and fly the held-back set)",
+        description="Fly every candidate gain set of SPEC over its variations in lockstep SITL, score and "
+        "rank them, mark those outside Lemma 1's bounds, write the ranked table and plots, then fly the "
+        "held-back scenarios with the best. Exit code 1 if no candidate flew without collision or a "
+        "held-back flight collided.",
+    )
+    gains.add_argument(
+        "spec", metavar="SPEC.yaml", help="the gain campaign (e.g. configs/tune/ramp-gains.yaml)"
+    )
+    gains.add_argument("--out", help="output directory (default: out/tune/SPEC_NAME)")
+    gains.add_argument(
+        "--workers",
+        type=_positive_int,
+        help="local processes (default: the CPU count; 1 flies in this process)",
+    )
+    gains.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="run on the Ray cluster at ADDRESS (e.g. ray://head:10001, auto), or 'local' to start one here",
+    )
+    gains.add_argument("--no-held-back", action="store_true", help="do not fly the held-back scenarios")
+    gains.set_defaults(func=_tune_gains)
     return parser
 
 

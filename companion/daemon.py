@@ -7,6 +7,11 @@ setpoints at the configured rate while engaged) and health (systemd ``READY=1``,
 only while every input is fresh, ``STATUS=``). Every wait has a timeout. SIGTERM/SIGINT hand
 control back to the autopilot (altitude hold, else land), close the log, and exit 0.
 
+The log holds every input as it arrives and, for ``companion replay``, exactly what the core
+consumed: the autopilot attitude samples fed to the EKF, each (re)build of the core (heading,
+thrust model, estimator kept) and each step (its time, ``at_rest``, its inputs by position on
+their channels with their exact times, its output): ``companion.record.schemas``.
+
 Engagement (``engage.trigger``): the companion arms nothing and engages nothing by surprise.
 
 - ``at_start``: as soon as the inputs are healthy and the core gives setpoints (SITL, tests); the
@@ -64,7 +69,7 @@ import signal
 import socket
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -82,8 +87,25 @@ from companion.io.camera_source import CameraSource, open_camera_source
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel, mount_rotation
-from companion.pipeline import ApertureConfig, Pipeline, PipelineConfig, PipelineInputs, axis_from_heading
-from companion.record import Recorder, Severity
+from companion.pipeline import (
+    ApertureConfig,
+    Pipeline,
+    PipelineConfig,
+    PipelineInputs,
+    PipelineOutput,
+    Telemetry,
+    axis_from_heading,
+)
+from companion.record import (
+    AttitudeRecord,
+    CoreBuildReason,
+    CoreBuildRecord,
+    CoreStepRecord,
+    FrameRef,
+    Recorder,
+    SampleRefs,
+    Severity,
+)
 
 log = logging.getLogger("companion")
 
@@ -139,6 +161,97 @@ def build_pipeline(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: flo
     )
     pc = PipelineConfig(tuple(cameras), tuple(apertures), cfg.law_config(), thrust_model, yaw_rad, ekf=ekf)
     return Pipeline(pc, np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0]))
+
+
+def step_core(
+    pipeline: Pipeline,
+    attitude: Sequence[tuple[float, np.ndarray]],
+    inputs: PipelineInputs,
+    at_rest: bool,
+) -> PipelineOutput:
+    """One step of the core as the daemon takes it: the autopilot's attitude samples, then ``Pipeline.step``.
+
+    Replay steps the core through this same function.
+    """
+    if pipeline.ekf is not None:
+        for t_att, q in attitude:
+            pipeline.ekf.update_autopilot_attitude(t_att, q)
+    return pipeline.step(inputs, at_rest=at_rest)
+
+
+@dataclass(frozen=True)
+class StepRefs:
+    """Where the inputs of one step sit on the log's channels."""
+
+    imu: SampleRefs
+    baro: SampleRefs
+    attitude: SampleRefs
+    frames: tuple[FrameRef, ...]
+
+
+@dataclass
+class InputCursor:
+    """How many messages of each input channel have been drained for the core so far.
+
+    Every input is recorded as it arrives and queued, and every step drains the queues (also
+    before the core starts, dropping them): the inputs a step takes are the next on their channels.
+    """
+
+    imu: int = 0
+    baro: int = 0
+    attitude: int = 0
+    frames: dict[int, int] = field(default_factory=dict)
+
+    def take(
+        self,
+        imu: Sequence[ImuSample],
+        baro: Sequence[BaroSample],
+        attitude: Sequence[tuple[float, np.ndarray]],
+        frames: Sequence[Frame],
+    ) -> StepRefs:
+        """The references of one drain, and the cursor moved past them."""
+        refs_imu = SampleRefs(self.imu, tuple(float(x.t_s) for x in imu))
+        refs_baro = SampleRefs(self.baro, tuple(float(x.t_s) for x in baro))
+        refs_att = SampleRefs(self.attitude, tuple(float(t) for t, _ in attitude))
+        self.imu += len(imu)
+        self.baro += len(baro)
+        self.attitude += len(attitude)
+        refs_frames = []
+        for f in frames:
+            index = self.frames.get(f.camera_id, 0)
+            self.frames[f.camera_id] = index + 1
+            refs_frames.append(FrameRef(f.camera_id, index, float(f.t_exposure_s)))
+        return StepRefs(refs_imu, refs_baro, refs_att, tuple(refs_frames))
+
+
+def core_step_record(
+    inputs: PipelineInputs, at_rest: bool, refs: StepRefs, out: PipelineOutput
+) -> CoreStepRecord:
+    """What the log keeps of one step: its exact inputs by reference and the core's output."""
+    u = None if out.law is None else tuple(float(c) for c in out.law.u_ned_n)
+    return CoreStepRecord(
+        t_s=inputs.t_s,
+        at_rest=at_rest,
+        imu=refs.imu,
+        baro=refs.baro,
+        attitude=refs.attitude,
+        frames=refs.frames,
+        setpoint=out.setpoint,
+        u_ned_n=u,  # type: ignore[arg-type]
+        telemetry=out.telemetry,
+    )
+
+
+def telemetry_values(tel: Telemetry) -> Mapping[str, object]:
+    """The ``/telemetry`` message of one step (for plots: the core's exact record is ``/core/step``)."""
+    return {
+        "guard": tel.guard.value,
+        "reason": tel.reason,
+        "pseudo_distance_m": tel.pseudo_distance_m,
+        "v_ned_m_s": list(tel.v_ned_m_s),
+        "down_m": tel.down_m,
+        "apertures": [a.__dict__ for a in tel.apertures],
+    }
 
 
 def sd_notify(message: str) -> None:
@@ -272,6 +385,7 @@ class Daemon:
         self.ready_announced = False
         self.release_after_link_loss = False
         self._statustext_id = 0
+        self.consumed = InputCursor()  # where the next step's inputs sit on the log's channels
 
     def t_ns(self) -> int:
         """Now on the companion's clock, in ns, for the log."""
@@ -312,6 +426,17 @@ class Daemon:
             q = np.asarray(sample.q_body_to_ned, dtype=np.float64)
             self.state.attitude.append((float(sample.t_s), q))
             self.state.last_attitude_q = q
+            if self.recorder is not None:
+                omega = getattr(sample, "omega_frd_rad_s", None)
+                omega = np.full(3, math.nan) if omega is None else np.asarray(omega, dtype=np.float64)
+                self.recorder.write_attitude(AttitudeRecord(float(sample.t_s), q, omega), self.t_ns())
+
+    def on_frame(self, frame: Frame) -> None:
+        """A camera frame: queue it for the pipeline and record it."""
+        self.state.frames.append(frame)
+        self.state.last_frame_s = self.clock()
+        if self.recorder is not None:
+            self.recorder.write_frame(frame, self.t_ns())
 
     def on_message(self, msg: Any) -> None:
         """A message from the autopilot: the engage switch's channel from RC_CHANNELS."""
@@ -339,10 +464,7 @@ class Daemon:
         """Frames in, recorded, queued for the pipeline."""
         try:
             async for frame in source.frames():
-                self.state.frames.append(frame)
-                self.state.last_frame_s = self.clock()
-                if self.recorder is not None:
-                    self.recorder.write_frame(frame, self.t_ns())
+                self.on_frame(frame)
                 if self.stop.is_set():
                     return
         except CompanionError as exc:  # the frames stop: the guard sees a stale camera and reacts
@@ -411,9 +533,19 @@ class Daemon:
             return
         yaw = self.forward_yaw()
         self.pipeline = self.make_pipeline(yaw)
+        self.record_core_build(CoreBuildReason.START)
         self.hold = self.level_setpoint(yaw)
         self.rest_until_s = self.clock() + self.cfg.engage.rest_s
         log.info("core started at heading %.1f°", math.degrees(yaw))
+
+    def record_core_build(self, reason: CoreBuildReason) -> None:
+        """Log that the core was (re)built, for replay: its heading and thrust model."""
+        if self.recorder is None or self.pipeline is None or self.thrust_model is None:
+            return
+        record = CoreBuildRecord(
+            reason, float(self.pipeline.config.yaw_rad), self.thrust_model, reason is CoreBuildReason.ENGAGE
+        )
+        self.recorder.write_core_build(record, self.t_ns())
 
     async def pipeline_task(self) -> None:
         """Step the core once per camera period with what arrived."""
@@ -427,14 +559,13 @@ class Daemon:
         s = self.state
         imu, baro, frames, att = s.imu, s.baro, s.frames, s.attitude
         s.imu, s.baro, s.frames, s.attitude = [], [], [], []
+        refs = self.consumed.take(imu, baro, att, frames)
         pipeline = self.pipeline
         if pipeline is None:
             return
         at_rest = self.clock() < self.rest_until_s
-        if pipeline.ekf is not None:
-            for t_att, q in att:
-                pipeline.ekf.update_autopilot_attitude(t_att, q)
-        out = pipeline.step(PipelineInputs(self.clock(), frames, imu, baro), at_rest=at_rest)
+        inputs = PipelineInputs(self.clock(), frames, imu, baro)
+        out = step_core(pipeline, att, inputs, at_rest)
         tel = out.telemetry
         s.pseudo_distance_m = tel.pseudo_distance_m
         s.pipeline_reason = tel.reason
@@ -445,17 +576,9 @@ class Daemon:
         if out.setpoint is not None:
             s.setpoint, s.setpoint_t_s = out.setpoint, self.clock()
         if self.recorder is not None:
-            self.recorder.write_telemetry(
-                {
-                    "guard": tel.guard.value,
-                    "reason": tel.reason,
-                    "pseudo_distance_m": tel.pseudo_distance_m,
-                    "v_ned_m_s": list(tel.v_ned_m_s),
-                    "down_m": tel.down_m,
-                    "apertures": [a.__dict__ for a in tel.apertures],
-                },
-                self.t_ns(),
-            )
+            t_ns = self.t_ns()
+            self.recorder.write_telemetry(telemetry_values(tel), t_ns)
+            self.recorder.write_core_step(core_step_record(inputs, at_rest, refs, out), t_ns)
 
     def reaction(self, cause: GuardCause) -> GuardReaction:
         """The configured reaction to ``cause``."""
@@ -798,6 +921,7 @@ class Daemon:
             rebuilt = self.make_pipeline(yaw)
             rebuilt.ekf = self.pipeline.ekf  # the estimator does not depend on the heading
             self.pipeline, self.state.setpoint, self.state.setpoint_t_s = rebuilt, None, -math.inf
+            self.record_core_build(CoreBuildReason.ENGAGE)
         yaw = self.pipeline.config.yaw_rad  # within RE_HEADING_RAD of the heading now
         self.hold = self.level_setpoint(yaw)
         first = self.state.setpoint or self.hold

@@ -3,9 +3,10 @@
 ``companion-sitl serve`` runs the vehicle, an emulated ArduCopter on MAVLink/UDP and the rendered
 cameras on the loopback frame stream; ``companion run`` connects to it, rests its estimator, engages
 GUIDED_NOGPS, follows the ramp on the images, and hands back to ALT_HOLD when stopped with SIGTERM.
-The demo then writes a plot from the flight log (what the companion saw and did) and the SITL's
-report (what really happened). ``--lockstep`` flies the same scenario in one process instead,
-as fast as the CPU allows.
+The demo then writes the flight log's plot (``companion plot``: what the companion saw and did,
+``demo-flight.png``), a side view of the true path with the SITL's truth against the companion's
+estimates (``demo-sitl.png``) and the SITL's report (what really happened). ``--lockstep`` flies
+the same scenario in one process instead, as fast as the CPU allows.
 """
 
 from __future__ import annotations
@@ -120,16 +121,32 @@ def run_two_process_demo(out: Path, flight_s: float, progress: bool = True) -> d
     report["daemon_exit_code"] = daemon.returncode if daemon is not None else None
     report["daemon_log_tail"] = daemon_err.strip().splitlines()[-6:]
     report["lemma1_chi_d_star_m"] = _chi_d_star()
-    plot_demo(report, log_path, out / "demo-flight.png")
+    report["plot"], report["sitl_plot"] = _plots(report, log_path, out)
     (out / "demo-report.json").write_text(
         json.dumps({k: v for k, v in report.items() if k != "trajectory"}, indent=2) + "\n"
     )
-    report["log"], report["plot"] = str(log_path), str(out / "demo-flight.png")
+    report["log"] = str(log_path)
     return report
 
 
+def _plots(report: dict[str, Any], log_path: Path, out: Path) -> tuple[str | None, str | None]:
+    """The flight log's plot (``companion plot``) and the SITL's side view; None for one not drawn."""
+    from companion.errors import CompanionError
+    from companion.plot import plot_log
+
+    flight_png, sitl_png = out / "demo-flight.png", out / "demo-sitl.png"
+    try:
+        result = plot_log(log_path, flight_png)
+    except CompanionError as exc:
+        report["plot_error"] = str(exc)
+        return None, None
+    report["plot_notes"] = list(result.notes)
+    plot_demo(report, log_path, sitl_png)
+    return str(flight_png), str(sitl_png)
+
+
 def plot_demo(report: dict[str, Any], log_path: Path, out: Path) -> None:
-    """The flight on one page: the true path over the ramp; distance, speed and thrust from the log."""
+    """The SITL's side view: the true path over the ramp; true clearance against the log's estimates."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -143,7 +160,7 @@ def plot_demo(report: dict[str, Any], log_path: Path, out: Path) -> None:
     from companion.control.setpoint import AttitudeSetpoint
     from companion.record.schemas import TelemetryRecord
 
-    for rec in read_log(str(log_path)):
+    for rec in read_log(str(log_path), topics=("/telemetry", "/setpoint")):
         if isinstance(rec.value, TelemetryRecord):
             v = rec.value.values
             tel_t.append(rec.log_time_ns * 1e-9)

@@ -13,24 +13,35 @@ from companion.record.reader import (
     read_log,
 )
 from companion.record.schemas import (
+    AttitudeRecord,
     ConfigRecord,
+    CoreBuildReason,
+    CoreBuildRecord,
+    CoreStepRecord,
     Direction,
     EventRecord,
+    FrameRef,
     LogError,
     LogRecord,
     MavlinkRecord,
     RecordValue,
+    SampleRefs,
     Severity,
     TelemetryRecord,
 )
 from companion.record.writer import CompressionType, Recorder, RecorderState, RecorderStatus
 
 __all__ = [
+    "AttitudeRecord",
     "ChannelInfo",
     "CompressionType",
     "ConfigRecord",
+    "CoreBuildReason",
+    "CoreBuildRecord",
+    "CoreStepRecord",
     "Direction",
     "EventRecord",
+    "FrameRef",
     "Gap",
     "LogError",
     "LogInfo",
@@ -44,6 +55,7 @@ __all__ = [
     "Recorder",
     "RecorderState",
     "RecorderStatus",
+    "SampleRefs",
     "Severity",
     "TelemetryRecord",
     "TimedEvent",

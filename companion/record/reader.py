@@ -23,7 +23,7 @@ import os
 import statistics
 import struct
 import zlib
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import IO, Any
@@ -47,6 +47,15 @@ _KNOWN_OPCODES = frozenset(int(op) for op in Opcode)
 _MAX_EVENTS = 10_000
 _MAX_GAPS_PER_CHANNEL = 1_000
 _PERIOD_SAMPLES = 2_000
+
+
+class PeriodEstimate(enum.Enum):
+    """How ``log_info`` estimates a channel's nominal period (from its first intervals) to find gaps."""
+
+    MEDIAN = "median"  # the median interval: exact for a steady stream
+    # the larger of the median and the mean interval: for samples logged on arrival in bursts
+    # (MAVLink over UDP), whose median interval is the spacing inside a burst
+    BURST_TOLERANT = "burst_tolerant"
 
 
 class ReadMode(enum.Enum):
@@ -366,8 +375,11 @@ class _Scanner:
 class LogIterator(Iterator[LogRecord]):
     """Typed records of one log in file order; ``status`` says how far reading got."""
 
-    def __init__(self, path: str | os.PathLike[str], *, decode: bool = True) -> None:
+    def __init__(
+        self, path: str | os.PathLike[str], *, decode: bool = True, topics: Collection[str] | None = None
+    ) -> None:
         self._path = os.fspath(path)
+        self._topics = None if topics is None else frozenset(topics)
         self._f = _open(self._path)
         size = os.fstat(self._f.fileno()).st_size
         head = self._f.read(len(MAGIC))
@@ -383,10 +395,23 @@ class LogIterator(Iterator[LogRecord]):
         """Where reading is (final once the iterator is exhausted)."""
         return self._progress.snapshot()
 
+    @property
+    def channels(self) -> dict[int, Channel]:
+        """The MCAP channel records read so far, by id (all of them once the iterator is exhausted)."""
+        return dict(self._progress.channels)
+
+    @property
+    def schemas(self) -> dict[int, Schema]:
+        """The MCAP schema records read so far, by id."""
+        return dict(self._progress.schemas)
+
     def raw(self) -> Iterator[RawMessage]:
-        """The messages undecoded (for tools that only count or time them)."""
+        """The messages undecoded (for tools that only count or time them), on ``topics`` if given."""
+        topics = self._topics
         try:
-            yield from _Scanner(self._f, self._progress).messages()
+            for message in _Scanner(self._f, self._progress).messages():
+                if topics is None or message.topic in topics:
+                    yield message
         except OSError as exc:  # the medium failed mid-read: what was read stands, the status says why
             self._progress.stopped_at = self._f.tell() if not self._f.closed else None
             self._progress.reason = f"read error: {exc.strerror or exc}"
@@ -428,14 +453,17 @@ def _open(path: str) -> IO[bytes]:
         raise LogError(path, 0, f"cannot open the log: {exc.strerror or exc}") from exc
 
 
-def read_log(path: str | os.PathLike[str]) -> LogIterator:
-    """Typed records of a log (everything before the damage if it is cut or corrupt)."""
-    return LogIterator(path)
+def read_log(path: str | os.PathLike[str], *, topics: Collection[str] | None = None) -> LogIterator:
+    """Typed records of a log (everything before the damage if it is cut or corrupt).
+
+    With ``topics``, only the messages on those topics are decoded and given (e.g. to skip frames).
+    """
+    return LogIterator(path, topics=topics)
 
 
 @dataclass(frozen=True)
 class Gap:
-    """An interval on one channel longer than twice its nominal period."""
+    """An interval on one channel longer than ``gap_factor`` (2 unless asked) times its nominal period."""
 
     start_ns: int
     end_ns: int
@@ -529,6 +557,8 @@ class _ChannelStats:
     period_ns: float | None = None
     gaps: list[Gap] = field(default_factory=list)
     gap_count: int = 0
+    gap_factor: float = 2.0
+    period_estimate: PeriodEstimate = PeriodEstimate.MEDIAN
 
     def add(self, t_ns: int) -> None:
         if self.count == 0:
@@ -545,6 +575,9 @@ class _ChannelStats:
     def _settle(self) -> None:
         intervals = [b - a for a, b in zip(self.head, self.head[1:], strict=False) if b > a]
         self.period_ns = statistics.median(intervals) if intervals else 0.0
+        if self.period_estimate is PeriodEstimate.BURST_TOLERANT and len(self.head) > 1:
+            mean_ns = (max(self.head) - min(self.head)) / (len(self.head) - 1)
+            self.period_ns = max(self.period_ns, mean_ns)
         times, self.head = self.head, []
         self.last_ns = times[0]
         for t in times[1:]:
@@ -553,7 +586,7 @@ class _ChannelStats:
     def _step(self, t_ns: int) -> None:
         if t_ns <= self.last_ns:
             return
-        if self.period_ns and t_ns - self.last_ns > 2 * self.period_ns:
+        if self.period_ns and t_ns - self.last_ns > self.gap_factor * self.period_ns:
             self.gap_count += 1
             if len(self.gaps) < _MAX_GAPS_PER_CHANNEL:
                 self.gaps.append(Gap(self.last_ns, t_ns))
@@ -576,8 +609,17 @@ class _ChannelStats:
         )
 
 
-def log_info(path: str | os.PathLike[str]) -> LogInfo:
-    """Channels with counts, rates and gaps, the duration, the events and whether the log was complete."""
+def log_info(
+    path: str | os.PathLike[str],
+    *,
+    gap_factor: float = 2.0,
+    period_estimate: PeriodEstimate = PeriodEstimate.MEDIAN,
+) -> LogInfo:
+    """Channels with counts, rates and gaps, the duration, the events and whether the log was complete.
+
+    A gap is a silence longer than ``gap_factor`` times the channel's nominal period (its median
+    interval unless ``period_estimate`` says otherwise).
+    """
     it = LogIterator(path, decode=False)
     stats: dict[str, _ChannelStats] = {}
     events: list[TimedEvent] = []
@@ -586,7 +628,9 @@ def log_info(path: str | os.PathLike[str]) -> LogInfo:
     for m in it.raw():
         cs = stats.get(m.topic)
         if cs is None:
-            cs = stats[m.topic] = _ChannelStats(m.topic, m.schema_name)
+            cs = stats[m.topic] = _ChannelStats(
+                m.topic, m.schema_name, gap_factor=gap_factor, period_estimate=period_estimate
+            )
         cs.add(m.log_time_ns)
         start = m.log_time_ns if start is None else min(start, m.log_time_ns)
         end = m.log_time_ns if end is None else max(end, m.log_time_ns)

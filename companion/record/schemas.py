@@ -13,8 +13,22 @@ third more bytes than raw pixels; the writer's chunk compression takes most of i
 
 Times in the log are integer nanoseconds (``*_ns``); the core's ``t_s`` floats become
 ``round(t_s * 1e9)`` and come back as ``t_ns / 1e9``, which is exact whenever the shell derived
-``t_s`` from integer nanoseconds (as the shells do). Non-finite floats, which JSON cannot hold, are
-written as the strings ``"nan"``, ``"inf"``, ``"-inf"`` and read back as floats.
+``t_s`` from integer nanoseconds. Non-finite floats, which JSON cannot hold, are written as the
+strings ``"nan"``, ``"inf"``, ``"-inf"`` and read back as floats.
+
+What the core consumed, exactly (for bit-identical replay). The daemon's times are not
+nanosecond-derived (TIMESYNC offsets, the monotonic clock), so the core's own channels carry
+float64 seconds as JSON numbers, which round-trip exactly (Python writes the shortest repr that
+reads back to the same double):
+
+- ``/autopilot/attitude``: each autopilot attitude sample fed to the EKF;
+- ``/core/build``: the core (re)built — at a heading, with a thrust model, keeping the estimator or not;
+- ``/core/step``: one ``Pipeline.step``: its time, ``at_rest``, which inputs it consumed (the
+  position of the first on its channel and the exact time of each; a frame by its camera and
+  position on that camera's channel), and the core's output (setpoint, law thrust, telemetry).
+
+The input channels themselves (``/imu``, ``/baro``, ``/camera/N/image``) are unchanged, so old
+logs read as before; a step's inputs are those messages with the step's exact times.
 """
 
 from __future__ import annotations
@@ -25,14 +39,18 @@ import json
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import NDArray
 
-from companion.control.setpoint import AttitudeSetpoint
+from companion.control.setpoint import AttitudeSetpoint, ThrustCurve, ThrustModel
 from companion.errors import CompanionError
 from companion.io.autopilot import AutopilotState
 from companion.measurements import BaroSample, Frame, ImuSample
+
+if TYPE_CHECKING:
+    from companion.pipeline import Telemetry
 
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
@@ -98,6 +116,69 @@ class TelemetryRecord:
     values: Mapping[str, Any]
 
 
+@dataclass(frozen=True)
+class AttitudeRecord:
+    """The autopilot's attitude estimate (body → NED, w x y z) as the daemon fed it to the EKF."""
+
+    t_s: float  # exact, on the companion's time base
+    q_body_to_ned: NDArray[np.float64]
+    omega_frd_rad_s: NDArray[np.float64]  # nan where the sample had none
+
+
+class CoreBuildReason(enum.Enum):
+    """Why the daemon built the core."""
+
+    START = "start"  # the inputs became healthy: the core runs from then
+    ENGAGE = "engage"  # rebuilt at engagement at the heading then, keeping the estimator
+
+
+@dataclass(frozen=True)
+class CoreBuildRecord:
+    """The core was (re)built: at this heading, with this thrust model, keeping the estimator or not."""
+
+    reason: CoreBuildReason
+    yaw_rad: float
+    thrust_model: ThrustModel
+    keep_estimator: bool
+
+
+@dataclass(frozen=True)
+class SampleRefs:
+    """The samples one step consumed from one channel: its messages ``first`` … ``first + count - 1``."""
+
+    first: int
+    t_s: tuple[float, ...]  # each one's exact time, in order
+
+    @property
+    def count(self) -> int:
+        """How many samples the step consumed."""
+        return len(self.t_s)
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """A frame one step consumed: message ``index`` on its camera's channel, with its exact stamp."""
+
+    camera_id: int
+    index: int
+    t_exposure_s: float
+
+
+@dataclass(frozen=True)
+class CoreStepRecord:
+    """One ``Pipeline.step``: what it consumed, exactly, and what it gave."""
+
+    t_s: float
+    at_rest: bool
+    imu: SampleRefs
+    baro: SampleRefs
+    attitude: SampleRefs  # fed to the EKF before the step
+    frames: tuple[FrameRef, ...]  # in the order the step was given them
+    setpoint: AttitudeSetpoint | None
+    u_ned_n: tuple[float, float, float] | None  # the law's thrust vector, when the law flew
+    telemetry: Telemetry
+
+
 RecordValue = (
     ImuSample
     | BaroSample
@@ -108,6 +189,9 @@ RecordValue = (
     | TelemetryRecord
     | EventRecord
     | ConfigRecord
+    | AttitudeRecord
+    | CoreBuildRecord
+    | CoreStepRecord
 )
 
 
@@ -286,6 +370,82 @@ TELEMETRY_SCHEMA = json.dumps(
     {"title": "companion.Telemetry", "description": "The pipeline's telemetry", "type": "object"},
     indent=1,
 ).encode("utf-8")
+_QUAT: dict[str, Any] = {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4}
+_SETPOINT_PROPERTIES: dict[str, Any] = {
+    "q_body_to_ned": _QUAT,
+    "thrust_norm": _NUM,
+    "tilt_limited": {"type": "boolean"},
+    "thrust_limited": {"type": "boolean"},
+}
+ATTITUDE_SCHEMA = _object(
+    "companion.AttitudeSample",
+    "The autopilot's attitude estimate fed to the EKF (t_s: exact float64 seconds)",
+    {"t_s": _NUM, "q_body_to_ned": _QUAT, "omega_frd_rad_s": _VEC3},
+)
+CORE_BUILD_SCHEMA = _object(
+    "companion.CoreBuild",
+    "The core (re)built: heading, thrust model, whether the estimator was kept",
+    {
+        "reason": {"type": "string", "enum": [r.value for r in CoreBuildReason]},
+        "yaw_rad": _NUM,
+        "keep_estimator": {"type": "boolean"},
+        "thrust_model": {
+            "type": "object",
+            "properties": {
+                "mass_kg": _NUM,
+                "hover_throttle": _NUM,
+                "curve": {"type": "string", "enum": [c.value for c in ThrustCurve]},
+                "throttle_min": _NUM,
+                "throttle_max": _NUM,
+                "tilt_max_rad": _NUM,
+                "autopilot_tilt_compensation": {"type": "boolean"},
+            },
+        },
+    },
+)
+_SAMPLE_REFS: dict[str, Any] = {
+    "type": "object",
+    "description": "messages first … first + len(t_s) - 1 of the channel, with their exact times",
+    "properties": {"first": {"type": "integer", "minimum": 0}, "t_s": {"type": "array", "items": _NUM}},
+}
+CORE_STEP_SCHEMA = _object(
+    "companion.CoreStep",
+    "One step of the core: its exact inputs (by reference) and its output",
+    {
+        "t_s": _NUM,
+        "at_rest": {"type": "boolean"},
+        "imu": _SAMPLE_REFS,
+        "baro": _SAMPLE_REFS,
+        "attitude": _SAMPLE_REFS,
+        "frames": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "camera_id": {"type": "integer"},
+                    "index": {"type": "integer", "minimum": 0},
+                    "t_exposure_s": _NUM,
+                },
+            },
+        },
+        "setpoint": {"type": ["object", "null"], "properties": _SETPOINT_PROPERTIES},
+        "u_ned_n": {"type": ["array", "null"], "items": _NUM},
+        "telemetry": {
+            "type": "object",
+            "properties": {
+                "t_s": _NUM,
+                "guard": {"type": "string"},
+                "reason": {"type": "string"},
+                "apertures": {"type": "array", "items": {"type": "object"}},
+                "beta_ned": {"type": ["array", "null"], "items": _NUM},
+                "pseudo_distance_m": _NUM,
+                "q_body_to_ned": _QUAT,
+                "v_ned_m_s": _VEC3,
+                "down_m": _NUM,
+            },
+        },
+    },
+)
 
 
 @dataclass(frozen=True)
@@ -306,6 +466,34 @@ MAVLINK_RECEIVED = ChannelSpec("/mavlink/received", "companion.MavlinkMessage", 
 CONFIG = ChannelSpec("/config", "companion.Config", CONFIG_SCHEMA)
 TELEMETRY = ChannelSpec("/telemetry", "companion.Telemetry", TELEMETRY_SCHEMA)
 EVENTS = ChannelSpec("/events", "foxglove.Log", LOG_SCHEMA)
+AUTOPILOT_ATTITUDE = ChannelSpec("/autopilot/attitude", "companion.AttitudeSample", ATTITUDE_SCHEMA)
+CORE_BUILD = ChannelSpec("/core/build", "companion.CoreBuild", CORE_BUILD_SCHEMA)
+CORE_STEP = ChannelSpec("/core/step", "companion.CoreStep", CORE_STEP_SCHEMA)
+REPLAY_PREFIX = "/replay"  # a replay's own outputs: /replay/setpoint, /replay/telemetry, /replay/core/step
+
+
+def replayed(spec: ChannelSpec) -> ChannelSpec:
+    """The channel on which a replay writes its own ``spec`` outputs, beside the recorded ones."""
+    return ChannelSpec(REPLAY_PREFIX + spec.topic, spec.schema_name, spec.schema)
+
+
+SCHEMAS_BY_NAME: dict[str, bytes] = {
+    spec.schema_name: spec.schema
+    for spec in (
+        IMU,
+        BARO,
+        AUTOPILOT_STATE,
+        SETPOINT,
+        MAVLINK_SENT,
+        CONFIG,
+        TELEMETRY,
+        EVENTS,
+        AUTOPILOT_ATTITUDE,
+        CORE_BUILD,
+        CORE_STEP,
+    )
+}
+SCHEMAS_BY_NAME["foxglove.RawImage"] = RAW_IMAGE_SCHEMA
 
 
 def camera_channel(camera_id: int) -> ChannelSpec:
@@ -376,14 +564,7 @@ def encode_autopilot_state(state: AutopilotState) -> bytes:
 
 def encode_setpoint(setpoint: AttitudeSetpoint) -> bytes:
     """AttitudeSetpoint → JSON."""
-    return _dumps(
-        {
-            "q_body_to_ned": _vec(setpoint.q_body_to_ned),
-            "thrust_norm": _num(setpoint.thrust_norm),
-            "tilt_limited": setpoint.tilt_limited,
-            "thrust_limited": setpoint.thrust_limited,
-        }
-    )
+    return _dumps(_setpoint_obj(setpoint))
 
 
 def encode_mavlink(record: MavlinkRecord) -> bytes:
@@ -420,6 +601,97 @@ def encode_config(record: ConfigRecord) -> bytes:
 def encode_telemetry(record: TelemetryRecord) -> bytes:
     """TelemetryRecord → JSON."""
     return _dumps(jsonable(record.values))
+
+
+def encode_attitude(record: AttitudeRecord) -> bytes:
+    """AttitudeRecord → JSON (exact seconds)."""
+    return _dumps(
+        {
+            "t_s": _num(record.t_s),
+            "q_body_to_ned": _vec(record.q_body_to_ned),
+            "omega_frd_rad_s": _vec(record.omega_frd_rad_s),
+        }
+    )
+
+
+def _thrust_model_obj(model: ThrustModel) -> dict[str, Any]:
+    return {
+        "mass_kg": _num(model.mass_kg),
+        "hover_throttle": _num(model.hover_throttle),
+        "curve": model.curve.value,
+        "throttle_min": _num(model.throttle_min),
+        "throttle_max": _num(model.throttle_max),
+        "tilt_max_rad": _num(model.tilt_max_rad),
+        "autopilot_tilt_compensation": model.autopilot_tilt_compensation,
+    }
+
+
+def encode_core_build(record: CoreBuildRecord) -> bytes:
+    """CoreBuildRecord → JSON."""
+    return _dumps(
+        {
+            "reason": record.reason.value,
+            "yaw_rad": _num(record.yaw_rad),
+            "keep_estimator": record.keep_estimator,
+            "thrust_model": _thrust_model_obj(record.thrust_model),
+        }
+    )
+
+
+def _setpoint_obj(setpoint: AttitudeSetpoint) -> dict[str, Any]:
+    return {
+        "q_body_to_ned": _vec(setpoint.q_body_to_ned),
+        "thrust_norm": _num(setpoint.thrust_norm),
+        "tilt_limited": bool(setpoint.tilt_limited),
+        "thrust_limited": bool(setpoint.thrust_limited),
+    }
+
+
+def _refs_obj(refs: SampleRefs) -> dict[str, Any]:
+    return {"first": refs.first, "t_s": [_num(t) for t in refs.t_s]}
+
+
+def _telemetry_obj(tel: Telemetry) -> dict[str, Any]:
+    return {
+        "t_s": _num(tel.t_s),
+        "guard": tel.guard.value,
+        "reason": tel.reason,
+        "apertures": [
+            {
+                "status": a.status,
+                "t_s": _num(a.t_s),
+                "w_ned_1_s": _vec(a.w_ned_1_s),
+                "points": int(a.points),
+                "inliers": int(a.inliers),
+            }
+            for a in tel.apertures
+        ],
+        "beta_ned": None if tel.beta_ned is None else _vec(tel.beta_ned),
+        "pseudo_distance_m": _num(tel.pseudo_distance_m),
+        "q_body_to_ned": _vec(tel.q_body_to_ned),
+        "v_ned_m_s": _vec(tel.v_ned_m_s),
+        "down_m": _num(tel.down_m),
+    }
+
+
+def encode_core_step(record: CoreStepRecord) -> bytes:
+    """CoreStepRecord → JSON (every float exact)."""
+    return _dumps(
+        {
+            "t_s": _num(record.t_s),
+            "at_rest": record.at_rest,
+            "imu": _refs_obj(record.imu),
+            "baro": _refs_obj(record.baro),
+            "attitude": _refs_obj(record.attitude),
+            "frames": [
+                {"camera_id": f.camera_id, "index": f.index, "t_exposure_s": _num(f.t_exposure_s)}
+                for f in record.frames
+            ],
+            "setpoint": None if record.setpoint is None else _setpoint_obj(record.setpoint),
+            "u_ned_n": None if record.u_ned_n is None else _vec(record.u_ned_n),
+            "telemetry": _telemetry_obj(record.telemetry),
+        }
+    )
 
 
 # ---------------------------------------------------------------- decoders
@@ -504,6 +776,91 @@ def _decode_telemetry(obj: Any) -> TelemetryRecord:
     return TelemetryRecord(values=obj)
 
 
+def _decode_attitude(obj: Any) -> AttitudeRecord:
+    return AttitudeRecord(
+        t_s=float(obj["t_s"]),
+        q_body_to_ned=_fvec(obj["q_body_to_ned"]),
+        omega_frd_rad_s=_fvec(obj["omega_frd_rad_s"]),
+    )
+
+
+def _decode_core_build(obj: Any) -> CoreBuildRecord:
+    m = obj["thrust_model"]
+    model = ThrustModel(
+        mass_kg=float(m["mass_kg"]),
+        hover_throttle=float(m["hover_throttle"]),
+        curve=ThrustCurve(m["curve"]),
+        throttle_min=float(m["throttle_min"]),
+        throttle_max=float(m["throttle_max"]),
+        tilt_max_rad=float(m["tilt_max_rad"]),
+        autopilot_tilt_compensation=bool(m["autopilot_tilt_compensation"]),
+    )
+    return CoreBuildRecord(
+        reason=CoreBuildReason(obj["reason"]),
+        yaw_rad=float(obj["yaw_rad"]),
+        thrust_model=model,
+        keep_estimator=bool(obj["keep_estimator"]),
+    )
+
+
+def _floats(items: Any, n: int | None = None) -> tuple[float, ...]:
+    out = tuple(float(v) for v in items)
+    if n is not None and len(out) != n:
+        raise ValueError(f"expected {n} numbers, got {len(out)}")
+    return out
+
+
+def _decode_refs(obj: Any) -> SampleRefs:
+    first = int(obj["first"])
+    if first < 0:
+        raise ValueError(f"a negative message position {first}")
+    return SampleRefs(first, _floats(obj["t_s"]))
+
+
+def _decode_telemetry_exact(obj: Any) -> Telemetry:
+    # imported here: the core's imports (OpenCV, filterpy) are heavy, and only this record needs them
+    from companion.pipeline import ApertureTelemetry, GuardState, Telemetry
+
+    beta = obj["beta_ned"]
+    return Telemetry(
+        t_s=float(obj["t_s"]),
+        guard=GuardState(obj["guard"]),
+        reason=str(obj["reason"]),
+        apertures=tuple(
+            ApertureTelemetry(
+                status=str(a["status"]),
+                t_s=float(a["t_s"]),
+                w_ned_1_s=_floats(a["w_ned_1_s"], 3),  # type: ignore[arg-type]
+                points=int(a["points"]),
+                inliers=int(a["inliers"]),
+            )
+            for a in obj["apertures"]
+        ),
+        beta_ned=None if beta is None else _floats(beta, 3),  # type: ignore[arg-type]
+        pseudo_distance_m=float(obj["pseudo_distance_m"]),
+        q_body_to_ned=_floats(obj["q_body_to_ned"], 4),  # type: ignore[arg-type]
+        v_ned_m_s=_floats(obj["v_ned_m_s"], 3),  # type: ignore[arg-type]
+        down_m=float(obj["down_m"]),
+    )
+
+
+def _decode_core_step(obj: Any) -> CoreStepRecord:
+    sp, u = obj["setpoint"], obj["u_ned_n"]
+    return CoreStepRecord(
+        t_s=float(obj["t_s"]),
+        at_rest=bool(obj["at_rest"]),
+        imu=_decode_refs(obj["imu"]),
+        baro=_decode_refs(obj["baro"]),
+        attitude=_decode_refs(obj["attitude"]),
+        frames=tuple(
+            FrameRef(int(f["camera_id"]), int(f["index"]), float(f["t_exposure_s"])) for f in obj["frames"]
+        ),
+        setpoint=None if sp is None else _decode_setpoint(sp),
+        u_ned_n=None if u is None else _floats(u, 3),  # type: ignore[arg-type]
+        telemetry=_decode_telemetry_exact(obj["telemetry"]),
+    )
+
+
 DECODERS: dict[str, Callable[[Any], RecordValue]] = {
     "companion.ImuSample": _decode_imu,
     "companion.BaroSample": _decode_baro,
@@ -514,6 +871,9 @@ DECODERS: dict[str, Callable[[Any], RecordValue]] = {
     "foxglove.Log": _decode_event,
     "companion.Config": _decode_config,
     "companion.Telemetry": _decode_telemetry,
+    "companion.AttitudeSample": _decode_attitude,
+    "companion.CoreBuild": _decode_core_build,
+    "companion.CoreStep": _decode_core_step,
 }
 
 

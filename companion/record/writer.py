@@ -29,8 +29,11 @@ from companion.io.autopilot import AutopilotState
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.record import schemas
 from companion.record.schemas import (
+    AttitudeRecord,
     ChannelSpec,
     ConfigRecord,
+    CoreBuildRecord,
+    CoreStepRecord,
     Direction,
     EventRecord,
     LogError,
@@ -195,9 +198,30 @@ class Recorder:
         """Record what the adapter knows of the autopilot."""
         return self._write(schemas.AUTOPILOT_STATE, t_ns, lambda: schemas.encode_autopilot_state(state))
 
-    def write_setpoint(self, setpoint: AttitudeSetpoint, t_ns: int) -> bool:
-        """Record one setpoint sent to the autopilot."""
-        return self._write(schemas.SETPOINT, t_ns, lambda: schemas.encode_setpoint(setpoint))
+    def write_setpoint(self, setpoint: AttitudeSetpoint, t_ns: int, *, replayed: bool = False) -> bool:
+        """Record one setpoint sent to the autopilot (``replayed``: one a replay computed, on /replay/…)."""
+        spec = schemas.replayed(schemas.SETPOINT) if replayed else schemas.SETPOINT
+        return self._write(spec, t_ns, lambda: schemas.encode_setpoint(setpoint))
+
+    def write_attitude(self, record: AttitudeRecord, t_ns: int) -> bool:
+        """Record one autopilot attitude sample fed to the EKF."""
+        return self._write(schemas.AUTOPILOT_ATTITUDE, t_ns, lambda: schemas.encode_attitude(record))
+
+    def write_core_build(self, record: CoreBuildRecord, t_ns: int) -> bool:
+        """Record that the core was (re)built."""
+        return self._write(schemas.CORE_BUILD, t_ns, lambda: schemas.encode_core_build(record))
+
+    def write_core_step(self, record: CoreStepRecord, t_ns: int, *, replayed: bool = False) -> bool:
+        """Record one step of the core: its exact inputs by reference and its output."""
+        spec = schemas.replayed(schemas.CORE_STEP) if replayed else schemas.CORE_STEP
+        return self._write(spec, t_ns, lambda: schemas.encode_core_step(record))
+
+    def write_raw(self, topic: str, schema_name: str, data: bytes, t_ns: int) -> bool:
+        """Copy one message of a known schema as it is (a replay copying a log); False if unknown."""
+        schema = schemas.SCHEMAS_BY_NAME.get(schema_name)
+        if schema is None:
+            return False
+        return self._write(ChannelSpec(topic, schema_name, schema), t_ns, lambda: bytes(data))
 
     def write_mavlink(
         self, direction: Direction, raw_bytes: bytes, t_ns: int, msg_type: str | None = None
@@ -212,19 +236,24 @@ class Recorder:
 
         return self._write(spec, t_ns, encode)
 
-    def write_telemetry(self, telemetry: Mapping[str, Any], t_ns: int) -> bool:
-        """Record the pipeline's telemetry for one step."""
-        return self._write(
-            schemas.TELEMETRY, t_ns, lambda: schemas.encode_telemetry(TelemetryRecord(telemetry))
-        )
+    def write_telemetry(self, telemetry: Mapping[str, Any], t_ns: int, *, replayed: bool = False) -> bool:
+        """Record the pipeline's telemetry for one step (``replayed``: a replay's, on /replay/…)."""
+        spec = schemas.replayed(schemas.TELEMETRY) if replayed else schemas.TELEMETRY
+        return self._write(spec, t_ns, lambda: schemas.encode_telemetry(TelemetryRecord(telemetry)))
 
     def write_event(self, kind: str, message: str, t_ns: int, severity: Severity = Severity.INFO) -> bool:
         """Record an event (shown in Foxglove's Log panel)."""
         event = EventRecord(kind, message, severity)
         return self._write(schemas.EVENTS, t_ns, lambda: schemas.encode_event(event, t_ns))
 
-    def write_config(self, text: str, t_ns: int) -> bool:
-        """Record the run's config text; only the first call is recorded."""
+    def write_config(self, text: str, t_ns: int, *, replayed: bool = False) -> bool:
+        """Record the run's config text; only the first call is recorded.
+
+        ``replayed``: the config a replay ran with, on /replay/config (beside a copied /config).
+        """
+        if replayed:
+            spec = schemas.replayed(schemas.CONFIG)
+            return self._write(spec, t_ns, lambda: schemas.encode_config(ConfigRecord(text)))
         if self._config_written:
             return False
         self._config_written = self._write(
