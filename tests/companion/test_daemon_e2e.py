@@ -36,7 +36,8 @@ from sitl.perception import PRE_ROLL_S, PipelineController
 from sitl.scenario import scenario_from_dict
 
 ROOT = Path(__file__).resolve().parents[2]
-FLIGHT_S = 62.0  # 5 s rest, ~20 s to the ramp at 0.3 m/s, then over 30 s on it
+RAMP_X0_M = 1.5  # the ramp starts 1.5 m ahead (the scenario has 6 m: 15 s more of flat floor)
+FLIGHT_S = 47.0  # ~2 s to connect, 5 s rest, ~6 s to the ramp, then over 30 s on it
 
 
 def free_port(kind: int) -> int:
@@ -50,6 +51,7 @@ def scenario_dict(flavour: str) -> dict:
     d["name"] = f"e2e-ramp-{flavour}"
     d["initial"]["v_ned_m_s"] = [0.0, 0.0, 0.0]  # hovering still when the companion starts
     d["autopilot"] = {"flavour": flavour}
+    d["world"]["shapes"][0]["x0_m"] = RAMP_X0_M
     return d
 
 
@@ -170,7 +172,7 @@ def test_that_the_daemon_follows_the_ramp_and_hands_back(
     assert (engaged_mode, "gcs") in modes and modes[-1] == (hold_mode, "gcs"), modes
     assert not [e for e in report["events"] if e.get("kind") == "failsafe"], report["events"]
     x_final = report["final_p_ned_m"][0]
-    assert x_final > 6.0 + 0.3 * 25.0  # over 25 s on the ramp (it starts at x = 6 m)
+    assert x_final > RAMP_X0_M + 0.3 * 30.0  # over 30 s at v* on the ramp
     expected = lockstep_settled_clearance(flavour)
     settled = settled_clearance(report, hold_mode)
     assert abs(settled - expected) <= 0.05 * expected, (settled, expected)
