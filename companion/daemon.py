@@ -548,11 +548,20 @@ class Daemon:
         self.recorder.write_core_build(record, self.t_ns())
 
     async def pipeline_task(self) -> None:
-        """Step the core once per camera period with what arrived."""
+        """Step the core once per camera period with what arrived, on a fixed schedule.
+
+        The schedule is kept on deadlines (not a sleep after each step, which stepped at
+        1/(period + step time): 19 Hz for 25 Hz cameras); after a stall longer than a period
+        it restarts from now rather than stepping in a burst to catch up.
+        """
         period = 1.0 / max(c.rate_hz for c in self.cfg.cameras)
+        next_s = self.clock() + period
         while not self.stop.is_set():
-            await asyncio.sleep(period)
+            await asyncio.sleep(max(next_s - self.clock(), 0.0))
             self.pipeline_step()
+            next_s += period
+            if next_s < self.clock():
+                next_s = self.clock() + period
 
     def pipeline_step(self) -> None:
         """One step of the core on what arrived since the last (dropped while the core has not started)."""

@@ -434,3 +434,26 @@ def test_that_a_bad_engage_or_guard_field_is_named(
     with pytest.raises(ConfigError) as exc:
         config_from_dict(d, "test.yaml")
     assert exc.value.field == field and words in str(exc.value), str(exc.value)
+
+
+def test_that_the_core_steps_at_the_camera_rate_whatever_a_step_costs() -> None:
+    """Deadlines, not a sleep after each step: 25 Hz cameras give 25 steps a second with a 15 ms step."""
+    cfg = config()
+    d = Daemon(cfg, "", clock=time.monotonic)
+    steps: list[float] = []
+
+    def slow_step() -> None:
+        steps.append(time.monotonic())
+        time.sleep(0.015)
+
+    d.pipeline_step = slow_step  # type: ignore[method-assign]
+
+    async def for_a_second() -> None:
+        task = asyncio.create_task(d.pipeline_task())
+        await asyncio.sleep(1.0)
+        d.stop.set()
+        await asyncio.wait_for(task, timeout=1.0)
+
+    run(for_a_second())
+    rate_hz = max(c.rate_hz for c in cfg.cameras)
+    assert abs(len(steps) - rate_hz) <= 2, len(steps)  # a sleep after each step gave 18
