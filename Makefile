@@ -5,11 +5,12 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out
 
-.PHONY: help setup test lint typecheck unit systemd-tools demo bench scenarios campaign clean
+.PHONY: help setup test lint typecheck unit systemd-tools demo bench scenarios campaign fuzz clean
 
 help:
 	@echo "make demo   - fly a scenario and write its report, log and plot under $(OUT)/"
 	@echo "make test   - lint, type-check and run the whole test suite (about 10 min)"
+	@echo "make fuzz   - the fuzzers (MAVLink, frame stream, config, log reader) with FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) examples each"
 	@echo "make bench  - run the performance benchmarks (writes bench-results.json)"
 	@echo "make scenarios - fly every shipped scenario (oracle, baseline, rendered), write $(OUT)/scenarios.md and reports"
 	@echo "make campaign - the gain search of configs/tune/ramp-gains.yaml (400 SITL flights), ranked under $(OUT)/tune/"
@@ -46,6 +47,13 @@ bench: $(STAMP)
 
 scenarios: $(STAMP)
 	$(BIN)/companion-sitl table --rendered --out $(OUT)/scenarios.md --reports $(OUT)/reports
+
+FUZZ_EXAMPLES ?= 20000
+FUZZ_TESTS := tests/companion/io/test_mavlink_link_fuzz.py tests/companion/io/test_frame_stream_fuzz.py \
+	tests/companion/test_config_fuzz.py tests/companion/record/test_reader_fuzz.py
+
+fuzz: $(STAMP)
+	HYPOTHESIS_PROFILE=fuzz FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(BIN)/python -m pytest -q --timeout=0 $(FUZZ_TESTS)
 
 campaign: $(STAMP)
 	$(BIN)/companion tune gains configs/tune/ramp-gains.yaml --out $(OUT)/tune/ramp-gains

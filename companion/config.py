@@ -242,12 +242,16 @@ def read_yaml(path: str | Path, what: str) -> Any:
         text = p.read_text()
     except OSError as exc:
         raise ConfigError(str(p), "", f"cannot read the {what}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(p), f"byte {exc.start}", f"the {what} is not UTF-8 text") from None
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
         raise ConfigError(str(p), where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
+    except RecursionError:  # PyYAML composes nested nodes recursively
+        raise ConfigError(str(p), "", f"the {what} is nested too deeply to be read") from None
 
 
 def config_from_dict(data: Any, source: str = "<config>") -> CompanionConfig:

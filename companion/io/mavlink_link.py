@@ -595,7 +595,8 @@ class MavlinkLink:
     def _stream_stats(s: _Stream, now_s: float, window_s: float = 2.0) -> StreamStats:
         """One stream's figures; the rate over the arrivals of the last ``window_s``."""
         recent = [t for t in s.arrivals if t >= now_s - window_s]
-        rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) >= 3 else 0.0
+        span_s = recent[-1] - recent[0] if len(recent) >= 3 else 0.0
+        rate = (len(recent) - 1) / span_s if span_s > 0.0 else 0.0  # a burst read at one instant: no rate
         return StreamStats(
             s.request.message.name, s.request.rate_hz, s.received, rate, s.requests, s.last_ack
         )

@@ -1,0 +1,39 @@
+"""Shared test set-up: the hypothesis profiles of the fuzzers (``*_fuzz.py``).
+
+``ci`` (the default for the fuzzers) keeps each fuzz test to the small, derandomized budget it asks
+for, so the four fuzz modules together take seconds in ``make test``; ``fuzz`` (``make fuzz``, or
+``HYPOTHESIS_PROFILE=fuzz``) gives every fuzz test ``FUZZ_EXAMPLES`` examples (20 000 unless set)
+drawn afresh each run. Tests other than the fuzzers keep hypothesis' defaults unless
+``HYPOTHESIS_PROFILE`` names a profile for the whole run.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from hypothesis import HealthCheck, settings
+
+_PROFILE_ENV = "HYPOTHESIS_PROFILE"
+_SUPPRESSED = (HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much)
+
+# a fuzz example taking this long is a hang, not a slow machine (each takes milliseconds)
+settings.register_profile(
+    "ci", derandomize=True, database=None, deadline=2000, suppress_health_check=_SUPPRESSED, print_blob=True
+)
+settings.register_profile(
+    "fuzz",
+    max_examples=int(os.environ.get("FUZZ_EXAMPLES", "20000")),
+    deadline=5000,
+    suppress_health_check=_SUPPRESSED,
+    print_blob=True,
+)
+if os.environ.get(_PROFILE_ENV) in ("ci", "fuzz"):
+    settings.load_profile(os.environ[_PROFILE_ENV])
+
+
+def fuzz_settings(ci_examples: int, **overrides: Any) -> settings:
+    """Settings of one fuzz test: ``ci_examples`` examples in ``make test``, the profile's under ``fuzz``."""
+    if os.environ.get(_PROFILE_ENV) == "fuzz":
+        return settings(settings.get_profile("fuzz"), **overrides)
+    return settings(settings.get_profile("ci"), max_examples=ci_examples, **overrides)
