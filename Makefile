@@ -5,11 +5,12 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out
 
-.PHONY: help setup test lint typecheck unit systemd-tools demo bench scenarios campaign fuzz clean
+.PHONY: help setup vehicle test lint typecheck unit systemd-tools demo bench scenarios campaign fuzz clean
 
 help:
 	@echo "make demo   - fly a scenario and write its report, log and plot under $(OUT)/"
 	@echo "make test   - lint, type-check and run the whole test suite (about 10 min)"
+	@echo "make vehicle - install the companion alone into $(VENV) (on the vehicle: no test or tuning tools)"
 	@echo "make fuzz   - the fuzzers (MAVLink, frame stream, config, log reader) with FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) examples each"
 	@echo "make bench  - run the performance benchmarks (writes bench-results.json)"
 	@echo "make scenarios - fly every shipped scenario (oracle, baseline, rendered), write $(OUT)/scenarios.md and reports"
@@ -22,6 +23,12 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 setup: $(STAMP)
+
+# the vehicle: the product and what it needs to run, without the test, lint and campaign tools
+vehicle:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet .
 
 lint: $(STAMP)
 	$(BIN)/ruff check companion sitl tests benchmarks

@@ -319,7 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("log", help="the damaged flight log (MCAP)")
     rec.add_argument("out", help="the complete MCAP to write")
     rec.set_defaults(func=_log_recover)
-    tune = sub.add_parser("tune", help="offline tuning from flight logs")
+    tune = sub.add_parser("tune", help="camera latency from a log, gains from SITL campaigns")
     tune_sub = tune.add_subparsers(dest="tune_command", metavar="TUNE_COMMAND", required=True)
     latency = tune_sub.add_parser(
         "latency",
