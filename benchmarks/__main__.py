@@ -19,7 +19,7 @@ from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 
-from benchmarks import bench_core, bench_plot, bench_replay, bench_sitl  # noqa: E402
+from benchmarks import bench_core, bench_daemon, bench_plot, bench_replay, bench_sitl  # noqa: E402
 
 
 def main() -> int:
@@ -43,6 +43,14 @@ def main() -> int:
     print("companion replay of a 60 s flight (recorded in lockstep first) …", file=sys.stderr, flush=True)
     replayed = bench_replay.run()
     print(f"{'replay_60s_s':32s} {replayed['replay_60s_s']:10.2f} s (issue: < 10 s)")
+    print("daemon: end-to-end latency, sustained rate, RSS over an hour …", file=sys.stderr, flush=True)
+    daemon = bench_daemon.run()
+    print(f"{'e2e_ms (50 Hz)':32s} {daemon['e2e_ms']:10.2f} ms (issue: ≤ 3 ms)")
+    print(f"{'e2e_ms_p99 (50 Hz)':32s} {daemon['e2e_ms_p99']:10.2f} ms (issue: ≤ 8 ms)")
+    for rate, ms in daemon["e2e_ms_by_rate"].items():  # type: ignore[attr-defined]
+        print(f"{'e2e_ms at ' + rate + ' Hz':32s} {ms:10.2f} ms")
+    print(f"{'max_rate_hz':32s} {daemon['max_rate_hz']:10.0f} Hz (issue: ≥ 100 Hz)")
+    print(f"{'rss_growth_1h':32s} {100.0 * daemon['rss_growth_1h']:10.2f} %")  # type: ignore[operator]
     if args.json:
         result = {
             "machine": platform.platform(),
@@ -53,6 +61,7 @@ def main() -> int:
             **factors,
             **plot,
             **replayed,
+            **daemon,
         }
         args.json.write_text(json.dumps(result, indent=2) + "\n")
         print(f"wrote {args.json}")

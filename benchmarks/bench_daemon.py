@@ -1,0 +1,407 @@
+"""The daemon in flight: end-to-end latency, the highest sustained frame rate, RSS growth over an hour.
+
+Run ``python -m benchmarks.bench_daemon`` (or through ``python -m benchmarks``). Not a test: it
+prints figures only. A real ``Daemon`` (its ``run()``: real ``MavlinkLink`` + ``ArduPilotAdapter``,
+the recorder on, the real core built from ``configs/sitl-ardupilot.yaml``, ``at_start``) talks over
+loopback UDP to the SITL's emulated ArduCopter, pumped in a thread of this process that timestamps
+every datagram it receives (``time.monotonic``, the daemon's clock). The cameras are one fake
+source of two 640×480 cameras (down, forward): a random texture sliding one pixel a frame, on
+deadlines at the rate under test.
+
+- ``e2e_ms``: from a frame's arrival (``Daemon.on_frame``) to the first SET_ATTITUDE_TARGET sent
+  after the core step that consumed it reaching the peer's socket; broken down into the wait for
+  the step (pipeline schedule), the core step, the wait for the setpoint loop (``Daemon.send``
+  called) and the send (``Daemon.send`` called → datagram received). Per frame of both cameras.
+- ``max_rate_hz``: the highest of 25…200 Hz at which every frame is consumed by a step within one
+  period of its arrival and the core steps at the frame rate within 2 %.
+- ``rss_growth_1h``: VmRSS growth of this process from 300 s to 3600 s of a lockstep oracle flight.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import copy
+import math
+import socket
+import struct
+import tempfile
+import threading
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from companion.config import config_from_dict
+from companion.control.setpoint import AttitudeSetpoint
+from companion.daemon import Daemon
+from companion.geometry import GRAVITY_M_S2, euler_to_quat
+from companion.measurements import BaroSample, Frame, ImuSample
+from sitl.ardupilot import ArduPilotCopter, CopterMode
+from sitl.interfaces import TruthState
+from sitl.lockstep import fly
+from sitl.scenario import scenario_from_dict
+from sitl.udp_transport import UdpEndpoint
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "configs" / "sitl-ardupilot.yaml"
+SCENARIO = ROOT / "configs" / "scenarios" / "exp-flat-floor.yaml"
+E2E_RATES_HZ = (25.0, 50.0, 100.0)
+SUSTAIN_RATES_HZ = (25.0, 50.0, 100.0, 150.0, 200.0)
+WIDTH_PX, HEIGHT_PX = 640, 480
+SET_ATTITUDE_TARGET = 82
+MEASURE_S = 3.0  # measured window per rate, after engagement and a settling second
+HOVER = TruthState(
+    0.0,
+    np.array([0.0, 0.0, -1.5]),
+    np.zeros(3),
+    euler_to_quat(0.0, 0.0, 0.0),
+    np.zeros(3),
+    np.array([0.0, 0.0, -GRAVITY_M_S2]),
+)
+
+
+def _setpoint_key(thrust: float, q: Any) -> tuple[float, ...]:
+    """A setpoint as the wire carries it (float32), to match a datagram to its send."""
+    return tuple(float(np.float32(x)) for x in (thrust, *q))
+
+
+class Peer:
+    """The SITL's emulated ArduCopter on a loopback UDP socket, pumped in a thread (1 kHz at most).
+
+    Every SET_ATTITUDE_TARGET datagram is timestamped as soon as the socket yields it.
+    """
+
+    def __init__(self, remote: tuple[str, int]) -> None:
+        self.ap = ArduPilotCopter(
+            boot_t_s=0.0, ekf_settle_s=0.0, mode=CopterMode.ALT_HOLD, armed=True, params={"GUID_OPTIONS": 8}
+        )
+        self.endpoint = UdpEndpoint(remote=remote)
+        self.t0 = time.monotonic()
+        self.received: list[tuple[float, tuple[float, ...]]] = []  # (t_rx, setpoint key)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            for data in self.endpoint.receive():
+                t_rx = time.monotonic()
+                # MAVLink 2: 0xFD, len, incompat, compat, seq, sys, comp, msgid (24 bit LE), payload
+                if (
+                    len(data) > 10
+                    and data[0] == 0xFD
+                    and int.from_bytes(data[7:10], "little") == SET_ATTITUDE_TARGET
+                ):
+                    payload = data[10 : 10 + data[1]].ljust(39, b"\0")
+                    # SET_ATTITUDE_TARGET wire order: time_boot_ms, q[4], body rates[3], thrust, ...
+                    values = struct.unpack_from("<I4f3ff", payload)
+                    self.received.append((t_rx, _setpoint_key(values[8], values[1:5])))
+                self.ap.receive(data, time.monotonic() - self.t0)
+            t = time.monotonic() - self.t0
+            imu = ImuSample(t, np.zeros(3), np.array([0.0, 0.0, -GRAVITY_M_S2]))
+            self.endpoint.send(self.ap.outgoing(t, HOVER, imu, BaroSample(t, 101000.0, 20.0)))
+            self.ap.demand(t)
+            self.endpoint.wait_readable(0.001)
+
+    def stop(self) -> None:
+        """Stop the loop and close the socket."""
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self.endpoint.close()
+
+
+class SlidingTextureSource:
+    """Two cameras' frames on deadlines at ``rate_hz``: a random texture sliding a pixel a frame."""
+
+    def __init__(self, rate_hz: float, cameras: int, stop: asyncio.Event) -> None:
+        rng = np.random.default_rng(7)
+        small = rng.integers(0, 256, size=(HEIGHT_PX // 4 + 1, (WIDTH_PX + 1024) // 4 + 1), dtype=np.uint8)
+        self.texture = np.kron(small, np.ones((4, 4), dtype=np.uint8))[:HEIGHT_PX]
+        self.rate_hz, self.cameras, self.stop = rate_hz, cameras, stop
+        self.closed = False
+
+    async def frames(self) -> AsyncIterator[Frame]:
+        """Frames as they are due."""
+        period = 1.0 / self.rate_hz
+        next_s = time.monotonic()
+        seq = 0
+        while not self.closed and not self.stop.is_set():
+            await asyncio.sleep(max(next_s - time.monotonic(), 0.0))
+            x = seq % 1024
+            for cam in range(self.cameras):
+                image = np.ascontiguousarray(self.texture[:, x + 8 * cam : x + 8 * cam + WIDTH_PX])
+                yield Frame(cam, time.monotonic(), image, seq)
+            seq += 1
+            next_s += period
+
+    async def close(self) -> None:
+        """Nothing to release."""
+        self.closed = True
+
+
+@dataclass
+class Trace:
+    """What the wrappers saw, on the daemon's clock."""
+
+    arrivals: dict[tuple[int, int], float] = field(default_factory=dict)  # (camera, seq) → on_frame
+    # steps of the running core: (start, end, frames consumed)
+    steps: list[tuple[float, float, list[tuple[int, int]]]] = field(default_factory=list)
+    sends: list[tuple[float, tuple[float, ...]]] = field(default_factory=list)  # (Daemon.send called, key)
+
+
+def _instrument(d: Daemon, rate_hz: float, trace: Trace) -> None:
+    """Wrap ``on_frame``, ``pipeline_step``, ``send`` and ``open_sources`` of this daemon."""
+    on_frame, pipeline_step, send = d.on_frame, d.pipeline_step, d.send
+
+    def timed_on_frame(frame: Frame) -> None:
+        trace.arrivals[(frame.camera_id, frame.seq)] = time.monotonic()
+        on_frame(frame)
+
+    def timed_step() -> None:
+        consumed = [(f.camera_id, f.seq) for f in d.state.frames]
+        running = d.pipeline is not None
+        t0 = time.monotonic()
+        pipeline_step()
+        if running:
+            trace.steps.append((t0, time.monotonic(), consumed))
+
+    async def timed_send(sp: AttitudeSetpoint) -> bool:
+        trace.sends.append((time.monotonic(), _setpoint_key(sp.thrust_norm, sp.q_body_to_ned)))
+        return await send(sp)
+
+    d.on_frame = timed_on_frame  # type: ignore[method-assign]
+    d.pipeline_step = timed_step  # type: ignore[method-assign]
+    d.send = timed_send  # type: ignore[method-assign]
+    d.open_sources = lambda: [SlidingTextureSource(rate_hz, 2, d.stop)]  # type: ignore[method-assign]
+
+
+def _config(rate_hz: float, url: str, log_dir: str) -> Any:
+    raw = copy.deepcopy(yaml.safe_load(CONFIG.read_text()))
+    for c in raw["cameras"]:
+        c.update(width_px=WIDTH_PX, height_px=HEIGHT_PX, rate_hz=rate_hz, source="sitl://127.0.0.1:1")
+    raw["autopilot"]["url"] = url
+    raw["record"] = {"directory": log_dir}
+    # measure, whatever the core makes of a sliding texture: no clearance floor, no hand-back
+    raw.setdefault("guard", {}).update(hand_back_after_s=60.0, min_clearance_m=0.0)
+    return config_from_dict(raw)
+
+
+@dataclass(frozen=True)
+class RateResult:
+    """One rate's figures."""
+
+    rate_hz: float
+    e2e_ms: list[float]
+    wait_step_ms: list[float]
+    step_ms: list[float]
+    wait_send_ms: list[float]
+    send_ms: list[float]
+    step_rate_hz: float
+    late_frames: int
+    unconsumed_frames: int
+    frames: int
+    exit_code: int
+
+    @property
+    def sustained(self) -> bool:
+        """Every frame consumed within a period, steps at the frame rate within 2 %."""
+        return (
+            self.frames > 0
+            and self.late_frames == 0
+            and self.unconsumed_frames == 0
+            and abs(self.step_rate_hz - self.rate_hz) <= 0.02 * self.rate_hz
+        )
+
+
+def _analyse(
+    rate_hz: float,
+    trace: Trace,
+    received: list[tuple[float, tuple[float, ...]]],
+    t_from: float,
+    t_to: float,
+    exit_code: int,
+) -> RateResult:
+    # each send → its datagram's arrival (the first unmatched datagram with the same content)
+    rx_by_key: dict[tuple[float, ...], list[float]] = {}
+    for t_rx, key in received:
+        rx_by_key.setdefault(key, []).append(t_rx)
+    sends: list[tuple[float, float]] = []
+    for t_send, key in trace.sends:
+        queue = rx_by_key.get(key, [])
+        while queue and queue[0] < t_send:
+            queue.pop(0)
+        if queue:
+            sends.append((t_send, queue.pop(0)))
+    send_starts = np.array([s for s, _ in sends])
+    period = 1.0 / rate_hz
+    e2e, wait_step, step, wait_send, send = [], [], [], [], []
+    consumed_at: dict[tuple[int, int], float] = {}
+    steps_in = [s for s in trace.steps if t_from <= s[0] < t_to]
+    for t0, t1, frames in steps_in:
+        i = int(np.searchsorted(send_starts, t1))
+        for ref in frames:
+            arrived = trace.arrivals.get(ref)
+            if arrived is None:
+                continue
+            consumed_at[ref] = t0
+            if i < len(sends):
+                t_send, t_rx = sends[i]
+                e2e.append((t_rx - arrived) * 1e3)
+                wait_step.append((t0 - arrived) * 1e3)
+                step.append((t1 - t0) * 1e3)
+                wait_send.append((t_send - t1) * 1e3)
+                send.append((t_rx - t_send) * 1e3)
+    arrived_in = [ref for ref, t in trace.arrivals.items() if t_from <= t < t_to - period]
+    late = sum(
+        1 for ref in arrived_in if ref in consumed_at and consumed_at[ref] - trace.arrivals[ref] > period
+    )
+    unconsumed = sum(1 for ref in arrived_in if ref not in consumed_at)
+    step_rate = len(steps_in) / (t_to - t_from)
+    return RateResult(
+        rate_hz,
+        e2e,
+        wait_step,
+        step,
+        wait_send,
+        send,
+        step_rate,
+        late,
+        unconsumed,
+        len(arrived_in),
+        exit_code,
+    )
+
+
+def run_rate(rate_hz: float, measure_s: float = MEASURE_S) -> RateResult:
+    """The daemon at ``rate_hz`` for two 640×480 cameras, recorder on, engaged on its core."""
+
+    async def body() -> RateResult:
+        # the daemon binds first (udpin on a free port), the peer sends to it
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+        with tempfile.TemporaryDirectory() as tmp:
+            cfg = _config(rate_hz, f"udpin://127.0.0.1:{port}", tmp)
+            d = Daemon(cfg, CONFIG.read_text(), log_path=Path(tmp) / "bench.mcap")
+            trace = Trace()
+            _instrument(d, rate_hz, trace)
+            peer = Peer(("127.0.0.1", port))
+            try:
+                task = asyncio.create_task(d.run())
+                for _ in range(400):  # 20 s at most to connect, start the core and engage
+                    if d.state.engaged or task.done():
+                        break
+                    await asyncio.sleep(0.05)
+                if not d.state.engaged:
+                    d.stop.set()
+                    code = await asyncio.wait_for(task, 10.0)
+                    print(f"  {rate_hz:g} Hz: not engaged ({d.state.exit_reason or 'timeout'})")
+                    return _analyse(rate_hz, Trace(), [], 0.0, 1.0, code)
+                await asyncio.sleep(1.0)
+                t_from = time.monotonic()
+                await asyncio.sleep(measure_s)
+                t_to = time.monotonic()
+                await asyncio.sleep(0.1)  # the last sends reach the peer
+                received = list(peer.received)
+                d.stop.set()
+                code = await asyncio.wait_for(task, 10.0)
+            finally:
+                peer.stop()
+        return _analyse(rate_hz, trace, received, t_from, t_to, code)
+
+    return asyncio.run(body())
+
+
+def rss_kb() -> int:
+    """This process's resident set (VmRSS), kB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+def rss_growth_1h() -> tuple[float, int, int]:
+    """(growth, RSS at 300 s, RSS at 3600 s, kB) of a one-hour lockstep oracle flight."""
+    d = yaml.safe_load(SCENARIO.read_text())
+    d["duration_s"] = 3600.0
+    samples: dict[str, int] = {}
+
+    def progress(fraction: float) -> None:
+        t_s = fraction * 3600.0
+        if t_s >= 300.0 and "300" not in samples:
+            samples["300"] = rss_kb()
+        samples["last"] = rss_kb()
+
+    fly(scenario_from_dict(d), progress=progress)
+    at_end = samples.get("last", rss_kb())
+    at_300 = samples.get("300", at_end)
+    return (at_end - at_300) / at_300, at_300, at_end
+
+
+def _pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(xs, q)) if xs else math.nan
+
+
+def run(verbose: bool = False) -> dict[str, object]:
+    """Every figure, as the JSON results carry them."""
+    results: dict[float, RateResult] = {}
+    for rate in SUSTAIN_RATES_HZ:
+        r = run_rate(rate)
+        results[rate] = r
+        if verbose:
+            _print_rate(r)
+        if not r.sustained and rate not in E2E_RATES_HZ:
+            break
+    sustained = [rate for rate, r in results.items() if r.sustained]
+    growth, at_300, at_end = rss_growth_1h()
+    by_rate = {f"{rate:g}": _pct(results[rate].e2e_ms, 50) for rate in E2E_RATES_HZ if rate in results}
+    by_rate_p99 = {f"{rate:g}": _pct(results[rate].e2e_ms, 99) for rate in E2E_RATES_HZ if rate in results}
+    at50 = results[50.0]
+    return {
+        "e2e_ms": _pct(at50.e2e_ms, 50),
+        "e2e_ms_p99": _pct(at50.e2e_ms, 99),
+        "e2e_ms_by_rate": by_rate,
+        "e2e_ms_p99_by_rate": by_rate_p99,
+        "e2e_breakdown_ms_50hz": {
+            "wait_for_step": _pct(at50.wait_step_ms, 50),
+            "core_step": _pct(at50.step_ms, 50),
+            "wait_for_setpoint_loop": _pct(at50.wait_send_ms, 50),
+            "send": _pct(at50.send_ms, 50),
+        },
+        "step_rate_hz_by_rate": {f"{rate:g}": r.step_rate_hz for rate, r in results.items()},
+        "max_rate_hz": max(sustained) if sustained else 0.0,
+        "rss_growth_1h": growth,
+        "rss_300s_kb": at_300,
+        "rss_3600s_kb": at_end,
+    }
+
+
+def _print_rate(r: RateResult) -> None:
+    print(
+        f"{r.rate_hz:5.0f} Hz  e2e {_pct(r.e2e_ms, 50):7.2f} / {_pct(r.e2e_ms, 99):7.2f} ms  "
+        f"[wait step {_pct(r.wait_step_ms, 50):6.2f}  step {_pct(r.step_ms, 50):6.2f} "
+        f"(p99 {_pct(r.step_ms, 99):6.2f})  wait loop {_pct(r.wait_send_ms, 50):6.2f}  "
+        f"send {_pct(r.send_ms, 50):5.2f}]  steps {r.step_rate_hz:6.1f} Hz  "
+        f"late {r.late_frames}/{r.frames} unconsumed {r.unconsumed_frames}  "
+        f"{'sustained' if r.sustained else 'NOT sustained'}",
+        flush=True,
+    )
+
+
+def main() -> None:
+    """Print the figures."""
+    print("rate     e2e median / p99   [medians of: wait for step, core step, wait for setpoint loop, send]")
+    out = run(verbose=True)
+    for key in ("e2e_ms", "e2e_ms_p99", "max_rate_hz", "rss_growth_1h", "rss_300s_kb", "rss_3600s_kb"):
+        print(f"{key:32s} {out[key]}")
+    print(f"{'e2e_ms_by_rate':32s} {out['e2e_ms_by_rate']}")
+    print(f"{'e2e_breakdown_ms_50hz':32s} {out['e2e_breakdown_ms_50hz']}")
+    print("issue 7 targets: e2e ≤ 3 ms median, ≤ 8 ms p99 at 50 Hz; max rate ≥ 100 Hz")
+
+
+if __name__ == "__main__":
+    main()
