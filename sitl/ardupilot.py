@@ -32,7 +32,6 @@ the RC_CHANNELS group), RAW_CONTROLLER and most EXTENDED_STATUS/EXTRA3 members a
 
 from __future__ import annotations
 
-import enum
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -41,6 +40,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.geometry import quat_normalize, quat_to_rotation, rotation_to_euler
+from companion.io.ardupilot import ArduCopterMode as CopterMode  # the mode numbers, one table
 from sitl.interfaces import ControlDemand, DemandKind
 from sitl.mavlink_autopilot import (
     ChangeSource,
@@ -73,37 +73,6 @@ ARDUPILOT_PARAMS = (
     ParamSpec("ARMING_CHECK", 1, ParamType.INT32, "pre-arm checks bitmask; 0 disables them"),
     ParamSpec("SYSID_THISMAV", 1, ParamType.INT16, "MAVLink system id (fixed here)"),
 )
-
-
-class CopterMode(enum.IntEnum):
-    """ArduCopter flight mode numbers (the HEARTBEAT custom_mode)."""
-
-    STABILIZE = 0
-    ACRO = 1
-    ALT_HOLD = 2
-    AUTO = 3
-    GUIDED = 4
-    LOITER = 5
-    RTL = 6
-    CIRCLE = 7
-    LAND = 9
-    DRIFT = 11
-    SPORT = 13
-    FLIP = 14
-    AUTOTUNE = 15
-    POSHOLD = 16
-    BRAKE = 17
-    THROW = 18
-    AVOID_ADSB = 19
-    GUIDED_NOGPS = 20
-    SMART_RTL = 21
-    FLOWHOLD = 22
-    FOLLOW = 23
-    ZIGZAG = 24
-    SYSTEMID = 25
-    AUTOROTATE = 26
-    AUTO_RTL = 27
-    TURTLE = 28
 
 
 _EMULATED = frozenset(
