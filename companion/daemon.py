@@ -473,14 +473,19 @@ class Daemon:
             await source.close()
 
     # ------------------------------------------------------------------ core and control
-    def inputs_fresh(self) -> tuple[bool, str]:
-        """Whether the IMU and the cameras are fresh enough to fly on."""
+    def stale_input(self) -> tuple[GuardCause, str] | None:
+        """The IMU or the cameras older than their limit (the IMU first), or None."""
         now, g = self.clock(), self.cfg.guard
         if now - self.state.last_imu_s > g.stale_imu_s:
-            return False, f"IMU stale ({now - self.state.last_imu_s:.2f} s)"
+            return GuardCause.STALE_IMU, f"IMU stale ({now - self.state.last_imu_s:.2f} s)"
         if now - self.state.last_frame_s > g.stale_camera_s:
-            return False, f"camera stale ({now - self.state.last_frame_s:.2f} s)"
-        return True, ""
+            return GuardCause.STALE_CAMERA, f"camera stale ({now - self.state.last_frame_s:.2f} s)"
+        return None
+
+    def inputs_fresh(self) -> tuple[bool, str]:
+        """Whether the IMU and the cameras are fresh enough to fly on, and if not, why."""
+        stale = self.stale_input()
+        return (True, "") if stale is None else (False, stale[1])
 
     def link_alive(self) -> tuple[bool, str]:
         """Whether the autopilot's HEARTBEAT is fresher than ``guard.link_loss_s``."""
@@ -607,10 +612,9 @@ class Daemon:
         alive, why = self.link_alive()
         if not alive:
             return GuardCause.LINK_LOSS, why
-        if now - s.last_imu_s > g.stale_imu_s:
-            return GuardCause.STALE_IMU, f"IMU stale ({now - s.last_imu_s:.2f} s)"
-        if now - s.last_frame_s > g.stale_camera_s:
-            return GuardCause.STALE_CAMERA, f"camera stale ({now - s.last_frame_s:.2f} s)"
+        stale = self.stale_input()
+        if stale is not None:
+            return stale
         sp = s.setpoint
         if not s.estimate_finite or (sp is not None and not setpoint_is_finite(sp)):
             return GuardCause.NON_FINITE, "non-finite estimate or setpoint" + (
