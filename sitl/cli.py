@@ -65,18 +65,9 @@ def _fly(args: argparse.Namespace) -> int:
     if args.measurement == "rendered":
         if args.controller == "baseline":
             raise CompanionError("the baseline flies on exact flows only: use --measurement oracle with it")
-        from sitl.perception import PRE_ROLL_S, PipelineController
+        from sitl.perception import fly_rendered
 
-        result = fly(
-            scenario,
-            PipelineController,
-            measurement="rendered",
-            progress=progress,
-            controller_name="pipeline",
-            render=True,
-            sensors=True,
-            pre_roll_s=PRE_ROLL_S,
-        )
+        result = fly_rendered(scenario, progress)
     else:
         make = baseline_controller if args.controller == "baseline" else None
         result = fly(
@@ -244,17 +235,9 @@ def _table(args: argparse.Namespace) -> int:
             "baseline": fly(scenario, baseline_controller, controller_name="baseline").report,
         }
         if args.rendered:
-            from sitl.perception import PRE_ROLL_S, PipelineController
+            from sitl.perception import fly_rendered
 
-            reports["rendered"] = fly(
-                scenario,
-                PipelineController,
-                measurement="rendered",
-                controller_name="pipeline",
-                render=True,
-                sensors=True,
-                pre_roll_s=PRE_ROLL_S,
-            ).report
+            reports["rendered"] = fly_rendered(scenario).report
         if args.reports:
             out = Path(args.reports)
             out.mkdir(parents=True, exist_ok=True)

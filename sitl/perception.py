@@ -17,6 +17,7 @@ drag as the only velocity sensor, a bias left unknown would bias the velocity, h
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -34,7 +35,7 @@ from companion.pipeline import (
     axis_from_heading,
 )
 from sitl.camera_rig import CameraRig
-from sitl.lockstep import ControllerOutput, Observation
+from sitl.lockstep import ControllerOutput, FlightResult, Observation, fly
 from sitl.scenario import Scenario
 from sitl.world import World
 
@@ -105,3 +106,17 @@ class PipelineController:
         if out.setpoint is None:
             return ControllerOutput(self.hold, math.nan)
         return ControllerOutput(out.setpoint, out.telemetry.pseudo_distance_m)
+
+
+def fly_rendered(scenario: Scenario, progress: Callable[[float], None] | None = None) -> FlightResult:
+    """``scenario`` flown in lockstep by the product's pipeline on rendered frames, IMU and baro."""
+    return fly(
+        scenario,
+        PipelineController,
+        measurement="rendered",
+        progress=progress,
+        controller_name="pipeline",
+        render=True,
+        sensors=True,
+        pre_roll_s=PRE_ROLL_S,
+    )

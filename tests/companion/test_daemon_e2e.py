@@ -31,8 +31,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.record import EventRecord, log_info, read_log
-from sitl.lockstep import fly
-from sitl.perception import PRE_ROLL_S, PipelineController
+from sitl.perception import fly_rendered
 from sitl.scenario import scenario_from_dict
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -63,7 +62,7 @@ def lockstep_settled_clearance(flavour: str) -> float:
     """The lockstep flight's mean clearance over its last ``SETTLED_WINDOW_S`` (it follows to the end)."""
     d = scenario_dict(flavour)
     d["duration_s"] = FLIGHT_S - 5.0
-    log = fly(scenario_from_dict(d), PipelineController, render=True, sensors=True, pre_roll_s=PRE_ROLL_S).log
+    log = fly_rendered(scenario_from_dict(d)).log
     t_end = log.t_s[-1]
     window = [c for t, c in zip(log.t_s, log.clearance_m, strict=True) if t > t_end - SETTLED_WINDOW_S]
     return sum(window) / len(window)

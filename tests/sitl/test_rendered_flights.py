@@ -10,8 +10,8 @@ from functools import cache
 from pathlib import Path
 
 from companion.control.terrain import lemma1_chi
-from sitl.lockstep import FlightResult, fly
-from sitl.perception import PRE_ROLL_S, PipelineController
+from sitl.lockstep import FlightResult
+from sitl.perception import fly_rendered
 from sitl.scenario import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
@@ -22,15 +22,7 @@ def rendered(name: str, duration_s: float | None = None) -> FlightResult:
     scenario = load_scenario(SCENARIOS / f"{name}.yaml")
     if duration_s is not None:
         scenario = scenario.model_copy(update={"duration_s": duration_s})
-    return fly(
-        scenario,
-        PipelineController,
-        measurement="rendered",
-        controller_name="pipeline",
-        render=True,
-        sensors=True,
-        pre_roll_s=PRE_ROLL_S,
-    )
+    return fly_rendered(scenario)
 
 
 def test_that_the_flat_floor_settles_within_3_percent_of_d_star() -> None:
