@@ -32,6 +32,7 @@ from sitl.px4 import Px4Autopilot, Px4Mode
 from sitl.scenario import AutopilotFlavour, Scenario
 from sitl.sensors import Barometer, BaroParams, Imu, ImuParams
 from sitl.udp_transport import Address, UdpEndpoint
+from sitl.vehicle import VehicleParams
 from sitl.world import World
 
 DEFAULT_COMPANION_PORT = {AutopilotFlavour.PX4: 14540, AutopilotFlavour.ARDUPILOT: 14550}
@@ -58,6 +59,20 @@ class ServeStats:
     trajectory: list[list[float]] = field(default_factory=list)  # [t, north, east, down, clearance] at 5 Hz
 
 
+def warm_up_kernels(scenario: Scenario, vp: VehicleParams, world: World, dt_s: float) -> None:
+    """Compile (or load) the plant's and the world's numba kernels with one step of a scratch plant.
+
+    On a fresh install the first call compiles for seconds: against the wall clock it would start
+    the run that far behind, then step in a burst to catch up (streams at many times their rate).
+    """
+    vehicle, fc, wind = build_plant(
+        scenario, vp, flight_controller_params(scenario), np.random.default_rng(0), dt_s
+    )
+    thrust, torque = fc.step(vehicle)
+    vehicle.step(thrust, torque, wind.step())
+    world.clearance((vehicle.pn, vehicle.pe, vehicle.pd))
+
+
 class RealTimeSitl:
     """The scenario's vehicle, inner loop, sensors and autopilot, stepped against a wall clock."""
 
@@ -76,6 +91,7 @@ class RealTimeSitl:
         rng = np.random.default_rng(scenario.seed)
         self.world = World.from_dict(scenario.world)
         vp = vehicle_params(scenario)
+        warm_up_kernels(scenario, vp, self.world, self.dt)
         self.t0_wall = clock()
         self.autopilot = make_autopilot(scenario, self.t0_wall, rng)
         fcp = flight_controller_params(scenario)
