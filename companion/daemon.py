@@ -77,7 +77,15 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.config import AutopilotFlavour, CompanionConfig, EngageTrigger, GuardReaction
+from companion.config import AutopilotFlavour, CompanionConfig, EngageTrigger
+from companion.control.guard import (
+    Guard,
+    GuardAction,
+    GuardCause,
+    GuardInputs,
+    setpoint_is_finite,
+    stale_input,
+)
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel, thrust_vector_to_setpoint
 from companion.errors import CompanionError
 from companion.estimation import EkfConfig
@@ -278,17 +286,6 @@ RELEASE_TIMEOUT_S = 3.0
 STATUSTEXT_CHUNK = 50  # bytes of text in one STATUSTEXT
 
 
-class GuardCause(enum.Enum):
-    """Why the guard acts, in the order it checks (each has a configured reaction)."""
-
-    LINK_LOSS = "link_loss"  # no HEARTBEAT from the autopilot for guard.link_loss_s
-    STALE_IMU = "stale_imu"
-    STALE_CAMERA = "stale_camera"
-    NON_FINITE = "non_finite"  # NaN/inf in the estimate or the setpoint
-    LOW_CLEARANCE = "low_clearance"  # estimated distance below guard.min_clearance_m
-    NO_FLOW = "no_flow"  # no fresh setpoint from the core: no texture, too few inliers, out of view
-
-
 class Disengagement(enum.Enum):
     """Why control ended."""
 
@@ -306,18 +303,6 @@ class EngageRequest:
     source: str  # what asked, for the log
     request_mode: bool  # the daemon switches the mode itself (False: the pilot or a GCS already did)
     command: Any = None  # the GCS's COMMAND_LONG/INT to acknowledge when done (trigger command)
-
-
-def setpoint_is_finite(sp: AttitudeSetpoint) -> bool:
-    """A unit, finite quaternion and a finite thrust in 0..1."""
-    q = np.asarray(sp.q_body_to_ned, dtype=np.float64)
-    return (
-        q.shape == (4,)
-        and bool(np.all(np.isfinite(q)))
-        and abs(float(np.linalg.norm(q)) - 1.0) < 1e-3
-        and math.isfinite(sp.thrust_norm)
-        and 0.0 <= sp.thrust_norm <= 1.0
-    )
 
 
 def heading_rad(q_body_to_ned: np.ndarray) -> float:
@@ -341,9 +326,6 @@ class DaemonState:
     pipeline_reason: str = ""  # why the core gave no setpoint (its telemetry's reason)
     estimate_finite: bool = True
     engaged: bool = False
-    guard_since_s: float | None = None
-    guard_cause: GuardCause | None = None
-    guard_reason: str = ""
     rc_us: int | None = None  # the engage switch's channel, as RC_CHANNELS last said
     rc_t_s: float = -math.inf
     setpoints_sent: int = 0
@@ -366,6 +348,7 @@ class Daemon:
         self.config_text = config_text
         self.clock = clock
         self.state = DaemonState()
+        self.guard = Guard(cfg.guard)
         self.stop = asyncio.Event()
         directory = cfg.record.directory
         self.log_path = log_path or directory / time.strftime("flight-%Y%m%d-%H%M%S.mcap")
@@ -475,12 +458,8 @@ class Daemon:
     # ------------------------------------------------------------------ core and control
     def stale_input(self) -> tuple[GuardCause, str] | None:
         """The IMU or the cameras older than their limit (the IMU first), or None."""
-        now, g = self.clock(), self.cfg.guard
-        if now - self.state.last_imu_s > g.stale_imu_s:
-            return GuardCause.STALE_IMU, f"IMU stale ({now - self.state.last_imu_s:.2f} s)"
-        if now - self.state.last_frame_s > g.stale_camera_s:
-            return GuardCause.STALE_CAMERA, f"camera stale ({now - self.state.last_frame_s:.2f} s)"
-        return None
+        now = self.clock()
+        return stale_input(now - self.state.last_imu_s, now - self.state.last_frame_s, self.cfg.guard)
 
     def inputs_fresh(self) -> tuple[bool, str]:
         """Whether the IMU and the cameras are fresh enough to fly on, and if not, why."""
@@ -594,67 +573,37 @@ class Daemon:
             self.recorder.write_telemetry(telemetry_values(tel), t_ns)
             self.recorder.write_core_step(core_step_record(inputs, at_rest, refs, out), t_ns)
 
-    def reaction(self, cause: GuardCause) -> GuardReaction:
-        """The configured reaction to ``cause``."""
-        g = self.cfg.guard
-        return {
-            GuardCause.LINK_LOSS: g.link_loss,
-            GuardCause.STALE_IMU: g.stale_input,
-            GuardCause.STALE_CAMERA: g.stale_input,
-            GuardCause.NON_FINITE: g.non_finite,
-            GuardCause.LOW_CLEARANCE: g.low_clearance,
-            GuardCause.NO_FLOW: g.no_flow,
-        }[cause]
-
-    def guard_check(self) -> tuple[GuardCause, str] | None:
-        """The first thing wrong, in the guard's order; None when the core's setpoint may be flown."""
-        s, g, now = self.state, self.cfg.guard, self.clock()
+    def guard_inputs(self) -> GuardInputs:
+        """What the guard looks at now."""
+        s, now = self.state, self.clock()
         alive, why = self.link_alive()
-        if not alive:
-            return GuardCause.LINK_LOSS, why
-        stale = self.stale_input()
-        if stale is not None:
-            return stale
-        sp = s.setpoint
-        if not s.estimate_finite or (sp is not None and not setpoint_is_finite(sp)):
-            return GuardCause.NON_FINITE, "non-finite estimate or setpoint" + (
-                f" ({s.pipeline_reason})" if s.pipeline_reason else ""
-            )
-        if s.pseudo_distance_m < g.min_clearance_m:  # nan compares False
-            return GuardCause.LOW_CLEARANCE, (
-                f"estimated distance {s.pseudo_distance_m:.2f} m below the floor {g.min_clearance_m} m"
-            )
-        if sp is None or now - s.setpoint_t_s > g.stale_camera_s:
-            return GuardCause.NO_FLOW, f"no fresh setpoint from the core ({s.pipeline_reason or 'no flow'})"
-        return None
+        return GuardInputs(
+            now_s=now,
+            link_alive=alive,
+            link_reason=why,
+            imu_age_s=now - s.last_imu_s,
+            frame_age_s=now - s.last_frame_s,
+            estimate_finite=s.estimate_finite,
+            pipeline_reason=s.pipeline_reason,
+            pseudo_distance_m=s.pseudo_distance_m,
+            setpoint=s.setpoint,
+            setpoint_age_s=now - s.setpoint_t_s,
+            engaged_for_s=now - self.engaged_at_s,
+        )
 
     def choose_setpoint(self) -> AttitudeSetpoint | None:
         """The core's fresh setpoint, or the guard's reaction (None: hand back now)."""
-        s, g, now = self.state, self.cfg.guard, self.clock()
-        found = self.guard_check()
-        if found is None:
-            if s.guard_since_s is not None:
-                self.event("guard_cleared", f"after {now - s.guard_since_s:.2f} s")
-            s.guard_since_s, s.guard_cause = None, None
-            assert s.setpoint is not None
-            return s.setpoint
-        cause, why = found
+        decision = self.guard.decide(self.guard_inputs())
+        if decision.event is not None:
+            kind, message = decision.event
+            self.event(kind, message, Severity.INFO if kind == "guard_cleared" else Severity.WARNING)
+        if decision.action is GuardAction.FLY:
+            assert self.state.setpoint is not None
+            return self.state.setpoint
         assert self.hold is not None
-        if cause is GuardCause.NO_FLOW and s.setpoint is None and now - self.engaged_at_s <= g.stale_camera_s:
-            return self.hold  # the core, rebuilt at the heading of engagement, has not stepped yet
-        reaction = self.reaction(cause)
-        if s.guard_since_s is None:
-            s.guard_since_s = now
-        since = s.guard_since_s
-        if cause is not s.guard_cause:
-            s.guard_cause, s.guard_reason = cause, why
-            self.event("guard", f"{reaction.value} on {cause.value}: {why}", Severity.WARNING)
-        if reaction is GuardReaction.HAND_BACK:
+        if decision.action is GuardAction.HAND_BACK:
             return None
-        if now - since > g.hand_back_after_s:
-            s.guard_reason = f"{reaction.value} for {now - since:.1f} s on {cause.value}: {why}"
-            return None
-        return self.climb_setpoint() if reaction is GuardReaction.CLIMB else self.hold
+        return self.climb_setpoint() if decision.action is GuardAction.CLIMB else self.hold
 
     def cfg_yaw(self) -> float:
         """The commanded heading."""
@@ -688,9 +637,9 @@ class Daemon:
             return Disengagement.TRIGGER_OFF, off
         sp = self.choose_setpoint()
         if sp is None:
-            cause = self.state.guard_cause
+            cause = self.guard.cause
             kind = Disengagement.LINK_LOSS if cause is GuardCause.LINK_LOSS else Disengagement.GUARD
-            return kind, self.state.guard_reason
+            return kind, self.guard.reason
         await self.send(sp)
         return None
 
@@ -944,7 +893,8 @@ class Daemon:
             await self.refuse(request, str(exc))
             return False
         s = self.state
-        s.engaged, s.guard_since_s, s.guard_cause = True, None, None
+        s.engaged = True
+        self.guard.reset()
         self.engaged_at_s = self.clock()
         if request.command is not None:
             self.ack(request.command, mav2.MAV_RESULT_ACCEPTED)
@@ -975,7 +925,8 @@ class Daemon:
     async def after_disengage(self, why: Disengagement, detail: str) -> None:
         """Log the end, hand back where the trigger or the guard asked, and wait for the trigger again."""
         s = self.state
-        s.engaged, s.guard_since_s, s.guard_cause = False, None, None
+        s.engaged = False
+        self.guard.reset()
         self.engaged_at_s = math.inf
         self.trigger_seen_off, self.ready_announced = False, False
         self.event("disengaged", f"{why.value}: {detail}; setpoints stopped", Severity.WARNING)

@@ -260,7 +260,7 @@ CAUSES: dict[GuardCause, tuple[str, Callable[[Daemon, Clock], None]]] = {
 
 def test_that_fresh_inputs_fly_the_cores_setpoint() -> None:
     d, _clock, adapter, _ = engaged()
-    assert adapter.sent[-1] is d.state.setpoint and d.state.guard_since_s is None
+    assert adapter.sent[-1] is d.state.setpoint and d.guard.since_s is None
 
 
 @pytest.mark.parametrize("reaction", list(GuardReaction))
@@ -274,7 +274,7 @@ def test_that_each_cause_gets_its_configured_reaction(cause: GuardCause, reactio
     fresh(d, clock)
     make(d, clock)
     ended = run(d.control_step())
-    assert d.state.guard_cause is cause
+    assert d.guard.cause is cause
     assert any(t.startswith(f"companion guard: {reaction.value} on {cause.value}") for t in link.texts)
     if reaction is GuardReaction.HAND_BACK:
         assert len(adapter.sent) == sent_before  # nothing more is sent
@@ -360,7 +360,7 @@ def test_that_the_guard_clears_when_inputs_return() -> None:
     clock.t += 0.02
     fresh(d, clock)
     run(d.control_step())
-    assert adapter.sent[-1] is d.state.setpoint and d.state.guard_since_s is None
+    assert adapter.sent[-1] is d.state.setpoint and d.guard.since_s is None
     assert any(t.startswith("companion guard_cleared") for t in link.texts)
 
 
@@ -371,7 +371,7 @@ def test_that_a_non_finite_estimate_is_caught_even_with_a_finite_setpoint() -> N
     d.state.estimate_finite = False
     d.state.pipeline_reason = "law refused: velocity is not finite"
     run(d.control_step())
-    assert d.state.guard_cause is GuardCause.NON_FINITE and adapter.sent[-1] is d.hold
+    assert d.guard.cause is GuardCause.NON_FINITE and adapter.sent[-1] is d.hold
 
 
 def test_that_a_lost_link_that_returns_does_not_resume_and_the_mode_is_handed_back() -> None:
@@ -416,7 +416,7 @@ def test_that_no_texture_in_the_real_core_gives_no_setpoint_and_the_no_flow_reac
         d.adapter.heartbeat_s = clock.t
     assert d.state.setpoint is None and "no fresh flow" in d.state.pipeline_reason
     run(d.control_step())
-    assert d.state.guard_cause is GuardCause.NO_FLOW and adapter.sent[-1] is d.hold
+    assert d.guard.cause is GuardCause.NO_FLOW and adapter.sent[-1] is d.hold
     assert any("no_flow" in t for t in link.texts)
     inputs = PipelineInputs(clock.t, [Frame(0, clock.t, blank, 99)])
     assert d.pipeline.step(inputs).telemetry.apertures[0].status == "low_texture"

@@ -1,0 +1,165 @@
+"""The safety guard: whether the core's setpoint may be flown, and if not, what to fly instead.
+
+Pure and clocked by its inputs, so that every shell applies the same rules: the daemon every
+period while engaged, the SITL's lockstep runs (the fault matrix) every controller update. In
+order, each cause with its configured reaction (``guard.*`` of the config): link loss (no
+autopilot HEARTBEAT for ``link_loss_s``), stale IMU, stale camera, non-finite values (estimate
+or setpoint), estimated clearance below ``min_clearance_m``, no fresh setpoint from the core (no
+texture, too few inliers, out of view). ``hold`` flies a level hover, ``climb`` a level steady
+climb, ``hand_back`` releases now; a hold or climb lasting ``hand_back_after_s`` hands back.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.config import GuardReaction, GuardSection
+from companion.control.setpoint import AttitudeSetpoint
+
+
+class GuardCause(enum.Enum):
+    """Why the guard acts, in the order it checks (each has a configured reaction)."""
+
+    LINK_LOSS = "link_loss"  # no HEARTBEAT from the autopilot for guard.link_loss_s
+    STALE_IMU = "stale_imu"
+    STALE_CAMERA = "stale_camera"
+    NON_FINITE = "non_finite"  # NaN/inf in the estimate or the setpoint
+    LOW_CLEARANCE = "low_clearance"  # estimated distance below guard.min_clearance_m
+    NO_FLOW = "no_flow"  # no fresh setpoint from the core: no texture, too few inliers, out of view
+
+
+class GuardAction(enum.Enum):
+    """What to fly this period."""
+
+    FLY = "fly"  # the core's setpoint
+    HOLD = "hold"
+    CLIMB = "climb"
+    HAND_BACK = "hand_back"
+
+
+@dataclass(frozen=True)
+class GuardInputs:
+    """What the guard looks at, at one instant (ages in s; ``inf``: never received)."""
+
+    now_s: float
+    link_alive: bool
+    link_reason: str  # why the link is dead, when it is
+    imu_age_s: float
+    frame_age_s: float
+    estimate_finite: bool
+    pipeline_reason: str  # why the core gave no setpoint (its telemetry's reason)
+    pseudo_distance_m: float
+    setpoint: AttitudeSetpoint | None  # the core's last setpoint
+    setpoint_age_s: float
+    engaged_for_s: float
+
+
+@dataclass(frozen=True)
+class GuardDecision:
+    """This period's choice and, when the guard's state changed, the event that says so."""
+
+    action: GuardAction
+    cause: GuardCause | None = None
+    reason: str = ""  # why (for a hand-back: what lasted how long)
+    event: tuple[str, str] | None = None  # (kind, message) to log: "guard" or "guard_cleared"
+
+
+def setpoint_is_finite(sp: AttitudeSetpoint) -> bool:
+    """A unit, finite quaternion and a finite thrust in 0..1."""
+    q = np.asarray(sp.q_body_to_ned, dtype=np.float64)
+    return (
+        q.shape == (4,)
+        and bool(np.all(np.isfinite(q)))
+        and abs(float(np.linalg.norm(q)) - 1.0) < 1e-3
+        and math.isfinite(sp.thrust_norm)
+        and 0.0 <= sp.thrust_norm <= 1.0
+    )
+
+
+def stale_input(imu_age_s: float, frame_age_s: float, cfg: GuardSection) -> tuple[GuardCause, str] | None:
+    """The IMU or the cameras older than their limit (the IMU first), or None."""
+    if imu_age_s > cfg.stale_imu_s:
+        return GuardCause.STALE_IMU, f"IMU stale ({imu_age_s:.2f} s)"
+    if frame_age_s > cfg.stale_camera_s:
+        return GuardCause.STALE_CAMERA, f"camera stale ({frame_age_s:.2f} s)"
+    return None
+
+
+def guard_check(inp: GuardInputs, cfg: GuardSection) -> tuple[GuardCause, str] | None:
+    """The first thing wrong, in the guard's order; None when the core's setpoint may be flown."""
+    if not inp.link_alive:
+        return GuardCause.LINK_LOSS, inp.link_reason
+    stale = stale_input(inp.imu_age_s, inp.frame_age_s, cfg)
+    if stale is not None:
+        return stale
+    sp = inp.setpoint
+    if not inp.estimate_finite or (sp is not None and not setpoint_is_finite(sp)):
+        return GuardCause.NON_FINITE, "non-finite estimate or setpoint" + (
+            f" ({inp.pipeline_reason})" if inp.pipeline_reason else ""
+        )
+    if inp.pseudo_distance_m < cfg.min_clearance_m:  # nan compares False
+        return GuardCause.LOW_CLEARANCE, (
+            f"estimated distance {inp.pseudo_distance_m:.2f} m below the floor {cfg.min_clearance_m} m"
+        )
+    if sp is None or inp.setpoint_age_s > cfg.stale_camera_s:
+        return GuardCause.NO_FLOW, f"no fresh setpoint from the core ({inp.pipeline_reason or 'no flow'})"
+    return None
+
+
+def reaction(cause: GuardCause, cfg: GuardSection) -> GuardReaction:
+    """The configured reaction to ``cause``."""
+    return {
+        GuardCause.LINK_LOSS: cfg.link_loss,
+        GuardCause.STALE_IMU: cfg.stale_input,
+        GuardCause.STALE_CAMERA: cfg.stale_input,
+        GuardCause.NON_FINITE: cfg.non_finite,
+        GuardCause.LOW_CLEARANCE: cfg.low_clearance,
+        GuardCause.NO_FLOW: cfg.no_flow,
+    }[cause]
+
+
+class Guard:
+    """The guard's memory across periods: since when, on what, and why it acts."""
+
+    def __init__(self, cfg: GuardSection) -> None:
+        self.cfg = cfg
+        self.since_s: float | None = None
+        self.cause: GuardCause | None = None
+        self.reason = ""
+
+    def reset(self) -> None:
+        """Forget the last episode (at engagement and disengagement)."""
+        self.since_s, self.cause = None, None
+
+    def decide(self, inp: GuardInputs) -> GuardDecision:
+        """This period's action: the core's setpoint, or the reaction to the first thing wrong."""
+        g, now = self.cfg, inp.now_s
+        found = guard_check(inp, g)
+        if found is None:
+            event = None
+            if self.since_s is not None:
+                event = ("guard_cleared", f"after {now - self.since_s:.2f} s")
+            self.since_s, self.cause = None, None
+            return GuardDecision(GuardAction.FLY, event=event)
+        cause, why = found
+        if cause is GuardCause.NO_FLOW and inp.setpoint is None and inp.engaged_for_s <= g.stale_camera_s:
+            # the core, rebuilt at the heading of engagement, has not stepped yet
+            return GuardDecision(GuardAction.HOLD, cause, why)
+        react = reaction(cause, g)
+        if self.since_s is None:
+            self.since_s = now
+        event = None
+        if cause is not self.cause:
+            self.cause, self.reason = cause, why
+            event = ("guard", f"{react.value} on {cause.value}: {why}")
+        if react is GuardReaction.HAND_BACK:
+            return GuardDecision(GuardAction.HAND_BACK, cause, self.reason, event)
+        if now - self.since_s > g.hand_back_after_s:
+            self.reason = f"{react.value} for {now - self.since_s:.1f} s on {cause.value}: {why}"
+            return GuardDecision(GuardAction.HAND_BACK, cause, self.reason, event)
+        action = GuardAction.CLIMB if react is GuardReaction.CLIMB else GuardAction.HOLD
+        return GuardDecision(action, cause, why, event)

@@ -1,0 +1,91 @@
+"""The guard's rules on their own: order of causes, reactions, the hand-back after a lasting hold."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from companion.config import GuardReaction, GuardSection
+from companion.control.guard import Guard, GuardAction, GuardCause, GuardInputs, guard_check
+from companion.control.setpoint import AttitudeSetpoint
+
+LEVEL = AttitudeSetpoint(np.array([1.0, 0.0, 0.0, 0.0]), 0.4, False, False)
+HEALTHY = GuardInputs(
+    now_s=10.0,
+    link_alive=True,
+    link_reason="",
+    imu_age_s=0.005,
+    frame_age_s=0.04,
+    estimate_finite=True,
+    pipeline_reason="",
+    pseudo_distance_m=1.5,
+    setpoint=LEVEL,
+    setpoint_age_s=0.04,
+    engaged_for_s=5.0,
+)
+# one input per cause that makes it the first thing wrong
+FAULTS = {
+    GuardCause.LINK_LOSS: {"link_alive": False, "link_reason": "no HEARTBEAT"},
+    GuardCause.STALE_IMU: {"imu_age_s": 0.5},
+    GuardCause.STALE_CAMERA: {"frame_age_s": 0.5},
+    GuardCause.NON_FINITE: {"estimate_finite": False},
+    GuardCause.LOW_CLEARANCE: {"pseudo_distance_m": 0.1},
+    GuardCause.NO_FLOW: {"setpoint_age_s": 1.0},
+}
+
+
+def test_that_healthy_inputs_fly_the_core() -> None:
+    assert guard_check(HEALTHY, GuardSection()) is None
+    assert Guard(GuardSection()).decide(HEALTHY).action is GuardAction.FLY
+
+
+@pytest.mark.parametrize("cause", list(GuardCause))
+def test_that_each_fault_is_found_and_only_earlier_causes_mask_it(cause: GuardCause) -> None:
+    order = list(GuardCause)
+    inp = replace(HEALTHY, **FAULTS[cause])
+    found = guard_check(inp, GuardSection())
+    assert found is not None and found[0] is cause
+    for later in order[order.index(cause) + 1 :]:  # a later cause alongside does not change the answer
+        both = replace(inp, **FAULTS[later])
+        assert guard_check(both, GuardSection())[0] is cause  # type: ignore[index]
+
+
+def test_that_a_non_finite_setpoint_is_never_flown() -> None:
+    bad = AttitudeSetpoint(np.array([math.nan, 0.0, 0.0, 0.0]), 0.4, False, False)
+    d = Guard(GuardSection()).decide(replace(HEALTHY, setpoint=bad))
+    assert d.action is GuardAction.HAND_BACK and d.cause is GuardCause.NON_FINITE
+
+
+@pytest.mark.parametrize("react", list(GuardReaction))
+def test_that_a_hold_or_climb_hands_back_once_it_lasts(react: GuardReaction) -> None:
+    cfg = GuardSection(low_clearance=react, hand_back_after_s=2.0)
+    guard = Guard(cfg)
+    low = replace(HEALTHY, **FAULTS[GuardCause.LOW_CLEARANCE])
+    first = guard.decide(low)
+    assert first.event is not None and first.event[0] == "guard"
+    if react is GuardReaction.HAND_BACK:
+        assert first.action is GuardAction.HAND_BACK
+        return
+    expected = GuardAction.CLIMB if react is GuardReaction.CLIMB else GuardAction.HOLD
+    assert first.action is expected
+    assert guard.decide(replace(low, now_s=11.9)).action is expected
+    assert guard.decide(replace(low, now_s=11.9)).event is None  # the same episode is told once
+    late = guard.decide(replace(low, now_s=12.1))
+    assert late.action is GuardAction.HAND_BACK and "for 2.1 s on low_clearance" in late.reason
+
+
+def test_that_recovery_clears_the_episode_and_says_how_long_it_lasted() -> None:
+    guard = Guard(GuardSection())
+    guard.decide(replace(HEALTHY, **FAULTS[GuardCause.STALE_CAMERA]))
+    cleared = guard.decide(replace(HEALTHY, now_s=10.75))
+    assert cleared.action is GuardAction.FLY and cleared.event == ("guard_cleared", "after 0.75 s")
+    assert guard.since_s is None and guard.cause is None
+
+
+def test_that_a_core_not_yet_stepped_at_engagement_holds_without_an_episode() -> None:
+    guard = Guard(GuardSection())
+    d = guard.decide(replace(HEALTHY, setpoint=None, engaged_for_s=0.1))
+    assert d.action is GuardAction.HOLD and d.event is None and guard.since_s is None
