@@ -3,10 +3,11 @@
 Run ``python -m benchmarks.bench_daemon`` (or through ``python -m benchmarks``). Not a test: it
 prints figures only. A real ``Daemon`` (its ``run()``: real ``MavlinkLink`` + ``ArduPilotAdapter``,
 the recorder on, the real core built from ``configs/sitl-ardupilot.yaml``, ``at_start``) talks over
-loopback UDP to the SITL's emulated ArduCopter, pumped in a thread of this process that timestamps
-every datagram it receives (``time.monotonic``, the daemon's clock). The cameras are one fake
-source of two 640×480 cameras (down, forward): a random texture sliding one pixel a frame, on
-deadlines at the rate under test.
+loopback UDP to the SITL's emulated ArduCopter, pumped in a process of its own that timestamps
+every datagram it receives (``time.monotonic``: the daemon's clock, and one clock for the
+machine's processes). The cameras are one fake source of two 640×480 cameras (down, forward): a
+random texture sliding one pixel a frame, on deadlines at the rate under test. At 50 Hz the
+latency is also measured with two 160×120 and two 320×240 cameras (``e2e_ms_50hz_by_size``).
 
 - ``e2e_ms``: from a frame's arrival (``Daemon.on_frame``) to the first SET_ATTITUDE_TARGET sent
   after the core step that consumed it reaching the peer's socket; broken down into the wait for
@@ -22,13 +23,14 @@ from __future__ import annotations
 import asyncio
 import copy
 import math
+import multiprocessing
 import socket
 import struct
 import tempfile
-import threading
 import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +53,8 @@ CONFIG = ROOT / "configs" / "sitl-ardupilot.yaml"
 SCENARIO = ROOT / "configs" / "scenarios" / "exp-flat-floor.yaml"
 E2E_RATES_HZ = (25.0, 50.0, 100.0)
 SUSTAIN_RATES_HZ = (25.0, 50.0, 100.0, 150.0, 200.0)
-WIDTH_PX, HEIGHT_PX = 640, 480
+WIDTH_PX, HEIGHT_PX = 640, 480  # the headline figures
+E2E_SIZES = ((160, 120), (320, 240))  # also measured at 50 Hz, for the smaller cameras a vehicle may fly
 SET_ATTITUDE_TARGET = 82
 MEASURE_S = 3.0  # measured window per rate, after engagement and a settling second
 HOVER = TruthState(
@@ -69,58 +72,76 @@ def _setpoint_key(thrust: float, q: Any) -> tuple[float, ...]:
     return tuple(float(np.float32(x)) for x in (thrust, *q))
 
 
-class Peer:
-    """The SITL's emulated ArduCopter on a loopback UDP socket, pumped in a thread (1 kHz at most).
+def _pump_peer(remote: tuple[str, int], conn: Connection) -> None:
+    """The peer process: the emulated ArduCopter on a loopback socket until told to stop."""
+    ap = ArduPilotCopter(
+        boot_t_s=0.0, ekf_settle_s=0.0, mode=CopterMode.ALT_HOLD, armed=True, params={"GUID_OPTIONS": 8}
+    )
+    endpoint = UdpEndpoint(remote=remote)
+    t0 = time.monotonic()
+    received: list[tuple[float, tuple[float, ...]]] = []
+    conn.send("ready")
+    while not conn.poll():
+        for data in endpoint.receive():
+            t_rx = time.monotonic()
+            # MAVLink 2: 0xFD, len, incompat, compat, seq, sys, comp, msgid (24 bit LE), payload
+            if (
+                len(data) > 10
+                and data[0] == 0xFD
+                and int.from_bytes(data[7:10], "little") == SET_ATTITUDE_TARGET
+            ):
+                payload = data[10 : 10 + data[1]].ljust(39, b"\0")
+                # SET_ATTITUDE_TARGET wire order: time_boot_ms, q[4], body rates[3], thrust, ...
+                values = struct.unpack_from("<I4f3ff", payload)
+                received.append((t_rx, _setpoint_key(values[8], values[1:5])))
+            ap.receive(data, time.monotonic() - t0)
+        t = time.monotonic() - t0
+        imu = ImuSample(t, np.zeros(3), np.array([0.0, 0.0, -GRAVITY_M_S2]))
+        endpoint.send(ap.outgoing(t, HOVER, imu, BaroSample(t, 101000.0, 20.0)))
+        ap.demand(t)
+        endpoint.wait_readable(0.001)
+    endpoint.close()
+    conn.send(received)
 
-    Every SET_ATTITUDE_TARGET datagram is timestamped as soon as the socket yields it.
+
+class Peer:
+    """The SITL's emulated ArduCopter on a loopback UDP socket, in a process of its own (1 kHz at most).
+
+    Every SET_ATTITUDE_TARGET datagram is timestamped (``time.monotonic``, one clock for every
+    process of the machine) as soon as the peer's socket yields it: the bytes have crossed the
+    wire. In a thread of the daemon's process the stamp would wait for the GIL instead.
     """
 
     def __init__(self, remote: tuple[str, int]) -> None:
-        self.ap = ArduPilotCopter(
-            boot_t_s=0.0, ekf_settle_s=0.0, mode=CopterMode.ALT_HOLD, armed=True, params={"GUID_OPTIONS": 8}
+        self._conn, child = multiprocessing.get_context("spawn").Pipe()
+        self._process = multiprocessing.get_context("spawn").Process(
+            target=_pump_peer, args=(remote, child), daemon=True
         )
-        self.endpoint = UdpEndpoint(remote=remote)
-        self.t0 = time.monotonic()
-        self.received: list[tuple[float, tuple[float, ...]]] = []  # (t_rx, setpoint key)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            for data in self.endpoint.receive():
-                t_rx = time.monotonic()
-                # MAVLink 2: 0xFD, len, incompat, compat, seq, sys, comp, msgid (24 bit LE), payload
-                if (
-                    len(data) > 10
-                    and data[0] == 0xFD
-                    and int.from_bytes(data[7:10], "little") == SET_ATTITUDE_TARGET
-                ):
-                    payload = data[10 : 10 + data[1]].ljust(39, b"\0")
-                    # SET_ATTITUDE_TARGET wire order: time_boot_ms, q[4], body rates[3], thrust, ...
-                    values = struct.unpack_from("<I4f3ff", payload)
-                    self.received.append((t_rx, _setpoint_key(values[8], values[1:5])))
-                self.ap.receive(data, time.monotonic() - self.t0)
-            t = time.monotonic() - self.t0
-            imu = ImuSample(t, np.zeros(3), np.array([0.0, 0.0, -GRAVITY_M_S2]))
-            self.endpoint.send(self.ap.outgoing(t, HOVER, imu, BaroSample(t, 101000.0, 20.0)))
-            self.ap.demand(t)
-            self.endpoint.wait_readable(0.001)
+        self._process.start()
+        if not self._conn.poll(30.0) or self._conn.recv() != "ready":
+            raise RuntimeError("the peer process did not start")
+        self.received: list[tuple[float, tuple[float, ...]]] = []
 
     def stop(self) -> None:
-        """Stop the loop and close the socket."""
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-        self.endpoint.close()
+        """Stop the peer and collect what it received."""
+        if self._process.is_alive():
+            self._conn.send("stop")
+            if self._conn.poll(10.0):
+                self.received = self._conn.recv()
+        self._process.join(timeout=5.0)
 
 
 class SlidingTextureSource:
     """Two cameras' frames on deadlines at ``rate_hz``: a random texture sliding a pixel a frame."""
 
-    def __init__(self, rate_hz: float, cameras: int, stop: asyncio.Event) -> None:
+    def __init__(
+        self, rate_hz: float, cameras: int, stop: asyncio.Event, size: tuple[int, int] = (WIDTH_PX, HEIGHT_PX)
+    ) -> None:
         rng = np.random.default_rng(7)
-        small = rng.integers(0, 256, size=(HEIGHT_PX // 4 + 1, (WIDTH_PX + 1024) // 4 + 1), dtype=np.uint8)
-        self.texture = np.kron(small, np.ones((4, 4), dtype=np.uint8))[:HEIGHT_PX]
+        width, height = size
+        small = rng.integers(0, 256, size=(height // 4 + 1, (width + 1024) // 4 + 1), dtype=np.uint8)
+        self.texture = np.kron(small, np.ones((4, 4), dtype=np.uint8))[:height]
+        self.width = width
         self.rate_hz, self.cameras, self.stop = rate_hz, cameras, stop
         self.closed = False
 
@@ -133,7 +154,7 @@ class SlidingTextureSource:
             await asyncio.sleep(max(next_s - time.monotonic(), 0.0))
             x = seq % 1024
             for cam in range(self.cameras):
-                image = np.ascontiguousarray(self.texture[:, x + 8 * cam : x + 8 * cam + WIDTH_PX])
+                image = np.ascontiguousarray(self.texture[:, x + 8 * cam : x + 8 * cam + self.width])
                 yield Frame(cam, time.monotonic(), image, seq)
             seq += 1
             next_s += period
@@ -153,7 +174,7 @@ class Trace:
     sends: list[tuple[float, tuple[float, ...]]] = field(default_factory=list)  # (Daemon.send called, key)
 
 
-def _instrument(d: Daemon, rate_hz: float, trace: Trace) -> None:
+def _instrument(d: Daemon, rate_hz: float, trace: Trace, size: tuple[int, int]) -> None:
     """Wrap ``on_frame``, ``pipeline_step``, ``send`` and ``open_sources`` of this daemon."""
     on_frame, pipeline_step, send = d.on_frame, d.pipeline_step, d.send
 
@@ -161,11 +182,11 @@ def _instrument(d: Daemon, rate_hz: float, trace: Trace) -> None:
         trace.arrivals[(frame.camera_id, frame.seq)] = time.monotonic()
         on_frame(frame)
 
-    def timed_step() -> None:
+    def timed_step(record_frames: bool = True) -> None:
         consumed = [(f.camera_id, f.seq) for f in d.state.frames]
         running = d.pipeline is not None
         t0 = time.monotonic()
-        pipeline_step()
+        pipeline_step(record_frames)
         if running:
             trace.steps.append((t0, time.monotonic(), consumed))
 
@@ -176,13 +197,13 @@ def _instrument(d: Daemon, rate_hz: float, trace: Trace) -> None:
     d.on_frame = timed_on_frame  # type: ignore[method-assign]
     d.pipeline_step = timed_step  # type: ignore[method-assign]
     d.send = timed_send  # type: ignore[method-assign]
-    d.open_sources = lambda: [SlidingTextureSource(rate_hz, 2, d.stop)]  # type: ignore[method-assign]
+    d.open_sources = lambda: [SlidingTextureSource(rate_hz, 2, d.stop, size)]  # type: ignore[method-assign]
 
 
-def _config(rate_hz: float, url: str, log_dir: str) -> Any:
+def _config(rate_hz: float, url: str, log_dir: str, size: tuple[int, int]) -> Any:
     raw = copy.deepcopy(yaml.safe_load(CONFIG.read_text()))
     for c in raw["cameras"]:
-        c.update(width_px=WIDTH_PX, height_px=HEIGHT_PX, rate_hz=rate_hz, source="sitl://127.0.0.1:1")
+        c.update(width_px=size[0], height_px=size[1], rate_hz=rate_hz, source="sitl://127.0.0.1:1")
     raw["autopilot"]["url"] = url
     raw["record"] = {"directory": log_dir}
     # measure, whatever the core makes of a sliding texture: no clearance floor, no hand-back
@@ -276,8 +297,10 @@ def _analyse(
     )
 
 
-def run_rate(rate_hz: float, measure_s: float = MEASURE_S) -> RateResult:
-    """The daemon at ``rate_hz`` for two 640×480 cameras, recorder on, engaged on its core."""
+def run_rate(
+    rate_hz: float, measure_s: float = MEASURE_S, size: tuple[int, int] = (WIDTH_PX, HEIGHT_PX)
+) -> RateResult:
+    """The daemon at ``rate_hz`` for two cameras of ``size``, recorder on, engaged on its core."""
 
     async def body() -> RateResult:
         # the daemon binds first (udpin on a free port), the peer sends to it
@@ -285,10 +308,10 @@ def run_rate(rate_hz: float, measure_s: float = MEASURE_S) -> RateResult:
             s.bind(("127.0.0.1", 0))
             port = int(s.getsockname()[1])
         with tempfile.TemporaryDirectory() as tmp:
-            cfg = _config(rate_hz, f"udpin://127.0.0.1:{port}", tmp)
+            cfg = _config(rate_hz, f"udpin://127.0.0.1:{port}", tmp, size)
             d = Daemon(cfg, CONFIG.read_text(), log_path=Path(tmp) / "bench.mcap")
             trace = Trace()
-            _instrument(d, rate_hz, trace)
+            _instrument(d, rate_hz, trace, size)
             peer = Peer(("127.0.0.1", port))
             try:
                 task = asyncio.create_task(d.run())
@@ -306,12 +329,11 @@ def run_rate(rate_hz: float, measure_s: float = MEASURE_S) -> RateResult:
                 await asyncio.sleep(measure_s)
                 t_to = time.monotonic()
                 await asyncio.sleep(0.1)  # the last sends reach the peer
-                received = list(peer.received)
                 d.stop.set()
                 code = await asyncio.wait_for(task, 10.0)
             finally:
                 peer.stop()
-        return _analyse(rate_hz, trace, received, t_from, t_to, code)
+        return _analyse(rate_hz, trace, peer.received, t_from, t_to, code)
 
     return asyncio.run(body())
 
@@ -357,6 +379,11 @@ def run(verbose: bool = False) -> dict[str, object]:
         if not r.sustained and rate not in E2E_RATES_HZ:
             break
     sustained = [rate for rate, r in results.items() if r.sustained]
+    by_size = {f"{w}x{h}": run_rate(50.0, size=(w, h)) for w, h in E2E_SIZES}
+    if verbose:
+        for name, r in by_size.items():
+            print(f"  {name}:", end="")
+            _print_rate(r)
     growth, at_300, at_end = rss_growth_1h()
     by_rate = {f"{rate:g}": _pct(results[rate].e2e_ms, 50) for rate in E2E_RATES_HZ if rate in results}
     by_rate_p99 = {f"{rate:g}": _pct(results[rate].e2e_ms, 99) for rate in E2E_RATES_HZ if rate in results}
@@ -371,6 +398,14 @@ def run(verbose: bool = False) -> dict[str, object]:
             "core_step": _pct(at50.step_ms, 50),
             "wait_for_setpoint_loop": _pct(at50.wait_send_ms, 50),
             "send": _pct(at50.send_ms, 50),
+        },
+        "e2e_ms_50hz_by_size": {
+            **{name: _pct(r.e2e_ms, 50) for name, r in by_size.items()},
+            f"{WIDTH_PX}x{HEIGHT_PX}": _pct(at50.e2e_ms, 50),
+        },
+        "e2e_ms_p99_50hz_by_size": {
+            **{name: _pct(r.e2e_ms, 99) for name, r in by_size.items()},
+            f"{WIDTH_PX}x{HEIGHT_PX}": _pct(at50.e2e_ms, 99),
         },
         "step_rate_hz_by_rate": {f"{rate:g}": r.step_rate_hz for rate, r in results.items()},
         "max_rate_hz": max(sustained) if sustained else 0.0,

@@ -2,8 +2,9 @@
 
 Tasks, in one ``TaskGroup``: one per camera (frames in), the MAVLink link's samples and messages
 (IMU, baro, the autopilot's attitude, RC_CHANNELS, commands addressed to the companion; the link
-runs its own reader), the pipeline (a step per frame period), engagement (the trigger, then the
-setpoints at the configured rate while engaged) and health (systemd ``READY=1``, ``WATCHDOG=1``
+runs its own reader), the pipeline (a step as soon as a frame from every camera has arrived),
+engagement (the trigger, then while engaged a setpoint right after each step of the core, and at
+least at the configured rate) and health (systemd ``READY=1``, ``WATCHDOG=1``
 only while every input is fresh, ``STATUS=``). Every wait has a timeout. SIGTERM/SIGINT hand
 control back to the autopilot (altitude hold, else land), close the log, and exit 0.
 
@@ -280,6 +281,7 @@ RC_STALE_S = 1.0  # an RC_CHANNELS reading older than this counts as the switch 
 RC_NOT_RECEIVED = (0, 0xFFFF)  # chanN_raw of a channel the receiver does not have
 RE_HEADING_RAD = math.radians(2.0)  # the core is rebuilt at engagement when the heading moved more
 START_TIMEOUT_S = 30.0  # at_start: the inputs must be healthy this soon
+STEP_TIMEOUT_PERIODS = 1.5  # without a full frame set the core steps this many frame periods apart
 FIRST_SETPOINT_TIMEOUT_S = 5.0  # at_start: and the core give a setpoint this soon after its rest
 ENGAGE_TIMEOUT_S = 5.0
 RELEASE_TIMEOUT_S = 3.0
@@ -369,6 +371,10 @@ class Daemon:
         self.release_after_link_loss = False
         self._statustext_id = 0
         self.consumed = InputCursor()  # where the next step's inputs sit on the log's channels
+        self.frame_set_ready = asyncio.Event()  # a frame from each camera of the set arrived
+        self.awaiting_frames: set[int] = set(self.frame_set_cameras())
+        self.core_stepped = asyncio.Event()  # the core stepped: the setpoint loop sends at once
+        self.unrecorded_frames: list[tuple[Frame, int]] = []  # arrived, written after the next send
 
     def t_ns(self) -> int:
         """Now on the companion's clock, in ns, for the log."""
@@ -415,11 +421,13 @@ class Daemon:
                 self.recorder.write_attitude(AttitudeRecord(float(sample.t_s), q, omega), self.t_ns())
 
     def on_frame(self, frame: Frame) -> None:
-        """A camera frame: queue it for the pipeline and record it."""
+        """A camera frame: queue it for the pipeline (and the log); a complete frame set wakes the core."""
         self.state.frames.append(frame)
         self.state.last_frame_s = self.clock()
-        if self.recorder is not None:
-            self.recorder.write_frame(frame, self.t_ns())
+        self.unrecorded_frames.append((frame, self.t_ns()))
+        self.awaiting_frames.discard(frame.camera_id)
+        if not self.awaiting_frames:
+            self.frame_set_ready.set()
 
     def on_message(self, msg: Any) -> None:
         """A message from the autopilot: the engage switch's channel from RC_CHANNELS."""
@@ -531,28 +539,52 @@ class Daemon:
         )
         self.recorder.write_core_build(record, self.t_ns())
 
-    async def pipeline_task(self) -> None:
-        """Step the core once per camera period with what arrived, on a fixed schedule.
+    def frame_set_cameras(self) -> frozenset[int]:
+        """The cameras whose frames complete a step's frame set: those at the highest rate."""
+        top = max(c.rate_hz for c in self.cfg.cameras)
+        return frozenset(i for i, c in enumerate(self.cfg.cameras) if c.rate_hz == top)
 
-        The schedule is kept on deadlines (not a sleep after each step, which stepped at
-        1/(period + step time): 19 Hz for 25 Hz cameras); after a stall longer than a period
-        it restarts from now rather than stepping in a burst to catch up.
+    async def pipeline_task(self) -> None:
+        """Step the core as soon as a frame from every camera has arrived, and record the frames after.
+
+        Stepping on arrival (not on a schedule of its own) takes the waits out of a frame's way to
+        its setpoint: the step runs when its last frame lands, then ``core_stepped`` wakes the
+        setpoint loop, which sends before this task records the frames (the biggest messages of
+        the log, and a chunk's compression). Without a full frame set (a camera dropped out) the
+        core still steps ``STEP_TIMEOUT_PERIODS`` periods after the last step, on the IMU and
+        whatever frames did arrive, so the estimator runs on and the guard sees the stale camera.
         """
         period = 1.0 / max(c.rate_hz for c in self.cfg.cameras)
-        next_s = self.clock() + period
         while not self.stop.is_set():
-            await asyncio.sleep(max(next_s - self.clock(), 0.0))
-            self.pipeline_step()
-            next_s += period
-            if next_s < self.clock():
-                next_s = self.clock() + period
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(STEP_TIMEOUT_PERIODS * period):
+                    await self.frame_set_ready.wait()
+            self.frame_set_ready.clear()
+            self.awaiting_frames = set(self.frame_set_cameras())
+            self.pipeline_step(record_frames=False)
+            self.core_stepped.set()
+            await asyncio.sleep(0)  # the setpoint loop sends first
+            self.record_frames()
 
-    def pipeline_step(self) -> None:
-        """One step of the core on what arrived since the last (dropped while the core has not started)."""
+    def record_frames(self) -> None:
+        """Write the frames that arrived since the last call to the log (stamped at their arrival)."""
+        pending, self.unrecorded_frames = self.unrecorded_frames, []
+        if self.recorder is not None:
+            for frame, t_ns in pending:
+                self.recorder.write_frame(frame, t_ns)
+
+    def pipeline_step(self, record_frames: bool = True) -> None:
+        """One step of the core on what arrived since the last (dropped while the core has not started).
+
+        The frames that arrived are written to the log too, unless ``record_frames`` is False (then
+        ``record_frames()`` writes them, after the step's setpoint went out).
+        """
         s = self.state
         imu, baro, frames, att = s.imu, s.baro, s.frames, s.attitude
         s.imu, s.baro, s.frames, s.attitude = [], [], [], []
         refs = self.consumed.take(imu, baro, att, frames)
+        if record_frames:
+            self.record_frames()
         pipeline = self.pipeline
         if pipeline is None:
             return
@@ -727,6 +759,7 @@ class Daemon:
             if self.adapter is not None:
                 with contextlib.suppress(Exception):
                     await self.adapter.close()
+            self.record_frames()
             self.recorder.close()
         return 3 if self.state.failed else 0
 
@@ -741,6 +774,7 @@ class Daemon:
             await self.stop.wait()
             for task in tasks:
                 task.cancel()
+        self.record_frames()
         if self.state.engaged and self.adapter is not None:
             await self.hand_back()
 
@@ -913,13 +947,16 @@ class Daemon:
             self.state.failed = True
 
     async def fly_engaged(self) -> tuple[Disengagement, str]:
-        """Setpoints at the configured rate until control ends; why it ended."""
+        """A setpoint after each step of the core, and at least at the configured rate; why control ended."""
         period = 1.0 / self.cfg.autopilot.setpoint_rate_hz
         while not self.stop.is_set():
             ended = await self.control_step()
             if ended is not None:
                 return ended
-            await asyncio.sleep(period)
+            self.core_stepped.clear()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(period):
+                    await self.core_stepped.wait()
         return Disengagement.STOPPED, "stopped by a signal"
 
     async def after_disengage(self, why: Disengagement, detail: str) -> None:

@@ -426,6 +426,8 @@ class _Replayer:
         self.cameras: dict[int, _Channel] = {}
         self.departure = _Departure()
         self.saw_core = False
+        # core records waiting for their frames, in file order: (record, its bytes, log time)
+        self.core_queue: deque[tuple[CoreBuildRecord | CoreStepRecord, bytes, int]] = deque()
         self.not_copied = 0  # messages of schemas the recorder does not know
         self.last_t_ns = 0
 
@@ -437,12 +439,10 @@ class _Replayer:
             self.not_copied += not self.recorder.write_raw(topic, schema_name, data, message.log_time_ns)
         if topic in _CORE_TOPICS:
             value = _decode(schema_name, data)
-            if isinstance(value, CoreBuildRecord):
+            if isinstance(value, CoreBuildRecord | CoreStepRecord):
                 self.saw_core = True
-                self.build(value)
-            elif isinstance(value, CoreStepRecord):
-                self.saw_core = True
-                self.step(value, data, message.log_time_ns)
+                self.core_queue.append((value, data, message.log_time_ns))
+                self.run_core_queue()
             return
         channel = self.input_channel(topic, schema_name)
         if channel is None:
@@ -452,6 +452,28 @@ class _Replayer:
             channel.add(t_ns_from_s(value.t_s), value)
         elif isinstance(value, Frame):
             channel.add(t_ns_from_s(value.t_exposure_s), value)
+            self.run_core_queue()
+
+    def frames_in(self, record: CoreStepRecord) -> bool:
+        """Whether the frames a step took have been read (the daemon writes them after the step's send)."""
+        for ref in record.frames:
+            channel = self.camera(ref.camera_id)
+            if ref.index >= channel.base + len(channel.items):
+                return False
+        return True
+
+    def run_core_queue(self, at_end: bool = False) -> None:
+        """Builds and steps in file order, each step once its frames are in (at the end: regardless)."""
+        while self.core_queue:
+            value, data, t_ns = self.core_queue[0]
+            if isinstance(value, CoreStepRecord):
+                if not at_end and not self.frames_in(value):
+                    return
+                self.core_queue.popleft()
+                self.step(value, data, t_ns)
+            else:
+                self.core_queue.popleft()
+                self.build(value)
 
     def input_channel(self, topic: str, schema_name: str) -> _Channel | None:
         """Where an input message is kept until its step (None: not an input of the core)."""
@@ -584,6 +606,7 @@ def replay(
                 if progress is not None and now - last_progress >= PROGRESS_PERIOD_S:
                     last_progress = now
                     progress(r.departure.steps, r.departure.log_duration_s)
+            r.run_core_queue(at_end=True)
         except _InconsistentLogError as exc:
             note = f"stopped at step {r.departure.steps + 1}: {exc}"
         status = it.status

@@ -13,11 +13,13 @@ import math
 import time
 from typing import Any
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.daemon import Daemon, Disengagement
 from companion.io.autopilot import HoldMode
+from companion.measurements import Frame
 from tests.companion.test_daemon_guard import (
     FakeAdapter,
     FakeLink,
@@ -436,17 +438,50 @@ def test_that_a_bad_engage_or_guard_field_is_named(
     assert exc.value.field == field and words in str(exc.value), str(exc.value)
 
 
-def test_that_the_core_steps_at_the_camera_rate_whatever_a_step_costs() -> None:
-    """Deadlines, not a sleep after each step: 25 Hz cameras give 25 steps a second with a 15 ms step."""
+def test_that_the_core_steps_when_each_frame_set_arrives_whatever_a_step_costs() -> None:
+    """25 Hz cameras give 25 steps a second with a 15 ms step, each within 2 ms of its frames."""
     cfg = config()
     d = Daemon(cfg, "", clock=time.monotonic)
     steps: list[float] = []
+    arrivals: list[float] = []
+    rate_hz = max(c.rate_hz for c in cfg.cameras)
 
-    def slow_step() -> None:
+    def slow_step(record_frames: bool = True) -> None:
         steps.append(time.monotonic())
+        d.state.frames.clear()
         time.sleep(0.015)
 
     d.pipeline_step = slow_step  # type: ignore[method-assign]
+    image = np.zeros((cfg.cameras[0].height_px, cfg.cameras[0].width_px), dtype=np.uint8)
+
+    async def cameras() -> None:
+        next_s = time.monotonic()
+        for seq in range(round(rate_hz)):
+            next_s += 1.0 / rate_hz
+            await asyncio.sleep(max(next_s - time.monotonic(), 0.0))
+            arrivals.append(time.monotonic())
+            for camera in range(len(cfg.cameras)):
+                d.on_frame(Frame(camera, time.monotonic(), image, seq))
+
+    async def for_a_second() -> None:
+        task = asyncio.create_task(d.pipeline_task())
+        await cameras()
+        await asyncio.sleep(0.01)
+        d.stop.set()
+        await asyncio.wait_for(task, timeout=1.0)
+
+    run(for_a_second())
+    on_arrival = [s for s in steps if any(0.0 <= s - a < 0.002 for a in arrivals)]
+    assert len(on_arrival) >= len(arrivals) - 2, (len(on_arrival), len(arrivals))
+    assert abs(len(steps) - rate_hz) <= 2, len(steps)  # a sleep after each step gave 18
+
+
+def test_that_without_frames_the_core_still_steps_on_the_imu() -> None:
+    """A camera out: the core steps every 1.5 frame periods, so the estimator and the guard run on."""
+    cfg = config()
+    d = Daemon(cfg, "", clock=time.monotonic)
+    steps: list[float] = []
+    d.pipeline_step = lambda record_frames=True: steps.append(time.monotonic())  # type: ignore[method-assign]
 
     async def for_a_second() -> None:
         task = asyncio.create_task(d.pipeline_task())
@@ -456,4 +491,4 @@ def test_that_the_core_steps_at_the_camera_rate_whatever_a_step_costs() -> None:
 
     run(for_a_second())
     rate_hz = max(c.rate_hz for c in cfg.cameras)
-    assert abs(len(steps) - rate_hz) <= 2, len(steps)  # a sleep after each step gave 18
+    assert abs(len(steps) - rate_hz / 1.5) <= 2, len(steps)
