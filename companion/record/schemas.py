@@ -532,7 +532,7 @@ def encode_frame(frame: Frame) -> bytes:
     if image.ndim != 2:
         raise ValueError(f"a mono8 frame must be 2-D, got shape {image.shape}")
     height, width = image.shape
-    return _dumps(
+    head = _dumps(
         {
             "timestamp": _foxglove_time(t_ns_from_s(frame.t_exposure_s)),
             "frame_id": f"camera{frame.camera_id}",
@@ -540,11 +540,13 @@ def encode_frame(frame: Frame) -> bytes:
             "height": height,
             "encoding": "mono8",
             "step": width,
-            "data": base64.b64encode(image.data).decode("ascii"),
-            "camera_id": frame.camera_id,
-            "seq": frame.seq,
+            "data": "",
         }
     )
+    tail = _dumps({"camera_id": frame.camera_id, "seq": frame.seq})
+    # the same bytes as json.dumps of the whole, with the base64 spliced in: json would scan and
+    # copy an image's 400 kB of base64 twice more (0.75 ms a 640×480 frame, on the daemon's hot loop)
+    return b"".join((head[:-2], base64.b64encode(image.data), b'",', tail[1:]))
 
 
 def encode_autopilot_state(state: AutopilotState) -> bytes:
