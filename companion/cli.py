@@ -6,9 +6,13 @@ import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from companion import __version__
 from companion.errors import CompanionError
+
+if TYPE_CHECKING:
+    from companion.config import AutopilotSection
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -59,6 +63,7 @@ def _check_config(args: argparse.Namespace) -> int:
     from companion.control.terrain import lemma1_gain_bounds, steepest_guaranteed_slope_rad
 
     cfg = load_config(args.file)
+    signing = _check_signing(cfg.autopilot)
     law = cfg.law
     print(f"{args.file}: ok")
     print(
@@ -69,6 +74,7 @@ def _check_config(args: argparse.Namespace) -> int:
         f"  {cfg.autopilot.flavour.value} on {cfg.autopilot.url}; {len(cfg.cameras)} camera(s), "
         f"{len(cfg.apertures)} aperture(s); engage {cfg.engage.trigger.value}"
     )
+    print(f"  {signing}")
     for i, a in enumerate(cfg.apertures):
         theta0 = math.radians(a.theta0_deg)
         steepest = steepest_guaranteed_slope_rad(theta0, law.k_p, law.k_d)
@@ -78,6 +84,57 @@ def _check_config(args: argparse.Namespace) -> int:
             f"(Lemma 1, eq 25) for unknown slopes up to {math.degrees(steepest):.1f}° "
             f"(there {low:.4f} < kD/kP < {high:.3f})"
         )
+    return 0
+
+
+def _check_signing(ap: AutopilotSection) -> str:
+    """The link's signing and allowed senders, the key file checked as the daemon checks it."""
+    import os
+
+    from companion.io.signing import (
+        CREDENTIALS_VARIABLE,
+        allowed_senders,
+        credential_name,
+        load_signing_key,
+    )
+
+    senders = ", ".join(str(s) for s in allowed_senders(ap.allowed_senders, ap.system_id))
+    path = ap.signing_key_file
+    if path is None:
+        return f"MAVLink signing off: any sender on the link can pose as the autopilot; senders {senders}"
+    name = credential_name(path)
+    if name is not None and not os.environ.get(CREDENTIALS_VARIABLE):
+        return (
+            f"MAVLink signing on, key from the systemd credential {name!r} (checked when the service "
+            f"starts); senders {senders}"
+        )
+    load_signing_key(path)
+    return f"MAVLink signing on, key file {path} ok; senders {senders}"
+
+
+def _signing_key_new(args: argparse.Namespace) -> int:
+    import getpass
+    import os
+
+    from companion.io.signing import passphrase_key, write_key_file
+
+    key = None
+    if args.passphrase:
+        if sys.stdin.isatty():
+            phrase = getpass.getpass("passphrase (as given to MAVProxy's signing setup): ")
+        else:
+            phrase = sys.stdin.readline().removesuffix("\n")
+        if not phrase:
+            raise CompanionError("signing-key new --passphrase: empty passphrase")
+        try:
+            key = passphrase_key(phrase)
+        except UnicodeEncodeError:
+            raise CompanionError("signing-key new --passphrase: the passphrase must be ASCII") from None
+    write_key_file(Path(args.path), key)
+    how = "from the passphrase (SHA-256)" if key is not None else "random"
+    print(
+        f"wrote {args.path}: a {how} MAVLink signing key, 64 hex digits, mode 0600, owner uid {os.geteuid()}"
+    )
     return 0
 
 
@@ -269,6 +326,24 @@ def build_parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check-config", help="validate a configuration and report its guarantees")
     check.add_argument("file", help="the companion's YAML configuration")
     check.set_defaults(func=_check_config)
+    keys = sub.add_parser("signing-key", help="MAVLink 2 signing keys: new")
+    key_sub = keys.add_subparsers(dest="key_command", metavar="KEY_COMMAND", required=True)
+    new_key = key_sub.add_parser(
+        "new",
+        help="write a new signing key file (64 hex digits, mode 0600; an existing file is not overwritten)",
+        description="Write a new MAVLink 2 signing key to PATH as 64 hex digits, mode 0600, owned by\n"
+        "the user running this. Random by default; with --passphrase the key is the SHA-256 of a\n"
+        "passphrase read from the terminal (or one line of stdin), the key MAVProxy's\n"
+        "`signing setup PASSPHRASE` installs on the autopilot.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    new_key.add_argument("path", metavar="PATH", help="the key file to create")
+    new_key.add_argument(
+        "--passphrase",
+        action="store_true",
+        help="derive the key from a passphrase, asked for (never on the command line)",
+    )
+    new_key.set_defaults(func=_signing_key_new)
     rep = sub.add_parser(
         "replay",
         help="feed a flight log's recorded inputs through the core again, with changed settings if asked",

@@ -15,11 +15,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from companion.control.law import LawConfig, LawKind
 from companion.control.setpoint import ThrustCurve, ThrustModel
 from companion.errors import ConfigError
+from companion.io.signing import AllowedSender, allowed_senders
 
 
 class _Strict(BaseModel):
@@ -104,8 +105,32 @@ class AutopilotSection(_Strict):
     component_id: int = Field(default=1, ge=0, le=255)
     own_component_id: int = Field(default=191, ge=1, le=255)
     allow_set_guid_options: bool = False  # ArduPilot: may the adapter set GUID_OPTIONS bit 3
+    # MAVLink 2 signing key: 32 bytes raw or 64 hex digits, mode 0600, owned by the companion's user,
+    # or $CREDENTIALS_DIRECTORY/NAME for systemd's LoadCredential=NAME:… (companion.io.signing)
     signing_key_file: Path | None = None
     setpoint_rate_hz: float = Field(default=50.0, ge=5.0, le=200.0)
+    # who the link hears ("SYSTEM/COMPONENT" or "SYSTEM/*"); None: system_id/* and the GCS's 255/*
+    allowed_senders: tuple[str, ...] | None = Field(default=None, min_length=1)
+
+    @field_validator("allowed_senders")
+    @classmethod
+    def _senders_parse(cls, value: tuple[str, ...] | None) -> tuple[str, ...] | None:
+        for i, text in enumerate(value or ()):
+            try:
+                AllowedSender.parse(text)
+            except ValueError as exc:
+                raise ValueError(f"allowed_senders[{i}]: {exc}") from None
+        return value
+
+    @model_validator(mode="after")
+    def _senders_include_the_autopilot(self) -> AutopilotSection:
+        senders = allowed_senders(self.allowed_senders, self.system_id)
+        if not any(s.matches(self.system_id, self.component_id) for s in senders):
+            raise ValueError(
+                f"allowed_senders must include the autopilot, {self.system_id}/{self.component_id} "
+                f"(e.g. {self.system_id}/*), got {list(self.allowed_senders or ())}"
+            )
+        return self
 
 
 class EngageTrigger(enum.Enum):

@@ -702,17 +702,19 @@ class Daemon:
             StreamMessage,
             StreamRequest,
         )
+        from companion.io.signing import allowed_senders, load_signing_key
 
         cfg = self.cfg
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self.stop.set)
+        # a key anyone else could read is refused (ConfigError) before the log is opened
+        key = load_signing_key(cfg.autopilot.signing_key_file) if cfg.autopilot.signing_key_file else None
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self.recorder = Recorder(
             str(self.log_path), chunk_duration_s=cfg.record.chunk_duration_s, max_bytes=cfg.record.max_bytes
         )
         self.recorder.write_config(self.config_text, self.t_ns())
-        key = cfg.autopilot.signing_key_file.read_bytes() if cfg.autopilot.signing_key_file else None
         ap = cfg.autopilot
         streams: tuple[StreamRequest, ...] = (
             PX4_STREAMS if ap.flavour is AutopilotFlavour.PX4 else ARDUPILOT_STREAMS
@@ -727,11 +729,13 @@ class Daemon:
                 target_component=ap.component_id,
                 streams=streams,
                 signing_key=key,
+                allowed_senders=allowed_senders(ap.allowed_senders, ap.system_id),
                 clock=self.clock,
             ) as link:
                 link.on_sample(self.on_sample)
                 link.subscribe(self.on_message)
                 link.on_command(self.on_command)
+                link.on_rejection(lambda r: self.event("link_rejected", r.describe(), Severity.WARNING))
                 self.link = link
                 if ap.flavour is AutopilotFlavour.ARDUPILOT:
                     self.adapter = ArduPilotAdapter(

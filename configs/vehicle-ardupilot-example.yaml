@@ -34,7 +34,7 @@ autopilot:
   flavour: ardupilot
   url: "serial:///dev/ttyAMA0:921600"
   allow_set_guid_options: false  # set GUID_OPTIONS = 8 yourself; the companion refuses to engage otherwise
-  signing_key_file: /etc/companion/mavlink.key
+  signing_key_file: $CREDENTIALS_DIRECTORY/signing-key  # the unit's LoadCredential of /etc/companion/mavlink.key
 # Engage when the pilot or the GCS selects GUIDED_NOGPS (or GUIDED); any other mode ends control at once.
 # Or an RC switch (the companion switches the mode itself): {trigger: rc, rc_channel: 7, rc_threshold_us: 1700}
 # or the GCS: {trigger: command} (MAV_CMD_NAV_GUIDED_ENABLE, param1 1/0, to component 191).

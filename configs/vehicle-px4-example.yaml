@@ -33,7 +33,7 @@ law:
 autopilot:
   flavour: px4
   url: "serial:///dev/ttyAMA0:921600"
-  signing_key_file: /etc/companion/mavlink.key
+  signing_key_file: $CREDENTIALS_DIRECTORY/signing-key  # the unit's LoadCredential of /etc/companion/mavlink.key
 # Engage when the pilot or the GCS selects OFFBOARD; any other mode ends control at once.
 # PX4 takes OFFBOARD only while setpoints stream: the companion streams a level hold while it
 # waits, healthy, and never asks for OFFBOARD itself.

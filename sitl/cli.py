@@ -104,13 +104,15 @@ def _serve(args: argparse.Namespace) -> int:
     import signal
 
     from companion.io.frame_stream import FrameStreamServer
+    from companion.io.signing import load_signing_key
     from sitl.scenario import load_scenario
     from sitl.serve import RealTimeSitl, open_endpoint
 
     scenario = load_scenario(_resolve(args.scenario))
     with open_endpoint(scenario, args.companion, args.bind) as endpoint:
         frames = FrameStreamServer("127.0.0.1", args.frames_port) if args.frames_port is not None else None
-        sitl = RealTimeSitl(scenario, endpoint, frames=frames)
+        key = load_signing_key(Path(args.signing_key_file)) if args.signing_key_file else None
+        sitl = RealTimeSitl(scenario, endpoint, frames=frames, signing_key=key)
         host, port = endpoint.local_address
         peer = endpoint.peer or ("?", 0)
         print(
@@ -322,6 +324,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     serve.add_argument(
         "--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGINT)"
+    )
+    serve.add_argument(
+        "--signing-key-file",
+        metavar="PATH",
+        help="MAVLink 2 signing: sign every frame, drop unsigned ones (the companion's key file format)",
     )
     serve.add_argument("--report", metavar="OUT.json", help="write the run's report here")
     serve.add_argument("--quiet", action="store_true", help="no status line each second")

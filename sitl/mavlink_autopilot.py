@@ -22,6 +22,11 @@ system are forwarded on that same link, as MAVLink routing forwards them (the re
 them only to the link where the target was heard; here the sender gets its own frame back, and
 drops it). Broadcast messages of other components (their HEARTBEAT) are not forwarded.
 
+MAVLink 2 signing (``enable_signing(key)``, as ArduPilot after SETUP_SIGNING): every frame sent is
+signed, and every frame received unsigned, signed with another key or replayed is dropped and
+counted (``stats.frames_bad_signature``), so it is neither handled nor forwarded. The signing state
+survives the parser resets that follow malformed bytes (a reset must not reopen the replay window).
+
 The pilot's RC: 16 channels, sticks centred (1500 µs on 1–4), switches low (1000 µs on 5–16),
 17–18 unused; ``pilot_set_rc`` moves one; RC_CHANNELS carries them, at a requested interval or
 (ArduPilot) in the RC_CHANNELS stream group. RC_CHANNELS_OVERRIDE from the GCS (system 255, as
@@ -36,6 +41,7 @@ import abc
 import enum
 import math
 import struct
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Generic, Protocol, TypeVar
@@ -259,6 +265,7 @@ class LinkStats:
     setpoints_accepted: int
     setpoints_rejected: int
     frames_forwarded: int = 0  # addressed to another component or system, sent on
+    frames_bad_signature: int = 0  # unsigned, wrongly signed or replayed while signing is on
 
 
 @dataclass(frozen=True)
@@ -399,6 +406,8 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         self._setpoints_rejected = 0
         self._hold_yaw_rad = 0.0
         self._frames_forwarded = 0
+        self._frames_bad_signature = 0
+        self._signing: Any = None  # the decoder's MAVLinkSigning once enable_signing was called
         self._rc_us = [1500] * 4 + [1000] * (RC_CHANNELS_RECEIVED - 4) + [RC_UNUSED] * 2
         self._rc_override: dict[int, tuple[int, float]] = {}  # channel index -> (µs, time set)
         self._builders: dict[int, Callable[[float], MavMessage | None]] = {
@@ -454,7 +463,10 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         for msg in msgs:
             mtype = msg.get_type()
             if mtype == "BAD_DATA":
-                self._frames_malformed += 1
+                if "signature" in str(getattr(msg, "reason", "")).lower():
+                    self._frames_bad_signature += 1
+                else:
+                    self._frames_malformed += 1
                 continue
             if mtype.startswith("UNKNOWN_"):
                 self._frames_unknown += 1
@@ -497,6 +509,24 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             self._next_due_s[msg_id] = _next_due(due_s, interval_s, t_s)
         return frames
 
+    def enable_signing(self, key: bytes, link_id: int = 0, unix_time_s: float | None = None) -> None:
+        """Sign every frame sent with ``key`` and drop every received frame not signed with it."""
+        if len(key) != 32:
+            raise ConfigError(type(self).__name__, "signing key", f"must be 32 bytes, got {len(key)}")
+        now_s = time.time() if unix_time_s is None else unix_time_s
+        # MAVLink 2 signing timestamps: 10 µs units since 2015-01-01 (unix 1420070400)
+        timestamp = int(max(now_s - 1420070400, 0.0) * 100_000)
+        out = self._enc.signing
+        out.secret_key, out.sign_outgoing, out.link_id, out.timestamp = key, True, link_id, timestamp
+        self._signing = self._dec.signing
+        self._signing.secret_key, self._signing.timestamp = key, timestamp
+        self._signing.allow_unsigned_callback = None
+
+    @property
+    def signing(self) -> bool:
+        """Whether frames are signed and checked."""
+        return self._signing is not None
+
     def demand(self, t_s: float) -> ControlDemand:
         """What the inner loop must track at ``t_s`` (motors off whenever disarmed)."""
         self._advance(t_s)
@@ -529,6 +559,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             setpoints_accepted=self._setpoints_accepted,
             setpoints_rejected=self._setpoints_rejected,
             frames_forwarded=self._frames_forwarded,
+            frames_bad_signature=self._frames_bad_signature,
         )
 
     @property
@@ -763,11 +794,13 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
 
     # ------------------------------------------------------------------ encoding
 
-    @staticmethod
-    def _new_decoder() -> Any:
-        """A fresh robust MAVLink 2 parser."""
+    def _new_decoder(self) -> Any:
+        """A fresh robust MAVLink 2 parser (keeping the signing state: key and replay window)."""
         dec = mav2.MAVLink(None, srcSystem=AUTOPILOT_SYSTEM_ID, srcComponent=AUTOPILOT_COMPONENT_ID)
         dec.robust_parsing = True
+        signing = getattr(self, "_signing", None)  # None while __init__ builds the first decoder
+        if signing is not None:
+            dec.signing = signing
         return dec
 
     def _pack(self, msg: MavMessage) -> bytes:

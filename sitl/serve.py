@@ -7,7 +7,8 @@ own failsafes act when it stops. Physics runs at 400 Hz against the wall clock; 
 emulated autopilot reads the datagrams that arrived, the inner loop tracks its demand, and the
 sensors and streams go out. When rendered cameras are configured their frames are published on
 the loopback frame stream (``companion.io.frame_stream``) stamped with their exposure instant on
-``CLOCK_MONOTONIC``.
+``CLOCK_MONOTONIC``. With a signing key (``--signing-key-file``) the autopilot signs every frame
+and drops every frame not signed with that key, as ArduPilot does once a key is set.
 """
 
 from __future__ import annotations
@@ -82,6 +83,7 @@ class RealTimeSitl:
         endpoint: UdpEndpoint,
         clock: Callable[[], float] = time.monotonic,
         frames: FrameStreamServer | None = None,
+        signing_key: bytes | None = None,
     ) -> None:
         self.scenario = scenario
         self.endpoint = endpoint
@@ -94,6 +96,8 @@ class RealTimeSitl:
         warm_up_kernels(scenario, vp, self.world, self.dt)
         self.t0_wall = clock()
         self.autopilot = make_autopilot(scenario, self.t0_wall, rng)
+        if signing_key is not None:  # as after SETUP_SIGNING: signs all, drops what is not signed
+            self.autopilot.enable_signing(signing_key)
         fcp = flight_controller_params(scenario)
         if isinstance(self.autopilot, ArduPilotCopter):
             fcp = replace(fcp, angle_boost=self.autopilot.angle_boost_enabled)
@@ -198,7 +202,11 @@ class RealTimeSitl:
             "late_steps": self.stats.late_steps,
             "frames_sent": self.stats.frames_sent,
             "steps": self.stats.steps,
-            "link": {"sent_to": list(self.endpoint.peer) if self.endpoint.peer else None},
+            "link": {
+                "sent_to": list(self.endpoint.peer) if self.endpoint.peer else None,
+                "signing": self.autopilot.signing,
+                "frames_bad_signature": self.autopilot.stats.frames_bad_signature,
+            },
             "events": self.stats.events + [e.as_dict() for e in self.autopilot.events],
             "trajectory": self.stats.trajectory,
             "t0_wall_s": self.t0_wall,  # the wall-clock instant of t = 0: events' t_s minus it is sim time

@@ -15,6 +15,13 @@ can be requested like a stream (it carries no sample; ``subscribe`` sees it). Th
 ``ImuSample``/``BaroSample``/``AttitudeSample`` stamped on the companion's clock through TIMESYNC
 (samples arriving before the first TIMESYNC round trip are dropped and counted).
 
+Senders not on ``allowed_senders`` (``companion.io.signing``; by default the autopilot's system and
+the GCS's 255) are dropped before any of that, commands included. Unsigned, badly signed or
+replayed frames (signing on) and frames of senders not allowed are reported to the
+``on_rejection`` callbacks (else logged), per reason: the first at once, naming its sender, then at
+most one report every ``REJECTION_REPORT_PERIOD_S`` with the count and the senders since (and a
+last one when the link closes). The reports name senders and message types, never key material.
+
 Reading never blocks the event loop: a reader on the transport's file descriptor drains what is
 waiting. Units assumed for RAW_IMU/SCALED_IMU are ArduPilot's (mG, mrad/s), for HIGHRES_IMU SI.
 """
@@ -43,6 +50,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.errors import CompanionError, ConfigError
 from companion.geometry import GRAVITY_M_S2, euler_to_quat
+from companion.io.signing import AllowedSender, default_senders
 from companion.io.timesync import NS_PER_S, TimesyncConfig, TimesyncEstimator, TimesyncStats
 from companion.measurements import BaroSample, ImuSample
 
@@ -55,6 +63,9 @@ COMPANION_COMPONENT_ID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 HEARTBEAT_PERIOD_S = 1.0
 STREAM_CHECK_PERIOD_S = 0.5
 SIGNING_EPOCH_UNIX_S = 1420070400  # MAVLink 2 signing timestamps count 10 µs since 2015-01-01
+REJECTION_REPORT_PERIOD_S = 5.0  # at most one rejection report per reason this often
+REJECTION_SENDERS_SHOWN = 4
+_REJECTION_SENDERS_KEPT = 256  # distinct senders counted per report (a spoofer may vary its ids)
 _MAX_READS_PER_WAKE = 256
 _READ_BYTES = 65535
 _ENCODE_ERRORS = (struct.error, mav2.MAVError, TypeError, ValueError, OverflowError)
@@ -115,6 +126,65 @@ def parse_link_url(url: str) -> LinkUrl:
     if not host or port is None or parts.path or (port == 0 and kind is not TransportKind.UDP_IN):
         raise ConfigError("link url", url, f"expected {scheme}://HOST:PORT")
     return LinkUrl(kind, host=host, port=port)
+
+
+class Rejection(enum.Enum):
+    """Why a frame was dropped as a security matter."""
+
+    UNSIGNED = "unsigned"  # signing is on and the frame carries no signature (or is MAVLink 1)
+    BAD_SIGNATURE = "bad_signature"  # signed with another key, altered after signing, or replayed
+    NOT_ALLOWED = "not_allowed"  # a sender not on allowed_senders
+
+
+_REJECTION_TEXT = {
+    Rejection.UNSIGNED: "unsigned (signing is on)",
+    Rejection.BAD_SIGNATURE: "bad or replayed signature",
+    Rejection.NOT_ALLOWED: "sender not on allowed_senders",
+}
+
+
+@dataclass(frozen=True)
+class RejectionReport:
+    """Frames dropped for one reason since the last report of it."""
+
+    reason: Rejection
+    frames: int
+    senders: tuple[tuple[int, int], ...]  # (system, component), the first few seen
+    other_senders: int  # distinct senders beyond those (counted up to a cap)
+    window_s: float  # since the previous report of this reason (0: the first frame, at once)
+    last_message: str  # the last dropped frame's message name (MSG_ID when unknown)
+
+    def describe(self) -> str:
+        """One line for the journal, the log and a STATUSTEXT (it holds no key material)."""
+        who = ", ".join(f"{s}/{c}" for s, c in self.senders) or "?"
+        if self.other_senders:
+            who += f" and {self.other_senders} other(s)"
+        when = f" in {self.window_s:.1f} s" if self.window_s > 0.0 else ""
+        why = _REJECTION_TEXT[self.reason]
+        return f"dropped {self.frames} frame(s){when} from {who}: {why}; last {self.last_message}"
+
+
+@dataclass
+class _Rejections:
+    """What was dropped for one reason since its last report."""
+
+    frames: int = 0
+    senders: dict[tuple[int, int], None] = field(default_factory=dict)
+    last_message: str = ""
+    last_report_s: float = -math.inf
+
+
+def _frame_header(data: bytes) -> tuple[int, int, str, bool] | None:
+    """(system, component, message name, signed) from a raw frame's header, None if it has none."""
+    if len(data) >= 10 and data[0] == mav2.PROTOCOL_MARKER_V2:
+        msg_id, signed = data[7] | data[8] << 8 | data[9] << 16, bool(data[2] & mav2.MAVLINK_IFLAG_SIGNED)
+        system, component = data[5], data[6]
+    elif len(data) >= 6 and data[0] == mav2.PROTOCOL_MARKER_V1:
+        msg_id, signed, system, component = data[5], False, data[3], data[4]
+    else:
+        return None
+    cls = mav2.mavlink_map.get(msg_id)
+    return system, component, cls.msgname if cls is not None else f"MSG_{msg_id}", signed
 
 
 class StreamMessage(enum.IntEnum):
@@ -187,9 +257,10 @@ class LinkStats:
     frames_accepted: int  # from the autopilot, passed on
     frames_malformed: int
     frames_unknown: int  # valid frames of message ids the dialect does not know
-    frames_foreign: int  # from another system/component
+    frames_foreign: int  # from an allowed sender other than the autopilot
     frames_bad_signature: int  # unsigned or badly signed while signing is on
-    commands_received: int  # COMMAND_LONG/INT addressed to the companion, from anyone
+    frames_not_allowed: int  # from a sender not on allowed_senders, dropped before any handler
+    commands_received: int  # COMMAND_LONG/INT addressed to the companion, from any allowed sender
     frames_sent: int
     send_errors: int
     heartbeats_sent: int
@@ -270,6 +341,7 @@ class MavlinkLink:
         streams: Sequence[StreamRequest] = ARDUPILOT_STREAMS,
         signing_key: bytes | None = None,
         signing_link_id: int = 0,
+        allowed_senders: Sequence[AllowedSender] | None = None,
         clock: Clock = time.monotonic,
         timesync_rate_hz: float = 10.0,
         timesync: TimesyncConfig | None = None,
@@ -287,6 +359,14 @@ class MavlinkLink:
                 raise ConfigError("MavlinkLink", name, f"must be in 1..255, got {value}")
         if signing_key is not None and len(signing_key) != 32:
             raise ConfigError("MavlinkLink", "signing_key", f"must be 32 bytes, got {len(signing_key)}")
+        senders = tuple(default_senders(target_system) if allowed_senders is None else allowed_senders)
+        if not any(s.matches(target_system, target_component) for s in senders):
+            raise ConfigError(
+                "MavlinkLink",
+                "allowed_senders",
+                f"must include the autopilot {target_system}/{target_component}, got "
+                f"{[str(s) for s in senders]}",
+            )
         if not 1.0 <= timesync_rate_hz <= 10.0:
             raise ConfigError(
                 "MavlinkLink", "timesync_rate_hz", f"must be in [1, 10], got {timesync_rate_hz}"
@@ -300,6 +380,9 @@ class MavlinkLink:
         self._open_timeout_s = open_timeout_s
         self._signing_key = signing_key
         self._signing_link_id = signing_link_id
+        self.allowed_senders = senders
+        self._rejections = {reason: _Rejections() for reason in Rejection}
+        self._rejection_callbacks: list[Callable[[RejectionReport], None]] = []
         self.timesync = TimesyncEstimator(timesync)
         self._streams = {int(r.message): _Stream(r) for r in streams}
         self._queue: asyncio.Queue[Sample] = asyncio.Queue(maxsize=sample_queue_size)
@@ -322,6 +405,7 @@ class MavlinkLink:
                 "unknown",
                 "foreign",
                 "bad_signature",
+                "not_allowed",
                 "commands",
                 "sent",
                 "send_errors",
@@ -376,7 +460,9 @@ class MavlinkLink:
         self._runner = asyncio.create_task(self._run(), name=f"mavlink-link {self._url_text()}")
 
     async def close(self) -> None:
-        """Stop the senders and the reader and close the transport; safe to call twice."""
+        """Report the rejections not yet reported, stop the senders and the reader, close; idempotent."""
+        if self._mav is not None:
+            self.flush_rejections(now=True)
         runner, self._runner = self._runner, None
         if runner is not None:
             runner.cancel()
@@ -533,7 +619,7 @@ class MavlinkLink:
     def on_command(self, callback: Callable[[Msg], None]) -> Callable[[], None]:
         """Call ``callback`` with every COMMAND_LONG/COMMAND_INT addressed to this system and component.
 
-        From any sender (a GCS's command reaches the companion routed by the autopilot); broadcast
+        From any allowed sender (a GCS's command reaches the companion routed by the autopilot); broadcast
         commands (target component 0) are not passed: the autopilot answers those.
         """
         self._command_callbacks.append(callback)
@@ -541,6 +627,16 @@ class MavlinkLink:
         def unsubscribe() -> None:
             if callback in self._command_callbacks:
                 self._command_callbacks.remove(callback)
+
+        return unsubscribe
+
+    def on_rejection(self, callback: Callable[[RejectionReport], None]) -> Callable[[], None]:
+        """Call ``callback`` with each rejection report (without any, reports are logged as warnings)."""
+        self._rejection_callbacks.append(callback)
+
+        def unsubscribe() -> None:
+            if callback in self._rejection_callbacks:
+                self._rejection_callbacks.remove(callback)
 
         return unsubscribe
 
@@ -577,6 +673,7 @@ class MavlinkLink:
             frames_unknown=n["unknown"],
             frames_foreign=n["foreign"],
             frames_bad_signature=n["bad_signature"],
+            frames_not_allowed=n["not_allowed"],
             commands_received=n["commands"],
             frames_sent=n["sent"],
             send_errors=n["send_errors"],
@@ -609,6 +706,7 @@ class MavlinkLink:
             tg.create_task(self._every(HEARTBEAT_PERIOD_S, self._send_heartbeat))
             tg.create_task(self._every(self._timesync_period_s, self._send_timesync_request))
             tg.create_task(self._every(STREAM_CHECK_PERIOD_S, self._supervise_streams))
+            tg.create_task(self._every(1.0, self.flush_rejections))
 
     async def _every(self, period_s: float, action: Callable[[], None]) -> None:
         """Run ``action`` now and every ``period_s`` (a failing action is logged, never fatal)."""
@@ -645,6 +743,47 @@ class MavlinkLink:
             self.command_long(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, float(s.request.message), interval_us)
             s.requests += 1
             s.last_request_s = now
+
+    # ------------------------------------------------------------------ rejections
+
+    def _reject(self, reason: Rejection, sender: tuple[int, int] | None, message: str) -> None:
+        """Count a dropped frame for its report; the first one since a quiet period is reported at once."""
+        r = self._rejections[reason]
+        r.frames += 1
+        r.last_message = message
+        if sender is not None and (sender in r.senders or len(r.senders) < _REJECTION_SENDERS_KEPT):
+            r.senders[sender] = None
+        if r.frames == 1 and self._clock() - r.last_report_s >= REJECTION_REPORT_PERIOD_S:
+            self._report(reason)
+
+    def flush_rejections(self, *, now: bool = False) -> None:
+        """Report what each reason dropped since its last report, once the period has passed (or ``now``)."""
+        t_s = self._clock()
+        for reason, r in self._rejections.items():
+            if r.frames and (now or t_s - r.last_report_s >= REJECTION_REPORT_PERIOD_S):
+                self._report(reason)
+
+    def _report(self, reason: Rejection) -> None:
+        """Hand one report to the callbacks (or the log) and start counting afresh."""
+        r, now = self._rejections[reason], self._clock()
+        senders = tuple(r.senders)
+        report = RejectionReport(
+            reason,
+            r.frames,
+            senders[:REJECTION_SENDERS_SHOWN],
+            max(len(senders) - REJECTION_SENDERS_SHOWN, 0),
+            now - r.last_report_s if math.isfinite(r.last_report_s) else 0.0,
+            r.last_message,
+        )
+        self._rejections[reason] = _Rejections(last_report_s=now)
+        if not self._rejection_callbacks:
+            log.warning("%s: %s", self._url_text(), report.describe())
+        for callback in list(self._rejection_callbacks):
+            try:
+                callback(report)
+            except Exception:
+                self._n["callback_errors"] += 1
+                log.exception("rejection callback failed")
 
     # ------------------------------------------------------------------ receiving
 
@@ -697,11 +836,26 @@ class MavlinkLink:
         """Filter one parsed message, then answer, decode and dispatch it."""
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
-            self._n["bad_signature" if _bad_signature(msg) else "malformed"] += 1
+            if not _bad_signature(msg):
+                self._n["malformed"] += 1
+                return
+            self._n["bad_signature"] += 1
+            header = _frame_header(bytes(msg.data))
+            signed = header is not None and header[3]
+            self._reject(
+                Rejection.BAD_SIGNATURE if signed else Rejection.UNSIGNED,
+                None if header is None else header[:2],
+                "?" if header is None else header[2],
+            )
             return
         self._n["received"] += 1
         if mtype.startswith("UNKNOWN_"):
             self._n["unknown"] += 1
+            return
+        sender = (msg.get_srcSystem(), msg.get_srcComponent())
+        if not any(s.matches(*sender) for s in self.allowed_senders):
+            self._n["not_allowed"] += 1
+            self._reject(Rejection.NOT_ALLOWED, sender, mtype)
             return
         if mtype in ("COMMAND_LONG", "COMMAND_INT") and (msg.target_system, msg.target_component) == (
             self.source_system,
@@ -715,7 +869,7 @@ class MavlinkLink:
                     self._n["callback_errors"] += 1
                     log.exception("command callback failed")
             return
-        if (msg.get_srcSystem(), msg.get_srcComponent()) != (self.target_system, self.target_component):
+        if sender != (self.target_system, self.target_component):
             self._n["foreign"] += 1
             return
         self._n["accepted"] += 1

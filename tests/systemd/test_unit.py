@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -12,16 +13,29 @@ import pytest
 UNIT = Path(__file__).resolve().parents[2] / "systemd" / "companion.service"
 
 
-def test_that_systemd_analyze_verifies_the_unit(tmp_path: Path) -> None:
-    analyze = shutil.which("systemd-analyze")
-    if analyze is None:
+MAX_EXPOSURE = 1.3  # systemd-analyze security, systemd 252: 1.8 before IPAddressDeny, PrivateMounts, …
+
+
+def analyze() -> str:
+    """The systemd-analyze binary (the test fails without it: it is part of ``make test``)."""
+    found = shutil.which("systemd-analyze")
+    if found is None:
         pytest.fail("systemd-analyze is missing: `make test` installs it (make systemd-tools)")
-    # the unit points at the installed venv; here, at this checkout's own
+    return found
+
+
+def local_unit(tmp_path: Path) -> Path:
+    """The unit, pointing at this checkout's venv instead of the installed one."""
     exe = str(Path(sys.executable).with_name("companion"))
     unit = tmp_path / "companion.service"
     unit.write_text(UNIT.read_text().replace("/opt/companion/.venv/bin/companion", exe))
+    return unit
+
+
+def test_that_systemd_analyze_verifies_the_unit(tmp_path: Path) -> None:
+    analyze_bin, unit = analyze(), local_unit(tmp_path)
     result = subprocess.run(
-        [analyze, "verify", str(unit)], capture_output=True, text=True, timeout=60, check=False
+        [analyze_bin, "verify", str(unit)], capture_output=True, text=True, timeout=60, check=False
     )
     problems = [line for line in result.stderr.splitlines() if "companion.service" in line]
     assert result.returncode == 0 and not problems, result.stderr
@@ -41,3 +55,37 @@ def test_that_the_unit_is_hardened_and_notifies() -> None:
         "Restart=on-failure",
     ):
         assert line in text, line
+
+
+def test_that_the_exposure_stays_at_or_below_its_recorded_figure(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [analyze(), "security", "--offline=yes", str(local_unit(tmp_path))],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    found = re.search(r"Overall exposure level for companion\.service: (\d+\.\d+)", result.stdout)
+    assert found is not None, result.stdout + result.stderr
+    exposure = float(found.group(1))
+    print(f"systemd-analyze security: exposure {exposure}")
+    assert exposure <= MAX_EXPOSURE, result.stdout
+
+
+def test_that_the_key_is_a_credential_and_the_network_loopback_only() -> None:
+    text = UNIT.read_text()
+    for line in (
+        "LoadCredential=signing-key:/etc/companion/mavlink.key\n",
+        "IPAddressDeny=any\n",
+        "IPAddressAllow=localhost\n",
+        "RestrictAddressFamilies=AF_UNIX AF_INET\n",
+        "PrivateMounts=yes\n",
+        "RestrictRealtime=yes\n",
+        "RemoveIPC=yes\n",
+        "UMask=0077\n",
+    ):
+        assert line in text, line
+    # what the service needs stays open: the cameras, the UART, the notify socket, the state dir
+    for line in ("DeviceAllow=char-video4linux rw", "DeviceAllow=/dev/ttyAMA0 rw", "NotifyAccess=main"):
+        assert line in text, line
+    assert "StateDirectory=companion" in text and "SupplementaryGroups=video dialout" in text

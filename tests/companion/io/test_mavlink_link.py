@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import socket
 import statistics
 import subprocess
@@ -20,9 +21,12 @@ from companion.errors import ConfigError
 from companion.io.mavlink_link import (
     AttitudeSample,
     MavlinkLink,
+    Rejection,
+    RejectionReport,
     TransportKind,
     parse_link_url,
 )
+from companion.io.signing import AllowedSender
 from companion.measurements import BaroSample, ImuSample
 from sitl.ardupilot import ArduPilotCopter, CopterMode
 from sitl.udp_transport import UdpEndpoint
@@ -175,14 +179,16 @@ def test_that_the_link_heartbeats_as_an_onboard_controller_and_filters_other_sys
     async def body() -> None:
         async with MavlinkLink("udpin://127.0.0.1:0", source_component=191) as link:
             assert link.local_address is not None
-            autopilot, spoofer = Peer(link.local_address[1]), Peer(link.local_address[1], system=42)
+            port = link.local_address[1]
+            autopilot, spoofer, gimbal = Peer(port), Peer(port, system=42), Peer(port, component=154)
             try:
                 autopilot.send(autopilot.heartbeat())
                 spoofer.send(spoofer.heartbeat())
                 spoofer.send(spoofer.frame(spoofer.mav.timesync_encode(5, 6)))
+                gimbal.send(gimbal.heartbeat())  # the autopilot's system, allowed, not the autopilot
                 hb = await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", 2.0)
                 assert hb.get_srcSystem() == 1
-                await settle(link, lambda s: s.frames_foreign == 2)
+                await settle(link, lambda s: s.frames_not_allowed == 2 and s.frames_foreign == 1)
                 await asyncio.sleep(1.2)  # a second heartbeat of ours
                 ours = [m for m in autopilot.received() if m.get_type() == "HEARTBEAT"]
                 assert ours, "the link sent no heartbeat"
@@ -192,8 +198,8 @@ def test_that_the_link_heartbeats_as_an_onboard_controller_and_filters_other_sys
                 assert link.stats.frames_accepted == 1
                 assert link.last_heartbeat is hb
             finally:
-                autopilot.close()
-                spoofer.close()
+                for p in (autopilot, spoofer, gimbal):
+                    p.close()
 
     run(body())
 
@@ -326,7 +332,7 @@ def test_that_on_the_sitl_streams_arrive_at_their_rates_timesync_settles_and_spo
         assert len(heartbeats) >= 4
         gaps = np.diff(heartbeats)
         assert 0.9 < float(np.median(gaps)) < 1.1
-        assert stats.frames_foreign >= 30 and stats.frames_malformed > 0
+        assert stats.frames_not_allowed >= 30 and stats.frames_malformed > 0  # system 7 is not allowed
         assert all(o is not None for o in offsets)
         spread_ms = (max(offsets) - min(offsets)) * 1e3  # type: ignore[type-var, operator]
         print(
@@ -337,3 +343,145 @@ def test_that_on_the_sitl_streams_arrive_at_their_rates_timesync_settles_and_spo
         assert stats.timesync.accepted >= 40
 
     run(body(), timeout_s=60.0)
+
+
+# --------------------------------------------------------------------------- allowed senders, rejections
+
+
+class Clock:
+    """A clock the test moves."""
+
+    def __init__(self, t_s: float = 100.0) -> None:
+        self.t_s = t_s
+
+    def __call__(self) -> float:
+        return self.t_s
+
+
+def opened(clock: Clock, **kwargs: Any) -> tuple[MavlinkLink, asyncio.AbstractEventLoop]:
+    """A link on ``udpin://127.0.0.1:0`` opened on an idle event loop (frames go in with ``feed``)."""
+    loop = asyncio.new_event_loop()
+    link = MavlinkLink("udpin://127.0.0.1:0", clock=clock, **kwargs)
+    loop.run_until_complete(link.open())
+    return link, loop
+
+
+def close(link: MavlinkLink, loop: asyncio.AbstractEventLoop) -> None:
+    """Close a link from ``opened``."""
+    loop.run_until_complete(link.close())
+    loop.run_until_complete(loop.shutdown_default_executor())
+    loop.close()
+
+
+def test_that_senders_not_allowed_are_dropped_before_any_handler_commands_included() -> None:
+    link, loop = opened(Clock(), source_component=191)
+    seen: list[Any] = []
+    reports: list[RejectionReport] = []
+    link.subscribe(seen.append)
+    link.on_command(seen.append)
+    link.on_rejection(reports.append)
+    gcs, stranger, rogue = Peer(0, system=255, component=190), Peer(0, system=42), Peer(0, system=200)
+    try:
+
+        def engage_command(peer: Peer) -> bytes:
+            return peer.frame(
+                peer.mav.command_long_encode(1, 191, mav2.MAV_CMD_NAV_GUIDED_ENABLE, 0, 0, 0, 0, 0, 0, 0, 0)
+            )
+
+        link.feed(engage_command(stranger))
+        link.feed(stranger.heartbeat())
+        link.feed(engage_command(gcs))  # the GCS's system 255 is allowed by default
+        assert [m.get_srcSystem() for m in seen] == [255]
+        assert link.stats.frames_not_allowed == 2 and link.stats.commands_received == 1
+        assert [(r.reason, r.frames, r.senders) for r in reports] == [(Rejection.NOT_ALLOWED, 1, ((42, 1),))]
+        assert "42/1" in reports[0].describe() and "COMMAND_LONG" in reports[0].describe()
+
+        # a list without the GCS: its command is dropped too
+        only = MavlinkLink("udpin://127.0.0.1:0", allowed_senders=[AllowedSender(1, 1)])
+        assert only.allowed_senders == (AllowedSender(1, 1),)
+        link.allowed_senders = (AllowedSender(1), AllowedSender(200, 7))
+        link.feed(engage_command(gcs))
+        link.feed(engage_command(rogue))  # 200/1: system 200 is allowed only for component 7
+        assert len(seen) == 1 and link.stats.frames_not_allowed == 4
+    finally:
+        for p in (gcs, stranger, rogue):
+            p.close()
+        close(link, loop)
+
+
+def test_that_an_allow_list_without_the_autopilot_is_refused() -> None:
+    with pytest.raises(ConfigError, match=r"allowed_senders.*1/1"):
+        MavlinkLink("udpin://127.0.0.1:0", allowed_senders=[AllowedSender(255), AllowedSender(1, 2)])
+
+
+def test_that_rejections_are_reported_at_once_then_once_per_period_naming_senders_not_the_key() -> None:
+    clock = Clock()
+    link, loop = opened(clock, signing_key=KEY)
+    reports: list[RejectionReport] = []
+    link.on_rejection(reports.append)
+    spoofer, gcs, forger = Peer(0), Peer(0, system=255, component=190), Peer(0, key=bytes(range(1, 33)))
+    genuine = Peer(0, key=KEY)
+    try:
+        link.feed(spoofer.heartbeat())  # unsigned, posing as the autopilot: reported at once
+        assert [(r.reason, r.frames, r.senders, r.window_s) for r in reports] == [
+            (Rejection.UNSIGNED, 1, ((1, 1),), 0.0)
+        ]
+        for _ in range(49):
+            clock.t_s += 0.05
+            link.feed(spoofer.heartbeat())
+            link.feed(gcs.frame(gcs.mav.command_long_encode(1, 191, 92, 0, 0, 0, 0, 0, 0, 0, 0)))
+        link.feed(forger.heartbeat())  # signed with another key: its own reason, at once
+        link.flush_rejections()  # 2.45 s after the first report: too early
+        assert [r.reason for r in reports] == [Rejection.UNSIGNED, Rejection.BAD_SIGNATURE]
+        assert reports[1].senders == ((1, 1),)
+        clock.t_s += 2.6
+        link.flush_rejections()
+        summary = reports[-1]
+        assert (summary.reason, summary.frames) == (Rejection.UNSIGNED, 98)
+        assert summary.senders == ((1, 1), (255, 190))
+        assert abs(summary.window_s - 5.05) < 1e-6 and summary.last_message == "COMMAND_LONG"
+        print(summary.describe())
+        assert "98 frame(s) in 5.0 s from 1/1, 255/190: unsigned" in summary.describe()
+        link.flush_rejections()  # nothing new: no report
+        assert len(reports) == 3
+        link.feed(genuine.heartbeat())
+        assert link.stats.frames_accepted == 1 and link.stats.frames_bad_signature == 100
+        texts = " ".join(r.describe() for r in reports)
+        assert KEY.hex() not in texts.lower() and KEY.hex().upper() not in texts
+    finally:
+        for p in (spoofer, gcs, forger, genuine):
+            p.close()
+        close(link, loop)
+
+
+def test_that_without_a_callback_rejections_are_logged_as_warnings(caplog: pytest.LogCaptureFixture) -> None:
+    link, loop = opened(Clock(), signing_key=KEY)
+    spoofer = Peer(0, system=9, component=3)
+    try:
+        with caplog.at_level(logging.WARNING, logger="companion.io.mavlink_link"):
+            link.feed(spoofer.heartbeat())
+        assert "from 9/3: unsigned (signing is on); last HEARTBEAT" in caplog.text
+    finally:
+        spoofer.close()
+        close(link, loop)
+
+
+def test_that_a_spoofer_flooding_with_random_ids_yields_bounded_reports() -> None:
+    clock = Clock()
+    link, loop = opened(clock)
+    reports: list[RejectionReport] = []
+    link.on_rejection(reports.append)
+    try:
+        for k in range(2000):
+            mav = mav2.MAVLink(None, srcSystem=2 + k % 250, srcComponent=k % 256)
+            link.feed(bytes(mav.heartbeat_encode(mav2.MAV_TYPE_GCS, 0, 0, 0, 0).pack(mav)))
+            clock.t_s += 0.001
+            if k % 100 == 0:
+                link.flush_rejections()
+        clock.t_s += 5.0
+        link.flush_rejections()
+        assert len(reports) == 2 and reports[0].frames + reports[1].frames == 2000
+        assert len(reports[1].senders) == 4 and reports[1].other_senders == 252  # counted up to 256
+        assert "and 252 other(s)" in reports[1].describe()
+    finally:
+        close(link, loop)

@@ -23,7 +23,8 @@ from hypothesis import example, given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.io.mavlink_link import AttitudeSample, MavlinkLink, Sample
+from companion.io.mavlink_link import AttitudeSample, MavlinkLink, RejectionReport, Sample
+from companion.io.signing import AllowedSender
 from companion.measurements import BaroSample, ImuSample
 from tests.companion.io.test_mavlink_link import Peer, run, settle
 from tests.conftest import fuzz_settings
@@ -290,6 +291,24 @@ def test_that_with_a_key_no_forged_or_replayed_frame_is_accepted_and_genuine_one
             assert link.stats.frames_accepted == 2
         finally:
             autopilot.close()
+
+
+@fuzz_settings(ci_examples=80)
+@given(st.lists(st.one_of(frames(), datagrams()), min_size=1, max_size=10))
+def test_that_no_handler_ever_sees_a_sender_not_on_the_allow_list(datagrams_in: list[bytes]) -> None:
+    allowed = (AllowedSender(1), AllowedSender(255, 190))
+    with opened_link(allowed_senders=allowed, source_component=191) as link:
+        seen: list[tuple[int, int]] = []
+        reports: list[RejectionReport] = []
+        link.subscribe(lambda m: seen.append((m.get_srcSystem(), m.get_srcComponent())))
+        link.on_command(lambda m: seen.append((m.get_srcSystem(), m.get_srcComponent())))
+        link.on_rejection(reports.append)
+        for data in datagrams_in:
+            link.feed(data)
+        assert all(any(a.matches(*sender) for a in allowed) for sender in seen), seen
+        assert not any(any(a.matches(*sender) for a in allowed) for r in reports for sender in r.senders)
+        assert (link.stats.frames_not_allowed > 0) == bool(reports)
+        assert link.stats.callback_errors == 0
 
 
 def test_that_stats_survive_a_burst_of_stream_frames_read_at_one_instant() -> None:
