@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out
 
-.PHONY: help setup vehicle test lint typecheck unit systemd-tools demo bench scenarios campaign fuzz clean
+.PHONY: help setup vehicle test lint typecheck unit systemd-tools demo bench scenarios fault-matrix campaign fuzz clean
 
 help:
 	@echo "make demo   - fly a scenario and write its report, log and plot under $(OUT)/"
@@ -14,6 +14,7 @@ help:
 	@echo "make fuzz   - the fuzzers (MAVLink, frame stream, config, log reader) with FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) examples each"
 	@echo "make bench  - run the performance benchmarks (writes bench-results.json)"
 	@echo "make scenarios - fly every shipped scenario (oracle, baseline, rendered), write $(OUT)/scenarios.md and reports"
+	@echo "make fault-matrix - every fault on three scenarios, both flavours: $(OUT)/fault-matrix.md and .json"
 	@echo "make campaign - the gain search of configs/tune/ramp-gains.yaml (400 SITL flights), ranked under $(OUT)/tune/"
 
 $(STAMP): pyproject.toml
@@ -61,6 +62,9 @@ FUZZ_TESTS := tests/companion/io/test_mavlink_link_fuzz.py tests/companion/io/te
 
 fuzz: $(STAMP)
 	HYPOTHESIS_PROFILE=fuzz FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(BIN)/python -m pytest -q --timeout=0 $(FUZZ_TESTS)
+
+fault-matrix: $(STAMP)
+	$(BIN)/companion-sitl fault-matrix --jobs 2 --table $(OUT)/fault-matrix.md --report $(OUT)/fault-matrix.json
 
 campaign: $(STAMP)
 	$(BIN)/companion tune gains configs/tune/ramp-gains.yaml --out $(OUT)/tune/ramp-gains

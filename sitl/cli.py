@@ -262,6 +262,59 @@ def _table(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fault_matrix(args: argparse.Namespace) -> int:
+    from concurrent.futures import ProcessPoolExecutor
+
+    from sitl.fault_matrix import FLAVOURS, fly_row, rows, summary, table
+
+    try:
+        specs = rows(args.faults, args.scenarios, FLAVOURS)
+    except KeyError as exc:
+        raise CompanionError(str(exc.args[0])) from None
+    for name in {s.scenario for s in specs}:
+        if not (SCENARIO_DIR / f"{name}.yaml").exists():
+            raise CompanionError(f"no shipped scenario {name!r} in {SCENARIO_DIR}")
+    results: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    show = not args.quiet
+
+    def note(r: dict[str, Any]) -> None:
+        results.append(r)
+        if show:
+            mark = (
+                "" if r["ok"] else "  <-- " + ("COLLIDED" if r["collided"] else f"expected {r['expected']}")
+            )
+            print(
+                f"[{len(results)}/{len(specs)} {time.perf_counter() - t0:6.1f} s] {r['scenario']} / "
+                f"{r['flavour']} / {r['fault']}: {r['outcome']}, min clearance {r['min_clearance_m']:.2f} m"
+                + mark,
+                file=sys.stderr,
+                flush=True,
+            )
+
+    if args.jobs <= 1:
+        for spec in specs:
+            note(fly_row(spec))
+    else:
+        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            for r in pool.map(fly_row, specs):
+                note(r)
+    text = table(results)
+    line = summary(results)
+    if args.table:
+        Path(args.table).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.table).write_text(text + "\n" + line + "\n")
+        print(f"table: {args.table}")
+    else:
+        print(text, end="")
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(results, indent=2) + "\n")
+        print(f"report: {args.report}")
+    print(line)
+    return 0 if all(r["ok"] for r in results) else 1
+
+
 def _list(_args: argparse.Namespace) -> int:
     from sitl.scenario import load_scenario
 
@@ -377,6 +430,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     table.add_argument("--quiet", action="store_true", help="no progress line")
     table.set_defaults(func=_table)
+    matrix = sub.add_parser(
+        "fault-matrix",
+        help="fly every fault on several scenarios, both autopilot flavours, and tabulate the outcomes",
+    )
+    matrix.add_argument("--report", metavar="OUT.json", help="write the rows as JSON here")
+    matrix.add_argument(
+        "--table", metavar="OUT.md", help="write the markdown table here instead of printing it"
+    )
+    matrix.add_argument("--jobs", type=int, default=2, metavar="N", help="flights in parallel (default 2)")
+    matrix.add_argument(
+        "--faults", nargs="+", metavar="FAULT", help="only these faults (names as in the table)"
+    )
+    matrix.add_argument("--scenarios", nargs="+", metavar="NAME", help="only these shipped scenarios")
+    matrix.add_argument("--quiet", action="store_true", help="no progress lines")
+    matrix.set_defaults(func=_fault_matrix)
     lst = sub.add_parser("list", help="list the shipped scenarios")
     lst.set_defaults(func=_list)
     return parser

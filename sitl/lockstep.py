@@ -8,10 +8,20 @@ every step) the physics runs in chunks of steps between those events, in one com
 checked at every controller update and whenever the vehicle has moved 1 % of the last clearance;
 touching the terrain (within the vehicle's radius) ends the flight as a collision.
 
-In lockstep the setpoint reaches the inner loop directly as a ``ControlDemand`` with the thrust
+By default the setpoint reaches the inner loop directly as a ``ControlDemand`` with the thrust
 semantics the flavour gives it (PX4: normalized thrust; ArduPilot: throttle, as with
-``GUID_OPTIONS`` bit 3, with its angle boost), not as MAVLink bytes: the MAVLink side is flown
-by ``companion-sitl serve`` and its tests.
+``GUID_OPTIONS`` bit 3, with its angle boost), not as MAVLink bytes. With ``autopilot=True`` the
+emulated autopilot's MAVLink state machine (``sitl.px4``, ``sitl.ardupilot``) stands in between,
+armed in its companion mode (PX4 OFFBOARD, ArduCopter GUIDED_NOGPS with ``GUID_OPTIONS`` bit 3):
+the controller's setpoints and mode requests reach it as MAVLink 2 bytes, its frames (HEARTBEAT
+…) reach the controller in ``Observation.mavlink``, and the inner loop tracks its demand, so that
+its own offboard-loss behaviour (PX4 COM_OF_LOSS_T then COM_OBL_RC_ACT, ArduCopter GUID_TIMEOUT)
+and its hold modes (level at the heading, climb rate 0) fly when the companion stops.
+
+The scenario's faults (``sitl.faults``) act where the vehicle's data meets the companion: on the
+rendered frames as they are delivered, on the IMU and barometer samples (the MAVLink-carried
+ones: loss, duplication, reordering, link loss, latency), on the autopilot's frames to the
+companion and the companion's to the autopilot, and on the wind (gusts).
 """
 
 from __future__ import annotations
@@ -21,12 +31,14 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
+from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.control.baseline import LinearBaseline
+from companion.control.hold import level_setpoint
 from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
 from companion.control.multi_aperture import pseudo_distance
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
@@ -35,8 +47,19 @@ from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from sitl import plant_kernels as pk
 from sitl.camera_rig import CameraRig
+from sitl.faults import (
+    SITL_SIGNING_KEY,
+    Channel,
+    FaultSet,
+    HeartbeatSpoofer,
+    ModeChange,
+    Sensor,
+    Signer,
+    SpoofHeartbeat,
+)
 from sitl.flight_controller import FlightController, FlightControllerParams
 from sitl.interfaces import ControlDemand, DemandKind, TruthState
+from sitl.mavlink_autopilot import AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID, MavlinkAutopilot
 from sitl.oracle import OracleFlow
 from sitl.scenario import AutopilotFlavour, Scenario
 from sitl.sensors import Barometer, BaroParams, Imu, ImuParams
@@ -61,6 +84,7 @@ class Observation:
     imu: tuple[ImuSample, ...] = ()
     baro: tuple[BaroSample, ...] = ()
     at_rest: bool = False  # the pre-flight rest phase: the vehicle is known to be still
+    mavlink: tuple[bytes, ...] = ()  # with the emulated autopilot: its frames since the last update
 
 
 @dataclass(frozen=True)
@@ -73,6 +97,8 @@ class ControllerOutput:
     # the facet hit and range along each of ``aperture_axes`` from the update's true position, when
     # the controller cast those rays anyway (the oracle): the runner's report reuses them
     axis_hits: tuple[NDArray[np.intp], NDArray[np.float64]] | None = None
+    send: bool = True  # False: nothing is sent this update (control has ended, or not begun)
+    release: bool = False  # ask the autopilot for its altitude hold mode (a hand-back)
 
 
 class LockstepController(Protocol):
@@ -80,6 +106,15 @@ class LockstepController(Protocol):
 
     def update(self, obs: Observation) -> ControllerOutput:
         """One update at ``obs.t_s``."""
+        ...
+
+
+@runtime_checkable
+class ReportingController(Protocol):
+    """A controller with something of its own to add to the flight report."""
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready fields for the report's ``companion`` entry."""
         ...
 
 
@@ -135,11 +170,10 @@ def companion_thrust_model(
 ) -> ThrustModel:
     """What the companion believes of the vehicle: its configured mass and hover throttle."""
     c = scenario.controller
+    hover = c.hover_throttle if c.hover_throttle is not None else fc.thrust_curve.true_hover_throttle
     return ThrustModel(
         mass_kg=c.mass_kg if c.mass_kg is not None else vehicle.mass_kg,
-        hover_throttle=c.hover_throttle
-        if c.hover_throttle is not None
-        else fc.thrust_curve.true_hover_throttle,
+        hover_throttle=hover * FaultSet(scenario.faults, scenario.seed).hover_throttle_factor(),
         tilt_max_rad=math.radians(c.tilt_max_deg),
         autopilot_tilt_compensation=fc.angle_boost,
     )
@@ -307,6 +341,115 @@ def baseline_controller(scenario: Scenario, world: World, thrust_model: ThrustMo
     return OracleController(scenario, world, thrust_model, baseline=True)
 
 
+AUTOPILOT_BOOT_S = 30.0  # the emulated autopilot booted this long before t = 0 (its estimator settled)
+COMPANION_SYSTEM_ID, COMPANION_COMPONENT_ID = 1, 191  # the companion link's defaults
+SIGNING_EPOCH_UNIX_S = 1420070400  # MAVLink 2 signing timestamps: 10 µs since 2015-01-01
+
+
+def lockstep_autopilot(scenario: Scenario, rng: np.random.Generator) -> MavlinkAutopilot[Any]:
+    """The scenario's emulated autopilot, armed and airborne.
+
+    PX4 in ALTCTL (``engage_autopilot`` streams setpoints and switches to OFFBOARD, as MAVSDK does);
+    ArduCopter in GUIDED_NOGPS with ``GUID_OPTIONS`` bit 3 (thrust is throttle, as the adapter sets it).
+    """
+    from sitl.ardupilot import GUID_OPTIONS_THRUST_AS_THROTTLE, ArduPilotCopter, CopterMode
+    from sitl.px4 import Px4Autopilot, Px4Mode
+
+    params = dict(scenario.autopilot.params)
+    boot = -AUTOPILOT_BOOT_S
+    if scenario.autopilot.flavour is AutopilotFlavour.PX4:
+        return Px4Autopilot(boot_t_s=boot, params=params, rng=rng, mode=Px4Mode.ALTCTL, armed=True)
+    params["GUID_OPTIONS"] = int(params.get("GUID_OPTIONS", 0)) | GUID_OPTIONS_THRUST_AS_THROTTLE
+    return ArduPilotCopter(boot_t_s=boot, params=params, rng=rng, mode=CopterMode.GUIDED_NOGPS, armed=True)
+
+
+def hold_mode(flavour: AutopilotFlavour, which: str = "hold") -> Any:
+    """The flavour's altitude hold (PX4 ALTCTL, ArduCopter ALT_HOLD) or land mode."""
+    from sitl.ardupilot import CopterMode
+    from sitl.px4 import Px4Mode
+
+    if flavour is AutopilotFlavour.PX4:
+        return Px4Mode.ALTCTL if which == "hold" else Px4Mode.AUTO_LAND
+    return CopterMode.ALT_HOLD if which == "hold" else CopterMode.LAND
+
+
+def hold_custom_mode(flavour: AutopilotFlavour, which: str = "hold") -> int:
+    """HEARTBEAT ``custom_mode`` of ``hold_mode``."""
+    mode = hold_mode(flavour, which)
+    return int(mode.custom_mode if flavour is AutopilotFlavour.PX4 else mode.value)
+
+
+class CompanionUplink:
+    """The companion's frames to the autopilot, encoded as its adapters send them (MAVLink 2)."""
+
+    def __init__(self, flavour: AutopilotFlavour) -> None:
+        self.flavour = flavour
+        self.mav = mav2.MAVLink(None, srcSystem=COMPANION_SYSTEM_ID, srcComponent=COMPANION_COMPONENT_ID)
+
+    def setpoint(self, sp: AttitudeSetpoint, t_s: float) -> bytes:
+        """SET_ATTITUDE_TARGET: attitude + thrust, body rates ignored (type_mask 7)."""
+        q = [float(c) for c in sp.q_body_to_ned]
+        msg = self.mav.set_attitude_target_encode(
+            max(round(t_s * 1000.0), 0) & 0xFFFFFFFF,
+            AUTOPILOT_SYSTEM_ID,
+            AUTOPILOT_COMPONENT_ID,
+            0b111,
+            q,
+            0.0,
+            0.0,
+            0.0,
+            float(sp.thrust_norm),
+        )
+        return bytes(msg.pack(self.mav))
+
+    def release(self) -> bytes:
+        """MAV_CMD_DO_SET_MODE to the altitude hold mode (the adapters' ``release``)."""
+        return self.set_mode(hold_custom_mode(self.flavour))
+
+    def set_mode(self, custom_mode: int) -> bytes:
+        """MAV_CMD_DO_SET_MODE to ``custom_mode`` (PX4: main and sub mode as MAVSDK sends them)."""
+        base = mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.flavour is AutopilotFlavour.PX4:
+            base |= mav2.MAV_MODE_FLAG_SAFETY_ARMED
+            main, sub = float((custom_mode >> 16) & 0xFF), float((custom_mode >> 24) & 0xFF)
+        else:
+            main, sub = float(custom_mode), 0.0
+        msg = self.mav.command_long_encode(
+            AUTOPILOT_SYSTEM_ID,
+            AUTOPILOT_COMPONENT_ID,
+            mav2.MAV_CMD_DO_SET_MODE,
+            0,
+            float(base),
+            main,
+            sub,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        )
+        return bytes(msg.pack(self.mav))
+
+
+def engage_autopilot(ap: MavlinkAutopilot[Any], uplink: CompanionUplink, first: AttitudeSetpoint) -> None:
+    """The adapters' ``engage`` up to ``t = 0``: PX4 gets ``first`` at 25 Hz for 1.2 s, then OFFBOARD."""
+    if uplink.flavour is not AutopilotFlavour.PX4:
+        ap.receive(uplink.setpoint(first, 0.0), 0.0)
+        return
+    from sitl.px4 import Px4Mode
+
+    for k in range(30):
+        t = -1.2 + 0.04 * k
+        ap.receive(uplink.setpoint(first, t), t)
+    ap.receive(uplink.set_mode(Px4Mode.OFFBOARD.custom_mode), 0.0)
+    if ap.mode is not Px4Mode.OFFBOARD:
+        raise RuntimeError(f"the emulated PX4 refused OFFBOARD: {ap.events[-1:] or 'no event'}")
+
+
+def _demand_key(d: ControlDemand) -> tuple[Any, ...]:
+    """What makes two demands the same (a demand re-commanded unchanged would restart its loops)."""
+    return (d.kind, tuple(np.asarray(d.q_body_to_ned).tolist()), d.throttle, d.climb_rate_m_s, d.yaw_rad)
+
+
 def fly(
     scenario: Scenario,
     make_controller: Callable[[Scenario, World, ThrustModel], LockstepController] | None = None,
@@ -316,6 +459,7 @@ def fly(
     render: bool = False,
     sensors: bool = False,
     pre_roll_s: float = 0.0,
+    autopilot: bool = False,
 ) -> FlightResult:
     """Fly ``scenario`` in lockstep with the controller ``make_controller`` builds (default: oracle).
 
@@ -323,7 +467,8 @@ def fly(
     latency has passed; ``sensors`` runs the IMU and barometer models likewise. ``pre_roll_s``
     first runs the sensors that long with the vehicle at rest at its start (before take-off),
     the controller told so, then flies from ``t = 0`` starting at rest (the scenario's initial
-    velocity is not used then).
+    velocity is not used then). ``autopilot`` puts the emulated autopilot's MAVLink state machine
+    between the controller and the inner loop (see the module's docstring).
     """
     world = World.from_dict(scenario.world)
     vp = vehicle_params(scenario)
@@ -342,6 +487,38 @@ def fly(
         ),
         0.0,
     )
+    faults = FaultSet(scenario.faults, scenario.seed + 11) if scenario.faults else None
+    flavour = scenario.autopilot.flavour
+    ap = lockstep_autopilot(scenario, np.random.default_rng(scenario.seed + 5)) if autopilot else None
+    uplink = CompanionUplink(flavour)
+    last_demand: tuple[Any, ...] | None = None
+    signer: Signer | None = None
+    spoofers: list[HeartbeatSpoofer] = []
+    pending_modes: list[ModeChange] = []
+    if faults is not None and ap is not None:
+        pending_modes = [f for f in faults.of_kind(ModeChange) if isinstance(f, ModeChange)]
+        # signing timestamps count from 2015 on the wall clock: a receiver refuses streams a minute old
+        start_us = round((time.time() - SIGNING_EPOCH_UNIX_S) * 1e6)
+        for f in faults.of_kind(SpoofHeartbeat):
+            assert isinstance(f, SpoofHeartbeat)
+            if f.signing and signer is None:
+                signer = Signer(SITL_SIGNING_KEY, AUTOPILOT_SYSTEM_ID, AUTOPILOT_COMPONENT_ID, start_us)
+            autopilot_type = (
+                mav2.MAV_AUTOPILOT_PX4
+                if flavour is AutopilotFlavour.PX4
+                else mav2.MAV_AUTOPILOT_ARDUPILOTMEGA
+            )
+            spoofers.append(
+                HeartbeatSpoofer(
+                    f,
+                    AUTOPILOT_SYSTEM_ID,
+                    AUTOPILOT_COMPONENT_ID,
+                    hold_custom_mode(flavour, f.mode),
+                    start_us,
+                    autopilot_type,
+                )
+            )
+    mean_wind = np.asarray(scenario.wind.mean_ned_m_s, dtype=np.float64)
     axes = aperture_axes(scenario)
     axes_array = np.array(axes)
     axes_f = [float3(a) for a in axes]  # for the report's pseudo-distance, on float 3-tuples
@@ -360,7 +537,10 @@ def fly(
     # cameras and sensors sample the truth every step; without them the plant runs in chunks
     step_by_step = rig is not None or imu is not None
     in_flight: list[tuple[float, int, Frame]] = []  # (delivery time, order, frame)
+    samples_in_flight: list[tuple[float, int, ImuSample | BaroSample]] = []  # the same, with faults
     frames_rendered = 0
+    frames_dropped = 0
+    samples_sent = 0
     wall0 = time.perf_counter()
     if pre_roll_s > 0.0 and imu is not None and baro is not None:
         start = vehicle.truth()
@@ -382,6 +562,60 @@ def fly(
                     Observation(t, truth_k, (), tuple(imu.ready(t)), tuple(baro.ready(t)), True)
                 )
                 t_pre_ctrl += ctrl_period
+
+    def deliver_samples(t: float) -> tuple[tuple[ImuSample, ...], tuple[BaroSample, ...]]:
+        """The IMU and baro samples that reach the companion at ``t``, after the faults."""
+        nonlocal samples_sent
+        assert imu is not None and baro is not None
+        if faults is None:
+            return tuple(imu.ready(t)), tuple(baro.ready(t))
+        for s_imu in imu.ready(t):
+            faulted = faults.samples.imu(s_imu, t)
+            if faulted is None:
+                continue
+            delay = faults.delay_s(Sensor.IMU, t)
+            for p in faults.packets[Channel.IMU].push(faulted, t):
+                heapq.heappush(samples_in_flight, (t + delay, samples_sent, p))
+                samples_sent += 1
+        for s_baro in baro.ready(t):
+            delay = faults.delay_s(Sensor.BARO, t)
+            for p in faults.packets[Channel.BARO].push(faults.samples.baro(s_baro, t), t):
+                heapq.heappush(samples_in_flight, (t + delay, samples_sent, p))
+                samples_sent += 1
+        got_imu: list[ImuSample] = []
+        got_baro: list[BaroSample] = []
+        while samples_in_flight and samples_in_flight[0][0] <= t + 1e-9:
+            sample = heapq.heappop(samples_in_flight)[2]
+            if isinstance(sample, ImuSample):
+                got_imu.append(sample)
+            else:
+                got_baro.append(sample)
+        return tuple(got_imu), tuple(got_baro)
+
+    def to_autopilot(frame: bytes, t: float) -> None:
+        """One of the companion's frames, through the uplink's faults, into the autopilot."""
+        assert ap is not None
+        packets = [frame] if faults is None else faults.packets[Channel.UPLINK].push(frame, t)
+        for p in packets:
+            ap.receive(p, t)
+
+    def from_autopilot(t: float, truth: TruthState) -> tuple[bytes, ...]:
+        """The frames reaching the companion at ``t``: the autopilot's (and a spoofer's), after the faults."""
+        assert ap is not None
+        sent = ap.outgoing(t, truth)
+        if signer is not None:
+            sent = [signed for f in sent for signed in signer.sign(f)]
+        for spoofer in spoofers:
+            sent += spoofer.frames(t)
+        if faults is None:
+            return tuple(sent)
+        out: list[bytes] = []
+        for f in sent:
+            out += faults.packets[Channel.DOWNLINK].push(f, t)
+        return tuple(out)
+
+    if ap is not None:
+        engage_autopilot(ap, uplink, level_setpoint(thrust_model, scenario.yaw_rad))
     steps = 0
     while steps < n_steps:
         t = vehicle.t_s
@@ -389,9 +623,18 @@ def fly(
         if rig is not None and t + 1e-9 >= rig.next_exposure_s():
             truth_now = vehicle.truth()
             for index, timing in rig.due(t):
+                if faults is not None and faults.frames.dropped(index, t):
+                    frames_dropped += 1
+                    continue
                 rendered = rig.render(index, timing, truth_now.p_ned_m, truth_now.q_body_to_ned)
-                heapq.heappush(in_flight, (timing.t_delivery_s, frames_rendered, rendered.frame))
                 frames_rendered += 1
+                frame: Frame | None = rendered.frame
+                delivery = timing.t_delivery_s
+                if faults is not None:
+                    frame = faults.frames.apply(rendered.frame, t)
+                    delivery += faults.delay_s(Sensor.CAMERA, t)
+                if frame is not None:
+                    heapq.heappush(in_flight, (delivery, frames_rendered, frame))
         if imu is not None and baro is not None:
             truth_now = truth_now or vehicle.truth()
             imu.push(truth_now)
@@ -401,19 +644,33 @@ def fly(
             arrived = []
             while in_flight and in_flight[0][0] <= t + 1e-9:
                 arrived.append(heapq.heappop(in_flight)[2])
-            obs = Observation(
-                t,
-                truth,
-                tuple(arrived),
-                tuple(imu.ready(t)) if imu is not None else (),
-                tuple(baro.ready(t)) if baro is not None else (),
-            )
+            got_imu, got_baro = deliver_samples(t) if imu is not None else ((), ())
+            downlink: tuple[bytes, ...] = ()
+            if ap is not None:
+                for change in [m for m in pending_modes if t + 1e-9 >= m.start_s]:
+                    pending_modes.remove(change)
+                    accepted = ap.pilot_set_mode(hold_mode(flavour, change.mode), t)
+                    events.append({"t_s": t, "event": "pilot_mode_change", "accepted": accepted})
+                downlink = from_autopilot(t, truth)
+            obs = Observation(t, truth, tuple(arrived), got_imu, got_baro, mavlink=downlink)
             out = controller.update(obs)
-            sp = out.setpoint
-            fc.command(
-                ControlDemand(DemandKind.ATTITUDE_THROTTLE, sp.q_body_to_ned, throttle=sp.thrust_norm), t
-            )
-            setpoints += 1
+            sp = out.setpoint if out.send else None
+            if ap is not None:
+                if sp is not None:
+                    to_autopilot(uplink.setpoint(sp, t), t)
+                if out.release:
+                    to_autopilot(uplink.release(), t)
+                demand = ap.demand(t)
+                key = _demand_key(demand)
+                if key != last_demand:
+                    fc.command(demand, t)
+                    last_demand = key
+            elif sp is not None:
+                fc.command(
+                    ControlDemand(DemandKind.ATTITUDE_THROTTLE, sp.q_body_to_ned, throttle=sp.thrust_norm), t
+                )
+            if sp is not None:
+                setpoints += 1
             last_pseudo = out.pseudo_distance_m
             p = truth.p_ned_m
             pn, pe, pd = p.tolist()
@@ -435,13 +692,15 @@ def fly(
             # the report's clearance sample is a clearance check too
             stop = watch.check(t, p_f)
             log.clearance_m.append(watch.last_m)
-            log.thrust_norm.append(sp.thrust_norm)
+            log.thrust_norm.append(sp.thrust_norm if sp is not None else math.nan)
             t_next_ctrl += ctrl_period
-            if progress is not None and setpoints % 25 == 0:
+            if progress is not None and len(log.t_s) % 25 == 0:
                 progress(t / scenario.duration_s)
             if stop is not None:
                 events.append(stop)
                 break
+        if faults is not None and faults.gusts:
+            wind.set_mean(mean_wind + faults.gust_ned_m_s(vehicle.t_s))
         n = 1 if step_by_step else n_steps - steps
         steps += fc.advance(
             vehicle, wind, n, t_next_ctrl, stop_beyond_m=watch.within_m, origin_ned_m=watch.origin_ned_m
@@ -462,11 +721,17 @@ def fly(
     d_star = scenario.controller.d_star_m
     rms = float(np.sqrt(np.mean((d_arr[settled] - d_star) ** 2))) if np.any(settled) else float("nan")
     c = scenario.controller
+    if ap is not None:
+        events += [{"event": "autopilot", **e.as_dict()} for e in ap.events]
+    companion = controller.summary() if isinstance(controller, ReportingController) else None
+    if companion is not None:
+        events += companion.get("events", [])
+    events.sort(key=lambda e: float(e.get("t_s", 0.0)))
     report: dict[str, Any] = {
         "scenario": scenario.name,
         "measurement": measurement,
         "controller": controller_name,
-        "flavour": scenario.autopilot.flavour.value,
+        "flavour": flavour.value,
         "law": c.law.value,
         "duration_s": flown,
         "collided": collided,
@@ -490,7 +755,17 @@ def fly(
         "setpoints": setpoints,
         "frames_rendered": frames_rendered,
         "realtime_factor": flown / wall if wall > 0 else float("inf"),
-        "faults": scenario.faults,
+        "faults": [f.model_dump(mode="json") for f in scenario.faults],
         "events": events,
     }
+    if faults is not None:
+        report["frames_dropped"] = frames_dropped
+        report["packets"] = {
+            ch.value: {"lost": pf.lost, "duplicated": pf.duplicated, "reordered": pf.reordered}
+            for ch, pf in faults.packets.items()
+        }
+    if ap is not None:
+        report["autopilot_mode"] = ap.mode.name
+    if companion is not None:
+        report["companion"] = {k: v for k, v in companion.items() if k != "events"}
     return FlightResult(report, log)

@@ -21,9 +21,10 @@ from collections.abc import Callable
 
 import numpy as np
 
+from companion.control.hold import level_setpoint
 from companion.control.law import LawConfig, LawKind
-from companion.control.setpoint import ThrustModel, thrust_vector_to_setpoint
-from companion.geometry import E3, GRAVITY_M_S2, quat_to_rotation
+from companion.control.setpoint import ThrustModel
+from companion.geometry import quat_to_rotation
 from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel as CompanionCamera
 from companion.pipeline import (
@@ -31,6 +32,7 @@ from companion.pipeline import (
     Pipeline,
     PipelineConfig,
     PipelineInputs,
+    PipelineOutput,
     Telemetry,
     axis_from_heading,
 )
@@ -83,16 +85,14 @@ class PipelineController:
         forward = np.array([math.cos(scenario.yaw_rad), math.sin(scenario.yaw_rad), 0.0])
         self.pipeline = Pipeline(self.config, forward)
         self.thrust_model = thrust_model
-        self.hold = thrust_vector_to_setpoint(
-            thrust_model.mass_kg * GRAVITY_M_S2 * E3, scenario.yaw_rad, thrust_model
-        )
+        self.hold = level_setpoint(thrust_model, scenario.yaw_rad)
         self.guard_counts: dict[str, int] = {}
         self.world = world
         self.known_normal = c.law is LawKind.KNOWN_NORMAL
         self.last_telemetry: Telemetry | None = None
 
-    def update(self, obs: Observation) -> ControllerOutput:
-        """Frames and samples in, the pipeline's setpoint out (a level hold when it has none)."""
+    def step(self, obs: Observation) -> PipelineOutput:
+        """Frames and samples in, the pipeline's output (setpoint or None, and telemetry) out."""
         normal = None
         if self.known_normal:
             # the paper's premise for eq 15: the terrain's profile is known (here, from the world)
@@ -103,6 +103,11 @@ class PipelineController:
         self.last_telemetry = out.telemetry
         key = out.telemetry.guard.value
         self.guard_counts[key] = self.guard_counts.get(key, 0) + 1
+        return out
+
+    def update(self, obs: Observation) -> ControllerOutput:
+        """Frames and samples in, the pipeline's setpoint out (a level hold when it has none)."""
+        out = self.step(obs)
         if out.setpoint is None:
             return ControllerOutput(self.hold, math.nan)
         return ControllerOutput(out.setpoint, out.telemetry.pseudo_distance_m)

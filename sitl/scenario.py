@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from companion.config import field_path, read_yaml
 from companion.control.law import LawKind
 from companion.errors import ConfigError
+from sitl.faults import FAULT_KINDS, FaultSpec
 
 
 class _Strict(BaseModel):
@@ -133,7 +134,7 @@ class Scenario(_Strict):
     initial: InitialState
     controller: ControllerSpec
     cameras: list[CameraSpec] = Field(default_factory=list)  # none: down and forward, 160×120
-    faults: list[dict[str, Any]] = Field(default_factory=list)
+    faults: list[FaultSpec] = Field(default_factory=list)  # sitl.faults: what goes wrong, when
     expect: dict[str, float] = Field(default_factory=dict)  # documented targets, checked by tests
 
     @property
@@ -155,7 +156,10 @@ def scenario_from_dict(data: Any, source: str = "<scenario>") -> Scenario:
         scenario = Scenario.model_validate(data)
     except ValidationError as exc:
         first = exc.errors()[0]
-        raise ConfigError(source, field_path(tuple(first["loc"])), first["msg"]) from None
+        loc = tuple(first["loc"])
+        if len(loc) > 2 and loc[0] == "faults" and isinstance(loc[2], str) and loc[2] in FAULT_KINDS:
+            loc = loc[:2] + loc[3:]  # the union's tag: faults[0].rate, not faults[0].packet_loss.rate
+        raise ConfigError(source, field_path(loc), first["msg"]) from None
     from sitl.world import World
 
     try:

@@ -101,6 +101,10 @@ class Wind:
         x, y, z = self._s[pk.W_W : pk.W_W + 3].tolist()
         return (x, y, z)
 
+    def set_mean(self, mean_ned_m_s: Float3 | np.ndarray) -> None:
+        """Change the mean wind from the next step on (a gust added to it; the gusts' state is kept)."""
+        self._p[pk.WP_MEAN : pk.WP_MEAN + 3] = np.asarray(mean_ned_m_s, dtype=np.float64)
+
     def refill(self) -> None:
         """Draw the next block of normals if the present one is used up (as the next step needs)."""
         if self._s[pk.W_I] >= self._block.shape[0]:

@@ -1,0 +1,366 @@
+"""The companion as the daemon flies it, in lockstep: the product's pipeline behind the daemon's guard.
+
+``GuardedController`` = ``PipelineController`` (the product's ``Pipeline`` on rendered frames, IMU
+and barometer) + ``companion.control.guard.Guard`` with the daemon's defaults
+(``companion.config.GuardSection``), fed what reached the companion (after the scenario's faults)
+and tracking what the daemon tracks: the IMU's and the cameras' arrival ages, the autopilot's
+HEARTBEAT (its age and mode, from the MAVLink frames that reached the companion), the core's
+last setpoint and its age. Each update, as ``Daemon.control_step``: a HEARTBEAT showing that the
+autopilot left its companion mode ends control at once (no setpoint sent); else the guard's
+decision flies the core's setpoint, a level hold, a level climb (``companion.control.hold``) or
+hands back — after a link loss by stopping (the autopilot's own failsafe acts; when the
+HEARTBEAT returns with the companion mode still selected, it asks for the hold mode), otherwise
+by asking for the altitude hold mode (MAV_CMD_DO_SET_MODE, re-sent until a HEARTBEAT shows it,
+for at most ``RELEASE_TIMEOUT_S``).
+
+The autopilot's HEARTBEATs are taken as the product takes them: for ArduPilot through the
+companion's own ``MavlinkLink`` (its real parse, system/component filter and signature checks;
+``fly_guarded`` opens it on a loopback socket that carries nothing and feeds it the frames), for
+PX4 — whose adapter reads them through MAVSDK — by a decoder that keeps the HEARTBEATs of the
+autopilot's system and component (a stand-in: how MAVSDK treats a second sender is not modelled).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Callable
+from typing import Any, Protocol
+
+from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+from companion.config import GuardSection, VehicleConfig
+from companion.control.guard import (
+    Guard,
+    GuardAction,
+    GuardCause,
+    GuardInputs,
+    setpoint_is_finite,
+    stale_input,
+)
+from companion.control.hold import climb_setpoint, level_setpoint
+from companion.control.setpoint import AttitudeSetpoint, ThrustModel
+from companion.pipeline import GuardState
+from sitl.faults import SITL_SIGNING_KEY, SpoofHeartbeat
+from sitl.lockstep import ControllerOutput, FlightResult, Observation, fly
+from sitl.mavlink_autopilot import AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID
+from sitl.perception import PRE_ROLL_S, PipelineController
+from sitl.scenario import AutopilotFlavour, Scenario
+from sitl.world import World
+
+RELEASE_TIMEOUT_S = 3.0  # how long the hand-back's mode request is re-sent (the adapters' release timeout)
+# the companion's belief of the vertical drag (its config's default) for the guard's climb
+VERTICAL_DRAG_1_S = float(VehicleConfig.model_fields["vertical_drag_1_s"].default)
+
+
+class HeartbeatMonitor(Protocol):
+    """The companion's view of the autopilot's HEARTBEAT: the last one accepted, and when."""
+
+    def feed(self, frame: bytes, t_s: float) -> None:
+        """One frame from the link at ``t_s``."""
+        ...
+
+    @property
+    def last_heartbeat(self) -> Any:
+        """The last accepted HEARTBEAT (a pymavlink message) or None."""
+        ...
+
+    @property
+    def last_heartbeat_s(self) -> float | None:
+        """When it arrived."""
+        ...
+
+
+class DecodedHeartbeats:
+    """HEARTBEATs of the autopilot's system and component, unsigned (the PX4 adapter's MAVSDK stand-in)."""
+
+    def __init__(self) -> None:
+        self._mav = mav2.MAVLink(None)
+        self._mav.robust_parsing = True
+        self._last: Any = None
+        self._last_s: float | None = None
+
+    def feed(self, frame: bytes, t_s: float) -> None:
+        """Keep the frame if it is the autopilot's HEARTBEAT."""
+        for msg in self._mav.parse_buffer(frame) or []:
+            if msg.get_type() == "HEARTBEAT" and (msg.get_srcSystem(), msg.get_srcComponent()) == (
+                AUTOPILOT_SYSTEM_ID,
+                AUTOPILOT_COMPONENT_ID,
+            ):
+                self._last, self._last_s = msg, t_s
+
+    @property
+    def last_heartbeat(self) -> Any:
+        """The last HEARTBEAT kept."""
+        return self._last
+
+    @property
+    def last_heartbeat_s(self) -> float | None:
+        """When it arrived."""
+        return self._last_s
+
+
+class LinkHeartbeats:
+    """The companion's ``MavlinkLink`` (open, its reader idle) fed the frames, on the simulated clock."""
+
+    def __init__(self, link: Any, clock: list[float]) -> None:
+        self.link = link
+        self._clock = clock
+
+    def feed(self, frame: bytes, t_s: float) -> None:
+        """The link's own parse, filters and signature check decide."""
+        self._clock[0] = t_s
+        self.link.feed(frame)
+
+    @property
+    def last_heartbeat(self) -> Any:
+        """The link's last accepted HEARTBEAT."""
+        return self.link.last_heartbeat
+
+    @property
+    def last_heartbeat_s(self) -> float | None:
+        """When it arrived (simulated time)."""
+        t: float | None = self.link.last_heartbeat_s
+        return t
+
+
+def in_control_mode(flavour: AutopilotFlavour, heartbeat: Any) -> bool:
+    """Whether the HEARTBEAT shows the companion mode, armed (as the adapters decide it)."""
+    if heartbeat is None or not heartbeat.base_mode & mav2.MAV_MODE_FLAG_SAFETY_ARMED:
+        return False
+    if flavour is AutopilotFlavour.PX4:
+        from companion.io.px4 import Px4Mode
+
+        return Px4Mode.from_custom_mode(int(heartbeat.custom_mode)) is Px4Mode.OFFBOARD
+    from companion.io.ardupilot import CONTROL_MODES
+
+    return int(heartbeat.custom_mode) in CONTROL_MODES
+
+
+class GuardedController:
+    """The product's pipeline and the daemon's guard, as a lockstep controller (see the module)."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        world: World,
+        thrust_model: ThrustModel,
+        heartbeats: HeartbeatMonitor,
+        guard: GuardSection | None = None,
+    ) -> None:
+        self.core = PipelineController(scenario, world, thrust_model)
+        self.cfg = guard or GuardSection()
+        self.guard = Guard(self.cfg)
+        self.flavour = scenario.autopilot.flavour
+        self.heartbeats = heartbeats
+        yaw = scenario.yaw_rad
+        self.hold = level_setpoint(thrust_model, yaw)
+        self.climb = climb_setpoint(thrust_model, yaw, self.cfg.climb_rate_m_s, VERTICAL_DRAG_1_S)
+        self.last_imu_s = -math.inf
+        self.last_frame_s = -math.inf
+        self.setpoint: AttitudeSetpoint | None = None
+        self.setpoint_t_s = -math.inf
+        self.pseudo_distance_m = math.nan
+        self.pipeline_reason = ""
+        self.estimate_finite = True
+        self.engaged = False  # engages (``at_start``) at the first update it may, as the daemon does
+        self.engaged_at_s = math.inf
+        self.release_until_s = -math.inf  # the hold mode is asked for until then
+        self.release_when_link_returns = False
+        self.ended: tuple[float, str, str] | None = None  # (t, why, detail)
+        self.events: list[dict[str, Any]] = []
+        self._core_state = GuardState.INITIALISING
+        # (t, guard action, guard cause, core's guard state) per update in flight
+        self.timeline: list[tuple[float, GuardAction | None, GuardCause | None, GuardState]] = []
+
+    def link_alive(self, now_s: float) -> tuple[bool, str]:
+        """Whether the autopilot's HEARTBEAT is fresher than ``guard.link_loss_s`` (``Daemon.link_alive``)."""
+        last = self.heartbeats.last_heartbeat_s
+        if last is None:
+            return False, "no HEARTBEAT from the autopilot yet"
+        age = now_s - last
+        if age > self.cfg.link_loss_s:
+            return False, f"no HEARTBEAT from the autopilot for {age:.2f} s"
+        return True, ""
+
+    def ready_to_engage(self, t_s: float) -> tuple[bool, str]:
+        """Whether the daemon would engage now (``Daemon.ready_to_engage``), and if not, why."""
+        alive, why = self.link_alive(t_s)
+        if not alive:
+            return False, why
+        if not in_control_mode(self.flavour, self.heartbeats.last_heartbeat):
+            return False, "the autopilot is not armed in its companion mode"
+        stale = stale_input(t_s - self.last_imu_s, t_s - self.last_frame_s, self.cfg)
+        if stale is not None:
+            return False, stale[1]
+        sp = self.setpoint
+        if sp is None or t_s - self.setpoint_t_s > self.cfg.stale_camera_s:
+            return False, f"no setpoint from the core: {self.pipeline_reason or 'no flow seen'}"
+        if not self.estimate_finite or not setpoint_is_finite(sp):
+            return False, "non-finite estimate or setpoint"
+        if self.pseudo_distance_m < self.cfg.min_clearance_m:
+            return False, f"estimated distance {self.pseudo_distance_m:.2f} m below the floor"
+        return True, ""
+
+    def _event(self, t_s: float, kind: str, message: str) -> None:
+        self.events.append({"t_s": t_s, "event": kind, "detail": message})
+
+    def _disengage(self, t_s: float, why: str, detail: str) -> None:
+        self.engaged = False
+        self.guard.reset()
+        self.ended = (t_s, why, detail)
+        self._event(t_s, "disengaged", f"{why}: {detail}; setpoints stopped")
+
+    def _observe(self, obs: Observation) -> None:
+        """What the daemon's input tasks and ``pipeline_step`` keep of one update's arrivals."""
+        t = obs.t_s
+        for frame in obs.mavlink:
+            self.heartbeats.feed(frame, t)
+        if obs.imu:
+            self.last_imu_s = t
+        if obs.frames:
+            self.last_frame_s = t
+        out = self.core.step(obs)
+        tel = out.telemetry
+        self.pseudo_distance_m = tel.pseudo_distance_m
+        self.pipeline_reason = tel.reason
+        ekf = self.core.pipeline.ekf
+        estimate = (*tel.q_body_to_ned, *tel.v_ned_m_s)
+        # as Daemon.pipeline_step judges it
+        self.estimate_finite = not tel.reason.startswith("law refused") and (
+            ekf is None or all(math.isfinite(x) for x in estimate)
+        )
+        if out.setpoint is not None:
+            self.setpoint, self.setpoint_t_s = out.setpoint, t
+        self._core_state = tel.guard
+
+    def update(self, obs: Observation) -> ControllerOutput:
+        """One control period: the guard's choice, or nothing once control has ended."""
+        self._observe(obs)
+        t = obs.t_s
+        if obs.at_rest:
+            return ControllerOutput(self.hold, send=False)
+        hb = self.heartbeats.last_heartbeat
+        alive, why = self.link_alive(t)
+        if self.ended is None and not self.engaged:
+            ready, _ = self.ready_to_engage(t)
+            if not ready:  # the hover it streams while waiting (PX4 needs setpoints before OFFBOARD)
+                return ControllerOutput(self.hold)
+            self.engaged, self.engaged_at_s = True, t
+            self.guard.reset()
+            self._event(t, "engaged", "at start")
+        if not self.engaged:
+            self.timeline.append((t, None, None, self._core_state))
+            in_mode = alive and in_control_mode(self.flavour, hb)
+            if self.release_when_link_returns and alive:
+                self.release_when_link_returns = False
+                if in_mode:
+                    self._event(t, "link_back", "HEARTBEAT again; handing the companion mode back")
+                    self.release_until_s = t + RELEASE_TIMEOUT_S
+            return ControllerOutput(self.hold, send=False, release=in_mode and t < self.release_until_s)
+        if alive and not in_control_mode(self.flavour, hb):
+            self.timeline.append((t, None, None, self._core_state))
+            self._disengage(
+                t, "mode_taken", f"the autopilot left control mode (custom_mode {hb.custom_mode})"
+            )
+            return ControllerOutput(self.hold, send=False)
+        decision = self.guard.decide(
+            GuardInputs(
+                now_s=t,
+                link_alive=alive,
+                link_reason=why,
+                imu_age_s=t - self.last_imu_s,
+                frame_age_s=t - self.last_frame_s,
+                estimate_finite=self.estimate_finite,
+                pipeline_reason=self.pipeline_reason,
+                pseudo_distance_m=self.pseudo_distance_m,
+                setpoint=self.setpoint,
+                setpoint_age_s=t - self.setpoint_t_s,
+                engaged_for_s=t - self.engaged_at_s,
+            )
+        )
+        self.timeline.append((t, decision.action, decision.cause, self._core_state))
+        if decision.event is not None:
+            self._event(t, *decision.event)
+        action = decision.action
+        if action is GuardAction.HAND_BACK:
+            if decision.cause is GuardCause.LINK_LOSS:
+                self._disengage(t, "link_loss", decision.reason)
+                self.release_when_link_returns = True
+                return ControllerOutput(self.hold, send=False)
+            self._disengage(t, "guard", decision.reason)
+            self.release_until_s = t + RELEASE_TIMEOUT_S
+            return ControllerOutput(self.hold, send=False, release=True)
+        if action is GuardAction.FLY:
+            assert self.setpoint is not None
+            return ControllerOutput(self.setpoint, self.pseudo_distance_m)
+        return ControllerOutput(
+            self.climb if action is GuardAction.CLIMB else self.hold, self.pseudo_distance_m
+        )
+
+    def summary(self) -> dict[str, Any]:
+        """The guard's timeline in short, how control ended, and the events."""
+        acted = [
+            (t, a.value, c.value if c else None)
+            for t, a, c, _ in self.timeline
+            if a not in (None, GuardAction.FLY)
+        ]
+        return {
+            "ended": None
+            if self.ended is None
+            else {"t_s": self.ended[0], "why": self.ended[1], "detail": self.ended[2]},
+            "guard_updates": len(acted),
+            "timeline": [
+                (t, a.value if a else "stopped", c.value if c else None, s.value)
+                for t, a, c, s in self.timeline
+            ],
+            "events": self.events,
+        }
+
+
+def _guarded(
+    heartbeats: HeartbeatMonitor, guard: GuardSection | None
+) -> Callable[[Scenario, World, ThrustModel], GuardedController]:
+    def make(scenario: Scenario, world: World, thrust_model: ThrustModel) -> GuardedController:
+        return GuardedController(scenario, world, thrust_model, heartbeats, guard)
+
+    return make
+
+
+def _fly(
+    scenario: Scenario, heartbeats: HeartbeatMonitor, guard: GuardSection | None, pre_roll_s: float
+) -> FlightResult:
+    return fly(
+        scenario,
+        _guarded(heartbeats, guard),
+        measurement="rendered",
+        controller_name="guarded_pipeline",
+        render=True,
+        sensors=True,
+        pre_roll_s=pre_roll_s,
+        autopilot=True,
+    )
+
+
+async def _fly_on_link(scenario: Scenario, guard: GuardSection | None, pre_roll_s: float) -> FlightResult:
+    from companion.io.mavlink_link import MavlinkLink
+
+    signing = any(isinstance(f, SpoofHeartbeat) and f.signing for f in scenario.faults)
+    clock = [0.0]
+    async with MavlinkLink(
+        "udpin://127.0.0.1:0",
+        streams=(),
+        signing_key=SITL_SIGNING_KEY if signing else None,
+        clock=lambda: clock[0],
+    ) as link:
+        # the flight runs without yielding: the link's own tasks stay idle, only ``feed`` is used
+        return _fly(scenario, LinkHeartbeats(link, clock), guard, pre_roll_s)
+
+
+def fly_guarded(
+    scenario: Scenario, guard: GuardSection | None = None, pre_roll_s: float = PRE_ROLL_S
+) -> FlightResult:
+    """``scenario`` flown by the guarded pipeline through the emulated autopilot, with its faults."""
+    if scenario.autopilot.flavour is AutopilotFlavour.ARDUPILOT:
+        return asyncio.run(_fly_on_link(scenario, guard, pre_roll_s))
+    return _fly(scenario, DecodedHeartbeats(), guard, pre_roll_s)
