@@ -87,10 +87,11 @@ from companion.control.guard import (
     setpoint_is_finite,
     stale_input,
 )
-from companion.control.setpoint import AttitudeSetpoint, ThrustModel, thrust_vector_to_setpoint
+from companion.control.hold import DEFAULT_VERTICAL_DRAG_1_S, braking_setpoint, climb_setpoint, level_setpoint
+from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.errors import CompanionError
 from companion.estimation import EkfConfig
-from companion.geometry import E3, GRAVITY_M_S2, quat_to_rotation, rotation_to_euler
+from companion.geometry import quat_to_rotation, rotation_to_euler
 from companion.io.autopilot import AutopilotAdapter, AutopilotError, HoldMode
 from companion.io.camera_source import CameraSource, open_camera_source
 from companion.measurements import BaroSample, Frame, ImuSample
@@ -334,6 +335,7 @@ class DaemonState:
     exit_reason: str = ""
     failed: bool = False  # stopped by a failure (not a signal or a deliberate hand-back): exit 3
     pseudo_distance_m: float = math.nan
+    v_ned_m_s: tuple[float, ...] | None = None  # the core's velocity estimate (None: it has no EKF)
 
 
 class Daemon:
@@ -502,20 +504,24 @@ class Daemon:
         q = self.state.last_attitude_q
         return heading_rad(q) if q is not None else 0.0
 
-    def level_setpoint(self, yaw_rad: float, up_accel_m_s2: float = 0.0) -> AttitudeSetpoint:
-        """Level at ``yaw_rad`` with the thrust of hover plus ``up_accel_m_s2``."""
+    def level_setpoint(self, yaw_rad: float) -> AttitudeSetpoint:
+        """Level at ``yaw_rad`` with the thrust of hover."""
         assert self.thrust_model is not None
-        m = self.thrust_model.mass_kg
-        return thrust_vector_to_setpoint(m * (GRAVITY_M_S2 + up_accel_m_s2) * E3, yaw_rad, self.thrust_model)
+        return level_setpoint(self.thrust_model, yaw_rad)
+
+    def climb_up_accel_m_s2(self) -> float:
+        """The extra up acceleration of the guard's climb (``companion.control.hold.climb_setpoint``)."""
+        return (
+            self.cfg.vehicle.vertical_drag_1_s or DEFAULT_VERTICAL_DRAG_1_S
+        ) * self.cfg.guard.climb_rate_m_s
 
     def climb_setpoint(self) -> AttitudeSetpoint:
-        """Level with the thrust of a steady climb at ``guard.climb_rate_m_s`` against the vertical drag.
-
-        Open loop (the estimate may be what went wrong): the extra acceleration the vehicle model's
-        vertical drag takes at that rate (0.5 1/s when the model has none).
-        """
-        drag_1_s = self.cfg.vehicle.vertical_drag_1_s or 0.5
-        return self.level_setpoint(self.cfg_yaw(), drag_1_s * self.cfg.guard.climb_rate_m_s)
+        """Level with the thrust of a steady climb at ``guard.climb_rate_m_s`` against the vertical drag."""
+        assert self.thrust_model is not None
+        g = self.cfg.guard
+        return climb_setpoint(
+            self.thrust_model, self.cfg_yaw(), g.climb_rate_m_s, self.cfg.vehicle.vertical_drag_1_s
+        )
 
     def start_pipeline_when_healthy(self) -> None:
         """Start the core (at the forward heading now) once the inputs are healthy; it runs from then."""
@@ -595,6 +601,7 @@ class Daemon:
         s.pseudo_distance_m = tel.pseudo_distance_m
         s.pipeline_reason = tel.reason
         estimate = (*tel.q_body_to_ned, *tel.v_ned_m_s)
+        s.v_ned_m_s = tuple(float(x) for x in tel.v_ned_m_s) if pipeline.ekf is not None else None
         s.estimate_finite = not tel.reason.startswith("law refused") and (
             pipeline.ekf is None or all(math.isfinite(x) for x in estimate)
         )
@@ -621,6 +628,7 @@ class Daemon:
             setpoint=s.setpoint,
             setpoint_age_s=now - s.setpoint_t_s,
             engaged_for_s=now - self.engaged_at_s,
+            v_ned_m_s=s.v_ned_m_s,
         )
 
     def choose_setpoint(self) -> AttitudeSetpoint | None:
@@ -635,7 +643,18 @@ class Daemon:
         assert self.hold is not None
         if decision.action is GuardAction.HAND_BACK:
             return None
-        return self.climb_setpoint() if decision.action is GuardAction.CLIMB else self.hold
+        climb = decision.action is GuardAction.CLIMB
+        assert self.thrust_model is not None
+        braking = braking_setpoint(
+            self.thrust_model,
+            self.cfg_yaw(),
+            decision.brake_v_ned_m_s,
+            decision.held_for_s,
+            self.climb_up_accel_m_s2() if climb else 0.0,
+        )
+        if braking is not None:
+            return braking
+        return self.climb_setpoint() if climb else self.hold
 
     def cfg_yaw(self) -> float:
         """The commanded heading."""

@@ -7,11 +7,11 @@ and tracking what the daemon tracks: the IMU's and the cameras' arrival ages, th
 HEARTBEAT (its age and mode, from the MAVLink frames that reached the companion), the core's
 last setpoint and its age. Each update, as ``Daemon.control_step``: a HEARTBEAT showing that the
 autopilot left its companion mode ends control at once (no setpoint sent); else the guard's
-decision flies the core's setpoint, a level hold, a level climb (``companion.control.hold``) or
-hands back — after a link loss by stopping (the autopilot's own failsafe acts; when the
-HEARTBEAT returns with the companion mode still selected, it asks for the hold mode), otherwise
-by asking for the altitude hold mode (MAV_CMD_DO_SET_MODE, re-sent until a HEARTBEAT shows it,
-for at most ``RELEASE_TIMEOUT_S``).
+decision flies the core's setpoint, a hold or a climb (each braking first,
+``companion.control.hold``) or hands back: after a link loss by stopping (the autopilot's own
+failsafe acts; when the HEARTBEAT returns with the companion mode still selected, it asks for
+the hold mode), otherwise by asking for the altitude hold mode (MAV_CMD_DO_SET_MODE, re-sent
+until a HEARTBEAT shows it, for at most ``RELEASE_TIMEOUT_S``).
 
 The autopilot's HEARTBEATs are taken as the product takes them: for ArduPilot through the
 companion's own ``MavlinkLink`` (its real parse, system/component filter and signature checks;
@@ -38,7 +38,7 @@ from companion.control.guard import (
     setpoint_is_finite,
     stale_input,
 )
-from companion.control.hold import climb_setpoint, level_setpoint
+from companion.control.hold import braking_setpoint, climb_setpoint, level_setpoint
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.pipeline import GuardState
 from sitl.faults import SITL_SIGNING_KEY, SpoofHeartbeat
@@ -156,6 +156,9 @@ class GuardedController:
         yaw = scenario.yaw_rad
         self.hold = level_setpoint(thrust_model, yaw)
         self.climb = climb_setpoint(thrust_model, yaw, self.cfg.climb_rate_m_s, VERTICAL_DRAG_1_S)
+        self.climb_up_accel_m_s2 = VERTICAL_DRAG_1_S * self.cfg.climb_rate_m_s
+        self.thrust_model, self.yaw_rad = thrust_model, yaw
+        self.v_ned_m_s: tuple[float, ...] | None = None
         self.last_imu_s = -math.inf
         self.last_frame_s = -math.inf
         self.setpoint: AttitudeSetpoint | None = None
@@ -230,6 +233,7 @@ class GuardedController:
         self.estimate_finite = not tel.reason.startswith("law refused") and (
             ekf is None or all(math.isfinite(x) for x in estimate)
         )
+        self.v_ned_m_s = tuple(float(x) for x in tel.v_ned_m_s) if ekf is not None else None
         if out.setpoint is not None:
             self.setpoint, self.setpoint_t_s = out.setpoint, t
         self._core_state = tel.guard
@@ -277,6 +281,7 @@ class GuardedController:
                 setpoint=self.setpoint,
                 setpoint_age_s=t - self.setpoint_t_s,
                 engaged_for_s=t - self.engaged_at_s,
+                v_ned_m_s=self.v_ned_m_s,
             )
         )
         self.timeline.append((t, decision.action, decision.cause, self._core_state))
@@ -294,9 +299,17 @@ class GuardedController:
         if action is GuardAction.FLY:
             assert self.setpoint is not None
             return ControllerOutput(self.setpoint, self.pseudo_distance_m)
-        return ControllerOutput(
-            self.climb if action is GuardAction.CLIMB else self.hold, self.pseudo_distance_m
+        climb = action is GuardAction.CLIMB
+        braking = braking_setpoint(
+            self.thrust_model,
+            self.yaw_rad,
+            decision.brake_v_ned_m_s,
+            decision.held_for_s,
+            self.climb_up_accel_m_s2 if climb else 0.0,
         )
+        if braking is not None:
+            return ControllerOutput(braking, self.pseudo_distance_m)
+        return ControllerOutput(self.climb if climb else self.hold, self.pseudo_distance_m)
 
     def summary(self) -> dict[str, Any]:
         """The guard's timeline in short, how control ended, and the events."""

@@ -7,6 +7,12 @@ autopilot HEARTBEAT for ``link_loss_s``), stale IMU, stale camera, non-finite va
 or setpoint), estimated clearance below ``min_clearance_m``, no fresh setpoint from the core (no
 texture, too few inliers, out of view). ``hold`` flies a level hover, ``climb`` a level steady
 climb, ``hand_back`` releases now; a hold or climb lasting ``hand_back_after_s`` hands back.
+
+Every episode starts with a brake: a hold or climb first decelerates the horizontal velocity of
+the last trusted estimate at the episode's start, open loop (``companion.control.hold``), and a
+hand-back is preceded by that brake and ``BRAKE_SETTLE_S`` level, so that what the autopilot
+holds once the companion lets go (its hold mode, or after a link loss the last setpoint until its
+own timeout) starts from a vehicle not coasting toward the terrain ahead.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.config import GuardReaction, GuardSection
+from companion.control.hold import BRAKE_SETTLE_S, braking_time_s
 from companion.control.setpoint import AttitudeSetpoint
 
 
@@ -56,6 +63,7 @@ class GuardInputs:
     setpoint: AttitudeSetpoint | None  # the core's last setpoint
     setpoint_age_s: float
     engaged_for_s: float
+    v_ned_m_s: tuple[float, ...] | None = None  # the core's velocity estimate (None: none)
 
 
 @dataclass(frozen=True)
@@ -66,6 +74,8 @@ class GuardDecision:
     cause: GuardCause | None = None
     reason: str = ""  # why (for a hand-back: what lasted how long)
     event: tuple[str, str] | None = None  # (kind, message) to log: "guard" or "guard_cleared"
+    brake_v_ned_m_s: tuple[float, ...] | None = None  # the velocity the episode brakes
+    held_for_s: float = 0.0  # since the episode began
 
 
 def setpoint_is_finite(sp: AttitudeSetpoint) -> bool:
@@ -130,6 +140,7 @@ class Guard:
         self.since_s: float | None = None
         self.cause: GuardCause | None = None
         self.reason = ""
+        self.brake_v_ned_m_s: tuple[float, ...] | None = None
 
     def reset(self) -> None:
         """Forget the last episode (at engagement and disengagement)."""
@@ -152,14 +163,24 @@ class Guard:
         react = reaction(cause, g)
         if self.since_s is None:
             self.since_s = now
+            v = inp.v_ned_m_s
+            trusted = inp.estimate_finite and v is not None and all(math.isfinite(x) for x in v)
+            self.brake_v_ned_m_s = v if trusted else None
+        held = now - self.since_s
         event = None
         if cause is not self.cause:
             self.cause, self.reason = cause, why
             event = ("guard", f"{react.value} on {cause.value}: {why}")
+        brake = self.brake_v_ned_m_s
         if react is GuardReaction.HAND_BACK:
+            brake_s = braking_time_s(brake)
+            if brake_s > 0.0 and held < brake_s + BRAKE_SETTLE_S:
+                return GuardDecision(
+                    GuardAction.HOLD, cause, f"braking before the hand-back: {why}", event, brake, held
+                )
             return GuardDecision(GuardAction.HAND_BACK, cause, self.reason, event)
-        if now - self.since_s > g.hand_back_after_s:
-            self.reason = f"{react.value} for {now - self.since_s:.1f} s on {cause.value}: {why}"
+        if held > g.hand_back_after_s:
+            self.reason = f"{react.value} for {held:.1f} s on {cause.value}: {why}"
             return GuardDecision(GuardAction.HAND_BACK, cause, self.reason, event)
         action = GuardAction.CLIMB if react is GuardReaction.CLIMB else GuardAction.HOLD
-        return GuardDecision(action, cause, why, event)
+        return GuardDecision(action, cause, why, event, brake, held)

@@ -10,7 +10,9 @@ import pytest
 
 from companion.config import GuardReaction, GuardSection
 from companion.control.guard import Guard, GuardAction, GuardCause, GuardInputs, guard_check
-from companion.control.setpoint import AttitudeSetpoint
+from companion.control.hold import BRAKE_DECEL_M_S2, BRAKE_SETTLE_S, braking_setpoint, braking_time_s
+from companion.control.setpoint import AttitudeSetpoint, ThrustModel, setpoint_to_thrust_vector
+from companion.geometry import E3, GRAVITY_M_S2
 
 LEVEL = AttitudeSetpoint(np.array([1.0, 0.0, 0.0, 0.0]), 0.4, False, False)
 HEALTHY = GuardInputs(
@@ -89,3 +91,50 @@ def test_that_a_core_not_yet_stepped_at_engagement_holds_without_an_episode() ->
     guard = Guard(GuardSection())
     d = guard.decide(replace(HEALTHY, setpoint=None, engaged_for_s=0.1))
     assert d.action is GuardAction.HOLD and d.event is None and guard.since_s is None
+
+
+def test_that_a_hold_brakes_the_velocity_it_began_with_then_levels() -> None:
+    guard = Guard(GuardSection())
+    moving = replace(HEALTHY, **FAULTS[GuardCause.STALE_CAMERA], v_ned_m_s=(0.4, -0.3, 0.0))
+    first = guard.decide(moving)
+    assert first.action is GuardAction.HOLD and first.brake_v_ned_m_s == (0.4, -0.3, 0.0)
+    # later periods brake what the hold began with, whatever the estimate says now
+    later = guard.decide(replace(moving, now_s=10.2, v_ned_m_s=(9.0, 9.0, 9.0)))
+    assert later.brake_v_ned_m_s == (0.4, -0.3, 0.0) and later.held_for_s == pytest.approx(0.2)
+
+
+def test_that_an_untrusted_estimate_is_not_braked() -> None:
+    d = Guard(GuardSection()).decide(replace(HEALTHY, estimate_finite=False, v_ned_m_s=(0.5, 0.0, 0.0)))
+    assert d.action is GuardAction.HAND_BACK and d.brake_v_ned_m_s is None
+
+
+def test_that_a_hand_back_comes_after_the_brake_and_a_level_moment() -> None:
+    cfg = GuardSection(link_loss=GuardReaction.HAND_BACK)
+    guard = Guard(cfg)
+    lost = replace(HEALTHY, **FAULTS[GuardCause.LINK_LOSS], v_ned_m_s=(0.5, 0.0, 0.0))
+    brake_s = braking_time_s((0.5, 0.0, 0.0))  # 0.25 s at 2 m/s²
+    for t in (0.0, brake_s - 0.01, brake_s + BRAKE_SETTLE_S - 0.01):
+        d = guard.decide(replace(lost, now_s=10.0 + t))
+        assert d.action is GuardAction.HOLD and "braking before the hand-back" in d.reason
+    d = guard.decide(replace(lost, now_s=10.0 + brake_s + BRAKE_SETTLE_S + 0.01))
+    assert d.action is GuardAction.HAND_BACK
+    # at rest nothing is braked: the hand-back is at once
+    assert Guard(cfg).decide(replace(lost, v_ned_m_s=(0.0, 0.0, 0.3))).action is GuardAction.HAND_BACK
+
+
+@pytest.mark.parametrize("v", [(0.5, 0.0, 0.0), (-0.2, 0.7, 0.1), (0.05, -0.05, 0.0)])
+def test_that_the_braking_setpoint_decelerates_against_the_velocity_for_the_time_it_takes(
+    v: tuple[float, float, float],
+) -> None:
+    model = ThrustModel(mass_kg=1.5, hover_throttle=0.4)
+    speed = math.hypot(v[0], v[1])
+    sp = braking_setpoint(model, 0.3, v, 0.0)
+    assert sp is not None
+    a_ned = GRAVITY_M_S2 * E3 - setpoint_to_thrust_vector(sp, model) / model.mass_kg
+    a_h = a_ned[:2]
+    # against the velocity, at the braking deceleration, and no vertical acceleration
+    assert float(a_h @ np.array(v[:2])) / speed == pytest.approx(-BRAKE_DECEL_M_S2, rel=0.02)
+    assert abs(float(a_h[0] * v[1] - a_h[1] * v[0])) / speed < 0.02
+    assert abs(float(a_ned[2])) < 0.05
+    assert braking_setpoint(model, 0.3, v, speed / BRAKE_DECEL_M_S2 + 1e-6) is None
+    assert braking_setpoint(model, 0.3, None, 0.0) is None
