@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -99,20 +100,36 @@ def _address(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
+def _serve_faults(args: argparse.Namespace) -> list[Any]:
+    """The faults added on the command line (``--faults`` file first, then each ``--fault``)."""
+    from sitl.faults import load_faults, parse_fault
+
+    faults = load_faults(args.faults) if args.faults else []
+    return faults + [parse_fault(text) for text in args.fault]
+
+
+def _fault_line(fault: Any) -> str:
+    """One fault as the start-up lines list it: kind and window on serve's clock."""
+    end = "permanent" if fault.duration_s is None else f"{fault.start_s + fault.duration_s:g} s"
+    return f"{fault.kind} {fault.start_s:g} s → {end}"
+
+
 def _serve(args: argparse.Namespace) -> int:
     import asyncio
     import signal
 
     from companion.io.frame_stream import FrameStreamServer
     from companion.io.signing import load_signing_key
+    from sitl.faults import SpoofHeartbeat
     from sitl.scenario import load_scenario
     from sitl.serve import RealTimeSitl, open_endpoint
 
+    extra = _serve_faults(args)  # a bad spec fails before the scenario loads and the kernels warm up
     scenario = load_scenario(_resolve(args.scenario))
     with open_endpoint(scenario, args.companion, args.bind) as endpoint:
         frames = FrameStreamServer("127.0.0.1", args.frames_port) if args.frames_port is not None else None
         key = load_signing_key(Path(args.signing_key_file)) if args.signing_key_file else None
-        sitl = RealTimeSitl(scenario, endpoint, frames=frames, signing_key=key)
+        sitl = RealTimeSitl(scenario, endpoint, frames=frames, signing_key=key, extra_faults=extra)
         host, port = endpoint.local_address
         peer = endpoint.peer or ("?", 0)
         print(
@@ -120,6 +137,13 @@ def _serve(args: argparse.Namespace) -> int:
             f"sending to {peer[0]}:{peer[1]} until a peer speaks",
             flush=True,
         )
+        faults = [*scenario.faults, *extra]
+        if faults:
+            print("faults (t = 0 s now): " + "; ".join(_fault_line(f) for f in faults), flush=True)
+            if frames is None and any(f.kind in _CAMERA_KINDS for f in faults):
+                print("note: camera faults act on rendered frames only: add --frames-port", flush=True)
+            if key is None and any(isinstance(f, SpoofHeartbeat) and f.signing for f in faults):
+                print("note: a signing spoofer is only told apart with --signing-key-file", flush=True)
 
         async def main() -> None:
             if frames is not None:
@@ -137,7 +161,10 @@ def _serve(args: argparse.Namespace) -> int:
                 if frames is not None:
                     await frames.close()
 
-        asyncio.run(main())
+        try:
+            asyncio.run(main())
+        finally:
+            sitl.close()
         report = sitl.report()
     print(
         f"{report['duration_s']:.1f} s in real time, {'COLLIDED' if report['collided'] else 'no collision'}, "
@@ -147,6 +174,61 @@ def _serve(args: argparse.Namespace) -> int:
         Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
         print(f"report: {args.report}")
     return 1 if report["collided"] else 0
+
+
+_CAMERA_KINDS = frozenset(
+    {
+        "camera_dropout",
+        "frozen_frames",
+        "black_frames",
+        "saturated_frames",
+        "textureless_frames",
+        "textureless_patch",
+    }
+)
+
+
+def _yaml_flow(value: Any) -> str:
+    """A default as it is written in ``--fault``: null, true, 0.5, camera, [imu,baro]."""
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(_yaml_flow(v) for v in value) + "]"
+    if value is None or isinstance(value, bool):
+        return json.dumps(value)
+    return str(value)
+
+
+def _serve_epilog() -> str:
+    """The fault kinds and their parameters (defaults), for ``serve --help``."""
+    from sitl.faults import fault_kinds
+
+    lines = [
+        "faults: --fault KIND:key=value,... (values in YAML: null, [imu,uplink]); every kind takes",
+        "start_s and duration_s (null: permanent), in seconds of serve's clock: t = 0 when serve",
+        "announces its UDP port (t0_wall_s in the report, CLOCK_MONOTONIC). Kinds (defaults):",
+    ]
+    for kind, doc, params in fault_kinds():
+        wrapped = textwrap.wrap(doc.replace("``", ""), 76)
+        lines.append(f"  {kind:20s} {wrapped[0]}")
+        lines += [f"  {'':20s} {more}" for more in wrapped[1:]]
+        shown = {
+            k: v
+            for k, v in params.items()
+            if (k, v) not in (("start_s", 2.0), ("duration_s", 2.0))  # the common defaults
+        }
+        if shown:
+            text = ", ".join(f"{k}={_yaml_flow(v)}" for k, v in shown.items())
+            lines.append(f"  {'':20s}   {text}")
+    lines += [
+        "",
+        "Live: a dropped IMU sample leaves the autopilot repeating the last one (a companion drops it",
+        "as stale); packets are UDP datagrams, each round packed per channel; spoof_heartbeat sends",
+        "from a second socket; mode_change goes through the pilot's RC; wrong_hover_throttle divides",
+        "the vehicle's true hover throttle by factor (the companion keeps its configured one).",
+        "",
+        "example: companion-sitl serve exp-ramp-25 --frames-port 5600 \\",
+        "           --fault camera_dropout:start_s=20,duration_s=1 --fault packet_loss:rate=0.5,start_s=30",
+    ]
+    return "\n".join(lines)
 
 
 def _home(text: str) -> HomePosition:
@@ -353,7 +435,12 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--quiet", action="store_true", help="no progress line")
     fly.set_defaults(func=_fly)
     serve = sub.add_parser(
-        "serve", help="run a scenario in real time with an emulated autopilot on MAVLink/UDP"
+        "serve",
+        help="run a scenario in real time with an emulated autopilot on MAVLink/UDP",
+        description="Run a scenario in real time: an emulated autopilot on MAVLink/UDP, the cameras on\n"
+        "a TCP frame stream, the scenario's faults (and any added here) on serve's own clock.",
+        epilog=_serve_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     serve.add_argument("scenario", help="a scenario YAML file, or the name of one in configs/scenarios/")
     serve.add_argument(
@@ -383,7 +470,21 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PATH",
         help="MAVLink 2 signing: sign every frame, drop unsigned ones (the companion's key file format)",
     )
-    serve.add_argument("--report", metavar="OUT.json", help="write the run's report here")
+    serve.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND:KEY=VALUE,...",
+        help="add a fault to the scenario's (repeatable), e.g. camera_dropout:start_s=20,duration_s=1",
+    )
+    serve.add_argument(
+        "--faults",
+        metavar="FILE.yaml",
+        help="add the faults listed in this YAML file (a list, as a scenario's faults:)",
+    )
+    serve.add_argument(
+        "--report", metavar="OUT.json", help="write the run's report here (with each fault and what it did)"
+    )
     serve.add_argument("--quiet", action="store_true", help="no status line each second")
     serve.set_defaults(func=_serve)
     cams = sub.add_parser(

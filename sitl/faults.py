@@ -21,22 +21,32 @@ lockstep runner (``sitl.lockstep``) and a real-time shell apply the very same fa
   gust added to the mean wind).
 
 Every spec is strict (unknown fields refused); a bad one in a scenario file gives one
-``ConfigError`` naming the file and the field (``sitl.scenario``).
+``ConfigError`` naming the file and the field (``sitl.scenario``), and so does one on the command
+line (``parse_fault``: ``KIND:key=value,...``) or in a list file (``load_faults``).
+
+A real-time shell (``sitl.serve``) holds a ``LiveFaults``: the same ``FaultSet`` on the shell's
+clock, the autopilot's frames sorted into channels by message id (``channel_of``) so that each UDP
+datagram is one packet, delays held in a ``DelayLine``, and what each fault did counted for the report.
 """
 
 from __future__ import annotations
 
 import enum
+import heapq
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import replace
-from typing import Annotated, Any, Generic, Literal, TypeVar
+from pathlib import Path
+from typing import Annotated, Any, Generic, Literal, TypeVar, get_args
 
 import numpy as np
+import yaml
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from companion.config import field_path, read_yaml
+from companion.errors import ConfigError
 from companion.measurements import BaroSample, Frame, ImuSample
 
 # the ISA's pressure gradient at sea level: a baro step of h metres up is this many pascals down
@@ -544,3 +554,325 @@ class HeartbeatSpoofer:
             self.sent += 1
             self._next_s += 1.0 / self.fault.rate_hz
         return out
+
+
+# --------------------------------------------------------------------------- real time
+
+Fault = _Fault  # the base of every spec (``FaultSpec`` is their tagged union)
+FAULT_MODELS: dict[str, type[_Fault]] = {  # in the order of ``FaultSpec``: camera, sensors, link, rest
+    str(m.model_fields["kind"].default): m for m in get_args(get_args(FaultSpec)[0])
+}
+_FAULT_LIST: TypeAdapter[list[FaultSpec]] = TypeAdapter(list[FaultSpec])
+
+
+def faults_from_list(data: Any, source: str) -> list[Fault]:
+    """``data``, a list of mappings as in a scenario's ``faults:``, validated; errors name the field."""
+    if not isinstance(data, list):
+        raise ConfigError(source, "", f"expected a list of faults, got {type(data).__name__}")
+    for i, item in enumerate(data):
+        kind = item.get("kind") if isinstance(item, dict) else None
+        if isinstance(kind, str) and kind not in FAULT_MODELS:
+            raise ConfigError(
+                source, f"[{i}].kind", f"unknown fault kind {kind!r} (kinds: {', '.join(FAULT_MODELS)})"
+            )
+    try:
+        return list(_FAULT_LIST.validate_python(data))
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        loc = tuple(first["loc"])
+        if len(loc) > 1 and isinstance(loc[1], str) and loc[1] in FAULT_KINDS:
+            loc = loc[:1] + loc[2:]  # the union's tag: [0].rate, not [0].packet_loss.rate
+        raise ConfigError(source, field_path(loc), first["msg"]) from None
+
+
+def _split_top_level(text: str) -> list[str]:
+    """``text`` split at the commas outside brackets (``peak_ned_m_s=[3,0,0]`` stays whole)."""
+    parts, depth, start = [], 0, 0
+    for i, c in enumerate(text):
+        depth += (c in "[(") - (c in "])")
+        if c == "," and depth == 0:
+            parts.append(text[start:i])
+            start = i + 1
+    parts.append(text[start:])
+    return [p.strip() for p in parts if p.strip()]
+
+
+def parse_fault(text: str) -> Fault:
+    """``KIND:key=value,...`` (values in YAML: ``null``, ``[imu,baro]``) as a validated fault."""
+    source = f"--fault {text}"
+    kind, _, rest = text.partition(":")
+    spec: dict[str, Any] = {"kind": kind.strip()}
+    for part in _split_top_level(rest):
+        key, eq, value = part.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(source, "", f"expected key=value, got {part!r}")
+        try:
+            spec[key.strip()] = yaml.safe_load(value) if value.strip() else None
+        except yaml.YAMLError:
+            raise ConfigError(source, key.strip(), f"cannot read the value {value!r}") from None
+    try:
+        (fault,) = faults_from_list([spec], source)
+    except ConfigError as exc:
+        raise ConfigError(source, exc.field.removeprefix("[0]").lstrip("."), exc.problem) from None
+    return fault
+
+
+def load_faults(path: str | Path) -> list[Fault]:
+    """The faults listed in a YAML file (a list of mappings, as a scenario's ``faults:``)."""
+    return faults_from_list(read_yaml(path, "fault list"), str(path))
+
+
+def _plain(value: Any) -> Any:
+    """A default as a user writes it (enum members as their values)."""
+    if isinstance(value, tuple):
+        return [_plain(v) for v in value]
+    return value.value if isinstance(value, enum.Enum) else value
+
+
+def fault_kinds() -> list[tuple[str, str, dict[str, Any]]]:
+    """Each kind: its one-line description and its parameters with their defaults."""
+    out = []
+    for kind, model in FAULT_MODELS.items():
+        doc = (model.__doc__ or "").strip().splitlines()[0]
+        params = {name: _plain(f.default) for name, f in model.model_fields.items() if name != "kind"}
+        out.append((kind, doc, params))
+    return out
+
+
+# MAVLink message ids of the autopilot's sample streams (the rest travel as ``Channel.DOWNLINK``)
+_IMU_MSG_IDS = frozenset(
+    {mav2.MAVLINK_MSG_ID_HIGHRES_IMU, mav2.MAVLINK_MSG_ID_RAW_IMU, mav2.MAVLINK_MSG_ID_SCALED_IMU}
+)
+_BARO_MSG_IDS = frozenset({mav2.MAVLINK_MSG_ID_SCALED_PRESSURE})
+
+
+def channel_of(frame: bytes) -> Channel:
+    """The channel one of the autopilot's MAVLink frames travels on, by its message id."""
+    if len(frame) >= 10 and frame[0] == 0xFD:  # MAVLink 2: 24-bit id at bytes 7..9
+        msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
+    elif len(frame) >= 6 and frame[0] == 0xFE:
+        msg_id = frame[5]
+    else:
+        return Channel.DOWNLINK
+    if msg_id in _IMU_MSG_IDS:
+        return Channel.IMU
+    return Channel.BARO if msg_id in _BARO_MSG_IDS else Channel.DOWNLINK
+
+
+class DelayLine(Generic[_T]):
+    """Items held until their delivery time, released in delivery order (ties: in push order)."""
+
+    def __init__(self) -> None:
+        self._heap: list[tuple[float, int, _T]] = []
+        self._pushed = 0
+
+    def push(self, item: _T, t_delivery_s: float) -> None:
+        """Hold ``item`` until ``t_delivery_s``."""
+        heapq.heappush(self._heap, (t_delivery_s, self._pushed, item))
+        self._pushed += 1
+
+    def due(self, t_s: float) -> list[_T]:
+        """The items whose delivery time is ``t_s`` or earlier."""
+        out = []
+        while self._heap and self._heap[0][0] <= t_s + 1e-9:
+            out.append(heapq.heappop(self._heap)[2])
+        return out
+
+    def __len__(self) -> int:
+        return len(self._heap)
+
+
+_DELAYED = {
+    Sensor.CAMERA: "frames_delayed",
+    Sensor.IMU: "imu_samples_delayed",
+    Sensor.BARO: "baro_samples_delayed",
+}
+
+
+class LiveFaults:
+    """A flight's faults for a real-time shell: ``FaultSet`` on its clock, and what each fault did.
+
+    The counts (frames dropped, samples changed, datagrams lost, ...) are for the report. Every
+    MAVLink datagram is a packet of ``PacketFaults``: the autopilot's frames of one round are
+    grouped by channel (``channel_of``) and packed per channel, so that a loss on ``imu`` loses IMU
+    datagrams only. What a datagram suffers is counted against the first active fault of its kind.
+    """
+
+    def __init__(self, faults: Iterable[Fault], seed: int, sources: Sequence[str] | None = None) -> None:
+        self.faults = list(faults)
+        self.sources = list(sources) if sources is not None else ["scenario"] * len(self.faults)
+        if len(self.sources) != len(self.faults):
+            raise ValueError("one source per fault")
+        self.set = FaultSet(self.faults, seed)
+        self.effects: list[dict[str, Any]] = [{} for _ in self.faults]
+        self._index = {id(f): i for i, f in enumerate(self.faults)}
+        self.on_link = any(isinstance(f, _PacketFault | LinkLoss) for f in self.faults)
+        self._pending_modes = [f for f in self.faults if isinstance(f, ModeChange)]
+
+    def note(self, fault: Fault, what: str, n: int = 1, channel: Channel | None = None) -> None:
+        """Count ``n`` of ``what`` against ``fault`` (per channel when given)."""
+        effect = self.effects[self._index[id(fault)]]
+        if channel is None:
+            effect[what] = effect.get(what, 0) + n
+        else:
+            by_channel = effect.setdefault(what, {})
+            by_channel[channel.value] = by_channel.get(channel.value, 0) + n
+
+    def record(self, fault: Fault, what: str, value: Any) -> None:
+        """Set ``what`` of ``fault``'s effect to ``value`` (a measure rather than a count)."""
+        self.effects[self._index[id(fault)]][what] = value
+
+    def _first(self, kind: type[_Fault] | tuple[type[_Fault], ...], t_s: float, **match: Any) -> Fault | None:
+        """The first fault of ``kind`` active at ``t_s`` whose attributes match ``match``."""
+        for f in self.faults:
+            if isinstance(f, kind) and f.active(t_s) and all(getattr(f, k) == v for k, v in match.items()):
+                return f
+        return None
+
+    # ---------------------------------------------------------------- camera
+
+    def frame_dropped(self, camera_id: int, t_s: float) -> bool:
+        """Whether camera ``camera_id``'s frame due at ``t_s`` is lost (then it need not be rendered)."""
+        if not self.set.frames.dropped(camera_id, t_s):
+            return False
+        for f in self.set.frames.faults:
+            if isinstance(f, CameraDropout) and f.active(t_s) and f.camera in (None, camera_id):
+                self.note(f, "frames_dropped")
+                break
+        return True
+
+    def frame(self, frame: Frame, t_s: float) -> Frame | None:
+        """``frame``, rendered for ``t_s``, as the camera faults leave it (None: lost)."""
+        out = self.set.frames.apply(frame, t_s)
+        if out is None:
+            return None
+        for f in self.set.frames.faults:
+            if f.hits(frame, t_s):
+                self.note(f, "frames_frozen" if isinstance(f, FrozenFrames) else "frames_altered")
+        for j in self.set.frames.jumps:
+            if j.active(t_s):
+                self.note(j, "frames_restamped")
+        return out
+
+    def delay_s(self, sensor: Sensor, t_s: float) -> float:
+        """The extra delay of ``sensor``'s data produced at ``t_s`` (counted against the spikes)."""
+        extra = self.set.delay_s(sensor, t_s)
+        if extra > 0.0:
+            for f in self.faults:
+                if isinstance(f, LatencySpike) and sensor in f.sensors and f.active(t_s):
+                    self.note(f, _DELAYED[sensor])
+        return extra
+
+    # ---------------------------------------------------------------- IMU and barometer
+
+    def imu(self, sample: ImuSample, t_s: float) -> ImuSample | None:
+        """``sample``, produced at ``t_s``, as the IMU faults leave it (None: lost)."""
+        out = self.set.samples.imu(sample, t_s)
+        if out is None:
+            dropout = self._first(ImuDropout, t_s)
+            if dropout is not None:
+                self.note(dropout, "imu_samples_dropped")
+            return None
+        if out is not sample:
+            spikes = self._first(ImuSpikes, t_s)
+            if spikes is not None and not np.array_equal(out.gyro_frd_rad_s, sample.gyro_frd_rad_s):
+                self.note(spikes, "imu_samples_spiked")
+            jump = self._first(TimestampJump, t_s, sensor=Sensor.IMU)
+            if jump is not None:
+                self.note(jump, "imu_samples_restamped")
+        return out
+
+    def baro(self, sample: BaroSample, t_s: float) -> BaroSample:
+        """``sample``, produced at ``t_s``, as the barometer faults leave it."""
+        out = self.set.samples.baro(sample, t_s)
+        if out is not sample:
+            for f in self.faults:
+                if isinstance(f, BaroStep) and f.active(t_s):
+                    self.note(f, "baro_samples_stepped")
+                elif isinstance(f, TimestampJump) and f.sensor is Sensor.BARO and f.active(t_s):
+                    self.note(f, "baro_samples_restamped")
+        return out
+
+    # ---------------------------------------------------------------- MAVLink datagrams
+
+    def packet(self, channel: Channel, datagram: bytes, t_s: float) -> list[bytes]:
+        """The datagrams delivered at ``t_s`` on ``channel`` when ``datagram`` is sent then."""
+        pf = self.set.packets[channel]
+        lost0, duplicated0, reordered0 = pf.lost, pf.duplicated, pf.reordered
+        out: list[bytes] = pf.push(datagram, t_s)
+        lost, duplicated, reordered = pf.lost - lost0, pf.duplicated - duplicated0, pf.reordered - reordered0
+        for n, what, kind in (
+            (lost, "datagrams_lost", PacketLoss),
+            (duplicated, "datagrams_duplicated", PacketDuplication),
+            (reordered, "datagrams_reordered", PacketReorder),
+        ):
+            if not n:
+                continue
+            cause = self._first(LinkLoss, t_s) if kind is PacketLoss else None
+            if cause is None:
+                cause = next((f for f in pf.faults if isinstance(f, kind) and f.active(t_s)), None)
+            if cause is not None:
+                self.note(cause, what, n, channel)
+        return out
+
+    def downlink(
+        self, frames: Sequence[bytes], t_s: float, pack: Callable[[Sequence[bytes]], list[bytes]]
+    ) -> list[bytes]:
+        """The datagrams to send for the autopilot's ``frames`` of ``t_s``: packed per channel, faulted."""
+        if not self.on_link:
+            return pack(frames)
+        by_channel: dict[Channel, list[bytes]] = {}
+        for frame in frames:
+            by_channel.setdefault(channel_of(frame), []).append(frame)
+        out: list[bytes] = []
+        for channel, group in by_channel.items():
+            for datagram in pack(group):
+                out += self.packet(channel, datagram, t_s)
+        return out
+
+    def uplink(self, datagram: bytes, t_s: float) -> list[bytes]:
+        """The datagrams reaching the autopilot at ``t_s`` when ``datagram`` arrives then."""
+        return self.packet(Channel.UPLINK, datagram, t_s) if self.on_link else [datagram]
+
+    # ---------------------------------------------------------------- the pilot, the air
+
+    def due_mode_changes(self, t_s: float) -> list[ModeChange]:
+        """The pilot's mode changes due by ``t_s`` (each returned once)."""
+        due = [f for f in self._pending_modes if t_s + 1e-9 >= f.start_s]
+        self._pending_modes = [f for f in self._pending_modes if t_s + 1e-9 < f.start_s]
+        return due
+
+    def gust_ned_m_s(self, t_s: float) -> NDArray[np.float64]:
+        """The gusts' sum at ``t_s``; each gust's strongest so far is kept for the report."""
+        total = np.zeros(3)
+        for g in self.set.gusts:
+            w = g.wind_ned_m_s(t_s)
+            speed = float(np.linalg.norm(w))
+            effect = self.effects[self._index[id(g)]]
+            if speed > effect.get("max_gust_m_s", 0.0):
+                effect["max_gust_m_s"] = round(speed, 3)
+            total += w
+        return total
+
+    # ---------------------------------------------------------------- the report
+
+    def report(self, t0_wall_s: float | None = None) -> list[dict[str, Any]]:
+        """Each fault as declared, where it came from, its window and what it did."""
+        out = []
+        for f, source, effect in zip(self.faults, self.sources, self.effects, strict=True):
+            entry: dict[str, Any] = f.model_dump(mode="json")
+            end = None if math.isinf(f.end_s) else f.end_s
+            entry["source"] = source
+            entry["window_s"] = [f.start_s, end]
+            if t0_wall_s is not None:
+                entry["window_wall_s"] = [t0_wall_s + f.start_s, None if end is None else t0_wall_s + end]
+            entry["effect"] = dict(effect)
+            out.append(entry)
+        return out
+
+    def packet_totals(self) -> dict[str, dict[str, int]]:
+        """Per channel: datagrams lost, duplicated, reordered (as the lockstep report's ``packets``)."""
+        return {
+            ch.value: {"lost": pf.lost, "duplicated": pf.duplicated, "reordered": pf.reordered}
+            for ch, pf in self.set.packets.items()
+        }

@@ -9,26 +9,64 @@ sensors and streams go out. When rendered cameras are configured their frames ar
 the loopback frame stream (``companion.io.frame_stream``) stamped with their exposure instant on
 ``CLOCK_MONOTONIC``. With a signing key (``--signing-key-file``) the autopilot signs every frame
 and drops every frame not signed with that key, as ArduPilot does once a key is set.
+
+Faults (``sitl.faults``: the scenario's ``faults:`` and any added on the command line) act on
+serve's own clock: simulated time ``t``, 0 at the instant ``RealTimeSitl`` starts its clock (after
+the kernels' warm-up, just before serve prints where it listens; ``t0_wall_s`` in the report, on
+``CLOCK_MONOTONIC``), which physics keeps up with. A fault with ``start_s: 20`` therefore starts
+20 s after serve announced itself, whenever the companion connected. Where each acts:
+
+- camera faults on the frames rendered at ``t`` (a dropped frame is not rendered), their latency
+  spikes on the frames' delivery;
+- IMU and barometer faults on the samples the autopilot encodes into MAVLink (a dropped IMU sample
+  leaves the autopilot repeating the last one, stamp and all, which a companion drops as stale),
+  their latency spikes on when the autopilot gets them;
+- packet loss, duplication, reordering and link loss on the UDP datagrams: each round's frames are
+  packed per channel (IMU, baro, the rest) and each datagram is one packet of that channel; the
+  datagrams received are the uplink's packets;
+- a spoofed HEARTBEAT from a second UDP socket to the same peers (not through the link's faults);
+- the pilot's mode change through the autopilot's RC path (``pilot_set_mode``) at ``start_s``;
+- a wrong hover throttle on the vehicle: its true hover throttle is the scenario's divided by
+  ``factor``, so that a companion configured with the scenario's believes ``factor`` times the truth;
+- wind gusts added to the mean wind.
 """
 
 from __future__ import annotations
 
 import asyncio
-import heapq
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.io.frame_stream import FrameStreamServer, StreamFrame
-from companion.measurements import BaroSample, ImuSample
+from companion.measurements import BaroSample, Frame, ImuSample
 from sitl.ardupilot import ArduPilotCopter, CopterMode
 from sitl.camera_rig import CameraRig
-from sitl.lockstep import PHYSICS_RATE_HZ, build_plant, flight_controller_params, vehicle_params
-from sitl.mavlink_autopilot import MavlinkAutopilot
+from sitl.faults import (
+    DelayLine,
+    Fault,
+    HeartbeatSpoofer,
+    LiveFaults,
+    Sensor,
+    SpoofHeartbeat,
+    WrongHoverThrottle,
+)
+from sitl.interfaces import TruthState
+from sitl.lockstep import (
+    PHYSICS_RATE_HZ,
+    SIGNING_EPOCH_UNIX_S,
+    build_plant,
+    flight_controller_params,
+    hold_custom_mode,
+    hold_mode,
+    vehicle_params,
+)
+from sitl.mavlink_autopilot import AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID, MavlinkAutopilot
 from sitl.px4 import Px4Autopilot, Px4Mode
 from sitl.scenario import AutopilotFlavour, Scenario
 from sitl.sensors import Barometer, BaroParams, Imu, ImuParams
@@ -37,6 +75,7 @@ from sitl.vehicle import VehicleParams
 from sitl.world import World
 
 DEFAULT_COMPANION_PORT = {AutopilotFlavour.PX4: 14540, AutopilotFlavour.ARDUPILOT: 14550}
+FAULT_SEED_OFFSET = 11  # the lockstep's: the same scenario draws the same losses in both shells
 
 
 def make_autopilot(scenario: Scenario, boot_wall_s: float, rng: np.random.Generator) -> MavlinkAutopilot[Any]:
@@ -54,6 +93,7 @@ class ServeStats:
     steps: int = 0
     late_steps: int = 0  # steps that ran more than one physics period behind the wall clock
     frames_sent: int = 0
+    frames_dropped: int = 0  # by camera faults
     min_clearance_m: float = math.inf
     collided: bool = False
     events: list[dict[str, Any]] = field(default_factory=list)
@@ -84,6 +124,7 @@ class RealTimeSitl:
         clock: Callable[[], float] = time.monotonic,
         frames: FrameStreamServer | None = None,
         signing_key: bytes | None = None,
+        extra_faults: Sequence[Fault] = (),
     ) -> None:
         self.scenario = scenario
         self.endpoint = endpoint
@@ -98,10 +139,21 @@ class RealTimeSitl:
         self.autopilot = make_autopilot(scenario, self.t0_wall, rng)
         if signing_key is not None:  # as after SETUP_SIGNING: signs all, drops what is not signed
             self.autopilot.enable_signing(signing_key)
+        faults = [*scenario.faults, *extra_faults]
+        sources = ["scenario"] * len(scenario.faults) + ["command line"] * len(extra_faults)
+        self.faults = LiveFaults(faults, scenario.seed + FAULT_SEED_OFFSET, sources) if faults else None
         fcp = flight_controller_params(scenario)
         if isinstance(self.autopilot, ArduPilotCopter):
             fcp = replace(fcp, angle_boost=self.autopilot.angle_boost_enabled)
+        if self.faults is not None and self.faults.set.hover_throttle_factor() != 1.0:
+            # the companion's belief is its config's; the vehicle changes so that it is wrong by factor
+            true_hover = fcp.thrust_curve.true_hover_throttle / self.faults.set.hover_throttle_factor()
+            fcp = replace(fcp, thrust_curve=replace(fcp.thrust_curve, true_hover_throttle=true_hover))
+            for f in self.faults.faults:
+                if isinstance(f, WrongHoverThrottle):
+                    self.faults.record(f, "true_hover_throttle", round(true_hover, 4))
         self.vehicle, self.fc, self.wind = build_plant(scenario, vp, fcp, rng, self.dt)
+        self.mean_wind_ned_m_s = np.asarray(scenario.wind.mean_ned_m_s, dtype=np.float64)
         self.imu = Imu(ImuParams(), rng)
         self.baro = Barometer(BaroParams(), rng)
         self.radius = scenario.vehicle.radius_m
@@ -109,7 +161,37 @@ class RealTimeSitl:
         self._last_imu: ImuSample | None = None
         self._last_baro: BaroSample | None = None
         self.rig = CameraRig.for_scenario(scenario, self.world) if frames is not None else None
-        self._in_flight: list[tuple[float, int, StreamFrame]] = []  # (delivery wall time, order, frame)
+        self._in_flight: DelayLine[StreamFrame] = DelayLine()  # on the wall clock
+        self._samples: DelayLine[ImuSample | BaroSample] = DelayLine()  # on physics time
+        self.spoofers: list[HeartbeatSpoofer] = []
+        self.spoof_endpoint: UdpEndpoint | None = None
+        if self.faults is not None:
+            self._add_spoofers(endpoint.local_address[0])
+
+    def _add_spoofers(self, host: str) -> None:
+        """A second sender per spoofed HEARTBEAT, on one socket of its own."""
+        flavour = self.scenario.autopilot.flavour
+        autopilot_type = (
+            mav2.MAV_AUTOPILOT_PX4 if flavour is AutopilotFlavour.PX4 else mav2.MAV_AUTOPILOT_ARDUPILOTMEGA
+        )
+        # signing timestamps count from 2015 on the wall clock: a receiver refuses streams a minute old
+        start_us = round((time.time() - SIGNING_EPOCH_UNIX_S) * 1e6)
+        assert self.faults is not None
+        for f in self.faults.faults:
+            if isinstance(f, SpoofHeartbeat):
+                custom = hold_custom_mode(flavour, f.mode)
+                self.spoofers.append(
+                    HeartbeatSpoofer(
+                        f, AUTOPILOT_SYSTEM_ID, AUTOPILOT_COMPONENT_ID, custom, start_us, autopilot_type
+                    )
+                )
+        if self.spoofers:
+            self.spoof_endpoint = UdpEndpoint(local=(host, 0))
+
+    def close(self) -> None:
+        """Release the spoofer's socket (the endpoint is the caller's)."""
+        if self.spoof_endpoint is not None:
+            self.spoof_endpoint.close()
 
     def sim_time_s(self) -> float:
         """Simulated time: seconds since the run started, on the wall clock."""
@@ -121,28 +203,20 @@ class RealTimeSitl:
         truth = self.vehicle.truth()
         self.imu.push(truth)
         self.baro.push(truth)
-        imu = self.imu.ready(t)
-        baro = self.baro.ready(t)
-        # samples are stamped on physics time; the autopilot's clock is the wall clock
-        if imu:
-            self._last_imu = replace(imu[-1], t_s=self.t0_wall + imu[-1].t_s)
-        if baro:
-            self._last_baro = replace(baro[-1], t_s=self.t0_wall + baro[-1].t_s)
+        self._deliver_samples(t)
         # the autopilot's clock is the wall clock; physics time is offset by the run's start
         t_ap = self.t0_wall + t
         # the truth too (ATTITUDE, ATTITUDE_QUATERNION, SIMSTATE stamp time_boot_ms from it)
-        self.endpoint.pump(self.autopilot, t_ap, replace(truth, t_s=t_ap), self._last_imu, self._last_baro)
+        truth_ap = replace(truth, t_s=t_ap)
+        if self.faults is None:
+            self.endpoint.pump(self.autopilot, t_ap, truth_ap, self._last_imu, self._last_baro)
+        else:
+            self._faulty_round(t, t_ap, truth_ap)
         self.fc.command(self.autopilot.demand(t_ap), t)
         if self.rig is not None and t + 1e-9 >= self.rig.next_exposure_s():
-            for index, timing in self.rig.due(t):
-                rendered = self.rig.render(index, timing, truth.p_ned_m, truth.q_body_to_ned)
-                # stamped on CLOCK_MONOTONIC, the base every process on this machine shares
-                wire = StreamFrame(
-                    index, timing.seq, round((self.t0_wall + timing.t_stamp_s) * 1e9), rendered.frame.image
-                )
-                heapq.heappush(
-                    self._in_flight, (self.t0_wall + timing.t_delivery_s, timing.seq * 16 + index, wire)
-                )
+            self._render(t, truth)
+        if self.faults is not None and self.faults.set.gusts:
+            self.wind.set_mean(self.mean_wind_ned_m_s + self.faults.gust_ned_m_s(t))
         if self.stats.collided:
             return
         thrust, torque = self.fc.step(self.vehicle)
@@ -156,6 +230,69 @@ class RealTimeSitl:
         if clearance <= 0.0:
             self.stats.collided = True
             self.stats.events.append({"t_s": self.vehicle.t_s, "event": "collision"})
+
+    def _deliver_samples(self, t: float) -> None:
+        """The IMU and baro samples ready at ``t``, through their faults, to the autopilot when due."""
+        lf = self.faults
+        for s_imu in self.imu.ready(t):
+            faulted = s_imu if lf is None else lf.imu(s_imu, t)
+            if faulted is not None:
+                self._samples.push(faulted, t if lf is None else t + lf.delay_s(Sensor.IMU, t))
+        for s_baro in self.baro.ready(t):
+            self._samples.push(
+                s_baro if lf is None else lf.baro(s_baro, t),
+                t if lf is None else t + lf.delay_s(Sensor.BARO, t),
+            )
+        # samples are stamped on physics time; the autopilot's clock is the wall clock
+        for sample in self._samples.due(t):
+            stamped = replace(sample, t_s=self.t0_wall + sample.t_s)
+            if isinstance(stamped, ImuSample):
+                self._last_imu = stamped
+            else:
+                self._last_baro = stamped
+
+    def _faulty_round(self, t: float, t_ap: float, truth_ap: TruthState) -> None:
+        """The autopilot's MAVLink round through the link's faults, the pilot's and a spoofer's doings."""
+        lf = self.faults
+        assert lf is not None
+        for change in lf.due_mode_changes(t):
+            accepted = self.autopilot.pilot_set_mode(
+                hold_mode(self.scenario.autopilot.flavour, change.mode), t_ap
+            )
+            lf.record(change, "accepted", accepted)
+            self.stats.events.append({"t_s": t_ap, "event": "pilot_mode_change", "accepted": accepted})
+        for datagram in self.endpoint.receive():
+            for d in lf.uplink(datagram, t):
+                self.autopilot.receive(d, t_ap)
+        frames = self.autopilot.outgoing(t_ap, truth_ap, self._last_imu, self._last_baro)
+        self.endpoint.send_datagrams(lf.downlink(frames, t, self.endpoint.pack))
+        if self.spoof_endpoint is not None:
+            spoofed = [f for spoofer in self.spoofers for f in spoofer.frames(t)]
+            if spoofed:
+                self.spoof_endpoint.send(spoofed, to=self.endpoint.peers)
+
+    def _render(self, t: float, truth: TruthState) -> None:
+        """The frames exposed by ``t``, through the camera faults, on their way to the stream."""
+        assert self.rig is not None
+        lf = self.faults
+        for index, timing in self.rig.due(t):
+            if lf is not None and lf.frame_dropped(index, t):
+                self.stats.frames_dropped += 1
+                continue
+            rendered = self.rig.render(index, timing, truth.p_ned_m, truth.q_body_to_ned).frame
+            frame: Frame | None = rendered
+            delay = 0.0
+            if lf is not None:
+                frame = lf.frame(rendered, t)
+                delay = lf.delay_s(Sensor.CAMERA, t)
+            if frame is None:
+                self.stats.frames_dropped += 1
+                continue
+            # stamped on CLOCK_MONOTONIC, the base every process on this machine shares
+            wire = StreamFrame(
+                index, timing.seq, round((self.t0_wall + frame.t_exposure_s) * 1e9), frame.image
+            )
+            self._in_flight.push(wire, self.t0_wall + timing.t_delivery_s + delay)
 
     async def run(
         self, duration_s: float | None, stop: asyncio.Event, status: Callable[[str], None] | None = None
@@ -172,10 +309,10 @@ class RealTimeSitl:
                 behind += 1
             if behind > 1:
                 self.stats.late_steps += behind - 1
-            wall = self.clock()
-            while self.frames is not None and self._in_flight and self._in_flight[0][0] <= wall:
-                self.frames.publish(heapq.heappop(self._in_flight)[2])
-                self.stats.frames_sent += 1
+            if self.frames is not None:
+                for wire in self._in_flight.due(self.clock()):
+                    self.frames.publish(wire)
+                    self.stats.frames_sent += 1
             if status is not None and now >= next_status:
                 next_status += 1.0
                 v = self.vehicle
@@ -191,7 +328,7 @@ class RealTimeSitl:
     def report(self) -> dict[str, Any]:
         """The run's report (a subset of the lockstep report's fields, plus the autopilot's events)."""
         v = self.vehicle
-        return {
+        out: dict[str, Any] = {
             "scenario": self.scenario.name,
             "flavour": self.scenario.autopilot.flavour.value,
             "duration_s": v.t_s,
@@ -201,16 +338,28 @@ class RealTimeSitl:
             "final_clearance_m": self.world.clearance((v.pn, v.pe, v.pd)),
             "late_steps": self.stats.late_steps,
             "frames_sent": self.stats.frames_sent,
+            "frames_dropped": self.stats.frames_dropped,
             "steps": self.stats.steps,
             "link": {
                 "sent_to": list(self.endpoint.peer) if self.endpoint.peer else None,
                 "signing": self.autopilot.signing,
                 "frames_bad_signature": self.autopilot.stats.frames_bad_signature,
             },
+            "faults": [] if self.faults is None else self._fault_report(),
             "events": self.stats.events + [e.as_dict() for e in self.autopilot.events],
             "trajectory": self.stats.trajectory,
             "t0_wall_s": self.t0_wall,  # the wall-clock instant of t = 0: events' t_s minus it is sim time
         }
+        if self.faults is not None:
+            out["packets"] = self.faults.packet_totals()
+        return out
+
+    def _fault_report(self) -> list[dict[str, Any]]:
+        """The faults with their windows (sim time, and on the wall clock) and what each did."""
+        assert self.faults is not None
+        for spoofer in self.spoofers:
+            self.faults.record(spoofer.fault, "heartbeats_sent", spoofer.sent)
+        return self.faults.report(self.t0_wall)
 
 
 def open_endpoint(scenario: Scenario, companion: Address | None, bind: Address) -> UdpEndpoint:

@@ -4,7 +4,9 @@ It binds one local address and sends to a fixed remote if given (as PX4 SITL alw
 14540 and ArduPilot's ``--out`` does) and to every peer that has spoken to it, up to ``MAX_PEERS``
 most recent (a daemon, MAVSDK and a camera renderer, say: real SITLs have several outputs). It packs
 outgoing frames into datagrams of at most ``max_datagram_bytes`` and never blocks or raises on a
-dead peer: send errors are counted. ``pump`` moves one round of bytes between a socket and an autopilot.
+dead peer: send errors are counted. ``pump`` moves one round of bytes between a socket and an autopilot;
+a shell that changes the datagrams on the way (``companion-sitl serve`` with faults) uses ``receive``,
+``pack`` and ``send_datagrams`` instead, and a second endpoint can send to the first one's ``peers``.
 """
 
 from __future__ import annotations
@@ -103,25 +105,32 @@ class UdpEndpoint:
         self._peers.append(addr)
         del self._peers[:-MAX_PEERS]
 
-    def send(self, frames: Iterable[bytes]) -> int:
-        """Send ``frames`` to every peer, packed into datagrams; the number of datagrams sent."""
-        if not self.peers:
-            return 0
-        sent = 0
+    def pack(self, frames: Iterable[bytes]) -> list[bytes]:
+        """``frames`` packed in order into datagrams of at most ``max_datagram_bytes`` (longer: alone)."""
+        out: list[bytes] = []
         chunk = bytearray()
         for frame in frames:
             if chunk and len(chunk) + len(frame) > self._max_datagram_bytes:
-                sent += self._send_datagram(bytes(chunk))
+                out.append(bytes(chunk))
                 chunk.clear()
             chunk += frame
         if chunk:
-            sent += self._send_datagram(bytes(chunk))
-        return sent
+            out.append(bytes(chunk))
+        return out
 
-    def _send_datagram(self, data: bytes) -> int:
-        """One sendto to each peer; the number that went (a failure is counted, never raised)."""
+    def send(self, frames: Iterable[bytes], to: Iterable[Address] | None = None) -> int:
+        """Send ``frames``, packed, to every peer (or to ``to``); the number of datagrams sent."""
+        return self.send_datagrams(self.pack(frames), to)
+
+    def send_datagrams(self, datagrams: Iterable[bytes], to: Iterable[Address] | None = None) -> int:
+        """Send each of ``datagrams`` as it is to every peer (or to ``to``); the number that went."""
+        peers = self.peers if to is None else tuple(to)
+        return sum(self._send_datagram(d, peers) for d in datagrams) if peers else 0
+
+    def _send_datagram(self, data: bytes, peers: tuple[Address, ...]) -> int:
+        """One sendto to each of ``peers``; the number that went (a failure is counted, never raised)."""
         sent = 0
-        for peer in self.peers:
+        for peer in peers:
             try:
                 self._sock.sendto(data, peer)
             except OSError:  # no listener yet, buffer full: UDP drops, and so do we
