@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out
 
-.PHONY: help setup vehicle test lint typecheck unit systemd-tools demo bench scenarios fault-matrix campaign fuzz clean
+.PHONY: help setup vehicle test lint typecheck unit systemd-tools demo bench scenarios fault-matrix soak campaign fuzz clean
 
 help:
 	@echo "make demo   - fly a scenario and write its report, log and plot under $(OUT)/"
@@ -15,6 +15,7 @@ help:
 	@echo "make bench  - run the performance benchmarks (writes bench-results.json)"
 	@echo "make scenarios - fly every shipped scenario (oracle, baseline, rendered), write $(OUT)/scenarios.md and reports"
 	@echo "make fault-matrix - every fault on three scenarios, both flavours: $(OUT)/fault-matrix.md and .json"
+	@echo "make soak   - a one-hour lockstep flight with faults every 1-2 min: memory, timing, log ($(OUT)/soak.json, .mcap; ~10 min)"
 	@echo "make campaign - the gain search of configs/tune/ramp-gains.yaml (400 SITL flights), ranked under $(OUT)/tune/"
 
 $(STAMP): pyproject.toml
@@ -65,6 +66,9 @@ fuzz: $(STAMP)
 
 fault-matrix: $(STAMP)
 	$(BIN)/companion-sitl fault-matrix --jobs 2 --table $(OUT)/fault-matrix.md --report $(OUT)/fault-matrix.json
+
+soak: $(STAMP)
+	$(BIN)/companion-sitl soak exp-flat-floor --duration 3600 --report $(OUT)/soak.json --log $(OUT)/soak.mcap
 
 campaign: $(STAMP)
 	$(BIN)/companion tune gains configs/tune/ramp-gains.yaml --out $(OUT)/tune/ramp-gains

@@ -397,6 +397,42 @@ def _fault_matrix(args: argparse.Namespace) -> int:
     return 0 if all(r["ok"] for r in results) else 1
 
 
+def _soak(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from sitl.scenario import AutopilotFlavour, load_scenario
+    from sitl.soak import run_soak, summary_lines
+
+    scenario = load_scenario(_resolve(args.scenario))
+    flavour = AutopilotFlavour(args.flavour) if args.flavour else None
+    every = (float(args.fault_every[0]), float(args.fault_every[1]))
+
+    def progress(line: str) -> None:
+        if not args.quiet:
+            print(f"soak: {line}", file=sys.stderr, flush=True)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        log = args.log or str(Path(tmp) / "soak.mcap")
+        try:
+            report = run_soak(
+                scenario, args.duration, log, args.seed, every, flavour=flavour, progress=progress
+            )
+        except ValueError as exc:
+            raise CompanionError(str(exc)) from None
+        if not args.log:
+            report["log"]["path"] = None  # checked, then removed with its temporary directory
+    for line in summary_lines(report):
+        print(line)
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
+        print(f"report: {args.report}")
+    missed = [k for k, v in report["targets"].items() if v is False]
+    if missed:
+        print(f"targets missed: {', '.join(missed)}", file=sys.stderr)
+    return 0 if report["ok"] else 1
+
+
 def _list(_args: argparse.Namespace) -> int:
     from sitl.scenario import load_scenario
 
@@ -546,6 +582,32 @@ def build_parser() -> argparse.ArgumentParser:
     matrix.add_argument("--scenarios", nargs="+", metavar="NAME", help="only these shipped scenarios")
     matrix.add_argument("--quiet", action="store_true", help="no progress lines")
     matrix.set_defaults(func=_fault_matrix)
+    soak = sub.add_parser(
+        "soak",
+        help="a long lockstep flight of the guarded pipeline with faults sprinkled in: memory, timing, log",
+    )
+    soak.add_argument(
+        "scenario", nargs="?", default="exp-flat-floor", help="a flat-floor scenario (default exp-flat-floor)"
+    )
+    soak.add_argument("--duration", type=float, default=3600.0, metavar="S", help="simulated seconds (3600)")
+    soak.add_argument("--report", metavar="OUT.json", help="write the JSON report here")
+    soak.add_argument(
+        "--log", metavar="OUT.mcap", help="keep the flight's MCAP log here (default: checked, removed)"
+    )
+    soak.add_argument("--seed", type=int, metavar="N", help="the faults' seed (default: the scenario's)")
+    soak.add_argument(
+        "--flavour", choices=["px4", "ardupilot"], help="the autopilot (default: the scenario's)"
+    )
+    soak.add_argument(
+        "--fault-every",
+        nargs=2,
+        type=float,
+        default=(60.0, 120.0),
+        metavar=("MIN", "MAX"),
+        help="a fault starts every MIN to MAX simulated seconds (default 60 120)",
+    )
+    soak.add_argument("--quiet", action="store_true", help="no progress line each simulated minute")
+    soak.set_defaults(func=_soak)
     lst = sub.add_parser("list", help="list the shipped scenarios")
     lst.set_defaults(func=_list)
     return parser

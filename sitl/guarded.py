@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mav2
@@ -40,7 +41,7 @@ from companion.control.guard import (
 )
 from companion.control.hold import braking_setpoint, climb_setpoint, level_setpoint
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
-from companion.pipeline import GuardState
+from companion.pipeline import GuardState, Telemetry
 from sitl.faults import SITL_SIGNING_KEY, SpoofHeartbeat
 from sitl.lockstep import ControllerOutput, FlightResult, Observation, fly
 from sitl.mavlink_autopilot import AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID
@@ -331,21 +332,64 @@ class GuardedController:
         }
 
 
+@dataclass(frozen=True)
+class GuardedUpdate:
+    """One update of a ``GuardedController`` as an observer sees it (``fly_guarded``'s ``on_update``)."""
+
+    obs: Observation
+    output: ControllerOutput
+    action: GuardAction | None  # None: the guard did not decide (at rest, waiting to engage, ended)
+    cause: GuardCause | None
+    engaged: bool
+    telemetry: Telemetry | None  # the core's, this update
+    events: tuple[dict[str, Any], ...]  # the controller's events of this update
+
+
+UpdateObserver = Callable[[GuardedUpdate], None]
+
+
+class _Observed:
+    """A ``GuardedController`` whose every update is also handed to ``on_update`` (a soak's recorder)."""
+
+    def __init__(self, inner: GuardedController, on_update: UpdateObserver) -> None:
+        self.inner = inner
+        self.on_update = on_update
+
+    def update(self, obs: Observation) -> ControllerOutput:
+        """The inner update, then the observer."""
+        c = self.inner
+        n_timeline, n_events = len(c.timeline), len(c.events)
+        out = c.update(obs)
+        _, action, cause, _ = c.timeline[-1] if len(c.timeline) > n_timeline else (0.0, None, None, None)
+        events = tuple(c.events[n_events:])
+        self.on_update(GuardedUpdate(obs, out, action, cause, c.engaged, c.core.last_telemetry, events))
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """The inner controller's."""
+        return self.inner.summary()
+
+
 def _guarded(
-    heartbeats: HeartbeatMonitor, guard: GuardSection | None
-) -> Callable[[Scenario, World, ThrustModel], GuardedController]:
-    def make(scenario: Scenario, world: World, thrust_model: ThrustModel) -> GuardedController:
-        return GuardedController(scenario, world, thrust_model, heartbeats, guard)
+    heartbeats: HeartbeatMonitor, guard: GuardSection | None, on_update: UpdateObserver | None = None
+) -> Callable[[Scenario, World, ThrustModel], GuardedController | _Observed]:
+    def make(scenario: Scenario, world: World, thrust_model: ThrustModel) -> GuardedController | _Observed:
+        controller = GuardedController(scenario, world, thrust_model, heartbeats, guard)
+        return controller if on_update is None else _Observed(controller, on_update)
 
     return make
 
 
 def _fly(
-    scenario: Scenario, heartbeats: HeartbeatMonitor, guard: GuardSection | None, pre_roll_s: float
+    scenario: Scenario,
+    heartbeats: HeartbeatMonitor,
+    guard: GuardSection | None,
+    pre_roll_s: float,
+    on_update: UpdateObserver | None = None,
 ) -> FlightResult:
     return fly(
         scenario,
-        _guarded(heartbeats, guard),
+        _guarded(heartbeats, guard, on_update),
         measurement="rendered",
         controller_name="guarded_pipeline",
         render=True,
@@ -355,7 +399,9 @@ def _fly(
     )
 
 
-async def _fly_on_link(scenario: Scenario, guard: GuardSection | None, pre_roll_s: float) -> FlightResult:
+async def _fly_on_link(
+    scenario: Scenario, guard: GuardSection | None, pre_roll_s: float, on_update: UpdateObserver | None
+) -> FlightResult:
     from companion.io.mavlink_link import MavlinkLink
 
     signing = any(isinstance(f, SpoofHeartbeat) and f.signing for f in scenario.faults)
@@ -367,13 +413,19 @@ async def _fly_on_link(scenario: Scenario, guard: GuardSection | None, pre_roll_
         clock=lambda: clock[0],
     ) as link:
         # the flight runs without yielding: the link's own tasks stay idle, only ``feed`` is used
-        return _fly(scenario, LinkHeartbeats(link, clock), guard, pre_roll_s)
+        return _fly(scenario, LinkHeartbeats(link, clock), guard, pre_roll_s, on_update)
 
 
 def fly_guarded(
-    scenario: Scenario, guard: GuardSection | None = None, pre_roll_s: float = PRE_ROLL_S
+    scenario: Scenario,
+    guard: GuardSection | None = None,
+    pre_roll_s: float = PRE_ROLL_S,
+    on_update: UpdateObserver | None = None,
 ) -> FlightResult:
-    """``scenario`` flown by the guarded pipeline through the emulated autopilot, with its faults."""
+    """``scenario`` flown by the guarded pipeline through the emulated autopilot, with its faults.
+
+    ``on_update`` is called after every controller update (pre-roll included) with what it decided.
+    """
     if scenario.autopilot.flavour is AutopilotFlavour.ARDUPILOT:
-        return asyncio.run(_fly_on_link(scenario, guard, pre_roll_s))
-    return _fly(scenario, DecodedHeartbeats(), guard, pre_roll_s)
+        return asyncio.run(_fly_on_link(scenario, guard, pre_roll_s, on_update))
+    return _fly(scenario, DecodedHeartbeats(), guard, pre_roll_s, on_update)

@@ -257,18 +257,116 @@ class OracleController:
         return ControllerOutput(out.setpoint, out.pseudo_distance_m, axis_hits=(facets, ranges))
 
 
-@dataclass
 class FlightLog:
-    """Samples at the controller's rate, for the report and the plots."""
+    """Samples at the controller's rate, for the report and the plots.
 
-    t_s: list[float] = field(default_factory=list)
-    p_ned_m: list[NDArray[np.float64]] = field(default_factory=list)
-    v_ned_m_s: list[NDArray[np.float64]] = field(default_factory=list)
-    d_m: list[float] = field(default_factory=list)
-    true_pseudo_d_m: list[float] = field(default_factory=list)
-    pseudo_d_m: list[float] = field(default_factory=list)
-    clearance_m: list[float] = field(default_factory=list)
-    thrust_norm: list[float] = field(default_factory=list)
+    Stored as rows of float64 in fixed-size chunks (``ROW_BYTES`` a sample, nothing per sample
+    on the Python heap), so that an hour's flight holds 8.6 MB rather than lists of floats and
+    of array views, each view keeping the vehicle's whole state copy alive. The series read as
+    before: the scalar ones as lists of floats, positions and velocities as ``(n, 3)`` arrays,
+    each built on access (read a series once, not per sample).
+    """
+
+    COLUMNS = (
+        "t_s",
+        "pn_m",
+        "pe_m",
+        "pd_m",
+        "vn_m_s",
+        "ve_m_s",
+        "vd_m_s",
+        "d_m",
+        "true_pseudo_d_m",
+        "pseudo_d_m",
+        "clearance_m",
+        "thrust_norm",
+    )
+    ROW_BYTES = 8 * len(COLUMNS)
+    CHUNK_ROWS = 1024  # 40 s at 25 Hz, 96 kB: the storage grows by one chunk at a time
+
+    def __init__(self) -> None:
+        self._chunks: list[NDArray[np.float64]] = []
+        self._n = 0
+
+    def append(
+        self,
+        t_s: float,
+        p_ned_m: NDArray[np.float64],
+        v_ned_m_s: NDArray[np.float64],
+        d_m: float,
+        true_pseudo_d_m: float,
+        pseudo_d_m: float,
+        clearance_m: float,
+        thrust_norm: float,
+    ) -> None:
+        """One sample (the arrays are copied, not kept)."""
+        k = self._n % self.CHUNK_ROWS
+        if k == 0:
+            self._chunks.append(np.empty((self.CHUNK_ROWS, len(self.COLUMNS))))
+        row = self._chunks[-1][k]
+        row[0] = t_s
+        row[1:4] = p_ned_m
+        row[4:7] = v_ned_m_s
+        row[7:] = (d_m, true_pseudo_d_m, pseudo_d_m, clearance_m, thrust_norm)
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def nbytes(self) -> int:
+        """The bytes the samples' storage holds (whole chunks)."""
+        return sum(c.nbytes for c in self._chunks)
+
+    def columns(self, first: str, last: str | None = None) -> NDArray[np.float64]:
+        """Column ``first`` (or ``first`` to ``last`` inclusive, as ``(n, k)``) of every sample, a copy."""
+        i = self.COLUMNS.index(first)
+        j = self.COLUMNS.index(last) + 1 if last is not None else i + 1
+        if not self._chunks:
+            out = np.empty((0, j - i))
+        else:
+            out = np.concatenate([c[:, i:j] for c in self._chunks])[: self._n]
+        return out if last is not None else out[:, 0]
+
+    @property
+    def t_s(self) -> list[float]:
+        """Time of each sample (s)."""
+        return self.columns("t_s").tolist()
+
+    @property
+    def p_ned_m(self) -> NDArray[np.float64]:
+        """True position, ``(n, 3)``."""
+        return self.columns("pn_m", "pd_m")
+
+    @property
+    def v_ned_m_s(self) -> NDArray[np.float64]:
+        """True velocity, ``(n, 3)``."""
+        return self.columns("vn_m_s", "vd_m_s")
+
+    @property
+    def d_m(self) -> list[float]:
+        """True orthogonal distance to the facet the first aperture observes."""
+        return self.columns("d_m").tolist()
+
+    @property
+    def true_pseudo_d_m(self) -> list[float]:
+        """The pseudo-distance of eq 30–31 from the true geometry."""
+        return self.columns("true_pseudo_d_m").tolist()
+
+    @property
+    def pseudo_d_m(self) -> list[float]:
+        """The controller's pseudo-distance."""
+        return self.columns("pseudo_d_m").tolist()
+
+    @property
+    def clearance_m(self) -> list[float]:
+        """True clearance to any surface (to the vehicle's centre)."""
+        return self.columns("clearance_m").tolist()
+
+    @property
+    def thrust_norm(self) -> list[float]:
+        """The thrust setpoint sent (NaN: none sent)."""
+        return self.columns("thrust_norm").tolist()
 
 
 @dataclass(frozen=True)
@@ -681,20 +779,14 @@ def fly(
                 facets, rho = world.raycast(p, axes_array)
             hit = facets.tolist()
             rho_m = [r if f >= 0 else math.inf for f, r in zip(hit, rho.tolist(), strict=True)]
-            log.t_s.append(t)
-            log.p_ned_m.append(p)
-            log.v_ned_m_s.append(truth.v_ned_m_s)
-            log.d_m.append(world.distance_to_plane(p_f, hit[0]) if hit[0] >= 0 else math.inf)
-            log.true_pseudo_d_m.append(
-                pseudo_distance(rho_m, axes_f) if all(map(math.isfinite, rho_m)) else math.inf
-            )
-            log.pseudo_d_m.append(last_pseudo)
+            d_first = world.distance_to_plane(p_f, hit[0]) if hit[0] >= 0 else math.inf
+            true_pseudo = pseudo_distance(rho_m, axes_f) if all(map(math.isfinite, rho_m)) else math.inf
             # the report's clearance sample is a clearance check too
             stop = watch.check(t, p_f)
-            log.clearance_m.append(watch.last_m)
-            log.thrust_norm.append(sp.thrust_norm if sp is not None else math.nan)
+            thrust = sp.thrust_norm if sp is not None else math.nan
+            log.append(t, p, truth.v_ned_m_s, d_first, true_pseudo, last_pseudo, watch.last_m, thrust)
             t_next_ctrl += ctrl_period
-            if progress is not None and len(log.t_s) % 25 == 0:
+            if progress is not None and len(log) % 25 == 0:
                 progress(t / scenario.duration_s)
             if stop is not None:
                 events.append(stop)
@@ -715,8 +807,8 @@ def fly(
     min_clearance = watch.min_m
     wall = time.perf_counter() - wall0
     flown = vehicle.t_s
-    t_arr = np.array(log.t_s)
-    d_arr = np.array(log.d_m)
+    t_arr = log.columns("t_s")
+    d_arr = log.columns("d_m")
     settled = t_arr >= scenario.settle_time_s
     d_star = scenario.controller.d_star_m
     rms = float(np.sqrt(np.mean((d_arr[settled] - d_star) ** 2))) if np.any(settled) else float("nan")
@@ -739,7 +831,7 @@ def fly(
         "vehicle_radius_m": radius,
         "d_star_m": d_star,
         "final_d_m": float(d_arr[-1]) if d_arr.size else float("nan"),
-        "final_true_pseudo_d_m": float(log.true_pseudo_d_m[-1]) if log.true_pseudo_d_m else float("nan"),
+        "final_true_pseudo_d_m": float(log.columns("true_pseudo_d_m")[-1]) if len(log) else float("nan"),
         "final_pseudo_d_m": float(last_pseudo),
         "rms_d_err_m": rms,
         "settle_after_s": scenario.settle_time_s,
