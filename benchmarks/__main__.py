@@ -19,7 +19,7 @@ from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 
-from benchmarks import bench_core, bench_daemon, bench_plot, bench_replay, bench_sitl  # noqa: E402
+from benchmarks import bench_core, bench_daemon, bench_pipeline, bench_plot, bench_replay, bench_sitl  # noqa: E402
 
 
 def main() -> int:
@@ -33,6 +33,12 @@ def main() -> int:
     print(f"{'stage':32s} {'median ms':>10s} {'p99 ms':>10s}")
     for t in timings:
         print(f"{t.name:32s} {t.median_ms:10.3f} {t.p99_ms:10.3f}")
+    print("core pipeline: stages and step at three sizes, against bare LK …", file=sys.stderr, flush=True)
+    pipeline = bench_pipeline.run()
+    bench_pipeline.print_table(pipeline)
+    print(f"{'pipeline_ms (640x480)':32s} {pipeline['pipeline_ms']:10.3f} ms (issue: ≤ 5 ms)")
+    print(f"{'pipeline_over_bare_lk':32s} {pipeline['pipeline_over_bare_lk']:10.3f}× (issue: ≤ 1.0×)")
+    print(f"{'pipeline_over_stage_sum':32s} {pipeline['pipeline_over_stage_sum']:10.3f}×")
     print("SITL real-time factors (lockstep flights) …", file=sys.stderr, flush=True)
     factors = bench_sitl.run()
     for key, value in factors.items():
@@ -58,6 +64,7 @@ def main() -> int:
             "python": sys.version.split()[0],
             "opencv": cv2.__version__,
             "stages": [t.as_dict() for t in timings],
+            **pipeline,
             **factors,
             **plot,
             **replayed,

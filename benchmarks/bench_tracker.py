@@ -1,6 +1,8 @@
 """Benchmark of aperture tracking against bare ``cv2.calcOpticalFlowPyrLK`` on the same points (one core).
 
-Run ``python benchmarks/bench_tracker.py`` (``--json`` for machine-readable output). Frames are
+Run ``python benchmarks/bench_tracker.py`` (``--json`` for machine-readable output); the tracker
+with its defaults (one period apart), where ``bench_pipeline`` times it as the pipeline runs it
+(four periods apart, inside ``Pipeline.step``). Frames are
 rendered by the SITL beforehand (a flight forward at 0.5 m/s, 1.5 m over the ground, toward a wall
 6 m ahead, swaying and yawing), for two cameras: "down" hosting two apertures (down, and 8° toward
 the front) and "forward" hosting one (forward); 210 points per aperture.
@@ -8,8 +10,9 @@ the front) and "forward" hosting one (forward); 210 points per aperture.
 Figures (median and p99 over many frame pairs, ours and the baselines timed in the same loop so
 that their ratio holds on a noisy machine), at 160×120, 320×240 and 640×480:
 
-* per aperture: ``track_pair`` for one aperture (sampling, projection, forward track seeded by the
-  rotation, forward–backward check, bearings; and without the check) against one bare
+* per aperture: ``track_pair`` for one aperture (sampling, projection, the probes searched over
+  the pyramid, the forward track seeded by them and the rotation, forward–backward check,
+  bearings; and without the check) against one bare
   ``calcOpticalFlowPyrLK`` call on the same points with the same window, once with our pyramid
   depth and once with 3 levels (what LK needs without a rotation prediction);
 * frame pair: ``CameraTracker.step`` for both cameras (all three apertures) against three bare

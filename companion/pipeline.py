@@ -36,6 +36,8 @@ from companion.optics.average_flow import AverageFlow, average_flow
 from companion.optics.camera import CameraModel
 from companion.optics.tracker import ApertureTracks, TrackerConfig, TrackStatus, track_pair
 
+FROZEN_FRAME = "frozen_frame"  # an aperture's status when its camera repeated its last image exactly
+
 
 class GuardState(enum.Enum):
     """Whether the pipeline's setpoint can be flown, and if not, why."""
@@ -154,6 +156,7 @@ class Pipeline:
             a.aperture.sample_directions_ned(config.tracker.n_points) for a in config.apertures
         ]
         self.frames_rejected = 0
+        self.frozen_frames = 0  # of those: bit for bit the camera's last image again
 
     # -------------------------------------------------------------------------------- estimation
     def _start_ekf(self, first: ImuSample) -> None:
@@ -189,8 +192,19 @@ class Pipeline:
         if not history.covers(t_exp):
             self.frames_rejected += 1
             return
-        R1 = quat_to_rotation(history.attitude_at(t_exp))
         memory = self._cameras.setdefault(frame.camera_id, deque(maxlen=max(1, cfg.baseline_frames)))
+        image = frame.image
+        if memory and np.array_equal(memory[-1].image, image) and image.min() != image.max():
+            # a real sensor's noise never repeats every pixel of a textured image: a stuck driver
+            # or buffer resends the last image with a new stamp, which would read as no motion
+            # (zero flow: the law would descend); so it is dropped, its apertures see nothing, and
+            # the guard holds (a uniform image, black or saturated, is the tracker's low texture)
+            self.frames_rejected += 1
+            self.frozen_frames += 1
+            for i in self._by_camera.get(frame.camera_id, []):
+                self._status[i] = FROZEN_FRAME
+            return
+        R1 = quat_to_rotation(history.attitude_at(t_exp))
         prev = memory[0] if memory else None  # the oldest kept: baseline_frames periods back
         memory.append(_CameraMemory(frame.image, t_exp, R1))
         indices = self._by_camera.get(frame.camera_id, [])

@@ -107,8 +107,8 @@ EXPECTED_ALL: dict[str, Outcome] = {
     # stale after 0.3 s, hold; flow again 0.16 s after the frames return: 1.9 s of hold, under 2 s
     "camera dropout 2 s": D,
     "camera dropout permanent": H,  # hold for hand_back_after_s (2 s), then hand back
-    # not detected: a stuck image reads as zero flow, the law descends for the second it lasts
-    "frozen frames 1 s": C,
+    # the core drops a camera's image repeated bit for bit: no flow, hold, flight resumes
+    "frozen frames 1 s": D,
     "black frames 1 s": D,  # no texture: no flow, hold, flight resumes
     "saturated frames 1 s": D,
     "textureless frames 1 s": D,

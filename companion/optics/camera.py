@@ -312,6 +312,14 @@ class CameraModel:
         return t_stamp_s - self.latency_s
 
     @functools.cached_property
+    def _focal(self) -> NDArray[np.float64]:
+        return np.array([self.fx_px, self.fy_px])
+
+    @functools.cached_property
+    def _centre(self) -> NDArray[np.float64]:
+        return np.array([self.cx_px, self.cy_px])
+
+    @functools.cached_property
     def max_radius_norm(self) -> float:
         """Largest undistorted normalised radius ``√(x² + y²)`` that is projected (the image's, +5 %)."""
         w, h = self.width_px, self.height_px
@@ -359,7 +367,7 @@ class CameraModel:
             if ok.any():
                 xy[ok] = self._undistort(np.ascontiguousarray(px[ok]), _UNDISTORT_CRITERIA)
         else:
-            xy = (px - (self.cx_px, self.cy_px)) / (self.fx_px, self.fy_px)  # NaN stays NaN
+            xy = (px - self._centre) / self._focal  # NaN stays NaN
         rays = np.empty((px.shape[0], 3))
         rays[:, :2] = xy
         rays[:, 2] = 1.0
@@ -373,15 +381,18 @@ class CameraModel:
     def bearings_cam_to_pixels(self, bearings_cam: ArrayLike) -> NDArray[np.float64]:
         """Pixels (n, 2) of camera-frame directions (n, 3); NaN rows outside the calibrated field of view."""
         c = np.asarray(bearings_cam, dtype=np.float64).reshape(-1, 3)
-        z = c[:, 2]
-        r2 = c[:, 0] * c[:, 0] + c[:, 1] * c[:, 1]
-        # in front, and within the calibrated radius (comparisons with NaN are False)
-        ok = (z > _MIN_Z * np.sqrt(r2 + z * z)) & (r2 <= (self.max_radius_norm * z) ** 2)
-        xy = c[:, :2] / np.where(ok, z, 1.0)[:, None]
+        x, y, z = c.T
+        z2 = z * z
+        r2 = x * x + y * y
+        # in front (z > _MIN_Z |c|), and within the calibrated radius (comparisons with NaN are False)
+        ok = (z > 0.0) & (z2 > _MIN_Z * _MIN_Z * (r2 + z2)) & (r2 <= self.max_radius_norm**2 * z2)
+        zs = np.where(ok, z, np.nan)  # NaN rows where not seen
         if not self.distorted:
-            px = xy * (self.fx_px, self.fy_px) + (self.cx_px, self.cy_px)
-            px[~ok] = np.nan
-            return np.asarray(px)
+            px = np.empty((c.shape[0], 2))
+            px[:, 0] = x / zs * self.fx_px + self.cx_px
+            px[:, 1] = y / zs * self.fy_px + self.cy_px
+            return px
+        xy = np.column_stack([x / zs, y / zs])
         px = np.full((c.shape[0], 2), np.nan)
         if ok.any():
             pts = np.column_stack([xy[ok], np.ones(int(np.count_nonzero(ok)))])
@@ -397,13 +408,9 @@ class CameraModel:
     def in_image(self, pixels: ArrayLike, margin_px: float = 0.0) -> NDArray[np.bool_]:
         """Whether each pixel (n, 2) lies at least ``margin_px`` inside the image (False for NaN)."""
         px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
-        x, y = px[:, 0], px[:, 1]
-        return np.asarray(
-            (x >= margin_px)
-            & (x <= self.width_px - 1 - margin_px)
-            & (y >= margin_px)
-            & (y <= self.height_px - 1 - margin_px)
-        )
+        hi = np.array([self.width_px - 1 - margin_px, self.height_px - 1 - margin_px])
+        inside = (px >= margin_px) & (px <= hi)
+        return np.asarray(inside[:, 0] & inside[:, 1])
 
     # -- apertures -----------------------------------------------------------------------------------
 

@@ -14,28 +14,42 @@ Per point, in order (each count in ``ApertureTracks`` is of the points still sta
 3. tracked: LK converged and the point stayed ``margin_px`` inside the current frame;
 4. consistent: tracked back from the current frame to the previous one, it returns within
    ``fb_threshold_px`` of where it started (``FbCheck``: seeded at the start on the finest level,
-   the default and a quarter of a forward track's cost; or the classical check on the whole
-   pyramid, seeded only by the rotation).
+   the default; or the classical check on the whole pyramid, seeded only by the rotation).
 
 With ``predict_rotation`` the body's rotation between the exposures (from the two attitudes) seeds
 the forward track (``OPTFLOW_USE_INITIAL_FLOW``), so LK only has to find the translational flow:
 fewer pyramid levels are needed, and fast turns are tracked.
 
+Coarse to fine (``probe_points``): LK's cost is per point and per pyramid level, and a pyramid deep
+enough for ``max_flow_rad`` of motion has 4 or 5 levels at 640×480. So a few probe directions per
+cap (32; a coarser spiral over the same cap) are searched over the whole pyramid, on the
+half-resolution images, and every point is then tracked on the finest ``fine_levels`` levels only
+(the image itself by default), from where the probes' motion puts it (``_probe_seeds``: an affine
+fit of the probes, robust to half of them wrong, corrected by the point's nearest probes). On
+rendered planes, four periods apart, the seeds are within 1.5 px of the true motion (a 17 px
+window's search reaches 4), and against searching every point over the whole pyramid, as many
+points or more are kept, those kept by both within LK's epsilon of each other, for the same ŵ; so
+too across a step's edge (tests/companion/optics/test_tracker.py). With fewer than three probes
+tracked, every point is searched over the whole pyramid.
+
 Pyramids: OpenCV's Python binding of ``calcOpticalFlowPyrLK`` does not accept the pyramids of
 ``buildOpticalFlowPyramid`` (opencv/opencv#4777, open since 2014), so a frame's pyramid cannot be
 kept from one call to the next: each call rebuilds both images' pyramids and the derivatives of
 the first. What can be saved is saved: all apertures of a camera are tracked in one call per
-direction, and each call gets only the part of the images its points can reach (``_track``, the
-one place to change if prebuilt pyramids become usable).
+stage (probes, forward, back), and each call gets only the part of the images its points can
+reach (``_track``, the one place to change if prebuilt pyramids become usable).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -75,7 +89,7 @@ class TrackerConfig:
     """Lucas–Kanade window and pyramid, the two checks' thresholds and the points per aperture."""
 
     n_points: int = DEFAULT_POINTS
-    win_size_px: int | None = None  # LK window side; default: the odd number nearest √(focal length in px)
+    win_size_px: int | None = None  # LK window side; default: see lk_parameters
     max_level: int | None = None  # pyramid levels above the image; default: enough for max_flow_rad
     max_flow_rad: float = 0.04  # largest image motion LK must find beyond the rotation prediction
     max_iterations: int = 30
@@ -86,6 +100,11 @@ class TrackerConfig:
     margin_px: float | None = None  # default: half the window plus one pixel
     min_points: int = 20
     predict_rotation: bool = True
+    # coarse to fine: this many probe directions per aperture are searched over the whole pyramid
+    # (on the half-resolution images), then every point on fine_levels levels only, seeded with its
+    # nearest probes' motion; 0: every point searched over the whole pyramid
+    probe_points: int = 32
+    fine_levels: int = 0
 
     def __post_init__(self) -> None:
         if self.n_points < 1:
@@ -108,13 +127,21 @@ class TrackerConfig:
             raise ValueError(f"margin_px must be a finite number ≥ 0, got {self.margin_px}")
         if self.min_points < 1:
             raise ValueError(f"min_points must be ≥ 1, got {self.min_points}")
+        if self.probe_points < 0:
+            raise ValueError(f"probe_points must be ≥ 0, got {self.probe_points}")
+        if not 0 <= self.fine_levels <= 8:
+            raise ValueError(f"fine_levels must be in 0..8, got {self.fine_levels}")
 
     def lk_parameters(self, camera: CameraModel) -> tuple[int, int, float]:
         """``(window px, pyramid levels above the image, margin px)`` for ``camera``, defaults filled in.
 
-        Window: the odd number nearest √f (f the focal length in pixels; 11 px at 160×120 and 21 px
-        at 640×480 with 70° of field of view), a compromise measured on rendered frames between the
-        pixels a window averages over and how much it deforms between frames (in-window rotation).
+        Window: the odd number nearest √f (f the focal length in pixels; 11 px at 160×120 and 15 px
+        at 320×240 with 70° of field of view), a compromise measured on rendered frames between the
+        pixels a window averages over and how much it deforms between frames (in-window rotation);
+        from 17 px up, rounded down to 8k + 1 (17 px at 640×480): OpenCV's LK reads a window's rows
+        8 pixels at a time, so 17 px costs 0.6× what 21 px does, and was as accurate on rendered
+        frames (640×480, 120 pairs: ŵ error at most 0.66 % against 0.76 %; four periods apart,
+        0.73 % against 1.45 %).
         Pyramid: the fewest levels whose LK basin (a quarter window, doubling per level) spans
         ``max_flow_rad`` of image motion. Margin: half the window plus one pixel.
         """
@@ -122,6 +149,8 @@ class TrackerConfig:
         win = self.win_size_px
         if win is None:
             win = max(7, 2 * round((math.sqrt(f_px) - 1.0) / 2.0) + 1)
+            if win >= 17:
+                win = 8 * ((win - 1) // 8) + 1
         levels = self.max_level
         if levels is None:
             ratio = self.max_flow_rad * f_px / (0.25 * win)
@@ -202,6 +231,15 @@ def _empty_tracks(
     )  # fmt: skip
 
 
+def _median(x: NDArray[np.floating[Any]]) -> float:
+    """The median of ``x`` (NaN if empty), as ``np.median``: numpy's sort is vectorised, its median not."""
+    k = x.size
+    if k == 0:
+        return math.nan
+    xs = np.sort(x)
+    return float(xs[k // 2]) if k % 2 else float(0.5 * (xs[k // 2 - 1] + xs[k // 2]))
+
+
 def _check_image(camera: CameraModel, image: object) -> NDArray[np.uint8]:
     """``image`` as a contiguous mono8 array of the camera's size, or a FrameError."""
     if not isinstance(image, np.ndarray):
@@ -234,13 +272,16 @@ def _track(
     win: int,
     max_level: int,
     reach_px: float | None,
-) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.float64]]:
+    half_resolution: bool = False,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.float32]]:
     """LK from ``prev`` to ``nxt``: new positions (n, 2), status, and the min eigenvalue at each start.
 
     With ``reach_px`` (how far from the points and their guesses LK may read pixels, window and
     search included) both images are cropped to that region before OpenCV builds its pyramids and
     derivatives, which it does on every call; the crop's origin is a multiple of 2^max_level, so the
-    pyramid inside it is the full image's. A point that ends outside the region fails.
+    pyramid inside it is the full image's. A point that ends outside the region fails. With
+    ``half_resolution`` LK runs on the crops' ``cv2.pyrDown`` (the pyramid's first level, ``win``
+    and ``max_level`` counted there); positions stay in full-resolution pixels.
     """
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, config.max_iterations, config.epsilon_px)
     flags = cv2.OPTFLOW_LK_GET_MIN_EIGENVALS
@@ -250,19 +291,29 @@ def _track(
     x0 = y0 = 0
     x1, y1 = w, h
     if reach_px is not None:
-        ends = pts if guess is None else np.concatenate([pts, guess])
-        lo = ends.min(axis=0) - reach_px
-        hi = ends.max(axis=0) + reach_px
-        step = 1 << max_level
-        x0 = max(math.floor(float(lo[0]) / step) * step, 0)
-        y0 = max(math.floor(float(lo[1]) / step) * step, 0)
-        x1, y1 = min(math.ceil(float(hi[0])) + 1, w), min(math.ceil(float(hi[1])) + 1, h)
-    offset = np.array([x0, y0], dtype=np.float32)
+        # cv2.boundingRect of float points: [x, x + bw) covers them (numpy's min/max along an axis
+        # of an (n, 2) array costs 50 times more)
+        bx, by, bw, bh = cv2.boundingRect(pts)
+        if guess is not None:
+            gx, gy, gw, gh = cv2.boundingRect(guess)
+            bw, bh = max(bx + bw, gx + gw), max(by + bh, gy + gh)
+            bx, by = min(bx, gx), min(by, gy)
+            bw, bh = bw - bx, bh - by
+        step = 1 << (max_level + half_resolution)
+        x0 = max(math.floor((bx - reach_px) / step) * step, 0)
+        y0 = max(math.floor((by - reach_px) / step) * step, 0)
+        x1, y1 = min(math.ceil(bx + bw + reach_px) + 1, w), min(math.ceil(by + bh + reach_px) + 1, h)
+    a: NDArray[np.uint8] = prev[y0:y1, x0:x1]
+    b: NDArray[np.uint8] = nxt[y0:y1, x0:x1]
+    if half_resolution:
+        a, b = np.asarray(cv2.pyrDown(a)), np.asarray(cv2.pyrDown(b))
+    scale = 0.5 if half_resolution else 1.0
+    shift = np.array([x0 * scale, y0 * scale], dtype=np.float32)
     p1, st, err = cv2.calcOpticalFlowPyrLK(
-        prev[y0:y1, x0:x1],
-        nxt[y0:y1, x0:x1],
-        (pts - offset).reshape(-1, 1, 2),
-        None if guess is None else (guess - offset).reshape(-1, 1, 2),
+        a,
+        b,
+        (pts * np.float32(scale) - shift).reshape(-1, 1, 2),
+        None if guess is None else (guess * np.float32(scale) - shift).reshape(-1, 1, 2),
         winSize=(win, win),
         maxLevel=max_level,
         criteria=crit,
@@ -271,15 +322,111 @@ def _track(
     )
     p1 = p1.reshape(-1, 2)
     ok = st.reshape(-1) == 1
-    if reach_px is not None:
-        half = win // 2 + 1
-        ok &= (p1[:, 0] >= half) & (p1[:, 0] <= x1 - x0 - 1 - half)
-        ok &= (p1[:, 1] >= half) & (p1[:, 1] <= y1 - y0 - 1 - half)
-    return (
-        np.asarray(p1 + offset, dtype=np.float64),
-        np.asarray(ok),
-        np.asarray(err.reshape(-1), dtype=np.float64) / _LK_EIG_PER_GREY2_PX2,
+    if reach_px is not None or half_resolution:
+        rim = win // 2 + 1
+        ch, cw = a.shape
+        inside = (p1 >= rim) & (p1 <= np.array([cw - 1 - rim, ch - 1 - rim], dtype=np.float32))
+        ok &= inside[:, 0] & inside[:, 1]
+    out = np.add(p1, shift, dtype=np.float64)  # float64 from here on
+    if half_resolution:
+        out *= 2.0
+    return out, np.asarray(ok), np.asarray(err.reshape(-1) * (1.0 / _LK_EIG_PER_GREY2_PX2))
+
+
+@functools.lru_cache(maxsize=64)
+def _cap_spiral(theta0_rad: float, n: int) -> NDArray[np.float64]:
+    """``Aperture.sample_directions_ned(n)`` in the cap's own frame (its axis z), before ``R_cap_to_ned``."""
+    ap = Aperture.around([0.0, 0.0, 1.0], theta0_rad)
+    q = ap.sample_directions_ned(n) @ ap.R_cap_to_ned
+    q.setflags(write=False)
+    return q
+
+
+@functools.lru_cache(maxsize=64)
+def _probe_neighbours(theta0_rad: float, n: int, m: int, first: int) -> NDArray[np.intp]:
+    """For each of a cap's ``n`` spiral directions, the ``first``-th to ``first + 2``-th nearest probes."""
+    cos = _cap_spiral(theta0_rad, n) @ _cap_spiral(theta0_rad, m).T
+    order = np.argsort(-cos, axis=1, kind="stable")
+    nn = order[:, [min(first + k, m - 1) for k in range(3)]]
+    nn.setflags(write=False)
+    return nn
+
+
+@functools.lru_cache(maxsize=64)
+def _probe_table(theta0s_rad: tuple[float, ...], n: int, m: int, first: int = 0) -> NDArray[np.intp]:
+    """``_probe_neighbours`` of each aperture stacked, as indices among all the apertures' probes."""
+    table = np.concatenate([a * m + _probe_neighbours(t, n, m, first) for a, t in enumerate(theta0s_rad)])
+    table.setflags(write=False)
+    return table
+
+
+def _probe_seeds(
+    apertures: Sequence[Aperture],
+    prev: NDArray[np.uint8],
+    cur: NDArray[np.uint8],
+    keep0: NDArray[np.intp],
+    start: NDArray[np.float32],
+    probes0: NDArray[np.float32],
+    probes_start: NDArray[np.float32],
+    probes_keep: NDArray[np.intp],
+    cfg: TrackerConfig,
+    win: int,
+    levels: int,
+    reach_px: float | None,
+) -> NDArray[np.float32] | None:
+    """Where to start each point's fine search: ``start`` moved as the probes around it moved.
+
+    ``start`` is each point's position predicted by the rotation (or its own, unseeded);
+    ``probes0``, ``probes_start`` and ``probes_keep`` are the same for the probes in view (each
+    aperture's cap sampled again with ``cfg.probe_points`` directions) and their indices among
+    them. The probes are tracked on the half-resolution images with half the window (9 px at
+    least), over as many levels as the whole-pyramid search: its basin, a quarter window doubling
+    per level, in full-resolution pixels; what LK's coarse levels would do for every point, done
+    for few. Where they ended is fitted by an affine function of where they started (RANSAC, so
+    half of them may be wrong): the first order of a surface's flow, which across a near, tilted
+    plane varies between neighbouring probes by more than a fine search reaches. A point starts at
+    that fit, corrected by the median of its three nearest probes' misfits (a surface of its own:
+    an obstacle, a step); a misfit counts only within a quarter window of the fit or of a
+    neighbouring probe's (two probes agree on another surface), else the fit stands, as for an
+    untracked probe. None when fewer than three probes were tracked, or no fit was found.
+    """
+    n, m = cfg.n_points, cfg.probe_points
+    q1, ok, _ = _track(
+        prev, cur, probes0, probes_start, cfg, cfg.min_eigenvalue, max(9, (win // 2) | 1), levels,
+        reach_px, half_resolution=True,
+    )  # fmt: skip
+    if np.count_nonzero(ok) < 3:
+        return None
+    reach = 0.25 * win  # a fine search's reach
+    q_start, q_end = probes_start[ok], q1[ok].astype(np.float32)
+    # RANSAC (OpenCV's, deterministic: its generator is seeded afresh each call), then least
+    # squares on its inliers (OpenCV's own refinement costs ten times more): half the probes can be
+    # wrong (half the image changed) and the fit still holds
+    fit, inliers = cv2.estimateAffine2D(
+        q_start, q_end, method=cv2.RANSAC, ransacReprojThreshold=reach, refineIters=0
     )
+    if fit is None:
+        return None
+    use = inliers.reshape(-1).astype(bool)
+    x = np.ones((int(np.count_nonzero(use)), 3))
+    x[:, :2] = q_start[use]
+    with contextlib.suppress(np.linalg.LinAlgError):  # collinear inliers: RANSAC's fit stands
+        fit = np.linalg.solve(x.T @ x, x.T @ q_end[use]).T
+    misfit = q_end - (q_start @ fit[:, :2].T + fit[:, 2])
+    theta0s = tuple(ap.theta0_rad for ap in apertures)
+    R = np.full((len(apertures) * m, 2), np.nan)
+    R[probes_keep[ok]] = misfit
+    # a probe's misfit is confirmed by one of its three nearest probes' (NaN, untracked, does not)
+    others = R[_probe_table(theta0s, m, m, first=1)]  # (probes, 3, 2)
+    d = others - R[:, None, :]
+    confirmed = np.any(d[:, :, 0] * d[:, :, 0] + d[:, :, 1] * d[:, :, 1] <= reach * reach, axis=1)
+    small = R[:, 0] * R[:, 0] + R[:, 1] * R[:, 1] <= reach * reach
+    R[~(confirmed | small)] = 0.0  # and an untracked probe's (NaN): the fit stands
+    near = R[_probe_table(theta0s, n, m)[keep0]]  # (points, 3, 2)
+    a, b, c = near[:, 0], near[:, 1], near[:, 2]
+    seeds = np.fmax(np.fmin(a, b), np.fmin(np.fmax(a, b), c))  # the median of three, elementwise
+    seeds += start @ fit[:, :2].T + fit[:, 2]
+    return seeds.astype(np.float32)
 
 
 def _rotated_pixels(
@@ -330,86 +477,134 @@ def track_pair(
     for d in dirs:
         if d.shape != (n, 3):
             raise ValueError(f"directions_ned must be ({n}, 3) arrays, got shape {d.shape}")
-    p0, b0, keep0 = camera.visible_directions(np.concatenate(dirs), R0, border)
-    counts = np.bincount(keep0 // n, minlength=len(apertures)).tolist()
+    n_ap = len(apertures)
+    # coarse to fine when the pyramid is deeper than the fine levels: the probes' directions are
+    # projected with the points' (one pass for both)
+    m = cfg.probe_points if cfg.probe_points and levels > cfg.fine_levels else 0
+    if m:
+        dirs += [_cap_spiral(ap.theta0_rad, m) @ ap.R_cap_to_ned.T for ap in apertures]
+    q_all = np.concatenate(dirs)
+    n_all = q_all.shape[0]
+    # one projection for both attitudes: a direction q is R0ᵀ q in body 0 and R1ᵀ q in body 1, so
+    # its pixel predicted by the body's rotation is its projection under R1
+    R_to_cam = camera.R_body_to_cam.T
+    both = (q_all @ np.hstack([R0 @ R_to_cam, R1 @ R_to_cam])).reshape(2 * n_all, 3)
+    px_both = camera.bearings_cam_to_pixels(both).reshape(n_all, 4)
+    px_all = px_both[:, :2]
+    seen = np.flatnonzero(camera.in_image(px_all, border))
+    n_pts = n_ap * n
+    split = int(np.searchsorted(seen, n_pts))
+    keep0 = seen[:split]
     total = int(keep0.size)
     if total == 0:
         return tuple(_empty_tracks(TrackStatus.OUT_OF_VIEW, t0_s, t1_s, n) for _ in apertures)
-    w0 = np.array([ap.area_sr / n for ap in apertures])[keep0 // n]
-    p0_32 = np.asarray(p0, dtype=np.float32)
+    p0 = px_all[keep0]
+    b0 = q_all[keep0] @ R0  # rows: R0ᵀ q, body frame at t0
+    aperture_of = keep0 // n
+    counts = np.bincount(aperture_of, minlength=n_ap).tolist()
+    w0 = np.array([ap.area_sr / n for ap in apertures])[aperture_of]
+    p0_32 = p0.astype(np.float32)
     R10 = R0.T @ R1  # body 1 → body 0
 
-    # forward, seeded with the rotation: a body-0 bearing b is R10ᵀ b in body 1 (rows: b @ R10);
+    # forward, seeded with the rotation (where not visible in body 1, from where it was);
     # LK reads its window at every level and searches about max_flow_rad around the seed
-    guess = _rotated_pixels(camera, b0, R10, p0) if cfg.predict_rotation else None
+    start_all: NDArray[np.float32] | None = None
+    if cfg.predict_rotation:
+        rotated = px_both[seen, 2:]
+        lost = np.isnan(rotated[:, 0])
+        rotated[lost] = px_all[seen[lost]]
+        start_all = rotated.astype(np.float32)
+    guess = None if start_all is None else start_all[:split]
     reach = (win // 2 + 3) * (1 << levels) + cfg.max_flow_rad * max(camera.fx_px, camera.fy_px)
     reach_fwd = reach if cfg.predict_rotation else None  # unseeded, the motion is not bounded
-    p1, st, min_eig = _track(prev, cur, p0_32, guess, cfg, cfg.min_eigenvalue, win, levels, reach_fwd)
+    seeds = None
+    if m and seen.size - split >= 3:
+        probes0 = px_all[seen[split:]].astype(np.float32)
+        probes_start = probes0 if start_all is None else start_all[split:]
+        seeds = _probe_seeds(
+            apertures, prev, cur, keep0, p0_32 if guess is None else guess, probes0, probes_start,
+            seen[split:] - n_pts, cfg, win, levels, reach_fwd,
+        )  # fmt: skip
+    if seeds is None:
+        p1, st, min_eig = _track(prev, cur, p0_32, guess, cfg, cfg.min_eigenvalue, win, levels, reach_fwd)
+    else:  # LK reads its window on each fine level and searches about half a window around the seed
+        fine = cfg.fine_levels
+        reach_fine = (win // 2 + 3 + win // 2) * (1 << fine)
+        p1, st, min_eig = _track(prev, cur, p0_32, seeds, cfg, cfg.min_eigenvalue, win, fine, reach_fine)
     textured = min_eig >= cfg.min_eigenvalue
     tracked = textured & st & camera.in_image(p1, border)
     idx = np.flatnonzero(tracked)
     fb_err = np.full(total, np.inf)
-    b1 = np.full((total, 3), np.nan)
-    if idx.size:
-        b1[idx] = camera.pixels_to_bearings_body(p1[idx])
     if idx.size and cfg.fb_check is not FbCheck.OFF:
-        p1_32 = np.asarray(p1[idx], dtype=np.float32)
+        p0_idx, p1_idx = p0[idx], p1[idx]
+        p1_32 = p1_idx.astype(np.float32)
         if cfg.fb_check is FbCheck.SEEDED:
-            seed = p0_32[idx]
             p0_back, st_back, _ = _track(
-                cur, prev, p1_32, seed, cfg, 0.0, win, 0, win // 2 + 3 + cfg.fb_threshold_px
-            )
+                cur, prev, p1_32, p0_idx.astype(np.float32), cfg, 0.0, win, 0,
+                win // 2 + 3 + cfg.fb_threshold_px,
+            )  # fmt: skip
         else:  # seeded with the reverse rotation of where the point was found, never with p0
-            back_guess = _rotated_pixels(camera, b1[idx], R10.T, p1[idx]) if cfg.predict_rotation else None
+            back_guess = None
+            if cfg.predict_rotation:
+                b1_idx = camera.pixels_to_bearings_body(p1_idx)
+                back_guess = _rotated_pixels(camera, b1_idx, R10.T, p1_idx)
             p0_back, st_back, _ = _track(cur, prev, p1_32, back_guess, cfg, 0.0, win, levels, reach_fwd)
-        err = np.linalg.norm(p0_back - p0[idx], axis=1)
-        fb_err[idx] = np.where(st_back & np.isfinite(err), err, np.inf)
+        d = p0_back - p0_idx
+        err = np.hypot(d[:, 0], d[:, 1])
+        err[~(st_back & np.isfinite(err))] = np.inf
+        fb_err[idx] = err
     elif idx.size:
         fb_err[idx] = 0.0
     consistent = tracked & (fb_err <= cfg.fb_threshold_px)
 
+    # gathered once for all the apertures (in order along the points), then cut per aperture
+    keep = np.flatnonzero(consistent)
+    empty = np.flatnonzero(~textured)
+    ends = np.cumsum(counts).tolist()
+    keep_ends = np.searchsorted(keep, ends).tolist()
+    empty_ends = np.searchsorted(empty, ends).tolist()
+    n_tex = np.bincount(aperture_of, weights=textured, minlength=n_ap).tolist()
+    n_trk = np.bincount(aperture_of, weights=tracked, minlength=n_ap).tolist()
+    b0_k, w0_k, p0_k, p1_k = b0[keep], w0[keep], p0[keep], p1[keep]
+    b1_k = camera.pixels_to_bearings_body(p1_k)
+    b0_e, w0_e = b0[empty], w0[empty]
     out: list[ApertureTracks] = []
-    start = 0
-    for k in counts:
-        sl = slice(start, start + k)
-        start += k
-        n_tex = int(np.count_nonzero(textured[sl]))
-        n_trk = int(np.count_nonzero(tracked[sl]))
-        keep = np.flatnonzero(consistent[sl]) + sl.start
-        empty = np.flatnonzero(~textured[sl]) + sl.start
-        n_ok = int(keep.size)
+    a0 = k0 = e0 = 0
+    for i, k in enumerate(counts):
+        a1, k1, e1 = a0 + k, keep_ends[i], empty_ends[i]
+        n_ok = k1 - k0
         if k < cfg.min_points:
             status = TrackStatus.OUT_OF_VIEW
-        elif n_tex < cfg.min_points:
+        elif n_tex[i] < cfg.min_points:
             status = TrackStatus.LOW_TEXTURE
-        elif n_trk < cfg.min_points:
+        elif n_trk[i] < cfg.min_points:
             status = TrackStatus.LOST
         elif n_ok < cfg.min_points:
             status = TrackStatus.INCONSISTENT
         else:
             status = TrackStatus.OK
-        fb_sl = fb_err[sl][tracked[sl]]
         out.append(
             ApertureTracks(
                 status=status,
                 t0_s=t0_s,
                 t1_s=t1_s,
-                bearings0_body=b0[keep],
-                bearings1_body=b1[keep],
-                weights_sr=w0[keep],
-                pixels0=p0[keep],
-                pixels1=p1[keep],
+                bearings0_body=b0_k[k0:k1],
+                bearings1_body=b1_k[k0:k1],
+                weights_sr=w0_k[k0:k1],
+                pixels0=p0_k[k0:k1],
+                pixels1=p1_k[k0:k1],
                 n_sampled=n,
                 n_in_view=k,
-                n_textured=n_tex,
-                n_tracked=n_trk,
+                n_textured=int(n_tex[i]),
+                n_tracked=int(n_trk[i]),
                 n_consistent=n_ok,
-                median_min_eigenvalue=float(np.median(min_eig[sl])) if k else math.nan,
-                median_fb_error_px=float(np.median(fb_sl)) if fb_sl.size else math.nan,
-                empty_bearings0_body=b0[empty],
-                empty_weights_sr=w0[empty],
+                median_min_eigenvalue=_median(min_eig[a0:a1]),
+                median_fb_error_px=_median(fb_err[a0:a1][tracked[a0:a1]]),
+                empty_bearings0_body=b0_e[e0:e1],
+                empty_weights_sr=w0_e[e0:e1],
             )
         )
+        a0, k0, e0 = a1, k1, e1
     return tuple(out)
 
 

@@ -17,7 +17,14 @@ from companion.geometry import GRAVITY_M_S2
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel as CompanionCamera
-from companion.pipeline import ApertureConfig, GuardState, Pipeline, PipelineConfig, PipelineInputs
+from companion.pipeline import (
+    FROZEN_FRAME,
+    ApertureConfig,
+    GuardState,
+    Pipeline,
+    PipelineConfig,
+    PipelineInputs,
+)
 from sitl.camera import CameraModel as SitlCamera
 from sitl.render import Renderer
 from sitl.world import flat_ground
@@ -109,6 +116,24 @@ def test_that_black_frames_give_no_flow_and_no_setpoint() -> None:
     last = run(flight_inputs(8, black=True))[-1]
     assert last.setpoint is None and last.telemetry.guard is GuardState.NO_FLOW
     assert last.telemetry.apertures[0].status == "low_texture"
+
+
+def test_that_a_frozen_camera_is_dropped_and_gives_no_flow() -> None:
+    """The same image again with a new stamp (a stuck driver): dropped, so no zero flow is flown."""
+    inputs = flight_inputs(20)
+    flying = [i for i in inputs if i.frames]
+    stuck = flying[8].frames[0].image
+    for k in range(9, 20):  # from frame 9 on the camera repeats frame 8's pixels, stamps moving on
+        f = flying[k].frames[0]
+        flying[k].frames[0] = Frame(f.camera_id, f.t_exposure_s, stuck.copy(), f.seq)
+    p = Pipeline(config(), [1.0, 0.0, 0.0])
+    outs = [p.step(i, at_rest=i.t_s < 0.0) for i in inputs]
+    moving = outs[len(inputs) - 20 + 8]
+    assert moving.telemetry.guard is GuardState.OK and moving.setpoint is not None
+    assert p.frozen_frames == 11 and p.frames_rejected == 11
+    last = outs[-1]
+    assert last.setpoint is None and last.telemetry.guard is GuardState.NO_FLOW
+    assert last.telemetry.apertures[0].status == FROZEN_FRAME
 
 
 def test_that_a_frame_from_an_unknown_camera_is_dropped_and_counted() -> None:

@@ -27,7 +27,7 @@ from companion.optics.tracker import (
 )
 from sitl.camera import CameraModel as SitlCamera
 from sitl.render import Renderer
-from sitl.world import Facet, World
+from sitl.world import Facet, World, steps
 
 THETA0 = math.radians(20.0)
 HFOV = math.radians(70.0)
@@ -193,7 +193,10 @@ def test_that_a_fast_turn_is_tracked_thanks_to_the_rotation_seed() -> None:
     tracks = track_case(sitl_cam, cam, case)
     assert tracks.status is TrackStatus.OK and tracks.n_consistent > 150
     assert w_error(case, tracks) < TOLERANCE
-    unseeded = track_case(sitl_cam, cam, case, TrackerConfig(predict_rotation=False))
+    # the check can fail: searched over a pyramid of the configured depth without the seed, most
+    # points are lost (the probes, searched deeper on the half-resolution images, may still find
+    # such a turn: the seed is what makes it safe)
+    unseeded = track_case(sitl_cam, cam, case, TrackerConfig(predict_rotation=False, probe_points=0))
     assert unseeded.n_consistent < 0.5 * tracks.n_consistent
 
 
@@ -236,8 +239,84 @@ def test_that_tracking_apertures_together_gives_the_tracks_of_each_alone() -> No
         (alone,) = track_pair(cam, [ap], a, case.R0, b, case.R1)
         assert t.status is TrackStatus.OK
         assert t.n_consistent == alone.n_consistent
-        # equal up to float32 rounding (each call crops the images to its own points)
-        np.testing.assert_allclose(t.pixels1, alone.pixels1, atol=1e-3)
+        # equal up to where LK stops (each call crops the images to its own points and probes, so
+        # its seeds differ in the last digits and LK ends within its epsilon of the same point)
+        np.testing.assert_allclose(t.pixels1, alone.pixels1, atol=TrackerConfig().epsilon_px)
+
+
+def _searched_both_ways(
+    sitl_cam: SitlCamera, cam: CameraModel, case: Case, world: World | None = None, dt_s: float = DT_S
+) -> tuple[ApertureTracks, ApertureTracks]:
+    """The tracks seeded by probes (the default) and searched over the whole pyramid, ``dt_s`` apart."""
+    world = plane_world(case.eta_ned, case.seed) if world is None else world
+    r = Renderer(world, sitl_cam, rng=np.random.default_rng(case.seed))
+    a = r.render(case.p0_ned, rotation_to_quat(case.R0))
+    b = r.render(case.p0_ned + case.v_ned * dt_s, rotation_to_quat(case.R1))
+    ap = [Aperture.around(case.eta_ned, THETA0)]
+    out = []
+    for probes in (TrackerConfig().probe_points, 0):
+        config = TrackerConfig(max_flow_rad=dt_s, probe_points=probes)  # 1 rad/s, as the pipeline
+        (tracks,) = track_pair(cam, ap, a, case.R0, b, case.R1, t0_s=0.0, t1_s=dt_s, config=config)
+        out.append(tracks)
+    return out[0], out[1]
+
+
+def _same_tracks(probed: ApertureTracks, searched: ApertureTracks) -> None:
+    """As many points kept (or more) and those kept by both at the same places (within LK's epsilon)."""
+    assert probed.status is TrackStatus.OK and searched.status is TrackStatus.OK
+    assert probed.n_consistent >= searched.n_consistent - 0.03 * searched.n_in_view
+    _, i, j = np.intersect1d(
+        probed.pixels0 @ [1.0, 1e4], searched.pixels0 @ [1.0, 1e4], return_indices=True
+    )  # the same sampled directions: the same starting pixels
+    assert i.size >= 0.95 * min(probed.n_consistent, searched.n_consistent)
+    moved = np.linalg.norm(probed.pixels1[i] - searched.pixels1[j], axis=1)
+    assert np.percentile(moved, 95) < 0.02 and moved.max() < 0.25
+
+
+@pytest.mark.parametrize("size", [(160, 120), (640, 480)], ids=["160x120", "640x480"])
+def test_that_probes_seed_the_tracks_a_search_over_the_whole_pyramid_finds(size: tuple[int, int]) -> None:
+    sitl_cam, cam = cameras(*size)
+    rng = np.random.default_rng(77)
+    for k in range(6):  # four periods apart, as the pipeline tracks: up to 0.16 rad of flow
+        case = random_case(rng, tilted=bool(k % 2))
+        probed, searched = _searched_both_ways(sitl_cam, cam, case, dt_s=4 * DT_S)
+        _same_tracks(probed, searched)
+        # and no point seeded into a wrong match (LK is within 0.8 px of the exact geometry here)
+        moved = dataclasses.replace(case, v_ned=case.v_ned * 4.0)  # p1 = p0 + v · 4 DT_S
+        assert np.linalg.norm(probed.pixels1 - true_pixels1(cam, moved, probed), axis=1).max() < 1.5
+        assert _w_error_over(case, probed, 4 * DT_S) < TOLERANCE
+
+
+def test_that_probes_seed_the_tracks_across_a_step_in_depth() -> None:
+    # over the edge of a 0.6 m step under the camera: two flows in one cap, 0.33 and 0.55 rad/s
+    sitl_cam, cam = cameras(320, 240)
+    world = steps(x0_m=0.0, n_steps=1, rise_m=0.6, run_m=1.0, seed=5)
+    R0 = rotvec_to_rotation([0.02, -0.05, 0.1])
+    R1 = rotvec_to_rotation([0.03, -0.02, 0.14])
+    down, forward = np.array([0.0, 0.0, 1.0]), np.array([0.5, 0.0, 0.0])
+    for x in (-0.3, 0.0, 0.2):
+        case = Case(down, 1.5, np.array([x, 0.0, -1.5]), forward, R0, R1, seed=5)
+        probed, searched = _searched_both_ways(sitl_cam, cam, case, world, dt_s=4 * DT_S)
+        _same_tracks(probed, searched)
+
+
+def test_that_too_few_probes_in_view_fall_back_to_the_whole_pyramid() -> None:
+    sitl_cam, cam = cameras(320, 240)
+    case = random_case(np.random.default_rng(8), tilted=False)
+    a, b = render_pair(sitl_cam, case)
+    ap = [Aperture.around(case.eta_ned, THETA0)]
+    (few,) = track_pair(cam, ap, a, case.R0, b, case.R1, config=TrackerConfig(probe_points=2))
+    (none,) = track_pair(cam, ap, a, case.R0, b, case.R1, config=TrackerConfig(probe_points=0))
+    np.testing.assert_array_equal(few.pixels1, none.pixels1)
+
+
+def _w_error_over(case: Case, tracks: ApertureTracks, dt_s: float) -> float:
+    """``w_error`` for exposures ``dt_s`` apart."""
+    ap = Aperture.around(case.eta_ned, THETA0)
+    b0, b1 = tracks.bearings0_body, tracks.bearings1_body
+    est = average_flow(ap, b0, b1, case.R0.T @ case.R1, dt_s, case.R1, tracks.weights_sr)
+    true_w = case.v_ned / (case.d0_m - float(case.eta_ned @ case.v_ned) * dt_s / 2.0)
+    return float(np.linalg.norm(est.w_ned_1_s - true_w) / np.linalg.norm(true_w))
 
 
 def test_that_an_aperture_outside_the_image_is_reported_out_of_view() -> None:
@@ -355,7 +434,7 @@ def test_that_window_and_pyramid_follow_the_resolution_and_the_config_is_checked
     params = [
         TrackerConfig().lk_parameters(cameras(w, h)[1]) for w, h in ((160, 120), (320, 240), (640, 480))
     ]
-    assert params == [(11, 1, 6.0), (15, 2, 8.0), (21, 2, 11.0)]
+    assert params == [(11, 1, 6.0), (15, 2, 8.0), (17, 3, 9.0)]  # 17: 8k + 1 from 17 px up
     resolved = TrackerConfig(max_level=3, margin_px=4.0).resolved(cameras(160, 120)[1])
     assert (resolved.win_size_px, resolved.max_level, resolved.margin_px) == (11, 3, 4.0)
     for bad in (
@@ -365,6 +444,8 @@ def test_that_window_and_pyramid_follow_the_resolution_and_the_config_is_checked
         {"min_eigenvalue": math.nan},
         {"max_level": -1},
         {"max_flow_rad": 0.0},
+        {"probe_points": -1},
+        {"fine_levels": 9},
     ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             TrackerConfig(**bad)
