@@ -5,6 +5,7 @@ The full matrix (three scenarios) runs with ``make fault-matrix``; its table is 
 
 from __future__ import annotations
 
+from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import pytest
@@ -63,10 +64,19 @@ def test_that_one_held_update_is_continued_and_two_are_degraded() -> None:
     assert classify(_report(fly_ok, ended), 2.0, 0.04)[0] is Outcome.HANDED_BACK
 
 
+@pytest.fixture(scope="module")
+def flat_rows() -> dict[RowSpec, dict[str, Any]]:
+    """Every flat-floor row flown, two at a time (the rows are independent, CPU-bound flights)."""
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        return dict(zip(FLAT, pool.map(fly_row, FLAT), strict=True))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("spec", FLAT, ids=[f"{r.fault}-{r.flavour.value}" for r in FLAT])
-def test_that_the_flat_floor_row_is_as_expected_without_collision(spec: RowSpec) -> None:
-    row = fly_row(spec)
+def test_that_the_flat_floor_row_is_as_expected_without_collision(
+    spec: RowSpec, flat_rows: dict[RowSpec, dict[str, Any]]
+) -> None:
+    row = flat_rows[spec]
     assert set(row) >= {
         "fault",
         "scenario",
