@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -105,6 +106,7 @@ def test_that_the_cameras_follow_the_external_pose_and_stream(
         _, err = cams.communicate(timeout=30.0)
         assert cams.returncode == 0, err
     finally:
+        serve.send_signal(signal.SIGINT)  # done with it: no need to wait out its --duration
         serve.wait(timeout=30.0)
     r = json.loads(report.read_text())
     # the SITL hovers at (0, 0, -1) over the floor at 0: the tool must see exactly that
