@@ -84,7 +84,7 @@ from companion.control.guard import (
     GuardAction,
     GuardCause,
     GuardInputs,
-    setpoint_is_finite,
+    core_refusal,
     stale_input,
 )
 from companion.control.hold import DEFAULT_VERTICAL_DRAG_1_S, braking_setpoint, climb_setpoint, level_setpoint
@@ -105,6 +105,7 @@ from companion.pipeline import (
     PipelineOutput,
     Telemetry,
     axis_from_heading,
+    estimate_is_finite,
 )
 from companion.record import (
     AttitudeRecord,
@@ -600,11 +601,8 @@ class Daemon:
         tel = out.telemetry
         s.pseudo_distance_m = tel.pseudo_distance_m
         s.pipeline_reason = tel.reason
-        estimate = (*tel.q_body_to_ned, *tel.v_ned_m_s)
         s.v_ned_m_s = tuple(float(x) for x in tel.v_ned_m_s) if pipeline.ekf is not None else None
-        s.estimate_finite = not tel.reason.startswith("law refused") and (
-            pipeline.ekf is None or all(math.isfinite(x) for x in estimate)
-        )
+        s.estimate_finite = estimate_is_finite(tel, pipeline.ekf is not None)
         if out.setpoint is not None:
             s.setpoint, s.setpoint_t_s = out.setpoint, self.clock()
         if self.recorder is not None:
@@ -814,7 +812,7 @@ class Daemon:
     # ------------------------------------------------------------------ engagement
     def ready_to_engage(self) -> tuple[bool, str]:
         """Whether engaging now is safe, and if not, why (for the refusal's STATUSTEXT)."""
-        s, g, now = self.state, self.cfg.guard, self.clock()
+        s, now = self.state, self.clock()
         if self.adapter is None:
             return False, "no autopilot"
         alive, why = self.link_alive()
@@ -829,17 +827,8 @@ class Daemon:
             return False, "the core has not started (no attitude from the autopilot yet)"
         if now < self.rest_until_s:
             return False, f"the estimator rests for {self.rest_until_s - now:.1f} s more"
-        sp = s.setpoint
-        if sp is None or now - s.setpoint_t_s > g.stale_camera_s:
-            return False, f"no setpoint from the core: {s.pipeline_reason or 'no flow seen'}"
-        if not s.estimate_finite or not setpoint_is_finite(sp):
-            return False, "non-finite estimate or setpoint"
-        if s.pseudo_distance_m < g.min_clearance_m:
-            return (
-                False,
-                f"estimated distance {s.pseudo_distance_m:.2f} m below the floor {g.min_clearance_m} m",
-            )
-        return True, ""
+        refusal = core_refusal(self.guard_inputs(), self.cfg.guard)
+        return (False, refusal) if refusal is not None else (True, "")
 
     def rc_switch(self) -> tuple[bool, str]:
         """Whether the engage switch is up, and its reading for the log (stale or missing: down)."""

@@ -36,6 +36,7 @@ from companion.optics.average_flow import AverageFlow, average_flow
 from companion.optics.camera import CameraModel
 from companion.optics.tracker import ApertureTracks, TrackerConfig, TrackStatus, track_pair
 
+LAW_REFUSED = "law refused"  # the reason's start when a non-finite estimate reached the law
 FROZEN_FRAME = "frozen_frame"  # an aperture's status when its camera repeated its last image exactly
 
 
@@ -305,7 +306,7 @@ class Pipeline:
         try:
             follower, out = self.follower.step(t, w, axes, state.v_ned_m_s, self.config.yaw_rad)
         except ValueError as exc:  # a non-finite estimate reached the law: fly nothing on it
-            return PipelineOutput(None, self._telemetry(t, GuardState.NO_FLOW, f"law refused: {exc}", None))
+            return PipelineOutput(None, self._telemetry(t, GuardState.NO_FLOW, f"{LAW_REFUSED}: {exc}", None))
         self.follower = follower
         used = {i for i, _ in fresh}
         missing = [str(i) for i in range(len(self._flows)) if i not in used]
@@ -355,6 +356,13 @@ class Pipeline:
             v_ned_m_s=v,  # type: ignore[arg-type]
             down_m=down,
         )
+
+
+def estimate_is_finite(tel: Telemetry, has_ekf: bool) -> bool:
+    """Whether a step's estimate may be flown on: the law took it, the EKF's attitude and velocity finite."""
+    if tel.reason.startswith(LAW_REFUSED):
+        return False
+    return not has_ekf or all(math.isfinite(x) for x in (*tel.q_body_to_ned, *tel.v_ned_m_s))
 
 
 def axis_from_heading(name: str | Sequence[float], yaw_rad: float) -> Vec3:

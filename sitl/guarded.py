@@ -36,12 +36,12 @@ from companion.control.guard import (
     GuardAction,
     GuardCause,
     GuardInputs,
-    setpoint_is_finite,
+    core_refusal,
     stale_input,
 )
 from companion.control.hold import braking_setpoint, climb_setpoint, level_setpoint
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
-from companion.pipeline import GuardState, Telemetry
+from companion.pipeline import GuardState, Telemetry, estimate_is_finite
 from sitl.faults import SITL_SIGNING_KEY, SpoofHeartbeat
 from sitl.lockstep import ControllerOutput, FlightResult, Observation, fly
 from sitl.mavlink_autopilot import AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID
@@ -197,14 +197,25 @@ class GuardedController:
         stale = stale_input(t_s - self.last_imu_s, t_s - self.last_frame_s, self.cfg)
         if stale is not None:
             return False, stale[1]
-        sp = self.setpoint
-        if sp is None or t_s - self.setpoint_t_s > self.cfg.stale_camera_s:
-            return False, f"no setpoint from the core: {self.pipeline_reason or 'no flow seen'}"
-        if not self.estimate_finite or not setpoint_is_finite(sp):
-            return False, "non-finite estimate or setpoint"
-        if self.pseudo_distance_m < self.cfg.min_clearance_m:
-            return False, f"estimated distance {self.pseudo_distance_m:.2f} m below the floor"
-        return True, ""
+        refusal = core_refusal(self.guard_inputs(t_s, True, ""), self.cfg)
+        return (False, refusal) if refusal is not None else (True, "")
+
+    def guard_inputs(self, t_s: float, link_alive: bool, link_reason: str) -> GuardInputs:
+        """What the guard looks at now (``Daemon.guard_inputs``)."""
+        return GuardInputs(
+            now_s=t_s,
+            link_alive=link_alive,
+            link_reason=link_reason,
+            imu_age_s=t_s - self.last_imu_s,
+            frame_age_s=t_s - self.last_frame_s,
+            estimate_finite=self.estimate_finite,
+            pipeline_reason=self.pipeline_reason,
+            pseudo_distance_m=self.pseudo_distance_m,
+            setpoint=self.setpoint,
+            setpoint_age_s=t_s - self.setpoint_t_s,
+            engaged_for_s=t_s - self.engaged_at_s,
+            v_ned_m_s=self.v_ned_m_s,
+        )
 
     def _event(self, t_s: float, kind: str, message: str) -> None:
         self.events.append({"t_s": t_s, "event": kind, "detail": message})
@@ -229,11 +240,7 @@ class GuardedController:
         self.pseudo_distance_m = tel.pseudo_distance_m
         self.pipeline_reason = tel.reason
         ekf = self.core.pipeline.ekf
-        estimate = (*tel.q_body_to_ned, *tel.v_ned_m_s)
-        # as Daemon.pipeline_step judges it
-        self.estimate_finite = not tel.reason.startswith("law refused") and (
-            ekf is None or all(math.isfinite(x) for x in estimate)
-        )
+        self.estimate_finite = estimate_is_finite(tel, ekf is not None)
         self.v_ned_m_s = tuple(float(x) for x in tel.v_ned_m_s) if ekf is not None else None
         if out.setpoint is not None:
             self.setpoint, self.setpoint_t_s = out.setpoint, t
@@ -269,22 +276,7 @@ class GuardedController:
                 t, "mode_taken", f"the autopilot left control mode (custom_mode {hb.custom_mode})"
             )
             return ControllerOutput(self.hold, send=False)
-        decision = self.guard.decide(
-            GuardInputs(
-                now_s=t,
-                link_alive=alive,
-                link_reason=why,
-                imu_age_s=t - self.last_imu_s,
-                frame_age_s=t - self.last_frame_s,
-                estimate_finite=self.estimate_finite,
-                pipeline_reason=self.pipeline_reason,
-                pseudo_distance_m=self.pseudo_distance_m,
-                setpoint=self.setpoint,
-                setpoint_age_s=t - self.setpoint_t_s,
-                engaged_for_s=t - self.engaged_at_s,
-                v_ned_m_s=self.v_ned_m_s,
-            )
-        )
+        decision = self.guard.decide(self.guard_inputs(t, alive, why))
         self.timeline.append((t, decision.action, decision.cause, self._core_state))
         if decision.event is not None:
             self._event(t, *decision.event)

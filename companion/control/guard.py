@@ -120,6 +120,18 @@ def guard_check(inp: GuardInputs, cfg: GuardSection) -> tuple[GuardCause, str] |
     return None
 
 
+def core_refusal(inp: GuardInputs, cfg: GuardSection) -> str | None:
+    """Why the core's output cannot be engaged on (no fresh setpoint, non-finite, too low), or None."""
+    sp = inp.setpoint
+    if sp is None or inp.setpoint_age_s > cfg.stale_camera_s:
+        return f"no setpoint from the core: {inp.pipeline_reason or 'no flow seen'}"
+    if not inp.estimate_finite or not setpoint_is_finite(sp):
+        return "non-finite estimate or setpoint"
+    if inp.pseudo_distance_m < cfg.min_clearance_m:
+        return f"estimated distance {inp.pseudo_distance_m:.2f} m below the floor {cfg.min_clearance_m} m"
+    return None
+
+
 def reaction(cause: GuardCause, cfg: GuardSection) -> GuardReaction:
     """The configured reaction to ``cause``."""
     return {
