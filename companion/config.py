@@ -95,6 +95,9 @@ class AutopilotFlavour(enum.Enum):
     ARDUPILOT = "ardupilot"
 
 
+DEFAULT_MAX_SETPOINT_TIMEOUT_S = 0.3  # the fault matrix's corner: 1 s (PX4's default) lets a link loss touch
+
+
 class AutopilotSection(_Strict):
     """The autopilot and the MAVLink link to it."""
 
@@ -105,6 +108,10 @@ class AutopilotSection(_Strict):
     component_id: int = Field(default=1, ge=0, le=255)
     own_component_id: int = Field(default=191, ge=1, le=255)
     allow_set_guid_options: bool = False  # ArduPilot: may the adapter set GUID_OPTIONS bit 3
+    # the longest the autopilot may fly the companion's last setpoint alone once setpoints stop
+    # (PX4 COM_OF_LOSS_T, ArduCopter GUID_TIMEOUT; companion.io.params): checked at connection
+    max_setpoint_timeout_s: float = Field(default=DEFAULT_MAX_SETPOINT_TIMEOUT_S, ge=0.1, le=1.0)
+    allow_set_setpoint_timeout: bool = False  # may the companion lower it to max_setpoint_timeout_s
     # MAVLink 2 signing key: 32 bytes raw or 64 hex digits, mode 0600, owned by the companion's user,
     # or $CREDENTIALS_DIRECTORY/NAME for systemd's LoadCredential=NAME:… (companion.io.signing)
     signing_key_file: Path | None = None
@@ -121,6 +128,16 @@ class AutopilotSection(_Strict):
             except ValueError as exc:
                 raise ValueError(f"allowed_senders[{i}]: {exc}") from None
         return value
+
+    @model_validator(mode="after")
+    def _timeout_spans_setpoints(self) -> AutopilotSection:
+        if self.max_setpoint_timeout_s * self.setpoint_rate_hz < 3.0:
+            raise ValueError(
+                f"max_setpoint_timeout_s ({self.max_setpoint_timeout_s:g} s) must span at least three "
+                f"setpoints at setpoint_rate_hz ({self.setpoint_rate_hz:g} Hz), or one late setpoint "
+                "would trip the autopilot's failsafe"
+            )
+        return self
 
     @model_validator(mode="after")
     def _senders_include_the_autopilot(self) -> AutopilotSection:
@@ -188,6 +205,11 @@ class GuardSection(_Strict):
     # are fresh again, hand back if it lasts hand_back_after_s; a scheduling hiccup must not end a flight
     stale_input: GuardReaction = GuardReaction.HOLD
     low_clearance: GuardReaction = GuardReaction.CLIMB  # estimated distance below min_clearance_m
+    # near a surface the estimate is noisy (a corner's edge half in a cap): a low-clearance episode
+    # ends only once the estimate has stayed clearance_margin_m above the floor for
+    # clearance_confirm_s, not on the first reading above it
+    clearance_margin_m: float = Field(default=0.15, ge=0.0, le=5.0)
+    clearance_confirm_s: float = Field(default=0.25, ge=0.0, le=2.0)
     non_finite: GuardReaction = GuardReaction.HAND_BACK  # NaN/inf in the estimate or the setpoint
     link_loss: GuardReaction = GuardReaction.HAND_BACK
     climb_rate_m_s: float = Field(default=0.5, gt=0.0, le=5.0)

@@ -729,7 +729,10 @@ class Daemon:
         key = load_signing_key(cfg.autopilot.signing_key_file) if cfg.autopilot.signing_key_file else None
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self.recorder = Recorder(
-            str(self.log_path), chunk_duration_s=cfg.record.chunk_duration_s, max_bytes=cfg.record.max_bytes
+            str(self.log_path),
+            chunk_duration_s=cfg.record.chunk_duration_s,
+            max_bytes=cfg.record.max_bytes,
+            background=True,  # a writer thread compresses and writes: the loop only queues
         )
         self.recorder.write_config(self.config_text, self.t_ns())
         ap = cfg.autopilot
@@ -765,6 +768,7 @@ class Daemon:
 
                     self.adapter = Px4Adapter(ap.mavsdk_url or ap.url, clock=self.clock)
                 await self.adapter.connect(timeout_s=15.0)
+                await self.check_setpoint_timeout(link)
                 boost = bool(getattr(self.adapter, "angle_boost_enabled", False))
                 self.thrust_model = cfg.thrust_model(autopilot_tilt_compensation=boost)
                 self.event(
@@ -783,6 +787,20 @@ class Daemon:
             self.record_frames()
             self.recorder.close()
         return 3 if self.state.failed else 0
+
+    async def check_setpoint_timeout(self, link: Any) -> None:
+        """Refuse to fly (AutopilotError) on an autopilot that would fly a lost link's last setpoint long."""
+        from companion.io.params import SETPOINT_TIMEOUT_PARAM, ensure_setpoint_timeout
+
+        ap = self.cfg.autopilot
+        name = SETPOINT_TIMEOUT_PARAM[ap.flavour.value]
+        now, was = await ensure_setpoint_timeout(
+            link, ap.flavour, ap.max_setpoint_timeout_s, ap.allow_set_setpoint_timeout, timeout_s=5.0
+        )
+        if was is not None:
+            self.event("autopilot_param_set", f"{name} {was:g} -> {now:g} s (allow_set_setpoint_timeout)")
+        else:
+            self.event("autopilot_param", f"{name} is {now:g} s (at most {ap.max_setpoint_timeout_s:g} s)")
 
     async def fly(self, link: Any) -> None:
         """Run the tasks until told to stop, and hand back if still engaged."""

@@ -23,6 +23,7 @@ autopilot:
   flavour: ardupilot
   url: "udpin://127.0.0.1:14550"
   allow_set_guid_options: true  # the SITL: let the adapter set GUID_OPTIONS bit 3 (thrust as throttle)
+  allow_set_setpoint_timeout: true  # the SITL: let it lower GUID_TIMEOUT (3 s) to max_setpoint_timeout_s
 # at_start engages once healthy and exits when control ends: for the SITL only. A vehicle uses
 # mode (the pilot or GCS selects GUIDED_NOGPS), rc (rc_channel, rc_threshold_us) or command
 # (MAV_CMD_NAV_GUIDED_ENABLE to the companion's component); see the vehicle examples.

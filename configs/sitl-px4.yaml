@@ -22,6 +22,7 @@ law:
 autopilot:
   flavour: px4
   url: "udpin://127.0.0.1:14540"
+  allow_set_setpoint_timeout: true  # the SITL: let it lower COM_OF_LOSS_T (1 s) to max_setpoint_timeout_s
 # at_start engages once healthy and exits when control ends: for the SITL only. A vehicle uses
 # mode (the pilot or GCS selects OFFBOARD), rc (rc_channel, rc_threshold_us) or command
 # (MAV_CMD_NAV_GUIDED_ENABLE to the companion's component); see the vehicle examples.

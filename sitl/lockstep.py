@@ -449,11 +449,17 @@ def lockstep_autopilot(scenario: Scenario, rng: np.random.Generator) -> MavlinkA
 
     PX4 in ALTCTL (``engage_autopilot`` streams setpoints and switches to OFFBOARD, as MAVSDK does);
     ArduCopter in GUIDED_NOGPS with ``GUID_OPTIONS`` bit 3 (thrust is throttle, as the adapter sets it).
+    Its setpoint timeout (COM_OF_LOSS_T, GUID_TIMEOUT) is the companion's default maximum, as the
+    daemon's connection check requires (``companion.io.params``), unless the scenario sets it.
     """
+    from companion.config import DEFAULT_MAX_SETPOINT_TIMEOUT_S
+    from companion.io.params import SETPOINT_TIMEOUT_PARAM
     from sitl.ardupilot import GUID_OPTIONS_THRUST_AS_THROTTLE, ArduPilotCopter, CopterMode
     from sitl.px4 import Px4Autopilot, Px4Mode
 
     params = dict(scenario.autopilot.params)
+    timeout_param = SETPOINT_TIMEOUT_PARAM[scenario.autopilot.flavour.value]
+    params.setdefault(timeout_param, DEFAULT_MAX_SETPOINT_TIMEOUT_S)
     boot = -AUTOPILOT_BOOT_S
     if scenario.autopilot.flavour is AutopilotFlavour.PX4:
         return Px4Autopilot(boot_t_s=boot, params=params, rng=rng, mode=Px4Mode.ALTCTL, armed=True)

@@ -4,9 +4,11 @@ Pure and clocked by its inputs, so that every shell applies the same rules: the 
 period while engaged, the SITL's lockstep runs (the fault matrix) every controller update. In
 order, each cause with its configured reaction (``guard.*`` of the config): link loss (no
 autopilot HEARTBEAT for ``link_loss_s``), stale IMU, stale camera, non-finite values (estimate
-or setpoint), estimated clearance below ``min_clearance_m``, no fresh setpoint from the core (no
-texture, too few inliers, out of view). ``hold`` flies a level hover, ``climb`` a level steady
-climb, ``hand_back`` releases now; a hold or climb lasting ``hand_back_after_s`` hands back.
+or setpoint), estimated clearance below ``min_clearance_m`` (its climb lasts until the estimate has
+stayed ``clearance_margin_m`` above that for ``clearance_confirm_s``, flow or no flow: near an edge
+the estimate jumps), no fresh setpoint from the core (no texture, too few inliers, out of view).
+``hold`` flies a level hover, ``climb`` a level steady climb, ``hand_back`` releases now; a hold
+or climb lasting ``hand_back_after_s`` hands back.
 
 Every episode starts with a brake: a hold or climb first decelerates the horizontal velocity of
 the last trusted estimate at the episode's start, open loop (``companion.control.hold``), and a
@@ -153,20 +155,42 @@ class Guard:
         self.cause: GuardCause | None = None
         self.reason = ""
         self.brake_v_ned_m_s: tuple[float, ...] | None = None
+        self.clear_since_s: float | None = None  # a low-clearance episode's estimate clear since
 
     def reset(self) -> None:
         """Forget the last episode (at engagement and disengagement)."""
-        self.since_s, self.cause = None, None
+        self.since_s, self.cause, self.clear_since_s = None, None, None
+
+    def _still_low(self, inp: GuardInputs) -> tuple[GuardCause, str] | None:
+        """A low-clearance episode going on until its estimate is confirmed clear, or None once it is.
+
+        Only where nothing worse is wrong: with no flow at all (no estimate) the climb goes on.
+        """
+        g, now, d = self.cfg, inp.now_s, inp.pseudo_distance_m
+        clear_m = g.min_clearance_m + g.clearance_margin_m
+        if d >= clear_m:  # nan compares False
+            self.clear_since_s = now if self.clear_since_s is None else self.clear_since_s
+        else:
+            self.clear_since_s = None
+        if self.clear_since_s is not None and now - self.clear_since_s >= g.clearance_confirm_s - 1e-9:
+            return None
+        return GuardCause.LOW_CLEARANCE, (
+            f"estimated distance {d:.2f} m, not yet {clear_m:.2f} m for {g.clearance_confirm_s:g} s"
+        )
 
     def decide(self, inp: GuardInputs) -> GuardDecision:
         """This period's action: the core's setpoint, or the reaction to the first thing wrong."""
         g, now = self.cfg, inp.now_s
         found = guard_check(inp, g)
+        if self.cause is GuardCause.LOW_CLEARANCE and (found is None or found[0] is GuardCause.NO_FLOW):
+            found = self._still_low(inp)
+        elif found is not None and found[0] is GuardCause.LOW_CLEARANCE:
+            self.clear_since_s = None
         if found is None:
             event = None
             if self.since_s is not None:
                 event = ("guard_cleared", f"after {now - self.since_s:.2f} s")
-            self.since_s, self.cause = None, None
+            self.since_s, self.cause, self.clear_since_s = None, None, None
             return GuardDecision(GuardAction.FLY, event=event)
         cause, why = found
         if cause is GuardCause.NO_FLOW and inp.setpoint is None and inp.engaged_for_s <= g.stale_camera_s:

@@ -35,6 +35,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.control.setpoint import AttitudeSetpoint
 from companion.io.autopilot import AutopilotError, AutopilotState, HoldMode
 from companion.io.mavlink_link import Clock, LinkError, LinkTimeoutError, MavlinkLink, Msg
+from companion.io.params import read_param, set_param
 
 GUID_OPTIONS_THRUST_IS_THROTTLE = 8  # bit 3: SET_ATTITUDE_TARGET thrust is normalized throttle
 HEARTBEAT_LOSS_S = 3.0
@@ -236,36 +237,15 @@ class ArduPilotAdapter:
 
     async def read_param(self, name: str, timeout_s: float | None = None) -> float:
         """One parameter's value (PARAM_REQUEST_READ by name; ArduPilot sends integers cast to float)."""
-        link = self._link
-        msg = link.mav.param_request_read_encode(
-            link.target_system, link.target_component, name.encode("ascii"), -1
-        )
-        reply = await self._exchange(
-            msg,
-            lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name,
-            timeout_s,
-            f"PARAM_VALUE {name}",
-        )
-        value = float(reply.param_value)
-        if not math.isfinite(value):
-            raise AutopilotError(f"the autopilot sent a non-finite {name}: {value}")
-        return value
+        return await read_param(self._link, name, self._exchange_s(timeout_s), self._cfg.attempts)
 
     async def set_param(
         self, name: str, value: float, param_type: int, timeout_s: float | None = None
     ) -> float:
         """Set a parameter with PARAM_SET and return the value the autopilot echoes."""
-        link = self._link
-        msg = link.mav.param_set_encode(
-            link.target_system, link.target_component, name.encode("ascii"), float(value), param_type
+        return await set_param(
+            self._link, name, value, param_type, self._exchange_s(timeout_s), self._cfg.attempts
         )
-        reply = await self._exchange(
-            msg,
-            lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name,
-            timeout_s,
-            f"PARAM_VALUE {name} after PARAM_SET",
-        )
-        return float(reply.param_value)
 
     async def _ensure_thrust_is_throttle(self, deadline_s: float) -> None:
         """Engage only with GUID_OPTIONS bit 3: read it fresh, set it if allowed, else refuse."""
@@ -338,17 +318,21 @@ class ArduPilotAdapter:
         what: str,
     ) -> Msg:
         """Send and wait for the reply (retrying); AutopilotError when none comes."""
-        timeout = (
-            self._cfg.exchange_timeout_s
-            if timeout_s is None
-            else min(timeout_s, self._cfg.exchange_timeout_s)
-        )
         try:
-            return await self._link.request(msg, reply, max(timeout, 0.05), self._cfg.attempts, what)
+            return await self._link.request(msg, reply, self._exchange_s(timeout_s), self._cfg.attempts, what)
         except LinkTimeoutError as exc:
             raise AutopilotError(f"the autopilot did not answer: {exc}") from exc
         except LinkError as exc:
             raise AutopilotError(f"link failure waiting for {what}: {exc}") from exc
+
+    def _exchange_s(self, timeout_s: float | None) -> float:
+        """One exchange's time: ``exchange_timeout_s``, or less when less is left."""
+        t = (
+            self._cfg.exchange_timeout_s
+            if timeout_s is None
+            else min(timeout_s, self._cfg.exchange_timeout_s)
+        )
+        return max(t, 0.05)
 
     def _left(self, deadline_s: float) -> float:
         """Seconds to ``deadline_s`` (raise when none are left)."""

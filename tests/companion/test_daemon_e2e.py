@@ -216,6 +216,18 @@ def test_that_engaging_without_guid_options_is_refused_clearly(tmp_path: Path) -
     assert not [e for e in r["events"] if e.get("kind") == "mode_change"]  # never took control
 
 
+def test_that_an_autopilot_holding_a_lost_setpoint_long_is_refused_before_flying(tmp_path: Path) -> None:
+    """PX4's default COM_OF_LOSS_T (1 s) is too long for a link loss near a face: refuse, say why, exit 3."""
+    with sitl_running(tmp_path, "px4", rest_s=1.0, allow_set_setpoint_timeout=False) as rig:
+        daemon = subprocess.run(
+            daemon_command(rig), capture_output=True, text=True, timeout=60.0, check=False
+        )
+    assert daemon.returncode == 3, daemon.stderr
+    assert "COM_OF_LOSS_T is 1 s" in daemon.stderr and "Traceback" not in daemon.stderr
+    r = json.loads(rig.report.read_text())
+    assert not [e for e in r["events"] if e.get("kind") == "mode_change"]  # never took control
+
+
 class Lines:
     """A process's stderr, read line by line in a thread (the test waits for what the daemon says)."""
 

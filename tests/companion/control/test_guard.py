@@ -138,3 +138,30 @@ def test_that_the_braking_setpoint_decelerates_against_the_velocity_for_the_time
     assert abs(float(a_ned[2])) < 0.05
     assert braking_setpoint(model, 0.3, v, speed / BRAKE_DECEL_M_S2 + 1e-6) is None
     assert braking_setpoint(model, 0.3, None, 0.0) is None
+
+
+def test_that_a_low_clearance_climb_ends_only_once_the_estimate_stays_clear() -> None:
+    """Near a corner's edge the estimate jumps (0.03, 0.76, 0.25 m): one good reading is no all-clear."""
+    cfg = GuardSection(min_clearance_m=0.3, clearance_margin_m=0.15, clearance_confirm_s=0.25)
+    guard = Guard(cfg)
+    at = lambda t, d: replace(HEALTHY, now_s=10.0 + t, pseudo_distance_m=d)  # noqa: E731
+    assert guard.decide(at(0.0, 0.1)).action is GuardAction.CLIMB
+    for t, d in ((0.04, 0.76), (0.08, 0.35), (0.12, math.nan), (0.16, 0.5), (0.28, 0.5), (0.40, 0.44)):
+        d_ = guard.decide(at(t, d))  # above the floor, but not 0.45 m for 0.25 s: still climbing
+        assert d_.action is GuardAction.CLIMB and d_.cause is GuardCause.LOW_CLEARANCE, (t, d)
+        assert d_.event is None  # one episode, told once
+    for t in (0.44, 0.56):
+        assert guard.decide(at(t, 0.6)).action is GuardAction.CLIMB
+    cleared = guard.decide(at(0.69, 0.6))
+    assert cleared.action is GuardAction.FLY and cleared.event == ("guard_cleared", "after 0.69 s")
+
+
+def test_that_a_low_clearance_climb_goes_on_without_flow_and_yields_to_a_worse_cause() -> None:
+    guard = Guard(GuardSection())
+    guard.decide(replace(HEALTHY, pseudo_distance_m=0.1))
+    blind = guard.decide(replace(HEALTHY, now_s=10.1, pseudo_distance_m=math.nan, setpoint=None))
+    assert blind.action is GuardAction.CLIMB and blind.cause is GuardCause.LOW_CLEARANCE  # not a hold
+    worse = guard.decide(replace(HEALTHY, now_s=10.2, **FAULTS[GuardCause.STALE_IMU]))
+    assert worse.action is GuardAction.HOLD and worse.cause is GuardCause.STALE_IMU
+    # and a later all-clear after the worse cause is an ordinary one: nothing left of the climb
+    assert guard.decide(replace(HEALTHY, now_s=10.3)).action is GuardAction.FLY
