@@ -95,7 +95,7 @@ class AutopilotFlavour(enum.Enum):
     ARDUPILOT = "ardupilot"
 
 
-DEFAULT_MAX_SETPOINT_TIMEOUT_S = 0.3  # the fault matrix's corner: 1 s (PX4's default) lets a link loss touch
+DEFAULT_MAX_SETPOINT_TIMEOUT_S = 0.5  # the fault matrix's corner: 1 s (PX4's default) lets a link loss touch
 
 
 class AutopilotSection(_Strict):

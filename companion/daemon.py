@@ -87,7 +87,7 @@ from companion.control.guard import (
     core_refusal,
     stale_input,
 )
-from companion.control.hold import DEFAULT_VERTICAL_DRAG_1_S, braking_setpoint, climb_setpoint, level_setpoint
+from companion.control.hold import episode_setpoint, level_setpoint
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.errors import CompanionError
 from companion.estimation import EkfConfig
@@ -510,20 +510,6 @@ class Daemon:
         assert self.thrust_model is not None
         return level_setpoint(self.thrust_model, yaw_rad)
 
-    def climb_up_accel_m_s2(self) -> float:
-        """The extra up acceleration of the guard's climb (``companion.control.hold.climb_setpoint``)."""
-        return (
-            self.cfg.vehicle.vertical_drag_1_s or DEFAULT_VERTICAL_DRAG_1_S
-        ) * self.cfg.guard.climb_rate_m_s
-
-    def climb_setpoint(self) -> AttitudeSetpoint:
-        """Level with the thrust of a steady climb at ``guard.climb_rate_m_s`` against the vertical drag."""
-        assert self.thrust_model is not None
-        g = self.cfg.guard
-        return climb_setpoint(
-            self.thrust_model, self.cfg_yaw(), g.climb_rate_m_s, self.cfg.vehicle.vertical_drag_1_s
-        )
-
     def start_pipeline_when_healthy(self) -> None:
         """Start the core (at the forward heading now) once the inputs are healthy; it runs from then."""
         if self.pipeline is not None or self.thrust_model is None:
@@ -643,16 +629,14 @@ class Daemon:
             return None
         climb = decision.action is GuardAction.CLIMB
         assert self.thrust_model is not None
-        braking = braking_setpoint(
+        return episode_setpoint(
             self.thrust_model,
             self.cfg_yaw(),
             decision.brake_v_ned_m_s,
             decision.held_for_s,
-            self.climb_up_accel_m_s2() if climb else 0.0,
+            self.cfg.guard.climb_rate_m_s if climb else 0.0,
+            self.cfg.vehicle.vertical_drag_1_s,
         )
-        if braking is not None:
-            return braking
-        return self.climb_setpoint() if climb else self.hold
 
     def cfg_yaw(self) -> float:
         """The commanded heading."""
@@ -732,7 +716,6 @@ class Daemon:
             str(self.log_path),
             chunk_duration_s=cfg.record.chunk_duration_s,
             max_bytes=cfg.record.max_bytes,
-            background=True,  # a writer thread compresses and writes: the loop only queues
         )
         self.recorder.write_config(self.config_text, self.t_ns())
         ap = cfg.autopilot

@@ -12,6 +12,11 @@ Per step, in time order:
 When a flow cannot be measured (no previous frame, no texture, out of view) that aperture is
 reported and left out; when no aperture has a fresh flow, or the estimate is not ready, there is
 no setpoint and the guard state says why — the shell holds or hands back, never flies on stale data.
+A camera whose latest frame is not usable (blank, frozen, stamped outside the estimator's history),
+or that sends none usable for ``max_flow_age_s``, is *blind*, and then there is no setpoint either:
+a multi-aperture law flown on the other cameras' apertures takes the blind ones' terrain as far
+away, and older flows flown with the velocity of now no longer match it (the fault matrix's corner,
+the cameras black in a climb: the down aperture's flow of 0.16 s before read 3.3 m at 1.3 m).
 """
 
 from __future__ import annotations
@@ -38,6 +43,10 @@ from companion.optics.tracker import ApertureTracks, TrackerConfig, TrackStatus,
 
 LAW_REFUSED = "law refused"  # the reason's start when a non-finite estimate reached the law
 FROZEN_FRAME = "frozen_frame"  # an aperture's status when its camera repeated its last image exactly
+BLANK_FRAME = "blank_frame"  # ... when its camera's image is blank (black, saturated, no contrast at all)
+# a frame whose grey levels (every 8th pixel each way) vary less than this is blank: a sensor's
+# noise alone is ~1-2 levels, a lit scene, even a hazy sky, varies by more
+BLANK_STD_GREY = 2.0
 
 
 class GuardState(enum.Enum):
@@ -158,6 +167,9 @@ class Pipeline:
         ]
         self.frames_rejected = 0
         self.frozen_frames = 0  # of those: bit for bit the camera's last image again
+        self.blank_frames = 0  # of those: blank (see BLANK_STD_GREY)
+        self._usable_t: dict[int, float] = {}  # each camera's last usable exposure
+        self._unusable: set[int] = set()  # the cameras whose latest frame was not usable
 
     # -------------------------------------------------------------------------------- estimation
     def _start_ekf(self, first: ImuSample) -> None:
@@ -192,19 +204,29 @@ class Pipeline:
         history = self.ekf.history
         if not history.covers(t_exp):
             self.frames_rejected += 1
+            self._unusable.add(frame.camera_id)
             return
         memory = self._cameras.setdefault(frame.camera_id, deque(maxlen=max(1, cfg.baseline_frames)))
         image = frame.image
-        if memory and np.array_equal(memory[-1].image, image) and image.min() != image.max():
+        unusable = None
+        if image_is_blank(image):
+            # tracked into, a blank image gives garbage flow wherever the previous frame had texture
+            self.blank_frames += 1
+            unusable = BLANK_FRAME
+        elif memory and np.array_equal(memory[-1].image, image):
             # a real sensor's noise never repeats every pixel of a textured image: a stuck driver
             # or buffer resends the last image with a new stamp, which would read as no motion
-            # (zero flow: the law would descend); so it is dropped, its apertures see nothing, and
-            # the guard holds (a uniform image, black or saturated, is the tracker's low texture)
-            self.frames_rejected += 1
+            # (zero flow: the law would descend)
             self.frozen_frames += 1
+            unusable = FROZEN_FRAME
+        if unusable is not None:  # dropped: its apertures see nothing, the camera is blind
+            self.frames_rejected += 1
+            self._unusable.add(frame.camera_id)
             for i in self._by_camera.get(frame.camera_id, []):
-                self._status[i] = FROZEN_FRAME
+                self._status[i] = unusable
             return
+        self._usable_t[frame.camera_id] = t_exp
+        self._unusable.discard(frame.camera_id)
         R1 = quat_to_rotation(history.attitude_at(t_exp))
         prev = memory[0] if memory else None  # the oldest kept: baseline_frames periods back
         memory.append(_CameraMemory(frame.image, t_exp, R1))
@@ -295,6 +317,9 @@ class Pipeline:
             return PipelineOutput(
                 None, self._telemetry(t, GuardState.NO_FLOW, "only partial views: no cap is seen whole", None)
             )
+        blind = self._blind_cameras(t)
+        if blind:
+            return PipelineOutput(None, self._telemetry(t, GuardState.NO_FLOW, "; ".join(blind), None))
         state = self.ekf.state()
         w = [f[1].w_ned_1_s for _, f in fresh]
         axes = [self.config.apertures[i].aperture.axis_ned for i, _ in fresh]
@@ -319,6 +344,25 @@ class Pipeline:
         guard = GuardState.DEGRADED if reasons else GuardState.OK
         reason = "; ".join(reasons)
         return PipelineOutput(out.setpoint, self._telemetry(t, guard, reason, out), out)
+
+    def _blind_cameras(self, t: float) -> list[str]:
+        """Each camera hosting apertures whose latest frame was unusable, or that sent none usable for
+        ``max_flow_age_s``, said as a reason.
+
+        At once on an unusable frame: the other apertures' flows, and this camera's older ones, would
+        be flown with the velocity of now, which they no longer match while the vehicle accelerates.
+        """
+        out = []
+        for camera, indices in self._by_camera.items():
+            age = t - self._usable_t.get(camera, -math.inf)
+            if camera in self._unusable or age > self.config.max_flow_age_s:
+                seen = "never" if math.isinf(age) else f"{age:.2f} s ago"
+                names = ", ".join(str(i) for i in indices)
+                out.append(
+                    f"camera {self.config.cameras[camera].name} blind (last usable image {seen}): "
+                    f"apertures {names} unseen"
+                )
+        return out
 
     def _telemetry(self, t: float, guard: GuardState, reason: str, out: LawOutput | None) -> Telemetry:
         apertures = []
@@ -356,6 +400,11 @@ class Pipeline:
             v_ned_m_s=v,  # type: ignore[arg-type]
             down_m=down,
         )
+
+
+def image_is_blank(image: NDArray[np.uint8]) -> bool:
+    """No contrast at all: every 8th pixel each way within ``BLANK_STD_GREY`` of their mean."""
+    return float(np.std(image[::8, ::8])) < BLANK_STD_GREY
 
 
 def estimate_is_finite(tel: Telemetry, has_ekf: bool) -> bool:

@@ -34,9 +34,9 @@ autopilot:
   flavour: ardupilot
   url: "serial:///dev/ttyAMA0:921600"
   allow_set_guid_options: false  # set GUID_OPTIONS = 8 yourself; the companion refuses to engage otherwise
-  # how long ArduCopter flies the last setpoint alone after a link loss: set GUID_TIMEOUT = 0.3 yourself;
+  # how long ArduCopter flies the last setpoint alone after a link loss: set GUID_TIMEOUT = 0.5 yourself;
   # the companion refuses to fly with a longer one (or lowers it with allow_set_setpoint_timeout: true)
-  max_setpoint_timeout_s: 0.3
+  max_setpoint_timeout_s: 0.5
   signing_key_file: $CREDENTIALS_DIRECTORY/signing-key  # the unit's LoadCredential of /etc/companion/mavlink.key
 # Engage when the pilot or the GCS selects GUIDED_NOGPS (or GUIDED); any other mode ends control at once.
 # Or an RC switch (the companion switches the mode itself): {trigger: rc, rc_channel: 7, rc_threshold_us: 1700}

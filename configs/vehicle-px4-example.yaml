@@ -34,9 +34,9 @@ autopilot:
   flavour: px4
   url: "serial:///dev/ttyAMA0:921600"
   signing_key_file: $CREDENTIALS_DIRECTORY/signing-key  # the unit's LoadCredential of /etc/companion/mavlink.key
-  # how long PX4 flies the last setpoint alone after a link loss: set COM_OF_LOSS_T = 0.3 yourself;
+  # how long PX4 flies the last setpoint alone after a link loss: set COM_OF_LOSS_T = 0.5 yourself;
   # the companion refuses to fly with a longer one (or lowers it with allow_set_setpoint_timeout: true)
-  max_setpoint_timeout_s: 0.3
+  max_setpoint_timeout_s: 0.5
 # Engage when the pilot or the GCS selects OFFBOARD; any other mode ends control at once.
 # PX4 takes OFFBOARD only while setpoints stream: the companion streams a level hold while it
 # waits, healthy, and never asks for OFFBOARD itself.

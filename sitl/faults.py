@@ -174,9 +174,10 @@ class Channel(enum.Enum):
     BARO = "baro"  # SCALED_PRESSURE
     DOWNLINK = "downlink"  # the autopilot's other frames to the companion: HEARTBEAT, acks
     UPLINK = "uplink"  # the companion's SET_ATTITUDE_TARGET and commands to the autopilot
+    ATTITUDE = "attitude"  # ATTITUDE_QUATERNION, the autopilot's estimate (its IMU's timing faults)
 
 
-ALL_CHANNELS = (Channel.IMU, Channel.BARO, Channel.DOWNLINK, Channel.UPLINK)
+ALL_CHANNELS = (Channel.IMU, Channel.BARO, Channel.DOWNLINK, Channel.UPLINK, Channel.ATTITUDE)
 
 
 class _PacketFault(_Fault):
@@ -644,6 +645,7 @@ _IMU_MSG_IDS = frozenset(
     {mav2.MAVLINK_MSG_ID_HIGHRES_IMU, mav2.MAVLINK_MSG_ID_RAW_IMU, mav2.MAVLINK_MSG_ID_SCALED_IMU}
 )
 _BARO_MSG_IDS = frozenset({mav2.MAVLINK_MSG_ID_SCALED_PRESSURE})
+_ATTITUDE_MSG_IDS = frozenset({mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mav2.MAVLINK_MSG_ID_ATTITUDE})
 
 
 def channel_of(frame: bytes) -> Channel:
@@ -656,6 +658,8 @@ def channel_of(frame: bytes) -> Channel:
         return Channel.DOWNLINK
     if msg_id in _IMU_MSG_IDS:
         return Channel.IMU
+    if msg_id in _ATTITUDE_MSG_IDS:
+        return Channel.ATTITUDE
     return Channel.BARO if msg_id in _BARO_MSG_IDS else Channel.DOWNLINK
 
 

@@ -39,7 +39,7 @@ from companion.control.guard import (
     core_refusal,
     stale_input,
 )
-from companion.control.hold import braking_setpoint, climb_setpoint, level_setpoint
+from companion.control.hold import episode_setpoint, level_setpoint
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.pipeline import GuardState, Telemetry, estimate_is_finite
 from sitl.faults import SITL_SIGNING_KEY, SpoofHeartbeat
@@ -156,8 +156,6 @@ class GuardedController:
         self.heartbeats = heartbeats
         yaw = scenario.yaw_rad
         self.hold = level_setpoint(thrust_model, yaw)
-        self.climb = climb_setpoint(thrust_model, yaw, self.cfg.climb_rate_m_s, VERTICAL_DRAG_1_S)
-        self.climb_up_accel_m_s2 = VERTICAL_DRAG_1_S * self.cfg.climb_rate_m_s
         self.thrust_model, self.yaw_rad = thrust_model, yaw
         self.v_ned_m_s: tuple[float, ...] | None = None
         self.last_imu_s = -math.inf
@@ -293,16 +291,15 @@ class GuardedController:
             assert self.setpoint is not None
             return ControllerOutput(self.setpoint, self.pseudo_distance_m)
         climb = action is GuardAction.CLIMB
-        braking = braking_setpoint(
+        sp = episode_setpoint(
             self.thrust_model,
             self.yaw_rad,
             decision.brake_v_ned_m_s,
             decision.held_for_s,
-            self.climb_up_accel_m_s2 if climb else 0.0,
+            self.cfg.climb_rate_m_s if climb else 0.0,
+            VERTICAL_DRAG_1_S,
         )
-        if braking is not None:
-            return ControllerOutput(braking, self.pseudo_distance_m)
-        return ControllerOutput(self.climb if climb else self.hold, self.pseudo_distance_m)
+        return ControllerOutput(sp, self.pseudo_distance_m)
 
     def summary(self) -> dict[str, Any]:
         """The guard's timeline in short, how control ended, and the events."""

@@ -62,7 +62,7 @@ from sitl.interfaces import ControlDemand, DemandKind, TruthState
 from sitl.mavlink_autopilot import AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID, MavlinkAutopilot
 from sitl.oracle import OracleFlow
 from sitl.scenario import AutopilotFlavour, Scenario
-from sitl.sensors import Barometer, BaroParams, Imu, ImuParams
+from sitl.sensors import AutopilotAttitude, Barometer, BaroParams, Imu, ImuParams
 from sitl.vehicle import Float3, Vehicle, VehicleParams, VehicleState
 from sitl.wind import Wind, WindParams
 from sitl.world import World
@@ -85,6 +85,8 @@ class Observation:
     baro: tuple[BaroSample, ...] = ()
     at_rest: bool = False  # the pre-flight rest phase: the vehicle is known to be still
     mavlink: tuple[bytes, ...] = ()  # with the emulated autopilot: its frames since the last update
+    # with sensors: the autopilot's attitude estimate (ATTITUDE_QUATERNION), (t_s, q_body_to_ned)
+    attitude: tuple[tuple[float, NDArray[np.float64]], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -638,10 +640,14 @@ def fly(
     rig = CameraRig.for_scenario(scenario, world) if render else None
     imu = Imu(ImuParams(), np.random.default_rng(scenario.seed + 3)) if sensors else None
     baro = Barometer(BaroParams(), np.random.default_rng(scenario.seed + 4)) if sensors else None
+    attitude = AutopilotAttitude() if sensors else None
     # cameras and sensors sample the truth every step; without them the plant runs in chunks
     step_by_step = rig is not None or imu is not None
     in_flight: list[tuple[float, int, Frame]] = []  # (delivery time, order, frame)
-    samples_in_flight: list[tuple[float, int, ImuSample | BaroSample]] = []  # the same, with faults
+    # the same, with faults
+    samples_in_flight: list[
+        tuple[float, int, ImuSample | BaroSample | tuple[float, NDArray[np.float64]]]
+    ] = []
     frames_rendered = 0
     frames_dropped = 0
     samples_sent = 0
@@ -661,18 +667,30 @@ def fly(
             truth_k = replace(rest, t_s=t)
             imu.push(truth_k)
             baro.push(truth_k)
+            assert attitude is not None
+            attitude.push(truth_k)
             if t + 1e-9 >= t_pre_ctrl:
                 controller.update(
-                    Observation(t, truth_k, (), tuple(imu.ready(t)), tuple(baro.ready(t)), True)
+                    Observation(
+                        t,
+                        truth_k,
+                        (),
+                        tuple(imu.ready(t)),
+                        tuple(baro.ready(t)),
+                        True,
+                        attitude=tuple(attitude.ready(t)),
+                    )
                 )
                 t_pre_ctrl += ctrl_period
 
-    def deliver_samples(t: float) -> tuple[tuple[ImuSample, ...], tuple[BaroSample, ...]]:
-        """The IMU and baro samples that reach the companion at ``t``, after the faults."""
+    def deliver_samples(
+        t: float,
+    ) -> tuple[tuple[ImuSample, ...], tuple[BaroSample, ...], tuple[tuple[float, NDArray[np.float64]], ...]]:
+        """The IMU, baro and autopilot-attitude samples reaching the companion at ``t``, after the faults."""
         nonlocal samples_sent
-        assert imu is not None and baro is not None
+        assert imu is not None and baro is not None and attitude is not None
         if faults is None:
-            return tuple(imu.ready(t)), tuple(baro.ready(t))
+            return tuple(imu.ready(t)), tuple(baro.ready(t)), tuple(attitude.ready(t))
         for s_imu in imu.ready(t):
             faulted = faults.samples.imu(s_imu, t)
             if faulted is None:
@@ -686,15 +704,23 @@ def fly(
             for p in faults.packets[Channel.BARO].push(faults.samples.baro(s_baro, t), t):
                 heapq.heappush(samples_in_flight, (t + delay, samples_sent, p))
                 samples_sent += 1
+        for s_att in attitude.ready(t):  # the IMU's latency spikes: the same stream of the autopilot
+            delay = faults.delay_s(Sensor.IMU, t)
+            for p in faults.packets[Channel.ATTITUDE].push(s_att, t):
+                heapq.heappush(samples_in_flight, (t + delay, samples_sent, p))
+                samples_sent += 1
         got_imu: list[ImuSample] = []
         got_baro: list[BaroSample] = []
+        got_att: list[tuple[float, NDArray[np.float64]]] = []
         while samples_in_flight and samples_in_flight[0][0] <= t + 1e-9:
             sample = heapq.heappop(samples_in_flight)[2]
             if isinstance(sample, ImuSample):
                 got_imu.append(sample)
-            else:
+            elif isinstance(sample, BaroSample):
                 got_baro.append(sample)
-        return tuple(got_imu), tuple(got_baro)
+            else:
+                got_att.append(sample)
+        return tuple(got_imu), tuple(got_baro), tuple(got_att)
 
     def to_autopilot(frame: bytes, t: float) -> None:
         """One of the companion's frames, through the uplink's faults, into the autopilot."""
@@ -743,12 +769,14 @@ def fly(
             truth_now = truth_now or vehicle.truth()
             imu.push(truth_now)
             baro.push(truth_now)
+            assert attitude is not None
+            attitude.push(truth_now)
         if t + 1e-9 >= t_next_ctrl:
             truth = truth_now or vehicle.truth()
             arrived = []
             while in_flight and in_flight[0][0] <= t + 1e-9:
                 arrived.append(heapq.heappop(in_flight)[2])
-            got_imu, got_baro = deliver_samples(t) if imu is not None else ((), ())
+            got_imu, got_baro, got_att = deliver_samples(t) if imu is not None else ((), (), ())
             downlink: tuple[bytes, ...] = ()
             if ap is not None:
                 for change in [m for m in pending_modes if t + 1e-9 >= m.start_s]:
@@ -756,7 +784,7 @@ def fly(
                     accepted = ap.pilot_set_mode(hold_mode(flavour, change.mode), t)
                     events.append({"t_s": t, "event": "pilot_mode_change", "accepted": accepted})
                 downlink = from_autopilot(t, truth)
-            obs = Observation(t, truth, tuple(arrived), got_imu, got_baro, mavlink=downlink)
+            obs = Observation(t, truth, tuple(arrived), got_imu, got_baro, mavlink=downlink, attitude=got_att)
             out = controller.update(obs)
             sp = out.setpoint if out.send else None
             if ap is not None:

@@ -2,20 +2,22 @@
 
 ``PipelineController`` builds the companion's ``Pipeline`` from a scenario — camera calibration
 equal to the SITL's true cameras (a perfectly calibrated vehicle), each aperture hosted by the
-camera whose optical axis is nearest to it at engagement — and feeds it only what the vehicle would
-have: rendered frames (stamped at exposure, with jitter), IMU and barometer samples after their
-latencies. The truth in the observation is used for one thing only: the known-normal law
-(eq 15) is told the normal of the facet under its aperture, the paper's premise that the
-terrain's profile is known. While the pipeline has no safe setpoint the
-controller holds level at the hover throttle it believes, as the daemon's guard would.
+camera whose optical axis is nearest to it at engagement — and feeds it only what the vehicle
+would have: rendered frames (stamped at exposure, with jitter), IMU and barometer samples after
+their latencies, and the autopilot's attitude, which the daemon's estimator fuses too
+(``step_core``). The truth in the observation is used for one thing only: the known-normal law (eq
+15) is told the normal of the facet under its aperture, the paper's premise that the terrain's
+profile is known. While the pipeline has no safe setpoint the controller holds level at the hover
+throttle it believes, as the daemon's guard would.
 
-Before the flight the scenario runs ``PRE_ROLL_S`` of simulated time with the vehicle at rest
-(as on the ground before take-off), which lets the EKF pin its gyro and accelerometer biases: with
+Before the flight the scenario runs ``PRE_ROLL_S`` of simulated time with the vehicle at rest (as
+on the ground before take-off), which lets the EKF pin its gyro and accelerometer biases: with
 drag as the only velocity sensor, a bias left unknown would bias the velocity, hence the distance.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 
@@ -24,6 +26,8 @@ import numpy as np
 from companion.control.hold import level_setpoint
 from companion.control.law import LawConfig, LawKind
 from companion.control.setpoint import ThrustModel
+from companion.daemon import step_core
+from companion.estimation import EkfConfig
 from companion.geometry import quat_to_rotation
 from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel as CompanionCamera
@@ -81,7 +85,11 @@ class PipelineController:
             c.vi_max_n,
             c.drag_1_s,
         )
-        self.config = PipelineConfig(tuple(cameras), tuple(apertures), law, thrust_model, scenario.yaw_rad)
+        # the daemon's estimator: it fuses the autopilot's attitude (ATTITUDE_QUATERNION) too
+        ekf = dataclasses.replace(EkfConfig(), fuse_autopilot_attitude=True)
+        self.config = PipelineConfig(
+            tuple(cameras), tuple(apertures), law, thrust_model, scenario.yaw_rad, ekf=ekf
+        )
         forward = np.array([math.cos(scenario.yaw_rad), math.sin(scenario.yaw_rad), 0.0])
         self.pipeline = Pipeline(self.config, forward)
         self.thrust_model = thrust_model
@@ -99,7 +107,7 @@ class PipelineController:
             facet = self.world.facet_along(obs.truth.p_ned_m, self.config.apertures[0].aperture.axis_ned)
             normal = None if facet is None else -self.world.facets[facet].normal_ned
         inputs = PipelineInputs(obs.t_s, obs.frames, obs.imu, obs.baro, normal)
-        out = self.pipeline.step(inputs, at_rest=obs.at_rest)
+        out = step_core(self.pipeline, obs.attitude, inputs, obs.at_rest)
         self.last_telemetry = out.telemetry
         key = out.telemetry.guard.value
         self.guard_counts[key] = self.guard_counts.get(key, 0) + 1

@@ -1,4 +1,4 @@
-"""IMU and barometer models: seeded noise, bias drift, clipping, their own rates and latencies.
+"""IMU, barometer and autopilot-attitude models: seeded noise, drift, clipping, rates, latencies.
 
 Noise follows the continuous-time conventions of IEEE 952 / Kalibr, so the parameters are the ones a
 datasheet or an Allan-deviation plot gives, whatever the sample rate:
@@ -351,5 +351,46 @@ class Barometer:
         self._prev = truth
 
     def ready(self, t_s: float) -> list[BaroSample]:
+        """The queued samples whose delivery time is ≤ ``t_s``, oldest first."""
+        return self._sched.pop_ready(t_s)
+
+
+@dataclass(frozen=True)
+class AttitudeParams:
+    """The autopilot's attitude stream (ATTITUDE_QUATERNION) as the daemon requests it."""
+
+    rate_hz: float = 100.0
+    latency_s: float = 0.005  # the autopilot's estimator and the link
+
+    def __post_init__(self) -> None:
+        _check_positive("AttitudeParams", rate_hz=self.rate_hz)
+        _check_non_negative("AttitudeParams", latency_s=self.latency_s)
+
+
+class AutopilotAttitude:
+    """The emulated autopilot's attitude estimate: the truth (as ``sitl.mavlink_autopilot``'s), at its rate.
+
+    Each sample is ``(t_s, q_body_to_ned)`` of the first physics step at or after its instant,
+    stamped with that step's time (no interpolation of attitudes needed: the steps are short).
+    """
+
+    def __init__(self, params: AttitudeParams | None = None) -> None:
+        self.params = params or AttitudeParams()
+        self._sched: _Scheduler[tuple[float, NDArray[np.float64]]] = _Scheduler(
+            self.params.rate_hz, self.params.latency_s
+        )
+
+    def push(self, truth: TruthState) -> None:
+        """Offer the truth at one physics step; a sample falling due is taken and queued."""
+        sched = self._sched
+        t = truth.t_s
+        if sched.t0_s is None:
+            sched.start(t)
+        if sched.t_next_s <= t + TIME_EPS_S:
+            sched.queue.append((t + sched.latency_s, (t, np.array(truth.q_body_to_ned, dtype=np.float64))))
+            while sched.t_next_s <= t + TIME_EPS_S:
+                sched.advance()
+
+    def ready(self, t_s: float) -> list[tuple[float, NDArray[np.float64]]]:
         """The queued samples whose delivery time is ≤ ``t_s``, oldest first."""
         return self._sched.pop_ready(t_s)

@@ -10,7 +10,7 @@ the estimate jumps), no fresh setpoint from the core (no texture, too few inlier
 ``hold`` flies a level hover, ``climb`` a level steady climb, ``hand_back`` releases now; a hold
 or climb lasting ``hand_back_after_s`` hands back.
 
-Every episode starts with a brake: a hold or climb first decelerates the horizontal velocity of
+Every episode starts with a brake: a hold or climb first decelerates the velocity (all three axes) of
 the last trusted estimate at the episode's start, open loop (``companion.control.hold``), and a
 hand-back is preceded by that brake and ``BRAKE_SETTLE_S`` level, so that what the autopilot
 holds once the companion lets go (its hold mode, or after a link loss the last setpoint until its

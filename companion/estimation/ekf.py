@@ -5,9 +5,14 @@ velocity, down position of the NED origin frame, barometer altitude bias, accele
 Error state (14): ``δx = (δθ, δb_g, δv, δp_d, δb_baro, δb_a)`` with the multiplicative, body-frame
 attitude error ``R_true = R · exp(δθ×)``; after every correction the error is injected into the
 nominal state and reset to zero (Solà 2017, "Quaternion kinematics for the error-state Kalman
-filter", §6–7). ``filterpy.kalman.ExtendedKalmanFilter`` holds ``P`` and does the covariance
-algebra (``predict``: ``P ← F P Fᵀ + Q``; ``update``: Joseph form); the nominal propagation,
-Jacobians and residuals are here.
+filter", §6–7). ``filterpy.kalman.ExtendedKalmanFilter`` holds the error state ``x`` (zero between
+corrections) and its covariance ``P``; the algebra is written out here, not left to filterpy's
+``predict``/``update`` (whose temporaries, copies and general inverse cost several times the
+filter itself at 200 Hz): ``P ← F P Fᵀ + Q`` with ``F`` filled in place (identity but for 34
+entries), symmetrised; the update ``K = P Hᵀ S⁻¹`` (``S⁻¹`` in closed form for the one- and
+two-row baro and drag updates), in the Joseph form ``(I − KH) P (I − KH)ᵀ + K R Kᵀ``, with the
+reset ``P ← G P Gᵀ`` folded into it. The nominal state is kept as floats. The equivalence test
+(``tests/companion/estimation/test_ekf_equivalence.py``) holds all of it to the plain dense form.
 
 Process model, at IMU rate (the rotor-drag model of the paper's experiments, §7; Leishman, Macdonald,
 Beard & McLain 2014, "Quadrotors and accelerometers"):
@@ -70,7 +75,7 @@ from companion.estimation.state_history import (
     quat_to_matrix,
     quat_unit,
 )
-from companion.geometry import GRAVITY_M_S2, Mat3, Quat, Vec3, euler_to_quat
+from companion.geometry import GRAVITY_M_S2, Float3, Mat3, Quat, Vec3, euler_to_quat, float3
 from companion.measurements import BaroSample, ImuSample
 
 __all__ = [
@@ -90,13 +95,72 @@ _TIME_EPS_S = 1e-9
 _MAX_SPEED_M_S = 100.0  # an autopilot velocity beyond this is out of range
 _BARO_PA_PER_M = 12.0  # |dp/dh| at sea level (ISA), for the default noise figures below
 _EYE3 = np.eye(3)
-_ZERO_Z = np.zeros(0)
+_NAN3: Float3 = (math.nan, math.nan, math.nan)
+Float9 = tuple[float, float, float, float, float, float, float, float, float]
 
 
-def _skew(x: NDArray[np.float64] | tuple[float, float, float]) -> Mat3:
-    """The matrix ``x×``."""
-    a, b, c = float(x[0]), float(x[1]), float(x[2])
-    return np.array([[0.0, -c, b], [c, 0.0, -a], [-b, a, 0.0]])
+def _flat_indices(entries: list[tuple[int, int]], columns: int = N_ERR) -> NDArray[np.intp]:
+    """Row-major flat indices of ``(row, column)`` entries of a matrix of ``columns`` columns."""
+    return np.array([r * columns + c for r, c in entries], dtype=np.intp)
+
+
+# the entries of F the IMU step writes, in the order _propagate lists them: F[θ,θ], F[θ,b_g], then
+# per velocity row F[v,θ], F[v,v], F[v,b_az]; last F[p_d,v_d]
+_F_IDX = _flat_indices(
+    [(i, j) for i in range(3) for j in range(3)]
+    + [(0, 3), (1, 4), (2, 5)]
+    + [(6 + i, j) for i in range(3) for j in (0, 1, 2, 6, 7, 8, 13)]
+    + [(PD, 8)]
+)
+_QVEL_IDX = _flat_indices([(6 + i, 6 + j) for i in range(3) for j in range(3)])  # Q[v,v]
+_G_IDX = _flat_indices([(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)])  # G[θ,θ] off the diagonal
+# in the channels' [H | I] (N_ERR + rows columns): the drag's H[:, θ] and H[:, v]; at rest H[6:9, θ]
+_HACCEL_IDX = _flat_indices(
+    [(0, 1), (0, 2), (0, 6), (0, 7), (0, 8), (1, 0), (1, 2), (1, 6), (1, 7), (1, 8)], N_ERR + 2
+)
+_HREST_IDX = _flat_indices([(6, 1), (6, 2), (7, 0), (7, 2), (8, 0), (8, 1)], N_ERR + 9)
+
+
+class _Fusion:
+    """One channel's preallocated update matrices (``m`` rows, noise ``R``), constant parts set here.
+
+    ``Hx = [H | I]`` (the channel writes its ``H`` entries into it), ``M = diag(P, R)`` (``P``
+    copied in at each update) and ``E = [I | 0]``: ``Hx M Hxᵀ = H P Hᵀ + R = S``,
+    ``M Hxᵀ = [P Hᵀ; R]``, and with ``W = G (E − K Hx) = [G (I − KH) | −GK]``,
+    ``W M Wᵀ = G [(I − KH) P (I − KH)ᵀ + K R Kᵀ] Gᵀ``: the Joseph form and the reset in two products.
+    """
+
+    __slots__ = ("E", "Hx", "Hx_flat", "M", "m")
+
+    def __init__(self, R: NDArray[np.float64]) -> None:
+        m = R.shape[0]
+        n = N_ERR + m
+        self.m = m
+        self.Hx = np.zeros((m, n))
+        self.Hx[:, N_ERR:] = np.eye(m)
+        self.Hx_flat = self.Hx.reshape(-1)  # a view: Hx is contiguous
+        self.M = np.zeros((n, n))
+        self.M[N_ERR:, N_ERR:] = R
+        self.E = np.eye(N_ERR, n)
+
+
+def _rot(q: Float4) -> Float9:
+    """``quat_to_matrix(q)`` as nine floats, row by row."""
+    w, x, y, z = q
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    return (
+        1.0 - 2.0 * (yy + zz),
+        2.0 * (xy - wz),
+        2.0 * (xz + wy),
+        2.0 * (xy + wz),
+        1.0 - 2.0 * (xx + zz),
+        2.0 * (yz - wx),
+        2.0 * (xz - wy),
+        2.0 * (yz + wx),
+        1.0 - 2.0 * (xx + yy),
+    )
 
 
 def attitude_from_gravity(accel_frd_m_s2: ArrayLike, yaw_rad: float = 0.0) -> Quat:
@@ -156,6 +220,10 @@ class EkfConfig:
     gyro_limit_rad_s: float = math.radians(2000.0)
     accel_limit_m_s2: float = 16.0 * GRAVITY_M_S2
     max_imu_gap_s: float = 0.25  # a longer step between IMU samples is a time jump
+    # what the vehicle may have done unseen across such a gap (a dropout, a jump), up to 1 s of it:
+    # the re-anchored state's uncertainty grows by these over the gap (see _time_anomaly)
+    gap_accel_std_m_s2: float = 2.0
+    gap_rate_std_rad_s: float = 0.1
     # a jump between consecutive samples beyond these is a glitch (this airframe: ≈ 2.4 rad/s and
     # ≈ 1 g per 5 ms at most); after 3 in a row the new level is believed
     gyro_max_step_rad_s: float = 10.0
@@ -190,6 +258,8 @@ class EkfConfig:
             "gyro_limit_rad_s",
             "accel_limit_m_s2",
             "max_imu_gap_s",
+            "gap_accel_std_m_s2",
+            "gap_rate_std_rad_s",
             "gyro_max_step_rad_s",
             "accel_max_step_m_s2",
             "max_measurement_delay_s",
@@ -371,20 +441,23 @@ class Ekf:
         if not all(math.isfinite(x) for x in values) or float(q0 @ q0) == 0.0:
             raise ConfigError("Ekf", "initial state", f"must be finite with a non-zero quaternion: {values}")
         self._t = float(t0_s)
+        # the nominal state, as floats (numpy costs more than the arithmetic on 3-vectors)
         self._q: Float4 = quat_unit((float(q0[0]), float(q0[1]), float(q0[2]), float(q0[3])))
-        self._bg = bg0.copy()
-        self._v = v0.copy()
+        self._bg = float3(bg0)
+        self._v = float3(v0)
         self._pd = float(down0_m)
         self._bb = 0.0
-        self._ba = np.zeros(3)
-        self._omega = np.zeros(3)
+        self._ba: Float3 = (0.0, 0.0, 0.0)
+        self._omega: Float3 = (0.0, 0.0, 0.0)
         self._fz = -GRAVITY_M_S2
+        self._k = float(c.rotor_drag_1_s)
         self._baro_aligned = not c.baro_align_on_first_sample
         self._jump_t: float | None = None
-        self._last_gyro: NDArray[np.float64] | None = None
-        self._last_accel = np.zeros(3)
+        self._last_gyro: Float3 | None = None
+        self._last_accel: Float3 = (0.0, 0.0, 0.0)
         self._glitch_run = 0
 
+        # filterpy holds the error state x (zero between corrections: injected and reset) and P
         kf = ExtendedKalmanFilter(dim_x=N_ERR, dim_z=1)
         kf.x = np.zeros(N_ERR)
         p0 = np.zeros(N_ERR)
@@ -398,28 +471,54 @@ class Ekf:
         kf.P = np.diag(p0)
         self._kf = kf
 
-        # constant parts of the transition and the process noise (per second)
-        self._q_diag = np.zeros(N_ERR)
-        self._q_diag[TH] = c.gyro_noise_density_rad_s_rt_hz**2
-        self._q_diag[BG] = c.gyro_bias_random_walk_rad_s2_rt_hz**2
-        self._q_diag[BB] = c.baro_bias_random_walk_m_rt_s**2
-        self._q_diag[BA] = c.accel_bias_random_walk_m_s3_rt_hz**2
-        self._q_vel_body = np.array(
-            [c.horizontal_accel_noise_m_s2_rt_hz**2] * 2 + [c.accel_noise_density_m_s2_rt_hz**2]
+        # the process noise per second: diagonal, and the velocity's in body axes (rotated each step)
+        q_diag = np.zeros(N_ERR)
+        q_diag[TH] = c.gyro_noise_density_rad_s_rt_hz**2
+        q_diag[BG] = c.gyro_bias_random_walk_rad_s2_rt_hz**2
+        q_diag[BB] = c.baro_bias_random_walk_m_rt_s**2
+        q_diag[BA] = c.accel_bias_random_walk_m_s3_rt_hz**2
+        self._q_rate = np.diag(q_diag)
+        self._q_vel_body = (
+            c.horizontal_accel_noise_m_s2_rt_hz**2,
+            c.horizontal_accel_noise_m_s2_rt_hz**2,
+            c.accel_noise_density_m_s2_rt_hz**2,
         )
         sigma_f2 = c.accel_noise_density_m_s2_rt_hz**2 * c.imu_rate_hz
-        self._r_accel = np.eye(2) * (sigma_f2 + c.drag_model_std_m_s2**2)
         sigma_g2 = c.gyro_noise_density_rad_s_rt_hz**2 * c.imu_rate_hz
-        self._r_rest = np.diag(
-            [c.at_rest_velocity_std_m_s**2] * 3 + [sigma_g2] * 3 + [sigma_f2 + c.drag_model_std_m_s2**2] * 3
+        # each channel's update matrices: H's constant entries here, the others at each update
+        self._accel = _Fusion(np.eye(2) * (sigma_f2 + c.drag_model_std_m_s2**2))
+        self._accel.Hx[0, 11] = self._accel.Hx[1, 12] = 1.0
+        self._rest = _Fusion(
+            np.diag(
+                [c.at_rest_velocity_std_m_s**2] * 3
+                + [sigma_g2] * 3
+                + [sigma_f2 + c.drag_model_std_m_s2**2] * 3
+            )
         )
-        self._r_baro = np.array([[c.baro_noise_std_m**2]])
-        self._r_att = np.diag([c.autopilot_tilt_std_rad**2] * 2 + [c.autopilot_yaw_std_rad**2])
-        self._r_vel = np.eye(3) * c.autopilot_velocity_std_m_s**2
+        self._rest.Hx[0:3, VEL] = _EYE3
+        self._rest.Hx[3:6, BG] = _EYE3
+        self._rest.Hx[6:9, BA] = _EYE3
+        self._baro = _Fusion(np.array([[c.baro_noise_std_m**2]]))
+        self._baro.Hx[0, PD] = -1.0
+        self._baro.Hx[0, BB] = 1.0
+        self._att = _Fusion(np.diag([c.autopilot_tilt_std_rad**2] * 2 + [c.autopilot_yaw_std_rad**2]))
+        self._vel = _Fusion(np.eye(3) * c.autopilot_velocity_std_m_s**2)
+        self._vel.Hx[:, VEL] = _EYE3
         self._gate = {m: _chi2_threshold(m, c.gate_sigma) for m in (1, 2, 3, 9)}
-        self._gated_run = dict.fromkeys(Channel, 0)
-        self._counts = {ch: dict.fromkeys(Outcome, 0) for ch in Channel}
+        # keyed by the enums' (string) values: an Enum's own hash is a Python call, on the hot path
+        self._gated_run = {ch._value_: 0 for ch in Channel}
+        self._counts = {ch._value_: {o._value_: 0 for o in Outcome} for ch in Channel}
         self._gate_overrides = 0
+
+        # the transition (identity but for _F_IDX), the process noise, the reset Jacobian (identity
+        # but for _G_IDX), preallocated; *_flat: their flat views, for writing the entries by index
+        self._F = np.eye(N_ERR)
+        self._F_flat = self._F.reshape(-1)
+        self._Q = np.zeros((N_ERR, N_ERR))
+        self._Q_flat = self._Q.reshape(-1)
+        self._Q_dt = math.nan  # the dt of the diagonal now in _Q
+        self._G = np.eye(N_ERR)
+        self._G_flat = self._G.reshape(-1)
 
         self.history = StateHistory(
             capacity=c.history_capacity,
@@ -427,7 +526,7 @@ class Ekf:
             max_prediction_s=c.history_max_prediction_s,
             max_gap_s=c.max_imu_gap_s,
         )
-        self.history._record(self._t, self._q, (0.0, 0.0, 0.0), self._v3(), self._pd)
+        self.history._record(self._t, self._q, (0.0, 0.0, 0.0), self._v, self._pd)
 
     # --- outputs -----------------------------------------------------------------------------------
 
@@ -440,17 +539,19 @@ class Ekf:
         """A snapshot of the estimate."""
         P = np.array(self._kf.P, dtype=np.float64)
         sd = np.sqrt(np.maximum(np.diag(P), 0.0))
-        V = quat_to_matrix(self._q).T @ self._v
+        r = _rot(self._q)
+        v0, v1, v2 = self._v
+        V_z = r[2] * v0 + r[5] * v1 + r[8] * v2
         return EkfState(
             t_s=self._t,
             q_body_to_ned=np.array(self._q),
-            omega_frd_rad_s=self._omega.copy(),
-            gyro_bias_frd_rad_s=self._bg.copy(),
-            v_ned_m_s=self._v.copy(),
+            omega_frd_rad_s=np.array(self._omega),
+            gyro_bias_frd_rad_s=np.array(self._bg),
+            v_ned_m_s=np.array(self._v),
             down_m=self._pd,
             baro_bias_m=self._bb,
-            accel_bias_frd_m_s2=self._ba.copy(),
-            thrust_accel_m_s2=-(self._fz - float(self._ba[2])) - self.config.vertical_drag_1_s * float(V[2]),
+            accel_bias_frd_m_s2=np.array(self._ba),
+            thrust_accel_m_s2=-(self._fz - self._ba[2]) - self.config.vertical_drag_1_s * V_z,
             attitude_std_rad=sd[TH].copy(),
             gyro_bias_std_rad_s=sd[BG].copy(),
             v_std_ned_m_s=sd[VEL].copy(),
@@ -465,7 +566,7 @@ class Ekf:
         """What became of every input so far."""
 
         def counts(ch: Channel) -> ChannelCounts:
-            return ChannelCounts(**{o.value: n for o, n in self._counts[ch].items()})
+            return ChannelCounts(**self._counts[ch.value])
 
         return EkfCounters(
             imu=counts(Channel.IMU),
@@ -480,69 +581,40 @@ class Ekf:
     # --- IMU: prediction and the accelerometer updates ---------------------------------------------
 
     def step_imu(self, imu: ImuSample, at_rest: bool = False) -> Outcome:
-        """``predict(imu)`` then ``update_at_rest`` or ``update_accel``: the prediction's outcome."""
-        outcome = self.predict(imu)
+        """``predict(imu)`` then ``update_at_rest`` or ``update_accel``: the prediction's outcome.
+
+        The same as calling the three methods, but the sample is checked once: a sample ``predict``
+        accepted passes ``update_*``'s checks (the same checks, and the filter's time is its own).
+        """
+        outcome, gyro, accel = self._predict(imu)
         if outcome is Outcome.ACCEPTED:
             if at_rest:
-                self.update_at_rest(imu)
+                self._update_at_rest(gyro, accel)
             else:
-                self.update_accel(imu)
+                self._update_accel(accel)
         return outcome
 
     def predict(self, imu: ImuSample) -> Outcome:
         """Propagate to ``imu.t_s`` with its gyro (attitude) and accel z (thrust) held since the last one."""
-        outcome, gyro, accel, t = self._check_imu(imu)
-        if outcome is not Outcome.ACCEPTED:
-            return self._count(Channel.IMU, outcome)
-        dt = t - self._t
-        if not (0.0 < dt <= self.config.max_imu_gap_s):
-            return self._count(Channel.IMU, self._time_anomaly(t))
-        if self._is_glitch(gyro, accel, dt):
-            return self._count(Channel.IMU, Outcome.OUT_OF_RANGE)
-        self._jump_t = None
-        self._last_gyro = gyro
-        self._last_accel = accel
-        self._propagate(gyro, accel, dt)
-        self._t = t
-        self.history._record(t, self._q, self._w3(), self._v3(), self._pd)
-        return self._count(Channel.IMU, Outcome.ACCEPTED)
+        return self._predict(imu)[0]
 
     def update_accel(self, imu: ImuSample) -> Outcome:
         """Rotor drag: ``f_xy = −k (Rᵀ v)_xy + b_a,xy`` with the sample just predicted."""
-        ch = Channel.ACCEL
         outcome, _, accel, t = self._check_imu(imu)
         if outcome is not Outcome.ACCEPTED:
-            return self._count(ch, outcome)
+            return self._count(Channel.ACCEL, outcome)
         if abs(t - self._t) > _TIME_EPS_S:
-            return self._count(ch, Outcome.BAD_TIME)
-        k = self.config.rotor_drag_1_s
-        Rt = quat_to_matrix(self._q).T
-        V = Rt @ self._v
-        y = accel[:2] - (-k * V[:2] + self._ba[:2])
-        H = np.zeros((2, N_ERR))
-        H[:, TH] = -k * _skew(V)[:2]
-        H[:, VEL] = -k * Rt[:2]
-        H[0, 11] = 1.0
-        H[1, 12] = 1.0
-        return self._fuse(ch, y, H, self._r_accel)
+            return self._count(Channel.ACCEL, Outcome.BAD_TIME)
+        return self._update_accel(accel)
 
     def update_at_rest(self, imu: ImuSample) -> Outcome:
         """Landed: ``v = 0``, gyro ``= b_g``, accel ``= −g Rᵀ e3 + b_a``, with the sample just predicted."""
-        ch = Channel.AT_REST
         outcome, gyro, accel, t = self._check_imu(imu)
         if outcome is not Outcome.ACCEPTED:
-            return self._count(ch, outcome)
+            return self._count(Channel.AT_REST, outcome)
         if abs(t - self._t) > _TIME_EPS_S:
-            return self._count(ch, Outcome.BAD_TIME)
-        Rt = quat_to_matrix(self._q).T
-        down_body = Rt[:, 2]
-        y = np.concatenate([-self._v, gyro - self._bg, accel - (-GRAVITY_M_S2 * down_body + self._ba)])
-        H = np.zeros((9, N_ERR))
-        H[0:3, VEL] = _EYE3
-        H[3:6, BG] = _EYE3
-        H[6:9, TH] = -GRAVITY_M_S2 * _skew(down_body)
-        H[6:9, BA] = _EYE3
-        return self._fuse(ch, y, H, self._r_rest)
+            return self._count(Channel.AT_REST, Outcome.BAD_TIME)
+        return self._update_at_rest(gyro, accel)
 
     # --- the other sensors -------------------------------------------------------------------------
 
@@ -563,7 +635,7 @@ class Ekf:
         if abs(lag) > c.max_measurement_delay_s:
             return self._count(ch, Outcome.BAD_TIME)
         z = isa_altitude_m(pressure, c.sea_level_pressure_pa, c.sea_level_temperature_k) - c.origin_altitude_m
-        vd = float(self._v[2])
+        vd = self._v[2]
         if not self._baro_aligned:
             # b_baro = z + p_d(t_baro): a measurement of b_baro alone, given the height as initialised
             self._bb = z + self._pd - vd * lag
@@ -577,12 +649,8 @@ class Ekf:
             P[BB, BB] = float(row @ J) + c.baro_noise_std_m**2
             self._baro_aligned = True
             return self._count(ch, Outcome.ACCEPTED)
-        y = np.array([z - (-(self._pd - vd * lag) + self._bb)])
-        H = np.zeros((1, N_ERR))
-        H[0, PD] = -1.0
-        H[0, VEL.start + 2] = lag
-        H[0, BB] = 1.0
-        return self._fuse(ch, y, H, self._r_baro)
+        self._baro.Hx[0, VEL.start + 2] = lag
+        return self._fuse(ch, (z - (-(self._pd - vd * lag) + self._bb),), self._baro)
 
     def update_autopilot_attitude(self, t_s: float, q_body_to_ned: ArrayLike) -> Outcome:
         """The autopilot's attitude at ``t_s``: ``log(R̂(t)ᵀ R_ap) = R_rel δθ`` (body axes at ``t_s``)."""
@@ -606,10 +674,8 @@ class Ekf:
             qh = self.history.attitude_at(past)
             q_past = (float(qh[0]), float(qh[1]), float(qh[2]), float(qh[3]))
             R_rel = self.history.rotation_between(past, self._t)
-        y = np.array(quat_log(quat_mul(quat_conj(q_past), q_meas)))
-        H = np.zeros((3, N_ERR))
-        H[:, TH] = R_rel
-        return self._fuse(ch, y, H, self._r_att)
+        self._att.Hx[:, TH] = R_rel
+        return self._fuse(ch, quat_log(quat_mul(quat_conj(q_past), q_meas)), self._att)
 
     def update_autopilot_velocity(self, t_s: float, v_ned_m_s: ArrayLike) -> Outcome:
         """The autopilot's NED velocity at ``t_s`` against the history's velocity at that instant."""
@@ -625,32 +691,20 @@ class Ekf:
         past = self._past(t)
         if past is None:
             return self._count(ch, Outcome.BAD_TIME)
-        v_past = self._v if past == self._t else self.history.state_at(past).v_ned_m_s
-        y = v_meas - v_past
-        H = np.zeros((3, N_ERR))
-        H[:, VEL] = _EYE3
-        return self._fuse(ch, y, H, self._r_vel)
+        v_past = self._v if past == self._t else float3(self.history.state_at(past).v_ned_m_s)
+        m0, m1, m2 = v_meas.tolist()
+        return self._fuse(ch, (m0 - v_past[0], m1 - v_past[1], m2 - v_past[2]), self._vel)
 
     # --- internals ---------------------------------------------------------------------------------
 
-    def _v3(self) -> tuple[float, float, float]:
-        """The velocity as floats."""
-        v = self._v
-        return (float(v[0]), float(v[1]), float(v[2]))
-
-    def _w3(self) -> tuple[float, float, float]:
-        """The last bias-corrected rate as floats."""
-        w = self._omega
-        return (float(w[0]), float(w[1]), float(w[2]))
-
     def _count(self, ch: Channel, outcome: Outcome) -> Outcome:
         """Count ``outcome`` for ``ch`` and return it."""
-        self._counts[ch][outcome] += 1
+        self._counts[ch._value_][outcome._value_] += 1
         return outcome
 
-    def _check_imu(self, imu: ImuSample) -> tuple[Outcome, NDArray[np.float64], NDArray[np.float64], float]:
-        """Shape, finiteness and range of one IMU sample."""
-        empty = _ZERO_Z
+    def _check_imu(self, imu: ImuSample) -> tuple[Outcome, Float3, Float3, float]:
+        """Shape, finiteness and range of one IMU sample (gyro and accel returned as floats)."""
+        empty = _NAN3
         try:
             t = float(imu.t_s)
             g = np.asarray(imu.gyro_frd_rad_s, dtype=np.float64)
@@ -659,15 +713,16 @@ class Ekf:
             return Outcome.MALFORMED, empty, empty, math.nan
         if g.shape != (3,) or a.shape != (3,):
             return Outcome.MALFORMED, empty, empty, math.nan
-        gl = g.tolist()
-        al = a.tolist()
-        if not (math.isfinite(t) and all(math.isfinite(x) for x in gl) and all(math.isfinite(x) for x in al)):
+        g0, g1, g2 = g.tolist()
+        a0, a1, a2 = a.tolist()
+        isf = math.isfinite
+        if not (isf(t) and isf(g0) and isf(g1) and isf(g2) and isf(a0) and isf(a1) and isf(a2)):
             return Outcome.NON_FINITE, empty, empty, t
         lg = self.config.gyro_limit_rad_s
         la = self.config.accel_limit_m_s2
-        if max(gl) > lg or min(gl) < -lg or max(al) > la or min(al) < -la:
+        if max(g0, g1, g2) > lg or min(g0, g1, g2) < -lg or max(a0, a1, a2) > la or min(a0, a1, a2) < -la:
             return Outcome.OUT_OF_RANGE, empty, empty, t
-        return Outcome.ACCEPTED, g, a, t
+        return Outcome.ACCEPTED, (g0, g1, g2), (a0, a1, a2), t
 
     def _check_vector(self, t_s: float, x: ArrayLike, n: int) -> Outcome | tuple[float, NDArray[np.float64]]:
         """A timestamp and an ``n``-vector checked for type, shape and finiteness."""
@@ -690,15 +745,16 @@ class Ekf:
             return self._t  # a little ahead of the IMU: take it as now
         return t if self.history.covers(t) else None
 
-    def _is_glitch(self, gyro: NDArray[np.float64], accel: NDArray[np.float64], dt: float) -> bool:
+    def _is_glitch(self, gyro: Float3, accel: Float3, dt: float) -> bool:
         """A jump from the last accepted sample too large for the airframe (three in a row pass)."""
         last_g = self._last_gyro
         if last_g is None or dt > 3.0 / self.config.imu_rate_hz:
             self._glitch_run = 0
             return False
         c = self.config
-        jump_g = float(np.max(np.abs(gyro - last_g)))
-        jump_a = float(np.max(np.abs(accel - self._last_accel)))
+        last_a = self._last_accel
+        jump_g = max(abs(gyro[0] - last_g[0]), abs(gyro[1] - last_g[1]), abs(gyro[2] - last_g[2]))
+        jump_a = max(abs(accel[0] - last_a[0]), abs(accel[1] - last_a[1]), abs(accel[2] - last_a[2]))
         if (jump_g > c.gyro_max_step_rad_s or jump_a > c.accel_max_step_m_s2) and self._glitch_run < 2:
             self._glitch_run += 1
             return True
@@ -710,105 +766,283 @@ class Ekf:
         jump = self._jump_t
         gap = self.config.max_imu_gap_s
         if jump is not None and 0.0 < t - jump <= gap:
-            # two samples agree on the new time base: re-anchor there, with the uncertainty of a gap
+            # two samples agree on the new time base: re-anchor there, with the uncertainty of the
+            # time unseen (up to 1 s): the process noise over it and what the vehicle may have done,
+            # or the filter would fly on the velocity it had before the gap, sure of it (a climb
+            # begun in a 0.5 s dropout: 0.47 m/s off at σ 0.01, for seconds)
+            c = self.config
+            unseen = min(max(t - self._t, gap), 1.0)
+            P = self._kf.P + self._process_noise(_rot(self._q), unseen)
+            dv = c.gap_accel_std_m_s2 * unseen
+            dd = abs(self._v[2]) * unseen + 0.5 * c.gap_accel_std_m_s2 * unseen * unseen
+            dth = c.gap_rate_std_rad_s * unseen
+            P[VEL, VEL] += dv * dv * _EYE3
+            P[TH, TH] += dth * dth * _EYE3
+            P[PD, PD] += dd * dd
+            self._kf.P = P
             self._jump_t = None
             self._last_gyro = None
             self._t = t
-            R = quat_to_matrix(self._q)
-            self._kf.P = self._kf.P + self._process_noise(R, gap)
             self.history.clear()
-            self.history._record(t, self._q, self._w3(), self._v3(), self._pd)
+            self.history._record(t, self._q, self._omega, self._v, self._pd)
             return Outcome.TIME_RESET
         self._jump_t = t
         return Outcome.BAD_TIME
 
-    def _process_noise(self, R: Mat3, dt: float) -> NDArray[np.float64]:
-        """``Q`` over ``dt``: white gyro noise, bias walks, and the velocity noise in body axes."""
-        Q = np.diag(self._q_diag * dt)
-        Q[VEL, VEL] = (R * (self._q_vel_body * dt)) @ R.T
+    def _process_noise(self, r: Float9, dt: float) -> NDArray[np.float64]:
+        """``Q`` over ``dt`` (in ``self._Q``): white gyro noise, bias walks, velocity noise in body axes.
+
+        The velocity block is ``R diag(q_vel_body dt) Rᵀ`` (``r``: ``R`` row by row).
+        """
+        Q = self._Q
+        if dt != self._Q_dt:  # the diagonal (the velocity block is overwritten below)
+            np.multiply(self._q_rate, dt, out=Q)
+            self._Q_dt = dt
+        qx, qy, qz = self._q_vel_body
+        qx, qy, qz = qx * dt, qy * dt, qz * dt
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
+        q01 = r00 * qx * r10 + r01 * qy * r11 + r02 * qz * r12
+        q02 = r00 * qx * r20 + r01 * qy * r21 + r02 * qz * r22
+        q12 = r10 * qx * r20 + r11 * qy * r21 + r12 * qz * r22
+        self._Q_flat[_QVEL_IDX] = (
+            r00 * qx * r00 + r01 * qy * r01 + r02 * qz * r02,
+            q01,
+            q02,
+            q01,
+            r10 * qx * r10 + r11 * qy * r11 + r12 * qz * r12,
+            q12,
+            q02,
+            q12,
+            r20 * qx * r20 + r21 * qy * r21 + r22 * qz * r22,
+        )
         return Q
 
-    def _propagate(self, gyro: NDArray[np.float64], accel: NDArray[np.float64], dt: float) -> None:
-        """Nominal state and covariance over ``dt`` (first order; the attitude block exact)."""
-        k = self.config.rotor_drag_1_s
-        w = gyro - self._bg
-        self._omega = w
-        self._fz = float(accel[2])
-        R = quat_to_matrix(self._q)
-        v = self._v
-        V = R.T @ v
-        ab = np.array([-k * V[0], -k * V[1], accel[2] - self._ba[2]])
-        acc = R @ ab
-        acc[2] += GRAVITY_M_S2
-        self._pd += float(v[2]) * dt + 0.5 * float(acc[2]) * dt * dt
-        self._v = v + acc * dt
-        wx, wy, wz = float(w[0]) * dt, float(w[1]) * dt, float(w[2]) * dt
-        self._q = quat_mul_exp(self._q, wx, wy, wz)
+    def _predict(self, imu: ImuSample) -> tuple[Outcome, Float3, Float3]:
+        """``predict``, also returning the checked gyro and accel for the update that follows."""
+        outcome, gyro, accel, t = self._check_imu(imu)
+        if outcome is not Outcome.ACCEPTED:
+            return self._count(Channel.IMU, outcome), gyro, accel
+        dt = t - self._t
+        if not (0.0 < dt <= self.config.max_imu_gap_s):
+            return self._count(Channel.IMU, self._time_anomaly(t)), gyro, accel
+        if self._is_glitch(gyro, accel, dt):
+            return self._count(Channel.IMU, Outcome.OUT_OF_RANGE), gyro, accel
+        self._jump_t = None
+        self._last_gyro = gyro
+        self._last_accel = accel
+        self._propagate(gyro, accel, dt)
+        self._t = t
+        self.history._record(t, self._q, self._omega, self._v, self._pd)
+        return self._count(Channel.IMU, Outcome.ACCEPTED), gyro, accel
 
-        F = np.eye(N_ERR)
-        F[TH, TH] = quat_to_matrix(quat_exp(wx, wy, wz)).T
-        F[TH, BG] = -dt * _EYE3
-        RP = R.copy()
-        RP[:, 2] = 0.0
-        F[VEL, TH] = (-dt) * (R @ _skew(ab) + k * (RP @ _skew(V)))
-        F[VEL, VEL] -= (k * dt) * (RP @ R.T)
-        F[VEL, 13] = -dt * R[:, 2]
-        F[PD, VEL.start + 2] = dt
-        kf = self._kf
-        kf.F = F
-        kf.Q = self._process_noise(R, dt)
-        kf.predict()
-        P = kf.P
-        kf.P = 0.5 * (P + P.T)
+    def _propagate(self, gyro: Float3, accel: Float3, dt: float) -> None:
+        """Nominal state and covariance over ``dt`` (first order; the attitude block exact).
 
-    def _fuse(
-        self, ch: Channel, y: NDArray[np.float64], H: NDArray[np.float64], Rm: NDArray[np.float64]
-    ) -> Outcome:
-        """Gate the residual ``y``, then filterpy's update and the injection into the nominal state."""
+        The nominal state in floats; ``P ← F P Fᵀ + Q``, then symmetrised, with ``F`` the identity
+        but for its 34 entries ``_F_IDX`` (the attitude, velocity and height rows), written here:
+
+            F[θ,θ] = exp(ω dt)ᵀ,  F[θ,b_g] = −dt I,  F[v,θ] = −dt (R a_b× + k R_xy V×),
+            F[v,v] = I − k dt R_xy Rᵀ,  F[v,b_az] = −dt R e3,  F[p_d,v_d] = dt,
+
+        ``R_xy``: ``R`` with its third column zeroed (the drag acts on body x and y only).
+        """
+        k = self._k
+        bg = self._bg
+        wx, wy, wz = gyro[0] - bg[0], gyro[1] - bg[1], gyro[2] - bg[2]
+        self._omega = (wx, wy, wz)
+        fz = accel[2]
+        self._fz = fz
+        r = _rot(self._q)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
+        v0, v1, v2 = self._v
+        V0 = r00 * v0 + r10 * v1 + r20 * v2
+        V1 = r01 * v0 + r11 * v1 + r21 * v2
+        V2 = r02 * v0 + r12 * v1 + r22 * v2
+        a0, a1, a2 = -k * V0, -k * V1, fz - self._ba[2]  # a_b
+        acc_z = r20 * a0 + r21 * a1 + r22 * a2 + GRAVITY_M_S2
+        self._pd += v2 * dt + 0.5 * acc_z * dt * dt
+        self._v = (
+            v0 + (r00 * a0 + r01 * a1 + r02 * a2) * dt,
+            v1 + (r10 * a0 + r11 * a1 + r12 * a2) * dt,
+            v2 + acc_z * dt,
+        )
+        e = quat_exp(wx * dt, wy * dt, wz * dt)
+        self._q = quat_unit(quat_mul(self._q, e))
+        e00, e01, e02, e10, e11, e12, e20, e21, e22 = _rot(e)
+        kdt = k * dt
+        kV0, kV1, kV2 = k * V0, k * V1, k * V2
+        # row i of F[v,θ]: −dt (R_i × a_b + k R_xy,i × V), R_xy,i × V = (R_i1 V2, −R_i0 V2, R_i0 V1 − R_i1 V0)
+        self._F_flat[_F_IDX] = (
+            e00, e10, e20, e01, e11, e21, e02, e12, e22,
+            -dt, -dt, -dt,
+            -dt * (r01 * a2 - r02 * a1 + r01 * kV2),
+            -dt * (r02 * a0 - r00 * a2 - r00 * kV2),
+            -dt * (r00 * a1 - r01 * a0 + (r00 * kV1 - r01 * kV0)),
+            1.0 - kdt * (r00 * r00 + r01 * r01),
+            -kdt * (r00 * r10 + r01 * r11),
+            -kdt * (r00 * r20 + r01 * r21),
+            -dt * r02,
+            -dt * (r11 * a2 - r12 * a1 + r11 * kV2),
+            -dt * (r12 * a0 - r10 * a2 - r10 * kV2),
+            -dt * (r10 * a1 - r11 * a0 + (r10 * kV1 - r11 * kV0)),
+            -kdt * (r10 * r00 + r11 * r01),
+            1.0 - kdt * (r10 * r10 + r11 * r11),
+            -kdt * (r10 * r20 + r11 * r21),
+            -dt * r12,
+            -dt * (r21 * a2 - r22 * a1 + r21 * kV2),
+            -dt * (r22 * a0 - r20 * a2 - r20 * kV2),
+            -dt * (r20 * a1 - r21 * a0 + (r20 * kV1 - r21 * kV0)),
+            -kdt * (r20 * r00 + r21 * r01),
+            -kdt * (r20 * r10 + r21 * r11),
+            1.0 - kdt * (r20 * r20 + r21 * r21),
+            -dt * r22,
+            dt,
+        )  # fmt: skip
+        F = self._F
+        kf = self._kf
+        P = np.dot(np.dot(F, kf.P), F.T)
+        P += self._process_noise(r, dt)
+        P = P + P.T
+        P *= 0.5
+        kf.P = P
+
+    def _update_accel(self, accel: Float3) -> Outcome:
+        """The drag update on a checked sample of the instant just predicted."""
+        k = self._k
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rot(self._q)
+        v0, v1, v2 = self._v
+        V0 = r00 * v0 + r10 * v1 + r20 * v2
+        V1 = r01 * v0 + r11 * v1 + r21 * v2
+        V2 = r02 * v0 + r12 * v1 + r22 * v2
+        ba = self._ba
+        y = (accel[0] - (-k * V0 + ba[0]), accel[1] - (-k * V1 + ba[1]))
+        # H[:, θ] = −k (V×)[:2], H[:, v] = −k Rᵀ[:2], H[:, b_a,xy] = I
+        u = self._accel
+        u.Hx_flat[_HACCEL_IDX] = (
+            k * V2,
+            -k * V1,
+            -k * r00,
+            -k * r10,
+            -k * r20,
+            -k * V2,
+            k * V0,
+            -k * r01,
+            -k * r11,
+            -k * r21,
+        )
+        return self._fuse(Channel.ACCEL, y, u)
+
+    def _update_at_rest(self, gyro: Float3, accel: Float3) -> Outcome:
+        """The at-rest update on a checked sample of the instant just predicted."""
+        r = _rot(self._q)
+        d0, d1, d2 = r[6], r[7], r[8]  # Rᵀ e3: down in body axes
+        v0, v1, v2 = self._v
+        bg = self._bg
+        ba = self._ba
+        g = GRAVITY_M_S2
+        y = (
+            -v0,
+            -v1,
+            -v2,
+            gyro[0] - bg[0],
+            gyro[1] - bg[1],
+            gyro[2] - bg[2],
+            accel[0] - (-g * d0 + ba[0]),
+            accel[1] - (-g * d1 + ba[1]),
+            accel[2] - (-g * d2 + ba[2]),
+        )
+        u = self._rest  # H[6:9, θ] = −g (Rᵀ e3)×, the rest constant
+        u.Hx_flat[_HREST_IDX] = (g * d2, -g * d1, -g * d2, g * d0, g * d1, -g * d0)
+        return self._fuse(Channel.AT_REST, y, u)
+
+    def _fuse(self, ch: Channel, y: tuple[float, ...], u: _Fusion) -> Outcome:
+        """Gate the residual ``y``, then the Joseph-form update and the injection into the nominal state.
+
+        ``K = P Hᵀ S⁻¹``, ``δx = K y``, and with the reset Jacobian ``G`` (identity but for the
+        attitude block ``I − ½ δθ×``) ``P ← G [(I − KH) P (I − KH)ᵀ + K R Kᵀ] Gᵀ`` (as ``_Fusion``
+        says). On a non-finite ``δx`` or ``P`` the state is kept.
+        """
         kf = self._kf
         P = kf.P
-        S = H @ P @ H.T + Rm
-        try:
-            d2 = float(y @ np.linalg.solve(S, y))
-        except np.linalg.LinAlgError:
+        M = u.M
+        M[:N_ERR, :N_ERR] = P
+        gain = _gain(M, u.Hx, y)
+        if gain is None or not math.isfinite(gain[2]):
             return self._count(ch, Outcome.NUMERICAL)
-        if not math.isfinite(d2):
-            return self._count(ch, Outcome.NUMERICAL)
-        gate = self._gate[len(y)]
-        if d2 > gate:
-            self._gated_run[ch] += 1
-            if self._gated_run[ch] <= self.config.gate_override_count:
+        PHt, SiA, d2 = gain
+        m = u.m
+        key = ch._value_
+        if d2 > self._gate[m]:
+            self._gated_run[key] += 1
+            if self._gated_run[key] <= self.config.gate_override_count:
                 return self._count(ch, Outcome.GATED)
             # recovery: the state, not the sensor, is off; widen what this channel observes
             self._gate_overrides += 1
             scale = np.ones(N_ERR)
-            scale[_RECOVERY_STATES[ch]] = math.sqrt(d2 / len(y))  # the innovation becomes ≈ 1σ
-            kf.P = P * np.outer(scale, scale)
+            scale[_RECOVERY_STATES[ch]] = math.sqrt(d2 / m)  # the innovation becomes ≈ 1σ
+            M[:N_ERR, :N_ERR] = P * np.outer(scale, scale)
+            gain = _gain(M, u.Hx, y)
+            if gain is None:
+                return self._count(ch, Outcome.NUMERICAL)
+            PHt, SiA, _ = gain
         else:
-            self._gated_run[ch] = 0
-        zeros = np.zeros(len(y))
-        kf.x = np.zeros(N_ERR)
-        kf.update(y, HJacobian=lambda _x: H, Hx=lambda _x: zeros, R=Rm)
-        dx = np.asarray(kf.x, dtype=np.float64).reshape(N_ERR)
-        kf.x = np.zeros(N_ERR)
-        if not (np.isfinite(dx).all() and np.isfinite(kf.P).all()):
-            kf.P = P
+            self._gated_run[key] = 0
+        KD = np.dot(PHt, SiA)  # [K | δx]
+        dx: list[float] = KD[:, m].tolist()
+        if not all(map(math.isfinite, dx)):
             return self._count(ch, Outcome.NUMERICAL)
-        self._inject(dx)
+        t0, t1, t2 = dx[0], dx[1], dx[2]
+        G = self._G
+        self._G_flat[_G_IDX] = (0.5 * t2, -0.5 * t1, -0.5 * t2, 0.5 * t0, 0.5 * t1, -0.5 * t0)
+        W = np.dot(G, u.E - np.dot(KD[:, :m], u.Hx))
+        P_new = np.dot(np.dot(W, M), W.T)
+        if not np.isfinite(P_new).all():
+            return self._count(ch, Outcome.NUMERICAL)
+        self._q = quat_mul_exp(self._q, t0, t1, t2)
+        bg, v, ba = self._bg, self._v, self._ba
+        self._bg = (bg[0] + dx[3], bg[1] + dx[4], bg[2] + dx[5])
+        self._v = (v[0] + dx[6], v[1] + dx[7], v[2] + dx[8])
+        self._pd += dx[9]
+        self._bb += dx[10]
+        self._ba = (ba[0] + dx[11], ba[1] + dx[12], ba[2] + dx[13])
+        kf.P = P_new
+        self.history._replace_latest(self._q, self._v, self._pd)
         return self._count(ch, Outcome.ACCEPTED)
 
-    def _inject(self, dx: NDArray[np.float64]) -> None:
-        """Add the error estimate to the nominal state and reset it (``P ← G P Gᵀ`` for the attitude)."""
-        th = dx[TH]
-        self._q = quat_mul_exp(self._q, float(th[0]), float(th[1]), float(th[2]))
-        self._bg = self._bg + dx[BG]
-        self._v = self._v + dx[VEL]
-        self._pd += float(dx[PD])
-        self._bb += float(dx[BB])
-        self._ba = self._ba + dx[BA]
-        G = _EYE3 - 0.5 * _skew(th)  # only the attitude rows and columns of P change
-        P = np.array(self._kf.P, dtype=np.float64)
-        P[TH, :] = G @ P[TH, :]
-        P[:, TH] = P[:, TH] @ G.T
-        self._kf.P = P
-        self.history._replace_latest(self._q, self._v3(), self._pd)
+
+def _gain(
+    M: NDArray[np.float64], Hx: NDArray[np.float64], y: tuple[float, ...]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float] | None:
+    """``P Hᵀ``, ``[S⁻¹ | S⁻¹ y]`` and ``yᵀ S⁻¹ y`` for ``S = H P Hᵀ + R``; None if ``S`` is singular.
+
+    ``M = diag(P, R)`` and ``Hx = [H | I]`` (see ``_Fusion``). One and two rows (the baro, the
+    drag): ``S⁻¹`` in closed form; more: ``numpy.linalg.inv``.
+    """
+    MHt = np.dot(M, Hx.T)  # [P Hᵀ; R]
+    S = np.dot(Hx, MHt)
+    PHt = MHt[:N_ERR]
+    m = len(y)
+    if m == 1:
+        s = float(S[0, 0])
+        if s == 0.0:
+            return None
+        y0 = y[0]
+        sy = y0 / s
+        return PHt, np.array([[1.0 / s, sy]]), y0 * sy
+    if m == 2:
+        (s00, s01), (s10, s11) = S.tolist()
+        det = s00 * s11 - s01 * s10
+        if det == 0.0:
+            return None
+        y0, y1 = y
+        i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
+        sy0 = i00 * y0 + i01 * y1
+        sy1 = i10 * y0 + i11 * y1
+        return PHt, np.array([[i00, i01, sy0], [i10, i11, sy1]]), y0 * sy0 + y1 * sy1
+    try:
+        Si = np.linalg.inv(S)
+    except np.linalg.LinAlgError:
+        return None
+    ya = np.array(y)
+    Siy = np.dot(Si, ya)
+    return PHt, np.concatenate((Si, Siy[:, None]), axis=1), float(ya @ Siy)

@@ -20,6 +20,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
@@ -158,14 +159,23 @@ def fly_daemon(tmp_path: Path, flavour: str) -> tuple[dict, Path, str]:
     return json.loads(rig.report.read_text()), rig.log, err
 
 
+@pytest.fixture(scope="module")
+def ramp_flights(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[dict, Path, str]]:
+    """Both flavours' flights at once: each waits on the clock for 47 s, not on the CPU (the SITL and
+    the daemon of one take about a third of a core here)."""
+    with ThreadPoolExecutor(2) as pool:
+        flights = {f: pool.submit(fly_daemon, tmp_path_factory.mktemp(f), f) for f in ("ardupilot", "px4")}
+        return {f: flight.result() for f, flight in flights.items()}
+
+
 @pytest.mark.parametrize(
     ("flavour", "engaged_mode", "hold_mode"),
     [("ardupilot", "GUIDED_NOGPS", "ALT_HOLD"), ("px4", "OFFBOARD", "ALTCTL")],
 )
 def test_that_the_daemon_follows_the_ramp_and_hands_back(
-    tmp_path: Path, flavour: str, engaged_mode: str, hold_mode: str
+    ramp_flights: dict[str, tuple[dict, Path, str]], flavour: str, engaged_mode: str, hold_mode: str
 ) -> None:
-    report, flight_log, err = fly_daemon(tmp_path, flavour)
+    report, flight_log, err = ramp_flights[flavour]
     assert not report["collided"], report["events"]
     modes = [(e.get("mode"), e.get("source")) for e in report["events"] if e.get("kind") == "mode_change"]
     assert (engaged_mode, "gcs") in modes and modes[-1] == (hold_mode, "gcs"), modes

@@ -19,12 +19,13 @@ import numpy as np
 import pytest
 
 from companion.config import CompanionConfig, GuardReaction, load_config
+from companion.control.hold import BRAKE_DECEL_M_S2
 from companion.control.setpoint import AttitudeSetpoint, thrust_vector_to_setpoint
 from companion.daemon import Daemon, Disengagement, EngageRequest, GuardCause, build_pipeline
 from companion.geometry import E3, GRAVITY_M_S2, euler_to_quat, quat_to_rotation, rotation_to_euler
 from companion.io.autopilot import AutopilotError, AutopilotState, HoldMode
 from companion.measurements import Frame, ImuSample
-from companion.pipeline import PipelineInputs
+from companion.pipeline import BLANK_FRAME, PipelineInputs
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 CONFIG = CONFIGS / "sitl-ardupilot.yaml"
@@ -179,6 +180,12 @@ def core_setpoint(d: Daemon, yaw_rad: float = 0.0) -> AttitudeSetpoint:
     return thrust_vector_to_setpoint([5.0, 0.0, 29.0], yaw_rad, d.thrust_model)
 
 
+def same(a: AttitudeSetpoint | None, b: AttitudeSetpoint | None) -> bool:
+    """The same attitude and thrust."""
+    assert a is not None and b is not None
+    return bool(np.allclose(a.q_body_to_ned, b.q_body_to_ned, atol=1e-12)) and a.thrust_norm == b.thrust_norm
+
+
 def fresh(d: Daemon, clock: Clock, yaw_deg: float = 0.0) -> None:
     """Fresh IMU, camera, attitude, heartbeat and a fresh setpoint from the core."""
     d.on_sample(ImuSample(clock.t, np.zeros(3), np.array([0.0, 0.0, -GRAVITY_M_S2])))
@@ -286,7 +293,7 @@ def test_that_each_cause_gets_its_configured_reaction(cause: GuardCause, reactio
         assert sp is not d.state.setpoint and tilt_deg(sp) < 1e-6  # level, never the core's setpoint
         assert abs(yaw_deg(sp) - yaw_deg(hold)) < 1e-6  # at the heading of engagement
         if reaction is GuardReaction.HOLD:
-            assert sp is hold and sp.thrust_norm == pytest.approx(d.thrust_model.hover_throttle)
+            assert same(sp, hold) and sp.thrust_norm == pytest.approx(d.thrust_model.hover_throttle)
         else:
             assert sp.thrust_norm > hold.thrust_norm  # level with more thrust: climbing
         # a hold or a climb that lasts longer than guard.hand_back_after_s (2 s) hands back
@@ -306,15 +313,17 @@ def test_that_each_cause_gets_its_configured_reaction(cause: GuardCause, reactio
 
 
 def test_that_the_climb_thrust_gives_the_configured_climb_rate_against_the_vertical_drag() -> None:
+    """From rest: 0.4 s at the brake's 2 m/s² up to 0.8 m/s, then the thrust of that rate's drag."""
     d, clock, adapter, _ = engaged(config(low_clearance=GuardReaction.CLIMB, climb_rate_m_s=0.8))
-    clock.t += 0.02
-    fresh(d, clock)
-    make_low_clearance(d, clock)
-    run(d.control_step())
     assert d.thrust_model is not None
     m, k = d.thrust_model.mass_kg, d.cfg.vehicle.vertical_drag_1_s
-    expected = thrust_vector_to_setpoint(m * (GRAVITY_M_S2 + k * 0.8) * E3, 0.0, d.thrust_model)
-    assert adapter.sent[-1].thrust_norm == pytest.approx(expected.thrust_norm)
+    for dt, up in ((0.02, BRAKE_DECEL_M_S2 + k * 0.8), (0.5, k * 0.8)):
+        clock.t += dt
+        fresh(d, clock)
+        make_low_clearance(d, clock)
+        run(d.control_step())
+        expected = thrust_vector_to_setpoint(m * (GRAVITY_M_S2 + up) * E3, 0.0, d.thrust_model)
+        assert adapter.sent[-1].thrust_norm == pytest.approx(expected.thrust_norm), dt
 
 
 @pytest.mark.parametrize("trigger", ["at_start", "mode", "rc", "command"])
@@ -356,7 +365,7 @@ def test_that_the_guard_clears_when_inputs_return() -> None:
     fresh(d, clock)
     make_stale_imu(d, clock)
     run(d.control_step())
-    assert adapter.sent[-1] is d.hold
+    assert same(adapter.sent[-1], d.hold)
     clock.t += 0.02
     fresh(d, clock)
     run(d.control_step())
@@ -371,7 +380,7 @@ def test_that_a_non_finite_estimate_is_caught_even_with_a_finite_setpoint() -> N
     d.state.estimate_finite = False
     d.state.pipeline_reason = "law refused: velocity is not finite"
     run(d.control_step())
-    assert d.guard.cause is GuardCause.NON_FINITE and adapter.sent[-1] is d.hold
+    assert d.guard.cause is GuardCause.NON_FINITE and same(adapter.sent[-1], d.hold)
 
 
 def test_that_a_lost_link_that_returns_does_not_resume_and_the_mode_is_handed_back() -> None:
@@ -416,7 +425,7 @@ def test_that_no_texture_in_the_real_core_gives_no_setpoint_and_the_no_flow_reac
         d.adapter.heartbeat_s = clock.t
     assert d.state.setpoint is None and "no fresh flow" in d.state.pipeline_reason
     run(d.control_step())
-    assert d.guard.cause is GuardCause.NO_FLOW and adapter.sent[-1] is d.hold
+    assert d.guard.cause is GuardCause.NO_FLOW and same(adapter.sent[-1], d.hold)
     assert any("no_flow" in t for t in link.texts)
     inputs = PipelineInputs(clock.t, [Frame(0, clock.t, blank, 99)])
-    assert d.pipeline.step(inputs).telemetry.apertures[0].status == "low_texture"
+    assert d.pipeline.step(inputs).telemetry.apertures[0].status == BLANK_FRAME

@@ -18,12 +18,14 @@ from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel as CompanionCamera
 from companion.pipeline import (
+    BLANK_FRAME,
     FROZEN_FRAME,
     ApertureConfig,
     GuardState,
     Pipeline,
     PipelineConfig,
     PipelineInputs,
+    image_is_blank,
 )
 from sitl.camera import CameraModel as SitlCamera
 from sitl.render import Renderer
@@ -115,7 +117,56 @@ def test_that_rendered_frames_give_the_flow_and_a_setpoint() -> None:
 def test_that_black_frames_give_no_flow_and_no_setpoint() -> None:
     last = run(flight_inputs(8, black=True))[-1]
     assert last.setpoint is None and last.telemetry.guard is GuardState.NO_FLOW
-    assert last.telemetry.apertures[0].status == "low_texture"
+    assert last.telemetry.apertures[0].status == BLANK_FRAME
+
+
+def test_that_a_blank_image_is_one_without_contrast_even_with_a_sensors_noise() -> None:
+    rng = np.random.default_rng(2)
+    lens_cap = np.clip(rng.normal(3.0, 1.0, (120, 160)), 0, 255).astype(np.uint8)  # dark noise only
+    assert image_is_blank(lens_cap) and image_is_blank(np.full((120, 160), 255, np.uint8))
+    scene = RENDERER.render(np.array([0.0, 0.0, -1.5]), np.array([1.0, 0, 0, 0]))
+    hazy = (120 + np.linspace(0.0, 12.0, 160)[None, :] + rng.normal(0.0, 1.0, (120, 160))).astype(np.uint8)
+    assert not image_is_blank(scene) and not image_is_blank(hazy)  # a gradient of 12 levels is a view
+
+
+def two_cameras() -> PipelineConfig:
+    """Two down cameras, one aperture each (a rig where one camera may fail alone)."""
+    aperture = Aperture.around([0.0, 0.0, 1.0], math.radians(20.0))
+    second = CompanionCamera.from_parameters(
+        SitlCamera.from_hfov(160, 120, math.radians(70.0), mount="down", name="second")
+    )
+    apertures = (ApertureConfig(0, aperture), ApertureConfig(1, aperture))
+    law = LawConfig(LawKind.MULTI_APERTURE, V, D_STAR, k_p=22.5, k_d=7.2, k_v=10.0)
+    return PipelineConfig((CAMERA, second), apertures, law, MODEL, yaw_rad=0.0)
+
+
+@pytest.mark.parametrize("failure", ["dropout", "black"])
+def test_that_a_camera_gone_blind_stops_the_setpoint_instead_of_flying_on_the_others(failure: str) -> None:
+    """Its apertures' terrain would count as far away: no setpoint, and why (a black image at once,
+    a camera silent once it has been for max_flow_age_s)."""
+    inputs = flight_inputs(24, black_columns=(0, 0))  # both cameras see the floor whole
+    flying = [i for i in inputs if i.frames]
+    for k in range(10, 24):  # from frame 10 the second camera sends nothing, or black images
+        f = flying[k].frames[1]
+        if failure == "dropout":
+            del flying[k].frames[1]
+        else:
+            flying[k].frames[1] = Frame(1, f.t_exposure_s, np.zeros_like(f.image), f.seq)
+    p = Pipeline(two_cameras(), [1.0, 0.0, 0.0])
+    outs = [
+        o for i, o in zip(inputs, (p.step(i, at_rest=i.t_s < 0.0) for i in inputs), strict=True) if i.frames
+    ]
+    assert outs[9].setpoint is not None and outs[9].telemetry.guard is GuardState.OK
+    age = PipelineConfig.max_flow_age_s
+    for k in range(10, 24):
+        t_blind = flying[k].t_s - flying[9].t_s
+        if failure == "dropout" and t_blind <= age - 1e-9:
+            assert outs[k].setpoint is not None, k  # a camera's hiccup is flown through
+        else:
+            assert outs[k].setpoint is None and outs[k].telemetry.guard is GuardState.NO_FLOW, k
+            assert "camera second blind (last usable image" in outs[k].telemetry.reason
+            assert "apertures 1 unseen" in outs[k].telemetry.reason
+    assert p.blank_frames == (14 if failure == "black" else 0)
 
 
 def test_that_a_frozen_camera_is_dropped_and_gives_no_flow() -> None:

@@ -405,7 +405,9 @@ def test_that_the_daemon_holds_through_a_served_camera_dropout_and_flies_on(tmp_
     assert len(held) >= 20 * (t_cleared - t_stale), "no hold setpoints while the camera was stale"
     assert len([t for t in setpoints if t_cleared < t < t_cleared + 1.0]) >= 25  # flying on
     modes = [(e["mode"], e["t_s"] - t0) for e in report["events"] if e.get("kind") == "mode_change"]
-    assert modes[0][0] == "GUIDED_NOGPS" and all(t > t_stop - t0 for m, t in modes[1:]), modes
+    # the SITL stamps its events on its own clock, stepped in real time: up to a few tens of ms
+    # behind this process's (a hand-back 2 ms after the SIGTERM showed 17 ms before it)
+    assert modes[0][0] == "GUIDED_NOGPS" and all(t > t_stop - t0 - 0.1 for m, t in modes[1:]), modes
     assert not [e for e in report["events"] if e.get("kind") == "failsafe"], report["events"]
     assert not report["collided"]
     assert report["faults"][0]["effect"] == {"frames_dropped": 50}

@@ -10,7 +10,7 @@ import pytest
 
 from companion.config import GuardReaction, GuardSection
 from companion.control.guard import Guard, GuardAction, GuardCause, GuardInputs, guard_check
-from companion.control.hold import BRAKE_DECEL_M_S2, BRAKE_SETTLE_S, braking_setpoint, braking_time_s
+from companion.control.hold import BRAKE_DECEL_M_S2, BRAKE_SETTLE_S, braking_time_s, episode_setpoint
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel, setpoint_to_thrust_vector
 from companion.geometry import E3, GRAVITY_M_S2
 
@@ -118,26 +118,43 @@ def test_that_a_hand_back_comes_after_the_brake_and_a_level_moment() -> None:
         assert d.action is GuardAction.HOLD and "braking before the hand-back" in d.reason
     d = guard.decide(replace(lost, now_s=10.0 + brake_s + BRAKE_SETTLE_S + 0.01))
     assert d.action is GuardAction.HAND_BACK
-    # at rest nothing is braked: the hand-back is at once
-    assert Guard(cfg).decide(replace(lost, v_ned_m_s=(0.0, 0.0, 0.3))).action is GuardAction.HAND_BACK
+    # at rest nothing is braked: the hand-back is at once; a sink rate alone is braked
+    assert Guard(cfg).decide(replace(lost, v_ned_m_s=(0.0, 0.0, 0.0))).action is GuardAction.HAND_BACK
+    assert Guard(cfg).decide(replace(lost, v_ned_m_s=(0.0, 0.0, 0.3))).action is GuardAction.HOLD
 
 
-@pytest.mark.parametrize("v", [(0.5, 0.0, 0.0), (-0.2, 0.7, 0.1), (0.05, -0.05, 0.0)])
-def test_that_the_braking_setpoint_decelerates_against_the_velocity_for_the_time_it_takes(
+def _accel_ned(sp: AttitudeSetpoint, model: ThrustModel) -> np.ndarray:
+    """The acceleration a setpoint asks for (NED), from its thrust vector."""
+    return GRAVITY_M_S2 * E3 - setpoint_to_thrust_vector(sp, model) / model.mass_kg
+
+
+@pytest.mark.parametrize("v", [(0.5, 0.0, 0.0), (-0.2, 0.7, 0.1), (0.05, -0.05, 0.0), (0.3, 0.0, 1.3)])
+def test_that_a_hold_decelerates_against_the_velocity_for_the_time_it_takes_then_levels(
     v: tuple[float, float, float],
 ) -> None:
     model = ThrustModel(mass_kg=1.5, hover_throttle=0.4)
-    speed = math.hypot(v[0], v[1])
-    sp = braking_setpoint(model, 0.3, v, 0.0)
-    assert sp is not None
-    a_ned = GRAVITY_M_S2 * E3 - setpoint_to_thrust_vector(sp, model) / model.mass_kg
-    a_h = a_ned[:2]
-    # against the velocity, at the braking deceleration, and no vertical acceleration
-    assert float(a_h @ np.array(v[:2])) / speed == pytest.approx(-BRAKE_DECEL_M_S2, rel=0.02)
-    assert abs(float(a_h[0] * v[1] - a_h[1] * v[0])) / speed < 0.02
-    assert abs(float(a_ned[2])) < 0.05
-    assert braking_setpoint(model, 0.3, v, speed / BRAKE_DECEL_M_S2 + 1e-6) is None
-    assert braking_setpoint(model, 0.3, None, 0.0) is None
+    speed = float(np.linalg.norm(v))
+    assert braking_time_s(v) == pytest.approx(speed / BRAKE_DECEL_M_S2)
+    a = _accel_ned(episode_setpoint(model, 0.3, v, 0.0), model)
+    # against the velocity, all three axes (a descent too), at the braking deceleration
+    np.testing.assert_allclose(a, -BRAKE_DECEL_M_S2 * np.array(v) / speed, atol=0.04)
+    for after in (
+        episode_setpoint(model, 0.3, v, braking_time_s(v) + 1e-6),
+        episode_setpoint(model, 0.3, None, 0.0),
+    ):
+        np.testing.assert_allclose(_accel_ned(after, model), 0.0, atol=1e-9)  # level, hover thrust
+
+
+def test_that_a_climb_brakes_a_descent_into_its_rate_up_then_holds_that_rate_against_the_drag() -> None:
+    model = ThrustModel(mass_kg=1.5, hover_throttle=0.4)
+    sinking = (0.0, 0.0, 0.4)  # 0.4 m/s down: to 0.5 m/s up is a change of 0.9 m/s, 0.45 s at 2 m/s²
+    for t in (0.0, 0.44):
+        a = _accel_ned(
+            episode_setpoint(model, 0.0, sinking, t, climb_rate_m_s=0.5, vertical_drag_1_s=0.4), model
+        )
+        np.testing.assert_allclose(a, [0.0, 0.0, -BRAKE_DECEL_M_S2 - 0.2], atol=1e-9)  # up, plus the drag
+    steady = episode_setpoint(model, 0.0, sinking, 0.46, climb_rate_m_s=0.5, vertical_drag_1_s=0.4)
+    np.testing.assert_allclose(_accel_ned(steady, model), [0.0, 0.0, -0.2], atol=1e-9)  # k_z · 0.5 m/s
 
 
 def test_that_a_low_clearance_climb_ends_only_once_the_estimate_stays_clear() -> None:

@@ -769,3 +769,36 @@ def test_that_disabled_fusions_and_stale_or_odd_inputs_are_counted_not_raised() 
     assert counts.autopilot_velocity.rejected == 2
     assert ekf.counters.rejected == 0
     assert counts.accel.bad_time == 1
+
+
+@pytest.mark.parametrize("t_gap_s", [30.0, 25.5])  # the climb's start; mid-turn
+def test_that_after_an_imu_dropout_the_filter_knows_it_is_unsure_and_recovers(
+    ground_flight: Recording, t_gap_s: float
+) -> None:
+    """0.5 s without IMU samples while the vehicle accelerates: the velocity it had is no longer its
+    velocity; re-anchored, the filter's σ must cover the error (honest) and the drag and baro must pull
+    the error back within 2 s, not leave it for the law to fly on (it did, 0.4 m/s, for 5 s)."""
+    gap = (t_gap_s, t_gap_s + 0.5)
+    events = [
+        e
+        for e in _first(ground_flight, t_gap_s + 4.0)
+        if not (isinstance(e, ImuEvent) and gap[0] < e.sample.t_s <= gap[1])
+    ]
+    ekf: Ekf | None = None
+    after: list[tuple[float, Array, Array]] = []  # (t, error, σ) of the velocity after the gap
+    for e in events:
+        if isinstance(e, ImuEvent):
+            if ekf is None:
+                ekf = Ekf(EkfConfig(), e.sample.t_s, attitude_from_gravity(e.sample.accel_frd_m_s2, 0.0))
+                continue
+            if ekf.step_imu(e.sample, e.at_rest) is Outcome.ACCEPTED and e.sample.t_s > gap[1]:
+                s = ekf.state()
+                err = s.v_ned_m_s - ground_flight.v_ned[ground_flight.index(s.t_s)]
+                after.append((s.t_s, err, s.v_std_ned_m_s))
+        elif ekf is not None and isinstance(e, BaroEvent):
+            ekf.update_baro(e.sample)
+    assert ekf is not None and ekf.counters.imu.time_reset == 1
+    t0, err0, sd0 = after[0]
+    assert np.all(np.abs(err0) <= 3.0 * sd0), (err0, sd0)  # unsure, and says so
+    late = [float(np.linalg.norm(err)) for t, err, _ in after if t > gap[1] + 2.0]
+    assert max(late) < 0.15, max(late)
