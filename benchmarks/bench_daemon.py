@@ -16,10 +16,20 @@ latency is also measured with two 160×120 and two 320×240 cameras (``e2e_ms_50
 - ``max_rate_hz``: the highest of 25…200 Hz at which every frame is consumed by a step within one
   period of its arrival and the core steps at the frame rate within 2 %.
 - ``rss_growth_1h``: VmRSS growth of this process from 300 s to 3600 s of a lockstep oracle flight.
+- ``record_write_ms_50hz``: what the recorder's writes cost the daemon's loop (each ``write_*`` call
+  as its caller sees it, median and p99; all writes and the frames alone) in the 50 Hz flight.
+
+``python -m benchmarks.bench_daemon --recorder`` measures the recorder alone, inline
+(``background=False``) against the daemon's writer thread (``background=True``), in one process,
+rounds alternating: each write's cost to its caller in a paced 50 Hz loop of two 640×480 cameras,
+IMU at 200 Hz (``recorder_write_cost``), and the daemon's 50 Hz flight with either recorder, with
+``frame_taken_late_ms`` besides e2e: a frame's deadline at its source to ``Daemon.on_frame`` (e2e
+starts at ``on_frame``, after whatever stalled the loop while the camera had the frame ready).
 """
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import copy
 import math
@@ -28,7 +38,8 @@ import socket
 import struct
 import tempfile
 import time
-from collections.abc import AsyncIterator
+import unittest.mock
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -37,11 +48,13 @@ from typing import Any
 import numpy as np
 import yaml
 
+from companion import daemon as daemon_module
 from companion.config import config_from_dict
 from companion.control.setpoint import AttitudeSetpoint
 from companion.daemon import Daemon
 from companion.geometry import GRAVITY_M_S2, euler_to_quat
 from companion.measurements import BaroSample, Frame, ImuSample
+from companion.record import Direction, Recorder
 from sitl.ardupilot import ArduPilotCopter, CopterMode
 from sitl.interfaces import TruthState
 from sitl.lockstep import fly
@@ -56,6 +69,20 @@ SUSTAIN_RATES_HZ = (25.0, 50.0, 100.0, 150.0, 200.0)
 WIDTH_PX, HEIGHT_PX = 640, 480  # the headline figures
 E2E_SIZES = ((160, 120), (320, 240))  # also measured at 50 Hz, for the smaller cameras a vehicle may fly
 SET_ATTITUDE_TARGET = 82
+RECORDER_WRITES = (
+    "write_imu",
+    "write_baro",
+    "write_frame",
+    "write_autopilot_state",
+    "write_setpoint",
+    "write_attitude",
+    "write_core_build",
+    "write_core_step",
+    "write_mavlink",
+    "write_telemetry",
+    "write_event",
+    "write_config",
+)
 MEASURE_S = 3.0  # measured window per rate, after engagement and a settling second
 HOVER = TruthState(
     0.0,
@@ -135,7 +162,12 @@ class SlidingTextureSource:
     """Two cameras' frames on deadlines at ``rate_hz``: a random texture sliding a pixel a frame."""
 
     def __init__(
-        self, rate_hz: float, cameras: int, stop: asyncio.Event, size: tuple[int, int] = (WIDTH_PX, HEIGHT_PX)
+        self,
+        rate_hz: float,
+        cameras: int,
+        stop: asyncio.Event,
+        size: tuple[int, int] = (WIDTH_PX, HEIGHT_PX),
+        deadlines: dict[tuple[int, int], float] | None = None,
     ) -> None:
         rng = np.random.default_rng(7)
         width, height = size
@@ -144,6 +176,7 @@ class SlidingTextureSource:
         self.width = width
         self.rate_hz, self.cameras, self.stop = rate_hz, cameras, stop
         self.closed = False
+        self.deadlines = deadlines if deadlines is not None else {}  # (camera, seq) → when it was due
 
     async def frames(self) -> AsyncIterator[Frame]:
         """Frames as they are due."""
@@ -155,6 +188,7 @@ class SlidingTextureSource:
             x = seq % 1024
             for cam in range(self.cameras):
                 image = np.ascontiguousarray(self.texture[:, x + 8 * cam : x + 8 * cam + self.width])
+                self.deadlines[(cam, seq)] = next_s
                 yield Frame(cam, time.monotonic(), image, seq)
             seq += 1
             next_s += period
@@ -172,6 +206,32 @@ class Trace:
     # steps of the running core: (start, end, frames consumed)
     steps: list[tuple[float, float, list[tuple[int, int]]]] = field(default_factory=list)
     sends: list[tuple[float, tuple[float, ...]]] = field(default_factory=list)  # (Daemon.send called, key)
+    writes: list[tuple[float, str, float]] = field(default_factory=list)  # (called, Recorder.write_*, ms)
+    deadlines: dict[tuple[int, int], float] = field(default_factory=dict)  # (camera, seq) → when it was due
+
+
+def timed_recorder(
+    background: bool | None, writes: list[tuple[float, str, float]]
+) -> Callable[..., Recorder]:
+    """A ``Recorder`` factory whose ``write_*`` calls append (called, name, ms); ``background`` forced
+    unless None."""
+
+    def make(*args: Any, **kwargs: Any) -> Recorder:
+        rec = Recorder(*args, **(kwargs if background is None else {**kwargs, "background": background}))
+        for name in RECORDER_WRITES:
+            method = getattr(rec, name)
+
+            def timed(*a: Any, _method: Any = method, _name: str = name, **k: Any) -> Any:
+                t0 = time.monotonic()
+                try:
+                    return _method(*a, **k)
+                finally:
+                    writes.append((t0, _name, (time.monotonic() - t0) * 1e3))
+
+            setattr(rec, name, timed)
+        return rec
+
+    return make
 
 
 def _instrument(d: Daemon, rate_hz: float, trace: Trace, size: tuple[int, int]) -> None:
@@ -197,7 +257,7 @@ def _instrument(d: Daemon, rate_hz: float, trace: Trace, size: tuple[int, int]) 
     d.on_frame = timed_on_frame  # type: ignore[method-assign]
     d.pipeline_step = timed_step  # type: ignore[method-assign]
     d.send = timed_send  # type: ignore[method-assign]
-    d.open_sources = lambda: [SlidingTextureSource(rate_hz, 2, d.stop, size)]  # type: ignore[method-assign]
+    d.open_sources = lambda: [SlidingTextureSource(rate_hz, 2, d.stop, size, trace.deadlines)]  # type: ignore[method-assign]
 
 
 def _config(rate_hz: float, url: str, log_dir: str, size: tuple[int, int]) -> Any:
@@ -226,6 +286,11 @@ class RateResult:
     unconsumed_frames: int
     frames: int
     exit_code: int
+    write_ms: list[float] = field(default_factory=list)  # each Recorder.write_* call, as its caller saw it
+    frame_write_ms: list[float] = field(default_factory=list)  # the write_frame calls alone
+    # a frame's deadline at its source → Daemon.on_frame: how long a frame a camera has ready waits
+    # for the loop (e2e starts at on_frame, after any stall of the loop)
+    frame_late_ms: list[float] = field(default_factory=list)
 
     @property
     def sustained(self) -> bool:
@@ -282,6 +347,12 @@ def _analyse(
     )
     unconsumed = sum(1 for ref in arrived_in if ref not in consumed_at)
     step_rate = len(steps_in) / (t_to - t_from)
+    writes_in = [(name, ms) for t, name, ms in trace.writes if t_from <= t < t_to]
+    late_ms = [
+        (trace.arrivals[ref] - due) * 1e3
+        for ref, due in trace.deadlines.items()
+        if t_from <= due < t_to and ref in trace.arrivals
+    ]
     return RateResult(
         rate_hz,
         e2e,
@@ -294,14 +365,31 @@ def _analyse(
         unconsumed,
         len(arrived_in),
         exit_code,
+        [ms for _, ms in writes_in],
+        [ms for name, ms in writes_in if name == "write_frame"],
+        late_ms,
     )
 
 
 def run_rate(
-    rate_hz: float, measure_s: float = MEASURE_S, size: tuple[int, int] = (WIDTH_PX, HEIGHT_PX)
+    rate_hz: float,
+    measure_s: float = MEASURE_S,
+    size: tuple[int, int] = (WIDTH_PX, HEIGHT_PX),
+    recorder_background: bool | None = None,
 ) -> RateResult:
-    """The daemon at ``rate_hz`` for two cameras of ``size``, recorder on, engaged on its core."""
+    """The daemon at ``rate_hz`` for two cameras of ``size``, recorder on, engaged on its core.
 
+    ``recorder_background``: force the daemon's recorder inline (False) or threaded (True); None:
+    as the daemon builds it. Either way its writes are timed.
+    """
+    trace = Trace()
+    with unittest.mock.patch.object(
+        daemon_module, "Recorder", timed_recorder(recorder_background, trace.writes)
+    ):
+        return _run_rate(rate_hz, measure_s, size, trace)
+
+
+def _run_rate(rate_hz: float, measure_s: float, size: tuple[int, int], trace: Trace) -> RateResult:
     async def body() -> RateResult:
         # the daemon binds first (udpin on a free port), the peer sends to it
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -310,7 +398,6 @@ def run_rate(
         with tempfile.TemporaryDirectory() as tmp:
             cfg = _config(rate_hz, f"udpin://127.0.0.1:{port}", tmp, size)
             d = Daemon(cfg, CONFIG.read_text(), log_path=Path(tmp) / "bench.mcap")
-            trace = Trace()
             _instrument(d, rate_hz, trace, size)
             peer = Peer(("127.0.0.1", port))
             try:
@@ -368,6 +455,92 @@ def _pct(xs: list[float], q: float) -> float:
     return float(np.percentile(xs, q)) if xs else math.nan
 
 
+def _p50_p99(xs: list[float]) -> dict[str, float]:
+    return {"median": _pct(xs, 50), "p99": _pct(xs, 99)}
+
+
+def recorder_write_cost(background: bool, seconds: float = 4.0) -> dict[str, list[float]]:
+    """Each write's cost to its caller (ms, by method): the daemon's stream, paced in real time.
+
+    Two 640×480 cameras (the sliding texture) at 50 Hz, IMU at 200 Hz, a setpoint, a MAVLink
+    message and the telemetry at 50 Hz, a flush a second, ``Recorder(background=...)`` at its
+    defaults (ZSTD, 0.5 s chunks). Between writes the loop sleeps to the next 5 ms tick.
+    """
+    source = SlidingTextureSource(50.0, 2, asyncio.Event())
+    imu = ImuSample(0.0, np.array([0.01, -0.02, 0.03]), np.array([0.1, 0.0, -GRAVITY_M_S2]))
+    setpoint = AttitudeSetpoint(euler_to_quat(0.01, -0.02, 0.3), 0.52, False, False)
+    heartbeat = bytes.fromhex("fd0900000001bf000000000000001208000403aec6")
+    telemetry = {"beta": 0.25, "flows": np.arange(12.0).reshape(4, 3), "reason": "", "d_m": 1.5}
+    costs: dict[str, list[float]] = {}
+
+    def timed(call: Callable[..., object], *args: object) -> None:
+        t0 = time.perf_counter()
+        call(*args)
+        costs.setdefault(call.__name__, []).append((time.perf_counter() - t0) * 1e3)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = Recorder(Path(tmp) / "cost.mcap", background=background)
+        start = time.monotonic()
+        for k in range(round(seconds * 200)):
+            delay = start + k * 0.005 - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            t_ns = time.monotonic_ns()
+            timed(rec.write_imu, imu, t_ns)
+            if k % 4 == 0:
+                seq = k // 4
+                x = seq % 1024
+                for cam in range(2):
+                    image = np.ascontiguousarray(source.texture[:, x + 8 * cam : x + 8 * cam + source.width])
+                    timed(rec.write_frame, Frame(cam, t_ns / 1e9, image, seq), t_ns)
+                timed(rec.write_setpoint, setpoint, t_ns)
+                timed(rec.write_mavlink, Direction.SENT, heartbeat, t_ns)
+                timed(rec.write_telemetry, telemetry, t_ns)
+            if k % 200 == 199:
+                timed(rec.flush)
+        t0 = time.perf_counter()
+        rec.close()
+        costs["close"] = [(time.perf_counter() - t0) * 1e3]
+        costs["dropped"] = [float(rec.status().dropped)]
+    return costs
+
+
+def compare_recorders(rounds: int = 2, daemon_flights: bool = True) -> dict[str, object]:
+    """Inline against background, rounds alternating in this process: write costs and the daemon's e2e."""
+    by_mode: dict[str, dict[str, list[float]]] = {"inline": {}, "background": {}}
+    flights: dict[str, list[RateResult]] = {"inline": [], "background": []}
+    for r in range(rounds):
+        for mode in ("inline", "background") if r % 2 == 0 else ("background", "inline"):
+            for name, xs in recorder_write_cost(mode == "background").items():
+                by_mode[mode].setdefault(name, []).extend(xs)
+            if daemon_flights:
+                flights[mode].append(run_rate(50.0, recorder_background=mode == "background"))
+    out: dict[str, object] = {}
+    for mode, costs in by_mode.items():
+        every = [ms for name, xs in costs.items() if name.startswith("write_") for ms in xs]
+        out[f"record_write_ms_{mode}"] = {
+            "all_writes": _p50_p99(every),
+            **{name: _p50_p99(xs) for name, xs in sorted(costs.items()) if name.startswith("write_")},
+            "flush": _p50_p99(costs.get("flush", [])),
+            "close_ms": max(costs.get("close", [math.nan])),
+            "dropped": sum(costs.get("dropped", [])),
+        }
+        if daemon_flights:
+            rs = flights[mode]
+            out[f"daemon_50hz_{mode}"] = {
+                "e2e_ms": _p50_p99([x for r in rs for x in r.e2e_ms]),
+                "frame_taken_late_ms": _p50_p99([x for r in rs for x in r.frame_late_ms]),
+                "wait_for_step_ms": _p50_p99([x for r in rs for x in r.wait_step_ms]),
+                "core_step_ms": _p50_p99([x for r in rs for x in r.step_ms]),
+                "wait_for_setpoint_loop_ms": _p50_p99([x for r in rs for x in r.wait_send_ms]),
+                "send_ms": _p50_p99([x for r in rs for x in r.send_ms]),
+                "write_ms": _p50_p99([x for r in rs for x in r.write_ms]),
+                "write_frame_ms": _p50_p99([x for r in rs for x in r.frame_write_ms]),
+                "sustained": all(r.sustained for r in rs),
+            }
+    return out
+
+
 def run(verbose: bool = False) -> dict[str, object]:
     """Every figure, as the JSON results carry them."""
     results: dict[float, RateResult] = {}
@@ -409,6 +582,10 @@ def run(verbose: bool = False) -> dict[str, object]:
         },
         "step_rate_hz_by_rate": {f"{rate:g}": r.step_rate_hz for rate, r in results.items()},
         "max_rate_hz": max(sustained) if sustained else 0.0,
+        "record_write_ms_50hz": {
+            "all_writes": _p50_p99(at50.write_ms),
+            "write_frame": _p50_p99(at50.frame_write_ms),
+        },
         "rss_growth_1h": growth,
         "rss_300s_kb": at_300,
         "rss_3600s_kb": at_end,
@@ -422,13 +599,27 @@ def _print_rate(r: RateResult) -> None:
         f"(p99 {_pct(r.step_ms, 99):6.2f})  wait loop {_pct(r.wait_send_ms, 50):6.2f}  "
         f"send {_pct(r.send_ms, 50):5.2f}]  steps {r.step_rate_hz:6.1f} Hz  "
         f"late {r.late_frames}/{r.frames} unconsumed {r.unconsumed_frames}  "
+        f"writes {_pct(r.write_ms, 50):.3f} / {_pct(r.write_ms, 99):.3f} ms "
+        f"(frames {_pct(r.frame_write_ms, 50):.3f} / {_pct(r.frame_write_ms, 99):.3f})  "
         f"{'sustained' if r.sustained else 'NOT sustained'}",
         flush=True,
     )
 
 
 def main() -> None:
-    """Print the figures."""
+    """Print the figures (``--recorder``: the recorder inline against background only)."""
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_daemon", description=__doc__)
+    parser.add_argument("--recorder", action="store_true", help="compare the recorder inline / background")
+    parser.add_argument("--rounds", type=int, default=2, help="alternating rounds of --recorder")
+    parser.add_argument("--no-flights", action="store_true", help="--recorder without the daemon flights")
+    args = parser.parse_args()
+    if args.recorder:
+        result = compare_recorders(args.rounds, daemon_flights=not args.no_flights)
+        for key, value in result.items():
+            print(f"{key}:")
+            for name, figure in value.items():  # type: ignore[attr-defined]
+                print(f"  {name:24s} {figure}")
+        return
     print("rate     e2e median / p99   [medians of: wait for step, core step, wait for setpoint loop, send]")
     out = run(verbose=True)
     for key in ("e2e_ms", "e2e_ms_p99", "max_rate_hz", "rss_growth_1h", "rss_300s_kb", "rss_3600s_kb"):

@@ -716,6 +716,7 @@ class Daemon:
             str(self.log_path),
             chunk_duration_s=cfg.record.chunk_duration_s,
             max_bytes=cfg.record.max_bytes,
+            background=True,  # a writer thread compresses and writes: the loop only queues
         )
         self.recorder.write_config(self.config_text, self.t_ns())
         ap = cfg.autopilot

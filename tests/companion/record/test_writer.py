@@ -60,7 +60,8 @@ def _textured(height: int, width: int, seed: int) -> np.ndarray:
     return rng.integers(0, 256, (height, width), dtype=np.uint8)
 
 
-def test_that_every_record_type_round_trips(tmp_path: Path) -> None:
+@pytest.mark.parametrize("background", [False, True], ids=["inline", "background"])
+def test_that_every_record_type_round_trips(tmp_path: Path, background: bool) -> None:
     path = tmp_path / "all.mcap"
     ns = 1_000_000_000
     imu = ImuSample(1.000000001, np.array([0.1, -0.2, 1e-9]), np.array([0.0, 0.5, -9.80665]))
@@ -78,7 +79,7 @@ def test_that_every_record_type_round_trips(tmp_path: Path) -> None:
         "name": "x",
         "nested": {"d": None},
     }
-    with Recorder(path) as rec:
+    with Recorder(path, background=background) as rec:
         assert rec.write_config("law:\n  d_star_m: 2.0\n", 0)
         assert not rec.write_config("second config is ignored", 1)
         assert rec.write_imu(imu, 1 * ns)
@@ -130,10 +131,11 @@ def test_that_every_record_type_round_trips(tmp_path: Path) -> None:
         assert _same(g, e), (g, e)
 
 
-def test_that_images_open_as_foxglove_raw_image(tmp_path: Path) -> None:
+@pytest.mark.parametrize("background", [False, True], ids=["inline", "background"])
+def test_that_images_open_as_foxglove_raw_image(tmp_path: Path, background: bool) -> None:
     path = tmp_path / "img.mcap"
     image = _textured(48, 64, 3)
-    with Recorder(path) as rec:
+    with Recorder(path, background=background) as rec:
         rec.write_frame(Frame(2, 12.5, image, seq=3), 12_500_000_000)
     with path.open("rb") as f:
         reader = make_reader(f)
@@ -154,9 +156,10 @@ def test_that_images_open_as_foxglove_raw_image(tmp_path: Path) -> None:
     assert base64.b64decode(body["data"]) == image.tobytes()
 
 
-def test_that_events_are_foxglove_log_messages(tmp_path: Path) -> None:
+@pytest.mark.parametrize("background", [False, True], ids=["inline", "background"])
+def test_that_events_are_foxglove_log_messages(tmp_path: Path, background: bool) -> None:
     path = tmp_path / "ev.mcap"
-    with Recorder(path) as rec:
+    with Recorder(path, background=background) as rec:
         rec.write_event("guard", "clearance below floor", 3_000_000_001, Severity.ERROR)
     with path.open("rb") as f:
         schema, _, message = next(iter(make_reader(f).iter_messages(topics=["/events"])))
@@ -260,7 +263,10 @@ def test_that_a_real_enospc_from_dev_full_stops_recording_without_raising() -> N
     assert rec.state is RecorderState.STOPPED_DISK_FULL
 
 
-def test_that_recording_keeps_up_with_two_vga_cameras_at_50_hz_and_imu_at_200_hz(tmp_path: Path) -> None:
+@pytest.mark.parametrize("background", [False, True], ids=["inline", "background"])
+def test_that_recording_keeps_up_with_two_vga_cameras_at_50_hz_and_imu_at_200_hz(
+    tmp_path: Path, background: bool
+) -> None:
     path = tmp_path / "rate.mcap"
     # worst case for compression: every frame different, uniformly random pixels
     pool = np.random.default_rng(6).integers(0, 256, 480 * 640 * 100, dtype=np.uint8)
@@ -268,7 +274,9 @@ def test_that_recording_keeps_up_with_two_vga_cameras_at_50_hz_and_imu_at_200_hz
     imu = ImuSample(0.0, np.array([0.1, 0.2, 0.3]), np.array([0.0, 0.0, -9.81]))
     duration_s = 1.0
     t0 = time.perf_counter()
-    with Recorder(path) as rec:
+    # background: an unbounded queue, the figure is the writer thread's throughput (close drains it)
+    options = {"background": True, "max_queue_s": 1e9, "max_queue_bytes": 1 << 40} if background else {}
+    with Recorder(path, **options) as rec:  # type: ignore[arg-type]
         for k in range(round(200 * duration_s)):
             t_ns = k * 5_000_000
             rec.write_imu(imu, t_ns)
@@ -278,10 +286,11 @@ def test_that_recording_keeps_up_with_two_vga_cameras_at_50_hz_and_imu_at_200_hz
     elapsed = time.perf_counter() - t0
     factor = duration_s / elapsed
     print(
-        f"\nrecording 2x640x480 @ 50 Hz + IMU @ 200 Hz: {factor:.2f}x real time "
+        f"\nrecording 2x640x480 @ 50 Hz + IMU @ 200 Hz ({'background' if background else 'inline'}): "
+        f"{factor:.2f}x real time "
         f"({elapsed * 1000:.0f} ms per second of flight, {path.stat().st_size / 1e6:.1f} MB/s)"
     )
-    assert rec.state is RecorderState.CLOSED
+    assert rec.state is RecorderState.CLOSED and rec.status().dropped == 0
     assert factor > 1.0
 
 
@@ -293,7 +302,7 @@ KILL_CHILD = textwrap.dedent(
     from companion.record import Recorder
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 256, (480, 640), dtype=np.uint8) for _ in range(2)]
-    rec = Recorder(sys.argv[1], chunk_duration_s=0.5)
+    rec = Recorder(sys.argv[1], chunk_duration_s=0.5, background=sys.argv[2] == "background")
     print("ready", flush=True)
     k = 0
     start = time.monotonic_ns()
@@ -312,10 +321,12 @@ KILL_CHILD = textwrap.dedent(
 )
 
 
-def test_that_a_log_killed_with_sigkill_reads_back_to_within_a_second(tmp_path: Path) -> None:
+@pytest.mark.parametrize("mode", ["inline", "background"])
+def test_that_a_log_killed_with_sigkill_reads_back_to_within_a_second(tmp_path: Path, mode: str) -> None:
+    """Background: the queue (0.5 s at most) and the open chunk (0.5 s) are what a kill may take."""
     path = tmp_path / "killed.mcap"
     child = subprocess.Popen(
-        [sys.executable, "-c", KILL_CHILD, str(path)],
+        [sys.executable, "-c", KILL_CHILD, str(path), mode],
         stdout=subprocess.PIPE,
         cwd=REPO,
         env={**os.environ, "PYTHONPATH": str(REPO)},
@@ -339,8 +350,8 @@ def test_that_a_log_killed_with_sigkill_reads_back_to_within_a_second(tmp_path: 
     first_ns = min(r.log_time_ns for r in records)
     lost_s = (kill_ns - last_ns) / 1e9
     print(
-        f"\nkill -9 after {(kill_ns - first_ns) / 1e9:.2f} s of recording: {len(records)} records read back, "
-        f"last one {lost_s:.3f} s before the kill; reader stopped: {log.status.reason}"
+        f"\n{mode}: kill -9 after {(kill_ns - first_ns) / 1e9:.2f} s of recording: {len(records)} records "
+        f"read back, last one {lost_s:.3f} s before the kill; reader stopped: {log.status.reason}"
     )
     assert lost_s < 1.0
     assert sum(r.topic == "/imu" for r in records) > 200 * 1.5  # most of the ~3 s of IMU is there
