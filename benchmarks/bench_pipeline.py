@@ -25,8 +25,9 @@ one loop (its calls in turn), so ratios within it hold on a noisy machine:
   faster of the two (the bare calls between the steps slow the next one by some 3 %: the caches);
 * per stage: tracking one aperture (``track_pair`` with the pipeline's tracker config) against its
   bare call, tracking a frame pair (both cameras), average flow of one aperture (on tracks from
-  those frames), the EKF (one IMU step, and one period: 8 IMU steps and a barometer update), the
-  multi-aperture law, the setpoint, and recording one frame (``Recorder.write_frame``, ZSTD chunks);
+  those frames) and of all three as a step fits them (a batch per camera), the EKF (one IMU step,
+  and one period: 8 IMU steps and a barometer update), the multi-aperture law, the setpoint, and
+  recording one frame (``Recorder.write_frame``, ZSTD chunks);
   ``pipeline_over_stage_sum`` is the pipeline's median over the sum of its stages' medians
   (tracking the frame pair, three average flows, the EKF period, the law; the law includes the
   setpoint, recording is the shell's).
@@ -57,7 +58,7 @@ from companion.estimation import Ekf, EkfConfig
 from companion.geometry import GRAVITY_M_S2, rotation_to_quat, rotation_to_rotvec, unit
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
-from companion.optics.average_flow import average_flow
+from companion.optics.average_flow import FlowPoints, average_flow, average_flows
 from companion.optics.camera import CameraModel
 from companion.optics.tracker import ApertureTracks, track_pair
 from companion.pipeline import ApertureConfig, Pipeline, PipelineConfig, PipelineInputs
@@ -347,6 +348,19 @@ def bench_size(scene: Scene, runs: int) -> dict[str, object]:
             empty_weights_sr=tr.empty_weights_sr,
         )  # fmt: skip
 
+    def flows_of_step(i: int) -> object:
+        """Every aperture's average flow of one step, a batch per camera (as ``Pipeline._measure``)."""
+        k = i % PERIOD_FRAMES
+        points = [
+            (a.camera, FlowPoints.from_bearings(
+                a.aperture, tr.bearings0_body, tr.bearings1_body, dR[k], tr.dt_s, R[k],
+                weights=tr.weights_sr, empty_bearings0_body=tr.empty_bearings0_body,
+                empty_weights_sr=tr.empty_weights_sr,
+            ))
+            for a, tr in zip(APERTURES, tracks[k], strict=True)
+        ]  # fmt: skip
+        return [average_flows([p for c, p in points if c == camera]) for camera in range(len(cams))]
+
     imu = [imu_sample(k / (RATE_HZ * IMU_PER_FRAME)) for k in range(1, IMU_PER_FRAME * (runs + 10) + 1)]
     baro = [baro_sample(j / RATE_HZ) for j in range(runs + 11)]
     ekf_one = Ekf(EkfConfig(), 0.0, rotation_to_quat(pose(0.0)[1]))
@@ -389,10 +403,11 @@ def bench_size(scene: Scene, runs: int) -> dict[str, object]:
             return recorder.write_frame(frame, round(j * 1e9 / RATE_HZ))
 
         stages = interleaved(
-            ("average_flow_one_aperture", "ekf_step_imu", "ekf_period", "law", "setpoint",
-             "record_one_frame"),
+            ("average_flow_one_aperture", "average_flows_of_step", "ekf_step_imu", "ekf_period", "law",
+             "setpoint", "record_one_frame"),
             (
                 flow,
+                flows_of_step,
                 ekf_imu,
                 ekf_period,
                 law,

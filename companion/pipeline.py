@@ -37,7 +37,7 @@ from companion.estimation import Ekf, EkfConfig, attitude_from_gravity
 from companion.geometry import Vec3, quat_to_rotation
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
-from companion.optics.average_flow import AverageFlow, average_flow
+from companion.optics.average_flow import AverageFlow, FlowPoints, average_flows
 from companion.optics.camera import CameraModel
 from companion.optics.tracker import ApertureTracks, TrackerConfig, TrackStatus, track_pair
 
@@ -255,43 +255,54 @@ class Pipeline:
             self.frames_rejected += 1
             return
         dR = history.rotation_between(prev.t_exposure_s, t_exp)
-        for i, tr in zip(indices, tracks, strict=True):
-            self._measure(i, tr, dR, R1)
+        self._measure(indices, tracks, dR, R1)
 
     def _measure(
-        self, i: int, tracks: ApertureTracks, dR: NDArray[np.float64], R1: NDArray[np.float64]
+        self,
+        indices: Sequence[int],
+        tracks: Sequence[ApertureTracks],
+        dR: NDArray[np.float64],
+        R1: NDArray[np.float64],
     ) -> None:
-        if not tracks.usable:
-            self._status[i] = tracks.status.value
-            return
-        try:
-            flow = average_flow(
-                self.config.apertures[i].aperture,
-                tracks.bearings0_body,
-                tracks.bearings1_body,
-                dR,
-                tracks.dt_s,
-                R1,
-                weights=tracks.weights_sr,
-                empty_bearings0_body=tracks.empty_bearings0_body,
-                empty_weights_sr=tracks.empty_weights_sr,
-            )
-        except EstimationError:
-            self._status[i] = "too_few_points"
-            return
-        needed = self.config.min_coverage * tracks.n_sampled
-        partial = flow.inliers < needed
-        # A cap mostly empty is taken to see nothing. In a multi-aperture law, dropping a cap takes
-        # all of it as empty, so one whose untextured part is what makes it short (an obstacle's top
-        # edge against the sky) is kept, that part taken as empty: it adds to the others' view
-        # (``step`` never flies on partial views alone). With one aperture, dropping it triggers
-        # the guard, which is safer than a flow underestimated over an untextured surface.
-        if partial and not (self._multi_aperture and flow.inliers + tracks.empty_weights_sr.size >= needed):
-            self._status[i] = "partial_view"
-            return
-        self._flows[i] = (0.5 * (tracks.t0_s + tracks.t1_s), flow)
-        self._partial[i] = partial
-        self._status[i] = "partial" if partial else "ok"
+        """The average flows (eq 10–12) of one camera's apertures, fitted in one batch."""
+        measured: list[tuple[int, ApertureTracks]] = []
+        points: list[FlowPoints] = []
+        for i, tr in zip(indices, tracks, strict=True):
+            if not tr.usable:
+                self._status[i] = tr.status.value
+                continue
+            try:
+                points.append(
+                    FlowPoints.from_bearings(
+                        self.config.apertures[i].aperture,
+                        tr.bearings0_body,
+                        tr.bearings1_body,
+                        dR,
+                        tr.dt_s,
+                        R1,
+                        weights=tr.weights_sr,
+                        empty_bearings0_body=tr.empty_bearings0_body,
+                        empty_weights_sr=tr.empty_weights_sr,
+                    )
+                )
+            except EstimationError:
+                self._status[i] = "too_few_points"
+                continue
+            measured.append((i, tr))
+        for (i, tr), flow in zip(measured, average_flows(points), strict=True):
+            needed = self.config.min_coverage * tr.n_sampled
+            partial = flow.inliers < needed
+            # A cap mostly empty is taken to see nothing. In a multi-aperture law, dropping a cap takes
+            # all of it as empty, so one whose untextured part is what makes it short (an obstacle's top
+            # edge against the sky) is kept, that part taken as empty: it adds to the others' view
+            # (``step`` never flies on partial views alone). With one aperture, dropping it triggers
+            # the guard, which is safer than a flow underestimated over an untextured surface.
+            if partial and not (self._multi_aperture and flow.inliers + tr.empty_weights_sr.size >= needed):
+                self._status[i] = "partial_view"
+                continue
+            self._flows[i] = (0.5 * (tr.t0_s + tr.t1_s), flow)
+            self._partial[i] = partial
+            self._status[i] = "partial" if partial else "ok"
 
     # -------------------------------------------------------------------------------- the core
     def step(self, inputs: PipelineInputs, at_rest: bool = False) -> PipelineOutput:

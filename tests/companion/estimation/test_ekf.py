@@ -798,7 +798,7 @@ def test_that_after_an_imu_dropout_the_filter_knows_it_is_unsure_and_recovers(
         elif ekf is not None and isinstance(e, BaroEvent):
             ekf.update_baro(e.sample)
     assert ekf is not None and ekf.counters.imu.time_reset == 1
-    t0, err0, sd0 = after[0]
+    _, err0, sd0 = after[0]
     assert np.all(np.abs(err0) <= 3.0 * sd0), (err0, sd0)  # unsure, and says so
     late = [float(np.linalg.norm(err)) for t, err, _ in after if t > gap[1] + 2.0]
     assert max(late) < 0.15, max(late)
