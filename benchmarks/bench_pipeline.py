@@ -25,12 +25,12 @@ one loop (its calls in turn), so ratios within it hold on a noisy machine:
   faster of the two (the bare calls between the steps slow the next one by some 3 %: the caches);
 * per stage: tracking one aperture (``track_pair`` with the pipeline's tracker config) against its
   bare call, tracking a frame pair (both cameras), average flow of one aperture (on tracks from
-  those frames) and of all three as a step fits them (a batch per camera), the EKF (one IMU step,
+  those frames) and of all three as a step fits them (one batch), the EKF (one IMU step,
   and one period: 8 IMU steps and a barometer update), the multi-aperture law, the setpoint, and
   recording one frame (``Recorder.write_frame``, ZSTD chunks);
   ``pipeline_over_stage_sum`` is the pipeline's median over the sum of its stages' medians
-  (tracking the frame pair, three average flows, the EKF period, the law; the law includes the
-  setpoint, recording is the shell's).
+  (tracking the frame pair, the three average flows of a step, the EKF period, the law; the law
+  includes the setpoint, recording is the shell's).
 """
 
 from __future__ import annotations
@@ -349,17 +349,17 @@ def bench_size(scene: Scene, runs: int) -> dict[str, object]:
         )  # fmt: skip
 
     def flows_of_step(i: int) -> object:
-        """Every aperture's average flow of one step, a batch per camera (as ``Pipeline._measure``)."""
+        """Every aperture's average flow of one step, in one batch (as ``Pipeline._measure``)."""
         k = i % PERIOD_FRAMES
         points = [
-            (a.camera, FlowPoints.from_bearings(
+            FlowPoints.from_bearings(
                 a.aperture, tr.bearings0_body, tr.bearings1_body, dR[k], tr.dt_s, R[k],
                 weights=tr.weights_sr, empty_bearings0_body=tr.empty_bearings0_body,
                 empty_weights_sr=tr.empty_weights_sr,
-            ))
+            )
             for a, tr in zip(APERTURES, tracks[k], strict=True)
         ]  # fmt: skip
-        return [average_flows([p for c, p in points if c == camera]) for camera in range(len(cams))]
+        return average_flows(points)
 
     imu = [imu_sample(k / (RATE_HZ * IMU_PER_FRAME)) for k in range(1, IMU_PER_FRAME * (runs + 10) + 1)]
     baro = [baro_sample(j / RATE_HZ) for j in range(runs + 11)]
@@ -423,7 +423,7 @@ def bench_size(scene: Scene, runs: int) -> dict[str, object]:
     bare_best = min(by_name["bare_lk_same_levels"].median_ms, by_name["bare_lk_3_levels"].median_ms)
     stage_sum = (
         by_name["track_frame_pair"].median_ms
-        + len(APERTURES) * by_name["average_flow_one_aperture"].median_ms
+        + by_name["average_flows_of_step"].median_ms
         + by_name["ekf_period"].median_ms
         + by_name["law"].median_ms
     )

@@ -170,6 +170,8 @@ class Pipeline:
         self.blank_frames = 0  # of those: blank (see BLANK_STD_GREY)
         self._usable_t: dict[int, float] = {}  # each camera's last usable exposure
         self._unusable: set[int] = set()  # the cameras whose latest frame was not usable
+        # this step's tracks: (aperture, tracks, rotation between the exposures, attitude at the later)
+        self._tracked: list[tuple[int, ApertureTracks, NDArray[np.float64], NDArray[np.float64]]] = []
 
     # -------------------------------------------------------------------------------- estimation
     def _start_ekf(self, first: ImuSample) -> None:
@@ -255,19 +257,15 @@ class Pipeline:
             self.frames_rejected += 1
             return
         dR = history.rotation_between(prev.t_exposure_s, t_exp)
-        self._measure(indices, tracks, dR, R1)
+        self._tracked += [(i, tr, dR, R1) for i, tr in zip(indices, tracks, strict=True)]
 
     def _measure(
-        self,
-        indices: Sequence[int],
-        tracks: Sequence[ApertureTracks],
-        dR: NDArray[np.float64],
-        R1: NDArray[np.float64],
+        self, tracked: Sequence[tuple[int, ApertureTracks, NDArray[np.float64], NDArray[np.float64]]]
     ) -> None:
-        """The average flows (eq 10–12) of one camera's apertures, fitted in one batch."""
+        """The average flows (eq 10–12) of the apertures tracked this step, fitted in one batch."""
         measured: list[tuple[int, ApertureTracks]] = []
         points: list[FlowPoints] = []
-        for i, tr in zip(indices, tracks, strict=True):
+        for i, tr, dR, R1 in tracked:
             if not tr.usable:
                 self._status[i] = tr.status.value
                 continue
@@ -308,8 +306,10 @@ class Pipeline:
     def step(self, inputs: PipelineInputs, at_rest: bool = False) -> PipelineOutput:
         """Fold in what arrived, and compute the setpoint for ``inputs.t_s`` if it is safe to."""
         self._estimate(inputs, at_rest)
+        self._tracked = []
         for frame in sorted(inputs.frames, key=lambda f: f.t_exposure_s):
             self._track(frame)
+        self._measure(self._tracked)
         t = inputs.t_s
         if self.ekf is None or at_rest:
             return PipelineOutput(
