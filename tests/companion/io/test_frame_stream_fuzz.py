@@ -15,7 +15,7 @@ import tracemalloc
 import zlib
 
 import numpy as np
-from hypothesis import example, given
+from hypothesis import assume, example, given
 from hypothesis import strategies as st
 
 from companion.io.frame_stream import (
@@ -72,7 +72,12 @@ def damaged(draw: st.DrawFn) -> bytes:
         return MAGIC * draw(st.integers(1, 20)) + draw(st.binary(max_size=HEADER_SIZE))
     message = bytearray(encode_frame(draw(stream_frames())))
     if kind == "cut":
-        return bytes(message[: draw(st.integers(0, len(message) - 1))])
+        cut = draw(st.integers(0, len(message) - 1))
+        # a message cut of no more than bytes the next one starts with (its magic) is whole again
+        # once they follow: the sender's own frame, undamaged (found by make fuzz: a 1×1 image of
+        # 0x89 cut of its last byte, completed by the next magic's first)
+        assume(not MAGIC.startswith(bytes(message[cut:])))
+        return bytes(message[:cut])
     flips = st.tuples(st.integers(0, len(message) - 1), st.integers(1, 255))
     for i, x in draw(st.lists(flips, min_size=1, unique_by=lambda f: f[0])):  # each byte changed once
         message[i] ^= x
@@ -116,6 +121,17 @@ def test_that_every_genuine_frame_after_damage_is_decoded_in_order_and_nothing_d
     assert all(_same(a, b) for a, b in zip(got, genuine, strict=True))
     assert decoder.stats.frames == len(genuine)
     assert decoder.buffered_bytes < HEADER_SIZE
+
+
+def test_that_a_message_cut_of_what_the_next_one_starts_with_decodes_as_the_senders_own() -> None:
+    """The case make fuzz found: a 1×1 image of 0x89 cut of its last byte, then a genuine message
+    whose magic begins with 0x89. The cut one is whole again (both CRCs pass: it is the sender's
+    frame, undamaged); the next one lost its magic and is skipped. Nothing else comes out."""
+    cut_frame = StreamFrame(0, 0, 0, np.full((1, 1), MAGIC[0], np.uint8))
+    genuine = StreamFrame(0, 1, 40, np.zeros((1, 1), np.uint8))
+    stream = encode_frame(cut_frame)[:-1] + encode_frame(genuine) + encode_frame(genuine)
+    got = FrameDecoder().feed(stream + bytes(HEADER_SIZE))
+    assert len(got) == 2 and _same(got[0], cut_frame) and _same(got[1], genuine)
 
 
 @fuzz_settings(ci_examples=200)
