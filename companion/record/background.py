@@ -136,9 +136,9 @@ class _Pacer:
 class FrameEncoder:
     """``schemas.encode_frame``'s bytes, the base64 in slices with ``pause()`` between them.
 
-    The JSON around the pixels is built as ``schemas.encode_frame`` builds it; the first frame is
-    also encoded by ``schemas.encode_frame`` and compared, and on any difference (the schema moved
-    on) this encoder hands every frame to ``schemas.encode_frame`` from then on. Anything but a
+    The JSON around the pixels is ``schemas.frame_json_parts``', as ``schemas.encode_frame``'s; the
+    first frame is also encoded by ``schemas.encode_frame`` and compared, and on any difference this
+    encoder hands every frame to ``schemas.encode_frame`` from then on. Anything but a
     2-D C-contiguous uint8 image goes to ``schemas.encode_frame`` too (its errors, its messages).
     """
 
@@ -170,25 +170,13 @@ class FrameEncoder:
         return data
 
     def _sliced_encode(self, frame: Frame, image: np.ndarray) -> bytes:
-        height, width = image.shape
-        head = schemas._dumps(
-            {
-                "timestamp": schemas._foxglove_time(schemas.t_ns_from_s(frame.t_exposure_s)),
-                "frame_id": f"camera{frame.camera_id}",
-                "width": width,
-                "height": height,
-                "encoding": "mono8",
-                "step": width,
-                "data": "",
-            }
-        )
-        tail = schemas._dumps({"camera_id": frame.camera_id, "seq": frame.seq})
+        before, _, after = schemas.frame_json_parts(frame)
         raw = image.reshape(-1).data  # a 1-D view (C-contiguous), empty images too
-        parts = [head[:-2]]
+        parts = [before]
         for start in range(0, len(raw), self._slice_bytes):
             parts.append(base64.b64encode(raw[start : start + self._slice_bytes]))
             self._pause()
-        parts += [b'",', tail[1:]]
+        parts.append(after)
         return b"".join(parts)
 
 

@@ -526,8 +526,12 @@ def encode_baro(sample: BaroSample) -> bytes:
     )
 
 
-def encode_frame(frame: Frame) -> bytes:
-    """Frame (mono8) → JSON foxglove.RawImage."""
+def frame_json_parts(frame: Frame) -> tuple[bytes, NDArray[np.uint8], bytes]:
+    """``encode_frame``'s JSON as the bytes before the image's base64, the image, and the bytes after.
+
+    The same bytes as json.dumps of the whole, with the base64 spliced in: json would scan and copy
+    an image's 400 kB of base64 twice more (0.75 ms a 640×480 frame, on the daemon's hot loop).
+    """
     image = np.ascontiguousarray(frame.image, dtype=np.uint8)
     if image.ndim != 2:
         raise ValueError(f"a mono8 frame must be 2-D, got shape {image.shape}")
@@ -544,9 +548,13 @@ def encode_frame(frame: Frame) -> bytes:
         }
     )
     tail = _dumps({"camera_id": frame.camera_id, "seq": frame.seq})
-    # the same bytes as json.dumps of the whole, with the base64 spliced in: json would scan and
-    # copy an image's 400 kB of base64 twice more (0.75 ms a 640×480 frame, on the daemon's hot loop)
-    return b"".join((head[:-2], base64.b64encode(image.data), b'",', tail[1:]))
+    return head[:-2], image, b'",' + tail[1:]
+
+
+def encode_frame(frame: Frame) -> bytes:
+    """Frame (mono8) → JSON foxglove.RawImage."""
+    before, image, after = frame_json_parts(frame)
+    return b"".join((before, base64.b64encode(image.data), after))
 
 
 def encode_autopilot_state(state: AutopilotState) -> bytes:

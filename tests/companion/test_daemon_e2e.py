@@ -252,15 +252,21 @@ class Lines:
             with self._lock:
                 self.lines.append(line)
 
-    def wait_for(self, words: str, timeout_s: float) -> float:
-        """Wait until a line holds ``words``; the time it was seen."""
+    def wait_for(self, words: str, timeout_s: float, since: int = 0) -> int:
+        """Wait until a line from ``since`` on holds ``words``; its index."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self._lock:
-                if any(words in line for line in self.lines):
-                    return time.monotonic()
+                for i in range(since, len(self.lines)):
+                    if words in self.lines[i]:
+                        return i
             time.sleep(0.02)
         raise AssertionError(f"the daemon never said {words!r}: {''.join(self.lines)[-3000:]}")
+
+    def when(self, words: str, timeout_s: float) -> float:
+        """Wait until a line holds ``words``; the time it was seen (``time.monotonic``)."""
+        self.wait_for(words, timeout_s)
+        return time.monotonic()
 
     def text(self) -> str:
         self._thread.join(timeout=10.0)
@@ -303,11 +309,11 @@ def test_that_a_gcs_engages_by_mode_and_its_mode_change_mid_flight_disengages_at
             time.sleep(1.0)  # ready, waiting: nothing goes out
             t_select = time.monotonic()
             assert gcs_set_mode(gcs, 20) == mav2.MAV_RESULT_ACCEPTED  # GUIDED_NOGPS
-            t_engaged = lines.wait_for("engaged: GUIDED_NOGPS selected", 3.0)
+            t_engaged = lines.when("engaged: GUIDED_NOGPS selected", 3.0)
             time.sleep(6.0)
             t_mode = time.monotonic()
             assert gcs_set_mode(gcs, 2) == mav2.MAV_RESULT_ACCEPTED  # ALT_HOLD
-            t_disengaged = lines.wait_for("disengaged: mode_taken", 3.0)
+            t_disengaged = lines.when("disengaged: mode_taken", 3.0)
             time.sleep(1.0)
             daemon.send_signal(signal.SIGTERM)
             daemon.wait(timeout=20.0)

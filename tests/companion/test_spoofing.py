@@ -342,7 +342,7 @@ def test_that_without_signing_the_same_spoof_takes_control_away(tmp_path: Path) 
             time.sleep(3.0)
             t_spoof = time.monotonic()
             spoof_for(rig, spoofer, 1.0)
-            t_disengaged = lines.wait_for("disengaged", 5.0)
+            t_disengaged = lines.when("disengaged", 5.0)
             daemon.wait(timeout=20.0)  # at_start: the daemon exits when control ends
         finally:
             if daemon.poll() is None:

@@ -17,7 +17,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -32,16 +31,11 @@ from companion.measurements import Frame
 from companion.record import EventRecord, read_log
 from sitl.cli import main
 from sitl.faults import FAULT_KINDS, Channel, LiveFaults, PacketLoss
+from tests.companion.test_daemon_e2e import Lines, free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "configs" / "scenarios"
 RAW_IMU_RATE_HZ = 200.0
-
-
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def write_scenario(tmp_path: Path) -> Path:
@@ -314,36 +308,6 @@ def test_that_serve_help_lists_every_fault_kind(capsys: pytest.CaptureFixture[st
     assert exit_.value.code == 0
     assert all(re.search(rf"^  {kind} ", out, re.MULTILINE) for kind in FAULT_KINDS), out
     assert "--fault KIND:KEY=VALUE,..." in out and "--faults FILE.yaml" in out
-
-
-class Lines:
-    """A process's stderr, read line by line in a thread."""
-
-    def __init__(self, proc: subprocess.Popen[str]) -> None:
-        assert proc.stderr is not None
-        self._stream, self.lines, self._lock = proc.stderr, [], threading.Lock()
-        self._thread = threading.Thread(target=self._read, daemon=True)
-        self._thread.start()
-
-    def _read(self) -> None:
-        for line in self._stream:
-            with self._lock:
-                self.lines.append(line)
-
-    def wait_for(self, words: str, timeout_s: float, since: int = 0) -> int:
-        """Wait until a line from ``since`` on holds ``words``; its index."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            with self._lock:
-                for i in range(since, len(self.lines)):
-                    if words in self.lines[i]:
-                        return i
-            time.sleep(0.02)
-        raise AssertionError(f"the daemon never said {words!r}: {''.join(self.lines)[-3000:]}")
-
-    def text(self) -> str:
-        self._thread.join(timeout=10.0)
-        return "".join(self.lines)
 
 
 DROPOUT_START_S = 9.0  # the daemon has connected (~3 s), rested 2 s and engaged (~5 s) by then
