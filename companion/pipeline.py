@@ -140,6 +140,10 @@ class PipelineOutput:
     law: LawOutput | None = None
 
 
+# one aperture's tracks of a step: (aperture, tracks, rotation between the exposures, attitude at the later)
+_Tracked = tuple[int, ApertureTracks, NDArray[np.float64], NDArray[np.float64]]
+
+
 @dataclass
 class _CameraMemory:
     image: NDArray[np.uint8]
@@ -170,8 +174,6 @@ class Pipeline:
         self.blank_frames = 0  # of those: blank (see BLANK_STD_GREY)
         self._usable_t: dict[int, float] = {}  # each camera's last usable exposure
         self._unusable: set[int] = set()  # the cameras whose latest frame was not usable
-        # this step's tracks: (aperture, tracks, rotation between the exposures, attitude at the later)
-        self._tracked: list[tuple[int, ApertureTracks, NDArray[np.float64], NDArray[np.float64]]] = []
 
     # -------------------------------------------------------------------------------- estimation
     def _start_ekf(self, first: ImuSample) -> None:
@@ -196,18 +198,19 @@ class Pipeline:
                 self.ekf.update_baro(sample)
 
     # -------------------------------------------------------------------------------- perception
-    def _track(self, frame: Frame) -> None:
+    def _track(self, frame: Frame) -> list[_Tracked]:
+        """Track ``frame`` against its camera's frame ``baseline_frames`` back: its apertures' tracks."""
         cfg = self.config
         if not 0 <= frame.camera_id < len(cfg.cameras) or self.ekf is None:
             self.frames_rejected += 1
-            return
+            return []
         camera = cfg.cameras[frame.camera_id]
         t_exp = camera.exposure_time_s(frame.t_exposure_s)
         history = self.ekf.history
         if not history.covers(t_exp):
             self.frames_rejected += 1
             self._unusable.add(frame.camera_id)
-            return
+            return []
         memory = self._cameras.setdefault(frame.camera_id, deque(maxlen=max(1, cfg.baseline_frames)))
         image = frame.image
         unusable = None
@@ -226,7 +229,7 @@ class Pipeline:
             self._unusable.add(frame.camera_id)
             for i in self._by_camera.get(frame.camera_id, []):
                 self._status[i] = unusable
-            return
+            return []
         self._usable_t[frame.camera_id] = t_exp
         self._unusable.discard(frame.camera_id)
         R1 = quat_to_rotation(history.attitude_at(t_exp))
@@ -239,7 +242,7 @@ class Pipeline:
             or not t_exp > prev.t_exposure_s
             or not history.covers(prev.t_exposure_s)
         ):
-            return
+            return []
         try:
             tracks = track_pair(
                 camera,
@@ -255,13 +258,11 @@ class Pipeline:
             )
         except (EstimationError, ValueError):
             self.frames_rejected += 1
-            return
+            return []
         dR = history.rotation_between(prev.t_exposure_s, t_exp)
-        self._tracked += [(i, tr, dR, R1) for i, tr in zip(indices, tracks, strict=True)]
+        return [(i, tr, dR, R1) for i, tr in zip(indices, tracks, strict=True)]
 
-    def _measure(
-        self, tracked: Sequence[tuple[int, ApertureTracks, NDArray[np.float64], NDArray[np.float64]]]
-    ) -> None:
+    def _measure(self, tracked: Sequence[_Tracked]) -> None:
         """The average flows (eq 10–12) of the apertures tracked this step, fitted in one batch."""
         measured: list[tuple[int, ApertureTracks]] = []
         points: list[FlowPoints] = []
@@ -306,10 +307,10 @@ class Pipeline:
     def step(self, inputs: PipelineInputs, at_rest: bool = False) -> PipelineOutput:
         """Fold in what arrived, and compute the setpoint for ``inputs.t_s`` if it is safe to."""
         self._estimate(inputs, at_rest)
-        self._tracked = []
+        tracked: list[_Tracked] = []
         for frame in sorted(inputs.frames, key=lambda f: f.t_exposure_s):
-            self._track(frame)
-        self._measure(self._tracked)
+            tracked += self._track(frame)
+        self._measure(tracked)
         t = inputs.t_s
         if self.ekf is None or at_rest:
             return PipelineOutput(

@@ -17,7 +17,6 @@ drag as the only velocity sensor, a bias left unknown would bias the velocity, h
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 
@@ -86,7 +85,7 @@ class PipelineController:
             c.drag_1_s,
         )
         # the daemon's estimator: it fuses the autopilot's attitude (ATTITUDE_QUATERNION) too
-        ekf = dataclasses.replace(EkfConfig(), fuse_autopilot_attitude=True)
+        ekf = EkfConfig(fuse_autopilot_attitude=True)
         self.config = PipelineConfig(
             tuple(cameras), tuple(apertures), law, thrust_model, scenario.yaw_rad, ekf=ekf
         )
