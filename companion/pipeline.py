@@ -27,6 +27,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -39,11 +40,20 @@ from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from companion.optics.average_flow import AverageFlow, FlowPoints, average_flows
 from companion.optics.camera import CameraModel
-from companion.optics.tracker import ApertureTracks, TrackerConfig, TrackStatus, track_pair
+from companion.optics.tracker import (
+    ApertureTracks,
+    FrameError,
+    TrackerConfig,
+    TrackStatus,
+    checked_image,
+    half_resolution,
+    track_pair,
+)
 
 LAW_REFUSED = "law refused"  # the reason's start when a non-finite estimate reached the law
 FROZEN_FRAME = "frozen_frame"  # an aperture's status when its camera repeated its last image exactly
 BLANK_FRAME = "blank_frame"  # ... when its camera's image is blank (black, saturated, no contrast at all)
+BAD_FRAME = "bad_frame"  # ... when its camera's image is not one the camera takes (size, type)
 # a frame whose grey levels (every 8th pixel each way) vary less than this is blank: a sensor's
 # noise alone is ~1-2 levels, a lit scene, even a hazy sky, varies by more
 BLANK_STD_GREY = 2.0
@@ -149,6 +159,7 @@ class _CameraMemory:
     image: NDArray[np.uint8]
     t_exposure_s: float
     R_body_to_ned: NDArray[np.float64]
+    half: NDArray[np.uint8] | None  # the image's half_resolution, when the tracker's probes need it
 
 
 class Pipeline:
@@ -169,6 +180,7 @@ class Pipeline:
         self._directions = [
             a.aperture.sample_directions_ned(config.tracker.n_points) for a in config.apertures
         ]
+        self._probes = [config.tracker.uses_probes(c) for c in config.cameras]  # half-res images kept
         self.frames_rejected = 0
         self.frozen_frames = 0  # of those: bit for bit the camera's last image again
         self.blank_frames = 0  # of those: blank (see BLANK_STD_GREY)
@@ -212,29 +224,20 @@ class Pipeline:
             self._unusable.add(frame.camera_id)
             return []
         memory = self._cameras.setdefault(frame.camera_id, deque(maxlen=max(1, cfg.baseline_frames)))
-        image = frame.image
-        unusable = None
-        if image_is_blank(image):
-            # tracked into, a blank image gives garbage flow wherever the previous frame had texture
-            self.blank_frames += 1
-            unusable = BLANK_FRAME
-        elif memory and np.array_equal(memory[-1].image, image):
-            # a real sensor's noise never repeats every pixel of a textured image: a stuck driver
-            # or buffer resends the last image with a new stamp, which would read as no motion
-            # (zero flow: the law would descend)
-            self.frozen_frames += 1
-            unusable = FROZEN_FRAME
+        unusable = self._unusable_reason(camera, frame.image, memory)
         if unusable is not None:  # dropped: its apertures see nothing, the camera is blind
             self.frames_rejected += 1
             self._unusable.add(frame.camera_id)
             for i in self._by_camera.get(frame.camera_id, []):
                 self._status[i] = unusable
             return []
+        image = frame.image
         self._usable_t[frame.camera_id] = t_exp
         self._unusable.discard(frame.camera_id)
         R1 = quat_to_rotation(history.attitude_at(t_exp))
         prev = memory[0] if memory else None  # the oldest kept: baseline_frames periods back
-        memory.append(_CameraMemory(frame.image, t_exp, R1))
+        half = half_resolution(image) if self._probes[frame.camera_id] else None
+        memory.append(_CameraMemory(image, t_exp, R1, half))
         indices = self._by_camera.get(frame.camera_id, [])
         if (
             prev is None
@@ -249,18 +252,39 @@ class Pipeline:
                 [cfg.apertures[i].aperture for i in indices],
                 prev.image,
                 prev.R_body_to_ned,
-                frame.image,
+                image,
                 R1,
                 t0_s=prev.t_exposure_s,
                 t1_s=t_exp,
                 config=cfg.tracker,
                 directions_ned=[self._directions[i] for i in indices],
+                half_images=None if prev.half is None or half is None else (prev.half, half),
             )
         except (EstimationError, ValueError):
             self.frames_rejected += 1
             return []
         dR = history.rotation_between(prev.t_exposure_s, t_exp)
         return [(i, tr, dR, R1) for i, tr in zip(indices, tracks, strict=True)]
+
+    def _unusable_reason(
+        self, camera: CameraModel, image: object, memory: deque[_CameraMemory]
+    ) -> str | None:
+        """Why a camera's new image cannot be tracked (counted), or None."""
+        try:
+            checked = checked_image(camera, image)
+        except FrameError:  # a source's bug or a corrupt stream: not the camera's size or type
+            return BAD_FRAME
+        if image_is_blank(checked):
+            # tracked into, a blank image gives garbage flow wherever the previous frame had texture
+            self.blank_frames += 1
+            return BLANK_FRAME
+        if memory and images_identical(memory[-1].image, checked):
+            # a real sensor's noise never repeats every pixel of a textured image: a stuck driver
+            # or buffer resends the last image with a new stamp, which would read as no motion
+            # (zero flow: the law would descend)
+            self.frozen_frames += 1
+            return FROZEN_FRAME
+        return None
 
     def _measure(self, tracked: Sequence[_Tracked]) -> None:
         """The average flows (eq 10–12) of the apertures tracked this step, fitted in one batch."""
@@ -415,8 +439,16 @@ class Pipeline:
 
 
 def image_is_blank(image: NDArray[np.uint8]) -> bool:
-    """No contrast at all: every 8th pixel each way within ``BLANK_STD_GREY`` of their mean."""
-    return float(np.std(image[::8, ::8])) < BLANK_STD_GREY
+    """No contrast at all: every 8th pixel each way within ``BLANK_STD_GREY`` of their mean (their
+    standard deviation, as ``np.std``, in a tenth of its time)."""
+    return float(cv2.meanStdDev(image[::8, ::8])[1][0, 0]) < BLANK_STD_GREY
+
+
+def images_identical(a: NDArray[np.uint8], b: NDArray[np.uint8]) -> bool:
+    """Every pixel the same (``np.array_equal``); a middle row first, which a sensor's noise
+    alone makes differ, so that a new image costs one row's comparison, not the image's."""
+    mid = a.shape[0] // 2
+    return bool(np.array_equal(a[mid], b[mid]) and np.array_equal(a, b))
 
 
 def estimate_is_finite(tel: Telemetry, has_ekf: bool) -> bool:

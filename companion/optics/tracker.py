@@ -42,7 +42,6 @@ reach (``_track``, the one place to change if prebuilt pyramids become usable).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import enum
 import functools
@@ -158,6 +157,10 @@ class TrackerConfig:
         margin = float(win // 2 + 1) if self.margin_px is None else float(self.margin_px)
         return win, levels, margin
 
+    def uses_probes(self, camera: CameraModel) -> bool:
+        """Whether ``camera``'s points are tracked coarse to fine: its pyramid deeper than ``fine_levels``."""
+        return self.probe_points > 0 and self.lk_parameters(camera)[1] > self.fine_levels
+
     def resolved(self, camera: CameraModel) -> TrackerConfig:
         """This config with the window, pyramid depth and margin chosen for ``camera`` written in."""
         win, levels, margin = self.lk_parameters(camera)
@@ -217,6 +220,7 @@ class CameraTracks:
 # OpenCV's min eigenvalue is of Σ (Scharr/32 · 32)² · 2⁻²⁰ over the window, divided by its area:
 # the window's mean squared gradient in grey levels²/px², divided by 1024
 _LK_EIG_PER_GREY2_PX2 = 1.0 / 1024.0
+_HALF_OFFSET_PX = 0.5  # where half_resolution's pixel 0 is centred, in full-resolution pixels
 _I3 = np.eye(3)
 _EMPTY2 = np.zeros((0, 2))
 _EMPTY3 = np.zeros((0, 3))
@@ -240,7 +244,7 @@ def _median(x: NDArray[np.floating[Any]]) -> float:
     return float(xs[k // 2]) if k % 2 else float(0.5 * (xs[k // 2 - 1] + xs[k // 2]))
 
 
-def _check_image(camera: CameraModel, image: object) -> NDArray[np.uint8]:
+def checked_image(camera: CameraModel, image: object) -> NDArray[np.uint8]:
     """``image`` as a contiguous mono8 array of the camera's size, or a FrameError."""
     if not isinstance(image, np.ndarray):
         raise FrameError(f"camera {camera.name}: expected a numpy image, got {type(image).__name__}")
@@ -252,6 +256,28 @@ def _check_image(camera: CameraModel, image: object) -> NDArray[np.uint8]:
             f"(shape {camera.shape}), got shape {image.shape}"
         )
     return np.ascontiguousarray(image)
+
+
+def half_resolution(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """The image at half resolution: each pixel the mean of a 2×2 block (``cv2.INTER_AREA``, 6×
+    faster than ``cv2.pyrDown``'s Gaussian; an odd last row or column averaged with itself).
+
+    Its pixel ``k`` is centred at full-resolution ``2k + _HALF_OFFSET_PX`` along each axis.
+    """
+    h, w = image.shape[:2]
+    even = image
+    if h % 2 or w % 2:
+        even = np.asarray(cv2.copyMakeBorder(image, 0, h % 2, 0, w % 2, cv2.BORDER_REPLICATE), dtype=np.uint8)
+    return np.asarray(cv2.resize(even, ((w + 1) // 2, (h + 1) // 2), interpolation=cv2.INTER_AREA))
+
+
+def _check_half(camera: CameraModel, half: object) -> NDArray[np.uint8]:
+    """``half`` as the camera's ``half_resolution`` image, or a FrameError."""
+    h, w = camera.shape
+    shape = ((h + 1) // 2, (w + 1) // 2)
+    if not (isinstance(half, np.ndarray) and half.dtype == np.uint8 and half.shape == shape):
+        raise FrameError(f"camera {camera.name}: a half-resolution image must be mono8 of shape {shape}")
+    return half
 
 
 def _check_rotation(R: ArrayLike, what: str) -> NDArray[np.float64]:
@@ -272,7 +298,7 @@ def _track(
     win: int,
     max_level: int,
     reach_px: float | None,
-    half_resolution: bool = False,
+    halves: tuple[NDArray[np.uint8], NDArray[np.uint8]] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.float32]]:
     """LK from ``prev`` to ``nxt``: new positions (n, 2), status, and the min eigenvalue at each start.
 
@@ -280,8 +306,9 @@ def _track(
     search included) both images are cropped to that region before OpenCV builds its pyramids and
     derivatives, which it does on every call; the crop's origin is a multiple of 2^max_level, so the
     pyramid inside it is the full image's. A point that ends outside the region fails. With
-    ``half_resolution`` LK runs on the crops' ``cv2.pyrDown`` (the pyramid's first level, ``win``
-    and ``max_level`` counted there); positions stay in full-resolution pixels.
+    ``halves`` (both images' ``half_resolution``) LK runs on those over the same region (the
+    pyramid's first level, ``win`` and ``max_level`` counted there); positions stay in
+    full-resolution pixels.
     """
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, config.max_iterations, config.epsilon_px)
     flags = cv2.OPTFLOW_LK_GET_MIN_EIGENVALS
@@ -299,16 +326,19 @@ def _track(
             bw, bh = max(bx + bw, gx + gw), max(by + bh, gy + gh)
             bx, by = min(bx, gx), min(by, gy)
             bw, bh = bw - bx, bh - by
-        step = 1 << (max_level + half_resolution)
+        step = 1 << (max_level + (halves is not None))
         x0 = max(math.floor((bx - reach_px) / step) * step, 0)
         y0 = max(math.floor((by - reach_px) / step) * step, 0)
         x1, y1 = min(math.ceil(bx + bw + reach_px) + 1, w), min(math.ceil(by + bh + reach_px) + 1, h)
-    a: NDArray[np.uint8] = prev[y0:y1, x0:x1]
-    b: NDArray[np.uint8] = nxt[y0:y1, x0:x1]
-    if half_resolution:
-        a, b = np.asarray(cv2.pyrDown(a)), np.asarray(cv2.pyrDown(b))
-    scale = 0.5 if half_resolution else 1.0
+    if halves is None:
+        a, b, scale = prev[y0:y1, x0:x1], nxt[y0:y1, x0:x1], 1.0
+    else:  # the same region of the half-resolution images (x0 and y0 are even)
+        hx0, hy0, hx1, hy1 = x0 // 2, y0 // 2, (x1 + 1) // 2, (y1 + 1) // 2
+        a, b, scale = halves[0][hy0:hy1, hx0:hx1], halves[1][hy0:hy1, hx0:hx1], 0.5
+    # a half-resolution pixel k is the mean of pixels 2k and 2k + 1: its centre is at 2k + 0.5
     shift = np.array([x0 * scale, y0 * scale], dtype=np.float32)
+    if halves is not None:
+        shift += np.float32(0.5 * _HALF_OFFSET_PX)
     p1, st, err = cv2.calcOpticalFlowPyrLK(
         a,
         b,
@@ -322,13 +352,13 @@ def _track(
     )
     p1 = p1.reshape(-1, 2)
     ok = st.reshape(-1) == 1
-    if reach_px is not None or half_resolution:
+    if reach_px is not None or halves is not None:
         rim = win // 2 + 1
         ch, cw = a.shape
         inside = (p1 >= rim) & (p1 <= np.array([cw - 1 - rim, ch - 1 - rim], dtype=np.float32))
         ok &= inside[:, 0] & inside[:, 1]
     out = np.add(p1, shift, dtype=np.float64)  # float64 from here on
-    if half_resolution:
+    if halves is not None:
         out *= 2.0
     return out, np.asarray(ok), np.asarray(err.reshape(-1) * (1.0 / _LK_EIG_PER_GREY2_PX2))
 
@@ -364,6 +394,7 @@ def _probe_seeds(
     apertures: Sequence[Aperture],
     prev: NDArray[np.uint8],
     cur: NDArray[np.uint8],
+    halves: tuple[NDArray[np.uint8], NDArray[np.uint8]],
     keep0: NDArray[np.intp],
     start: NDArray[np.float32],
     probes0: NDArray[np.float32],
@@ -379,7 +410,8 @@ def _probe_seeds(
     ``start`` is each point's position predicted by the rotation (or its own, unseeded);
     ``probes0``, ``probes_start`` and ``probes_keep`` are the same for the probes in view (each
     aperture's cap sampled again with ``cfg.probe_points`` directions) and their indices among
-    them. The probes are tracked on the half-resolution images with half the window (9 px at
+    them. The probes are tracked on the half-resolution images (``halves``: ``prev``'s and
+    ``cur``'s ``half_resolution``) with half the window (9 px at
     least), over as many levels as the whole-pyramid search: its basin, a quarter window doubling
     per level, in full-resolution pixels; what LK's coarse levels would do for every point, done
     for few. Where they ended is fitted by an affine function of where they started (RANSAC, so
@@ -393,7 +425,7 @@ def _probe_seeds(
     n, m = cfg.n_points, cfg.probe_points
     q1, ok, _ = _track(
         prev, cur, probes0, probes_start, cfg, cfg.min_eigenvalue, max(9, (win // 2) | 1), levels,
-        reach_px, half_resolution=True,
+        reach_px, halves,
     )  # fmt: skip
     if np.count_nonzero(ok) < 3:
         return None
@@ -410,8 +442,9 @@ def _probe_seeds(
     use = inliers.reshape(-1).astype(bool)
     x = np.ones((int(np.count_nonzero(use)), 3))
     x[:, :2] = q_start[use]
-    with contextlib.suppress(np.linalg.LinAlgError):  # collinear inliers: RANSAC's fit stands
-        fit = np.linalg.solve(x.T @ x, x.T @ q_end[use]).T
+    solved, refined = cv2.solve(x.T @ x, x.T @ q_end[use], flags=cv2.DECOMP_LU)
+    if solved:  # else the inliers are collinear: RANSAC's fit stands
+        fit = refined.T
     misfit = q_end - (q_start @ fit[:, :2].T + fit[:, 2])
     theta0s = tuple(ap.theta0_rad for ap in apertures)
     R = np.full((len(apertures) * m, 2), np.nan)
@@ -454,16 +487,19 @@ def track_pair(
     t1_s: float = 0.0,
     config: TrackerConfig | None = None,
     directions_ned: Sequence[NDArray[np.float64]] | None = None,
+    half_images: tuple[NDArray[np.uint8], NDArray[np.uint8]] | None = None,
 ) -> tuple[ApertureTracks, ...]:
     """Track every aperture's cap, sampled in ``prev_image`` under ``R_body0_to_ned``, into ``image``.
 
     ``R_body1_to_ned`` (the attitude at the current exposure) only seeds the tracks with the body's
     rotation when ``config.predict_rotation``. ``directions_ned`` may pass each aperture's cached
-    ``sample_directions_ned(config.n_points)``.
+    ``sample_directions_ned(config.n_points)``, and ``half_images`` both images'
+    ``half_resolution`` (which the probes are tracked on; a frame's is made once and used again
+    when it is the previous one).
     """
     cfg = TrackerConfig() if config is None else config
-    prev = _check_image(camera, prev_image)
-    cur = _check_image(camera, image)
+    prev = checked_image(camera, prev_image)
+    cur = checked_image(camera, image)
     R0 = _check_rotation(R_body0_to_ned, "R_body0_to_ned")
     R1 = _check_rotation(R_body1_to_ned, "R_body1_to_ned")
     win, levels, border = cfg.lk_parameters(camera)
@@ -480,7 +516,7 @@ def track_pair(
     n_ap = len(apertures)
     # coarse to fine when the pyramid is deeper than the fine levels: the probes' directions are
     # projected with the points' (one pass for both)
-    m = cfg.probe_points if cfg.probe_points and levels > cfg.fine_levels else 0
+    m = cfg.probe_points if cfg.uses_probes(camera) else 0
     if m:
         dirs += [_cap_spiral(ap.theta0_rad, m) @ ap.R_cap_to_ned.T for ap in apertures]
     q_all = np.concatenate(dirs)
@@ -521,9 +557,13 @@ def track_pair(
     if m and seen.size - split >= 3:
         probes0 = px_all[seen[split:]].astype(np.float32)
         probes_start = probes0 if start_all is None else start_all[split:]
+        if half_images is None:
+            halves = (half_resolution(prev), half_resolution(cur))
+        else:
+            halves = (_check_half(camera, half_images[0]), _check_half(camera, half_images[1]))
         seeds = _probe_seeds(
-            apertures, prev, cur, keep0, p0_32 if guess is None else guess, probes0, probes_start,
-            seen[split:] - n_pts, cfg, win, levels, reach_fwd,
+            apertures, prev, cur, halves, keep0, p0_32 if guess is None else guess, probes0,
+            probes_start, seen[split:] - n_pts, cfg, win, levels, reach_fwd,
         )  # fmt: skip
     if seeds is None:
         p1, st, min_eig = _track(prev, cur, p0_32, guess, cfg, cfg.min_eigenvalue, win, levels, reach_fwd)
@@ -618,7 +658,10 @@ class CameraTracker:
         self.apertures = tuple(apertures)
         self.config = (TrackerConfig() if config is None else config).resolved(camera)
         self._directions = tuple(ap.sample_directions_ned(self.config.n_points) for ap in self.apertures)
-        self._prev: tuple[NDArray[np.uint8], NDArray[np.float64], float] | None = None
+        self._probes = self.config.uses_probes(camera)
+        # the previous frame: image, attitude, exposure and (for the probes) its half_resolution
+        self._prev: tuple[NDArray[np.uint8], NDArray[np.float64], float, NDArray[np.uint8] | None] | None
+        self._prev = None
 
     def reset(self) -> None:
         """Forget the previous frame (the next step starts a new track)."""
@@ -626,12 +669,13 @@ class CameraTracker:
 
     def step(self, frame: Frame, R_body_to_ned: ArrayLike) -> CameraTracks:
         """Track from the previous frame into ``frame`` (exposed under the attitude ``R_body_to_ned``)."""
-        image = _check_image(self.camera, frame.image)
+        image = checked_image(self.camera, frame.image)
         R1 = _check_rotation(R_body_to_ned, "R_body_to_ned")
         t1 = float(frame.t_exposure_s)
         if not math.isfinite(t1):
             raise FrameError(f"camera {self.camera.name}: exposure time is not finite ({t1})")
-        prev, self._prev = self._prev, (image.copy(), R1, t1)  # a copy: the caller may reuse its buffer
+        half = half_resolution(image) if self._probes else None
+        prev, self._prev = self._prev, (image.copy(), R1, t1, half)  # a copy: the caller may reuse its buffer
         n = self.config.n_points
         if prev is None or not t1 > prev[2]:
             t0 = t1 if prev is None else prev[2]
@@ -648,5 +692,6 @@ class CameraTracker:
             t1_s=t1,
             config=self.config,
             directions_ned=self._directions,
+            half_images=None if prev[3] is None or half is None else (prev[3], half),
         )
         return CameraTracks(self.camera.name, frame.seq, prev[2], t1, tracks)

@@ -10,6 +10,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from companion.control.law import LawConfig, LawKind
 from companion.control.setpoint import ThrustModel
@@ -18,6 +20,7 @@ from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel as CompanionCamera
 from companion.pipeline import (
+    BAD_FRAME,
     BLANK_FRAME,
     FROZEN_FRAME,
     ApertureConfig,
@@ -26,6 +29,7 @@ from companion.pipeline import (
     PipelineConfig,
     PipelineInputs,
     image_is_blank,
+    images_identical,
 )
 from sitl.camera import CameraModel as SitlCamera
 from sitl.render import Renderer
@@ -127,6 +131,51 @@ def test_that_a_blank_image_is_one_without_contrast_even_with_a_sensors_noise() 
     scene = RENDERER.render(np.array([0.0, 0.0, -1.5]), np.array([1.0, 0, 0, 0]))
     hazy = (120 + np.linspace(0.0, 12.0, 160)[None, :] + rng.normal(0.0, 1.0, (120, 160))).astype(np.uint8)
     assert not image_is_blank(scene) and not image_is_blank(hazy)  # a gradient of 12 levels is a view
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 40), st.integers(1, 40), st.integers(0, 2**32 - 1), st.floats(0.0, 4.0))
+def test_that_blank_is_a_standard_deviation_under_two_grey_levels(
+    h: int, w: int, seed: int, std: float
+) -> None:
+    rng = np.random.default_rng(seed)
+    image = np.clip(rng.normal(128.0, std, (8 * h, 8 * w)), 0, 255).astype(np.uint8)
+    assert image_is_blank(image) == (float(np.std(image[::8, ::8])) < 2.0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 30), st.integers(0, 2**32 - 1), st.integers(0, 3))
+def test_that_identical_images_are_those_equal_in_every_pixel(
+    h: int, w: int, seed: int, changed: int
+) -> None:
+    """The middle row is compared first: a change anywhere else is still seen."""
+    rng = np.random.default_rng(seed)
+    a = rng.integers(0, 256, (h, w)).astype(np.uint8)
+    b = a.copy()
+    for _ in range(changed):  # pixels off the middle row where there are any
+        rows = [r for r in range(h) if r != h // 2] or [h // 2]
+        r, c = int(rng.choice(rows)), int(rng.integers(0, w))
+        b[r, c] ^= np.uint8(1 + rng.integers(0, 255))
+    assert images_identical(a, b) == bool(np.array_equal(a, b))
+
+
+def test_that_a_frame_of_the_wrong_size_or_type_blinds_its_camera_and_is_counted() -> None:
+    """A source's bug or a corrupt stream: no setpoint on that step, and the next good frame flies on."""
+    inputs = flight_inputs(16)
+    flying = [i for i in inputs if i.frames]
+    for k, bad in ((10, np.zeros((119, 160), np.uint8)), (12, np.zeros((120, 160), np.float32)), (14, "x")):
+        f = flying[k].frames[0]
+        flying[k].frames[0] = Frame(f.camera_id, f.t_exposure_s, bad, f.seq)  # type: ignore[arg-type]
+    p = Pipeline(config(), [1.0, 0.0, 0.0])
+    outs = [
+        o for i, o in zip(inputs, (p.step(i, at_rest=i.t_s < 0.0) for i in inputs), strict=True) if i.frames
+    ]
+    for k in (10, 12, 14):
+        assert outs[k].setpoint is None and outs[k].telemetry.guard is GuardState.NO_FLOW, k
+        assert outs[k].telemetry.apertures[0].status == BAD_FRAME
+        assert "camera down blind" in outs[k].telemetry.reason
+        assert outs[k + 1].setpoint is not None and outs[k + 1].telemetry.guard is GuardState.OK, k
+    assert p.frames_rejected == 3
 
 
 def two_cameras() -> PipelineConfig:

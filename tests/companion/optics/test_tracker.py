@@ -23,6 +23,7 @@ from companion.optics.tracker import (
     FrameError,
     TrackerConfig,
     TrackStatus,
+    half_resolution,
     track_pair,
 )
 from sitl.camera import CameraModel as SitlCamera
@@ -449,3 +450,33 @@ def test_that_window_and_pyramid_follow_the_resolution_and_the_config_is_checked
     ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             TrackerConfig(**bad)
+
+
+@pytest.mark.parametrize("shape", [(120, 160), (121, 161), (7, 4)], ids=["even", "odd", "small"])
+def test_that_the_half_resolution_image_is_the_mean_of_each_two_by_two_block(shape: tuple[int, int]) -> None:
+    image = np.random.default_rng(4).integers(0, 256, shape).astype(np.uint8)
+    h, w = shape
+    padded = np.pad(image.astype(np.float64), ((0, h % 2), (0, w % 2)), mode="edge")  # odd: replicated
+    blocks = padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2).mean(axis=(1, 3))
+    half = half_resolution(image)
+    assert half.shape == ((h + 1) // 2, (w + 1) // 2) and half.dtype == np.uint8
+    assert np.abs(half - blocks).max() <= 0.5  # rounded to the nearest grey level
+
+
+def test_that_half_images_made_once_give_the_tracks_made_afresh_and_bad_ones_are_refused() -> None:
+    """The pipeline keeps each frame's half-resolution image for when it is the previous frame."""
+    sitl_cam, cam = cameras(320, 240)
+    case = random_case(np.random.default_rng(8), tilted=True)
+    a, b = render_pair(sitl_cam, case)
+    ap = [Aperture.around(case.eta_ned, THETA0)]
+    assert TrackerConfig().uses_probes(cam)
+    (afresh,) = track_pair(cam, ap, a, case.R0, b, case.R1)
+    (kept,) = track_pair(
+        cam, ap, a, case.R0, b, case.R1, half_images=(half_resolution(a), half_resolution(b))
+    )
+    assert afresh.status is TrackStatus.OK
+    np.testing.assert_array_equal(kept.pixels1, afresh.pixels1)
+    with pytest.raises(
+        FrameError, match=r"camera cam0: a half-resolution image must be mono8 of shape \(120, 160\)"
+    ):
+        track_pair(cam, ap, a, case.R0, b, case.R1, half_images=(half_resolution(a), a))
