@@ -242,11 +242,11 @@ def _instrument(d: Daemon, rate_hz: float, trace: Trace, size: tuple[int, int]) 
         trace.arrivals[(frame.camera_id, frame.seq)] = time.monotonic()
         on_frame(frame)
 
-    def timed_step(record_frames: bool = True) -> None:
+    def timed_step(record_now: bool = True) -> None:
         consumed = [(f.camera_id, f.seq) for f in d.state.frames]
         running = d.pipeline is not None
         t0 = time.monotonic()
-        pipeline_step(record_frames)
+        pipeline_step(record_now)
         if running:
             trace.steps.append((t0, time.monotonic(), consumed))
 

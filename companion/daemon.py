@@ -378,6 +378,8 @@ class Daemon:
         self.awaiting_frames: set[int] = set(self.frame_set_cameras())
         self.core_stepped = asyncio.Event()  # the core stepped: the setpoint loop sends at once
         self.unrecorded_frames: list[tuple[Frame, int]] = []  # arrived, written after the next send
+        # the steps whose telemetry and record wait for their setpoint to go out (then record_pending)
+        self.unrecorded_steps: list[tuple[PipelineInputs, bool, StepRefs, PipelineOutput, int]] = []
 
     def t_ns(self) -> int:
         """Now on the companion's clock, in ns, for the log."""
@@ -538,14 +540,15 @@ class Daemon:
         return frozenset(i for i, c in enumerate(self.cfg.cameras) if c.rate_hz == top)
 
     async def pipeline_task(self) -> None:
-        """Step the core as soon as a frame from every camera has arrived, and record the frames after.
+        """Step the core as soon as a frame from every camera has arrived, and record it after.
 
         Stepping on arrival (not on a schedule of its own) takes the waits out of a frame's way to
         its setpoint: the step runs when its last frame lands, then ``core_stepped`` wakes the
-        setpoint loop, which sends before this task records the frames (the biggest messages of
-        the log, and a chunk's compression). Without a full frame set (a camera dropped out) the
-        core still steps ``STEP_TIMEOUT_PERIODS`` periods after the last step, on the IMU and
-        whatever frames did arrive, so the estimator runs on and the guard sees the stale camera.
+        setpoint loop, which sends before this task records the step and its frames (the frames
+        are the biggest messages of the log; the step's telemetry and record cost 0.2 ms). Without
+        a full frame set (a camera dropped out) the core still steps ``STEP_TIMEOUT_PERIODS``
+        periods after the last step, on the IMU and whatever frames did arrive, so the estimator
+        runs on and the guard sees the stale camera.
         """
         period = 1.0 / max(c.rate_hz for c in self.cfg.cameras)
         while not self.stop.is_set():
@@ -554,32 +557,38 @@ class Daemon:
                     await self.frame_set_ready.wait()
             self.frame_set_ready.clear()
             self.awaiting_frames = set(self.frame_set_cameras())
-            self.pipeline_step(record_frames=False)
+            self.pipeline_step(record_now=False)
             self.core_stepped.set()
             await asyncio.sleep(0)  # the setpoint loop sends first
-            self.record_frames()
+            self.record_pending()
 
-    def record_frames(self) -> None:
-        """Write the frames that arrived since the last call to the log (stamped at their arrival)."""
-        pending, self.unrecorded_frames = self.unrecorded_frames, []
-        if self.recorder is not None:
-            for frame, t_ns in pending:
-                self.recorder.write_frame(frame, t_ns)
+    def record_pending(self) -> None:
+        """Write what waited for a setpoint to go out: each step's telemetry and record (stamped at
+        the step), then the frames that arrived (stamped at their arrival)."""
+        steps, self.unrecorded_steps = self.unrecorded_steps, []
+        frames, self.unrecorded_frames = self.unrecorded_frames, []
+        if self.recorder is None:
+            return
+        for inputs, at_rest, refs, out, t_ns in steps:
+            self.recorder.write_telemetry(telemetry_values(out.telemetry), t_ns)
+            self.recorder.write_core_step(core_step_record(inputs, at_rest, refs, out), t_ns)
+        for frame, t_ns in frames:
+            self.recorder.write_frame(frame, t_ns)
 
-    def pipeline_step(self, record_frames: bool = True) -> None:
+    def pipeline_step(self, record_now: bool = True) -> None:
         """One step of the core on what arrived since the last (dropped while the core has not started).
 
-        The frames that arrived are written to the log too, unless ``record_frames`` is False (then
-        ``record_frames()`` writes them, after the step's setpoint went out).
+        The step and the frames that arrived are written to the log too, unless ``record_now`` is
+        False (then ``record_pending()`` writes them, after the step's setpoint went out).
         """
         s = self.state
         imu, baro, frames, att = s.imu, s.baro, s.frames, s.attitude
         s.imu, s.baro, s.frames, s.attitude = [], [], [], []
         refs = self.consumed.take(imu, baro, att, frames)
-        if record_frames:
-            self.record_frames()
         pipeline = self.pipeline
         if pipeline is None:
+            if record_now:
+                self.record_pending()
             return
         at_rest = self.clock() < self.rest_until_s
         inputs = PipelineInputs(self.clock(), frames, imu, baro)
@@ -592,9 +601,9 @@ class Daemon:
         if out.setpoint is not None:
             s.setpoint, s.setpoint_t_s = out.setpoint, self.clock()
         if self.recorder is not None:
-            t_ns = self.t_ns()
-            self.recorder.write_telemetry(telemetry_values(tel), t_ns)
-            self.recorder.write_core_step(core_step_record(inputs, at_rest, refs, out), t_ns)
+            self.unrecorded_steps.append((inputs, at_rest, refs, out, self.t_ns()))
+        if record_now:
+            self.record_pending()
 
     def guard_inputs(self) -> GuardInputs:
         """What the guard looks at now."""
@@ -768,7 +777,7 @@ class Daemon:
             if self.adapter is not None:
                 with contextlib.suppress(Exception):
                     await self.adapter.close()
-            self.record_frames()
+            self.record_pending()
             self.recorder.close()
         return 3 if self.state.failed else 0
 
@@ -797,7 +806,7 @@ class Daemon:
             await self.stop.wait()
             for task in tasks:
                 task.cancel()
-        self.record_frames()
+        self.record_pending()
         if self.state.engaged and self.adapter is not None:
             await self.hand_back()
 

@@ -42,11 +42,12 @@ from companion.optics.average_flow import AverageFlow, FlowPoints, average_flows
 from companion.optics.camera import CameraModel
 from companion.optics.tracker import (
     ApertureTracks,
+    CoarseImages,
     FrameError,
     TrackerConfig,
     TrackStatus,
     checked_image,
-    half_resolution,
+    coarse_image,
     track_pair,
 )
 
@@ -159,7 +160,7 @@ class _CameraMemory:
     image: NDArray[np.uint8]
     t_exposure_s: float
     R_body_to_ned: NDArray[np.float64]
-    half: NDArray[np.uint8] | None  # the image's half_resolution, when the tracker's probes need it
+    coarse: NDArray[np.uint8] | None  # the image's coarse_image, when the tracker's probes need it
 
 
 class Pipeline:
@@ -180,7 +181,10 @@ class Pipeline:
         self._directions = [
             a.aperture.sample_directions_ned(config.tracker.n_points) for a in config.apertures
         ]
-        self._probes = [config.tracker.uses_probes(c) for c in config.cameras]  # half-res images kept
+        # each camera's probe_scale (0: no probes), at which its frames' coarse images are kept
+        self._probe_scale = [
+            config.tracker.probe_scale(c) if config.tracker.uses_probes(c) else 0 for c in config.cameras
+        ]
         self.frames_rejected = 0
         self.frozen_frames = 0  # of those: bit for bit the camera's last image again
         self.blank_frames = 0  # of those: blank (see BLANK_STD_GREY)
@@ -236,8 +240,9 @@ class Pipeline:
         self._unusable.discard(frame.camera_id)
         R1 = quat_to_rotation(history.attitude_at(t_exp))
         prev = memory[0] if memory else None  # the oldest kept: baseline_frames periods back
-        half = half_resolution(image) if self._probes[frame.camera_id] else None
-        memory.append(_CameraMemory(image, t_exp, R1, half))
+        k = self._probe_scale[frame.camera_id]
+        small = coarse_image(image, k) if k else None
+        memory.append(_CameraMemory(image, t_exp, R1, small))
         indices = self._by_camera.get(frame.camera_id, [])
         if (
             prev is None
@@ -258,7 +263,7 @@ class Pipeline:
                 t1_s=t_exp,
                 config=cfg.tracker,
                 directions_ned=[self._directions[i] for i in indices],
-                half_images=None if prev.half is None or half is None else (prev.half, half),
+                coarse=None if prev.coarse is None or small is None else CoarseImages(prev.coarse, small, k),
             )
         except (EstimationError, ValueError):
             self.frames_rejected += 1

@@ -22,15 +22,15 @@ fewer pyramid levels are needed, and fast turns are tracked.
 
 Coarse to fine (``probe_points``): LK's cost is per point and per pyramid level, and a pyramid deep
 enough for ``max_flow_rad`` of motion has 4 or 5 levels at 640×480. So a few probe directions per
-cap (32; a coarser spiral over the same cap) are searched over the whole pyramid, on the
-half-resolution images, and every point is then tracked on the finest ``fine_levels`` levels only
-(the image itself by default), from where the probes' motion puts it (``_probe_seeds``: an affine
-fit of the probes, robust to half of them wrong, corrected by the point's nearest probes). On
-rendered planes, four periods apart, the seeds are within 1.5 px of the true motion (a 17 px
-window's search reaches 4), and against searching every point over the whole pyramid, as many
-points or more are kept, those kept by both within LK's epsilon of each other, for the same ŵ; so
-too across a step's edge (tests/companion/optics/test_tracker.py). With fewer than three probes
-tracked, every point is searched over the whole pyramid.
+cap (32; a coarser spiral over the same cap) are searched over the whole pyramid, on images 2 or 4
+times smaller (``coarse_image``; 4 from 640×480 up), and every point is then tracked on the finest
+``fine_levels`` levels only (the image itself by default), from where the probes' motion puts it
+(``_probe_seeds``: an affine fit of the probes, robust to half of them wrong, corrected by the
+point's nearest probes). On rendered planes, four periods apart, the seeds are within 1.5 px of the
+true motion (a 17 px window's search reaches 4), and against searching every point over the whole
+pyramid, as many points or more are kept, those kept by both within LK's epsilon of each other, for
+the same ŵ; so too across a step's edge (tests/companion/optics/test_tracker.py). With fewer than
+three probes tracked, every point is searched over the whole pyramid.
 
 Pyramids: OpenCV's Python binding of ``calcOpticalFlowPyrLK`` does not accept the pyramids of
 ``buildOpticalFlowPyramid`` (opencv/opencv#4777, open since 2014), so a frame's pyramid cannot be
@@ -100,7 +100,7 @@ class TrackerConfig:
     min_points: int = 20
     predict_rotation: bool = True
     # coarse to fine: this many probe directions per aperture are searched over the whole pyramid
-    # (on the half-resolution images), then every point on fine_levels levels only, seeded with its
+    # (on images 2 or 4 times smaller), then every point on fine_levels levels only, seeded with its
     # nearest probes' motion; 0: every point searched over the whole pyramid
     probe_points: int = 32
     fine_levels: int = 0
@@ -161,6 +161,11 @@ class TrackerConfig:
         """Whether ``camera``'s points are tracked coarse to fine: its pyramid deeper than ``fine_levels``."""
         return self.probe_points > 0 and self.lk_parameters(camera)[1] > self.fine_levels
 
+    def probe_scale(self, camera: CameraModel) -> int:
+        """How many times smaller the images the probes are tracked on are (``coarse_image``): 4
+        where that leaves 120 px or more across (640×480 and up), else 2."""
+        return 4 if min(camera.shape) >= 480 else 2
+
     def resolved(self, camera: CameraModel) -> TrackerConfig:
         """This config with the window, pyramid depth and margin chosen for ``camera`` written in."""
         win, levels, margin = self.lk_parameters(camera)
@@ -220,7 +225,6 @@ class CameraTracks:
 # OpenCV's min eigenvalue is of Σ (Scharr/32 · 32)² · 2⁻²⁰ over the window, divided by its area:
 # the window's mean squared gradient in grey levels²/px², divided by 1024
 _LK_EIG_PER_GREY2_PX2 = 1.0 / 1024.0
-_HALF_OFFSET_PX = 0.5  # where half_resolution's pixel 0 is centred, in full-resolution pixels
 _I3 = np.eye(3)
 _EMPTY2 = np.zeros((0, 2))
 _EMPTY3 = np.zeros((0, 3))
@@ -258,26 +262,49 @@ def checked_image(camera: CameraModel, image: object) -> NDArray[np.uint8]:
     return np.ascontiguousarray(image)
 
 
-def half_resolution(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    """The image at half resolution: each pixel the mean of a 2×2 block (``cv2.INTER_AREA``, 6×
-    faster than ``cv2.pyrDown``'s Gaussian; an odd last row or column averaged with itself).
-
-    Its pixel ``k`` is centred at full-resolution ``2k + _HALF_OFFSET_PX`` along each axis.
+def coarse_image(image: NDArray[np.uint8], scale: int) -> NDArray[np.uint8]:
+    """The image ``scale`` (a power of 2) times smaller: each pixel the mean of a ``scale``×``scale``
+    block, to a grey level (halved in turn with ``cv2.INTER_AREA``, 6× faster than ``cv2.pyrDown``'s
+    Gaussian; its own path for other factors costs 5× more; the last rows and columns replicated to
+    fill a block). Its pixel ``j`` is centred at full-resolution ``scale j + (scale − 1) / 2``.
     """
+    if scale < 1 or scale & (scale - 1):
+        raise ValueError(f"a coarse image's scale must be a power of 2, got {scale}")
     h, w = image.shape[:2]
-    even = image
-    if h % 2 or w % 2:
-        even = np.asarray(cv2.copyMakeBorder(image, 0, h % 2, 0, w % 2, cv2.BORDER_REPLICATE), dtype=np.uint8)
-    return np.asarray(cv2.resize(even, ((w + 1) // 2, (h + 1) // 2), interpolation=cv2.INTER_AREA))
+    pad_h, pad_w = -h % scale, -w % scale
+    small = image
+    if pad_h or pad_w:
+        padded = cv2.copyMakeBorder(image, 0, pad_h, 0, pad_w, cv2.BORDER_REPLICATE)
+        small = np.asarray(padded, dtype=np.uint8)
+    while scale > 1:
+        h, w = small.shape[:2]
+        small = np.asarray(cv2.resize(small, (w // 2, h // 2), interpolation=cv2.INTER_AREA))
+        scale //= 2
+    return small
 
 
-def _check_half(camera: CameraModel, half: object) -> NDArray[np.uint8]:
-    """``half`` as the camera's ``half_resolution`` image, or a FrameError."""
-    h, w = camera.shape
-    shape = ((h + 1) // 2, (w + 1) // 2)
-    if not (isinstance(half, np.ndarray) and half.dtype == np.uint8 and half.shape == shape):
-        raise FrameError(f"camera {camera.name}: a half-resolution image must be mono8 of shape {shape}")
-    return half
+@dataclass(frozen=True)
+class CoarseImages:
+    """Two frames' ``coarse_image`` at ``scale``: what the probes are tracked on."""
+
+    prev: NDArray[np.uint8]
+    cur: NDArray[np.uint8]
+    scale: int
+
+    def checked(self, camera: CameraModel, scale: int) -> CoarseImages:
+        """These images, if they are ``camera``'s at ``scale``; else a FrameError."""
+        if self.scale != scale:
+            raise FrameError(
+                f"camera {camera.name}: coarse images at 1/{self.scale}, the probes need 1/{scale}"
+            )
+        h, w = camera.shape
+        shape = (-(-h // scale), -(-w // scale))
+        for image in (self.prev, self.cur):
+            if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.shape == shape):
+                raise FrameError(
+                    f"camera {camera.name}: a coarse image at 1/{scale} must be mono8 of shape {shape}"
+                )
+        return self
 
 
 def _check_rotation(R: ArrayLike, what: str) -> NDArray[np.float64]:
@@ -298,7 +325,7 @@ def _track(
     win: int,
     max_level: int,
     reach_px: float | None,
-    halves: tuple[NDArray[np.uint8], NDArray[np.uint8]] | None = None,
+    coarse: CoarseImages | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.float32]]:
     """LK from ``prev`` to ``nxt``: new positions (n, 2), status, and the min eigenvalue at each start.
 
@@ -306,9 +333,8 @@ def _track(
     search included) both images are cropped to that region before OpenCV builds its pyramids and
     derivatives, which it does on every call; the crop's origin is a multiple of 2^max_level, so the
     pyramid inside it is the full image's. A point that ends outside the region fails. With
-    ``halves`` (both images' ``half_resolution``) LK runs on those over the same region (the
-    pyramid's first level, ``win`` and ``max_level`` counted there); positions stay in
-    full-resolution pixels.
+    ``coarse`` (both images' ``coarse_image``) LK runs on those over the same region (``win`` and
+    ``max_level`` counted there); positions stay in full-resolution pixels.
     """
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, config.max_iterations, config.epsilon_px)
     flags = cv2.OPTFLOW_LK_GET_MIN_EIGENVALS
@@ -326,19 +352,19 @@ def _track(
             bw, bh = max(bx + bw, gx + gw), max(by + bh, gy + gh)
             bx, by = min(bx, gx), min(by, gy)
             bw, bh = bw - bx, bh - by
-        step = 1 << (max_level + (halves is not None))
+        step = (1 << max_level) * (1 if coarse is None else coarse.scale)
         x0 = max(math.floor((bx - reach_px) / step) * step, 0)
         y0 = max(math.floor((by - reach_px) / step) * step, 0)
         x1, y1 = min(math.ceil(bx + bw + reach_px) + 1, w), min(math.ceil(by + bh + reach_px) + 1, h)
-    if halves is None:
+    if coarse is None:
         a, b, scale = prev[y0:y1, x0:x1], nxt[y0:y1, x0:x1], 1.0
-    else:  # the same region of the half-resolution images (x0 and y0 are even)
-        hx0, hy0, hx1, hy1 = x0 // 2, y0 // 2, (x1 + 1) // 2, (y1 + 1) // 2
-        a, b, scale = halves[0][hy0:hy1, hx0:hx1], halves[1][hy0:hy1, hx0:hx1], 0.5
-    # a half-resolution pixel k is the mean of pixels 2k and 2k + 1: its centre is at 2k + 0.5
+    else:  # the same region of the coarse images (x0 and y0 are multiples of their scale)
+        k = coarse.scale
+        cx0, cy0, cx1, cy1 = x0 // k, y0 // k, -(-x1 // k), -(-y1 // k)
+        a, b, scale = coarse.prev[cy0:cy1, cx0:cx1], coarse.cur[cy0:cy1, cx0:cx1], 1.0 / k
     shift = np.array([x0 * scale, y0 * scale], dtype=np.float32)
-    if halves is not None:
-        shift += np.float32(0.5 * _HALF_OFFSET_PX)
+    if coarse is not None:  # a coarse pixel j is centred at full-resolution k j + (k − 1) / 2
+        shift += np.float32(0.5 * (1.0 - scale))
     p1, st, err = cv2.calcOpticalFlowPyrLK(
         a,
         b,
@@ -352,14 +378,14 @@ def _track(
     )
     p1 = p1.reshape(-1, 2)
     ok = st.reshape(-1) == 1
-    if reach_px is not None or halves is not None:
+    if reach_px is not None or coarse is not None:
         rim = win // 2 + 1
         ch, cw = a.shape
         inside = (p1 >= rim) & (p1 <= np.array([cw - 1 - rim, ch - 1 - rim], dtype=np.float32))
         ok &= inside[:, 0] & inside[:, 1]
     out = np.add(p1, shift, dtype=np.float64)  # float64 from here on
-    if halves is not None:
-        out *= 2.0
+    if coarse is not None:
+        out *= float(coarse.scale)
     return out, np.asarray(ok), np.asarray(err.reshape(-1) * (1.0 / _LK_EIG_PER_GREY2_PX2))
 
 
@@ -394,7 +420,7 @@ def _probe_seeds(
     apertures: Sequence[Aperture],
     prev: NDArray[np.uint8],
     cur: NDArray[np.uint8],
-    halves: tuple[NDArray[np.uint8], NDArray[np.uint8]],
+    coarse: CoarseImages,
     keep0: NDArray[np.intp],
     start: NDArray[np.float32],
     probes0: NDArray[np.float32],
@@ -410,22 +436,24 @@ def _probe_seeds(
     ``start`` is each point's position predicted by the rotation (or its own, unseeded);
     ``probes0``, ``probes_start`` and ``probes_keep`` are the same for the probes in view (each
     aperture's cap sampled again with ``cfg.probe_points`` directions) and their indices among
-    them. The probes are tracked on the half-resolution images (``halves``: ``prev``'s and
-    ``cur``'s ``half_resolution``) with half the window (9 px at
-    least), over as many levels as the whole-pyramid search: its basin, a quarter window doubling
-    per level, in full-resolution pixels; what LK's coarse levels would do for every point, done
-    for few. Where they ended is fitted by an affine function of where they started (RANSAC, so
-    half of them may be wrong): the first order of a surface's flow, which across a near, tilted
-    plane varies between neighbouring probes by more than a fine search reaches. A point starts at
-    that fit, corrected by the median of its three nearest probes' misfits (a surface of its own:
-    an obstacle, a step); a misfit counts only within a quarter window of the fit or of a
-    neighbouring probe's (two probes agree on another surface), else the fit stands, as for an
-    untracked probe. None when fewer than three probes were tracked, or no fit was found.
+    them. The probes are tracked on the coarse images (``coarse``: ``prev``'s and ``cur``'s
+    ``coarse_image``, 2 or 4 times smaller) with half the window (9 px at least), over the levels
+    that reach the scale twice the whole-pyramid search's top (``levels`` above the image at half
+    resolution): its basin, a quarter window doubling per level, in full-resolution pixels; what
+    LK's coarse levels would do for every point, done for few. Where they ended is fitted by an
+    affine function of where they started (RANSAC, so half of them may be wrong): the first order
+    of a surface's flow, which across a near, tilted plane varies between neighbouring probes by
+    more than a fine search reaches. A point starts at that fit, corrected by the median of its
+    three nearest probes' misfits (a surface of its own: an obstacle, a step); a misfit counts only
+    within a quarter window of the fit or of a neighbouring probe's (two probes agree on another
+    surface), else the fit stands, as for an untracked probe. None when fewer than three probes
+    were tracked, or no fit was found.
     """
     n, m = cfg.n_points, cfg.probe_points
+    coarse_levels = max(levels + 2 - coarse.scale.bit_length(), 0)  # the top at 2^(levels + 1)
     q1, ok, _ = _track(
-        prev, cur, probes0, probes_start, cfg, cfg.min_eigenvalue, max(9, (win // 2) | 1), levels,
-        reach_px, halves,
+        prev, cur, probes0, probes_start, cfg, cfg.min_eigenvalue, max(9, (win // 2) | 1), coarse_levels,
+        reach_px, coarse,
     )  # fmt: skip
     if np.count_nonzero(ok) < 3:
         return None
@@ -487,15 +515,15 @@ def track_pair(
     t1_s: float = 0.0,
     config: TrackerConfig | None = None,
     directions_ned: Sequence[NDArray[np.float64]] | None = None,
-    half_images: tuple[NDArray[np.uint8], NDArray[np.uint8]] | None = None,
+    coarse: CoarseImages | None = None,
 ) -> tuple[ApertureTracks, ...]:
     """Track every aperture's cap, sampled in ``prev_image`` under ``R_body0_to_ned``, into ``image``.
 
     ``R_body1_to_ned`` (the attitude at the current exposure) only seeds the tracks with the body's
     rotation when ``config.predict_rotation``. ``directions_ned`` may pass each aperture's cached
-    ``sample_directions_ned(config.n_points)``, and ``half_images`` both images'
-    ``half_resolution`` (which the probes are tracked on; a frame's is made once and used again
-    when it is the previous one).
+    ``sample_directions_ned(config.n_points)``, and ``coarse`` both images' ``coarse_image`` at
+    ``config.probe_scale(camera)``, which the probes are tracked on (a frame's is made once, and
+    used again when it is the previous one).
     """
     cfg = TrackerConfig() if config is None else config
     prev = checked_image(camera, prev_image)
@@ -557,13 +585,11 @@ def track_pair(
     if m and seen.size - split >= 3:
         probes0 = px_all[seen[split:]].astype(np.float32)
         probes_start = probes0 if start_all is None else start_all[split:]
-        if half_images is None:
-            halves = (half_resolution(prev), half_resolution(cur))
-        else:
-            halves = (_check_half(camera, half_images[0]), _check_half(camera, half_images[1]))
+        k = cfg.probe_scale(camera)
+        coarse = CoarseImages(coarse_image(prev, k), coarse_image(cur, k), k) if coarse is None else coarse
         seeds = _probe_seeds(
-            apertures, prev, cur, halves, keep0, p0_32 if guess is None else guess, probes0,
-            probes_start, seen[split:] - n_pts, cfg, win, levels, reach_fwd,
+            apertures, prev, cur, coarse.checked(camera, k), keep0, p0_32 if guess is None else guess,
+            probes0, probes_start, seen[split:] - n_pts, cfg, win, levels, reach_fwd,
         )  # fmt: skip
     if seeds is None:
         p1, st, min_eig = _track(prev, cur, p0_32, guess, cfg, cfg.min_eigenvalue, win, levels, reach_fwd)
@@ -658,8 +684,8 @@ class CameraTracker:
         self.apertures = tuple(apertures)
         self.config = (TrackerConfig() if config is None else config).resolved(camera)
         self._directions = tuple(ap.sample_directions_ned(self.config.n_points) for ap in self.apertures)
-        self._probes = self.config.uses_probes(camera)
-        # the previous frame: image, attitude, exposure and (for the probes) its half_resolution
+        self._probe_scale = self.config.probe_scale(camera) if self.config.uses_probes(camera) else 0
+        # the previous frame: image, attitude, exposure and (for the probes) its coarse_image
         self._prev: tuple[NDArray[np.uint8], NDArray[np.float64], float, NDArray[np.uint8] | None] | None
         self._prev = None
 
@@ -674,8 +700,10 @@ class CameraTracker:
         t1 = float(frame.t_exposure_s)
         if not math.isfinite(t1):
             raise FrameError(f"camera {self.camera.name}: exposure time is not finite ({t1})")
-        half = half_resolution(image) if self._probes else None
-        prev, self._prev = self._prev, (image.copy(), R1, t1, half)  # a copy: the caller may reuse its buffer
+        k = self._probe_scale
+        small = coarse_image(image, k) if k else None
+        prev = self._prev
+        self._prev = (image.copy(), R1, t1, small)  # a copy: the caller may reuse its buffer
         n = self.config.n_points
         if prev is None or not t1 > prev[2]:
             t0 = t1 if prev is None else prev[2]
@@ -692,6 +720,6 @@ class CameraTracker:
             t1_s=t1,
             config=self.config,
             directions_ned=self._directions,
-            half_images=None if prev[3] is None or half is None else (prev[3], half),
+            coarse=None if prev[3] is None or small is None else CoarseImages(prev[3], small, k),
         )
         return CameraTracks(self.camera.name, frame.seq, prev[2], t1, tracks)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,6 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.daemon import Daemon, Disengagement
 from companion.io.autopilot import HoldMode
 from companion.measurements import Frame
+from companion.record import Recorder
 from tests.companion.test_daemon_guard import (
     FakeAdapter,
     FakeLink,
@@ -446,7 +448,7 @@ def test_that_the_core_steps_when_each_frame_set_arrives_whatever_a_step_costs()
     arrivals: list[float] = []
     rate_hz = max(c.rate_hz for c in cfg.cameras)
 
-    def slow_step(record_frames: bool = True) -> None:
+    def slow_step(record_now: bool = True) -> None:
         steps.append(time.monotonic())
         d.state.frames.clear()
         time.sleep(0.015)
@@ -476,12 +478,51 @@ def test_that_the_core_steps_when_each_frame_set_arrives_whatever_a_step_costs()
     assert abs(len(steps) - rate_hz) <= 2, len(steps)  # a sleep after each step gave 18
 
 
+def test_that_a_steps_setpoint_goes_out_before_the_step_and_its_frames_are_recorded(tmp_path: Path) -> None:
+    """The setpoint loop is woken first; the log gets the step's telemetry, record and frames after."""
+    cfg = config()
+    d = Daemon(cfg, "", clock=time.monotonic)
+    d.thrust_model = cfg.thrust_model(autopilot_tilt_compensation=True)
+    d.pipeline = d.make_pipeline(0.0)  # the real core (no IMU yet: it says it is initialising)
+    d.recorder = recorder = Recorder(tmp_path / "order.mcap")
+    calls: list[str] = []
+    for name in ("write_telemetry", "write_core_step", "write_frame"):
+        write = getattr(recorder, name)
+        setattr(recorder, name, lambda *a, _w=write, _n=name, **k: (calls.append(_n), _w(*a, **k))[1])
+    image = np.zeros((cfg.cameras[0].height_px, cfg.cameras[0].width_px), dtype=np.uint8)
+
+    async def setpoint_loop() -> None:
+        while not d.stop.is_set():
+            await d.core_stepped.wait()
+            d.core_stepped.clear()
+            calls.append("send")
+
+    async def three_frame_sets() -> None:
+        loop = asyncio.create_task(setpoint_loop())
+        task = asyncio.create_task(d.pipeline_task())
+        for seq in range(3):
+            for camera in range(len(cfg.cameras)):
+                d.on_frame(Frame(camera, time.monotonic(), image, seq))
+            await asyncio.sleep(0.01)
+        d.stop.set()
+        await asyncio.wait_for(task, timeout=1.0)
+        loop.cancel()
+
+    run(three_frame_sets())
+    recorder.close()
+    step = ["send", "write_telemetry", "write_core_step"]
+    with_frames = [*step, *["write_frame"] * len(cfg.cameras)]
+    n = 3 * len(with_frames)
+    assert calls[:n] == with_frames * 3, calls
+    assert calls[n:] == step * (len(calls[n:]) // 3), calls  # the steps on the IMU alone, before the stop
+
+
 def test_that_without_frames_the_core_still_steps_on_the_imu() -> None:
     """A camera out: the core steps every 1.5 frame periods, so the estimator and the guard run on."""
     cfg = config()
     d = Daemon(cfg, "", clock=time.monotonic)
     steps: list[float] = []
-    d.pipeline_step = lambda record_frames=True: steps.append(time.monotonic())  # type: ignore[method-assign]
+    d.pipeline_step = lambda record_now=True: steps.append(time.monotonic())  # type: ignore[method-assign]
 
     async def for_a_second() -> None:
         task = asyncio.create_task(d.pipeline_task())

@@ -19,11 +19,12 @@ from companion.optics.camera import CameraModel
 from companion.optics.tracker import (
     ApertureTracks,
     CameraTracker,
+    CoarseImages,
     FbCheck,
     FrameError,
     TrackerConfig,
     TrackStatus,
-    half_resolution,
+    coarse_image,
     track_pair,
 )
 from sitl.camera import CameraModel as SitlCamera
@@ -452,31 +453,44 @@ def test_that_window_and_pyramid_follow_the_resolution_and_the_config_is_checked
             TrackerConfig(**bad)
 
 
-@pytest.mark.parametrize("shape", [(120, 160), (121, 161), (7, 4)], ids=["even", "odd", "small"])
-def test_that_the_half_resolution_image_is_the_mean_of_each_two_by_two_block(shape: tuple[int, int]) -> None:
+@pytest.mark.parametrize("scale", [2, 4])
+@pytest.mark.parametrize("shape", [(120, 160), (121, 163), (7, 4)], ids=["even", "odd", "small"])
+def test_that_a_coarse_image_is_the_mean_of_each_block(shape: tuple[int, int], scale: int) -> None:
     image = np.random.default_rng(4).integers(0, 256, shape).astype(np.uint8)
     h, w = shape
-    padded = np.pad(image.astype(np.float64), ((0, h % 2), (0, w % 2)), mode="edge")  # odd: replicated
-    blocks = padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2).mean(axis=(1, 3))
-    half = half_resolution(image)
-    assert half.shape == ((h + 1) // 2, (w + 1) // 2) and half.dtype == np.uint8
-    assert np.abs(half - blocks).max() <= 0.5  # rounded to the nearest grey level
+    padded = np.pad(image.astype(np.float64), ((0, -h % scale), (0, -w % scale)), mode="edge")  # replicated
+    hs, ws = padded.shape[0] // scale, padded.shape[1] // scale
+    blocks = padded.reshape(hs, scale, ws, scale).mean(axis=(1, 3))
+    small = coarse_image(image, scale)
+    assert small.shape == (hs, ws) and small.dtype == np.uint8
+    assert np.abs(small - blocks).max() <= 0.5 * scale.bit_length() - 0.5  # rounded at each halving
 
 
-def test_that_half_images_made_once_give_the_tracks_made_afresh_and_bad_ones_are_refused() -> None:
-    """The pipeline keeps each frame's half-resolution image for when it is the previous frame."""
-    sitl_cam, cam = cameras(320, 240)
+@pytest.mark.parametrize("size", [(320, 240), (640, 480)], ids=["320x240", "640x480"])
+def test_that_coarse_images_made_once_give_the_tracks_made_afresh_and_bad_ones_are_refused(
+    size: tuple[int, int],
+) -> None:
+    """The pipeline keeps each frame's coarse image (a quarter of 640×480, half of smaller) for when
+    it is the previous frame."""
+    sitl_cam, cam = cameras(*size)
     case = random_case(np.random.default_rng(8), tilted=True)
     a, b = render_pair(sitl_cam, case)
     ap = [Aperture.around(case.eta_ned, THETA0)]
-    assert TrackerConfig().uses_probes(cam)
+    config = TrackerConfig()
+    k = config.probe_scale(cam)
+    assert config.uses_probes(cam) and k == (4 if size == (640, 480) else 2)
     (afresh,) = track_pair(cam, ap, a, case.R0, b, case.R1)
     (kept,) = track_pair(
-        cam, ap, a, case.R0, b, case.R1, half_images=(half_resolution(a), half_resolution(b))
+        cam, ap, a, case.R0, b, case.R1, coarse=CoarseImages(coarse_image(a, k), coarse_image(b, k), k)
     )
     assert afresh.status is TrackStatus.OK
     np.testing.assert_array_equal(kept.pixels1, afresh.pixels1)
+    h, w = size[1] // k, size[0] // k
     with pytest.raises(
-        FrameError, match=r"camera cam0: a half-resolution image must be mono8 of shape \(120, 160\)"
+        FrameError, match=rf"camera cam0: a coarse image at 1/{k} must be mono8 of shape \({h}, {w}\)"
     ):
-        track_pair(cam, ap, a, case.R0, b, case.R1, half_images=(half_resolution(a), a))
+        track_pair(cam, ap, a, case.R0, b, case.R1, coarse=CoarseImages(coarse_image(a, k), a, k))
+    other = 6 - k
+    with pytest.raises(FrameError, match=rf"coarse images at 1/{other}, the probes need 1/{k}"):
+        wrong = CoarseImages(coarse_image(a, other), coarse_image(b, other), other)
+        track_pair(cam, ap, a, case.R0, b, case.R1, coarse=wrong)
