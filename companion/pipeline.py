@@ -12,11 +12,12 @@ Per step, in time order:
 When a flow cannot be measured (no previous frame, no texture, out of view) that aperture is
 reported and left out; when no aperture has a fresh flow, or the estimate is not ready, there is
 no setpoint and the guard state says why — the shell holds or hands back, never flies on stale data.
-A camera whose latest frame is not usable (blank, frozen, stamped outside the estimator's history),
-or that sends none usable for ``max_flow_age_s``, is *blind*, and then there is no setpoint either:
-a multi-aperture law flown on the other cameras' apertures takes the blind ones' terrain as far
-away, and older flows flown with the velocity of now no longer match it (the fault matrix's corner,
-the cameras black in a climb: the down aperture's flow of 0.16 s before read 3.3 m at 1.3 m).
+A camera whose latest frame is not usable (not of its size or type, blank, frozen, stamped outside
+the estimator's history), or that sends none usable for ``max_flow_age_s``, is *blind*, and then
+there is no setpoint either: a multi-aperture law flown on the other cameras' apertures takes the
+blind ones' terrain as far away, and older flows flown with the velocity of now no longer match it
+(the fault matrix's corner, the cameras black in a climb: the down aperture's flow of 0.16 s before
+read 3.3 m at 1.3 m).
 """
 
 from __future__ import annotations
@@ -235,7 +236,7 @@ class Pipeline:
             for i in self._by_camera.get(frame.camera_id, []):
                 self._status[i] = unusable
             return []
-        image = frame.image
+        image = np.ascontiguousarray(frame.image)  # as checked: the camera's size, mono8
         self._usable_t[frame.camera_id] = t_exp
         self._unusable.discard(frame.camera_id)
         R1 = quat_to_rotation(history.attitude_at(t_exp))
