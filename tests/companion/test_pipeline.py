@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from companion.control.law import LawConfig, LawKind
@@ -140,7 +140,9 @@ def test_that_blank_is_a_standard_deviation_under_two_grey_levels(
 ) -> None:
     rng = np.random.default_rng(seed)
     image = np.clip(rng.normal(128.0, std, (8 * h, 8 * w)), 0, 255).astype(np.uint8)
-    assert image_is_blank(image) == (float(np.std(image[::8, ::8])) < 2.0)
+    sigma = float(np.std(image[::8, ::8]))
+    assume(abs(sigma - 2.0) > 1e-9)  # two samples 4 levels apart are 2.0 exactly, to rounding
+    assert image_is_blank(image) == (sigma < 2.0)
 
 
 @settings(max_examples=200, deadline=None)
