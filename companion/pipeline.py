@@ -183,9 +183,7 @@ class Pipeline:
             a.aperture.sample_directions_ned(config.tracker.n_points) for a in config.apertures
         ]
         # each camera's probe_scale (0: no probes), at which its frames' coarse images are kept
-        self._probe_scale = [
-            config.tracker.probe_scale(c) if config.tracker.uses_probes(c) else 0 for c in config.cameras
-        ]
+        self._probe_scale = [config.tracker.probe_scale(c) for c in config.cameras]
         self.frames_rejected = 0
         self.frozen_frames = 0  # of those: bit for bit the camera's last image again
         self.blank_frames = 0  # of those: blank (see BLANK_STD_GREY)
@@ -229,14 +227,18 @@ class Pipeline:
             self._unusable.add(frame.camera_id)
             return []
         memory = self._cameras.setdefault(frame.camera_id, deque(maxlen=max(1, cfg.baseline_frames)))
-        unusable = self._unusable_reason(camera, frame.image, memory)
+        try:
+            image = checked_image(camera, frame.image)
+        except FrameError:  # a source's bug or a corrupt stream: not the camera's size or type
+            unusable: str | None = BAD_FRAME
+        else:
+            unusable = self._unusable_reason(image, memory)
         if unusable is not None:  # dropped: its apertures see nothing, the camera is blind
             self.frames_rejected += 1
             self._unusable.add(frame.camera_id)
             for i in self._by_camera.get(frame.camera_id, []):
                 self._status[i] = unusable
             return []
-        image = np.ascontiguousarray(frame.image)  # as checked: the camera's size, mono8
         self._usable_t[frame.camera_id] = t_exp
         self._unusable.discard(frame.camera_id)
         R1 = quat_to_rotation(history.attitude_at(t_exp))
@@ -272,19 +274,13 @@ class Pipeline:
         dR = history.rotation_between(prev.t_exposure_s, t_exp)
         return [(i, tr, dR, R1) for i, tr in zip(indices, tracks, strict=True)]
 
-    def _unusable_reason(
-        self, camera: CameraModel, image: object, memory: deque[_CameraMemory]
-    ) -> str | None:
-        """Why a camera's new image cannot be tracked (counted), or None."""
-        try:
-            checked = checked_image(camera, image)
-        except FrameError:  # a source's bug or a corrupt stream: not the camera's size or type
-            return BAD_FRAME
-        if image_is_blank(checked):
+    def _unusable_reason(self, image: NDArray[np.uint8], memory: deque[_CameraMemory]) -> str | None:
+        """Why a camera's new image (of its size and type) cannot be tracked (counted), or None."""
+        if image_is_blank(image):
             # tracked into, a blank image gives garbage flow wherever the previous frame had texture
             self.blank_frames += 1
             return BLANK_FRAME
-        if memory and images_identical(memory[-1].image, checked):
+        if memory and images_identical(memory[-1].image, image):
             # a real sensor's noise never repeats every pixel of a textured image: a stuck driver
             # or buffer resends the last image with a new stamp, which would read as no motion
             # (zero flow: the law would descend)

@@ -163,7 +163,9 @@ class TrackerConfig:
 
     def probe_scale(self, camera: CameraModel) -> int:
         """How many times smaller the images the probes are tracked on are (``coarse_image``): 4
-        where that leaves 120 px or more across (640×480 and up), else 2."""
+        where that leaves 120 px or more across (640×480 and up), else 2; 0 without probes."""
+        if not self.uses_probes(camera):
+            return 0
         return 4 if min(camera.shape) >= 480 else 2
 
     def resolved(self, camera: CameraModel) -> TrackerConfig:
@@ -684,7 +686,7 @@ class CameraTracker:
         self.apertures = tuple(apertures)
         self.config = (TrackerConfig() if config is None else config).resolved(camera)
         self._directions = tuple(ap.sample_directions_ned(self.config.n_points) for ap in self.apertures)
-        self._probe_scale = self.config.probe_scale(camera) if self.config.uses_probes(camera) else 0
+        self._probe_scale = self.config.probe_scale(camera)
         # the previous frame: image, attitude, exposure and (for the probes) its coarse_image
         self._prev: tuple[NDArray[np.uint8], NDArray[np.float64], float, NDArray[np.uint8] | None] | None
         self._prev = None

@@ -201,20 +201,21 @@ def test_that_the_size_cap_stops_recording_with_an_event_and_no_exception(tmp_pa
     assert info.events[-1].event.severity is Severity.ERROR
 
 
-class _FillingDisk:
-    """A file object that accepts ``capacity`` bytes and then fails like a full disk (simulated ENOSPC)."""
+class FillingDisk:
+    """A file object that accepts ``capacity`` bytes (None: any) and then fails like a full disk
+    (simulated ENOSPC), or raises ``error``; a real disk takes what fits."""
 
-    def __init__(self, path: str, capacity: int) -> None:
+    def __init__(self, path: str, capacity: int | None, error: BaseException | None = None) -> None:
         self._f: IO[bytes] = open(path, "wb")  # noqa: SIM115 - closed by close()
         self._capacity = capacity
+        self._error = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)) if error is None else error
         self._written = 0
 
     def write(self, data: bytes) -> int:
-        room = self._capacity - self._written
-        if len(data) > room:
-            self._f.write(bytes(data[: max(room, 0)]))  # a real disk takes what fits
+        if self._capacity is not None and self._written + len(data) > self._capacity:
+            self._f.write(bytes(data[: max(self._capacity - self._written, 0)]))
             self._written = self._capacity
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            raise self._error
         self._written += len(data)
         return self._f.write(data)
 
@@ -233,7 +234,7 @@ class _FillingDisk:
 
 def test_that_a_full_disk_stops_recording_without_raising_simulated_enospc(tmp_path: Path) -> None:
     path = tmp_path / "full.mcap"
-    rec = Recorder(path, chunk_duration_s=0.1, opener=lambda p: _FillingDisk(p, 150_000))  # type: ignore[arg-type,return-value]
+    rec = Recorder(path, chunk_duration_s=0.1, opener=lambda p: FillingDisk(p, 150_000))  # type: ignore[arg-type,return-value]
     image = _textured(48, 64, 5)
     last_ok_ns = 0
     for k in range(1000):

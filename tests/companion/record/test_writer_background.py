@@ -28,6 +28,7 @@ from companion.record import (
     schemas,
 )
 from companion.record.background import FrameEncoder
+from tests.companion.record.test_writer import FillingDisk
 
 HEARTBEAT_V2 = bytes.fromhex("fd0900000001bf000000000000001208000403aec6")
 UNBOUNDED = {"max_queue_s": 1e9, "max_queue_bytes": 1 << 40}  # a queue that never drops
@@ -143,18 +144,15 @@ def test_that_records_come_back_in_call_order_whatever_their_times(tmp_path: Pat
     assert got == expected
 
 
-class _File:
-    """A real file behind hooks: ``gate`` stalls every write (a slow or hung disk), ``fail_after``
-    raises ``error`` once that many bytes are written."""
+class _File(FillingDisk):
+    """``FillingDisk`` behind hooks: ``gate`` stalls every write (a slow or hung disk), ``delay_s``
+    slows it, ``fail_after`` bytes raise ``error``; which threads wrote is kept."""
 
     def __init__(self, path: str, fail_after: int | None = None, error: BaseException | None = None) -> None:
-        self._f: IO[bytes] = open(path, "wb")  # noqa: SIM115 - closed by close()
+        super().__init__(path, fail_after, error)
         self.gate = threading.Event()
         self.gate.set()
         self.delay_s = 0.0
-        self._fail_after = fail_after
-        self._error = error
-        self._written = 0
         self.writer_threads: set[int] = set()
 
     def write(self, data: bytes) -> int:
@@ -162,26 +160,7 @@ class _File:
         assert self.gate.wait(60.0)
         if self.delay_s:
             time.sleep(self.delay_s)
-        if self._fail_after is not None and self._written + len(data) > self._fail_after:
-            room = max(self._fail_after - self._written, 0)
-            self._f.write(bytes(data[:room]))
-            self._written = self._fail_after
-            assert self._error is not None
-            raise self._error
-        self._written += len(data)
-        return self._f.write(data)
-
-    def tell(self) -> int:
-        return self._written
-
-    def flush(self) -> None:
-        self._f.flush()
-
-    def fileno(self) -> int:
-        return self._f.fileno()
-
-    def close(self) -> None:
-        self._f.close()
+        return super().write(data)
 
 
 def _opener(holder: list[_File], **kwargs: Any) -> Callable[[str], IO[bytes]]:
