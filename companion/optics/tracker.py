@@ -92,7 +92,11 @@ class TrackerConfig:
     max_level: int | None = None  # pyramid levels above the image; default: enough for max_flow_rad
     max_flow_rad: float = 0.04  # largest image motion LK must find beyond the rotation prediction
     max_iterations: int = 30
+    # LK stops when its step is below epsilon_px for the tracks that are measured, and below
+    # rough_epsilon_px for the probes (which only seed the fine search, to a quarter window) and the
+    # forward–backward check (to fb_threshold_px): the same tracks kept, 2 % of a step's time
     epsilon_px: float = 0.01
+    rough_epsilon_px: float = 0.05
     min_eigenvalue: float = 2.0  # grey levels² / pixel², mean over the window
     fb_threshold_px: float = 0.25
     fb_check: FbCheck = FbCheck.SEEDED
@@ -116,7 +120,7 @@ class TrackerConfig:
             raise ValueError(f"max_flow_rad must be in (0, 1) rad, got {self.max_flow_rad}")
         if self.max_iterations < 1:
             raise ValueError(f"max_iterations must be ≥ 1, got {self.max_iterations}")
-        for k in ("epsilon_px", "fb_threshold_px"):
+        for k in ("epsilon_px", "rough_epsilon_px", "fb_threshold_px"):
             v = float(getattr(self, k))
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"{k} must be a finite number > 0, got {v}")
@@ -328,6 +332,7 @@ def _track(
     max_level: int,
     reach_px: float | None,
     coarse: CoarseImages | None = None,
+    rough: bool = False,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.float32]]:
     """LK from ``prev`` to ``nxt``: new positions (n, 2), status, and the min eigenvalue at each start.
 
@@ -336,9 +341,11 @@ def _track(
     derivatives, which it does on every call; the crop's origin is a multiple of 2^max_level, so the
     pyramid inside it is the full image's. A point that ends outside the region fails. With
     ``coarse`` (both images' ``coarse_image``) LK runs on those over the same region (``win`` and
-    ``max_level`` counted there); positions stay in full-resolution pixels.
+    ``max_level`` counted there); positions stay in full-resolution pixels. ``rough``: LK stops at
+    ``config.rough_epsilon_px`` instead of ``config.epsilon_px``.
     """
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, config.max_iterations, config.epsilon_px)
+    eps = config.rough_epsilon_px if rough else config.epsilon_px
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, config.max_iterations, eps)
     flags = cv2.OPTFLOW_LK_GET_MIN_EIGENVALS
     if guess is not None:
         flags |= cv2.OPTFLOW_USE_INITIAL_FLOW
@@ -455,7 +462,7 @@ def _probe_seeds(
     coarse_levels = max(levels + 2 - coarse.scale.bit_length(), 0)  # the top at 2^(levels + 1)
     q1, ok, _ = _track(
         prev, cur, probes0, probes_start, cfg, cfg.min_eigenvalue, max(9, (win // 2) | 1), coarse_levels,
-        reach_px, coarse,
+        reach_px, coarse, rough=True,
     )  # fmt: skip
     if np.count_nonzero(ok) < 3:
         return None
@@ -609,14 +616,16 @@ def track_pair(
         if cfg.fb_check is FbCheck.SEEDED:
             p0_back, st_back, _ = _track(
                 cur, prev, p1_32, p0_idx.astype(np.float32), cfg, 0.0, win, 0,
-                win // 2 + 3 + cfg.fb_threshold_px,
+                win // 2 + 3 + cfg.fb_threshold_px, rough=True,
             )  # fmt: skip
         else:  # seeded with the reverse rotation of where the point was found, never with p0
             back_guess = None
             if cfg.predict_rotation:
                 b1_idx = camera.pixels_to_bearings_body(p1_idx)
                 back_guess = _rotated_pixels(camera, b1_idx, R10.T, p1_idx)
-            p0_back, st_back, _ = _track(cur, prev, p1_32, back_guess, cfg, 0.0, win, levels, reach_fwd)
+            p0_back, st_back, _ = _track(
+                cur, prev, p1_32, back_guess, cfg, 0.0, win, levels, reach_fwd, rough=True
+            )
         d = p0_back - p0_idx
         err = np.hypot(d[:, 0], d[:, 1])
         err[~(st_back & np.isfinite(err))] = np.inf

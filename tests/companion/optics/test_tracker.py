@@ -302,6 +302,26 @@ def test_that_probes_seed_the_tracks_across_a_step_in_depth() -> None:
         _same_tracks(probed, searched)
 
 
+def test_that_the_rough_stop_of_the_probes_and_the_check_keeps_the_same_tracks() -> None:
+    # the probes and the forward–backward check stop at 0.05 px, the measured tracks at 0.01 px:
+    # the same points kept, at the same places, as with every LK call stopping at 0.01 px (tracks
+    # stopped at the rough step would be some 0.05 px off at the 95th percentile)
+    sitl_cam, cam = cameras(640, 480)
+    rng = np.random.default_rng(31)
+    for k in range(2):
+        case = random_case(rng, tilted=bool(k % 2))
+        r = Renderer(plane_world(case.eta_ned, case.seed), sitl_cam, rng=np.random.default_rng(case.seed))
+        a = r.render(case.p0_ned, rotation_to_quat(case.R0))
+        b = r.render(case.p0_ned + case.v_ned * 4 * DT_S, rotation_to_quat(case.R1))
+        ap = [Aperture.around(case.eta_ned, THETA0)]
+        out = []
+        for rough in (TrackerConfig().rough_epsilon_px, TrackerConfig().epsilon_px):
+            config = TrackerConfig(max_flow_rad=4 * DT_S, rough_epsilon_px=rough)
+            out += track_pair(cam, ap, a, case.R0, b, case.R1, t0_s=0.0, t1_s=4 * DT_S, config=config)
+        _same_tracks(out[0], out[1])
+        assert _w_error_over(case, out[0], 4 * DT_S) < TOLERANCE
+
+
 def test_that_too_few_probes_in_view_fall_back_to_the_whole_pyramid() -> None:
     sitl_cam, cam = cameras(320, 240)
     case = random_case(np.random.default_rng(8), tilted=False)
@@ -443,6 +463,7 @@ def test_that_window_and_pyramid_follow_the_resolution_and_the_config_is_checked
         {"win_size_px": 20},
         {"n_points": 0},
         {"fb_threshold_px": 0.0},
+        {"rough_epsilon_px": math.inf},
         {"min_eigenvalue": math.nan},
         {"max_level": -1},
         {"max_flow_rad": 0.0},
