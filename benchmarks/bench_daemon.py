@@ -13,6 +13,9 @@ latency is also measured with two 160×120 and two 320×240 cameras (``e2e_ms_50
   after the core step that consumed it reaching the peer's socket; broken down into the wait for
   the step (pipeline schedule), the core step, the wait for the setpoint loop (``Daemon.send``
   called) and the send (``Daemon.send`` called → datagram received). Per frame of both cameras.
+- ``e2e_ms_max_50hz``: the slowest of those at 50 Hz; ``gc_pause_ms_max_50hz``: the longest garbage
+  collection of the process while engaged at 50 Hz (``gc.callbacks``), and ``gc_collections_50hz``
+  how many of each generation (the daemon freezes its start's objects out of them: ``companion.heap``).
 - ``max_rate_hz``: the highest of 25…200 Hz at which every frame is consumed by a step within one
   period of its arrival and the core steps at the frame rate within 2 %.
 - ``rss_growth_1h``: VmRSS growth of this process from 300 s to 3600 s of a lockstep oracle flight.
@@ -31,7 +34,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import copy
+import gc
 import math
 import multiprocessing
 import socket
@@ -39,7 +44,7 @@ import struct
 import tempfile
 import time
 import unittest.mock
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -208,6 +213,7 @@ class Trace:
     sends: list[tuple[float, tuple[float, ...]]] = field(default_factory=list)  # (Daemon.send called, key)
     writes: list[tuple[float, str, float]] = field(default_factory=list)  # (called, Recorder.write_*, ms)
     deadlines: dict[tuple[int, int], float] = field(default_factory=dict)  # (camera, seq) → when it was due
+    collections: list[tuple[float, int, float]] = field(default_factory=list)  # (start, generation, ms)
 
 
 def timed_recorder(
@@ -291,6 +297,7 @@ class RateResult:
     # a frame's deadline at its source → Daemon.on_frame: how long a frame a camera has ready waits
     # for the loop (e2e starts at on_frame, after any stall of the loop)
     frame_late_ms: list[float] = field(default_factory=list)
+    gc_ms: list[tuple[int, float]] = field(default_factory=list)  # each garbage collection: generation, ms
 
     @property
     def sustained(self) -> bool:
@@ -310,7 +317,9 @@ def _analyse(
     t_from: float,
     t_to: float,
     exit_code: int,
+    t_engaged: float | None = None,
 ) -> RateResult:
+    t_engaged = t_from if t_engaged is None else t_engaged
     # each send → its datagram's arrival (the first unmatched datagram with the same content)
     rx_by_key: dict[tuple[float, ...], list[float]] = {}
     for t_rx, key in received:
@@ -368,7 +377,27 @@ def _analyse(
         [ms for _, ms in writes_in],
         [ms for name, ms in writes_in if name == "write_frame"],
         late_ms,
+        [(gen, ms) for t, gen, ms in trace.collections if t_engaged <= t < t_to],
     )
+
+
+@contextlib.contextmanager
+def timed_collections(out: list[tuple[float, int, float]]) -> Iterator[None]:
+    """Append (start, generation, ms) for each garbage collection of this process while inside."""
+    started: list[float] = []
+
+    def callback(phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            started.append(time.monotonic())
+        elif started:
+            t0 = started.pop()
+            out.append((t0, info["generation"], (time.monotonic() - t0) * 1e3))
+
+    gc.callbacks.append(callback)
+    try:
+        yield
+    finally:
+        gc.callbacks.remove(callback)
 
 
 def run_rate(
@@ -383,8 +412,11 @@ def run_rate(
     as the daemon builds it. Either way its writes are timed.
     """
     trace = Trace()
-    with unittest.mock.patch.object(
-        daemon_module, "Recorder", timed_recorder(recorder_background, trace.writes)
+    with (
+        unittest.mock.patch.object(
+            daemon_module, "Recorder", timed_recorder(recorder_background, trace.writes)
+        ),
+        timed_collections(trace.collections),
     ):
         return _run_rate(rate_hz, measure_s, size, trace)
 
@@ -411,6 +443,7 @@ def _run_rate(rate_hz: float, measure_s: float, size: tuple[int, int], trace: Tr
                     code = await asyncio.wait_for(task, 10.0)
                     print(f"  {rate_hz:g} Hz: not engaged ({d.state.exit_reason or 'timeout'})")
                     return _analyse(rate_hz, Trace(), [], 0.0, 1.0, code)
+                t_engaged = time.monotonic()
                 await asyncio.sleep(1.0)
                 t_from = time.monotonic()
                 await asyncio.sleep(measure_s)
@@ -420,7 +453,7 @@ def _run_rate(rate_hz: float, measure_s: float, size: tuple[int, int], trace: Tr
                 code = await asyncio.wait_for(task, 10.0)
             finally:
                 peer.stop()
-        return _analyse(rate_hz, trace, peer.received, t_from, t_to, code)
+        return _analyse(rate_hz, trace, peer.received, t_from, t_to, code, t_engaged)
 
     return asyncio.run(body())
 
@@ -564,6 +597,9 @@ def run(verbose: bool = False) -> dict[str, object]:
     return {
         "e2e_ms": _pct(at50.e2e_ms, 50),
         "e2e_ms_p99": _pct(at50.e2e_ms, 99),
+        "e2e_ms_max_50hz": max(at50.e2e_ms, default=math.nan),
+        "gc_pause_ms_max_50hz": max((ms for _, ms in at50.gc_ms), default=0.0),
+        "gc_collections_50hz": {f"gen{g}": sum(1 for gen, _ in at50.gc_ms if gen == g) for g in range(3)},
         "e2e_ms_by_rate": by_rate,
         "e2e_ms_p99_by_rate": by_rate_p99,
         "e2e_breakdown_ms_50hz": {
@@ -601,6 +637,8 @@ def _print_rate(r: RateResult) -> None:
         f"late {r.late_frames}/{r.frames} unconsumed {r.unconsumed_frames}  "
         f"writes {_pct(r.write_ms, 50):.3f} / {_pct(r.write_ms, 99):.3f} ms "
         f"(frames {_pct(r.frame_write_ms, 50):.3f} / {_pct(r.frame_write_ms, 99):.3f})  "
+        f"e2e max {max(r.e2e_ms, default=math.nan):.2f} ms, gc {len(r.gc_ms)} "
+        f"(max {max((ms for _, ms in r.gc_ms), default=0.0):.2f} ms)  "
         f"{'sustained' if r.sustained else 'NOT sustained'}",
         flush=True,
     )
@@ -622,7 +660,16 @@ def main() -> None:
         return
     print("rate     e2e median / p99   [medians of: wait for step, core step, wait for setpoint loop, send]")
     out = run(verbose=True)
-    for key in ("e2e_ms", "e2e_ms_p99", "max_rate_hz", "rss_growth_1h", "rss_300s_kb", "rss_3600s_kb"):
+    for key in (
+        "e2e_ms",
+        "e2e_ms_p99",
+        "e2e_ms_max_50hz",
+        "gc_pause_ms_max_50hz",
+        "max_rate_hz",
+        "rss_growth_1h",
+        "rss_300s_kb",
+        "rss_3600s_kb",
+    ):
         print(f"{key:32s} {out[key]}")
     print(f"{'e2e_ms_by_rate':32s} {out['e2e_ms_by_rate']}")
     print(f"{'e2e_breakdown_ms_50hz':32s} {out['e2e_breakdown_ms_50hz']}")

@@ -92,6 +92,7 @@ from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.errors import CompanionError
 from companion.estimation import EkfConfig
 from companion.geometry import quat_to_rotation, rotation_to_euler
+from companion.heap import freeze_startup_heap
 from companion.io.autopilot import AutopilotAdapter, AutopilotError, HoldMode
 from companion.io.camera_source import CameraSource, open_camera_source
 from companion.measurements import BaroSample, Frame, ImuSample
@@ -767,6 +768,9 @@ class Daemon:
                 self.event(
                     "connected", f"{ap.flavour.value} on {ap.url}; angle boost {'on' if boost else 'off'}"
                 )
+                # before flying: a full collection then walks only what the flight made, not the start
+                frozen = freeze_startup_heap()
+                log.info("%d objects of the start frozen out of garbage collection", frozen)
                 sd_notify("READY=1")
                 await self.fly(link)
         except AutopilotError as exc:

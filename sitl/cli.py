@@ -118,6 +118,7 @@ def _serve(args: argparse.Namespace) -> int:
     import asyncio
     import signal
 
+    from companion.heap import freeze_startup_heap
     from companion.io.frame_stream import FrameStreamServer
     from companion.io.signing import load_signing_key
     from sitl.faults import SpoofHeartbeat
@@ -126,6 +127,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     extra = _serve_faults(args)  # a bad spec fails before the scenario loads and the kernels warm up
     scenario = load_scenario(_resolve(args.scenario))
+    freeze_startup_heap()  # serve keeps real time: no full collection walks what loading made
     with open_endpoint(scenario, args.companion, args.bind) as endpoint:
         frames = FrameStreamServer("127.0.0.1", args.frames_port) if args.frames_port is not None else None
         key = load_signing_key(Path(args.signing_key_file)) if args.signing_key_file else None

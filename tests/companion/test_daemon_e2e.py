@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import re
 import signal
 import socket
 import subprocess
@@ -190,6 +191,10 @@ def test_that_the_daemon_follows_the_ramp_and_hands_back(
     rates = {c.topic: c.rate_hz for c in info.channels}
     assert rates["/setpoint"] >= 30.0 and rates["/camera/0/image"] > 20.0
     assert "released: control handed back" in err
+    # the start's objects were frozen out of the collector before flying (a full collection of them
+    # took 60-100 ms in flight: benchmarks/bench_daemon.py)
+    frozen = re.search(r"(\d+) objects of the start frozen out of garbage collection", err)
+    assert frozen is not None and int(frozen.group(1)) > 10_000, err
 
 
 def test_that_kill_9_mid_flight_leaves_the_autopilot_in_charge_and_a_readable_log(tmp_path: Path) -> None:
