@@ -1,8 +1,8 @@
 """The interpreter's heap in flight: what starting left is frozen out of the cyclic garbage collector.
 
-A full collection walks every object the collector tracks, and a started daemon holds some 140,000
+A full collection walks every object the collector tracks, and a started daemon holds some 136,000
 (its modules, pymavlink's message classes, numpy's and OpenCV's). In the daemon at 50 Hz that walk
-took 60–70 ms, once in a 10 s flight: three setpoint periods without a setpoint
+took 62–102 ms, once in a 10–20 s flight: three to five setpoint periods without a setpoint
 (``benchmarks/bench_daemon.py``, ``gc_pause_ms_max_50hz``). Frozen, they are left out of every later
 collection, which then walks only what the flight itself made.
 """
