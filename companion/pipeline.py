@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.errors import EstimationError
-from companion.estimation import Ekf, EkfConfig, attitude_from_gravity
+from companion.estimation import Ekf, EkfConfig, EkfState, attitude_from_gravity
 from companion.geometry import Vec3, quat_to_rotation
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
@@ -182,7 +182,9 @@ class Pipeline:
         self._directions = [
             a.aperture.sample_directions_ned(config.tracker.n_points) for a in config.apertures
         ]
-        # each camera's probe_scale (0: no probes), at which its frames' coarse images are kept
+        # the tracker's config with each camera's window and pyramid written in, and its probe_scale
+        # (0: no probes), at which its frames' coarse images are kept
+        self._tracker = [config.tracker.resolved(c) for c in config.cameras]
         self._probe_scale = [config.tracker.probe_scale(c) for c in config.cameras]
         self.frames_rejected = 0
         self.frozen_frames = 0  # of those: bit for bit the camera's last image again
@@ -264,7 +266,7 @@ class Pipeline:
                 R1,
                 t0_s=prev.t_exposure_s,
                 t1_s=t_exp,
-                config=cfg.tracker,
+                config=self._tracker[frame.camera_id],
                 directions_ned=[self._directions[i] for i in indices],
                 coarse=None if prev.coarse is None or small is None else CoarseImages(prev.coarse, small, k),
             )
@@ -369,7 +371,9 @@ class Pipeline:
         try:
             follower, out = self.follower.step(t, w, axes, state.v_ned_m_s, self.config.yaw_rad)
         except ValueError as exc:  # a non-finite estimate reached the law: fly nothing on it
-            return PipelineOutput(None, self._telemetry(t, GuardState.NO_FLOW, f"{LAW_REFUSED}: {exc}", None))
+            return PipelineOutput(
+                None, self._telemetry(t, GuardState.NO_FLOW, f"{LAW_REFUSED}: {exc}", None, state)
+            )
         self.follower = follower
         used = {i for i, _ in fresh}
         missing = [str(i) for i in range(len(self._flows)) if i not in used]
@@ -381,7 +385,7 @@ class Pipeline:
             reasons.append("apertures seen in part: " + ", ".join(partial))
         guard = GuardState.DEGRADED if reasons else GuardState.OK
         reason = "; ".join(reasons)
-        return PipelineOutput(out.setpoint, self._telemetry(t, guard, reason, out), out)
+        return PipelineOutput(out.setpoint, self._telemetry(t, guard, reason, out, state), out)
 
     def _blind_cameras(self, t: float) -> list[str]:
         """Each camera hosting apertures whose latest frame was unusable, or that sent none usable for
@@ -402,7 +406,10 @@ class Pipeline:
                 )
         return out
 
-    def _telemetry(self, t: float, guard: GuardState, reason: str, out: LawOutput | None) -> Telemetry:
+    def _telemetry(
+        self, t: float, guard: GuardState, reason: str, out: LawOutput | None, state: EkfState | None = None
+    ) -> Telemetry:
+        """The step's telemetry; ``state``: the EKF's, if the step took it already."""
         apertures = []
         for i, f in enumerate(self._flows):
             if f is None:
@@ -420,7 +427,7 @@ class Pipeline:
                     )
                 )
         if self.ekf is not None:
-            s = self.ekf.state()
+            s = self.ekf.state() if state is None else state
             q = tuple(float(c) for c in s.q_body_to_ned)
             v = tuple(float(c) for c in s.v_ned_m_s)
             down = float(s.down_m)

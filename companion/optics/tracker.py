@@ -45,6 +45,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -195,8 +196,8 @@ class ApertureTracks:
     n_textured: int  # of which with min eigenvalue ≥ threshold
     n_tracked: int  # of which LK tracked into the current frame
     n_consistent: int  # of which passed the forward–backward check (= K)
-    median_min_eigenvalue: float  # over the points in view (NaN if none): the texture seen
-    median_fb_error_px: float  # over the tracked points (NaN if none)
+    min_eigenvalues: NDArray[np.float32]  # (n_in_view,) each point in view's texture (see module doc)
+    fb_errors_px: NDArray[np.float64]  # (n_in_view,) forward–backward error; NaN where not tracked
     # directions in view with no texture (sky, a blank surface), body frame at t0, and their solid angle
     empty_bearings0_body: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     empty_weights_sr: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
@@ -205,6 +206,17 @@ class ApertureTracks:
     def dt_s(self) -> float:
         """Time between the exposures."""
         return self.t1_s - self.t0_s
+
+    @property
+    def median_min_eigenvalue(self) -> float:
+        """The texture seen: the median min eigenvalue over the points in view (NaN if none)."""
+        return _median(self.min_eigenvalues)
+
+    @property
+    def median_fb_error_px(self) -> float:
+        """The median forward–backward error over the tracked points (NaN if none)."""
+        e = self.fb_errors_px
+        return _median(e[~np.isnan(e)])
 
     @property
     def usable(self) -> bool:
@@ -241,7 +253,7 @@ def _empty_tracks(
 ) -> ApertureTracks:
     return ApertureTracks(
         status, t0_s, t1_s, _EMPTY3, _EMPTY3, np.zeros(0), _EMPTY2, _EMPTY2, n_sampled, n_in_view, 0, 0, 0,
-        math.nan, math.nan,
+        np.zeros(0, dtype=np.float32), np.zeros(0),
     )  # fmt: skip
 
 
@@ -609,7 +621,7 @@ def track_pair(
     textured = min_eig >= cfg.min_eigenvalue
     tracked = textured & st & camera.in_image(p1, border)
     idx = np.flatnonzero(tracked)
-    fb_err = np.full(total, np.inf)
+    fb_err = np.full(total, np.nan)  # NaN: not tracked (a NaN passes no threshold)
     if idx.size and cfg.fb_check is not FbCheck.OFF:
         p0_idx, p1_idx = p0[idx], p1[idx]
         p1_32 = p1_idx.astype(np.float32)
@@ -637,7 +649,7 @@ def track_pair(
     # gathered once for all the apertures (in order along the points), then cut per aperture
     keep = np.flatnonzero(consistent)
     empty = np.flatnonzero(~textured)
-    ends = np.cumsum(counts).tolist()
+    ends = list(itertools.accumulate(counts))
     keep_ends = np.searchsorted(keep, ends).tolist()
     empty_ends = np.searchsorted(empty, ends).tolist()
     n_tex = np.bincount(aperture_of, weights=textured, minlength=n_ap).tolist()
@@ -675,8 +687,8 @@ def track_pair(
                 n_textured=int(n_tex[i]),
                 n_tracked=int(n_trk[i]),
                 n_consistent=n_ok,
-                median_min_eigenvalue=_median(min_eig[a0:a1]),
-                median_fb_error_px=_median(fb_err[a0:a1][tracked[a0:a1]]),
+                min_eigenvalues=min_eig[a0:a1],
+                fb_errors_px=fb_err[a0:a1],
                 empty_bearings0_body=b0_e[e0:e1],
                 empty_weights_sr=w0_e[e0:e1],
             )

@@ -466,7 +466,9 @@ def test_that_a_batch_gives_each_aperture_its_own_estimate(batch: list[dict[str,
     for (args, kwargs), flow in zip(inputs, together, strict=True):
         assert deviation(flow, reference_average_flow(*args, **kwargs)) <= TOLERANCE
         alone = average_flow(*args, **kwargs)
-        assert deviation(flow, alone) <= 1e-12
+        # padding changes the order BLAS sums in: rounding, which a fit close to its 8 degrees of
+        # freedom amplifies (9 points with 5 inliers: 1.04e-12), still a hundredth of TOLERANCE
+        assert deviation(flow, alone) <= 1e-11
 
 
 def test_that_an_empty_batch_is_no_flows() -> None:
