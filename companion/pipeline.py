@@ -185,7 +185,7 @@ class Pipeline:
         # the tracker's config with each camera's window and pyramid written in, and its probe_scale
         # (0: no probes), at which its frames' coarse images are kept
         self._tracker = [config.tracker.resolved(c) for c in config.cameras]
-        self._probe_scale = [config.tracker.probe_scale(c) for c in config.cameras]
+        self._probe_scale = [t.probe_scale(c) for t, c in zip(self._tracker, config.cameras, strict=True)]
         self.frames_rejected = 0
         self.frozen_frames = 0  # of those: bit for bit the camera's last image again
         self.blank_frames = 0  # of those: blank (see BLANK_STD_GREY)

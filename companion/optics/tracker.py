@@ -197,7 +197,8 @@ class ApertureTracks:
     n_tracked: int  # of which LK tracked into the current frame
     n_consistent: int  # of which passed the forward–backward check (= K)
     min_eigenvalues: NDArray[np.float32]  # (n_in_view,) each point in view's texture (see module doc)
-    fb_errors_px: NDArray[np.float64]  # (n_in_view,) forward–backward error; NaN where not tracked
+    # (n_in_view,) forward–backward error: inf where the back track failed, NaN where not tracked
+    fb_errors_px: NDArray[np.float64]
     # directions in view with no texture (sky, a blank surface), body frame at t0, and their solid angle
     empty_bearings0_body: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     empty_weights_sr: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
