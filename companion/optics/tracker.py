@@ -564,9 +564,10 @@ def track_pair(
         if d.shape != (n, 3):
             raise ValueError(f"directions_ned must be ({n}, 3) arrays, got shape {d.shape}")
     n_ap = len(apertures)
-    # coarse to fine when the pyramid is deeper than the fine levels: the probes' directions are
-    # projected with the points' (one pass for both)
-    m = cfg.probe_points if cfg.uses_probes(camera) else 0
+    # coarse to fine when the pyramid is deeper than the fine levels (a probe scale, else 0): the
+    # probes' directions are projected with the points' (one pass for both)
+    scale = cfg.probe_scale(camera)
+    m = cfg.probe_points if scale else 0
     if m:
         dirs += [_cap_spiral(ap.theta0_rad, m) @ ap.R_cap_to_ned.T for ap in apertures]
     q_all = np.concatenate(dirs)
@@ -607,10 +608,10 @@ def track_pair(
     if m and seen.size - split >= 3:
         probes0 = px_all[seen[split:]].astype(np.float32)
         probes_start = probes0 if start_all is None else start_all[split:]
-        k = cfg.probe_scale(camera)
-        coarse = CoarseImages(coarse_image(prev, k), coarse_image(cur, k), k) if coarse is None else coarse
+        if coarse is None:
+            coarse = CoarseImages(coarse_image(prev, scale), coarse_image(cur, scale), scale)
         seeds = _probe_seeds(
-            apertures, prev, cur, coarse.checked(camera, k), keep0, p0_32 if guess is None else guess,
+            apertures, prev, cur, coarse.checked(camera, scale), keep0, p0_32 if guess is None else guess,
             probes0, probes_start, seen[split:] - n_pts, cfg, win, levels, reach_fwd,
         )  # fmt: skip
     if seeds is None:
