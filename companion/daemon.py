@@ -232,7 +232,7 @@ class InputCursor:
         for f in frames:
             index = self.frames.get(f.camera_id, 0)
             self.frames[f.camera_id] = index + 1
-            refs_frames.append(FrameRef(f.camera_id, index, float(f.t_exposure_s)))
+            refs_frames.append(FrameRef(f.camera_id, index, float(f.t_stamp_s)))
         return StepRefs(refs_imu, refs_baro, refs_att, tuple(refs_frames))
 
 

@@ -32,9 +32,14 @@ class BaroSample:
 
 @dataclass(frozen=True)
 class Frame:
-    """One camera image with the instant its exposure was taken (middle of exposure)."""
+    """One camera image with its stamp: when the source says it was exposed, on the companion's clock.
+
+    The stamp is what the camera stack reports (driver, buffer or arrival time, less the configured
+    latency where the source applies one), not the true instant of exposure, which nothing on the
+    vehicle knows exactly.
+    """
 
     camera_id: int
-    t_exposure_s: float
+    t_stamp_s: float
     image: NDArray[np.uint8]  # mono8, shape (height, width)
     seq: int = 0

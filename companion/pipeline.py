@@ -159,7 +159,7 @@ _Tracked = tuple[int, ApertureTracks, NDArray[np.float64], NDArray[np.float64]]
 @dataclass
 class _CameraMemory:
     image: NDArray[np.uint8]
-    t_exposure_s: float
+    t_stamp_s: float
     R_body_to_ned: NDArray[np.float64]
     coarse: NDArray[np.uint8] | None  # the image's coarse_image, when the tracker's probes need it
 
@@ -222,7 +222,7 @@ class Pipeline:
             self.frames_rejected += 1
             return []
         camera = cfg.cameras[frame.camera_id]
-        t_exp = camera.exposure_time_s(frame.t_exposure_s)
+        t_exp = camera.exposure_time_s(frame.t_stamp_s)
         history = self.ekf.history
         if not history.covers(t_exp):
             self.frames_rejected += 1
@@ -249,12 +249,7 @@ class Pipeline:
         small = coarse_image(image, k) if k else None
         memory.append(_CameraMemory(image, t_exp, R1, small))
         indices = self._by_camera.get(frame.camera_id, [])
-        if (
-            prev is None
-            or not indices
-            or not t_exp > prev.t_exposure_s
-            or not history.covers(prev.t_exposure_s)
-        ):
+        if prev is None or not indices or not t_exp > prev.t_stamp_s or not history.covers(prev.t_stamp_s):
             return []
         try:
             tracks = track_pair(
@@ -264,7 +259,7 @@ class Pipeline:
                 prev.R_body_to_ned,
                 image,
                 R1,
-                t0_s=prev.t_exposure_s,
+                t0_s=prev.t_stamp_s,
                 t1_s=t_exp,
                 config=self._tracker[frame.camera_id],
                 directions_ned=[self._directions[i] for i in indices],
@@ -273,7 +268,7 @@ class Pipeline:
         except (EstimationError, ValueError):
             self.frames_rejected += 1
             return []
-        dR = history.rotation_between(prev.t_exposure_s, t_exp)
+        dR = history.rotation_between(prev.t_stamp_s, t_exp)
         return [(i, tr, dR, R1) for i, tr in zip(indices, tracks, strict=True)]
 
     def _unusable_reason(self, image: NDArray[np.uint8], memory: deque[_CameraMemory]) -> str | None:
@@ -336,7 +331,7 @@ class Pipeline:
         """Fold in what arrived, and compute the setpoint for ``inputs.t_s`` if it is safe to."""
         self._estimate(inputs, at_rest)
         tracked: list[_Tracked] = []
-        for frame in sorted(inputs.frames, key=lambda f: f.t_exposure_s):
+        for frame in sorted(inputs.frames, key=lambda f: f.t_stamp_s):
             tracked += self._track(frame)
         self._measure(tracked)
         t = inputs.t_s

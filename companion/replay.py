@@ -451,7 +451,7 @@ class _Replayer:
         if isinstance(value, ImuSample | BaroSample | AttitudeRecord):
             channel.add(t_ns_from_s(value.t_s), value)
         elif isinstance(value, Frame):
-            channel.add(t_ns_from_s(value.t_exposure_s), value)
+            channel.add(t_ns_from_s(value.t_stamp_s), value)
             self.run_core_queue()
 
     def frames_in(self, record: CoreStepRecord) -> bool:
@@ -511,8 +511,8 @@ class _Replayer:
         attitude: list[AttitudeRecord] = self.attitude.take(record.attitude.first, record.attitude.t_s)
         frames: list[Frame] = []
         for ref in record.frames:
-            (frame,) = self.camera(ref.camera_id).take(ref.index, (ref.t_exposure_s,))
-            frames.append(Frame(frame.camera_id, ref.t_exposure_s, frame.image, frame.seq))
+            (frame,) = self.camera(ref.camera_id).take(ref.index, (ref.t_stamp_s,))
+            frames.append(Frame(frame.camera_id, ref.t_stamp_s, frame.image, frame.seq))
         inputs = PipelineInputs(
             record.t_s,
             frames,

@@ -47,7 +47,7 @@ def camera_model(spec: CameraSpec, seed: int) -> CameraModel:
 class RenderedFrame:
     """A frame as the companion receives it, with the SITL's knowledge of its true timing."""
 
-    frame: Frame  # t_exposure_s is the camera's (jittered) stamp
+    frame: Frame  # t_stamp_s is the camera's (jittered) stamp
     timing: FrameTiming
 
 
@@ -72,7 +72,7 @@ class CameraRig:
         models = [camera_model(s, seed * 101 + i) for i, s in enumerate(chosen)]
         return CameraRig(world, models, np.random.default_rng(seed + 7))
 
-    def next_exposure_s(self) -> float:
+    def next_stamp_s(self) -> float:
         """The earliest exposure instant not rendered yet."""
         return min(seq / cam.rate_hz for seq, cam in zip(self._next_seq, self.cameras, strict=True))
 

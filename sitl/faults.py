@@ -359,7 +359,7 @@ class FrameFaults:
         jump = sum(f.jump_s for f in self.jumps if f.active(t_s))
         if image is frame.image and jump == 0.0:
             return frame
-        return replace(frame, image=image, t_exposure_s=frame.t_exposure_s + jump)
+        return replace(frame, image=image, t_stamp_s=frame.t_stamp_s + jump)
 
 
 class SampleFaults:

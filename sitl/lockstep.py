@@ -750,7 +750,7 @@ def fly(
     while steps < n_steps:
         t = vehicle.t_s
         truth_now: TruthState | None = None
-        if rig is not None and t + 1e-9 >= rig.next_exposure_s():
+        if rig is not None and t + 1e-9 >= rig.next_stamp_s():
             truth_now = vehicle.truth()
             for index, timing in rig.due(t):
                 if faults is not None and faults.frames.dropped(index, t):

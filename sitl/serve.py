@@ -213,7 +213,7 @@ class RealTimeSitl:
         else:
             self._faulty_round(t, t_ap, truth_ap)
         self.fc.command(self.autopilot.demand(t_ap), t)
-        if self.rig is not None and t + 1e-9 >= self.rig.next_exposure_s():
+        if self.rig is not None and t + 1e-9 >= self.rig.next_stamp_s():
             self._render(t, truth)
         if self.faults is not None and self.faults.set.gusts:
             self.wind.set_mean(self.mean_wind_ned_m_s + self.faults.gust_ned_m_s(t))
@@ -289,9 +289,7 @@ class RealTimeSitl:
                 self.stats.frames_dropped += 1
                 continue
             # stamped on CLOCK_MONOTONIC, the base every process on this machine shares
-            wire = StreamFrame(
-                index, timing.seq, round((self.t0_wall + frame.t_exposure_s) * 1e9), frame.image
-            )
+            wire = StreamFrame(index, timing.seq, round((self.t0_wall + frame.t_stamp_s) * 1e9), frame.image)
             self._in_flight.push(wire, self.t0_wall + timing.t_delivery_s + delay)
 
     async def run(

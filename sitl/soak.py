@@ -350,8 +350,8 @@ class SoakMonitor:
         for frame in u.obs.frames:
             last = self._last_frame_s.get(frame.camera_id)
             if last is not None:
-                w.camera_dt_s.setdefault(frame.camera_id, array("d")).append(frame.t_exposure_s - last)
-            self._last_frame_s[frame.camera_id] = frame.t_exposure_s
+                w.camera_dt_s.setdefault(frame.camera_id, array("d")).append(frame.t_stamp_s - last)
+            self._last_frame_s[frame.camera_id] = frame.t_stamp_s
         for s in u.obs.imu:
             if self._last_imu_s is not None:
                 w.imu_dt_s.append(s.t_s - self._last_imu_s)

@@ -16,7 +16,7 @@ a sequence number strictly increasing per camera and a timestamp on the companio
 goes back per camera; ``close()`` releases the device, connection or file and may be called twice.
 A source that cannot be opened or read raises ``CameraError`` (a ``CompanionError``) naming it.
 
-Timestamps and latency: a frame's ``t_exposure_s`` is its *stamp*. The SITL stream and a replayed
+Timestamps and latency: a frame's ``t_stamp_s`` is its *stamp*. The SITL stream and a replayed
 log carry exposure instants; a V4L2 frame is stamped when OpenCV hands it over (the capture
 instant). The camera's configured ``latency_s`` (stamp minus exposure) is applied in one place
 only, the core (``Pipeline`` through ``CameraModel.exposure_time_s``), so no source subtracts it.
@@ -104,7 +104,7 @@ class _Ordering:
 
     def admit(self, frame: Frame) -> Frame | None:
         """``frame`` (renumbered if its seq went back, e.g. a restarted sender), or None to drop it."""
-        t = frame.t_exposure_s
+        t = frame.t_stamp_s
         last = self._last.get(frame.camera_id)
         if not math.isfinite(t) or (last is not None and not t >= last[1]):
             self.dropped += 1
@@ -181,7 +181,7 @@ class SitlCameraSource:
                     continue
                 index, camera = self._cameras[got.camera_id]
                 _check_image(self.url, camera, got.image)
-                frame = self._ordering.admit(Frame(index, got.t_exposure_s, got.image, got.seq))
+                frame = self._ordering.admit(Frame(index, got.t_stamp_s, got.image, got.seq))
                 if frame is not None:
                     yield frame
         except FrameStreamTimeoutError as exc:
@@ -388,20 +388,20 @@ class McapCameraSource:
             self.frames_read += 1
             log_time_ns, recorded = got
             camera = self._cameras.get(recorded.camera_id)
-            if camera is None or not math.isfinite(recorded.t_exposure_s):
+            if camera is None or not math.isfinite(recorded.t_stamp_s):
                 continue
             _check_image(self.url, camera, recorded.image)
             if offset_s is None:
-                offset_s = self._clock() - recorded.t_exposure_s
+                offset_s = self._clock() - recorded.t_stamp_s
             frame = self._ordering.admit(
-                Frame(recorded.camera_id, recorded.t_exposure_s + offset_s, recorded.image, recorded.seq)
+                Frame(recorded.camera_id, recorded.t_stamp_s + offset_s, recorded.image, recorded.seq)
             )
             if frame is None:
                 continue
             if self._realtime:
-                delivery_s = log_time_ns / 1e9 - recorded.t_exposure_s
+                delivery_s = log_time_ns / 1e9 - recorded.t_stamp_s
                 await self._sleep_until(
-                    frame.t_exposure_s + (delivery_s if 0.0 <= delivery_s <= _MAX_DELIVERY_S else 0.0)
+                    frame.t_stamp_s + (delivery_s if 0.0 <= delivery_s <= _MAX_DELIVERY_S else 0.0)
                 )
             yield frame
 

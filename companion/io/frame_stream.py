@@ -129,7 +129,7 @@ class StreamFrame:
     @classmethod
     def from_frame(cls, frame: Frame) -> StreamFrame:
         """The wire form of ``frame`` (its exposure time rounded to the nearest ns)."""
-        return cls(frame.camera_id, frame.seq, round(frame.t_exposure_s * 1e9), frame.image)
+        return cls(frame.camera_id, frame.seq, round(frame.t_stamp_s * 1e9), frame.image)
 
     def to_frame(self, clock: Callable[[int], float] = ns_to_s) -> Frame:
         """The ``Frame`` the core takes, with the exposure time converted by ``clock``."""

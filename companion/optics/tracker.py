@@ -722,7 +722,7 @@ class CameraTracker:
         """Track from the previous frame into ``frame`` (exposed under the attitude ``R_body_to_ned``)."""
         image = checked_image(self.camera, frame.image)
         R1 = _check_rotation(R_body_to_ned, "R_body_to_ned")
-        t1 = float(frame.t_exposure_s)
+        t1 = float(frame.t_stamp_s)
         if not math.isfinite(t1):
             raise FrameError(f"camera {self.camera.name}: exposure time is not finite ({t1})")
         k = self._probe_scale

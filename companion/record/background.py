@@ -106,7 +106,7 @@ def snapshot_frame(frame: Frame) -> Frame:
     """
     image = frame.image
     pixels = np.frombuffer(image.tobytes(), dtype=image.dtype).reshape(image.shape)
-    return Frame(frame.camera_id, frame.t_exposure_s, pixels, frame.seq)
+    return Frame(frame.camera_id, frame.t_stamp_s, pixels, frame.seq)
 
 
 def copyable(frame: Frame) -> bool:

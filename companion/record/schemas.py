@@ -161,7 +161,7 @@ class FrameRef:
 
     camera_id: int
     index: int
-    t_exposure_s: float
+    t_stamp_s: float
 
 
 @dataclass(frozen=True)
@@ -424,7 +424,7 @@ CORE_STEP_SCHEMA = _object(
                 "properties": {
                     "camera_id": {"type": "integer"},
                     "index": {"type": "integer", "minimum": 0},
-                    "t_exposure_s": _NUM,
+                    "t_stamp_s": _NUM,
                 },
             },
         },
@@ -538,7 +538,7 @@ def frame_json_parts(frame: Frame) -> tuple[bytes, NDArray[np.uint8], bytes]:
     height, width = image.shape
     head = _dumps(
         {
-            "timestamp": _foxglove_time(t_ns_from_s(frame.t_exposure_s)),
+            "timestamp": _foxglove_time(t_ns_from_s(frame.t_stamp_s)),
             "frame_id": f"camera{frame.camera_id}",
             "width": width,
             "height": height,
@@ -694,7 +694,7 @@ def encode_core_step(record: CoreStepRecord) -> bytes:
             "baro": _refs_obj(record.baro),
             "attitude": _refs_obj(record.attitude),
             "frames": [
-                {"camera_id": f.camera_id, "index": f.index, "t_exposure_s": _num(f.t_exposure_s)}
+                {"camera_id": f.camera_id, "index": f.index, "t_stamp_s": _num(f.t_stamp_s)}
                 for f in record.frames
             ],
             "setpoint": None if record.setpoint is None else _setpoint_obj(record.setpoint),
@@ -733,7 +733,7 @@ def _decode_frame(obj: Any) -> Frame:
     rows = np.frombuffer(data, dtype=np.uint8).reshape(height, step)
     return Frame(
         camera_id=int(obj["camera_id"]),
-        t_exposure_s=t_s_from_ns(_from_foxglove_time(obj["timestamp"])),
+        t_stamp_s=t_s_from_ns(_from_foxglove_time(obj["timestamp"])),
         image=rows[:, :width].copy(),
         seq=int(obj["seq"]),
     )
@@ -863,7 +863,9 @@ def _decode_core_step(obj: Any) -> CoreStepRecord:
         baro=_decode_refs(obj["baro"]),
         attitude=_decode_refs(obj["attitude"]),
         frames=tuple(
-            FrameRef(int(f["camera_id"]), int(f["index"]), float(f["t_exposure_s"])) for f in obj["frames"]
+            # logs written before the field was named for what it holds call it t_exposure_s
+            FrameRef(int(f["camera_id"]), int(f["index"]), float(f.get("t_stamp_s", f.get("t_exposure_s"))))
+            for f in obj["frames"]
         ),
         setpoint=None if sp is None else _decode_setpoint(sp),
         u_ned_n=None if u is None else _floats(u, 3),  # type: ignore[arg-type]

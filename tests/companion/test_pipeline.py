@@ -167,7 +167,7 @@ def test_that_a_frame_of_the_wrong_size_or_type_blinds_its_camera_and_is_counted
     flying = [i for i in inputs if i.frames]
     for k, bad in ((10, np.zeros((119, 160), np.uint8)), (12, np.zeros((120, 160), np.float32)), (14, "x")):
         f = flying[k].frames[0]
-        flying[k].frames[0] = Frame(f.camera_id, f.t_exposure_s, bad, f.seq)  # type: ignore[arg-type]
+        flying[k].frames[0] = Frame(f.camera_id, f.t_stamp_s, bad, f.seq)  # type: ignore[arg-type]
     p = Pipeline(config(), [1.0, 0.0, 0.0])
     outs = [
         o for i, o in zip(inputs, (p.step(i, at_rest=i.t_s < 0.0) for i in inputs), strict=True) if i.frames
@@ -202,7 +202,7 @@ def test_that_a_camera_gone_blind_stops_the_setpoint_instead_of_flying_on_the_ot
         if failure == "dropout":
             del flying[k].frames[1]
         else:
-            flying[k].frames[1] = Frame(1, f.t_exposure_s, np.zeros_like(f.image), f.seq)
+            flying[k].frames[1] = Frame(1, f.t_stamp_s, np.zeros_like(f.image), f.seq)
     p = Pipeline(two_cameras(), [1.0, 0.0, 0.0])
     outs = [
         o for i, o in zip(inputs, (p.step(i, at_rest=i.t_s < 0.0) for i in inputs), strict=True) if i.frames
@@ -227,7 +227,7 @@ def test_that_a_frozen_camera_is_dropped_and_gives_no_flow() -> None:
     stuck = flying[8].frames[0].image
     for k in range(9, 20):  # from frame 9 on the camera repeats frame 8's pixels, stamps moving on
         f = flying[k].frames[0]
-        flying[k].frames[0] = Frame(f.camera_id, f.t_exposure_s, stuck.copy(), f.seq)
+        flying[k].frames[0] = Frame(f.camera_id, f.t_stamp_s, stuck.copy(), f.seq)
     p = Pipeline(config(), [1.0, 0.0, 0.0])
     outs = [p.step(i, at_rest=i.t_s < 0.0) for i in inputs]
     moving = outs[len(inputs) - 20 + 8]

@@ -61,7 +61,7 @@ def test_that_frozen_frames_repeat_the_exact_pixels_with_new_stamps() -> None:
     for k, f in enumerate(later, start=1):
         assert f is not None
         assert np.array_equal(f.image, before.image)
-        assert f.t_exposure_s == pytest.approx(1.0 + 0.04 * k) and f.seq == k
+        assert f.t_stamp_s == pytest.approx(1.0 + 0.04 * k) and f.seq == k
     other = frame(1, 3, 1.2)
     assert faults.frames.apply(other, 1.2) is other  # camera 1 is not frozen
     after = frame(0, 30, 2.2)
@@ -96,7 +96,7 @@ def test_that_a_timestamp_jump_shifts_the_stamps_while_it_lasts() -> None:
         seed=0,
     )
     f = faults.frames.apply(frame(0, 0, 1.5), 1.5)
-    assert f is not None and f.t_exposure_s == pytest.approx(2.0)
+    assert f is not None and f.t_stamp_s == pytest.approx(2.0)
     s = ImuSample(1.5, np.zeros(3), np.zeros(3))
     out = faults.samples.imu(s, 1.5)
     assert out is not None and out.t_s == pytest.approx(1.3)

@@ -161,7 +161,7 @@ def test_that_serve_streams_both_cameras_at_rate_with_their_latency(tmp_path: Pa
                 end = time.monotonic() + 2.0
                 async for frame in client:
                     got.append(
-                        (time.monotonic(), frame.camera_id, frame.seq, frame.image.shape, frame.t_exposure_s)
+                        (time.monotonic(), frame.camera_id, frame.seq, frame.image.shape, frame.t_stamp_s)
                     )
                     if time.monotonic() > end:
                         break

@@ -164,7 +164,7 @@ def test_that_a_camera_dropout_leaves_a_gap_in_the_streamed_frames_and_only_ther
                 try:
                     async for frame in client:
                         got.append(frame)
-                        if frame.t_exposure_s - t_announced > 3.3:  # so sim time is later still
+                        if frame.t_stamp_s - t_announced > 3.3:  # so sim time is later still
                             break
                 except FrameStreamTimeoutError:
                     pass
@@ -174,7 +174,7 @@ def test_that_a_camera_dropout_leaves_a_gap_in_the_streamed_frames_and_only_ther
     report = report_of(report_path)
     t0 = report["t0_wall_s"]
     for cam in (0, 1):
-        stamps = sorted(f.t_exposure_s - t0 for f in frames if f.camera_id == cam)
+        stamps = sorted(f.t_stamp_s - t0 for f in frames if f.camera_id == cam)
         assert not [s for s in stamps if 1.5 <= s <= 2.5], stamps
         assert len([s for s in stamps if 1.0 <= s < 1.5]) >= 5, stamps  # 25 Hz: 12 or 13
         assert len([s for s in stamps if 2.5 < s <= 3.0]) >= 5, stamps

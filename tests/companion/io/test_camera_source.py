@@ -252,11 +252,11 @@ def check_frames(
         assert isinstance(frame.image, np.ndarray)
         assert frame.image.dtype == np.uint8
         assert frame.image.shape == (c.height_px, c.width_px)
-        assert t_open_s - EPS_S <= frame.t_exposure_s <= t_received_s + EPS_S, "stamped on the given clock"
+        assert t_open_s - EPS_S <= frame.t_stamp_s <= t_received_s + EPS_S, "stamped on the given clock"
         prev = last.get(frame.camera_id)
         if prev is not None:
             assert frame.seq > prev.seq
-            assert frame.t_exposure_s >= prev.t_exposure_s
+            assert frame.t_stamp_s >= prev.t_stamp_s
         last[frame.camera_id] = frame
 
 
@@ -311,7 +311,7 @@ def test_that_replay_keeps_the_recorded_frames_and_spacing_on_the_given_clock(tm
     assert [(f.camera_id, f.seq) for f in got] == [(f.camera_id, f.seq) for f in written]
     for frame, recorded in zip(got, written, strict=True):
         np.testing.assert_array_equal(frame.image, recorded.image)
-        assert frame.t_exposure_s == pytest.approx(500.0 + recorded.t_exposure_s - 1000.0, abs=1e-9)
+        assert frame.t_stamp_s == pytest.approx(500.0 + recorded.t_stamp_s - 1000.0, abs=1e-9)
 
 
 def test_that_realtime_replay_delivers_each_frame_at_its_recorded_arrival(tmp_path: Path) -> None:
@@ -325,7 +325,7 @@ def test_that_realtime_replay_delivers_each_frame_at_its_recorded_arrival(tmp_pa
     got = run(scenario())
     assert len(got) == 6
     for frame, t_received_s in got:
-        assert t_received_s >= frame.t_exposure_s + LATENCY_S - EPS_S
+        assert t_received_s >= frame.t_stamp_s + LATENCY_S - EPS_S
     assert got[-1][1] - t0 >= 5 * FRAME_PERIOD_S + LATENCY_S - EPS_S
     assert got[-1][1] - t0 < 2.0
 
@@ -455,7 +455,7 @@ def test_that_a_restarted_sender_keeps_seq_increasing_and_a_stale_frame_is_dropp
 
     got = run(scenario())
     assert [f.seq for f in got] == [5, 6, 7, 8]
-    assert [round((f.t_exposure_s * 1e9 - t0_ns) / 1e6) for f in got] == [0, 10, 20, 30]
+    assert [round((f.t_stamp_s * 1e9 - t0_ns) / 1e6) for f in got] == [0, 10, 20, 30]
 
 
 # ------------------------------------------------------------------------------------------ V4L2

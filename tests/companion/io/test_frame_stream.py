@@ -145,11 +145,11 @@ def test_that_frames_round_trip_through_any_split_of_the_stream(
 
 def test_that_frames_convert_to_and_from_the_cores_frame() -> None:
     img = pattern(0, 8, 4)
-    wire = StreamFrame.from_frame(Frame(camera_id=2, t_exposure_s=12.345678901, image=img, seq=9))
+    wire = StreamFrame.from_frame(Frame(camera_id=2, t_stamp_s=12.345678901, image=img, seq=9))
     assert wire.t_exposure_ns == 12_345_678_901
     core = wire.to_frame(clock=lambda t_ns: t_ns / 1e9 - 10.0)
     assert (core.camera_id, core.seq) == (2, 9)
-    assert core.t_exposure_s == pytest.approx(2.345678901, abs=1e-12)
+    assert core.t_stamp_s == pytest.approx(2.345678901, abs=1e-12)
     assert core.image is img
 
 
@@ -378,7 +378,7 @@ def test_that_frames_reach_a_separate_process_in_order_with_their_timestamps() -
             async with FrameStreamClient("127.0.0.1", port, max_silence_s=10.0) as client:
                 async for frame in client:
                     # CLOCK_MONOTONIC is shared by the two processes, so this is the true latency.
-                    latencies_s.append(time.monotonic() - frame.t_exposure_s)
+                    latencies_s.append(time.monotonic() - frame.t_stamp_s)
                     frames.append(frame)
                     if len(frames) == n:
                         break
@@ -396,7 +396,7 @@ def test_that_frames_reach_a_separate_process_in_order_with_their_timestamps() -
     for f in frames:
         assert f.camera_id == 3
         np.testing.assert_array_equal(f.image, pattern(f.seq))
-    stamps = np.array([f.t_exposure_s for f in frames])
+    stamps = np.array([f.t_stamp_s for f in frames])
     period_s = float(np.diff(stamps).mean())
     lat_ms = sorted(1e3 * x for x in latencies_s)
     print(
@@ -430,7 +430,7 @@ def test_that_a_slow_client_does_not_stall_the_server() -> None:
                 async def consume() -> None:
                     async with client:
                         async for frame in client:
-                            latencies_s.append(time.monotonic() - frame.t_exposure_s)
+                            latencies_s.append(time.monotonic() - frame.t_stamp_s)
                             frames.append(frame)
                             if len(frames) == n:
                                 return

@@ -407,7 +407,7 @@ def test_that_a_frame_of_the_wrong_size_or_type_is_refused_with_a_clear_error(im
     ):
         tracker.step(Frame(0, 0.04, image), np.eye(3))  # type: ignore[arg-type]
     # the bad frame did not replace the good one: the next good frame pairs with it
-    out = tracker.step(dataclasses.replace(good, t_exposure_s=0.08), np.eye(3))
+    out = tracker.step(dataclasses.replace(good, t_stamp_s=0.08), np.eye(3))
     assert out.t0_s == 0.0 and out.apertures[0].status is not TrackStatus.NO_PREVIOUS_FRAME
 
 

@@ -110,6 +110,16 @@ def test_that_the_core_records_round_trip_bit_for_bit_beside_the_old_channels(tm
     assert math.copysign(1.0, flying.telemetry.beta_ned[1]) == -1.0  # type: ignore[index]  # −0.0 kept
 
 
+def test_that_a_step_logged_before_the_stamp_was_renamed_reads_the_same() -> None:
+    step = core_step(T, flying=True)
+    data = schemas.encode_core_step(step)
+    old = data.replace(b'"t_stamp_s"', b'"t_exposure_s"')
+    assert old != data
+    got = schemas.decode("companion.CoreStep", old)
+    assert isinstance(got, CoreStepRecord) and got.frames == step.frames
+    assert schemas.encode_core_step(got) == data
+
+
 @given(st.floats(allow_nan=False), st.floats(width=64))
 def test_that_any_step_time_and_distance_read_back_exactly(t_s: float, d_m: float) -> None:
     step = core_step(t_s, flying=True)
