@@ -26,7 +26,7 @@ import enum
 import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -53,12 +53,34 @@ from companion.optics.tracker import (
 )
 
 LAW_REFUSED = "law refused"  # the reason's start when a non-finite estimate reached the law
-FROZEN_FRAME = "frozen_frame"  # an aperture's status when its camera repeated its last image exactly
-BLANK_FRAME = "blank_frame"  # ... when its camera's image is blank (black, saturated, no contrast at all)
-BAD_FRAME = "bad_frame"  # ... when its camera's image is not one the camera takes (size, type)
 # a frame whose grey levels (every 8th pixel each way) vary less than this is blank: a sensor's
 # noise alone is ~1-2 levels, a lit scene, even a hazy sky, varies by more
 BLANK_STD_GREY = 2.0
+
+
+class ApertureStatus(enum.Enum):
+    """What an aperture's latest frame gave: a flow to fly on, or why not."""
+
+    OK = "ok"
+    PARTIAL = "partial"  # flown on with the others, its cap seen in part (multi-aperture laws only)
+    # the tracker's verdicts (``TrackStatus``)
+    NO_PREVIOUS_FRAME = "no_previous_frame"
+    OUT_OF_VIEW = "out_of_view"
+    LOW_TEXTURE = "low_texture"
+    LOST = "lost"
+    INCONSISTENT = "inconsistent"
+    # the average flow's
+    TOO_FEW_POINTS = "too_few_points"  # the fit had too few points to solve
+    PARTIAL_VIEW = "partial_view"  # too few inliers over the cap's directions: not flown
+    # the camera's frame, refused before tracking (the camera is blind)
+    FROZEN_FRAME = "frozen_frame"  # it repeated its last image exactly
+    BLANK_FRAME = "blank_frame"  # no contrast at all (black, saturated, a lens cap)
+    BAD_FRAME = "bad_frame"  # not an image the camera takes (size, type)
+
+    @classmethod
+    def of_tracks(cls, status: TrackStatus) -> ApertureStatus:
+        """The tracker's verdict as an aperture's status."""
+        return cls(status.value)
 
 
 class GuardState(enum.Enum):
@@ -110,7 +132,7 @@ class PipelineConfig:
 class ApertureTelemetry:
     """One aperture's latest measurement."""
 
-    status: str
+    status: ApertureStatus
     t_s: float  # the flow's instant (midpoint of the exposures), nan if none
     w_ned_1_s: tuple[float, float, float]
     points: int
@@ -130,6 +152,7 @@ class Telemetry:
     q_body_to_ned: tuple[float, float, float, float]
     v_ned_m_s: tuple[float, float, float]
     down_m: float
+    law_refused: bool = False  # a non-finite estimate reached the law, which refused it
 
 
 @dataclass(frozen=True)
@@ -174,7 +197,7 @@ class Pipeline:
         self.ekf: Ekf | None = None
         self._cameras: dict[int, deque[_CameraMemory]] = {}
         self._flows: list[tuple[float, AverageFlow] | None] = [None] * len(config.apertures)
-        self._status: list[str] = [TrackStatus.NO_PREVIOUS_FRAME.value] * len(config.apertures)
+        self._status: list[ApertureStatus] = [ApertureStatus.NO_PREVIOUS_FRAME] * len(config.apertures)
         self._partial: list[bool] = [False] * len(config.apertures)
         self._by_camera: dict[int, list[int]] = {}
         for i, a in enumerate(config.apertures):
@@ -232,7 +255,7 @@ class Pipeline:
         try:
             image = checked_image(camera, frame.image)
         except FrameError:  # a source's bug or a corrupt stream: not the camera's size or type
-            unusable: str | None = BAD_FRAME
+            unusable: ApertureStatus | None = ApertureStatus.BAD_FRAME
         else:
             unusable = self._unusable_reason(image, memory)
         if unusable is not None:  # dropped: its apertures see nothing, the camera is blind
@@ -271,18 +294,20 @@ class Pipeline:
         dR = history.rotation_between(prev.t_stamp_s, t_exp)
         return [(i, tr, dR, R1) for i, tr in zip(indices, tracks, strict=True)]
 
-    def _unusable_reason(self, image: NDArray[np.uint8], memory: deque[_CameraMemory]) -> str | None:
+    def _unusable_reason(
+        self, image: NDArray[np.uint8], memory: deque[_CameraMemory]
+    ) -> ApertureStatus | None:
         """Why a camera's new image (of its size and type) cannot be tracked (counted), or None."""
         if image_is_blank(image):
             # tracked into, a blank image gives garbage flow wherever the previous frame had texture
             self.blank_frames += 1
-            return BLANK_FRAME
+            return ApertureStatus.BLANK_FRAME
         if memory and images_identical(memory[-1].image, image):
             # a real sensor's noise never repeats every pixel of a textured image: a stuck driver
             # or buffer resends the last image with a new stamp, which would read as no motion
             # (zero flow: the law would descend)
             self.frozen_frames += 1
-            return FROZEN_FRAME
+            return ApertureStatus.FROZEN_FRAME
         return None
 
     def _measure(self, tracked: Sequence[_Tracked]) -> None:
@@ -291,7 +316,7 @@ class Pipeline:
         points: list[FlowPoints] = []
         for i, tr, dR, R1 in tracked:
             if not tr.usable:
-                self._status[i] = tr.status.value
+                self._status[i] = ApertureStatus.of_tracks(tr.status)
                 continue
             try:
                 points.append(
@@ -308,7 +333,7 @@ class Pipeline:
                     )
                 )
             except EstimationError:
-                self._status[i] = "too_few_points"
+                self._status[i] = ApertureStatus.TOO_FEW_POINTS
                 continue
             measured.append((i, tr))
         for (i, tr), flow in zip(measured, average_flows(points), strict=True):
@@ -320,11 +345,11 @@ class Pipeline:
             # (``step`` never flies on partial views alone). With one aperture, dropping it triggers
             # the guard, which is safer than a flow underestimated over an untextured surface.
             if partial and not (self._multi_aperture and flow.inliers + tr.empty_weights_sr.size >= needed):
-                self._status[i] = "partial_view"
+                self._status[i] = ApertureStatus.PARTIAL_VIEW
                 continue
             self._flows[i] = (0.5 * (tr.t0_s + tr.t1_s), flow)
             self._partial[i] = partial
-            self._status[i] = "partial" if partial else "ok"
+            self._status[i] = ApertureStatus.PARTIAL if partial else ApertureStatus.OK
 
     # -------------------------------------------------------------------------------- the core
     def step(self, inputs: PipelineInputs, at_rest: bool = False) -> PipelineOutput:
@@ -366,9 +391,8 @@ class Pipeline:
         try:
             follower, out = self.follower.step(t, w, axes, state.v_ned_m_s, self.config.yaw_rad)
         except ValueError as exc:  # a non-finite estimate reached the law: fly nothing on it
-            return PipelineOutput(
-                None, self._telemetry(t, GuardState.NO_FLOW, f"{LAW_REFUSED}: {exc}", None, state)
-            )
+            tel = self._telemetry(t, GuardState.NO_FLOW, f"{LAW_REFUSED}: {exc}", None, state)
+            return PipelineOutput(None, replace(tel, law_refused=True))
         self.follower = follower
         used = {i for i, _ in fresh}
         missing = [str(i) for i in range(len(self._flows)) if i not in used]
@@ -457,7 +481,7 @@ def images_identical(a: NDArray[np.uint8], b: NDArray[np.uint8]) -> bool:
 
 def estimate_is_finite(tel: Telemetry, has_ekf: bool) -> bool:
     """Whether a step's estimate may be flown on: the law took it, the EKF's attitude and velocity finite."""
-    if tel.reason.startswith(LAW_REFUSED):
+    if tel.law_refused:
         return False
     return not has_ekf or all(math.isfinite(x) for x in (*tel.q_body_to_ned, *tel.v_ned_m_s))
 

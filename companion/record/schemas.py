@@ -442,6 +442,7 @@ CORE_STEP_SCHEMA = _object(
                 "q_body_to_ned": _QUAT,
                 "v_ned_m_s": _VEC3,
                 "down_m": _NUM,
+                "law_refused": {"type": "boolean"},
             },
         },
     },
@@ -668,7 +669,7 @@ def _telemetry_obj(tel: Telemetry) -> dict[str, Any]:
         "reason": tel.reason,
         "apertures": [
             {
-                "status": a.status,
+                "status": a.status.value,
                 "t_s": _num(a.t_s),
                 "w_ned_1_s": _vec(a.w_ned_1_s),
                 "points": int(a.points),
@@ -681,6 +682,7 @@ def _telemetry_obj(tel: Telemetry) -> dict[str, Any]:
         "q_body_to_ned": _vec(tel.q_body_to_ned),
         "v_ned_m_s": _vec(tel.v_ned_m_s),
         "down_m": _num(tel.down_m),
+        "law_refused": tel.law_refused,
     }
 
 
@@ -829,7 +831,7 @@ def _decode_refs(obj: Any) -> SampleRefs:
 
 def _decode_telemetry_exact(obj: Any) -> Telemetry:
     # imported here: the core's imports (OpenCV, filterpy) are heavy, and only this record needs them
-    from companion.pipeline import ApertureTelemetry, GuardState, Telemetry
+    from companion.pipeline import ApertureStatus, ApertureTelemetry, GuardState, Telemetry
 
     beta = obj["beta_ned"]
     return Telemetry(
@@ -838,7 +840,7 @@ def _decode_telemetry_exact(obj: Any) -> Telemetry:
         reason=str(obj["reason"]),
         apertures=tuple(
             ApertureTelemetry(
-                status=str(a["status"]),
+                status=ApertureStatus(a["status"]),
                 t_s=float(a["t_s"]),
                 w_ned_1_s=_floats(a["w_ned_1_s"], 3),  # type: ignore[arg-type]
                 points=int(a["points"]),
@@ -851,6 +853,7 @@ def _decode_telemetry_exact(obj: Any) -> Telemetry:
         q_body_to_ned=_floats(obj["q_body_to_ned"], 4),  # type: ignore[arg-type]
         v_ned_m_s=_floats(obj["v_ned_m_s"], 3),  # type: ignore[arg-type]
         down_m=float(obj["down_m"]),
+        law_refused=bool(obj.get("law_refused", False)),  # absent from logs written before it
     )
 
 

@@ -25,7 +25,7 @@ from companion.daemon import Daemon, Disengagement, EngageRequest, GuardCause, b
 from companion.geometry import E3, GRAVITY_M_S2, euler_to_quat, quat_to_rotation, rotation_to_euler
 from companion.io.autopilot import AutopilotError, AutopilotState, HoldMode
 from companion.measurements import Frame, ImuSample
-from companion.pipeline import BLANK_FRAME, PipelineInputs
+from companion.pipeline import ApertureStatus, PipelineInputs
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 CONFIG = CONFIGS / "sitl-ardupilot.yaml"
@@ -428,4 +428,4 @@ def test_that_no_texture_in_the_real_core_gives_no_setpoint_and_the_no_flow_reac
     assert d.guard.cause is GuardCause.NO_FLOW and same(adapter.sent[-1], d.hold)
     assert any("no_flow" in t for t in link.texts)
     inputs = PipelineInputs(clock.t, [Frame(0, clock.t, blank, 99)])
-    assert d.pipeline.step(inputs).telemetry.apertures[0].status == BLANK_FRAME
+    assert d.pipeline.step(inputs).telemetry.apertures[0].status is ApertureStatus.BLANK_FRAME

@@ -20,10 +20,8 @@ from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel as CompanionCamera
 from companion.pipeline import (
-    BAD_FRAME,
-    BLANK_FRAME,
-    FROZEN_FRAME,
     ApertureConfig,
+    ApertureStatus,
     GuardState,
     Pipeline,
     PipelineConfig,
@@ -121,7 +119,7 @@ def test_that_rendered_frames_give_the_flow_and_a_setpoint() -> None:
 def test_that_black_frames_give_no_flow_and_no_setpoint() -> None:
     last = run(flight_inputs(8, black=True))[-1]
     assert last.setpoint is None and last.telemetry.guard is GuardState.NO_FLOW
-    assert last.telemetry.apertures[0].status == BLANK_FRAME
+    assert last.telemetry.apertures[0].status is ApertureStatus.BLANK_FRAME
 
 
 def test_that_a_blank_image_is_one_without_contrast_even_with_a_sensors_noise() -> None:
@@ -174,7 +172,7 @@ def test_that_a_frame_of_the_wrong_size_or_type_blinds_its_camera_and_is_counted
     ]
     for k in (10, 12, 14):
         assert outs[k].setpoint is None and outs[k].telemetry.guard is GuardState.NO_FLOW, k
-        assert outs[k].telemetry.apertures[0].status == BAD_FRAME
+        assert outs[k].telemetry.apertures[0].status is ApertureStatus.BAD_FRAME
         assert "camera down blind" in outs[k].telemetry.reason
         assert outs[k + 1].setpoint is not None and outs[k + 1].telemetry.guard is GuardState.OK, k
     assert p.frames_rejected == 3
@@ -235,7 +233,7 @@ def test_that_a_frozen_camera_is_dropped_and_gives_no_flow() -> None:
     assert p.frozen_frames == 11 and p.frames_rejected == 11
     last = outs[-1]
     assert last.setpoint is None and last.telemetry.guard is GuardState.NO_FLOW
-    assert last.telemetry.apertures[0].status == FROZEN_FRAME
+    assert last.telemetry.apertures[0].status is ApertureStatus.FROZEN_FRAME
 
 
 def test_that_a_frame_from_an_unknown_camera_is_dropped_and_counted() -> None:
@@ -279,7 +277,7 @@ def test_that_a_cap_seen_in_part_adds_to_a_whole_one_in_a_multi_aperture_law() -
     whole, part = last.telemetry.apertures
     assert last.setpoint is not None and last.telemetry.guard is GuardState.DEGRADED
     assert "seen in part: 1" in last.telemetry.reason
-    assert whole.status == "ok" and part.status == "partial"
+    assert whole.status is ApertureStatus.OK and part.status is ApertureStatus.PARTIAL
     assert part.inliers < 0.5 * 210 <= whole.inliers
     # the empty part counts as nothing seen: the flow is a part of the whole cap's, in its direction
     w_whole, w_part = np.array(whole.w_ned_1_s), np.array(part.w_ned_1_s)
@@ -295,4 +293,4 @@ def test_that_partial_views_alone_are_never_flown() -> None:
 def test_that_one_aperture_seen_in_part_is_dropped() -> None:
     last = run(flight_inputs(12, black_columns=(90,)))[-1]
     assert last.setpoint is None and last.telemetry.guard is GuardState.NO_FLOW
-    assert last.telemetry.apertures[0].status == "partial_view"
+    assert last.telemetry.apertures[0].status is ApertureStatus.PARTIAL_VIEW

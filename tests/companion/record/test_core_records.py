@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from companion.control.setpoint import AttitudeSetpoint, ThrustCurve, ThrustModel
 from companion.measurements import ImuSample
-from companion.pipeline import ApertureTelemetry, GuardState, Telemetry
+from companion.pipeline import ApertureStatus, ApertureTelemetry, GuardState, Telemetry
 from companion.record import (
     AttitudeRecord,
     CoreBuildReason,
@@ -37,8 +37,8 @@ def telemetry(t_s: float, *, flying: bool) -> Telemetry:
         guard=GuardState.DEGRADED if flying else GuardState.INITIALISING,
         reason="apertures without a fresh flow: 1" if flying else "estimator starting",
         apertures=(
-            ApertureTelemetry("ok", t_s - 0.08, (0.1 + 0.2, -1e-17, 0.2001), 210, 187),
-            ApertureTelemetry("no_previous_frame", NAN, (NAN, NAN, NAN), 0, 0),
+            ApertureTelemetry(ApertureStatus.OK, t_s - 0.08, (0.1 + 0.2, -1e-17, 0.2001), 210, 187),
+            ApertureTelemetry(ApertureStatus.NO_PREVIOUS_FRAME, NAN, (NAN, NAN, NAN), 0, 0),
         ),
         beta_ned=(0.05, -0.0, 0.998_749_217_771_908_9) if flying else None,
         pseudo_distance_m=1.499_999_999_999_999_8 if flying else NAN,
