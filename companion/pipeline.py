@@ -16,8 +16,7 @@ A camera whose latest frame is not usable (not of its size or type, blank, froze
 the estimator's history), or that sends none usable for ``max_flow_age_s``, is *blind*, and then
 there is no setpoint either: a multi-aperture law flown on the other cameras' apertures takes the
 blind ones' terrain as far away, and older flows flown with the velocity of now no longer match it
-(the fault matrix's corner, the cameras black in a climb: the down aperture's flow of 0.16 s before
-read 3.3 m at 1.3 m).
+while the vehicle accelerates (the fault matrix's corner rows with black frames in a climb).
 """
 
 from __future__ import annotations

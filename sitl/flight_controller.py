@@ -237,18 +237,13 @@ class FlightControllerParams:
         integrator folded into ``climb_i_1_s2``), ``PILOT_ACCEL_Z`` 2.5 m/s² (GUIDED's climb-rate
         shaping), ``WPNAV_SPEED_UP/DN`` 2.5/1.5 m/s, ``LAND_SPEED`` 0.5 m/s.
 
-        Fitted to the SITL measurements (issue 3), with the default ``VehicleParams`` torque
-        scale: the yaw shaping acceleration is 125 °/s² (``ATC_ACCEL_Y_MAX`` defaults to
-        270 °/s², which here gives a yaw rise of 0.30 s instead of the measured 0.41 s), and the
-        demand delay is 2.5 ms (one loop), which with the motors' 5 ms gives the measured thrust
-        delay (7.5 ms). (The PX4 flavour was not fitted to any measurement.)
-
-        Measured → this emulation (0.05° "visible", see the tests): roll or pitch 10°: first
-        change 21–26 → 24.8 ms, rise 0.30 → 0.29 s, overshoot < 1.1 → 0.0 %, 2 % settling 0.52 →
-        0.52 s; yaw 30°: 105–110 → 113 ms, 0.41 → 0.39 s, 12 → 12.0 %, 1.45 → 1.41 s; thrust:
-        delay 7–10 → 7.6 ms, τ 5 → 4.8 ms, 26.5 → 26.1–26.2 m/s² per unit throttle (secant of
-        ±0.05 at 30 ms), vertical damping 0.36 → 0.36 1/s; 10° pitch at constant altitude 4.45 →
-        4.43 m/s.
+        Fitted to step responses recorded on ArduCopter SITL, with the default ``VehicleParams``
+        torque scale. Two values differ from ArduCopter's parameters because the emulation's
+        simpler plant needs them to give the recorded responses: the yaw shaping acceleration
+        (``ATC_ACCEL_Y_MAX``'s default makes the yaw rise too fast here) and a demand delay of one
+        loop, which with the motors' lag gives the recorded thrust delay. The recorded figures and
+        the emulation's are asserted in ``tests/sitl/test_flight_controller.py`` (``..._matches_the_
+        measured_sitl``). The PX4 flavour was not fitted to any recording.
         """
         return FlightControllerParams()
 
@@ -262,10 +257,9 @@ class FlightControllerParams:
         attitude setpoints, no angle boost (offboard thrust is used as given), ``MPC_THR_HOVER`` 0.5
         with a linear thrust curve (``THR_MDL_FAC`` 0) whose true hover is 0.5, vertical velocity
         loop ``MPC_Z_VEL_P_ACC`` 4 / ``I`` 2, ``MPC_Z_VEL_MAX_UP/DN`` 3/1.5 m/s, ``MPC_LAND_SPEED``
-        0.7 m/s. Figures of this emulation on the default vehicle (measured as for ArduPilot,
-        ``tests/sitl/test_flight_controller.py::test_that_px4_step_figures_are_documented``):
-        roll or pitch 10°: first change 15.0 ms, rise 0.26 s, overshoot 0 %, 2 % settling 0.49 s;
-        yaw 30°: 22.5 ms, 0.53 s, 0 %, 0.93 s. Not compared with a real PX4 SITL here.
+        0.7 m/s. The emulation's step figures on the default vehicle are pinned by
+        ``tests/sitl/test_flight_controller.py::test_that_px4_step_figures_are_documented``; they
+        have not been compared with a real PX4 SITL.
         """
         rp = RatePid(p=0.15, i=0.2, d=0.003, imax=0.3, d_filter_hz=30.0, d_on_measurement=True)
         return FlightControllerParams(

@@ -140,12 +140,11 @@ class TrackerConfig:
         """``(window px, pyramid levels above the image, margin px)`` for ``camera``, defaults filled in.
 
         Window: the odd number nearest √f (f the focal length in pixels; 11 px at 160×120 and 15 px
-        at 320×240 with 70° of field of view), a compromise measured on rendered frames between the
-        pixels a window averages over and how much it deforms between frames (in-window rotation);
-        from 17 px up, rounded down to 8k + 1 (17 px at 640×480): OpenCV's LK reads a window's rows
-        8 pixels at a time, so 17 px costs 0.6× what 21 px does, and was as accurate on rendered
-        frames (640×480, 120 pairs: ŵ error at most 0.66 % against 0.76 %; four periods apart,
-        0.73 % against 1.45 %).
+        at 320×240 with 70° of field of view), a compromise between the pixels a window averages
+        over and how much it deforms between frames (in-window rotation); from 17 px up, rounded
+        down to 8k + 1 (17 px at 640×480), because OpenCV's LK reads a window's rows 8 pixels at a
+        time: a window of 8k + 1 costs least for its size, and on rendered frames lost no accuracy
+        (BENCHMARKS.md, the tracker's window).
         Pyramid: the fewest levels whose LK basin (a quarter window, doubling per level) spans
         ``max_flow_rad`` of image motion. Margin: half the window plus one pixel.
         """
@@ -283,9 +282,10 @@ def checked_image(camera: CameraModel, image: object) -> NDArray[np.uint8]:
 
 def coarse_image(image: NDArray[np.uint8], scale: int) -> NDArray[np.uint8]:
     """The image ``scale`` (a power of 2) times smaller: each pixel the mean of a ``scale``×``scale``
-    block, to a grey level (halved in turn with ``cv2.INTER_AREA``, 6× faster than ``cv2.pyrDown``'s
-    Gaussian; its own path for other factors costs 5× more; the last rows and columns replicated to
-    fill a block). Its pixel ``j`` is centred at full-resolution ``scale j + (scale − 1) / 2``.
+    block, to a grey level (halved in turn with ``cv2.INTER_AREA``, whose 2× path is OpenCV's
+    fastest, cheaper than ``cv2.pyrDown``'s Gaussian and than its own path for other factors; the
+    last rows and columns replicated to fill a block). Its pixel ``j`` is centred at full-resolution
+    ``scale j + (scale − 1) / 2``.
     """
     if scale < 1 or scale & (scale - 1):
         raise ValueError(f"a coarse image's scale must be a power of 2, got {scale}")

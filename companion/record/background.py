@@ -1,13 +1,13 @@
 """The recorder's writer thread: the log's file work off the caller's thread, behind a bounded queue.
 
-What stalls an inline recorder is zstd compressing a closed chunk (tens of ms at 640×480) and the
-write that follows; python-zstandard, zlib's crc32 and the file's write release the GIL, so in a
-thread of its own that work overlaps the caller's on another core. What holds the GIL — the base64
-of a frame's pixels (0.4–0.7 ms at 640×480) and mcap's record building — runs in slices of about
-0.1 ms with a short sleep between them (``_Pacer``): a thread that only computes keeps the GIL for
-up to ``sys.getswitchinterval()`` (5 ms) once the caller's thread let go of it, the sleep hands it
-back. The caller encodes the small records itself (tens of µs; a record's content is fixed at the
-call) and hands a frame over as a private copy of its pixels (one memcpy, ~30 µs at 640×480).
+What stalls an inline recorder is zstd compressing a closed chunk and the write that follows, many
+setpoint periods at 640×480; python-zstandard, zlib's crc32 and the file's write release the GIL, so
+in a thread of its own that work overlaps the caller's on another core. What holds the GIL — the
+base64 of a frame's pixels and mcap's record building — runs in slices of about 0.1 ms with a short
+sleep between them (``_Pacer``): a thread that only computes keeps the GIL for up to
+``sys.getswitchinterval()`` once the caller's thread let go of it, and the sleep hands it back. The
+caller encodes the small records itself (a record's content is fixed at the call) and hands a frame
+over as a private copy of its pixels (one memcpy). The costs are in BENCHMARKS.md.
 
 The thread owns the sink from the moment it starts: every record, flush and close goes through one
 FIFO in call order, so the sink sees exactly the sequence of operations an inline recorder would,

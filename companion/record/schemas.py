@@ -531,7 +531,7 @@ def frame_json_parts(frame: Frame) -> tuple[bytes, NDArray[np.uint8], bytes]:
     """``encode_frame``'s JSON as the bytes before the image's base64, the image, and the bytes after.
 
     The same bytes as json.dumps of the whole, with the base64 spliced in: json would scan and copy
-    an image's 400 kB of base64 twice more (0.75 ms a 640×480 frame, on the daemon's hot loop).
+    an image's base64 twice more, on the daemon's hot loop.
     """
     image = np.ascontiguousarray(frame.image, dtype=np.uint8)
     if image.ndim != 2:
