@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from companion.control.law import LawConfig, LawOutput, forward_corrections, next_reference
+from companion.control.law import LawConfig, LawOutput, forward_corrections, step_inputs
 from companion.control.multi_aperture import ReferenceVelocity, combine_apertures, parallel_thrust_floats
 from companion.control.setpoint import ThrustModel, thrust_vector_to_setpoint
 from companion.geometry import GRAVITY_M_S2, Vec3, float3, norm3f, reject3f
@@ -73,17 +73,11 @@ class LinearBaseline:
     ) -> tuple[LinearBaseline, LawOutput]:
         """One update from the first aperture only (earlier work used one camera looking down)."""
         combined = combine_apertures(w_hat_ned[:1], axes_ned[:1])
-        dt = 0.0 if self.t_last_s is None else t_s - self.t_last_s
-        reference = next_reference(
-            self.reference, self.forward_ned, combined.beta_ned, dt, self.config.v_star_m_s, v_star_m_s
-        )
         cfg = self.config
-        m = self.thrust_model.mass_kg
-        v = float3(v_ned_m_s)
-        beta = float3(combined.beta_ned)
-        w_par_norm = norm3f(combined.w_par_ned_1_s.tolist())
-        rho = height_estimate_m(w_par_norm, norm3f(reject3f(v, beta)), cfg.d_star_m)
-        v_ref, omega_v = reference.v_ref_ned_m_s.tolist(), reference.omega_v_ned_rad_s.tolist()
+        s = step_inputs(self, t_s, combined, v_ned_m_s, v_star_m_s)
+        dt, reference, m, v, beta = s.dt_s, s.reference, s.mass_kg, s.v_ned_m_s, s.beta_ned
+        v_ref, omega_v = s.v_ref_ned_m_s, s.omega_v_ned_rad_s
+        rho = height_estimate_m(s.w_par_norm_1_s, norm3f(reject3f(v, beta)), cfg.d_star_m)
         ux, uy, uz = parallel_thrust_floats(v, v_ref, omega_v, beta, cfg.k_v, m)
         u_perp = linear_normal_thrust(rho, combined.w_perp_1_s, beta, cfg, m)
         u = (ux + u_perp * beta[0], uy + u_perp * beta[1], uz + u_perp * beta[2])

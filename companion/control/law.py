@@ -21,6 +21,7 @@ import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -161,6 +162,58 @@ class LawOutput:
 
 
 @dataclass(frozen=True)
+class StepInputs:
+    """What one law update starts from, the same for the terrain law and the linear baseline."""
+
+    combined: CombinedFlow
+    dt_s: float
+    reference: ReferenceVelocity
+    mass_kg: float
+    v_ned_m_s: Float3
+    beta_ned: Float3
+    w_par_norm_1_s: float
+    v_ref_ned_m_s: Float3
+    omega_v_ned_rad_s: Float3
+
+
+class LawState(Protocol):
+    """What a law's state holds between updates (``TerrainFollower``, the linear baseline)."""
+
+    @property
+    def config(self) -> LawConfig: ...
+    @property
+    def thrust_model(self) -> ThrustModel: ...
+    @property
+    def forward_ned(self) -> Vec3: ...
+    @property
+    def reference(self) -> ReferenceVelocity | None: ...
+    @property
+    def t_last_s(self) -> float | None: ...
+
+
+def step_inputs(
+    law: LawState, t_s: float, combined: CombinedFlow, v_ned_m_s: ArrayLike, v_star_m_s: float | None
+) -> StepInputs:
+    """The step's time since the last, its reference velocity (advanced by ``dt``) and the flows'
+    and velocity's parts that both laws take."""
+    dt = 0.0 if law.t_last_s is None else t_s - law.t_last_s
+    reference = next_reference(
+        law.reference, law.forward_ned, combined.beta_ned, dt, law.config.v_star_m_s, v_star_m_s
+    )
+    return StepInputs(
+        combined=combined,
+        dt_s=dt,
+        reference=reference,
+        mass_kg=law.thrust_model.mass_kg,
+        v_ned_m_s=float3(v_ned_m_s),
+        beta_ned=float3(combined.beta_ned),
+        w_par_norm_1_s=norm3f(combined.w_par_ned_1_s.tolist()),
+        v_ref_ned_m_s=float3(reference.v_ref_ned_m_s),
+        omega_v_ned_rad_s=float3(reference.omega_v_ned_rad_s),
+    )
+
+
+@dataclass(frozen=True)
 class TerrainFollower:
     """The law's state: the reference velocity, the eq 28 filter, and the last update time."""
 
@@ -194,16 +247,10 @@ class TerrainFollower:
         combined = combine_apertures(w_hat_ned, axes_ned)
         if self.config.kind is not LawKind.MULTI_APERTURE and len(w_hat_ned) != 1:
             raise ValueError(f"law {self.config.kind.value} takes one aperture, got {len(w_hat_ned)}")
-        dt = 0.0 if self.t_last_s is None else t_s - self.t_last_s
-        reference = next_reference(
-            self.reference, self.forward_ned, combined.beta_ned, dt, self.config.v_star_m_s, v_star_m_s
-        )
         cfg = self.config
-        m = self.thrust_model.mass_kg
-        v = float3(v_ned_m_s)
-        beta = float3(combined.beta_ned)
-        w_par_norm = norm3f(combined.w_par_ned_1_s.tolist())
-        v_ref, omega_v = reference.v_ref_ned_m_s.tolist(), reference.omega_v_ned_rad_s.tolist()
+        s = step_inputs(self, t_s, combined, v_ned_m_s, v_star_m_s)
+        dt, reference, m, v, beta = s.dt_s, s.reference, s.mass_kg, s.v_ned_m_s, s.beta_ned
+        w_par_norm, v_ref, omega_v = s.w_par_norm_1_s, s.v_ref_ned_m_s, s.omega_v_ned_rad_s
         u = thrust_vector_floats(
             beta, combined.w_perp_1_s, w_par_norm, v, v_ref, omega_v, cfg.gains, cfg.k_v, m
         )
