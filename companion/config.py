@@ -17,10 +17,14 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from companion.control.law import LawConfig, LawKind
+from companion.control.law import LawKind
 from companion.control.setpoint import ThrustCurve, ThrustModel
 from companion.errors import ConfigError
 from companion.io.signing import AllowedSender, allowed_senders
+from companion.optics.camera import Mount
+
+# an aperture's direction at the heading of engagement, or a fixed NED vector
+Direction = Literal["down", "forward", "up", "left", "right"] | tuple[float, float, float]
 
 
 class _Strict(BaseModel):
@@ -53,7 +57,7 @@ class CameraConfig(_Strict):
     cx_px: float | None = None
     cy_px: float | None = None
     distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
-    mount: Literal["down", "forward", "right", "left", "forward_down"] = "down"
+    mount: Mount = "down"
     latency_s: float = Field(default=0.0, ge=0.0, le=1.0)  # stamp minus exposure
     rate_hz: float = Field(default=25.0, gt=0.0, le=500.0)
 
@@ -64,12 +68,17 @@ class CameraConfig(_Strict):
         return self
 
 
-class ApertureConfigSpec(_Strict):
+class ApertureSpec(_Strict):
+    """One observation cap: its direction and half-angle θ0 (the one schema of θ0, the SITL's too)."""
+
+    direction: Direction
+    theta0_deg: float = Field(default=20.0, gt=0.0, lt=90.0)
+
+
+class ApertureConfigSpec(ApertureSpec):
     """One observation cap, hosted by a named camera."""
 
     camera: str
-    direction: Literal["down", "forward", "up", "left", "right"] | tuple[float, float, float]
-    theta0_deg: float = Field(default=20.0, gt=0.0, lt=90.0)
 
 
 class LawSection(_Strict):
@@ -86,6 +95,20 @@ class LawSection(_Strict):
     k_d2: float = Field(default=0.0, ge=0.0)
     k_z_1_s: float = Field(default=1.0, gt=0.0)
     drag_feedforward: bool = True  # feed forward the vehicle's rotor drag (vehicle.rotor_drag_1_s)
+    # the drag fed forward when it is not the estimator's (vehicle.rotor_drag_1_s): None, that one
+    drag_1_s: float | None = Field(default=None, ge=0.0, le=5.0)
+
+    @model_validator(mode="after")
+    def _drag_given_once(self) -> LawSection:
+        if self.drag_1_s is not None and not self.drag_feedforward:
+            raise ValueError("drag_1_s is the drag fed forward: it needs drag_feedforward true")
+        return self
+
+    def drag_feedforward_1_s(self, vehicle: VehicleConfig) -> float:
+        """The linear drag the law feeds forward (1/s), 0 when it feeds none forward."""
+        if not self.drag_feedforward:
+            return 0.0
+        return vehicle.rotor_drag_1_s if self.drag_1_s is None else self.drag_1_s
 
 
 class AutopilotFlavour(enum.Enum):
@@ -263,14 +286,6 @@ class CompanionConfig(_Strict):
             throttle_max=v.throttle_max,
             tilt_max_rad=math.radians(v.tilt_max_deg),
             autopilot_tilt_compensation=autopilot_tilt_compensation,
-        )
-
-    def law_config(self) -> LawConfig:
-        """The law's configuration."""
-        s = self.law
-        drag = self.vehicle.rotor_drag_1_s if s.drag_feedforward else 0.0
-        return LawConfig(
-            s.kind, s.v_star_m_s, s.d_star_m, s.k_p, s.k_d, s.k_v, s.k_d2, s.k_z_1_s, s.k_vi, s.vi_max_n, drag
         )
 
 

@@ -78,6 +78,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from companion.assemble import build_pipeline, step_core
 from companion.config import AutopilotFlavour, CompanionConfig, EngageTrigger
 from companion.control.guard import (
     Guard,
@@ -90,22 +91,16 @@ from companion.control.guard import (
 from companion.control.hold import episode_setpoint, level_setpoint
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.errors import CompanionError
-from companion.estimation import EkfConfig
 from companion.geometry import quat_to_rotation, rotation_to_euler
 from companion.heap import freeze_startup_heap
 from companion.io.autopilot import AutopilotAdapter, AutopilotError, HoldMode
 from companion.io.camera_source import CameraSource, open_camera_source
 from companion.measurements import BaroSample, Frame, ImuSample
-from companion.optics.aperture import Aperture
-from companion.optics.camera import CameraModel, mount_rotation
 from companion.pipeline import (
-    ApertureConfig,
     Pipeline,
-    PipelineConfig,
     PipelineInputs,
     PipelineOutput,
     Telemetry,
-    axis_from_heading,
     estimate_is_finite,
 )
 from companion.record import (
@@ -120,75 +115,6 @@ from companion.record import (
 )
 
 log = logging.getLogger("companion")
-
-
-def camera_models(cfg: CompanionConfig) -> list[CameraModel]:
-    """The companion's calibrated cameras."""
-    out = []
-    for c in cfg.cameras:
-        if c.hfov_deg is not None:
-            out.append(
-                CameraModel.from_hfov(
-                    c.width_px,
-                    c.height_px,
-                    math.radians(c.hfov_deg),
-                    mount=c.mount,
-                    distortion=c.distortion,
-                    latency_s=c.latency_s,
-                    name=c.name,
-                )
-            )
-        else:
-            assert c.fx_px is not None
-            out.append(
-                CameraModel(
-                    c.width_px,
-                    c.height_px,
-                    c.fx_px,
-                    c.fy_px or c.fx_px,
-                    c.cx_px if c.cx_px is not None else 0.5 * (c.width_px - 1),
-                    c.cy_px if c.cy_px is not None else 0.5 * (c.height_px - 1),
-                    c.distortion,
-                    mount_rotation(c.mount),
-                    c.latency_s,
-                    c.name,
-                )
-            )
-    return out
-
-
-def build_pipeline(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: float) -> Pipeline:
-    """The core for this engagement: apertures fixed in NED at the heading of engagement."""
-    cameras = camera_models(cfg)
-    names = [c.name for c in cfg.cameras]
-    apertures = []
-    for a in cfg.apertures:
-        axis = axis_from_heading(a.direction, yaw_rad)
-        apertures.append(
-            ApertureConfig(names.index(a.camera), Aperture.around(axis, math.radians(a.theta0_deg)))
-        )
-    v = cfg.vehicle
-    ekf = EkfConfig(
-        rotor_drag_1_s=v.rotor_drag_1_s, vertical_drag_1_s=v.vertical_drag_1_s, fuse_autopilot_attitude=True
-    )
-    pc = PipelineConfig(tuple(cameras), tuple(apertures), cfg.law_config(), thrust_model, yaw_rad, ekf=ekf)
-    return Pipeline(pc, np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0]))
-
-
-def step_core(
-    pipeline: Pipeline,
-    attitude: Sequence[tuple[float, np.ndarray]],
-    inputs: PipelineInputs,
-    at_rest: bool,
-) -> PipelineOutput:
-    """One step of the core as the daemon takes it: the autopilot's attitude samples, then ``Pipeline.step``.
-
-    Replay steps the core through this same function.
-    """
-    if pipeline.ekf is not None:
-        for t_att, q in attitude:
-            pipeline.ekf.update_autopilot_attitude(t_att, q)
-    return pipeline.step(inputs, at_rest=at_rest)
 
 
 @dataclass(frozen=True)

@@ -5,8 +5,9 @@ The daemon's log says exactly what each step of the core consumed (``companion.r
 ``/core/step`` per step (its time, ``at_rest``, which IMU, barometer and autopilot attitude
 samples and which frames, with their exact times, and the core's output). Replay reads the log
 once in file order — the order the daemon wrote it, so each step comes after its inputs — and
-for each step hands those very inputs to the core, built by the daemon's own ``build_pipeline``
-and stepped by its own ``step_core``: this shell re-implements no estimation and no control.
+for each step hands those very inputs to the core, built as the daemon builds it
+(``companion.assemble``) and stepped as it steps it: this shell re-implements no estimation and
+no control.
 
 The configuration is the log's own (``/config``) unless ``--config`` names another, with
 ``--set law.k_p=12`` style overrides validated by the config model (a bad key or value is one
@@ -38,9 +39,10 @@ from typing import Any, TextIO
 import numpy as np
 import yaml
 
+from companion.assemble import build_pipeline, step_core
 from companion.config import CompanionConfig, config_from_dict, field_path, read_yaml
 from companion.control.setpoint import AttitudeSetpoint
-from companion.daemon import StepRefs, build_pipeline, core_step_record, step_core, telemetry_values
+from companion.daemon import StepRefs, core_step_record, telemetry_values
 from companion.errors import CompanionError, ConfigError
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.pipeline import Pipeline, PipelineInputs, Telemetry

@@ -21,29 +21,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion.geometry import quat_to_rotation
-
-# Rows are the camera axes (x right, y down, z optical) expressed in the FRD body frame.
-MOUNTS: dict[str, NDArray[np.float64]] = {
-    # optical axis body +z (down), image right = body right, image top = body forward
-    "down": np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
-    # optical axis body +x (forward), image right = body right, image down = body down
-    "forward": np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
-    # optical axis body +y (right), image right = body backward, image down = body down
-    "right": np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]]),
-    # optical axis body −y (left), image right = body forward, image down = body down
-    "left": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),
-    # the forward mount pitched 45° down: optical axis between body +x and +z
-    "forward_down": np.array(
-        [[0.0, 1.0, 0.0], [-math.sqrt(0.5), 0.0, math.sqrt(0.5)], [math.sqrt(0.5), 0.0, math.sqrt(0.5)]]
-    ),
-}
-
-
-def mount_rotation(name: str) -> NDArray[np.float64]:
-    """``R_body_to_cam`` of a standard mount: "down" (optical axis body +z), "forward", "right", "left"."""
-    if name not in MOUNTS:
-        raise ValueError(f"unknown mount {name!r} (known: {', '.join(MOUNTS)})")
-    return MOUNTS[name].copy()
+from companion.optics.camera import CameraModel as Calibration
+from companion.optics.camera import mount_rotation
 
 
 @dataclass(frozen=True)
@@ -106,19 +85,20 @@ class CameraModel:
         mount: str | ArrayLike = "down",
         **kwargs: object,
     ) -> CameraModel:
-        """A centred camera with square pixels and horizontal field of view ``hfov_rad`` (e.g. 70°)."""
-        if not 0.0 < hfov_rad < math.pi:
-            raise ValueError(f"hfov_rad must be in (0, π), got {hfov_rad}")
-        f = 0.5 * width_px / math.tan(0.5 * hfov_rad)
-        R = mount_rotation(mount) if isinstance(mount, str) else np.asarray(mount, dtype=np.float64)
+        """A centred camera with square pixels and horizontal field of view ``hfov_rad`` (e.g. 70°).
+
+        The intrinsics and the mount are the companion's own (``companion.optics.camera``), so that a
+        perfectly calibrated companion computes them as the SITL renders with them, bit for bit.
+        """
+        lens = Calibration.from_hfov(width_px, height_px, hfov_rad, mount=mount)
         return cls(
             width_px,
             height_px,
-            f,
-            f,
-            0.5 * (width_px - 1),
-            0.5 * (height_px - 1),
-            R,
+            lens.fx_px,
+            lens.fy_px,
+            lens.cx_px,
+            lens.cy_px,
+            lens.R_body_to_cam,
             **kwargs,  # type: ignore[arg-type]
         )
 

@@ -17,7 +17,7 @@ import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol, get_args
 
 import cv2
 import numpy as np
@@ -26,7 +26,11 @@ from numpy.typing import ArrayLike, NDArray
 from companion.errors import ConfigError
 from companion.optics.aperture import Aperture
 
-# Rows are the camera axes (x right, y down, z optical) in the FRD body frame (as the SITL's mounts).
+# The standard mounts, by name (the companion's config and the SITL's scenarios name them alike).
+Mount = Literal["down", "forward", "right", "left", "forward_down"]
+
+# Rows are the camera axes (x right, y down, z optical) in the FRD body frame: the one mount table,
+# the SITL's cameras are mounted by it too.
 MOUNTS: dict[str, NDArray[np.float64]] = {
     # optical axis body +z (down), image right = body right, image top = body forward
     "down": np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
@@ -41,6 +45,7 @@ MOUNTS: dict[str, NDArray[np.float64]] = {
         [[0.0, 1.0, 0.0], [-math.sqrt(0.5), 0.0, math.sqrt(0.5)], [math.sqrt(0.5), 0.0, math.sqrt(0.5)]]
     ),
 }
+assert tuple(MOUNTS) == get_args(Mount)
 DEFAULT_POINTS = 210  # points per aperture, as in the paper
 _FOV_MARGIN = 1.05  # bearings up to 5 % beyond the image's undistorted radius are still projected
 _MIN_Z = 1e-6

@@ -57,6 +57,8 @@ import yaml
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize_scalar
 
+from companion.assemble import camera_models
+from companion.config import config_from_dict, load_config
 from companion.errors import CompanionError, ConfigError
 from companion.geometry import rotation_to_rotvec
 from companion.measurements import Frame, ImuSample
@@ -643,9 +645,6 @@ def _recorded_cameras(path: str) -> tuple[list[CameraModel], list[float]] | None
 
 
 def _cameras_from_text(text: str, source: str) -> tuple[list[CameraModel], list[float]]:
-    from companion.config import config_from_dict
-    from companion.daemon import camera_models
-
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -683,9 +682,6 @@ def estimate_latency(
     opt = LatencyOptions() if options is None else options
     log = str(path)
     if config_path is not None:
-        from companion.config import load_config
-        from companion.daemon import camera_models
-
         cfg = load_config(config_path)
         models, configured = camera_models(cfg), [c.latency_s for c in cfg.cameras]
     else:

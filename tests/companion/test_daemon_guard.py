@@ -18,10 +18,11 @@ from typing import Any, TypeVar
 import numpy as np
 import pytest
 
+from companion.assemble import build_pipeline
 from companion.config import CompanionConfig, GuardReaction, load_config
 from companion.control.hold import BRAKE_DECEL_M_S2
 from companion.control.setpoint import AttitudeSetpoint, thrust_vector_to_setpoint
-from companion.daemon import Daemon, Disengagement, EngageRequest, GuardCause, build_pipeline
+from companion.daemon import Daemon, Disengagement, EngageRequest, GuardCause
 from companion.geometry import E3, GRAVITY_M_S2, euler_to_quat, quat_to_rotation, rotation_to_euler
 from companion.io.autopilot import AutopilotError, AutopilotState, HoldMode
 from companion.measurements import Frame, ImuSample

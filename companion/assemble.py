@@ -1,0 +1,136 @@
+"""The one route from a ``CompanionConfig`` to the core, and the one way the core is stepped.
+
+Every shell builds its ``Pipeline`` here — the daemon, replay, latency calibration and the SITL's
+rendered flights — so that what a shell flies is what the config says and nothing else: the
+camera models (calibration, mount, and the stamp latency that turns a frame's timestamp into its
+exposure instant), the apertures (each fixed in NED at the heading of engagement and hosted by
+the camera the config names), the estimator (the vehicle's drag as configured, fusing the
+autopilot's attitude), the law (its set points, gains and drag feed-forward) and the thrust
+model the shell hands in (its tilt compensation is the autopilot's, known only once connected).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from companion.config import CompanionConfig, LawSection, VehicleConfig
+from companion.control.law import LawConfig
+from companion.control.setpoint import ThrustModel
+from companion.estimation import EkfConfig
+from companion.optics.aperture import Aperture
+from companion.optics.camera import CameraModel, mount_rotation
+from companion.pipeline import (
+    ApertureConfig,
+    Pipeline,
+    PipelineConfig,
+    PipelineInputs,
+    PipelineOutput,
+    axis_from_heading,
+)
+
+
+def camera_models(cfg: CompanionConfig) -> list[CameraModel]:
+    """The companion's calibrated cameras, in the config's order (a frame's ``camera_id`` indexes it)."""
+    out = []
+    for c in cfg.cameras:
+        if c.hfov_deg is not None:
+            out.append(
+                CameraModel.from_hfov(
+                    c.width_px,
+                    c.height_px,
+                    math.radians(c.hfov_deg),
+                    mount=c.mount,
+                    distortion=c.distortion,
+                    latency_s=c.latency_s,
+                    name=c.name,
+                )
+            )
+        else:
+            assert c.fx_px is not None
+            out.append(
+                CameraModel(
+                    c.width_px,
+                    c.height_px,
+                    c.fx_px,
+                    c.fy_px or c.fx_px,
+                    c.cx_px if c.cx_px is not None else 0.5 * (c.width_px - 1),
+                    c.cy_px if c.cy_px is not None else 0.5 * (c.height_px - 1),
+                    c.distortion,
+                    mount_rotation(c.mount),
+                    c.latency_s,
+                    c.name,
+                )
+            )
+    return out
+
+
+def aperture_configs(cfg: CompanionConfig, yaw_rad: float) -> list[ApertureConfig]:
+    """The apertures fixed in NED at the heading ``yaw_rad``, each with the index of its host camera."""
+    names = [c.name for c in cfg.cameras]
+    return [
+        ApertureConfig(
+            names.index(a.camera),
+            Aperture.around(axis_from_heading(a.direction, yaw_rad), math.radians(a.theta0_deg)),
+        )
+        for a in cfg.apertures
+    ]
+
+
+def ekf_config(vehicle: VehicleConfig) -> EkfConfig:
+    """The estimator: the vehicle's drag as believed, and the autopilot's attitude fused too."""
+    return EkfConfig(
+        rotor_drag_1_s=vehicle.rotor_drag_1_s,
+        vertical_drag_1_s=vehicle.vertical_drag_1_s,
+        fuse_autopilot_attitude=True,
+    )
+
+
+def law_config(law: LawSection, vehicle: VehicleConfig) -> LawConfig:
+    """The law's configuration: the one place a ``LawConfig`` is built from a config's sections."""
+    return LawConfig(
+        kind=law.kind,
+        v_star_m_s=law.v_star_m_s,
+        d_star_m=law.d_star_m,
+        k_p=law.k_p,
+        k_d=law.k_d,
+        k_v=law.k_v,
+        k_d2=law.k_d2,
+        k_z_1_s=law.k_z_1_s,
+        k_vi=law.k_vi,
+        vi_max_n=law.vi_max_n,
+        drag_1_s=law.drag_feedforward_1_s(vehicle),
+    )
+
+
+def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: float) -> PipelineConfig:
+    """The core's configuration for an engagement at the heading ``yaw_rad``."""
+    return PipelineConfig(
+        tuple(camera_models(cfg)),
+        tuple(aperture_configs(cfg, yaw_rad)),
+        law_config(cfg.law, cfg.vehicle),
+        thrust_model,
+        yaw_rad,
+        ekf=ekf_config(cfg.vehicle),
+    )
+
+
+def build_pipeline(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: float) -> Pipeline:
+    """The core for this engagement: apertures fixed in NED at the heading of engagement."""
+    pc = pipeline_config(cfg, thrust_model, yaw_rad)
+    return Pipeline(pc, np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0]))
+
+
+def step_core(
+    pipeline: Pipeline,
+    attitude: Sequence[tuple[float, np.ndarray]],
+    inputs: PipelineInputs,
+    at_rest: bool,
+) -> PipelineOutput:
+    """One step of the core as every shell takes it: the autopilot's attitude, then ``Pipeline.step``."""
+    if pipeline.ekf is not None:
+        for t_att, q in attitude:
+            pipeline.ekf.update_autopilot_attitude(t_att, q)
+    return pipeline.step(inputs, at_rest=at_rest)
