@@ -17,13 +17,8 @@ from numpy.typing import ArrayLike
 from companion.measurements import Frame
 from sitl.camera import CameraModel, FrameTiming
 from sitl.render import Renderer
-from sitl.scenario import CameraSpec, Scenario
+from sitl.scenario import DEFAULT_CAMERAS, CameraSpec, Scenario
 from sitl.world import World
-
-DEFAULT_CAMERAS = (
-    CameraSpec(name="down", mount="down"),
-    CameraSpec(name="forward", mount="forward"),
-)
 
 
 def camera_model(spec: CameraSpec, seed: int) -> CameraModel:
@@ -63,7 +58,7 @@ class CameraRig:
     @staticmethod
     def for_scenario(scenario: Scenario, world: World) -> CameraRig:
         """The scenario's cameras (down and forward, 160×120, 70°, 25 Hz when it names none)."""
-        return CameraRig.from_specs(world, scenario.cameras, scenario.seed)
+        return CameraRig.from_specs(world, scenario.camera_specs, scenario.seed)
 
     @staticmethod
     def from_specs(world: World, specs: list[CameraSpec], seed: int) -> CameraRig:

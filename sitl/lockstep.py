@@ -37,14 +37,16 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from companion.assemble import law_config
 from companion.control.baseline import LinearBaseline
 from companion.control.hold import level_setpoint
-from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
+from companion.control.law import LawKind, LawOutput, TerrainFollower
 from companion.control.multi_aperture import pseudo_distance
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
-from companion.geometry import E3, GRAVITY_M_S2, Vec3, euler_to_quat, float3
+from companion.geometry import GRAVITY_M_S2, Vec3, euler_to_quat, float3
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
+from companion.pipeline import axis_from_heading
 from sitl import plant_kernels as pk
 from sitl.camera_rig import CameraRig
 from sitl.faults import (
@@ -61,7 +63,7 @@ from sitl.flight_controller import FlightController, FlightControllerParams
 from sitl.interfaces import ControlDemand, DemandKind, TruthState
 from sitl.mavlink_autopilot import AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID, MavlinkAutopilot
 from sitl.oracle import OracleFlow
-from sitl.scenario import AutopilotFlavour, Scenario
+from sitl.scenario import AutopilotFlavour, Scenario, companion_config
 from sitl.sensors import AutopilotAttitude, Barometer, BaroParams, Imu, ImuParams
 from sitl.vehicle import Float3, Vehicle, VehicleParams, VehicleState
 from sitl.wind import Wind, WindParams
@@ -121,20 +123,8 @@ class ReportingController(Protocol):
 
 
 def aperture_axes(scenario: Scenario) -> list[Vec3]:
-    """The inertial observation directions of the scenario's apertures (heading at engagement)."""
-    psi = scenario.yaw_rad
-    named = {
-        "down": E3,
-        "up": -E3,
-        "forward": np.array([math.cos(psi), math.sin(psi), 0.0]),
-        "right": np.array([-math.sin(psi), math.cos(psi), 0.0]),
-        "left": np.array([math.sin(psi), -math.cos(psi), 0.0]),
-    }
-    axes = []
-    for spec in scenario.controller.apertures:
-        d = spec.direction
-        axes.append(named[d] if isinstance(d, str) else np.asarray(d, dtype=np.float64) / np.linalg.norm(d))
-    return axes
+    """The inertial observation directions of the companion's apertures (heading at engagement)."""
+    return [axis_from_heading(a.direction, scenario.yaw_rad) for a in companion_config(scenario).apertures]
 
 
 def flight_controller_params(scenario: Scenario) -> FlightControllerParams:
@@ -167,18 +157,11 @@ def vehicle_params(scenario: Scenario) -> VehicleParams:
     return replace(VehicleParams(), **overrides)
 
 
-def companion_thrust_model(
-    scenario: Scenario, fc: FlightControllerParams, vehicle: VehicleParams
-) -> ThrustModel:
-    """What the companion believes of the vehicle: its configured mass and hover throttle."""
-    c = scenario.controller
-    hover = c.hover_throttle if c.hover_throttle is not None else fc.thrust_curve.true_hover_throttle
-    return ThrustModel(
-        mass_kg=c.mass_kg if c.mass_kg is not None else vehicle.mass_kg,
-        hover_throttle=hover * FaultSet(scenario.faults, scenario.seed).hover_throttle_factor(),
-        tilt_max_rad=math.radians(c.tilt_max_deg),
-        autopilot_tilt_compensation=fc.angle_boost,
-    )
+def companion_thrust_model(scenario: Scenario, fc: FlightControllerParams) -> ThrustModel:
+    """What the companion believes of the vehicle's thrust (a ``wrong_hover_throttle`` fault on top)."""
+    model = companion_config(scenario).thrust_model(autopilot_tilt_compensation=fc.angle_boost)
+    factor = FaultSet(scenario.faults, scenario.seed).hover_throttle_factor()
+    return replace(model, hover_throttle=model.hover_throttle * factor)
 
 
 class OracleController:
@@ -193,24 +176,12 @@ class OracleController:
     def __init__(
         self, scenario: Scenario, world: World, thrust_model: ThrustModel, baseline: bool = False
     ) -> None:
-        c = scenario.controller
+        told = companion_config(scenario)
         self.scenario = scenario
         self.world = world
-        self.config = LawConfig(
-            c.law,
-            c.v_star_m_s,
-            c.d_star_m,
-            c.k_p,
-            c.k_d,
-            c.k_v,
-            c.k_d2,
-            c.k_z_1_s,
-            c.k_vi,
-            c.vi_max_n,
-            c.drag_1_s,
-        )
+        self.config = law_config(told.law, told.vehicle)
         self.axes = aperture_axes(scenario)
-        self.theta0 = [math.radians(a.theta0_deg) for a in c.apertures]
+        self.theta0 = [math.radians(a.theta0_deg) for a in told.apertures]
         self.apertures = [Aperture.around(a, t) for a, t in zip(self.axes, self.theta0, strict=True)]
         # every cast also probes the aperture axes: the known-normal law's facet, and the report's
         self.oracle = OracleFlow(world, self.apertures, probes_ned=self.axes)
@@ -579,7 +550,7 @@ def fly(
     world = World.from_dict(scenario.world)
     vp = vehicle_params(scenario)
     fcp = flight_controller_params(scenario)
-    thrust_model = companion_thrust_model(scenario, fcp, vp)
+    thrust_model = companion_thrust_model(scenario, fcp)
     controller = (make_controller or OracleController)(scenario, world, thrust_model)
     dt = 1.0 / PHYSICS_RATE_HZ
     rng = np.random.default_rng(scenario.seed)

@@ -1,10 +1,11 @@
 """The product's pipeline flown in lockstep on rendered images (``--measurement rendered``).
 
-``PipelineController`` builds the companion's ``Pipeline`` from a scenario — camera calibration
-equal to the SITL's true cameras (a perfectly calibrated vehicle), each aperture hosted by the
-camera whose optical axis is nearest to it at engagement — and feeds it only what the vehicle
-would have: rendered frames (stamped at exposure, with jitter), IMU and barometer samples after
-their latencies, and the autopilot's attitude, which the daemon's estimator fuses too
+``PipelineController`` builds the companion's ``Pipeline`` as the daemon does
+(``companion.assemble``) from what the scenario tells the companion (``sitl.scenario.companion_config``:
+by default a perfectly calibrated vehicle, its cameras stamped at exposure, each aperture hosted
+by the camera whose optical axis is nearest to it at engagement) and feeds it only what the
+vehicle would have: rendered frames (stamped at exposure, with jitter), IMU and barometer samples
+after their latencies, and the autopilot's attitude, which the daemon's estimator fuses too
 (``step_core``). The truth in the observation is used for one thing only: the known-normal law (eq
 15) is told the normal of the facet under its aperture, the paper's premise that the terrain's
 profile is known. While the pipeline has no safe setpoint the controller holds level at the hover
@@ -20,82 +21,30 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-import numpy as np
-
+from companion.assemble import build_pipeline, step_core
 from companion.control.hold import level_setpoint
-from companion.control.law import LawConfig, LawKind
+from companion.control.law import LawKind
 from companion.control.setpoint import ThrustModel
-from companion.daemon import step_core
-from companion.estimation import EkfConfig
-from companion.geometry import quat_to_rotation
-from companion.optics.aperture import Aperture
-from companion.optics.camera import CameraModel as CompanionCamera
-from companion.pipeline import (
-    ApertureConfig,
-    Pipeline,
-    PipelineConfig,
-    PipelineInputs,
-    PipelineOutput,
-    Telemetry,
-    axis_from_heading,
-)
-from sitl.camera_rig import CameraRig
+from companion.pipeline import PipelineInputs, PipelineOutput, Telemetry
 from sitl.lockstep import ControllerOutput, FlightResult, Observation, fly
-from sitl.scenario import Scenario
+from sitl.scenario import Scenario, companion_config
 from sitl.world import World
 
 PRE_ROLL_S = 5.0
-
-
-def host_camera(axis_ned: np.ndarray, cameras: list[CompanionCamera], yaw_rad: float) -> int:
-    """The camera whose optical axis (at the level attitude of engagement) is nearest to ``axis_ned``."""
-    R_level = quat_to_rotation(np.array([math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2)]))
-    best, best_cos = 0, -2.0
-    for i, cam in enumerate(cameras):
-        optical_ned = R_level @ cam.R_cam_to_body[:, 2]
-        c = float(optical_ned @ axis_ned)
-        if c > best_cos:
-            best, best_cos = i, c
-    return best
 
 
 class PipelineController:
     """The companion's pipeline as a lockstep controller."""
 
     def __init__(self, scenario: Scenario, world: World, thrust_model: ThrustModel) -> None:
-        c = scenario.controller
-        rig = CameraRig.for_scenario(scenario, world)
-        cameras = [CompanionCamera.from_parameters(cam) for cam in rig.cameras]
-        apertures = []
-        for spec in c.apertures:
-            axis = axis_from_heading(spec.direction, scenario.yaw_rad)
-            aperture = Aperture.around(axis, math.radians(spec.theta0_deg))
-            apertures.append(ApertureConfig(host_camera(axis, cameras, scenario.yaw_rad), aperture))
-        law = LawConfig(
-            c.law,
-            c.v_star_m_s,
-            c.d_star_m,
-            c.k_p,
-            c.k_d,
-            c.k_v,
-            c.k_d2,
-            c.k_z_1_s,
-            c.k_vi,
-            c.vi_max_n,
-            c.drag_1_s,
-        )
-        # the daemon's estimator: it fuses the autopilot's attitude (ATTITUDE_QUATERNION) too
-        ekf = EkfConfig(fuse_autopilot_attitude=True)
-        self.config = PipelineConfig(
-            tuple(cameras), tuple(apertures), law, thrust_model, scenario.yaw_rad, ekf=ekf
-        )
-        forward = np.array([math.cos(scenario.yaw_rad), math.sin(scenario.yaw_rad), 0.0])
-        self.pipeline = Pipeline(self.config, forward)
+        told = companion_config(scenario)
+        self.pipeline = build_pipeline(told, thrust_model, scenario.yaw_rad)
+        self.config = self.pipeline.config
         self.thrust_model = thrust_model
         self.hold = level_setpoint(thrust_model, scenario.yaw_rad)
         self.guard_counts: dict[str, int] = {}
         self.world = world
-        self.known_normal = c.law is LawKind.KNOWN_NORMAL
+        self.known_normal = told.law.kind is LawKind.KNOWN_NORMAL
         self.last_telemetry: Telemetry | None = None
 
     def step(self, obs: Observation) -> PipelineOutput:

@@ -1,33 +1,51 @@
 """SITL scenarios: a YAML file naming the world, vehicle, autopilot, sensors, cameras, start, law.
 
+A scenario states the truth (world, vehicle, autopilot, cameras, wind, faults) and, apart from
+it, what the companion is told: a ``CompanionConfig`` (``companion_config``), validated by the
+companion's own model. By default the companion is told the truth — a perfectly calibrated
+vehicle (``told_by_truth``): the scenario's cameras stamped at exposure, each aperture of the
+``controller`` section hosted by the camera whose optical axis is nearest to it at engagement,
+the vehicle's true mass and hover throttle unless the ``controller`` section says otherwise, and
+the estimator's default drag. A ``companion:`` section changes any of it: a mapping of fields
+laid over that default (mappings merged, a list merged item by item when it keeps its length,
+anything else replaced), or the path of a whole companion config file (relative to the
+scenario's file). Belief and truth may so differ in any field; that difference is what a
+robustness test flies.
+
 Every field is validated on load; a bad one gives one ``ConfigError`` naming the file and the
 field's dotted path. Unknown fields are refused (a typo must not silently fall back to a default).
 """
 
 from __future__ import annotations
 
-import enum
 import math
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from companion.config import field_path, read_yaml
+from companion.config import (
+    ApertureSpec,
+    AutopilotFlavour,
+    CompanionConfig,
+    config_from_dict,
+    field_path,
+    load_config,
+    read_yaml,
+)
 from companion.control.law import LawKind
 from companion.errors import ConfigError
+from companion.geometry import quat_to_rotation
+from companion.optics.camera import Mount, mount_rotation
+from companion.pipeline import axis_from_heading
 from sitl.faults import FAULT_KINDS, FaultSpec
+
+__all__ = ["ApertureSpec", "AutopilotFlavour"]  # the companion's, re-exported for the SITL's users
 
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class AutopilotFlavour(enum.Enum):
-    """Which autopilot the SITL emulates."""
-
-    PX4 = "px4"
-    ARDUPILOT = "ardupilot"
 
 
 class AutopilotSpec(_Strict):
@@ -61,7 +79,7 @@ class CameraSpec(_Strict):
     """One camera on the vehicle: mount, resolution, field of view, rate, timing, noise."""
 
     name: str = "cam"
-    mount: Literal["down", "forward", "right", "left", "forward_down"] = "down"
+    mount: Mount = "down"
     width_px: int = Field(default=160, ge=16, le=4096)
     height_px: int = Field(default=120, ge=16, le=4096)
     hfov_deg: float = Field(default=70.0, gt=1.0, lt=170.0)
@@ -80,15 +98,8 @@ class InitialState(_Strict):
     yaw_deg: float = 0.0
 
 
-class ApertureSpec(_Strict):
-    """One observation cap: a direction (``down``, ``forward`` or an NED vector) and half-angle."""
-
-    direction: Literal["down", "forward", "up", "left", "right"] | tuple[float, float, float]
-    theta0_deg: float = Field(default=20.0, gt=0.0, lt=90.0)
-
-
 class ControllerSpec(_Strict):
-    """The law flown, its gains, and what the companion believes of the vehicle."""
+    """The law flown, its gains, and what the companion believes of the vehicle (``told_by_truth``)."""
 
     law: LawKind
     apertures: list[ApertureSpec] = Field(min_length=1)
@@ -136,6 +147,13 @@ class Scenario(_Strict):
     cameras: list[CameraSpec] = Field(default_factory=list)  # none: down and forward, 160×120
     faults: list[FaultSpec] = Field(default_factory=list)  # sitl.faults: what goes wrong, when
     expect: dict[str, float] = Field(default_factory=dict)  # documented targets, checked by tests
+    # what the companion is told, when not the truth: fields over told_by_truth, or a config's path
+    companion: dict[str, Any] | str | None = None
+
+    @property
+    def camera_specs(self) -> list[CameraSpec]:
+        """The vehicle's cameras: the scenario's, or down and forward when it names none."""
+        return self.cameras or list(DEFAULT_CAMERAS)
 
     @property
     def settle_time_s(self) -> float:
@@ -146,6 +164,120 @@ class Scenario(_Strict):
     def yaw_rad(self) -> float:
         """The initial heading in radians."""
         return math.radians(self.initial.yaw_deg)
+
+
+DEFAULT_CAMERAS = (
+    CameraSpec(name="down", mount="down"),
+    CameraSpec(name="forward", mount="forward"),
+)
+
+
+def host_camera(axis_ned: Any, mounts: list[Mount], yaw_rad: float) -> int:
+    """The camera whose optical axis (at the level attitude of engagement) is nearest to ``axis_ned``."""
+    R_level = quat_to_rotation(np.array([math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2)]))
+    best, best_cos = 0, -2.0
+    for i, mount in enumerate(mounts):
+        optical_ned = R_level @ mount_rotation(mount).T[:, 2]
+        c = float(optical_ned @ axis_ned)
+        if c > best_cos:
+            best, best_cos = i, c
+    return best
+
+
+def told_by_truth(scenario: Scenario) -> dict[str, Any]:
+    """The companion config of a perfectly calibrated vehicle flying ``scenario`` (as a mapping)."""
+    from sitl.lockstep import flight_controller_params, vehicle_params  # they import this module
+
+    c = scenario.controller
+    specs = scenario.camera_specs
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):  # the companion tells its cameras apart by name
+        names = [f"{name}{i}" for i, name in enumerate(names)]
+    cameras = [
+        {
+            "name": name,
+            "source": f"sitl://lockstep/{i}",
+            "width_px": s.width_px,
+            "height_px": s.height_px,
+            "hfov_deg": s.hfov_deg,
+            "distortion": s.distortion,
+            "mount": s.mount,
+            "latency_s": 0.0,  # the SITL stamps a frame at its exposure: no latency to take off
+            "rate_hz": s.rate_hz,
+        }
+        for i, (name, s) in enumerate(zip(names, specs, strict=True))
+    ]
+    mounts = [s.mount for s in specs]
+    apertures = [
+        {
+            "camera": names[
+                host_camera(axis_from_heading(a.direction, scenario.yaw_rad), mounts, scenario.yaw_rad)
+            ],
+            "direction": a.direction,
+            "theta0_deg": a.theta0_deg,
+        }
+        for a in c.apertures
+    ]
+    mass = c.mass_kg if c.mass_kg is not None else vehicle_params(scenario).mass_kg
+    hover = c.hover_throttle
+    if hover is None:
+        hover = flight_controller_params(scenario).thrust_curve.true_hover_throttle
+    law = {
+        "kind": c.law,
+        "v_star_m_s": c.v_star_m_s,
+        "d_star_m": c.d_star_m,
+        "k_p": c.k_p,
+        "k_d": c.k_d,
+        "k_v": c.k_v,
+        "k_vi": c.k_vi,
+        "vi_max_n": c.vi_max_n,
+        "k_d2": c.k_d2,
+        "k_z_1_s": c.k_z_1_s,
+        "drag_1_s": c.drag_1_s,
+    }
+    return {
+        "vehicle": {"mass_kg": mass, "hover_throttle": hover, "tilt_max_deg": c.tilt_max_deg},
+        "cameras": cameras,
+        "apertures": apertures,
+        "law": law,
+        "autopilot": {"flavour": scenario.autopilot.flavour, "url": "sitl://lockstep"},
+        "engage": {"trigger": "at_start"},
+    }
+
+
+def overlaid(base: Any, over: Any) -> Any:
+    """``over`` laid over ``base``: mappings merged, lists of one length item by item, else ``over``."""
+    if isinstance(base, dict) and isinstance(over, dict):
+        return {k: overlaid(base[k], v) if k in base else v for k, v in over.items()} | {
+            k: v for k, v in base.items() if k not in over
+        }
+    if isinstance(base, list) and isinstance(over, list) and len(base) == len(over):
+        return [overlaid(b, o) for b, o in zip(base, over, strict=True)]
+    return over
+
+
+def companion_config(scenario: Scenario, source: str = "<scenario>") -> CompanionConfig:
+    """What the companion is told in ``scenario``: its ``companion`` section over the truth, or its file."""
+    told = scenario.companion
+    if isinstance(told, str):
+        cfg = load_config(told)
+    else:
+        base = told_by_truth(scenario)
+        try:
+            cfg = config_from_dict(base if told is None else overlaid(base, told), source)
+        except ConfigError as exc:
+            raise ConfigError(
+                source, f"companion.{exc.field}" if exc.field else "companion", exc.problem
+            ) from None
+    n_truth, n_told = len(scenario.camera_specs), len(cfg.cameras)
+    if n_told != n_truth:
+        raise ConfigError(
+            source,
+            "companion.cameras",
+            f"the companion must be told of the vehicle's {n_truth} cameras, in its order "
+            f"(frames are numbered by them), got {n_told}",
+        )
+    return cfg
 
 
 def scenario_from_dict(data: Any, source: str = "<scenario>") -> Scenario:
@@ -166,9 +298,15 @@ def scenario_from_dict(data: Any, source: str = "<scenario>") -> Scenario:
         World.from_dict(scenario.world)
     except ConfigError as exc:
         raise ConfigError(source, f"world.{exc.field}" if exc.field else "world", exc.problem) from None
+    if scenario.companion is not None:
+        companion_config(scenario, source)
     return scenario
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario YAML file."""
-    return scenario_from_dict(read_yaml(path, "scenario"), str(path))
+    """Read and validate a scenario YAML file (its ``companion`` file, if any, relative to it)."""
+    data = read_yaml(path, "scenario")
+    if isinstance(data, dict) and isinstance(data.get("companion"), str):
+        told = Path(data["companion"])
+        data = data | {"companion": str(told if told.is_absolute() else Path(path).parent / told)}
+    return scenario_from_dict(data, str(path))
