@@ -81,10 +81,9 @@ class ApertureConfigSpec(ApertureSpec):
     camera: str
 
 
-class LawSection(_Strict):
-    """The law flown: which one, its set points and gains (kP, kD in N·s; kv in N·s/m)."""
+class LawGains(_Strict):
+    """The law's set points and gains (kP, kD in N·s; kv in N·s/m): the SITL's scenarios use them too."""
 
-    kind: LawKind
     v_star_m_s: float = Field(gt=0.0, le=20.0)
     d_star_m: float = Field(gt=0.0, le=100.0)
     k_p: float = Field(gt=0.0)
@@ -94,6 +93,12 @@ class LawSection(_Strict):
     vi_max_n: float = Field(default=5.0, ge=0.0)
     k_d2: float = Field(default=0.0, ge=0.0)
     k_z_1_s: float = Field(default=1.0, gt=0.0)
+
+
+class LawSection(LawGains):
+    """The law flown: which one, its set points and gains."""
+
+    kind: LawKind
     drag_feedforward: bool = True  # feed forward the vehicle's rotor drag (vehicle.rotor_drag_1_s)
     # the drag fed forward when it is not the estimator's (vehicle.rotor_drag_1_s): None, that one
     drag_1_s: float | None = Field(default=None, ge=0.0, le=5.0)

@@ -1,5 +1,7 @@
 """The SITL's pinhole cameras: intrinsics, optional OpenCV distortion, mounting, timing and pixel noise.
 
+The lens — intrinsics, distortion, mount — is the companion's model (``companion.optics.camera``):
+one model of a lens and one mount table for what renders and what a calibration would know.
 Camera frame: x right, y down, z along the optical axis. ``R_body_to_cam`` takes FRD body vectors to
 the camera frame. Pixel coordinates follow OpenCV: the centre of pixel (column i, row j) is at
 ``(i, j)``, so a centred principal point is ``((W − 1)/2, (H − 1)/2)``. Distortion is OpenCV's
@@ -14,7 +16,8 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -22,7 +25,6 @@ from numpy.typing import ArrayLike, NDArray
 
 from companion.geometry import quat_to_rotation
 from companion.optics.camera import CameraModel as Calibration
-from companion.optics.camera import mount_rotation
 
 
 @dataclass(frozen=True)
@@ -37,80 +39,88 @@ class FrameTiming:
 
 @dataclass(frozen=True, eq=False)
 class CameraModel:
-    """A pinhole camera with optional distortion, its mount on the body, timing and noise."""
+    """A camera on the vehicle: its lens, where it sits, when its frames come, and their noise.
 
-    width_px: int
-    height_px: int
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
-    R_body_to_cam: NDArray[np.float64] = field(default_factory=lambda: mount_rotation("down"))
-    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)  # k1 k2 p1 p2 k3
+    The lens (intrinsics, distortion, mount) is the companion's own model
+    (``companion.optics.camera.CameraModel``) with no stamp latency: what a perfect calibration of
+    this camera, stamped at exposure, would tell the companion.
+    """
+
+    lens: Calibration
     lever_arm_frd_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # optical centre from the CoM
     rate_hz: float = 25.0
     latency_s: float = 0.0  # exposure to delivery
     timestamp_jitter_s: float = 0.0  # std of the stamp's error
     pixel_noise_std_grey: float = 0.0
     seed: int = 0
-    name: str = "cam0"
 
     def __post_init__(self) -> None:
-        if self.width_px < 2 or self.height_px < 2:
-            raise ValueError(f"resolution must be at least 2×2, got {self.width_px}×{self.height_px}")
-        for k in ("fx_px", "fy_px", "rate_hz"):
-            v = float(getattr(self, k))
-            if not (math.isfinite(v) and v > 0.0):
-                raise ValueError(f"{k} must be > 0, got {v}")
+        v = float(self.rate_hz)
+        if not (math.isfinite(v) and v > 0.0):
+            raise ValueError(f"rate_hz must be > 0, got {v}")
         for k in ("latency_s", "timestamp_jitter_s", "pixel_noise_std_grey"):
             v = float(getattr(self, k))
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{k} must be ≥ 0, got {v}")
-        R = np.array(self.R_body_to_cam, dtype=np.float64)
-        if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0.0:
-            raise ValueError("R_body_to_cam must be a 3×3 rotation matrix")
-        R.setflags(write=False)
-        object.__setattr__(self, "R_body_to_cam", R)
-        if len(self.distortion) != 5:
-            raise ValueError(f"distortion must be (k1, k2, p1, p2, k3), got {self.distortion}")
-        object.__setattr__(self, "distortion", tuple(float(c) for c in self.distortion))
         object.__setattr__(self, "lever_arm_frd_m", tuple(float(c) for c in self.lever_arm_frd_m))
 
     @classmethod
-    def from_hfov(
-        cls,
-        width_px: int,
-        height_px: int,
-        hfov_rad: float,
-        mount: str | ArrayLike = "down",
-        **kwargs: object,
-    ) -> CameraModel:
-        """A centred camera with square pixels and horizontal field of view ``hfov_rad`` (e.g. 70°).
+    def from_hfov(cls, *lens: Any, **kwargs: Any) -> CameraModel:
+        """A centred camera with square pixels and a horizontal field of view.
 
-        The intrinsics and the mount are the companion's own (``companion.optics.camera``), so that a
-        perfectly calibrated companion computes them as the SITL renders with them, bit for bit.
+        ``lens`` (width, height, field of view in radians) and the keywords ``mount``, ``distortion``
+        and ``name`` make the lens (``companion.optics.camera.CameraModel.from_hfov``); the other
+        keywords are this camera's.
         """
-        lens = Calibration.from_hfov(width_px, height_px, hfov_rad, mount=mount)
-        return cls(
-            width_px,
-            height_px,
-            lens.fx_px,
-            lens.fy_px,
-            lens.cx_px,
-            lens.cy_px,
-            lens.R_body_to_cam,
-            **kwargs,  # type: ignore[arg-type]
-        )
+        lens_kwargs = {k: kwargs.pop(k) for k in ("mount", "distortion", "name") if k in kwargs}
+        return cls(Calibration.from_hfov(*lens, **lens_kwargs), **kwargs)
+
+    @property
+    def width_px(self) -> int:
+        return self.lens.width_px
+
+    @property
+    def height_px(self) -> int:
+        return self.lens.height_px
+
+    @property
+    def fx_px(self) -> float:
+        return self.lens.fx_px
+
+    @property
+    def fy_px(self) -> float:
+        return self.lens.fy_px
+
+    @property
+    def cx_px(self) -> float:
+        return self.lens.cx_px
+
+    @property
+    def cy_px(self) -> float:
+        return self.lens.cy_px
+
+    @property
+    def R_body_to_cam(self) -> NDArray[np.float64]:
+        return self.lens.R_body_to_cam
+
+    @property
+    def distortion(self) -> tuple[float, float, float, float, float]:
+        """OpenCV's ``(k1, k2, p1, p2, k3)``."""
+        return self.lens.distortion
+
+    @property
+    def name(self) -> str:
+        return self.lens.name
 
     @property
     def K(self) -> NDArray[np.float64]:
         """The intrinsic matrix."""
-        return np.array([[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]])
+        return self.lens.K
 
     @property
     def distorted(self) -> bool:
         """Whether the camera has any lens distortion."""
-        return any(c != 0.0 for c in self.distortion)
+        return self.lens.distorted
 
     @property
     def period_s(self) -> float:

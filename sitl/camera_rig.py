@@ -28,7 +28,7 @@ def camera_model(spec: CameraSpec, seed: int) -> CameraModel:
         spec.height_px,
         math.radians(spec.hfov_deg),
         mount=spec.mount,
-        distortion=tuple(spec.distortion),
+        distortion=spec.distortion,
         rate_hz=spec.rate_hz,
         latency_s=spec.latency_s,
         timestamp_jitter_s=spec.timestamp_jitter_s,

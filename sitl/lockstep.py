@@ -222,7 +222,7 @@ class OracleController:
             flows = [w + self.rng.uniform(-c.flow_noise_max_1_s, c.flow_noise_max_1_s, 3) for w in flows]
         v_star = None
         if c.forward_speed_swing_m_s > 0.0:
-            v_star = c.v_star_m_s + c.forward_speed_swing_m_s * math.sin(
+            v_star = self.config.v_star_m_s + c.forward_speed_swing_m_s * math.sin(
                 2 * math.pi * obs.t_s / c.forward_speed_period_s
             )
         self.follower, out = self.follower.step(obs.t_s, flows, axes, v, self.scenario.yaw_rad, v_star)
@@ -815,9 +815,10 @@ def fly(
     t_arr = log.columns("t_s")
     d_arr = log.columns("d_m")
     settled = t_arr >= scenario.settle_time_s
-    d_star = scenario.controller.d_star_m
+    told = companion_config(scenario)  # the law as flown: what the companion was told
+    c = told.law
+    d_star = c.d_star_m
     rms = float(np.sqrt(np.mean((d_arr[settled] - d_star) ** 2))) if np.any(settled) else float("nan")
-    c = scenario.controller
     if ap is not None:
         events += [{"event": "autopilot", **e.as_dict()} for e in ap.events]
     companion = controller.summary() if isinstance(controller, ReportingController) else None
@@ -829,7 +830,7 @@ def fly(
         "measurement": measurement,
         "controller": controller_name,
         "flavour": flavour.value,
-        "law": c.law.value,
+        "law": c.kind.value,
         "duration_s": flown,
         "collided": collided,
         "min_clearance_m": float(min_clearance + radius),
@@ -846,7 +847,7 @@ def fly(
             "k_v": c.k_v,
             "k_vi": c.k_vi,
             "k_d2": c.k_d2,
-            "drag_1_s": c.drag_1_s,
+            "drag_1_s": c.drag_feedforward_1_s(told.vehicle),
             "omega_star_1_s": c.v_star_m_s / d_star,
         },
         "setpoints": setpoints,

@@ -29,6 +29,7 @@ from companion.config import (
     ApertureSpec,
     AutopilotFlavour,
     CompanionConfig,
+    LawGains,
     config_from_dict,
     field_path,
     load_config,
@@ -40,8 +41,6 @@ from companion.geometry import quat_to_rotation
 from companion.optics.camera import Mount, mount_rotation
 from companion.pipeline import axis_from_heading
 from sitl.faults import FAULT_KINDS, FaultSpec
-
-__all__ = ["ApertureSpec", "AutopilotFlavour"]  # the companion's, re-exported for the SITL's users
 
 
 class _Strict(BaseModel):
@@ -98,20 +97,11 @@ class InitialState(_Strict):
     yaw_deg: float = 0.0
 
 
-class ControllerSpec(_Strict):
+class ControllerSpec(LawGains):
     """The law flown, its gains, and what the companion believes of the vehicle (``told_by_truth``)."""
 
     law: LawKind
     apertures: list[ApertureSpec] = Field(min_length=1)
-    v_star_m_s: float = Field(gt=0.0)
-    d_star_m: float = Field(gt=0.0)
-    k_p: float = Field(gt=0.0)
-    k_d: float = Field(gt=0.0)
-    k_v: float = Field(gt=0.0)
-    k_d2: float = Field(default=0.0, ge=0.0)
-    k_z_1_s: float = Field(default=1.0, gt=0.0)
-    k_vi: float = Field(default=0.0, ge=0.0)
-    vi_max_n: float = Field(default=5.0, ge=0.0)
     drag_1_s: float = Field(default=0.0, ge=0.0)
     rate_hz: float = Field(default=25.0, gt=0.0, le=400.0)
     mass_kg: float | None = Field(default=None, gt=0.0)  # default: the vehicle's true mass
@@ -222,19 +212,7 @@ def told_by_truth(scenario: Scenario) -> dict[str, Any]:
     hover = c.hover_throttle
     if hover is None:
         hover = flight_controller_params(scenario).thrust_curve.true_hover_throttle
-    law = {
-        "kind": c.law,
-        "v_star_m_s": c.v_star_m_s,
-        "d_star_m": c.d_star_m,
-        "k_p": c.k_p,
-        "k_d": c.k_d,
-        "k_v": c.k_v,
-        "k_vi": c.k_vi,
-        "vi_max_n": c.vi_max_n,
-        "k_d2": c.k_d2,
-        "k_z_1_s": c.k_z_1_s,
-        "drag_1_s": c.drag_1_s,
-    }
+    law = {name: getattr(c, name) for name in LawGains.model_fields} | {"kind": c.law, "drag_1_s": c.drag_1_s}
     return {
         "vehicle": {"mass_kg": mass, "hover_throttle": hover, "tilt_max_deg": c.tilt_max_deg},
         "cameras": cameras,

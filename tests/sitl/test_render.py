@@ -10,7 +10,8 @@ import pytest
 from numpy.typing import NDArray
 
 from companion.geometry import euler_to_quat
-from sitl.camera import CameraModel, mount_rotation
+from companion.optics.camera import mount_rotation
+from sitl.camera import CameraModel
 from sitl.render import Renderer
 from sitl.world import Facet, World, corridor, flat_ground, ramp, room_corner, steps, wall_ahead
 

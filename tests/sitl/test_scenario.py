@@ -145,10 +145,11 @@ def test_that_a_companion_config_file_is_read_relative_to_the_scenario(tmp_path:
     (tmp_path / "configs" / "told.yaml").write_text(yaml.safe_dump(told))
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(good() | {"companion": "configs/told.yaml"}))
     assert companion_config(load_scenario(tmp_path / "s.yaml")).law.k_p == 30.0
-    (tmp_path / "configs" / "told.yaml").write_text(yaml.safe_dump(told | {"law": {"k_p": 30.0}}))
+    told["law"]["k_p"] = -1.0
+    (tmp_path / "configs" / "told.yaml").write_text(yaml.safe_dump(told))
     with pytest.raises(ConfigError) as exc:
         load_scenario(tmp_path / "s.yaml")
-    assert exc.value.source == str(tmp_path / "configs" / "told.yaml") and exc.value.field == "law.kind"
+    assert exc.value.source == str(tmp_path / "configs" / "told.yaml") and exc.value.field == "law.k_p"
 
 
 def test_that_a_believed_hover_throttle_flies_the_vehicle_differently() -> None:
