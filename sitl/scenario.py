@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from companion.config import (
@@ -39,7 +40,6 @@ from companion.control.law import LawKind
 from companion.errors import ConfigError
 from companion.geometry import quat_to_rotation
 from companion.optics.camera import Mount, mount_rotation
-from companion.pipeline import axis_from_heading
 from sitl.faults import FAULT_KINDS, FaultSpec
 
 
@@ -162,7 +162,7 @@ DEFAULT_CAMERAS = (
 )
 
 
-def host_camera(axis_ned: Any, mounts: list[Mount], yaw_rad: float) -> int:
+def host_camera(axis_ned: NDArray[np.float64], mounts: list[Mount], yaw_rad: float) -> int:
     """The camera whose optical axis (at the level attitude of engagement) is nearest to ``axis_ned``."""
     R_level = quat_to_rotation(np.array([math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2)]))
     best, best_cos = 0, -2.0
@@ -176,7 +176,9 @@ def host_camera(axis_ned: Any, mounts: list[Mount], yaw_rad: float) -> int:
 
 def told_by_truth(scenario: Scenario) -> dict[str, Any]:
     """The companion config of a perfectly calibrated vehicle flying ``scenario`` (as a mapping)."""
-    from sitl.lockstep import flight_controller_params, vehicle_params  # they import this module
+    # imported here: the lockstep imports this module, and the core is heavy to import for a scenario
+    from companion.pipeline import axis_from_heading
+    from sitl.lockstep import flight_controller_params, vehicle_params
 
     c = scenario.controller
     specs = scenario.camera_specs
@@ -276,8 +278,7 @@ def scenario_from_dict(data: Any, source: str = "<scenario>") -> Scenario:
         World.from_dict(scenario.world)
     except ConfigError as exc:
         raise ConfigError(source, f"world.{exc.field}" if exc.field else "world", exc.problem) from None
-    if scenario.companion is not None:
-        companion_config(scenario, source)
+    companion_config(scenario, source)  # what the companion is told must be a valid config too
     return scenario
 
 
