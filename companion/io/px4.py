@@ -181,7 +181,6 @@ class Px4Adapter:
         self._connected = False
         self._closed = False
         self._engaged = False
-        self._t0_s = clock()
         self._mode = Px4Mode.UNKNOWN
         self._armed = False
         self._last_heartbeat_s: float | None = None
@@ -474,7 +473,7 @@ class Px4Adapter:
         n = math.sqrt(w * w + x * x + y * y + z * z)
         now = self._clock()
         fields = {
-            "time_boot_ms": int((now - self._t0_s) * 1e3) & 0xFFFFFFFF,
+            "time_boot_ms": max(round(now * 1000.0), 0) & 0xFFFFFFFF,  # the companion clock, as TIMESYNC
             "target_system": self._system_id,
             "target_component": AUTOPILOT_COMPONENT_ID,
             "type_mask": TYPE_MASK_ATTITUDE_THRUST,
