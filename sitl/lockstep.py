@@ -43,6 +43,8 @@ from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
 from companion.control.multi_aperture import pseudo_distance
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.geometry import E3, GRAVITY_M_S2, Vec3, euler_to_quat, float3
+from companion.io.autopilot import HoldMode
+from companion.io.mavlink import ArduCopterMode, ArduPilotCodec, AutopilotCodec, Px4Codec, Px4Mode
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from sitl import plant_kernels as pk
@@ -456,8 +458,8 @@ def lockstep_autopilot(scenario: Scenario, rng: np.random.Generator) -> MavlinkA
     """
     from companion.config import DEFAULT_MAX_SETPOINT_TIMEOUT_S
     from companion.io.params import SETPOINT_TIMEOUT_PARAM
-    from sitl.ardupilot import GUID_OPTIONS_THRUST_AS_THROTTLE, ArduPilotCopter, CopterMode
-    from sitl.px4 import Px4Autopilot, Px4Mode
+    from sitl.ardupilot import GUID_OPTIONS_THRUST_AS_THROTTLE, ArduPilotCopter
+    from sitl.px4 import Px4Autopilot
 
     params = dict(scenario.autopilot.params)
     timeout_param = SETPOINT_TIMEOUT_PARAM[scenario.autopilot.flavour.value]
@@ -466,74 +468,51 @@ def lockstep_autopilot(scenario: Scenario, rng: np.random.Generator) -> MavlinkA
     if scenario.autopilot.flavour is AutopilotFlavour.PX4:
         return Px4Autopilot(boot_t_s=boot, params=params, rng=rng, mode=Px4Mode.ALTCTL, armed=True)
     params["GUID_OPTIONS"] = int(params.get("GUID_OPTIONS", 0)) | GUID_OPTIONS_THRUST_AS_THROTTLE
-    return ArduPilotCopter(boot_t_s=boot, params=params, rng=rng, mode=CopterMode.GUIDED_NOGPS, armed=True)
+    return ArduPilotCopter(
+        boot_t_s=boot, params=params, rng=rng, mode=ArduPilotCodec.control_mode, armed=True
+    )
 
 
-def hold_mode(flavour: AutopilotFlavour, which: str = "hold") -> Any:
-    """The flavour's altitude hold (PX4 ALTCTL, ArduCopter ALT_HOLD) or land mode."""
-    from sitl.ardupilot import CopterMode
-    from sitl.px4 import Px4Mode
+_CODECS: dict[AutopilotFlavour, type[Px4Codec] | type[ArduPilotCodec]] = {
+    AutopilotFlavour.PX4: Px4Codec,
+    AutopilotFlavour.ARDUPILOT: ArduPilotCodec,
+}
 
-    if flavour is AutopilotFlavour.PX4:
-        return Px4Mode.ALTCTL if which == "hold" else Px4Mode.AUTO_LAND
-    return CopterMode.ALT_HOLD if which == "hold" else CopterMode.LAND
+
+def _hold(which: str) -> HoldMode:
+    """A scenario's ``hold`` or ``land`` (anything but ``hold`` lands)."""
+    return HoldMode.ALTITUDE_HOLD if which == "hold" else HoldMode.LAND
+
+
+def hold_mode(flavour: AutopilotFlavour, which: str = "hold") -> Px4Mode | ArduCopterMode:
+    """The flavour's altitude hold (PX4 ALTCTL, ArduCopter ALT_HOLD) or land mode, as the codec asks."""
+    return _CODECS[flavour].hold_mode(_hold(which))
 
 
 def hold_custom_mode(flavour: AutopilotFlavour, which: str = "hold") -> int:
     """HEARTBEAT ``custom_mode`` of ``hold_mode``."""
-    mode = hold_mode(flavour, which)
-    return int(mode.custom_mode if flavour is AutopilotFlavour.PX4 else mode.value)
+    return _CODECS[flavour].hold_custom_mode(_hold(which))
 
 
 class CompanionUplink:
-    """The companion's frames to the autopilot, encoded as its adapters send them (MAVLink 2)."""
+    """The companion's frames to the autopilot: the flavour's codec, as its adapters send them (MAVLink 2)."""
 
     def __init__(self, flavour: AutopilotFlavour) -> None:
         self.flavour = flavour
+        self.codec: AutopilotCodec = _CODECS[flavour](AUTOPILOT_SYSTEM_ID, AUTOPILOT_COMPONENT_ID)
         self.mav = mav2.MAVLink(None, srcSystem=COMPANION_SYSTEM_ID, srcComponent=COMPANION_COMPONENT_ID)
 
     def setpoint(self, sp: AttitudeSetpoint, t_s: float) -> bytes:
-        """SET_ATTITUDE_TARGET: attitude + thrust, body rates ignored (type_mask 7)."""
-        q = [float(c) for c in sp.q_body_to_ned]
-        msg = self.mav.set_attitude_target_encode(
-            max(round(t_s * 1000.0), 0) & 0xFFFFFFFF,
-            AUTOPILOT_SYSTEM_ID,
-            AUTOPILOT_COMPONENT_ID,
-            0b111,
-            q,
-            0.0,
-            0.0,
-            0.0,
-            float(sp.thrust_norm),
-        )
-        return bytes(msg.pack(self.mav))
+        """SET_ATTITUDE_TARGET: attitude + thrust, body rates ignored, stamped with the simulated clock."""
+        return bytes(self.codec.setpoint(sp, t_s).encode(self.mav).pack(self.mav))
 
     def release(self) -> bytes:
         """MAV_CMD_DO_SET_MODE to the altitude hold mode (the adapters' ``release``)."""
-        return self.set_mode(hold_custom_mode(self.flavour))
+        return self.set_mode(self.codec.hold_custom_mode(HoldMode.ALTITUDE_HOLD))
 
     def set_mode(self, custom_mode: int) -> bytes:
-        """MAV_CMD_DO_SET_MODE to ``custom_mode`` (PX4: main and sub mode as MAVSDK sends them)."""
-        base = mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.flavour is AutopilotFlavour.PX4:
-            base |= mav2.MAV_MODE_FLAG_SAFETY_ARMED
-            main, sub = float((custom_mode >> 16) & 0xFF), float((custom_mode >> 24) & 0xFF)
-        else:
-            main, sub = float(custom_mode), 0.0
-        msg = self.mav.command_long_encode(
-            AUTOPILOT_SYSTEM_ID,
-            AUTOPILOT_COMPONENT_ID,
-            mav2.MAV_CMD_DO_SET_MODE,
-            0,
-            float(base),
-            main,
-            sub,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-        )
-        return bytes(msg.pack(self.mav))
+        """MAV_CMD_DO_SET_MODE to the mode a HEARTBEAT shows as ``custom_mode``."""
+        return bytes(self.codec.set_custom_mode(custom_mode).encode(self.mav).pack(self.mav))
 
 
 def engage_autopilot(ap: MavlinkAutopilot[Any], uplink: CompanionUplink, first: AttitudeSetpoint) -> None:
@@ -541,13 +520,11 @@ def engage_autopilot(ap: MavlinkAutopilot[Any], uplink: CompanionUplink, first: 
     if uplink.flavour is not AutopilotFlavour.PX4:
         ap.receive(uplink.setpoint(first, 0.0), 0.0)
         return
-    from sitl.px4 import Px4Mode
-
     for k in range(30):
         t = -1.2 + 0.04 * k
         ap.receive(uplink.setpoint(first, t), t)
-    ap.receive(uplink.set_mode(Px4Mode.OFFBOARD.custom_mode), 0.0)
-    if ap.mode is not Px4Mode.OFFBOARD:
+    ap.receive(uplink.set_mode(Px4Codec.control_mode.custom_mode), 0.0)
+    if ap.mode is not Px4Codec.control_mode:
         raise RuntimeError(f"the emulated PX4 refused OFFBOARD: {ap.events[-1:] or 'no event'}")
 
 

@@ -33,7 +33,6 @@ as ArduPilot takes it (3 s timeout), where PX4 makes it an RC input of its own.
 
 from __future__ import annotations
 
-import enum
 import math
 from collections.abc import Mapping
 
@@ -41,6 +40,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.geometry import quat_normalize
+from companion.io.mavlink.px4 import Px4Mode  # the mode table, one definition
 from sitl.interfaces import ControlDemand, DemandKind
 from sitl.mavlink_autopilot import (
     AUTOPILOT_COMPONENT_ID,
@@ -77,80 +77,29 @@ PX4_PARAMS = (
     ParamSpec("MAV_SYS_ID", AUTOPILOT_SYSTEM_ID, ParamType.INT32, "MAVLink system id (fixed here)"),
 )
 
-_MAIN_MANUAL, _MAIN_ALTCTL, _MAIN_POSCTL, _MAIN_AUTO, _MAIN_ACRO, _MAIN_OFFBOARD, _MAIN_STAB = range(1, 8)
-_SUB_TAKEOFF, _SUB_LOITER, _SUB_MISSION, _SUB_RTL, _SUB_LAND = range(2, 7)
+# the modes emulated here (DESCEND and TERMINATION only by failsafe): a request for another is refused
+_SELECTABLE = frozenset(
+    {
+        Px4Mode.MANUAL,
+        Px4Mode.ALTCTL,
+        Px4Mode.POSCTL,
+        Px4Mode.AUTO_TAKEOFF,
+        Px4Mode.AUTO_LOITER,
+        Px4Mode.AUTO_MISSION,
+        Px4Mode.AUTO_RTL,
+        Px4Mode.AUTO_LAND,
+        Px4Mode.ACRO,
+        Px4Mode.OFFBOARD,
+        Px4Mode.STABILIZED,
+    }
+)
 
 
-class Px4Mode(enum.Enum):
-    """PX4 navigation states a companion can see (DESCEND and TERMINATION only by failsafe)."""
+def _selectable(main_mode: int, sub_mode: int) -> Px4Mode | None:
+    """The emulated mode a DO_SET_MODE or SET_MODE with these PX4 main/sub modes selects."""
+    mode = Px4Mode.from_main_sub(main_mode, sub_mode)
+    return mode if mode in _SELECTABLE else None
 
-    MANUAL = "MANUAL"
-    ALTCTL = "ALTCTL"
-    POSCTL = "POSCTL"
-    AUTO_TAKEOFF = "AUTO_TAKEOFF"
-    AUTO_LOITER = "AUTO_LOITER"
-    AUTO_MISSION = "AUTO_MISSION"
-    AUTO_RTL = "AUTO_RTL"
-    AUTO_LAND = "AUTO_LAND"
-    ACRO = "ACRO"
-    OFFBOARD = "OFFBOARD"
-    STABILIZED = "STABILIZED"
-    DESCEND = "DESCEND"
-    TERMINATION = "TERMINATION"
-
-    @property
-    def main_mode(self) -> int:
-        """PX4_CUSTOM_MAIN_MODE as reported in the heartbeat."""
-        return _CUSTOM_MODES[self][0]
-
-    @property
-    def sub_mode(self) -> int:
-        """PX4_CUSTOM_SUB_MODE (0 outside AUTO)."""
-        return _CUSTOM_MODES[self][1]
-
-    @property
-    def custom_mode(self) -> int:
-        """HEARTBEAT ``custom_mode``: main mode in bits 16–23, sub mode in bits 24–31."""
-        return (self.main_mode << 16) | (self.sub_mode << 24)
-
-    @classmethod
-    def from_custom(cls, main_mode: int, sub_mode: int) -> Px4Mode | None:
-        """The mode a DO_SET_MODE or SET_MODE with these PX4 main/sub modes selects."""
-        if main_mode == _MAIN_AUTO:
-            return _AUTO_BY_SUB.get(sub_mode)
-        return _MAIN_BY_NUMBER.get(main_mode)
-
-
-_CUSTOM_MODES: dict[Px4Mode, tuple[int, int]] = {
-    Px4Mode.MANUAL: (_MAIN_MANUAL, 0),
-    Px4Mode.ALTCTL: (_MAIN_ALTCTL, 0),
-    Px4Mode.POSCTL: (_MAIN_POSCTL, 0),
-    Px4Mode.AUTO_TAKEOFF: (_MAIN_AUTO, _SUB_TAKEOFF),
-    Px4Mode.AUTO_LOITER: (_MAIN_AUTO, _SUB_LOITER),
-    Px4Mode.AUTO_MISSION: (_MAIN_AUTO, _SUB_MISSION),
-    Px4Mode.AUTO_RTL: (_MAIN_AUTO, _SUB_RTL),
-    Px4Mode.AUTO_LAND: (_MAIN_AUTO, _SUB_LAND),
-    Px4Mode.ACRO: (_MAIN_ACRO, 0),
-    Px4Mode.OFFBOARD: (_MAIN_OFFBOARD, 0),
-    Px4Mode.STABILIZED: (_MAIN_STAB, 0),
-    Px4Mode.DESCEND: (_MAIN_AUTO, _SUB_LAND),  # PX4 reports Descend as AUTO.LAND
-    Px4Mode.TERMINATION: (_MAIN_MANUAL, 0),  # ... and Termination as MANUAL
-}
-_AUTO_BY_SUB = {
-    _SUB_TAKEOFF: Px4Mode.AUTO_TAKEOFF,
-    _SUB_LOITER: Px4Mode.AUTO_LOITER,
-    _SUB_MISSION: Px4Mode.AUTO_MISSION,
-    _SUB_RTL: Px4Mode.AUTO_RTL,
-    _SUB_LAND: Px4Mode.AUTO_LAND,
-}
-_MAIN_BY_NUMBER = {
-    _MAIN_MANUAL: Px4Mode.MANUAL,
-    _MAIN_ALTCTL: Px4Mode.ALTCTL,
-    _MAIN_POSCTL: Px4Mode.POSCTL,
-    _MAIN_ACRO: Px4Mode.ACRO,
-    _MAIN_OFFBOARD: Px4Mode.OFFBOARD,
-    _MAIN_STAB: Px4Mode.STABILIZED,
-}
 
 _NEEDS_MANUAL_CONTROL = frozenset(
     {Px4Mode.MANUAL, Px4Mode.STABILIZED, Px4Mode.ACRO, Px4Mode.ALTCTL, Px4Mode.POSCTL}
@@ -378,13 +327,13 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
         base = finite_int(p1, 0) or 0
         if not base & mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return None
-        return Px4Mode.from_custom(finite_int(p2, 0) or 0, finite_int(p3, 0) or 0)
+        return _selectable(finite_int(p2, 0) or 0, finite_int(p3, 0) or 0)
 
     def _mode_from_custom(self, base_mode: int, custom_mode: int) -> Px4Mode | None:
         """SET_MODE: PX4 custom mode bits."""
         if not base_mode & mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return None
-        return Px4Mode.from_custom((custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF)
+        return _selectable((custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF)
 
     def _unavailable_reason(self, mode: Px4Mode, t_s: float) -> str:
         """Why ``mode`` cannot run now ('' if it can)."""

@@ -15,6 +15,9 @@ GUIDED_NOGPS, which needs no position. Leaving both, or disarming, disengages at
 (ArduCopter sends it at 1 Hz), except in the ``ENGAGE_CONFIRM_S`` after the adapter's own mode
 request, while the HEARTBEAT may still show the mode before it.
 
+What goes over the link (the setpoint's fields, the mode commands, the mode numbers) is the
+codec's (``companion.io.mavlink.ardupilot``); the adapter sends it and waits for the answers.
+
 The adapter does not own the link unless ``owns_link`` is set; the link's own tasks (heartbeat,
 TIMESYNC, streams) run while it is open.
 """
@@ -23,29 +26,35 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import enum
-import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.control.setpoint import AttitudeSetpoint
 from companion.io.autopilot import AutopilotError, AutopilotState, HoldMode
+from companion.io.mavlink.ardupilot import CONTROL_MODES, HOLD_MODES, ArduCopterMode, ArduPilotCodec
+from companion.io.mavlink.messages import TYPE_MASK_ATTITUDE_THRUST
 from companion.io.mavlink_link import Clock, LinkError, LinkTimeoutError, MavlinkLink, Msg
 from companion.io.params import read_param, set_param
+
+__all__ = [
+    "CONTROL_MODES",
+    "ENGAGE_CONFIRM_S",
+    "GUID_OPTIONS_THRUST_IS_THROTTLE",
+    "HEARTBEAT_LOSS_S",
+    "HOLD_MODES",
+    "SETPOINT_TYPE_MASK",
+    "ArduCopterMode",
+    "ArduPilotAdapter",
+    "ArduPilotConfig",
+]
 
 GUID_OPTIONS_THRUST_IS_THROTTLE = 8  # bit 3: SET_ATTITUDE_TARGET thrust is normalized throttle
 HEARTBEAT_LOSS_S = 3.0
 ENGAGE_CONFIRM_S = 2.5  # how long a heartbeat may still show the old mode after an accepted change
-# body roll, pitch and yaw rates ignored: attitude quaternion + thrust
-SETPOINT_TYPE_MASK = (
-    mav2.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
-    | mav2.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
-    | mav2.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
-)
+SETPOINT_TYPE_MASK = TYPE_MASK_ATTITUDE_THRUST
 _COPTER_TYPES = frozenset(
     {
         mav2.MAV_TYPE_QUADROTOR,
@@ -58,41 +67,6 @@ _COPTER_TYPES = frozenset(
         mav2.MAV_TYPE_DODECAROTOR,
     }
 )
-
-
-class ArduCopterMode(enum.IntEnum):
-    """ArduCopter flight mode numbers (HEARTBEAT custom_mode)."""
-
-    STABILIZE = 0
-    ACRO = 1
-    ALT_HOLD = 2
-    AUTO = 3
-    GUIDED = 4
-    LOITER = 5
-    RTL = 6
-    CIRCLE = 7
-    LAND = 9
-    DRIFT = 11
-    SPORT = 13
-    FLIP = 14
-    AUTOTUNE = 15
-    POSHOLD = 16
-    BRAKE = 17
-    THROW = 18
-    AVOID_ADSB = 19
-    GUIDED_NOGPS = 20
-    SMART_RTL = 21
-    FLOWHOLD = 22
-    FOLLOW = 23
-    ZIGZAG = 24
-    SYSTEMID = 25
-    AUTOROTATE = 26
-    AUTO_RTL = 27
-    TURTLE = 28
-
-
-HOLD_MODES = {HoldMode.ALTITUDE_HOLD: ArduCopterMode.ALT_HOLD, HoldMode.LAND: ArduCopterMode.LAND}
-CONTROL_MODES = frozenset({ArduCopterMode.GUIDED_NOGPS, ArduCopterMode.GUIDED})  # obey attitude targets
 
 
 @dataclass(frozen=True)
@@ -110,12 +84,7 @@ def _result_name(result: int) -> str:
     return entry.name if entry is not None else f"result {result}"
 
 
-def _mode_name(custom_mode: int) -> str:
-    """An ArduCopter mode number's name."""
-    try:
-        return ArduCopterMode(custom_mode).name
-    except ValueError:
-        return f"MODE_{custom_mode}"
+_mode_name = ArduPilotCodec.mode_name
 
 
 class ArduPilotAdapter:
@@ -195,7 +164,7 @@ class ArduPilotAdapter:
         self._link.send(setpoint_msg)
         self.setpoints_sent += 1
         if request_mode:
-            await self._set_mode(ArduCopterMode.GUIDED_NOGPS, self._left(deadline))
+            await self._set_mode(ArduPilotCodec.control_mode, self._left(deadline))
         self._engaged, self._engage_confirmed = True, not request_mode
         self._engaged_at_s = self._clock()
         self.disengage_reason = ""
@@ -208,7 +177,7 @@ class ArduPilotAdapter:
 
     async def release(self, hold: HoldMode, timeout_s: float) -> None:
         """Switch to ALT_HOLD or LAND and wait for the autopilot's acceptance."""
-        mode = HOLD_MODES[hold]
+        mode = ArduPilotCodec.hold_mode(hold)
         await self._set_mode(mode, timeout_s)
         self._engaged = False
         self.disengage_reason = f"released into {mode.name}"
@@ -223,7 +192,7 @@ class ArduPilotAdapter:
         if self._engaged and not self._engage_confirmed and now - self._engaged_at_s > ENGAGE_CONFIRM_S:
             self._disengage(f"HEARTBEAT still shows {mode} {ENGAGE_CONFIRM_S:g} s after GUIDED_NOGPS")
         engaged = self._engaged and connected and armed
-        in_control = connected and hb is not None and hb.custom_mode in CONTROL_MODES
+        in_control = connected and hb is not None and ArduPilotCodec.in_control_mode(hb.custom_mode)
         return AutopilotState(now, connected, armed, mode, engaged, self._heartbeat_s, in_control)
 
     async def close(self) -> None:
@@ -271,22 +240,10 @@ class ArduPilotAdapter:
 
     async def _set_mode(self, mode: ArduCopterMode, timeout_s: float) -> None:
         """MAV_CMD_DO_SET_MODE with the custom-mode flag; raise unless the ack says ACCEPTED."""
-        link = self._link
+        codec, mav = self._codec, self._link.mav
 
         def command(attempt: int) -> Msg:
-            return link.mav.command_long_encode(
-                link.target_system,
-                link.target_component,
-                mav2.MAV_CMD_DO_SET_MODE,
-                attempt,  # confirmation counts the retransmissions
-                float(mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
-                float(mode),
-                0.0,
-                0.0,
-                0.0,
-                0.0,
-                0.0,
-            )
+            return codec.set_mode(mode, confirmation=attempt).encode(mav)
 
         ack = await self._exchange(
             command,
@@ -343,28 +300,14 @@ class ArduPilotAdapter:
 
     # ------------------------------------------------------------------ setpoints
 
+    @property
+    def _codec(self) -> ArduPilotCodec:
+        """The codec addressed to the link's autopilot."""
+        return ArduPilotCodec(self._link.target_system, self._link.target_component)
+
     def _setpoint_message(self, setpoint: AttitudeSetpoint) -> Msg:
-        """SET_ATTITUDE_TARGET of a checked setpoint (unit quaternion, finite thrust clipped to 0..1)."""
-        q = np.asarray(setpoint.q_body_to_ned, dtype=np.float64)
-        norm = float(np.linalg.norm(q)) if q.shape == (4,) else math.nan
-        if not (math.isfinite(norm) and abs(norm - 1.0) < 1e-2):
-            raise AutopilotError(f"setpoint quaternion is not a unit quaternion: {q}")
-        thrust = float(setpoint.thrust_norm)
-        if not math.isfinite(thrust):
-            raise AutopilotError(f"setpoint thrust is not finite: {thrust}")
-        q = q / norm
-        link = self._link
-        return link.mav.set_attitude_target_encode(
-            round(self._clock() * 1000.0) & 0xFFFFFFFF,
-            link.target_system,
-            link.target_component,
-            SETPOINT_TYPE_MASK,
-            [float(c) for c in q],
-            0.0,
-            0.0,
-            0.0,
-            min(max(thrust, 0.0), 1.0),
-        )
+        """SET_ATTITUDE_TARGET of a checked setpoint (the codec's rules), stamped on the companion clock."""
+        return self._codec.setpoint(setpoint, self._clock()).encode(self._link.mav)
 
     # ------------------------------------------------------------------ incoming
 
@@ -375,7 +318,7 @@ class ArduPilotAdapter:
             if msg.autopilot != mav2.MAV_AUTOPILOT_ARDUPILOTMEGA:
                 return
             self._heartbeat, self._heartbeat_s = msg, self._clock()
-            in_guided = msg.custom_mode in CONTROL_MODES
+            in_guided = ArduPilotCodec.in_control_mode(msg.custom_mode)
             if self._engaged and in_guided:
                 self._engage_confirmed = True
             elif self._engaged and self._engage_confirmed:

@@ -50,6 +50,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.errors import CompanionError, ConfigError
 from companion.geometry import GRAVITY_M_S2, euler_to_quat
+from companion.io.mavlink.messages import COMPANION_HEARTBEAT
 from companion.io.signing import AllowedSender, default_senders
 from companion.io.timesync import NS_PER_S, TimesyncConfig, TimesyncEstimator, TimesyncStats
 from companion.measurements import BaroSample, ImuSample
@@ -719,11 +720,7 @@ class MavlinkLink:
 
     def _send_heartbeat(self) -> None:
         """HEARTBEAT as an onboard controller."""
-        self.send(
-            self.mav.heartbeat_encode(
-                mav2.MAV_TYPE_ONBOARD_CONTROLLER, mav2.MAV_AUTOPILOT_INVALID, 0, 0, mav2.MAV_STATE_ACTIVE
-            )
-        )
+        self.send(COMPANION_HEARTBEAT.encode(self.mav))
         self._n["heartbeats"] += 1
 
     def _send_timesync_request(self) -> None:

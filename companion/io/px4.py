@@ -15,15 +15,15 @@ request, and a daemon waiting for the pilot to select OFFBOARD streams a hold it
 (``mode_needs_setpoints_first``) and then takes over with ``engage(..., request_mode=False)``.
 Leaving OFFBOARD (the pilot, a GCS, a failsafe) or disarming disengages at the first HEARTBEAT
 that shows it; ``engage`` returns only once a HEARTBEAT shows OFFBOARD, so there is no window.
+What goes over the link (the setpoint's fields, the mode commands, the mode table) is the codec's
+(``companion.io.mavlink.px4``); the adapter only carries it through MAVSDK.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import enum
 import json
-import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -35,10 +35,19 @@ from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkDir
 
 from companion.control.setpoint import AttitudeSetpoint
 from companion.io.autopilot import AutopilotError, AutopilotState, HoldMode
+from companion.io.mavlink.messages import TYPE_MASK_ATTITUDE_THRUST
+from companion.io.mavlink.px4 import AUTOPILOT_COMPONENT_ID, Px4Codec, Px4Mode
 
-AUTOPILOT_COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1
-MAV_CMD_DO_SET_MODE = 176
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+__all__ = [
+    "AUTOPILOT_COMPONENT_ID",
+    "OFFBOARD_PRESTREAM_S",
+    "TYPE_MASK_ATTITUDE_THRUST",
+    "Px4Adapter",
+    "Px4LinkStats",
+    "Px4Mode",
+    "Px4Timeouts",
+]
+
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_RESULT_ACCEPTED = 0
 MAV_RESULTS = {
@@ -50,8 +59,6 @@ MAV_RESULTS = {
     5: "IN_PROGRESS",
     6: "CANCELLED",
 }
-# SET_ATTITUDE_TARGET type_mask: body roll, pitch and yaw rates ignored; attitude and thrust used
-TYPE_MASK_ATTITUDE_THRUST = 0b0000_0111
 # SYS_STATUS sensor bits the adapter needs healthy before it reports the autopilot engageable
 SENSOR_3D_GYRO = 1 << 0
 SENSOR_3D_ACCEL = 1 << 1
@@ -59,62 +66,6 @@ SENSOR_AHRS = 1 << 21
 SENSOR_PREARM_CHECK = 1 << 28
 ATTITUDE_SENSORS = SENSOR_3D_GYRO | SENSOR_3D_ACCEL | SENSOR_AHRS
 OFFBOARD_PRESTREAM_S = 1.1  # PX4 wants setpoints at > 2 Hz for 1 s before it accepts OFFBOARD
-
-
-class Px4Mode(enum.Enum):
-    """PX4 navigation states as a HEARTBEAT's custom mode shows them."""
-
-    MANUAL = "MANUAL"
-    ALTCTL = "ALTCTL"
-    POSCTL = "POSCTL"
-    AUTO_READY = "AUTO_READY"
-    AUTO_TAKEOFF = "AUTO_TAKEOFF"
-    AUTO_LOITER = "AUTO_LOITER"
-    AUTO_MISSION = "AUTO_MISSION"
-    AUTO_RTL = "AUTO_RTL"
-    AUTO_LAND = "AUTO_LAND"  # also how PX4 reports Descend
-    AUTO_RTGS = "AUTO_RTGS"
-    AUTO_FOLLOW_TARGET = "AUTO_FOLLOW_TARGET"
-    AUTO_PRECLAND = "AUTO_PRECLAND"
-    ACRO = "ACRO"
-    OFFBOARD = "OFFBOARD"
-    STABILIZED = "STABILIZED"
-    UNKNOWN = "UNKNOWN"
-
-    @classmethod
-    def from_custom_mode(cls, custom_mode: int) -> Px4Mode:
-        """Main mode in bits 16–23, sub mode (AUTO only) in bits 24–31."""
-        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-        if main == _MAIN_AUTO:
-            return _AUTO_BY_SUB.get(sub, cls.UNKNOWN)
-        return _MAIN_BY_NUMBER.get(main, cls.UNKNOWN)
-
-
-_MAIN_AUTO = 4
-_MAIN_BY_NUMBER = {
-    1: Px4Mode.MANUAL,
-    2: Px4Mode.ALTCTL,
-    3: Px4Mode.POSCTL,
-    5: Px4Mode.ACRO,
-    6: Px4Mode.OFFBOARD,
-    7: Px4Mode.STABILIZED,
-}
-_AUTO_BY_SUB = {
-    1: Px4Mode.AUTO_READY,
-    2: Px4Mode.AUTO_TAKEOFF,
-    3: Px4Mode.AUTO_LOITER,
-    4: Px4Mode.AUTO_MISSION,
-    5: Px4Mode.AUTO_RTL,
-    6: Px4Mode.AUTO_LAND,
-    7: Px4Mode.AUTO_RTGS,
-    8: Px4Mode.AUTO_FOLLOW_TARGET,
-    9: Px4Mode.AUTO_PRECLAND,
-}
-# DO_SET_MODE (main mode, sub mode) for each hold, and the mode the heartbeat must then show
-_HOLD_TARGETS: dict[HoldMode, tuple[int, int, Px4Mode]] = {
-    HoldMode.ALTITUDE_HOLD: (2, 0, Px4Mode.ALTCTL),
-    HoldMode.LAND: (_MAIN_AUTO, 6, Px4Mode.AUTO_LAND),
-}
 
 
 @dataclass(frozen=True)
@@ -265,7 +216,7 @@ class Px4Adapter:
             return
         if not self._armed:
             raise AutopilotError("PX4 is disarmed: the companion arms nothing; arm and take off first")
-        _check_setpoint(first)
+        self._codec.setpoint(first, self._clock())  # refuse a bad one before any mode change
         if not request_mode:
             if self._mode is not Px4Mode.OFFBOARD:
                 raise AutopilotError(f"cannot take over: PX4 is in {self._mode.value}, not OFFBOARD")
@@ -276,11 +227,7 @@ class Px4Adapter:
         self._last_setpoint = first
         t_start = self._clock()
         outcome = await self._command_while_streaming(
-            timeout_s,
-            prestream_s=self._prestream_s,
-            main_mode=6,
-            sub_mode=0,
-            target=Px4Mode.OFFBOARD,
+            timeout_s, prestream_s=self._prestream_s, target=Px4Codec.control_mode
         )
         if outcome:
             # PX4 stays where it was (nothing to undo); the pre-stream simply stops here
@@ -291,7 +238,7 @@ class Px4Adapter:
     async def send_setpoint(self, setpoint: AttitudeSetpoint) -> None:
         """SET_ATTITUDE_TARGET: the exact quaternion (body → NED) and thrust 0..1 (PX4's meaning)."""
         self._require_connected("send a setpoint")
-        _check_setpoint(setpoint)
+        self._codec.setpoint(setpoint, self._clock())  # refused here: the last good one stays
         self._last_setpoint = setpoint
         await self._send(setpoint)
 
@@ -301,10 +248,8 @@ class Px4Adapter:
         if self._mode is not Px4Mode.OFFBOARD:
             self._engaged = False  # the pilot, a GCS or a failsafe has it already: do not fight them
             return
-        main, sub, target = _HOLD_TARGETS[hold]
-        outcome = await self._command_while_streaming(
-            timeout_s, prestream_s=0.0, main_mode=main, sub_mode=sub, target=target
-        )
+        target = Px4Codec.hold_mode(hold)
+        outcome = await self._command_while_streaming(timeout_s, prestream_s=0.0, target=target)
         if outcome:
             raise AutopilotError(
                 f"PX4 did not take {target.value} back: {outcome}; setpoints have stopped, so PX4's "
@@ -383,6 +328,15 @@ class Px4Adapter:
         await self.close()
 
     # ------------------------------------------------------------------ internals
+
+    @property
+    def _codec(self) -> Px4Codec:
+        """The codec addressed to the PX4 found at connect()."""
+        return Px4Codec(self._system_id, AUTOPILOT_COMPONENT_ID)
+
+    def _direct_message(self, name: str, fields: dict[str, Any]) -> Any:
+        """The codec's ``fields`` as MAVSDK's MavlinkDirect message to PX4's autopilot component."""
+        return MavlinkMessage(name, 0, 0, self._system_id, AUTOPILOT_COMPONENT_ID, json.dumps(fields))
 
     def _require_connected(self, what: str) -> None:
         """Raise unless connect() has succeeded and close() has not run."""
@@ -469,24 +423,8 @@ class Px4Adapter:
 
     async def _send(self, setpoint: AttitudeSetpoint) -> None:
         """One SET_ATTITUDE_TARGET to PX4's autopilot component."""
-        w, x, y, z = (float(c) for c in setpoint.q_body_to_ned)
-        n = math.sqrt(w * w + x * x + y * y + z * z)
         now = self._clock()
-        fields = {
-            "time_boot_ms": max(round(now * 1000.0), 0) & 0xFFFFFFFF,  # the companion clock, as TIMESYNC
-            "target_system": self._system_id,
-            "target_component": AUTOPILOT_COMPONENT_ID,
-            "type_mask": TYPE_MASK_ATTITUDE_THRUST,
-            "q": [w / n, x / n, y / n, z / n],
-            "body_roll_rate": 0.0,
-            "body_pitch_rate": 0.0,
-            "body_yaw_rate": 0.0,
-            "thrust": float(setpoint.thrust_norm),
-            "thrust_body": [0.0, 0.0, 0.0],
-        }
-        message = MavlinkMessage(
-            "SET_ATTITUDE_TARGET", 0, 0, self._system_id, AUTOPILOT_COMPONENT_ID, json.dumps(fields)
-        )
+        message = self._direct_message("SET_ATTITUDE_TARGET", self._codec.setpoint(setpoint, now).fields())
         try:
             await self._direct.send_message(message)
         except MavlinkDirectError as e:
@@ -504,9 +442,7 @@ class Px4Adapter:
                 async with asyncio.timeout(self._hold_period_s):
                     await stop.wait()
 
-    async def _command_while_streaming(
-        self, timeout_s: float, *, prestream_s: float, main_mode: int, sub_mode: int, target: Px4Mode
-    ) -> str:
+    async def _command_while_streaming(self, timeout_s: float, *, prestream_s: float, target: Px4Mode) -> str:
         """Stream, ask for ``target`` by DO_SET_MODE and wait for the heartbeat; '' or what went wrong."""
         deadline = self._clock() + timeout_s
         stop = asyncio.Event()
@@ -516,7 +452,7 @@ class Px4Adapter:
             nonlocal outcome
             try:
                 await asyncio.sleep(prestream_s)
-                outcome = await self._set_mode(main_mode, sub_mode, target, deadline)
+                outcome = await self._set_mode(target, deadline)
                 if not outcome:
                     await self._wait_until(
                         lambda: self._mode is target, deadline, f"heartbeat never showed {target.value}"
@@ -536,24 +472,9 @@ class Px4Adapter:
             outcome = "; ".join(str(e) for e in group.exceptions)
         return outcome
 
-    async def _set_mode(self, main_mode: int, sub_mode: int, target: Px4Mode, deadline_s: float) -> str:
+    async def _set_mode(self, target: Px4Mode, deadline_s: float) -> str:
         """DO_SET_MODE to PX4; '' if acknowledged ACCEPTED, else PX4's result and STATUSTEXT."""
-        fields = {
-            "target_system": self._system_id,
-            "target_component": AUTOPILOT_COMPONENT_ID,
-            "command": MAV_CMD_DO_SET_MODE,
-            "confirmation": 0,
-            "param1": float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
-            "param2": float(main_mode),
-            "param3": float(sub_mode),
-            "param4": 0.0,
-            "param5": 0.0,
-            "param6": 0.0,
-            "param7": 0.0,
-        }
-        message = MavlinkMessage(
-            "COMMAND_LONG", 0, 0, self._system_id, AUTOPILOT_COMPONENT_ID, json.dumps(fields)
-        )
+        message = self._direct_message("COMMAND_LONG", self._codec.set_mode(target).fields())
         t_sent = self._clock()
         wait_s = max(min(self._timeouts.command_ack_s, deadline_s - t_sent), 0.0)
         try:
@@ -572,13 +493,3 @@ class Px4Adapter:
         said = [text for t, _, text in self._texts if t >= t_sent - 0.05]
         name = MAV_RESULTS.get(result, str(result))
         return f"PX4 answered MAV_RESULT_{name}" + (f": {'; '.join(said)}" if said else "")
-
-
-def _check_setpoint(setpoint: AttitudeSetpoint) -> None:
-    """Refuse a setpoint PX4 could not use (non-finite, zero quaternion, thrust outside 0..1)."""
-    q = [float(c) for c in setpoint.q_body_to_ned]
-    thrust = float(setpoint.thrust_norm)
-    if len(q) != 4 or not all(math.isfinite(c) for c in q) or math.hypot(*q) < 1e-6:
-        raise AutopilotError(f"refusing to send setpoint: bad quaternion {q}")
-    if not (math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
-        raise AutopilotError(f"refusing to send setpoint: thrust {thrust} outside 0..1")
