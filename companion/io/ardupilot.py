@@ -7,8 +7,9 @@ with that bit set (setting it with PARAM_SET when ``ArduPilotConfig.allow_set_gu
 allows, otherwise refusing with a message that says what to set). With ATC_ANGLE_BOOST on (its
 default) ArduCopter divides the throttle by cos(tilt) itself: ``angle_boost_enabled`` exposes it
 so the companion's thrust model (``ThrustModel.autopilot_tilt_compensation``) does not do it
-twice; the adapter sends ``thrust_norm`` unchanged. After GUID_TIMEOUT (3 s by default) without
-a target ArduCopter levels and holds its climb rate at 0, so setpoints must keep streaming.
+twice; the adapter sends ``thrust_norm`` unchanged, and refuses one outside 0..1 (the codec's
+thrust rule). After GUID_TIMEOUT (3 s by default) without a target ArduCopter levels and holds
+its climb rate at 0, so setpoints must keep streaming.
 ArduCopter obeys SET_ATTITUDE_TARGET in GUIDED too: a GUIDED the pilot or a GCS selected is taken
 over like GUIDED_NOGPS (``engage(..., request_mode=False)``); the adapter itself asks for
 GUIDED_NOGPS, which needs no position. Leaving both, or disarming, disengages at the next HEARTBEAT

@@ -21,6 +21,7 @@ from companion.io.mavlink.messages import (
     CommandLong,
     SetAttitudeTarget,
     SetpointError,
+    checked_thrust,
     do_set_mode,
     time_boot_ms,
 )
@@ -73,17 +74,16 @@ class ArduPilotCodec:
         self.target_component = target_component
 
     def setpoint(self, setpoint: AttitudeSetpoint, t_s: float) -> SetAttitudeTarget:
-        """SET_ATTITUDE_TARGET at ``t_s`` (companion clock): unit quaternion, finite thrust clipped to 0..1.
+        """SET_ATTITUDE_TARGET at ``t_s`` (the companion clock): unit quaternion, thrust 0..1.
 
-        Thrust is normalized throttle (the adapter engages only with GUID_OPTIONS bit 3 set).
+        Thrust is normalized throttle (the adapter engages only with GUID_OPTIONS bit 3 set); one
+        outside 0..1 is refused, as for PX4 (``checked_thrust``).
         """
         q = np.asarray(setpoint.q_body_to_ned, dtype=np.float64)
         norm = float(np.linalg.norm(q)) if q.shape == (4,) else math.nan
         if not (math.isfinite(norm) and abs(norm - 1.0) < UNIT_QUATERNION_TOL):
             raise SetpointError(f"setpoint quaternion is not a unit quaternion: {q}")
-        thrust = float(setpoint.thrust_norm)
-        if not math.isfinite(thrust):
-            raise SetpointError(f"setpoint thrust is not finite: {thrust}")
+        thrust = checked_thrust(setpoint.thrust_norm)
         w, x, y, z = (float(c) for c in q / norm)
         return SetAttitudeTarget(
             time_boot_ms(t_s),
@@ -91,7 +91,7 @@ class ArduPilotCodec:
             self.target_component,
             TYPE_MASK_ATTITUDE_THRUST,
             (w, x, y, z),
-            min(max(thrust, 0.0), 1.0),
+            thrust,
         )
 
     def set_mode(self, mode: ArduCopterMode, confirmation: int = 0) -> CommandLong:

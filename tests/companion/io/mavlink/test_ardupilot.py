@@ -61,6 +61,8 @@ def test_that_an_arducopter_setpoint_is_normalized_within_its_tolerance() -> Non
         ([1.1, 0.0, 0.0, 0.0], 0.5, "unit quaternion"),
         ([math.nan, 0.0, 0.0, 0.0], 0.5, "unit quaternion"),
         ([1.0, 0.0, 0.0, 0.0], math.nan, "thrust"),
+        ([1.0, 0.0, 0.0, 0.0], 1.2, "thrust"),
+        ([1.0, 0.0, 0.0, 0.0], -0.01, "thrust"),
     ],
 )
 def test_that_arducopter_refuses_a_setpoint_it_would_drop(q: list[float], thrust: float, what: str) -> None:

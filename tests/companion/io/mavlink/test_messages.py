@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -11,7 +12,14 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.control.setpoint import AttitudeSetpoint
 from companion.geometry import euler_to_quat
 from companion.io.autopilot import HoldMode
-from companion.io.mavlink import COMPANION_HEARTBEAT, ArduPilotCodec, AutopilotCodec, Px4Codec, time_boot_ms
+from companion.io.mavlink import (
+    COMPANION_HEARTBEAT,
+    ArduPilotCodec,
+    AutopilotCodec,
+    Px4Codec,
+    SetpointError,
+    time_boot_ms,
+)
 
 CODECS: list[AutopilotCodec] = [Px4Codec(1, 1), ArduPilotCodec(1, 1)]
 
@@ -71,3 +79,21 @@ def test_that_the_companion_heartbeat_says_onboard_controller_and_no_autopilot()
     assert beat.get_type() == "HEARTBEAT"
     assert (beat.type, beat.autopilot) == (mav2.MAV_TYPE_ONBOARD_CONTROLLER, mav2.MAV_AUTOPILOT_INVALID)
     assert (beat.base_mode, beat.custom_mode, beat.system_status) == (0, 0, mav2.MAV_STATE_ACTIVE)
+
+
+@pytest.mark.parametrize("codec", CODECS, ids=["px4", "ardupilot"])
+@pytest.mark.parametrize("thrust", [-0.2, 1.0000001, 1.7, math.inf, math.nan])
+def test_that_every_flavour_refuses_a_thrust_outside_0_to_1_rather_than_clip_it(
+    codec: AutopilotCodec, thrust: float
+) -> None:
+    with pytest.raises(SetpointError, match="thrust"):
+        codec.setpoint(AttitudeSetpoint(euler_to_quat(0.0, 0.0, 0.0), thrust, False, False), 0.0)
+
+
+@pytest.mark.parametrize("codec", CODECS, ids=["px4", "ardupilot"])
+@pytest.mark.parametrize("thrust", [0.0, 0.5, 1.0])
+def test_that_every_flavour_sends_a_thrust_in_0_to_1_unchanged(codec: AutopilotCodec, thrust: float) -> None:
+    assert (
+        codec.setpoint(AttitudeSetpoint(euler_to_quat(0.0, 0.0, 0.0), thrust, False, False), 0.0).thrust
+        == thrust
+    )
