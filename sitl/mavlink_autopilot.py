@@ -74,6 +74,21 @@ ModeT = TypeVar("ModeT", bound=enum.Enum)
 MavMessage = Any  # a pymavlink message object (the dialect is untyped)
 
 
+def _floats(*vectors: Sequence[float] | NDArray[np.float64]) -> list[float]:
+    """The vectors' components in order, as Python floats (a message's x, y, z … fields)."""
+    return [float(c) for v in vectors for c in v]
+
+
+def _e7(deg: float) -> int:
+    """Degrees in MAVLink's 1e-7 degree integers."""
+    return round(deg * 1e7)
+
+
+def _cm_s(v_m_s: Sequence[float] | NDArray[np.float64]) -> list[int]:
+    """A velocity in MAVLink's integer cm/s."""
+    return [round(float(c) * 100.0) for c in v_m_s]
+
+
 # --------------------------------------------------------------------------- geography
 
 
@@ -1017,9 +1032,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             return None
         roll, pitch, yaw = rotation_to_euler(quat_to_rotation(self._truth.q_body_to_ned))
         w = self._truth.omega_frd_rad_s
-        return self._enc.attitude_encode(
-            self._boot_ms(self._truth.t_s), roll, pitch, yaw, float(w[0]), float(w[1]), float(w[2])
-        )
+        return self._enc.attitude_encode(self._boot_ms(self._truth.t_s), roll, pitch, yaw, *_floats(w))
 
     def _msg_attitude_quaternion(self, t_s: float) -> MavMessage | None:
         """ATTITUDE_QUATERNION (body → NED, w x y z)."""
@@ -1027,16 +1040,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             return None
         q = quat_normalize(self._truth.q_body_to_ned)
         w = self._truth.omega_frd_rad_s
-        return self._enc.attitude_quaternion_encode(
-            self._boot_ms(self._truth.t_s),
-            float(q[0]),
-            float(q[1]),
-            float(q[2]),
-            float(q[3]),
-            float(w[0]),
-            float(w[1]),
-            float(w[2]),
-        )
+        return self._enc.attitude_quaternion_encode(self._boot_ms(self._truth.t_s), *_floats(q, w))
 
     def _msg_highres_imu(self, t_s: float) -> MavMessage | None:
         """HIGHRES_IMU of the latest IMU and baro samples (time_usec of the IMU sample)."""
@@ -1047,15 +1051,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         pressure_pa, temp_c = self._baro_now()
         return self._enc.highres_imu_encode(
             self._boot_us(t_imu),
-            float(accel[0]),
-            float(accel[1]),
-            float(accel[2]),
-            float(gyro[0]),
-            float(gyro[1]),
-            float(gyro[2]),
-            float(mag[0]),
-            float(mag[1]),
-            float(mag[2]),
+            *_floats(accel, gyro, mag),
             pressure_pa / 100.0,
             0.0,
             isa_altitude_m(pressure_pa),
@@ -1104,9 +1100,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         if est is None:
             return None
         p, v = est
-        return self._enc.local_position_ned_encode(
-            self._boot_ms(t_s), float(p[0]), float(p[1]), float(p[2]), float(v[0]), float(v[1]), float(v[2])
-        )
+        return self._enc.local_position_ned_encode(self._boot_ms(t_s), *_floats(p, v))
 
     def _msg_global_position_int(self, t_s: float) -> MavMessage | None:
         """GLOBAL_POSITION_INT of the noisy position (only with a position estimate)."""
@@ -1118,13 +1112,11 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         heading_cdeg = round(math.degrees(self._yaw_now()) % 360.0 * 100.0) % 36000
         return self._enc.global_position_int_encode(
             self._boot_ms(t_s),
-            round(lat * 1e7),
-            round(lon * 1e7),
+            _e7(lat),
+            _e7(lon),
             round(alt * 1e3),
             round(-float(p[2]) * 1e3),
-            round(float(v[0]) * 100.0),
-            round(float(v[1]) * 100.0),
-            round(float(v[2]) * 100.0),
+            *_cm_s(v),
             heading_cdeg,
         )
 
@@ -1132,8 +1124,8 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         """HOME_POSITION: the NED origin."""
         h = self._home
         return self._enc.home_position_encode(
-            round(h.lat_deg * 1e7),
-            round(h.lon_deg * 1e7),
+            _e7(h.lat_deg),
+            _e7(h.lon_deg),
             round(h.alt_amsl_m * 1e3),
             0.0,
             0.0,
@@ -1186,19 +1178,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         f = self._truth.specific_force_frd_m_s2
         w = self._truth.omega_frd_rad_s
         lat, lon, _ = ned_to_global(self._home, self._truth.p_ned_m)
-        return self._enc.simstate_encode(
-            roll,
-            pitch,
-            yaw,
-            float(f[0]),
-            float(f[1]),
-            float(f[2]),
-            float(w[0]),
-            float(w[1]),
-            float(w[2]),
-            round(lat * 1e7),
-            round(lon * 1e7),
-        )
+        return self._enc.simstate_encode(roll, pitch, yaw, *_floats(f, w), _e7(lat), _e7(lon))
 
     def _msg_sim_state(self, t_s: float) -> MavMessage | None:
         """SIM_STATE: the true quaternion, position with altitude and NED velocity."""
@@ -1210,29 +1190,19 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         v = self._truth.v_ned_m_s
         lat, lon, alt = ned_to_global(self._home, self._truth.p_ned_m)
         return self._enc.sim_state_encode(
-            float(q[0]),
-            float(q[1]),
-            float(q[2]),
-            float(q[3]),
+            *_floats(q),
             roll,
             pitch,
             yaw,
-            float(f[0]),
-            float(f[1]),
-            float(f[2]),
-            float(w[0]),
-            float(w[1]),
-            float(w[2]),
+            *_floats(f, w),
             lat,
             lon,
             alt,
             0.0,
             0.0,
-            float(v[0]),
-            float(v[1]),
-            float(v[2]),
-            round(lat * 1e7),
-            round(lon * 1e7),
+            *_floats(v),
+            _e7(lat),
+            _e7(lon),
         )
 
     def _msg_hil_state_quaternion(self, t_s: float) -> MavMessage | None:
@@ -1247,21 +1217,15 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         speed_cm_s = round(100.0 * float(np.linalg.norm(v)))
         return self._enc.hil_state_quaternion_encode(
             self._boot_us(t_s),
-            [float(c) for c in q],
-            float(w[0]),
-            float(w[1]),
-            float(w[2]),
-            round(lat * 1e7),
-            round(lon * 1e7),
+            _floats(q),
+            *_floats(w),
+            _e7(lat),
+            _e7(lon),
             round(alt * 1e3),
-            round(float(v[0]) * 100.0),
-            round(float(v[1]) * 100.0),
-            round(float(v[2]) * 100.0),
+            *_cm_s(v),
             speed_cm_s,
             speed_cm_s,
-            round(float(f[0]) / GRAVITY_M_S2 * 1e3),
-            round(float(f[1]) / GRAVITY_M_S2 * 1e3),
-            round(float(f[2]) / GRAVITY_M_S2 * 1e3),
+            *(round(float(c) / GRAVITY_M_S2 * 1e3) for c in f),  # mG
         )
 
     def _msg_ahrs2(self, t_s: float) -> MavMessage | None:
@@ -1272,7 +1236,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         lat, lon, alt = ned_to_global(self._home, self._truth.p_ned_m)
         if self._noise is None:
             lat = lon = 0.0
-        return self._enc.ahrs2_encode(roll, pitch, yaw, alt, round(lat * 1e7), round(lon * 1e7))
+        return self._enc.ahrs2_encode(roll, pitch, yaw, alt, _e7(lat), _e7(lon))
 
     def _msg_rc_channels(self, t_s: float) -> MavMessage | None:
         """RC_CHANNELS: the pilot's channels with any override (not sent without an RC receiver)."""
