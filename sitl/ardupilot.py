@@ -33,8 +33,8 @@ the RC_CHANNELS group), RAW_CONTROLLER and most EXTENDED_STATUS/EXTRA3 members a
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Unpack
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
@@ -43,15 +43,14 @@ from companion.geometry import quat_normalize, quat_to_rotation, rotation_to_eul
 from companion.io.ardupilot import ArduCopterMode as CopterMode  # the mode numbers, one table
 from sitl.interfaces import ControlDemand, DemandKind
 from sitl.mavlink_autopilot import (
+    AutopilotOptions,
     ChangeSource,
     EventKind,
     HomePosition,
     MavlinkAutopilot,
     MavMessage,
     ParamSpec,
-    ParamTable,
     ParamType,
-    PositionNoise,
     finite_int,
     level_quaternion,
 )
@@ -226,33 +225,19 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
     _land_mode = CopterMode.LAND
     _rtl_mode = CopterMode.RTL
 
+    _param_specs = ARDUPILOT_PARAMS
+    _default_home = ARDUPILOT_DEFAULT_HOME
+    _default_ekf_settle_s = 4.0
+
     def __init__(
-        self,
-        *,
-        boot_t_s: float = 0.0,
-        ekf_settle_s: float = 4.0,
-        home: HomePosition = ARDUPILOT_DEFAULT_HOME,
-        params: Mapping[str, float] | None = None,
-        position_noise: PositionNoise | None = None,
-        rng: np.random.Generator | None = None,
-        mode: CopterMode = CopterMode.STABILIZE,
-        armed: bool = False,
+        self, *, mode: CopterMode = CopterMode.STABILIZE, **options: Unpack[AutopilotOptions]
     ) -> None:
         self._stream_rate_hz: dict[int, float] = {}
         self._target = _AngleTarget(level_quaternion(0.0), False, 0.0, 0.0, False)
         self._target_t_s = 0.0
         self._timed_out = False
         self._guided_angle = mode is CopterMode.GUIDED_NOGPS
-        super().__init__(
-            params=ParamTable(ARDUPILOT_PARAMS, params),
-            mode=mode,
-            armed=armed,
-            boot_t_s=boot_t_s,
-            ekf_settle_s=ekf_settle_s,
-            home=home,
-            position_noise=position_noise,
-            rng=rng,
-        )
+        super().__init__(mode=mode, **options)
         self._target_t_s = self._boot_t_s
 
     @property

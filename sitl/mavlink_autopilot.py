@@ -44,7 +44,7 @@ import struct
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Generic, Protocol, TypeVar
+from typing import Any, Generic, Protocol, TypedDict, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -361,6 +361,25 @@ def _next_due(due_s: float, interval_s: float, t_s: float) -> float:
 # --------------------------------------------------------------------------- the base
 
 
+class AutopilotOptions(TypedDict, total=False):
+    """How an emulated autopilot of either flavour is built (keyword arguments, each optional).
+
+    ``boot_t_s``: the boot instant on the caller's clock; ``ekf_settle_s``: how long after boot
+    the attitude estimate settles and the pre-arm checks pass (the flavour's default without);
+    ``home``: the NED origin (the flavour's SITL home without); ``params``: overrides of the
+    flavour's parameters; ``position_noise``: a GPS-like position estimate (none without);
+    ``rng``: its noise; ``armed``: armed at boot.
+    """
+
+    boot_t_s: float
+    ekf_settle_s: float
+    home: HomePosition
+    params: Mapping[str, float] | None
+    position_noise: PositionNoise | None
+    rng: np.random.Generator | None
+    armed: bool
+
+
 class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
     """Heartbeat, message intervals, TIMESYNC, COMMAND_ACK, parameters, AUTOPILOT_VERSION, SYS_STATUS.
 
@@ -375,29 +394,34 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
     _set_mode_ack_command: int = mav2.MAV_CMD_DO_SET_MODE
     _land_mode: ModeT | None = None
     _rtl_mode: ModeT | None = None
+    _param_specs: Sequence[ParamSpec] = ()
+    _default_home: HomePosition
+    _default_ekf_settle_s: float
 
     def __init__(
         self,
         *,
-        params: ParamTable,
         mode: ModeT,
-        armed: bool,
-        boot_t_s: float,
-        ekf_settle_s: float,
-        home: HomePosition,
-        position_noise: PositionNoise | None,
-        rng: np.random.Generator | None,
+        armed: bool = False,
+        boot_t_s: float = 0.0,
+        ekf_settle_s: float | None = None,
+        home: HomePosition | None = None,
+        params: Mapping[str, float] | None = None,
+        position_noise: PositionNoise | None = None,
+        rng: np.random.Generator | None = None,
     ) -> None:
+        """The options of ``AutopilotOptions``; ``None`` takes the flavour's default."""
+        ekf_settle_s = self._default_ekf_settle_s if ekf_settle_s is None else ekf_settle_s
         if not math.isfinite(boot_t_s):
             raise ConfigError(type(self).__name__, "boot_t_s", f"must be finite, got {boot_t_s!r}")
         if not (math.isfinite(ekf_settle_s) and ekf_settle_s >= 0.0):
             raise ConfigError(type(self).__name__, "ekf_settle_s", f"must be ≥ 0, got {ekf_settle_s!r}")
-        self._params = params
+        self._params = ParamTable(self._param_specs, params)
         self._mode = mode
         self._armed = armed
         self._boot_t_s = float(boot_t_s)
         self._ekf_settle_s = float(ekf_settle_s)
-        self._home = home
+        self._home = self._default_home if home is None else home
         self._noise = position_noise
         self._rng = rng if rng is not None else np.random.default_rng(0)
         self._events: list[AutopilotEvent] = []

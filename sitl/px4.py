@@ -34,7 +34,7 @@ as ArduPilot takes it (3 s timeout), where PX4 makes it an RC input of its own.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from typing import Unpack
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
@@ -45,15 +45,14 @@ from sitl.interfaces import ControlDemand, DemandKind
 from sitl.mavlink_autopilot import (
     AUTOPILOT_COMPONENT_ID,
     AUTOPILOT_SYSTEM_ID,
+    AutopilotOptions,
     ChangeSource,
     EventKind,
     HomePosition,
     MavlinkAutopilot,
     MavMessage,
     ParamSpec,
-    ParamTable,
     ParamType,
-    PositionNoise,
     finite_int,
     level_quaternion,
 )
@@ -211,18 +210,12 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
     _land_mode = Px4Mode.AUTO_LAND
     _rtl_mode = Px4Mode.AUTO_RTL
 
+    _param_specs = PX4_PARAMS
+    _default_home = PX4_DEFAULT_HOME
+    _default_ekf_settle_s = 2.0
+
     def __init__(
-        self,
-        *,
-        boot_t_s: float = 0.0,
-        ekf_settle_s: float = 2.0,
-        home: HomePosition = PX4_DEFAULT_HOME,
-        params: Mapping[str, float] | None = None,
-        position_noise: PositionNoise | None = None,
-        rng: np.random.Generator | None = None,
-        rc_available: bool = True,
-        mode: Px4Mode | None = None,
-        armed: bool = False,
+        self, *, rc_available: bool = True, mode: Px4Mode | None = None, **options: Unpack[AutopilotOptions]
     ) -> None:
         self._rc_available = rc_available
         self._sp_q = level_quaternion(0.0)
@@ -231,17 +224,9 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
         self._sp_run_start_t_s = 0.0
         self._failsafe_active = False
         if mode is None:
-            mode = Px4Mode.POSCTL if position_noise is not None and rc_available else Px4Mode.ALTCTL
-        super().__init__(
-            params=ParamTable(PX4_PARAMS, params),
-            mode=mode,
-            armed=armed,
-            boot_t_s=boot_t_s,
-            ekf_settle_s=ekf_settle_s,
-            home=home,
-            position_noise=position_noise,
-            rng=rng,
-        )
+            with_position = options.get("position_noise") is not None
+            mode = Px4Mode.POSCTL if with_position and rc_available else Px4Mode.ALTCTL
+        super().__init__(mode=mode, **options)
 
     # ------------------------------------------------------------------ offboard signal
 
