@@ -17,13 +17,11 @@ import numpy as np
 from companion.control.setpoint import AttitudeSetpoint
 from companion.io.autopilot import HoldMode
 from companion.io.mavlink.messages import (
-    TYPE_MASK_ATTITUDE_THRUST,
     CommandLong,
     SetAttitudeTarget,
     SetpointError,
-    checked_thrust,
+    attitude_target,
     do_set_mode,
-    time_boot_ms,
 )
 
 
@@ -83,15 +81,9 @@ class ArduPilotCodec:
         norm = float(np.linalg.norm(q)) if q.shape == (4,) else math.nan
         if not (math.isfinite(norm) and abs(norm - 1.0) < UNIT_QUATERNION_TOL):
             raise SetpointError(f"setpoint quaternion is not a unit quaternion: {q}")
-        thrust = checked_thrust(setpoint.thrust_norm)
         w, x, y, z = (float(c) for c in q / norm)
-        return SetAttitudeTarget(
-            time_boot_ms(t_s),
-            self.target_system,
-            self.target_component,
-            TYPE_MASK_ATTITUDE_THRUST,
-            (w, x, y, z),
-            thrust,
+        return attitude_target(
+            self.target_system, self.target_component, (w, x, y, z), setpoint.thrust_norm, t_s
         )
 
     def set_mode(self, mode: ArduCopterMode, confirmation: int = 0) -> CommandLong:

@@ -98,6 +98,24 @@ class SetAttitudeTarget:
         )
 
 
+def attitude_target(
+    target_system: int,
+    target_component: int,
+    q: tuple[float, float, float, float],
+    thrust_norm: float,
+    t_s: float,
+) -> SetAttitudeTarget:
+    """SET_ATTITUDE_TARGET of a checked unit quaternion; the thrust rule and the time convention applied."""
+    return SetAttitudeTarget(
+        time_boot_ms(t_s),
+        target_system,
+        target_component,
+        TYPE_MASK_ATTITUDE_THRUST,
+        q,
+        checked_thrust(thrust_norm),
+    )
+
+
 @dataclass(frozen=True)
 class CommandLong:
     """COMMAND_LONG: a command and its seven parameters."""

@@ -15,13 +15,11 @@ import math
 from companion.control.setpoint import AttitudeSetpoint
 from companion.io.autopilot import HoldMode
 from companion.io.mavlink.messages import (
-    TYPE_MASK_ATTITUDE_THRUST,
     CommandLong,
     SetAttitudeTarget,
     SetpointError,
-    checked_thrust,
+    attitude_target,
     do_set_mode,
-    time_boot_ms,
 )
 
 AUTOPILOT_COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1
@@ -143,17 +141,10 @@ class Px4Codec:
         q = [float(c) for c in setpoint.q_body_to_ned]
         if len(q) != 4 or not all(math.isfinite(c) for c in q) or math.hypot(*q) < 1e-6:
             raise SetpointError(f"refusing to send setpoint: bad quaternion {q}")
-        thrust = checked_thrust(setpoint.thrust_norm)
         w, x, y, z = q
         n = math.sqrt(w * w + x * x + y * y + z * z)
-        return SetAttitudeTarget(
-            time_boot_ms(t_s),
-            self.target_system,
-            self.target_component,
-            TYPE_MASK_ATTITUDE_THRUST,
-            (w / n, x / n, y / n, z / n),
-            thrust,
-        )
+        q_unit = (w / n, x / n, y / n, z / n)
+        return attitude_target(self.target_system, self.target_component, q_unit, setpoint.thrust_norm, t_s)
 
     def set_mode(self, mode: Px4Mode) -> CommandLong:
         """MAV_CMD_DO_SET_MODE to ``mode``: custom-mode flag, main mode, sub mode."""
