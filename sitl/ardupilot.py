@@ -40,7 +40,8 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.geometry import quat_normalize, quat_to_rotation, rotation_to_euler
-from companion.io.ardupilot import ArduCopterMode as CopterMode  # the mode numbers, one table
+from companion.io.mavlink.ardupilot import GUID_OPTIONS_THRUST_IS_THROTTLE
+from companion.io.mavlink.ardupilot import ArduCopterMode as CopterMode  # the mode numbers, one table
 from sitl.interfaces import ControlDemand, DemandKind
 from sitl.mavlink_autopilot import (
     AutopilotOptions,
@@ -56,7 +57,7 @@ from sitl.mavlink_autopilot import (
 )
 
 ARDUPILOT_DEFAULT_HOME = HomePosition(lat_deg=-35.363262, lon_deg=149.165237, alt_amsl_m=584.0)  # CMAC
-GUID_OPTIONS_THRUST_AS_THROTTLE = 8  # GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is throttle
+GUID_OPTIONS_THRUST_AS_THROTTLE = GUID_OPTIONS_THRUST_IS_THROTTLE  # the codec's, under its old name here
 TIMESYNC_REQUEST_PERIOD_S = 10.0
 ARDUCOPTER_VERSION = (4, 7, 0)
 _UNIT_QUATERNION_TOL = 1e-3  # ArduPilot's Quaternion::is_unit_length on ‖q‖²

@@ -35,7 +35,13 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.control.setpoint import AttitudeSetpoint
 from companion.io.autopilot import AutopilotError, AutopilotState, HoldMode
-from companion.io.mavlink.ardupilot import CONTROL_MODES, HOLD_MODES, ArduCopterMode, ArduPilotCodec
+from companion.io.mavlink.ardupilot import (
+    CONTROL_MODES,
+    GUID_OPTIONS_THRUST_IS_THROTTLE,
+    HOLD_MODES,
+    ArduCopterMode,
+    ArduPilotCodec,
+)
 from companion.io.mavlink.messages import TYPE_MASK_ATTITUDE_THRUST
 from companion.io.mavlink_link import Clock, LinkError, LinkTimeoutError, MavlinkLink, Msg
 from companion.io.params import read_param, set_param
@@ -52,7 +58,6 @@ __all__ = [
     "ArduPilotConfig",
 ]
 
-GUID_OPTIONS_THRUST_IS_THROTTLE = 8  # bit 3: SET_ATTITUDE_TARGET thrust is normalized throttle
 HEARTBEAT_LOSS_S = 3.0
 ENGAGE_CONFIRM_S = 2.5  # how long a heartbeat may still show the old mode after an accepted change
 SETPOINT_TYPE_MASK = TYPE_MASK_ATTITUDE_THRUST

@@ -60,6 +60,8 @@ HOLD_MODES = {HoldMode.ALTITUDE_HOLD: ArduCopterMode.ALT_HOLD, HoldMode.LAND: Ar
 CONTROL_MODES = frozenset({ArduCopterMode.GUIDED_NOGPS, ArduCopterMode.GUIDED})  # obey attitude targets
 CONTROL_MODE = ArduCopterMode.GUIDED_NOGPS  # the one the companion asks for: it needs no position
 UNIT_QUATERNION_TOL = 1e-2
+# GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is normalized throttle (without: a climb-rate demand)
+GUID_OPTIONS_THRUST_IS_THROTTLE = 8
 
 
 class ArduPilotCodec:
