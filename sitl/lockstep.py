@@ -45,6 +45,7 @@ from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.geometry import E3, GRAVITY_M_S2, Vec3, euler_to_quat, float3
 from companion.io.autopilot import HoldMode
 from companion.io.mavlink import ArduCopterMode, ArduPilotCodec, AutopilotCodec, Px4Codec, Px4Mode
+from companion.io.mavlink.ardupilot import GUID_OPTIONS_THRUST_IS_THROTTLE
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from sitl import plant_kernels as pk
@@ -458,7 +459,7 @@ def lockstep_autopilot(scenario: Scenario, rng: np.random.Generator) -> MavlinkA
     """
     from companion.config import DEFAULT_MAX_SETPOINT_TIMEOUT_S
     from companion.io.params import SETPOINT_TIMEOUT_PARAM
-    from sitl.ardupilot import GUID_OPTIONS_THRUST_AS_THROTTLE, ArduPilotCopter
+    from sitl.ardupilot import ArduPilotCopter
     from sitl.px4 import Px4Autopilot
 
     params = dict(scenario.autopilot.params)
@@ -467,7 +468,7 @@ def lockstep_autopilot(scenario: Scenario, rng: np.random.Generator) -> MavlinkA
     boot = -AUTOPILOT_BOOT_S
     if scenario.autopilot.flavour is AutopilotFlavour.PX4:
         return Px4Autopilot(boot_t_s=boot, params=params, rng=rng, mode=Px4Mode.ALTCTL, armed=True)
-    params["GUID_OPTIONS"] = int(params.get("GUID_OPTIONS", 0)) | GUID_OPTIONS_THRUST_AS_THROTTLE
+    params["GUID_OPTIONS"] = int(params.get("GUID_OPTIONS", 0)) | GUID_OPTIONS_THRUST_IS_THROTTLE
     return ArduPilotCopter(
         boot_t_s=boot, params=params, rng=rng, mode=ArduPilotCodec.control_mode, armed=True
     )
