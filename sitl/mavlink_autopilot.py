@@ -44,7 +44,7 @@ import struct
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Generic, Protocol, TypeVar
+from typing import Any, Generic, Protocol, TypedDict, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -72,6 +72,21 @@ BARO_TEMPERATURE_C = 25.0
 
 ModeT = TypeVar("ModeT", bound=enum.Enum)
 MavMessage = Any  # a pymavlink message object (the dialect is untyped)
+
+
+def _floats(*vectors: Sequence[float] | NDArray[np.float64]) -> list[float]:
+    """The vectors' components in order, as Python floats (a message's x, y, z … fields)."""
+    return [float(c) for v in vectors for c in v]
+
+
+def _e7(deg: float) -> int:
+    """Degrees in MAVLink's 1e-7 degree integers."""
+    return round(deg * 1e7)
+
+
+def _cm_s(v_m_s: Sequence[float] | NDArray[np.float64]) -> list[int]:
+    """A velocity in MAVLink's integer cm/s."""
+    return [round(float(c) * 100.0) for c in v_m_s]
 
 
 # --------------------------------------------------------------------------- geography
@@ -346,6 +361,25 @@ def _next_due(due_s: float, interval_s: float, t_s: float) -> float:
 # --------------------------------------------------------------------------- the base
 
 
+class AutopilotOptions(TypedDict, total=False):
+    """How an emulated autopilot of either flavour is built (keyword arguments, each optional).
+
+    ``boot_t_s``: the boot instant on the caller's clock; ``ekf_settle_s``: how long after boot
+    the attitude estimate settles and the pre-arm checks pass (the flavour's default without);
+    ``home``: the NED origin (the flavour's SITL home without); ``params``: overrides of the
+    flavour's parameters; ``position_noise``: a GPS-like position estimate (none without);
+    ``rng``: its noise; ``armed``: armed at boot.
+    """
+
+    boot_t_s: float
+    ekf_settle_s: float
+    home: HomePosition
+    params: Mapping[str, float] | None
+    position_noise: PositionNoise | None
+    rng: np.random.Generator | None
+    armed: bool
+
+
 class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
     """Heartbeat, message intervals, TIMESYNC, COMMAND_ACK, parameters, AUTOPILOT_VERSION, SYS_STATUS.
 
@@ -360,29 +394,34 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
     _set_mode_ack_command: int = mav2.MAV_CMD_DO_SET_MODE
     _land_mode: ModeT | None = None
     _rtl_mode: ModeT | None = None
+    _param_specs: Sequence[ParamSpec] = ()
+    _default_home: HomePosition
+    _default_ekf_settle_s: float
 
     def __init__(
         self,
         *,
-        params: ParamTable,
         mode: ModeT,
-        armed: bool,
-        boot_t_s: float,
-        ekf_settle_s: float,
-        home: HomePosition,
-        position_noise: PositionNoise | None,
-        rng: np.random.Generator | None,
+        armed: bool = False,
+        boot_t_s: float = 0.0,
+        ekf_settle_s: float | None = None,
+        home: HomePosition | None = None,
+        params: Mapping[str, float] | None = None,
+        position_noise: PositionNoise | None = None,
+        rng: np.random.Generator | None = None,
     ) -> None:
+        """The options of ``AutopilotOptions``; ``None`` takes the flavour's default."""
+        ekf_settle_s = self._default_ekf_settle_s if ekf_settle_s is None else ekf_settle_s
         if not math.isfinite(boot_t_s):
             raise ConfigError(type(self).__name__, "boot_t_s", f"must be finite, got {boot_t_s!r}")
         if not (math.isfinite(ekf_settle_s) and ekf_settle_s >= 0.0):
             raise ConfigError(type(self).__name__, "ekf_settle_s", f"must be ≥ 0, got {ekf_settle_s!r}")
-        self._params = params
+        self._params = ParamTable(self._param_specs, params)
         self._mode = mode
         self._armed = armed
         self._boot_t_s = float(boot_t_s)
         self._ekf_settle_s = float(ekf_settle_s)
-        self._home = home
+        self._home = self._default_home if home is None else home
         self._noise = position_noise
         self._rng = rng if rng is not None else np.random.default_rng(0)
         self._events: list[AutopilotEvent] = []
@@ -1017,9 +1056,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             return None
         roll, pitch, yaw = rotation_to_euler(quat_to_rotation(self._truth.q_body_to_ned))
         w = self._truth.omega_frd_rad_s
-        return self._enc.attitude_encode(
-            self._boot_ms(self._truth.t_s), roll, pitch, yaw, float(w[0]), float(w[1]), float(w[2])
-        )
+        return self._enc.attitude_encode(self._boot_ms(self._truth.t_s), roll, pitch, yaw, *_floats(w))
 
     def _msg_attitude_quaternion(self, t_s: float) -> MavMessage | None:
         """ATTITUDE_QUATERNION (body → NED, w x y z)."""
@@ -1027,16 +1064,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             return None
         q = quat_normalize(self._truth.q_body_to_ned)
         w = self._truth.omega_frd_rad_s
-        return self._enc.attitude_quaternion_encode(
-            self._boot_ms(self._truth.t_s),
-            float(q[0]),
-            float(q[1]),
-            float(q[2]),
-            float(q[3]),
-            float(w[0]),
-            float(w[1]),
-            float(w[2]),
-        )
+        return self._enc.attitude_quaternion_encode(self._boot_ms(self._truth.t_s), *_floats(q, w))
 
     def _msg_highres_imu(self, t_s: float) -> MavMessage | None:
         """HIGHRES_IMU of the latest IMU and baro samples (time_usec of the IMU sample)."""
@@ -1047,15 +1075,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         pressure_pa, temp_c = self._baro_now()
         return self._enc.highres_imu_encode(
             self._boot_us(t_imu),
-            float(accel[0]),
-            float(accel[1]),
-            float(accel[2]),
-            float(gyro[0]),
-            float(gyro[1]),
-            float(gyro[2]),
-            float(mag[0]),
-            float(mag[1]),
-            float(mag[2]),
+            *_floats(accel, gyro, mag),
             pressure_pa / 100.0,
             0.0,
             isa_altitude_m(pressure_pa),
@@ -1104,9 +1124,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         if est is None:
             return None
         p, v = est
-        return self._enc.local_position_ned_encode(
-            self._boot_ms(t_s), float(p[0]), float(p[1]), float(p[2]), float(v[0]), float(v[1]), float(v[2])
-        )
+        return self._enc.local_position_ned_encode(self._boot_ms(t_s), *_floats(p, v))
 
     def _msg_global_position_int(self, t_s: float) -> MavMessage | None:
         """GLOBAL_POSITION_INT of the noisy position (only with a position estimate)."""
@@ -1118,13 +1136,11 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         heading_cdeg = round(math.degrees(self._yaw_now()) % 360.0 * 100.0) % 36000
         return self._enc.global_position_int_encode(
             self._boot_ms(t_s),
-            round(lat * 1e7),
-            round(lon * 1e7),
+            _e7(lat),
+            _e7(lon),
             round(alt * 1e3),
             round(-float(p[2]) * 1e3),
-            round(float(v[0]) * 100.0),
-            round(float(v[1]) * 100.0),
-            round(float(v[2]) * 100.0),
+            *_cm_s(v),
             heading_cdeg,
         )
 
@@ -1132,8 +1148,8 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         """HOME_POSITION: the NED origin."""
         h = self._home
         return self._enc.home_position_encode(
-            round(h.lat_deg * 1e7),
-            round(h.lon_deg * 1e7),
+            _e7(h.lat_deg),
+            _e7(h.lon_deg),
             round(h.alt_amsl_m * 1e3),
             0.0,
             0.0,
@@ -1186,19 +1202,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         f = self._truth.specific_force_frd_m_s2
         w = self._truth.omega_frd_rad_s
         lat, lon, _ = ned_to_global(self._home, self._truth.p_ned_m)
-        return self._enc.simstate_encode(
-            roll,
-            pitch,
-            yaw,
-            float(f[0]),
-            float(f[1]),
-            float(f[2]),
-            float(w[0]),
-            float(w[1]),
-            float(w[2]),
-            round(lat * 1e7),
-            round(lon * 1e7),
-        )
+        return self._enc.simstate_encode(roll, pitch, yaw, *_floats(f, w), _e7(lat), _e7(lon))
 
     def _msg_sim_state(self, t_s: float) -> MavMessage | None:
         """SIM_STATE: the true quaternion, position with altitude and NED velocity."""
@@ -1210,29 +1214,19 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         v = self._truth.v_ned_m_s
         lat, lon, alt = ned_to_global(self._home, self._truth.p_ned_m)
         return self._enc.sim_state_encode(
-            float(q[0]),
-            float(q[1]),
-            float(q[2]),
-            float(q[3]),
+            *_floats(q),
             roll,
             pitch,
             yaw,
-            float(f[0]),
-            float(f[1]),
-            float(f[2]),
-            float(w[0]),
-            float(w[1]),
-            float(w[2]),
+            *_floats(f, w),
             lat,
             lon,
             alt,
             0.0,
             0.0,
-            float(v[0]),
-            float(v[1]),
-            float(v[2]),
-            round(lat * 1e7),
-            round(lon * 1e7),
+            *_floats(v),
+            _e7(lat),
+            _e7(lon),
         )
 
     def _msg_hil_state_quaternion(self, t_s: float) -> MavMessage | None:
@@ -1247,21 +1241,15 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         speed_cm_s = round(100.0 * float(np.linalg.norm(v)))
         return self._enc.hil_state_quaternion_encode(
             self._boot_us(t_s),
-            [float(c) for c in q],
-            float(w[0]),
-            float(w[1]),
-            float(w[2]),
-            round(lat * 1e7),
-            round(lon * 1e7),
+            _floats(q),
+            *_floats(w),
+            _e7(lat),
+            _e7(lon),
             round(alt * 1e3),
-            round(float(v[0]) * 100.0),
-            round(float(v[1]) * 100.0),
-            round(float(v[2]) * 100.0),
+            *_cm_s(v),
             speed_cm_s,
             speed_cm_s,
-            round(float(f[0]) / GRAVITY_M_S2 * 1e3),
-            round(float(f[1]) / GRAVITY_M_S2 * 1e3),
-            round(float(f[2]) / GRAVITY_M_S2 * 1e3),
+            *(round(float(c) / GRAVITY_M_S2 * 1e3) for c in f),  # mG
         )
 
     def _msg_ahrs2(self, t_s: float) -> MavMessage | None:
@@ -1272,7 +1260,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         lat, lon, alt = ned_to_global(self._home, self._truth.p_ned_m)
         if self._noise is None:
             lat = lon = 0.0
-        return self._enc.ahrs2_encode(roll, pitch, yaw, alt, round(lat * 1e7), round(lon * 1e7))
+        return self._enc.ahrs2_encode(roll, pitch, yaw, alt, _e7(lat), _e7(lon))
 
     def _msg_rc_channels(self, t_s: float) -> MavMessage | None:
         """RC_CHANNELS: the pilot's channels with any override (not sent without an RC receiver)."""
