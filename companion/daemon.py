@@ -8,6 +8,11 @@ least at the configured rate) and health (systemd ``READY=1``, ``WATCHDOG=1``
 only while every input is fresh, ``STATUS=``). Every wait has a timeout. SIGTERM/SIGINT hand
 control back to the autopilot (altitude hold, else land), close the log, and exit 0.
 
+The decisions (engagement, the guard's reactions, the hand-back) are
+``companion.supervisor.Supervisor``'s, the same object the SITL's lockstep shell feeds: the tasks
+here translate arrivals into its inputs, and carry out its actions (awaiting the adapter's
+``engage`` and ``release`` and feeding their outcome back).
+
 The log holds every input as it arrives and, for ``companion replay``, exactly what the core
 consumed: the autopilot attitude samples fed to the EKF, each (re)build of the core (heading,
 thrust model, estimator kept) and each step (its time, ``at_rest``, its inputs by position on
@@ -62,7 +67,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import enum
 import logging
 import math
 import os
@@ -79,21 +83,12 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.config import AutopilotFlavour, CompanionConfig, EngageTrigger
-from companion.control.guard import (
-    Guard,
-    GuardAction,
-    GuardCause,
-    GuardInputs,
-    core_refusal,
-    stale_input,
-)
-from companion.control.hold import episode_setpoint, level_setpoint
+from companion.control.guard import Guard, GuardCause
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.errors import CompanionError
 from companion.estimation import EkfConfig
-from companion.geometry import quat_to_rotation, rotation_to_euler
 from companion.heap import freeze_startup_heap
-from companion.io.autopilot import AutopilotAdapter, AutopilotError, HoldMode
+from companion.io.autopilot import AutopilotAdapter, AutopilotError, AutopilotState
 from companion.io.camera_source import CameraSource, open_camera_source
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
@@ -106,7 +101,6 @@ from companion.pipeline import (
     PipelineOutput,
     Telemetry,
     axis_from_heading,
-    estimate_is_finite,
 )
 from companion.record import (
     AttitudeRecord,
@@ -118,6 +112,36 @@ from companion.record import (
     SampleRefs,
     Severity,
 )
+from companion.supervisor import (
+    ENGAGE_COMMAND,
+    RC_NOT_RECEIVED,
+    Ack,
+    Action,
+    Disengagement,
+    Ending,
+    Engage,
+    EngageCommand,
+    EngageRequest,
+    LogEvent,
+    RebuildCore,
+    Release,
+    SendSetpoint,
+    StartCore,
+    Stop,
+    Supervisor,
+    SupervisorState,
+)
+
+__all__ = [
+    "Daemon",
+    "DaemonState",
+    "Disengagement",
+    "EngageRequest",
+    "GuardCause",
+    "build_pipeline",
+    "camera_models",
+    "step_core",
+]
 
 log = logging.getLogger("companion")
 
@@ -278,70 +302,28 @@ def sd_notify(message: str) -> None:
         s.sendall(message.encode())
 
 
-ENGAGE_COMMAND = mav2.MAV_CMD_NAV_GUIDED_ENABLE  # 92: "hand control over to an external controller"
 RC_STREAM_HZ = 10.0
-RC_STALE_S = 1.0  # an RC_CHANNELS reading older than this counts as the switch off
-RC_NOT_RECEIVED = (0, 0xFFFF)  # chanN_raw of a channel the receiver does not have
-RE_HEADING_RAD = math.radians(2.0)  # the core is rebuilt at engagement when the heading moved more
-START_TIMEOUT_S = 30.0  # at_start: the inputs must be healthy this soon
 STEP_TIMEOUT_PERIODS = 1.5  # without a full frame set the core steps this many frame periods apart
-FIRST_SETPOINT_TIMEOUT_S = 5.0  # at_start: and the core give a setpoint this soon after its rest
-ENGAGE_TIMEOUT_S = 5.0
-RELEASE_TIMEOUT_S = 3.0
 STATUSTEXT_CHUNK = 50  # bytes of text in one STATUSTEXT
 
 
-class Disengagement(enum.Enum):
-    """Why control ended."""
-
-    MODE_TAKEN = "mode_taken"  # the pilot, a GCS or a failsafe changed the mode, or the vehicle disarmed
-    TRIGGER_OFF = "trigger_off"  # the RC switch went down, or the GCS's disengage command
-    GUARD = "guard"  # a guard reaction handed back
-    LINK_LOSS = "link_loss"  # no HEARTBEAT: setpoints stopped, the autopilot's failsafe acts
-    STOPPED = "stopped"  # SIGTERM / SIGINT
-
-
-@dataclass(frozen=True)
-class EngageRequest:
-    """A trigger that fired."""
-
-    source: str  # what asked, for the log
-    request_mode: bool  # the daemon switches the mode itself (False: the pilot or a GCS already did)
-    command: Any = None  # the GCS's COMMAND_LONG/INT to acknowledge when done (trigger command)
-
-
-def heading_rad(q_body_to_ned: np.ndarray) -> float:
-    """The yaw of an attitude."""
-    return rotation_to_euler(quat_to_rotation(q_body_to_ned))[2]
-
-
 @dataclass
-class DaemonState:
-    """What the tasks share (one event loop: no locks needed)."""
+class DaemonState(SupervisorState):
+    """The supervisor's state, and the inputs queued for the core's next step (one event loop: no locks).
+
+    The supervisor never reads the queues: they sit here so that one object says all the daemon
+    knows.
+    """
 
     imu: list[ImuSample] = field(default_factory=list)
     baro: list[BaroSample] = field(default_factory=list)
     attitude: list[tuple[float, np.ndarray]] = field(default_factory=list)
     frames: list[Frame] = field(default_factory=list)
-    last_imu_s: float = -math.inf
-    last_frame_s: float = -math.inf
-    last_attitude_q: np.ndarray | None = None
-    setpoint: AttitudeSetpoint | None = None
-    setpoint_t_s: float = -math.inf
-    pipeline_reason: str = ""  # why the core gave no setpoint (its telemetry's reason)
-    estimate_finite: bool = True
-    engaged: bool = False
-    rc_us: int | None = None  # the engage switch's channel, as RC_CHANNELS last said
-    rc_t_s: float = -math.inf
     setpoints_sent: int = 0
-    exit_reason: str = ""
-    failed: bool = False  # stopped by a failure (not a signal or a deliberate hand-back): exit 3
-    pseudo_distance_m: float = math.nan
-    v_ned_m_s: tuple[float, ...] | None = None  # the core's velocity estimate (None: it has no EKF)
 
 
 class Daemon:
-    """One run of the companion: connect, wait for the trigger, engage, fly, hand back."""
+    """One run of the companion: the asyncio shell that feeds the ``Supervisor``, carrying out its actions."""
 
     def __init__(
         self,
@@ -354,7 +336,7 @@ class Daemon:
         self.config_text = config_text
         self.clock = clock
         self.state = DaemonState()
-        self.guard = Guard(cfg.guard)
+        self.supervisor = Supervisor.for_config(cfg, state=self.state)
         self.stop = asyncio.Event()
         directory = cfg.record.directory
         self.log_path = log_path or directory / time.strftime("flight-%Y%m%d-%H%M%S.mcap")
@@ -362,17 +344,8 @@ class Daemon:
         self.pipeline: Pipeline | None = None
         # the core at a heading (tests stand a fake in); None: build_pipeline with the thrust model
         self.pipeline_factory: Callable[[float], Pipeline] | None = None
-        self.rest_until_s = -math.inf
         self.adapter: AutopilotAdapter | None = None
-        self.thrust_model: ThrustModel | None = None
-        self.hold: AttitudeSetpoint | None = None
-        self.engaged_at_s = math.inf
         self.link: Any = None
-        self.commands: deque[Any] = deque(maxlen=16)  # engage commands from the GCS, not yet answered
-        self.disengage_command: Any = None  # the GCS's disengage command, answered after the hand-back
-        self.trigger_seen_off = False  # mode and rc fire on an edge: seen off since the last engagement
-        self.ready_announced = False
-        self.release_after_link_loss = False
         self._statustext_id = 0
         self.consumed = InputCursor()  # where the next step's inputs sit on the log's channels
         self.frame_set_ready = asyncio.Event()  # a frame from each camera of the set arrived
@@ -382,9 +355,47 @@ class Daemon:
         # the steps whose telemetry and record wait for their setpoint to go out (then record_pending)
         self.unrecorded_steps: list[tuple[PipelineInputs, bool, StepRefs, PipelineOutput, int]] = []
 
+    # the supervisor's, as the daemon's own
+    @property
+    def thrust_model(self) -> ThrustModel | None:
+        """How the autopilot takes thrust (None until connected)."""
+        return self.supervisor.thrust_model
+
+    @thrust_model.setter
+    def thrust_model(self, model: ThrustModel | None) -> None:
+        self.supervisor.thrust_model = model
+
+    @property
+    def guard(self) -> Guard:
+        """The supervisor's guard."""
+        return self.supervisor.guard
+
+    @property
+    def hold(self) -> AttitudeSetpoint | None:
+        """Level at the core's heading with hover thrust."""
+        return self.supervisor.hold
+
+    @property
+    def engaged_at_s(self) -> float:
+        """When control was taken (inf: not engaged)."""
+        return self.supervisor.engaged_at_s
+
+    @engaged_at_s.setter
+    def engaged_at_s(self, t_s: float) -> None:
+        self.supervisor.engaged_at_s = t_s
+
+    @property
+    def rest_until_s(self) -> float:
+        """The end of the core's rest."""
+        return self.supervisor.rest_until_s
+
     def t_ns(self) -> int:
         """Now on the companion's clock, in ns, for the log."""
         return round(self.clock() * 1e9)
+
+    def autopilot_state(self) -> AutopilotState | None:
+        """What the adapter knows of the autopilot now (None: no adapter yet)."""
+        return None if self.adapter is None else self.adapter.state()
 
     def event(self, kind: str, message: str, severity: Severity = Severity.INFO) -> None:
         """Log an event to the journal and the flight log, and tell the GCS (STATUSTEXT)."""
@@ -410,7 +421,7 @@ class Daemon:
         """A decoded MAVLink sample: queue it for the pipeline and record it."""
         if isinstance(sample, ImuSample):
             self.state.imu.append(sample)
-            self.state.last_imu_s = self.clock()
+            self.supervisor.imu_arrived(self.clock())
             if self.recorder is not None:
                 self.recorder.write_imu(sample, self.t_ns())
         elif isinstance(sample, BaroSample):
@@ -420,7 +431,7 @@ class Daemon:
         elif hasattr(sample, "q_body_to_ned"):
             q = np.asarray(sample.q_body_to_ned, dtype=np.float64)
             self.state.attitude.append((float(sample.t_s), q))
-            self.state.last_attitude_q = q
+            self.supervisor.attitude_arrived(q)
             if self.recorder is not None:
                 omega = getattr(sample, "omega_frd_rad_s", None)
                 omega = np.full(3, math.nan) if omega is None else np.asarray(omega, dtype=np.float64)
@@ -429,7 +440,7 @@ class Daemon:
     def on_frame(self, frame: Frame) -> None:
         """A camera frame: queue it for the pipeline (and the log); a complete frame set wakes the core."""
         self.state.frames.append(frame)
-        self.state.last_frame_s = self.clock()
+        self.supervisor.frame_arrived(self.clock())
         self.unrecorded_frames.append((frame, self.t_ns()))
         self.awaiting_frames.discard(frame.camera_id)
         if not self.awaiting_frames:
@@ -441,15 +452,15 @@ class Daemon:
         if channel is None or msg.get_type() != "RC_CHANNELS":
             return
         value = int(getattr(msg, f"chan{channel}_raw"))
-        self.state.rc_us = value if channel <= msg.chancount else RC_NOT_RECEIVED[1]
-        self.state.rc_t_s = self.clock()
+        self.supervisor.rc_received(value if channel <= msg.chancount else RC_NOT_RECEIVED[1], self.clock())
 
     def on_command(self, msg: Any) -> None:
         """A COMMAND_LONG/INT addressed to the companion: the engage command is queued, others refused."""
         if msg.command != ENGAGE_COMMAND:
             self.ack(msg, mav2.MAV_RESULT_UNSUPPORTED)
             return
-        self.commands.append(msg)
+        source = f"{msg.get_srcSystem()}/{msg.get_srcComponent()}"
+        self.supervisor.command_received(EngageCommand(msg.param1, source, msg))
 
     def ack(self, msg: Any, result: int, progress: int = 0) -> None:
         """Answer a GCS command."""
@@ -469,29 +480,74 @@ class Daemon:
         finally:
             await source.close()
 
-    # ------------------------------------------------------------------ core and control
-    def stale_input(self) -> tuple[GuardCause, str] | None:
-        """The IMU or the cameras older than their limit (the IMU first), or None."""
-        now = self.clock()
-        return stale_input(now - self.state.last_imu_s, now - self.state.last_frame_s, self.cfg.guard)
+    # ------------------------------------------------------------------ the supervisor's actions
+    async def carry_out(self, actions: Sequence[Action]) -> None:
+        """Do what the supervisor says, in order; an engagement's or a release's outcome is fed back
+        and what the supervisor says then is done next."""
+        todo = deque(actions)
+        while todo:
+            action = todo.popleft()
+            more: list[Action] = []
+            if isinstance(action, SendSetpoint):
+                await self.send(action.setpoint)
+            elif isinstance(action, LogEvent):
+                self.event(action.kind.value, action.message, action.severity)
+            elif isinstance(action, Ack):
+                self.ack(action.handle, action.result.value)
+            elif isinstance(action, StartCore):
+                self.pipeline = self.make_pipeline(action.yaw_rad)
+                self.record_core_build(CoreBuildReason.START)
+                log.info("core started at heading %.1f°", math.degrees(action.yaw_rad))
+            elif isinstance(action, RebuildCore):
+                assert self.pipeline is not None
+                rebuilt = self.make_pipeline(action.yaw_rad)
+                rebuilt.ekf = self.pipeline.ekf  # the estimator does not depend on the heading
+                self.pipeline = rebuilt
+                self.record_core_build(CoreBuildReason.ENGAGE)
+            elif isinstance(action, Engage):
+                assert self.adapter is not None
+                error: str | None = None
+                try:
+                    await self.adapter.engage(
+                        action.first, action.timeout_s, request_mode=action.request_mode
+                    )
+                except AutopilotError as exc:
+                    error = str(exc)
+                more = self.supervisor.engage_result(error, self.clock(), self.autopilot_state())
+            elif isinstance(action, Release):
+                assert self.adapter is not None
+                error = None
+                try:
+                    await self.adapter.release(action.hold, timeout_s=action.timeout_s)
+                except AutopilotError as exc:
+                    error = str(exc)
+                now, ap = self.clock(), self.autopilot_state()
+                more = self.supervisor.release_result(action.hold, error, now, ap)
+            elif isinstance(action, Stop):
+                self.stop.set()
+            todo.extendleft(reversed(more))
 
+    async def send(self, sp: AttitudeSetpoint) -> bool:
+        """Send one setpoint and record it; a refused one is an event (one bad send ends nothing)."""
+        assert self.adapter is not None
+        try:
+            await self.adapter.send_setpoint(sp)
+        except (AutopilotError, ValueError) as exc:
+            self.event("setpoint_refused", str(exc), Severity.WARNING)
+            return False
+        self.state.setpoints_sent += 1
+        if self.recorder is not None:
+            self.recorder.write_setpoint(sp, self.t_ns())
+        return True
+
+    # ------------------------------------------------------------------ core
     def inputs_fresh(self) -> tuple[bool, str]:
         """Whether the IMU and the cameras are fresh enough to fly on, and if not, why."""
-        stale = self.stale_input()
-        return (True, "") if stale is None else (False, stale[1])
+        return self.supervisor.inputs_fresh(self.clock())
 
     def link_alive(self) -> tuple[bool, str]:
         """Whether the autopilot's HEARTBEAT is fresher than ``guard.link_loss_s``."""
-        if self.adapter is None:
-            return False, "no autopilot adapter"
-        st = self.adapter.state()
-        last = st.last_heartbeat_s
-        if last is None:
-            return False, "no HEARTBEAT from the autopilot yet"
-        age = self.clock() - last
-        if not st.connected or age > self.cfg.guard.link_loss_s:
-            return False, f"no HEARTBEAT from the autopilot for {age:.2f} s"
-        return True, ""
+        return self.supervisor.link_alive(self.clock(), self.autopilot_state())
 
     def make_pipeline(self, yaw_rad: float) -> Pipeline:
         """The core with its apertures fixed in NED at ``yaw_rad``."""
@@ -500,31 +556,17 @@ class Daemon:
         assert self.thrust_model is not None
         return build_pipeline(self.cfg, self.thrust_model, yaw_rad)
 
-    def forward_yaw(self) -> float:
-        """Forward: the config's fixed yaw, else the heading now."""
-        forward = self.cfg.engage.forward
-        if isinstance(forward, float):
-            return math.radians(forward)
-        q = self.state.last_attitude_q
-        return heading_rad(q) if q is not None else 0.0
-
     def level_setpoint(self, yaw_rad: float) -> AttitudeSetpoint:
         """Level at ``yaw_rad`` with the thrust of hover."""
-        assert self.thrust_model is not None
-        return level_setpoint(self.thrust_model, yaw_rad)
+        return self.supervisor.level_setpoint(yaw_rad)
 
     def start_pipeline_when_healthy(self) -> None:
         """Start the core (at the forward heading now) once the inputs are healthy; it runs from then."""
-        if self.pipeline is not None or self.thrust_model is None:
-            return
-        if not self.inputs_fresh()[0] or self.state.last_attitude_q is None:
-            return
-        yaw = self.forward_yaw()
-        self.pipeline = self.make_pipeline(yaw)
-        self.record_core_build(CoreBuildReason.START)
-        self.hold = self.level_setpoint(yaw)
-        self.rest_until_s = self.clock() + self.cfg.engage.rest_s
-        log.info("core started at heading %.1f°", math.degrees(yaw))
+        for action in self.supervisor.start_core_when_healthy(self.clock()):
+            assert isinstance(action, StartCore)
+            self.pipeline = self.make_pipeline(action.yaw_rad)
+            self.record_core_build(CoreBuildReason.START)
+            log.info("core started at heading %.1f°", math.degrees(action.yaw_rad))
 
     def record_core_build(self, reason: CoreBuildReason) -> None:
         """Log that the core was (re)built, for replay: its heading and thrust model."""
@@ -546,10 +588,9 @@ class Daemon:
         Stepping on arrival (not on a schedule of its own) takes the waits out of a frame's way to
         its setpoint: the step runs when its last frame lands, then ``core_stepped`` wakes the
         setpoint loop, which sends before this task records the step and its frames (the frames
-        are the biggest messages of the log; the step's telemetry and record cost 0.2 ms). Without
-        a full frame set (a camera dropped out) the core still steps ``STEP_TIMEOUT_PERIODS``
-        periods after the last step, on the IMU and whatever frames did arrive, so the estimator
-        runs on and the guard sees the stale camera.
+        are the biggest messages of the log). Without a full frame set (a camera dropped out) the
+        core still steps ``STEP_TIMEOUT_PERIODS`` periods after the last step, on the IMU and
+        whatever frames did arrive, so the estimator runs on and the guard sees the stale camera.
         """
         period = 1.0 / max(c.rate_hz for c in self.cfg.cameras)
         while not self.stop.is_set():
@@ -591,100 +632,98 @@ class Daemon:
             if record_now:
                 self.record_pending()
             return
-        at_rest = self.clock() < self.rest_until_s
+        at_rest = self.supervisor.at_rest(self.clock())
         inputs = PipelineInputs(self.clock(), frames, imu, baro)
         out = step_core(pipeline, att, inputs, at_rest)
-        tel = out.telemetry
-        s.pseudo_distance_m = tel.pseudo_distance_m
-        s.pipeline_reason = tel.reason
-        s.v_ned_m_s = tuple(float(x) for x in tel.v_ned_m_s) if pipeline.ekf is not None else None
-        s.estimate_finite = estimate_is_finite(tel, pipeline.ekf is not None)
-        if out.setpoint is not None:
-            s.setpoint, s.setpoint_t_s = out.setpoint, self.clock()
+        self.supervisor.core_stepped(self.clock(), out.telemetry, out.setpoint, pipeline.ekf is not None)
         if self.recorder is not None:
             self.unrecorded_steps.append((inputs, at_rest, refs, out, self.t_ns()))
         if record_now:
             self.record_pending()
 
-    def guard_inputs(self) -> GuardInputs:
-        """What the guard looks at now."""
-        s, now = self.state, self.clock()
-        alive, why = self.link_alive()
-        return GuardInputs(
-            now_s=now,
-            link_alive=alive,
-            link_reason=why,
-            imu_age_s=now - s.last_imu_s,
-            frame_age_s=now - s.last_frame_s,
-            estimate_finite=s.estimate_finite,
-            pipeline_reason=s.pipeline_reason,
-            pseudo_distance_m=s.pseudo_distance_m,
-            setpoint=s.setpoint,
-            setpoint_age_s=now - s.setpoint_t_s,
-            engaged_for_s=now - self.engaged_at_s,
-            v_ned_m_s=s.v_ned_m_s,
-        )
+    # ------------------------------------------------------------------ engagement
+    def ready_to_engage(self) -> tuple[bool, str]:
+        """Whether engaging now is safe, and if not, why (for the refusal's STATUSTEXT)."""
+        return self.supervisor.ready_to_engage(self.clock(), self.autopilot_state())
 
-    def choose_setpoint(self) -> AttitudeSetpoint | None:
-        """The core's fresh setpoint, or the guard's reaction (None: hand back now)."""
-        decision = self.guard.decide(self.guard_inputs())
-        if decision.event is not None:
-            kind, message = decision.event
-            self.event(kind, message, Severity.INFO if kind == "guard_cleared" else Severity.WARNING)
-        if decision.action is GuardAction.FLY:
-            assert self.state.setpoint is not None
-            return self.state.setpoint
-        assert self.hold is not None
-        if decision.action is GuardAction.HAND_BACK:
-            return None
-        climb = decision.action is GuardAction.CLIMB
-        assert self.thrust_model is not None
-        return episode_setpoint(
-            self.thrust_model,
-            self.cfg_yaw(),
-            decision.brake_v_ned_m_s,
-            decision.held_for_s,
-            self.cfg.guard.climb_rate_m_s if climb else 0.0,
-            self.cfg.vehicle.vertical_drag_1_s,
-        )
+    def poll_trigger(self) -> EngageRequest | None:
+        """The trigger, checked once while not engaged (commands answered, edges tracked)."""
+        ap = self.autopilot_state()
+        assert ap is not None
+        request, actions = self.supervisor.poll_trigger(self.clock(), ap)
+        self.say(actions)
+        return request
 
-    def cfg_yaw(self) -> float:
-        """The commanded heading."""
-        return self.pipeline.config.yaw_rad if self.pipeline is not None else 0.0
+    def say(self, actions: Sequence[Action]) -> None:
+        """Carry out acks and events (what the supervisor answers to a poll of the trigger)."""
+        for action in actions:
+            if isinstance(action, LogEvent):
+                self.event(action.kind.value, action.message, action.severity)
+            else:
+                assert isinstance(action, Ack), action
+                self.ack(action.handle, action.result.value)
 
-    async def send(self, sp: AttitudeSetpoint) -> bool:
-        """Send one setpoint and record it; a refused one is an event (one bad send ends nothing)."""
+    async def prestream(self) -> None:
+        """PX4 under ``mode``: a level hold at the current heading while ready, so OFFBOARD can be taken."""
         assert self.adapter is not None
-        try:
-            await self.adapter.send_setpoint(sp)
-        except (AutopilotError, ValueError) as exc:
-            self.event("setpoint_refused", str(exc), Severity.WARNING)
-            return False
-        self.state.setpoints_sent += 1
-        if self.recorder is not None:
-            self.recorder.write_setpoint(sp, self.t_ns())
-        return True
+        needs_stream = self.adapter.mode_needs_setpoints_first
+        await self.carry_out(self.supervisor.prestream(self.clock(), self.adapter.state(), needs_stream))
 
-    async def control_step(self) -> tuple[Disengagement, str] | None:
+    async def engage(self, request: EngageRequest) -> bool:
+        """Engage on ``request`` if healthy: the core at the heading now, the adapter takes control."""
+        assert self.adapter is not None and self.pipeline is not None
+        await self.carry_out(self.supervisor.engage(request, self.clock(), self.adapter.state()))
+        return self.state.engaged
+
+    async def control_step(self) -> Ending | None:
         """One period while engaged: end on a mode change or the trigger, else fly the guard's choice."""
         assert self.adapter is not None
-        st = self.adapter.state()
-        if self.link_alive()[0] and not st.engaged:
-            said = getattr(self.adapter, "disengage_reason", "")
-            return Disengagement.MODE_TAKEN, (
-                f"the autopilot left control mode: {st.mode}{'' if st.armed else ', disarmed'}"
-                + (f" ({said})" if said else "")
-            )
-        off = self.trigger_off()
-        if off:
-            return Disengagement.TRIGGER_OFF, off
-        sp = self.choose_setpoint()
-        if sp is None:
-            cause = self.guard.cause
-            kind = Disengagement.LINK_LOSS if cause is GuardCause.LINK_LOSS else Disengagement.GUARD
-            return kind, self.guard.reason
-        await self.send(sp)
-        return None
+        actions, ended = self.supervisor.control_step(self.clock(), self.adapter.state())
+        await self.carry_out(actions)
+        return ended
+
+    async def fly_engaged(self) -> Ending:
+        """A setpoint after each step of the core, and at least at the configured rate; why control ended."""
+        period = 1.0 / self.cfg.autopilot.setpoint_rate_hz
+        while not self.stop.is_set():
+            ended = await self.control_step()
+            if ended is not None:
+                return ended
+            self.core_stepped.clear()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(period):
+                    await self.core_stepped.wait()
+        return Ending(Disengagement.STOPPED, "stopped by a signal")
+
+    async def after_disengage(self, why: Disengagement, detail: str) -> None:
+        """Log the end, hand back where the trigger or the guard asked, and wait for the trigger again."""
+        ending = Ending(why, detail)
+        await self.carry_out(self.supervisor.disengage(ending, self.clock(), self.autopilot_state()))
+
+    async def release_when_link_returns(self) -> None:
+        """After a link loss: stay disengaged, and hand a companion mode still selected back."""
+        await self.carry_out(self.supervisor.release_when_link_returns(self.clock(), self.autopilot_state()))
+
+    async def engagement_task(self) -> None:
+        """Wait for the trigger, engage, fly, and after each end wait again (``at_start``: stop)."""
+        assert self.adapter is not None
+        period = 1.0 / self.cfg.autopilot.setpoint_rate_hz
+        sup = self.supervisor
+        while not self.stop.is_set():
+            needs_stream = self.adapter.mode_needs_setpoints_first
+            await self.carry_out(sup.waiting_step(self.clock(), self.adapter.state(), needs_stream))
+            if self.state.engaged:
+                why, detail = await self.fly_engaged()
+                if why is Disengagement.STOPPED:
+                    return  # fly() hands back
+                await self.after_disengage(why, detail)
+            if self.stop.is_set():
+                return
+            await asyncio.sleep(period)
+
+    async def hand_back(self) -> None:
+        """Release control: altitude hold, else land."""
+        await self.carry_out(self.supervisor.hand_back())
 
     async def health_task(self) -> None:
         """systemd watchdog and status while the inputs are fresh."""
@@ -823,281 +862,3 @@ class Daemon:
             open_camera_source(url, [(i, self.cfg.cameras[i]) for i in indices], self.clock)
             for url, indices in by_url.items()
         ]
-
-    # ------------------------------------------------------------------ engagement
-    def ready_to_engage(self) -> tuple[bool, str]:
-        """Whether engaging now is safe, and if not, why (for the refusal's STATUSTEXT)."""
-        s, now = self.state, self.clock()
-        if self.adapter is None:
-            return False, "no autopilot"
-        alive, why = self.link_alive()
-        if not alive:
-            return False, why
-        if not self.adapter.state().armed:
-            return False, "the vehicle is not armed (the companion arms nothing)"
-        fresh, why = self.inputs_fresh()
-        if not fresh:
-            return False, why
-        if self.pipeline is None or s.last_attitude_q is None:
-            return False, "the core has not started (no attitude from the autopilot yet)"
-        if now < self.rest_until_s:
-            return False, f"the estimator rests for {self.rest_until_s - now:.1f} s more"
-        refusal = core_refusal(self.guard_inputs(), self.cfg.guard)
-        return (False, refusal) if refusal is not None else (True, "")
-
-    def rc_switch(self) -> tuple[bool, str]:
-        """Whether the engage switch is up, and its reading for the log (stale or missing: down)."""
-        s, e, now = self.state, self.cfg.engage, self.clock()
-        if s.rc_us is None or now - s.rc_t_s > RC_STALE_S:
-            return False, f"no RC_CHANNELS for {now - s.rc_t_s:.1f} s"
-        if s.rc_us in RC_NOT_RECEIVED:
-            return False, f"RC channel {e.rc_channel} not received"
-        up = s.rc_us >= e.rc_threshold_us
-        return up, f"RC channel {e.rc_channel} at {s.rc_us} µs ({'≥' if up else '<'} {e.rc_threshold_us} µs)"
-
-    def command_while_waiting(self, msg: Any) -> EngageRequest | None:
-        """Answer an engage command while not engaged; the request when it may engage."""
-        p1, trigger = msg.param1, self.cfg.engage.trigger
-        if p1 == 0.0:
-            self.ack(msg, mav2.MAV_RESULT_ACCEPTED)  # nothing engaged: nothing to hand back
-            return None
-        if p1 != 1.0:
-            self.ack(msg, mav2.MAV_RESULT_DENIED)
-            self.event("command_refused", f"param1 {p1}: 1 engages, 0 hands back", Severity.WARNING)
-            return None
-        if trigger is not EngageTrigger.COMMAND:
-            self.ack(msg, mav2.MAV_RESULT_DENIED)
-            self.event("engage_refused", f"the engage trigger is {trigger.value}", Severity.WARNING)
-            return None
-        ok, why = self.ready_to_engage()
-        if not ok:
-            self.ack(msg, mav2.MAV_RESULT_DENIED)
-            self.event("engage_refused", why, Severity.WARNING)
-            return None
-        self.ack(msg, mav2.MAV_RESULT_IN_PROGRESS)
-        return EngageRequest(f"GCS command from {msg.get_srcSystem()}/{msg.get_srcComponent()}", True, msg)
-
-    def poll_trigger(self) -> EngageRequest | None:
-        """The trigger, checked once while not engaged (commands answered, edges tracked)."""
-        assert self.adapter is not None
-        trigger = self.cfg.engage.trigger
-        request = self.command_while_waiting(self.commands.popleft()) if self.commands else None
-        if trigger is EngageTrigger.AT_START:
-            return EngageRequest("at start", True) if self.ready_to_engage()[0] else None
-        if trigger is EngageTrigger.MODE:
-            st = self.adapter.state()
-            if not st.in_control_mode:
-                self.trigger_seen_off = True
-                return None
-            if not self.trigger_seen_off:
-                return None
-            self.trigger_seen_off = False
-            return EngageRequest(f"{st.mode} selected by the pilot or a GCS", request_mode=False)
-        if trigger is EngageTrigger.RC:
-            up, reading = self.rc_switch()
-            if not up:
-                self.trigger_seen_off = True
-                return None
-            if not self.trigger_seen_off:
-                return None
-            self.trigger_seen_off = False
-            return EngageRequest(reading, request_mode=True)
-        return request
-
-    def trigger_off(self) -> str:
-        """Why the trigger now asks to hand back ('' while it does not), checked while engaged."""
-        while self.commands:
-            msg = self.commands.popleft()
-            if msg.param1 == 1.0:
-                self.ack(msg, mav2.MAV_RESULT_ACCEPTED)  # engaged already
-            elif msg.param1 == 0.0:
-                self.ack(msg, mav2.MAV_RESULT_IN_PROGRESS)
-                self.disengage_command = msg
-                return f"GCS command from {msg.get_srcSystem()}/{msg.get_srcComponent()}"
-            else:
-                self.ack(msg, mav2.MAV_RESULT_DENIED)
-        if self.cfg.engage.trigger is EngageTrigger.RC:
-            up, reading = self.rc_switch()
-            if not up:
-                return reading
-        return ""
-
-    async def prestream(self) -> None:
-        """PX4 under ``mode``: a level hold at the current heading while ready, so OFFBOARD can be taken."""
-        assert self.adapter is not None
-        if self.cfg.engage.trigger is not EngageTrigger.MODE or not self.adapter.mode_needs_setpoints_first:
-            return
-        q = self.state.last_attitude_q
-        if q is None or self.thrust_model is None or not self.ready_to_engage()[0]:
-            return
-        await self.send(self.level_setpoint(heading_rad(q)))
-
-    async def engage(self, request: EngageRequest) -> bool:
-        """Engage on ``request`` if healthy: the core at the heading now, the adapter takes control."""
-        assert self.adapter is not None and self.pipeline is not None
-        ok, why = self.ready_to_engage()
-        if not ok:
-            await self.refuse(request, why)
-            return False
-        yaw = self.forward_yaw()
-        if abs(math.remainder(yaw - self.pipeline.config.yaw_rad, math.tau)) > RE_HEADING_RAD:
-            rebuilt = self.make_pipeline(yaw)
-            rebuilt.ekf = self.pipeline.ekf  # the estimator does not depend on the heading
-            self.pipeline, self.state.setpoint, self.state.setpoint_t_s = rebuilt, None, -math.inf
-            self.record_core_build(CoreBuildReason.ENGAGE)
-        yaw = self.pipeline.config.yaw_rad  # within RE_HEADING_RAD of the heading now
-        self.hold = self.level_setpoint(yaw)
-        first = self.state.setpoint or self.hold
-        try:
-            await self.adapter.engage(first, ENGAGE_TIMEOUT_S, request_mode=request.request_mode)
-        except AutopilotError as exc:
-            await self.refuse(request, str(exc))
-            return False
-        s = self.state
-        s.engaged = True
-        self.guard.reset()
-        self.engaged_at_s = self.clock()
-        if request.command is not None:
-            self.ack(request.command, mav2.MAV_RESULT_ACCEPTED)
-        self.event("engaged", f"{request.source}; heading {math.degrees(yaw):.1f}°")
-        return True
-
-    async def refuse(self, request: EngageRequest, why: str) -> None:
-        """Say no: event and STATUSTEXT; a companion mode selected for us goes back to the hold mode."""
-        self.event("engage_refused", why, Severity.ERROR)
-        if request.command is not None:
-            self.ack(request.command, mav2.MAV_RESULT_FAILED)
-        if not request.request_mode and self.adapter is not None and self.adapter.state().in_control_mode:
-            await self.hand_back()
-        if self.cfg.engage.trigger is EngageTrigger.AT_START:
-            self.state.exit_reason = f"engage refused: {why}"
-            self.state.failed = True
-
-    async def fly_engaged(self) -> tuple[Disengagement, str]:
-        """A setpoint after each step of the core, and at least at the configured rate; why control ended."""
-        period = 1.0 / self.cfg.autopilot.setpoint_rate_hz
-        while not self.stop.is_set():
-            ended = await self.control_step()
-            if ended is not None:
-                return ended
-            self.core_stepped.clear()
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(period):
-                    await self.core_stepped.wait()
-        return Disengagement.STOPPED, "stopped by a signal"
-
-    async def after_disengage(self, why: Disengagement, detail: str) -> None:
-        """Log the end, hand back where the trigger or the guard asked, and wait for the trigger again."""
-        s = self.state
-        s.engaged = False
-        self.guard.reset()
-        self.engaged_at_s = math.inf
-        self.trigger_seen_off, self.ready_announced = False, False
-        self.event("disengaged", f"{why.value}: {detail}; setpoints stopped", Severity.WARNING)
-        released = False
-        if why in (Disengagement.TRIGGER_OFF, Disengagement.GUARD):
-            released = await self.hand_back()
-            # a stale IMU is often the first sign of a lost link: hand back properly when it returns
-            self.release_after_link_loss = not released and not self.link_alive()[0]
-        elif why is Disengagement.LINK_LOSS:
-            self.release_after_link_loss = True
-            self.event(
-                "link_lost",
-                "the autopilot's own failsafe takes over (PX4 offboard loss, ArduCopter GUID_TIMEOUT)",
-                Severity.ERROR,
-            )
-        if self.disengage_command is not None:
-            self.ack(self.disengage_command, mav2.MAV_RESULT_ACCEPTED if released else mav2.MAV_RESULT_FAILED)
-            self.disengage_command = None
-        if self.cfg.engage.trigger is EngageTrigger.AT_START:
-            self.state.exit_reason = f"{why.value}: {detail}"
-            self.state.failed = why is Disengagement.LINK_LOSS
-
-    async def release_when_link_returns(self) -> None:
-        """After a link loss: stay disengaged, and hand a companion mode still selected back."""
-        if not self.release_after_link_loss or self.adapter is None or not self.link_alive()[0]:
-            return
-        self.release_after_link_loss = False
-        st = self.adapter.state()
-        self.event("link_back", f"HEARTBEAT again ({st.mode}); disengaged until the trigger engages again")
-        if st.in_control_mode:
-            await self.hand_back()
-
-    def start_failed(self, t0_s: float) -> bool:
-        """``at_start``: whether the inputs or the core's first setpoint are too late (then stop, exit 3)."""
-        now = self.clock()
-        if self.cfg.engage.trigger is not EngageTrigger.AT_START:
-            return False
-        if self.pipeline is None and now - t0_s > START_TIMEOUT_S:
-            why = f"inputs never became healthy: {self.inputs_fresh()[1] or 'no attitude from the autopilot'}"
-        elif self.pipeline is not None and now > self.rest_until_s + FIRST_SETPOINT_TIMEOUT_S:
-            ready, why = self.ready_to_engage()
-            if ready:
-                return False
-        else:
-            return False
-        self.event("not_ready", why, Severity.ERROR)
-        self.state.exit_reason, self.state.failed = why, True
-        self.stop.set()
-        return True
-
-    def link_component(self) -> int:
-        """The companion's own MAVLink component id (where the GCS sends the engage command)."""
-        return self.cfg.autopilot.own_component_id
-
-    def announce_readiness(self) -> None:
-        """One ``ready`` event (and STATUSTEXT) when the daemon can be engaged, again after each end."""
-        if self.ready_announced or not self.ready_to_engage()[0]:
-            return
-        self.ready_announced = True
-        e = self.cfg.engage
-        how = {
-            EngageTrigger.AT_START: "engaging",
-            EngageTrigger.MODE: "select the autopilot's companion mode",
-            EngageTrigger.RC: f"RC channel {e.rc_channel} above {e.rc_threshold_us} µs",
-            EngageTrigger.COMMAND: f"command {ENGAGE_COMMAND} to component {self.link_component()}",
-        }[e.trigger]
-        self.event("ready", f"trigger {e.trigger.value}: {how}")
-
-    async def engagement_task(self) -> None:
-        """Wait for the trigger, engage, fly, and after each end wait again (``at_start``: stop)."""
-        assert self.adapter is not None
-        period = 1.0 / self.cfg.autopilot.setpoint_rate_hz
-        t0 = self.clock()
-        while not self.stop.is_set():
-            self.start_pipeline_when_healthy()
-            if self.start_failed(t0):
-                return
-            await self.release_when_link_returns()
-            request = self.poll_trigger()
-            if request is None:
-                self.announce_readiness()
-                await self.prestream()
-            else:
-                if await self.engage(request):
-                    why, detail = await self.fly_engaged()
-                    if why is Disengagement.STOPPED:
-                        return  # fly() hands back
-                    await self.after_disengage(why, detail)
-                if self.cfg.engage.trigger is EngageTrigger.AT_START:
-                    self.stop.set()
-                    return
-            await asyncio.sleep(period)
-
-    async def hand_back(self) -> bool:
-        """Release control: altitude hold, else land; whether the autopilot took either."""
-        assert self.adapter is not None
-        for hold in (HoldMode.ALTITUDE_HOLD, HoldMode.LAND):
-            try:
-                await self.adapter.release(hold, timeout_s=RELEASE_TIMEOUT_S)
-                self.event("released", f"control handed back ({hold.value})")
-                self.state.engaged = False
-                return True
-            except AutopilotError as exc:
-                self.event("release_refused", str(exc), Severity.WARNING)
-        self.event(
-            "release_failed",
-            "the autopilot took neither hold nor land; its failsafe will act",
-            Severity.ERROR,
-        )
-        return False

@@ -224,7 +224,9 @@ class ArduPilotAdapter:
             self._disengage(f"HEARTBEAT still shows {mode} {ENGAGE_CONFIRM_S:g} s after GUIDED_NOGPS")
         engaged = self._engaged and connected and armed
         in_control = connected and hb is not None and hb.custom_mode in CONTROL_MODES
-        return AutopilotState(now, connected, armed, mode, engaged, self._heartbeat_s, in_control)
+        return AutopilotState(
+            now, connected, armed, mode, engaged, self._heartbeat_s, in_control, self.disengage_reason
+        )
 
     async def close(self) -> None:
         """Stop listening (and close the link when the adapter owns it); safe to call twice."""

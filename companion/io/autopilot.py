@@ -40,6 +40,7 @@ class AutopilotState:
     engaged: bool  # the companion's setpoints are being obeyed
     last_heartbeat_s: float | None
     in_control_mode: bool = False  # in its companion mode (OFFBOARD, GUIDED_NOGPS), whoever chose it
+    disengage_reason: str = ""  # why the adapter last stopped obeying the companion ("": it has not said)
 
 
 class AutopilotAdapter(Protocol):

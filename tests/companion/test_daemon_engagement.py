@@ -366,13 +366,13 @@ def test_that_the_engagement_task_at_start_fails_when_the_inputs_never_become_he
     async def main() -> None:
         await asyncio.wait_for(d.engagement_task(), 2.0)
 
-    import companion.daemon as daemon_module
+    import companion.supervisor as supervisor_module
 
-    old, daemon_module.START_TIMEOUT_S = daemon_module.START_TIMEOUT_S, 0.2
+    old, supervisor_module.START_TIMEOUT_S = supervisor_module.START_TIMEOUT_S, 0.2
     try:
         asyncio.run(main())
     finally:
-        daemon_module.START_TIMEOUT_S = old
+        supervisor_module.START_TIMEOUT_S = old
     assert d.state.failed and "inputs never became healthy" in d.state.exit_reason
     assert any(t.startswith("companion not_ready") for t in link.texts)
 
