@@ -2,8 +2,8 @@
 
 Each row flies one base scenario (shortened to ``FLIGHT_S``, its terrain feature moved under the
 vehicle's path during the fault) with one fault from ``FAULTS`` starting at ``FAULT_START_S``, by
-the product's pipeline behind the daemon's guard through the emulated autopilot
-(``sitl.guarded.fly_guarded``), rendered cameras at 160×120. The flight goes on after a
+the product's pipeline behind the daemon's supervisor through the emulated autopilot
+(``sitl.companion_shell.fly_guarded``), rendered cameras at 160×120. The flight goes on after a
 hand-back (the autopilot flying its hold mode), so that the clearance covers the aftermath.
 
 Outcome of a row, from the fault's start on (the engagement transient before it is not counted):
@@ -222,7 +222,7 @@ def classify(report: dict[str, Any], fault_start_s: float, camera_period_s: floa
 
 def fly_row(spec: RowSpec) -> dict[str, Any]:
     """Fly one row; its JSON row (the issue's keys, and what explains them)."""
-    from sitl.guarded import fly_guarded
+    from sitl.companion_shell import fly_guarded
 
     scenario = row_scenario(spec)
     report = fly_guarded(scenario).report

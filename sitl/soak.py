@@ -1,7 +1,7 @@
 """The soak: an hour's lockstep flight with faults sprinkled in; no growth in memory or timing, log complete.
 
-The product's pipeline behind the daemon's guard flies through the emulated autopilot in lockstep
-(``sitl.guarded.fly_guarded``, rendered cameras at 160×120, as a fault-matrix row flies) over a
+The product's pipeline behind the daemon's supervisor flies through the emulated autopilot in lockstep
+(``sitl.companion_shell.fly_guarded``, rendered cameras at 160×120, as a fault-matrix row flies) over a
 flat floor made long enough for the flight. Every ``FAULT_EVERY_S`` (drawn, seeded; the first at
 half the shortest interval) one fault of ``SOAK_FAULTS`` starts — the faults the matrix declares
 recovered from (continued or degraded), each kind once per round in a seeded order — and none
@@ -52,9 +52,9 @@ from companion.logtools import describe
 from companion.record import Recorder, Severity, read_log
 from companion.record import schemas as rs
 from companion.record.schemas import TelemetryRecord
+from sitl.companion_shell import GuardedUpdate, fly_guarded
 from sitl.fault_matrix import EXPECTED_ALL, FAULTS, Outcome, classify
 from sitl.faults import FaultSpec
-from sitl.guarded import GuardedUpdate, fly_guarded
 from sitl.lockstep import FlightLog
 from sitl.perception import PRE_ROLL_S
 from sitl.scenario import AutopilotFlavour, Scenario
