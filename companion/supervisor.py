@@ -46,6 +46,7 @@ from companion.control.guard import (
     GuardAction,
     GuardCause,
     GuardDecision,
+    GuardEvent,
     GuardInputs,
     core_refusal,
     stale_input,
@@ -656,8 +657,8 @@ class Supervisor:
         self.last_decision = decision
         if decision.event is not None:
             kind, message = decision.event
-            cleared = kind == EventKind.GUARD_CLEARED.value
-            actions.append(LogEvent(EventKind(kind), message, Severity.INFO if cleared else Severity.WARNING))
+            severity = Severity.INFO if kind is GuardEvent.CLEARED else Severity.WARNING
+            actions.append(LogEvent(EventKind(kind.value), message, severity))
         if decision.action is GuardAction.FLY:
             assert self.state.setpoint is not None
             actions.append(SendSetpoint(self.state.setpoint, SetpointSource.CORE))

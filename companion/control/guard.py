@@ -50,6 +50,13 @@ class GuardAction(enum.Enum):
     HAND_BACK = "hand_back"
 
 
+class GuardEvent(enum.StrEnum):
+    """What a decision tells the log when the guard's state changes (the log's event kinds)."""
+
+    ACTING = "guard"  # an episode began, or its cause changed
+    CLEARED = "guard_cleared"  # the core's setpoint flies again
+
+
 @dataclass(frozen=True)
 class GuardInputs:
     """What the guard looks at, at one instant (ages in s; ``inf``: never received)."""
@@ -75,7 +82,7 @@ class GuardDecision:
     action: GuardAction
     cause: GuardCause | None = None
     reason: str = ""  # why (for a hand-back: what lasted how long)
-    event: tuple[str, str] | None = None  # (kind, message) to log: "guard" or "guard_cleared"
+    event: tuple[GuardEvent, str] | None = None  # (kind, message) to log
     brake_v_ned_m_s: tuple[float, ...] | None = None  # the velocity the episode brakes
     held_for_s: float = 0.0  # since the episode began
 
@@ -189,7 +196,7 @@ class Guard:
         if found is None:
             event = None
             if self.since_s is not None:
-                event = ("guard_cleared", f"after {now - self.since_s:.2f} s")
+                event = (GuardEvent.CLEARED, f"after {now - self.since_s:.2f} s")
             self.since_s, self.cause, self.clear_since_s = None, None, None
             return GuardDecision(GuardAction.FLY, event=event)
         cause, why = found
@@ -206,7 +213,7 @@ class Guard:
         event = None
         if cause is not self.cause:
             self.cause, self.reason = cause, why
-            event = ("guard", f"{react.value} on {cause.value}: {why}")
+            event = (GuardEvent.ACTING, f"{react.value} on {cause.value}: {why}")
         brake = self.brake_v_ned_m_s
         if react is GuardReaction.HAND_BACK:
             brake_s = braking_time_s(brake)
