@@ -495,9 +495,7 @@ class Daemon:
             elif isinstance(action, Ack):
                 self.ack(action.handle, action.result.value)
             elif isinstance(action, StartCore):
-                self.pipeline = self.make_pipeline(action.yaw_rad)
-                self.record_core_build(CoreBuildReason.START)
-                log.info("core started at heading %.1f°", math.degrees(action.yaw_rad))
+                self.start_core(action)
             elif isinstance(action, RebuildCore):
                 assert self.pipeline is not None
                 rebuilt = self.make_pipeline(action.yaw_rad)
@@ -564,9 +562,13 @@ class Daemon:
         """Start the core (at the forward heading now) once the inputs are healthy; it runs from then."""
         for action in self.supervisor.start_core_when_healthy(self.clock()):
             assert isinstance(action, StartCore)
-            self.pipeline = self.make_pipeline(action.yaw_rad)
-            self.record_core_build(CoreBuildReason.START)
-            log.info("core started at heading %.1f°", math.degrees(action.yaw_rad))
+            self.start_core(action)
+
+    def start_core(self, action: StartCore) -> None:
+        """Build the core at the supervisor's heading, and log it."""
+        self.pipeline = self.make_pipeline(action.yaw_rad)
+        self.record_core_build(CoreBuildReason.START)
+        log.info("core started at heading %.1f°", math.degrees(action.yaw_rad))
 
     def record_core_build(self, reason: CoreBuildReason) -> None:
         """Log that the core was (re)built, for replay: its heading and thrust model."""
