@@ -17,9 +17,11 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from companion.control.guard_settings import GuardReaction
 from companion.control.law import LawConfig, LawKind
 from companion.control.setpoint import ThrustCurve, ThrustModel
 from companion.errors import ConfigError
+from companion.io.autopilot import DEFAULT_MAX_SETPOINT_TIMEOUT_S, AutopilotFlavour
 from companion.io.signing import AllowedSender, allowed_senders
 
 
@@ -86,16 +88,6 @@ class LawSection(_Strict):
     k_d2: float = Field(default=0.0, ge=0.0)
     k_z_1_s: float = Field(default=1.0, gt=0.0)
     drag_feedforward: bool = True  # feed forward the vehicle's rotor drag (vehicle.rotor_drag_1_s)
-
-
-class AutopilotFlavour(enum.Enum):
-    """Which autopilot is on the other end."""
-
-    PX4 = "px4"
-    ARDUPILOT = "ardupilot"
-
-
-DEFAULT_MAX_SETPOINT_TIMEOUT_S = 0.5  # the fault matrix's corner: 1 s (PX4's default) lets a link loss touch
 
 
 class AutopilotSection(_Strict):
@@ -175,14 +167,6 @@ class EngageSection(_Strict):
         if isinstance(self.forward, float) and not math.isfinite(self.forward):
             raise ValueError(f"forward must be 'heading' or a finite yaw in degrees, got {self.forward}")
         return self
-
-
-class GuardReaction(enum.Enum):
-    """What the guard does about a bad input."""
-
-    HOLD = "hold"  # level at hover thrust at the heading of engagement
-    CLIMB = "climb"  # level, thrust for a steady climb at guard.climb_rate_m_s (vehicle.vertical_drag_1_s)
-    HAND_BACK = "hand_back"  # release control to the autopilot's hold mode now (link loss: stop sending)
 
 
 class GuardSection(_Strict):

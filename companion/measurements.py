@@ -43,3 +43,16 @@ class Frame:
     t_stamp_s: float
     image: NDArray[np.uint8]  # mono8, shape (height, width)
     seq: int = 0
+
+
+@dataclass(frozen=True)
+class AutopilotState:
+    """What the adapter knows of the autopilot now (``t_s`` on the companion's clock)."""
+
+    t_s: float
+    connected: bool
+    armed: bool
+    mode: str  # the autopilot's own name for its mode, e.g. "OFFBOARD", "GUIDED_NOGPS"
+    engaged: bool  # the companion's setpoints are being obeyed
+    last_heartbeat_s: float | None
+    in_control_mode: bool = False  # in its companion mode (OFFBOARD, GUIDED_NOGPS), whoever chose it

@@ -15,8 +15,7 @@ if TYPE_CHECKING:
     from sitl.mavlink_autopilot import HomePosition
 
 from companion.errors import CompanionError
-
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "configs" / "scenarios"
+from sitl.shipped import SCENARIO_DIR
 
 
 def _resolve(name: str) -> Path:

@@ -51,6 +51,7 @@ from sitl.faults import (
     WrongHoverThrottle,
 )
 from sitl.scenario import AutopilotFlavour, Scenario, load_scenario
+from sitl.shipped import scenario_path
 
 FAULT_START_S = 2.0
 FLIGHT_S = 9.0  # a hand-back comes by ~5 s: 4 s of the autopilot's hold mode after it
@@ -187,9 +188,7 @@ def rows(
 
 def row_scenario(spec: RowSpec, base: Scenario | None = None) -> Scenario:
     """The row's scenario: the base one shortened, its feature moved, the flavour and the fault set."""
-    from sitl.cli import SCENARIO_DIR
-
-    s = base or load_scenario(SCENARIO_DIR / f"{spec.scenario}.yaml")
+    s = base or load_scenario(scenario_path(spec.scenario))
     data = s.model_dump(mode="json")
     data["duration_s"] = FLIGHT_S
     data["settle_after_s"] = 0.0

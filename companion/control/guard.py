@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.config import GuardReaction, GuardSection
+from companion.control.guard_settings import GuardReaction, GuardSettings
 from companion.control.hold import BRAKE_SETTLE_S, braking_time_s
 from companion.control.setpoint import AttitudeSetpoint
 
@@ -92,7 +92,7 @@ def setpoint_is_finite(sp: AttitudeSetpoint) -> bool:
     )
 
 
-def stale_input(imu_age_s: float, frame_age_s: float, cfg: GuardSection) -> tuple[GuardCause, str] | None:
+def stale_input(imu_age_s: float, frame_age_s: float, cfg: GuardSettings) -> tuple[GuardCause, str] | None:
     """The IMU or the cameras older than their limit (the IMU first), or None."""
     if imu_age_s > cfg.stale_imu_s:
         return GuardCause.STALE_IMU, f"IMU stale ({imu_age_s:.2f} s)"
@@ -101,7 +101,7 @@ def stale_input(imu_age_s: float, frame_age_s: float, cfg: GuardSection) -> tupl
     return None
 
 
-def guard_check(inp: GuardInputs, cfg: GuardSection) -> tuple[GuardCause, str] | None:
+def guard_check(inp: GuardInputs, cfg: GuardSettings) -> tuple[GuardCause, str] | None:
     """The first thing wrong, in the guard's order; None when the core's setpoint may be flown."""
     if not inp.link_alive:
         return GuardCause.LINK_LOSS, inp.link_reason
@@ -122,7 +122,7 @@ def guard_check(inp: GuardInputs, cfg: GuardSection) -> tuple[GuardCause, str] |
     return None
 
 
-def core_refusal(inp: GuardInputs, cfg: GuardSection) -> str | None:
+def core_refusal(inp: GuardInputs, cfg: GuardSettings) -> str | None:
     """Why the core's output cannot be engaged on (no fresh setpoint, non-finite, too low), or None."""
     sp = inp.setpoint
     if sp is None or inp.setpoint_age_s > cfg.stale_camera_s:
@@ -134,7 +134,7 @@ def core_refusal(inp: GuardInputs, cfg: GuardSection) -> str | None:
     return None
 
 
-def reaction(cause: GuardCause, cfg: GuardSection) -> GuardReaction:
+def reaction(cause: GuardCause, cfg: GuardSettings) -> GuardReaction:
     """The configured reaction to ``cause``."""
     return {
         GuardCause.LINK_LOSS: cfg.link_loss,
@@ -149,7 +149,7 @@ def reaction(cause: GuardCause, cfg: GuardSection) -> GuardReaction:
 class Guard:
     """The guard's memory across periods: since when, on what, and why it acts."""
 
-    def __init__(self, cfg: GuardSection) -> None:
+    def __init__(self, cfg: GuardSettings) -> None:
         self.cfg = cfg
         self.since_s: float | None = None
         self.cause: GuardCause | None = None

@@ -11,15 +11,25 @@ message for the operator.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
 from typing import Protocol
 
 from companion.control.setpoint import AttitudeSetpoint
 from companion.errors import CompanionError
+from companion.measurements import AutopilotState
 
 
 class AutopilotError(CompanionError):
     """The autopilot refused, did not answer in time, or cannot do what the companion needs."""
+
+
+class AutopilotFlavour(enum.Enum):
+    """Which autopilot is on the other end."""
+
+    PX4 = "px4"
+    ARDUPILOT = "ardupilot"
+
+
+DEFAULT_MAX_SETPOINT_TIMEOUT_S = 0.5  # the fault matrix's corner: 1 s (PX4's default) lets a link loss touch
 
 
 class HoldMode(enum.Enum):
@@ -27,19 +37,6 @@ class HoldMode(enum.Enum):
 
     ALTITUDE_HOLD = "altitude_hold"  # PX4 ALTCTL, ArduCopter ALT_HOLD: no position needed
     LAND = "land"
-
-
-@dataclass(frozen=True)
-class AutopilotState:
-    """What the adapter knows of the autopilot now (``t_s`` on the companion's clock)."""
-
-    t_s: float
-    connected: bool
-    armed: bool
-    mode: str  # the autopilot's own name for its mode, e.g. "OFFBOARD", "GUIDED_NOGPS"
-    engaged: bool  # the companion's setpoints are being obeyed
-    last_heartbeat_s: float | None
-    in_control_mode: bool = False  # in its companion mode (OFFBOARD, GUIDED_NOGPS), whoever chose it
 
 
 class AutopilotAdapter(Protocol):

@@ -20,8 +20,7 @@ from collections.abc import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.config import DEFAULT_MAX_SETPOINT_TIMEOUT_S, AutopilotFlavour
-from companion.io.autopilot import AutopilotError
+from companion.io.autopilot import DEFAULT_MAX_SETPOINT_TIMEOUT_S, AutopilotError, AutopilotFlavour
 from companion.io.mavlink_link import LinkError, LinkTimeoutError, MavlinkLink, Msg
 
 __all__ = [

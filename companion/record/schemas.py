@@ -46,8 +46,7 @@ from numpy.typing import NDArray
 
 from companion.control.setpoint import AttitudeSetpoint, ThrustCurve, ThrustModel
 from companion.errors import CompanionError
-from companion.io.autopilot import AutopilotState
-from companion.measurements import BaroSample, Frame, ImuSample
+from companion.measurements import AutopilotState, BaroSample, Frame, ImuSample
 
 if TYPE_CHECKING:
     from companion.pipeline import Telemetry

@@ -48,8 +48,7 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 
 from companion.control.setpoint import AttitudeSetpoint
-from companion.io.autopilot import AutopilotState
-from companion.measurements import BaroSample, Frame, ImuSample
+from companion.measurements import AutopilotState, BaroSample, Frame, ImuSample
 from companion.record import schemas
 from companion.record.background import DROP_EVENT_KIND, WriterThread, copyable
 from companion.record.schemas import (
