@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -13,47 +13,6 @@ from companion.errors import CompanionError
 
 if TYPE_CHECKING:
     from companion.config import AutopilotSection
-
-
-def _demo(args: argparse.Namespace) -> int:
-    from companion.demo import DEMO_SCENARIO, run_demo, run_two_process_demo
-
-    out = Path(args.out)
-    if args.lockstep:
-        print(
-            f"flying {DEMO_SCENARIO} in the SITL, lockstep, one process: the law fed exact flows "
-            "from the world's geometry"
-        )
-        r = run_demo(out)
-        print(
-            f"  {r['duration_s']:.0f} s flown at {r['realtime_factor']:.0f}× real time, "
-            f"{'COLLIDED' if r['collided'] else 'no collision'}, min clearance {r['min_clearance_m']:.3f} m, "
-            f"on the ramp d = {r['final_d_m']:.3f} m (Lemma 1: χd* = {r['lemma1_chi_d_star_m']:.3f} m)"
-        )
-        print(f"wrote {out / 'demo-report.json'} and {out / 'demo-flight.png'}")
-        return 1 if r["collided"] else 0
-    print(
-        f"flying {DEMO_SCENARIO} in real time: companion-sitl serve (vehicle, ArduCopter on MAVLink, cameras)"
-    )
-    print(
-        f"and companion run (the daemon, on the rendered images) as two processes, for {args.seconds:.0f} s"
-    )
-    r = run_two_process_demo(out, args.seconds, progress=sys.stderr.isatty())
-    sent = next((line for line in r["daemon_log_tail"] if "setpoints sent" in line), "")
-    print(
-        f"  {'COLLIDED' if r['collided'] else 'no collision'}, min clearance {r['min_clearance_m']:.3f} m, "
-        f"final clearance {r['final_clearance_m']:.3f} m on the ramp (Lemma 1: χd* = "
-        f"{r['lemma1_chi_d_star_m']:.3f} m), daemon exit code {r['daemon_exit_code']}"
-    )
-    modes = [e["mode"] for e in r["events"] if e.get("kind") == "mode_change"]
-    print(f"  autopilot modes: {' → '.join(['ALT_HOLD', *modes])}; {sent.strip()}")
-    print(f"wrote {r['log']} (the flight log: open it in Foxglove; companion log info {r['log']})")
-    if r["plot"] is not None:
-        print(f"  {r['plot']} (companion plot of the flight log), {r['sitl_plot']} (the SITL's side view)")
-    else:
-        print(f"  no plot: {r.get('plot_error', '')}")
-    print(f"  {out / 'demo-report.json'} (the SITL's report)")
-    return 1 if r["collided"] or r["daemon_exit_code"] != 0 else 0
 
 
 def _check_config(args: argparse.Namespace) -> int:
@@ -255,43 +214,6 @@ def _tune_latency(args: argparse.Namespace) -> int:
     return 0 if report.ok else 2
 
 
-def _tune_gains(args: argparse.Namespace) -> int:
-    from companion.tune.gains import (
-        Progress,
-        iter_summary,
-        load_spec,
-        make_runner,
-        plan_campaign,
-        run_campaign,
-        write_outputs,
-    )
-
-    spec = load_spec(args.spec)
-    plan = plan_campaign(spec, Path(args.spec).parent, args.spec)
-    runner = make_runner(args.ray, args.workers)
-    print(
-        f"{spec.name}: {len(plan.candidates)} candidates × {len(plan.variations)} variations = "
-        f"{len(plan.jobs)} lockstep flights (oracle flows) on {runner.name}",
-        file=sys.stderr,
-    )
-    progress = Progress(len(plan.jobs), label=spec.name)
-    result = run_campaign(plan, runner, progress, held_back=not args.no_held_back)
-    paths = write_outputs(result, Path(args.out) if args.out else Path("out") / "tune" / spec.name)
-    print("\n".join([*iter_summary(result), f"wrote {', '.join(map(str, paths))}"]))
-    held_back_ok = not any(h.metrics.collided for h in result.held_back)
-    return 0 if result.best is not None and held_back_ok else 1
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
-    return value
-
-
 def _positive_factor(text: str) -> float:
     try:
         value = float(text)
@@ -310,15 +232,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"companion {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    demo = sub.add_parser("demo", help="run the demonstration and write its report and plot")
-    demo.add_argument("--out", default="out", help="directory for the log, report and plot (default: out)")
-    demo.add_argument("--seconds", type=float, default=60.0, help="real-time flight length (default 60 s)")
-    demo.add_argument(
-        "--lockstep",
-        action="store_true",
-        help="fly in one process on exact flows instead (seconds, not a minute)",
-    )
-    demo.set_defaults(func=_demo)
+    # flies the SITL: sitl's command, found at run time (companion never imports sitl); its own
+    # parser reads the rest of the command line, --help included
+    demo = sub.add_parser("demo", help="run the demonstration and write its report and plot", add_help=False)
+    demo.set_defaults(plugin="demo")
     run = sub.add_parser("run", help="run the companion: connect, engage, follow the terrain, hand back")
     run.add_argument("--config", required=True, help="the companion's YAML configuration")
     run.add_argument("--log", help="the flight log (default: record.directory/flight-DATE.mcap)")
@@ -418,34 +335,44 @@ def build_parser() -> argparse.ArgumentParser:
     gains = tune_sub.add_parser(
         "gains",
         help="rank candidate gains over SITL flights of a spec's variations (and fly the held-back set)",
-        description="Fly every candidate gain set of SPEC over its variations in lockstep SITL, score and "
-        "rank them, mark those outside Lemma 1's bounds, write the ranked table and plots, then fly the "
-        "held-back scenarios with the best. Exit code 1 if no candidate flew without collision or a "
-        "held-back flight collided.",
+        add_help=False,
     )
-    gains.add_argument(
-        "spec", metavar="SPEC.yaml", help="the gain campaign (e.g. configs/tune/ramp-gains.yaml)"
-    )
-    gains.add_argument("--out", help="output directory (default: out/tune/SPEC_NAME)")
-    gains.add_argument(
-        "--workers",
-        type=_positive_int,
-        help="local processes (default: the CPU count; 1 flies in this process)",
-    )
-    gains.add_argument(
-        "--ray",
-        metavar="ADDRESS",
-        help="run on the Ray cluster at ADDRESS (e.g. ray://head:10001, auto), or 'local' to start one here",
-    )
-    gains.add_argument("--no-held-back", action="store_true", help="do not fly the held-back scenarios")
-    gains.set_defaults(func=_tune_gains)
+    gains.set_defaults(plugin="tune-gains")
     return parser
+
+
+PLUGIN_GROUP = "companion.commands"
+PLUGIN_HINT = "pip install 'flight-companion[sitl]' (in a checkout: make setup)"
+
+
+def plugin_command(name: str) -> Callable[[Sequence[str]], int]:
+    """The command ``name`` of the entry-point group ``companion.commands`` (the SITL's: demo, tune-gains)."""
+    from importlib.metadata import entry_points
+
+    command = " ".join(name.split("-"))
+    found = entry_points(group=PLUGIN_GROUP, name=name)
+    if not found:
+        raise CompanionError(f"`companion {command}` flies the SITL, which is not installed: {PLUGIN_HINT}")
+    try:
+        loaded: Callable[[Sequence[str]], int] = next(iter(found)).load()
+    except ImportError as exc:
+        raise CompanionError(
+            f"`companion {command}` flies the SITL, which is not installed ({exc.name or exc} missing): "
+            f"{PLUGIN_HINT}"
+        ) from None
+    return loaded
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point: parse, run, and turn a CompanionError into one clear line and exit code 2."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, rest = parser.parse_known_args(argv)
+    plugin = getattr(args, "plugin", None)
+    if rest and plugin is None:
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
     try:
+        if plugin is not None:
+            return int(plugin_command(plugin)(rest))
         return int(args.func(args))
     except CompanionError as exc:
         print(f"companion: error: {exc}", file=sys.stderr)

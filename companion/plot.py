@@ -460,6 +460,22 @@ def guard_intervals(flight: FlightLog) -> list[tuple[float, float]]:
 # ---------------------------------------------------------------- drawing
 
 
+class PlotNotInstalledError(CompanionError):
+    """``companion plot`` ran where matplotlib (the ``plot`` extra) is not installed."""
+
+
+def require_matplotlib() -> None:
+    """Raise ``PlotNotInstalledError`` before reading a log that could not be drawn."""
+    from importlib.util import find_spec
+
+    # the vehicle install leaves matplotlib out: logs are plotted on the ground
+    if find_spec("matplotlib") is None:
+        raise PlotNotInstalledError(
+            "companion plot needs matplotlib, which is not installed: pip install 'flight-companion[plot]' "
+            "(or [sitl]; in a checkout: make setup)"
+        )
+
+
 def flight_figure(flight: FlightLog) -> Any:
     """The figure (a ``matplotlib.figure.Figure``, Agg canvas) with one panel per ``PANEL_TITLES``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -666,6 +682,7 @@ def _draw_events(ax: Any, events: Sequence[tuple[float, EventRecord]]) -> None:
 
 def plot_log(log_path: str | os.PathLike[str], out: str | os.PathLike[str] | None = None) -> PlotResult:
     """Draw the flight plot of ``log_path`` into ``out`` (default: beside the log, ``.png``)."""
+    require_matplotlib()
     src = Path(log_path)
     dst = Path(out) if out is not None else src.with_suffix(".png")
     if not dst.parent.is_dir():

@@ -15,6 +15,9 @@ if TYPE_CHECKING:
     from sitl.mavlink_autopilot import HomePosition
 
 from companion.errors import CompanionError
+from sitl.companion_commands import GAINS_DESCRIPTION, add_demo_arguments, add_gains_arguments, tune_gains
+from sitl.companion_commands import demo as run_demo_command
+from sitl.extra import require_sitl_extra
 from sitl.shipped import SCENARIO_DIR
 
 
@@ -611,6 +614,16 @@ def build_parser() -> argparse.ArgumentParser:
     soak.set_defaults(func=_soak)
     lst = sub.add_parser("list", help="list the shipped scenarios")
     lst.set_defaults(func=_list)
+    demo = sub.add_parser("demo", help="the SITL and the companion daemon fly the 25 % ramp (companion demo)")
+    add_demo_arguments(demo)
+    demo.set_defaults(func=run_demo_command)
+    gains = sub.add_parser(
+        "tune-gains",
+        help="rank candidate gains over SITL flights (companion tune gains)",
+        description=GAINS_DESCRIPTION,
+    )
+    add_gains_arguments(gains)
+    gains.set_defaults(func=tune_gains)
     return parser
 
 
@@ -618,6 +631,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point: a ``CompanionError`` becomes one clear line on stderr and exit code 2."""
     args = build_parser().parse_args(argv)
     try:
+        require_sitl_extra()
         return int(args.func(args))
     except CompanionError as exc:
         print(f"companion-sitl: error: {exc}", file=sys.stderr)

@@ -1,1 +1,4 @@
-"""Offline tuning from flight logs: the cameras' latency (``latency``) and the law's gains (``gains``)."""
+"""Offline tuning from flight logs: the cameras' latency (``latency``).
+
+The gain search flies the SITL, so it lives there (``sitl.gains``, run as ``companion tune gains``).
+"""

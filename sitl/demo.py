@@ -24,11 +24,11 @@ from typing import Any
 import yaml
 
 from companion.control.terrain import lemma1_chi
+from sitl.shipped import CONFIG_DIR, scenario_path
 
-ROOT = Path(__file__).resolve().parent.parent
-SCENARIO = ROOT / "configs" / "scenarios" / "exp-ramp-25.yaml"
-CONFIG = ROOT / "configs" / "sitl-ardupilot.yaml"
 DEMO_SCENARIO = "exp-ramp-25"
+SCENARIO = scenario_path(DEMO_SCENARIO)
+CONFIG = CONFIG_DIR / "sitl-ardupilot.yaml"
 
 
 def _free_port(kind: int) -> int:
@@ -207,13 +207,12 @@ def plot_demo(report: dict[str, Any], log_path: Path, out: Path) -> None:
 
 def run_demo(out_dir: Path) -> dict[str, Any]:
     """The lockstep variant: fly the demo scenario in one process; report and plot."""
-    from sitl.cli import SCENARIO_DIR
     from sitl.lockstep import fly
     from sitl.plot import plot_flight
     from sitl.scenario import load_scenario
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    scenario = load_scenario(SCENARIO_DIR / f"{DEMO_SCENARIO}.yaml")
+    scenario = load_scenario(SCENARIO)
     result = fly(scenario)
     report = dict(result.report)
     report["lemma1_chi_d_star_m"] = _chi_d_star()

@@ -16,7 +16,7 @@ import yaml
 from companion.cli import main
 from companion.control.terrain import lemma1_gain_bounds
 from companion.errors import ConfigError
-from companion.tune.gains import (
+from sitl.gains import (
     CampaignPlan,
     CampaignResult,
     DelayedFlows,
@@ -41,7 +41,7 @@ from companion.tune.gains import (
 from sitl.lockstep import fly
 from sitl.scenario import load_scenario
 
-ROOT = Path(__file__).resolve().parents[3]
+ROOT = Path(__file__).resolve().parents[2]
 SMALL = ROOT / "configs" / "tune" / "small-gains.yaml"
 EXAMPLE = ROOT / "configs" / "tune" / "ramp-gains.yaml"
 

@@ -69,10 +69,9 @@ from sitl.lockstep import (
 )
 from sitl.oracle import OracleFlow
 from sitl.scenario import Scenario, load_scenario, scenario_from_dict
+from sitl.shipped import SCENARIO_DIR
 from sitl.world import World
 
-ROOT = Path(__file__).resolve().parent.parent.parent
-SCENARIO_DIR = ROOT / "configs" / "scenarios"
 CHUNK_TIMEOUT_S = 600.0  # no chunk of flights finishing for this long stops the campaign
 
 
