@@ -22,6 +22,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev,sitl,ray]'
+	$(BIN)/companion-sitl warm-up
 	touch $(STAMP)
 
 setup: $(STAMP)

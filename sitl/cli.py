@@ -446,6 +446,17 @@ def _list(_args: argparse.Namespace) -> int:
     return 0
 
 
+def _warm_up(args: argparse.Namespace) -> int:
+    from sitl.warm_up import warm_up
+
+    done = warm_up()
+    print(
+        f"warm-up: {len(done.compiled)} numba kernels compiled or loaded from the cache "
+        f"in {done.elapsed_s:.1f} s"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``companion-sitl``."""
     parser = argparse.ArgumentParser(
@@ -614,6 +625,10 @@ def build_parser() -> argparse.ArgumentParser:
     soak.set_defaults(func=_soak)
     lst = sub.add_parser("list", help="list the shipped scenarios")
     lst.set_defaults(func=_list)
+    warm = sub.add_parser(
+        "warm-up", help="compile the numba kernels into their cache, so that the first flight is not slow"
+    )
+    warm.set_defaults(func=_warm_up)
     demo = sub.add_parser("demo", help="the SITL and the companion daemon fly the 25 % ramp (companion demo)")
     add_demo_arguments(demo)
     demo.set_defaults(func=run_demo_command)
