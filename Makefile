@@ -27,11 +27,21 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# the vehicle: the product and what it needs to run, without the test, lint and campaign tools
+# the vehicle: what flies and nothing else (no extra: no SITL, plotting, test or campaign tools).
+# filterpy requires matplotlib for its plotting helpers, which the companion never calls (it uses
+# filterpy.kalman, which does not import it; tests/companion/test_imports.py), so filterpy goes in
+# without its requirements and the product's other requirements are resolved without it
+VEHICLE_REQS := $(VENV)/vehicle-requirements.txt
 vehicle:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet .
+	$(BIN)/python -m pip install --quiet --no-deps .
+	$(BIN)/python -c "from importlib.metadata import requires; \
+		print(*(r for r in requires('flight-companion') if ';' not in r), sep='\n')" > $(VEHICLE_REQS)
+	$(BIN)/python -m pip install --quiet --no-deps $$(grep '^filterpy' $(VEHICLE_REQS))
+	grep -v '^filterpy' $(VEHICLE_REQS) > $(VEHICLE_REQS).rest
+	$(BIN)/python -m pip install --quiet -r $(VEHICLE_REQS).rest
+	@echo "installed the companion into $(VENV); pip's note that filterpy requires matplotlib is expected (see the Makefile)"
 
 lint: $(STAMP)
 	$(BIN)/ruff check companion sitl tests benchmarks
