@@ -17,9 +17,11 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from companion.control.guard_settings import GuardReaction
 from companion.control.law import LawKind
 from companion.control.setpoint import ThrustCurve, ThrustModel
 from companion.errors import ConfigError
+from companion.io.autopilot import DEFAULT_MAX_SETPOINT_TIMEOUT_S, AutopilotFlavour
 from companion.io.signing import AllowedSender, allowed_senders
 from companion.optics.camera import Mount
 
@@ -116,16 +118,6 @@ class LawSection(LawGains):
         return vehicle.rotor_drag_1_s if self.drag_1_s is None else self.drag_1_s
 
 
-class AutopilotFlavour(enum.Enum):
-    """Which autopilot is on the other end."""
-
-    PX4 = "px4"
-    ARDUPILOT = "ardupilot"
-
-
-DEFAULT_MAX_SETPOINT_TIMEOUT_S = 0.5  # the fault matrix's corner: 1 s (PX4's default) lets a link loss touch
-
-
 class AutopilotSection(_Strict):
     """The autopilot and the MAVLink link to it."""
 
@@ -203,14 +195,6 @@ class EngageSection(_Strict):
         if isinstance(self.forward, float) and not math.isfinite(self.forward):
             raise ValueError(f"forward must be 'heading' or a finite yaw in degrees, got {self.forward}")
         return self
-
-
-class GuardReaction(enum.Enum):
-    """What the guard does about a bad input."""
-
-    HOLD = "hold"  # level at hover thrust at the heading of engagement
-    CLIMB = "climb"  # level, thrust for a steady climb at guard.climb_rate_m_s (vehicle.vertical_drag_1_s)
-    HAND_BACK = "hand_back"  # release control to the autopilot's hold mode now (link loss: stop sending)
 
 
 class GuardSection(_Strict):

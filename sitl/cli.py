@@ -15,8 +15,10 @@ if TYPE_CHECKING:
     from sitl.mavlink_autopilot import HomePosition
 
 from companion.errors import CompanionError
-
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "configs" / "scenarios"
+from sitl.companion_commands import GAINS_DESCRIPTION, add_demo_arguments, add_gains_arguments, tune_gains
+from sitl.companion_commands import demo as run_demo_command
+from sitl.extra import require_sitl_extra
+from sitl.shipped import SCENARIO_DIR
 
 
 def _resolve(name: str) -> Path:
@@ -444,6 +446,17 @@ def _list(_args: argparse.Namespace) -> int:
     return 0
 
 
+def _warm_up(args: argparse.Namespace) -> int:
+    from sitl.warm_up import warm_up
+
+    done = warm_up()
+    print(
+        f"warm-up: {len(done.compiled)} numba kernels compiled or loaded from the cache "
+        f"in {done.elapsed_s:.1f} s"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``companion-sitl``."""
     parser = argparse.ArgumentParser(
@@ -612,6 +625,20 @@ def build_parser() -> argparse.ArgumentParser:
     soak.set_defaults(func=_soak)
     lst = sub.add_parser("list", help="list the shipped scenarios")
     lst.set_defaults(func=_list)
+    warm = sub.add_parser(
+        "warm-up", help="compile the numba kernels into their cache, so that the first flight is not slow"
+    )
+    warm.set_defaults(func=_warm_up)
+    demo = sub.add_parser("demo", help="the SITL and the companion daemon fly the 25 % ramp (companion demo)")
+    add_demo_arguments(demo)
+    demo.set_defaults(func=run_demo_command)
+    gains = sub.add_parser(
+        "tune-gains",
+        help="rank candidate gains over SITL flights (companion tune gains)",
+        description=GAINS_DESCRIPTION,
+    )
+    add_gains_arguments(gains)
+    gains.set_defaults(func=tune_gains)
     return parser
 
 
@@ -619,6 +646,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point: a ``CompanionError`` becomes one clear line on stderr and exit code 2."""
     args = build_parser().parse_args(argv)
     try:
+        require_sitl_extra()
         return int(args.func(args))
     except CompanionError as exc:
         print(f"companion-sitl: error: {exc}", file=sys.stderr)
