@@ -38,7 +38,7 @@ from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.config import AutopilotSection, EngageSection, EngageTrigger, GuardSection, VehicleConfig
+from companion.config import EngageTrigger, GuardSection
 from companion.control.guard import GuardAction, GuardCause
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.io.autopilot import AutopilotState, HoldMode
@@ -60,13 +60,10 @@ from sitl.faults import SITL_SIGNING_KEY, SpoofHeartbeat
 from sitl.lockstep import ControllerOutput, FlightResult, Observation, fly
 from sitl.mavlink_autopilot import AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID
 from sitl.perception import PRE_ROLL_S, PipelineController
-from sitl.scenario import AutopilotFlavour, Scenario
+from sitl.scenario import AutopilotFlavour, Scenario, companion_config
 from sitl.world import World
 
 HEARTBEAT_LOSS_S = 3.0  # the adapters' ``connected``: a HEARTBEAT within this long
-# the companion's belief of the vertical drag (its config's default) for the guard's climb
-VERTICAL_DRAG_1_S = float(VehicleConfig.model_fields["vertical_drag_1_s"].default)
-COMPONENT_ID = int(AutopilotSection.model_fields["own_component_id"].default)
 
 
 class HeartbeatMonitor(Protocol):
@@ -173,15 +170,15 @@ def mode_name(flavour: AutopilotFlavour, heartbeat: Any) -> str:
 def lockstep_supervisor(
     scenario: Scenario, thrust_model: ThrustModel, guard: GuardSection | None = None
 ) -> Supervisor:
-    """The daemon's supervisor as the lockstep's companion is configured: ``at_start``, forward fixed."""
-    engage = EngageSection(trigger=EngageTrigger.AT_START, forward=math.degrees(scenario.yaw_rad))
-    return Supervisor(
-        engage,
-        guard or GuardSection(),
-        vertical_drag_1_s=VERTICAL_DRAG_1_S,
-        component_id=COMPONENT_ID,
-        thrust_model=thrust_model,
+    """The daemon's supervisor built from what the scenario tells the companion (its guard replaced by
+    ``guard`` when given), engaging ``at_start`` with forward fixed at the scenario's heading: the
+    lockstep flies from its start, at that heading."""
+    told = companion_config(scenario)
+    engage = told.engage.model_copy(
+        update={"trigger": EngageTrigger.AT_START, "forward": math.degrees(scenario.yaw_rad)}
     )
+    told = told.model_copy(update={"engage": engage, "guard": guard or told.guard})
+    return Supervisor.for_config(told, thrust_model)
 
 
 @dataclass
