@@ -66,7 +66,13 @@ from sitl.flight_controller import FlightController, FlightControllerParams
 from sitl.interfaces import ControlDemand, DemandKind, TruthState
 from sitl.mavlink_autopilot import AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID, MavlinkAutopilot
 from sitl.oracle import OracleFlow
-from sitl.scenario import AutopilotFlavour, Scenario, companion_config
+from sitl.scenario import (
+    AutopilotFlavour,
+    Scenario,
+    companion_config,
+    flight_controller_params,
+    vehicle_params,
+)
 from sitl.sensors import AutopilotAttitude, Barometer, BaroParams, Imu, ImuParams
 from sitl.vehicle import Float3, Vehicle, VehicleParams, VehicleState
 from sitl.wind import Wind, WindParams
@@ -128,36 +134,6 @@ class ReportingController(Protocol):
 def aperture_axes(scenario: Scenario) -> list[Vec3]:
     """The inertial observation directions of the companion's apertures (heading at engagement)."""
     return [axis_from_heading(a.direction, scenario.yaw_rad) for a in companion_config(scenario).apertures]
-
-
-def flight_controller_params(scenario: Scenario) -> FlightControllerParams:
-    """The emulated inner loop's parameters for the scenario's flavour and overrides."""
-    ap = scenario.autopilot
-    base = (
-        FlightControllerParams.px4()
-        if ap.flavour is AutopilotFlavour.PX4
-        else FlightControllerParams.ardupilot()
-    )
-    if ap.true_hover_throttle is not None:
-        base = replace(
-            base, thrust_curve=replace(base.thrust_curve, true_hover_throttle=ap.true_hover_throttle)
-        )
-    if ap.believed_hover_throttle is not None:
-        base = replace(base, believed_hover_throttle=ap.believed_hover_throttle)
-    if ap.angle_boost is not None:
-        base = replace(base, angle_boost=ap.angle_boost)
-    return base
-
-
-def vehicle_params(scenario: Scenario) -> VehicleParams:
-    """The vehicle's parameters with the scenario's overrides."""
-    spec = scenario.vehicle
-    overrides = {
-        k: v
-        for k, v in spec.model_dump().items()
-        if v is not None and k in VehicleParams.__dataclass_fields__
-    }
-    return replace(VehicleParams(), **overrides)
 
 
 def companion_thrust_model(scenario: Scenario, fc: FlightControllerParams) -> ThrustModel:

@@ -19,8 +19,9 @@ field's dotted path. Unknown fields are refused (a typo must not silently fall b
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,6 +42,10 @@ from companion.errors import ConfigError
 from companion.geometry import quat_to_rotation
 from companion.optics.camera import Mount, mount_rotation
 from sitl.faults import FAULT_KINDS, FaultSpec
+
+if TYPE_CHECKING:
+    from sitl.flight_controller import FlightControllerParams
+    from sitl.vehicle import VehicleParams
 
 
 class _Strict(BaseModel):
@@ -174,11 +179,44 @@ def host_camera(axis_ned: NDArray[np.float64], mounts: list[Mount], yaw_rad: flo
     return best
 
 
+def flight_controller_params(scenario: Scenario) -> FlightControllerParams:
+    """The emulated inner loop's parameters for the scenario's flavour and overrides (the truth)."""
+    from sitl.flight_controller import FlightControllerParams  # the plant's numba kernels: heavy
+
+    ap = scenario.autopilot
+    base = (
+        FlightControllerParams.px4()
+        if ap.flavour is AutopilotFlavour.PX4
+        else FlightControllerParams.ardupilot()
+    )
+    if ap.true_hover_throttle is not None:
+        base = replace(
+            base, thrust_curve=replace(base.thrust_curve, true_hover_throttle=ap.true_hover_throttle)
+        )
+    if ap.believed_hover_throttle is not None:
+        base = replace(base, believed_hover_throttle=ap.believed_hover_throttle)
+    if ap.angle_boost is not None:
+        base = replace(base, angle_boost=ap.angle_boost)
+    return base
+
+
+def vehicle_params(scenario: Scenario) -> VehicleParams:
+    """The vehicle's parameters with the scenario's overrides (the truth)."""
+    from sitl.vehicle import VehicleParams  # the plant's numba kernels: heavy
+
+    spec = scenario.vehicle
+    overrides = {
+        k: v
+        for k, v in spec.model_dump().items()
+        if v is not None and k in VehicleParams.__dataclass_fields__
+    }
+    return replace(VehicleParams(), **overrides)
+
+
 def told_by_truth(scenario: Scenario) -> dict[str, Any]:
     """The companion config of a perfectly calibrated vehicle flying ``scenario`` (as a mapping)."""
-    # imported here: the lockstep imports this module, and the core is heavy to import for a scenario
+    # imported here: the core is heavy to import for a scenario
     from companion.pipeline import axis_from_heading
-    from sitl.lockstep import flight_controller_params, vehicle_params
 
     c = scenario.controller
     specs = scenario.camera_specs
