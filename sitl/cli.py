@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from sitl.mavlink_autopilot import HomePosition
+    from sitl.report import FlightReport
 
 from companion.errors import CompanionError
 from sitl.companion_commands import GAINS_DESCRIPTION, add_demo_arguments, add_gains_arguments, tune_gains
@@ -310,7 +311,7 @@ def _table(args: argparse.Namespace) -> int:
     )
     rows = [head, "|---|---|---|" + "---|---|---|" * len(groups)]
 
-    def cells(rep: dict[str, Any]) -> str:
+    def cells(rep: FlightReport) -> str:
         final = "**collided**" if rep["collided"] else f"{rep['final_d_m']:.3f}"
         return f" {final} | {rep['min_clearance_m']:.3f} | {rep['rms_d_err_m']:.3f} |"
 

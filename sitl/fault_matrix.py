@@ -201,10 +201,15 @@ def row_scenario(spec: RowSpec, base: Scenario | None = None) -> Scenario:
     return Scenario.model_validate(data)
 
 
-def classify(report: dict[str, Any], fault_start_s: float, camera_period_s: float) -> tuple[Outcome, float]:
-    """The row's outcome and how long the guard acted after ``fault_start_s`` (see the module)."""
-    companion = report["companion"]
-    timeline = [e for e in companion["timeline"] if e[0] >= fault_start_s - 1e-9]
+def classify(
+    timeline: Sequence[tuple[float, str, str | None, str]],
+    handed_back: bool,
+    fault_start_s: float,
+    camera_period_s: float,
+) -> tuple[Outcome, float]:
+    """The row's outcome and how long the guard acted after ``fault_start_s`` (see the module), from
+    the supervised companion's timeline and whether its control ended."""
+    timeline = [e for e in timeline if e[0] >= fault_start_s - 1e-9]
     acted_s = 0.0
     run = 0
     longest = 0
@@ -214,7 +219,7 @@ def classify(report: dict[str, Any], fault_start_s: float, camera_period_s: floa
         longest = max(longest, run)
         if action in ("hold", "climb"):
             acted_s += camera_period_s
-    if companion["ended"] is not None:
+    if handed_back:
         return Outcome.HANDED_BACK, acted_s
     return (Outcome.DEGRADED if longest >= 2 else Outcome.CONTINUED), acted_s
 
@@ -226,8 +231,9 @@ def fly_row(spec: RowSpec) -> dict[str, Any]:
     scenario = row_scenario(spec)
     report = fly_guarded(scenario).report
     period = 1.0 / scenario.controller.rate_hz
-    outcome, guard_s = classify(report, FAULT_START_S, period)
-    ended = report["companion"]["ended"]
+    companion = report["companion"]
+    ended = companion["ended"]
+    outcome, guard_s = classify(companion["timeline"], ended is not None, FAULT_START_S, period)
     want = expected(spec.fault, spec.scenario, spec.flavour)
     keep = ("t_s", "event", "kind", "mode", "detail", "accepted")
     events = [{k: v for k, v in e.items() if k in keep} for e in report["events"]]

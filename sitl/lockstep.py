@@ -66,6 +66,7 @@ from sitl.flight_controller import FlightController, FlightControllerParams
 from sitl.interfaces import ControlDemand, DemandKind, TruthState
 from sitl.mavlink_autopilot import AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID, MavlinkAutopilot
 from sitl.oracle import OracleFlow
+from sitl.report import FlightReport
 from sitl.scenario import (
     AutopilotFlavour,
     Scenario,
@@ -325,7 +326,7 @@ class FlightLog:
 class FlightResult:
     """A flown scenario: its report (the JSON of DESIGN.md) and its samples."""
 
-    report: dict[str, Any]
+    report: FlightReport
     log: FlightLog
 
 
@@ -779,7 +780,7 @@ def fly(
     if companion is not None:
         events += companion.get("events", [])
     events.sort(key=lambda e: float(e.get("t_s", 0.0)))
-    report: dict[str, Any] = {
+    report: FlightReport = {
         "scenario": scenario.name,
         "measurement": measurement,
         "controller": controller_name,
@@ -819,5 +820,9 @@ def fly(
     if ap is not None:
         report["autopilot_mode"] = ap.mode.name
     if companion is not None:
-        report["companion"] = {k: v for k, v in companion.items() if k != "events"}
+        report["companion"] = {
+            "ended": companion["ended"],
+            "guard_updates": companion["guard_updates"],
+            "timeline": companion["timeline"],
+        }
     return FlightResult(report, log)

@@ -222,9 +222,7 @@ class _FaultWatch:
 
     def _result(self, period_s: float) -> dict[str, Any]:
         f = self.fault
-        outcome, guard_s = classify(
-            {"companion": {"timeline": self.timeline, "ended": self.handed_back}}, f.start_s, period_s
-        )
+        outcome, guard_s = classify(self.timeline, self.handed_back is not None, f.start_s, period_s)
         resumed = self.resumed_at_s
         recovered = (
             outcome is not Outcome.HANDED_BACK

@@ -44,24 +44,17 @@ def test_that_a_row_scenario_carries_its_fault_and_flavour() -> None:
     assert s.world["shapes"][0]["front_x_m"] == 2.5
 
 
-def _report(
-    timeline: list[tuple[float, str, Any, str]], ended: dict[str, Any] | None = None
-) -> dict[str, Any]:
-    return {"companion": {"timeline": timeline, "ended": ended}}
-
-
 def test_that_one_held_update_is_continued_and_two_are_degraded() -> None:
     fly_ok = [(2.0 + 0.04 * k, "fly", None, "ok") for k in range(10)]
     one = [*fly_ok, (2.4, "hold", "no_flow", "no_flow"), (2.44, "fly", None, "ok")]
     two = [*one[:-1], (2.44, "hold", "no_flow", "no_flow")]
     early = [(0.1, "climb", "low_clearance", "ok"), (0.14, "climb", "low_clearance", "ok"), *fly_ok]
-    assert classify(_report(one), 2.0, 0.04)[0] is Outcome.CONTINUED
-    assert classify(_report(two), 2.0, 0.04) == (Outcome.DEGRADED, pytest.approx(0.08))
-    assert classify(_report(early), 2.0, 0.04)[0] is Outcome.CONTINUED  # before the fault
+    assert classify(one, False, 2.0, 0.04)[0] is Outcome.CONTINUED
+    assert classify(two, False, 2.0, 0.04) == (Outcome.DEGRADED, pytest.approx(0.08))
+    assert classify(early, False, 2.0, 0.04)[0] is Outcome.CONTINUED  # before the fault
     partial = [*fly_ok, (2.4, "fly", None, "degraded"), (2.44, "fly", None, "degraded")]
-    assert classify(_report(partial), 2.0, 0.04)[0] is Outcome.DEGRADED
-    ended = {"t_s": 3.0, "why": "guard", "detail": ""}
-    assert classify(_report(fly_ok, ended), 2.0, 0.04)[0] is Outcome.HANDED_BACK
+    assert classify(partial, False, 2.0, 0.04)[0] is Outcome.DEGRADED
+    assert classify(fly_ok, True, 2.0, 0.04)[0] is Outcome.HANDED_BACK
 
 
 @pytest.fixture(scope="module")
