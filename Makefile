@@ -5,10 +5,11 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out
 
-.PHONY: help setup vehicle test lint typecheck unit systemd-tools demo bench scenarios fault-matrix soak campaign fuzz clean
+.PHONY: help setup vehicle check test lint typecheck unit systemd-tools demo bench scenarios fault-matrix soak campaign fuzz clean
 
 help:
 	@echo "make demo   - fly a scenario and write its report, log and plot under $(OUT)/"
+	@echo "make check  - lint, type-check and the unit tests, not the slow or integration ones (under a minute)"
 	@echo "make test   - lint, type-check and run the whole test suite (about 10 min)"
 	@echo "make vehicle - install the companion alone into $(VENV) (on the vehicle: no test or tuning tools)"
 	@echo "make fuzz   - the fuzzers (MAVLink, frame stream, config, log reader) with FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) examples each"
@@ -47,6 +48,10 @@ systemd-tools:
 	@command -v systemd-analyze >/dev/null || (apt-get update -qq && apt-get install -y -qq systemd >/dev/null)
 
 test: lint typecheck unit
+
+# the inner loop: what `make test` runs but the tests marked slow or integration (pyproject.toml)
+check: lint typecheck systemd-tools
+	$(BIN)/python -m pytest -q -m "not slow and not integration"
 
 demo: $(STAMP)
 	$(BIN)/companion demo --out $(OUT)

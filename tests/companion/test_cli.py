@@ -19,6 +19,7 @@ def test_that_help_lists_the_commands(capsys: pytest.CaptureFixture[str]) -> Non
     assert "demo" in capsys.readouterr().out
 
 
+@pytest.mark.integration
 def test_that_the_demo_flies_and_writes_its_report_and_plot(tmp_path: Path) -> None:
     result = subprocess.run(
         [sys.executable, "-m", "companion.cli", "demo", "--lockstep", "--out", str(tmp_path)],

@@ -41,6 +41,7 @@ def test_that_a_bad_field_is_named(edit, field: str, words: str) -> None:
     assert exc.value.field == field and words in str(exc.value)
 
 
+@pytest.mark.integration
 def test_that_check_config_reports_the_steepest_guaranteed_slope() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "companion.cli", "check-config", str(SITL)],
@@ -52,6 +53,7 @@ def test_that_check_config_reports_the_steepest_guaranteed_slope() -> None:
     assert "unknown slopes up to 67.9°" in out  # kD/kP = 0.32, θ0 = 20°: the upper bound of (25)
 
 
+@pytest.mark.integration
 def test_that_a_broken_file_is_one_clear_line(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("vehicle: {mass_kg: [\n")

@@ -56,6 +56,7 @@ def _load_bytes(tmp_path: Path, data: bytes) -> CompanionConfig | ConfigError:
         return exc
 
 
+@pytest.mark.slow
 @fuzz_settings(ci_examples=150)
 @given(documents)
 def test_that_a_random_yaml_document_gives_a_config_or_a_config_error(
@@ -124,6 +125,7 @@ def _paths(node: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
 SHIPPED_DOCS = [yaml.safe_load(b) for b in SHIPPED_BYTES]
 
 
+@pytest.mark.slow
 @fuzz_settings(ci_examples=150)
 @given(st.data())
 def test_that_one_field_of_a_shipped_config_replaced_by_anything_is_named_when_refused(
@@ -143,6 +145,7 @@ def test_that_one_field_of_a_shipped_config_replaced_by_anything_is_named_when_r
         assert top in str(got) or got.field == "" or "apertures" in str(got) or "vehicle" in str(got), got
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "text",
     [

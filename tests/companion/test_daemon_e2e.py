@@ -36,6 +36,8 @@ from companion.record import EventRecord, log_info, read_log
 from sitl.perception import fly_rendered
 from sitl.scenario import scenario_from_dict
 
+pytestmark = pytest.mark.integration
+
 ROOT = Path(__file__).resolve().parents[2]
 RAMP_X0_M = 1.5  # the ramp starts 1.5 m ahead (the scenario has 6 m: 15 s more of flat floor)
 FLIGHT_S = 47.0  # ~2 s to connect, 5 s rest, ~6 s to the ramp, then over 30 s on it

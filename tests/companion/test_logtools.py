@@ -158,6 +158,7 @@ def test_that_the_log_info_command_prints_text_and_json(
     assert by_topic["/imu"]["gap_count"] == 1  # and 100 IMU periods
 
 
+@pytest.mark.slow
 def test_that_a_log_cut_at_random_bytes_recovers_everything_but_the_last_chunk(
     golden: _Golden, tmp_path: Path
 ) -> None:

@@ -112,6 +112,7 @@ def _png_size(path: Path) -> tuple[int, int]:
     return width, height
 
 
+@pytest.mark.slow
 def test_that_the_plot_command_writes_a_png_of_the_figure_size_beside_the_log(
     flight_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

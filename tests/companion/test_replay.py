@@ -70,6 +70,7 @@ def step_pairs(out: Path) -> list[tuple[CoreStepRecord, CoreStepRecord]]:
     return list(zip(recorded, replayed, strict=True))
 
 
+@pytest.mark.integration
 def test_that_replay_with_the_recorded_settings_gives_the_recorded_setpoints_exactly(
     flight: Path, tmp_path: Path
 ) -> None:
@@ -106,6 +107,7 @@ def test_that_replay_with_the_recorded_settings_gives_the_recorded_setpoints_exa
     } <= topics
 
 
+@pytest.mark.integration
 def test_that_a_larger_d_star_asks_for_exactly_kp_times_the_drop_in_omega_star_more_thrust(
     flight: Path, tmp_path: Path
 ) -> None:
@@ -142,6 +144,7 @@ def test_that_a_larger_d_star_asks_for_exactly_kp_times_the_drop_in_omega_star_m
     assert compared > 80
 
 
+@pytest.mark.integration
 def test_that_a_log_cut_at_a_random_byte_replays_up_to_the_cut_and_says_so(
     flight: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -160,6 +163,7 @@ def test_that_a_log_cut_at_a_random_byte_replays_up_to_the_cut_and_says_so(
     assert summary["identical"] and not summary["complete"]
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize(
     ("setting", "words"),
     [
@@ -197,6 +201,7 @@ def test_that_a_log_without_core_steps_is_refused_clearly(
     assert "no recorded configuration (/config); give one with --config" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_that_a_core_rebuilt_at_engagement_replays_bit_identical_keeping_its_estimator(
     tmp_path: Path,
 ) -> None:

@@ -46,6 +46,8 @@ from tests.companion.io.test_mavlink_link import run
 from tests.companion.test_daemon_e2e import Lines, free_port, scenario_dict
 from tests.sitl.mavlink_clients import RealTimeDriver
 
+pytestmark = pytest.mark.integration
+
 ROOT = Path(__file__).resolve().parents[2]
 KEY = bytes.fromhex("5f0c1d7e9a3b2c4d6e8f0a1b2c3d4e5f60718293a4b5c6d7e8f9012345678abc")
 OTHER_KEY = bytes(range(100, 132))

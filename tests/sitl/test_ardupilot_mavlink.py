@@ -421,6 +421,7 @@ def ardupilot_link() -> Iterator[tuple[RealTimeDriver, Any]]:
         conn.close()
 
 
+@pytest.mark.integration
 def test_that_a_pymavlink_client_sees_heartbeats_streams_intervals_and_timesync_over_udp(
     ardupilot_link: tuple[RealTimeDriver, Any],
 ) -> None:
@@ -463,6 +464,7 @@ def test_that_a_pymavlink_client_sees_heartbeats_streams_intervals_and_timesync_
     assert rtt < 0.05 and reply.tc1 * 1e-9 == pytest.approx(sent - driver.t0 + 5.0, abs=0.05)
 
 
+@pytest.mark.integration
 def test_that_arming_modes_attitude_targets_and_guid_timeout_work_over_udp(
     ardupilot_link: tuple[RealTimeDriver, Any],
 ) -> None:

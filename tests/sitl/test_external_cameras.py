@@ -34,6 +34,7 @@ def test_that_pose_urls_are_parsed_or_refused_clearly() -> None:
         pymavlink_address("serial:/dev/ttyS0")
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize(
     ("flavour", "extra"),
     [("ardupilot", ["--home=-35.363262,149.165237,584"]), ("px4", [])],

@@ -7,6 +7,7 @@ import tracemalloc
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 
 from sitl.lockstep import FlightLog, fly
@@ -39,6 +40,7 @@ def test_that_an_empty_flight_log_reads_as_empty_series() -> None:
     assert log.p_ned_m.shape == (0, 3)
 
 
+@pytest.mark.slow
 def test_that_a_long_lockstep_flight_keeps_only_its_rows() -> None:
     """An hour at 25 Hz is 90,000 samples: 96 B each (12 float64) is 8.6 MB, not the ~0.7 kB of objects."""
     d = yaml.safe_load(FLAT.read_text())

@@ -302,6 +302,7 @@ def test_that_malformed_bytes_are_dropped_and_counted_never_raised() -> None:
     assert version.capabilities & mav2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
 
 
+@pytest.mark.slow
 def test_that_the_optional_local_position_is_seeded_gps_like_noise() -> None:
     def positions(seed: int) -> np.ndarray:
         ap = Px4Autopilot(boot_t_s=-10.0, position_noise=PositionNoise(), rng=np.random.default_rng(seed))
@@ -342,6 +343,7 @@ def px4_link() -> Iterator[tuple[RealTimeDriver, Any]]:
         conn.close()
 
 
+@pytest.mark.integration
 def test_that_a_pymavlink_client_sees_heartbeats_rates_and_timesync_over_udp(
     px4_link: tuple[RealTimeDriver, Any],
 ) -> None:
@@ -369,6 +371,7 @@ def test_that_a_pymavlink_client_sees_heartbeats_rates_and_timesync_over_udp(
     assert reply.tc1 * 1e-9 == pytest.approx(sent - driver.t0 + 10.0, abs=0.05)
 
 
+@pytest.mark.integration
 def test_that_arming_offboard_setpoints_and_the_loss_failsafe_work_over_udp(
     px4_link: tuple[RealTimeDriver, Any],
 ) -> None:
@@ -418,6 +421,7 @@ def test_that_arming_offboard_setpoints_and_the_loss_failsafe_work_over_udp(
     assert beat.system_status == mav2.MAV_STATE_CRITICAL
 
 
+@pytest.mark.integration
 def test_that_mavsdk_connects_arms_runs_offboard_and_stops_cleanly() -> None:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync

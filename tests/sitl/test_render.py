@@ -272,6 +272,7 @@ def test_that_each_pixel_shows_the_texture_where_its_ray_first_hits_the_world(
     assert float(np.percentile(np.abs(diff), 99.5)) < 5.0
 
 
+@pytest.mark.slow
 def test_that_random_views_of_several_worlds_match_the_ray_cast_reference() -> None:
     gen = np.random.default_rng(0)
     worlds = [

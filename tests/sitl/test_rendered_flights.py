@@ -16,6 +16,8 @@ from companion.control.terrain import lemma1_chi
 from sitl.perception import fly_rendered
 from sitl.scenario import load_scenario
 
+pytestmark = pytest.mark.slow
+
 SCENARIOS = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
 
 

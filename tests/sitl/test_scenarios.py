@@ -36,6 +36,7 @@ def test_that_the_paper_table_is_covered() -> None:
         assert any(n.startswith(prefix) for n in names), prefix
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", SCENARIOS, ids=[p.stem for p in SCENARIOS])
 def test_that_every_scenario_flies_without_collision(path: Path) -> None:
     report = flown(path.stem).report
@@ -58,12 +59,14 @@ def test_that_every_scenario_flies_without_collision(path: Path) -> None:
         assert key in report
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["exp-flat-floor", "fig7-known-normal-ramp"])
 def test_that_the_known_normal_settles_at_d_star(name: str) -> None:
     r = flown(name).report
     assert abs(r["final_d_m"] - r["d_star_m"]) <= 0.03 * r["d_star_m"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("name", "slope_deg"),
     [
@@ -87,11 +90,13 @@ def test_that_an_unknown_slope_settles_at_lemma_1s_chi_d_star(name: str, slope_d
     assert r["final_d_m"] < c.d_star_m  # closer to the surface as the slope grows (Fig 8)
 
 
+@pytest.mark.slow
 def test_that_steeper_slopes_end_closer_to_the_surface() -> None:
     finals = [flown(f"fig8-slope-{s}").report["final_d_m"] for s in (19, 30, 45, 56)]
     assert finals == sorted(finals, reverse=True)
 
 
+@pytest.mark.slow
 def test_that_two_apertures_beat_one_on_the_26_degree_slope() -> None:
     """Fig 10: closer to d* and more clearance with the forward aperture added."""
     one = flown("fig10-one-aperture-26deg").report
@@ -100,6 +105,7 @@ def test_that_two_apertures_beat_one_on_the_26_degree_slope() -> None:
     assert two["min_clearance_m"] > one["min_clearance_m"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["fig11-corner-a", "fig11-corner-b"])
 def test_that_the_corner_is_avoided_along_d_star(name: str) -> None:
     """Fig 11: the pseudo-distance is held near d* while the walls are followed."""
@@ -108,6 +114,7 @@ def test_that_the_corner_is_avoided_along_d_star(name: str) -> None:
     assert abs(r["final_true_pseudo_d_m"] - r["d_star_m"]) < 0.1 * r["d_star_m"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["exp-corner-climb", "exp-corner-climb-tall"])
 def test_that_the_obstacle_is_climbed_with_clearance(name: str) -> None:
     """§7.2.3: over the obstacle, never closer than 0.3 d* to it."""
@@ -121,12 +128,14 @@ def test_that_the_obstacle_is_climbed_with_clearance(name: str) -> None:
     assert log.p_ned_m[-1][0] > 10.0  # past the obstacle, flying on over its top
 
 
+@pytest.mark.slow
 def test_that_the_noisy_varying_speed_flight_stays_clear() -> None:
     """Fig 9: v* between 0.4 and 0.6 m/s, ω*/b_max = 2: it follows with no collision."""
     r = flown("fig9-speed-and-noise").report
     assert r["min_clearance_m"] > 0.5 * r["d_star_m"]
 
 
+@pytest.mark.slow
 def test_that_the_law_survives_the_dive_that_the_linear_baseline_does_not() -> None:
     """Prop 1: from a 3 m/s dive the law keeps clear; the same small-signal gains, linear, do not."""
     law = flown("dive-flat-floor").report
@@ -137,6 +146,7 @@ def test_that_the_law_survives_the_dive_that_the_linear_baseline_does_not() -> N
     assert baseline["collided"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("name", "side"), [("corridor-left", -1.0), ("corridor-right", 1.0)])
 def test_that_the_corridor_settles_on_remark_3s_solution(name: str, side: float) -> None:
     """d1 d2/|d1 − d2| = d* = 3 m in a 4 m corridor: 1.394 m from the nearer wall, that side."""

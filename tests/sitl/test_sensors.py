@@ -80,6 +80,7 @@ def noise_and_walk(y: NDArray[np.float64], rate_hz: float, m_long: int) -> tuple
 # --- IMU noise -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rate_hz", [100.0, 200.0, 400.0])
 def test_that_white_noise_density_matches_the_default_config_at_any_rate(rate_hz: float) -> None:
     params = ImuParams(rate_hz=rate_hz)
@@ -99,6 +100,7 @@ def test_that_white_noise_density_matches_the_default_config_at_any_rate(rate_hz
     assert np.diff(g, axis=0).std() / math.sqrt(2.0) == pytest.approx(expected_std, rel=0.05)
 
 
+@pytest.mark.slow
 def test_that_bias_random_walk_matches_the_config() -> None:
     # A walk strong enough to dominate from τ ≈ 0.2 s, so 1500 s resolve it: over 20 seeds the
     # estimate of K at τ = 2 s had a std of 2.3 % (3 axes pooled), so 10 % is > 4σ.
@@ -131,6 +133,7 @@ def test_that_the_initial_bias_has_the_configured_spread() -> None:
     assert a.std() == pytest.approx(params.accel_initial_bias_std_m_s2, rel=0.08)
 
 
+@pytest.mark.slow
 def test_that_measurements_are_truth_plus_the_true_bias_plus_noise() -> None:
     params = ImuParams(gyro_noise_density_rad_s_rt_hz=0.0, accel_noise_density_m_s2_rt_hz=0.0)
     imu = Imu(params, np.random.default_rng(3))
@@ -240,6 +243,7 @@ def test_that_barometer_white_noise_has_the_configured_std() -> None:
     assert abs((p - 101_325.0).mean()) < 4 * 1.2 / math.sqrt(len(p))
 
 
+@pytest.mark.slow
 def test_that_barometer_drift_is_gauss_markov_with_the_configured_std_and_time_constant() -> None:
     params = BaroParams(rate_hz=50.0, pressure_noise_std_pa=0.0, drift_std_pa=5.0, drift_tau_s=2.0)
     baro = Barometer(params, np.random.default_rng(9))
@@ -264,6 +268,7 @@ def imu_run(seed: int) -> NDArray[np.float64]:
     return np.hstack([g, a])
 
 
+@pytest.mark.slow
 def test_that_a_seed_reproduces_the_samples() -> None:
     np.testing.assert_array_equal(imu_run(42), imu_run(42))
     assert not np.array_equal(imu_run(42), imu_run(43))

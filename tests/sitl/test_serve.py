@@ -10,9 +10,12 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from pymavlink import mavutil
 
 from companion.geometry import euler_to_quat
+
+pytestmark = pytest.mark.integration
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
 GUIDED_NOGPS = 20

@@ -141,7 +141,7 @@ def report_of(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_that_a_camera_dropout_leaves_a_gap_in_the_streamed_frames_and_only_there(tmp_path: Path) -> None:
     """1 s dropout at 1.5 s: no frame exposed in [1.5, 2.5] s, frames of both cameras on each side."""
     with serving(
@@ -186,7 +186,7 @@ def test_that_a_camera_dropout_leaves_a_gap_in_the_streamed_frames_and_only_ther
     assert fault["effect"] == {"frames_dropped": 50} and report["frames_dropped"] == 50  # 2 × 25
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_that_half_the_datagrams_are_lost_under_50_percent_packet_loss(tmp_path: Path) -> None:
     """RAW_IMU datagrams at 200 Hz: inside the 2 s window about half arrive (binomial, ±5 sd)."""
     client = MavClient()
@@ -218,7 +218,7 @@ def test_that_half_the_datagrams_are_lost_under_50_percent_packet_loss(tmp_path:
     assert abs(lost_imu - 200) < 5 * math.sqrt(400 * 0.25), fault["effect"]  # of the 400 in the window
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_that_nothing_crosses_the_link_either_way_during_a_link_loss(tmp_path: Path) -> None:
     """1.5 s link loss at 2 s: no datagram arrives, and a request sent meanwhile never reaches serve."""
     client = MavClient()
@@ -313,7 +313,7 @@ def test_that_serve_help_lists_every_fault_kind(capsys: pytest.CaptureFixture[st
 DROPOUT_START_S = 9.0  # the daemon has connected (~3 s), rested 2 s and engaged (~5 s) by then
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_that_the_daemon_holds_through_a_served_camera_dropout_and_flies_on(tmp_path: Path) -> None:
     """ArduPilot, ``at_start``: the guard holds on stale_camera, clears after, and never hands back."""
     udp, tcp = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)

@@ -43,6 +43,7 @@ def test_that_the_soak_faults_are_those_the_guard_recovers_from_spread_over_the_
         schedule(600.0, 1, every_s=(5.0, 6.0))  # a 3 s fault and its recovery do not fit in 5 s
 
 
+@pytest.mark.slow
 def test_that_a_short_soak_recovers_from_every_fault_without_collision(
     soak: tuple[int, dict[str, Any], Path],
 ) -> None:
@@ -85,6 +86,7 @@ def test_that_a_short_soak_recovers_from_every_fault_without_collision(
     assert {"windows", "wall_drift", "cpu_drift"} <= set(report["timing"])
 
 
+@pytest.mark.slow
 def test_that_the_soak_log_holds_every_update_in_order_with_its_summary(
     soak: tuple[int, dict[str, Any], Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -101,6 +103,7 @@ def test_that_the_soak_log_holds_every_update_in_order_with_its_summary(
     assert "complete" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_that_a_cut_soak_log_is_not_complete(soak: tuple[int, dict[str, Any], Path], tmp_path: Path) -> None:
     _, report, log = soak
     cut = tmp_path / "cut.mcap"

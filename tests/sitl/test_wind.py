@@ -18,6 +18,7 @@ def _series(params: WindParams, seed: int, seconds: float) -> np.ndarray:
     return np.array([wind.step() for _ in range(round(seconds / DT_S))])
 
 
+@pytest.mark.slow
 def test_that_gusts_have_the_configured_std_and_correlation_time() -> None:
     std = (1.2, 0.8, 0.4)
     tau = (3.0, 2.0, 1.0)

@@ -283,6 +283,7 @@ def _reference_distance(f: Facet, p: NDArray[np.float64]) -> float:
     return min(dists)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(8))
 def test_that_raycasts_on_random_worlds_match_a_brute_force_reference(seed: int) -> None:
     gen = np.random.default_rng(seed)
@@ -356,6 +357,7 @@ def test_that_rays_parallel_to_a_facet_or_without_a_direction_hit_nothing() -> N
     np.testing.assert_allclose(rng, [math.sqrt(27.0), math.sqrt(35.0)], rtol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(4))
 def test_that_clearance_and_the_nearest_facet_on_random_worlds_match_a_brute_force_reference(
     seed: int,

@@ -249,6 +249,7 @@ def _close(actual: object, expected: object, scale: float = 1.0) -> None:
     np.testing.assert_allclose(actual, expected, rtol=TOL, atol=TOL * scale)
 
 
+@pytest.mark.slow
 @settings(max_examples=400, deadline=None)
 @given(case=st.booleans().flatmap(cases))
 def test_that_the_float_path_equals_the_equations_in_numpy(case: Case) -> None:

@@ -35,6 +35,7 @@ def test_that_the_law_holds_hover_at_the_set_point() -> None:
     assert normal_thrust_known_normal(w, E3, GAINS, MASS) == pytest.approx(MASS * GRAVITY_M_S2)
 
 
+@pytest.mark.slow
 @settings(max_examples=100, deadline=None)
 @given(d0_ratio=st.floats(0.05, 20.0), d_dot0=st.floats(-3.0, 3.0))
 def test_that_proposition_1_keeps_d_positive_and_converges(d0_ratio: float, d_dot0: float) -> None:
@@ -87,6 +88,7 @@ def test_that_the_steepest_guaranteed_slope_sits_on_the_bound() -> None:
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("slope_percent", [10.0, 25.0, 50.0, -25.0])
 def test_that_lemma_1_settles_at_chi_d_star_on_an_unknown_slope(slope_percent: float) -> None:
     slope = math.atan(slope_percent / 100.0)
@@ -97,6 +99,7 @@ def test_that_lemma_1_settles_at_chi_d_star_on_an_unknown_slope(slope_percent: f
     assert abs(traj.d_m[-1] - chi * D_STAR) <= 0.01 * chi * D_STAR
 
 
+@pytest.mark.slow
 def test_that_the_known_normal_law_settles_at_d_star_on_the_slope() -> None:
     """Fig 7: one aperture, known normal, 25 % slope, v* = 0.5, ω* = 0.1 (d* = 5 m)."""
     gains = FlowGains(k_p=20.0, k_d=10.0, omega_star_1_s=0.1)
@@ -113,6 +116,7 @@ def test_that_the_divergence_filter_integrates_eq_28_exactly() -> None:
     assert z == pytest.approx(0.2 * (1.0 - math.exp(-2.0)), rel=1e-12)
 
 
+@pytest.mark.slow
 def test_that_proposition_2_damps_a_disturbed_climb() -> None:
     """Eq 27–28 with a tiny kD1: the filtered forward-flow term supplies the damping."""
     gains = DivergenceRobustGains(k_p=6.4, k_d1=0.1, k_d2=30.0, k_z_1_s=1.0, omega_star_1_s=0.2)

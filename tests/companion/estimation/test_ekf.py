@@ -414,6 +414,7 @@ def test_that_attitude_from_gravity_recovers_roll_and_pitch() -> None:
 # --- issue 4's targets on the ground-start flight ------------------------------------------------
 
 
+@pytest.mark.slow
 def test_that_the_attitude_error_rms_is_below_1_deg(ground_flight: Recording, ground_run: Run) -> None:
     """Measured (seeds 0–5): 0.05–0.16° RMS (tilt 0.04–0.11°), ≤ 0.34° max, over the 55 s airborne."""
     j = ground_flight.index(ground_run.t_s)
@@ -425,6 +426,7 @@ def test_that_the_attitude_error_rms_is_below_1_deg(ground_flight: Recording, gr
     assert float(np.max(err[airborne])) < math.radians(1.0)
 
 
+@pytest.mark.slow
 def test_that_the_gyro_bias_converges_at_rest_and_stays_converged_in_flight(
     ground_flight: Recording, ground_run: Run
 ) -> None:
@@ -444,6 +446,7 @@ def test_that_the_gyro_bias_converges_at_rest_and_stays_converged_in_flight(
     assert float(np.max(err[after_1s][:, 2])) < 6e-4
 
 
+@pytest.mark.slow
 def test_that_horizontal_velocity_from_drag_alone_has_rms_below_0_1_m_s(
     ground_flight: Recording, ground_run: Run
 ) -> None:
@@ -461,6 +464,7 @@ def test_that_horizontal_velocity_from_drag_alone_has_rms_below_0_1_m_s(
     assert float(np.max(err[cruise])) < 0.1
 
 
+@pytest.mark.slow
 def test_that_the_attitude_at_an_exposure_instant_is_within_0_2_deg_with_40_ms_latency(
     ground_flight: Recording, ground_run: Run
 ) -> None:
@@ -484,6 +488,7 @@ def test_that_the_attitude_at_an_exposure_instant_is_within_0_2_deg_with_40_ms_l
     assert float(np.max(err)) < 0.6 * float(np.max(naive))
 
 
+@pytest.mark.slow
 def test_that_height_follows_the_barometer_within_its_drift(
     ground_flight: Recording, ground_run: Run
 ) -> None:
@@ -505,6 +510,7 @@ def test_that_height_follows_the_barometer_within_its_drift(
 # --- air start: what the autopilot's attitude adds -----------------------------------------------
 
 
+@pytest.mark.slow
 def test_that_from_an_air_start_tilt_and_roll_pitch_biases_converge_through_the_drag(
     air_flight: Recording,
 ) -> None:
@@ -525,6 +531,7 @@ def test_that_from_an_air_start_tilt_and_roll_pitch_biases_converge_through_the_
     assert float(np.max(bias_err[settled][:, :2])) < 5e-4
 
 
+@pytest.mark.slow
 def test_that_the_autopilot_attitude_fixes_yaw_and_the_z_gyro_bias(air_flight: Recording) -> None:
     """Attitude 50 Hz, 20 ms late, 0.3° noise. Measured (seed 1): 0.05° RMS including yaw; z bias
     < 1e-4 rad/s after 20 s; horizontal velocity 0.007 m/s RMS without any rest phase, because the
@@ -590,6 +597,7 @@ def _imu_like(e: ImuEvent, t_s: float | None = None, gyro: object = None, accel:
     return ImuEvent(sample, e.at_rest)
 
 
+@pytest.mark.slow
 def test_that_bad_samples_are_rejected_counted_and_leave_no_trace(ground_flight: Recording) -> None:
     clean = _first(ground_flight, 20.0)
     imu_idx = [i for i, e in enumerate(clean) if isinstance(e, ImuEvent)]
@@ -651,6 +659,7 @@ def test_that_bad_samples_are_rejected_counted_and_leave_no_trace(ground_flight:
     assert r.rejected == 0
 
 
+@pytest.mark.slow
 def test_that_dropped_samples_and_a_gated_spike_only_cost_a_little(ground_flight: Recording) -> None:
     """1 % of IMU samples NaN (the next integrates over two periods) and one 3 g spike on accel x."""
     clean = _first(ground_flight, 20.0)
@@ -678,6 +687,7 @@ def test_that_dropped_samples_and_a_gated_spike_only_cost_a_little(ground_flight
     assert float(angle_rad(s.q_body_to_ned[None], ground_flight.q[j][None])[0]) < math.radians(0.5)
 
 
+@pytest.mark.slow
 def test_that_an_imu_time_jump_is_taken_only_when_the_next_sample_confirms_it(
     ground_flight: Recording,
 ) -> None:
@@ -702,6 +712,7 @@ def _replay_from(rec: Recording, ekf: Ekf, t0_s: float, duration_s: float) -> No
             ekf.update_baro(e.sample)
 
 
+@pytest.mark.slow
 def test_that_the_gate_cannot_lock_the_filter_out_of_the_baro(ground_flight: Recording) -> None:
     """Started 5 m off in height with a confident prior: gated for 0.5 s (25 samples), then recovered."""
     t0 = 12.0
@@ -724,6 +735,7 @@ def test_that_the_gate_cannot_lock_the_filter_out_of_the_baro(ground_flight: Rec
     assert abs(ekf.state().down_m - float(ground_flight.down_m[k])) < 0.5
 
 
+@pytest.mark.slow
 def test_that_the_gate_cannot_lock_the_filter_out_at_rest(ground_flight: Recording) -> None:
     """On the ground believing it moves at 1.5 m/s: the zero-velocity updates win within a second."""
     t0 = float(ground_flight.t_s[400])  # 1 s, disarmed
@@ -734,6 +746,7 @@ def test_that_the_gate_cannot_lock_the_filter_out_at_rest(ground_flight: Recordi
     assert float(np.linalg.norm(ekf.state().v_ned_m_s)) < 0.05
 
 
+@pytest.mark.slow
 def test_that_the_filter_is_deterministic(ground_flight: Recording) -> None:
     events = _first(ground_flight, 15.0)
     a = run_ekf(ground_flight, EkfConfig(), events)
@@ -771,6 +784,7 @@ def test_that_disabled_fusions_and_stale_or_odd_inputs_are_counted_not_raised() 
     assert counts.accel.bad_time == 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("t_gap_s", [30.0, 25.5])  # the climb's start; mid-turn
 def test_that_after_an_imu_dropout_the_filter_knows_it_is_unsure_and_recovers(
     ground_flight: Recording, t_gap_s: float

@@ -502,6 +502,7 @@ def air() -> Recording:
     return fly(dataclasses.replace(AIR_PLAN, duration_s=6.0), seed=1, autopilot=True)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("separate", [False, True], ids=["step_imu", "predict_then_update"])
 def test_that_the_filter_matches_the_plain_algebra_through_faults_gates_and_overrides(
     ground: Recording, separate: bool
@@ -522,6 +523,7 @@ def test_that_the_filter_matches_the_plain_algebra_through_faults_gates_and_over
     assert np.allclose(ekf.history.attitude_at(t), ref.history.attitude_at(t), rtol=0.0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_that_the_autopilot_fusions_match_the_plain_algebra(air: Recording) -> None:
     config = dataclasses.replace(EkfConfig(), fuse_autopilot_attitude=True, fuse_autopilot_velocity=True)
     start = (0.0, air.q[0], air.v_ned[0], float(air.down_m[0]))
@@ -534,6 +536,7 @@ def test_that_the_autopilot_fusions_match_the_plain_algebra(air: Recording) -> N
     assert ekf.counters.autopilot_velocity.accepted > 250
 
 
+@pytest.mark.slow
 def test_that_the_at_rest_lock_out_recovery_matches_the_plain_algebra(ground: Recording) -> None:
     """On the ground believing it moves at 1.5 m/s: 100 gated, then the recovery (9-row updates)."""
     k0 = 400

@@ -30,6 +30,7 @@ TRUE_HOVER_THROTTLE = 0.365  # the SITL's default vehicle (ArduCopter SITL measu
 LEVEL = AttitudeSetpoint(euler_to_quat(0.0, 0.0, 0.0), TRUE_HOVER_THROTTLE, False, False)
 
 
+@pytest.mark.integration
 def test_that_the_adapter_refuses_without_guid_options_bit_3_then_sets_it_engages_holds_and_releases(
     tmp_path: Path,
 ) -> None:
@@ -128,6 +129,7 @@ def test_that_engaging_a_disarmed_vehicle_is_refused_and_bad_setpoints_never_go_
     in_process(ArduPilotCopter(boot_t_s=0.0, mode=CopterMode.STABILIZE, armed=False), body)
 
 
+@pytest.mark.integration
 def test_that_a_mode_change_by_the_pilot_disengages_and_a_silent_autopilot_times_out() -> None:
     ap = ArduPilotCopter(boot_t_s=0.0, mode=CopterMode.ALT_HOLD, armed=True, params={"GUID_OPTIONS": 8})
 
@@ -160,6 +162,7 @@ def test_that_connect_times_out_with_a_clear_message_when_nobody_answers() -> No
     run(body())
 
 
+@pytest.mark.integration
 def test_that_a_guided_nogps_the_pilot_selected_is_taken_over_without_a_mode_request() -> None:
     ap = ArduPilotCopter(boot_t_s=0.0, mode=CopterMode.ALT_HOLD, armed=True, params={"GUID_OPTIONS": 8})
 

@@ -355,6 +355,7 @@ asyncio.run(main(int(sys.argv[1]), float(sys.argv[2])))
 """
 
 
+@pytest.mark.integration
 def test_that_frames_reach_a_separate_process_in_order_with_their_timestamps() -> None:
     n, rate_hz = 50, 25.0
 
@@ -411,6 +412,7 @@ def test_that_frames_reach_a_separate_process_in_order_with_their_timestamps() -
     assert lat_ms[-1] < 500.0  # loose: other test sessions share the two cores
 
 
+@pytest.mark.integration
 def test_that_a_slow_client_does_not_stall_the_server() -> None:
     n, rate_hz = 100, 50.0
 

@@ -15,6 +15,7 @@ import tracemalloc
 import zlib
 
 import numpy as np
+import pytest
 from hypothesis import assume, example, given
 from hypothesis import strategies as st
 
@@ -102,6 +103,7 @@ def test_that_random_bytes_never_raise_and_never_give_a_frame(data: bytes, cuts:
     assert decoder.buffered_bytes <= max(HEADER_SIZE, len(MAGIC)) + len(data)
 
 
+@pytest.mark.slow
 @fuzz_settings(ci_examples=200)
 @given(
     st.lists(st.tuples(damaged(), stream_frames()), min_size=1, max_size=6),

@@ -175,6 +175,7 @@ def test_that_a_bad_signing_key_is_refused() -> None:
 # --------------------------------------------------------------------------- in process
 
 
+@pytest.mark.integration
 def test_that_the_link_heartbeats_as_an_onboard_controller_and_filters_other_systems() -> None:
     async def body() -> None:
         async with MavlinkLink("udpin://127.0.0.1:0", source_component=191) as link:
@@ -262,6 +263,7 @@ def test_that_with_a_key_unsigned_and_badly_signed_frames_are_rejected() -> None
     run(body())
 
 
+@pytest.mark.integration
 def test_that_timesync_converges_within_2_ms_and_samples_land_on_the_companion_clock() -> None:
     """An emulated ArduCopter in this process whose boot instant on our clock is known exactly."""
 
@@ -296,6 +298,7 @@ def test_that_timesync_converges_within_2_ms_and_samples_land_on_the_companion_c
 # --------------------------------------------------------------------------- against the SITL process
 
 
+@pytest.mark.integration
 def test_that_on_the_sitl_streams_arrive_at_their_rates_timesync_settles_and_spoofers_are_dropped(
     tmp_path: Path,
 ) -> None:

@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
+import pytest
 from hypothesis import example, given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav2
@@ -211,6 +212,7 @@ def _counted(link: MavlinkLink) -> int:
     return s.frames_received + s.frames_malformed + s.frames_bad_signature
 
 
+@pytest.mark.slow
 @fuzz_settings(ci_examples=150)
 @given(st.lists(datagrams(), min_size=1, max_size=8))
 @example([b"\xfd" + b"\xff" * 300])  # a marker claiming the longest payload, then nothing valid
@@ -238,6 +240,7 @@ def test_that_hostile_datagrams_are_dropped_and_counted_and_the_link_still_takes
             autopilot.close()
 
 
+@pytest.mark.slow
 @fuzz_settings(ci_examples=60)
 @given(messages())
 def test_that_any_field_values_from_the_autopilot_give_finite_samples_or_counted_drops(msg: Any) -> None:
@@ -272,6 +275,7 @@ def forgeries(draw: st.DrawFn, genuine: bytes) -> bytes:
     return draw(st.binary(max_size=300))
 
 
+@pytest.mark.slow
 @fuzz_settings(ci_examples=80)
 @given(st.data())
 def test_that_with_a_key_no_forged_or_replayed_frame_is_accepted_and_genuine_ones_still_are(
@@ -293,6 +297,7 @@ def test_that_with_a_key_no_forged_or_replayed_frame_is_accepted_and_genuine_one
             autopilot.close()
 
 
+@pytest.mark.slow
 @fuzz_settings(ci_examples=80)
 @given(st.lists(st.one_of(frames(), datagrams()), min_size=1, max_size=10))
 def test_that_no_handler_ever_sees_a_sender_not_on_the_allow_list(datagrams_in: list[bytes]) -> None:

@@ -14,6 +14,8 @@ from companion.io.mavlink_link import MavlinkLink
 from companion.io.params import ensure_setpoint_timeout, read_param
 from tests.companion.io.test_mavlink_link import ROOT, SCENARIO, run
 
+pytestmark = pytest.mark.integration
+
 
 def serve(tmp_path: Path, port: int, flavour: str, params: str = "") -> subprocess.Popen[str]:
     """``companion-sitl serve`` of ``flavour`` (with autopilot ``params``) sending to ``127.0.0.1:port``."""

@@ -76,6 +76,7 @@ def test_that_px4_adapter_is_an_autopilot_adapter() -> None:
     assert adapter.state().connected is False
 
 
+@pytest.mark.integration
 def test_that_px4_adapter_engages_holds_and_hands_back_against_the_sitl_process(tmp_path: Path) -> None:
     port = free_udp_port()
     proc, scenario_path, report_path = start_serve(tmp_path, port, duration_s=12.0)
@@ -135,6 +136,7 @@ def test_that_px4_adapter_engages_holds_and_hands_back_against_the_sitl_process(
     assert abs(-report["final_p_ned_m"][2] - (-scenario.initial.p_ned_m[2])) < 0.3
 
 
+@pytest.mark.integration
 def test_that_the_emulator_gets_the_exact_quaternion_at_our_rate_only_and_land_hands_back() -> None:
     """In-process emulator: its counters give the rate PX4 saw (no MAVSDK re-sends of its own)."""
     port = free_udp_port()
@@ -184,6 +186,7 @@ def test_that_the_emulator_gets_the_exact_quaternion_at_our_rate_only_and_land_h
     assert not [e for e in events if e[0] is EventKind.FAILSAFE]
 
 
+@pytest.mark.integration
 def test_that_refusals_carry_what_px4_said() -> None:
     port = free_udp_port()
     ap = Px4Autopilot(boot_t_s=-10.0, mode=SitlMode.STABILIZED, armed=True, rc_available=False)
@@ -223,6 +226,7 @@ def test_that_engage_before_connect_raises_a_clear_error() -> None:
     asyncio.run(asyncio.wait_for(go(), timeout=10.0))
 
 
+@pytest.mark.integration
 def test_that_a_silent_autopilot_makes_connect_time_out_clearly() -> None:
     port = free_udp_port()
 
@@ -263,6 +267,7 @@ def test_that_heartbeat_custom_modes_decode_to_px4_modes(custom_mode: int, mode:
     assert Px4Mode.from_custom_mode(custom_mode) is mode
 
 
+@pytest.mark.integration
 def test_that_an_offboard_the_pilot_selects_after_our_prestream_is_taken_over_and_lost_to_the_pilot() -> None:
     """Mode trigger: stream a hold (PX4 refuses OFFBOARD before), the pilot selects it, take over."""
     port = free_udp_port()

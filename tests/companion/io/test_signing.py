@@ -268,6 +268,7 @@ def companion(
     )
 
 
+@pytest.mark.integration
 def test_that_check_config_checks_the_key_file_as_the_daemon_does(tmp_path: Path) -> None:
     key = tmp_path / "mavlink.key"
     write_key_file(key, KEY)
@@ -285,6 +286,7 @@ def test_that_check_config_checks_the_key_file_as_the_daemon_does(tmp_path: Path
     assert "MAVLink signing off" in companion("check-config", str(config)).stdout
 
 
+@pytest.mark.integration
 def test_that_check_config_outside_the_service_defers_a_credential(tmp_path: Path) -> None:
     config = tmp_path / "companion.yaml"
     config.write_text(yaml.safe_dump(sitl_config(signing_key_file="$CREDENTIALS_DIRECTORY/signing-key")))
@@ -299,6 +301,7 @@ def test_that_check_config_outside_the_service_defers_a_credential(tmp_path: Pat
     assert out.returncode == 2 and "readable by its group or others" in out.stderr  # as the service: checked
 
 
+@pytest.mark.integration
 def test_that_signing_key_new_writes_a_private_key_or_mavproxys_from_a_passphrase(tmp_path: Path) -> None:
     out = companion("signing-key", "new", str(tmp_path / "a.key"))
     assert out.returncode == 0 and "mode 0600" in out.stdout, out.stderr

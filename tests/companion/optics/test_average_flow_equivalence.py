@@ -268,6 +268,7 @@ def synthetic(c: dict[str, Any]) -> tuple[tuple[Any, ...], dict[str, Any]]:
     return (aperture, p0, p1, R0.T @ R1, dt, R1), kwargs
 
 
+@pytest.mark.slow
 @EQUIVALENCE
 @given(c=cases)
 def test_that_synthetic_planes_give_the_former_estimate(c: dict[str, Any]) -> None:
@@ -275,6 +276,7 @@ def test_that_synthetic_planes_give_the_former_estimate(c: dict[str, Any]) -> No
     assert_equivalent(*args, **kwargs)
 
 
+@pytest.mark.slow
 @EQUIVALENCE
 @given(
     c=cases,
@@ -301,6 +303,7 @@ def test_that_points_dropped_before_the_fit_are_dropped_alike(
     assert_equivalent(aperture, p0, p1, dR, dt, R1, **kwargs)
 
 
+@pytest.mark.slow
 @EQUIVALENCE
 @given(c=cases, n_empty=st.integers(0, 60))
 def test_that_directions_seeing_nothing_are_taken_out_alike(c: dict[str, Any], n_empty: int) -> None:
@@ -456,6 +459,7 @@ def test_that_every_rejection_is_the_former_error() -> None:
 # ---------------------------------------------------------------------------------------------
 # the batched entry point
 # ---------------------------------------------------------------------------------------------
+@pytest.mark.slow
 @EQUIVALENCE
 @given(batch=st.lists(cases, min_size=1, max_size=4))
 def test_that_a_batch_gives_each_aperture_its_own_estimate(batch: list[dict[str, Any]]) -> None:

@@ -173,6 +173,7 @@ def test_that_tracked_flow_gives_v_over_d_within_5_percent_on_rendered_planes(
     assert float(e.max()) < TOLERANCE
 
 
+@pytest.mark.slow
 def test_that_a_distorted_wide_angle_lens_is_tracked_as_accurately() -> None:
     lens = (-0.28, 0.09, 0.0012, -0.0008, -0.012)
     sitl_cam = SitlCamera.from_hfov(

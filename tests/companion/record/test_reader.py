@@ -97,6 +97,7 @@ def test_that_a_complete_log_is_read_through_its_index(golden: _Golden, tmp_path
     assert log.status.complete and log.status.mode is ReadMode.INDEXED and log.status.stopped_at is None
 
 
+@pytest.mark.slow
 def test_that_a_log_cut_at_random_offsets_recovers_everything_but_the_last_chunk(
     golden: _Golden, tmp_path: Path
 ) -> None:
@@ -125,6 +126,7 @@ def test_that_a_log_cut_at_random_offsets_recovers_everything_but_the_last_chunk
     assert worst_lost_s <= CHUNK_S + 0.005
 
 
+@pytest.mark.slow
 def test_that_corrupted_bytes_never_raise_and_give_back_a_clean_prefix(
     golden: _Golden, tmp_path: Path
 ) -> None:

@@ -110,6 +110,7 @@ def _read(path: Path) -> tuple[list[tuple[str, int, bytes]], Any] | None:
     return got, log.status
 
 
+@pytest.mark.slow
 @fuzz_settings(ci_examples=200)
 @given(_EDITS)
 @example([("truncate", 0)])

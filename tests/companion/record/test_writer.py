@@ -322,6 +322,7 @@ KILL_CHILD = textwrap.dedent(
 )
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("mode", ["inline", "background"])
 def test_that_a_log_killed_with_sigkill_reads_back_to_within_a_second(tmp_path: Path, mode: str) -> None:
     """Background: the queue (0.5 s at most) and the open chunk (0.5 s) are what a kill may take."""

@@ -143,6 +143,7 @@ def test_that_the_cli_reports_a_bad_spec_in_one_line(
     assert "variations.latency_s[0]" in err[0]
 
 
+@pytest.mark.slow
 def test_that_the_shipped_example_flies_at_least_200_short_flights_with_held_back_scenarios() -> None:
     plan = plan_campaign(load_spec(EXAMPLE), EXAMPLE.parent, str(EXAMPLE))
     assert len(plan.jobs) >= 200
@@ -260,6 +261,7 @@ def test_that_a_zero_latency_flight_is_the_oracle_flight_and_a_latency_changes_i
 # ------------------------------------------------------------------------------ a small campaign
 
 
+@pytest.mark.slow
 def test_that_the_small_campaign_ranks_the_same_serially_and_on_a_process_pool(
     small_plan: CampaignPlan, small_serial: CampaignResult
 ) -> None:
@@ -270,6 +272,7 @@ def test_that_the_small_campaign_ranks_the_same_serially_and_on_a_process_pool(
     assert _same_flights(pooled.flights, small_serial.flights)
 
 
+@pytest.mark.slow
 def test_that_candidates_outside_lemma1s_bounds_are_marked(small_serial: CampaignResult) -> None:
     theta0 = math.radians(20.0)
     marks = {c.index: c for c in small_serial.plan.candidates}
@@ -284,6 +287,7 @@ def test_that_candidates_outside_lemma1s_bounds_are_marked(small_serial: Campaig
     assert lemma1_gain_bounds(math.radians(26.0), theta0)[1] < 2.0
 
 
+@pytest.mark.slow
 def test_that_a_colliding_candidate_ranks_last_and_the_best_flies_the_held_back_set(
     small_serial: CampaignResult,
 ) -> None:
@@ -300,6 +304,7 @@ def test_that_a_colliding_candidate_ranks_last_and_the_best_flies_the_held_back_
         assert hb.metrics.min_clearance_m > 0.5 * hb.metrics.d_star_m
 
 
+@pytest.mark.integration
 def test_that_the_same_campaign_ranks_the_same_on_a_local_ray(
     small_plan: CampaignPlan, small_serial: CampaignResult
 ) -> None:
@@ -311,6 +316,7 @@ def test_that_the_same_campaign_ranks_the_same_on_a_local_ray(
     assert _same_flights(on_ray.flights, small_serial.flights)
 
 
+@pytest.mark.slow
 def test_that_tune_gains_writes_the_ranked_table_and_plots(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -180,6 +180,7 @@ def calibration_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 # ------------------------------------------------------------------------------------ the acceptance test
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("latency_ms", "seed"), [(0.0, 1), (20.0, 2), (45.0, 3), (80.0, 4)])
 def test_that_latency_calibration_recovers_the_latency_injected_in_sitl(
     tmp_path: Path, latency_ms: float, seed: int
@@ -204,6 +205,7 @@ def test_that_latency_calibration_recovers_the_latency_injected_in_sitl(
         assert abs(value - max(injected_s, 0.0)) < TOLERANCE_S
 
 
+@pytest.mark.slow
 def test_that_a_log_without_rotation_is_refused_with_how_much_there_was(tmp_path: Path) -> None:
     path = tmp_path / "still.mcap"
     write_sitl_log(path, 0.04, seed=6, rate_rad_s=0.1, duration_s=4.0)
@@ -219,6 +221,7 @@ def test_that_a_log_without_rotation_is_refused_with_how_much_there_was(tmp_path
 # ------------------------------------------------------------------------------------ the command
 
 
+@pytest.mark.slow
 def test_that_the_command_prints_each_cameras_estimate_and_config_line(
     calibration_log: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -232,6 +235,7 @@ def test_that_the_command_prints_each_cameras_estimate_and_config_line(
     assert "frame pairs" in out and "rad/s RMS" in out and "(1σ)" in out
 
 
+@pytest.mark.slow
 def test_that_the_command_calibrates_one_camera_by_name(
     calibration_log: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -241,6 +245,7 @@ def test_that_the_command_calibrates_one_camera_by_name(
     assert "no camera 'rear'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_that_an_optimum_at_the_edge_of_the_window_is_not_reported(
     calibration_log: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -270,6 +275,7 @@ def test_that_logs_without_frames_imu_or_config_are_clear_errors(
     assert "frame pairs" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_that_a_wrong_mount_in_the_config_is_caught(
     calibration_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -315,6 +321,7 @@ def test_that_the_gyro_integral_is_exact_for_linear_rates_and_knows_its_gaps() -
     )
 
 
+@pytest.mark.slow
 def test_that_the_alignment_and_its_uncertainty_hold_for_white_measurement_noise() -> None:
     # exact gyro rotations over the true exposures, the camera's rotation with white noise: the
     # spread of the error over many noise draws matches the reported σ
