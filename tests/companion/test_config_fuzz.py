@@ -160,10 +160,10 @@ def test_that_one_field_of_a_shipped_config_replaced_by_anything_is_named_when_r
 )
 def test_that_deeply_nested_or_unsafe_yaml_is_a_config_error(tmp_path: Path, text: str) -> None:
     """Found by these tests: nesting beyond Python's recursion limit escaped as a RecursionError."""
-    t0 = time.monotonic()
+    t0 = time.process_time()  # this process's CPU: what a blow-up costs, whatever else runs
     got = _load_bytes(tmp_path, text.encode())
     assert isinstance(got, ConfigError)
-    assert time.monotonic() - t0 < 5.0
+    assert time.process_time() - t0 < 5.0
 
 
 def _bomb(levels: int = 9) -> str:
@@ -186,7 +186,7 @@ def _bomb(levels: int = 9) -> str:
 )
 def test_that_an_alias_bomb_is_refused_in_bounded_time(tmp_path: Path, where: str) -> None:
     shipped = SHIPPED_BYTES[0].decode()
-    t0 = time.monotonic()
+    t0 = time.process_time()
     got = _load_bytes(tmp_path, (shipped + "\n" + _bomb() + where + "\n").encode())  # later keys win
     assert isinstance(got, ConfigError)
-    assert time.monotonic() - t0 < 5.0
+    assert time.process_time() - t0 < 5.0

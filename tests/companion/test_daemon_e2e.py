@@ -18,7 +18,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -35,12 +34,14 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.record import EventRecord, log_info, read_log
 from sitl.perception import fly_rendered
 from sitl.scenario import scenario_from_dict
+from tests.readiness import BACKSTOP_S, Lines, wait_until_serving
 
 pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[2]
 RAMP_X0_M = 1.5  # the ramp starts 1.5 m ahead (the scenario has 6 m: 15 s more of flat floor)
 FLIGHT_S = 47.0  # ~2 s to connect, 5 s rest, ~6 s to the ramp, then over 30 s on it
+ENGAGED_S = FLIGHT_S - 7.0  # the served flights count from the daemon's engagement, whenever that is
 
 
 def free_port(kind: int) -> int:
@@ -132,12 +133,12 @@ def sitl_running(
             str(rig.report),
             "--quiet",
         ],
-        stdout=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
     try:
-        time.sleep(1.5)
+        wait_until_serving(sitl, frames=True)
         yield rig
     finally:
         sitl.send_signal(signal.SIGINT)
@@ -154,9 +155,12 @@ def fly_daemon(tmp_path: Path, flavour: str) -> tuple[dict, Path, str]:
         daemon = subprocess.Popen(
             daemon_command(rig), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
         )
-        time.sleep(FLIGHT_S)
+        lines = Lines(daemon)
+        lines.wait_for("engaged: at start")
+        time.sleep(ENGAGED_S)
         daemon.send_signal(signal.SIGTERM)
-        _, err = daemon.communicate(timeout=30.0)
+        daemon.wait(timeout=30.0)
+        err = lines.text()
         assert daemon.returncode == 0, err
         time.sleep(1.5)  # the autopilot flies on in its hold mode
     return json.loads(rig.report.read_text()), rig.log, err
@@ -202,8 +206,11 @@ def test_that_the_daemon_follows_the_ramp_and_hands_back(
 def test_that_kill_9_mid_flight_leaves_the_autopilot_in_charge_and_a_readable_log(tmp_path: Path) -> None:
     """The SITL's GUID_TIMEOUT failsafe takes over, and the log reads back to within 1 s of the kill."""
     with sitl_running(tmp_path, "ardupilot", rest_s=3.0) as rig:
-        daemon = subprocess.Popen(daemon_command(rig), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(15.0)  # connected, rested, engaged, flying
+        daemon = subprocess.Popen(
+            daemon_command(rig), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        )
+        Lines(daemon).wait_for("engaged: at start")
+        time.sleep(10.0)  # flying
         t_kill = time.monotonic()
         daemon.kill()
         daemon.wait(timeout=10.0)
@@ -224,7 +231,7 @@ def test_that_engaging_without_guid_options_is_refused_clearly(tmp_path: Path) -
     """ArduPilot reads thrust as a climb rate without GUID_OPTIONS bit 3: refuse, say why, exit 3."""
     with sitl_running(tmp_path, "ardupilot", rest_s=1.0, allow_set_guid_options=False) as rig:
         daemon = subprocess.run(
-            daemon_command(rig), capture_output=True, text=True, timeout=60.0, check=False
+            daemon_command(rig), capture_output=True, text=True, timeout=BACKSTOP_S, check=False
         )
     report = rig.report
     assert daemon.returncode == 3, daemon.stderr
@@ -237,47 +244,12 @@ def test_that_an_autopilot_holding_a_lost_setpoint_long_is_refused_before_flying
     """PX4's default COM_OF_LOSS_T (1 s) is too long for a link loss near a face: refuse, say why, exit 3."""
     with sitl_running(tmp_path, "px4", rest_s=1.0, allow_set_setpoint_timeout=False) as rig:
         daemon = subprocess.run(
-            daemon_command(rig), capture_output=True, text=True, timeout=60.0, check=False
+            daemon_command(rig), capture_output=True, text=True, timeout=BACKSTOP_S, check=False
         )
     assert daemon.returncode == 3, daemon.stderr
     assert "COM_OF_LOSS_T is 1 s" in daemon.stderr and "Traceback" not in daemon.stderr
     r = json.loads(rig.report.read_text())
     assert not [e for e in r["events"] if e.get("kind") == "mode_change"]  # never took control
-
-
-class Lines:
-    """A process's stderr, read line by line in a thread (the test waits for what the daemon says)."""
-
-    def __init__(self, proc: subprocess.Popen[str]) -> None:
-        assert proc.stderr is not None
-        self._stream, self.lines, self._lock = proc.stderr, [], threading.Lock()
-        self._thread = threading.Thread(target=self._read, daemon=True)
-        self._thread.start()
-
-    def _read(self) -> None:
-        for line in self._stream:
-            with self._lock:
-                self.lines.append(line)
-
-    def wait_for(self, words: str, timeout_s: float, since: int = 0) -> int:
-        """Wait until a line from ``since`` on holds ``words``; its index."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            with self._lock:
-                for i in range(since, len(self.lines)):
-                    if words in self.lines[i]:
-                        return i
-            time.sleep(0.02)
-        raise AssertionError(f"the daemon never said {words!r}: {''.join(self.lines)[-3000:]}")
-
-    def when(self, words: str, timeout_s: float) -> float:
-        """Wait until a line holds ``words``; the time it was seen (``time.monotonic``)."""
-        self.wait_for(words, timeout_s)
-        return time.monotonic()
-
-    def text(self) -> str:
-        self._thread.join(timeout=10.0)
-        return "".join(self.lines)
 
 
 def gcs_set_mode(gcs: mavutil.mavfile, mode: int) -> int:
@@ -292,7 +264,9 @@ def gcs_set_mode(gcs: mavutil.mavfile, mode: int) -> int:
     gcs.mav.command_long_send(
         1, 1, mav2.MAV_CMD_DO_SET_MODE, 0, mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode, 0, 0, 0, 0, 0
     )
-    ack = gcs.recv_match(type="COMMAND_ACK", condition="COMMAND_ACK.command==176", blocking=True, timeout=3.0)
+    ack = gcs.recv_match(
+        type="COMMAND_ACK", condition="COMMAND_ACK.command==176", blocking=True, timeout=BACKSTOP_S
+    )
     assert ack is not None, "no COMMAND_ACK from the autopilot"
     return int(ack.result)
 
@@ -312,15 +286,15 @@ def test_that_a_gcs_engages_by_mode_and_its_mode_change_mid_flight_disengages_at
         lines = Lines(daemon)
         try:
             gcs.mav.heartbeat_send(mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0, 0)  # a peer now
-            lines.wait_for("ready: trigger mode", 25.0)
+            lines.wait_for("ready: trigger mode")
             time.sleep(1.0)  # ready, waiting: nothing goes out
             t_select = time.monotonic()
             assert gcs_set_mode(gcs, 20) == mav2.MAV_RESULT_ACCEPTED  # GUIDED_NOGPS
-            t_engaged = lines.when("engaged: GUIDED_NOGPS selected", 3.0)
+            t_engaged = lines.when("engaged: GUIDED_NOGPS selected")
             time.sleep(6.0)
             t_mode = time.monotonic()
             assert gcs_set_mode(gcs, 2) == mav2.MAV_RESULT_ACCEPTED  # ALT_HOLD
-            t_disengaged = lines.when("disengaged: mode_taken", 3.0)
+            t_disengaged = lines.when("disengaged: mode_taken")
             time.sleep(1.0)
             daemon.send_signal(signal.SIGTERM)
             daemon.wait(timeout=20.0)

@@ -40,8 +40,9 @@ from companion.record import (
 from companion.replay import ReplaySummary, replay
 from tests.companion.test_daemon_e2e import daemon_command, sitl_running
 from tests.companion.test_daemon_guard import CONFIGS, config, daemon, fresh, run
+from tests.readiness import Lines
 
-FLIGHT_S = 16.0  # connect ~2 s, rest 2 s, then terrain following
+ENGAGED_S = 12.0  # terrain following, from the engagement on (after ~2 s to connect and 2 s rest)
 
 
 @pytest.fixture(scope="module")
@@ -52,10 +53,12 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> Path:
         proc = subprocess.Popen(
             daemon_command(rig), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
         )
-        time.sleep(FLIGHT_S)
+        lines = Lines(proc)
+        lines.wait_for("engaged: at start")
+        time.sleep(ENGAGED_S)
         proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=30.0)
-    assert proc.returncode == 0, err
+        proc.wait(timeout=30.0)
+    assert proc.returncode == 0, lines.text()
     return rig.log
 
 

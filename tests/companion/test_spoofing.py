@@ -43,7 +43,8 @@ from sitl.ardupilot import ArduPilotCopter, CopterMode
 from sitl.interfaces import DemandKind
 from sitl.udp_transport import UdpEndpoint
 from tests.companion.io.test_mavlink_link import run
-from tests.companion.test_daemon_e2e import Lines, free_port, scenario_dict
+from tests.companion.test_daemon_e2e import free_port, scenario_dict
+from tests.readiness import Lines, wait_until_serving
 from tests.sitl.mavlink_clients import RealTimeDriver
 
 pytestmark = pytest.mark.integration
@@ -235,9 +236,9 @@ def served(tmp_path: Path, signing: bool) -> Iterator[Served]:
     cmd += ["--report", str(rig.report), "--quiet"]
     if key is not None:
         cmd += ["--signing-key-file", str(key)]
-    sitl = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    sitl = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     try:
-        time.sleep(1.5)
+        wait_until_serving(sitl, frames=True)
         yield rig
     finally:
         sitl.send_signal(signal.SIGINT)
@@ -270,7 +271,7 @@ def test_that_with_signing_a_spoofer_cannot_change_what_the_daemon_does_and_no_s
     with served(tmp_path, signing=True) as rig:
         daemon, lines = start_daemon(rig)
         try:
-            lines.wait_for("engaged: at start", 30.0)
+            lines.wait_for("engaged: at start")
             time.sleep(3.0)  # past the adapter's 2.5 s trust in its own mode request
             t_spoof = time.monotonic()
             spoof_for(rig, spoofer, 3.0)
@@ -340,7 +341,7 @@ def test_that_without_signing_the_same_spoof_takes_control_away(tmp_path: Path) 
     with served(tmp_path, signing=False) as rig:
         daemon, lines = start_daemon(rig)
         try:
-            lines.wait_for("engaged: at start", 30.0)
+            lines.wait_for("engaged: at start")
             time.sleep(3.0)
             t_spoof = time.monotonic()
             spoof_for(rig, spoofer, 1.0)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import re
 import signal
 import socket
 import subprocess
@@ -17,6 +16,7 @@ import pytest
 from companion.errors import CompanionError
 from companion.io.frame_stream import FrameStreamClient
 from sitl.external_cameras import pymavlink_address
+from tests.readiness import BACKSTOP_S, wait_for_line, wait_until_serving
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
 
@@ -58,14 +58,13 @@ def test_that_the_cameras_follow_the_external_pose_and_stream(
             "127.0.0.1:9",
             "--bind",
             f"127.0.0.1:{port}",
-            "--duration",
-            "14",
             "--quiet",
         ],
-        stdout=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
+    wait_until_serving(serve)  # its pose flows from now on, until the SIGINT at the end
     report = tmp_path / "cams.json"
     cams = subprocess.Popen(
         [
@@ -89,9 +88,7 @@ def test_that_the_cameras_follow_the_external_pose_and_stream(
         text=True,
     )
     try:
-        line = cams.stdout.readline() if cams.stdout else ""
-        m = re.search(r"on tcp 127\.0\.0\.1:(\d+)", line)
-        assert m, line
+        m = wait_for_line(cams, r"on tcp 127\.0\.0\.1:(\d+)")
 
         async def receive() -> list[int]:
             got: list[int] = []
@@ -103,11 +100,11 @@ def test_that_the_cameras_follow_the_external_pose_and_stream(
                         break
             return got
 
-        cameras_seen = asyncio.run(asyncio.wait_for(receive(), timeout=20.0))
-        _, err = cams.communicate(timeout=30.0)
+        cameras_seen = asyncio.run(asyncio.wait_for(receive(), timeout=BACKSTOP_S))
+        _, err = cams.communicate(timeout=BACKSTOP_S)
         assert cams.returncode == 0, err
     finally:
-        serve.send_signal(signal.SIGINT)  # done with it: no need to wait out its --duration
+        serve.send_signal(signal.SIGINT)  # done with it
         serve.wait(timeout=30.0)
     r = json.loads(report.read_text())
     # the SITL hovers at (0, 0, -1) over the floor at 0: the tool must see exactly that

@@ -14,6 +14,7 @@ import pytest
 from pymavlink import mavutil
 
 from companion.geometry import euler_to_quat
+from tests.readiness import BACKSTOP_S, wait_until_serving
 
 pytestmark = pytest.mark.integration
 
@@ -51,7 +52,7 @@ def start_serve(
         stderr=subprocess.PIPE,
         text=True,
     )
-    assert conn.wait_heartbeat(timeout=10.0) is not None, "no heartbeat from the SITL"
+    assert conn.wait_heartbeat(timeout=BACKSTOP_S) is not None, "no heartbeat from the SITL"
     return proc, conn, report
 
 
@@ -123,7 +124,6 @@ def test_that_px4_offboard_is_taken_and_lost_after_com_of_loss_t(tmp_path: Path)
 def test_that_serve_streams_both_cameras_at_rate_with_their_latency(tmp_path: Path) -> None:
     """Frames of the down and forward cameras, 25 Hz each, stamped at exposure on CLOCK_MONOTONIC."""
     import asyncio
-    import re
 
     from companion.io.frame_stream import FrameStreamClient
 
@@ -150,13 +150,8 @@ def test_that_serve_streams_both_cameras_at_rate_with_their_latency(tmp_path: Pa
         text=True,
     )
     try:
-        port = None
-        deadline = time.monotonic() + 20.0
-        while port is None and time.monotonic() < deadline:
-            line = proc.stdout.readline() if proc.stdout else ""
-            m = re.search(r"camera frames .* on tcp 127\.0\.0\.1:(\d+)", line)
-            port = int(m.group(1)) if m else None
-        assert port is not None, "serve did not announce its frame stream"
+        port = wait_until_serving(proc, frames=True).frames_port
+        assert port is not None
 
         async def receive() -> list[tuple[float, int, int, tuple[int, int]]]:
             got = []
@@ -170,7 +165,7 @@ def test_that_serve_streams_both_cameras_at_rate_with_their_latency(tmp_path: Pa
                         break
             return got
 
-        frames = asyncio.run(asyncio.wait_for(receive(), timeout=15.0))
+        frames = asyncio.run(asyncio.wait_for(receive(), timeout=BACKSTOP_S))
     finally:
         proc.wait(timeout=30.0)
     for cam in (0, 1):

@@ -31,7 +31,8 @@ from companion.measurements import Frame
 from companion.record import EventRecord, read_log
 from sitl.cli import main
 from sitl.faults import FAULT_KINDS, Channel, LiveFaults, PacketLoss
-from tests.companion.test_daemon_e2e import Lines, free_port
+from tests.companion.test_daemon_e2e import free_port
+from tests.readiness import BACKSTOP_S, Lines, wait_for_line
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "configs" / "scenarios"
@@ -112,7 +113,7 @@ class MavClient:
         self.datagrams.append(entry)
         return entry
 
-    def start_raw_imu(self, timeout_s: float = 5.0) -> None:
+    def start_raw_imu(self, timeout_s: float = BACKSTOP_S) -> None:
         """Ask for RAW_IMU at 200 Hz until it comes."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -148,14 +149,7 @@ def test_that_a_camera_dropout_leaves_a_gap_in_the_streamed_frames_and_only_ther
         tmp_path, "--companion", "127.0.0.1:9", "--frames-port", "0", "--duration", "4",
         "--fault", "camera_dropout:start_s=1.5,duration_s=1.0",
     ) as (proc, report_path):  # fmt: skip
-        assert proc.stdout is not None
-        port = None
-        for _ in range(5):  # the faults line, then the frame stream's
-            m = re.search(r"camera frames .* on tcp 127\.0\.0\.1:(\d+)", proc.stdout.readline())
-            if m:
-                port = int(m.group(1))
-                break
-        assert port is not None, "serve did not announce its frame stream"
+        port = int(wait_for_line(proc, r"camera frames .* on tcp 127\.0\.0\.1:(\d+)").group(1))
         t_announced = time.monotonic()  # after t = 0
 
         async def receive() -> list[Frame]:
@@ -310,7 +304,9 @@ def test_that_serve_help_lists_every_fault_kind(capsys: pytest.CaptureFixture[st
     assert "--fault KIND:KEY=VALUE,..." in out and "--faults FILE.yaml" in out
 
 
-DROPOUT_START_S = 9.0  # the daemon has connected (~3 s), rested 2 s and engaged (~5 s) by then
+# the dropout is on serve's clock, which starts before the daemon does: by then the daemon has
+# started, connected, rested 2 s and engaged, on a busy machine too (its start-up takes longest)
+DROPOUT_START_S = 15.0
 
 
 @pytest.mark.integration
@@ -337,8 +333,8 @@ def test_that_the_daemon_holds_through_a_served_camera_dropout_and_flies_on(tmp_
         )
         lines = Lines(daemon)
         try:
-            stale = lines.wait_for("on stale_camera", 30.0)
-            lines.wait_for("guard_cleared", 5.0, since=stale)
+            stale = lines.wait_for("on stale_camera")
+            lines.wait_for("guard_cleared", since=stale)
             time.sleep(1.5)  # flying on
             t_stop = time.monotonic()
             daemon.send_signal(signal.SIGTERM)

@@ -24,6 +24,7 @@ from sitl.mavlink_autopilot import ChangeSource, EventKind
 from sitl.px4 import Px4Autopilot, Px4Mode
 from sitl.udp_transport import UdpEndpoint
 from tests.companion.io.test_mavlink_link import finish_sitl, run, start_sitl
+from tests.readiness import BACKSTOP_S
 from tests.sitl.mavlink_clients import RealTimeDriver
 
 TRUE_HOVER_THROTTLE = 0.365  # the SITL's default vehicle (ArduCopter SITL measured the same)
@@ -39,7 +40,7 @@ def test_that_the_adapter_refuses_without_guid_options_bit_3_then_sets_it_engage
             assert link.local_address is not None
             proc, report = start_sitl(tmp_path, link.local_address[1], duration_s=9.0)
             strict = ArduPilotAdapter(link)
-            await strict.connect(timeout_s=15.0)
+            await strict.connect(timeout_s=BACKSTOP_S)
             assert strict.guid_options == 0
             assert strict.angle_boost_enabled is True  # ArduCopter's default: no cos(tilt) in the companion
             with pytest.raises(AutopilotError) as refused:

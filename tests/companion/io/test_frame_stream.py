@@ -33,6 +33,7 @@ from companion.io.frame_stream import (
     encode_frame,
 )
 from companion.measurements import Frame
+from tests.readiness import BACKSTOP_S
 
 T = TypeVar("T")
 ROOT = Path(__file__).resolve().parents[3]
@@ -372,7 +373,7 @@ def test_that_frames_reach_a_separate_process_in_order_with_their_timestamps() -
         )
         try:
             assert proc.stdout is not None
-            async with asyncio.timeout(30.0):
+            async with asyncio.timeout(BACKSTOP_S):  # the sender's start-up
                 port = int(await proc.stdout.readline())
             frames: list[Frame] = []
             latencies_s: list[float] = []
@@ -392,7 +393,7 @@ def test_that_frames_reach_a_separate_process_in_order_with_their_timestamps() -
                 proc.kill()
                 await proc.wait()
 
-    frames, latencies_s, sender_report = run(scenario(), 60.0)
+    frames, latencies_s, sender_report = run(scenario(), BACKSTOP_S + 60.0)
     assert [f.seq for f in frames] == list(range(n))
     for f in frames:
         assert f.camera_id == 3

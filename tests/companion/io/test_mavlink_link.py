@@ -30,6 +30,7 @@ from companion.io.signing import AllowedSender
 from companion.measurements import BaroSample, ImuSample
 from sitl.ardupilot import ArduPilotCopter, CopterMode
 from sitl.udp_transport import UdpEndpoint
+from tests.readiness import BACKSTOP_S
 from tests.sitl.mavlink_clients import RealTimeDriver
 
 T = TypeVar("T")
@@ -313,7 +314,7 @@ def test_that_on_the_sitl_streams_arrive_at_their_rates_timesync_settles_and_spo
                 link.subscribe(
                     lambda m: heartbeats.append(time.monotonic()) if m.get_type() == "HEARTBEAT" else None
                 )
-                await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", 15.0, "SITL heartbeat")
+                await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", BACKSTOP_S, "SITL heartbeat")
                 await asyncio.sleep(1.5)  # streams requested and running
                 offsets = []
                 rng = np.random.default_rng(3)

@@ -13,6 +13,7 @@ from companion.io.autopilot import AutopilotError
 from companion.io.mavlink_link import MavlinkLink
 from companion.io.params import ensure_setpoint_timeout, read_param
 from tests.companion.io.test_mavlink_link import ROOT, SCENARIO, run
+from tests.readiness import BACKSTOP_S
 
 pytestmark = pytest.mark.integration
 
@@ -39,7 +40,7 @@ def test_that_a_long_setpoint_timeout_is_refused_with_what_to_set_or_lowered_whe
             assert link.local_address is not None
             proc = serve(tmp_path, link.local_address[1], flavour.value)
             try:
-                await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0, "HEARTBEAT")
+                await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", BACKSTOP_S, "HEARTBEAT")
                 with pytest.raises(AutopilotError) as refused:
                     await ensure_setpoint_timeout(link, flavour, 0.3, allow_set=False, timeout_s=3.0)
                 lowered = await ensure_setpoint_timeout(link, flavour, 0.3, allow_set=True, timeout_s=3.0)
@@ -62,7 +63,7 @@ def test_that_a_short_enough_setpoint_timeout_is_left_alone(tmp_path: Path) -> N
             assert link.local_address is not None
             proc = serve(tmp_path, link.local_address[1], "ardupilot", params="GUID_TIMEOUT: 0.2")
             try:
-                await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0, "HEARTBEAT")
+                await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", BACKSTOP_S, "HEARTBEAT")
                 return await ensure_setpoint_timeout(
                     link, AutopilotFlavour.ARDUPILOT, 0.3, allow_set=False, timeout_s=3.0
                 )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import signal
 import subprocess
 import sys
 import time
@@ -24,6 +25,7 @@ from sitl.px4 import Px4Autopilot
 from sitl.px4 import Px4Mode as SitlMode
 from sitl.scenario import load_scenario
 from sitl.udp_transport import UdpEndpoint
+from tests.readiness import BACKSTOP_S, wait_until_serving
 from tests.sitl.mavlink_clients import RealTimeDriver, free_udp_port
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "configs" / "scenarios"
@@ -45,7 +47,8 @@ async def stream(adapter: Px4Adapter, setpoint: AttitudeSetpoint, seconds: float
         await asyncio.sleep(max(start + n / RATE_HZ - now, 0.0))
 
 
-def start_serve(tmp_path: Path, port: int, duration_s: float) -> tuple[subprocess.Popen[str], Path, Path]:
+def start_serve(tmp_path: Path, port: int) -> tuple[subprocess.Popen[str], Path, Path]:
+    """``companion-sitl serve`` of PX4 hovering, sending to ``port``, once it is serving (until SIGINT)."""
     scenario = tmp_path / "hover-px4.yaml"
     scenario.write_text((SCENARIOS / "exp-flat-floor.yaml").read_text() + "autopilot: {flavour: px4}\n")
     report = tmp_path / "report.json"
@@ -58,8 +61,6 @@ def start_serve(tmp_path: Path, port: int, duration_s: float) -> tuple[subproces
             str(scenario),
             "--companion",
             f"127.0.0.1:{port}",
-            "--duration",
-            str(duration_s),
             "--report",
             str(report),
             "--quiet",
@@ -68,6 +69,7 @@ def start_serve(tmp_path: Path, port: int, duration_s: float) -> tuple[subproces
         stderr=subprocess.PIPE,
         text=True,
     )
+    wait_until_serving(proc)
     return proc, scenario, report
 
 
@@ -79,7 +81,7 @@ def test_that_px4_adapter_is_an_autopilot_adapter() -> None:
 @pytest.mark.integration
 def test_that_px4_adapter_engages_holds_and_hands_back_against_the_sitl_process(tmp_path: Path) -> None:
     port = free_udp_port()
-    proc, scenario_path, report_path = start_serve(tmp_path, port, duration_s=12.0)
+    proc, scenario_path, report_path = start_serve(tmp_path, port)
     scenario = load_scenario(scenario_path)
     hover = flight_controller_params(scenario).thrust_curve.true_hover_throttle
     sp = level(scenario.yaw_rad, hover)
@@ -89,7 +91,7 @@ def test_that_px4_adapter_engages_holds_and_hands_back_against_the_sitl_process(
         adapter = Px4Adapter(f"udpin://127.0.0.1:{port}")
         try:
             t0 = time.monotonic()
-            await adapter.connect(timeout_s=5.0)
+            await adapter.connect(timeout_s=BACKSTOP_S)  # PX4's attitude estimate settles first
             figures["connect_s"] = time.monotonic() - t0
             st = adapter.state()
             assert st.connected and st.armed and st.mode == "ALTCTL" and not st.engaged
@@ -115,8 +117,9 @@ def test_that_px4_adapter_engages_holds_and_hands_back_against_the_sitl_process(
             await adapter.send_setpoint(sp)
 
     try:
-        asyncio.run(asyncio.wait_for(fly(), timeout=20.0))
-        out, err = proc.communicate(timeout=20.0)
+        asyncio.run(asyncio.wait_for(fly(), timeout=BACKSTOP_S))
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=BACKSTOP_S)
     finally:
         if proc.poll() is None:
             proc.kill()
