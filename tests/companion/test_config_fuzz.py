@@ -56,6 +56,7 @@ def _load_bytes(tmp_path: Path, data: bytes) -> CompanionConfig | ConfigError:
         return exc
 
 
+@pytest.mark.slow
 @fuzz_settings(ci_examples=150)
 @given(documents)
 def test_that_a_random_yaml_document_gives_a_config_or_a_config_error(
@@ -124,6 +125,7 @@ def _paths(node: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
 SHIPPED_DOCS = [yaml.safe_load(b) for b in SHIPPED_BYTES]
 
 
+@pytest.mark.slow
 @fuzz_settings(ci_examples=150)
 @given(st.data())
 def test_that_one_field_of_a_shipped_config_replaced_by_anything_is_named_when_refused(
@@ -143,6 +145,7 @@ def test_that_one_field_of_a_shipped_config_replaced_by_anything_is_named_when_r
         assert top in str(got) or got.field == "" or "apertures" in str(got) or "vehicle" in str(got), got
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "text",
     [
@@ -157,10 +160,10 @@ def test_that_one_field_of_a_shipped_config_replaced_by_anything_is_named_when_r
 )
 def test_that_deeply_nested_or_unsafe_yaml_is_a_config_error(tmp_path: Path, text: str) -> None:
     """Found by these tests: nesting beyond Python's recursion limit escaped as a RecursionError."""
-    t0 = time.monotonic()
+    t0 = time.process_time()  # this process's CPU: what a blow-up costs, whatever else runs
     got = _load_bytes(tmp_path, text.encode())
     assert isinstance(got, ConfigError)
-    assert time.monotonic() - t0 < 5.0
+    assert time.process_time() - t0 < 5.0
 
 
 def _bomb(levels: int = 9) -> str:
@@ -183,7 +186,7 @@ def _bomb(levels: int = 9) -> str:
 )
 def test_that_an_alias_bomb_is_refused_in_bounded_time(tmp_path: Path, where: str) -> None:
     shipped = SHIPPED_BYTES[0].decode()
-    t0 = time.monotonic()
+    t0 = time.process_time()
     got = _load_bytes(tmp_path, (shipped + "\n" + _bomb() + where + "\n").encode())  # later keys win
     assert isinstance(got, ConfigError)
-    assert time.monotonic() - t0 < 5.0
+    assert time.process_time() - t0 < 5.0

@@ -40,8 +40,9 @@ from companion.record import (
 from companion.replay import ReplaySummary, replay
 from tests.companion.test_daemon_e2e import daemon_command, sitl_running
 from tests.companion.test_daemon_guard import CONFIGS, config, daemon, fresh, run
+from tests.readiness import Lines
 
-FLIGHT_S = 16.0  # connect ~2 s, rest 2 s, then terrain following
+ENGAGED_S = 12.0  # terrain following, from the engagement on (after ~2 s to connect and 2 s rest)
 
 
 @pytest.fixture(scope="module")
@@ -52,10 +53,12 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> Path:
         proc = subprocess.Popen(
             daemon_command(rig), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
         )
-        time.sleep(FLIGHT_S)
+        lines = Lines(proc)
+        lines.wait_for("engaged: at start")
+        time.sleep(ENGAGED_S)
         proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=30.0)
-    assert proc.returncode == 0, err
+        proc.wait(timeout=30.0)
+    assert proc.returncode == 0, lines.text()
     return rig.log
 
 
@@ -70,6 +73,7 @@ def step_pairs(out: Path) -> list[tuple[CoreStepRecord, CoreStepRecord]]:
     return list(zip(recorded, replayed, strict=True))
 
 
+@pytest.mark.integration
 def test_that_replay_with_the_recorded_settings_gives_the_recorded_setpoints_exactly(
     flight: Path, tmp_path: Path
 ) -> None:
@@ -106,6 +110,7 @@ def test_that_replay_with_the_recorded_settings_gives_the_recorded_setpoints_exa
     } <= topics
 
 
+@pytest.mark.integration
 def test_that_a_larger_d_star_asks_for_exactly_kp_times_the_drop_in_omega_star_more_thrust(
     flight: Path, tmp_path: Path
 ) -> None:
@@ -142,6 +147,7 @@ def test_that_a_larger_d_star_asks_for_exactly_kp_times_the_drop_in_omega_star_m
     assert compared > 80
 
 
+@pytest.mark.integration
 def test_that_a_log_cut_at_a_random_byte_replays_up_to_the_cut_and_says_so(
     flight: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -160,6 +166,7 @@ def test_that_a_log_cut_at_a_random_byte_replays_up_to_the_cut_and_says_so(
     assert summary["identical"] and not summary["complete"]
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize(
     ("setting", "words"),
     [
@@ -197,6 +204,7 @@ def test_that_a_log_without_core_steps_is_refused_clearly(
     assert "no recorded configuration (/config); give one with --config" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_that_a_core_rebuilt_at_engagement_replays_bit_identical_keeping_its_estimator(
     tmp_path: Path,
 ) -> None:

@@ -24,12 +24,14 @@ from sitl.mavlink_autopilot import ChangeSource, EventKind
 from sitl.px4 import Px4Autopilot, Px4Mode
 from sitl.udp_transport import UdpEndpoint
 from tests.companion.io.test_mavlink_link import finish_sitl, run, start_sitl
+from tests.readiness import BACKSTOP_S
 from tests.sitl.mavlink_clients import RealTimeDriver
 
 TRUE_HOVER_THROTTLE = 0.365  # the SITL's default vehicle (ArduCopter SITL measured the same)
 LEVEL = AttitudeSetpoint(euler_to_quat(0.0, 0.0, 0.0), TRUE_HOVER_THROTTLE, False, False)
 
 
+@pytest.mark.integration
 def test_that_the_adapter_refuses_without_guid_options_bit_3_then_sets_it_engages_holds_and_releases(
     tmp_path: Path,
 ) -> None:
@@ -38,7 +40,7 @@ def test_that_the_adapter_refuses_without_guid_options_bit_3_then_sets_it_engage
             assert link.local_address is not None
             proc, report = start_sitl(tmp_path, link.local_address[1], duration_s=9.0)
             strict = ArduPilotAdapter(link)
-            await strict.connect(timeout_s=15.0)
+            await strict.connect(timeout_s=BACKSTOP_S)
             assert strict.guid_options == 0
             assert strict.angle_boost_enabled is True  # ArduCopter's default: no cos(tilt) in the companion
             with pytest.raises(AutopilotError) as refused:
@@ -128,6 +130,7 @@ def test_that_engaging_a_disarmed_vehicle_is_refused_and_bad_setpoints_never_go_
     in_process(ArduPilotCopter(boot_t_s=0.0, mode=CopterMode.STABILIZE, armed=False), body)
 
 
+@pytest.mark.integration
 def test_that_a_mode_change_by_the_pilot_disengages_and_a_silent_autopilot_times_out() -> None:
     ap = ArduPilotCopter(boot_t_s=0.0, mode=CopterMode.ALT_HOLD, armed=True, params={"GUID_OPTIONS": 8})
 
@@ -160,6 +163,7 @@ def test_that_connect_times_out_with_a_clear_message_when_nobody_answers() -> No
     run(body())
 
 
+@pytest.mark.integration
 def test_that_a_guided_nogps_the_pilot_selected_is_taken_over_without_a_mode_request() -> None:
     ap = ArduPilotCopter(boot_t_s=0.0, mode=CopterMode.ALT_HOLD, armed=True, params={"GUID_OPTIONS": 8})
 

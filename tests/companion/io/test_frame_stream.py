@@ -33,6 +33,7 @@ from companion.io.frame_stream import (
     encode_frame,
 )
 from companion.measurements import Frame
+from tests.readiness import BACKSTOP_S
 
 T = TypeVar("T")
 ROOT = Path(__file__).resolve().parents[3]
@@ -355,6 +356,7 @@ asyncio.run(main(int(sys.argv[1]), float(sys.argv[2])))
 """
 
 
+@pytest.mark.integration
 def test_that_frames_reach_a_separate_process_in_order_with_their_timestamps() -> None:
     n, rate_hz = 50, 25.0
 
@@ -371,7 +373,7 @@ def test_that_frames_reach_a_separate_process_in_order_with_their_timestamps() -
         )
         try:
             assert proc.stdout is not None
-            async with asyncio.timeout(30.0):
+            async with asyncio.timeout(BACKSTOP_S):  # the sender's start-up
                 port = int(await proc.stdout.readline())
             frames: list[Frame] = []
             latencies_s: list[float] = []
@@ -391,7 +393,7 @@ def test_that_frames_reach_a_separate_process_in_order_with_their_timestamps() -
                 proc.kill()
                 await proc.wait()
 
-    frames, latencies_s, sender_report = run(scenario(), 60.0)
+    frames, latencies_s, sender_report = run(scenario(), BACKSTOP_S + 60.0)
     assert [f.seq for f in frames] == list(range(n))
     for f in frames:
         assert f.camera_id == 3
@@ -411,6 +413,7 @@ def test_that_frames_reach_a_separate_process_in_order_with_their_timestamps() -
     assert lat_ms[-1] < 500.0  # loose: other test sessions share the two cores
 
 
+@pytest.mark.integration
 def test_that_a_slow_client_does_not_stall_the_server() -> None:
     n, rate_hz = 100, 50.0
 

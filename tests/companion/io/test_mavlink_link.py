@@ -30,6 +30,7 @@ from companion.io.signing import AllowedSender
 from companion.measurements import BaroSample, ImuSample
 from sitl.ardupilot import ArduPilotCopter, CopterMode
 from sitl.udp_transport import UdpEndpoint
+from tests.readiness import BACKSTOP_S
 from tests.sitl.mavlink_clients import RealTimeDriver
 
 T = TypeVar("T")
@@ -175,6 +176,7 @@ def test_that_a_bad_signing_key_is_refused() -> None:
 # --------------------------------------------------------------------------- in process
 
 
+@pytest.mark.integration
 def test_that_the_link_heartbeats_as_an_onboard_controller_and_filters_other_systems() -> None:
     async def body() -> None:
         async with MavlinkLink("udpin://127.0.0.1:0", source_component=191) as link:
@@ -262,6 +264,7 @@ def test_that_with_a_key_unsigned_and_badly_signed_frames_are_rejected() -> None
     run(body())
 
 
+@pytest.mark.integration
 def test_that_timesync_converges_within_2_ms_and_samples_land_on_the_companion_clock() -> None:
     """An emulated ArduCopter in this process whose boot instant on our clock is known exactly."""
 
@@ -296,6 +299,7 @@ def test_that_timesync_converges_within_2_ms_and_samples_land_on_the_companion_c
 # --------------------------------------------------------------------------- against the SITL process
 
 
+@pytest.mark.integration
 def test_that_on_the_sitl_streams_arrive_at_their_rates_timesync_settles_and_spoofers_are_dropped(
     tmp_path: Path,
 ) -> None:
@@ -310,7 +314,7 @@ def test_that_on_the_sitl_streams_arrive_at_their_rates_timesync_settles_and_spo
                 link.subscribe(
                     lambda m: heartbeats.append(time.monotonic()) if m.get_type() == "HEARTBEAT" else None
                 )
-                await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", 15.0, "SITL heartbeat")
+                await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", BACKSTOP_S, "SITL heartbeat")
                 await asyncio.sleep(1.5)  # streams requested and running
                 offsets = []
                 rng = np.random.default_rng(3)

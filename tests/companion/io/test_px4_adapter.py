@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import signal
 import subprocess
 import sys
 import time
@@ -24,6 +25,7 @@ from sitl.px4 import Px4Autopilot
 from sitl.px4 import Px4Mode as SitlMode
 from sitl.scenario import load_scenario
 from sitl.udp_transport import UdpEndpoint
+from tests.readiness import BACKSTOP_S, wait_until_serving
 from tests.sitl.mavlink_clients import RealTimeDriver, free_udp_port
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "configs" / "scenarios"
@@ -45,7 +47,8 @@ async def stream(adapter: Px4Adapter, setpoint: AttitudeSetpoint, seconds: float
         await asyncio.sleep(max(start + n / RATE_HZ - now, 0.0))
 
 
-def start_serve(tmp_path: Path, port: int, duration_s: float) -> tuple[subprocess.Popen[str], Path, Path]:
+def start_serve(tmp_path: Path, port: int) -> tuple[subprocess.Popen[str], Path, Path]:
+    """``companion-sitl serve`` of PX4 hovering, sending to ``port``, once it is serving (until SIGINT)."""
     scenario = tmp_path / "hover-px4.yaml"
     scenario.write_text((SCENARIOS / "exp-flat-floor.yaml").read_text() + "autopilot: {flavour: px4}\n")
     report = tmp_path / "report.json"
@@ -58,8 +61,6 @@ def start_serve(tmp_path: Path, port: int, duration_s: float) -> tuple[subproces
             str(scenario),
             "--companion",
             f"127.0.0.1:{port}",
-            "--duration",
-            str(duration_s),
             "--report",
             str(report),
             "--quiet",
@@ -68,6 +69,7 @@ def start_serve(tmp_path: Path, port: int, duration_s: float) -> tuple[subproces
         stderr=subprocess.PIPE,
         text=True,
     )
+    wait_until_serving(proc)
     return proc, scenario, report
 
 
@@ -76,9 +78,10 @@ def test_that_px4_adapter_is_an_autopilot_adapter() -> None:
     assert adapter.state().connected is False
 
 
+@pytest.mark.integration
 def test_that_px4_adapter_engages_holds_and_hands_back_against_the_sitl_process(tmp_path: Path) -> None:
     port = free_udp_port()
-    proc, scenario_path, report_path = start_serve(tmp_path, port, duration_s=12.0)
+    proc, scenario_path, report_path = start_serve(tmp_path, port)
     scenario = load_scenario(scenario_path)
     hover = flight_controller_params(scenario).thrust_curve.true_hover_throttle
     sp = level(scenario.yaw_rad, hover)
@@ -88,7 +91,7 @@ def test_that_px4_adapter_engages_holds_and_hands_back_against_the_sitl_process(
         adapter = Px4Adapter(f"udpin://127.0.0.1:{port}")
         try:
             t0 = time.monotonic()
-            await adapter.connect(timeout_s=5.0)
+            await adapter.connect(timeout_s=BACKSTOP_S)  # PX4's attitude estimate settles first
             figures["connect_s"] = time.monotonic() - t0
             st = adapter.state()
             assert st.connected and st.armed and st.mode == "ALTCTL" and not st.engaged
@@ -114,8 +117,9 @@ def test_that_px4_adapter_engages_holds_and_hands_back_against_the_sitl_process(
             await adapter.send_setpoint(sp)
 
     try:
-        asyncio.run(asyncio.wait_for(fly(), timeout=20.0))
-        out, err = proc.communicate(timeout=20.0)
+        asyncio.run(asyncio.wait_for(fly(), timeout=BACKSTOP_S))
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=BACKSTOP_S)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -135,6 +139,7 @@ def test_that_px4_adapter_engages_holds_and_hands_back_against_the_sitl_process(
     assert abs(-report["final_p_ned_m"][2] - (-scenario.initial.p_ned_m[2])) < 0.3
 
 
+@pytest.mark.integration
 def test_that_the_emulator_gets_the_exact_quaternion_at_our_rate_only_and_land_hands_back() -> None:
     """In-process emulator: its counters give the rate PX4 saw (no MAVSDK re-sends of its own)."""
     port = free_udp_port()
@@ -184,6 +189,7 @@ def test_that_the_emulator_gets_the_exact_quaternion_at_our_rate_only_and_land_h
     assert not [e for e in events if e[0] is EventKind.FAILSAFE]
 
 
+@pytest.mark.integration
 def test_that_refusals_carry_what_px4_said() -> None:
     port = free_udp_port()
     ap = Px4Autopilot(boot_t_s=-10.0, mode=SitlMode.STABILIZED, armed=True, rc_available=False)
@@ -223,6 +229,7 @@ def test_that_engage_before_connect_raises_a_clear_error() -> None:
     asyncio.run(asyncio.wait_for(go(), timeout=10.0))
 
 
+@pytest.mark.integration
 def test_that_a_silent_autopilot_makes_connect_time_out_clearly() -> None:
     port = free_udp_port()
 
@@ -263,6 +270,7 @@ def test_that_heartbeat_custom_modes_decode_to_px4_modes(custom_mode: int, mode:
     assert Px4Mode.from_custom_mode(custom_mode) is mode
 
 
+@pytest.mark.integration
 def test_that_an_offboard_the_pilot_selects_after_our_prestream_is_taken_over_and_lost_to_the_pilot() -> None:
     """Mode trigger: stream a hold (PX4 refuses OFFBOARD before), the pilot selects it, take over."""
     port = free_udp_port()
