@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import re
 import signal
 import socket
@@ -168,10 +169,15 @@ def fly_daemon(tmp_path: Path, flavour: str) -> tuple[dict, Path, str]:
 
 @pytest.fixture(scope="module")
 def ramp_flights(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[dict, Path, str]]:
-    """Both flavours' flights at once: each waits on the clock for 47 s, not on the CPU (the SITL and
-    the daemon of one take about a third of a core here)."""
+    """Both flavours' flights, at once when the machine has a core to spare for them: each waits on
+    the clock for 47 s, and the SITL and the daemon of one take about a third of a core. On a machine
+    whose other core is busy the two at once would starve each other of real time, and the test would
+    measure the starvation, so they fly one after the other."""
+    flavours = ("ardupilot", "px4")
+    if os.getloadavg()[0] > (os.cpu_count() or 1) - 0.5:
+        return {f: fly_daemon(tmp_path_factory.mktemp(f), f) for f in flavours}
     with ThreadPoolExecutor(2) as pool:
-        flights = {f: pool.submit(fly_daemon, tmp_path_factory.mktemp(f), f) for f in ("ardupilot", "px4")}
+        flights = {f: pool.submit(fly_daemon, tmp_path_factory.mktemp(f), f) for f in flavours}
         return {f: flight.result() for f, flight in flights.items()}
 
 
