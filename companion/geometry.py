@@ -22,14 +22,6 @@ E3: Vec3 = np.array([0.0, 0.0, 1.0])
 GRAVITY_M_S2 = 9.80665
 
 
-def as_vec3(x: ArrayLike) -> Vec3:
-    """A float copy of ``x`` checked to be a 3-vector."""
-    v = np.array(x, dtype=np.float64)
-    if v.shape != (3,):
-        raise ValueError(f"expected a 3-vector, got shape {v.shape}")
-    return v
-
-
 def unit(x: ArrayLike) -> NDArray[np.float64]:
     """``x`` scaled to unit length along its last axis (rows of a matrix each normalised)."""
     v = np.asarray(x, dtype=np.float64)
@@ -37,16 +29,6 @@ def unit(x: ArrayLike) -> NDArray[np.float64]:
     if np.any(n == 0.0):
         raise ValueError("cannot normalise a zero vector")
     return v / n
-
-
-def cross3(a: NDArray[np.float64], b: NDArray[np.float64]) -> Vec3:
-    """``a × b`` for two 3-vectors (``np.cross`` costs ten times more on vectors this small)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def norm3(a: NDArray[np.float64]) -> float:
-    """Euclidean norm of a 3-vector."""
-    return math.sqrt(float(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]))
 
 
 def skew(x: ArrayLike) -> Mat3:
@@ -83,12 +65,6 @@ def quat_multiply(p: ArrayLike, q: ArrayLike) -> Quat:
             pw * qz + px * qy - py * qx + pz * qw,
         ]
     )
-
-
-def quat_conjugate(q: ArrayLike) -> Quat:
-    """The inverse rotation of the unit quaternion ``q``."""
-    w, x, y, z = np.asarray(q, dtype=np.float64)
-    return np.array([w, -x, -y, -z])
 
 
 def quat_to_rotation(q: ArrayLike) -> Mat3:
@@ -185,13 +161,6 @@ def frame_with_z_axis(z_axis: ArrayLike, x_hint: ArrayLike | None = None) -> Mat
     x = unit(x)
     y = np.cross(z, x)
     return np.column_stack([x, y, z])
-
-
-def angle_between(a: ArrayLike, b: ArrayLike) -> float:
-    """The angle in radians between two non-zero vectors (accurate near 0 and π)."""
-    u = unit(a)
-    v = unit(b)
-    return float(np.arctan2(np.linalg.norm(np.cross(u, v)), np.dot(u, v)))
 
 
 # --- the same on float tuples, for the hot paths (numpy costs 1–5 µs a call on a 3-vector) ---------

@@ -139,19 +139,6 @@ def _normal_thrust(
     )
 
 
-def normal_thrust_multi(
-    combined: CombinedFlow,
-    v_ned_m_s: ArrayLike,
-    omega_v_ned_rad_s: ArrayLike,
-    gains: FlowGains,
-    mass_kg: float,
-) -> float:
-    """``u⊥ = kP(‖w∥β‖ − ω*) + kD w⊥β − m⟨Ωv × v − g e3, β⟩`` (eq 35)."""
-    w_par_norm = norm3f(combined.w_par_ned_1_s.tolist())
-    v, omega_v, beta = float3(v_ned_m_s), float3(omega_v_ned_rad_s), combined.beta_ned.tolist()
-    return _normal_thrust(w_par_norm, combined.w_perp_1_s, v, omega_v, beta, gains, mass_kg)
-
-
 def thrust_vector_floats(
     beta: Float3,
     w_perp: float,

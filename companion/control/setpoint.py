@@ -120,12 +120,6 @@ def _limit_thrust(u: Float3, model: ThrustModel) -> tuple[Float3, bool, bool]:
     return (ux, uy, uz), tilt_limited, thrust_limited
 
 
-def limit_thrust_vector(u_ned_n: ArrayLike, model: ThrustModel) -> tuple[Vec3, bool, bool]:
-    """``u`` saturated with vertical priority: ``(u_limited, tilt_limited, thrust_limited)``."""
-    u, tilt_limited, thrust_limited = _limit_thrust(float3(u_ned_n), model)
-    return np.array(u), tilt_limited, thrust_limited
-
-
 def _attitude(z_body_ned: Float3, yaw_rad: float) -> Float4:
     """The attitude whose body z axis is ``z_body_ned`` and whose heading is ``yaw_rad``."""
     z_b = unit3f(z_body_ned)
@@ -137,11 +131,6 @@ def _attitude(z_body_ned: Float3, yaw_rad: float) -> Float4:
         y_norm = norm3f(y_b)
     y_b = (y_b[0] / y_norm, y_b[1] / y_norm, y_b[2] / y_norm)
     return quat_from_axes(cross3f(y_b, z_b), y_b, z_b)
-
-
-def attitude_from_thrust_direction(z_body_ned: ArrayLike, yaw_rad: float) -> Quat:
-    """The attitude whose body z axis is ``z_body_ned`` and whose heading is ``yaw_rad``."""
-    return np.array(_attitude(float3(z_body_ned), yaw_rad))
 
 
 def thrust_vector_to_setpoint(u_ned_n: ArrayLike, yaw_rad: float, model: ThrustModel) -> AttitudeSetpoint:

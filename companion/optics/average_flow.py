@@ -64,11 +64,6 @@ class AverageFlow:
         """The flow of eq 10–11 for another cap, from the same fitted model (e.g. the known normal's)."""
         return np.asarray(aperture.lambda_inverse_ned() @ cap_flow_integral_ned(aperture, self.M_ned_1_s))
 
-    @property
-    def inlier_ratio(self) -> float:
-        """Inliers over the finite points given."""
-        return self.inliers / self.points_used if self.points_used else 0.0
-
 
 # --------------------------------------------------------------------------- the outlier search
 def _draw_samples(rng: np.random.Generator, n: int) -> NDArray[np.intp]:

@@ -303,11 +303,6 @@ class CameraModel:
         return any(c != 0.0 for c in self.distortion)
 
     @property
-    def R_cam_to_body(self) -> NDArray[np.float64]:
-        """The inverse mounting rotation."""
-        return np.asarray(self.R_body_to_cam.T)
-
-    @property
     def shape(self) -> tuple[int, int]:
         """``(height, width)`` of a frame, as numpy orders it."""
         return self.height_px, self.width_px

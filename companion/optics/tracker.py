@@ -213,20 +213,9 @@ class ApertureTracks:
         return _median(self.min_eigenvalues)
 
     @property
-    def median_fb_error_px(self) -> float:
-        """The median forward–backward error over the tracked points (NaN if none)."""
-        e = self.fb_errors_px
-        return _median(e[~np.isnan(e)])
-
-    @property
     def usable(self) -> bool:
         """Whether there are enough consistent tracks for ``average_flow``."""
         return self.status is TrackStatus.OK
-
-    @property
-    def kept_fraction(self) -> float:
-        """Consistent tracks over points in view (0 if none in view)."""
-        return self.n_consistent / self.n_in_view if self.n_in_view else 0.0
 
 
 @dataclass(frozen=True)

@@ -264,16 +264,6 @@ class PairRotations:
         return pair
 
 
-def frame_pair_rotations(
-    camera: CameraModel, frames: Iterable[Frame], options: LatencyOptions | None = None
-) -> list[PairRotation]:
-    """The rotations between consecutive frames of one camera (frames in stamp order)."""
-    rotations = PairRotations(camera, options)
-    for frame in frames:
-        rotations.add(frame)
-    return rotations.pairs
-
-
 # ------------------------------------------------------------------------------ the gyro
 
 
@@ -557,27 +547,6 @@ class CameraLatency:
                 else ""
             )
         )
-
-
-def estimate_camera_latency(
-    camera: CameraModel,
-    frames: Iterable[Frame],
-    imu: Iterable[ImuSample],
-    options: LatencyOptions | None = None,
-    *,
-    camera_index: int = 0,
-    configured_latency_s: float | None = None,
-) -> CameraLatency:
-    """One camera's latency from its frames (raw stamps, in order) and the IMU samples of the same flight."""
-    opt = LatencyOptions() if options is None else options
-    rotations = PairRotations(camera, opt)
-    for frame in frames:
-        rotations.add(frame)
-    try:
-        gyro = GyroIntegral.from_samples(imu)
-    except ValueError as exc:
-        raise LatencyError(f"no usable IMU samples: {exc}") from None
-    return _result(rotations, gyro, opt, camera_index, configured_latency_s)
 
 
 def _result(
