@@ -78,17 +78,6 @@ from companion.estimation.state_history import (
 from companion.geometry import GRAVITY_M_S2, Float3, Mat3, Quat, Vec3, euler_to_quat, float3
 from companion.measurements import BaroSample, ImuSample
 
-__all__ = [
-    "Channel",
-    "ChannelCounts",
-    "Ekf",
-    "EkfConfig",
-    "EkfCounters",
-    "EkfState",
-    "Outcome",
-    "attitude_from_gravity",
-]
-
 N_ERR = 14
 TH, BG, VEL, PD, BB, BA = slice(0, 3), slice(3, 6), slice(6, 9), 9, 10, slice(11, 14)
 _TIME_EPS_S = 1e-9

@@ -10,6 +10,7 @@ of rendered frames, and on degenerate inputs, the new estimator gives the same Å
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -125,25 +126,19 @@ def reference_average_flow(
     empty_bearings0_body: ArrayLike | None = None,
     empty_weights_sr: ArrayLike | None = None,
 ) -> ReferenceFlow:
-    """The former ``average_flow``, line for line."""
-    if not dt_s > 0.0 or not np.isfinite(dt_s):
-        raise EstimationError(f"time between exposures must be positive, got {dt_s}")
+    """The former ``average_flow``'s fit, line for line, on inputs it accepts (the rejections are
+    ``REJECTIONS``)."""
     p0 = np.asarray(bearings0_body, dtype=np.float64)
     p1 = np.asarray(bearings1_body, dtype=np.float64)
-    if p0.ndim != 2 or p0.shape[1] != 3 or p0.shape != p1.shape:
-        raise EstimationError(f"bearings must be two (N, 3) arrays, got {p0.shape} and {p1.shape}")
     n_given = p0.shape[0]
     w_all = np.ones(n_given) if weights is None else np.asarray(weights, dtype=np.float64)
-    if w_all.shape != (n_given,):
-        raise EstimationError(f"weights must have shape ({n_given},), got {w_all.shape}")
     R1 = np.asarray(R_body1_to_ned, dtype=np.float64)
     R0 = R1 @ np.asarray(R_body1_to_body0, dtype=np.float64).T
     n0 = np.sqrt(np.einsum("ij,ij->i", p0, p0))
     n1 = np.sqrt(np.einsum("ij,ij->i", p1, p1))
     finite = np.isfinite(n0 + n1 + w_all) & (np.minimum(n0, n1) > 0.5) & (w_all > 0.0)
     n_used = int(np.count_nonzero(finite))
-    if n_used < _MIN_POINTS:
-        raise EstimationError(f"only {n_used} usable points in the aperture (need {_MIN_POINTS})")
+    assert n_used >= _MIN_POINTS
     if n_used < n_given:
         p0, p1, n0, n1, w = p0[finite], p1[finite], n0[finite], n1[finite], w_all[finite]
     else:
@@ -429,30 +424,31 @@ def test_that_an_ill_conditioned_fit_is_as_close_as_the_former_is_to_itself() ->
 
 
 def test_that_every_rejection_is_the_former_error() -> None:
+    """The former estimator's messages, as it gave them."""
     aperture = Aperture.around([0.0, 0.0, 1.0], THETA0)
     p = aperture.sample_directions_ned(20)
     nan_rows = p.copy()
     nan_rows[:13] = np.nan
-    bad: list[tuple[tuple[Any, ...], dict[str, Any]]] = [
-        ((aperture, p, p, np.eye(3), 0.0, np.eye(3)), {}),
-        ((aperture, p, p, np.eye(3), -0.04, np.eye(3)), {}),
-        ((aperture, p, p, np.eye(3), math.nan, np.eye(3)), {}),
-        ((aperture, p, p, np.eye(3), math.inf, np.eye(3)), {}),
-        ((aperture, p, p[:19], np.eye(3), 0.04, np.eye(3)), {}),
-        ((aperture, p[:, :2], p[:, :2], np.eye(3), 0.04, np.eye(3)), {}),
-        ((aperture, p[0], p[0], np.eye(3), 0.04, np.eye(3)), {}),
-        ((aperture, p, p, np.eye(3), 0.04, np.eye(3)), {"weights": np.ones(19)}),
-        ((aperture, p[:7], p[:7], np.eye(3), 0.04, np.eye(3)), {}),
-        ((aperture, p[:0], p[:0], np.eye(3), 0.04, np.eye(3)), {}),
-        ((aperture, nan_rows, p, np.eye(3), 0.04, np.eye(3)), {}),
-        ((aperture, p, p, np.eye(3), 0.04, np.eye(3)), {"weights": np.r_[np.zeros(13), np.ones(7)]}),
-    ]
-    for args, kwargs in bad:
-        with pytest.raises(EstimationError) as ref:
-            reference_average_flow(*args, **kwargs)
-        with pytest.raises(EstimationError, match=f"^{ref.value}$".replace("(", r"\(").replace(")", r"\)")):
+    dt, bearings = "time between exposures must be positive, got ", "bearings must be two (N, 3) arrays, got "
+    only_0, only_7 = (f"only {n} usable points in the aperture (need 8)" for n in (0, 7))
+    bad: list[tuple[tuple[Any, ...], dict[str, Any], str]] = [
+        ((aperture, p, p, np.eye(3), 0.0, np.eye(3)), {}, dt + "0.0"),
+        ((aperture, p, p, np.eye(3), -0.04, np.eye(3)), {}, dt + "-0.04"),
+        ((aperture, p, p, np.eye(3), math.nan, np.eye(3)), {}, dt + "nan"),
+        ((aperture, p, p, np.eye(3), math.inf, np.eye(3)), {}, dt + "inf"),
+        ((aperture, p, p[:19], np.eye(3), 0.04, np.eye(3)), {}, bearings + "(20, 3) and (19, 3)"),
+        ((aperture, p[:, :2], p[:, :2], np.eye(3), 0.04, np.eye(3)), {}, bearings + "(20, 2) and (20, 2)"),
+        ((aperture, p[0], p[0], np.eye(3), 0.04, np.eye(3)), {}, bearings + "(3,) and (3,)"),
+        ((aperture, p, p, np.eye(3), 0.04, np.eye(3)), {"weights": np.ones(19)}, "weights must have shape (20,), got (19,)"),  # noqa: E501
+        ((aperture, p[:7], p[:7], np.eye(3), 0.04, np.eye(3)), {}, only_7),
+        ((aperture, p[:0], p[:0], np.eye(3), 0.04, np.eye(3)), {}, only_0),
+        ((aperture, nan_rows, p, np.eye(3), 0.04, np.eye(3)), {}, only_7),
+        ((aperture, p, p, np.eye(3), 0.04, np.eye(3)), {"weights": np.r_[np.zeros(13), np.ones(7)]}, only_7),
+    ]  # fmt: skip
+    for args, kwargs, message in bad:
+        with pytest.raises(EstimationError, match=f"^{re.escape(message)}$"):
             average_flow(*args, **kwargs)
-        with pytest.raises(EstimationError):
+        with pytest.raises(EstimationError, match=f"^{re.escape(message)}$"):
             FlowPoints.from_bearings(*args, **kwargs)
 
 
