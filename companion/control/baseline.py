@@ -13,13 +13,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
 from numpy.typing import ArrayLike
 
-from companion.control.law import LawConfig, LawOutput, forward_corrections, step_inputs
-from companion.control.multi_aperture import ReferenceVelocity, combine_apertures, parallel_thrust_floats
-from companion.control.setpoint import ThrustModel, thrust_vector_to_setpoint
-from companion.geometry import GRAVITY_M_S2, Vec3, float3, norm3f, reject3f
+from companion.control.law import ForwardLoop, LawConfig, StepInputs, forward_corrections
+from companion.control.multi_aperture import CombinedFlow, combine_apertures, parallel_thrust_floats
+from companion.geometry import GRAVITY_M_S2, Float3, float3, norm3f, reject3f
 
 _RHO_MAX_FACTOR = 10.0  # ρ is clipped to 10 d*: with no forward flow it is unbounded
 
@@ -47,44 +45,21 @@ def linear_normal_thrust(
 
 
 @dataclass(frozen=True)
-class LinearBaseline:
-    """The baseline's state, with the same ``step`` contract as ``TerrainFollower``."""
+class LinearBaseline(ForwardLoop):
+    """The baseline's state: the forward loop's alone (``ForwardLoop``'s ``step`` contract)."""
 
-    config: LawConfig
-    thrust_model: ThrustModel
-    forward_ned: Vec3
-    reference: ReferenceVelocity | None = None
-    t_last_s: float | None = None
-    v_err_integral_m: Vec3 | None = None
+    def _combine(self, w_hat_ned: Sequence[ArrayLike], axes_ned: Sequence[ArrayLike]) -> CombinedFlow:
+        """The first aperture only (earlier work used one camera looking down)."""
+        return combine_apertures(w_hat_ned[:1], axes_ned[:1])
 
-    @staticmethod
-    def engage(config: LawConfig, thrust_model: ThrustModel, forward_ned: ArrayLike) -> LinearBaseline:
-        """A baseline whose reference velocity starts along ``forward_ned``."""
-        return LinearBaseline(config, thrust_model, np.asarray(forward_ned, dtype=np.float64))
-
-    def step(
-        self,
-        t_s: float,
-        w_hat_ned: Sequence[ArrayLike],
-        axes_ned: Sequence[ArrayLike],
-        v_ned_m_s: ArrayLike,
-        yaw_rad: float,
-        v_star_m_s: float | None = None,
-    ) -> tuple[LinearBaseline, LawOutput]:
-        """One update from the first aperture only (earlier work used one camera looking down)."""
-        combined = combine_apertures(w_hat_ned[:1], axes_ned[:1])
+    def _update(self, t_s: float, s: StepInputs) -> tuple[Float3, float, LinearBaseline]:
+        """The forward loop of eq 34 and the linear PD on ``ρ``, then the forward corrections."""
         cfg = self.config
-        s = step_inputs(self, t_s, combined, v_ned_m_s, v_star_m_s)
         dt, reference, m, v, beta = s.dt_s, s.reference, s.mass_kg, s.v_ned_m_s, s.beta_ned
         v_ref, omega_v = s.v_ref_ned_m_s, s.omega_v_ned_rad_s
         rho = height_estimate_m(s.w_par_norm_1_s, norm3f(reject3f(v, beta)), cfg.d_star_m)
         ux, uy, uz = parallel_thrust_floats(v, v_ref, omega_v, beta, cfg.k_v, m)
-        u_perp = linear_normal_thrust(rho, combined.w_perp_1_s, beta, cfg, m)
+        u_perp = linear_normal_thrust(rho, s.combined.w_perp_1_s, beta, cfg, m)
         u = (ux + u_perp * beta[0], uy + u_perp * beta[1], uz + u_perp * beta[2])
         u, integral = forward_corrections(u, v, beta, reference, self.v_err_integral_m, dt, cfg, m)
-        setpoint = thrust_vector_to_setpoint(u, yaw_rad, self.thrust_model)
-        out = LawOutput(np.array(u), setpoint, combined, rho, reference.v_ref_ned_m_s)
-        state = LinearBaseline(
-            cfg, self.thrust_model, self.forward_ned, reference, t_last_s=t_s, v_err_integral_m=integral
-        )
-        return state, out
+        return u, rho, LinearBaseline(cfg, self.thrust_model, self.forward_ned, reference, t_s, integral)

@@ -16,12 +16,13 @@ The object is a pure state machine: time and measurements come in, nothing is re
 
 from __future__ import annotations
 
+import abc
 import enum
 import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Self
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -176,23 +177,8 @@ class StepInputs:
     omega_v_ned_rad_s: Float3
 
 
-class LawState(Protocol):
-    """What a law's state holds between updates (``TerrainFollower``, the linear baseline)."""
-
-    @property
-    def config(self) -> LawConfig: ...
-    @property
-    def thrust_model(self) -> ThrustModel: ...
-    @property
-    def forward_ned(self) -> Vec3: ...
-    @property
-    def reference(self) -> ReferenceVelocity | None: ...
-    @property
-    def t_last_s(self) -> float | None: ...
-
-
 def step_inputs(
-    law: LawState, t_s: float, combined: CombinedFlow, v_ned_m_s: ArrayLike, v_star_m_s: float | None
+    law: ForwardLoop, t_s: float, combined: CombinedFlow, v_ned_m_s: ArrayLike, v_star_m_s: float | None
 ) -> StepInputs:
     """The step's time since the last, its reference velocity (advanced by ``dt``) and the flows'
     and velocity's parts that both laws take."""
@@ -214,21 +200,22 @@ def step_inputs(
 
 
 @dataclass(frozen=True)
-class TerrainFollower:
-    """The law's state: the reference velocity, the eq 28 filter, and the last update time."""
+class ForwardLoop(abc.ABC):
+    """What every law keeps between updates (``TerrainFollower``, the linear baseline): the reference
+    velocity, the last update time and the forward loop's integral, and the update they share; each
+    law says which apertures it takes (``_combine``) and its thrust (``_update``)."""
 
     config: LawConfig
     thrust_model: ThrustModel
     forward_ned: Vec3
     reference: ReferenceVelocity | None = None
-    z_1_s: float | None = None
     t_last_s: float | None = None
     v_err_integral_m: Vec3 | None = None
 
-    @staticmethod
-    def engage(config: LawConfig, thrust_model: ThrustModel, forward_ned: ArrayLike) -> TerrainFollower:
-        """A follower whose reference velocity starts along ``forward_ned`` at the first step."""
-        return TerrainFollower(config, thrust_model, np.asarray(forward_ned, dtype=np.float64))
+    @classmethod
+    def engage(cls, config: LawConfig, thrust_model: ThrustModel, forward_ned: ArrayLike) -> Self:
+        """A law whose reference velocity starts along ``forward_ned`` at the first step."""
+        return cls(config, thrust_model, np.asarray(forward_ned, dtype=np.float64))
 
     def step(
         self,
@@ -238,21 +225,53 @@ class TerrainFollower:
         v_ned_m_s: ArrayLike,
         yaw_rad: float,
         v_star_m_s: float | None = None,
-    ) -> tuple[TerrainFollower, LawOutput]:
+    ) -> tuple[Self, LawOutput]:
         """One law update from the apertures' flows (each around its axis) and the velocity.
 
         ``v_star_m_s`` overrides the reference speed for this step (a forward speed that varies,
         Remark 2); ``ω*`` stays the configured one.
         """
+        combined = self._combine(w_hat_ned, axes_ned)
+        s = step_inputs(self, t_s, combined, v_ned_m_s, v_star_m_s)
+        u, pseudo_distance_m, state = self._update(t_s, s)
+        out = LawOutput(
+            u_ned_n=np.array(u),
+            setpoint=thrust_vector_to_setpoint(u, yaw_rad, self.thrust_model),
+            combined=combined,
+            pseudo_distance_m=pseudo_distance_m,
+            v_ref_ned_m_s=s.reference.v_ref_ned_m_s,
+        )
+        return state, out
+
+    @abc.abstractmethod
+    def _combine(self, w_hat_ned: Sequence[ArrayLike], axes_ned: Sequence[ArrayLike]) -> CombinedFlow:
+        """The apertures' flows combined into ``β`` and ``wβ`` (eq 30–33)."""
+
+    @abc.abstractmethod
+    def _update(self, t_s: float, s: StepInputs) -> tuple[Float3, float, Self]:
+        """The thrust ``u``, the pseudo-distance it regulates, and the state after the update at ``t_s``."""
+
+
+@dataclass(frozen=True)
+class TerrainFollower(ForwardLoop):
+    """The paper's law's state: the forward loop's, and the eq 28 filter."""
+
+    z_1_s: float | None = None
+
+    def _combine(self, w_hat_ned: Sequence[ArrayLike], axes_ned: Sequence[ArrayLike]) -> CombinedFlow:
+        """Every aperture (eq 30–33); the single-aperture laws take exactly one."""
         combined = combine_apertures(w_hat_ned, axes_ned)
         if self.config.kind is not LawKind.MULTI_APERTURE and len(w_hat_ned) != 1:
             raise ValueError(f"law {self.config.kind.value} takes one aperture, got {len(w_hat_ned)}")
+        return combined
+
+    def _update(self, t_s: float, s: StepInputs) -> tuple[Float3, float, TerrainFollower]:
+        """Eq 34–35, the forward corrections, then eq 27's extra damping along ``β``."""
         cfg = self.config
-        s = step_inputs(self, t_s, combined, v_ned_m_s, v_star_m_s)
         dt, reference, m, v, beta = s.dt_s, s.reference, s.mass_kg, s.v_ned_m_s, s.beta_ned
         w_par_norm, v_ref, omega_v = s.w_par_norm_1_s, s.v_ref_ned_m_s, s.omega_v_ned_rad_s
         u = thrust_vector_floats(
-            beta, combined.w_perp_1_s, w_par_norm, v, v_ref, omega_v, cfg.gains, cfg.k_v, m
+            beta, s.combined.w_perp_1_s, w_par_norm, v, v_ref, omega_v, cfg.gains, cfg.k_v, m
         )
         (ux, uy, uz), integral = forward_corrections(u, v, beta, reference, self.v_err_integral_m, dt, cfg, m)
         z = self.z_1_s if self.z_1_s is not None else w_par_norm
@@ -261,15 +280,5 @@ class TerrainFollower:
             k = cfg.k_d2 * (w_par_norm * w_par_norm) * (z - w_par_norm)
             ux, uy, uz = ux - k * beta[0], uy - k * beta[1], uz - k * beta[2]
             z = divergence_filter_step(z, w_par_norm, cfg.k_z_1_s, dt) if dt > 0.0 else z
-        u = (ux, uy, uz)
-        out = LawOutput(
-            u_ned_n=np.array(u),
-            setpoint=thrust_vector_to_setpoint(u, yaw_rad, self.thrust_model),
-            combined=combined,
-            pseudo_distance_m=pseudo_distance_from_flow(combined, v),
-            v_ref_ned_m_s=reference.v_ref_ned_m_s,
-        )
-        state = TerrainFollower(
-            cfg, self.thrust_model, self.forward_ned, reference, z, t_last_s=t_s, v_err_integral_m=integral
-        )
-        return state, out
+        state = TerrainFollower(cfg, self.thrust_model, self.forward_ned, reference, t_s, integral, z)
+        return (ux, uy, uz), pseudo_distance_from_flow(s.combined, v), state

@@ -182,7 +182,7 @@ def run_update(c: Case) -> tuple[LawOutput, Array, float | None]:
         b, out = b.step(t, flows, axes, c.v, c.yaw_rad, c.v_star_override)
         assert b.v_err_integral_m is not None
         return out, b.v_err_integral_m, None
-    f = TerrainFollower(c.config, c.model, c.forward, reference, c.z_1_s, t_last, c.integral)
+    f = TerrainFollower(c.config, c.model, c.forward, reference, t_last, c.integral, c.z_1_s)
     f, out = f.step(t, flows, axes, c.v, c.yaw_rad, c.v_star_override)
     assert f.v_err_integral_m is not None
     return out, f.v_err_integral_m, f.z_1_s
