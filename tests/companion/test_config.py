@@ -41,27 +41,27 @@ def test_that_a_bad_field_is_named(edit, field: str, words: str) -> None:
     assert exc.value.field == field and words in str(exc.value)
 
 
-@pytest.mark.integration
-def test_that_check_config_reports_the_steepest_guaranteed_slope() -> None:
-    out = subprocess.run(
-        [sys.executable, "-m", "companion.cli", "check-config", str(SITL)],
+def check_config(path: Path) -> subprocess.CompletedProcess[str]:
+    """``companion check-config PATH`` as a user runs it."""
+    return subprocess.run(
+        [sys.executable, "-m", "companion.cli", "check-config", str(path)],
         capture_output=True,
         text=True,
         timeout=60,
-        check=True,
-    ).stdout
-    assert "unknown slopes up to 67.9°" in out  # kD/kP = 0.32, θ0 = 20°: the upper bound of (25)
+        check=False,
+    )
+
+
+@pytest.mark.integration
+def test_that_check_config_reports_the_steepest_guaranteed_slope() -> None:
+    r = check_config(SITL)
+    assert r.returncode == 0, r.stderr
+    assert "unknown slopes up to 67.9°" in r.stdout  # kD/kP = 0.32, θ0 = 20°: the upper bound of (25)
 
 
 @pytest.mark.integration
 def test_that_a_broken_file_is_one_clear_line(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("vehicle: {mass_kg: [\n")
-    r = subprocess.run(
-        [sys.executable, "-m", "companion.cli", "check-config", str(bad)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
+    r = check_config(bad)
     assert r.returncode == 2 and "not valid YAML" in r.stderr and "Traceback" not in r.stderr

@@ -70,14 +70,19 @@ def midpoint_distance(d0: float, eta: np.ndarray, v: np.ndarray, dt: float) -> f
     return d0 - float(eta @ v) * dt / 2.0
 
 
+def along_the_normal(c: dict) -> tuple:
+    """A case whose aperture looks along the plane's normal: its bearings and the true ``v/d``."""
+    rng, aperture, _, d0, dt, v, R0, R1 = draw_case({**c, "tilt_deg": 0.0})
+    eta = aperture.axis_ned
+    p0, p1 = plane_bearings(aperture, eta, d0, v, dt, R0, R1)
+    return rng, aperture, p0, p1, dt, R0, R1, v / midpoint_distance(d0, eta, v, dt)
+
+
 @settings(max_examples=150, deadline=None)
 @given(c=cases)
 def test_that_a_known_normal_gives_v_over_d_to_half_a_percent(c: dict) -> None:
-    _, aperture, eta, d0, dt, v, R0, R1 = draw_case({**c, "tilt_deg": 0.0})
-    eta = aperture.axis_ned
-    p0, p1 = plane_bearings(aperture, eta, d0, v, dt, R0, R1)
+    _, aperture, p0, p1, dt, R0, R1, truth = along_the_normal(c)
     est = average_flow(aperture, p0, p1, R0.T @ R1, dt, R1)
-    truth = v / midpoint_distance(d0, eta, v, dt)
     assert np.linalg.norm(est.w_ned_1_s - truth) <= 0.005 * np.linalg.norm(truth)
     assert est.points_used == 210 and est.inliers >= 205  # good points are kept
 
@@ -95,14 +100,11 @@ def test_that_an_unknown_normal_gives_the_misaligned_gain_of_eq_12(c: dict) -> N
 @settings(max_examples=100, deadline=None)
 @given(c=cases)
 def test_that_a_quarter_of_gross_outliers_costs_less_than_three_percent(c: dict) -> None:
-    rng, aperture, _, d0, dt, v, R0, R1 = draw_case({**c, "tilt_deg": 0.0})
-    eta = aperture.axis_ned
-    p0, p1 = plane_bearings(aperture, eta, d0, v, dt, R0, R1)
+    rng, aperture, p0, p1, dt, R0, R1, truth = along_the_normal(c)
     bad = rng.choice(210, size=210 // 4 + 1, replace=False)
     # gross outliers: mismatched tracks, up to a few degrees of spurious image motion
     p1[bad] = unit(p1[bad] + rng.normal(scale=np.radians(3.0), size=(bad.size, 3)))
     est = average_flow(aperture, p0, p1, R0.T @ R1, dt, R1)
-    truth = v / midpoint_distance(d0, eta, v, dt)
     assert np.linalg.norm(est.w_ned_1_s - truth) <= 0.03 * np.linalg.norm(truth)
     assert est.inliers <= 210 - bad.size + 3
 
