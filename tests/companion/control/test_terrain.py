@@ -9,7 +9,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.closed_loop import simulate_normal_dynamics, simulate_slope
 from companion.control.terrain import (
     DivergenceRobustGains,
     FlowGains,
@@ -23,6 +22,7 @@ from companion.control.terrain import (
     steepest_guaranteed_slope_rad,
 )
 from companion.geometry import E3, GRAVITY_M_S2
+from tests.companion.control.closed_loop import simulate_normal_dynamics, simulate_slope
 
 MASS = 0.85  # the paper's X4-flyer
 THETA0 = math.radians(20.0)

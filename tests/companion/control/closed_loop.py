@@ -1,4 +1,4 @@
-"""The paper's translational closed loop with ideal flow measurements, for checks and the demo.
+"""The paper's translational closed loop with ideal flow measurements, for the laws' checks.
 
 ``m v̇ = −u + m g e3`` (eq 13) of a point mass over one plane, with the thrust vector ``u`` from a
 law fed exact flows: ``w = v/d`` (known normal) or ``ŵ = R̂t Λ⁻¹ Λ̂ R̂tᵀ v/d`` (eq 12, unknown
