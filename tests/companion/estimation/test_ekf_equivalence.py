@@ -107,8 +107,15 @@ class Reference:
     """The error-state EKF of ``companion.estimation.ekf``, dense and plain (no input checks)."""
 
     def __init__(
-        self, c: EkfConfig, t0: float, q0: Array, v0: ArrayLike = (0.0, 0.0, 0.0), down0: float = 0.0
+        self,
+        c: EkfConfig,
+        P0: Array,
+        t0: float,
+        q0: Array,
+        v0: ArrayLike = (0.0, 0.0, 0.0),
+        down0: float = 0.0,
     ) -> None:
+        """Started where the filter starts: its initial covariance ``P0`` (checked on its own below)."""
         self.c = c
         self.t = t0
         self.q = qunit(np.asarray(q0, dtype=np.float64))
@@ -119,15 +126,7 @@ class Reference:
         self.ba = np.zeros(3)
         self.w = np.zeros(3)  # the last bias-corrected rate
         self.aligned = not c.baro_align_on_first_sample
-        p0 = np.zeros(N)
-        p0[0:2] = c.initial_tilt_std_rad**2
-        p0[2] = c.initial_yaw_std_rad**2
-        p0[BG] = c.initial_gyro_bias_std_rad_s**2
-        p0[VEL] = c.initial_velocity_std_m_s**2
-        p0[PD] = c.initial_down_std_m**2
-        p0[BB] = c.initial_baro_bias_std_m**2 if self.aligned else 0.0
-        p0[BA] = c.initial_accel_bias_std_m_s2**2
-        self.P = np.diag(p0)
+        self.P = np.array(P0)
         sigma_f2 = c.accel_noise_density_m_s2_rt_hz**2 * c.imu_rate_hz
         sigma_g2 = c.gyro_noise_density_rad_s_rt_hz**2 * c.imu_rate_hz
         self.r_accel = np.eye(2) * (sigma_f2 + c.drag_model_std_m_s2**2)
@@ -422,7 +421,7 @@ def run_both(
     if start is not None:
         t0, q0, v0, d0 = start
         ekf = Ekf(config, t0, q0, v0_ned_m_s=v0, down0_m=d0)
-        ref = Reference(config, t0, q0, v0, d0)
+        ref = Reference(config, ekf.state().covariance, t0, q0, v0, d0)
     worst_x = worst_p = 0.0
     for st in steps:
         e = st.event
@@ -430,7 +429,7 @@ def run_both(
             if isinstance(e, ImuEvent):
                 q0 = attitude_from_gravity(e.sample.accel_frd_m_s2, 0.0)
                 ekf = Ekf(config, e.sample.t_s, q0)
-                ref = Reference(config, e.sample.t_s, q0)
+                ref = Reference(config, ekf.state().covariance, e.sample.t_s, q0)
             continue
         before = ekf.state()
         if isinstance(e, ImuEvent):
@@ -554,12 +553,23 @@ def test_that_the_at_rest_lock_out_recovery_matches_the_plain_algebra(ground: Re
     assert ekf.counters.at_rest.gated == 100 and ekf.counters.gate_overrides >= 1
 
 
+@pytest.mark.parametrize("align", [True, False], ids=["baro-aligned", "baro-bias-given"])
+def test_that_the_filter_starts_with_the_configured_sigmas_on_the_diagonal(align: bool) -> None:
+    """θ (tilt, tilt, yaw), b_g, v, p_d, b_baro, b_a: the defaults' sigmas squared, uncorrelated; b_baro's
+    is the first sample's to set when aligned on it."""
+    config = EkfConfig(baro_align_on_first_sample=align)
+    P = Ekf(config, 0.0, np.array([1.0, 0.0, 0.0, 0.0])).state().covariance
+    sigmas = [math.radians(2.0)] * 2 + [math.radians(0.1)] + [5e-3] * 3 + [0.05] * 3 + [0.01]
+    sigmas += [0.0 if align else 0.5] + [0.05] * 3
+    np.testing.assert_allclose(P, np.diag(np.square(sigmas)), rtol=1e-15, atol=0.0)
+
+
 def test_that_a_baro_sample_before_alignment_sets_the_bias_as_the_plain_algebra() -> None:
     """The first baro sample (30 ms old, while climbing) aligns ``b_baro`` and its covariance row."""
     config = EkfConfig()
     q0 = np.array([1.0, 0.0, 0.0, 0.0])
     ekf = Ekf(config, 0.0, q0, v0_ned_m_s=(0.0, 0.0, -1.0), down0_m=-2.0)
-    ref = Reference(config, 0.0, q0, (0.0, 0.0, -1.0), -2.0)
+    ref = Reference(config, ekf.state().covariance, 0.0, q0, (0.0, 0.0, -1.0), -2.0)
     f = np.array([0.0, 0.0, -GRAVITY_M_S2])
     for i in range(1, 11):
         s = ImuSample(i / 200.0, np.array([1e-3, -2e-3, 5e-3]), f + 1e-3 * i)
