@@ -285,7 +285,6 @@ class Supervisor:
         self._engaging: EngageRequest | None = None
         self._release_holds: list[HoldMode] = []
         self._after_release = _AfterRelease.NOTHING
-        self._released = False
         self._ending: Ending | None = None
 
     @classmethod

@@ -644,18 +644,10 @@ class Ekf:
     def update_autopilot_attitude(self, t_s: float, q_body_to_ned: ArrayLike) -> Outcome:
         """The autopilot's attitude at ``t_s``: ``log(R̂(t)ᵀ R_ap) = R_rel δθ`` (body axes at ``t_s``)."""
         ch = Channel.AUTOPILOT_ATTITUDE
-        if not self.config.fuse_autopilot_attitude:
-            return self._count(ch, Outcome.DISABLED)
-        checked = self._check_vector(t_s, q_body_to_ned, 4)
+        checked = self._delayed(ch, self.config.fuse_autopilot_attitude, t_s, q_body_to_ned, 4, 0.25, 4.0)
         if isinstance(checked, Outcome):
-            return self._count(ch, checked)
-        t, qa = checked
-        n2 = float(qa @ qa)
-        if not 0.25 <= n2 <= 4.0:
-            return self._count(ch, Outcome.OUT_OF_RANGE)
-        past = self._past(t)
-        if past is None:
-            return self._count(ch, Outcome.BAD_TIME)
+            return checked
+        qa, past = checked
         q_meas = quat_unit((float(qa[0]), float(qa[1]), float(qa[2]), float(qa[3])))
         q_past: Float4 = self._q
         R_rel = _EYE3
@@ -669,17 +661,12 @@ class Ekf:
     def update_autopilot_velocity(self, t_s: float, v_ned_m_s: ArrayLike) -> Outcome:
         """The autopilot's NED velocity at ``t_s`` against the history's velocity at that instant."""
         ch = Channel.AUTOPILOT_VELOCITY
-        if not self.config.fuse_autopilot_velocity:
-            return self._count(ch, Outcome.DISABLED)
-        checked = self._check_vector(t_s, v_ned_m_s, 3)
+        checked = self._delayed(
+            ch, self.config.fuse_autopilot_velocity, t_s, v_ned_m_s, 3, 0.0, _MAX_SPEED_M_S**2
+        )
         if isinstance(checked, Outcome):
-            return self._count(ch, checked)
-        t, v_meas = checked
-        if float(v_meas @ v_meas) > _MAX_SPEED_M_S**2:
-            return self._count(ch, Outcome.OUT_OF_RANGE)
-        past = self._past(t)
-        if past is None:
-            return self._count(ch, Outcome.BAD_TIME)
+            return checked
+        v_meas, past = checked
         v_past = self._v if past == self._t else float3(self.history.state_at(past).v_ned_m_s)
         m0, m1, m2 = v_meas.tolist()
         return self._fuse(ch, (m0 - v_past[0], m1 - v_past[1], m2 - v_past[2]), self._vel)
@@ -713,18 +700,29 @@ class Ekf:
             return Outcome.OUT_OF_RANGE, empty, empty, t
         return Outcome.ACCEPTED, (g0, g1, g2), (a0, a1, a2), t
 
-    def _check_vector(self, t_s: float, x: ArrayLike, n: int) -> Outcome | tuple[float, NDArray[np.float64]]:
-        """A timestamp and an ``n``-vector checked for type, shape and finiteness."""
+    def _delayed(
+        self, ch: Channel, enabled: bool, t_s: float, x: ArrayLike, n: int, low: float, high: float
+    ) -> Outcome | tuple[NDArray[np.float64], float]:
+        """A delayed ``n``-vector measurement of ``t_s``, checked in turn: its fusion on, its type, shape
+        and finiteness, its squared norm in ``[low, high]``, its instant in reach (``_past``). The
+        vector and that instant, or the refusal (counted for ``ch``)."""
+        if not enabled:
+            return self._count(ch, Outcome.DISABLED)
         try:
             t = float(t_s)
             v = np.asarray(x, dtype=np.float64)
         except (TypeError, ValueError):
-            return Outcome.MALFORMED
+            return self._count(ch, Outcome.MALFORMED)
         if v.shape != (n,):
-            return Outcome.MALFORMED
+            return self._count(ch, Outcome.MALFORMED)
         if not (math.isfinite(t) and bool(np.isfinite(v).all())):
-            return Outcome.NON_FINITE
-        return t, v
+            return self._count(ch, Outcome.NON_FINITE)
+        if not low <= float(v @ v) <= high:
+            return self._count(ch, Outcome.OUT_OF_RANGE)
+        past = self._past(t)
+        if past is None:
+            return self._count(ch, Outcome.BAD_TIME)
+        return v, past
 
     def _past(self, t: float) -> float | None:
         """The instant to compare a delayed measurement with: ``t`` itself, now, or None (too old/new)."""
