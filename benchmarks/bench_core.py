@@ -10,7 +10,7 @@ from companion.control.setpoint import ThrustModel, thrust_vector_to_setpoint
 from companion.control.terrain import FlowGains
 from companion.geometry import unit
 from companion.optics.aperture import Aperture
-from companion.optics.average_flow import average_flow
+from companion.optics.average_flow import FlowPoints, average_flows
 
 
 def run() -> list[Timing]:
@@ -20,7 +20,12 @@ def run() -> list[Timing]:
     P = q0 * (2.0 / q0[:, 2])[:, None]
     q1 = unit(P - np.array([0.5, 0.0, 0.0]) * 0.04)
     eye = np.eye(3)
-    timings = [time_call("average_flow_210_points", lambda: average_flow(aperture, q0, q1, eye, 0.04, eye))]
+    timings = [
+        time_call(
+            "average_flow_210_points",
+            lambda: average_flows([FlowPoints.from_bearings(aperture, q0, q1, eye, 0.04, eye)])[0],
+        )
+    ]
 
     v = np.array([0.5, 0.0, 0.0])
     w = [v / 2.0, v / 4.0]

@@ -58,7 +58,7 @@ from companion.estimation import Ekf, EkfConfig
 from companion.geometry import GRAVITY_M_S2, rotation_to_quat, rotation_to_rotvec, unit
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
-from companion.optics.average_flow import FlowPoints, average_flow, average_flows
+from companion.optics.average_flow import FlowPoints, average_flows
 from companion.optics.camera import CameraModel
 from companion.optics.tracker import ApertureTracks, track_pair
 from companion.pipeline import ApertureConfig, Pipeline, PipelineConfig, PipelineInputs
@@ -342,11 +342,11 @@ def bench_size(scene: Scene, runs: int) -> dict[str, object]:
     def flow(i: int) -> object:
         k = i % PERIOD_FRAMES
         tr = tracks[k][0]
-        return average_flow(
+        return average_flows([FlowPoints.from_bearings(
             APERTURES[0].aperture, tr.bearings0_body, tr.bearings1_body, dR[k], tr.dt_s, R[k],
             weights=tr.weights_sr, empty_bearings0_body=tr.empty_bearings0_body,
             empty_weights_sr=tr.empty_weights_sr,
-        )  # fmt: skip
+        )])[0]  # fmt: skip
 
     def flows_of_step(i: int) -> object:
         """Every aperture's average flow of one step, in one batch (as ``Pipeline._measure``)."""
@@ -378,11 +378,11 @@ def bench_size(scene: Scene, runs: int) -> dict[str, object]:
         return ekf_per.update_baro(baro[j])
 
     flows = [
-        average_flow(
+        average_flows([FlowPoints.from_bearings(
             a.aperture, tr.bearings0_body, tr.bearings1_body, dR[0], tr.dt_s, R[0], weights=tr.weights_sr
-        ).w_ned_1_s
+        )])[0].w_ned_1_s
         for a, tr in zip(APERTURES, tracks[0], strict=True)
-    ]
+    ]  # fmt: skip
     axes = [a.aperture.axis_ned for a in APERTURES]
     follower = TerrainFollower.engage(LAW, MODEL, [1.0, 0.0, 0.0])
     follower, _ = follower.step(0.0, flows, axes, [0.4, 0.0, 0.0], 0.0)

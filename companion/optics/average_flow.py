@@ -17,8 +17,8 @@ the image border or to outliers do not bias the integral, and ``ŵ = R̂t Λ⁻�
 Two steps, so that several apertures are fitted in one call: ``FlowPoints.from_bearings`` checks
 one aperture's bearing pairs and turns them into the inertial frame (it raises ``EstimationError``
 for that aperture alone), and ``average_flows`` fits a list of them, every numpy call of the fit
-shared by the batch (the apertures' points side by side, padded to the longest). ``average_flow``
-is both for one aperture. The outlier search draws from a fixed seed by default, so the estimate
+shared by the batch (the apertures' points side by side, padded to the longest); one aperture is
+a batch of one. The outlier search draws from a fixed seed by default, so the estimate
 is a deterministic function of its inputs and of the batch it is fitted in: an aperture fitted
 alone or beside others differs by rounding only (BLAS sums padded rows in another order), with
 the same inliers.
@@ -172,7 +172,18 @@ class FlowPoints:
         empty_bearings0_body: ArrayLike | None = None,
         empty_weights_sr: ArrayLike | None = None,
     ) -> FlowPoints:
-        """Check one aperture's bearing pairs and derotate them; the arguments are ``average_flow``'s.
+        """Check one aperture's bearing pairs and derotate them, for ``average_flows`` to fit.
+
+        ``bearings0_body``/``bearings1_body``: (N, 3) unit vectors at the first and second exposure,
+        each in the body frame at its own instant. ``R_body1_to_body0``: the body's rotation between
+        the exposures (a vector in body-1 coordinates, expressed in body-0). ``R_body1_to_ned``: the
+        attitude at the second exposure. ``weights``: solid angle each point stands for (default
+        equal, right for points sampled uniformly in solid angle). ``rng`` seeds the outlier search
+        (default: a fixed seed, so the estimator is a deterministic function of its inputs).
+        ``empty_bearings0_body`` (body frame at the first exposure) and ``empty_weights_sr``: directions
+        of the cap known to see nothing (in view, no texture: sky, a black background); they are taken
+        out of the cap integral, as a surface at infinity, so the model is integrated only where it was
+        observed. The fitted flow holds ``v/d`` at the midpoint of the two exposures.
 
         Raises ``EstimationError`` for a non-positive ``dt_s``, mis-shaped bearings or weights, or
         fewer than ``MIN_POINTS`` usable pairs.
@@ -422,7 +433,7 @@ def average_flows(points: Sequence[FlowPoints]) -> list[AverageFlow]:
     then up to two refits weighted by solid angle over its inliers; ŵ is the fitted model's
     closed-form cap integral, less the directions seeing nothing, through ``R̂t Λ⁻¹ R̂tᵀ`` (eq 11).
     The apertures share each numpy call (their solves stacked), which is what makes a batch cheaper
-    than its apertures one by one; each result is ``average_flow``'s for that aperture to rounding
+    than its apertures one by one; each result is that aperture's fitted alone to rounding
     (1e-15 of the flow), with the same decisions.
     """
     if not points:
@@ -431,43 +442,3 @@ def average_flows(points: Sequence[FlowPoints]) -> list[AverageFlow]:
     batch.least_median()
     batch.refit()
     return batch.results()
-
-
-def average_flow(
-    aperture: Aperture,
-    bearings0_body: ArrayLike,
-    bearings1_body: ArrayLike,
-    R_body1_to_body0: ArrayLike,
-    dt_s: float,
-    R_body1_to_ned: ArrayLike,
-    weights: ArrayLike | None = None,
-    rng: np.random.Generator | None = None,
-    empty_bearings0_body: ArrayLike | None = None,
-    empty_weights_sr: ArrayLike | None = None,
-) -> AverageFlow:
-    """Derotated average flow ``ŵ`` of eq 10–12 from bearing pairs of one aperture.
-
-    ``bearings0_body``/``bearings1_body``: (N, 3) unit vectors at the first and second exposure,
-    each in the body frame at its own instant. ``R_body1_to_body0``: the body's rotation between
-    the exposures (a vector in body-1 coordinates, expressed in body-0). ``R_body1_to_ned``: the
-    attitude at the second exposure. ``weights``: solid angle each point stands for (default
-    equal, right for points sampled uniformly in solid angle). ``rng`` seeds the outlier search
-    (default: a fixed seed, so the estimator is a deterministic function of its inputs).
-    ``empty_bearings0_body`` (body frame at the first exposure) and ``empty_weights_sr``: directions
-    of the cap known to see nothing (in view, no texture: sky, a black background); they are taken
-    out of the cap integral, as a surface at infinity, so the model is integrated only where it was
-    observed. The result holds ``v/d`` at the midpoint of the two exposures.
-    """
-    points = FlowPoints.from_bearings(
-        aperture,
-        bearings0_body,
-        bearings1_body,
-        R_body1_to_body0,
-        dt_s,
-        R_body1_to_ned,
-        weights=weights,
-        rng=rng,
-        empty_bearings0_body=empty_bearings0_body,
-        empty_weights_sr=empty_weights_sr,
-    )
-    return average_flows([points])[0]

@@ -4,7 +4,7 @@ For each frame pair of one camera, every aperture's cap is sampled anew in the *
 under the attitude at that exposure (``CameraModel.aperture_points``), and tracked forward into the
 current frame. The bearings at the previous exposure are the exact sampled directions; those at the
 current exposure come from the tracked pixels. Both are in the body frame at their own instant,
-ready for ``average_flow``.
+ready for ``average_flows``.
 
 Per point, in order (each count in ``ApertureTracks`` is of the points still standing):
 1. in view: the sampled direction projects inside the image, ``margin_px`` from its border;
@@ -214,7 +214,7 @@ class ApertureTracks:
 
     @property
     def usable(self) -> bool:
-        """Whether there are enough consistent tracks for ``average_flow``."""
+        """Whether there are enough consistent tracks for ``average_flows``."""
         return self.status is TrackStatus.OK
 
 

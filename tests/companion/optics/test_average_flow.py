@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -10,9 +12,15 @@ from hypothesis import strategies as st
 from companion.errors import EstimationError
 from companion.geometry import rotvec_to_rotation, unit
 from companion.optics.aperture import Aperture
-from companion.optics.average_flow import average_flow
+from companion.optics.average_flow import AverageFlow, FlowPoints, average_flows
 
 THETA0 = np.radians(20.0)
+
+
+def fit_alone(*args: Any, **kwargs: Any) -> AverageFlow:
+    """One aperture's average flow: its bearing pairs (``FlowPoints.from_bearings``'s arguments)
+    checked and fitted as a batch of one."""
+    return average_flows([FlowPoints.from_bearings(*args, **kwargs)])[0]
 
 
 def plane_bearings(
@@ -82,7 +90,7 @@ def along_the_normal(c: dict) -> tuple:
 @given(c=cases)
 def test_that_a_known_normal_gives_v_over_d_to_half_a_percent(c: dict) -> None:
     _, aperture, p0, p1, dt, R0, R1, truth = along_the_normal(c)
-    est = average_flow(aperture, p0, p1, R0.T @ R1, dt, R1)
+    est = fit_alone(aperture, p0, p1, R0.T @ R1, dt, R1)
     assert np.linalg.norm(est.w_ned_1_s - truth) <= 0.005 * np.linalg.norm(truth)
     assert est.points_used == 210 and est.inliers >= 205  # good points are kept
 
@@ -92,7 +100,7 @@ def test_that_a_known_normal_gives_v_over_d_to_half_a_percent(c: dict) -> None:
 def test_that_an_unknown_normal_gives_the_misaligned_gain_of_eq_12(c: dict) -> None:
     _, aperture, eta, d0, dt, v, R0, R1 = draw_case(c)
     p0, p1 = plane_bearings(aperture, eta, d0, v, dt, R0, R1)
-    est = average_flow(aperture, p0, p1, R0.T @ R1, dt, R1)
+    est = fit_alone(aperture, p0, p1, R0.T @ R1, dt, R1)
     expected = aperture.flow_gain_ned(eta) @ v / midpoint_distance(d0, eta, v, dt)
     assert np.linalg.norm(est.w_ned_1_s - expected) <= 0.005 * np.linalg.norm(v / d0)
 
@@ -104,7 +112,7 @@ def test_that_a_quarter_of_gross_outliers_costs_less_than_three_percent(c: dict)
     bad = rng.choice(210, size=210 // 4 + 1, replace=False)
     # gross outliers: mismatched tracks, up to a few degrees of spurious image motion
     p1[bad] = unit(p1[bad] + rng.normal(scale=np.radians(3.0), size=(bad.size, 3)))
-    est = average_flow(aperture, p0, p1, R0.T @ R1, dt, R1)
+    est = fit_alone(aperture, p0, p1, R0.T @ R1, dt, R1)
     assert np.linalg.norm(est.w_ned_1_s - truth) <= 0.03 * np.linalg.norm(truth)
     assert est.inliers <= 210 - bad.size + 3
 
@@ -115,7 +123,7 @@ def test_that_pure_rotation_of_thirty_degrees_leaves_no_flow() -> None:
     R0 = random_rotation(rng, np.pi)
     R1 = R0 @ rotvec_to_rotation(unit(rng.normal(size=3)) * np.radians(30.0))
     p0, p1 = plane_bearings(aperture, aperture.axis_ned, 2.0, np.zeros(3), 0.04, R0, R1)
-    est = average_flow(aperture, p0, p1, R0.T @ R1, 0.04, R1)
+    est = fit_alone(aperture, p0, p1, R0.T @ R1, 0.04, R1)
     assert np.linalg.norm(est.w_ned_1_s) < 1e-9
 
 
@@ -133,7 +141,7 @@ def test_that_too_few_points_is_a_clear_error() -> None:
     aperture = Aperture.around([0.0, 0.0, 1.0], THETA0)
     p = aperture.sample_directions_ned(5)
     with pytest.raises(EstimationError, match="only 5 usable points"):
-        average_flow(aperture, p, p, np.eye(3), 0.04, np.eye(3))
+        fit_alone(aperture, p, p, np.eye(3), 0.04, np.eye(3))
 
 
 def test_that_non_finite_points_are_dropped_not_propagated() -> None:
@@ -141,7 +149,7 @@ def test_that_non_finite_points_are_dropped_not_propagated() -> None:
     v = np.array([0.5, 0.0, 0.0])
     p0, p1 = plane_bearings(aperture, aperture.axis_ned, 5.0, v, 0.04, np.eye(3), np.eye(3))
     p1[:10] = np.nan
-    est = average_flow(aperture, p0, p1, np.eye(3), 0.04, np.eye(3))
+    est = fit_alone(aperture, p0, p1, np.eye(3), 0.04, np.eye(3))
     assert est.points_used == 200 and not est.inlier_mask[:10].any()
     assert np.all(np.isfinite(est.w_ned_1_s))
     np.testing.assert_allclose(est.w_ned_1_s, v / 5.0, rtol=5e-3, atol=1e-4)
@@ -154,8 +162,8 @@ def test_that_the_estimate_is_deterministic() -> None:
         aperture, aperture.axis_ned, 3.0, np.array([0.4, 0.1, 0.05]), 0.04, np.eye(3), np.eye(3)
     )
     p1[::4] = unit(p1[::4] + rng.normal(scale=0.05, size=p1[::4].shape))
-    a = average_flow(aperture, p0, p1, np.eye(3), 0.04, np.eye(3))
-    b = average_flow(aperture, p0, p1, np.eye(3), 0.04, np.eye(3))
+    a = fit_alone(aperture, p0, p1, np.eye(3), 0.04, np.eye(3))
+    b = fit_alone(aperture, p0, p1, np.eye(3), 0.04, np.eye(3))
     assert np.array_equal(a.w_ned_1_s, b.w_ned_1_s)
 
 
@@ -170,7 +178,7 @@ def test_that_directions_seeing_nothing_are_left_out_of_the_integral() -> None:
     seen = q_all @ aperture.R_cap_to_ned[:, 1] > 0.0  # one half of the cap
     P = q_all[seen] * (d0 / (q_all[seen] @ eta))[:, None]
     q1 = unit(P - v * dt)
-    est = average_flow(
+    est = fit_alone(
         aperture,
         q_all[seen],
         q1,
@@ -187,5 +195,5 @@ def test_that_directions_seeing_nothing_are_left_out_of_the_integral() -> None:
     flow = (q @ eta / d_mid)[:, None] * (v - q * (q @ v)[:, None])  # π_q v ⟨q, η⟩/d
     expected = aperture.lambda_inverse_ned() @ (w[half] @ flow[half])
     assert np.linalg.norm(est.w_ned_1_s - expected) <= 0.02 * np.linalg.norm(v / d0)
-    full = average_flow(aperture, q_all[seen], q1, np.eye(3), dt, np.eye(3))
+    full = fit_alone(aperture, q_all[seen], q1, np.eye(3), dt, np.eye(3))
     assert np.linalg.norm(full.w_ned_1_s - expected) > 0.2 * np.linalg.norm(v / d0)  # the half matters

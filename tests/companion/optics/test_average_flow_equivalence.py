@@ -28,14 +28,19 @@ from companion.optics.average_flow import (
     FlowPoints,
     _default_samples,
     _draw_samples,
-    average_flow,
     average_flows,
     cap_flow_integral_ned,
 )
 from companion.optics.tracker import TrackStatus, track_pair
 from sitl.render import Renderer
 from sitl.world import steps
-from tests.companion.optics.test_average_flow import THETA0, draw_case, plane_bearings, random_rotation
+from tests.companion.optics.test_average_flow import (
+    THETA0,
+    draw_case,
+    fit_alone,
+    plane_bearings,
+    random_rotation,
+)
 from tests.companion.optics.test_tracker import cameras, random_case, track_case
 
 TOLERANCE = 1e-9
@@ -216,7 +221,7 @@ def assert_equivalent(*args: Any, **kwargs: Any) -> float:
     ref = reference_average_flow(*args, **kwargs)
     if seed is not None:
         kwargs["rng"] = np.random.default_rng(seed)
-    new = average_flow(*args, **kwargs)
+    new = fit_alone(*args, **kwargs)
     d = deviation(new, ref)
     assert d <= TOLERANCE, d
     return d
@@ -417,7 +422,7 @@ def test_that_an_ill_conditioned_fit_is_as_close_as_the_former_is_to_itself() ->
         ulp = q1 * (1.0 + rng.choice([-1.0, 0.0, 1.0], size=q1.shape) * np.finfo(float).eps)
         moved = reference_average_flow(aperture, q, ulp, np.eye(3), dt, np.eye(3))
         own = max(own, float(np.abs(moved.w_ned_1_s - ref.w_ned_1_s).max()))
-    new = average_flow(aperture, q, q1, np.eye(3), dt, np.eye(3))
+    new = fit_alone(aperture, q, q1, np.eye(3), dt, np.eye(3))
     deviation(new, ref)  # the same decisions
     assert own > 1e-9  # ill-conditioned indeed
     assert float(np.abs(new.w_ned_1_s - ref.w_ned_1_s).max()) <= 10.0 * own
@@ -447,7 +452,7 @@ def test_that_every_rejection_is_the_former_error() -> None:
     ]  # fmt: skip
     for args, kwargs, message in bad:
         with pytest.raises(EstimationError, match=f"^{re.escape(message)}$"):
-            average_flow(*args, **kwargs)
+            fit_alone(*args, **kwargs)
         with pytest.raises(EstimationError, match=f"^{re.escape(message)}$"):
             FlowPoints.from_bearings(*args, **kwargs)
 
@@ -465,7 +470,7 @@ def test_that_a_batch_gives_each_aperture_its_own_estimate(batch: list[dict[str,
     assert len(together) == len(inputs)
     for (args, kwargs), flow in zip(inputs, together, strict=True):
         assert deviation(flow, reference_average_flow(*args, **kwargs)) <= TOLERANCE
-        alone = average_flow(*args, **kwargs)
+        alone = fit_alone(*args, **kwargs)
         # padding changes the order BLAS sums in: rounding, which a fit close to its 8 degrees of
         # freedom amplifies (9 points with 5 inliers: 1.04e-12), still a hundredth of TOLERANCE
         assert deviation(flow, alone) <= 1e-11
@@ -480,8 +485,8 @@ def test_that_the_estimate_is_the_same_bits_run_after_run() -> None:
         {"seed": 11, "tilt_deg": 20.0, "rot_deg": 10.0, "motion_frac": 0.03, "noise_rad": 1e-3,
          "outliers": 0.25, "n": 210, "weights": "random", "rng": False}
     )  # fmt: skip
-    first = average_flow(*args, **kwargs)
+    first = fit_alone(*args, **kwargs)
     for _ in range(5):
-        again = average_flow(*args, **kwargs)
+        again = fit_alone(*args, **kwargs)
         np.testing.assert_array_equal(first.w_ned_1_s, again.w_ned_1_s)
         np.testing.assert_array_equal(first.M_ned_1_s, again.M_ned_1_s)

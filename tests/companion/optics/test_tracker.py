@@ -14,7 +14,6 @@ from companion.errors import EstimationError
 from companion.geometry import frame_with_z_axis, rotation_to_quat, rotvec_to_rotation, unit
 from companion.measurements import Frame
 from companion.optics.aperture import Aperture
-from companion.optics.average_flow import average_flow
 from companion.optics.camera import CameraModel
 from companion.optics.tracker import (
     ApertureTracks,
@@ -30,6 +29,7 @@ from companion.optics.tracker import (
 from sitl.camera import CameraModel as SitlCamera
 from sitl.render import Renderer
 from sitl.world import Facet, World, steps
+from tests.companion.optics.test_average_flow import fit_alone
 
 THETA0 = math.radians(20.0)
 HFOV = math.radians(70.0)
@@ -64,7 +64,7 @@ class Case:
 
     @property
     def true_w(self) -> NDArray[np.float64]:
-        """``v/d`` at the midpoint of the exposures, what ``average_flow`` estimates."""
+        """``v/d`` at the midpoint of the exposures, what the average flow estimates."""
         return self.v_ned / (self.d0_m - float(self.eta_ned @ self.v_ned) * DT_S / 2.0)
 
 
@@ -104,7 +104,7 @@ def true_pixels1(cam: CameraModel, case: Case, tracks: ApertureTracks) -> NDArra
 def w_error(case: Case, tracks: ApertureTracks) -> float:
     """``|ŵ − v/d| / |v/d|`` with the true attitudes and rotation between the exposures."""
     ap = Aperture.around(case.eta_ned, THETA0)
-    est = average_flow(
+    est = fit_alone(
         ap,
         tracks.bearings0_body,
         tracks.bearings1_body,
@@ -337,7 +337,7 @@ def _w_error_over(case: Case, tracks: ApertureTracks, dt_s: float) -> float:
     """``w_error`` for exposures ``dt_s`` apart."""
     ap = Aperture.around(case.eta_ned, THETA0)
     b0, b1 = tracks.bearings0_body, tracks.bearings1_body
-    est = average_flow(ap, b0, b1, case.R0.T @ case.R1, dt_s, case.R1, tracks.weights_sr)
+    est = fit_alone(ap, b0, b1, case.R0.T @ case.R1, dt_s, case.R1, tracks.weights_sr)
     true_w = case.v_ned / (case.d0_m - float(case.eta_ned @ case.v_ned) * dt_s / 2.0)
     return float(np.linalg.norm(est.w_ned_1_s - true_w) / np.linalg.norm(true_w))
 
