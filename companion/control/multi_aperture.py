@@ -113,20 +113,6 @@ def parallel_thrust_floats(
     )
 
 
-def parallel_thrust(
-    v_ned_m_s: ArrayLike,
-    v_ref_ned_m_s: ArrayLike,
-    omega_v_ned_rad_s: ArrayLike,
-    beta_ned: ArrayLike,
-    k_v: float,
-    mass_kg: float,
-) -> Vec3:
-    """``u∥ = kv(π_β v − vr) − m π_β(Ωv × v) + m g π_β e3`` (eq 34)."""
-    beta = unit3f(float3(beta_ned))
-    v, v_ref, omega_v = float3(v_ned_m_s), float3(v_ref_ned_m_s), float3(omega_v_ned_rad_s)
-    return np.array(parallel_thrust_floats(v, v_ref, omega_v, beta, k_v, mass_kg))
-
-
 def _normal_thrust(
     w_par_norm: float, w_perp: float, v: Float3, omega_v: Float3, beta: Float3, gains: FlowGains, m: float
 ) -> float:

@@ -14,9 +14,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.integrate import solve_ivp
 
-from companion.control.multi_aperture import parallel_thrust
+from companion.control.multi_aperture import parallel_thrust_floats
 from companion.control.terrain import FlowGains, normal_thrust_known_normal, normal_thrust_unknown_normal
-from companion.geometry import E1, E3, GRAVITY_M_S2, Vec3, projector, unit
+from companion.geometry import E1, E3, GRAVITY_M_S2, Vec3, float3, projector, unit, unit3f
 from companion.optics.aperture import Aperture
 
 
@@ -106,11 +106,14 @@ def simulate_slope(
         normal_thrust_known_normal if eta_hat_ned is None else normal_thrust_unknown_normal
     )
 
+    beta, v_ref_f = unit3f(float3(axis)), float3(v_ref)
+
     def rhs(_t: float, y: NDArray[np.float64]) -> NDArray[np.float64]:
         p, v = y[:3], y[3:]
         d = -float(eta @ p)  # the plane passes through the origin
         w = gain @ v / d
-        u = parallel_thrust(v, v_ref, np.zeros(3), axis, k_v, mass_kg) + law(w, axis, gains, mass_kg) * axis
+        u_par = parallel_thrust_floats(float3(v), v_ref_f, (0.0, 0.0, 0.0), beta, k_v, mass_kg)
+        u = np.array(u_par) + law(w, axis, gains, mass_kg) * axis
         return np.concatenate([v, (-u + mass_kg * GRAVITY_M_S2 * E3) / mass_kg])
 
     p0 = -d0_m * eta
