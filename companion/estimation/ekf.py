@@ -589,21 +589,23 @@ class Ekf:
 
     def update_accel(self, imu: ImuSample) -> Outcome:
         """Rotor drag: ``f_xy = −k (Rᵀ v)_xy + b_a,xy`` with the sample just predicted."""
-        outcome, _, accel, t = self._check_imu(imu)
-        if outcome is not Outcome.ACCEPTED:
-            return self._count(Channel.ACCEL, outcome)
-        if abs(t - self._t) > _TIME_EPS_S:
-            return self._count(Channel.ACCEL, Outcome.BAD_TIME)
-        return self._update_accel(accel)
+        checked = self._just_predicted(Channel.ACCEL, imu)
+        return checked if isinstance(checked, Outcome) else self._update_accel(checked[1])
 
     def update_at_rest(self, imu: ImuSample) -> Outcome:
         """Landed: ``v = 0``, gyro ``= b_g``, accel ``= −g Rᵀ e3 + b_a``, with the sample just predicted."""
+        checked = self._just_predicted(Channel.AT_REST, imu)
+        return checked if isinstance(checked, Outcome) else self._update_at_rest(*checked)
+
+    def _just_predicted(self, ch: Channel, imu: ImuSample) -> Outcome | tuple[Float3, Float3]:
+        """The sample's gyro and accel when it is valid and the one just predicted, else the refusal
+        (counted for ``ch``)."""
         outcome, gyro, accel, t = self._check_imu(imu)
         if outcome is not Outcome.ACCEPTED:
-            return self._count(Channel.AT_REST, outcome)
+            return self._count(ch, outcome)
         if abs(t - self._t) > _TIME_EPS_S:
-            return self._count(Channel.AT_REST, Outcome.BAD_TIME)
-        return self._update_at_rest(gyro, accel)
+            return self._count(ch, Outcome.BAD_TIME)
+        return gyro, accel
 
     # --- the other sensors -------------------------------------------------------------------------
 
