@@ -53,20 +53,6 @@ def quat_normalize(q: ArrayLike) -> Quat:
     return -v if v[0] < 0.0 else v
 
 
-def quat_multiply(p: ArrayLike, q: ArrayLike) -> Quat:
-    """The Hamilton product ``p ⊗ q`` (apply ``q`` first, then ``p``)."""
-    pw, px, py, pz = np.asarray(p, dtype=np.float64)
-    qw, qx, qy, qz = np.asarray(q, dtype=np.float64)
-    return np.array(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ]
-    )
-
-
 def quat_to_rotation(q: ArrayLike) -> Mat3:
     """The rotation matrix of the unit quaternion ``q`` (body → NED for an attitude)."""
     w, x, y, z = quat_normalize(q)

@@ -37,11 +37,11 @@ from companion.estimation import (
     attitude_from_gravity,
     exposure_time_s,
 )
+from companion.estimation.state_history import quat_mul
 from companion.geometry import (
     GRAVITY_M_S2,
     euler_to_quat,
     quat_from_rotvec,
-    quat_multiply,
     rotation_to_quat,
 )
 from companion.measurements import BaroSample, ImuSample
@@ -217,7 +217,7 @@ def fly(plan: Plan, seed: int, autopilot: bool = False) -> Recording:
         drift[i] = baro.drift_pa()
         if autopilot and i % AUTOPILOT_PERIOD_STEPS == 0:
             noise = quat_from_rotvec(r_ap.normal(0.0, AUTOPILOT_ATTITUDE_NOISE_RAD, 3))
-            q_ap = quat_multiply(truth.q_body_to_ned, noise)
+            q_ap = np.array(quat_mul(tuple(truth.q_body_to_ned), tuple(noise)))
             v_ap = truth.v_ned_m_s + r_ap.normal(0.0, 0.05, 3)
             pending_ap.append((truth.t_s + AUTOPILOT_LATENCY_S, AutopilotEvent(truth.t_s, q_ap, v_ap)))
         for s in imu.ready(truth.t_s):
@@ -257,7 +257,7 @@ def run_ekf(
     ekf: Ekf | None = None
     if rec.plan.ground_s == 0.0:
         err = quat_from_rotvec(np.array([*initial_tilt_error_rad, 0.0]))
-        ekf = Ekf(config, 0.0, quat_multiply(rec.q[0], err), down0_m=float(rec.down_m[0]))
+        ekf = Ekf(config, 0.0, np.array(quat_mul(tuple(rec.q[0]), tuple(err))), down0_m=float(rec.down_m[0]))
     t: list[float] = []
     q: list[Array] = []
     v: list[Array] = []

@@ -11,15 +11,19 @@ from numpy.typing import NDArray
 from companion.estimation import OutsideHistoryError, StateHistory, exposure_time_s
 from companion.geometry import (
     euler_to_quat,
-    quat_from_rotvec,
-    quat_multiply,
     quat_to_rotation,
+    rotation_to_quat,
     rotation_to_rotvec,
     rotvec_to_rotation,
 )
 
 RATE_HZ = 200.0
 DT_S = 1.0 / RATE_HZ
+
+
+def _turned(q: NDArray[np.float64], rotvec_body: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The attitude ``q`` turned by ``rotvec_body`` in body axes (composed as rotation matrices)."""
+    return rotation_to_quat(quat_to_rotation(q) @ rotvec_to_rotation(rotvec_body))
 
 
 def _angle(Ra: NDArray[np.float64], Rb: NDArray[np.float64]) -> float:
@@ -34,7 +38,7 @@ def _filled(n: int, omega: NDArray[np.float64], q0: NDArray[np.float64], capacit
     for k in range(n):
         t = 1.0 + k * DT_S
         if k > 0:
-            q = quat_multiply(q, quat_from_rotvec(omega * DT_S))
+            q = _turned(q, omega * DT_S)
         assert h.record(t, q, omega, np.array([1.0, 0.5, -0.2]), -3.0 - 0.2 * k * DT_S)
     return h
 
@@ -57,7 +61,7 @@ def test_that_rotation_between_two_instants_is_the_body_rotation_and_composes() 
     for k in range(200):
         omega = rng.normal(0.0, 1.0, 3)
         if k > 0:
-            q = quat_multiply(q, quat_from_rotvec(omega * DT_S))
+            q = _turned(q, omega * DT_S)
         h.record(k * DT_S, q, omega, np.zeros(3), 0.0)
         truth.append(quat_to_rotation(q))
     for _ in range(50):
@@ -76,9 +80,9 @@ def test_that_a_correction_of_the_latest_estimate_carries_back_to_past_instants(
     h = _filled(50, omega, np.array([1.0, 0.0, 0.0, 0.0]))
     t_past = 1.0 + 20.3 * DT_S
     R_rel_before = h.rotation_between(t_past, 1.0 + 49 * DT_S)
-    correction = quat_from_rotvec(np.radians([0.5, -0.3, 0.0]))
+    correction = np.radians([0.5, -0.3, 0.0])
     latest = h.latest()
-    assert h.replace_latest(quat_multiply(latest.q_body_to_ned, correction), latest.v_ned_m_s, latest.down_m)
+    assert h.replace_latest(_turned(latest.q_body_to_ned, correction), latest.v_ned_m_s, latest.down_m)
     R_past = quat_to_rotation(h.attitude_at(t_past))
     R_now = quat_to_rotation(h.latest().q_body_to_ned)
     assert _angle(R_past @ R_rel_before, R_now) < 1e-9  # the past moved with the correction
