@@ -113,20 +113,6 @@ def parallel_thrust_floats(
     )
 
 
-def parallel_thrust(
-    v_ned_m_s: ArrayLike,
-    v_ref_ned_m_s: ArrayLike,
-    omega_v_ned_rad_s: ArrayLike,
-    beta_ned: ArrayLike,
-    k_v: float,
-    mass_kg: float,
-) -> Vec3:
-    """``u∥ = kv(π_β v − vr) − m π_β(Ωv × v) + m g π_β e3`` (eq 34)."""
-    beta = unit3f(float3(beta_ned))
-    v, v_ref, omega_v = float3(v_ned_m_s), float3(v_ref_ned_m_s), float3(omega_v_ned_rad_s)
-    return np.array(parallel_thrust_floats(v, v_ref, omega_v, beta, k_v, mass_kg))
-
-
 def _normal_thrust(
     w_par_norm: float, w_perp: float, v: Float3, omega_v: Float3, beta: Float3, gains: FlowGains, m: float
 ) -> float:
@@ -137,19 +123,6 @@ def _normal_thrust(
         + gains.k_d * w_perp
         - m * dot3f((tx, ty, tz - GRAVITY_M_S2), beta)
     )
-
-
-def normal_thrust_multi(
-    combined: CombinedFlow,
-    v_ned_m_s: ArrayLike,
-    omega_v_ned_rad_s: ArrayLike,
-    gains: FlowGains,
-    mass_kg: float,
-) -> float:
-    """``u⊥ = kP(‖w∥β‖ − ω*) + kD w⊥β − m⟨Ωv × v − g e3, β⟩`` (eq 35)."""
-    w_par_norm = norm3f(combined.w_par_ned_1_s.tolist())
-    v, omega_v, beta = float3(v_ned_m_s), float3(omega_v_ned_rad_s), combined.beta_ned.tolist()
-    return _normal_thrust(w_par_norm, combined.w_perp_1_s, v, omega_v, beta, gains, mass_kg)
 
 
 def thrust_vector_floats(

@@ -4,7 +4,7 @@ For each frame pair of one camera, every aperture's cap is sampled anew in the *
 under the attitude at that exposure (``CameraModel.aperture_points``), and tracked forward into the
 current frame. The bearings at the previous exposure are the exact sampled directions; those at the
 current exposure come from the tracked pixels. Both are in the body frame at their own instant,
-ready for ``average_flow``.
+ready for ``average_flows``.
 
 Per point, in order (each count in ``ApertureTracks`` is of the points still standing):
 1. in view: the sampled direction projects inside the image, ``margin_px`` from its border;
@@ -213,20 +213,9 @@ class ApertureTracks:
         return _median(self.min_eigenvalues)
 
     @property
-    def median_fb_error_px(self) -> float:
-        """The median forward–backward error over the tracked points (NaN if none)."""
-        e = self.fb_errors_px
-        return _median(e[~np.isnan(e)])
-
-    @property
     def usable(self) -> bool:
-        """Whether there are enough consistent tracks for ``average_flow``."""
+        """Whether there are enough consistent tracks for ``average_flows``."""
         return self.status is TrackStatus.OK
-
-    @property
-    def kept_fraction(self) -> float:
-        """Consistent tracks over points in view (0 if none in view)."""
-        return self.n_consistent / self.n_in_view if self.n_in_view else 0.0
 
 
 @dataclass(frozen=True)
