@@ -57,9 +57,7 @@ from sitl.mavlink_autopilot import (
 )
 
 ARDUPILOT_DEFAULT_HOME = HomePosition(lat_deg=-35.363262, lon_deg=149.165237, alt_amsl_m=584.0)  # CMAC
-GUID_OPTIONS_THRUST_AS_THROTTLE = GUID_OPTIONS_THRUST_IS_THROTTLE  # the codec's, under its old name here
 TIMESYNC_REQUEST_PERIOD_S = 10.0
-ARDUCOPTER_VERSION = (4, 7, 0)
 _UNIT_QUATERNION_TOL = 1e-3  # ArduPilot's Quaternion::is_unit_length on ‖q‖²
 
 ARDUPILOT_PARAMS = (
@@ -168,21 +166,6 @@ _STREAMABLE = frozenset(set(_GROUP_OF) | _INTERVAL_ONLY | {_F.MAVLINK_MSG_ID_TIM
 _HIGHRES_IMU_MAX_HZ = 50.0
 _LOOP_RATE_HZ = 400.0  # SCHED_LOOP_RATE
 
-_SENSORS = (
-    _F.MAV_SYS_STATUS_SENSOR_3D_GYRO
-    | _F.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-    | _F.MAV_SYS_STATUS_SENSOR_3D_MAG
-    | _F.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-    | _F.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-    | _F.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-    | _F.MAV_SYS_STATUS_SENSOR_YAW_POSITION
-    | _F.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
-    | _F.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-    | _F.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
-    | _F.MAV_SYS_STATUS_AHRS
-    | _F.MAV_SYS_STATUS_SENSOR_BATTERY
-    | _F.MAV_SYS_STATUS_PREARM_CHECK
-)
 _CAPABILITIES = (
     _F.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
     | _F.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
@@ -229,6 +212,8 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
     _param_specs = ARDUPILOT_PARAMS
     _default_home = ARDUPILOT_DEFAULT_HOME
     _default_ekf_settle_s = 4.0
+    _capabilities = _CAPABILITIES
+    _firmware = (4, 7, 0, mav2.FIRMWARE_VERSION_TYPE_DEV)  # ArduCopter 4.7.0-dev
 
     def __init__(
         self, *, mode: CopterMode = CopterMode.STABILIZE, **options: Unpack[AutopilotOptions]
@@ -249,7 +234,7 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
     @property
     def thrust_is_throttle(self) -> bool:
         """GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is normalized throttle, not a climb rate."""
-        return bool(int(self._params["GUID_OPTIONS"]) & GUID_OPTIONS_THRUST_AS_THROTTLE)
+        return bool(int(self._params["GUID_OPTIONS"]) & GUID_OPTIONS_THRUST_IS_THROTTLE)
 
     # ------------------------------------------------------------------ guided attitude targets
 
@@ -324,18 +309,13 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
 
     # ------------------------------------------------------------------ modes and arming
 
-    def _mode_from_command(self, p1: float, p2: float, p3: float) -> CopterMode | None:
-        """DO_SET_MODE: p1 base mode with the custom bit, p2 the copter mode number."""
-        base = finite_int(p1, 0) or 0
-        if not base & mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return None
+    def _mode_from_command(self, p2: float, p3: float) -> CopterMode | None:
+        """DO_SET_MODE: p2 the copter mode number."""
         number = finite_int(p2)
-        return None if number is None else self._mode_from_custom(base, number)
+        return None if number is None else self._mode_from_custom(number)
 
-    def _mode_from_custom(self, base_mode: int, custom_mode: int) -> CopterMode | None:
+    def _mode_from_custom(self, custom_mode: int) -> CopterMode | None:
         """SET_MODE: the copter mode number."""
-        if not base_mode & mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return None
         try:
             return CopterMode(custom_mode)
         except ValueError:
@@ -405,41 +385,11 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
         )
 
     def _heartbeat_message(self) -> MavMessage:
-        """MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_ARDUPILOTMEGA, the copter mode number."""
-        base = (
-            mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-            | mav2.MAV_MODE_FLAG_STABILIZE_ENABLED
-            | mav2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-        )
+        """MAV_AUTOPILOT_ARDUPILOTMEGA, the copter mode number; GUIDED_ENABLED in the guided-flag modes."""
+        flags = mav2.MAV_MODE_FLAG_STABILIZE_ENABLED | mav2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
         if self._mode in _GUIDED_FLAG_MODES:
-            base |= mav2.MAV_MODE_FLAG_GUIDED_ENABLED
-        if self._armed:
-            base |= mav2.MAV_MODE_FLAG_SAFETY_ARMED
-        return self._enc.heartbeat_encode(
-            mav2.MAV_TYPE_QUADROTOR,
-            mav2.MAV_AUTOPILOT_ARDUPILOTMEGA,
-            base,
-            int(self._mode),
-            self._system_status(),
-            3,
-        )
-
-    def _sensor_bits(self, t_s: float) -> tuple[int, int, int]:
-        """IMU, mag, baro, RC, controllers, battery; GPS with a position estimate; the pre-arm bit."""
-        present = _SENSORS
-        if self.has_position_estimate:
-            present |= mav2.MAV_SYS_STATUS_SENSOR_GPS | mav2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-        health = present
-        if not self._ekf_settled(t_s):
-            health &= ~mav2.MAV_SYS_STATUS_AHRS
-        if not self._armed and self._arm_refusal(False, t_s):
-            health &= ~mav2.MAV_SYS_STATUS_PREARM_CHECK
-        return present, present, health
-
-    def _version(self) -> tuple[int, int]:
-        """ArduCopter 4.7.0-dev."""
-        major, minor, patch = ARDUCOPTER_VERSION
-        return _CAPABILITIES, (major << 24) | (minor << 16) | (patch << 8) | mav2.FIRMWARE_VERSION_TYPE_DEV
+            flags |= mav2.MAV_MODE_FLAG_GUIDED_ENABLED
+        return self._heartbeat(mav2.MAV_AUTOPILOT_ARDUPILOTMEGA, flags, int(self._mode))
 
     # ------------------------------------------------------------------ streams
 

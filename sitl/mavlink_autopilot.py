@@ -70,6 +70,22 @@ EARTH_FIELD_NED_GAUSS = (0.21, 0.01, 0.43)  # a mid-latitude field; what the mag
 SEA_LEVEL_PRESSURE_PA = 101325.0
 BARO_TEMPERATURE_C = 25.0
 
+# SYS_STATUS sensors both flavours have (RC and GPS are added when modelled)
+SYS_STATUS_SENSORS = (
+    mav2.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mav2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mav2.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mav2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mav2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | mav2.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mav2.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | mav2.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | mav2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mav2.MAV_SYS_STATUS_AHRS
+    | mav2.MAV_SYS_STATUS_SENSOR_BATTERY
+    | mav2.MAV_SYS_STATUS_PREARM_CHECK
+)
+
 ModeT = TypeVar("ModeT", bound=enum.Enum)
 MavMessage = Any  # a pymavlink message object (the dialect is untyped)
 
@@ -397,6 +413,8 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
     _param_specs: Sequence[ParamSpec] = ()
     _default_home: HomePosition
     _default_ekf_settle_s: float
+    _capabilities: int  # AUTOPILOT_VERSION's MAV_PROTOCOL_CAPABILITY bits
+    _firmware: tuple[int, int, int, int]  # major, minor, patch, FIRMWARE_VERSION_TYPE
 
     def __init__(
         self,
@@ -647,12 +665,12 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         """This flavour's HEARTBEAT."""
 
     @abc.abstractmethod
-    def _mode_from_command(self, p1: float, p2: float, p3: float) -> ModeT | None:
-        """The mode MAV_CMD_DO_SET_MODE asks for, None if it names no mode of this flavour."""
+    def _mode_from_command(self, p2: float, p3: float) -> ModeT | None:
+        """The mode DO_SET_MODE (custom bit set) asks for, None if it names no mode of this flavour."""
 
     @abc.abstractmethod
-    def _mode_from_custom(self, base_mode: int, custom_mode: int) -> ModeT | None:
-        """The mode SET_MODE asks for, None if it names no mode of this flavour."""
+    def _mode_from_custom(self, custom_mode: int) -> ModeT | None:
+        """The mode SET_MODE (custom bit set) asks for, None if it names no mode of this flavour."""
 
     @abc.abstractmethod
     def _admit_mode(self, mode: ModeT, t_s: float) -> tuple[ModeT | None, str]:
@@ -682,14 +700,6 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
     def _streamable(self) -> frozenset[int]:
         """Message ids this flavour can send on request or at an interval."""
 
-    @abc.abstractmethod
-    def _sensor_bits(self, t_s: float) -> tuple[int, int, int]:
-        """SYS_STATUS ``(present, enabled, health)`` bit fields."""
-
-    @abc.abstractmethod
-    def _version(self) -> tuple[int, int]:
-        """AUTOPILOT_VERSION ``(capabilities, flight_sw_version)``."""
-
     def _update(self, t_s: float) -> None:
         """Fire timeouts due at ``t_s`` (failsafes)."""
 
@@ -707,7 +717,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         return mav2.MAV_STATE_ACTIVE if self._armed else mav2.MAV_STATE_STANDBY
 
     def _rc_present(self) -> bool:
-        """Whether the pilot's RC receiver is modelled (RC_CHANNELS is sent only then)."""
+        """Whether the pilot's RC receiver is modelled (RC_CHANNELS and its SYS_STATUS bit only then)."""
         return True
 
     # ------------------------------------------------------------------ state changes
@@ -788,6 +798,13 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         """Whether the attitude estimate has converged since boot."""
         return self._since_boot_s(t_s) >= self._ekf_settle_s
 
+    @property
+    def _state(self) -> TruthState:
+        """The latest truth: every message builder runs after one arrived (``outgoing`` hands one in,
+        ``MAV_CMD_REQUEST_MESSAGE`` is refused before)."""
+        assert self._truth is not None
+        return self._truth
+
     def _yaw_now(self) -> float:
         """The estimated heading (the truth's), 0 before any truth arrived."""
         if self._truth is None:
@@ -798,20 +815,17 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         """``(t_s, gyro_frd, accel_frd)`` of the latest IMU sample (the truth's when none came)."""
         if self._imu is not None:
             return self._imu.t_s, self._imu.gyro_frd_rad_s, self._imu.accel_frd_m_s2
-        assert self._truth is not None
-        return t_s, self._truth.omega_frd_rad_s, self._truth.specific_force_frd_m_s2
+        return t_s, self._state.omega_frd_rad_s, self._state.specific_force_frd_m_s2
 
     def _baro_now(self) -> tuple[float, float]:
         """``(pressure_pa, temperature_c)`` of the latest baro sample (the ISA's when none came)."""
         if self._baro is not None:
             return self._baro.pressure_pa, self._baro.temperature_c
-        assert self._truth is not None
-        return isa_pressure_pa(self._home.alt_amsl_m - float(self._truth.p_ned_m[2])), BARO_TEMPERATURE_C
+        return isa_pressure_pa(self._home.alt_amsl_m - float(self._state.p_ned_m[2])), BARO_TEMPERATURE_C
 
     def _mag_body_gauss(self) -> NDArray[np.float64]:
         """The fixed Earth field seen in the body frame."""
-        assert self._truth is not None
-        return quat_to_rotation(self._truth.q_body_to_ned).T @ np.array(EARTH_FIELD_NED_GAUSS)
+        return quat_to_rotation(self._state.q_body_to_ned).T @ np.array(EARTH_FIELD_NED_GAUSS)
 
     def _position_estimate(self, t_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """GPS-like ``(p_ned, v_ned)`` or None without a position estimate (advances the noise)."""
@@ -886,7 +900,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         if "target_system" in fields:
             target_system = msg.target_system
             target_component = msg.target_component if "target_component" in fields else 0
-            if target_system in (0, AUTOPILOT_SYSTEM_ID) and target_component in (0, AUTOPILOT_COMPONENT_ID):
+            if self._addressed_to_me(target_system, target_component):
                 return False
         elif msg.get_type() != "STATUSTEXT" or msg.get_srcSystem() != AUTOPILOT_SYSTEM_ID:
             return False
@@ -955,7 +969,9 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             force = finite_int(p[1], 0) == FORCE_ARM_MAGIC
             return self._request_arm(arm == 1, force, t_s, ChangeSource.GCS)
         if command == mav2.MAV_CMD_DO_SET_MODE:
-            return self._request_mode(self._mode_from_command(p[0], p[1], p[2]), t_s, ChangeSource.GCS)
+            custom = (finite_int(p[0], 0) or 0) & mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            mode = self._mode_from_command(p[1], p[2]) if custom else None
+            return self._request_mode(mode, t_s, ChangeSource.GCS)
         if command == mav2.MAV_CMD_NAV_LAND and self._land_mode is not None:
             return self._request_mode(self._land_mode, t_s, ChangeSource.GCS)
         if command == mav2.MAV_CMD_NAV_RETURN_TO_LAUNCH and self._rtl_mode is not None:
@@ -993,7 +1009,8 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         """Handle the SET_MODE message (acknowledged like the flavour does)."""
         if msg.target_system not in (0, AUTOPILOT_SYSTEM_ID):
             return
-        mode = self._mode_from_custom(msg.base_mode, msg.custom_mode)
+        custom = msg.base_mode & mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        mode = self._mode_from_custom(msg.custom_mode) if custom else None
         self._ack(self._set_mode_ack_command, self._request_mode(mode, t_s, ChangeSource.GCS), msg)
 
     def _on_timesync(self, msg: MavMessage, t_s: float) -> None:
@@ -1045,31 +1062,44 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
 
     # ------------------------------------------------------------------ message builders
 
+    def _heartbeat(self, autopilot: int, mode_flags: int, custom_mode: int) -> MavMessage:
+        """A quadrotor's HEARTBEAT: ``mode_flags`` with the custom-mode bit, and the armed bit when armed."""
+        base = mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mode_flags
+        if self._armed:
+            base |= mav2.MAV_MODE_FLAG_SAFETY_ARMED
+        return self._enc.heartbeat_encode(
+            mav2.MAV_TYPE_QUADROTOR, autopilot, base, custom_mode, self._system_status(), 3
+        )
+
     def _msg_sys_status(self, t_s: float) -> MavMessage:
-        """SYS_STATUS with the flavour's sensor bits and a full battery."""
-        present, enabled, health = self._sensor_bits(t_s)
-        return self._enc.sys_status_encode(present, enabled, health, 200, 16200, -1, 100, 0, 0, 0, 0, 0, 0)
+        """SYS_STATUS with a full battery: IMU, mag, baro, controllers, battery; RC and GPS when modelled;
+        the AHRS unhealthy until the estimate settled, the pre-arm bit while arming would be refused."""
+        present = SYS_STATUS_SENSORS
+        if self._rc_present():
+            present |= mav2.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+        if self.has_position_estimate:
+            present |= mav2.MAV_SYS_STATUS_SENSOR_GPS | mav2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+        health = present
+        if not self._ekf_settled(t_s):
+            health &= ~mav2.MAV_SYS_STATUS_AHRS
+        if not self._armed and self._arm_refusal(False, t_s):
+            health &= ~mav2.MAV_SYS_STATUS_PREARM_CHECK
+        return self._enc.sys_status_encode(present, present, health, 200, 16200, -1, 100, 0, 0, 0, 0, 0, 0)
 
-    def _msg_attitude(self, t_s: float) -> MavMessage | None:
+    def _msg_attitude(self, t_s: float) -> MavMessage:
         """ATTITUDE (Euler angles and body rates of the estimate)."""
-        if self._truth is None:
-            return None
-        roll, pitch, yaw = rotation_to_euler(quat_to_rotation(self._truth.q_body_to_ned))
-        w = self._truth.omega_frd_rad_s
-        return self._enc.attitude_encode(self._boot_ms(self._truth.t_s), roll, pitch, yaw, *_floats(w))
+        s = self._state
+        roll, pitch, yaw = rotation_to_euler(quat_to_rotation(s.q_body_to_ned))
+        return self._enc.attitude_encode(self._boot_ms(s.t_s), roll, pitch, yaw, *_floats(s.omega_frd_rad_s))
 
-    def _msg_attitude_quaternion(self, t_s: float) -> MavMessage | None:
+    def _msg_attitude_quaternion(self, t_s: float) -> MavMessage:
         """ATTITUDE_QUATERNION (body → NED, w x y z)."""
-        if self._truth is None:
-            return None
-        q = quat_normalize(self._truth.q_body_to_ned)
-        w = self._truth.omega_frd_rad_s
-        return self._enc.attitude_quaternion_encode(self._boot_ms(self._truth.t_s), *_floats(q, w))
+        s = self._state
+        q = quat_normalize(s.q_body_to_ned)
+        return self._enc.attitude_quaternion_encode(self._boot_ms(s.t_s), *_floats(q, s.omega_frd_rad_s))
 
-    def _msg_highres_imu(self, t_s: float) -> MavMessage | None:
+    def _msg_highres_imu(self, t_s: float) -> MavMessage:
         """HIGHRES_IMU of the latest IMU and baro samples (time_usec of the IMU sample)."""
-        if self._truth is None:
-            return None
         t_imu, gyro, accel = self._imu_now(t_s)
         mag = self._mag_body_gauss()
         pressure_pa, temp_c = self._baro_now()
@@ -1094,24 +1124,18 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         )
         return t_imu, [int(min(max(round(float(v)), -32768), 32767)) for v in values]
 
-    def _msg_raw_imu(self, t_s: float) -> MavMessage | None:
+    def _msg_raw_imu(self, t_s: float) -> MavMessage:
         """RAW_IMU (time_usec of the IMU sample)."""
-        if self._truth is None:
-            return None
         t_imu, v = self._imu_ints(t_s)
         return self._enc.raw_imu_encode(self._boot_us(t_imu), *v)
 
-    def _msg_scaled_imu(self, t_s: float) -> MavMessage | None:
+    def _msg_scaled_imu(self, t_s: float) -> MavMessage:
         """SCALED_IMU (time_boot_ms of the IMU sample)."""
-        if self._truth is None:
-            return None
         t_imu, v = self._imu_ints(t_s)
         return self._enc.scaled_imu_encode(self._boot_ms(t_imu), *v)
 
-    def _msg_scaled_pressure(self, t_s: float) -> MavMessage | None:
+    def _msg_scaled_pressure(self, t_s: float) -> MavMessage:
         """SCALED_PRESSURE of the latest baro sample (hPa, cdegC)."""
-        if self._truth is None:
-            return None
         pressure_pa, temp_c = self._baro_now()
         t_baro = self._baro.t_s if self._baro is not None else t_s
         return self._enc.scaled_pressure_encode(
@@ -1161,18 +1185,16 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             self._boot_us(t_s),
         )
 
-    def _msg_vfr_hud(self, t_s: float) -> MavMessage | None:
+    def _msg_vfr_hud(self, t_s: float) -> MavMessage:
         """VFR_HUD: ground speed as airspeed (no wind estimate), heading, throttle, altitude, climb."""
-        if self._truth is None:
-            return None
-        v = self._truth.v_ned_m_s
+        v = self._state.v_ned_m_s
         speed = float(math.hypot(v[0], v[1]))
         heading = round(math.degrees(self._yaw_now()) % 360.0) % 360
         d = self._mode_demand(t_s) if self._armed else None
         throttle = (
             round(100.0 * d.throttle) if d is not None and d.kind is DemandKind.ATTITUDE_THROTTLE else 0
         )
-        alt = self._home.alt_amsl_m - float(self._truth.p_ned_m[2])
+        alt = self._home.alt_amsl_m - float(self._state.p_ned_m[2])
         return self._enc.vfr_hud_encode(speed, speed, heading, throttle, alt, -float(v[2]))
 
     def _msg_system_time(self, t_s: float) -> MavMessage:
@@ -1190,74 +1212,62 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
 
     def _true_attitude(self) -> tuple[NDArray[np.float64], tuple[float, float, float]]:
         """The true quaternion and Euler angles."""
-        assert self._truth is not None
-        q = quat_normalize(self._truth.q_body_to_ned)
+        q = quat_normalize(self._state.q_body_to_ned)
         return q, rotation_to_euler(quat_to_rotation(q))
 
-    def _msg_simstate(self, t_s: float) -> MavMessage | None:
+    def _msg_simstate(self, t_s: float) -> MavMessage:
         """SIMSTATE: the simulator's true attitude, accelerometer, gyro and lat/lng (no altitude)."""
-        if self._truth is None:
-            return None
+        s = self._state
         _, (roll, pitch, yaw) = self._true_attitude()
-        f = self._truth.specific_force_frd_m_s2
-        w = self._truth.omega_frd_rad_s
-        lat, lon, _ = ned_to_global(self._home, self._truth.p_ned_m)
-        return self._enc.simstate_encode(roll, pitch, yaw, *_floats(f, w), _e7(lat), _e7(lon))
+        lat, lon, _ = ned_to_global(self._home, s.p_ned_m)
+        fw = _floats(s.specific_force_frd_m_s2, s.omega_frd_rad_s)
+        return self._enc.simstate_encode(roll, pitch, yaw, *fw, _e7(lat), _e7(lon))
 
-    def _msg_sim_state(self, t_s: float) -> MavMessage | None:
+    def _msg_sim_state(self, t_s: float) -> MavMessage:
         """SIM_STATE: the true quaternion, position with altitude and NED velocity."""
-        if self._truth is None:
-            return None
+        s = self._state
         q, (roll, pitch, yaw) = self._true_attitude()
-        f = self._truth.specific_force_frd_m_s2
-        w = self._truth.omega_frd_rad_s
-        v = self._truth.v_ned_m_s
-        lat, lon, alt = ned_to_global(self._home, self._truth.p_ned_m)
+        lat, lon, alt = ned_to_global(self._home, s.p_ned_m)
         return self._enc.sim_state_encode(
             *_floats(q),
             roll,
             pitch,
             yaw,
-            *_floats(f, w),
+            *_floats(s.specific_force_frd_m_s2, s.omega_frd_rad_s),
             lat,
             lon,
             alt,
             0.0,
             0.0,
-            *_floats(v),
+            *_floats(s.v_ned_m_s),
             _e7(lat),
             _e7(lon),
         )
 
-    def _msg_hil_state_quaternion(self, t_s: float) -> MavMessage | None:
+    def _msg_hil_state_quaternion(self, t_s: float) -> MavMessage:
         """HIL_STATE_QUATERNION: the simulator's ground truth (PX4 SITL streams it on request)."""
-        if self._truth is None:
-            return None
+        s = self._state
         q, _ = self._true_attitude()
-        w = self._truth.omega_frd_rad_s
-        v = self._truth.v_ned_m_s
-        f = self._truth.specific_force_frd_m_s2
-        lat, lon, alt = ned_to_global(self._home, self._truth.p_ned_m)
+        v = s.v_ned_m_s
+        lat, lon, alt = ned_to_global(self._home, s.p_ned_m)
         speed_cm_s = round(100.0 * float(np.linalg.norm(v)))
         return self._enc.hil_state_quaternion_encode(
             self._boot_us(t_s),
             _floats(q),
-            *_floats(w),
+            *_floats(s.omega_frd_rad_s),
             _e7(lat),
             _e7(lon),
             round(alt * 1e3),
             *_cm_s(v),
             speed_cm_s,
             speed_cm_s,
-            *(round(float(c) / GRAVITY_M_S2 * 1e3) for c in f),  # mG
+            *(round(float(c) / GRAVITY_M_S2 * 1e3) for c in s.specific_force_frd_m_s2),  # mG
         )
 
-    def _msg_ahrs2(self, t_s: float) -> MavMessage | None:
+    def _msg_ahrs2(self, t_s: float) -> MavMessage:
         """AHRS2: the estimate's attitude and altitude; lat/lng 0 without a position estimate."""
-        if self._truth is None:
-            return None
         _, (roll, pitch, yaw) = self._true_attitude()
-        lat, lon, alt = ned_to_global(self._home, self._truth.p_ned_m)
+        lat, lon, alt = ned_to_global(self._home, self._state.p_ned_m)
         if self._noise is None:
             lat = lon = 0.0
         return self._enc.ahrs2_encode(roll, pitch, yaw, alt, _e7(lat), _e7(lon))
@@ -1270,9 +1280,10 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         return self._enc.rc_channels_encode(self._boot_ms(t_s), RC_CHANNELS_RECEIVED, *values, 255)
 
     def _msg_autopilot_version(self, t_s: float) -> MavMessage:
-        """AUTOPILOT_VERSION with the flavour's capabilities and version."""
-        capabilities, version = self._version()
+        """AUTOPILOT_VERSION with the flavour's capabilities and version (a byte each, then the type)."""
+        major, minor, patch, kind = self._firmware
+        version = (major << 24) | (minor << 16) | (patch << 8) | kind
         zeros8 = [0] * 8
         return self._enc.autopilot_version_encode(
-            capabilities, version, 0, 0, 0, zeros8, zeros8, zeros8, 0, 0, 0x5349_544C
+            self._capabilities, version, 0, 0, 0, zeros8, zeros8, zeros8, 0, 0, 0x5349_544C
         )

@@ -60,7 +60,6 @@ from sitl.mavlink_autopilot import (
 PX4_DEFAULT_HOME = HomePosition(lat_deg=47.397742, lon_deg=8.545594, alt_amsl_m=488.0)  # PX4 SITL
 OFFBOARD_MIN_RATE_HZ = 2.0  # setpoints must stream faster than this ...
 OFFBOARD_MIN_STREAM_S = 1.0  # ... for this long before OFFBOARD is accepted
-PX4_VERSION = (1, 15, 0)
 
 PX4_PARAMS = (
     ParamSpec("COM_OF_LOSS_T", 1.0, ParamType.REAL32, "offboard loss timeout, s"),
@@ -168,18 +167,6 @@ _FAST_MESSAGES = frozenset(
     }
 )
 
-_SENSORS = (
-    _F.MAV_SYS_STATUS_SENSOR_3D_GYRO
-    | _F.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-    | _F.MAV_SYS_STATUS_SENSOR_3D_MAG
-    | _F.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-    | _F.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-    | _F.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-    | _F.MAV_SYS_STATUS_SENSOR_YAW_POSITION
-    | _F.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
-    | _F.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-    | _F.MAV_SYS_STATUS_SENSOR_BATTERY
-)
 _CAPABILITIES = (
     _F.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
     | _F.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
@@ -213,6 +200,8 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
     _param_specs = PX4_PARAMS
     _default_home = PX4_DEFAULT_HOME
     _default_ekf_settle_s = 2.0
+    _capabilities = _CAPABILITIES
+    _firmware = (1, 15, 0, mav2.FIRMWARE_VERSION_TYPE_OFFICIAL)  # PX4 v1.15.0, official release
 
     def __init__(
         self, *, rc_available: bool = True, mode: Px4Mode | None = None, **options: Unpack[AutopilotOptions]
@@ -307,17 +296,12 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
 
     # ------------------------------------------------------------------ modes and arming
 
-    def _mode_from_command(self, p1: float, p2: float, p3: float) -> Px4Mode | None:
-        """DO_SET_MODE: p1 base mode with the custom bit, p2 main mode, p3 sub mode (NaN = 0)."""
-        base = finite_int(p1, 0) or 0
-        if not base & mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return None
+    def _mode_from_command(self, p2: float, p3: float) -> Px4Mode | None:
+        """DO_SET_MODE: p2 main mode, p3 sub mode (NaN = 0)."""
         return _selectable(finite_int(p2, 0) or 0, finite_int(p3, 0) or 0)
 
-    def _mode_from_custom(self, base_mode: int, custom_mode: int) -> Px4Mode | None:
+    def _mode_from_custom(self, custom_mode: int) -> Px4Mode | None:
         """SET_MODE: PX4 custom mode bits."""
-        if not base_mode & mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return None
         return _selectable((custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF)
 
     def _unavailable_reason(self, mode: Px4Mode, t_s: float) -> str:
@@ -382,18 +366,9 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
         return ControlDemand(DemandKind.MOTORS_OFF)  # TERMINATION
 
     def _heartbeat_message(self) -> MavMessage:
-        """MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, PX4 custom mode; CRITICAL while in failsafe."""
-        base = mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | _BASE_FLAGS.get(self._mode, _AUTO_FLAGS)
-        if self._armed:
-            base |= mav2.MAV_MODE_FLAG_SAFETY_ARMED
-        return self._enc.heartbeat_encode(
-            mav2.MAV_TYPE_QUADROTOR,
-            mav2.MAV_AUTOPILOT_PX4,
-            base,
-            self._mode.custom_mode,
-            self._system_status(),
-            3,
-        )
+        """MAV_AUTOPILOT_PX4, PX4 custom mode; CRITICAL while in failsafe."""
+        flags = _BASE_FLAGS.get(self._mode, _AUTO_FLAGS)
+        return self._heartbeat(mav2.MAV_AUTOPILOT_PX4, flags, self._mode.custom_mode)
 
     def _rc_present(self) -> bool:
         """The pilot's transmitter, when ``rc_available`` models one."""
@@ -404,27 +379,6 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
         if not self._armed:
             return mav2.MAV_STATE_STANDBY
         return mav2.MAV_STATE_CRITICAL if self._failsafe_active else mav2.MAV_STATE_ACTIVE
-
-    def _sensor_bits(self, t_s: float) -> tuple[int, int, int]:
-        """IMU, mag, baro, controllers, battery; GPS and RC when modelled; the pre-arm bit."""
-        present = _SENSORS | mav2.MAV_SYS_STATUS_PREARM_CHECK | mav2.MAV_SYS_STATUS_AHRS
-        if self.has_position_estimate:
-            present |= mav2.MAV_SYS_STATUS_SENSOR_GPS | mav2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-        if self._rc_available:
-            present |= mav2.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
-        health = present
-        if not self._ekf_settled(t_s):
-            health &= ~mav2.MAV_SYS_STATUS_AHRS
-        if not self._armed and self._arm_refusal(False, t_s):
-            health &= ~mav2.MAV_SYS_STATUS_PREARM_CHECK
-        return present, present, health
-
-    def _version(self) -> tuple[int, int]:
-        """PX4 v1.15.0, official release."""
-        major, minor, patch = PX4_VERSION
-        return _CAPABILITIES, (major << 24) | (minor << 16) | (
-            patch << 8
-        ) | mav2.FIRMWARE_VERSION_TYPE_OFFICIAL
 
     def _default_interval_s(self, msg_id: int) -> float | None:
         """PX4's onboard-mode default rates (position streams only with a position estimate)."""
