@@ -240,8 +240,6 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
 
     def _on_attitude_target(self, msg: MavMessage, t_s: float) -> None:
         """ArduCopter's handle_message_set_attitude_target, for the attitude forms it supports."""
-        if not self._addressed_to_me(msg.target_system, msg.target_component):
-            return
         if self._mode not in _GUIDED_MODES:
             self._setpoints_rejected += 1
             return
@@ -395,8 +393,6 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
 
     def _on_request_data_stream(self, msg: MavMessage, t_s: float) -> None:
         """REQUEST_DATA_STREAM: set a group's rate (MAV_DATA_STREAM_ALL: every group; stop = 0 Hz)."""
-        if not self._addressed_to_me(msg.target_system, msg.target_component):
-            return
         if msg.start_stop == 0:
             rate_hz = 0.0
         elif msg.start_stop == 1 and msg.req_message_rate > 0:

@@ -42,6 +42,7 @@ from companion.config import EngageTrigger, GuardSection
 from companion.control.guard import GuardAction, GuardCause
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.io.autopilot import AutopilotState, HoldMode
+from companion.io.mavlink import ArduPilotCodec, Px4Codec
 from companion.pipeline import GuardState, Telemetry
 from companion.supervisor import (
     Ack,
@@ -137,34 +138,21 @@ class LinkHeartbeats:
         return t
 
 
+def _codec(flavour: AutopilotFlavour) -> type[Px4Codec] | type[ArduPilotCodec]:
+    """The flavour's codec: how the adapters read a HEARTBEAT's mode."""
+    return Px4Codec if flavour is AutopilotFlavour.PX4 else ArduPilotCodec
+
+
 def in_control_mode(flavour: AutopilotFlavour, heartbeat: Any) -> bool:
     """Whether the HEARTBEAT shows the companion mode, armed (as the adapters decide it)."""
     if heartbeat is None or not heartbeat.base_mode & mav2.MAV_MODE_FLAG_SAFETY_ARMED:
         return False
-    if flavour is AutopilotFlavour.PX4:
-        from companion.io.px4 import Px4Mode
-
-        return Px4Mode.from_custom_mode(int(heartbeat.custom_mode)) is Px4Mode.OFFBOARD
-    from companion.io.ardupilot import CONTROL_MODES
-
-    return int(heartbeat.custom_mode) in CONTROL_MODES
+    return _codec(flavour).in_control_mode(int(heartbeat.custom_mode))
 
 
 def mode_name(flavour: AutopilotFlavour, heartbeat: Any) -> str:
     """The autopilot's own name of the mode a HEARTBEAT shows (as the adapters report it)."""
-    if heartbeat is None:
-        return "UNKNOWN"
-    custom = int(heartbeat.custom_mode)
-    if flavour is AutopilotFlavour.PX4:
-        from companion.io.px4 import Px4Mode
-
-        return Px4Mode.from_custom_mode(custom).name
-    from companion.io.ardupilot import ArduCopterMode
-
-    try:
-        return ArduCopterMode(custom).name
-    except ValueError:
-        return f"MODE_{custom}"
+    return "UNKNOWN" if heartbeat is None else _codec(flavour).mode_name(int(heartbeat.custom_mode))
 
 
 def lockstep_supervisor(
@@ -189,6 +177,22 @@ class _PendingRelease:
     until_s: float
 
 
+@dataclass(frozen=True)
+class GuardedUpdate:
+    """One update of a ``CompanionShell`` as an observer sees it (``fly_guarded``'s ``on_update``)."""
+
+    obs: Observation
+    output: ControllerOutput
+    action: GuardAction | None  # None: the guard did not decide (at rest, waiting to engage, ended)
+    cause: GuardCause | None
+    engaged: bool
+    telemetry: Telemetry | None  # the core's, this update
+    events: tuple[dict[str, Any], ...]  # the shell's events of this update
+
+
+UpdateObserver = Callable[[GuardedUpdate], None]
+
+
 class CompanionShell:
     """The product's core and the daemon's supervisor, as a lockstep controller (see the module)."""
 
@@ -199,8 +203,10 @@ class CompanionShell:
         thrust_model: ThrustModel,
         heartbeats: HeartbeatMonitor,
         guard: GuardSection | None = None,
+        on_update: UpdateObserver | None = None,
     ) -> None:
         self.core = PipelineController(scenario, world, thrust_model)
+        self.on_update = on_update
         self.supervisor = lockstep_supervisor(scenario, thrust_model, guard)
         # the core was built at the scenario's heading and rests in the pre-roll, until t = 0
         self.supervisor.adopt_core(self.core.pipeline.config.yaw_rad, 0.0)
@@ -305,7 +311,19 @@ class CompanionShell:
             self._carry_out(self.supervisor.release_result(pending.hold, error, t_s, ap), t_s)
 
     def update(self, obs: Observation) -> ControllerOutput:
-        """One control period: the supervisor's choice carried out, or nothing once the run has stopped."""
+        """One control period (``_update``), then ``on_update`` told what it decided."""
+        if self.on_update is None:
+            return self._update(obs)
+        n_timeline, n_events = len(self.timeline), len(self.events)
+        out = self._update(obs)
+        decided = len(self.timeline) > n_timeline
+        _, action, cause, _ = self.timeline[-1] if decided else (0.0, None, None, None)
+        events = tuple(self.events[n_events:])
+        self.on_update(GuardedUpdate(obs, out, action, cause, self.engaged, self.core.last_telemetry, events))
+        return out
+
+    def _update(self, obs: Observation) -> ControllerOutput:
+        """The supervisor's choice carried out, or nothing once the run has stopped."""
         self._observe(obs)
         if obs.at_rest:
             return ControllerOutput(self.hold, send=False)
@@ -362,54 +380,6 @@ class CompanionShell:
         }
 
 
-@dataclass(frozen=True)
-class GuardedUpdate:
-    """One update of a ``CompanionShell`` as an observer sees it (``fly_guarded``'s ``on_update``)."""
-
-    obs: Observation
-    output: ControllerOutput
-    action: GuardAction | None  # None: the guard did not decide (at rest, waiting to engage, ended)
-    cause: GuardCause | None
-    engaged: bool
-    telemetry: Telemetry | None  # the core's, this update
-    events: tuple[dict[str, Any], ...]  # the shell's events of this update
-
-
-UpdateObserver = Callable[[GuardedUpdate], None]
-
-
-class _Observed:
-    """A ``CompanionShell`` whose every update is also handed to ``on_update`` (a soak's recorder)."""
-
-    def __init__(self, inner: CompanionShell, on_update: UpdateObserver) -> None:
-        self.inner = inner
-        self.on_update = on_update
-
-    def update(self, obs: Observation) -> ControllerOutput:
-        """The inner update, then the observer."""
-        c = self.inner
-        n_timeline, n_events = len(c.timeline), len(c.events)
-        out = c.update(obs)
-        _, action, cause, _ = c.timeline[-1] if len(c.timeline) > n_timeline else (0.0, None, None, None)
-        events = tuple(c.events[n_events:])
-        self.on_update(GuardedUpdate(obs, out, action, cause, c.engaged, c.core.last_telemetry, events))
-        return out
-
-    def summary(self) -> dict[str, Any]:
-        """The inner shell's."""
-        return self.inner.summary()
-
-
-def _shell(
-    heartbeats: HeartbeatMonitor, guard: GuardSection | None, on_update: UpdateObserver | None = None
-) -> Callable[[Scenario, World, ThrustModel], CompanionShell | _Observed]:
-    def make(scenario: Scenario, world: World, thrust_model: ThrustModel) -> CompanionShell | _Observed:
-        shell = CompanionShell(scenario, world, thrust_model, heartbeats, guard)
-        return shell if on_update is None else _Observed(shell, on_update)
-
-    return make
-
-
 def _fly(
     scenario: Scenario,
     heartbeats: HeartbeatMonitor,
@@ -419,7 +389,7 @@ def _fly(
 ) -> FlightResult:
     return fly(
         scenario,
-        _shell(heartbeats, guard, on_update),
+        lambda s, w, tm: CompanionShell(s, w, tm, heartbeats, guard, on_update),
         measurement="rendered",
         controller_name="guarded_pipeline",
         render=True,

@@ -15,7 +15,7 @@ lockstep runner (``sitl.lockstep``) and a real-time shell apply the very same fa
 - MAVLink packets (``PacketFaults.push``: packet → packets, one per channel: IMU, baro, the
   autopilot's frames to the companion (its HEARTBEAT), the companion's setpoints and commands):
   loss, duplication, reordering (a packet held back and sent after the next one);
-- the link (``FaultSet.link_down``): nothing either way for a while;
+- the link (``LinkLoss``, on every channel of ``PacketFaults``): nothing either way for a while;
 - a second sender spoofing the autopilot's HEARTBEAT (``SpoofHeartbeat``), a mode change by the
   pilot (``ModeChange``), a wrong hover throttle believed by the companion, wind gusts (a 1 − cos
   gust added to the mean wind).
@@ -326,12 +326,16 @@ class FrameFaults:
         self.jumps = [f for f in faults if isinstance(f, TimestampJump) and f.sensor is Sensor.CAMERA]
         self._last_good: dict[int, NDArray[np.uint8]] = {}
 
+    def dropout(self, camera_id: int, t_s: float) -> CameraDropout | None:
+        """The first dropout that loses camera ``camera_id``'s frame of ``t_s``, if any."""
+        for f in self.faults:
+            if isinstance(f, CameraDropout) and f.active(t_s) and f.camera in (None, camera_id):
+                return f
+        return None
+
     def dropped(self, camera_id: int, t_s: float) -> bool:
         """Whether camera ``camera_id``'s frame of ``t_s`` is lost (so that it need not be rendered)."""
-        return any(
-            isinstance(f, CameraDropout) and f.active(t_s) and f.camera in (None, camera_id)
-            for f in self.faults
-        )
+        return self.dropout(camera_id, t_s) is not None
 
     def apply(self, frame: Frame, t_s: float) -> Frame | None:
         """``frame``, delivered at ``t_s``, as the faults leave it (None: lost)."""
@@ -473,10 +477,6 @@ class FaultSet:
             for f in self.faults
             if isinstance(f, LatencySpike) and sensor in f.sensors and f.active(t_s)
         )
-
-    def link_down(self, t_s: float) -> bool:
-        """Whether the MAVLink link carries nothing at ``t_s``."""
-        return any(isinstance(f, LinkLoss) and f.active(t_s) for f in self.faults)
 
     def gust_ned_m_s(self, t_s: float) -> NDArray[np.float64]:
         """The sum of the gusts at ``t_s``."""
@@ -737,13 +737,10 @@ class LiveFaults:
 
     def frame_dropped(self, camera_id: int, t_s: float) -> bool:
         """Whether camera ``camera_id``'s frame due at ``t_s`` is lost (then it need not be rendered)."""
-        if not self.set.frames.dropped(camera_id, t_s):
-            return False
-        for f in self.set.frames.faults:
-            if isinstance(f, CameraDropout) and f.active(t_s) and f.camera in (None, camera_id):
-                self.note(f, "frames_dropped")
-                break
-        return True
+        dropout = self.set.frames.dropout(camera_id, t_s)
+        if dropout is not None:
+            self.note(dropout, "frames_dropped")
+        return dropout is not None
 
     def frame(self, frame: Frame, t_s: float) -> Frame | None:
         """``frame``, rendered for ``t_s``, as the camera faults leave it (None: lost)."""

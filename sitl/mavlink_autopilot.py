@@ -43,8 +43,8 @@ import math
 import struct
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any, Generic, Protocol, TypedDict, TypeVar
+from dataclasses import asdict, dataclass
+from typing import Any, Generic, TypedDict, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -275,15 +275,8 @@ class AutopilotEvent:
     detail: str = ""
 
     def as_dict(self) -> dict[str, object]:
-        """Plain JSON-ready fields."""
-        return {
-            "t_s": self.t_s,
-            "kind": self.kind.value,
-            "mode": self.mode,
-            "armed": self.armed,
-            "source": self.source.value,
-            "detail": self.detail,
-        }
+        """Plain JSON-ready fields (the enums as their values)."""
+        return {**asdict(self), "kind": self.kind.value, "source": self.source.value}
 
 
 @dataclass(frozen=True)
@@ -317,50 +310,6 @@ class PositionNoise:
             raise ConfigError(
                 "PositionNoise", "correlation_time_s", f"must be > 0, got {self.correlation_time_s!r}"
             )
-
-
-# --------------------------------------------------------------------------- the contract
-
-
-class EmulatedAutopilot(Protocol[ModeT]):
-    """What the SITL runner and the UDP serve loop need of an emulated autopilot."""
-
-    def receive(self, data: bytes, t_s: float) -> None:
-        """Parse any number of MAVLink frames; malformed bytes are dropped and counted, never raised."""
-        ...
-
-    def outgoing(
-        self, t_s: float, truth: TruthState, imu: ImuSample | None, baro: BaroSample | None
-    ) -> list[bytes]:
-        """The MAVLink frames sent at ``t_s`` (one frame per item)."""
-        ...
-
-    def demand(self, t_s: float) -> ControlDemand:
-        """What the inner loop must track at ``t_s``."""
-        ...
-
-    @property
-    def events(self) -> Sequence[AutopilotEvent]:
-        """Mode changes, arming and failsafes so far."""
-        ...
-
-    @property
-    def mode(self) -> ModeT:
-        """The current flight mode."""
-        ...
-
-    @property
-    def armed(self) -> bool:
-        """Whether the motors are armed."""
-        ...
-
-    def pilot_set_mode(self, mode: ModeT, t_s: float) -> bool:
-        """A mode change from the RC transmitter; True if the autopilot accepted it."""
-        ...
-
-    def pilot_arm(self, arm: bool, t_s: float) -> bool:
-        """Arming or disarming from the RC transmitter; True if accepted."""
-        ...
 
 
 def finite_int(x: float, default: int | None = None) -> int | None:
@@ -532,7 +481,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             if (msg.get_srcSystem(), msg.get_srcComponent()) == (AUTOPILOT_SYSTEM_ID, AUTOPILOT_COMPONENT_ID):
                 continue  # our own frames reflected back
             if self._forward(msg):
-                continue
+                continue  # what is left is addressed to us (or to everyone): handlers need not check
             handler = self._handlers.get(mtype)
             if handler is None:
                 continue
@@ -910,9 +859,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
 
     def _on_rc_channels_override(self, msg: MavMessage, t_s: float) -> None:
         """RC_CHANNELS_OVERRIDE from the GCS: 1–8 UINT16_MAX ignore, 0 release; 9–18 0/UINT16_MAX ignore."""
-        if msg.get_srcSystem() != GCS_SYSTEM_ID or not self._addressed_to_me(
-            msg.target_system, msg.target_component
-        ):
+        if msg.get_srcSystem() != GCS_SYSTEM_ID:
             return
         for i in range(len(self._rc_us)):
             value = int(getattr(msg, f"chan{i + 1}_raw"))
@@ -933,15 +880,11 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
 
     def _on_command_long(self, msg: MavMessage, t_s: float) -> None:
         """Handle COMMAND_LONG: every command addressed to us gets exactly one COMMAND_ACK."""
-        if not self._addressed_to_me(msg.target_system, msg.target_component):
-            return
         params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
         self._ack(msg.command, self._handle_command(msg.command, params, t_s), msg)
 
     def _on_command_int(self, msg: MavMessage, t_s: float) -> None:
         """Handle COMMAND_INT like COMMAND_LONG (x, y as integers)."""
-        if not self._addressed_to_me(msg.target_system, msg.target_component):
-            return
         params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
         self._ack(msg.command, self._handle_command(msg.command, params, t_s), msg)
 
@@ -1007,8 +950,6 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
 
     def _on_set_mode(self, msg: MavMessage, t_s: float) -> None:
         """Handle the SET_MODE message (acknowledged like the flavour does)."""
-        if msg.target_system not in (0, AUTOPILOT_SYSTEM_ID):
-            return
         custom = msg.base_mode & mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         mode = self._mode_from_custom(msg.custom_mode) if custom else None
         self._ack(self._set_mode_ack_command, self._request_mode(mode, t_s, ChangeSource.GCS), msg)
@@ -1028,8 +969,6 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
 
     def _on_param_request_read(self, msg: MavMessage, t_s: float) -> None:
         """Answer PARAM_REQUEST_READ by index (≥ 0) or by name; unknown names get no answer."""
-        if not self._addressed_to_me(msg.target_system, msg.target_component):
-            return
         if msg.param_index >= 0:
             if msg.param_index >= len(self._params):
                 return
@@ -1042,15 +981,11 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
 
     def _on_param_request_list(self, msg: MavMessage, t_s: float) -> None:
         """Send every parameter (at once, where the real autopilots pace them)."""
-        if not self._addressed_to_me(msg.target_system, msg.target_component):
-            return
         for name in self._params.names:
             self._emit(self._param_value(name))
 
     def _on_param_set(self, msg: MavMessage, t_s: float) -> None:
         """Set a parameter and echo its new value; unknown names get no answer."""
-        if not self._addressed_to_me(msg.target_system, msg.target_component):
-            return
         name = msg.param_id
         if name not in self._params:
             return

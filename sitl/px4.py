@@ -43,7 +43,6 @@ from companion.geometry import quat_normalize
 from companion.io.mavlink.px4 import Px4Mode  # the mode table, one definition
 from sitl.interfaces import ControlDemand, DemandKind
 from sitl.mavlink_autopilot import (
-    AUTOPILOT_COMPONENT_ID,
     AUTOPILOT_SYSTEM_ID,
     AutopilotOptions,
     ChangeSource,
@@ -230,11 +229,8 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
 
     def _on_attitude_target(self, msg: MavMessage, t_s: float) -> None:
         """Accept attitude + thrust setpoints addressed to us (the offboard proof of life)."""
-        if msg.target_system != AUTOPILOT_SYSTEM_ID or msg.target_component not in (
-            0,
-            AUTOPILOT_COMPONENT_ID,
-        ):
-            return
+        if msg.target_system != AUTOPILOT_SYSTEM_ID:
+            return  # broadcast (system 0) is not for us: PX4 takes setpoints addressed to it only
         ignore = msg.type_mask & (
             mav2.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE | mav2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
         )

@@ -90,17 +90,7 @@ class ScheduledFault:
     """One fault of the soak: its name in ``sitl.fault_matrix.FAULTS`` and its spec, moved to its start."""
 
     name: str
-    spec: FaultSpec
-
-    @property
-    def start_s(self) -> float:
-        """When it starts."""
-        return self.spec.start_s
-
-    @property
-    def end_s(self) -> float:
-        """When it ends (every soak fault has a duration)."""
-        return self.spec.end_s
+    spec: FaultSpec  # every soak fault has a duration: its end_s is finite
 
 
 def _spec(name: str) -> FaultSpec:
@@ -222,22 +212,22 @@ class _FaultWatch:
 
     def _result(self, period_s: float) -> dict[str, Any]:
         f = self.fault
-        outcome, guard_s = classify(self.timeline, self.handed_back is not None, f.start_s, period_s)
+        outcome, guard_s = classify(self.timeline, self.handed_back is not None, f.spec.start_s, period_s)
         resumed = self.resumed_at_s
         recovered = (
             outcome is not Outcome.HANDED_BACK
             and resumed is not None
-            and resumed - f.end_s <= RESUME_WITHIN_S + 1e-9
+            and resumed - f.spec.end_s <= RESUME_WITHIN_S + 1e-9
         )
         return {
             "fault": f.name,
-            "start_s": f.start_s,
-            "end_s": f.end_s,
+            "start_s": f.spec.start_s,
+            "end_s": f.spec.end_s,
             "spec": f.spec.model_dump(mode="json"),
             "outcome": outcome.value,
             "matrix_expects": EXPECTED_ALL[f.name].value,
             "guard_s": round(guard_s, 3),
-            "resumed_after_end_s": None if resumed is None else round(resumed - f.end_s, 3),
+            "resumed_after_end_s": None if resumed is None else round(resumed - f.spec.end_s, 3),
             "handed_back": self.handed_back,
             "recovered": recovered,
         }
@@ -260,7 +250,7 @@ class SoakMonitor:
         self.duration_s = duration_s
         self.pre_roll_s = pre_roll_s
         self.progress = progress
-        self.watches = [_FaultWatch(f) for f in sorted(faults, key=lambda f: f.start_s)]
+        self.watches = [_FaultWatch(f) for f in sorted(faults, key=lambda f: f.spec.start_s)]
         self._watch_i = 0
         self.updates = 0
         self.setpoints = 0
@@ -299,9 +289,10 @@ class SoakMonitor:
             self.rss_kb.append((round(t, 3), rss_kb()))
             self._next_rss_s += RSS_EVERY_S
             if self.progress is not None and len(self.rss_kb) > 1:
+                started = sum(w.fault.spec.start_s <= t for w in self.watches)
                 self.progress(
                     f"{t:7.1f} / {self.duration_s:.0f} s simulated, RSS {self.rss_kb[-1][1] / 1024:.0f} MB, "
-                    f"{self.setpoints} setpoints, {sum(w.fault.start_s <= t for w in self.watches)} faults"
+                    f"{self.setpoints} setpoints, {started} faults"
                 )
 
     def _record(self, u: GuardedUpdate) -> None:
@@ -359,29 +350,29 @@ class SoakMonitor:
         t = u.obs.t_s
         while self._watch_i < len(self.watches):
             w = self.watches[self._watch_i]
-            if t + 1e-9 < w.fault.start_s:
+            if t + 1e-9 < w.fault.spec.start_s:
                 return
             if not w.logged_start:
-                self._fault_event(w.fault, "fault_start", w.fault.start_s)
+                self._fault_event(w.fault, "fault_start", w.fault.spec.start_s)
                 w.logged_start = True
-            if not w.logged_end and t + 1e-9 >= w.fault.end_s:
-                self._fault_event(w.fault, "fault_end", w.fault.end_s)
+            if not w.logged_end and t + 1e-9 >= w.fault.spec.end_s:
+                self._fault_event(w.fault, "fault_end", w.fault.spec.end_s)
                 w.logged_end = True
-            if t > w.fault.end_s + RESUME_WITHIN_S + 1e-9:
+            if t > w.fault.spec.end_s + RESUME_WITHIN_S + 1e-9:
                 w.close(self.period_s)
                 self._watch_i += 1
                 continue
             action = "stopped" if u.action is None else u.action.value
             core = u.telemetry.guard.value if u.telemetry is not None else ""
             w.timeline.append((t, action, None if u.cause is None else u.cause.value, core))
-            if w.resumed_at_s is None and t + 1e-9 >= w.fault.end_s and action == "fly":
+            if w.resumed_at_s is None and t + 1e-9 >= w.fault.spec.end_s and action == "fly":
                 w.resumed_at_s = t
             if self.hand_back is not None and w.handed_back is None:
                 w.handed_back = self.hand_back
             return
 
     def _fault_event(self, f: ScheduledFault, kind: str, t_s: float) -> None:
-        message = f"{f.name} ({f.spec.kind}), flight time {f.start_s:.3f} s → {f.end_s:.3f} s"
+        message = f"{f.name} ({f.spec.kind}), flight time {f.spec.start_s:.3f} s → {f.spec.end_s:.3f} s"
         self.recorder.write_event(kind, message, self.t_ns(t_s), Severity.WARNING)
         self.events += 1
 

@@ -20,7 +20,7 @@ from typing import Any
 from companion.errors import ConfigError
 from companion.measurements import BaroSample, ImuSample
 from sitl.interfaces import TruthState
-from sitl.mavlink_autopilot import EmulatedAutopilot
+from sitl.mavlink_autopilot import MavlinkAutopilot
 
 Address = tuple[str, int]
 SAFE_DATAGRAM_BYTES = 1400  # below the usual path MTU; loopback would take far more
@@ -142,7 +142,7 @@ class UdpEndpoint:
 
     def pump(
         self,
-        autopilot: EmulatedAutopilot[Any],
+        autopilot: MavlinkAutopilot[Any],
         t_s: float,
         truth: TruthState,
         imu: ImuSample | None = None,

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import socket
 import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -109,6 +111,17 @@ class RealTimeDriver:
         self._stop.set()
         self._thread.join(timeout=5.0)
         self.endpoint.close()
+
+
+@contextlib.contextmanager
+def heard(driver: RealTimeDriver, conn: Any) -> Iterator[tuple[RealTimeDriver, Any]]:
+    """``driver`` and a pymavlink ``conn`` that has heard its HEARTBEAT; both stopped and closed after."""
+    try:
+        assert conn.wait_heartbeat(timeout=3.0) is not None
+        yield driver, conn
+    finally:
+        driver.stop()
+        conn.close()
 
 
 def free_udp_port() -> int:

@@ -27,6 +27,7 @@ from tests.sitl.mavlink_clients import (
     RealTimeDriver,
     acks,
     collect,
+    heard,
     rate_hz,
     step,
     wait_ack,
@@ -410,15 +411,9 @@ def ardupilot_link() -> Iterator[tuple[RealTimeDriver, Any]]:
     conn = mavutil.mavlink_connection(
         f"udpout:127.0.0.1:{port}", source_system=255, source_component=190, dialect="ardupilotmega"
     )
-    try:
-        conn.mav.heartbeat_send(
-            mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0, 0
-        )  # let it learn the peer
-        assert conn.wait_heartbeat(timeout=3.0) is not None
-        yield driver, conn
-    finally:
-        driver.stop()
-        conn.close()
+    conn.mav.heartbeat_send(mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0, 0)  # let it learn the peer
+    with heard(driver, conn) as link:
+        yield link
 
 
 @pytest.mark.integration

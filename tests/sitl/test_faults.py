@@ -166,7 +166,7 @@ def test_that_packet_faults_act_only_on_their_channels_and_link_loss_on_all() ->
     assert faults.packets[Channel.UPLINK].push(1, 1.0) == []
     assert faults.packets[Channel.IMU].push(1, 1.0) == [1]
     assert all(faults.packets[ch].push(1, 5.5) == [] for ch in Channel)
-    assert faults.link_down(5.5) and not faults.link_down(6.0)
+    assert faults.packets[Channel.IMU].push(1, 6.0) == [1]  # the link is back
 
 
 def test_that_latency_gust_and_hover_throttle_are_what_the_specs_say() -> None:

@@ -33,6 +33,7 @@ from tests.sitl.mavlink_clients import (
     acks,
     collect,
     free_udp_port,
+    heard,
     rate_hz,
     step,
     wait_ack,
@@ -335,12 +336,8 @@ def px4_link() -> Iterator[tuple[RealTimeDriver, Any]]:
     )
     port = conn.port.getsockname()[1]
     driver = RealTimeDriver(Px4Autopilot(boot_t_s=-10.0), UdpEndpoint(remote=("127.0.0.1", port)))
-    try:
-        assert conn.wait_heartbeat(timeout=3.0) is not None
-        yield driver, conn
-    finally:
-        driver.stop()
-        conn.close()
+    with heard(driver, conn) as link:
+        yield link
 
 
 @pytest.mark.integration

@@ -34,9 +34,9 @@ def test_that_the_soak_faults_are_those_the_guard_recovers_from_spread_over_the_
     assert all(EXPECTED_ALL[name] is not Outcome.HANDED_BACK for name in SOAK_FAULTS)
     faults = schedule(3600.0, 721)
     assert faults == schedule(3600.0, 721) and faults != schedule(3600.0, 722)
-    gaps = [b.start_s - a.start_s for a, b in itertools.pairwise(faults)]
+    gaps = [b.spec.start_s - a.spec.start_s for a, b in itertools.pairwise(faults)]
     assert all(60.0 - 1e-3 <= g <= 120.0 + 1e-3 for g in gaps)
-    assert faults[-1].end_s + RESUME_WITHIN_S <= 3600.0
+    assert faults[-1].spec.end_s + RESUME_WITHIN_S <= 3600.0
     counts = {name: sum(f.name == name for f in faults) for name in SOAK_FAULTS}
     assert min(counts.values()) >= 3, counts  # each kind once per round
     with pytest.raises(ValueError, match="overlap"):
