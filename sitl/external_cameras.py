@@ -32,11 +32,6 @@ from sitl.mavlink_autopilot import HomePosition, global_to_ned
 from sitl.scenario import CameraSpec
 from sitl.world import World
 
-SIM_STATE_ID = 108
-HIL_STATE_QUATERNION_ID = 115
-HOME_POSITION_ID = 242
-SET_MESSAGE_INTERVAL = 511
-REQUEST_MESSAGE = 512
 POSE_RATE_HZ = 50.0
 
 
@@ -143,17 +138,18 @@ class ExternalCameras:
 
     def _request_streams(self) -> None:
         """Ask for the ground truth and the home (both flavours; each ignores what it lacks)."""
-        mav = self.conn.mav
+        mav, m = self.conn.mav, mavutil.mavlink
         target = (self.conn.target_system or 1, self.conn.target_component or 1)
+        home, set_interval = m.MAVLINK_MSG_ID_HOME_POSITION, m.MAV_CMD_SET_MESSAGE_INTERVAL
         for msg_id, rate in (
-            (SIM_STATE_ID, POSE_RATE_HZ),
-            (HIL_STATE_QUATERNION_ID, POSE_RATE_HZ),
-            (HOME_POSITION_ID, 1.0),
+            (m.MAVLINK_MSG_ID_SIM_STATE, POSE_RATE_HZ),
+            (m.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, POSE_RATE_HZ),
+            (home, 1.0),
         ):
-            mav.command_long_send(*target, SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / rate, 0, 0, 0, 0, 0)
-        mav.command_long_send(*target, REQUEST_MESSAGE, 0, HOME_POSITION_ID, 0, 0, 0, 0, 0, 0)
-        mav.request_data_stream_send(*target, mavutil.mavlink.MAV_DATA_STREAM_EXTRA1, int(POSE_RATE_HZ), 1)
-        mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_CAMERA, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            mav.command_long_send(*target, set_interval, 0, msg_id, 1e6 / rate, 0, 0, 0, 0, 0)
+        mav.command_long_send(*target, m.MAV_CMD_REQUEST_MESSAGE, 0, home, 0, 0, 0, 0, 0, 0)
+        mav.request_data_stream_send(*target, m.MAV_DATA_STREAM_EXTRA1, int(POSE_RATE_HZ), 1)
+        mav.heartbeat_send(m.MAV_TYPE_CAMERA, m.MAV_AUTOPILOT_INVALID, 0, 0, 0)
 
     def poll(self) -> None:
         """Read what arrived; render and queue the frames that fell due; publish those delivered."""
