@@ -116,6 +116,10 @@ _HOLDS_LEVEL = frozenset(
 _STICKS_CENTRED = frozenset({Px4Mode.MANUAL, Px4Mode.STABILIZED, Px4Mode.ACRO})
 _DESCENDS = frozenset({Px4Mode.AUTO_LAND, Px4Mode.DESCEND})
 
+# COM_OBL_RC_ACT's modes that need manual control (else the RC-loss action), or a position (else Descend)
+_LOSS_ACTION_WITH_RC = {1: Px4Mode.ALTCTL, 2: Px4Mode.STABILIZED}
+_LOSS_ACTION_WITH_POSITION = {3: Px4Mode.AUTO_RTL, 4: Px4Mode.AUTO_LAND, 5: Px4Mode.AUTO_LOITER}
+
 _F = mav2
 _BASE_FLAGS: dict[Px4Mode, int] = {
     Px4Mode.MANUAL: _F.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | _F.MAV_MODE_FLAG_STABILIZE_ENABLED,
@@ -272,16 +276,10 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
         """The mode COM_OBL_RC_ACT leads to after PX4's fallbacks (None: disarm)."""
         pos, rc = self.has_position_estimate, self._rc_available
         no_rc = Px4Mode.AUTO_RTL if pos else Px4Mode.DESCEND  # NAV_RCL_ACT default: Return
-        if action == 1:
-            return Px4Mode.ALTCTL if rc else no_rc
-        if action == 2:
-            return Px4Mode.STABILIZED if rc else no_rc
-        if action == 3:
-            return Px4Mode.AUTO_RTL if pos else Px4Mode.DESCEND
-        if action == 4:
-            return Px4Mode.AUTO_LAND if pos else Px4Mode.DESCEND
-        if action == 5:
-            return Px4Mode.AUTO_LOITER if pos else Px4Mode.DESCEND
+        if action in _LOSS_ACTION_WITH_RC:
+            return _LOSS_ACTION_WITH_RC[action] if rc else no_rc
+        if action in _LOSS_ACTION_WITH_POSITION:
+            return _LOSS_ACTION_WITH_POSITION[action] if pos else Px4Mode.DESCEND
         if action == 6:
             return Px4Mode.TERMINATION
         if action == 7:
