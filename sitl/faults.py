@@ -281,11 +281,10 @@ FaultSpec = Annotated[
     | WindGust,
     Field(discriminator="kind"),
 ]
-FAULT_KINDS = frozenset(
-    str(m.model_fields["kind"].default)
-    for m in (*_Fault.__subclasses__(), *_CameraFault.__subclasses__(), *_PacketFault.__subclasses__())
-    if "kind" in m.model_fields
-)
+FAULT_MODELS: dict[str, type[_Fault]] = {  # in the order of ``FaultSpec``: camera, sensors, link, rest
+    str(m.model_fields["kind"].default): m for m in get_args(get_args(FaultSpec)[0])
+}
+FAULT_KINDS = frozenset(FAULT_MODELS)
 
 # --------------------------------------------------------------------------- image transforms
 
@@ -560,9 +559,6 @@ class HeartbeatSpoofer:
 # --------------------------------------------------------------------------- real time
 
 Fault = _Fault  # the base of every spec (``FaultSpec`` is their tagged union)
-FAULT_MODELS: dict[str, type[_Fault]] = {  # in the order of ``FaultSpec``: camera, sensors, link, rest
-    str(m.model_fields["kind"].default): m for m in get_args(get_args(FaultSpec)[0])
-}
 _FAULT_LIST: TypeAdapter[list[FaultSpec]] = TypeAdapter(list[FaultSpec])
 
 
