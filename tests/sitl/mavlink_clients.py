@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.geometry import GRAVITY_M_S2, euler_to_quat
@@ -111,6 +112,13 @@ class RealTimeDriver:
         self._stop.set()
         self._thread.join(timeout=5.0)
         self.endpoint.close()
+
+
+def gcs_connection(address: str) -> Any:
+    """A pymavlink connection at ``address`` (``udpin:h:p``, ``udpout:h:p``) as a GCS (255, 190)."""
+    return mavutil.mavlink_connection(
+        address, source_system=255, source_component=190, dialect="ardupilotmega"
+    )
 
 
 @contextlib.contextmanager

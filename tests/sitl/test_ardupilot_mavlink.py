@@ -9,7 +9,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.errors import ConfigError
@@ -27,6 +26,7 @@ from tests.sitl.mavlink_clients import (
     RealTimeDriver,
     acks,
     collect,
+    gcs_connection,
     heard,
     rate_hz,
     step,
@@ -408,9 +408,7 @@ def ardupilot_link() -> Iterator[tuple[RealTimeDriver, Any]]:
     endpoint = UdpEndpoint()
     port = endpoint.local_address[1]
     driver = RealTimeDriver(ArduPilotCopter(boot_t_s=-5.0), endpoint)  # first TIMESYNC request at t = 5 s
-    conn = mavutil.mavlink_connection(
-        f"udpout:127.0.0.1:{port}", source_system=255, source_component=190, dialect="ardupilotmega"
-    )
+    conn = gcs_connection(f"udpout:127.0.0.1:{port}")
     conn.mav.heartbeat_send(mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0, 0)  # let it learn the peer
     with heard(driver, conn) as link:
         yield link

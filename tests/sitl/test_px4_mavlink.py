@@ -10,7 +10,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.geometry import quat_to_rotation, rotation_to_euler
@@ -33,6 +32,7 @@ from tests.sitl.mavlink_clients import (
     acks,
     collect,
     free_udp_port,
+    gcs_connection,
     heard,
     rate_hz,
     step,
@@ -331,9 +331,7 @@ def test_that_the_optional_local_position_is_seeded_gps_like_noise() -> None:
 @pytest.fixture
 def px4_link() -> Iterator[tuple[RealTimeDriver, Any]]:
     """A real-time PX4 sending to a pymavlink ``udpin`` client (as PX4 SITL sends to 14540)."""
-    conn = mavutil.mavlink_connection(
-        "udpin:127.0.0.1:0", source_system=255, source_component=190, dialect="ardupilotmega"
-    )
+    conn = gcs_connection("udpin:127.0.0.1:0")
     port = conn.port.getsockname()[1]
     driver = RealTimeDriver(Px4Autopilot(boot_t_s=-10.0), UdpEndpoint(remote=("127.0.0.1", port)))
     with heard(driver, conn) as link:
