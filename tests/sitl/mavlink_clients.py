@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import socket
 import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.geometry import GRAVITY_M_S2, euler_to_quat
@@ -109,6 +112,24 @@ class RealTimeDriver:
         self._stop.set()
         self._thread.join(timeout=5.0)
         self.endpoint.close()
+
+
+def gcs_connection(address: str) -> Any:
+    """A pymavlink connection at ``address`` (``udpin:h:p``, ``udpout:h:p``) as a GCS (255, 190)."""
+    return mavutil.mavlink_connection(
+        address, source_system=255, source_component=190, dialect="ardupilotmega"
+    )
+
+
+@contextlib.contextmanager
+def heard(driver: RealTimeDriver, conn: Any) -> Iterator[tuple[RealTimeDriver, Any]]:
+    """``driver`` and a pymavlink ``conn`` that has heard its HEARTBEAT; both stopped and closed after."""
+    try:
+        assert conn.wait_heartbeat(timeout=3.0) is not None
+        yield driver, conn
+    finally:
+        driver.stop()
+        conn.close()
 
 
 def free_udp_port() -> int:

@@ -10,7 +10,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.geometry import quat_to_rotation, rotation_to_euler
@@ -33,6 +32,8 @@ from tests.sitl.mavlink_clients import (
     acks,
     collect,
     free_udp_port,
+    gcs_connection,
+    heard,
     rate_hz,
     step,
     wait_ack,
@@ -330,17 +331,11 @@ def test_that_the_optional_local_position_is_seeded_gps_like_noise() -> None:
 @pytest.fixture
 def px4_link() -> Iterator[tuple[RealTimeDriver, Any]]:
     """A real-time PX4 sending to a pymavlink ``udpin`` client (as PX4 SITL sends to 14540)."""
-    conn = mavutil.mavlink_connection(
-        "udpin:127.0.0.1:0", source_system=255, source_component=190, dialect="ardupilotmega"
-    )
+    conn = gcs_connection("udpin:127.0.0.1:0")
     port = conn.port.getsockname()[1]
     driver = RealTimeDriver(Px4Autopilot(boot_t_s=-10.0), UdpEndpoint(remote=("127.0.0.1", port)))
-    try:
-        assert conn.wait_heartbeat(timeout=3.0) is not None
-        yield driver, conn
-    finally:
-        driver.stop()
-        conn.close()
+    with heard(driver, conn) as link:
+        yield link
 
 
 @pytest.mark.integration
