@@ -52,7 +52,7 @@ class RecordingDaemon:
         self.t_s = 0.0
         self.daemon = Daemon(cfg, self.config_text, clock=lambda: self.t_s)
         self.daemon.recorder = recorder
-        self.daemon.thrust_model = cfg.thrust_model(thrust_model.autopilot_tilt_compensation)
+        self.daemon.supervisor.thrust_model = cfg.thrust_model(thrust_model.autopilot_tilt_compensation)
         recorder.write_config(self.config_text, 0)
 
     def update(self, obs: Observation) -> ControllerOutput:
@@ -66,9 +66,9 @@ class RecordingDaemon:
             d.on_frame(frame)
         d.start_pipeline_when_healthy()
         d.pipeline_step()
-        sp = d.state.setpoint if d.state.setpoint is not None else d.hold
+        sp = d.state.setpoint if d.state.setpoint is not None else d.supervisor.hold
         if sp is None:
-            sp = d.level_setpoint(0.0)
+            sp = d.supervisor.level_setpoint(0.0)
         return ControllerOutput(sp, d.state.pseudo_distance_m)
 
 

@@ -84,8 +84,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.assemble import build_pipeline, step_core
 from companion.config import AutopilotFlavour, CompanionConfig, EngageTrigger
-from companion.control.guard import Guard, GuardCause
-from companion.control.setpoint import AttitudeSetpoint, ThrustModel
+from companion.control.setpoint import AttitudeSetpoint
 from companion.errors import CompanionError
 from companion.heap import freeze_startup_heap
 from companion.io.autopilot import AutopilotAdapter, AutopilotError, AutopilotState
@@ -116,7 +115,6 @@ from companion.supervisor import (
     Ending,
     Engage,
     EngageCommand,
-    EngageRequest,
     LogEvent,
     RebuildCore,
     Release,
@@ -127,13 +125,7 @@ from companion.supervisor import (
     SupervisorState,
 )
 
-__all__ = [
-    "Daemon",
-    "DaemonState",
-    "Disengagement",
-    "EngageRequest",
-    "GuardCause",
-]
+__all__ = ["Daemon", "DaemonState"]
 
 log = logging.getLogger("companion")
 
@@ -277,40 +269,6 @@ class Daemon:
         self.unrecorded_frames: list[tuple[Frame, int]] = []  # arrived, written after the next send
         # the steps whose telemetry and record wait for their setpoint to go out (then record_pending)
         self.unrecorded_steps: list[tuple[PipelineInputs, bool, StepRefs, PipelineOutput, int]] = []
-
-    # the supervisor's, as the daemon's own
-    @property
-    def thrust_model(self) -> ThrustModel | None:
-        """How the autopilot takes thrust (None until connected)."""
-        return self.supervisor.thrust_model
-
-    @thrust_model.setter
-    def thrust_model(self, model: ThrustModel | None) -> None:
-        self.supervisor.thrust_model = model
-
-    @property
-    def guard(self) -> Guard:
-        """The supervisor's guard."""
-        return self.supervisor.guard
-
-    @property
-    def hold(self) -> AttitudeSetpoint | None:
-        """Level at the core's heading with hover thrust."""
-        return self.supervisor.hold
-
-    @property
-    def engaged_at_s(self) -> float:
-        """When control was taken (inf: not engaged)."""
-        return self.supervisor.engaged_at_s
-
-    @engaged_at_s.setter
-    def engaged_at_s(self, t_s: float) -> None:
-        self.supervisor.engaged_at_s = t_s
-
-    @property
-    def rest_until_s(self) -> float:
-        """The end of the core's rest."""
-        return self.supervisor.rest_until_s
 
     def t_ns(self) -> int:
         """Now on the companion's clock, in ns, for the log."""
@@ -462,24 +420,12 @@ class Daemon:
         return True
 
     # ------------------------------------------------------------------ core
-    def inputs_fresh(self) -> tuple[bool, str]:
-        """Whether the IMU and the cameras are fresh enough to fly on, and if not, why."""
-        return self.supervisor.inputs_fresh(self.clock())
-
-    def link_alive(self) -> tuple[bool, str]:
-        """Whether the autopilot's HEARTBEAT is fresher than ``guard.link_loss_s``."""
-        return self.supervisor.link_alive(self.clock(), self.autopilot_state())
-
     def make_pipeline(self, yaw_rad: float) -> Pipeline:
         """The core with its apertures fixed in NED at ``yaw_rad``."""
         if self.pipeline_factory is not None:
             return self.pipeline_factory(yaw_rad)
-        assert self.thrust_model is not None
-        return build_pipeline(self.cfg, self.thrust_model, yaw_rad)
-
-    def level_setpoint(self, yaw_rad: float) -> AttitudeSetpoint:
-        """Level at ``yaw_rad`` with the thrust of hover."""
-        return self.supervisor.level_setpoint(yaw_rad)
+        assert self.supervisor.thrust_model is not None
+        return build_pipeline(self.cfg, self.supervisor.thrust_model, yaw_rad)
 
     def start_pipeline_when_healthy(self) -> None:
         """Start the core (at the forward heading now) once the inputs are healthy; it runs from then."""
@@ -495,10 +441,11 @@ class Daemon:
 
     def record_core_build(self, reason: CoreBuildReason) -> None:
         """Log that the core was (re)built, for replay: its heading and thrust model."""
-        if self.recorder is None or self.pipeline is None or self.thrust_model is None:
+        model = self.supervisor.thrust_model
+        if self.recorder is None or self.pipeline is None or model is None:
             return
         record = CoreBuildRecord(
-            reason, float(self.pipeline.config.yaw_rad), self.thrust_model, reason is CoreBuildReason.ENGAGE
+            reason, float(self.pipeline.config.yaw_rad), model, reason is CoreBuildReason.ENGAGE
         )
         self.recorder.write_core_build(record, self.t_ns())
 
@@ -567,39 +514,6 @@ class Daemon:
             self.record_pending()
 
     # ------------------------------------------------------------------ engagement
-    def ready_to_engage(self) -> tuple[bool, str]:
-        """Whether engaging now is safe, and if not, why (for the refusal's STATUSTEXT)."""
-        return self.supervisor.ready_to_engage(self.clock(), self.autopilot_state())
-
-    def poll_trigger(self) -> EngageRequest | None:
-        """The trigger, checked once while not engaged (commands answered, edges tracked)."""
-        ap = self.autopilot_state()
-        assert ap is not None
-        request, actions = self.supervisor.poll_trigger(self.clock(), ap)
-        self.say(actions)
-        return request
-
-    def say(self, actions: Sequence[Action]) -> None:
-        """Carry out acks and events (what the supervisor answers to a poll of the trigger)."""
-        for action in actions:
-            if isinstance(action, LogEvent):
-                self.event(action.kind.value, action.message, action.severity)
-            else:
-                assert isinstance(action, Ack), action
-                self.ack(action.handle, action.result.value)
-
-    async def prestream(self) -> None:
-        """PX4 under ``mode``: a level hold at the current heading while ready, so OFFBOARD can be taken."""
-        assert self.adapter is not None
-        needs_stream = self.adapter.mode_needs_setpoints_first
-        await self.carry_out(self.supervisor.prestream(self.clock(), self.adapter.state(), needs_stream))
-
-    async def engage(self, request: EngageRequest) -> bool:
-        """Engage on ``request`` if healthy: the core at the heading now, the adapter takes control."""
-        assert self.adapter is not None and self.pipeline is not None
-        await self.carry_out(self.supervisor.engage(request, self.clock(), self.adapter.state()))
-        return self.state.engaged
-
     async def control_step(self) -> Ending | None:
         """One period while engaged: end on a mode change or the trigger, else fly the guard's choice."""
         assert self.adapter is not None
@@ -625,10 +539,6 @@ class Daemon:
         ending = Ending(why, detail)
         await self.carry_out(self.supervisor.disengage(ending, self.clock(), self.autopilot_state()))
 
-    async def release_when_link_returns(self) -> None:
-        """After a link loss: stay disengaged, and hand a companion mode still selected back."""
-        await self.carry_out(self.supervisor.release_when_link_returns(self.clock(), self.autopilot_state()))
-
     async def engagement_task(self) -> None:
         """Wait for the trigger, engage, fly, and after each end wait again (``at_start``: stop)."""
         assert self.adapter is not None
@@ -646,15 +556,11 @@ class Daemon:
                 return
             await asyncio.sleep(period)
 
-    async def hand_back(self) -> None:
-        """Release control: altitude hold, else land."""
-        await self.carry_out(self.supervisor.hand_back())
-
     async def health_task(self) -> None:
         """systemd watchdog and status while the inputs are fresh."""
         while not self.stop.is_set():
             await asyncio.sleep(1.0)
-            fresh, why = self.inputs_fresh()
+            fresh, why = self.supervisor.inputs_fresh(self.clock())
             if fresh:
                 sd_notify("WATCHDOG=1")
             mode = self.adapter.state().mode if self.adapter else "?"
@@ -728,7 +634,7 @@ class Daemon:
                 await self.adapter.connect(timeout_s=15.0)
                 await self.check_setpoint_timeout(link)
                 boost = bool(getattr(self.adapter, "angle_boost_enabled", False))
-                self.thrust_model = cfg.thrust_model(autopilot_tilt_compensation=boost)
+                self.supervisor.thrust_model = cfg.thrust_model(autopilot_tilt_compensation=boost)
                 self.event(
                     "connected", f"{ap.flavour.value} on {ap.url}; angle boost {'on' if boost else 'off'}"
                 )
@@ -776,7 +682,7 @@ class Daemon:
                 task.cancel()
         self.record_pending()
         if self.state.engaged and self.adapter is not None:
-            await self.hand_back()
+            await self.carry_out(self.supervisor.hand_back())  # release: altitude hold, else land
 
     def open_sources(self) -> list[CameraSource]:
         """One source per distinct URL (a SITL stream or a log carries several cameras)."""

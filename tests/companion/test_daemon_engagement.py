@@ -18,17 +18,22 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.daemon import Daemon, Disengagement
+from companion.daemon import Daemon
 from companion.io.autopilot import HoldMode
 from companion.measurements import Frame
 from companion.record import Recorder
+from companion.supervisor import Disengagement
 from tests.companion.test_daemon_guard import (
     FakeAdapter,
     FakeLink,
     FakePipeline,
     config,
     daemon,
+    engage,
     fresh,
+    poll,
+    prestream,
+    ready,
     run,
     yaw_deg,
 )
@@ -69,8 +74,8 @@ def test_that_mode_waits_prestreaming_a_hold_for_px4_and_takes_over_the_offboard
     for _ in range(3):  # waiting in ALTCTL: a level hold at the current heading, never a mode request
         clock.t += 0.02
         fresh(d, clock, yaw_deg=30.0)
-        assert d.poll_trigger() is None
-        run(d.prestream())
+        assert poll(d) is None
+        prestream(d)
     assert len(px4.sent) == 3 and not px4.engages
     assert all(
         yaw_deg(sp) == pytest.approx(30.0) and sp.thrust_norm == pytest.approx(0.365) for sp in px4.sent
@@ -78,12 +83,12 @@ def test_that_mode_waits_prestreaming_a_hold_for_px4_and_takes_over_the_offboard
     clock.t += 0.02
     fresh(d, clock, yaw_deg=50.0)  # the pilot turned, then selects OFFBOARD (PX4 takes it: we stream)
     px4.pilot_selects("OFFBOARD")
-    request = d.poll_trigger()
+    request = poll(d)
     assert request is not None and not request.request_mode
-    assert run(d.engage(request))
+    assert engage(d, request)
     assert px4.engages[-1][1] is False  # took over, asked for nothing
     assert math.degrees(d.pipeline.config.yaw_rad) == pytest.approx(50.0)  # forward: heading at engagement
-    assert d.hold is not None and yaw_deg(d.hold) == pytest.approx(50.0)
+    assert d.supervisor.hold is not None and yaw_deg(d.supervisor.hold) == pytest.approx(50.0)
     assert any(t.startswith("companion engaged: OFFBOARD selected") for t in link.texts)
     clock.t += 0.02
     fresh(d, clock, yaw_deg=50.0)
@@ -96,26 +101,26 @@ def test_that_mode_waits_prestreaming_a_hold_for_px4_and_takes_over_the_offboard
     px4.pilot_selects("OFFBOARD")  # selected again straight away: an edge, so it engages again
     clock.t += 0.02
     fresh(d, clock, yaw_deg=50.0)
-    assert d.poll_trigger() is None  # not seen out of OFFBOARD since: no
+    assert poll(d) is None  # not seen out of OFFBOARD since: no
     px4.pilot_selects("POSCTL")
-    assert d.poll_trigger() is None
+    assert poll(d) is None
     px4.pilot_selects("OFFBOARD")
-    request = d.poll_trigger()
-    assert request is not None and run(d.engage(request))
+    request = poll(d)
+    assert request is not None and engage(d, request)
 
 
 def test_that_mode_does_not_prestream_for_ardupilot_or_while_unhealthy() -> None:
     d, clock, ap, _ = daemon(config(engage={"trigger": "mode"}))
     fresh(d, clock)
     d.start_pipeline_when_healthy()
-    run(d.prestream())
+    prestream(d)
     assert not ap.sent  # GUIDED_NOGPS needs no stream first
     d, clock, px4, _ = daemon(config(engage={"trigger": "mode"}), control_mode="OFFBOARD", prestream=True)
     fresh(d, clock)
     d.start_pipeline_when_healthy()
     clock.t += 0.5  # camera and IMU stale: PX4 must refuse OFFBOARD, so no stream
     px4.heartbeat_s = clock.t
-    run(d.prestream())
+    prestream(d)
     assert not px4.sent
 
 
@@ -123,13 +128,13 @@ def test_that_a_mode_selected_while_unhealthy_is_refused_said_and_handed_back() 
     d, clock, ap, link = daemon(config(engage={"trigger": "mode"}))
     fresh(d, clock)
     d.start_pipeline_when_healthy()
-    assert d.poll_trigger() is None
+    assert poll(d) is None
     clock.t += 0.5  # the camera stalls
     fresh(d, clock)
     d.state.last_frame_s = clock.t - 0.5
     ap.pilot_selects("GUIDED_NOGPS")
-    request = d.poll_trigger()
-    assert request is not None and not run(d.engage(request))
+    request = poll(d)
+    assert request is not None and not engage(d, request)
     assert not d.state.engaged and not ap.engages
     assert any(t.startswith("companion engage_refused: camera stale") for t in link.texts)
     assert ap.releases == [HoldMode.ALTITUDE_HOLD] and ap.mode == "ALT_HOLD"  # the pilot gets ALT_HOLD back
@@ -143,11 +148,11 @@ def test_that_a_companion_mode_already_selected_at_start_is_not_taken_until_sele
     for _ in range(3):
         clock.t += 0.02
         fresh(d, clock)
-        assert d.poll_trigger() is None
+        assert poll(d) is None
     ap.pilot_selects("ALT_HOLD")
-    assert d.poll_trigger() is None
+    assert poll(d) is None
     ap.pilot_selects("GUIDED_NOGPS")
-    assert d.poll_trigger() is not None
+    assert poll(d) is not None
 
 
 # --------------------------------------------------------------------------- rc
@@ -158,13 +163,13 @@ def test_that_the_rc_switch_engages_on_a_rising_edge_and_hands_back_when_lowered
     fresh(d, clock)
     d.start_pipeline_when_healthy()
     d.on_message(rc_channels(1900))  # up at start: not an edge
-    assert d.poll_trigger() is None
+    assert poll(d) is None
     d.on_message(rc_channels(1000))
-    assert d.poll_trigger() is None
+    assert poll(d) is None
     d.on_message(rc_channels(1900))
-    request = d.poll_trigger()
+    request = poll(d)
     assert request is not None and request.request_mode and "1900 µs" in request.source
-    assert run(d.engage(request))
+    assert engage(d, request)
     assert ap.engages[-1][1] is True and ap.mode == "GUIDED_NOGPS"  # the daemon switched the mode itself
     clock.t += 0.02
     fresh(d, clock)
@@ -191,10 +196,10 @@ def test_that_a_silent_or_missing_rc_channel_counts_as_the_switch_down(reading: 
     fresh(d, clock)
     d.start_pipeline_when_healthy()
     d.on_message(rc_channels(1000))
-    assert d.poll_trigger() is None
+    assert poll(d) is None
     d.on_message(rc_channels(1900))
-    request = d.poll_trigger()
-    assert request is not None and run(d.engage(request))
+    request = poll(d)
+    assert request is not None and engage(d, request)
     clock.t += 1.5
     fresh(d, clock)
     if reading is None:
@@ -213,10 +218,10 @@ def test_that_the_gcs_command_engages_with_in_progress_then_accepted_and_0_hands
     fresh(d, clock)
     d.start_pipeline_when_healthy()
     d.on_command(command(1.0))
-    request = d.poll_trigger()
+    request = poll(d)
     assert request is not None and request.command is not None and "255/190" in request.source
     assert results(link) == [mav2.MAV_RESULT_IN_PROGRESS]
-    assert run(d.engage(request))
+    assert engage(d, request)
     assert results(link) == [mav2.MAV_RESULT_IN_PROGRESS, mav2.MAV_RESULT_ACCEPTED]
     assert ap.engages[-1][1] is True and ap.mode == "GUIDED_NOGPS"
     clock.t += 0.02
@@ -238,7 +243,7 @@ def test_that_an_engage_command_is_denied_with_the_reason_when_unhealthy() -> No
     clock.t += 0.2  # the IMU is stale
     d.state.last_frame_s = clock.t
     d.on_command(command(1.0))
-    assert d.poll_trigger() is None
+    assert poll(d) is None
     assert results(link) == [mav2.MAV_RESULT_DENIED] and not ap.engages
     assert any(t.startswith("companion engage_refused: IMU stale") for t in link.texts)
 
@@ -249,8 +254,8 @@ def test_that_an_engage_command_the_autopilot_refuses_is_acked_failed() -> None:
     d.start_pipeline_when_healthy()
     ap.refusal = "refusing to engage: GUID_OPTIONS is 0"
     d.on_command(command(1.0))
-    request = d.poll_trigger()
-    assert request is not None and not run(d.engage(request))
+    request = poll(d)
+    assert request is not None and not engage(d, request)
     assert results(link) == [mav2.MAV_RESULT_IN_PROGRESS, mav2.MAV_RESULT_FAILED]
     assert any("GUID_OPTIONS" in t for t in link.texts)
 
@@ -262,7 +267,7 @@ def test_that_commands_are_checked_and_engage_only_under_the_command_trigger(tri
     d.start_pipeline_when_healthy()
     for msg in (command(1.0), command(0.0), command(7.0), command(math.nan)):
         d.on_command(msg)
-        assert d.poll_trigger() is None
+        assert poll(d) is None
     d.on_command(command(1.0, cmd=mav2.MAV_CMD_USER_1))
     assert results(link) == [mav2.MAV_RESULT_DENIED, mav2.MAV_RESULT_ACCEPTED] + [mav2.MAV_RESULT_DENIED] * 2
     assert link.acks[-1] == (mav2.MAV_CMD_USER_1, mav2.MAV_RESULT_UNSUPPORTED)
@@ -279,27 +284,27 @@ def test_that_forward_is_the_configured_yaw_when_given() -> None:
     d.start_pipeline_when_healthy()
     assert d.pipeline is not None and math.degrees(d.pipeline.config.yaw_rad) == pytest.approx(90.0)
     d.on_command(command(1.0))
-    request = d.poll_trigger()
-    assert request is not None and run(d.engage(request))
+    request = poll(d)
+    assert request is not None and engage(d, request)
     assert math.degrees(d.pipeline.config.yaw_rad) == pytest.approx(90.0)
-    assert d.hold is not None and yaw_deg(d.hold) == pytest.approx(90.0)
+    assert d.supervisor.hold is not None and yaw_deg(d.supervisor.hold) == pytest.approx(90.0)
 
 
 def test_that_engaging_is_refused_until_the_core_has_a_fresh_setpoint_and_the_vehicle_is_armed() -> None:
     d, clock, ap, _ = daemon(config(engage={"trigger": "command"}))
     fresh(d, clock)
-    assert d.ready_to_engage() == (False, "the core has not started (no attitude from the autopilot yet)")
+    assert ready(d) == (False, "the core has not started (no attitude from the autopilot yet)")
     d.start_pipeline_when_healthy()
-    assert d.ready_to_engage()[0]
+    assert ready(d)[0]
     d.state.setpoint = None
     d.state.pipeline_reason = "no fresh flow in any aperture"
-    assert d.ready_to_engage() == (False, "no setpoint from the core: no fresh flow in any aperture")
+    assert ready(d) == (False, "no setpoint from the core: no fresh flow in any aperture")
     fresh(d, clock)
     ap.armed = False
-    assert not d.ready_to_engage()[0] and "not armed" in d.ready_to_engage()[1]
+    assert not ready(d)[0] and "not armed" in ready(d)[1]
     ap.armed = True
     d.state.pseudo_distance_m = 0.1
-    assert "below the floor" in d.ready_to_engage()[1]
+    assert "below the floor" in ready(d)[1]
 
 
 class Feeder:
@@ -328,7 +333,7 @@ def task_daemon(engage: dict[str, Any]) -> tuple[Daemon, FakeAdapter, FakeLink, 
     clock = RealClock()
     cfg = config(engage=engage)
     d = Daemon(cfg, "", clock=clock)
-    d.thrust_model = cfg.thrust_model(autopilot_tilt_compensation=True)
+    d.supervisor.thrust_model = cfg.thrust_model(autopilot_tilt_compensation=True)
     d.adapter = adapter = FakeAdapter(clock)  # type: ignore[arg-type]
     d.link = link = FakeLink()
     d.pipeline_factory = FakePipeline  # type: ignore[assignment]
@@ -482,7 +487,7 @@ def test_that_a_steps_setpoint_goes_out_before_the_step_and_its_frames_are_recor
     """The setpoint loop is woken first; the log gets the step's telemetry, record and frames after."""
     cfg = config()
     d = Daemon(cfg, "", clock=time.monotonic)
-    d.thrust_model = cfg.thrust_model(autopilot_tilt_compensation=True)
+    d.supervisor.thrust_model = cfg.thrust_model(autopilot_tilt_compensation=True)
     d.pipeline = d.make_pipeline(0.0)  # the real core (no IMU yet: it says it is initialising)
     d.recorder = recorder = Recorder(tmp_path / "order.mcap")
     calls: list[str] = []

@@ -1,9 +1,9 @@
 """The daemon's guard: every cause, with every reaction, is triggered and does what the config says.
 
-The daemon is driven one control period at a time (``control_step``) with an injected clock, a
-fake autopilot adapter and a fake link that records STATUSTEXT and COMMAND_ACK; the engagement
-triggers are in ``test_daemon_engagement.py``, the flights over real processes in
-``test_daemon_e2e.py``.
+The daemon is driven one control period at a time (``control_step``; the supervisor's other steps
+through the daemon's ``carry_out``) with an injected clock, a fake autopilot adapter and a fake
+link that records STATUSTEXT and COMMAND_ACK; the engagement triggers are in
+``test_daemon_engagement.py``, the flights over real processes in ``test_daemon_e2e.py``.
 """
 
 from __future__ import annotations
@@ -20,13 +20,15 @@ import pytest
 
 from companion.assemble import build_pipeline
 from companion.config import CompanionConfig, GuardReaction, load_config
+from companion.control.guard import GuardCause
 from companion.control.hold import BRAKE_DECEL_M_S2
 from companion.control.setpoint import AttitudeSetpoint, thrust_vector_to_setpoint
-from companion.daemon import Daemon, Disengagement, EngageRequest, GuardCause
+from companion.daemon import Daemon
 from companion.geometry import E3, GRAVITY_M_S2, euler_to_quat, quat_to_rotation, rotation_to_euler
 from companion.io.autopilot import AutopilotError, AutopilotState, HoldMode
 from companion.measurements import Frame, ImuSample
 from companion.pipeline import ApertureStatus, PipelineInputs
+from companion.supervisor import Disengagement, EngageRequest
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 CONFIG = CONFIGS / "sitl-ardupilot.yaml"
@@ -168,17 +170,45 @@ def daemon(cfg: CompanionConfig | None = None, **adapter: Any) -> tuple[Daemon, 
     cfg = cfg or config()
     clock = Clock()
     d = Daemon(cfg, "", clock=clock)
-    d.thrust_model = cfg.thrust_model(autopilot_tilt_compensation=True)
+    d.supervisor.thrust_model = cfg.thrust_model(autopilot_tilt_compensation=True)
     d.adapter = fake = FakeAdapter(clock, **adapter)
     d.link = link = FakeLink()
     d.pipeline_factory = FakePipeline  # type: ignore[assignment]
     return d, clock, fake, link
 
 
+def poll(d: Daemon) -> EngageRequest | None:
+    """The trigger checked once while not engaged, the daemon carrying out the answers (acks, events)."""
+    assert d.adapter is not None
+    request, actions = d.supervisor.poll_trigger(d.clock(), d.adapter.state())
+    run(d.carry_out(actions))
+    return request
+
+
+def engage(d: Daemon, request: EngageRequest) -> bool:
+    """Engage on ``request`` if healthy (the daemon rebuilds the core, the adapter takes control)."""
+    assert d.adapter is not None
+    run(d.carry_out(d.supervisor.engage(request, d.clock(), d.adapter.state())))
+    return d.state.engaged
+
+
+def prestream(d: Daemon) -> None:
+    """One period of the hold streamed while waiting, where the autopilot needs one before its mode."""
+    assert d.adapter is not None
+    needs_stream = d.adapter.mode_needs_setpoints_first
+    run(d.carry_out(d.supervisor.prestream(d.clock(), d.adapter.state(), needs_stream)))
+
+
+def ready(d: Daemon) -> tuple[bool, str]:
+    """Whether engaging now is safe, and if not, why."""
+    assert d.adapter is not None
+    return d.supervisor.ready_to_engage(d.clock(), d.adapter.state())
+
+
 def core_setpoint(d: Daemon, yaw_rad: float = 0.0) -> AttitudeSetpoint:
     """A tilted setpoint, as the core gives while following terrain (differs from the hold)."""
-    assert d.thrust_model is not None
-    return thrust_vector_to_setpoint([5.0, 0.0, 29.0], yaw_rad, d.thrust_model)
+    assert d.supervisor.thrust_model is not None
+    return thrust_vector_to_setpoint([5.0, 0.0, 29.0], yaw_rad, d.supervisor.thrust_model)
 
 
 def same(a: AttitudeSetpoint | None, b: AttitudeSetpoint | None) -> bool:
@@ -209,7 +239,7 @@ def engaged(
     d.state.rc_us = rc_us
     fresh(d, clock)
     d.start_pipeline_when_healthy()
-    assert run(d.engage(EngageRequest("test", True)))
+    assert engage(d, EngageRequest("test", True))
     assert adapter.mode == "GUIDED_NOGPS" and d.state.engaged
     clock.t += 1.0
     fresh(d, clock)
@@ -268,7 +298,7 @@ CAUSES: dict[GuardCause, tuple[str, Callable[[Daemon, Clock], None]]] = {
 
 def test_that_fresh_inputs_fly_the_cores_setpoint() -> None:
     d, _clock, adapter, _ = engaged()
-    assert adapter.sent[-1] is d.state.setpoint and d.guard.since_s is None
+    assert adapter.sent[-1] is d.state.setpoint and d.supervisor.guard.since_s is None
 
 
 @pytest.mark.parametrize("reaction", list(GuardReaction))
@@ -276,13 +306,13 @@ def test_that_fresh_inputs_fly_the_cores_setpoint() -> None:
 def test_that_each_cause_gets_its_configured_reaction(cause: GuardCause, reaction: GuardReaction) -> None:
     field, make = CAUSES[cause]
     d, clock, adapter, link = engaged(config(**{field: reaction}))
-    hold, sent_before = d.hold, len(adapter.sent)
-    assert hold is not None and d.thrust_model is not None
+    hold, model, sent_before = d.supervisor.hold, d.supervisor.thrust_model, len(adapter.sent)
+    assert hold is not None and model is not None
     clock.t += 0.02
     fresh(d, clock)
     make(d, clock)
     ended = run(d.control_step())
-    assert d.guard.cause is cause
+    assert d.supervisor.guard.cause is cause
     assert any(t.startswith(f"companion guard: {reaction.value} on {cause.value}") for t in link.texts)
     if reaction is GuardReaction.HAND_BACK:
         assert len(adapter.sent) == sent_before  # nothing more is sent
@@ -294,7 +324,7 @@ def test_that_each_cause_gets_its_configured_reaction(cause: GuardCause, reactio
         assert sp is not d.state.setpoint and tilt_deg(sp) < 1e-6  # level, never the core's setpoint
         assert abs(yaw_deg(sp) - yaw_deg(hold)) < 1e-6  # at the heading of engagement
         if reaction is GuardReaction.HOLD:
-            assert same(sp, hold) and sp.thrust_norm == pytest.approx(d.thrust_model.hover_throttle)
+            assert same(sp, hold) and sp.thrust_norm == pytest.approx(model.hover_throttle)
         else:
             assert sp.thrust_norm > hold.thrust_norm  # level with more thrust: climbing
         # a hold or a climb that lasts longer than guard.hand_back_after_s (2 s) hands back
@@ -316,14 +346,14 @@ def test_that_each_cause_gets_its_configured_reaction(cause: GuardCause, reactio
 def test_that_the_climb_thrust_gives_the_configured_climb_rate_against_the_vertical_drag() -> None:
     """From rest: 0.4 s at the brake's 2 m/s² up to 0.8 m/s, then the thrust of that rate's drag."""
     d, clock, adapter, _ = engaged(config(low_clearance=GuardReaction.CLIMB, climb_rate_m_s=0.8))
-    assert d.thrust_model is not None
-    m, k = d.thrust_model.mass_kg, d.cfg.vehicle.vertical_drag_1_s
+    assert d.supervisor.thrust_model is not None
+    m, k = d.supervisor.thrust_model.mass_kg, d.cfg.vehicle.vertical_drag_1_s
     for dt, up in ((0.02, BRAKE_DECEL_M_S2 + k * 0.8), (0.5, k * 0.8)):
         clock.t += dt
         fresh(d, clock)
         make_low_clearance(d, clock)
         run(d.control_step())
-        expected = thrust_vector_to_setpoint(m * (GRAVITY_M_S2 + up) * E3, 0.0, d.thrust_model)
+        expected = thrust_vector_to_setpoint(m * (GRAVITY_M_S2 + up) * E3, 0.0, d.supervisor.thrust_model)
         assert adapter.sent[-1].thrust_norm == pytest.approx(expected.thrust_norm), dt
 
 
@@ -346,8 +376,8 @@ def test_that_the_pilot_or_a_gcs_taking_the_mode_back_stops_the_setpoints_at_onc
     for _ in range(5):  # nothing is sent while waiting for the trigger again
         clock.t += 0.02
         fresh(d, clock)
-        assert d.poll_trigger() is None
-        run(d.prestream())
+        assert poll(d) is None
+        prestream(d)
     assert len(adapter.sent) == n and not adapter.engages[1:]
 
 
@@ -366,11 +396,11 @@ def test_that_the_guard_clears_when_inputs_return() -> None:
     fresh(d, clock)
     make_stale_imu(d, clock)
     run(d.control_step())
-    assert same(adapter.sent[-1], d.hold)
+    assert same(adapter.sent[-1], d.supervisor.hold)
     clock.t += 0.02
     fresh(d, clock)
     run(d.control_step())
-    assert adapter.sent[-1] is d.state.setpoint and d.guard.since_s is None
+    assert adapter.sent[-1] is d.state.setpoint and d.supervisor.guard.since_s is None
     assert any(t.startswith("companion guard_cleared") for t in link.texts)
 
 
@@ -381,7 +411,7 @@ def test_that_a_non_finite_estimate_is_caught_even_with_a_finite_setpoint() -> N
     d.state.estimate_finite = False
     d.state.pipeline_reason = "law refused: velocity is not finite"
     run(d.control_step())
-    assert d.guard.cause is GuardCause.NON_FINITE and same(adapter.sent[-1], d.hold)
+    assert d.supervisor.guard.cause is GuardCause.NON_FINITE and same(adapter.sent[-1], d.supervisor.hold)
 
 
 def test_that_a_lost_link_that_returns_does_not_resume_and_the_mode_is_handed_back() -> None:
@@ -389,10 +419,10 @@ def test_that_a_lost_link_that_returns_does_not_resume_and_the_mode_is_handed_ba
     d, clock, adapter, link = daemon(cfg)
     fresh(d, clock)
     d.start_pipeline_when_healthy()
-    assert d.poll_trigger() is None  # seen out of GUIDED_NOGPS
+    assert poll(d) is None  # seen out of GUIDED_NOGPS
     adapter.pilot_selects("GUIDED_NOGPS")
-    request = d.poll_trigger()
-    assert request is not None and run(d.engage(request))
+    request = poll(d)
+    assert request is not None and engage(d, request)
     clock.t += 3.0  # silence: no HEARTBEAT, no IMU, no frames
     ended = run(d.control_step())
     assert ended is not None and ended[0] is Disengagement.LINK_LOSS
@@ -400,19 +430,19 @@ def test_that_a_lost_link_that_returns_does_not_resume_and_the_mode_is_handed_ba
     n = len(adapter.sent)
     clock.t += 1.0
     fresh(d, clock)  # everything back, the autopilot still in GUIDED_NOGPS (GUID_TIMEOUT level hold)
-    run(d.release_when_link_returns())
+    run(d.carry_out(d.supervisor.release_when_link_returns(clock.t, adapter.state())))
     assert adapter.releases == [HoldMode.ALTITUDE_HOLD]  # handed back, not resumed
     assert any(t.startswith("companion link_back") for t in link.texts)
-    assert d.poll_trigger() is None and not d.state.engaged and len(adapter.sent) == n
+    assert poll(d) is None and not d.state.engaged and len(adapter.sent) == n
 
 
 def test_that_no_texture_in_the_real_core_gives_no_setpoint_and_the_no_flow_reaction() -> None:
     """The real pipeline on blank images: no setpoint, its reason kept, the guard holds as configured."""
     d, clock, adapter, link = engaged(config(no_flow=GuardReaction.HOLD))
-    assert d.thrust_model is not None
-    d.pipeline = build_pipeline(d.cfg, d.thrust_model, 0.0)
+    assert d.supervisor.thrust_model is not None
+    d.pipeline = build_pipeline(d.cfg, d.supervisor.thrust_model, 0.0)
     d.state.setpoint, d.state.setpoint_t_s = None, -math.inf
-    d.engaged_at_s = clock.t - 10.0
+    d.supervisor.engaged_at_s = clock.t - 10.0
     blank = np.full((120, 160), 128, dtype=np.uint8)
     for k in range(30):  # 1.2 s of IMU at 200 Hz and blank frames at 25 Hz
         for j in range(8):
@@ -426,7 +456,7 @@ def test_that_no_texture_in_the_real_core_gives_no_setpoint_and_the_no_flow_reac
         d.adapter.heartbeat_s = clock.t
     assert d.state.setpoint is None and "no fresh flow" in d.state.pipeline_reason
     run(d.control_step())
-    assert d.guard.cause is GuardCause.NO_FLOW and same(adapter.sent[-1], d.hold)
+    assert d.supervisor.guard.cause is GuardCause.NO_FLOW and same(adapter.sent[-1], d.supervisor.hold)
     assert any("no_flow" in t for t in link.texts)
     inputs = PipelineInputs(clock.t, [Frame(0, clock.t, blank, 99)])
     assert d.pipeline.step(inputs).telemetry.apertures[0].status is ApertureStatus.BLANK_FRAME

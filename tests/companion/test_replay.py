@@ -26,7 +26,6 @@ import pytest
 import yaml
 
 from companion.cli import main
-from companion.daemon import EngageRequest
 from companion.geometry import GRAVITY_M_S2, euler_to_quat
 from companion.measurements import Frame, ImuSample
 from companion.record import (
@@ -38,8 +37,9 @@ from companion.record import (
     read_log,
 )
 from companion.replay import ReplaySummary, replay
+from companion.supervisor import EngageRequest
 from tests.companion.test_daemon_e2e import daemon_command, sitl_running
-from tests.companion.test_daemon_guard import CONFIGS, config, daemon, fresh, run
+from tests.companion.test_daemon_guard import CONFIGS, config, daemon, engage, fresh
 from tests.readiness import Lines
 
 ENGAGED_S = 12.0  # terrain following, from the engagement on (after ~2 s to connect and 2 s rest)
@@ -236,7 +236,7 @@ def test_that_a_core_rebuilt_at_engagement_replays_bit_identical_keeping_its_est
     for k in range(30):
         period(k, 0.0)
     fresh(d, clock, yaw_deg=30.0)  # the pilot turned; the GCS engages
-    assert run(d.engage(EngageRequest("test", True)))
+    assert engage(d, EngageRequest("test", True))
     assert d.pipeline is not None and math.degrees(d.pipeline.config.yaw_rad) == pytest.approx(30.0)
     for k in range(30, 60):
         period(k, 30.0)
