@@ -39,9 +39,9 @@ import struct
 import time
 from collections import deque
 from collections.abc import AsyncIterator, Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from types import TracebackType
-from typing import Any
+from typing import Any, TypeVar
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -58,6 +58,7 @@ from companion.measurements import BaroSample, ImuSample
 log = logging.getLogger(__name__)
 
 Msg = Any  # a pymavlink message object (the dialect is untyped)
+T = TypeVar("T")
 Clock = Callable[[], float]
 
 COMPANION_COMPONENT_ID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
@@ -251,7 +252,7 @@ class StreamStats:
 
 
 @dataclass(frozen=True)
-class LinkStats:
+class LinkCounters:
     """Counters of the link's traffic."""
 
     frames_received: int  # every decoded frame, before filtering
@@ -270,6 +271,12 @@ class LinkStats:
     samples_stale: int  # autopilot time not newer than the stream's previous sample, dropped
     samples_overflowed: int  # oldest dropped from a full sample queue
     callback_errors: int
+
+
+@dataclass(frozen=True)
+class LinkStats(LinkCounters):
+    """The link's counters, its streams and its clock offset."""
+
     streams: tuple[StreamStats, ...]
     timesync: TimesyncStats
     timesync_offset_s: float | None
@@ -321,6 +328,17 @@ class _MAVLink(mav2.MAVLink):
 def _bad_signature(msg: Msg) -> bool:
     """Whether a BAD_DATA message is a signing rejection."""
     return "signature" in str(getattr(msg, "reason", "")).lower()
+
+
+def _registered(callbacks: list[Callable[[T], None]], callback: Callable[[T], None]) -> Callable[[], None]:
+    """Add ``callback`` to ``callbacks``; the function that removes it again."""
+    callbacks.append(callback)
+
+    def unsubscribe() -> None:
+        if callback in callbacks:
+            callbacks.remove(callback)
+
+    return unsubscribe
 
 
 def _finite(*values: float) -> bool:
@@ -398,27 +416,7 @@ class MavlinkLink:
         self._loop: asyncio.AbstractEventLoop | None = None
         self.last_heartbeat: Msg | None = None
         self.last_heartbeat_s: float | None = None
-        self._n = dict.fromkeys(
-            (
-                "received",
-                "accepted",
-                "malformed",
-                "unknown",
-                "foreign",
-                "bad_signature",
-                "not_allowed",
-                "commands",
-                "sent",
-                "send_errors",
-                "heartbeats",
-                "unsynced",
-                "stale",
-                "invalid",
-                "overflowed",
-                "callback_errors",
-            ),
-            0,
-        )
+        self._n = dict.fromkeys((f.name for f in fields(LinkCounters)), 0)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -492,13 +490,10 @@ class MavlinkLink:
         from pymavlink import mavutil
 
         u, sys_id, comp = self.url, self.source_system, self.source_component
-        if u.kind is TransportKind.UDP_IN:
+        if u.is_datagram:
+            listen = u.kind is TransportKind.UDP_IN
             return mavutil.mavudp(
-                f"{u.host}:{u.port}", input=True, source_system=sys_id, source_component=comp
-            )
-        if u.kind is TransportKind.UDP_OUT:
-            return mavutil.mavudp(
-                f"{u.host}:{u.port}", input=False, source_system=sys_id, source_component=comp
+                f"{u.host}:{u.port}", input=listen, source_system=sys_id, source_component=comp
             )
         if u.kind is TransportKind.TCP:
             return mavutil.mavtcp(
@@ -540,7 +535,7 @@ class MavlinkLink:
         except OSError:
             self._n["send_errors"] += 1
             return
-        self._n["sent"] += 1
+        self._n["frames_sent"] += 1
 
     def ack_command(self, command_msg: Msg, result: int, progress: int = 0, result_param2: int = 0) -> None:
         """COMMAND_ACK of ``command_msg`` (from ``on_command``) to whoever sent it."""
@@ -609,13 +604,7 @@ class MavlinkLink:
 
     def subscribe(self, callback: Callable[[Msg], None]) -> Callable[[], None]:
         """Call ``callback`` with every accepted message; returns the unsubscribe function."""
-        self._msg_callbacks.append(callback)
-
-        def unsubscribe() -> None:
-            if callback in self._msg_callbacks:
-                self._msg_callbacks.remove(callback)
-
-        return unsubscribe
+        return _registered(self._msg_callbacks, callback)
 
     def on_command(self, callback: Callable[[Msg], None]) -> Callable[[], None]:
         """Call ``callback`` with every COMMAND_LONG/COMMAND_INT addressed to this system and component.
@@ -623,33 +612,15 @@ class MavlinkLink:
         From any allowed sender (a GCS's command reaches the companion routed by the autopilot); broadcast
         commands (target component 0) are not passed: the autopilot answers those.
         """
-        self._command_callbacks.append(callback)
-
-        def unsubscribe() -> None:
-            if callback in self._command_callbacks:
-                self._command_callbacks.remove(callback)
-
-        return unsubscribe
+        return _registered(self._command_callbacks, callback)
 
     def on_rejection(self, callback: Callable[[RejectionReport], None]) -> Callable[[], None]:
         """Call ``callback`` with each rejection report (without any, reports are logged as warnings)."""
-        self._rejection_callbacks.append(callback)
-
-        def unsubscribe() -> None:
-            if callback in self._rejection_callbacks:
-                self._rejection_callbacks.remove(callback)
-
-        return unsubscribe
+        return _registered(self._rejection_callbacks, callback)
 
     def on_sample(self, callback: Callable[[Sample], None]) -> Callable[[], None]:
         """Call ``callback`` with every decoded sample; returns the unsubscribe function."""
-        self._sample_callbacks.append(callback)
-
-        def unsubscribe() -> None:
-            if callback in self._sample_callbacks:
-                self._sample_callbacks.remove(callback)
-
-        return unsubscribe
+        return _registered(self._sample_callbacks, callback)
 
     async def samples(self, timeout_s: float = 1.0) -> AsyncIterator[Sample]:
         """Decoded samples in arrival order; raises LinkTimeoutError after ``timeout_s`` of silence."""
@@ -665,25 +636,9 @@ class MavlinkLink:
     def stats(self) -> LinkStats:
         """Counters and stream rates now."""
         now = self._clock()
-        n = self._n
         offset = self.timesync.offset_ns
         return LinkStats(
-            frames_received=n["received"],
-            frames_accepted=n["accepted"],
-            frames_malformed=n["malformed"],
-            frames_unknown=n["unknown"],
-            frames_foreign=n["foreign"],
-            frames_bad_signature=n["bad_signature"],
-            frames_not_allowed=n["not_allowed"],
-            commands_received=n["commands"],
-            frames_sent=n["sent"],
-            send_errors=n["send_errors"],
-            heartbeats_sent=n["heartbeats"],
-            samples_unsynced=n["unsynced"],
-            samples_invalid=n["invalid"],
-            samples_stale=n["stale"],
-            samples_overflowed=n["overflowed"],
-            callback_errors=n["callback_errors"],
+            **self._n,
             streams=tuple(self._stream_stats(s, now) for s in self._streams.values()),
             timesync=self.timesync.stats,
             timesync_offset_s=None if offset is None else offset / NS_PER_S,
@@ -721,7 +676,7 @@ class MavlinkLink:
     def _send_heartbeat(self) -> None:
         """HEARTBEAT as an onboard controller."""
         self.send(COMPANION_HEARTBEAT.encode(self.mav))
-        self._n["heartbeats"] += 1
+        self._n["heartbeats_sent"] += 1
 
     def _send_timesync_request(self) -> None:
         """A TIMESYNC request: tc1 = 0, ts1 = companion time in ns."""
@@ -775,12 +730,7 @@ class MavlinkLink:
         self._rejections[reason] = _Rejections(last_report_s=now)
         if not self._rejection_callbacks:
             log.warning("%s: %s", self._url_text(), report.describe())
-        for callback in list(self._rejection_callbacks):
-            try:
-                callback(report)
-            except Exception:
-                self._n["callback_errors"] += 1
-                log.exception("rejection callback failed")
+        self._call_each(self._rejection_callbacks, report, "rejection")
 
     # ------------------------------------------------------------------ receiving
 
@@ -808,17 +758,17 @@ class MavlinkLink:
         try:
             msgs = mav.parse_buffer(data) or []
         except Exception:  # pymavlink on hostile bytes: anything but a message is a bad frame
-            self._n["malformed"] += 1
+            self._n["frames_malformed"] += 1
             self._reset_parser()
             return
         if self.url.is_datagram and mav.buf_len() > 0:  # a frame cut at the end of the datagram
-            self._n["malformed"] += 1
+            self._n["frames_malformed"] += 1
             self._reset_parser()
         for msg in msgs:
             try:
                 self._handle(msg)
             except Exception:  # a well-formed frame with values our decoding cannot take
-                self._n["malformed"] += 1
+                self._n["frames_malformed"] += 1
                 log.debug("%s: dropped a frame", self._url_text(), exc_info=True)
 
     def _reset_parser(self) -> None:
@@ -834,9 +784,9 @@ class MavlinkLink:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             if not _bad_signature(msg):
-                self._n["malformed"] += 1
+                self._n["frames_malformed"] += 1
                 return
-            self._n["bad_signature"] += 1
+            self._n["frames_bad_signature"] += 1
             header = _frame_header(bytes(msg.data))
             signed = header is not None and header[3]
             self._reject(
@@ -845,31 +795,26 @@ class MavlinkLink:
                 "?" if header is None else header[2],
             )
             return
-        self._n["received"] += 1
+        self._n["frames_received"] += 1
         if mtype.startswith("UNKNOWN_"):
-            self._n["unknown"] += 1
+            self._n["frames_unknown"] += 1
             return
         sender = (msg.get_srcSystem(), msg.get_srcComponent())
         if not any(s.matches(*sender) for s in self.allowed_senders):
-            self._n["not_allowed"] += 1
+            self._n["frames_not_allowed"] += 1
             self._reject(Rejection.NOT_ALLOWED, sender, mtype)
             return
         if mtype in ("COMMAND_LONG", "COMMAND_INT") and (msg.target_system, msg.target_component) == (
             self.source_system,
             self.source_component,
         ):
-            self._n["commands"] += 1
-            for callback in list(self._command_callbacks):
-                try:
-                    callback(msg)
-                except Exception:
-                    self._n["callback_errors"] += 1
-                    log.exception("command callback failed")
+            self._n["commands_received"] += 1
+            self._call_each(self._command_callbacks, msg, "command")
             return
         if sender != (self.target_system, self.target_component):
-            self._n["foreign"] += 1
+            self._n["frames_foreign"] += 1
             return
-        self._n["accepted"] += 1
+        self._n["frames_accepted"] += 1
         now = self._clock()
         msg_id = msg.get_msgId()
         stream = self._streams.get(msg_id)
@@ -889,12 +834,16 @@ class MavlinkLink:
         for predicate, fut in list(self._waiters):
             if not fut.done() and self._matches(predicate, msg):
                 fut.set_result(msg)
-        for callback in list(self._msg_callbacks):
+        self._call_each(self._msg_callbacks, msg, "message")
+
+    def _call_each(self, callbacks: list[Callable[[T], None]], arg: T, what: str) -> None:
+        """Hand ``arg`` to every callback; one that raises is counted and logged, never fatal."""
+        for callback in list(callbacks):
             try:
-                callback(msg)
+                callback(arg)
             except Exception:
                 self._n["callback_errors"] += 1
-                log.exception("message callback failed")
+                log.exception("%s callback failed", what)
 
     def _matches(self, predicate: Callable[[Msg], bool], msg: Msg) -> bool:
         """A waiter's predicate, false when it cannot judge the message."""
@@ -921,7 +870,7 @@ class MavlinkLink:
         """Whether the stamp is newer than the stream's last (a jump back > 1 s, a reboot, is taken)."""
         t_ap_s = msg.time_usec * 1e-6 if hasattr(msg, "time_usec") else msg.time_boot_ms * 1e-3
         if stream.last_stamp_s - 1.0 < t_ap_s <= stream.last_stamp_s:
-            self._n["stale"] += 1
+            self._n["samples_stale"] += 1
             return False
         stream.last_stamp_s = t_ap_s
         return True
@@ -941,7 +890,7 @@ class MavlinkLink:
         if mtype == "SCALED_PRESSURE":
             pressure_pa, temp_c = float(msg.press_abs) * 100.0, float(msg.temperature) / 100.0
             if not (_finite(pressure_pa, temp_c) and pressure_pa > 0.0):
-                self._n["invalid"] += 1
+                self._n["samples_invalid"] += 1
                 return None
             t = self._stamp(msg.time_boot_ms * 1e-3)
             return None if t is None else BaroSample(t, pressure_pa, temp_c)
@@ -951,7 +900,7 @@ class MavlinkLink:
             return self._attitude(msg.time_boot_ms * 1e-3, q, omega)
         if mtype == "ATTITUDE":
             if not _finite(msg.roll, msg.pitch, msg.yaw):
-                self._n["invalid"] += 1
+                self._n["samples_invalid"] += 1
                 return None
             q = euler_to_quat(float(msg.roll), float(msg.pitch), float(msg.yaw))
             omega = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=np.float64)
@@ -961,14 +910,14 @@ class MavlinkLink:
     def _stamp(self, t_autopilot_s: float) -> float | None:
         """An autopilot time on the companion's clock, None (counted) before any TIMESYNC estimate."""
         if not self.timesync.has_estimate:
-            self._n["unsynced"] += 1
+            self._n["samples_unsynced"] += 1
             return None
         return self.timesync.autopilot_to_companion_s(t_autopilot_s)
 
     def _imu(self, t_ap_s: float, gyro: NDArray[np.float64], accel: NDArray[np.float64]) -> ImuSample | None:
         """An ImuSample if the values are finite and the time can be stamped."""
         if not (np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
-            self._n["invalid"] += 1
+            self._n["samples_invalid"] += 1
             return None
         t = self._stamp(t_ap_s)
         return None if t is None else ImuSample(t, gyro, accel)
@@ -979,7 +928,7 @@ class MavlinkLink:
         """An AttitudeSample if the quaternion is finite and near unit length and the time stamps."""
         norm = float(np.linalg.norm(q))
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(omega)) and abs(norm - 1.0) < 0.01):
-            self._n["invalid"] += 1
+            self._n["samples_invalid"] += 1
             return None
         t = self._stamp(t_ap_s)
         return None if t is None else AttitudeSample(t, q / norm, omega)
@@ -988,11 +937,6 @@ class MavlinkLink:
         """Queue a sample (dropping the oldest when full) and call the sample callbacks."""
         if self._queue.full():
             self._queue.get_nowait()
-            self._n["overflowed"] += 1
+            self._n["samples_overflowed"] += 1
         self._queue.put_nowait(sample)
-        for callback in list(self._sample_callbacks):
-            try:
-                callback(sample)
-            except Exception:
-                self._n["callback_errors"] += 1
-                log.exception("sample callback failed")
+        self._call_each(self._sample_callbacks, sample, "sample")
