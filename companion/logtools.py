@@ -318,7 +318,7 @@ def recover(path: str | os.PathLike[str], out: str | os.PathLike[str]) -> Recove
     src, dst = Path(path), Path(out)
     if _same_file(src, dst) or src.resolve() == dst.resolve():
         raise LogError(str(dst), 0, "the recovered log must go to another file than the damaged one")
-    it = LogIterator(src, decode=False)
+    it = LogIterator(src)
     directory = dst.parent if str(dst.parent) else Path(".")
     try:
         fd, tmp_name = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".part", dir=directory)

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import itertools
-import json
 import math
 import os
 import re
@@ -440,7 +439,7 @@ class _Replayer:
         if self.recorder is not None and not topic.startswith(schemas.REPLAY_PREFIX + "/"):
             self.not_copied += not self.recorder.write_raw(topic, schema_name, data, message.log_time_ns)
         if topic in _CORE_TOPICS:
-            value = _decode(schema_name, data)
+            value = schemas.decode_or_none(schema_name, data)
             if isinstance(value, CoreBuildRecord | CoreStepRecord):
                 self.saw_core = True
                 self.core_queue.append((value, data, message.log_time_ns))
@@ -449,7 +448,7 @@ class _Replayer:
         channel = self.input_channel(topic, schema_name)
         if channel is None:
             return
-        value = _decode(schema_name, data)
+        value = schemas.decode_or_none(schema_name, data)
         if isinstance(value, ImuSample | BaroSample | AttitudeRecord):
             channel.add(t_ns_from_s(value.t_s), value)
         elif isinstance(value, Frame):
@@ -544,21 +543,13 @@ _CAMERA_TOPIC = re.compile(r"^/camera/(\d+)/image$")
 _CONFIG_SEARCH_MESSAGES = 10_000  # a daemon writes its config first: look no further for it
 
 
-def _decode(schema_name: str, data: bytes) -> Any:
-    """A message's typed value, or None when it cannot be decoded (the reader counts those too)."""
-    try:
-        return schemas.decode(schema_name, data)
-    except (ValueError, KeyError, TypeError, AttributeError, json.JSONDecodeError):
-        return None
-
-
 def _recorded_config(messages: Iterator[RawMessage]) -> tuple[str | None, list[RawMessage]]:
     """The log's config text (None if it has none near the start) and the messages read to find it."""
     head: list[RawMessage] = []
     for m in messages:
         head.append(m)
         if m.topic == schemas.CONFIG.topic:
-            value = _decode(m.schema_name, m.data)
+            value = schemas.decode_or_none(m.schema_name, m.data)
             if isinstance(value, ConfigRecord):
                 return value.text, head
         if m.topic in _CORE_TOPICS or len(head) >= _CONFIG_SEARCH_MESSAGES:
@@ -591,7 +582,7 @@ def replay(
     )
     note = ""
     with contextlib.ExitStack() as stack:
-        it = stack.enter_context(LogIterator(log, decode=False))
+        it = stack.enter_context(LogIterator(log))
         messages = it.raw()
         recorded_text, head = _recorded_config(messages)
         cfg, data = replay_config(recorded_text, config_path, settings, log)

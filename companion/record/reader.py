@@ -18,15 +18,14 @@ from __future__ import annotations
 
 import enum
 import io
-import json
 import os
 import statistics
 import struct
 import zlib
 from collections.abc import Collection, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from types import TracebackType
-from typing import IO, Any
+from typing import IO
 
 import lz4.frame  # type: ignore[import-untyped]
 import zstandard
@@ -102,17 +101,7 @@ class _Progress:
     schemas: dict[int, Schema] = field(default_factory=dict)
 
     def snapshot(self) -> ReadStatus:
-        return ReadStatus(
-            path=self.path,
-            complete=self.complete,
-            mode=self.mode,
-            messages=self.messages,
-            chunks=self.chunks,
-            undecodable=self.undecodable,
-            stopped_at=self.stopped_at,
-            reason=self.reason,
-            file_size=self.file_size,
-        )
+        return ReadStatus(**{f.name: getattr(self, f.name) for f in fields(ReadStatus)})
 
 
 class _DamageError(Exception):
@@ -188,20 +177,28 @@ def _chunk_records(body: bytes, offset: int) -> list[Schema | Channel | Message]
         start = pos + _RECORD_HEADER.size
         if length > len(data) - start:
             raise _DamageError(offset, "a record inside the chunk runs past the chunk's end")
-        stream = ReadDataStream(io.BytesIO(data[start : start + length]))
         try:
-            if opcode == Opcode.SCHEMA:
-                records.append(Schema.read(stream))
-            elif opcode == Opcode.CHANNEL:
-                records.append(Channel.read(stream))
-            elif opcode == Opcode.MESSAGE:
-                records.append(Message.read(stream, length))
+            record = _parse_record(opcode, data[start : start + length])
         except Exception as exc:  # a CRC-valid chunk with unparseable content: damage all the same
             raise _DamageError(
                 offset, f"a record inside the chunk cannot be parsed ({type(exc).__name__})"
             ) from exc
+        if record is not None:
+            records.append(record)
         pos = start + length
     return records
+
+
+def _parse_record(opcode: int, body: bytes) -> Schema | Channel | Message | None:
+    """A schema, channel or message record from its body (None for another kind); raises if malformed."""
+    stream = ReadDataStream(io.BytesIO(body))
+    if opcode == Opcode.SCHEMA:
+        return Schema.read(stream)
+    if opcode == Opcode.CHANNEL:
+        return Channel.read(stream)
+    if opcode == Opcode.MESSAGE:
+        return Message.read(stream, len(body))
+    return None
 
 
 class _Scanner:
@@ -280,24 +277,22 @@ class _Scanner:
         yield from self._chunk_body(offset, self._f.read(length))
 
     def _chunk_body(self, offset: int, body: bytes) -> Iterator[RawMessage]:
-        records = _chunk_records(body, offset)
-        p = self._p
-        out: list[RawMessage] = []
-        for record in records:
-            if isinstance(record, Schema):
-                p.schemas[record.id] = record
-            elif isinstance(record, Channel):
-                p.channels[record.id] = record
-            else:
-                raw = self._raw(record)
-                if raw is not None:
-                    out.append(raw)
+        taken = (self._take(record) for record in _chunk_records(body, offset))
+        out = [raw for raw in taken if raw is not None]
         self._done_chunks.add(offset)
-        p.chunks += 1
-        p.messages += len(out)
+        self._p.chunks += 1
+        self._p.messages += len(out)
         yield from out
 
-    def _raw(self, message: Message) -> RawMessage | None:
+    def _take(self, record: Schema | Channel | Message) -> RawMessage | None:
+        """Keep a schema or channel for the messages that follow; a message as it is stored."""
+        if isinstance(record, Schema):
+            self._p.schemas[record.id] = record
+            return None
+        if isinstance(record, Channel):
+            self._p.channels[record.id] = record
+            return None
+        message = record
         channel = self._p.channels.get(message.channel_id)
         if channel is None:
             self._p.undecodable += 1
@@ -348,25 +343,16 @@ class _Scanner:
             offset += _RECORD_HEADER.size + length
 
     def _loose_record(self, opcode: int, length: int, offset: int) -> RawMessage | None:
-        body = self._f.read(length)
-        stream = ReadDataStream(io.BytesIO(body))
         try:
-            if opcode == Opcode.SCHEMA:
-                schema = Schema.read(stream)
-                self._p.schemas[schema.id] = schema
-            elif opcode == Opcode.CHANNEL:
-                channel = Channel.read(stream)
-                self._p.channels[channel.id] = channel
-            else:
-                raw = self._raw(Message.read(stream, length))
-                if raw is not None:
-                    self._p.messages += 1
-                return raw
+            record = _parse_record(opcode, self._f.read(length))
         except Exception as exc:  # unparseable record outside a chunk
             raise _DamageError(
                 offset, f"{Opcode(opcode).name} record cannot be parsed ({type(exc).__name__})"
             ) from exc
-        return None
+        raw = None if record is None else self._take(record)
+        if raw is not None:
+            self._p.messages += 1
+        return raw
 
 
 # ---------------------------------------------------------------- public API
@@ -375,9 +361,7 @@ class _Scanner:
 class LogIterator(Iterator[LogRecord]):
     """Typed records of one log in file order; ``status`` says how far reading got."""
 
-    def __init__(
-        self, path: str | os.PathLike[str], *, decode: bool = True, topics: Collection[str] | None = None
-    ) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, topics: Collection[str] | None = None) -> None:
         self._path = os.fspath(path)
         self._topics = None if topics is None else frozenset(topics)
         self._f = _open(self._path)
@@ -387,7 +371,6 @@ class LogIterator(Iterator[LogRecord]):
             self._f.close()
             raise LogError(self._path, 0, "not an MCAP file (bad magic)")
         self._progress = _Progress(self._path, size)
-        self._decode = decode
         self._records = self._generate()
 
     @property
@@ -420,9 +403,8 @@ class LogIterator(Iterator[LogRecord]):
 
     def _generate(self) -> Iterator[LogRecord]:
         for message in self.raw():
-            try:
-                value = schemas.decode(message.schema_name, message.data)
-            except (ValueError, KeyError, TypeError, AttributeError, json.JSONDecodeError):
+            value = schemas.decode_or_none(message.schema_name, message.data)
+            if value is None:
                 self._progress.undecodable += 1
                 continue
             yield LogRecord(message.topic, message.log_time_ns, value)
@@ -519,32 +501,6 @@ class LogInfo:
             return 0.0
         return (self.end_ns - self.start_ns) / 1e9
 
-    def format(self) -> str:
-        """A human-readable report (for ``companion log info``)."""
-        s = self.status
-        state = "complete" if s.complete else f"RECOVERED: stopped at byte {s.stopped_at}: {s.reason}"
-        lines = [
-            f"{s.path}: {s.file_size} bytes, {state}",
-            f"duration {self.duration_s:.3f} s, {s.messages} messages in {s.chunks} chunks"
-            + (f", {s.undecodable} undecodable" if s.undecodable else ""),
-            "channels:",
-        ]
-        for c in self.channels:
-            lines.append(
-                f"  {c.topic:<24} {c.schema_name:<28} {c.messages:>8} msgs {c.rate_hz:>9.2f} Hz"
-                + (f"  {c.gap_count} gaps" if c.gap_count else "")
-            )
-            lines.extend(
-                f"      gap {g.start_ns / 1e9:.3f} s → {g.end_ns / 1e9:.3f} s ({g.duration_s:.3f} s)"
-                for g in c.gaps[:5]
-            )
-        lines.append(f"events: {len(self.events)}")
-        lines.extend(
-            f"  {e.t_ns / 1e9:.3f} s  {e.event.severity.name:<7} {e.event.kind}: {e.event.message}"
-            for e in self.events
-        )
-        return "\n".join(lines)
-
 
 @dataclass
 class _ChannelStats:
@@ -620,7 +576,7 @@ def log_info(
     A gap is a silence longer than ``gap_factor`` times the channel's nominal period (its median
     interval unless ``period_estimate`` says otherwise).
     """
-    it = LogIterator(path, decode=False)
+    it = LogIterator(path)
     stats: dict[str, _ChannelStats] = {}
     events: list[TimedEvent] = []
     start: int | None = None
@@ -635,11 +591,7 @@ def log_info(
         start = m.log_time_ns if start is None else min(start, m.log_time_ns)
         end = m.log_time_ns if end is None else max(end, m.log_time_ns)
         if m.schema_name == schemas.EVENTS.schema_name and len(events) < _MAX_EVENTS:
-            event: Any
-            try:
-                event = schemas.decode(m.schema_name, m.data)
-            except (ValueError, KeyError, TypeError, AttributeError):
-                continue
+            event = schemas.decode_or_none(m.schema_name, m.data)
             if isinstance(event, EventRecord):
                 events.append(TimedEvent(m.log_time_ns, event))
     return LogInfo(

@@ -897,3 +897,11 @@ def decode(schema_name: str, data: bytes) -> RecordValue:
     if decoder is None:
         raise ValueError(f"unknown schema {schema_name!r}")
     return decoder(json.loads(data))
+
+
+def decode_or_none(schema_name: str, data: bytes) -> RecordValue | None:
+    """``decode``, or None for a message of an unknown schema or that does not decode."""
+    try:
+        return decode(schema_name, data)
+    except (ValueError, KeyError, TypeError, AttributeError):  # json's errors are ValueErrors
+        return None

@@ -141,15 +141,15 @@ def test_that_a_replay_writes_beside_the_recorded_channels_and_copies_messages_a
         rec.write_setpoint(setpoint, 1)
         rec.write_core_step(core_step(T, flying=True), 2)
     with Recorder(copy) as rec:
-        for m in LogIterator(source, decode=False).raw():
+        for m in LogIterator(source).raw():
             assert rec.write_raw(m.topic, m.schema_name, m.data, m.log_time_ns)
         assert not rec.write_raw("/mystery", "nobody.Knows", b"{}", 3)  # an unknown schema: not copied
         assert rec.write_config("a: 2\n", 4, replayed=True)
         assert rec.write_setpoint(setpoint, 5, replayed=True)
         assert rec.write_telemetry({"guard": "ok"}, 6, replayed=True)
         assert rec.write_core_step(core_step(T, flying=False), 7, replayed=True)
-    original = [(m.topic, m.log_time_ns, m.data) for m in LogIterator(source, decode=False).raw()]
-    copied = [(m.topic, m.log_time_ns, m.data) for m in LogIterator(copy, decode=False).raw()]
+    original = [(m.topic, m.log_time_ns, m.data) for m in LogIterator(source).raw()]
+    copied = [(m.topic, m.log_time_ns, m.data) for m in LogIterator(copy).raw()]
     assert copied[: len(original)] == original
     assert [c[0] for c in copied[len(original) :]] == [
         "/replay/config",
@@ -157,5 +157,5 @@ def test_that_a_replay_writes_beside_the_recorded_channels_and_copies_messages_a
         "/replay/telemetry",
         "/replay/core/step",
     ]
-    schemas_by_topic = {m.topic: m.schema_name for m in LogIterator(copy, decode=False).raw()}
+    schemas_by_topic = {m.topic: m.schema_name for m in LogIterator(copy).raw()}
     assert schemas_by_topic["/replay/core/step"] == schemas_by_topic["/core/step"] == "companion.CoreStep"

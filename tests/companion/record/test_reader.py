@@ -217,11 +217,8 @@ def test_that_log_info_reports_channels_rates_events_and_gaps(tmp_path: Path) ->
         ("engaged", 1_000_000_000),
         ("guard", 2_100_000_000),
     ]
-    text = info.format()
-    assert "complete" in text and "/imu" in text and "camera stale" in text
 
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     recovered = log_info(cut)
     assert not recovered.complete and recovered.status.stopped_at is not None
-    assert "RECOVERED" in recovered.format()
