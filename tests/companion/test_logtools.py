@@ -10,10 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
-from mcap.records import Chunk, Message
-from mcap.stream_reader import breakup_chunk
 
 from companion.cli import main
 from companion.control.setpoint import AttitudeSetpoint
@@ -21,6 +18,7 @@ from companion.logtools import RECOVERY_METADATA, describe, format_report, recov
 from companion.measurements import Frame, ImuSample
 from companion.record import Recorder, Severity, log_info
 from companion.record.reader import LogIterator
+from tests.companion.record.test_reader import ChunkSpan, chunk_spans
 
 CHUNK_S = 0.5  # the Recorder's default chunk duration (the daemon's record.chunk_duration_s)
 T0_NS = 7_000_000_000
@@ -56,7 +54,7 @@ def _write(path: Path, seconds: float = SECONDS, gap: bool = True) -> None:
 class _Golden:
     data: bytes
     messages: list[tuple[str, int, bytes]]
-    chunks: list[tuple[int, int, int, int, int]]  # start, end offsets; messages; first, last log time
+    chunks: list[ChunkSpan]
     summary_start: int  # a cut at or after this leaves the whole data section (and its DATA_END)
 
 
@@ -64,15 +62,7 @@ class _Golden:
 def golden(tmp_path_factory: pytest.TempPathFactory) -> _Golden:
     path = tmp_path_factory.mktemp("logtools") / "flight.mcap"
     _write(path, gap=False)
-    with path.open("rb") as f:
-        summary = make_reader(f).get_summary()
-        assert summary is not None
-        chunks = []
-        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-            f.seek(ci.chunk_start_offset + 9)
-            n = sum(isinstance(r, Message) for r in breakup_chunk(Chunk.read(ReadDataStream(f))))
-            end = ci.chunk_start_offset + ci.chunk_length
-            chunks.append((ci.chunk_start_offset, end, n, ci.message_start_time, ci.message_end_time))
+    chunks = chunk_spans(path)
     messages = [(m.topic, m.log_time_ns, m.data) for m in LogIterator(path).raw()]
     data = path.read_bytes()
     footer = len(data) - 8 - 29  # footer record: opcode, length, summary_start, summary_offset_start, crc
@@ -181,20 +171,20 @@ def test_that_a_log_cut_at_random_bytes_recovers_everything_but_the_last_chunk(
             assert {c.topic for c in summary.channels.values()} >= {"/imu", "/telemetry", "/baro", "/events"}
         assert metadata[RECOVERY_METADATA]["source_complete"] == "false"
         assert log_info(out).complete
-        whole = sum(c[2] for c in golden.chunks if c[1] <= cut)
+        whole = sum(c.messages for c in golden.chunks if c.end <= cut)
         assert got == golden.messages[: len(got)], f"cut at {cut}"
         assert len(got) >= whole, f"cut at {cut}: lost a whole chunk"
         d = recovery.damage
         assert d is not None and d.offset is not None and d.offset <= cut
         assert d.bytes_unread == cut - d.offset
-        partial = [c for c in golden.chunks if c[0] < cut < c[1]]
+        partial = [c for c in golden.chunks if c.start < cut < c.end]
         if partial:
             assert d.data_lost
             last = got[-1][1] if got else T0_NS
-            worst_lost_s = max(worst_lost_s, (partial[0][4] - last) / 1e9)
-            if cut - partial[0][0] >= 9 + 16:  # the damaged chunk's header survived: it says what is lost
+            worst_lost_s = max(worst_lost_s, (partial[0].last_ns - last) / 1e9)
+            if cut - partial[0].start >= 9 + 16:  # the damaged chunk's header survived: it says what is lost
                 span = d.lost_span_ns
-                assert span == (partial[0][3], partial[0][4])
+                assert span == (partial[0].first_ns, partial[0].last_ns)
         if cut >= golden.summary_start:
             assert len(got) == len(golden.messages) and not d.data_lost
     assert worst_lost_s <= CHUNK_S + 0.01
@@ -212,7 +202,8 @@ def test_that_recovering_a_complete_log_copies_it_whole(golden: _Golden, tmp_pat
 def test_that_log_info_says_where_a_cut_log_is_damaged_and_what_is_lost(
     golden: _Golden, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    start, end, _, first_ns, last_ns = max(golden.chunks[1:-1], key=lambda c: c[1] - c[0])
+    widest = max(golden.chunks[1:-1], key=lambda c: c.end - c.start)
+    start, end, first_ns, last_ns = widest.start, widest.end, widest.first_ns, widest.last_ns
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(golden.data[: (start + end) // 2])
     report = describe(cut)

@@ -50,6 +50,25 @@ def run(coro: Coroutine[Any, Any, T], timeout_s: float) -> T:
     return asyncio.run(bounded())
 
 
+async def take(client: FrameStreamClient, n: int, frames: list[Frame]) -> None:
+    """Frames from ``client`` into ``frames`` until there are ``n``; the client is closed then."""
+    async with client:
+        async for frame in client:
+            frames.append(frame)
+            if len(frames) == n:
+                return
+
+
+def fed_peak_bytes(decoder: FrameDecoder, data: bytes) -> int:
+    """Feed ``data``, which completes no frame: the peak of what was allocated meanwhile, in bytes."""
+    tracemalloc.start()
+    try:
+        assert decoder.feed(data) == []
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
 def pattern(seq: int, width: int = 640, height: int = 480) -> NDArray[np.uint8]:
     """A mono8 image that depends on every pixel position and on ``seq``."""
     y, x = np.mgrid[0:height, 0:width]
@@ -251,13 +270,7 @@ def test_that_a_truncated_message_is_dropped_and_the_next_one_decoded(cut: int) 
 def test_that_oversize_headers_are_rejected_without_allocating(width: int, height: int, length: int) -> None:
     header = spec_message(width=width, height=height, payload=b"", length=length)
     decoder = FrameDecoder()
-    tracemalloc.start()
-    try:
-        assert decoder.feed(header) == []
-        _, peak = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
-    assert peak < 16_384
+    assert fed_peak_bytes(decoder, header) < 16_384
     assert decoder.stats.bad_size == 1
     assert decoder.buffered_bytes <= len(MAGIC) - 1
     sent = random_frame(0, 5, 5)
@@ -470,17 +483,9 @@ def test_that_the_client_reconnects_after_the_server_restarts() -> None:
         await first.start()
         port = first.port
         client = FrameStreamClient("127.0.0.1", port, reconnect_delay_s=0.05, max_silence_s=10.0)
-        seqs: list[int] = []
-
-        async def consume() -> None:
-            async with client:
-                async for frame in client:
-                    seqs.append(frame.seq)
-                    if len(seqs) == 10:
-                        return
-
+        frames: list[Frame] = []
         async with asyncio.TaskGroup() as tg:
-            tg.create_task(consume())
+            tg.create_task(take(client, 10, frames))
             await first.wait_for_clients(1, timeout_s=5.0)
             for k in range(5):
                 first.publish(random_frame(k, 32, 24, seq=k))
@@ -491,7 +496,7 @@ def test_that_the_client_reconnects_after_the_server_restarts() -> None:
                 for k in range(5, 10):
                     second.publish(random_frame(k, 32, 24, seq=k))
                 assert await second.flush(timeout_s=5.0)
-        return seqs, client.stats
+        return [f.seq for f in frames], client.stats
 
     seqs, stats = run(scenario(), 30.0)
     assert seqs == list(range(10))
@@ -537,17 +542,9 @@ def test_that_publishing_from_another_thread_is_delivered() -> None:
     async def scenario() -> list[int]:
         async with FrameStreamServer(max_queued_frames=4) as server:
             client = FrameStreamClient("127.0.0.1", server.port, max_silence_s=5.0)
-            got: list[int] = []
-
-            async def consume() -> None:
-                async with client:
-                    async for frame in client:
-                        got.append(frame.seq)
-                        if len(got) == 3:
-                            return
-
+            got: list[Frame] = []
             async with asyncio.TaskGroup() as tg:
-                tg.create_task(consume())
+                tg.create_task(take(client, 3, got))
                 await server.wait_for_clients(1, timeout_s=5.0)
 
                 def render() -> None:
@@ -555,6 +552,6 @@ def test_that_publishing_from_another_thread_is_delivered() -> None:
                         server.publish_threadsafe(random_frame(k, 16, 16, seq=k))
 
                 await asyncio.to_thread(render)
-            return got
+            return [f.seq for f in got]
 
     assert run(scenario(), 10.0) == [0, 1, 2]

@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import itertools
 import struct
-import tracemalloc
 import zlib
 
 import numpy as np
@@ -28,6 +27,7 @@ from companion.io.frame_stream import (
     StreamFrame,
     encode_frame,
 )
+from tests.companion.io.test_frame_stream import fed_peak_bytes
 from tests.conftest import fuzz_settings
 
 _PREFIX = struct.Struct("<4sHHHHIIIQq")
@@ -158,13 +158,7 @@ def test_that_a_sealed_header_with_fields_out_of_range_is_refused_before_its_pay
         and 1 <= height <= 4096
         and length == width * height
     )
-    tracemalloc.start()
-    try:
-        assert decoder.feed(header) == []
-        _, peak = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
-    assert peak < 1 << 20  # nothing sized by the header is allocated
+    assert fed_peak_bytes(decoder, header) < 1 << 20  # nothing sized by the header is allocated
     if valid:
         assert decoder.buffered_bytes == HEADER_SIZE  # a plausible header: wait for its payload
         assert decoder.stats.dropped == 0

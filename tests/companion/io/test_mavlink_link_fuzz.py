@@ -187,12 +187,22 @@ def opened_link(**kwargs: Any) -> Iterator[MavlinkLink]:
         loop.close()
 
 
-def _synchronise(link: MavlinkLink, autopilot: Peer) -> None:
-    """One TIMESYNC round trip, so that decoded samples are stamped and delivered."""
-    ts1 = round(CLOCK_S * 1e9)
-    link.timesync.on_request_sent(ts1)
-    link.feed(autopilot.frame(autopilot.mav.timesync_encode(5_000_000_000, ts1)))
-    assert link.timesync.has_estimate
+@contextlib.contextmanager
+def synchronised_link() -> Iterator[tuple[MavlinkLink, Peer, list[Sample]]]:
+    """An opened link, its autopilot after one TIMESYNC round trip (samples are stamped and
+    delivered from then), and the samples it delivers."""
+    with opened_link() as link:
+        autopilot = Peer(0)
+        try:
+            samples: list[Sample] = []
+            link.on_sample(samples.append)
+            ts1 = round(CLOCK_S * 1e9)
+            link.timesync.on_request_sent(ts1)
+            link.feed(autopilot.frame(autopilot.mav.timesync_encode(5_000_000_000, ts1)))
+            assert link.timesync.has_estimate
+            yield link, autopilot, samples
+        finally:
+            autopilot.close()
 
 
 def _finite_sample(sample: Sample) -> bool:
@@ -220,43 +230,28 @@ def _counted(link: MavlinkLink) -> int:
 def test_that_hostile_datagrams_are_dropped_and_counted_and_the_link_still_takes_valid_frames(
     hostile: list[bytes],
 ) -> None:
-    with opened_link() as link:
-        autopilot = Peer(0)
-        try:
-            samples: list[Sample] = []
-            link.on_sample(samples.append)
-            _synchronise(link, autopilot)
-            for data in hostile:
-                before = _counted(link)
-                link.feed(data)  # never raises
-                assert _counted(link) >= before
-            assert all(_finite_sample(s) for s in samples), samples
-            assert link.stats.callback_errors == 0
-            accepted = link.stats.frames_accepted
-            link.feed(autopilot.heartbeat())
-            assert link.stats.frames_accepted == accepted + 1
-            assert link.last_heartbeat is not None and link.last_heartbeat.get_srcSystem() == TARGET[0]
-        finally:
-            autopilot.close()
+    with synchronised_link() as (link, autopilot, samples):
+        for data in hostile:
+            before = _counted(link)
+            link.feed(data)  # never raises
+            assert _counted(link) >= before
+        assert all(_finite_sample(s) for s in samples), samples
+        assert link.stats.callback_errors == 0
+        accepted = link.stats.frames_accepted
+        link.feed(autopilot.heartbeat())
+        assert link.stats.frames_accepted == accepted + 1
+        assert link.last_heartbeat is not None and link.last_heartbeat.get_srcSystem() == TARGET[0]
 
 
 @pytest.mark.slow
 @fuzz_settings(ci_examples=60)
 @given(messages())
 def test_that_any_field_values_from_the_autopilot_give_finite_samples_or_counted_drops(msg: Any) -> None:
-    with opened_link() as link:
-        autopilot = Peer(0)
-        try:
-            samples: list[Sample] = []
-            link.on_sample(samples.append)
-            _synchronise(link, autopilot)
-            before = link.stats
-            link.feed(autopilot.frame(msg))
-            after = link.stats
-            assert after.frames_received == before.frames_received + 1
-            assert all(_finite_sample(s) for s in samples)
-        finally:
-            autopilot.close()
+    with synchronised_link() as (link, autopilot, samples):
+        before = link.stats
+        link.feed(autopilot.frame(msg))
+        assert link.stats.frames_received == before.frames_received + 1
+        assert all(_finite_sample(s) for s in samples)
 
 
 @st.composite

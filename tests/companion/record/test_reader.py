@@ -23,7 +23,9 @@ CHUNK_S = 0.5
 
 
 @dataclass(frozen=True)
-class _Chunk:
+class ChunkSpan:
+    """One chunk of a log, as its summary's index and its records say."""
+
     start: int
     end: int  # offset just past the chunk record
     messages: int
@@ -31,11 +33,25 @@ class _Chunk:
     last_ns: int
 
 
+def chunk_spans(path: Path) -> list[ChunkSpan]:
+    """The chunks of a complete log (its summary holds the statistics too) in file order."""
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+        assert summary is not None and summary.statistics is not None
+        out = []
+        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            f.seek(ci.chunk_start_offset + 9)
+            n = sum(isinstance(r, Message) for r in breakup_chunk(Chunk.read(ReadDataStream(f))))
+            end = ci.chunk_start_offset + ci.chunk_length
+            out.append(ChunkSpan(ci.chunk_start_offset, end, n, ci.message_start_time, ci.message_end_time))
+    return out
+
+
 @dataclass(frozen=True)
 class _Golden:
     data: bytes
     messages: list[tuple[str, int, bytes]]
-    chunks: list[_Chunk]
+    chunks: list[ChunkSpan]
     data_end: int  # offset where the data section ends (after the last chunk and its indexes)
 
 
@@ -62,29 +78,10 @@ def _raw(path: Path) -> list[tuple[str, int, bytes]]:
 def golden(tmp_path_factory: pytest.TempPathFactory) -> _Golden:
     path = tmp_path_factory.mktemp("golden") / "flight.mcap"
     _write_flight(path)
-    with path.open("rb") as f:
-        summary = make_reader(f).get_summary()
-    assert summary is not None
     messages = _raw(path)
-    out: list[_Chunk] = []
-    with path.open("rb") as f:
-        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-            f.seek(ci.chunk_start_offset + 9)
-            records = breakup_chunk(Chunk.read(ReadDataStream(f)))
-            n = sum(isinstance(r, Message) for r in records)
-            out.append(
-                _Chunk(
-                    ci.chunk_start_offset,
-                    ci.chunk_start_offset + ci.chunk_length,
-                    n,
-                    ci.message_start_time,
-                    ci.message_end_time,
-                )
-            )
-    seen = sum(c.messages for c in out)
-    assert seen == len(messages)
+    out = chunk_spans(path)
+    assert sum(c.messages for c in out) == len(messages)
     assert all(c.last_ns - c.first_ns <= CHUNK_S * 1e9 for c in out)  # time-bounded chunks
-    assert summary.statistics is not None
     data_end = out[-1].end
     return _Golden(path.read_bytes(), messages, out, data_end)
 
