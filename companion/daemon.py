@@ -534,11 +534,6 @@ class Daemon:
                     await self.core_stepped.wait()
         return Ending(Disengagement.STOPPED, "stopped by a signal")
 
-    async def after_disengage(self, why: Disengagement, detail: str) -> None:
-        """Log the end, hand back where the trigger or the guard asked, and wait for the trigger again."""
-        ending = Ending(why, detail)
-        await self.carry_out(self.supervisor.disengage(ending, self.clock(), self.autopilot_state()))
-
     async def engagement_task(self) -> None:
         """Wait for the trigger, engage, fly, and after each end wait again (``at_start``: stop)."""
         assert self.adapter is not None
@@ -548,10 +543,11 @@ class Daemon:
             needs_stream = self.adapter.mode_needs_setpoints_first
             await self.carry_out(sup.waiting_step(self.clock(), self.adapter.state(), needs_stream))
             if self.state.engaged:
-                why, detail = await self.fly_engaged()
-                if why is Disengagement.STOPPED:
+                ending = await self.fly_engaged()
+                if ending.why is Disengagement.STOPPED:
                     return  # fly() hands back
-                await self.after_disengage(why, detail)
+                # log the end, hand back where the trigger or the guard asked, wait for the trigger again
+                await self.carry_out(sup.disengage(ending, self.clock(), self.autopilot_state()))
             if self.stop.is_set():
                 return
             await asyncio.sleep(period)

@@ -43,8 +43,8 @@ from companion.io.mavlink.ardupilot import (
     ArduPilotCodec,
 )
 from companion.io.mavlink.messages import TYPE_MASK_ATTITUDE_THRUST
-from companion.io.mavlink_link import Clock, LinkError, LinkTimeoutError, MavlinkLink, Msg
-from companion.io.params import read_param, set_param
+from companion.io.mavlink_link import Clock, LinkTimeoutError, MavlinkLink, Msg
+from companion.io.params import exchange, read_param, set_param
 
 __all__ = [
     "CONTROL_MODES",
@@ -253,11 +253,10 @@ class ArduPilotAdapter:
         def command(attempt: int) -> Msg:
             return codec.set_mode(mode, confirmation=attempt).encode(mav)
 
-        ack = await self._exchange(
-            command,
-            self._is_ack_of(mav2.MAV_CMD_DO_SET_MODE),
-            timeout_s,
-            f"COMMAND_ACK of the change to {mode.name}",
+        what = f"COMMAND_ACK of the change to {mode.name}"
+        reply = self._is_ack_of(mav2.MAV_CMD_DO_SET_MODE)
+        ack = await exchange(
+            self._link, command, reply, self._exchange_s(timeout_s), self._cfg.attempts, what
         )
         if ack.result != mav2.MAV_RESULT_ACCEPTED:
             said = f"; it said: {self._statustexts[-1]}" if self._statustexts else ""
@@ -274,21 +273,6 @@ class ArduPilotAdapter:
             return target in (0, link.source_system)
 
         return predicate
-
-    async def _exchange(
-        self,
-        msg: Msg | Callable[[int], Msg],
-        reply: Callable[[Msg], bool],
-        timeout_s: float | None,
-        what: str,
-    ) -> Msg:
-        """Send and wait for the reply (retrying); AutopilotError when none comes."""
-        try:
-            return await self._link.request(msg, reply, self._exchange_s(timeout_s), self._cfg.attempts, what)
-        except LinkTimeoutError as exc:
-            raise AutopilotError(f"the autopilot did not answer: {exc}") from exc
-        except LinkError as exc:
-            raise AutopilotError(f"link failure waiting for {what}: {exc}") from exc
 
     def _exchange_s(self, timeout_s: float | None) -> float:
         """One exchange's time: ``exchange_timeout_s``, or less when less is left."""

@@ -315,7 +315,6 @@ class FrameStreamServer:
         self._send_timeout_s = send_timeout_s
         self._max_clients = max_clients
         self._server: asyncio.Server | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
         self._subs: set[_Subscriber] = set()
         self._tasks: set[asyncio.Task[None]] = set()
         self._connected = asyncio.Event()
@@ -336,7 +335,6 @@ class FrameStreamServer:
 
     async def start(self) -> None:
         """Listen; the port is then known (``port``) even if 0 was asked."""
-        self._loop = asyncio.get_running_loop()
         self._server = await asyncio.start_server(self._serve_client, self._host, self._port)
         self._port = self._server.sockets[0].getsockname()[1]
 
@@ -353,11 +351,9 @@ class FrameStreamServer:
         )
 
     def publish(self, frame: StreamFrame) -> int:
-        """Queue ``frame`` for every client (from the event loop's thread); how many clients there are."""
-        return self.publish_message(encode_frame(frame))
-
-    def publish_message(self, message: bytes) -> int:
-        """Queue an already encoded message for every client; never blocks."""
+        """Queue ``frame`` for every client (from the event loop's thread; never blocks); how many
+        clients there are."""
+        message = encode_frame(frame)
         self._published += 1
         for sub in self._subs:
             if len(sub.queue) == sub.queue.maxlen:
@@ -365,12 +361,6 @@ class FrameStreamServer:
             sub.queue.append(message)
             sub.wakeup.set()
         return len(self._subs)
-
-    def publish_threadsafe(self, frame: StreamFrame) -> None:
-        """Encode ``frame`` in the calling thread and queue it from the event loop's thread."""
-        if self._loop is None:
-            raise FrameStreamError("frame stream server not started")
-        self._loop.call_soon_threadsafe(self.publish_message, encode_frame(frame))
 
     async def wait_for_clients(self, n: int, timeout_s: float) -> None:
         """Return once ``n`` clients are connected; ``FrameStreamTimeoutError`` after ``timeout_s``."""

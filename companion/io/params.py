@@ -27,6 +27,7 @@ __all__ = [
     "DEFAULT_MAX_SETPOINT_TIMEOUT_S",
     "SETPOINT_TIMEOUT_PARAM",
     "ensure_setpoint_timeout",
+    "exchange",
     "read_param",
     "set_param",
 ]
@@ -39,15 +40,27 @@ def _value_of(name: str) -> Callable[[Msg], bool]:
     return lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name
 
 
-async def _exchange(
-    link: MavlinkLink, msg: Msg, name: str, timeout_s: float, attempts: int, what: str
-) -> float:
+async def exchange(
+    link: MavlinkLink,
+    msg: Msg | Callable[[int], Msg],
+    reply: Callable[[Msg], bool],
+    timeout_s: float,
+    attempts: int,
+    what: str,
+) -> Msg:
+    """``link.request``: send until ``reply`` matches; AutopilotError when no answer comes."""
     try:
-        reply = await link.request(msg, _value_of(name), max(timeout_s, 0.05), attempts, what)
+        return await link.request(msg, reply, timeout_s, attempts, what)
     except LinkTimeoutError as exc:
         raise AutopilotError(f"the autopilot did not answer: {exc}") from exc
     except LinkError as exc:
         raise AutopilotError(f"link failure waiting for {what}: {exc}") from exc
+
+
+async def _exchange(
+    link: MavlinkLink, msg: Msg, name: str, timeout_s: float, attempts: int, what: str
+) -> float:
+    reply = await exchange(link, msg, _value_of(name), max(timeout_s, 0.05), attempts, what)
     value = float(reply.param_value)
     if not math.isfinite(value):
         raise AutopilotError(f"the autopilot sent a non-finite {name}: {value}")

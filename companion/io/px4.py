@@ -85,8 +85,6 @@ class Px4LinkStats:
     setpoints_sent: int
     heartbeats: int
     malformed: int
-    first_setpoint_s: float | None
-    last_setpoint_s: float | None
 
 
 @dataclass(frozen=True)
@@ -142,8 +140,6 @@ class Px4Adapter:
         self._setpoints_sent = 0
         self._heartbeats = 0
         self._malformed = 0
-        self._first_setpoint_s: float | None = None
-        self._last_setpoint_s: float | None = None
         self.engage_time_s: float | None = None  # how long the last successful engage() took
         self.connect_time_s: float | None = None  # how long the last successful connect() took
 
@@ -309,17 +305,7 @@ class Px4Adapter:
 
     def link_stats(self) -> Px4LinkStats:
         """Counters of the link."""
-        return Px4LinkStats(
-            self._setpoints_sent,
-            self._heartbeats,
-            self._malformed,
-            self._first_setpoint_s,
-            self._last_setpoint_s,
-        )
-
-    def recent_statustexts(self) -> tuple[str, ...]:
-        """PX4's latest STATUSTEXT messages, oldest first."""
-        return tuple(text for _, _, text in self._texts)
+        return Px4LinkStats(self._setpoints_sent, self._heartbeats, self._malformed)
 
     async def __aenter__(self) -> Px4Adapter:
         return self
@@ -423,15 +409,13 @@ class Px4Adapter:
 
     async def _send(self, setpoint: AttitudeSetpoint) -> None:
         """One SET_ATTITUDE_TARGET to PX4's autopilot component."""
-        now = self._clock()
-        message = self._direct_message("SET_ATTITUDE_TARGET", self._codec.setpoint(setpoint, now).fields())
+        fields = self._codec.setpoint(setpoint, self._clock()).fields()
+        message = self._direct_message("SET_ATTITUDE_TARGET", fields)
         try:
             await self._direct.send_message(message)
         except MavlinkDirectError as e:
             raise AutopilotError(f"PX4 link {self.url}: cannot send a setpoint ({e})") from e
         self._setpoints_sent += 1
-        self._first_setpoint_s = now if self._first_setpoint_s is None else self._first_setpoint_s
-        self._last_setpoint_s = now
 
     async def _stream_last(self, stop: asyncio.Event) -> None:
         """Re-send the last setpoint at the hold rate until ``stop`` (only inside engage/release)."""

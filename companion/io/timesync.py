@@ -159,12 +159,6 @@ class TimesyncEstimator:
             raise RuntimeError("no TIMESYNC estimate yet")
         return t_autopilot_s + self._offset_ns / NS_PER_S
 
-    def autopilot_to_companion_ns(self, t_autopilot_ns: int) -> int:
-        """An autopilot boot time (ns) on the companion's clock (ns); raises before any estimate."""
-        if self._sequence == 0:
-            raise RuntimeError("no TIMESYNC estimate yet")
-        return t_autopilot_ns + round(self._offset_ns)
-
     def _gains(self) -> tuple[float, float]:
         """PX4's interpolation of α and β with the progress through the convergence window."""
         cfg = self._cfg

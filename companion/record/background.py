@@ -235,11 +235,6 @@ class WriterThread:
         self._has_room(0)  # forgets what the thread took
         return self._waiting_bytes
 
-    @property
-    def alive(self) -> bool:
-        """Whether the thread still runs (after ``close``: it has not finished the log yet)."""
-        return self._thread.is_alive()
-
     def put_data(self, spec: ChannelSpec, t_ns: int, data: bytes) -> bool:
         """Queue one encoded message; False if the queue had no room (dropped, counted, reported)."""
         if not self._admit(spec.topic, t_ns, len(data)):

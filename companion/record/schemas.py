@@ -344,15 +344,17 @@ AUTOPILOT_STATE_SCHEMA = _object(
         "last_heartbeat_ns": {"type": ["integer", "null"]},
     },
 )
+_QUAT: dict[str, Any] = {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4}
+_SETPOINT_PROPERTIES: dict[str, Any] = {
+    "q_body_to_ned": _QUAT,
+    "thrust_norm": _NUM,
+    "tilt_limited": {"type": "boolean"},
+    "thrust_limited": {"type": "boolean"},
+}
 SETPOINT_SCHEMA = _object(
     "companion.AttitudeSetpoint",
     "Attitude (body to NED, w x y z) and normalized thrust sent to the autopilot",
-    {
-        "q_body_to_ned": {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4},
-        "thrust_norm": _NUM,
-        "tilt_limited": {"type": "boolean"},
-        "thrust_limited": {"type": "boolean"},
-    },
+    _SETPOINT_PROPERTIES,
 )
 MAVLINK_SCHEMA = _object(
     "companion.MavlinkMessage",
@@ -369,13 +371,6 @@ TELEMETRY_SCHEMA = json.dumps(
     {"title": "companion.Telemetry", "description": "The pipeline's telemetry", "type": "object"},
     indent=1,
 ).encode("utf-8")
-_QUAT: dict[str, Any] = {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4}
-_SETPOINT_PROPERTIES: dict[str, Any] = {
-    "q_body_to_ned": _QUAT,
-    "thrust_norm": _NUM,
-    "tilt_limited": {"type": "boolean"},
-    "thrust_limited": {"type": "boolean"},
-}
 ATTITUDE_SCHEMA = _object(
     "companion.AttitudeSample",
     "The autopilot's attitude estimate fed to the EKF (t_s: exact float64 seconds)",

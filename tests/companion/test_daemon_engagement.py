@@ -29,6 +29,7 @@ from tests.companion.test_daemon_guard import (
     FakePipeline,
     config,
     daemon,
+    disengage,
     engage,
     fresh,
     poll,
@@ -96,7 +97,7 @@ def test_that_mode_waits_prestreaming_a_hold_for_px4_and_takes_over_the_offboard
     px4.pilot_selects("POSCTL")  # ... and takes it back: no grace
     ended = run(d.control_step())
     assert ended is not None and ended[0] is Disengagement.MODE_TAKEN
-    run(d.after_disengage(*ended))
+    disengage(d, ended)
     assert px4.releases == [] and any(t.startswith("companion disengaged") for t in link.texts)
     px4.pilot_selects("OFFBOARD")  # selected again straight away: an edge, so it engages again
     clock.t += 0.02
@@ -178,7 +179,7 @@ def test_that_the_rc_switch_engages_on_a_rising_edge_and_hands_back_when_lowered
     d.on_message(rc_channels(1100))
     ended = run(d.control_step())
     assert ended is not None and ended[0] is Disengagement.TRIGGER_OFF and "1100 µs" in ended[1]
-    run(d.after_disengage(*ended))
+    disengage(d, ended)
     assert ap.releases == [HoldMode.ALTITUDE_HOLD]
     assert any(t.startswith("companion disengaged: trigger_off") for t in link.texts)
 
@@ -231,7 +232,7 @@ def test_that_the_gcs_command_engages_with_in_progress_then_accepted_and_0_hands
     d.on_command(command(0.0))
     ended = run(d.control_step())
     assert ended is not None and ended[0] is Disengagement.TRIGGER_OFF and "255/190" in ended[1]
-    run(d.after_disengage(*ended))
+    disengage(d, ended)
     assert ap.releases == [HoldMode.ALTITUDE_HOLD]
     assert results(link)[-2:] == [mav2.MAV_RESULT_IN_PROGRESS, mav2.MAV_RESULT_ACCEPTED]
 

@@ -28,7 +28,7 @@ from companion.geometry import E3, GRAVITY_M_S2, euler_to_quat, quat_to_rotation
 from companion.io.autopilot import AutopilotError, AutopilotState, HoldMode
 from companion.measurements import Frame, ImuSample
 from companion.pipeline import ApertureStatus, PipelineInputs
-from companion.supervisor import Disengagement, EngageRequest
+from companion.supervisor import Disengagement, Ending, EngageRequest
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 CONFIG = CONFIGS / "sitl-ardupilot.yaml"
@@ -199,6 +199,11 @@ def prestream(d: Daemon) -> None:
     run(d.carry_out(d.supervisor.prestream(d.clock(), d.adapter.state(), needs_stream)))
 
 
+def disengage(d: Daemon, ended: Ending) -> None:
+    """After control ended: log it, hand back where the trigger or the guard asked."""
+    run(d.carry_out(d.supervisor.disengage(ended, d.clock(), d.autopilot_state())))
+
+
 def ready(d: Daemon) -> tuple[bool, str]:
     """Whether engaging now is safe, and if not, why."""
     assert d.adapter is not None
@@ -334,7 +339,7 @@ def test_that_each_cause_gets_its_configured_reaction(cause: GuardCause, reactio
         ended = run(d.control_step())
         kind = Disengagement.LINK_LOSS if cause is GuardCause.LINK_LOSS else Disengagement.GUARD
         assert ended is not None and ended[0] is kind and "for 2.1 s" in ended[1]
-    run(d.after_disengage(*ended))
+    disengage(d, ended)
     assert not d.state.engaged
     assert any(t.startswith("companion disengaged") for t in link.texts)
     if cause is GuardCause.LINK_LOSS:  # no mode request over a dead link: the autopilot's failsafe acts
@@ -367,7 +372,7 @@ def test_that_the_pilot_or_a_gcs_taking_the_mode_back_stops_the_setpoints_at_onc
     ended = run(d.control_step())
     assert ended is not None and ended[0] is Disengagement.MODE_TAKEN and "LOITER" in ended[1]
     assert len(adapter.sent) == n  # not one more setpoint
-    run(d.after_disengage(*ended))
+    disengage(d, ended)
     assert adapter.releases == []  # the pilot has it: not fought
     assert any(t.startswith("companion disengaged: mode_taken") for t in link.texts)
     if trigger == "at_start":
@@ -426,7 +431,7 @@ def test_that_a_lost_link_that_returns_does_not_resume_and_the_mode_is_handed_ba
     clock.t += 3.0  # silence: no HEARTBEAT, no IMU, no frames
     ended = run(d.control_step())
     assert ended is not None and ended[0] is Disengagement.LINK_LOSS
-    run(d.after_disengage(*ended))
+    disengage(d, ended)
     n = len(adapter.sent)
     clock.t += 1.0
     fresh(d, clock)  # everything back, the autopilot still in GUIDED_NOGPS (GUID_TIMEOUT level hold)

@@ -536,22 +536,3 @@ def test_that_a_silent_server_is_reconnected_then_given_up_on() -> None:
 
     stats = run(scenario(), 10.0)
     assert stats.connects >= 2  # each read timeout drops the connection and makes a new one
-
-
-def test_that_publishing_from_another_thread_is_delivered() -> None:
-    async def scenario() -> list[int]:
-        async with FrameStreamServer(max_queued_frames=4) as server:
-            client = FrameStreamClient("127.0.0.1", server.port, max_silence_s=5.0)
-            got: list[Frame] = []
-            async with asyncio.TaskGroup() as tg:
-                tg.create_task(take(client, 3, got))
-                await server.wait_for_clients(1, timeout_s=5.0)
-
-                def render() -> None:
-                    for k in range(3):
-                        server.publish_threadsafe(random_frame(k, 16, 16, seq=k))
-
-                await asyncio.to_thread(render)
-            return [f.seq for f in got]
-
-    assert run(scenario(), 10.0) == [0, 1, 2]
