@@ -42,7 +42,6 @@ from companion.io.mavlink.ardupilot import (
     ArduCopterMode,
     ArduPilotCodec,
 )
-from companion.io.mavlink.messages import TYPE_MASK_ATTITUDE_THRUST
 from companion.io.mavlink_link import Clock, LinkTimeoutError, MavlinkLink, Msg
 from companion.io.params import exchange, read_param, set_param
 
@@ -52,7 +51,6 @@ __all__ = [
     "GUID_OPTIONS_THRUST_IS_THROTTLE",
     "HEARTBEAT_LOSS_S",
     "HOLD_MODES",
-    "SETPOINT_TYPE_MASK",
     "ArduCopterMode",
     "ArduPilotAdapter",
     "ArduPilotConfig",
@@ -60,7 +58,6 @@ __all__ = [
 
 HEARTBEAT_LOSS_S = 3.0
 ENGAGE_CONFIRM_S = 2.5  # how long a heartbeat may still show the old mode after an accepted change
-SETPOINT_TYPE_MASK = TYPE_MASK_ATTITUDE_THRUST
 _COPTER_TYPES = frozenset(
     {
         mav2.MAV_TYPE_QUADROTOR,

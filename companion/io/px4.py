@@ -35,13 +35,11 @@ from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkDir
 
 from companion.control.setpoint import AttitudeSetpoint
 from companion.io.autopilot import AutopilotError, AutopilotState, HoldMode
-from companion.io.mavlink.messages import TYPE_MASK_ATTITUDE_THRUST
 from companion.io.mavlink.px4 import AUTOPILOT_COMPONENT_ID, Px4Codec, Px4Mode
 
 __all__ = [
     "AUTOPILOT_COMPONENT_ID",
     "OFFBOARD_PRESTREAM_S",
-    "TYPE_MASK_ATTITUDE_THRUST",
     "Px4Adapter",
     "Px4LinkStats",
     "Px4Mode",
