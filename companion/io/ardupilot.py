@@ -42,9 +42,8 @@ from companion.io.mavlink.ardupilot import (
     ArduCopterMode,
     ArduPilotCodec,
 )
-from companion.io.mavlink.messages import TYPE_MASK_ATTITUDE_THRUST
-from companion.io.mavlink_link import Clock, LinkError, LinkTimeoutError, MavlinkLink, Msg
-from companion.io.params import read_param, set_param
+from companion.io.mavlink_link import Clock, LinkTimeoutError, MavlinkLink, Msg
+from companion.io.params import exchange, read_param, set_param
 
 __all__ = [
     "CONTROL_MODES",
@@ -52,7 +51,6 @@ __all__ = [
     "GUID_OPTIONS_THRUST_IS_THROTTLE",
     "HEARTBEAT_LOSS_S",
     "HOLD_MODES",
-    "SETPOINT_TYPE_MASK",
     "ArduCopterMode",
     "ArduPilotAdapter",
     "ArduPilotConfig",
@@ -60,7 +58,6 @@ __all__ = [
 
 HEARTBEAT_LOSS_S = 3.0
 ENGAGE_CONFIRM_S = 2.5  # how long a heartbeat may still show the old mode after an accepted change
-SETPOINT_TYPE_MASK = TYPE_MASK_ATTITUDE_THRUST
 _COPTER_TYPES = frozenset(
     {
         mav2.MAV_TYPE_QUADROTOR,
@@ -253,11 +250,10 @@ class ArduPilotAdapter:
         def command(attempt: int) -> Msg:
             return codec.set_mode(mode, confirmation=attempt).encode(mav)
 
-        ack = await self._exchange(
-            command,
-            self._is_ack_of(mav2.MAV_CMD_DO_SET_MODE),
-            timeout_s,
-            f"COMMAND_ACK of the change to {mode.name}",
+        what = f"COMMAND_ACK of the change to {mode.name}"
+        reply = self._is_ack_of(mav2.MAV_CMD_DO_SET_MODE)
+        ack = await exchange(
+            self._link, command, reply, self._exchange_s(timeout_s), self._cfg.attempts, what
         )
         if ack.result != mav2.MAV_RESULT_ACCEPTED:
             said = f"; it said: {self._statustexts[-1]}" if self._statustexts else ""
@@ -274,21 +270,6 @@ class ArduPilotAdapter:
             return target in (0, link.source_system)
 
         return predicate
-
-    async def _exchange(
-        self,
-        msg: Msg | Callable[[int], Msg],
-        reply: Callable[[Msg], bool],
-        timeout_s: float | None,
-        what: str,
-    ) -> Msg:
-        """Send and wait for the reply (retrying); AutopilotError when none comes."""
-        try:
-            return await self._link.request(msg, reply, self._exchange_s(timeout_s), self._cfg.attempts, what)
-        except LinkTimeoutError as exc:
-            raise AutopilotError(f"the autopilot did not answer: {exc}") from exc
-        except LinkError as exc:
-            raise AutopilotError(f"link failure waiting for {what}: {exc}") from exc
 
     def _exchange_s(self, timeout_s: float | None) -> float:
         """One exchange's time: ``exchange_timeout_s``, or less when less is left."""

@@ -35,13 +35,11 @@ from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkDir
 
 from companion.control.setpoint import AttitudeSetpoint
 from companion.io.autopilot import AutopilotError, AutopilotState, HoldMode
-from companion.io.mavlink.messages import TYPE_MASK_ATTITUDE_THRUST
 from companion.io.mavlink.px4 import AUTOPILOT_COMPONENT_ID, Px4Codec, Px4Mode
 
 __all__ = [
     "AUTOPILOT_COMPONENT_ID",
     "OFFBOARD_PRESTREAM_S",
-    "TYPE_MASK_ATTITUDE_THRUST",
     "Px4Adapter",
     "Px4LinkStats",
     "Px4Mode",
@@ -85,8 +83,6 @@ class Px4LinkStats:
     setpoints_sent: int
     heartbeats: int
     malformed: int
-    first_setpoint_s: float | None
-    last_setpoint_s: float | None
 
 
 @dataclass(frozen=True)
@@ -142,8 +138,6 @@ class Px4Adapter:
         self._setpoints_sent = 0
         self._heartbeats = 0
         self._malformed = 0
-        self._first_setpoint_s: float | None = None
-        self._last_setpoint_s: float | None = None
         self.engage_time_s: float | None = None  # how long the last successful engage() took
         self.connect_time_s: float | None = None  # how long the last successful connect() took
 
@@ -309,17 +303,7 @@ class Px4Adapter:
 
     def link_stats(self) -> Px4LinkStats:
         """Counters of the link."""
-        return Px4LinkStats(
-            self._setpoints_sent,
-            self._heartbeats,
-            self._malformed,
-            self._first_setpoint_s,
-            self._last_setpoint_s,
-        )
-
-    def recent_statustexts(self) -> tuple[str, ...]:
-        """PX4's latest STATUSTEXT messages, oldest first."""
-        return tuple(text for _, _, text in self._texts)
+        return Px4LinkStats(self._setpoints_sent, self._heartbeats, self._malformed)
 
     async def __aenter__(self) -> Px4Adapter:
         return self
@@ -423,15 +407,13 @@ class Px4Adapter:
 
     async def _send(self, setpoint: AttitudeSetpoint) -> None:
         """One SET_ATTITUDE_TARGET to PX4's autopilot component."""
-        now = self._clock()
-        message = self._direct_message("SET_ATTITUDE_TARGET", self._codec.setpoint(setpoint, now).fields())
+        fields = self._codec.setpoint(setpoint, self._clock()).fields()
+        message = self._direct_message("SET_ATTITUDE_TARGET", fields)
         try:
             await self._direct.send_message(message)
         except MavlinkDirectError as e:
             raise AutopilotError(f"PX4 link {self.url}: cannot send a setpoint ({e})") from e
         self._setpoints_sent += 1
-        self._first_setpoint_s = now if self._first_setpoint_s is None else self._first_setpoint_s
-        self._last_setpoint_s = now
 
     async def _stream_last(self, stop: asyncio.Event) -> None:
         """Re-send the last setpoint at the hold rate until ``stop`` (only inside engage/release)."""
