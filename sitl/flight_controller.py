@@ -24,7 +24,6 @@ import collections
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -53,31 +52,6 @@ class Flavour(enum.Enum):
 
     ARDUPILOT = "ardupilot"
     PX4 = "px4"
-
-
-class BodyState(Protocol):
-    """What the inner loop reads of the vehicle each step (``sitl.vehicle.Vehicle`` has these)."""
-
-    @property
-    def t_s(self) -> float: ...
-    @property
-    def qw(self) -> float: ...
-    @property
-    def qx(self) -> float: ...
-    @property
-    def qy(self) -> float: ...
-    @property
-    def qz(self) -> float: ...
-    @property
-    def wx(self) -> float: ...
-    @property
-    def wy(self) -> float: ...
-    @property
-    def wz(self) -> float: ...
-    @property
-    def pd(self) -> float: ...
-    @property
-    def vd(self) -> float: ...
 
 
 @dataclass(frozen=True)
@@ -315,7 +289,7 @@ class FlightController:
     """The inner loop at a fixed step: ``command`` queues a demand, ``step`` returns thrust and torque.
 
     A demand commanded at ``t_s`` takes effect at the first step at or after
-    ``t_s + demand_delay_s``. ``step(body)`` reads the vehicle state at its ``t_s`` and returns
+    ``t_s + demand_delay_s``. ``step(vehicle)`` reads the vehicle's state at its ``t_s`` and returns
     ``(thrust_n, (tx, ty, tz))`` to hold over the next step. In ``LAND`` the loop disarms
     (``landed`` becomes true, motors off) once the vehicle has not descended for
     ``land_detect_s`` despite being asked to — a simplification of the autopilots' land detectors.
@@ -376,7 +350,6 @@ class FlightController:
         self._pending: collections.deque[tuple[float, NDArray[np.float64]]] = collections.deque()
         self._no_demand = np.zeros(pk.DEMAND_N)  # the kernel's argument when none is queued
         self._start_throttle = initial_throttle
-        self._body = np.zeros(pk.VS_N)  # the state of a body that is not a ``Vehicle``
 
     @property
     def dt_s(self) -> float:
@@ -408,22 +381,22 @@ class FlightController:
         """Queue ``demand``, received at ``t_s``; it acts after ``demand_delay_s``."""
         self._pending.append((t_s + self.params.demand_delay_s, self._demand_row(demand)))
 
-    def reset(self, demand: ControlDemand, body: BodyState, throttle: float | None = None) -> None:
-        """Start already flying ``demand`` (no delay) from the state ``body``, loops at rest.
+    def reset(self, demand: ControlDemand, vehicle: Vehicle, throttle: float | None = None) -> None:
+        """Start already flying ``demand`` (no delay) from ``vehicle``'s state, loops at rest.
 
         ``throttle`` is the throttle the motors hold now (default: the true hover throttle), from
         which the climb-rate loop starts.
         """
         self._pending.clear()
-        self._start(demand, body, throttle)
+        self._start(demand, vehicle, throttle)
 
-    def _start(self, demand: ControlDemand, body: BodyState, throttle: float | None) -> None:
+    def _start(self, demand: ControlDemand, vehicle: Vehicle, throttle: float | None) -> None:
         """Arm straight into ``demand`` with the motors at ``throttle`` (default the true hover)."""
         self._start_throttle = None
         s = self._s
         s[pk.F_KIND] = pk.K_MOTORS_OFF
         s[pk.F_THROTTLE_OUT] = self.params.thrust_curve.true_hover_throttle if throttle is None else throttle
-        pk.apply_demand(s, self._p, self._demand_row(demand), self._body_state(body))
+        pk.apply_demand(s, self._p, self._demand_row(demand), vehicle._s)
 
     def _demand_row(self, demand: ControlDemand) -> NDArray[np.float64]:
         """``demand`` as the kernels queue it (``plant_kernels.D_*``): what it asks of each loop."""
@@ -452,43 +425,28 @@ class FlightController:
         row = (_KIND_CODE[kind], *q, 1.0 if has_q else 0.0, float(demand.throttle), climb)
         return np.array(row, dtype=np.float64)
 
-    def _begin_step(self, body: BodyState) -> None:
+    def _begin_step(self, vehicle: Vehicle) -> None:
         """A step's Python part, before its kernel: arm at the first step, apply due demands, draw noise."""
         if self._start_throttle is not None:
             hold = ControlDemand(
                 DemandKind.ATTITUDE_THROTTLE,
-                q_body_to_ned=np.array([body.qw, body.qx, body.qy, body.qz]),
+                q_body_to_ned=np.array([vehicle.qw, vehicle.qx, vehicle.qy, vehicle.qz]),
                 throttle=self._start_throttle,
             )
-            self._start(hold, body, self._start_throttle)
+            self._start(hold, vehicle, self._start_throttle)
         pending = self._pending
         s = self._s
-        if pending:
-            t = body.t_s
-            if pending[0][0] <= t + 1e-9:
-                b = self._body_state(body)
-                while pending and pending[0][0] <= t + 1e-9:
-                    pk.apply_demand(s, self._p, pending.popleft()[1], b)
+        t = vehicle.t_s
+        while pending and pending[0][0] <= t + 1e-9:
+            pk.apply_demand(s, self._p, pending.popleft()[1], vehicle._s)
         if s[pk.F_NOISE_I] >= self._noise.shape[0] and pk.needs_noise(s, self._p):
             self._noise = self._rng.standard_normal(_NOISE_BLOCK)
             s[pk.F_NOISE_I] = 0.0
 
-    def _body_state(self, body: BodyState) -> NDArray[np.float64]:
-        """``body`` as a vehicle state array (the vehicle's own, or a copy of what is read)."""
-        if isinstance(body, Vehicle):
-            return body._s
-        b = self._body
-        b[pk.V_T] = body.t_s
-        b[pk.V_QW : pk.V_QZ + 1] = (body.qw, body.qx, body.qy, body.qz)
-        b[pk.V_WX : pk.V_WZ + 1] = (body.wx, body.wy, body.wz)
-        b[pk.V_PD] = body.pd
-        b[pk.V_VD] = body.vd
-        return b
-
-    def step(self, body: BodyState) -> tuple[float, Float3]:
-        """One inner-loop step on the state ``body``: the thrust (N) and body torque (N·m) to hold."""
-        self._begin_step(body)
-        thrust, tx, ty, tz = pk.fc_step(self._s, self._p, self._body_state(body), self._noise)
+    def step(self, vehicle: Vehicle) -> tuple[float, Float3]:
+        """One inner-loop step on ``vehicle``'s state: the thrust (N) and body torque (N·m) to hold."""
+        self._begin_step(vehicle)
+        thrust, tx, ty, tz = pk.fc_step(self._s, self._p, vehicle._s, self._noise)
         return thrust, (tx, ty, tz)
 
     def advance(

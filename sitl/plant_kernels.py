@@ -116,7 +116,7 @@ def _clip(x: float, lo: float, hi: float) -> float:
 
 
 @njit(cache=True)
-def _vehicle_update(
+def vehicle_step(
     s: F64,
     buf: F64,
     p: F64,
@@ -128,7 +128,8 @@ def _vehicle_update(
     we: float,
     wd: float,
 ) -> None:
-    """One fixed step of the rigid body and its motors (see ``sitl.vehicle.Vehicle``)."""
+    """Advance the vehicle state ``s`` by one fixed step of the rigid body and its motors, holding the
+    commands and the wind (see ``sitl.vehicle.Vehicle``)."""
     dt = p[P_DT]
     # --- motors: delay line, then the exact first-order lag (mean over the step for the forces)
     t_cmd = cmd_thrust
@@ -245,23 +246,6 @@ def _vehicle_update(
                 s[V_WZ] = 0.0
         else:
             s[V_ON_GROUND] = 0.0
-
-
-@njit(cache=True)
-def vehicle_step(
-    s: F64,
-    buf: F64,
-    p: F64,
-    cmd_thrust: float,
-    cx: float,
-    cy: float,
-    cz: float,
-    wn: float,
-    we: float,
-    wd: float,
-) -> None:
-    """Advance the vehicle state ``s`` by one step holding the commands and the wind."""
-    _vehicle_update(s, buf, p, cmd_thrust, cx, cy, cz, wn, we, wd)
 
 
 @njit(cache=True)
@@ -450,7 +434,7 @@ def _climb_loop(s: F64, p: F64, noise: F64, pd: float, vd: float, cos_tgt: float
 
 
 @njit(cache=True)
-def _fc_update(s: F64, p: F64, body: F64, noise: F64) -> tuple[float, float, float, float]:
+def fc_step(s: F64, p: F64, body: F64, noise: F64) -> tuple[float, float, float, float]:
     """One inner-loop step on the vehicle state ``body``: thrust (N) and body torque (N·m) to hold."""
     dt = p[Q_DT]
     qw, qx, qy, qz = body[V_QW], body[V_QX], body[V_QY], body[V_QZ]
@@ -535,12 +519,6 @@ def _fc_update(s: F64, p: F64, body: F64, noise: F64) -> tuple[float, float, flo
 
 
 @njit(cache=True)
-def fc_step(s: F64, p: F64, body: F64, noise: F64) -> tuple[float, float, float, float]:
-    """One inner-loop step on ``body`` (a vehicle state array): thrust (N) and torque (N·m)."""
-    return _fc_update(s, p, body, noise)
-
-
-@njit(cache=True)
 def advance(
     n_steps: int,
     stop_before_s: float,
@@ -586,9 +564,9 @@ def advance(
                 return k, False, applied
             if ws[W_I] >= wind_block.shape[0]:
                 return k, False, applied
-        thrust, tx, ty, tz = _fc_update(fs, fp, vs, fc_noise)
+        thrust, tx, ty, tz = fc_step(fs, fp, vs, fc_noise)
         _wind_update(ws, wp, wind_block)
-        _vehicle_update(vs, vbuf, vp, thrust, tx, ty, tz, ws[W_W], ws[W_W + 1], ws[W_W + 2])
+        vehicle_step(vs, vbuf, vp, thrust, tx, ty, tz, ws[W_W], ws[W_W + 1], ws[W_W + 2])
         if vs[V_T] + 1e-12 >= stop_after_s or beyond(
             vs[V_PN], vs[V_PE], vs[V_PD], origin_n, origin_e, origin_d, stop_beyond_m
         ):

@@ -484,38 +484,6 @@ def test_that_advance_stops_at_the_events_it_is_given() -> None:
     assert math.dist((v.pn, v.pe, v.pd), origin) >= 1e-3
 
 
-@dataclass
-class _Body:
-    """A body state that is not a ``Vehicle`` (what ``BodyState`` asks for)."""
-
-    t_s: float
-    qw: float
-    qx: float
-    qy: float
-    qz: float
-    wx: float
-    wy: float
-    wz: float
-    pd: float
-    vd: float
-
-
-def test_that_any_body_state_gives_the_same_step_as_the_vehicle() -> None:
-    params = FlightControllerParams.ardupilot()
-    vp = VehicleParams()
-    q = euler_to_quat(0.1, -0.05, 0.4)
-    v = Vehicle(
-        vp, VehicleState(q_body_to_ned=tuple(q), omega_frd_rad_s=(0.2, -0.1, 0.3), v_ned_m_s=(0, 0, 0.4))
-    )
-    demand = ControlDemand(DemandKind.ATTITUDE_CLIMB_RATE, euler_to_quat(0.0, 0.1, 0.0), climb_rate_m_s=0.5)
-    outputs = []
-    for body in (v, _Body(v.t_s, v.qw, v.qx, v.qy, v.qz, v.wx, v.wy, v.wz, v.pd, v.vd)):
-        fc = FlightController(params, vp, np.random.default_rng(2))
-        fc.reset(demand, body)
-        outputs.append([fc.step(body) for _ in range(3)])
-    assert outputs[0] == outputs[1]
-
-
 def test_that_a_lockstep_flight_in_chunks_is_the_flight_stepped_one_at_a_time() -> None:
     """The runner's fast path: without sensors it advances in chunks, with them step by step."""
     path = Path(__file__).resolve().parents[2] / "configs" / "scenarios" / "fig11-corner-a.yaml"
