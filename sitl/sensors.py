@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
-from typing import Generic, Protocol, TypeVar
+from dataclasses import dataclass, fields
+from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,18 +48,18 @@ TIME_EPS_S = 1e-6
 BLOCK_SAMPLES = 4096
 
 
-def _check_positive(owner: str, **values: float) -> None:
-    """Raise ``ValueError`` naming the first value that is not finite and > 0."""
-    for name, value in values.items():
+def _check_fields(params: Any, positive: tuple[str, ...], signed: tuple[str, ...] = ()) -> None:
+    """Raise ``ValueError`` naming the first field of ``params`` that is not finite and > 0 (those in
+    ``positive``, checked first) or finite and ≥ 0 (every other field but those in ``signed``)."""
+    owner = type(params).__name__
+    for name in positive:
+        value = getattr(params, name)
         if not (math.isfinite(value) and value > 0.0):
             raise ValueError(f"{owner}.{name} must be finite and > 0, got {value}")
-
-
-def _check_non_negative(owner: str, **values: float) -> None:
-    """Raise ``ValueError`` naming the first value that is not finite and ≥ 0."""
-    for name, value in values.items():
-        if not (math.isfinite(value) and value >= 0.0):
-            raise ValueError(f"{owner}.{name} must be finite and >= 0, got {value}")
+    for f in fields(params):
+        value = getattr(params, f.name)
+        if f.name not in positive + signed and not (math.isfinite(value) and value >= 0.0):
+            raise ValueError(f"{owner}.{f.name} must be finite and >= 0, got {value}")
 
 
 @dataclass(frozen=True)
@@ -78,22 +78,7 @@ class ImuParams:
     latency_s: float = 0.002  # digital filter group delay + transfer
 
     def __post_init__(self) -> None:
-        _check_positive(
-            "ImuParams",
-            rate_hz=self.rate_hz,
-            gyro_range_rad_s=self.gyro_range_rad_s,
-            accel_range_m_s2=self.accel_range_m_s2,
-        )
-        _check_non_negative(
-            "ImuParams",
-            gyro_noise_density_rad_s_rt_hz=self.gyro_noise_density_rad_s_rt_hz,
-            gyro_bias_random_walk_rad_s2_rt_hz=self.gyro_bias_random_walk_rad_s2_rt_hz,
-            gyro_initial_bias_std_rad_s=self.gyro_initial_bias_std_rad_s,
-            accel_noise_density_m_s2_rt_hz=self.accel_noise_density_m_s2_rt_hz,
-            accel_bias_random_walk_m_s3_rt_hz=self.accel_bias_random_walk_m_s3_rt_hz,
-            accel_initial_bias_std_m_s2=self.accel_initial_bias_std_m_s2,
-            latency_s=self.latency_s,
-        )
+        _check_fields(self, positive=("rate_hz", "gyro_range_rad_s", "accel_range_m_s2"))
 
 
 @dataclass(frozen=True)
@@ -110,19 +95,8 @@ class BaroParams:
     origin_altitude_m: float = 0.0  # altitude above mean sea level of the NED origin
 
     def __post_init__(self) -> None:
-        _check_positive(
-            "BaroParams",
-            rate_hz=self.rate_hz,
-            drift_tau_s=self.drift_tau_s,
-            sea_level_pressure_pa=self.sea_level_pressure_pa,
-            sea_level_temperature_k=self.sea_level_temperature_k,
-        )
-        _check_non_negative(
-            "BaroParams",
-            pressure_noise_std_pa=self.pressure_noise_std_pa,
-            drift_std_pa=self.drift_std_pa,
-            latency_s=self.latency_s,
-        )
+        positive = ("rate_hz", "drift_tau_s", "sea_level_pressure_pa", "sea_level_temperature_k")
+        _check_fields(self, positive, signed=("origin_altitude_m",))
         if not math.isfinite(self.origin_altitude_m):
             raise ValueError(f"BaroParams.origin_altitude_m must be finite, got {self.origin_altitude_m}")
 
@@ -200,11 +174,6 @@ class Imu:
         self._prev: TruthState | None = None
         self._limit_gyro = p.gyro_range_rad_s
         self._limit_accel = p.accel_range_m_s2
-
-    @property
-    def samples_taken(self) -> int:
-        """How many samples have been measured so far."""
-        return self._sched.k
 
     def bias(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The true (gyro rad/s, accel m/s²) biases of the last sample taken (for logs and tests)."""
@@ -290,11 +259,6 @@ class Barometer:
         self._i = 0
         self._prev: TruthState | None = None
 
-    @property
-    def samples_taken(self) -> int:
-        """How many samples have been measured so far."""
-        return self._sched.k
-
     def drift_pa(self) -> float:
         """The true drift of the last sample taken (for logs and tests)."""
         return self._drifts[self._i - 1] if self._i > 0 else self._drift
@@ -363,8 +327,7 @@ class AttitudeParams:
     latency_s: float = 0.005  # the autopilot's estimator and the link
 
     def __post_init__(self) -> None:
-        _check_positive("AttitudeParams", rate_hz=self.rate_hz)
-        _check_non_negative("AttitudeParams", latency_s=self.latency_s)
+        _check_fields(self, positive=("rate_hz",))
 
 
 class AutopilotAttitude:
