@@ -434,6 +434,16 @@ def _rect_x(x0: float, x1: float, z0: float, z1: float, y0: float, y1: float) ->
     return np.array([[x0, y0, z0], [x0, y1, z0], [x1, y1, z1], [x1, y0, z1]])
 
 
+def _wall_x(x: float, y0: float, y1: float, z0: float, z1: float) -> NDArray[np.float64]:
+    """Corners of a vertical quad across the x axis at ``x``, spanning y0→y1 and z0→z1."""
+    return np.array([[x, y0, z0], [x, y1, z0], [x, y1, z1], [x, y0, z1]])
+
+
+def _wall_y(y: float, x0: float, x1: float, z0: float, z1: float) -> NDArray[np.float64]:
+    """Corners of a vertical quad along the x axis at ``y``, spanning x0→x1 and z0→z1."""
+    return np.array([[x0, y, z0], [x1, y, z0], [x1, y, z1], [x0, y, z1]])
+
+
 def _build(
     quads: list[tuple[NDArray[np.float64], NDArray[np.float64], str]], seed: int, contrast: float
 ) -> World:
@@ -530,9 +540,7 @@ def steps(
         x = x0_m + k * run_m
         z_lo = z_ned_m - k * rise_m
         z_hi = z_lo - rise_m
-        quads.append(
-            (np.array([[x, -w, z_lo], [x, w, z_lo], [x, w, z_hi], [x, -w, z_hi]]), -np.eye(3)[0], f"riser{k}")
-        )
+        quads.append((_wall_x(x, -w, w, z_lo, z_hi), -np.eye(3)[0], f"riser{k}"))
         x_next = x_max_m if k == n_steps - 1 else x + run_m
         quads.append((_rect_x(x, x_next, z_hi, z_hi, -w, w), _UP, f"tread{k}"))
     return _build(quads, seed, contrast)
@@ -555,13 +563,7 @@ def wall_ahead(
         raise ValueError(f"need x_min_m < x_m, got {x_min_m}, {x_m}")
     w = half_width_m
     z_top = z_ned_m - height_m
-    quads = [
-        (
-            np.array([[x_m, -w, z_ned_m], [x_m, w, z_ned_m], [x_m, w, z_top], [x_m, -w, z_top]]),
-            -np.eye(3)[0],
-            "wall",
-        )
-    ]
+    quads = [(_wall_x(x_m, -w, w, z_ned_m, z_top), -np.eye(3)[0], "wall")]
     if with_ground:
         quads.insert(0, (_rect_x(x_min_m, x_m, z_ned_m, z_ned_m, -w, w), _UP, "ground"))
     return _build(quads, seed, contrast)
@@ -598,18 +600,7 @@ def room_corner(
         _check_positive(front_height_m=front_height_m)
     quads = [
         (_rect_x(x_min_m, front_x_m, z, z, y_lo, y_hi), _UP, "floor"),
-        (
-            np.array(
-                [
-                    [front_x_m, y_lo, z],
-                    [front_x_m, y_hi, z],
-                    [front_x_m, y_hi, front_top],
-                    [front_x_m, y_lo, front_top],
-                ]
-            ),
-            -np.eye(3)[0],
-            "front",
-        ),
+        (_wall_x(front_x_m, y_lo, y_hi, z, front_top), -np.eye(3)[0], "front"),
     ]
     if front_height_m is not None:
         quads.append((_rect_x(front_x_m, x_max_m, front_top, front_top, y_lo, y_hi), _UP, "top"))
@@ -618,21 +609,11 @@ def room_corner(
         n_side = np.array([0.0, -math.copysign(1.0, y), 0.0])
         z_top = z - wall_height_m
         if front_height_m is None:
-            corners = np.array([[x_min_m, y, z], [x_far, y, z], [x_far, y, z_top], [x_min_m, y, z_top]])
-            quads.append((corners, n_side, "side"))
+            quads.append((_wall_y(y, x_min_m, x_far, z, z_top), n_side, "side"))
         else:
-            below = np.array([[x_min_m, y, z], [front_x_m, y, z], [front_x_m, y, z_top], [x_min_m, y, z_top]])
-            above = np.array(
-                [
-                    [front_x_m, y, front_top],
-                    [x_max_m, y, front_top],
-                    [x_max_m, y, z_top],
-                    [front_x_m, y, z_top],
-                ]
-            )
-            quads.append((below, n_side, "side"))
+            quads.append((_wall_y(y, x_min_m, front_x_m, z, z_top), n_side, "side"))
             if front_top > z_top:
-                quads.append((above, n_side, "side_above_top"))
+                quads.append((_wall_y(y, front_x_m, x_max_m, front_top, z_top), n_side, "side_above_top"))
     return _build(quads, seed, contrast)
 
 
@@ -655,16 +636,8 @@ def corridor(
     y_l, y_r = center_y_m - width_m / 2.0, center_y_m + width_m / 2.0
     z, z_top = z_ned_m, z_ned_m - wall_height_m
     quads = [
-        (
-            np.array([[x_min_m, y_l, z], [x_max_m, y_l, z], [x_max_m, y_l, z_top], [x_min_m, y_l, z_top]]),
-            np.eye(3)[1],
-            "left",
-        ),
-        (
-            np.array([[x_min_m, y_r, z], [x_max_m, y_r, z], [x_max_m, y_r, z_top], [x_min_m, y_r, z_top]]),
-            -np.eye(3)[1],
-            "right",
-        ),
+        (_wall_y(y_l, x_min_m, x_max_m, z, z_top), np.eye(3)[1], "left"),
+        (_wall_y(y_r, x_min_m, x_max_m, z, z_top), -np.eye(3)[1], "right"),
     ]
     if with_floor:
         quads.append((_rect_x(x_min_m, x_max_m, z, z, y_l, y_r), _UP, "floor"))
