@@ -31,6 +31,13 @@ def _resolve(name: str) -> Path:
     return shipped if shipped.exists() else p
 
 
+def _write_report(path: str, data: Any) -> None:
+    """Write ``data`` as indented JSON to ``path`` (making its folder) and say where."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(data, indent=2) + "\n")
+    print(f"report: {path}")
+
+
 class _Progress:
     """One progress line on stderr, rewritten in place while a flight runs."""
 
@@ -87,9 +94,7 @@ def _fly(args: argparse.Namespace) -> int:
         f"RMS error {r['rms_d_err_m']:.3f} m"
     )
     if args.report:
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(r, indent=2) + "\n")
-        print(f"report: {args.report}")
+        _write_report(args.report, r)
     if args.plot:
         plot_flight(result, scenario, Path(args.plot))
         print(f"plot: {args.plot}")
@@ -176,8 +181,7 @@ def _serve(args: argparse.Namespace) -> int:
         f"min clearance {report['min_clearance_m']:.3f} m, {report['late_steps']} late physics steps"
     )
     if args.report:
-        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
-        print(f"report: {args.report}")
+        _write_report(args.report, report)
     return 1 if report["collided"] else 0
 
 
@@ -283,8 +287,7 @@ def _cameras(args: argparse.Namespace) -> int:
         f"min clearance {report['min_clearance_m']:.3f} m"
     )
     if args.report:
-        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
-        print(f"report: {args.report}")
+        _write_report(args.report, report)
     return 0 if report["poses"] else 1
 
 
@@ -395,9 +398,7 @@ def _fault_matrix(args: argparse.Namespace) -> int:
     else:
         print(text, end="")
     if args.report:
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(results, indent=2) + "\n")
-        print(f"report: {args.report}")
+        _write_report(args.report, results)
     print(line)
     return 0 if all(r["ok"] for r in results) else 1
 
@@ -429,9 +430,7 @@ def _soak(args: argparse.Namespace) -> int:
     for line in summary_lines(report):
         print(line)
     if args.report:
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
-        print(f"report: {args.report}")
+        _write_report(args.report, report)
     missed = [k for k, v in report["targets"].items() if v is False]
     if missed:
         print(f"targets missed: {', '.join(missed)}", file=sys.stderr)
