@@ -19,16 +19,7 @@ from companion.errors import CompanionError
 from sitl.companion_commands import GAINS_DESCRIPTION, add_demo_arguments, add_gains_arguments, tune_gains
 from sitl.companion_commands import demo as run_demo_command
 from sitl.extra import require_sitl_extra
-from sitl.shipped import SCENARIO_DIR
-
-
-def _resolve(name: str) -> Path:
-    """A scenario path, or the name of a shipped scenario (``ramp-25`` → configs/scenarios/ramp-25.yaml)."""
-    p = Path(name)
-    if p.exists() or p.suffix in (".yaml", ".yml"):
-        return p
-    shipped = SCENARIO_DIR / f"{name}.yaml"
-    return shipped if shipped.exists() else p
+from sitl.shipped import SCENARIO_DIR, resolve_scenario, scenario_path
 
 
 def _write_report(path: str, data: Any) -> None:
@@ -71,7 +62,7 @@ def _fly(args: argparse.Namespace) -> int:
             "real-time flight against a daemon is `companion-sitl serve` with the daemon; "
             "use --lockstep to fly in one process as fast as the CPU allows"
         )
-    scenario = load_scenario(_resolve(args.scenario))
+    scenario = load_scenario(resolve_scenario(args.scenario))
     progress = _Progress(scenario.name, enabled=not args.quiet and sys.stderr.isatty())
     if args.measurement == "rendered":
         if args.controller == "baseline":
@@ -134,7 +125,7 @@ def _serve(args: argparse.Namespace) -> int:
     from sitl.serve import RealTimeSitl, open_endpoint
 
     extra = _serve_faults(args)  # a bad spec fails before the scenario loads and the kernels warm up
-    scenario = load_scenario(_resolve(args.scenario))
+    scenario = load_scenario(resolve_scenario(args.scenario))
     freeze_startup_heap()  # serve keeps real time: no full collection walks what loading made
     with open_endpoint(scenario, args.companion, args.bind) as endpoint:
         frames = FrameStreamServer("127.0.0.1", args.frames_port) if args.frames_port is not None else None
@@ -261,7 +252,7 @@ def _cameras(args: argparse.Namespace) -> int:
     from companion.io.frame_stream import FrameStreamServer
     from sitl.external_cameras import ExternalCameras, load_world_and_cameras
 
-    world, cameras = load_world_and_cameras(str(_resolve(args.world)))
+    world, cameras = load_world_and_cameras(str(resolve_scenario(args.world)))
     frames = FrameStreamServer("127.0.0.1", args.frames_port)
     tool = ExternalCameras(world, cameras, args.pose, frames, home=args.home)
 
@@ -295,7 +286,7 @@ def _check(args: argparse.Namespace) -> int:
     from sitl.scenario import load_scenario
 
     for name in args.scenarios:
-        s = load_scenario(_resolve(name))
+        s = load_scenario(resolve_scenario(name))
         print(
             f"{name}: ok ({s.name}, {s.controller.law.value}, {len(s.controller.apertures)} aperture(s), "
             f"{s.duration_s:.0f} s, {s.autopilot.flavour.value})"
@@ -362,7 +353,7 @@ def _fault_matrix(args: argparse.Namespace) -> int:
     except KeyError as exc:
         raise CompanionError(str(exc.args[0])) from None
     for name in {s.scenario for s in specs}:
-        if not (SCENARIO_DIR / f"{name}.yaml").exists():
+        if not scenario_path(name).exists():
             raise CompanionError(f"no shipped scenario {name!r} in {SCENARIO_DIR}")
     results: list[dict[str, Any]] = []
     t0 = time.perf_counter()
@@ -409,7 +400,7 @@ def _soak(args: argparse.Namespace) -> int:
     from sitl.scenario import AutopilotFlavour, load_scenario
     from sitl.soak import run_soak, summary_lines
 
-    scenario = load_scenario(_resolve(args.scenario))
+    scenario = load_scenario(resolve_scenario(args.scenario))
     flavour = AutopilotFlavour(args.flavour) if args.flavour else None
     every = (float(args.fault_every[0]), float(args.fault_every[1]))
 

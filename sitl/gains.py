@@ -69,7 +69,7 @@ from sitl.lockstep import (
 )
 from sitl.oracle import OracleFlow
 from sitl.scenario import Scenario, load_scenario, scenario_from_dict
-from sitl.shipped import SCENARIO_DIR
+from sitl.shipped import resolve_scenario
 from sitl.world import World
 
 CHUNK_TIMEOUT_S = 600.0  # no chunk of flights finishing for this long stops the campaign
@@ -226,18 +226,6 @@ def spec_from_dict(data: Any, source: str = "<spec>") -> GainSpec:
 def load_spec(path: str | Path) -> GainSpec:
     """Read and validate a gain spec YAML file."""
     return spec_from_dict(read_yaml(path, "gain spec"), str(path))
-
-
-def resolve_scenario(ref: str, base_dir: Path) -> Path:
-    """A scenario path (relative to the spec's folder, then the working one) or a shipped name."""
-    p = Path(ref)
-    for candidate in ((base_dir / p) if not p.is_absolute() else p, p):
-        if candidate.is_file():
-            return candidate
-    shipped = SCENARIO_DIR / f"{ref}.yaml"
-    if shipped.is_file():
-        return shipped
-    return base_dir / p  # the load names this path as missing
 
 
 # ------------------------------------------------------------------------------------- the flights

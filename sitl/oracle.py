@@ -73,14 +73,11 @@ class OracleFlow:
             row += d.shape[0]
         self._flow_per_inv_r = per_ray
 
-    def flows(self, p_ned_m: ArrayLike, v_ned_m_s: ArrayLike) -> list[Vec3]:
-        """``ŵi`` (NED, 1/s) of every aperture, in order (eq 11 on the true geometry)."""
-        return self.flows_and_probes(p_ned_m, v_ned_m_s)[0]
-
     def flows_and_probes(
         self, p_ned_m: ArrayLike, v_ned_m_s: ArrayLike
     ) -> tuple[list[Vec3], NDArray[np.intp], NDArray[np.float64]]:
-        """``ŵi`` of every aperture, and the facet hit and range along each probe (−1, inf: none)."""
+        """``ŵi`` (NED, 1/s) of every aperture (eq 11 on the true geometry), and the facet hit and
+        range along each probe (−1, inf: none)."""
         facets, ranges = self.world.raycast(p_ned_m, self._all_dirs)
         n_probes = self._n_probes
         cap_ranges = ranges[n_probes:]
@@ -89,11 +86,3 @@ class OracleFlow:
         flow_matrices = (inv_r @ self._flow_per_inv_r).reshape(-1, 3, 3)
         w = flow_matrices @ np.asarray(v_ned_m_s, dtype=np.float64)
         return list(w), facets[:n_probes], ranges[:n_probes]
-
-
-def ranges_along(world: World, p_ned_m: ArrayLike, axes_ned: list[Vec3]) -> NDArray[np.float64]:
-    """``ρi``: the range to the terrain along each axis from ``p`` (inf where nothing is hit)."""
-    axes = np.array(axes_ned, dtype=np.float64)
-    origins = np.broadcast_to(np.asarray(p_ned_m, dtype=np.float64), axes.shape)
-    _, ranges = world.raycast(origins, axes)
-    return np.where(np.isfinite(ranges) & (ranges > 0.0), ranges, np.inf)

@@ -25,9 +25,21 @@ def configs_dir() -> Path:
 
 CONFIG_DIR = configs_dir()
 SCENARIO_DIR = CONFIG_DIR / "scenarios"
-TUNE_DIR = CONFIG_DIR / "tune"
 
 
 def scenario_path(name: str) -> Path:
     """The shipped scenario ``name`` (``exp-ramp-25`` → ``configs/scenarios/exp-ramp-25.yaml``)."""
     return SCENARIO_DIR / f"{name}.yaml"
+
+
+def resolve_scenario(ref: str, base_dir: Path = Path(".")) -> Path:
+    """A scenario file (relative to ``base_dir``, then the working folder) or a shipped scenario's
+    name; failing both, the path, which the load then names as missing."""
+    p = Path(ref)
+    for candidate in ((base_dir / p) if not p.is_absolute() else p, p):
+        if candidate.is_file():
+            return candidate
+    shipped = scenario_path(ref)
+    if shipped.is_file():
+        return shipped
+    return base_dir / p
