@@ -29,7 +29,7 @@ from __future__ import annotations
 import heapq
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol, runtime_checkable
 
@@ -443,6 +443,31 @@ def hold_custom_mode(flavour: AutopilotFlavour, which: str = "hold") -> int:
     return _CODECS[flavour].hold_custom_mode(_hold(which))
 
 
+def signing_start_us() -> int:
+    """Now as a MAVLink 2 signing timestamp (µs since 2015 on the wall clock: a receiver refuses a
+    stream whose timestamps are a minute old)."""
+    return round((time.time() - SIGNING_EPOCH_UNIX_S) * 1e6)
+
+
+def heartbeat_spoofers(
+    faults: Iterable[object], flavour: AutopilotFlavour, start_us: int
+) -> list[HeartbeatSpoofer]:
+    """A sender per spoofed HEARTBEAT fault, posing as the autopilot in the fault's hold mode."""
+    autopilot_type = (
+        mav2.MAV_AUTOPILOT_PX4 if flavour is AutopilotFlavour.PX4 else mav2.MAV_AUTOPILOT_ARDUPILOTMEGA
+    )
+    spoofers = []
+    for f in faults:
+        if isinstance(f, SpoofHeartbeat):
+            custom = hold_custom_mode(flavour, f.mode)
+            spoofers.append(
+                HeartbeatSpoofer(
+                    f, AUTOPILOT_SYSTEM_ID, AUTOPILOT_COMPONENT_ID, custom, start_us, autopilot_type
+                )
+            )
+    return spoofers
+
+
 class CompanionUplink:
     """The companion's frames to the autopilot: the flavour's codec, as its adapters send them (MAVLink 2)."""
 
@@ -529,27 +554,10 @@ def fly(
     pending_modes: list[ModeChange] = []
     if faults is not None and ap is not None:
         pending_modes = [f for f in faults.of_kind(ModeChange) if isinstance(f, ModeChange)]
-        # signing timestamps count from 2015 on the wall clock: a receiver refuses streams a minute old
-        start_us = round((time.time() - SIGNING_EPOCH_UNIX_S) * 1e6)
-        for f in faults.of_kind(SpoofHeartbeat):
-            assert isinstance(f, SpoofHeartbeat)
-            if f.signing and signer is None:
-                signer = Signer(SITL_SIGNING_KEY, AUTOPILOT_SYSTEM_ID, AUTOPILOT_COMPONENT_ID, start_us)
-            autopilot_type = (
-                mav2.MAV_AUTOPILOT_PX4
-                if flavour is AutopilotFlavour.PX4
-                else mav2.MAV_AUTOPILOT_ARDUPILOTMEGA
-            )
-            spoofers.append(
-                HeartbeatSpoofer(
-                    f,
-                    AUTOPILOT_SYSTEM_ID,
-                    AUTOPILOT_COMPONENT_ID,
-                    hold_custom_mode(flavour, f.mode),
-                    start_us,
-                    autopilot_type,
-                )
-            )
+        start_us = signing_start_us()
+        spoofers = heartbeat_spoofers(faults.faults, flavour, start_us)
+        if any(s.fault.signing for s in spoofers):
+            signer = Signer(SITL_SIGNING_KEY, AUTOPILOT_SYSTEM_ID, AUTOPILOT_COMPONENT_ID, start_us)
     mean_wind = np.asarray(scenario.wind.mean_ned_m_s, dtype=np.float64)
     axes = aperture_axes(scenario)
     axes_array = np.array(axes)
@@ -617,22 +625,16 @@ def fly(
         assert imu is not None and baro is not None and attitude is not None
         if faults is None:
             return tuple(imu.ready(t)), tuple(baro.ready(t)), tuple(attitude.ready(t))
-        for s_imu in imu.ready(t):
-            faulted = faults.samples.imu(s_imu, t)
-            if faulted is None:
-                continue
-            delay = faults.delay_s(Sensor.IMU, t)
-            for p in faults.packets[Channel.IMU].push(faulted, t):
-                heapq.heappush(samples_in_flight, (t + delay, samples_sent, p))
-                samples_sent += 1
-        for s_baro in baro.ready(t):
-            delay = faults.delay_s(Sensor.BARO, t)
-            for p in faults.packets[Channel.BARO].push(faults.samples.baro(s_baro, t), t):
-                heapq.heappush(samples_in_flight, (t + delay, samples_sent, p))
-                samples_sent += 1
-        for s_att in attitude.ready(t):  # the IMU's latency spikes: the same stream of the autopilot
-            delay = faults.delay_s(Sensor.IMU, t)
-            for p in faults.packets[Channel.ATTITUDE].push(s_att, t):
+        imu_out = (f for s in imu.ready(t) if (f := faults.samples.imu(s, t)) is not None)
+        sent: list[tuple[ImuSample | BaroSample | tuple[float, NDArray[np.float64]], Sensor, Channel]] = [
+            *((f, Sensor.IMU, Channel.IMU) for f in imu_out),
+            *((faults.samples.baro(s, t), Sensor.BARO, Channel.BARO) for s in baro.ready(t)),
+            # the IMU's latency spikes: the same stream of the autopilot
+            *((s, Sensor.IMU, Channel.ATTITUDE) for s in attitude.ready(t)),
+        ]
+        for sample, sensor, channel in sent:
+            delay = faults.delay_s(sensor, t)
+            for p in faults.packets[channel].push(sample, t):
                 heapq.heappush(samples_in_flight, (t + delay, samples_sent, p))
                 samples_sent += 1
         got_imu: list[ImuSample] = []

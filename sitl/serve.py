@@ -41,7 +41,6 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.io.frame_stream import FrameStreamServer, StreamFrame
 from companion.measurements import BaroSample, Frame, ImuSample
@@ -53,20 +52,19 @@ from sitl.faults import (
     HeartbeatSpoofer,
     LiveFaults,
     Sensor,
-    SpoofHeartbeat,
     WrongHoverThrottle,
 )
 from sitl.interfaces import TruthState
 from sitl.lockstep import (
     PHYSICS_RATE_HZ,
-    SIGNING_EPOCH_UNIX_S,
     build_plant,
     flight_controller_params,
-    hold_custom_mode,
+    heartbeat_spoofers,
     hold_mode,
+    signing_start_us,
     vehicle_params,
 )
-from sitl.mavlink_autopilot import AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID, MavlinkAutopilot
+from sitl.mavlink_autopilot import MavlinkAutopilot
 from sitl.px4 import Px4Autopilot, Px4Mode
 from sitl.scenario import AutopilotFlavour, Scenario
 from sitl.sensors import Barometer, BaroParams, Imu, ImuParams
@@ -170,21 +168,9 @@ class RealTimeSitl:
 
     def _add_spoofers(self, host: str) -> None:
         """A second sender per spoofed HEARTBEAT, on one socket of its own."""
-        flavour = self.scenario.autopilot.flavour
-        autopilot_type = (
-            mav2.MAV_AUTOPILOT_PX4 if flavour is AutopilotFlavour.PX4 else mav2.MAV_AUTOPILOT_ARDUPILOTMEGA
-        )
-        # signing timestamps count from 2015 on the wall clock: a receiver refuses streams a minute old
-        start_us = round((time.time() - SIGNING_EPOCH_UNIX_S) * 1e6)
         assert self.faults is not None
-        for f in self.faults.faults:
-            if isinstance(f, SpoofHeartbeat):
-                custom = hold_custom_mode(flavour, f.mode)
-                self.spoofers.append(
-                    HeartbeatSpoofer(
-                        f, AUTOPILOT_SYSTEM_ID, AUTOPILOT_COMPONENT_ID, custom, start_us, autopilot_type
-                    )
-                )
+        flavour = self.scenario.autopilot.flavour
+        self.spoofers = heartbeat_spoofers(self.faults.faults, flavour, signing_start_us())
         if self.spoofers:
             self.spoof_endpoint = UdpEndpoint(local=(host, 0))
 
