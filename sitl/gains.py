@@ -251,19 +251,18 @@ class Variation:
 
     def label_of(self, names: Sequence[str]) -> str:
         """The label with only the fields ``names`` (those that vary across a campaign, say)."""
-        text = {
-            "slope_deg": None if self.slope_deg is None else f"slope {self.slope_deg:g}°",
-            "speed_m_s": None if self.speed_m_s is None else f"v {self.speed_m_s:g}",
-            "flow_noise_max_1_s": None
-            if self.flow_noise_max_1_s is None
-            else f"noise {self.flow_noise_max_1_s:g}",
-            "latency_s": f"lat {1000 * self.latency_s:g} ms" if self.latency_s > 0.0 else None,
-            "hover_throttle_error": None
-            if self.hover_throttle_error is None
-            else f"hover {100 * self.hover_throttle_error:+g} %",
-            "seed": None if self.seed is None else f"seed {self.seed}",
-        }
-        return " ".join(t for name in names if (t := text[name]) is not None) or "base"
+        words = (_LABEL_OF[name](x) for name in names if (x := getattr(self, name)) is not None)
+        return " ".join(w for w in words if w) or "base"
+
+
+_LABEL_OF: dict[str, Callable[[Any], str]] = {  # a field's words in a label (a field None: none)
+    "slope_deg": lambda x: f"slope {x:g}°",
+    "speed_m_s": lambda x: f"v {x:g}",
+    "flow_noise_max_1_s": lambda x: f"noise {x:g}",
+    "latency_s": lambda x: f"lat {1000 * x:g} ms" if x > 0.0 else "",
+    "hover_throttle_error": lambda x: f"hover {100 * x:+g} %",
+    "seed": lambda x: f"seed {x}",
+}
 
 
 def short_labels(variations: Sequence[Variation]) -> list[str]:
@@ -801,12 +800,7 @@ def score_candidates(
             "settling": settle_term,
             "saturation": sat,
         }
-        score = (
-            weights.clearance * terms["clearance"]
-            + weights.rms * terms["rms"]
-            + weights.settling * terms["settling"]
-            + weights.saturation * terms["saturation"]
-        )
+        score = sum(getattr(weights, term) * value for term, value in terms.items())
         rows.append((i, len(ms), collisions, min_clear, rms, float(np.mean(settle)), sat, score, terms))
     rows.sort(key=lambda r: (r[2] > 0, r[2], r[7], r[0]))
     return [
@@ -893,20 +887,35 @@ def plan_campaign(spec: GainSpec, base_dir: Path | str = ".", source: str = "<sp
         raise ConfigError(
             source, "variations.latency_s", "a latency needs a fixed aperture: the base flies known_normal"
         )
-    jobs = []
-    for cand in candidates:
-        for j, var in enumerate(variations):
-            scenario = varied_scenario(
-                base,
-                var,
-                cand.gains,
-                ramp_x0_m=spec.variations.ramp_x0_m,
-                duration_s=spec.duration_s,
-                settle_after_s=spec.settle_after_s,
-                source=source,
-            )
-            jobs.append(FlightJob(cand.index, j, scenario, var.latency_s, spec.scoring.settle_band))
+    jobs = [
+        _flight_job(spec, base, cand, j, var, source, spec.duration_s, spec.settle_after_s)
+        for cand in candidates
+        for j, var in enumerate(variations)
+    ]
     return CampaignPlan(spec, source, base_scenario.name, candidates, variations, jobs, base, base_dir)
+
+
+def _flight_job(
+    spec: GainSpec,
+    base: dict[str, Any],
+    candidate: Candidate,
+    index: int,
+    variation: Variation,
+    source: str,
+    duration_s: float | None,
+    settle_after_s: float | None = None,
+) -> FlightJob:
+    """``candidate`` flying ``variation`` of the base scenario ``base``, as ``spec`` flies it."""
+    scenario = varied_scenario(
+        base,
+        variation,
+        candidate.gains,
+        ramp_x0_m=spec.variations.ramp_x0_m,
+        duration_s=duration_s,
+        settle_after_s=settle_after_s,
+        source=source,
+    )
+    return FlightJob(candidate.index, index, scenario, variation.latency_s, spec.scoring.settle_band)
 
 
 def held_back_jobs(plan: CampaignPlan, candidate: Candidate) -> list[tuple[str, FlightJob]]:
@@ -934,17 +943,9 @@ def held_back_jobs(plan: CampaignPlan, candidate: Candidate) -> list[tuple[str, 
             raise ConfigError(
                 plan.source, f"{where}.latency_s", "a latency needs a fixed aperture, not known_normal"
             )
-        scenario = varied_scenario(
-            base,
-            var,
-            candidate.gains,
-            ramp_x0_m=plan.spec.variations.ramp_x0_m,
-            duration_s=hb.duration_s,
-            source=f"{plan.source}: {where}",
-        )
         label = name if var.label == "base" else f"{name} ({var.label})"
         out.append(
-            (label, FlightJob(candidate.index, k, scenario, var.latency_s, plan.spec.scoring.settle_band))
+            (label, _flight_job(plan.spec, base, candidate, k, var, f"{plan.source}: {where}", hb.duration_s))
         )
     return out
 
@@ -978,11 +979,6 @@ def run_campaign(
         metrics = SerialRunner().run([j for _, j in labelled], lambda _n: None)
         results = [HeldBackResult(label, m) for (label, _), m in zip(labelled, metrics, strict=True)]
     return CampaignResult(plan, flights, ranking, best, results, runner.name, wall, time.perf_counter() - t1)
-
-
-def ranking_order(result: CampaignResult) -> list[int]:
-    """The candidate indices, best first."""
-    return [s.index for s in result.ranking]
 
 
 # ------------------------------------------------------------------------------------------ outputs

@@ -32,7 +32,6 @@ from sitl.gains import (
     held_back_jobs,
     load_spec,
     plan_campaign,
-    ranking_order,
     run_campaign,
     score_candidates,
     settling_time_s,
@@ -267,7 +266,7 @@ def test_that_the_small_campaign_ranks_the_same_serially_and_on_a_process_pool(
 ) -> None:
     assert 12 <= len(small_plan.jobs) <= 20
     pooled = run_campaign(small_plan, PoolRunner(2), held_back=False)
-    assert ranking_order(pooled) == ranking_order(small_serial)
+    assert [s.index for s in pooled.ranking] == [s.index for s in small_serial.ranking]
     assert [s.score for s in pooled.ranking] == [s.score for s in small_serial.ranking]
     assert _same_flights(pooled.flights, small_serial.flights)
 
@@ -312,7 +311,7 @@ def test_that_the_same_campaign_ranks_the_same_on_a_local_ray(
     pytest.importorskip("ray")
     on_ray = run_campaign(small_plan, RayRunner("local", 2), held_back=False)
     assert on_ray.runner == "ray (local)"
-    assert ranking_order(on_ray) == ranking_order(small_serial)
+    assert [s.index for s in on_ray.ranking] == [s.index for s in small_serial.ranking]
     assert _same_flights(on_ray.flights, small_serial.flights)
 
 
