@@ -111,14 +111,6 @@ class ThrustCurve:
         return GRAVITY_M_S2 * slope / self.fraction(self.true_hover_throttle)
 
 
-def climb_rate_from_thrust(thrust: float, speed_up_m_s: float, speed_dn_m_s: float) -> float:
-    """ArduCopter's SET_ATTITUDE_TARGET thrust → climb rate (m/s, up): 0.5 holds, ±0.5 is full speed."""
-    t = min(max(thrust, 0.0), 1.0)
-    if t >= 0.5:
-        return (t - 0.5) * 2.0 * speed_up_m_s
-    return (t - 0.5) * 2.0 * abs(speed_dn_m_s)
-
-
 def _rate_pid_default() -> RatePid:
     """ArduCopter's roll/pitch rate PID defaults."""
     return RatePid(p=0.135, i=0.135, d=0.0036, imax=0.5, target_filter_hz=20.0, d_filter_hz=20.0)
@@ -135,8 +127,7 @@ class FlightControllerParams:
     within ``climb_pos_error_max_m``) and runs a climb-rate PI (``climb_p_1_s``,
     ``climb_i_1_s2``) on the true vertical velocity plus white noise of
     ``climb_rate_noise_std_m_s`` and the true altitude — the real autopilots use their EKF.
-    ``speed_up_m_s``/``speed_dn_m_s`` are the climb-rate mapping's full scale
-    (``climb_rate_from_thrust``); ``flavour`` is informational (for the MAVLink side).
+    ``flavour`` is informational (for the MAVLink side, which maps its thrust to a climb rate).
     """
 
     flavour: Flavour = Flavour.ARDUPILOT
@@ -164,8 +155,6 @@ class FlightControllerParams:
     climb_i_1_s2: float = 5.0
     climb_accel_max_m_s2: float = 2.5
     climb_rate_noise_std_m_s: float = 0.02
-    speed_up_m_s: float = 2.5
-    speed_dn_m_s: float = 1.5
     land_speed_m_s: float = 0.5
     land_detect_s: float = 1.0
 
@@ -190,8 +179,6 @@ class FlightControllerParams:
             "climb_pos_error_max_m",
             "climb_p_1_s",
             "climb_accel_max_m_s2",
-            "speed_up_m_s",
-            "speed_dn_m_s",
             "land_speed_m_s",
         )
         for name in positive:
@@ -256,8 +243,6 @@ class FlightControllerParams:
             climb_p_1_s=4.0,
             climb_i_1_s2=2.0,
             climb_accel_max_m_s2=3.0,
-            speed_up_m_s=3.0,
-            speed_dn_m_s=1.5,
             land_speed_m_s=0.7,
         )
 

@@ -27,7 +27,6 @@ from sitl.flight_controller import (
     FlightController,
     FlightControllerParams,
     ThrustCurve,
-    climb_rate_from_thrust,
 )
 from sitl.interfaces import ControlDemand, DemandKind
 from sitl.lockstep import fly
@@ -287,23 +286,15 @@ def test_that_ardupilot_angle_boost_holds_altitude_at_a_tilt_and_px4_does_not() 
     assert results["px4"][0] == pytest.approx(px4_terminal, rel=0.05)
 
 
-def test_that_the_climb_rate_mapping_is_arducopters() -> None:
-    assert climb_rate_from_thrust(0.5, 2.5, 1.5) == 0.0
-    assert climb_rate_from_thrust(0.7, 2.5, 1.5) == pytest.approx(1.0)
-    assert climb_rate_from_thrust(1.0, 2.5, 1.5) == pytest.approx(2.5)
-    assert climb_rate_from_thrust(0.3, 2.5, 1.5) == pytest.approx(-0.6)
-    assert climb_rate_from_thrust(0.0, 2.5, 1.5) == pytest.approx(-1.5)
-
-
-@pytest.mark.parametrize("thrust", [0.5, 0.7, 0.9, 0.3, 0.1])
-def test_that_the_climb_rate_mode_climbs_and_descends_as_arducopter(thrust: float) -> None:
+# ArduCopter's climb rates for SET_ATTITUDE_TARGET thrusts 0.5, 0.7, 0.9, 0.3, 0.1 (WPNAV_SPEED_UP/DN 2.5/1.5)
+@pytest.mark.parametrize("rate", [0.0, 1.0, 2.0, -0.6, -1.2])
+def test_that_the_climb_rate_mode_climbs_and_descends_as_arducopter(rate: float) -> None:
     params = FlightControllerParams.ardupilot()  # believes hover 0.39, the truth is 0.365
-    rate = climb_rate_from_thrust(thrust, params.speed_up_m_s, params.speed_dn_m_s)
     demands = [(0.0, ControlDemand(DemandKind.ATTITUDE_CLIMB_RATE, climb_rate_m_s=rate))]
     flight = _fly(params, demands, 10.0, record=lambda v, fc: -v.vd)
     tail = flight.values[-round(4.0 * 400) :]
     climb = float(np.mean(tail))
-    print(f"thrust {thrust}: demanded {rate:+.2f} m/s, flew {climb:+.3f} m/s")
+    print(f"demanded {rate:+.2f} m/s, flew {climb:+.3f} m/s")
     # the velocity PI removes the wrong hover belief; noise 0.02 m/s averages away
     assert climb == pytest.approx(rate, abs=0.02 + 0.02 * abs(rate))
 
