@@ -213,14 +213,6 @@ class World:
         """Orthogonal distance from ``p_ned`` to facet ``facet_index``'s plane, positive on its free side."""
         return self.facets[facet_index].signed_distance(p_ned)
 
-    def _facet_distances(self, p_ned: ArrayLike) -> NDArray[np.float64]:
-        """True Euclidean distance from ``p_ned`` to every facet polygon (F,)."""
-        x, y, z = _point(p_ned)
-        return np.asarray(
-            wk.facet_distances(x, y, z, self._facet_table, self._edge_table, self._edge_starts),
-            dtype=np.float64,
-        )
-
     def clearance(self, p_ned: ArrayLike) -> float:
         """True minimum distance from ``p_ned`` to any facet polygon (not its plane); inf if no facets."""
         x, y, z = _point(p_ned)
@@ -236,10 +228,6 @@ class World:
             return -1, math.inf
         i, d = wk.nearest_facet(x, y, z, self._facet_table, self._edge_table, self._edge_starts)
         return int(i), float(d)
-
-    def collides(self, p_ned: ArrayLike, radius_m: float) -> bool:
-        """Whether a sphere of ``radius_m`` centred at ``p_ned`` touches any facet."""
-        return self.clearance(p_ned) <= radius_m
 
     def raycast(
         self, origins_ned: ArrayLike, directions_ned: ArrayLike

@@ -132,15 +132,6 @@ def facet_distance(f: int, px: float, py: float, pz: float, facets: F64, edges: 
 
 
 @njit(cache=True, error_model="numpy")
-def facet_distances(px: float, py: float, pz: float, facets: F64, edges: F64, starts: INTP) -> F64:
-    """The true Euclidean distance from ``p`` to every facet polygon, ``(F,)``."""
-    out = np.empty(facets.shape[0])
-    for f in range(facets.shape[0]):
-        out[f] = facet_distance(f, px, py, pz, facets, edges, starts)
-    return out
-
-
-@njit(cache=True, error_model="numpy")
 def nearest_facet(
     px: float, py: float, pz: float, facets: F64, edges: F64, starts: INTP
 ) -> tuple[int, float]:
