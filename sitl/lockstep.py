@@ -210,6 +210,18 @@ class OracleController:
         return ControllerOutput(out.setpoint, out.pseudo_distance_m, axis_hits=(facets, ranges))
 
 
+class _Series:
+    """A scalar series of the ``FlightLog``, the column of its name, read as a list of floats."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, log: FlightLog | None, owner: type | None = None) -> list[float]:
+        if log is None:
+            raise AttributeError(f"{self.name} is read on a flight log")
+        return log.columns(self.name).tolist()
+
+
 class FlightLog:
     """Samples at the controller's rate, for the report and the plots.
 
@@ -281,10 +293,12 @@ class FlightLog:
             out = np.concatenate([c[:, i:j] for c in self._chunks])[: self._n]
         return out if last is not None else out[:, 0]
 
-    @property
-    def t_s(self) -> list[float]:
-        """Time of each sample (s)."""
-        return self.columns("t_s").tolist()
+    t_s = _Series()  # time of each sample (s)
+    d_m = _Series()  # true orthogonal distance to the facet the first aperture observes
+    true_pseudo_d_m = _Series()  # the pseudo-distance of eq 30–31 from the true geometry
+    pseudo_d_m = _Series()  # the controller's pseudo-distance
+    clearance_m = _Series()  # true clearance to any surface (to the vehicle's centre)
+    thrust_norm = _Series()  # the thrust setpoint sent (NaN: none sent)
 
     @property
     def p_ned_m(self) -> NDArray[np.float64]:
@@ -295,31 +309,6 @@ class FlightLog:
     def v_ned_m_s(self) -> NDArray[np.float64]:
         """True velocity, ``(n, 3)``."""
         return self.columns("vn_m_s", "vd_m_s")
-
-    @property
-    def d_m(self) -> list[float]:
-        """True orthogonal distance to the facet the first aperture observes."""
-        return self.columns("d_m").tolist()
-
-    @property
-    def true_pseudo_d_m(self) -> list[float]:
-        """The pseudo-distance of eq 30–31 from the true geometry."""
-        return self.columns("true_pseudo_d_m").tolist()
-
-    @property
-    def pseudo_d_m(self) -> list[float]:
-        """The controller's pseudo-distance."""
-        return self.columns("pseudo_d_m").tolist()
-
-    @property
-    def clearance_m(self) -> list[float]:
-        """True clearance to any surface (to the vehicle's centre)."""
-        return self.columns("clearance_m").tolist()
-
-    @property
-    def thrust_norm(self) -> list[float]:
-        """The thrust setpoint sent (NaN: none sent)."""
-        return self.columns("thrust_norm").tolist()
 
 
 @dataclass(frozen=True)
