@@ -295,6 +295,22 @@ def wind_step(s: F64, p: F64, block: F64) -> tuple[float, float, float]:
 
 
 @njit(cache=True)
+def _rotation_vector(
+    aw: float, ax: float, ay: float, az: float, bw: float, bx: float, by: float, bz: float
+) -> tuple[float, float, float]:
+    """The rotation ``conj(a) ⊗ b`` as a rotation vector in ``a``'s frame, the shorter way round."""
+    ew = aw * bw + ax * bx + ay * by + az * bz
+    ex = aw * bx - ax * bw - ay * bz + az * by
+    ey = aw * by + ax * bz - ay * bw - az * bx
+    ez = aw * bz - ax * by + ay * bx - az * bw
+    if ew < 0.0:
+        ew, ex, ey, ez = -ew, -ex, -ey, -ez
+    sn = math.sqrt(ex * ex + ey * ey + ez * ez)
+    k = 2.0 * math.atan2(sn, ew) / sn if sn > 1e-12 else 2.0
+    return ex * k, ey * k, ez * k
+
+
+@njit(cache=True)
 def _sqrt_controller(error: float, p: float, accel_max: float, dt: float) -> float:
     """ArduPilot's ``sqrt_controller``: linear ``p·error`` near zero, constant deceleration beyond."""
     if accel_max <= 0.0:
@@ -454,18 +470,11 @@ def fc_step(s: F64, p: F64, body: F64, noise: F64) -> tuple[float, float, float,
     tc = p[Q_TC]
     if tc > 0.0:
         # error rotation conj(target) ⊗ demand, as a rotation vector in the target frame
-        ew = tw * dw + tx * dx + ty * dy + tz * dz
-        ex = tw * dx - tx * dw - ty * dz + tz * dy
-        ey = tw * dy + tx * dz - ty * dw - tz * dx
-        ez = tw * dz - tx * dy + ty * dx - tz * dw
-        if ew < 0.0:
-            ew, ex, ey, ez = -ew, -ex, -ey, -ez
-        sn = math.sqrt(ex * ex + ey * ey + ez * ez)
-        k = 2.0 * math.atan2(sn, ew) / sn if sn > 1e-12 else 2.0
+        ex, ey, ez = _rotation_vector(tw, tx, ty, tz, dw, dx, dy, dz)
         p_tc = 1.0 / tc
-        _shape_axis(s, p, 0, ex * k, p_tc, dt)
-        _shape_axis(s, p, 1, ey * k, p_tc, dt)
-        _shape_axis(s, p, 2, ez * k, p_tc, dt)
+        _shape_axis(s, p, 0, ex, p_tc, dt)
+        _shape_axis(s, p, 1, ey, p_tc, dt)
+        _shape_axis(s, p, 2, ez, p_tc, dt)
         # integrate the target by its body rates (exact exponential)
         ox, oy, oz = s[F_WT], s[F_WT + 1], s[F_WT + 2]
         rate = math.sqrt(ox * ox + oy * oy + oz * oz)
@@ -487,18 +496,11 @@ def fc_step(s: F64, p: F64, body: F64, noise: F64) -> tuple[float, float, float,
     s[F_QT], s[F_QT + 1], s[F_QT + 2], s[F_QT + 3] = tw, tx, ty, tz
 
     # --- attitude P: error conj(q) ⊗ target as a body rotation vector, plus feed-forward
-    ew = qw * tw + qx * tx + qy * ty + qz * tz
-    ex = qw * tx - qx * tw - qy * tz + qz * ty
-    ey = qw * ty + qx * tz - qy * tw - qz * tx
-    ez = qw * tz - qx * ty + qy * tx - qz * tw
-    if ew < 0.0:
-        ew, ex, ey, ez = -ew, -ex, -ey, -ez
-    sn = math.sqrt(ex * ex + ey * ey + ez * ez)
-    k = 2.0 * math.atan2(sn, ew) / sn if sn > 1e-12 else 2.0
+    ex, ey, ez = _rotation_vector(qw, qx, qy, qz, tw, tx, ty, tz)
     sqrt_limited = p[Q_SQRT_P] != 0.0 and tc > 0.0
-    torque_x = _axis_torque(s, p, 0, ex * k, sqrt_limited, dt)
-    torque_y = _axis_torque(s, p, 1, ey * k, sqrt_limited, dt)
-    torque_z = _axis_torque(s, p, 2, ez * k, sqrt_limited, dt)
+    torque_x = _axis_torque(s, p, 0, ex, sqrt_limited, dt)
+    torque_y = _axis_torque(s, p, 1, ey, sqrt_limited, dt)
+    torque_z = _axis_torque(s, p, 2, ez, sqrt_limited, dt)
 
     # --- collective: throttle directly, or the vertical velocity loop
     cos_tgt = 1.0 - 2.0 * (tx * tx + ty * ty)
