@@ -146,16 +146,6 @@ class Facet:
         p = np.asarray(points_ned, dtype=np.float64)
         return np.asarray((p - self.vertices_ned[0]) @ self.axes_uv_ned.T, dtype=np.float64)
 
-    def to_dict(self) -> dict[str, Any]:
-        """A plain dict that ``World.from_dict`` reads back into the same facet."""
-        return {
-            "vertices_ned": self.vertices_ned.tolist(),
-            "texture_seed": int(self.texture_seed),
-            "contrast": float(self.contrast),
-            "mean_grey": float(self.mean_grey),
-            "name": self.name,
-        }
-
 
 @dataclass(frozen=True, eq=False)
 class World:
@@ -269,10 +259,6 @@ class World:
         )
         i = int(idx[0])
         return None if i < 0 else i
-
-    def to_dict(self) -> dict[str, Any]:
-        """A plain dict (explicit facets) that ``World.from_dict`` reads back into the same world."""
-        return {"facets": [f.to_dict() for f in self.facets]}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], source: str = "world") -> World:

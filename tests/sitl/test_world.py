@@ -393,7 +393,11 @@ def test_that_queries_on_an_empty_world_or_a_non_finite_point_say_so() -> None:
 
 def test_that_a_world_round_trips_through_a_plain_dict() -> None:
     world = ramp(x0_m=2.0, percent=20.0, rise_m=1.0, seed=4) + corridor(width_m=3.0, seed=5)
-    again = World.from_dict(world.to_dict())
+    fields = ("texture_seed", "contrast", "mean_grey", "name")
+    plain = [
+        {"vertices_ned": f.vertices_ned.tolist()} | {k: getattr(f, k) for k in fields} for f in world.facets
+    ]
+    again = World.from_dict({"facets": plain})
     assert len(again) == len(world)
     for a, b in zip(world.facets, again.facets, strict=True):
         np.testing.assert_array_equal(a.vertices_ned, b.vertices_ned)
