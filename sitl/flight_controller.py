@@ -24,7 +24,6 @@ import collections
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -53,31 +52,6 @@ class Flavour(enum.Enum):
 
     ARDUPILOT = "ardupilot"
     PX4 = "px4"
-
-
-class BodyState(Protocol):
-    """What the inner loop reads of the vehicle each step (``sitl.vehicle.Vehicle`` has these)."""
-
-    @property
-    def t_s(self) -> float: ...
-    @property
-    def qw(self) -> float: ...
-    @property
-    def qx(self) -> float: ...
-    @property
-    def qy(self) -> float: ...
-    @property
-    def qz(self) -> float: ...
-    @property
-    def wx(self) -> float: ...
-    @property
-    def wy(self) -> float: ...
-    @property
-    def wz(self) -> float: ...
-    @property
-    def pd(self) -> float: ...
-    @property
-    def vd(self) -> float: ...
 
 
 @dataclass(frozen=True)
@@ -137,14 +111,6 @@ class ThrustCurve:
         return GRAVITY_M_S2 * slope / self.fraction(self.true_hover_throttle)
 
 
-def climb_rate_from_thrust(thrust: float, speed_up_m_s: float, speed_dn_m_s: float) -> float:
-    """ArduCopter's SET_ATTITUDE_TARGET thrust → climb rate (m/s, up): 0.5 holds, ±0.5 is full speed."""
-    t = min(max(thrust, 0.0), 1.0)
-    if t >= 0.5:
-        return (t - 0.5) * 2.0 * speed_up_m_s
-    return (t - 0.5) * 2.0 * abs(speed_dn_m_s)
-
-
 def _rate_pid_default() -> RatePid:
     """ArduCopter's roll/pitch rate PID defaults."""
     return RatePid(p=0.135, i=0.135, d=0.0036, imax=0.5, target_filter_hz=20.0, d_filter_hz=20.0)
@@ -161,8 +127,7 @@ class FlightControllerParams:
     within ``climb_pos_error_max_m``) and runs a climb-rate PI (``climb_p_1_s``,
     ``climb_i_1_s2``) on the true vertical velocity plus white noise of
     ``climb_rate_noise_std_m_s`` and the true altitude — the real autopilots use their EKF.
-    ``speed_up_m_s``/``speed_dn_m_s`` are the climb-rate mapping's full scale
-    (``climb_rate_from_thrust``); ``flavour`` is informational (for the MAVLink side).
+    ``flavour`` is informational (for the MAVLink side, which maps its thrust to a climb rate).
     """
 
     flavour: Flavour = Flavour.ARDUPILOT
@@ -190,8 +155,6 @@ class FlightControllerParams:
     climb_i_1_s2: float = 5.0
     climb_accel_max_m_s2: float = 2.5
     climb_rate_noise_std_m_s: float = 0.02
-    speed_up_m_s: float = 2.5
-    speed_dn_m_s: float = 1.5
     land_speed_m_s: float = 0.5
     land_detect_s: float = 1.0
 
@@ -216,8 +179,6 @@ class FlightControllerParams:
             "climb_pos_error_max_m",
             "climb_p_1_s",
             "climb_accel_max_m_s2",
-            "speed_up_m_s",
-            "speed_dn_m_s",
             "land_speed_m_s",
         )
         for name in positive:
@@ -282,8 +243,6 @@ class FlightControllerParams:
             climb_p_1_s=4.0,
             climb_i_1_s2=2.0,
             climb_accel_max_m_s2=3.0,
-            speed_up_m_s=3.0,
-            speed_dn_m_s=1.5,
             land_speed_m_s=0.7,
         )
 
@@ -315,7 +274,7 @@ class FlightController:
     """The inner loop at a fixed step: ``command`` queues a demand, ``step`` returns thrust and torque.
 
     A demand commanded at ``t_s`` takes effect at the first step at or after
-    ``t_s + demand_delay_s``. ``step(body)`` reads the vehicle state at its ``t_s`` and returns
+    ``t_s + demand_delay_s``. ``step(vehicle)`` reads the vehicle's state at its ``t_s`` and returns
     ``(thrust_n, (tx, ty, tz))`` to hold over the next step. In ``LAND`` the loop disarms
     (``landed`` becomes true, motors off) once the vehicle has not descended for
     ``land_detect_s`` despite being asked to — a simplification of the autopilots' land detectors.
@@ -376,7 +335,6 @@ class FlightController:
         self._pending: collections.deque[tuple[float, NDArray[np.float64]]] = collections.deque()
         self._no_demand = np.zeros(pk.DEMAND_N)  # the kernel's argument when none is queued
         self._start_throttle = initial_throttle
-        self._body = np.zeros(pk.VS_N)  # the state of a body that is not a ``Vehicle``
 
     @property
     def dt_s(self) -> float:
@@ -408,22 +366,22 @@ class FlightController:
         """Queue ``demand``, received at ``t_s``; it acts after ``demand_delay_s``."""
         self._pending.append((t_s + self.params.demand_delay_s, self._demand_row(demand)))
 
-    def reset(self, demand: ControlDemand, body: BodyState, throttle: float | None = None) -> None:
-        """Start already flying ``demand`` (no delay) from the state ``body``, loops at rest.
+    def reset(self, demand: ControlDemand, vehicle: Vehicle, throttle: float | None = None) -> None:
+        """Start already flying ``demand`` (no delay) from ``vehicle``'s state, loops at rest.
 
         ``throttle`` is the throttle the motors hold now (default: the true hover throttle), from
         which the climb-rate loop starts.
         """
         self._pending.clear()
-        self._start(demand, body, throttle)
+        self._start(demand, vehicle, throttle)
 
-    def _start(self, demand: ControlDemand, body: BodyState, throttle: float | None) -> None:
+    def _start(self, demand: ControlDemand, vehicle: Vehicle, throttle: float | None) -> None:
         """Arm straight into ``demand`` with the motors at ``throttle`` (default the true hover)."""
         self._start_throttle = None
         s = self._s
         s[pk.F_KIND] = pk.K_MOTORS_OFF
         s[pk.F_THROTTLE_OUT] = self.params.thrust_curve.true_hover_throttle if throttle is None else throttle
-        pk.apply_demand(s, self._p, self._demand_row(demand), self._body_state(body))
+        pk.apply_demand(s, self._p, self._demand_row(demand), vehicle._s)
 
     def _demand_row(self, demand: ControlDemand) -> NDArray[np.float64]:
         """``demand`` as the kernels queue it (``plant_kernels.D_*``): what it asks of each loop."""
@@ -452,43 +410,28 @@ class FlightController:
         row = (_KIND_CODE[kind], *q, 1.0 if has_q else 0.0, float(demand.throttle), climb)
         return np.array(row, dtype=np.float64)
 
-    def _begin_step(self, body: BodyState) -> None:
+    def _begin_step(self, vehicle: Vehicle) -> None:
         """A step's Python part, before its kernel: arm at the first step, apply due demands, draw noise."""
         if self._start_throttle is not None:
             hold = ControlDemand(
                 DemandKind.ATTITUDE_THROTTLE,
-                q_body_to_ned=np.array([body.qw, body.qx, body.qy, body.qz]),
+                q_body_to_ned=np.array([vehicle.qw, vehicle.qx, vehicle.qy, vehicle.qz]),
                 throttle=self._start_throttle,
             )
-            self._start(hold, body, self._start_throttle)
+            self._start(hold, vehicle, self._start_throttle)
         pending = self._pending
         s = self._s
-        if pending:
-            t = body.t_s
-            if pending[0][0] <= t + 1e-9:
-                b = self._body_state(body)
-                while pending and pending[0][0] <= t + 1e-9:
-                    pk.apply_demand(s, self._p, pending.popleft()[1], b)
+        t = vehicle.t_s
+        while pending and pending[0][0] <= t + 1e-9:
+            pk.apply_demand(s, self._p, pending.popleft()[1], vehicle._s)
         if s[pk.F_NOISE_I] >= self._noise.shape[0] and pk.needs_noise(s, self._p):
             self._noise = self._rng.standard_normal(_NOISE_BLOCK)
             s[pk.F_NOISE_I] = 0.0
 
-    def _body_state(self, body: BodyState) -> NDArray[np.float64]:
-        """``body`` as a vehicle state array (the vehicle's own, or a copy of what is read)."""
-        if isinstance(body, Vehicle):
-            return body._s
-        b = self._body
-        b[pk.V_T] = body.t_s
-        b[pk.V_QW : pk.V_QZ + 1] = (body.qw, body.qx, body.qy, body.qz)
-        b[pk.V_WX : pk.V_WZ + 1] = (body.wx, body.wy, body.wz)
-        b[pk.V_PD] = body.pd
-        b[pk.V_VD] = body.vd
-        return b
-
-    def step(self, body: BodyState) -> tuple[float, Float3]:
-        """One inner-loop step on the state ``body``: the thrust (N) and body torque (N·m) to hold."""
-        self._begin_step(body)
-        thrust, tx, ty, tz = pk.fc_step(self._s, self._p, self._body_state(body), self._noise)
+    def step(self, vehicle: Vehicle) -> tuple[float, Float3]:
+        """One inner-loop step on ``vehicle``'s state: the thrust (N) and body torque (N·m) to hold."""
+        self._begin_step(vehicle)
+        thrust, tx, ty, tz = pk.fc_step(self._s, self._p, vehicle._s, self._noise)
         return thrust, (tx, ty, tz)
 
     def advance(

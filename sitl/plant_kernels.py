@@ -116,7 +116,7 @@ def _clip(x: float, lo: float, hi: float) -> float:
 
 
 @njit(cache=True)
-def _vehicle_update(
+def vehicle_step(
     s: F64,
     buf: F64,
     p: F64,
@@ -128,7 +128,8 @@ def _vehicle_update(
     we: float,
     wd: float,
 ) -> None:
-    """One fixed step of the rigid body and its motors (see ``sitl.vehicle.Vehicle``)."""
+    """Advance the vehicle state ``s`` by one fixed step of the rigid body and its motors, holding the
+    commands and the wind (see ``sitl.vehicle.Vehicle``)."""
     dt = p[P_DT]
     # --- motors: delay line, then the exact first-order lag (mean over the step for the forces)
     t_cmd = cmd_thrust
@@ -248,23 +249,6 @@ def _vehicle_update(
 
 
 @njit(cache=True)
-def vehicle_step(
-    s: F64,
-    buf: F64,
-    p: F64,
-    cmd_thrust: float,
-    cx: float,
-    cy: float,
-    cz: float,
-    wn: float,
-    we: float,
-    wd: float,
-) -> None:
-    """Advance the vehicle state ``s`` by one step holding the commands and the wind."""
-    _vehicle_update(s, buf, p, cmd_thrust, cx, cy, cz, wn, we, wd)
-
-
-@njit(cache=True)
 def specific_force(s: F64, p: F64, out: F64) -> None:
     """What a perfect accelerometer reads in the state ``s`` (body FRD, m/s²), written to ``out``."""
     qw, qx, qy, qz = s[V_QW], s[V_QX], s[V_QY], s[V_QZ]
@@ -308,6 +292,22 @@ def wind_step(s: F64, p: F64, block: F64) -> tuple[float, float, float]:
     """Advance the wind state ``s`` by one step; the new wind (NED, m/s)."""
     _wind_update(s, p, block)
     return s[W_W], s[W_W + 1], s[W_W + 2]
+
+
+@njit(cache=True)
+def _rotation_vector(
+    aw: float, ax: float, ay: float, az: float, bw: float, bx: float, by: float, bz: float
+) -> tuple[float, float, float]:
+    """The rotation ``conj(a) ⊗ b`` as a rotation vector in ``a``'s frame, the shorter way round."""
+    ew = aw * bw + ax * bx + ay * by + az * bz
+    ex = aw * bx - ax * bw - ay * bz + az * by
+    ey = aw * by + ax * bz - ay * bw - az * bx
+    ez = aw * bz - ax * by + ay * bx - az * bw
+    if ew < 0.0:
+        ew, ex, ey, ez = -ew, -ex, -ey, -ez
+    sn = math.sqrt(ex * ex + ey * ey + ez * ez)
+    k = 2.0 * math.atan2(sn, ew) / sn if sn > 1e-12 else 2.0
+    return ex * k, ey * k, ez * k
 
 
 @njit(cache=True)
@@ -450,7 +450,7 @@ def _climb_loop(s: F64, p: F64, noise: F64, pd: float, vd: float, cos_tgt: float
 
 
 @njit(cache=True)
-def _fc_update(s: F64, p: F64, body: F64, noise: F64) -> tuple[float, float, float, float]:
+def fc_step(s: F64, p: F64, body: F64, noise: F64) -> tuple[float, float, float, float]:
     """One inner-loop step on the vehicle state ``body``: thrust (N) and body torque (N·m) to hold."""
     dt = p[Q_DT]
     qw, qx, qy, qz = body[V_QW], body[V_QX], body[V_QY], body[V_QZ]
@@ -470,18 +470,11 @@ def _fc_update(s: F64, p: F64, body: F64, noise: F64) -> tuple[float, float, flo
     tc = p[Q_TC]
     if tc > 0.0:
         # error rotation conj(target) ⊗ demand, as a rotation vector in the target frame
-        ew = tw * dw + tx * dx + ty * dy + tz * dz
-        ex = tw * dx - tx * dw - ty * dz + tz * dy
-        ey = tw * dy + tx * dz - ty * dw - tz * dx
-        ez = tw * dz - tx * dy + ty * dx - tz * dw
-        if ew < 0.0:
-            ew, ex, ey, ez = -ew, -ex, -ey, -ez
-        sn = math.sqrt(ex * ex + ey * ey + ez * ez)
-        k = 2.0 * math.atan2(sn, ew) / sn if sn > 1e-12 else 2.0
+        ex, ey, ez = _rotation_vector(tw, tx, ty, tz, dw, dx, dy, dz)
         p_tc = 1.0 / tc
-        _shape_axis(s, p, 0, ex * k, p_tc, dt)
-        _shape_axis(s, p, 1, ey * k, p_tc, dt)
-        _shape_axis(s, p, 2, ez * k, p_tc, dt)
+        _shape_axis(s, p, 0, ex, p_tc, dt)
+        _shape_axis(s, p, 1, ey, p_tc, dt)
+        _shape_axis(s, p, 2, ez, p_tc, dt)
         # integrate the target by its body rates (exact exponential)
         ox, oy, oz = s[F_WT], s[F_WT + 1], s[F_WT + 2]
         rate = math.sqrt(ox * ox + oy * oy + oz * oz)
@@ -503,18 +496,11 @@ def _fc_update(s: F64, p: F64, body: F64, noise: F64) -> tuple[float, float, flo
     s[F_QT], s[F_QT + 1], s[F_QT + 2], s[F_QT + 3] = tw, tx, ty, tz
 
     # --- attitude P: error conj(q) ⊗ target as a body rotation vector, plus feed-forward
-    ew = qw * tw + qx * tx + qy * ty + qz * tz
-    ex = qw * tx - qx * tw - qy * tz + qz * ty
-    ey = qw * ty + qx * tz - qy * tw - qz * tx
-    ez = qw * tz - qx * ty + qy * tx - qz * tw
-    if ew < 0.0:
-        ew, ex, ey, ez = -ew, -ex, -ey, -ez
-    sn = math.sqrt(ex * ex + ey * ey + ez * ez)
-    k = 2.0 * math.atan2(sn, ew) / sn if sn > 1e-12 else 2.0
+    ex, ey, ez = _rotation_vector(qw, qx, qy, qz, tw, tx, ty, tz)
     sqrt_limited = p[Q_SQRT_P] != 0.0 and tc > 0.0
-    torque_x = _axis_torque(s, p, 0, ex * k, sqrt_limited, dt)
-    torque_y = _axis_torque(s, p, 1, ey * k, sqrt_limited, dt)
-    torque_z = _axis_torque(s, p, 2, ez * k, sqrt_limited, dt)
+    torque_x = _axis_torque(s, p, 0, ex, sqrt_limited, dt)
+    torque_y = _axis_torque(s, p, 1, ey, sqrt_limited, dt)
+    torque_z = _axis_torque(s, p, 2, ez, sqrt_limited, dt)
 
     # --- collective: throttle directly, or the vertical velocity loop
     cos_tgt = 1.0 - 2.0 * (tx * tx + ty * ty)
@@ -532,12 +518,6 @@ def _fc_update(s: F64, p: F64, body: F64, noise: F64) -> tuple[float, float, flo
     e = p[Q_EXPO]
     thrust = p[Q_THR_SCALE] * ((1.0 - e) * thr + e * thr * thr)
     return thrust, torque_x, torque_y, torque_z
-
-
-@njit(cache=True)
-def fc_step(s: F64, p: F64, body: F64, noise: F64) -> tuple[float, float, float, float]:
-    """One inner-loop step on ``body`` (a vehicle state array): thrust (N) and torque (N·m)."""
-    return _fc_update(s, p, body, noise)
 
 
 @njit(cache=True)
@@ -586,9 +566,9 @@ def advance(
                 return k, False, applied
             if ws[W_I] >= wind_block.shape[0]:
                 return k, False, applied
-        thrust, tx, ty, tz = _fc_update(fs, fp, vs, fc_noise)
+        thrust, tx, ty, tz = fc_step(fs, fp, vs, fc_noise)
         _wind_update(ws, wp, wind_block)
-        _vehicle_update(vs, vbuf, vp, thrust, tx, ty, tz, ws[W_W], ws[W_W + 1], ws[W_W + 2])
+        vehicle_step(vs, vbuf, vp, thrust, tx, ty, tz, ws[W_W], ws[W_W + 1], ws[W_W + 2])
         if vs[V_T] + 1e-12 >= stop_after_s or beyond(
             vs[V_PN], vs[V_PE], vs[V_PD], origin_n, origin_e, origin_d, stop_beyond_m
         ):
