@@ -174,7 +174,7 @@ class Scene:
                 width_px, height_px, HFOV_RAD, mount, pixel_noise_std_grey=1.0, name=mount
             )
             renderer = Renderer(scene_world, sitl_cam, rng=np.random.default_rng(3))
-            cams.append(CameraModel.from_parameters(sitl_cam))
+            cams.append(sitl_cam.lens)
             shots = []
             for k in range(PERIOD_FRAMES):
                 p, R = pose(k / RATE_HZ)

@@ -93,7 +93,7 @@ def _bench_size(
     for mount in _APERTURES:
         sitl_cam = SitlCamera.from_hfov(w, h, HFOV_RAD, mount, pixel_noise_std_grey=1.0, name=mount)
         renderer = Renderer(world, sitl_cam, background_grey=200.0)
-        cams[mount] = CameraModel.from_parameters(sitl_cam)
+        cams[mount] = sitl_cam.lens
         frames[mount] = [renderer.render(p, rotation_to_quat(R)) for p, R in poses]
     config = TrackerConfig()
     win_px, levels, margin_px = config.lk_parameters(cams["down"])

@@ -17,7 +17,7 @@ import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol, get_args
+from typing import Any, Literal, get_args
 
 import cv2
 import numpy as np
@@ -71,31 +71,6 @@ def mount_rotation(name: str) -> NDArray[np.float64]:
     if name not in MOUNTS:
         raise ValueError(f"unknown mount {name!r} (known: {', '.join(MOUNTS)})")
     return MOUNTS[name].copy()
-
-
-class CameraParameters(Protocol):
-    """What a camera description must carry to make a ``CameraModel`` (e.g. ``sitl.camera.CameraModel``)."""
-
-    @property
-    def width_px(self) -> int: ...
-    @property
-    def height_px(self) -> int: ...
-    @property
-    def fx_px(self) -> float: ...
-    @property
-    def fy_px(self) -> float: ...
-    @property
-    def cx_px(self) -> float: ...
-    @property
-    def cy_px(self) -> float: ...
-    @property
-    def R_body_to_cam(self) -> NDArray[np.float64]: ...
-    @property
-    def distortion(self) -> tuple[float, float, float, float, float]: ...
-    @property
-    def latency_s(self) -> float: ...
-    @property
-    def name(self) -> str: ...
 
 
 @dataclass(frozen=True)
@@ -187,27 +162,6 @@ class CameraModel:
         R = mount_rotation(mount) if isinstance(mount, str) else np.asarray(mount, dtype=np.float64)
         return cls(
             width_px, height_px, f, f, 0.5 * (width_px - 1), 0.5 * (height_px - 1), R_body_to_cam=R, **kwargs
-        )
-
-    @classmethod
-    def from_parameters(cls, params: CameraParameters, *, stamped_at_exposure: bool = True) -> CameraModel:
-        """The model of a camera described by ``params`` (e.g. the SITL's camera).
-
-        ``stamped_at_exposure``: the frames' timestamps are exposure instants (the SITL's frame
-        stream), so the stamp latency is 0; otherwise they are delivery times and the description's
-        ``latency_s`` (exposure to delivery) is the stamp latency.
-        """
-        return cls(
-            width_px=int(params.width_px),
-            height_px=int(params.height_px),
-            fx_px=float(params.fx_px),
-            fy_px=float(params.fy_px),
-            cx_px=float(params.cx_px),
-            cy_px=float(params.cy_px),
-            distortion=tuple(float(c) for c in params.distortion),  # type: ignore[arg-type]
-            R_body_to_cam=np.array(params.R_body_to_cam, dtype=np.float64),
-            latency_s=0.0 if stamped_at_exposure else float(params.latency_s),
-            name=str(params.name),
         )
 
     @classmethod

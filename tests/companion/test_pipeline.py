@@ -18,7 +18,6 @@ from companion.control.setpoint import ThrustModel
 from companion.geometry import GRAVITY_M_S2
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
-from companion.optics.camera import CameraModel as CompanionCamera
 from companion.pipeline import (
     ApertureConfig,
     ApertureStatus,
@@ -37,7 +36,7 @@ D_STAR, V = 1.5, 0.3
 LAW = LawConfig(LawKind.KNOWN_NORMAL, V, D_STAR, k_p=22.5, k_d=7.2, k_v=10.0)
 MODEL = ThrustModel(mass_kg=3.0, hover_throttle=0.365)
 SITL_CAM = SitlCamera.from_hfov(160, 120, math.radians(70.0), mount="down", name="down")
-CAMERA = CompanionCamera.from_parameters(SITL_CAM)
+CAMERA = SITL_CAM.lens
 RENDERER = Renderer(flat_ground(seed=4), SITL_CAM, rng=np.random.default_rng(0))
 
 
@@ -181,9 +180,7 @@ def test_that_a_frame_of_the_wrong_size_or_type_blinds_its_camera_and_is_counted
 def two_cameras() -> PipelineConfig:
     """Two down cameras, one aperture each (a rig where one camera may fail alone)."""
     aperture = Aperture.around([0.0, 0.0, 1.0], math.radians(20.0))
-    second = CompanionCamera.from_parameters(
-        SitlCamera.from_hfov(160, 120, math.radians(70.0), mount="down", name="second")
-    )
+    second = SitlCamera.from_hfov(160, 120, math.radians(70.0), mount="down", name="second").lens
     apertures = (ApertureConfig(0, aperture), ApertureConfig(1, aperture))
     law = LawConfig(LawKind.MULTI_APERTURE, V, D_STAR, k_p=22.5, k_d=7.2, k_v=10.0)
     return PipelineConfig((CAMERA, second), apertures, law, MODEL, yaw_rad=0.0)

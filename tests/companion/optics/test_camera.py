@@ -81,9 +81,8 @@ def test_that_the_model_of_a_sitl_camera_projects_as_the_sitl_does() -> None:
     sitl_cam = SitlCamera.from_hfov(
         320, 240, math.radians(80.0), "forward", distortion=DISTORTION, latency_s=0.04
     )
-    cam = CameraModel.from_parameters(sitl_cam)
+    cam = sitl_cam.lens
     assert cam.latency_s == 0.0  # the SITL stamps frames at exposure
-    assert CameraModel.from_parameters(sitl_cam, stamped_at_exposure=False).latency_s == 0.04
     rng = np.random.default_rng(5)
     b_body = unit(np.column_stack([np.ones(300), rng.uniform(-0.6, 0.6, (300, 2))]))
     theirs, inside = sitl_cam.project_cam(b_body @ sitl_cam.R_body_to_cam.T)

@@ -118,7 +118,7 @@ def w_error(case: Case, tracks: ApertureTracks) -> float:
 
 def cameras(w: int, h: int, noise: float = 1.0) -> tuple[SitlCamera, CameraModel]:
     sitl_cam = SitlCamera.from_hfov(w, h, HFOV, "down", pixel_noise_std_grey=noise)
-    return sitl_cam, CameraModel.from_parameters(sitl_cam)
+    return sitl_cam, sitl_cam.lens
 
 
 def track_case(
@@ -179,7 +179,7 @@ def test_that_a_distorted_wide_angle_lens_is_tracked_as_accurately() -> None:
     sitl_cam = SitlCamera.from_hfov(
         320, 240, math.radians(80.0), "down", pixel_noise_std_grey=1.0, distortion=lens
     )
-    cam = CameraModel.from_parameters(sitl_cam)
+    cam = sitl_cam.lens
     rng = np.random.default_rng(9)
     errors = [
         w_error(case, track_case(sitl_cam, cam, case))
