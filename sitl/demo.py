@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import math
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -24,17 +23,12 @@ from typing import Any
 import yaml
 
 from companion.control.terrain import lemma1_chi
+from sitl.serving import start_serve
 from sitl.shipped import CONFIG_DIR, scenario_path
 
 DEMO_SCENARIO = "exp-ramp-25"
 SCENARIO = scenario_path(DEMO_SCENARIO)
 CONFIG = CONFIG_DIR / "sitl-ardupilot.yaml"
-
-
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _chi_d_star() -> float:
@@ -45,42 +39,21 @@ def _chi_d_star() -> float:
 def run_two_process_demo(out: Path, flight_s: float, progress: bool = True) -> dict[str, Any]:
     """Serve + run over loopback for ``flight_s``; SIGTERM; report, log and plot under ``out``."""
     out.mkdir(parents=True, exist_ok=True)
-    udp, tcp = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
     scenario = yaml.safe_load(SCENARIO.read_text())
     scenario["initial"]["v_ned_m_s"] = [0.0, 0.0, 0.0]  # hovering still when the companion starts
     scenario["autopilot"] = {"flavour": "ardupilot"}
     (out / "demo-scenario.yaml").write_text(yaml.safe_dump(scenario))
-    cfg = yaml.safe_load(CONFIG.read_text())
-    for cam in cfg["cameras"]:
-        cam["source"] = f"sitl://127.0.0.1:{tcp}"
-    cfg["autopilot"]["url"] = f"udpout://127.0.0.1:{udp}"
-    cfg["engage"] = {"trigger": "at_start", "rest_s": 5.0}
-    (out / "demo-companion.yaml").write_text(yaml.safe_dump(cfg))
     report_path, log_path = out / "demo-sitl-report.json", out / "demo-flight.mcap"
-    sitl = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sitl.cli",
-            "serve",
-            str(out / "demo-scenario.yaml"),
-            "--bind",
-            f"127.0.0.1:{udp}",
-            "--frames-port",
-            str(tcp),
-            "--companion",
-            "127.0.0.1:9",
-            "--report",
-            str(report_path),
-            "--quiet",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    options = ("--frames-port", "0", "--companion", "127.0.0.1:9", "--report", str(report_path))
+    sitl = start_serve(out / "demo-scenario.yaml", *options, frames=True)
     daemon: subprocess.Popen[str] | None = None
     try:
-        time.sleep(1.5)
+        cfg = yaml.safe_load(CONFIG.read_text())
+        for cam in cfg["cameras"]:
+            cam["source"] = f"sitl://127.0.0.1:{sitl.frames_port}"
+        cfg["autopilot"]["url"] = f"udpout://127.0.0.1:{sitl.udp_port}"
+        cfg["engage"] = {"trigger": "at_start", "rest_s": 5.0}
+        (out / "demo-companion.yaml").write_text(yaml.safe_dump(cfg))
         daemon = subprocess.Popen(
             [
                 sys.executable,
@@ -112,11 +85,11 @@ def run_two_process_demo(out: Path, flight_s: float, progress: bool = True) -> d
     finally:
         if daemon is not None and daemon.poll() is None:
             daemon.kill()
-        sitl.send_signal(signal.SIGINT)
+        sitl.proc.send_signal(signal.SIGINT)
         try:
-            sitl.communicate(timeout=30.0)
+            sitl.proc.communicate(timeout=30.0)
         except subprocess.TimeoutExpired:
-            sitl.kill()
+            sitl.proc.kill()
     report: dict[str, Any] = json.loads(report_path.read_text())
     report["daemon_exit_code"] = daemon.returncode if daemon is not None else None
     report["daemon_log_tail"] = daemon_err.strip().splitlines()[-6:]

@@ -35,7 +35,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.record import EventRecord, log_info, read_log
 from sitl.perception import fly_rendered
 from sitl.scenario import scenario_from_dict
-from tests.readiness import BACKSTOP_S, Lines, wait_until_serving
+from sitl.serving import start_serve
+from tests.readiness import BACKSTOP_S, Lines
 
 pytestmark = pytest.mark.integration
 
@@ -101,68 +102,70 @@ def sitl_running(
     tmp_path: Path, flavour: str, rest_s: float, trigger: str = "at_start", **autopilot: object
 ) -> Iterator[Rig]:
     """The ramp scenario served in real time, and a companion config pointing at it."""
-    udp_sitl, tcp_frames = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
     scenario = tmp_path / "ramp.yaml"
     scenario.write_text(yaml.safe_dump(scenario_dict(flavour)))
     cfg = yaml.safe_load((ROOT / "configs" / f"sitl-{flavour}.yaml").read_text())
-    for cam in cfg["cameras"]:
-        cam["source"] = f"sitl://127.0.0.1:{tcp_frames}"
-    cfg["autopilot"]["url"] = f"udpout://127.0.0.1:{udp_sitl}"
     companion = "127.0.0.1:9"  # nobody listens: the daemon's link is heard as a peer
     if flavour == "px4":  # MAVSDK listens where PX4 SITL sends
         mavsdk = free_port(socket.SOCK_DGRAM)
         cfg["autopilot"]["mavsdk_url"] = f"udpin://127.0.0.1:{mavsdk}"
         companion = f"127.0.0.1:{mavsdk}"
-    cfg["autopilot"].update(autopilot)
-    cfg["engage"] = {"trigger": trigger, "rest_s": rest_s}
-    rig = Rig(tmp_path / "companion.yaml", tmp_path / "sitl.json", tmp_path / "flight.mcap", udp_sitl)
-    rig.config.write_text(yaml.safe_dump(cfg))
-    sitl = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sitl.cli",
-            "serve",
-            str(scenario),
-            "--bind",
-            f"127.0.0.1:{udp_sitl}",
-            "--frames-port",
-            str(tcp_frames),
-            "--companion",
-            companion,
-            "--report",
-            str(rig.report),
-            "--quiet",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    report = tmp_path / "sitl.json"
+    sitl = start_serve(
+        scenario, "--frames-port", "0", "--companion", companion, "--report", str(report), frames=True
     )
     try:
-        wait_until_serving(sitl, frames=True)
+        for cam in cfg["cameras"]:
+            cam["source"] = f"sitl://127.0.0.1:{sitl.frames_port}"
+        cfg["autopilot"]["url"] = f"udpout://127.0.0.1:{sitl.udp_port}"
+        cfg["autopilot"].update(autopilot)
+        cfg["engage"] = {"trigger": trigger, "rest_s": rest_s}
+        rig = Rig(tmp_path / "companion.yaml", report, tmp_path / "flight.mcap", sitl.udp_port)
+        rig.config.write_text(yaml.safe_dump(cfg))
         yield rig
     finally:
-        sitl.send_signal(signal.SIGINT)
-        sitl.communicate(timeout=30.0)
+        sitl.proc.send_signal(signal.SIGINT)
+        sitl.proc.communicate(timeout=30.0)
 
 
-def daemon_command(rig: Rig) -> list[str]:
-    """``companion run`` on the rig's config and log."""
-    return [sys.executable, "-m", "companion.cli", "run", "--config", str(rig.config), "--log", str(rig.log)]
+def daemon_command(config: Path, log: Path) -> list[str]:
+    """``companion run`` on ``config``, logging to ``log``."""
+    return [sys.executable, "-m", "companion.cli", "run", "--config", str(config), "--log", str(log)]
+
+
+@contextmanager
+def running_daemon(
+    command: list[str], cwd: Path | None = None
+) -> Iterator[tuple[subprocess.Popen[str], Lines]]:
+    """``companion run`` (``command``), its stderr read line by line; stopped with SIGTERM at the end
+    of the block if it still runs, as systemd stops it (killed only if it hangs there)."""
+    daemon = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=cwd)
+    lines = Lines(daemon)
+    try:
+        yield daemon, lines
+    finally:
+        if daemon.poll() is None:
+            daemon.send_signal(signal.SIGTERM)
+            try:
+                daemon.wait(timeout=30.0)
+            except subprocess.TimeoutExpired:
+                daemon.kill()
+                daemon.wait(timeout=10.0)
+
+
+def fly_engaged(rig: Rig, engaged_s: float) -> str:
+    """The daemon flying the rig until ``engaged_s`` after it engaged, then SIGTERM; what it said."""
+    with running_daemon(daemon_command(rig.config, rig.log)) as (daemon, lines):
+        lines.wait_for("engaged: at start")
+        time.sleep(engaged_s)
+    err = lines.text()
+    assert daemon.returncode == 0, err
+    return err
 
 
 def fly_daemon(tmp_path: Path, flavour: str) -> tuple[dict, Path, str]:
     with sitl_running(tmp_path, flavour, rest_s=5.0) as rig:
-        daemon = subprocess.Popen(
-            daemon_command(rig), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-        )
-        lines = Lines(daemon)
-        lines.wait_for("engaged: at start")
-        time.sleep(ENGAGED_S)
-        daemon.send_signal(signal.SIGTERM)
-        daemon.wait(timeout=30.0)
-        err = lines.text()
-        assert daemon.returncode == 0, err
+        err = fly_engaged(rig, ENGAGED_S)
         time.sleep(1.5)  # the autopilot flies on in its hold mode
     return json.loads(rig.report.read_text()), rig.log, err
 
@@ -212,14 +215,12 @@ def test_that_the_daemon_follows_the_ramp_and_hands_back(
 def test_that_kill_9_mid_flight_leaves_the_autopilot_in_charge_and_a_readable_log(tmp_path: Path) -> None:
     """The SITL's GUID_TIMEOUT failsafe takes over, and the log reads back to within 1 s of the kill."""
     with sitl_running(tmp_path, "ardupilot", rest_s=3.0) as rig:
-        daemon = subprocess.Popen(
-            daemon_command(rig), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-        )
-        Lines(daemon).wait_for("engaged: at start")
-        time.sleep(10.0)  # flying
-        t_kill = time.monotonic()
-        daemon.kill()
-        daemon.wait(timeout=10.0)
+        with running_daemon(daemon_command(rig.config, rig.log)) as (daemon, lines):
+            lines.wait_for("engaged: at start")
+            time.sleep(10.0)  # flying
+            t_kill = time.monotonic()
+            daemon.kill()
+            daemon.wait(timeout=10.0)
         time.sleep(5.0)  # GUID_TIMEOUT is 3 s
     report, flight_log = rig.report, rig.log
     r = json.loads(report.read_text())
@@ -237,7 +238,11 @@ def test_that_engaging_without_guid_options_is_refused_clearly(tmp_path: Path) -
     """ArduPilot reads thrust as a climb rate without GUID_OPTIONS bit 3: refuse, say why, exit 3."""
     with sitl_running(tmp_path, "ardupilot", rest_s=1.0, allow_set_guid_options=False) as rig:
         daemon = subprocess.run(
-            daemon_command(rig), capture_output=True, text=True, timeout=BACKSTOP_S, check=False
+            daemon_command(rig.config, rig.log),
+            capture_output=True,
+            text=True,
+            timeout=BACKSTOP_S,
+            check=False,
         )
     report = rig.report
     assert daemon.returncode == 3, daemon.stderr
@@ -250,7 +255,11 @@ def test_that_an_autopilot_holding_a_lost_setpoint_long_is_refused_before_flying
     """PX4's default COM_OF_LOSS_T (1 s) is too long for a link loss near a face: refuse, say why, exit 3."""
     with sitl_running(tmp_path, "px4", rest_s=1.0, allow_set_setpoint_timeout=False) as rig:
         daemon = subprocess.run(
-            daemon_command(rig), capture_output=True, text=True, timeout=BACKSTOP_S, check=False
+            daemon_command(rig.config, rig.log),
+            capture_output=True,
+            text=True,
+            timeout=BACKSTOP_S,
+            check=False,
         )
     assert daemon.returncode == 3, daemon.stderr
     assert "COM_OF_LOSS_T is 1 s" in daemon.stderr and "Traceback" not in daemon.stderr
@@ -286,11 +295,7 @@ def test_that_a_gcs_engages_by_mode_and_its_mode_change_mid_flight_disengages_at
             source_component=190,
             dialect="ardupilotmega",
         )
-        daemon = subprocess.Popen(
-            daemon_command(rig), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-        )
-        lines = Lines(daemon)
-        try:
+        with contextlib.closing(gcs), running_daemon(daemon_command(rig.config, rig.log)) as (daemon, lines):
             gcs.mav.heartbeat_send(mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0, 0)  # a peer now
             lines.wait_for("ready: trigger mode")
             time.sleep(1.0)  # ready, waiting: nothing goes out
@@ -302,12 +307,6 @@ def test_that_a_gcs_engages_by_mode_and_its_mode_change_mid_flight_disengages_at
             assert gcs_set_mode(gcs, 2) == mav2.MAV_RESULT_ACCEPTED  # ALT_HOLD
             t_disengaged = lines.when("disengaged: mode_taken")
             time.sleep(1.0)
-            daemon.send_signal(signal.SIGTERM)
-            daemon.wait(timeout=20.0)
-        finally:
-            if daemon.poll() is None:
-                daemon.kill()
-            gcs.close()
         err = lines.text()
     print(
         f"engaged {t_engaged - t_select:.2f} s after GUIDED_NOGPS, disengaged {t_disengaged - t_mode:.2f} s "

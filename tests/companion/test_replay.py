@@ -14,9 +14,6 @@ from __future__ import annotations
 import json
 import math
 import random
-import signal
-import subprocess
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -38,9 +35,8 @@ from companion.record import (
     read_log,
 )
 from companion.replay import ReplaySummary, replay
-from tests.companion.test_daemon_e2e import daemon_command, sitl_running
+from tests.companion.test_daemon_e2e import fly_engaged, sitl_running
 from tests.companion.test_daemon_guard import CONFIGS, config, daemon, fresh, run
-from tests.readiness import Lines
 
 ENGAGED_S = 12.0  # terrain following, from the engagement on (after ~2 s to connect and 2 s rest)
 
@@ -50,15 +46,7 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The log of a real-time SITL flight of ``companion run`` (ArduPilot, angle boost on)."""
     tmp = tmp_path_factory.mktemp("replay-flight")
     with sitl_running(tmp, "ardupilot", rest_s=2.0) as rig:
-        proc = subprocess.Popen(
-            daemon_command(rig), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-        )
-        lines = Lines(proc)
-        lines.wait_for("engaged: at start")
-        time.sleep(ENGAGED_S)
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=30.0)
-    assert proc.returncode == 0, lines.text()
+        fly_engaged(rig, ENGAGED_S)
     return rig.log
 
 

@@ -18,11 +18,9 @@ import json
 import math
 import signal
 import socket
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,10 +39,11 @@ from companion.measurements import ImuSample
 from companion.record import AttitudeRecord, ConfigRecord, EventRecord, read_log
 from sitl.ardupilot import ArduPilotCopter, CopterMode
 from sitl.interfaces import DemandKind
+from sitl.serving import start_serve
 from sitl.udp_transport import UdpEndpoint
 from tests.companion.io.test_mavlink_link import run
-from tests.companion.test_daemon_e2e import free_port, scenario_dict
-from tests.readiness import Lines, wait_until_serving
+from tests.companion.test_daemon_e2e import daemon_command, free_port, running_daemon, scenario_dict
+from tests.readiness import Lines
 from tests.sitl.mavlink_clients import RealTimeDriver
 
 pytestmark = pytest.mark.integration
@@ -208,42 +207,34 @@ class Served:
 @contextmanager
 def served(tmp_path: Path, signing: bool) -> Iterator[Served]:
     """The ramp scenario served in real time (ArduPilot), and a daemon config listening on a known port."""
-    daemon_port, sitl_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
-    frames_port = free_port(socket.SOCK_STREAM)
+    daemon_port = free_port(socket.SOCK_DGRAM)
     key = tmp_path / "mavlink.key" if signing else None
     if key is not None:
         write_key_file(key, KEY)
     scenario = tmp_path / "ramp.yaml"
     scenario.write_text(yaml.safe_dump(scenario_dict("ardupilot")))
-    cfg = yaml.safe_load((ROOT / "configs" / "sitl-ardupilot.yaml").read_text())
-    for cam in cfg["cameras"]:
-        cam["source"] = f"sitl://127.0.0.1:{frames_port}"
-    cfg["autopilot"]["url"] = f"udpin://127.0.0.1:{daemon_port}"  # the spoofer needs its address
+    report = tmp_path / "sitl.json"
+    options = ["--frames-port", "0", "--companion", f"127.0.0.1:{daemon_port}", "--report", str(report)]
     if key is not None:
-        cfg["autopilot"]["signing_key_file"] = str(key)
-    cfg["engage"] = {"trigger": "at_start", "rest_s": 1.0}
-    rig = Served(
-        tmp_path / "companion.yaml",
-        tmp_path / "sitl.json",
-        tmp_path / "flight.mcap",
-        daemon_port,
-        sitl_port,
-        key,
-    )
-    rig.config.write_text(yaml.safe_dump(cfg))
-    cmd = [sys.executable, "-m", "sitl.cli", "serve", str(scenario), "--bind", f"127.0.0.1:{sitl_port}"]
-    cmd += ["--frames-port", str(frames_port), "--companion", f"127.0.0.1:{daemon_port}"]
-    cmd += ["--report", str(rig.report), "--quiet"]
-    if key is not None:
-        cmd += ["--signing-key-file", str(key)]
-    sitl = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        options += ["--signing-key-file", str(key)]
+    sitl = start_serve(scenario, *options, frames=True, cwd=ROOT)
     try:
-        wait_until_serving(sitl, frames=True)
+        cfg = yaml.safe_load((ROOT / "configs" / "sitl-ardupilot.yaml").read_text())
+        for cam in cfg["cameras"]:
+            cam["source"] = f"sitl://127.0.0.1:{sitl.frames_port}"
+        cfg["autopilot"]["url"] = f"udpin://127.0.0.1:{daemon_port}"  # the spoofer needs its address
+        if key is not None:
+            cfg["autopilot"]["signing_key_file"] = str(key)
+        cfg["engage"] = {"trigger": "at_start", "rest_s": 1.0}
+        rig = Served(
+            tmp_path / "companion.yaml", report, tmp_path / "flight.mcap", daemon_port, sitl.udp_port, key
+        )
+        rig.config.write_text(yaml.safe_dump(cfg))
         yield rig
     finally:
-        sitl.send_signal(signal.SIGINT)
-        _, err = sitl.communicate(timeout=30.0)
-        assert sitl.returncode == 0, err
+        sitl.proc.send_signal(signal.SIGINT)
+        _, err = sitl.proc.communicate(timeout=30.0)
+        assert sitl.proc.returncode == 0, err
 
 
 def spoof_for(rig: Served, spoofer: Spoofer, duration_s: float, lines: Lines | None = None) -> None:
@@ -257,20 +248,11 @@ def spoof_for(rig: Served, spoofer: Spoofer, duration_s: float, lines: Lines | N
         time.sleep(0.05)
 
 
-def start_daemon(rig: Served) -> tuple[subprocess.Popen[str], Lines]:
-    """``companion run`` on the rig's config, its stderr read line by line."""
-    cmd = [sys.executable, "-m", "companion.cli", "run", "--config", str(rig.config), "--log", str(rig.log)]
-    daemon = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    return daemon, Lines(daemon)
-
-
 def test_that_with_signing_a_spoofer_cannot_change_what_the_daemon_does_and_no_secret_is_logged(
     tmp_path: Path,
 ) -> None:
-    spoofer = Spoofer()
-    with served(tmp_path, signing=True) as rig:
-        daemon, lines = start_daemon(rig)
-        try:
+    with closing(Spoofer()) as spoofer, served(tmp_path, signing=True) as rig:
+        with running_daemon(daemon_command(rig.config, rig.log), cwd=ROOT) as (daemon, lines):
             lines.wait_for("engaged: at start")
             time.sleep(3.0)  # past the adapter's 2.5 s trust in its own mode request
             t_spoof = time.monotonic()
@@ -278,12 +260,6 @@ def test_that_with_signing_a_spoofer_cannot_change_what_the_daemon_does_and_no_s
             time.sleep(0.5)
             t_end = time.monotonic()
             spoofer.listen()
-            daemon.send_signal(signal.SIGTERM)
-            daemon.wait(timeout=20.0)
-        finally:
-            if daemon.poll() is None:
-                daemon.kill()
-            spoofer.close()
         err = lines.text()
     assert daemon.returncode == 0 and "Traceback" not in err, err[-3000:]
     assert "disengaged" not in err and "released: control handed back" in err, err[-3000:]  # by SIGTERM only
@@ -337,20 +313,14 @@ def test_that_with_signing_a_spoofer_cannot_change_what_the_daemon_does_and_no_s
 
 def test_that_without_signing_the_same_spoof_takes_control_away(tmp_path: Path) -> None:
     """The contrast: what the signed flight shrugs off disengages an unsigned one within seconds."""
-    spoofer = Spoofer()
-    with served(tmp_path, signing=False) as rig:
-        daemon, lines = start_daemon(rig)
-        try:
+    with closing(Spoofer()) as spoofer, served(tmp_path, signing=False) as rig:
+        with running_daemon(daemon_command(rig.config, rig.log), cwd=ROOT) as (daemon, lines):
             lines.wait_for("engaged: at start")
             time.sleep(3.0)
             t_spoof = time.monotonic()
             spoof_for(rig, spoofer, 1.0)
             t_disengaged = lines.when("disengaged", 5.0)
             daemon.wait(timeout=20.0)  # at_start: the daemon exits when control ends
-        finally:
-            if daemon.poll() is None:
-                daemon.kill()
-            spoofer.close()
         err = lines.text()
     (said,) = [line for line in err.splitlines() if "disengaged:" in line]
     print(f"within {t_disengaged - t_spoof:.2f} s of the spoof's start: {said}")

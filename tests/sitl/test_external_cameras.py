@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,15 +15,10 @@ import pytest
 from companion.errors import CompanionError
 from companion.io.frame_stream import FrameStreamClient
 from sitl.external_cameras import pymavlink_address
-from tests.readiness import BACKSTOP_S, wait_for_line, wait_until_serving
+from sitl.serving import start_serve
+from tests.readiness import BACKSTOP_S, wait_for_line
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def test_that_pose_urls_are_parsed_or_refused_clearly() -> None:
@@ -46,25 +40,8 @@ def test_that_the_cameras_follow_the_external_pose_and_stream(
     scenario.write_text(
         (SCENARIOS / "exp-flat-floor.yaml").read_text() + f"autopilot: {{flavour: {flavour}}}\n"
     )
-    port = free_udp_port()
-    serve = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sitl.cli",
-            "serve",
-            str(scenario),
-            "--companion",
-            "127.0.0.1:9",
-            "--bind",
-            f"127.0.0.1:{port}",
-            "--quiet",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    wait_until_serving(serve)  # its pose flows from now on, until the SIGINT at the end
+    serving = start_serve(scenario, "--companion", "127.0.0.1:9")
+    serve, port = serving.proc, serving.udp_port  # its pose flows from now on, until the SIGINT at the end
     report = tmp_path / "cams.json"
     cams = subprocess.Popen(
         [

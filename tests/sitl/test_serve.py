@@ -6,7 +6,6 @@ import itertools
 import json
 import math
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -14,7 +13,9 @@ import pytest
 from pymavlink import mavutil
 
 from companion.geometry import euler_to_quat
-from tests.readiness import BACKSTOP_S, wait_until_serving
+from sitl.serving import start_serve
+from tests.readiness import BACKSTOP_S
+from tests.sitl.mavlink_clients import wait_ack
 
 pytestmark = pytest.mark.integration
 
@@ -23,9 +24,10 @@ GUIDED_NOGPS = 20
 PX4_OFFBOARD = 6
 
 
-def start_serve(
+def serve_flavour(
     tmp_path: Path, flavour: str, duration_s: float
 ) -> tuple[subprocess.Popen[str], object, Path]:
+    """Serve the flat floor hovering with ``flavour``'s autopilot, to a pymavlink client; its heartbeat."""
     scenario = tmp_path / "hover.yaml"
     scenario.write_text(
         (SCENARIOS / "exp-flat-floor.yaml").read_text() + f"autopilot: {{flavour: {flavour}}}\n"
@@ -33,25 +35,8 @@ def start_serve(
     conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=1, source_component=191)
     port = conn.port.getsockname()[1]
     report = tmp_path / "report.json"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sitl.cli",
-            "serve",
-            str(scenario),
-            "--companion",
-            f"127.0.0.1:{port}",
-            "--duration",
-            str(duration_s),
-            "--report",
-            str(report),
-            "--quiet",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    options = ("--companion", f"127.0.0.1:{port}", "--duration", str(duration_s), "--report", str(report))
+    proc = start_serve(scenario, *options).proc
     assert conn.wait_heartbeat(timeout=BACKSTOP_S) is not None, "no heartbeat from the SITL"
     return proc, conn, report
 
@@ -65,15 +50,6 @@ def finish(proc: subprocess.Popen[str]) -> None:
     assert proc.returncode == 0, err + out
 
 
-def wait_ack(conn, command: int, timeout_s: float = 3.0) -> int:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        msg = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)
-        if msg is not None and msg.command == command:
-            return int(msg.result)
-    raise AssertionError(f"no ack for command {command}")
-
-
 def stream_level_setpoints(conn, throttle: float, seconds: float, yaw_rad: float = 0.0) -> None:
     q = euler_to_quat(0.0, 0.0, yaw_rad)
     end = time.monotonic() + seconds
@@ -83,11 +59,11 @@ def stream_level_setpoints(conn, throttle: float, seconds: float, yaw_rad: float
 
 
 def test_that_ardupilot_guided_nogps_holds_then_falls_back_after_guid_timeout(tmp_path: Path) -> None:
-    proc, conn, report_path = start_serve(tmp_path, "ardupilot", duration_s=9.0)
+    proc, conn, report_path = serve_flavour(tmp_path, "ardupilot", duration_s=9.0)
     try:
         conn.mav.param_set_send(1, 1, b"GUID_OPTIONS", 8.0, mavutil.mavlink.MAV_PARAM_TYPE_INT32)
         conn.mav.command_long_send(1, 1, 176, 0, 1, GUIDED_NOGPS, 0, 0, 0, 0, 0)
-        assert wait_ack(conn, 176) == 0
+        assert wait_ack(conn, 176, timeout_s=3.0) == 0
         stream_level_setpoints(conn, throttle=0.365, seconds=3.0)  # the true hover throttle
     finally:
         conn.close()
@@ -102,11 +78,11 @@ def test_that_ardupilot_guided_nogps_holds_then_falls_back_after_guid_timeout(tm
 
 
 def test_that_px4_offboard_is_taken_and_lost_after_com_of_loss_t(tmp_path: Path) -> None:
-    proc, conn, report_path = start_serve(tmp_path, "px4", duration_s=7.0)
+    proc, conn, report_path = serve_flavour(tmp_path, "px4", duration_s=7.0)
     try:
         stream_level_setpoints(conn, throttle=0.5, seconds=1.3)  # PX4 wants > 2 Hz for 1 s first
         conn.mav.command_long_send(1, 1, 176, 0, 1, PX4_OFFBOARD, 0, 0, 0, 0, 0)
-        result = wait_ack(conn, 176)
+        result = wait_ack(conn, 176, timeout_s=3.0)
         stream_level_setpoints(conn, throttle=0.5, seconds=2.0)
     finally:
         conn.close()
@@ -129,28 +105,11 @@ def test_that_serve_streams_both_cameras_at_rate_with_their_latency(tmp_path: Pa
 
     scenario = tmp_path / "cams.yaml"
     scenario.write_text((SCENARIOS / "exp-flat-floor.yaml").read_text())
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-u",
-            "-m",
-            "sitl.cli",
-            "serve",
-            str(scenario),
-            "--companion",
-            "127.0.0.1:9",
-            "--frames-port",
-            "0",
-            "--duration",
-            "6",
-            "--quiet",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    serving = start_serve(
+        scenario, "--companion", "127.0.0.1:9", "--frames-port", "0", "--duration", "6", frames=True
     )
+    proc, port = serving.proc, serving.frames_port
     try:
-        port = wait_until_serving(proc, frames=True).frames_port
         assert port is not None
 
         async def receive() -> list[tuple[float, int, int, tuple[int, int]]]:
@@ -185,7 +144,7 @@ def test_that_served_attitude_messages_carry_the_autopilots_boot_time(tmp_path: 
     (They were stamped with physics time against a wall-clock boot: always 0, so a companion
     dropped all but the first as stale.)
     """
-    proc, conn, _ = start_serve(tmp_path, "ardupilot", duration_s=4.0)
+    proc, conn, _ = serve_flavour(tmp_path, "ardupilot", duration_s=4.0)
     try:
         conn.mav.command_long_send(1, 1, 511, 0, 31, 20_000, 0, 0, 0, 0, 0)  # ATTITUDE_QUATERNION at 50 Hz
         stamps: list[int] = []

@@ -7,7 +7,6 @@ import json
 import math
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -24,8 +23,9 @@ from sitl.mavlink_autopilot import ChangeSource, EventKind
 from sitl.px4 import Px4Autopilot
 from sitl.px4 import Px4Mode as SitlMode
 from sitl.scenario import load_scenario
+from sitl.serving import start_serve
 from sitl.udp_transport import UdpEndpoint
-from tests.readiness import BACKSTOP_S, wait_until_serving
+from tests.readiness import BACKSTOP_S
 from tests.sitl.mavlink_clients import RealTimeDriver, free_udp_port
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "configs" / "scenarios"
@@ -47,29 +47,12 @@ async def stream(adapter: Px4Adapter, setpoint: AttitudeSetpoint, seconds: float
         await asyncio.sleep(max(start + n / RATE_HZ - now, 0.0))
 
 
-def start_serve(tmp_path: Path, port: int) -> tuple[subprocess.Popen[str], Path, Path]:
+def serve_px4(tmp_path: Path, port: int) -> tuple[subprocess.Popen[str], Path, Path]:
     """``companion-sitl serve`` of PX4 hovering, sending to ``port``, once it is serving (until SIGINT)."""
     scenario = tmp_path / "hover-px4.yaml"
     scenario.write_text((SCENARIOS / "exp-flat-floor.yaml").read_text() + "autopilot: {flavour: px4}\n")
     report = tmp_path / "report.json"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sitl.cli",
-            "serve",
-            str(scenario),
-            "--companion",
-            f"127.0.0.1:{port}",
-            "--report",
-            str(report),
-            "--quiet",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    wait_until_serving(proc)
+    proc = start_serve(scenario, "--companion", f"127.0.0.1:{port}", "--report", str(report)).proc
     return proc, scenario, report
 
 
@@ -81,7 +64,7 @@ def test_that_px4_adapter_is_an_autopilot_adapter() -> None:
 @pytest.mark.integration
 def test_that_px4_adapter_engages_holds_and_hands_back_against_the_sitl_process(tmp_path: Path) -> None:
     port = free_udp_port()
-    proc, scenario_path, report_path = start_serve(tmp_path, port)
+    proc, scenario_path, report_path = serve_px4(tmp_path, port)
     scenario = load_scenario(scenario_path)
     hover = flight_controller_params(scenario).thrust_curve.true_hover_throttle
     sp = level(scenario.yaw_rad, hover)
