@@ -99,13 +99,23 @@ def main() -> None:
     sigma_a = 6.9e-4 * math.sqrt(200.0)
     config = EkfConfig(fuse_autopilot_attitude=True, fuse_autopilot_velocity=True)
     ekf = Ekf(config, 0.0, euler_to_quat(0.0, pitch, 0.0), v0_ned_m_s=(0.5, 0.0, 0.0), down0_m=-3.0)
-    predict: list[float] = []
-    accel: list[float] = []
-    rest: list[float] = []
-    baro: list[float] = []
-    att: list[float] = []
-    vel: list[float] = []
-    state: list[float] = []
+    # µs per call of each, in the order printed
+    us: dict[str, list[float]] = {
+        name: []
+        for name in (
+            "predict (IMU, 200 Hz)",
+            "update_accel (drag, 200 Hz)",
+            "update_at_rest (9 rows)",
+            "update_baro (50 Hz)",
+            "update_autopilot_attitude",
+            "update_autopilot_velocity",
+            "state() snapshot",
+            "history.attitude_at",
+            "history.rotation_between",
+            "history.predict (+30 ms)",
+        )
+    }
+    predict, accel, rest, baro, att, vel, state, attitude_at, rotation, forward = us.values()
     for i in range(1, _SAMPLES + 1):
         t = i / 200.0
         gyro = np.array([0.0, 0.0, yaw_rate]) + rng.normal(0.0, sigma_g, 3) + 1e-3
@@ -134,28 +144,14 @@ def main() -> None:
         _timed(partial(landed.update_at_rest, s), rest)
     h = ekf.history
     t_now = ekf.t_s
-    attitude_at: list[float] = []
-    rotation: list[float] = []
-    forward: list[float] = []
     for j in range(2000):
         t_e = t_now - 0.04 - 1e-4 * (j % 100)
         _timed(partial(h.attitude_at, t_e), attitude_at)
         _timed(partial(h.rotation_between, t_e - 0.04, t_e), rotation)
         _timed(partial(h.predict, t_now + 0.03), forward)
     print(f"{'EKF step (µs per call)':34s} {'median':>8s} {'p90':>8s}")
-    for name, us in (
-        ("predict (IMU, 200 Hz)", predict),
-        ("update_accel (drag, 200 Hz)", accel),
-        ("update_at_rest (9 rows)", rest),
-        ("update_baro (50 Hz)", baro),
-        ("update_autopilot_attitude", att),
-        ("update_autopilot_velocity", vel),
-        ("state() snapshot", state),
-        ("history.attitude_at", attitude_at),
-        ("history.rotation_between", rotation),
-        ("history.predict (+30 ms)", forward),
-    ):
-        print(_summary(name, us))
+    for name, samples in us.items():
+        print(_summary(name, samples))
     per_imu = statistics.median(predict) + statistics.median(accel)
     print(
         f"per IMU sample (predict + accel): {per_imu:.0f} µs, {per_imu * 200 / 1e4:.1f} % of a core at 200 Hz"

@@ -35,10 +35,8 @@ one loop (its calls in turn), so ratios within it hold on a noisy machine:
 
 from __future__ import annotations
 
-import argparse
 import cProfile
 import dataclasses
-import json
 import math
 import pstats
 import tempfile
@@ -50,7 +48,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from benchmarks.timing import Timing
+from benchmarks.timing import Timing, bench_parser, show
 from companion.atmosphere import isa_pressure_pa
 from companion.control.law import LawConfig, LawKind, TerrainFollower
 from companion.control.setpoint import ThrustModel, thrust_vector_to_setpoint
@@ -487,9 +485,7 @@ def profile(width_px: int = 640, height_px: int = 480, steps: int = 200, sort: s
 
 def main() -> None:
     """Print the figures (a table, or JSON with ``--json``)."""
-    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
-    parser.add_argument("--json", action="store_true", help="print JSON")
-    parser.add_argument("-n", type=int, default=300, help="timed runs per figure")
+    parser = bench_parser(__doc__, 300, "timed runs per figure")
     parser.add_argument("--size", help="one size only, e.g. 640x480")
     parser.add_argument("--profile", action="store_true", help="cProfile Pipeline.step instead")
     args = parser.parse_args()
@@ -498,11 +494,7 @@ def main() -> None:
         w, h = sizes[-1]
         profile(w, h)
         return
-    res = run(args.n, sizes)  # type: ignore[arg-type]
-    if args.json:
-        print(json.dumps(res, indent=2))
-        return
-    print_table(res)
+    show(run(args.n, sizes), args.json, print_table)  # type: ignore[arg-type]
 
 
 def print_table(res: dict[str, object]) -> None:

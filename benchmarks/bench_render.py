@@ -1,6 +1,6 @@
 """Benchmark of the SITL renderer: milliseconds per mono8 frame at 160×120, 320×240 and 640×480 (one core).
 
-Run ``python benchmarks/bench_render.py`` (``--json`` for machine-readable output). Each scene is
+Run ``python -m benchmarks.bench_render`` (``--json`` for machine-readable output). Each scene is
 rendered from a pose that moves a little every frame, as in a flight; the figure is the median (and
 99th percentile) over many renders, pixel noise included. Also times the world's one-point queries
 that a lockstep step makes (clearance and a single ray cast).
@@ -8,8 +8,6 @@ that a lockstep step makes (clearance and a single ray cast).
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import time
 from collections.abc import Callable
@@ -17,6 +15,7 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
+from benchmarks.timing import bench_parser, show
 from companion.geometry import euler_to_quat
 from sitl.camera import CameraModel
 from sitl.render import Renderer
@@ -115,14 +114,12 @@ def run(n_renders: int = 200) -> dict[str, object]:
 
 def main() -> None:
     """Print the renderer's timings (a table, or JSON with ``--json``)."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--json", action="store_true", help="print JSON")
-    parser.add_argument("-n", type=int, default=200, help="renders per scene and size")
-    args = parser.parse_args()
-    res = run(args.n)
-    if args.json:
-        print(json.dumps(res, indent=2))
-        return
+    args = bench_parser(__doc__, 200, "renders per scene and size").parse_args()
+    show(run(args.n), args.json, print_table)
+
+
+def print_table(res: dict[str, object]) -> None:
+    """The timings as a table, one row per scene and size, then the world's queries."""
     print(f"texture bank generated in {res['texture_bank_s']:.2f} s")
     print(f"{'scene':32s} {'size':>8s} {'median ms':>10s} {'p99 ms':>8s}")
     for row in res["renders"]:  # type: ignore[attr-defined]

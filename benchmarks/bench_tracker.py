@@ -1,6 +1,6 @@
 """Benchmark of aperture tracking against bare ``cv2.calcOpticalFlowPyrLK`` on the same points (one core).
 
-Run ``python benchmarks/bench_tracker.py`` (``--json`` for machine-readable output); the tracker
+Run ``python -m benchmarks.bench_tracker`` (``--json`` for machine-readable output); the tracker
 with its defaults (one period apart), where ``bench_pipeline`` times it as the pipeline runs it
 (four periods apart, inside ``Pipeline.step``). Frames are
 rendered by the SITL beforehand (a flight forward at 0.5 m/s, 1.5 m over the ground, toward a wall
@@ -21,9 +21,7 @@ that their ratio holds on a noisy machine), at 160×120, 320×240 and 640×480:
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Callable
@@ -32,6 +30,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from benchmarks.timing import bench_parser, show
 from companion.geometry import euler_to_rotation, rotation_to_quat, unit
 from companion.measurements import Frame
 from companion.optics.aperture import Aperture
@@ -121,7 +120,7 @@ def _bench_size(
             f[k], f[k + 1], p, None, winSize=win, maxLevel=max_level, criteria=crit
         )
 
-    def ours_one(i: int) -> object:
+    def ours_one(i: int, config: TrackerConfig) -> object:
         k = i % n_pairs
         f = frames["down"]
         return track_pair(
@@ -136,21 +135,6 @@ def _bench_size(
         )
 
     no_fb = dataclasses.replace(config, fb_check=FbCheck.OFF)
-
-    def ours_one_no_fb(i: int) -> object:
-        k = i % n_pairs
-        f = frames["down"]
-        return track_pair(
-            cams["down"],
-            _APERTURES["down"][:1],
-            f[k],
-            poses[k][1],
-            f[k + 1],
-            poses[k + 1][1],
-            config=no_fb,
-            directions_ned=dirs["down"][:1],
-        )
-
     trackers = {m: CameraTracker(cams[m], aps, config) for m, aps in _APERTURES.items()}
     frame_objs = {m: [Frame(0, k / RATE_HZ, img, k) for k, img in enumerate(frames[m])] for m in frames}
     state = {"k": 0}
@@ -173,8 +157,8 @@ def _bench_size(
 
     (o1, o1n, b1, b13) = _time_calls(
         [
-            ours_one,
-            ours_one_no_fb,
+            lambda i: ours_one(i, config),
+            lambda i: ours_one(i, no_fb),
             lambda i: bare("down", 0, i % n_pairs, levels),
             lambda i: bare("down", 0, i % n_pairs, BARE_LEVELS),
         ],
@@ -215,14 +199,12 @@ def run(runs: int = 300) -> dict[str, object]:
 
 def main() -> None:
     """Print the tracker's timings against bare LK (a table, or JSON with ``--json``)."""
-    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
-    parser.add_argument("--json", action="store_true", help="print JSON")
-    parser.add_argument("-n", type=int, default=300, help="timed runs per figure")
-    args = parser.parse_args()
-    res = run(args.n)
-    if args.json:
-        print(json.dumps(res, indent=2))
-        return
+    args = bench_parser(__doc__, 300, "timed runs per figure").parse_args()
+    show(run(args.n), args.json, print_table)
+
+
+def print_table(res: dict[str, object]) -> None:
+    """The timings as a table, one row per size."""
     print(
         f"median ms over {res['runs']} runs (p99 in brackets); bare = cv2.calcOpticalFlowPyrLK, same points"
     )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -33,3 +35,19 @@ def time_call(name: str, fn: Callable[[], object], runs: int = 200, warmup: int 
         fn()
         samples[i] = time.perf_counter() - t0
     return Timing(name, runs, float(np.median(samples) * 1e3), float(np.percentile(samples, 99) * 1e3))
+
+
+def bench_parser(doc: str | None, runs: int, runs_help: str) -> argparse.ArgumentParser:
+    """A benchmark's command line: ``--json`` (JSON instead of a table) and ``-n`` (timed runs)."""
+    parser = argparse.ArgumentParser(description=(doc or "").splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print JSON")
+    parser.add_argument("-n", type=int, default=runs, help=runs_help)
+    return parser
+
+
+def show(results: dict[str, object], as_json: bool, print_table: Callable[[dict[str, object]], None]) -> None:
+    """Print a benchmark's results: as JSON, or as its table."""
+    if as_json:
+        print(json.dumps(results, indent=2))
+    else:
+        print_table(results)

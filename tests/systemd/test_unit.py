@@ -41,22 +41,6 @@ def test_that_systemd_analyze_verifies_the_unit(tmp_path: Path) -> None:
     assert result.returncode == 0 and not problems, result.stderr
 
 
-def test_that_the_unit_is_hardened_and_notifies() -> None:
-    text = UNIT.read_text()
-    for line in (
-        "Type=notify",
-        "WatchdogSec=",
-        "NoNewPrivileges=yes",
-        "ProtectSystem=strict",
-        "PrivateTmp=yes",
-        "DevicePolicy=closed",
-        "User=companion",
-        "CapabilityBoundingSet=\n",
-        "Restart=on-failure",
-    ):
-        assert line in text, line
-
-
 def test_that_the_exposure_stays_at_or_below_its_recorded_figure(tmp_path: Path) -> None:
     result = subprocess.run(
         [analyze(), "security", "--offline=yes", str(local_unit(tmp_path))],
@@ -72,9 +56,20 @@ def test_that_the_exposure_stays_at_or_below_its_recorded_figure(tmp_path: Path)
     assert exposure <= MAX_EXPOSURE, result.stdout
 
 
-def test_that_the_key_is_a_credential_and_the_network_loopback_only() -> None:
-    text = UNIT.read_text()
-    for line in (
+# what the unit must say, by why it says it
+REQUIRED_LINES = {
+    "hardened-and-notifies": (
+        "Type=notify",
+        "WatchdogSec=",
+        "NoNewPrivileges=yes",
+        "ProtectSystem=strict",
+        "PrivateTmp=yes",
+        "DevicePolicy=closed",
+        "User=companion",
+        "CapabilityBoundingSet=\n",
+        "Restart=on-failure",
+    ),
+    "key-a-credential-network-loopback-only": (
         "LoadCredential=signing-key:/etc/companion/mavlink.key\n",
         "IPAddressDeny=any\n",
         "IPAddressAllow=localhost\n",
@@ -83,9 +78,20 @@ def test_that_the_key_is_a_credential_and_the_network_loopback_only() -> None:
         "RestrictRealtime=yes\n",
         "RemoveIPC=yes\n",
         "UMask=0077\n",
-    ):
-        assert line in text, line
+    ),
     # what the service needs stays open: the cameras, the UART, the notify socket, the state dir
-    for line in ("DeviceAllow=char-video4linux rw", "DeviceAllow=/dev/ttyAMA0 rw", "NotifyAccess=main"):
-        assert line in text, line
-    assert "StateDirectory=companion" in text and "SupplementaryGroups=video dialout" in text
+    "what-it-needs-stays-open": (
+        "DeviceAllow=char-video4linux rw",
+        "DeviceAllow=/dev/ttyAMA0 rw",
+        "NotifyAccess=main",
+        "StateDirectory=companion",
+        "SupplementaryGroups=video dialout",
+    ),
+}
+
+
+@pytest.mark.parametrize("lines", REQUIRED_LINES.values(), ids=REQUIRED_LINES)
+def test_that_the_unit_says(lines: tuple[str, ...]) -> None:
+    text = UNIT.read_text()
+    missing = [line for line in lines if line not in text]
+    assert not missing
