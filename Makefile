@@ -5,12 +5,12 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out
 
-.PHONY: help setup vehicle check test lint typecheck unit systemd-tools demo bench scenarios fault-matrix soak campaign fuzz clean
+.PHONY: help setup prepare vehicle check test lint typecheck unit systemd-tools demo bench scenarios fault-matrix soak campaign fuzz clean
 
 help:
 	@echo "make demo   - fly a scenario and write its report, log and plot under $(OUT)/"
 	@echo "make check  - lint, type-check and the unit tests, not the slow or integration ones (under a minute)"
-	@echo "make test   - lint, type-check and run the whole test suite (about 10 min)"
+	@echo "make test   - lint, type-check and run the whole test suite on two workers (under 10 min)"
 	@echo "make vehicle - install the companion alone into $(VENV) (on the vehicle: no test or tuning tools)"
 	@echo "make fuzz   - the fuzzers (MAVLink, frame stream, config, log reader) with FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) examples each"
 	@echo "make bench  - run the performance benchmarks (writes bench-results.json)"
@@ -23,10 +23,19 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev,sitl,ray]'
-	$(BIN)/companion-sitl warm-up
 	touch $(STAMP)
 
-setup: $(STAMP)
+# the numba kernels compiled into their cache before the first flight (sitl/warm_up.py)
+WARM := $(VENV)/.warm
+$(WARM): $(STAMP)
+	$(BIN)/companion-sitl warm-up
+	touch $(WARM)
+
+setup: $(WARM)
+
+# lint, the type check and the kernels' warm-up are independent and each holds one core: at once
+prepare: $(STAMP)
+	@$(MAKE) --no-print-directory -j2 lint typecheck $(WARM) systemd-tools
 
 # the vehicle: what flies and nothing else (no extra: no SITL, plotting, test or campaign tools).
 # filterpy requires matplotlib for its plotting helpers, which the companion never calls (it uses
@@ -51,42 +60,48 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-unit: $(STAMP) systemd-tools
-	$(BIN)/python -m pytest -q
+# two workers (pytest-xdist), each taking whole modules, so that a module's fixtures (a flight, a
+# wheel) are made once. The integration tests run against the wall clock and assert rates and
+# latencies: they run after the others, never beside a CPU-bound test that would starve them
+PYTEST := $(BIN)/python -m pytest -q -n 2 --dist loadscope
+unit: $(WARM) systemd-tools
+	$(PYTEST) -m "not integration"
+	$(PYTEST) -m integration
 
 # the unit's test needs systemd-analyze; Debian machines have it, others get it here
 systemd-tools:
 	@command -v systemd-analyze >/dev/null || (apt-get update -qq && apt-get install -y -qq systemd >/dev/null)
 
-test: lint typecheck unit
+test: prepare
+	@$(MAKE) --no-print-directory unit
 
 # the inner loop: what `make test` runs but the tests marked slow or integration (pyproject.toml)
-check: lint typecheck systemd-tools
-	$(BIN)/python -m pytest -q -m "not slow and not integration"
+check: prepare
+	$(PYTEST) -m "not slow and not integration"
 
-demo: $(STAMP)
+demo: $(WARM)
 	$(BIN)/companion demo --out $(OUT)
 
-bench: $(STAMP)
+bench: $(WARM)
 	$(BIN)/python -m benchmarks --json bench-results.json
 
-scenarios: $(STAMP)
+scenarios: $(WARM)
 	$(BIN)/companion-sitl table --rendered --out $(OUT)/scenarios.md --reports $(OUT)/reports
 
 FUZZ_EXAMPLES ?= 20000
 FUZZ_TESTS := tests/companion/io/test_mavlink_link_fuzz.py tests/companion/io/test_frame_stream_fuzz.py \
 	tests/companion/test_config_fuzz.py tests/companion/record/test_reader_fuzz.py
 
-fuzz: $(STAMP)
+fuzz: $(WARM)
 	HYPOTHESIS_PROFILE=fuzz FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(BIN)/python -m pytest -q --timeout=0 $(FUZZ_TESTS)
 
-fault-matrix: $(STAMP)
+fault-matrix: $(WARM)
 	$(BIN)/companion-sitl fault-matrix --jobs 2 --table $(OUT)/fault-matrix.md --report $(OUT)/fault-matrix.json
 
-soak: $(STAMP)
+soak: $(WARM)
 	$(BIN)/companion-sitl soak exp-flat-floor --duration 3600 --report $(OUT)/soak.json --log $(OUT)/soak.mcap
 
-campaign: $(STAMP)
+campaign: $(WARM)
 	$(BIN)/companion tune gains configs/tune/ramp-gains.yaml --out $(OUT)/tune/ramp-gains
 
 clean:

@@ -65,6 +65,7 @@ def flat_rows() -> dict[RowSpec, dict[str, Any]]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)  # the first row's setup flies all 48, beside another test under make test's xdist
 @pytest.mark.parametrize("spec", FLAT, ids=[f"{r.fault}-{r.flavour.value}" for r in FLAT])
 def test_that_the_flat_floor_row_is_as_expected_without_collision(
     spec: RowSpec, flat_rows: dict[RowSpec, dict[str, Any]]
