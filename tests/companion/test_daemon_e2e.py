@@ -234,26 +234,20 @@ def test_that_kill_9_mid_flight_leaves_the_autopilot_in_charge_and_a_readable_lo
     assert t_kill - last_s < 1.0, t_kill - last_s  # the log's clock is this machine's CLOCK_MONOTONIC
 
 
-def test_that_engaging_without_guid_options_is_refused_clearly(tmp_path: Path) -> None:
-    """ArduPilot reads thrust as a climb rate without GUID_OPTIONS bit 3: refuse, say why, exit 3."""
-    with sitl_running(tmp_path, "ardupilot", rest_s=1.0, allow_set_guid_options=False) as rig:
-        daemon = subprocess.run(
-            daemon_command(rig.config, rig.log),
-            capture_output=True,
-            text=True,
-            timeout=BACKSTOP_S,
-            check=False,
-        )
-    report = rig.report
-    assert daemon.returncode == 3, daemon.stderr
-    assert "GUID_OPTIONS" in daemon.stderr and "Traceback" not in daemon.stderr
-    r = json.loads(report.read_text())
-    assert not [e for e in r["events"] if e.get("kind") == "mode_change"]  # never took control
-
-
-def test_that_an_autopilot_holding_a_lost_setpoint_long_is_refused_before_flying(tmp_path: Path) -> None:
-    """PX4's default COM_OF_LOSS_T (1 s) is too long for a link loss near a face: refuse, say why, exit 3."""
-    with sitl_running(tmp_path, "px4", rest_s=1.0, allow_set_setpoint_timeout=False) as rig:
+@pytest.mark.parametrize(
+    ("flavour", "refusal", "reason"),
+    [
+        ("ardupilot", {"allow_set_guid_options": False}, "GUID_OPTIONS"),
+        ("px4", {"allow_set_setpoint_timeout": False}, "COM_OF_LOSS_T is 1 s"),
+    ],
+    ids=["ardupilot-without-guid-options", "px4-holding-a-lost-setpoint-1-s"],
+)
+def test_that_an_autopilot_it_cannot_fly_safely_is_refused_clearly(
+    tmp_path: Path, flavour: str, refusal: dict[str, bool], reason: str
+) -> None:
+    """Refuse, say why, exit 3, before taking control. ArduPilot reads thrust as a climb rate without
+    GUID_OPTIONS bit 3; PX4's default COM_OF_LOSS_T (1 s) is too long for a link loss near a face."""
+    with sitl_running(tmp_path, flavour, rest_s=1.0, **refusal) as rig:
         daemon = subprocess.run(
             daemon_command(rig.config, rig.log),
             capture_output=True,
@@ -262,7 +256,7 @@ def test_that_an_autopilot_holding_a_lost_setpoint_long_is_refused_before_flying
             check=False,
         )
     assert daemon.returncode == 3, daemon.stderr
-    assert "COM_OF_LOSS_T is 1 s" in daemon.stderr and "Traceback" not in daemon.stderr
+    assert reason in daemon.stderr and "Traceback" not in daemon.stderr
     r = json.loads(rig.report.read_text())
     assert not [e for e in r["events"] if e.get("kind") == "mode_change"]  # never took control
 
