@@ -65,8 +65,8 @@ typecheck: $(STAMP)
 # latencies: they run after the others, never beside a CPU-bound test that would starve them
 PYTEST := $(BIN)/python -m pytest -q -n 2 --dist loadscope
 unit: $(WARM) systemd-tools
-	$(PYTEST) -m "not integration"
-	$(PYTEST) -m integration
+	$(PYTEST) --durations=15 -m "not integration"
+	$(PYTEST) --durations=15 -m integration
 
 # the unit's test needs systemd-analyze; Debian machines have it, others get it here
 systemd-tools:
