@@ -264,6 +264,8 @@ def test_that_a_real_enospc_from_dev_full_stops_recording_without_raising() -> N
     assert rec.state is RecorderState.STOPPED_DISK_FULL
 
 
+# a throughput against the wall clock: in the tier that never runs beside a CPU-bound test (Makefile)
+@pytest.mark.integration
 @pytest.mark.parametrize("background", [False, True], ids=["inline", "background"])
 def test_that_recording_keeps_up_with_two_vga_cameras_at_50_hz_and_imu_at_200_hz(
     tmp_path: Path, background: bool
