@@ -41,6 +41,7 @@ __all__ = [
     "AUTOPILOT_COMPONENT_ID",
     "OFFBOARD_PRESTREAM_S",
     "Px4Adapter",
+    "Px4Health",
     "Px4LinkStats",
     "Px4Mode",
     "Px4Timeouts",
@@ -57,12 +58,21 @@ MAV_RESULTS = {
     5: "IN_PROGRESS",
     6: "CANCELLED",
 }
-# SYS_STATUS sensor bits the adapter needs healthy before it reports the autopilot engageable
+# SYS_STATUS bits the adapter needs before it reports the autopilot engageable. PX4's SYS_STATUS
+# stream (src/modules/mavlink/streams/SYS_STATUS.hpp) fills them from Commander's health report:
+# *present* only where a check found the component (the sensors: gyro, accel, mag, baro, GPS, ...),
+# *health* for every component it maps unless a check reports an error or a warning for it, and
+# *enabled* where it is present or failing ("required, but missing"). The attitude estimate (AHRS
+# and ATTITUDE_STABILIZATION) is never found present, so a healthy one is health only; the pre-arm
+# bit is health only, set while the current mode could arm. The rule follows that: the sensors must
+# be present and healthy, the estimate and the pre-arm check healthy.
 SENSOR_3D_GYRO = 1 << 0
 SENSOR_3D_ACCEL = 1 << 1
 SENSOR_AHRS = 1 << 21
 SENSOR_PREARM_CHECK = 1 << 28
-ATTITUDE_SENSORS = SENSOR_3D_GYRO | SENSOR_3D_ACCEL | SENSOR_AHRS
+NEEDED_PRESENT = SENSOR_3D_GYRO | SENSOR_3D_ACCEL  # hardware: PX4 reports it present when found
+# each must be healthy; PX4 fills health whether present or not
+HEALTH_NAMES = {SENSOR_3D_GYRO: "gyro", SENSOR_3D_ACCEL: "accel", SENSOR_AHRS: "attitude estimate"}
 OFFBOARD_PRESTREAM_S = 1.1  # PX4 wants setpoints at > 2 Hz for 1 s before it accepts OFFBOARD
 
 
@@ -86,16 +96,25 @@ class Px4LinkStats:
 
 
 @dataclass(frozen=True)
-class _Health:
-    """The last SYS_STATUS sensor bits."""
+class Px4Health:
+    """The sensor words of one SYS_STATUS, read as PX4 fills them."""
 
     present: int
     enabled: int
     healthy: int
 
-    def ok(self, bits: int) -> bool:
-        """Whether every bit of ``bits`` is present, enabled and healthy."""
-        return self.present & self.enabled & self.healthy & bits == bits
+    def problems(self, armed: bool) -> list[str]:
+        """What keeps the autopilot from being engageable ([] if nothing): a sensor PX4 did not find,
+        a component it reports failing, and while disarmed a pre-arm check the current mode fails."""
+        out: list[str] = []
+        for bit, name in HEALTH_NAMES.items():
+            if bit & NEEDED_PRESENT and not self.present & bit:
+                out.append(f"no {name}")
+            elif not self.healthy & bit:
+                out.append(f"{name} failing")
+        if not armed and not self.healthy & SENSOR_PREARM_CHECK:
+            out.append("pre-arm checks failing")
+        return out
 
 
 class Px4Adapter:
@@ -131,7 +150,7 @@ class Px4Adapter:
         self._mode = Px4Mode.UNKNOWN
         self._armed = False
         self._last_heartbeat_s: float | None = None
-        self._health: _Health | None = None
+        self._health: Px4Health | None = None
         self._texts: deque[tuple[float, int, str]] = deque(maxlen=32)
         self._updated = asyncio.Event()
         self._last_setpoint: AttitudeSetpoint | None = None
@@ -330,22 +349,14 @@ class Px4Adapter:
             raise AutopilotError(f"cannot {what} before connect(): the PX4 adapter has no link yet")
 
     def _healthy(self) -> bool:
-        """Attitude estimate, gyro and accel healthy, and (disarmed) the pre-arm checks passing."""
-        health = self._health
-        if health is None or not health.ok(ATTITUDE_SENSORS):
-            return False
-        return self._armed or health.ok(SENSOR_PREARM_CHECK)
+        """Gyro, accel and attitude estimate healthy, and (disarmed) the pre-arm checks passing."""
+        return self._health is not None and not self._health.problems(self._armed)
 
     def _health_problem(self) -> str:
         """Why ``_healthy`` is false, for the operator."""
-        health = self._health
-        if health is None:
+        if self._health is None:
             return "no SYS_STATUS"
-        names = {SENSOR_3D_GYRO: "gyro", SENSOR_3D_ACCEL: "accel", SENSOR_AHRS: "attitude estimate"}
-        bad = [name for bit, name in names.items() if not health.ok(bit)]
-        if not self._armed and not health.ok(SENSOR_PREARM_CHECK):
-            bad.append("pre-arm checks")
-        return "not healthy: " + ", ".join(bad)
+        return "not healthy: " + ", ".join(self._health.problems(self._armed))
 
     def _own(self, coro: Any, name: str) -> None:
         """Run ``coro`` as a task this adapter keeps, and cancels in close()."""
@@ -383,7 +394,7 @@ class Px4Adapter:
         self._heartbeats += 1
 
     def _on_sys_status(self, fields: dict[str, Any]) -> None:
-        self._health = _Health(
+        self._health = Px4Health(
             int(fields["onboard_control_sensors_present"]),
             int(fields["onboard_control_sensors_enabled"]),
             int(fields["onboard_control_sensors_health"]),

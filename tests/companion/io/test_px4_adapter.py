@@ -6,18 +6,23 @@ import asyncio
 import json
 import math
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.control.setpoint import AttitudeSetpoint
 from companion.geometry import euler_to_quat
 from companion.io.autopilot import AutopilotAdapter, AutopilotError, HoldMode
-from companion.io.px4 import Px4Adapter, Px4Mode
+from companion.io.px4 import Px4Adapter, Px4Health, Px4Mode
 from sitl.interfaces import DemandKind
 from sitl.lockstep import flight_controller_params
 from sitl.mavlink_autopilot import ChangeSource, EventKind
@@ -25,6 +30,7 @@ from sitl.px4 import Px4Autopilot
 from sitl.px4 import Px4Mode as SitlMode
 from sitl.scenario import load_scenario
 from sitl.udp_transport import UdpEndpoint
+from tests import px4_sih
 from tests.readiness import BACKSTOP_S, wait_until_serving
 from tests.sitl.mavlink_clients import RealTimeDriver, free_udp_port
 
@@ -71,6 +77,95 @@ def start_serve(tmp_path: Path, port: int) -> tuple[subprocess.Popen[str], Path,
     )
     wait_until_serving(proc)
     return proc, scenario, report
+
+
+@contextmanager
+def px4_replaying(port: int, words: px4_sih.SysStatusWords, *, armed: bool) -> Iterator[None]:
+    """PX4's HEARTBEAT (ALTCTL) and SYS_STATUS with ``words`` to ``port``, as PX4 sends them, until exit."""
+    enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    base = mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav2.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+    heartbeat = enc.heartbeat_encode(
+        mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_PX4, base, 2 << 16, mav2.MAV_STATE_STANDBY, 3
+    )
+    status = enc.sys_status_encode(*words, 120, 16200, -1, 100, 0, 0, 0, 0, 0, 0)
+    stop = threading.Event()
+
+    def send() -> None:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            n = 0
+            while not stop.wait(0.1):  # SYS_STATUS at 10 Hz, HEARTBEAT at 2 Hz
+                for msg in (status, heartbeat) if n % 5 == 0 else (status,):
+                    sock.sendto(bytes(msg.pack(enc)), ("127.0.0.1", port))
+                    enc.seq = (enc.seq + 1) % 256
+                n += 1
+
+    thread = threading.Thread(target=send, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(timeout=2.0)
+
+
+@pytest.mark.parametrize("armed", [False, True])
+def test_that_the_health_rule_accepts_what_real_px4_reports(armed: bool) -> None:
+    """The attitude estimate and the pre-arm check healthy, though PX4 never reports them present."""
+    health = Px4Health(*px4_sih.READY)
+    assert not health.present & px4_sih.bits(px4_sih.AHRS_BIT, px4_sih.PREARM_BIT)
+    assert not health.enabled & px4_sih.bits(px4_sih.AHRS_BIT, px4_sih.PREARM_BIT)
+    assert health.problems(armed) == []
+
+
+def test_that_the_health_rule_refuses_an_attitude_estimate_px4_reports_failing() -> None:
+    assert Px4Health(*px4_sih.ATTITUDE_FAILING).problems(armed=True) == ["attitude estimate failing"]
+    prearm_failing = px4_sih.ATTITUDE_FAILING.health & ~px4_sih.bits(px4_sih.PREARM_BIT)
+    failing = px4_sih.ATTITUDE_FAILING._replace(health=prearm_failing)
+    assert Px4Health(*failing).problems(armed=False) == [
+        "attitude estimate failing",
+        "pre-arm checks failing",
+    ]
+
+
+def test_that_the_health_rule_refuses_a_missing_or_failing_imu_and_failing_pre_arm_checks() -> None:
+    ready = px4_sih.READY
+    no_gyro = ready._replace(present=ready.present & ~1, enabled=ready.enabled & ~1)
+    assert Px4Health(*no_gyro).problems(armed=True) == ["no gyro"]
+    accel_failing = ready._replace(health=ready.health & ~2)
+    assert Px4Health(*accel_failing).problems(armed=True) == ["accel failing"]
+    prearm_failing = Px4Health(*ready._replace(health=ready.health & ~px4_sih.bits(px4_sih.PREARM_BIT)))
+    assert prearm_failing.problems(armed=False) == ["pre-arm checks failing"]
+    assert prearm_failing.problems(armed=True) == []  # in flight the pre-arm bit says nothing
+    assert Px4Health(0, 0, 0).problems(armed=True) == ["no gyro", "no accel", "attitude estimate failing"]
+
+
+@pytest.mark.integration
+def test_that_the_adapter_connects_to_the_sys_status_real_px4_sends() -> None:
+    """Real PX4's words over UDP through MAVSDK: connect() succeeds (it refused them before)."""
+    port = free_udp_port()
+
+    async def connect() -> None:
+        async with Px4Adapter(f"udpin://127.0.0.1:{port}") as adapter:
+            await adapter.connect(timeout_s=10.0)  # returns once healthy: the heartbeat is the readiness
+            assert adapter.state().connected and not adapter.state().armed
+
+    with px4_replaying(port, px4_sih.READY, armed=False):
+        asyncio.run(asyncio.wait_for(connect(), timeout=20.0))
+
+
+@pytest.mark.integration
+def test_that_the_adapter_refuses_an_attitude_estimate_real_px4_reports_failing() -> None:
+    port = free_udp_port()
+
+    async def connect() -> None:
+        async with Px4Adapter(f"udpin://127.0.0.1:{port}") as adapter:
+            with pytest.raises(
+                AutopilotError, match=r"PX4 is not healthy \(not healthy: attitude estimate failing\)"
+            ):
+                await adapter.connect(timeout_s=5.0)  # a refusal can only be seen at the deadline
+
+    with px4_replaying(port, px4_sih.ATTITUDE_FAILING, armed=True):
+        asyncio.run(asyncio.wait_for(connect(), timeout=15.0))
 
 
 def test_that_px4_adapter_is_an_autopilot_adapter() -> None:
