@@ -44,7 +44,7 @@ import struct
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any, Generic, TypedDict, TypeVar
+from typing import Any, Generic, NamedTuple, TypedDict, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -70,7 +70,8 @@ EARTH_FIELD_NED_GAUSS = (0.21, 0.01, 0.43)  # a mid-latitude field; what the mag
 SEA_LEVEL_PRESSURE_PA = 101325.0
 BARO_TEMPERATURE_C = 25.0
 
-# SYS_STATUS sensors both flavours have (RC and GPS are added when modelled)
+# SYS_STATUS sensors as the ArduPilot flavour reports them (RC and GPS added when modelled; PX4 fills
+# its words its own way, sitl.px4)
 SYS_STATUS_SENSORS = (
     mav2.MAV_SYS_STATUS_SENSOR_3D_GYRO
     | mav2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
@@ -85,6 +86,15 @@ SYS_STATUS_SENSORS = (
     | mav2.MAV_SYS_STATUS_SENSOR_BATTERY
     | mav2.MAV_SYS_STATUS_PREARM_CHECK
 )
+
+
+class SensorWords(NamedTuple):
+    """SYS_STATUS's onboard_control_sensors_present, _enabled and _health bit words."""
+
+    present: int
+    enabled: int
+    health: int
+
 
 ModeT = TypeVar("ModeT", bound=enum.Enum)
 MavMessage = Any  # a pymavlink message object (the dialect is untyped)
@@ -1007,8 +1017,14 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         )
 
     def _msg_sys_status(self, t_s: float) -> MavMessage:
-        """SYS_STATUS with a full battery: IMU, mag, baro, controllers, battery; RC and GPS when modelled;
-        the AHRS unhealthy until the estimate settled, the pre-arm bit while arming would be refused."""
+        """SYS_STATUS with a full battery and the flavour's sensor words."""
+        words = self._sensor_words(t_s)
+        return self._enc.sys_status_encode(*words, 200, 16200, -1, 100, 0, 0, 0, 0, 0, 0)
+
+    def _sensor_words(self, t_s: float) -> SensorWords:
+        """SYS_STATUS present/enabled/health: IMU, mag, baro, controllers, battery, AHRS and the
+        pre-arm check present and enabled; RC and GPS when modelled; the AHRS unhealthy until the
+        estimate settled, the pre-arm bit while arming would be refused."""
         present = SYS_STATUS_SENSORS
         if self._rc_present():
             present |= mav2.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
@@ -1017,9 +1033,13 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         health = present
         if not self._ekf_settled(t_s):
             health &= ~mav2.MAV_SYS_STATUS_AHRS
-        if not self._armed and self._arm_refusal(False, t_s):
+        if self._prearm_failing(t_s):
             health &= ~mav2.MAV_SYS_STATUS_PREARM_CHECK
-        return self._enc.sys_status_encode(present, present, health, 200, 16200, -1, 100, 0, 0, 0, 0, 0, 0)
+        return SensorWords(present, present, health)
+
+    def _prearm_failing(self, t_s: float) -> bool:
+        """Whether SYS_STATUS shows the pre-arm check failing: disarmed and arming would be refused."""
+        return not self._armed and bool(self._arm_refusal(False, t_s))
 
     def _msg_attitude(self, t_s: float) -> MavMessage:
         """ATTITUDE (Euler angles and body rates of the estimate)."""

@@ -5,9 +5,10 @@ Emulated as PX4 does it: HEARTBEAT with PX4 custom modes (main mode in bits 16â€
 PX4 "onboard" MAVLink instance (ATTITUDE 100 Hz, ATTITUDE_QUATERNION and HIGHRES_IMU 50 Hz,
 SYS_STATUS and EXTENDED_SYS_STATE 5 Hz, VFR_HUD 10 Hz, TIMESYNC requests 10 Hz, SYSTEM_TIME
 1 Hz, HOME_POSITION 0.5 Hz, and with a position estimate LOCAL_POSITION_NED 30 Hz and
-GLOBAL_POSITION_INT 50 Hz), changed by MAV_CMD_SET_MESSAGE_INTERVAL; SYS_STATUS sensor bits with
-the pre-arm bit MAVSDK reads as ``is_armable``; a COMMAND_ACK for every COMMAND_LONG (refusals
-of arming and mode changes are MAV_RESULT_TEMPORARILY_REJECTED, as PX4's Commander answers);
+GLOBAL_POSITION_INT 50 Hz), changed by MAV_CMD_SET_MESSAGE_INTERVAL; SYS_STATUS sensor bits as
+PX4 fills them (the attitude estimate and the pre-arm bit MAVSDK reads as ``is_armable`` healthy
+but never present or enabled); a COMMAND_ACK for every COMMAND_LONG (refusals of arming and mode
+changes are MAV_RESULT_TEMPORARILY_REJECTED, as PX4's Commander answers);
 parameters with PX4's bytewise integer encoding. OFFBOARD is entered only once SET_ATTITUDE_TARGET
 setpoints with thrust have streamed at > 2 Hz for 1 s (the PX4 documentation's rule; PX4's own
 offboard check only requires the last setpoint to be newer than COM_OF_LOSS_T, so the emulation is
@@ -52,6 +53,7 @@ from sitl.mavlink_autopilot import (
     MavMessage,
     ParamSpec,
     ParamType,
+    SensorWords,
     finite_int,
     level_quaternion,
 )
@@ -169,6 +171,37 @@ _FAST_MESSAGES = frozenset(
         _F.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
     }
 )
+
+# SYS_STATUS as PX4's mavlink stream fills it from Commander's health report: these components are
+# mapped (health set unless a check fails them); present only where a check found one; enabled where
+# present or failing; the pre-arm bit health only (the current mode could arm). The recovery system
+# goes in the extended words, which are not emulated.
+_SYS_STATUS_MAPPED = (
+    _F.MAV_SYS_STATUS_SENSOR_BATTERY
+    | _F.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | _F.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | _F.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | _F.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | _F.MAV_SYS_STATUS_SENSOR_GPS
+    | _F.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+    | _F.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | _F.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | _F.MAV_SYS_STATUS_AHRS
+    | _F.MAV_SYS_STATUS_LOGGING
+    | _F.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | _F.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
+)
+# what PX4's checks find on a multicopter without airspeed, parachute or ESC telemetry (SIH's set)
+_SYS_STATUS_FOUND = (
+    _F.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | _F.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | _F.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | _F.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | _F.MAV_SYS_STATUS_LOGGING
+    | _F.MAV_SYS_STATUS_SENSOR_BATTERY
+)
+_SYS_STATUS_POSITION = _F.MAV_SYS_STATUS_SENSOR_GPS | _F.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+_SYS_STATUS_ATTITUDE = _F.MAV_SYS_STATUS_AHRS | _F.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
 
 _CAPABILITIES = (
     _F.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
@@ -367,6 +400,21 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
     def _rc_present(self) -> bool:
         """The pilot's transmitter, when ``rc_available`` models one."""
         return self._rc_available
+
+    def _sensor_words(self, t_s: float) -> SensorWords:
+        """PX4's words: the sensors found present; the attitude estimate failing (enabled, not healthy)
+        until it settled, then healthy but neither present nor enabled; the pre-arm bit health only.
+        A pilot's transmitter absent is no failure (RC is optional in PX4's default)."""
+        present = _SYS_STATUS_FOUND
+        if self._rc_present():
+            present |= _F.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+        if self.has_position_estimate:
+            present |= _SYS_STATUS_POSITION
+        failing = 0 if self._ekf_settled(t_s) else _SYS_STATUS_ATTITUDE
+        health = _SYS_STATUS_MAPPED & ~failing
+        if not self._prearm_failing(t_s):
+            health |= _F.MAV_SYS_STATUS_PREARM_CHECK
+        return SensorWords(present, present | failing, health)
 
     def _system_status(self) -> int:
         """STANDBY disarmed, ACTIVE armed, CRITICAL armed in a failsafe."""

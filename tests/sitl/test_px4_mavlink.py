@@ -24,6 +24,7 @@ from sitl.mavlink_autopilot import (
 )
 from sitl.px4 import Px4Autopilot, Px4Mode
 from sitl.udp_transport import UdpEndpoint
+from tests import px4_sih
 from tests.sitl.mavlink_clients import (
     Q_SP,
     YAW0,
@@ -266,6 +267,37 @@ def test_that_the_pilot_takes_the_mode_back_and_modes_needing_position_are_refus
     assert not status.onboard_control_sensors_health & mav2.MAV_SYS_STATUS_PREARM_CHECK
     (status,) = [m for m in step(early, client, 2.5) if m.get_type() == "SYS_STATUS"]
     assert status.onboard_control_sensors_health & mav2.MAV_SYS_STATUS_PREARM_CHECK
+
+
+def sys_status_words(ap: Px4Autopilot, client: Client, t_s: float) -> px4_sih.SysStatusWords:
+    """The sensor words of the SYS_STATUS the emulator sends at ``t_s``."""
+    (status,) = [m for m in step(ap, client, t_s) if m.get_type() == "SYS_STATUS"]
+    return px4_sih.SysStatusWords(
+        status.onboard_control_sensors_present,
+        status.onboard_control_sensors_enabled,
+        status.onboard_control_sensors_health,
+    )
+
+
+def test_that_sys_status_carries_the_bits_real_px4_sends() -> None:
+    """SIH's set (GPS, no RC, in Hold): the attitude estimate and the pre-arm bit healthy, never present
+    or enabled; before the estimate settled, the estimate failing as PX4 reports it (enabled, not healthy)."""
+    client = Client()
+    sih = Px4Autopilot(
+        boot_t_s=0.0,
+        ekf_settle_s=2.0,
+        mode=Px4Mode.AUTO_LOITER,
+        rc_available=False,
+        position_noise=PositionNoise(),
+    )
+    assert sys_status_words(sih, client, 1.0) == px4_sih.ATTITUDE_FAILING._replace(
+        health=px4_sih.ATTITUDE_FAILING.health & ~px4_sih.bits(px4_sih.PREARM_BIT)  # nor can it arm
+    )
+    assert sys_status_words(sih, client, 2.5) == px4_sih.READY
+    with_rc = Px4Autopilot(boot_t_s=-10.0, rc_available=True, position_noise=PositionNoise())
+    rc = mav2.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+    words = sys_status_words(with_rc, client, 0.0)
+    assert words == px4_sih.SysStatusWords(px4_sih.PRESENT | rc, px4_sih.PRESENT | rc, px4_sih.READY.health)
 
 
 def test_that_rc_channels_go_out_only_on_request_and_only_with_an_rc_receiver() -> None:
