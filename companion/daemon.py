@@ -115,6 +115,7 @@ from companion.supervisor import (
     Ending,
     Engage,
     EngageCommand,
+    EventKind,
     LogEvent,
     RebuildCore,
     Release,
@@ -677,8 +678,16 @@ class Daemon:
             for task in tasks:
                 task.cancel()
         self.record_pending()
-        if self.state.engaged and self.adapter is not None:
-            await self.carry_out(self.supervisor.hand_back())  # release: altitude hold, else land
+        await self.hand_back_on_stop()
+
+    async def hand_back_on_stop(self) -> None:
+        """Stopped by a signal while engaged: log the end of control as every other end is logged (a
+        ``disengaged`` event, before the log closes), then hand back: altitude hold, else land."""
+        if not self.state.engaged or self.adapter is None:
+            return
+        why = f"{Disengagement.STOPPED.value}: stopped by a signal; handing control back"
+        ended = LogEvent(EventKind.DISENGAGED, why, Severity.WARNING)
+        await self.carry_out([ended, *self.supervisor.hand_back()])
 
     def open_sources(self) -> list[CameraSource]:
         """One source per distinct URL (a SITL stream or a log carries several cameras)."""

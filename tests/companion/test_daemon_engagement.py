@@ -21,7 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.daemon import Daemon
 from companion.io.autopilot import HoldMode
 from companion.measurements import Frame
-from companion.record import Recorder
+from companion.record import EventRecord, Recorder, read_log
 from companion.supervisor import Disengagement
 from tests.companion.test_daemon_guard import (
     FakeAdapter,
@@ -31,6 +31,7 @@ from tests.companion.test_daemon_guard import (
     daemon,
     disengage,
     engage,
+    engaged,
     fresh,
     poll,
     prestream,
@@ -38,7 +39,7 @@ from tests.companion.test_daemon_guard import (
     run,
     yaw_deg,
 )
-from tests.sitl.mavlink_clients import Client
+from tests.sitl.mavlink_clients import Client, free_udp_port
 
 GCS = Client()  # system 255, component 190
 
@@ -539,3 +540,36 @@ def test_that_without_frames_the_core_still_steps_on_the_imu() -> None:
     run(for_a_second())
     rate_hz = max(c.rate_hz for c in cfg.cameras)
     assert abs(len(steps) - rate_hz / 1.5) <= 2, len(steps)
+
+
+# --------------------------------------------------------------------------- stopped by a signal
+
+
+def test_that_a_stop_while_engaged_logs_disengaged_before_the_hand_back_and_the_log_closes(
+    tmp_path: Path,
+) -> None:
+    """SIGTERM/SIGINT set ``stop``: the log gets ``disengaged`` (why: stopped), then ``released``."""
+    port = free_udp_port()
+    cfg = config()
+    cameras = [c.model_copy(update={"source": f"sitl://127.0.0.1:{port}"}) for c in cfg.cameras]
+    d, _clock, adapter, link = engaged(cfg.model_copy(update={"cameras": cameras}))
+    d.recorder = Recorder(tmp_path / "stopped.mcap")
+
+    async def fly_until_stopped() -> None:
+        flying = asyncio.create_task(d.fly(link))
+        await until(lambda: len(adapter.sent) >= 3, 5.0)  # flying engaged: the setpoint loop runs
+        d.stop.set()  # what the signal handler does
+        await asyncio.wait_for(flying, timeout=5.0)
+
+    run(fly_until_stopped())
+    d.recorder.close()
+    events = [
+        (r.value.kind, r.value.message)
+        for r in read_log(tmp_path / "stopped.mcap")
+        if isinstance(r.value, EventRecord)
+    ]
+    kinds = [kind for kind, _ in events]
+    assert adapter.releases == [HoldMode.ALTITUDE_HOLD] and not d.state.engaged
+    assert kinds[-2:] == ["disengaged", "released"], events
+    assert events[-2][1].startswith("stopped: stopped by a signal"), events
+    assert any(t.startswith("companion disengaged: stopped") for t in link.texts)

@@ -286,7 +286,9 @@ def test_that_with_signing_a_spoofer_cannot_change_what_the_daemon_does_and_no_s
             spoofer.close()
         err = lines.text()
     assert daemon.returncode == 0 and "Traceback" not in err, err[-3000:]
-    assert "disengaged" not in err and "released: control handed back" in err, err[-3000:]  # by SIGTERM only
+    ended = [line for line in err.splitlines() if "disengaged:" in line]
+    assert len(ended) == 1 and "disengaged: stopped" in ended[0], err[-3000:]  # by SIGTERM only
+    assert "released: control handed back" in err, err[-3000:]
     report = json.loads(rig.report.read_text())
     modes = [e["mode"] for e in report["events"] if e.get("kind") == "mode_change"]
     assert modes == ["GUIDED_NOGPS", "ALT_HOLD"], modes  # the daemon's engagement and its hand-back
