@@ -623,6 +623,9 @@ class Daemon:
                         link,
                         ArduPilotConfig(allow_set_guid_options=ap.allow_set_guid_options),
                         clock=self.clock,
+                        on_param_set=lambda p: self.event(
+                            "autopilot_param_set", f"{p.name} {p.was:g} -> {p.now:g} ({p.allowed_by})"
+                        ),
                     )
                 else:
                     from companion.io.px4 import Px4Adapter

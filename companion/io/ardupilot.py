@@ -4,12 +4,13 @@ ArduCopter obeys SET_ATTITUDE_TARGET only in its guided modes; GUIDED_NOGPS need
 estimate. Its ``thrust`` field is a climb-rate demand unless GUID_OPTIONS bit 3 (value 8) is set,
 when it is normalized throttle: the companion's law commands thrust, so the adapter engages only
 with that bit set (setting it with PARAM_SET when ``ArduPilotConfig.allow_set_guid_options``
-allows, otherwise refusing with a message that says what to set). With ATC_ANGLE_BOOST on (its
-default) ArduCopter divides the throttle by cos(tilt) itself: ``angle_boost_enabled`` exposes it
-so the companion's thrust model (``ThrustModel.autopilot_tilt_compensation``) does not do it
-twice; the adapter sends ``thrust_norm`` unchanged, and refuses one outside 0..1 (the codec's
-thrust rule). After GUID_TIMEOUT (3 s by default) without a target ArduCopter levels and holds
-its climb rate at 0, so setpoints must keep streaming.
+allows, and telling ``on_param_set`` so the flight log shows it; otherwise refusing with a
+message that says what to set). With ATC_ANGLE_BOOST on (its default) ArduCopter divides the
+throttle by cos(tilt) itself: ``angle_boost_enabled`` exposes it so the companion's thrust model
+(``ThrustModel.autopilot_tilt_compensation``) does not do it twice; the adapter sends
+``thrust_norm`` unchanged, and refuses one outside 0..1 (the codec's thrust rule). After
+GUID_TIMEOUT (3 s by default) without a target ArduCopter levels and holds its climb rate at 0,
+so setpoints must keep streaming.
 ArduCopter obeys SET_ATTITUDE_TARGET in GUIDED too: a GUIDED the pilot or a GCS selected is taken
 over like GUIDED_NOGPS (``engage(..., request_mode=False)``); the adapter itself asks for
 GUIDED_NOGPS, which needs no position. Leaving both, or disarming, disengages at the next HEARTBEAT
@@ -54,6 +55,7 @@ __all__ = [
     "ArduCopterMode",
     "ArduPilotAdapter",
     "ArduPilotConfig",
+    "ParamSet",
 ]
 
 HEARTBEAT_LOSS_S = 3.0
@@ -81,6 +83,16 @@ class ArduPilotConfig:
     attempts: int = 3
 
 
+@dataclass(frozen=True)
+class ParamSet:
+    """A parameter the adapter changed on the autopilot, for the flight log."""
+
+    name: str
+    was: float
+    now: float  # as the autopilot echoed it
+    allowed_by: str  # the config field that let the adapter change it
+
+
 def _result_name(result: int) -> str:
     """MAV_RESULT's name."""
     entry = mav2.enums["MAV_RESULT"].get(result)
@@ -100,8 +112,10 @@ class ArduPilotAdapter:
         *,
         clock: Clock | None = None,
         owns_link: bool = False,
+        on_param_set: Callable[[ParamSet], None] | None = None,
     ) -> None:
         self._link = link
+        self._on_param_set = on_param_set
         self._cfg = config or ArduPilotConfig()
         self._clock = clock or link.now_s
         self._owns_link = owns_link
@@ -238,6 +252,8 @@ class ArduPilotAdapter:
             await self.set_param("GUID_OPTIONS", wanted, mav2.MAV_PARAM_TYPE_INT32, self._left(deadline_s))
         )
         self.guid_options = echoed
+        if echoed != current and self._on_param_set is not None:  # changed, even if not as asked
+            self._on_param_set(ParamSet("GUID_OPTIONS", current, echoed, "allow_set_guid_options"))
         if not echoed & GUID_OPTIONS_THRUST_IS_THROTTLE:
             raise AutopilotError(f"the autopilot did not take GUID_OPTIONS = {wanted} (it reads {echoed})")
 

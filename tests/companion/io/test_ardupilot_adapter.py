@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.control.setpoint import AttitudeSetpoint
 from companion.geometry import euler_to_quat
-from companion.io.ardupilot import ArduPilotAdapter, ArduPilotConfig
+from companion.io.ardupilot import ArduPilotAdapter, ArduPilotConfig, ParamSet
 from companion.io.autopilot import AutopilotError, HoldMode
 from companion.io.mavlink_link import MavlinkLink
 from sitl.ardupilot import ArduPilotCopter, CopterMode
@@ -109,6 +109,30 @@ def test_that_a_px4_autopilot_is_refused_with_a_clear_message() -> None:
             await ArduPilotAdapter(link).connect(timeout_s=3.0)
 
     in_process(Px4Autopilot(boot_t_s=0.0, mode=Px4Mode.ALTCTL, armed=True), body)
+
+
+@pytest.mark.parametrize(
+    ("guid_options", "told"), [(0, [ParamSet("GUID_OPTIONS", 0, 8, "allow_set_guid_options")]), (9, [])]
+)
+def test_that_setting_guid_options_is_told_for_the_log_and_an_already_set_bit_is_not(
+    guid_options: int, told: list[ParamSet]
+) -> None:
+    """The daemon writes what ``on_param_set`` hears as an ``autopilot_param_set`` event."""
+    heard: list[ParamSet] = []
+
+    async def body(link: MavlinkLink, driver: RealTimeDriver) -> None:
+        config = ArduPilotConfig(allow_set_guid_options=True)
+        adapter = ArduPilotAdapter(link, config, on_param_set=heard.append)
+        await adapter.connect(timeout_s=3.0)
+        await adapter.engage(LEVEL, timeout_s=3.0)
+        assert adapter.guid_options == guid_options | 8
+        await adapter.close()
+
+    ap = ArduPilotCopter(
+        boot_t_s=-10.0, mode=CopterMode.ALT_HOLD, armed=True, params={"GUID_OPTIONS": guid_options}
+    )
+    in_process(ap, body)
+    assert heard == told
 
 
 def test_that_engaging_a_disarmed_vehicle_is_refused_and_bad_setpoints_never_go_out() -> None:
