@@ -209,6 +209,24 @@ def test_that_the_daemon_follows_the_ramp_and_hands_back(
     assert frozen is not None and int(frozen.group(1)) > 10_000, err
 
 
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_that_the_log_has_the_parameters_the_daemon_set_and_the_end_by_sigterm(
+    ramp_flights: dict[str, tuple[dict, Path, str]], flavour: str
+) -> None:
+    """Every parameter set on the autopilot and every end of control is an event in the flight log."""
+    _, flight_log, _ = ramp_flights[flavour]
+    events = [
+        (r.value.kind, r.value.message) for r in read_log(flight_log) if isinstance(r.value, EventRecord)
+    ]
+    kinds = [kind for kind, _ in events]
+    ended = [message for kind, message in events if kind == "disengaged"]
+    assert len(ended) == 1 and ended[0].startswith("stopped: stopped by a signal"), events
+    assert kinds.index("disengaged") < kinds.index("released"), events
+    if flavour == "ardupilot":  # the SITL's GUID_OPTIONS is 0: the daemon sets bit 3
+        param_sets = [message for kind, message in events if kind == "autopilot_param_set"]
+        assert "GUID_OPTIONS 0 -> 8 (allow_set_guid_options)" in param_sets, events
+
+
 def test_that_kill_9_mid_flight_leaves_the_autopilot_in_charge_and_a_readable_log(tmp_path: Path) -> None:
     """The SITL's GUID_TIMEOUT failsafe takes over, and the log reads back to within 1 s of the kill."""
     with sitl_running(tmp_path, "ardupilot", rest_s=3.0) as rig:
