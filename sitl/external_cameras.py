@@ -2,12 +2,17 @@
 
 PX4 and ArduPilot SITL simulate the vehicle but have no cameras. This tool connects to the
 simulator's MAVLink output as another client, asks for its ground-truth pose — ArduPilot:
-SIM_STATE (quaternion, latitude, longitude, altitude), falling back to SIMSTATE with AHRS2's
-altitude; PX4: HIL_STATE_QUATERNION — turns it into NED about the simulator's home position
+SIM_STATE (quaternion, latitude, longitude, altitude, NED velocity), falling back to SIMSTATE with
+AHRS2's altitude; PX4: HIL_STATE_QUATERNION — turns it into NED about the simulator's home position
 (HOME_POSITION), renders the scenario's cameras from it at their rates, and publishes the frames
 on the loopback frame stream exactly as ``companion-sitl serve`` does, reporting the true
-clearance to our world as it goes. The exposure stamp is the instant the pose arrived
-(``CLOCK_MONOTONIC``), so a pose that travelled late shows as camera latency.
+clearance to our world as it goes.
+
+Both autopilots report the position in 1e-7° (≈ 1 cm) steps, so a pose taken sample by sample
+moves in steps that the optical flow sees. ``PoseTrack`` integrates the reported velocity between
+samples and pulls slowly toward the quantised positions (a complementary filter), and gives the
+pose at each frame's exposure instant. The samples are timed on arrival (``CLOCK_MONOTONIC``), so a
+pose that travelled late shows as camera latency.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import asyncio
 import heapq
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,9 +29,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.errors import CompanionError
-from companion.geometry import euler_to_quat, quat_normalize
+from companion.geometry import (
+    euler_to_quat,
+    quat_normalize,
+    quat_to_rotation,
+    rotation_to_quat,
+    rotvec_to_rotation,
+)
 from companion.io.frame_stream import FrameStreamServer, StreamFrame
 from sitl.camera_rig import CameraRig
 from sitl.mavlink_autopilot import HomePosition, global_to_ned
@@ -48,25 +61,73 @@ def pymavlink_address(url: str) -> str:
     raise CompanionError(f"--pose {url!r}: expected udpin://HOST:PORT, udpout://HOST:PORT or tcp://HOST:PORT")
 
 
+def mavlink2_connection(url: str) -> Any:
+    """A pymavlink connection that speaks and reads MAVLink 2 whatever ``MAVLINK20`` says.
+
+    mavutil's default dialect is MAVLink 1's, which drops the extension fields (SIM_STATE's
+    ``lat_int``/``lon_int``, COMMAND_ACK's target): the connection gets a MAVLink 2 codec.
+    """
+    conn = mavutil.mavlink_connection(
+        pymavlink_address(url), source_system=1, source_component=mav2.MAV_COMP_ID_CAMERA
+    )
+    codec = mav2.MAVLink(conn, srcSystem=1, srcComponent=mav2.MAV_COMP_ID_CAMERA)
+    codec.robust_parsing = True
+    conn.mav = codec
+    return conn
+
+
 @dataclass(frozen=True)
-class Pose:
-    """A true pose in our world's NED frame, and when it arrived (monotonic seconds)."""
+class PoseSample:
+    """One ground-truth report in our world's NED frame, timed on arrival (monotonic seconds).
+
+    ``v_ned_m_s`` is None when the message carries no velocity (SIMSTATE).
+    """
 
     t_arrival_s: float
     p_ned_m: NDArray[np.float64]
     q_body_to_ned: NDArray[np.float64]
+    v_ned_m_s: NDArray[np.float64] | None
+    omega_frd_rad_s: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A true pose in our world's NED frame at instant ``t_s`` (monotonic seconds)."""
+
+    t_s: float
+    p_ned_m: NDArray[np.float64]
+    q_body_to_ned: NDArray[np.float64]
+
+
+def _nearest_to_home(home: HomePosition, candidates: list[tuple[float, float]]) -> tuple[float, float]:
+    """The (lat, lon) reading nearest the home: resolves a field whose unit the senders disagree on."""
+    return min(candidates, key=lambda c: abs(c[0] - home.lat_deg) + abs(c[1] - home.lon_deg))
+
+
+def sim_state_lat_lon(msg: Any, home: HomePosition) -> tuple[float, float]:
+    """SIM_STATE's latitude and longitude in degrees, as each ArduPilot sends them.
+
+    ``lat_int``/``lon_int`` (degE7, a MAVLink 2 extension) are the finest: the ``lat``/``lon``
+    floats are float32, so coarser than 1e-7° at any latitude. Without the extension (an older
+    sender) the floats are the fallback, in degrees as the MAVLink spec says or in degE7 as
+    ArduPilot's ``SIM::sim_state_send`` fills them (latitude × 1e7): the reading nearer the home wins.
+    """
+    if msg.lat_int or msg.lon_int:
+        return msg.lat_int / 1e7, msg.lon_int / 1e7
+    lat, lon = float(msg.lat), float(msg.lon)
+    return _nearest_to_home(home, [(lat, lon), (lat / 1e7, lon / 1e7)])
 
 
 @dataclass
 class PoseDecoder:
-    """Turns ground-truth MAVLink messages into poses about the simulator's home."""
+    """Turns ground-truth MAVLink messages into pose samples about the simulator's home."""
 
     home: HomePosition | None = None
     _ahrs2_alt_m: float | None = None
     messages: dict[str, int] = field(default_factory=dict)
 
-    def feed(self, msg: Any, t_arrival_s: float) -> Pose | None:
-        """The pose a message carries, if it carries one and the home is known."""
+    def feed(self, msg: Any, t_arrival_s: float) -> PoseSample | None:
+        """The pose sample a message carries, if it carries one and the home is known."""
         kind = msg.get_type()
         self.messages[kind] = self.messages.get(kind, 0) + 1
         if kind == "HOME_POSITION":
@@ -78,25 +139,102 @@ class PoseDecoder:
         if self.home is None:
             return None
         if kind == "SIM_STATE":
-            lat = msg.lat_int / 1e7 if getattr(msg, "lat_int", 0) else float(msg.lat)
-            lon = msg.lon_int / 1e7 if getattr(msg, "lon_int", 0) else float(msg.lon)
+            lat, lon = sim_state_lat_lon(msg, self.home)
             q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=np.float64)
-            return self._pose(t_arrival_s, lat, lon, float(msg.alt), q)
+            v = np.array([msg.vn, msg.ve, msg.vd], dtype=np.float64)
+            w = np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=np.float64)
+            return self._sample(t_arrival_s, lat, lon, float(msg.alt), q, v, w)
         if kind == "HIL_STATE_QUATERNION":
             q = np.array(msg.attitude_quaternion, dtype=np.float64)
-            return self._pose(t_arrival_s, msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3, q)
+            v = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64) / 100.0
+            w = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=np.float64)
+            return self._sample(t_arrival_s, msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3, q, v, w)
         if kind == "SIMSTATE" and self._ahrs2_alt_m is not None and not self.messages.get("SIM_STATE"):
             q = euler_to_quat(float(msg.roll), float(msg.pitch), float(msg.yaw))
-            return self._pose(t_arrival_s, msg.lat / 1e7, msg.lng / 1e7, self._ahrs2_alt_m, q)
+            w = np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=np.float64)
+            return self._sample(t_arrival_s, msg.lat / 1e7, msg.lng / 1e7, self._ahrs2_alt_m, q, None, w)
         return None
 
-    def _pose(self, t: float, lat: float, lon: float, alt: float, q: NDArray[np.float64]) -> Pose | None:
-        if not (all(math.isfinite(x) for x in (lat, lon, alt)) and np.all(np.isfinite(q))):
+    def _sample(
+        self,
+        t: float,
+        lat: float,
+        lon: float,
+        alt: float,
+        q: NDArray[np.float64],
+        v: NDArray[np.float64] | None,
+        omega: NDArray[np.float64],
+    ) -> PoseSample | None:
+        finite = all(math.isfinite(x) for x in (lat, lon, alt)) and bool(np.all(np.isfinite(q)))
+        if not finite or not 0.5 < float(np.linalg.norm(q)) < 1.5:
             return None
-        if not 0.5 < float(np.linalg.norm(q)) < 1.5:
-            return None
+        if v is not None and not np.all(np.isfinite(v)):
+            v = None
+        if not np.all(np.isfinite(omega)):
+            omega = np.zeros(3)
         assert self.home is not None
-        return Pose(t, global_to_ned(self.home, lat, lon, alt), quat_normalize(q))
+        return PoseSample(t, global_to_ned(self.home, lat, lon, alt), quat_normalize(q), v, omega)
+
+
+@dataclass
+class PoseTrack:
+    """The pose between and beyond the samples: reported velocity integrated, quantisation filtered.
+
+    A complementary filter: between samples the position moves with the reported velocity; at a
+    sample it moves ``1 − exp(−dt/tau_s)`` of the way to the (quantised) reported position, so the
+    1e-7° steps average out instead of reaching the image. The residual lag is the velocity's own
+    error times ``tau_s`` (PX4 reports it in cm/s: ≤ 2.5 mm at 0.5 s). A sample further than
+    ``snap_m`` from the prediction, or after a gap of ``gap_s``, restarts the track (a reset or
+    teleport of the simulator). Without a reported velocity, it is the positions' slope over
+    ``slope_window_s``. The attitude (a float quaternion, not quantised) is the last sample's,
+    turned with its body rates to the instant asked; no pose is extrapolated further than
+    ``max_extrapolation_s`` (a stalled stream holds the last pose).
+    """
+
+    tau_s: float = 0.5
+    snap_m: float = 0.5
+    gap_s: float = 0.5
+    max_extrapolation_s: float = 0.2
+    slope_window_s: float = 0.2
+    _t_s: float | None = None
+    _p: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    _v: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    _q: NDArray[np.float64] = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    _omega: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    _recent: deque[tuple[float, NDArray[np.float64]]] = field(default_factory=deque)
+
+    def add(self, s: PoseSample) -> None:
+        """Take one sample in."""
+        v = s.v_ned_m_s if s.v_ned_m_s is not None else self._slope(s)
+        if self._t_s is None or not 0.0 <= s.t_arrival_s - self._t_s <= self.gap_s:
+            self._p = s.p_ned_m.copy()
+        else:
+            dt = s.t_arrival_s - self._t_s
+            p_pred = self._p + 0.5 * (self._v + v) * dt
+            innovation = s.p_ned_m - p_pred
+            if float(np.linalg.norm(innovation)) > self.snap_m:
+                self._p = s.p_ned_m.copy()
+            else:
+                self._p = p_pred + (1.0 - math.exp(-dt / self.tau_s)) * innovation
+        self._t_s, self._v = s.t_arrival_s, np.asarray(v, dtype=np.float64)
+        self._q, self._omega = s.q_body_to_ned, s.omega_frd_rad_s
+
+    def _slope(self, s: PoseSample) -> NDArray[np.float64]:
+        """The velocity of samples that carry none: the slope of the positions over a short window."""
+        self._recent.append((s.t_arrival_s, s.p_ned_m))
+        while len(self._recent) > 2 and s.t_arrival_s - self._recent[1][0] >= self.slope_window_s:
+            self._recent.popleft()
+        t0, p0 = self._recent[0]
+        span = s.t_arrival_s - t0
+        return (s.p_ned_m - p0) / span if span >= 0.5 * self.slope_window_s else self._v
+
+    def at(self, t_s: float) -> Pose | None:
+        """The pose at instant ``t_s`` (None before the first sample)."""
+        if self._t_s is None:
+            return None
+        dt = min(max(t_s - self._t_s, -self.max_extrapolation_s), self.max_extrapolation_s)
+        R = quat_to_rotation(self._q) @ rotvec_to_rotation(self._omega * dt)
+        return Pose(t_s, self._p + self._v * dt, rotation_to_quat(R))
 
 
 @dataclass
@@ -126,10 +264,9 @@ class ExternalCameras:
         self.rig = CameraRig.from_specs(world, cameras, seed)
         self.frames = frames
         self.clock = clock
-        self.conn = mavutil.mavlink_connection(
-            pymavlink_address(url), source_system=1, source_component=mavutil.mavlink.MAV_COMP_ID_CAMERA
-        )
+        self.conn = mavlink2_connection(url)
         self.decoder = PoseDecoder(home=home)
+        self.track = PoseTrack()
         self.stats = ExternalStats()
         self.pose: Pose | None = None
         self._t0: float | None = None
@@ -138,7 +275,7 @@ class ExternalCameras:
 
     def _request_streams(self) -> None:
         """Ask for the ground truth and the home (both flavours; each ignores what it lacks)."""
-        mav, m = self.conn.mav, mavutil.mavlink
+        mav, m = self.conn.mav, mav2
         target = (self.conn.target_system or 1, self.conn.target_component or 1)
         home, set_interval = m.MAVLINK_MSG_ID_HOME_POSITION, m.MAV_CMD_SET_MESSAGE_INTERVAL
         for msg_id, rate in (
@@ -158,20 +295,22 @@ class ExternalCameras:
             self._request_streams()
             self._next_request_s = now + (1.0 if self.pose is None else 5.0)
         while (msg := self.conn.recv_match(blocking=False)) is not None:
-            pose = self.decoder.feed(msg, now)
-            if pose is not None:
-                self.pose = pose
+            sample = self.decoder.feed(msg, now)
+            if sample is not None:
+                self.track.add(sample)
                 self.stats.poses += 1
-        if self.pose is None:
+                if self._t0 is None:
+                    self._t0 = sample.t_arrival_s
+        self.pose = self.track.at(now)
+        if self.pose is None or self._t0 is None:
             return
-        if self._t0 is None:
-            self._t0 = self.pose.t_arrival_s
-        p, q = self.pose.p_ned_m, self.pose.q_body_to_ned
-        clearance = self.world.clearance(p)
+        clearance = self.world.clearance(self.pose.p_ned_m)
         self.stats.last_clearance_m = clearance
         self.stats.min_clearance_m = min(self.stats.min_clearance_m, clearance)
         for index, timing in self.rig.due(now - self._t0):
-            image = self.rig.render(index, timing, p, q).frame.image
+            exposed = self.track.at(self._t0 + timing.t_exposure_s)
+            assert exposed is not None
+            image = self.rig.render(index, timing, exposed.p_ned_m, exposed.q_body_to_ned).frame.image
             wire = StreamFrame(index, timing.seq, round((self._t0 + timing.t_stamp_s) * 1e9), image)
             heapq.heappush(self._in_flight, (self._t0 + timing.t_delivery_s, timing.seq * 16 + index, wire))
         while self._in_flight and self._in_flight[0][0] <= now:

@@ -4,18 +4,30 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import signal
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.errors import CompanionError
 from companion.io.frame_stream import FrameStreamClient
-from sitl.external_cameras import pymavlink_address
+from sitl.ardupilot import ARDUPILOT_DEFAULT_HOME
+from sitl.external_cameras import (
+    PoseDecoder,
+    PoseTrack,
+    pymavlink_address,
+)
+from sitl.mavlink_autopilot import HomePosition, ned_to_global
+from sitl.px4 import PX4_DEFAULT_HOME
 from tests.readiness import BACKSTOP_S, wait_for_line, wait_until_serving
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
@@ -25,6 +37,11 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def _home_arg(home: HomePosition) -> str:
+    """``--home=LAT,LON,ALT`` of an emulated autopilot's home (the world's origin of its SITL)."""
+    return f"--home={home.lat_deg},{home.lon_deg},{home.alt_amsl_m}"
 
 
 def test_that_pose_urls_are_parsed_or_refused_clearly() -> None:
@@ -37,7 +54,7 @@ def test_that_pose_urls_are_parsed_or_refused_clearly() -> None:
 @pytest.mark.integration
 @pytest.mark.parametrize(
     ("flavour", "extra"),
-    [("ardupilot", ["--home=-35.363262,149.165237,584"]), ("px4", [])],
+    [("ardupilot", [_home_arg(ARDUPILOT_DEFAULT_HOME)]), ("px4", [_home_arg(PX4_DEFAULT_HOME)])],
 )
 def test_that_the_cameras_follow_the_external_pose_and_stream(
     tmp_path: Path, flavour: str, extra: list[str]
@@ -112,3 +129,84 @@ def test_that_the_cameras_follow_the_external_pose_and_stream(
     assert r["last_clearance_m"] == pytest.approx(1.0, abs=0.05)
     assert r["poses"] > 100
     assert cameras_seen.count(0) > 40 and cameras_seen.count(1) > 40  # 25 Hz each over ~3 s
+
+
+# --------------------------------------------------------------------------- the pose, as sent
+
+_HOME = ARDUPILOT_DEFAULT_HOME
+_QUANTUM_M = math.radians(1e-7) * 6_371_000.0  # 1e-7° of latitude: the step of lat_int / HIL lat
+
+
+def _wire(msg: Any) -> Any:
+    """``msg`` as a receiver decodes it: packed as MAVLink 2 (float32 fields, int fields) and parsed."""
+    sender = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    receiver = mav2.MAVLink(None)
+    return receiver.parse_char(msg.pack(sender))
+
+
+def _ardupilot_sim_state(p_ned_m: np.ndarray, v_ned_m_s: np.ndarray, *, ints: bool = True) -> Any:
+    """SIM_STATE as ArduPilot's ``SIM::sim_state_send`` fills it: lat/lon floats in degE7, ints in degE7."""
+    lat, lon, alt = ned_to_global(_HOME, p_ned_m)
+    enc = mav2.MAVLink(None)
+    msg = enc.sim_state_encode(
+        1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -9.81, 0.0, 0.0, 0.0,
+        lat * 1e7, lon * 1e7, alt, 0.0, 0.0, *v_ned_m_s.tolist(),
+        round(lat * 1e7) if ints else 0, round(lon * 1e7) if ints else 0,
+    )  # fmt: skip
+    return _wire(msg)
+
+
+def _px4_hil_state(p_ned_m: np.ndarray, v_ned_m_s: np.ndarray) -> Any:
+    """HIL_STATE_QUATERNION as PX4 fills it: degE7, mm and cm/s integers."""
+    lat, lon, alt = ned_to_global(_HOME, p_ned_m)
+    enc = mav2.MAVLink(None)
+    vx, vy, vz = (round(100.0 * c) for c in v_ned_m_s)
+    msg = enc.hil_state_quaternion_encode(
+        0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, round(lat * 1e7), round(lon * 1e7), round(alt * 1e3),
+        vx, vy, vz, 0, 0, 0, 0, -1000,
+    )  # fmt: skip
+    return _wire(msg)
+
+
+@pytest.mark.parametrize("encode", [_ardupilot_sim_state, _px4_hil_state], ids=["ardupilot", "px4"])
+def test_that_a_quantised_pose_stream_renders_a_track_without_steps(encode: Callable[..., Any]) -> None:
+    v = np.array([0.3, 0.17, -0.02])  # a slow cruise: lat_int steps every ~37 ms
+    p0 = np.array([2.0, -1.0, -1.5])
+    rng = np.random.default_rng(19)
+    decoder, track = PoseDecoder(home=_HOME), PoseTrack()
+    raw_err, track_err, steps = [], [], []
+    last_frame: np.ndarray | None = None
+    t_frame = 0.007  # 25 Hz exposures, between the 50 Hz samples
+    for k in range(400):  # 8 s
+        t_sent = 0.02 * k
+        sample = decoder.feed(encode(p0 + v * t_sent, v), t_sent + 0.001 * rng.random())  # arrival jitter
+        assert sample is not None
+        track.add(sample)
+        raw_err.append(float(np.max(np.abs(sample.p_ned_m - (p0 + v * t_sent))[:2])))
+        while t_frame <= t_sent:
+            pose = track.at(t_frame)
+            assert pose is not None
+            if t_frame > 3.0:  # after the filter's start (its time constant is 0.5 s)
+                track_err.append(float(np.max(np.abs(pose.p_ned_m - (p0 + v * t_frame))[:2])))
+                assert last_frame is not None
+                steps.append(float(np.max(np.abs(pose.p_ned_m - last_frame - v * 0.04))))
+            last_frame = pose.p_ned_m
+            t_frame += 0.04
+    assert max(raw_err) > 0.3 * _QUANTUM_M  # the samples themselves move in steps
+    assert max(track_err) < 0.25 * _QUANTUM_M  # the rendered track follows the truth under the step
+    assert max(steps) < 0.05 * _QUANTUM_M  # and moves smoothly from frame to frame
+
+
+@pytest.mark.parametrize("scale", [1e7, 1.0], ids=["deg_e7 floats (ArduPilot)", "degree floats (spec)"])
+def test_that_sim_state_floats_are_read_in_the_unit_the_sender_used(scale: float) -> None:
+    p = np.array([30.0, -20.0, -2.0])
+    lat, lon, alt = ned_to_global(_HOME, p)
+    enc = mav2.MAVLink(None)
+    msg = enc.sim_state_encode(
+        1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -9.81, 0.0, 0.0, 0.0,
+        lat * scale, lon * scale, alt, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0,
+    )  # fmt: skip
+    sample = PoseDecoder(home=_HOME).feed(_wire(msg), 0.0)
+    assert sample is not None
+    # float32 degrees or degE7 near longitude 149° resolve to about a metre: no finer reading exists
+    assert sample.p_ned_m == pytest.approx(p, abs=1.5)
