@@ -250,11 +250,26 @@ def _cameras(args: argparse.Namespace) -> int:
     import signal
 
     from companion.io.frame_stream import FrameStreamServer
-    from sitl.external_cameras import ExternalCameras, load_world_and_cameras
+    from sitl.external_cameras import (
+        ExternalCameras,
+        HomeSource,
+        load_vehicle_radius_m,
+        load_world_and_cameras,
+    )
 
-    world, cameras = load_world_and_cameras(str(resolve_scenario(args.world)))
+    path = str(resolve_scenario(args.world))
+    world, cameras = load_world_and_cameras(path)
     frames = FrameStreamServer("127.0.0.1", args.frames_port)
-    tool = ExternalCameras(world, cameras, args.pose, frames, home=args.home)
+    source = HomeSource.AUTOPILOT if args.home_from_autopilot else HomeSource.ARGUMENT
+    tool = ExternalCameras(
+        world,
+        cameras,
+        args.pose,
+        frames,
+        home=args.home,
+        home_source=source,
+        radius_m=load_vehicle_radius_m(path),
+    )
 
     async def main() -> None:
         await frames.start()
@@ -273,13 +288,10 @@ def _cameras(args: argparse.Namespace) -> int:
 
     asyncio.run(main())
     report = tool.report()
-    print(
-        f"{report['poses']} poses, {report['frames_sent']} frames, "
-        f"min clearance {report['min_clearance_m']:.3f} m"
-    )
+    print(tool.summary_line())
     if args.report:
         _write_report(args.report, report)
-    return 0 if report["poses"] else 1
+    return 0 if report["poses"] and not report["collided"] else 1
 
 
 def _check(args: argparse.Namespace) -> int:
@@ -539,11 +551,17 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="URL",
         help="the simulator's MAVLink: udpin://HOST:PORT, udpout://HOST:PORT or tcp://HOST:PORT",
     )
-    cams.add_argument(
+    origin = cams.add_mutually_exclusive_group(required=True)
+    origin.add_argument(
         "--home",
         type=_home,
         metavar="LAT,LON,ALT",
-        help="the simulator's home (its --home) when it sends no HOME_POSITION (write --home=... if LAT < 0)",
+        help="the world's origin: the simulator's home, where its ground is (write --home=... if LAT < 0)",
+    )
+    origin.add_argument(
+        "--home-from-autopilot",
+        action="store_true",
+        help="take the world's origin from HOME_POSITION (the autopilot's estimate at arming) instead",
     )
     cams.add_argument(
         "--frames-port",

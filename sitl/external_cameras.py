@@ -3,10 +3,14 @@
 PX4 and ArduPilot SITL simulate the vehicle but have no cameras. This tool connects to the
 simulator's MAVLink output as another client, asks for its ground-truth pose — ArduPilot:
 SIM_STATE (quaternion, latitude, longitude, altitude, NED velocity), falling back to SIMSTATE with
-AHRS2's altitude; PX4: HIL_STATE_QUATERNION — turns it into NED about the simulator's home position
-(HOME_POSITION), renders the scenario's cameras from it at their rates, and publishes the frames
-on the loopback frame stream exactly as ``companion-sitl serve`` does, reporting the true
-clearance to our world as it goes.
+AHRS2's altitude; PX4: HIL_STATE_QUATERNION — turns it into NED about the world's origin, renders
+the scenario's cameras from it at their rates, and publishes the frames on the loopback frame
+stream exactly as ``companion-sitl serve`` does, reporting the true signed clearance to our world
+and any collision as it goes.
+
+The world's origin is ``--home`` (what the SITL was started with: where its ground is). HOME_POSITION
+is used only when asked (``HomeSource.AUTOPILOT``), because it is the autopilot's *estimate* of
+where it armed, which sits centimetres to decimetres off the simulator's ground.
 
 Both autopilots report the position in 1e-7° (≈ 1 cm) steps, so a pose taken sample by sample
 moves in steps that the optical flow sees. ``PoseTrack`` integrates the reported velocity between
@@ -18,6 +22,7 @@ pose that travelled late shows as camera latency.
 from __future__ import annotations
 
 import asyncio
+import enum
 import heapq
 import math
 import time
@@ -42,10 +47,22 @@ from companion.geometry import (
 from companion.io.frame_stream import FrameStreamServer, StreamFrame
 from sitl.camera_rig import CameraRig
 from sitl.mavlink_autopilot import HomePosition, global_to_ned
-from sitl.scenario import CameraSpec
+from sitl.scenario import CameraSpec, VehicleSpec
 from sitl.world import World
 
 POSE_RATE_HZ = 50.0
+HOME_RATE_HZ = 1.0
+HOME_MISMATCH_NOTE_M = 0.05  # HOME_POSITION this far from --home is worth a line
+DEFAULT_RADIUS_M = float(VehicleSpec.model_fields["radius_m"].default)
+
+_POSE_IDS = (mav2.MAVLINK_MSG_ID_SIM_STATE, mav2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION)
+
+
+class HomeSource(enum.Enum):
+    """Where the world's origin (the NED origin of our world) comes from."""
+
+    ARGUMENT = "--home"  # the simulator's home as given to it: where its ground is
+    AUTOPILOT = "HOME_POSITION"  # the autopilot's estimate of where it armed
 
 
 def pymavlink_address(url: str) -> str:
@@ -120,18 +137,26 @@ def sim_state_lat_lon(msg: Any, home: HomePosition) -> tuple[float, float]:
 
 @dataclass
 class PoseDecoder:
-    """Turns ground-truth MAVLink messages into pose samples about the simulator's home."""
+    """Turns ground-truth MAVLink messages into pose samples about the world's origin.
+
+    With ``home_source`` ARGUMENT the origin is ``home`` and HOME_POSITION is only remembered
+    (``autopilot_home``); with AUTOPILOT the origin is the last HOME_POSITION.
+    """
 
     home: HomePosition | None = None
+    home_source: HomeSource = HomeSource.ARGUMENT
+    autopilot_home: HomePosition | None = None
     _ahrs2_alt_m: float | None = None
     messages: dict[str, int] = field(default_factory=dict)
 
     def feed(self, msg: Any, t_arrival_s: float) -> PoseSample | None:
-        """The pose sample a message carries, if it carries one and the home is known."""
+        """The pose sample a message carries, if it carries one and the origin is known."""
         kind = msg.get_type()
         self.messages[kind] = self.messages.get(kind, 0) + 1
         if kind == "HOME_POSITION":
-            self.home = HomePosition(msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1e3)
+            self.autopilot_home = HomePosition(msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1e3)
+            if self.home_source is HomeSource.AUTOPILOT:
+                self.home = self.autopilot_home
             return None
         if kind == "AHRS2":
             self._ahrs2_alt_m = float(msg.altitude)
@@ -237,14 +262,52 @@ class PoseTrack:
         return Pose(t_s, self._p + self._v * dt, rotation_to_quat(R))
 
 
+def signed_clearance(world: World, p_ned_m: NDArray[np.float64]) -> float:
+    """Distance to the nearest surface, negative when ``p_ned_m`` is behind it (under the floor)."""
+    index, distance = world.nearest_facet(p_ned_m)
+    if index < 0:
+        return math.inf
+    return -distance if world.distance_to_plane(p_ned_m, index) < 0.0 else distance
+
+
 @dataclass
 class ExternalStats:
     """What a run did, for the status line and the report."""
 
     poses: int = 0
     frames_sent: int = 0
-    min_clearance_m: float = math.inf
+    min_clearance_m: float = math.inf  # signed: negative is under a surface
     last_clearance_m: float = math.nan
+    collisions: int = 0
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+
+class ContactWatch:
+    """Collisions from the signed clearance of the vehicle's centre.
+
+    A collision is the centre within ``radius_m`` of a surface after it was clear of every surface
+    (a vehicle resting on the ground before take-off is not one), or the centre behind a surface at
+    any time. One collision lasts until the vehicle is clear again.
+    """
+
+    def __init__(self, radius_m: float) -> None:
+        self.radius_m = radius_m
+        self._was_clear = False
+        self._in_contact = False
+
+    def check(self, clearance_m: float) -> bool:
+        """Whether this clearance starts a collision."""
+        if clearance_m > self.radius_m:
+            self._was_clear, self._in_contact = True, False
+            return False
+        starts = not self._in_contact and (self._was_clear or clearance_m < 0.0)
+        self._in_contact = self._in_contact or starts
+        return starts
+
+    @property
+    def in_contact(self) -> bool:
+        """Whether a collision is going on."""
+        return self._in_contact
 
 
 class ExternalCameras:
@@ -259,54 +322,130 @@ class ExternalCameras:
         clock: Callable[[], float] = time.monotonic,
         seed: int = 0,
         home: HomePosition | None = None,
+        home_source: HomeSource = HomeSource.ARGUMENT,
+        radius_m: float = DEFAULT_RADIUS_M,
+        log: Callable[[str], None] = lambda line: print(line, flush=True),
     ) -> None:
+        if home_source is HomeSource.ARGUMENT and home is None:
+            raise CompanionError(
+                "no world origin: pass --home LAT,LON,ALT (as given to the SITL's home), or "
+                "--home-from-autopilot to use its HOME_POSITION (its estimate at arming)"
+            )
         self.world = world
         self.rig = CameraRig.from_specs(world, cameras, seed)
         self.frames = frames
         self.clock = clock
+        self.log = log
         self.conn = mavlink2_connection(url)
-        self.decoder = PoseDecoder(home=home)
+        self.home_source = home_source
+        self.decoder = PoseDecoder(
+            home=home if home_source is HomeSource.ARGUMENT else None, home_source=home_source
+        )
         self.track = PoseTrack()
+        self.contact = ContactWatch(radius_m)
         self.stats = ExternalStats()
         self.pose: Pose | None = None
+        self._pose_kind: str | None = None
+        self._home_noted = False
         self._t0: float | None = None
         self._in_flight: list[tuple[float, int, StreamFrame]] = []
-        self._next_request_s = 0.0
+        self._next_round_s = 0.0
 
-    def _request_streams(self) -> None:
-        """Ask for the ground truth and the home (both flavours; each ignores what it lacks)."""
+    def _target(self) -> tuple[int, int]:
+        return self.conn.target_system or 1, self.conn.target_component or 1
+
+    def _wanted(self) -> list[tuple[int, float]]:
+        """The messages to ask for: the pose (the one flowing, once one flows) and the home if needed."""
+        m = mav2
+        kinds = {
+            "SIM_STATE": m.MAVLINK_MSG_ID_SIM_STATE,
+            "HIL_STATE_QUATERNION": m.MAVLINK_MSG_ID_HIL_STATE_QUATERNION,
+        }
+        pose_ids = [kinds[self._pose_kind]] if self._pose_kind in kinds else list(_POSE_IDS)
+        wanted = [(i, POSE_RATE_HZ) for i in pose_ids]
+        if self.home_source is HomeSource.AUTOPILOT:
+            wanted.append((m.MAVLINK_MSG_ID_HOME_POSITION, HOME_RATE_HZ))
+        return wanted
+
+    def _start_round(self) -> None:
+        """Ask for the wanted messages, the home once and the EXTRA1 group; say who we are."""
         mav, m = self.conn.mav, mav2
-        target = (self.conn.target_system or 1, self.conn.target_component or 1)
-        home, set_interval = m.MAVLINK_MSG_ID_HOME_POSITION, m.MAV_CMD_SET_MESSAGE_INTERVAL
-        for msg_id, rate in (
-            (m.MAVLINK_MSG_ID_SIM_STATE, POSE_RATE_HZ),
-            (m.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, POSE_RATE_HZ),
-            (home, 1.0),
-        ):
-            mav.command_long_send(*target, set_interval, 0, msg_id, 1e6 / rate, 0, 0, 0, 0, 0)
-        mav.command_long_send(*target, m.MAV_CMD_REQUEST_MESSAGE, 0, home, 0, 0, 0, 0, 0, 0)
-        mav.request_data_stream_send(*target, m.MAV_DATA_STREAM_EXTRA1, int(POSE_RATE_HZ), 1)
+        for msg_id, rate in self._wanted():
+            mav.command_long_send(
+                *self._target(), m.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / rate, 0, 0, 0, 0, 0
+            )
+        home = m.MAVLINK_MSG_ID_HOME_POSITION
+        if self.home_source is HomeSource.AUTOPILOT and self.decoder.home is None:
+            mav.command_long_send(*self._target(), m.MAV_CMD_REQUEST_MESSAGE, 0, home, 0, 0, 0, 0, 0, 0)
+        mav.request_data_stream_send(*self._target(), m.MAV_DATA_STREAM_EXTRA1, int(POSE_RATE_HZ), 1)
         mav.heartbeat_send(m.MAV_TYPE_CAMERA, m.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+    def _event(self, now: float, event: str, line: str, **detail: Any) -> None:
+        """Record an event for the report and say it once."""
+        t = now - (self._t0 if self._t0 is not None else now)
+        self.stats.events.append({"t_s": round(t, 3), "event": event, **detail})
+        self.log(line)
+
+    def _handle(self, msg: Any, now: float) -> None:
+        """The home check; pose samples into the track."""
+        kind = msg.get_type()
+        sample = self.decoder.feed(msg, now)
+        if kind == "HOME_POSITION":
+            self._note_home(now)
+        if sample is not None:
+            self._pose_kind = kind
+            self.track.add(sample)
+            self.stats.poses += 1
+            if self._t0 is None:
+                self._t0 = sample.t_arrival_s
+            self._check_clearance(now)
+
+    def _note_home(self, now: float) -> None:
+        """Say once how far the autopilot's HOME_POSITION sits from the origin given by --home."""
+        reported, origin = self.decoder.autopilot_home, self.decoder.home
+        if self._home_noted or reported is None or origin is None or self.home_source is HomeSource.AUTOPILOT:
+            return
+        self._home_noted = True
+        offset = global_to_ned(origin, reported.lat_deg, reported.lon_deg, reported.alt_amsl_m)
+        if float(np.linalg.norm(offset)) > HOME_MISMATCH_NOTE_M:
+            n, e, d = (float(x) for x in offset)
+            self._event(
+                now,
+                "home_mismatch",
+                f"HOME_POSITION (the autopilot's estimate at arming) is at NED ({n:+.2f}, {e:+.2f}, "
+                f"{d:+.2f}) m from --home; the world stays on --home",
+                offset_ned_m=[n, e, d],
+            )
+
+    def _check_clearance(self, now: float) -> None:
+        pose = self.track.at(now)
+        assert pose is not None
+        clearance = signed_clearance(self.world, pose.p_ned_m)
+        self.stats.last_clearance_m = clearance
+        self.stats.min_clearance_m = min(self.stats.min_clearance_m, clearance)
+        if self.contact.check(clearance):
+            self.stats.collisions += 1
+            n, e, d = (float(x) for x in pose.p_ned_m)
+            self._event(
+                now,
+                "collision",
+                f"COLLISION: clearance {clearance:+.2f} m (vehicle radius {self.contact.radius_m:.2f} m) "
+                f"at NED ({n:.2f}, {e:.2f}, {d:.2f}) m",
+                clearance_m=clearance,
+                p_ned_m=[n, e, d],
+            )
 
     def poll(self) -> None:
         """Read what arrived; render and queue the frames that fell due; publish those delivered."""
         now = self.clock()
-        if now >= self._next_request_s:
-            self._request_streams()
-            self._next_request_s = now + (1.0 if self.pose is None else 5.0)
+        if now >= self._next_round_s:
+            self._start_round()
+            self._next_round_s = now + (1.0 if self._t0 is None else 5.0)
         while (msg := self.conn.recv_match(blocking=False)) is not None:
-            sample = self.decoder.feed(msg, now)
-            if sample is not None:
-                self.track.add(sample)
-                self.stats.poses += 1
-                if self._t0 is None:
-                    self._t0 = sample.t_arrival_s
+            self._handle(msg, now)
         self.pose = self.track.at(now)
         if self.pose is None or self._t0 is None:
             return
-        clearance = self.world.clearance(self.pose.p_ned_m)
-        self.stats.last_clearance_m = clearance
-        self.stats.min_clearance_m = min(self.stats.min_clearance_m, clearance)
         for index, timing in self.rig.due(now - self._t0):
             exposed = self.track.at(self._t0 + timing.t_exposure_s)
             assert exposed is not None
@@ -316,6 +455,22 @@ class ExternalCameras:
         while self._in_flight and self._in_flight[0][0] <= now:
             self.frames.publish(heapq.heappop(self._in_flight)[2])
             self.stats.frames_sent += 1
+
+    def status_line(self) -> str:
+        """One line on what the tool sees now."""
+        if self.pose is None and self.decoder.home is None:
+            return (
+                "waiting for HOME_POSITION (--home-from-autopilot; ArduPilot sends none before a "
+                "position estimate)"
+            )
+        if self.pose is None:
+            return f"waiting for the simulator's pose (got {self.decoder.messages or 'nothing'})"
+        p = self.pose.p_ned_m
+        contact = "  IN COLLISION" if self.contact.in_contact else ""
+        return (
+            f"pose NED ({p[0]:7.2f}, {p[1]:7.2f}, {p[2]:7.2f}) m  clearance "
+            f"{self.stats.last_clearance_m:+6.2f} m  frames {self.stats.frames_sent}{contact}"
+        )
 
     async def run(
         self, duration_s: float | None, stop: asyncio.Event, status: Callable[[str], None] | None
@@ -327,31 +482,50 @@ class ExternalCameras:
             self.poll()
             if status is not None and self.clock() >= next_status:
                 next_status += 1.0
-                if self.pose is None and self.decoder.home is None:
-                    status(
-                        "no HOME_POSITION from the simulator (ArduPilot sends none without a position "
-                        "estimate): pass --home LAT,LON,ALT as given to the SITL's --home"
-                    )
-                elif self.pose is None:
-                    status(f"waiting for the simulator's pose (got {self.decoder.messages or 'nothing'})")
-                else:
-                    p = self.pose.p_ned_m
-                    status(
-                        f"pose NED ({p[0]:7.2f}, {p[1]:7.2f}, {p[2]:7.2f}) m  clearance "
-                        f"{self.stats.last_clearance_m:6.2f} m  frames {self.stats.frames_sent}"
-                    )
+                status(self.status_line())
             await asyncio.sleep(0.002)
 
     def report(self) -> dict[str, Any]:
-        """What was seen: poses, frames, clearance."""
+        """What was seen: poses, frames, signed clearance, collisions, the origin used."""
+        home = self.decoder.home
         return {
             "poses": self.stats.poses,
             "frames_sent": self.stats.frames_sent,
             "min_clearance_m": self.stats.min_clearance_m,
             "last_clearance_m": self.stats.last_clearance_m,
+            "vehicle_radius_m": self.contact.radius_m,
+            "collided": self.stats.collisions > 0,
+            "collisions": self.stats.collisions,
+            "events": list(self.stats.events),
+            "home_source": self.home_source.value,
+            "home": None if home is None else [home.lat_deg, home.lon_deg, home.alt_amsl_m],
             "last_p_ned_m": None if self.pose is None else [float(c) for c in self.pose.p_ned_m],
             "messages": dict(self.decoder.messages),
         }
+
+    def summary_line(self) -> str:
+        """The run in one line."""
+        s = self.stats
+        collided = f"COLLIDED ({s.collisions}×)" if s.collisions else "no collision"
+        return (
+            f"{s.poses} poses, {s.frames_sent} frames, min clearance {s.min_clearance_m:+.3f} m, {collided}"
+        )
+
+
+def load_vehicle_radius_m(path: str) -> float:
+    """A scenario's ``vehicle.radius_m`` (the scenario default for a world file or when absent)."""
+    from pathlib import Path
+
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return DEFAULT_RADIUS_M  # load_world_and_cameras reports the file's problem
+    vehicle = data.get("vehicle") if isinstance(data, dict) else None
+    if not isinstance(vehicle, dict) or "radius_m" not in vehicle:
+        return DEFAULT_RADIUS_M
+    return float(VehicleSpec.model_validate(vehicle).radius_m)
 
 
 def load_world_and_cameras(path: str) -> tuple[World, list[CameraSpec]]:

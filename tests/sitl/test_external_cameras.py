@@ -19,11 +19,15 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.errors import CompanionError
-from companion.io.frame_stream import FrameStreamClient
+from companion.io.frame_stream import FrameStreamClient, FrameStreamServer
 from sitl.ardupilot import ARDUPILOT_DEFAULT_HOME
 from sitl.external_cameras import (
+    ExternalCameras,
+    HomeSource,
     PoseDecoder,
     PoseTrack,
+    load_world_and_cameras,
+    mavlink2_connection,
     pymavlink_address,
 )
 from sitl.mavlink_autopilot import HomePosition, ned_to_global
@@ -127,6 +131,7 @@ def test_that_the_cameras_follow_the_external_pose_and_stream(
     # the SITL hovers at (0, 0, -1) over the floor at 0: the tool must see exactly that
     assert r["last_p_ned_m"] == pytest.approx([0.0, 0.0, -1.0], abs=0.05)
     assert r["last_clearance_m"] == pytest.approx(1.0, abs=0.05)
+    assert not r["collided"] and r["home_source"] == "--home"
     assert r["poses"] > 100
     assert cameras_seen.count(0) > 40 and cameras_seen.count(1) > 40  # 25 Hz each over ~3 s
 
@@ -210,3 +215,109 @@ def test_that_sim_state_floats_are_read_in_the_unit_the_sender_used(scale: float
     assert sample is not None
     # float32 degrees or degE7 near longitude 149° resolve to about a metre: no finer reading exists
     assert sample.p_ned_m == pytest.approx(p, abs=1.5)
+
+
+# --------------------------------------------------------------------------- the tool on a link
+
+_FLOOR = SCENARIOS / "exp-flat-floor.yaml"
+
+
+class _Autopilot:
+    """The far end of the tool's link: sends what a test gives it, answers interval requests."""
+
+    def __init__(self, port: int, refuse: int | None = None, by_statustext: bool = True) -> None:
+        self.conn = mavlink2_connection(f"udpout://127.0.0.1:{port}")
+        self.refuse, self.by_statustext = refuse, by_statustext
+        self.asked: list[int] = []
+
+    def send(self, msg: Any) -> None:
+        self.conn.mav.send(msg)
+
+    def answer(self) -> None:
+        """Answer each SET_MESSAGE_INTERVAL as ArduPilot (STATUSTEXT + failed ACK) or PX4 (ACK) would."""
+        while (msg := self.conn.recv_match(blocking=False)) is not None:
+            if msg.get_type() != "COMMAND_LONG" or msg.command != mav2.MAV_CMD_SET_MESSAGE_INTERVAL:
+                continue
+            msg_id = int(msg.param1)
+            self.asked.append(msg_id)
+            mav = self.conn.mav
+            if msg_id == self.refuse and self.by_statustext:
+                mav.statustext_send(
+                    mav2.MAV_SEVERITY_INFO, f"No ap_message for mavlink id ({msg_id})".encode()
+                )
+            result = mav2.MAV_RESULT_FAILED if msg_id == self.refuse else mav2.MAV_RESULT_ACCEPTED
+            if msg_id == self.refuse and not self.by_statustext:
+                result = mav2.MAV_RESULT_UNSUPPORTED
+            mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+
+
+def _tool(port: int, clock: list[float], logs: list[str], **kw: Any) -> ExternalCameras:
+    world, cameras = load_world_and_cameras(str(_FLOOR))
+    return ExternalCameras(
+        world, cameras, f"udpin://127.0.0.1:{port}", FrameStreamServer(), clock=lambda: clock[0],
+        log=logs.append, **kw,
+    )  # fmt: skip
+
+
+def _poll_until(tool: ExternalCameras, done: Callable[[], bool], peer: _Autopilot | None = None) -> None:
+    """Poll the tool (and let the peer answer) until ``done``; loopback delivers in microseconds."""
+    end = time.monotonic() + BACKSTOP_S
+    while not done():
+        assert time.monotonic() < end, "the tool never received what was sent"
+        tool.poll()
+        if peer is not None:
+            peer.answer()
+        time.sleep(0.0005)
+
+
+def test_that_clearance_is_signed_and_a_collision_is_an_event_and_in_the_summary() -> None:
+    port, clock = free_udp_port(), [0.0]
+    logs: list[str] = []
+    tool = _tool(port, clock, logs, home=_HOME)
+    peer = _Autopilot(port)
+    # resting on the ground, flying, touching down hard, under the floor, clear again, under again
+    heights = [0.08, 1.0, 0.1, -0.65, 1.0, -0.3]
+    for k, h in enumerate(heights):
+        clock[0] = 0.6 * k  # samples further apart than the track's gap: each is taken as it is
+        peer.send(_ardupilot_sim_state(np.array([0.0, 0.0, -h]), np.zeros(3)))
+        _poll_until(tool, lambda n=k + 1: tool.stats.poses == n)  # type: ignore[misc]
+    r = tool.report()
+    assert r["min_clearance_m"] == pytest.approx(-0.65, abs=0.01)
+    assert r["collided"] and r["collisions"] == 2
+    hits = [e for e in r["events"] if e["event"] == "collision"]
+    assert [round(e["clearance_m"], 2) for e in hits] == [0.1, -0.3]
+    assert sum("COLLISION: clearance +0.10 m" in line for line in logs) == 1
+    assert "COLLIDED (2×)" in tool.summary_line() and "min clearance -0.650 m" in tool.summary_line()
+
+
+def test_that_the_world_origin_is_home_unless_home_position_is_asked_for() -> None:
+    p = np.array([0.0, 0.0, -1.0])
+    estimate = HomePosition(_HOME.lat_deg, _HOME.lon_deg, _HOME.alt_amsl_m + 0.48)  # armed 0.48 m up
+    enc = mav2.MAVLink(None)
+    home_msg = _wire(
+        enc.home_position_encode(
+            round(estimate.lat_deg * 1e7), round(estimate.lon_deg * 1e7), round(estimate.alt_amsl_m * 1e3),
+            0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0,
+        )
+    )  # fmt: skip
+    given = PoseDecoder(home=_HOME)
+    given.feed(home_msg, 0.0)
+    s = given.feed(_ardupilot_sim_state(p, np.zeros(3)), 0.0)
+    assert s is not None and s.p_ned_m == pytest.approx(p, abs=0.01)  # HOME_POSITION changes nothing
+    asked = PoseDecoder(home_source=HomeSource.AUTOPILOT)
+    assert asked.feed(_ardupilot_sim_state(p, np.zeros(3)), 0.0) is None  # no origin yet
+    asked.feed(home_msg, 0.0)
+    s = asked.feed(_ardupilot_sim_state(p, np.zeros(3)), 0.0)
+    assert s is not None and s.p_ned_m == pytest.approx(p + np.array([0.0, 0.0, 0.48]), abs=0.01)
+    with pytest.raises(CompanionError, match="no world origin: pass --home"):
+        _tool(free_udp_port(), [0.0], [])
+    # with --home, the tool says once how far the autopilot's home sits from it
+    port, clock = free_udp_port(), [0.0]
+    logs: list[str] = []
+    tool = _tool(port, clock, logs, home=_HOME)
+    peer = _Autopilot(port)
+    for _ in range(3):
+        peer.send(home_msg)
+    _poll_until(tool, lambda: tool.decoder.messages.get("HOME_POSITION", 0) == 3)
+    assert [e["event"] for e in tool.report()["events"]] == ["home_mismatch"]
+    assert sum("(+0.00, +0.00, -0.48) m from --home" in line for line in logs) == 1
