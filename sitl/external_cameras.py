@@ -17,6 +17,9 @@ moves in steps that the optical flow sees. ``PoseTrack`` integrates the reported
 samples and pulls slowly toward the quantised positions (a complementary filter), and gives the
 pose at each frame's exposure instant. The samples are timed on arrival (``CLOCK_MONOTONIC``), so a
 pose that travelled late shows as camera latency.
+
+Messages the autopilot refuses (ArduPilot's STATUSTEXT "No ap_message for mavlink id (N)", or a
+COMMAND_ACK refusing a SET_MESSAGE_INTERVAL) are not asked for again.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import asyncio
 import enum
 import heapq
 import math
+import re
 import time
 from collections import deque
 from collections.abc import Callable
@@ -52,9 +56,12 @@ from sitl.world import World
 
 POSE_RATE_HZ = 50.0
 HOME_RATE_HZ = 1.0
+ACK_TIMEOUT_S = 0.5  # a SET_MESSAGE_INTERVAL unanswered this long is taken as lost, the next one goes
 HOME_MISMATCH_NOTE_M = 0.05  # HOME_POSITION this far from --home is worth a line
 DEFAULT_RADIUS_M = float(VehicleSpec.model_fields["radius_m"].default)
 
+_NO_AP_MESSAGE = re.compile(r"No ap_message for mavlink id \((\d+)\)")
+_ACK_OK = {mav2.MAV_RESULT_ACCEPTED, mav2.MAV_RESULT_IN_PROGRESS}
 _POSE_IDS = (mav2.MAVLINK_MSG_ID_SIM_STATE, mav2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION)
 
 
@@ -91,6 +98,12 @@ def mavlink2_connection(url: str) -> Any:
     codec.robust_parsing = True
     conn.mav = codec
     return conn
+
+
+def message_name(msg_id: int) -> str:
+    """The MAVLink name of message ``msg_id`` (``#N`` if the dialect lacks it)."""
+    cls = mav2.mavlink_map.get(msg_id)
+    return str(cls.msgname) if cls is not None else f"#{msg_id}"
 
 
 @dataclass(frozen=True)
@@ -271,6 +284,57 @@ def signed_clearance(world: World, p_ned_m: NDArray[np.float64]) -> float:
 
 
 @dataclass
+class StreamRequests:
+    """Which pose and home messages to ask for, one SET_MESSAGE_INTERVAL at a time.
+
+    One request is outstanding at a time, so that the COMMAND_ACK (which does not say which message
+    it answers) is attributed to the right one. A refused message is never asked for again.
+    """
+
+    refused: set[int] = field(default_factory=set)
+    _queue: list[tuple[int, float]] = field(default_factory=list)
+    _outstanding: int | None = None
+    _sent_s: float = -math.inf
+
+    def start_round(self, wanted: list[tuple[int, float]]) -> None:
+        """Queue the wanted ``(message id, rate Hz)`` that are not refused and not queued already."""
+        queued = {m for m, _ in self._queue}
+        self._queue += [(m, r) for m, r in wanted if m not in self.refused and m not in queued]
+
+    def next_request(self, now_s: float) -> tuple[int, float] | None:
+        """The next request to send now, if the last one was answered or timed out."""
+        if self._outstanding is not None and now_s - self._sent_s < ACK_TIMEOUT_S:
+            return None
+        self._outstanding = None
+        while self._queue:
+            msg_id, rate = self._queue.pop(0)
+            if msg_id not in self.refused:
+                self._outstanding, self._sent_s = msg_id, now_s
+                return msg_id, rate
+        return None
+
+    def on_ack(self, result: int) -> int | None:
+        """A SET_MESSAGE_INTERVAL's COMMAND_ACK: the message newly refused, if it refuses one."""
+        msg_id, self._outstanding = self._outstanding, None
+        if msg_id is None or result in _ACK_OK:
+            return None
+        return self.refuse(msg_id)
+
+    def on_statustext(self, text: str) -> int | None:
+        """A STATUSTEXT: the message newly refused, if it says the autopilot has no such message."""
+        m = _NO_AP_MESSAGE.search(text)
+        return None if m is None else self.refuse(int(m.group(1)))
+
+    def refuse(self, msg_id: int) -> int | None:
+        """Mark ``msg_id`` refused; it, if it was not already."""
+        if msg_id in self.refused:
+            return None
+        self.refused.add(msg_id)
+        self._queue = [(m, r) for m, r in self._queue if m != msg_id]
+        return msg_id
+
+
+@dataclass
 class ExternalStats:
     """What a run did, for the status line and the report."""
 
@@ -342,6 +406,7 @@ class ExternalCameras:
             home=home if home_source is HomeSource.ARGUMENT else None, home_source=home_source
         )
         self.track = PoseTrack()
+        self.requests = StreamRequests()
         self.contact = ContactWatch(radius_m)
         self.stats = ExternalStats()
         self.pose: Pose | None = None
@@ -368,17 +433,27 @@ class ExternalCameras:
         return wanted
 
     def _start_round(self) -> None:
-        """Ask for the wanted messages, the home once and the EXTRA1 group; say who we are."""
+        """Queue the interval requests; ask for the home once and for the EXTRA1 group; say who we are."""
         mav, m = self.conn.mav, mav2
-        for msg_id, rate in self._wanted():
-            mav.command_long_send(
-                *self._target(), m.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / rate, 0, 0, 0, 0, 0
-            )
+        self.requests.start_round(self._wanted())
         home = m.MAVLINK_MSG_ID_HOME_POSITION
-        if self.home_source is HomeSource.AUTOPILOT and self.decoder.home is None:
+        if (
+            self.home_source is HomeSource.AUTOPILOT
+            and self.decoder.home is None
+            and home not in self.requests.refused
+        ):
             mav.command_long_send(*self._target(), m.MAV_CMD_REQUEST_MESSAGE, 0, home, 0, 0, 0, 0, 0, 0)
         mav.request_data_stream_send(*self._target(), m.MAV_DATA_STREAM_EXTRA1, int(POSE_RATE_HZ), 1)
         mav.heartbeat_send(m.MAV_TYPE_CAMERA, m.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+    def _send_next_request(self, now: float) -> None:
+        request = self.requests.next_request(now)
+        if request is not None:
+            msg_id, rate = request
+            m = mav2
+            self.conn.mav.command_long_send(
+                *self._target(), m.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / rate, 0, 0, 0, 0, 0
+            )
 
     def _event(self, now: float, event: str, line: str, **detail: Any) -> None:
         """Record an event for the report and say it once."""
@@ -386,9 +461,24 @@ class ExternalCameras:
         self.stats.events.append({"t_s": round(t, 3), "event": event, **detail})
         self.log(line)
 
+    def _refused(self, now: float, msg_id: int | None, how: str) -> None:
+        if msg_id is not None:
+            name = message_name(msg_id)
+            self._event(
+                now,
+                "message_refused",
+                f"the autopilot refuses {name} ({msg_id}, {how}): not asking for it again",
+                msg_id=msg_id,
+                name=name,
+            )
+
     def _handle(self, msg: Any, now: float) -> None:
-        """The home check; pose samples into the track."""
+        """Refusals and the home check; pose samples into the track."""
         kind = msg.get_type()
+        if kind == "STATUSTEXT":
+            self._refused(now, self.requests.on_statustext(str(msg.text)), "STATUSTEXT")
+        elif kind == "COMMAND_ACK" and self._answers_our_interval_request(msg):
+            self._refused(now, self.requests.on_ack(int(msg.result)), f"COMMAND_ACK result {msg.result}")
         sample = self.decoder.feed(msg, now)
         if kind == "HOME_POSITION":
             self._note_home(now)
@@ -399,6 +489,12 @@ class ExternalCameras:
             if self._t0 is None:
                 self._t0 = sample.t_arrival_s
             self._check_clearance(now)
+
+    @staticmethod
+    def _answers_our_interval_request(ack: Any) -> bool:
+        """Whether a COMMAND_ACK answers a SET_MESSAGE_INTERVAL of ours (0: a sender that names nobody)."""
+        ours = ack.target_component in (0, mav2.MAV_COMP_ID_CAMERA)
+        return bool(ours and ack.command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL)
 
     def _note_home(self, now: float) -> None:
         """Say once how far the autopilot's HOME_POSITION sits from the origin given by --home."""
@@ -443,6 +539,7 @@ class ExternalCameras:
             self._next_round_s = now + (1.0 if self._t0 is None else 5.0)
         while (msg := self.conn.recv_match(blocking=False)) is not None:
             self._handle(msg, now)
+        self._send_next_request(now)
         self.pose = self.track.at(now)
         if self.pose is None or self._t0 is None:
             return
@@ -486,7 +583,7 @@ class ExternalCameras:
             await asyncio.sleep(0.002)
 
     def report(self) -> dict[str, Any]:
-        """What was seen: poses, frames, signed clearance, collisions, the origin used."""
+        """What was seen: poses, frames, signed clearance, collisions, refusals, the origin used."""
         home = self.decoder.home
         return {
             "poses": self.stats.poses,
@@ -499,6 +596,7 @@ class ExternalCameras:
             "events": list(self.stats.events),
             "home_source": self.home_source.value,
             "home": None if home is None else [home.lat_deg, home.lon_deg, home.alt_amsl_m],
+            "refused_messages": sorted(self.requests.refused),
             "last_p_ned_m": None if self.pose is None else [float(c) for c in self.pose.p_ned_m],
             "messages": dict(self.decoder.messages),
         }

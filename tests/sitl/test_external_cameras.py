@@ -28,6 +28,7 @@ from sitl.external_cameras import (
     PoseTrack,
     load_world_and_cameras,
     mavlink2_connection,
+    message_name,
     pymavlink_address,
 )
 from sitl.mavlink_autopilot import HomePosition, ned_to_global
@@ -321,3 +322,25 @@ def test_that_the_world_origin_is_home_unless_home_position_is_asked_for() -> No
     _poll_until(tool, lambda: tool.decoder.messages.get("HOME_POSITION", 0) == 3)
     assert [e["event"] for e in tool.report()["events"]] == ["home_mismatch"]
     assert sum("(+0.00, +0.00, -0.48) m from --home" in line for line in logs) == 1
+
+
+@pytest.mark.parametrize(
+    ("refused", "by_statustext"),
+    [(mav2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, True), (mav2.MAVLINK_MSG_ID_SIM_STATE, False)],
+    ids=["ArduPilot: STATUSTEXT + failed ACK", "ACK only"],
+)
+def test_that_a_refused_message_is_asked_for_once_and_said_once(refused: int, by_statustext: bool) -> None:
+    port, clock = free_udp_port(), [0.0]
+    logs: list[str] = []
+    tool = _tool(port, clock, logs, home=_HOME)
+    peer = _Autopilot(port, refuse=refused, by_statustext=by_statustext)
+    peer.send(
+        mav2.MAVLink(None).heartbeat_encode(mav2.MAV_TYPE_QUADROTOR, 3, 0, 0, 0)
+    )  # the tool learns where we are
+    other = next(i for i in (108, 115) if i != refused)
+    for second in range(12):  # twelve request rounds (one a second while no pose flows)
+        clock[0] = float(second)
+        _poll_until(tool, lambda s=second: peer.asked.count(other) == s + 1, peer)  # type: ignore[misc]
+    assert peer.asked.count(refused) == 1  # asked once, refused, never again
+    assert tool.report()["refused_messages"] == [refused]
+    assert sum(f"refuses {message_name(refused)}" in line for line in logs) == 1
