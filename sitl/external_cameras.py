@@ -86,10 +86,11 @@ def pymavlink_address(url: str) -> str:
 
 
 def mavlink2_connection(url: str) -> Any:
-    """A pymavlink connection that speaks and reads MAVLink 2 whatever ``MAVLINK20`` says.
+    """A pymavlink connection that speaks and reads MAVLink 2 from its first byte.
 
-    mavutil's default dialect is MAVLink 1's, which drops the extension fields (SIM_STATE's
-    ``lat_int``/``lon_int``, COMMAND_ACK's target): the connection gets a MAVLink 2 codec.
+    Without ``MAVLINK20`` mavutil starts with MAVLink 1's dialect, which drops the extension fields
+    (SIM_STATE's ``lat_int``/``lon_int``, COMMAND_ACK's target) until the first MAVLink 2 packet
+    makes it switch (the process's dialect and environment with it): this one never switches.
     """
     conn = mavutil.mavlink_connection(
         pymavlink_address(url), source_system=1, source_component=mav2.MAV_COMP_ID_CAMERA
@@ -97,7 +98,13 @@ def mavlink2_connection(url: str) -> Any:
     codec = mav2.MAVLink(conn, srcSystem=1, srcComponent=mav2.MAV_COMP_ID_CAMERA)
     codec.robust_parsing = True
     conn.mav = codec
+    conn.WIRE_PROTOCOL_VERSION = "2.0"
     return conn
+
+
+def has_peer(conn: Any) -> bool:
+    """Whether what is sent on ``conn`` goes somewhere: a ``udpin`` link only once a packet came in."""
+    return not isinstance(conn, mavutil.mavudp) or not conn.udp_server or bool(conn.clients)
 
 
 def message_name(msg_id: int) -> str:
@@ -462,8 +469,12 @@ class ExternalCameras:
         self.log(line)
 
     def _refused(self, now: float, msg_id: int | None, how: str) -> None:
+        """Say a refusal once; unless the message flows (then the refusal answered another request)."""
         if msg_id is not None:
             name = message_name(msg_id)
+            if name in self.decoder.messages:  # e.g. an ACK come later than ACK_TIMEOUT_S, or not ours
+                self.requests.refused.discard(msg_id)
+                return
             self._event(
                 now,
                 "message_refused",
@@ -534,12 +545,13 @@ class ExternalCameras:
     def poll(self) -> None:
         """Read what arrived; render and queue the frames that fell due; publish those delivered."""
         now = self.clock()
-        if now >= self._next_round_s:
-            self._start_round()
-            self._next_round_s = now + (1.0 if self._t0 is None else 5.0)
         while (msg := self.conn.recv_match(blocking=False)) is not None:
             self._handle(msg, now)
-        self._send_next_request(now)
+        if has_peer(self.conn):  # a request sent before would go nowhere, and wait for an ACK in vain
+            if now >= self._next_round_s:
+                self._start_round()
+                self._next_round_s = now + (1.0 if self._t0 is None else 5.0)
+            self._send_next_request(now)
         self.pose = self.track.at(now)
         if self.pose is None or self._t0 is None:
             return

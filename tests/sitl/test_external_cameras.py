@@ -26,6 +26,7 @@ from sitl.external_cameras import (
     HomeSource,
     PoseDecoder,
     PoseTrack,
+    has_peer,
     load_world_and_cameras,
     mavlink2_connection,
     message_name,
@@ -344,3 +345,17 @@ def test_that_a_refused_message_is_asked_for_once_and_said_once(refused: int, by
     assert peer.asked.count(refused) == 1  # asked once, refused, never again
     assert tool.report()["refused_messages"] == [refused]
     assert sum(f"refuses {message_name(refused)}" in line for line in logs) == 1
+
+
+def test_that_a_refusal_never_stops_a_message_that_flows() -> None:
+    port, clock = free_udp_port(), [0.0]
+    logs: list[str] = []
+    tool = _tool(port, clock, logs, home=_HOME)
+    sim_state = mav2.MAVLINK_MSG_ID_SIM_STATE
+    peer = _Autopilot(port, refuse=sim_state, by_statustext=False)  # a failed ACK that is not about it
+    assert not has_peer(tool.conn)
+    for round_ in range(3):  # a request round each 5 s once the pose flows
+        clock[0] = 5.0 * round_
+        peer.send(_ardupilot_sim_state(np.array([0.0, 0.0, -1.0]), np.zeros(3)))
+        _poll_until(tool, lambda r=round_: peer.asked.count(sim_state) == r + 1, peer)  # type: ignore[misc]
+    assert tool.report()["refused_messages"] == [] and not any("refuses" in line for line in logs)
