@@ -444,11 +444,8 @@ class ExternalCameras:
         mav, m = self.conn.mav, mav2
         self.requests.start_round(self._wanted())
         home = m.MAVLINK_MSG_ID_HOME_POSITION
-        if (
-            self.home_source is HomeSource.AUTOPILOT
-            and self.decoder.home is None
-            and home not in self.requests.refused
-        ):
+        if self.home_source is HomeSource.AUTOPILOT and self.decoder.home is None:
+            # even if its interval was refused: an autopilot has a home only once it has a position
             mav.command_long_send(*self._target(), m.MAV_CMD_REQUEST_MESSAGE, 0, home, 0, 0, 0, 0, 0, 0)
         mav.request_data_stream_send(*self._target(), m.MAV_DATA_STREAM_EXTRA1, int(POSE_RATE_HZ), 1)
         mav.heartbeat_send(m.MAV_TYPE_CAMERA, m.MAV_AUTOPILOT_INVALID, 0, 0, 0)
