@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from companion.config import CompanionConfig, LawSection, VehicleConfig
+from companion.config import CompanionConfig, GuardSection, LawSection, VehicleConfig
 from companion.control.law import LawConfig
 from companion.control.setpoint import ThrustModel
 from companion.estimation import EkfConfig
@@ -79,12 +79,16 @@ def aperture_configs(cfg: CompanionConfig, yaw_rad: float) -> list[ApertureConfi
     ]
 
 
-def ekf_config(vehicle: VehicleConfig) -> EkfConfig:
-    """The estimator: the vehicle's drag as believed, and the autopilot's attitude fused too."""
+def ekf_config(vehicle: VehicleConfig, guard: GuardSection) -> EkfConfig:
+    """The estimator: the vehicle's drag as believed, the autopilot's attitude fused too, and the
+    limits beyond which its estimate is implausible (the vehicle's speed, the guard's sigmas)."""
     return EkfConfig(
         rotor_drag_1_s=vehicle.rotor_drag_1_s,
         vertical_drag_1_s=vehicle.vertical_drag_1_s,
         fuse_autopilot_attitude=True,
+        max_speed_m_s=vehicle.max_speed_m_s,
+        max_velocity_std_m_s=guard.max_velocity_std_m_s,
+        max_tilt_std_rad=math.radians(guard.max_tilt_std_deg),
     )
 
 
@@ -113,7 +117,7 @@ def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: fl
         law_config(cfg.law, cfg.vehicle),
         thrust_model,
         yaw_rad,
-        ekf=ekf_config(cfg.vehicle),
+        ekf=ekf_config(cfg.vehicle, cfg.guard),
     )
 
 

@@ -21,9 +21,13 @@ from companion.control.guard_settings import GuardReaction
 from companion.control.law import LawKind
 from companion.control.setpoint import ThrustCurve, ThrustModel
 from companion.errors import ConfigError
+from companion.estimation.ekf import EkfConfig
 from companion.io.autopilot import DEFAULT_MAX_SETPOINT_TIMEOUT_S, AutopilotFlavour
 from companion.io.signing import AllowedSender, allowed_senders
 from companion.optics.camera import Mount
+
+# the estimator's defaults, where the config states a default of its own (the plausibility limits)
+_EKF = EkfConfig()
 
 # an aperture's direction at the heading of engagement, or a fixed NED vector
 Direction = Literal["down", "forward", "up", "left", "right"] | tuple[float, float, float]
@@ -44,6 +48,11 @@ class VehicleConfig(_Strict):
     tilt_max_deg: float = Field(default=35.0, gt=0.0, lt=90.0)
     rotor_drag_1_s: float = Field(default=0.39, ge=0.0, le=5.0)
     vertical_drag_1_s: float = Field(default=0.36, ge=0.0, le=5.0)
+    # faster than this the airframe cannot fly: an estimate beyond it is implausible and never flown
+    # (the guard's non_finite reaction). 20 m/s by default: above the law's largest v* and above what
+    # the shipped airframe sustains at its tilt limit (g tan 35° / 0.39 1/s ≈ 17.6 m/s), far below a
+    # diverged filter's (companion.estimation.ekf.EkfConfig.max_speed_m_s says why)
+    max_speed_m_s: float = Field(default=_EKF.max_speed_m_s, gt=0.0, le=100.0)
 
 
 class CameraConfig(_Strict):
@@ -223,6 +232,11 @@ class GuardSection(_Strict):
     clearance_margin_m: float = Field(default=0.15, ge=0.0, le=5.0)
     clearance_confirm_s: float = Field(default=0.25, ge=0.0, le=2.0)
     non_finite: GuardReaction = GuardReaction.HAND_BACK  # NaN/inf in the estimate or the setpoint
+    # an estimate whose velocity or tilt sigma exceeds these has blown up: implausible, it is treated
+    # as non-finite (so is one faster than vehicle.max_speed_m_s). The defaults sit above the most a
+    # healthy filter carries, its re-anchoring after an IMU gap (2 m/s, ≈ 6° over a 2° start)
+    max_velocity_std_m_s: float = Field(default=_EKF.max_velocity_std_m_s, gt=0.0, le=100.0)
+    max_tilt_std_deg: float = Field(default=round(math.degrees(_EKF.max_tilt_std_rad), 6), gt=0.0, le=90.0)
     link_loss: GuardReaction = GuardReaction.HAND_BACK
     climb_rate_m_s: float = Field(default=0.5, gt=0.0, le=5.0)
     hand_back_after_s: float = Field(default=2.0, gt=0.0)  # a hold or climb lasting longer hands back
@@ -262,6 +276,11 @@ class CompanionConfig(_Strict):
             )
         if not self.vehicle.throttle_min < self.vehicle.hover_throttle < self.vehicle.throttle_max:
             raise ValueError("vehicle: need throttle_min < hover_throttle < throttle_max")
+        if self.vehicle.max_speed_m_s <= self.law.v_star_m_s:
+            raise ValueError(
+                f"vehicle.max_speed_m_s ({self.vehicle.max_speed_m_s:g} m/s) must be above law.v_star_m_s "
+                f"({self.law.v_star_m_s:g} m/s), or the cruise itself would read as implausible"
+            )
         return self
 
     def thrust_model(self, autopilot_tilt_compensation: bool) -> ThrustModel:

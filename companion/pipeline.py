@@ -12,6 +12,10 @@ Per step, in time order:
 When a flow cannot be measured (no previous frame, no texture, out of view) that aperture is
 reported and left out; when no aperture has a fresh flow, or the estimate is not ready, there is
 no setpoint and the guard state says why — the shell holds or hands back, never flies on stale data.
+An estimate the airframe cannot have (``companion.estimation.ekf.implausibility``: faster than it
+flies, or its velocity or tilt sigma blown up) is never given to the law: no setpoint, and the
+telemetry flags it (``estimate_implausible``) so that the guard reacts as to a non-finite estimate —
+finite values alone do not make an estimate true (a forced re-fusion once sent v_D to −133 m/s).
 A camera whose latest frame is not usable (not of its size or type, blank, frozen, stamped outside
 the estimator's history), or that sends none usable for ``max_flow_age_s``, is *blind*, and then
 there is no setpoint either: a multi-aperture law flown on the other cameras' apertures takes the
@@ -35,6 +39,7 @@ from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.errors import EstimationError
 from companion.estimation import Ekf, EkfConfig, EkfState, attitude_from_gravity
+from companion.estimation.ekf import Implausible, implausibility
 from companion.geometry import Vec3, quat_to_rotation
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
@@ -52,6 +57,7 @@ from companion.optics.tracker import (
 )
 
 LAW_REFUSED = "law refused"  # the reason's start when a non-finite estimate reached the law
+IMPLAUSIBLE = "implausible estimate"  # the reason's start when the estimate cannot be the vehicle's
 # a frame whose grey levels (every 8th pixel each way) vary less than this is blank: a sensor's
 # noise alone is ~1-2 levels, a lit scene, even a hazy sky, varies by more
 BLANK_STD_GREY = 2.0
@@ -152,6 +158,7 @@ class Telemetry:
     v_ned_m_s: tuple[float, float, float]
     down_m: float
     law_refused: bool = False  # a non-finite estimate reached the law, which refused it
+    estimate_implausible: bool = False  # the estimate cannot be the vehicle's: not given to the law
 
 
 @dataclass(frozen=True)
@@ -213,6 +220,7 @@ class Pipeline:
         self.blank_frames = 0  # of those: blank (see BLANK_STD_GREY)
         self._usable_t: dict[int, float] = {}  # each camera's last usable exposure
         self._unusable: set[int] = set()  # the cameras whose latest frame was not usable
+        self._implausible: Implausible | None = None  # this step's estimate, when it cannot be true
 
     # -------------------------------------------------------------------------------- estimation
     def _start_ekf(self, first: ImuSample) -> None:
@@ -359,9 +367,15 @@ class Pipeline:
             tracked += self._track(frame)
         self._measure(tracked)
         t = inputs.t_s
-        if self.ekf is None or at_rest:
+        state = None if self.ekf is None else self.ekf.state()
+        bad = None if state is None else implausibility(state, self.config.ekf)
+        self._implausible = bad
+        if state is None or at_rest:
+            why = "estimator starting" if bad is None else f"{IMPLAUSIBLE}: {bad.detail}"
+            return PipelineOutput(None, self._telemetry(t, GuardState.INITIALISING, why, None, state))
+        if bad is not None:  # whatever the flows say, the law is never flown on it
             return PipelineOutput(
-                None, self._telemetry(t, GuardState.INITIALISING, "estimator starting", None)
+                None, self._telemetry(t, GuardState.NO_FLOW, f"{IMPLAUSIBLE}: {bad.detail}", None, state)
             )
         fresh = [
             (i, f)
@@ -370,16 +384,14 @@ class Pipeline:
         ]
         if not fresh:
             return PipelineOutput(
-                None, self._telemetry(t, GuardState.NO_FLOW, "no fresh flow in any aperture", None)
+                None, self._telemetry(t, GuardState.NO_FLOW, "no fresh flow in any aperture", None, state)
             )
         if all(self._partial[i] for i, _ in fresh):
-            return PipelineOutput(
-                None, self._telemetry(t, GuardState.NO_FLOW, "only partial views: no cap is seen whole", None)
-            )
+            why = "only partial views: no cap is seen whole"
+            return PipelineOutput(None, self._telemetry(t, GuardState.NO_FLOW, why, None, state))
         blind = self._blind_cameras(t)
         if blind:
-            return PipelineOutput(None, self._telemetry(t, GuardState.NO_FLOW, "; ".join(blind), None))
-        state = self.ekf.state()
+            return PipelineOutput(None, self._telemetry(t, GuardState.NO_FLOW, "; ".join(blind), None, state))
         w = [f[1].w_ned_1_s for _, f in fresh]
         axes = [self.config.apertures[i].aperture.axis_ned for i, _ in fresh]
         normal = inputs.known_normal_ned
@@ -427,7 +439,8 @@ class Pipeline:
     def _telemetry(
         self, t: float, guard: GuardState, reason: str, out: LawOutput | None, state: EkfState | None = None
     ) -> Telemetry:
-        """The step's telemetry; ``state``: the EKF's, if the step took it already."""
+        """The step's telemetry; ``state``: the EKF's, if the step took it already (and this step's
+        plausibility verdict on it)."""
         apertures = []
         for i, f in enumerate(self._flows):
             if f is None:
@@ -462,6 +475,7 @@ class Pipeline:
             q_body_to_ned=q,  # type: ignore[arg-type]
             v_ned_m_s=v,  # type: ignore[arg-type]
             down_m=down,
+            estimate_implausible=self._implausible is not None,
         )
 
 
@@ -479,8 +493,9 @@ def images_identical(a: NDArray[np.uint8], b: NDArray[np.uint8]) -> bool:
 
 
 def estimate_is_finite(tel: Telemetry, has_ekf: bool) -> bool:
-    """Whether a step's estimate may be flown on: the law took it, the EKF's attitude and velocity finite."""
-    if tel.law_refused:
+    """Whether a step's estimate may be flown on: the law took it, the EKF's attitude and velocity finite,
+    and plausible for the airframe (the guard's ``non_finite`` cause covers all three)."""
+    if tel.law_refused or tel.estimate_implausible:
         return False
     return not has_ekf or all(math.isfinite(x) for x in (*tel.q_body_to_ned, *tel.v_ned_m_s))
 

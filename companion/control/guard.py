@@ -4,9 +4,11 @@ Pure and clocked by its inputs, so that every shell applies the same rules: the 
 period while engaged, the SITL's lockstep runs (the fault matrix) every controller update. In
 order, each cause with its configured reaction (``guard.*`` of the config): link loss (no
 autopilot HEARTBEAT for ``link_loss_s``), stale IMU, stale camera, non-finite values (estimate
-or setpoint), estimated clearance below ``min_clearance_m`` (its climb lasts until the estimate has
-stayed ``clearance_margin_m`` above that for ``clearance_confirm_s``, flow or no flow: near an edge
-the estimate jumps), no fresh setpoint from the core (no texture, too few inliers, out of view).
+or setpoint; an estimate the airframe cannot have, finite as it may be, counts as non-finite: the
+core flags it, ``companion.pipeline.estimate_is_finite``), estimated clearance below
+``min_clearance_m`` (its climb lasts until the estimate has stayed ``clearance_margin_m`` above
+that for ``clearance_confirm_s``, flow or no flow: near an edge the estimate jumps), no fresh
+setpoint from the core (no texture, too few inliers, out of view).
 ``hold`` flies a level hover, ``climb`` a level steady climb, ``hand_back`` releases now; a hold
 or climb lasting ``hand_back_after_s`` hands back.
 
@@ -36,7 +38,7 @@ class GuardCause(enum.Enum):
     LINK_LOSS = "link_loss"  # no HEARTBEAT from the autopilot for guard.link_loss_s
     STALE_IMU = "stale_imu"
     STALE_CAMERA = "stale_camera"
-    NON_FINITE = "non_finite"  # NaN/inf in the estimate or the setpoint
+    NON_FINITE = "non_finite"  # NaN/inf in the estimate or the setpoint, or an implausible estimate
     LOW_CLEARANCE = "low_clearance"  # estimated distance below guard.min_clearance_m
     NO_FLOW = "no_flow"  # no fresh setpoint from the core: no texture, too few inliers, out of view
 
@@ -66,7 +68,7 @@ class GuardInputs:
     link_reason: str  # why the link is dead, when it is
     imu_age_s: float
     frame_age_s: float
-    estimate_finite: bool
+    estimate_finite: bool  # the estimate may be flown on: finite, and plausible for the airframe
     pipeline_reason: str  # why the core gave no setpoint (its telemetry's reason)
     pseudo_distance_m: float
     setpoint: AttitudeSetpoint | None  # the core's last setpoint
@@ -108,6 +110,11 @@ def stale_input(imu_age_s: float, frame_age_s: float, cfg: GuardSettings) -> tup
     return None
 
 
+def _bad_estimate(inp: GuardInputs) -> str:
+    """What is said of an estimate not to be flown on, with the core's reason (which names it)."""
+    return "non-finite or implausible estimate" + (f" ({inp.pipeline_reason})" if inp.pipeline_reason else "")
+
+
 def guard_check(inp: GuardInputs, cfg: GuardSettings) -> tuple[GuardCause, str] | None:
     """The first thing wrong, in the guard's order; None when the core's setpoint may be flown."""
     if not inp.link_alive:
@@ -116,10 +123,10 @@ def guard_check(inp: GuardInputs, cfg: GuardSettings) -> tuple[GuardCause, str] 
     if stale is not None:
         return stale
     sp = inp.setpoint
-    if not inp.estimate_finite or (sp is not None and not setpoint_is_finite(sp)):
-        return GuardCause.NON_FINITE, "non-finite estimate or setpoint" + (
-            f" ({inp.pipeline_reason})" if inp.pipeline_reason else ""
-        )
+    if not inp.estimate_finite:
+        return GuardCause.NON_FINITE, _bad_estimate(inp)
+    if sp is not None and not setpoint_is_finite(sp):
+        return GuardCause.NON_FINITE, "non-finite setpoint"
     if inp.pseudo_distance_m < cfg.min_clearance_m:  # nan compares False
         return GuardCause.LOW_CLEARANCE, (
             f"estimated distance {inp.pseudo_distance_m:.2f} m below the floor {cfg.min_clearance_m} m"
@@ -134,8 +141,10 @@ def core_refusal(inp: GuardInputs, cfg: GuardSettings) -> str | None:
     sp = inp.setpoint
     if sp is None or inp.setpoint_age_s > cfg.stale_camera_s:
         return f"no setpoint from the core: {inp.pipeline_reason or 'no flow seen'}"
-    if not inp.estimate_finite or not setpoint_is_finite(sp):
-        return "non-finite estimate or setpoint"
+    if not inp.estimate_finite:
+        return _bad_estimate(inp)
+    if not setpoint_is_finite(sp):
+        return "non-finite setpoint"
     if inp.pseudo_distance_m < cfg.min_clearance_m:
         return f"estimated distance {inp.pseudo_distance_m:.2f} m below the floor {cfg.min_clearance_m} m"
     return None

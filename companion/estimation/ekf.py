@@ -47,6 +47,10 @@ directly (velocity for the drag, height for the baro, ...) until the innovation 
 (a soft reset of those states to the measurement) and fuses, and keeps doing so for each sample of
 that channel until one passes the gate again, so the filter cannot lock itself out.
 
+Plausibility: finite is not enough. ``implausibility(state, config)`` says when an estimate cannot
+be the vehicle's — faster than ``max_speed_m_s``, or a velocity or tilt sigma above its ceiling (a
+covariance that blew up) — and the core never flies such an estimate (``companion.pipeline``).
+
 Time is only ever taken from the samples; nothing here reads a clock or draws random numbers, so
 the same inputs give the same outputs.
 """
@@ -220,6 +224,17 @@ class EkfConfig:
     max_measurement_delay_s: float = 0.5  # baro/autopilot samples older (or newer) than this
     gate_sigma: float = 5.0  # χ² gate with the tail probability of a one-dimensional gate_sigma
     gate_override_count: int = 100  # consecutive gated samples of one channel before recovering
+    # plausibility (``implausibility``): an estimate beyond these is not the vehicle's, finite as it
+    # may be, and is never flown. The speed: above anything the law asks (v* is at most 20 m/s, the
+    # shipped scenarios fly 0.3-0.5 m/s) and above what the shipped airframe sustains (level at its
+    # 35° tilt limit against its 0.39 1/s drag: g tan 35° / 0.39 ≈ 17.6 m/s), yet far below what a
+    # diverging filter reaches within a step or two. The velocity sigma: the largest a healthy filter
+    # carries is the re-anchoring after an IMU gap (gap_accel_std_m_s2 over at most 1 s: 2 m/s); the
+    # tilt's the same gap's gap_rate_std_rad_s over 1 s (≈ 6°) over its 2° start. Yaw is left out:
+    # without a heading reference its sigma grows by design (see "Observability").
+    max_speed_m_s: float = 20.0
+    max_velocity_std_m_s: float = 5.0
+    max_tilt_std_rad: float = math.radians(10.0)
     # state history (for exposure instants, derotation, prediction to the setpoint's time)
     history_capacity: int = 512
     history_max_prediction_s: float = 0.5
@@ -254,6 +269,9 @@ class EkfConfig:
             "max_measurement_delay_s",
             "gate_sigma",
             "rotor_drag_1_s",
+            "max_speed_m_s",
+            "max_velocity_std_m_s",
+            "max_tilt_std_rad",
         }
         for f in fields(self):
             value = getattr(self, f.name)
@@ -381,6 +399,49 @@ class EkfState:
         """The attitude as a rotation matrix."""
         w, x, y, z = (float(c) for c in self.q_body_to_ned)
         return quat_to_matrix((w, x, y, z))
+
+
+class Implausibility(enum.Enum):
+    """Why an estimate, finite or not, cannot be the vehicle's (``implausibility``)."""
+
+    NON_FINITE = "non_finite"  # NaN or ±inf in the attitude, velocity or their covariance
+    SPEED = "speed"  # faster than EkfConfig.max_speed_m_s
+    VELOCITY_STD = "velocity_std"  # a velocity sigma above EkfConfig.max_velocity_std_m_s
+    TILT_STD = "tilt_std"  # a roll or pitch sigma above EkfConfig.max_tilt_std_rad
+
+
+@dataclass(frozen=True)
+class Implausible:
+    """An estimate not to fly on: why, and the figures that say so."""
+
+    why: Implausibility
+    detail: str
+
+
+def implausibility(state: EkfState, config: EkfConfig) -> Implausible | None:
+    """What makes ``state`` impossible for the airframe (the first found), or None if it is plausible.
+
+    Every comparison is written so that NaN fails it: a non-finite value is never plausible.
+    """
+    values = (*state.q_body_to_ned.tolist(), *state.v_ned_m_s.tolist())
+    sd_v = state.v_std_ned_m_s.tolist()
+    sd_tilt = state.attitude_std_rad.tolist()[:2]
+    if not all(math.isfinite(x) for x in (*values, *sd_v, *sd_tilt)):
+        return Implausible(Implausibility.NON_FINITE, "non-finite attitude, velocity or covariance")
+    speed = math.sqrt(sum(x * x for x in state.v_ned_m_s.tolist()))
+    if not speed <= config.max_speed_m_s:
+        return Implausible(
+            Implausibility.SPEED, f"speed {speed:.1f} m/s above the airframe's {config.max_speed_m_s:g} m/s"
+        )
+    if not max(sd_v) <= config.max_velocity_std_m_s:
+        return Implausible(
+            Implausibility.VELOCITY_STD,
+            f"velocity sigma {max(sd_v):.2f} m/s above {config.max_velocity_std_m_s:g} m/s",
+        )
+    if not max(sd_tilt) <= config.max_tilt_std_rad:
+        tilt_deg, ceiling_deg = math.degrees(max(sd_tilt)), math.degrees(config.max_tilt_std_rad)
+        return Implausible(Implausibility.TILT_STD, f"tilt sigma {tilt_deg:.1f}° above {ceiling_deg:.1f}°")
+    return None
 
 
 # the states whose variance a channel's gate recovery widens: what it observes most directly

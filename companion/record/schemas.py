@@ -437,6 +437,7 @@ CORE_STEP_SCHEMA = _object(
                 "v_ned_m_s": _VEC3,
                 "down_m": _NUM,
                 "law_refused": {"type": "boolean"},
+                "estimate_implausible": {"type": "boolean"},
             },
         },
     },
@@ -677,6 +678,7 @@ def _telemetry_obj(tel: Telemetry) -> dict[str, Any]:
         "v_ned_m_s": _vec(tel.v_ned_m_s),
         "down_m": _num(tel.down_m),
         "law_refused": tel.law_refused,
+        "estimate_implausible": tel.estimate_implausible,
     }
 
 
@@ -848,6 +850,7 @@ def _decode_telemetry_exact(obj: Any) -> Telemetry:
         v_ned_m_s=_floats(obj["v_ned_m_s"], 3),  # type: ignore[arg-type]
         down_m=float(obj["down_m"]),
         law_refused=bool(obj.get("law_refused", False)),  # absent from logs written before it
+        estimate_implausible=bool(obj.get("estimate_implausible", False)),  # likewise
     )
 
 

@@ -13,6 +13,7 @@ import yaml
 from companion.assemble import build_pipeline, camera_models, law_config
 from companion.config import CompanionConfig, config_from_dict
 from companion.errors import ConfigError
+from companion.estimation import EkfConfig
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sitl-ardupilot.yaml"
 
@@ -21,7 +22,7 @@ def told(**sections: Any) -> CompanionConfig:
     """The shipped SITL config with ``sections``' fields laid over its own."""
     data = yaml.safe_load(CONFIG.read_text())
     for name, fields in sections.items():
-        data[name] = fields if isinstance(fields, list) else data[name] | fields
+        data[name] = fields if isinstance(fields, list) else data.get(name, {}) | fields
     return config_from_dict(data, "told")
 
 
@@ -77,3 +78,13 @@ def test_that_the_estimator_models_the_drag_the_vehicle_is_told() -> None:
     ekf = build_pipeline(cfg, cfg.thrust_model(autopilot_tilt_compensation=True), 0.0).config.ekf
     assert ekf is not None
     assert (ekf.rotor_drag_1_s, ekf.vertical_drag_1_s, ekf.fuse_autopilot_attitude) == (0.5, 0.2, True)
+
+
+def test_that_the_plausibility_limits_reach_the_estimator_and_default_to_its_own() -> None:
+    ekf = build_pipeline(told(), told().thrust_model(False), 0.0).config.ekf
+    assert (ekf.max_speed_m_s, ekf.max_velocity_std_m_s) == (EkfConfig().max_speed_m_s, 5.0)
+    assert ekf.max_tilt_std_rad == EkfConfig().max_tilt_std_rad == math.radians(10.0)
+    cfg = told(vehicle={"max_speed_m_s": 8.0}, guard={"max_velocity_std_m_s": 2.0, "max_tilt_std_deg": 7.0})
+    ekf = build_pipeline(cfg, cfg.thrust_model(False), 0.0).config.ekf
+    assert (ekf.max_speed_m_s, ekf.max_velocity_std_m_s) == (8.0, 2.0)
+    assert ekf.max_tilt_std_rad == pytest.approx(math.radians(7.0))

@@ -31,6 +31,13 @@ def test_that_every_shipped_config_loads(path: Path) -> None:
         (lambda d: d["apertures"][0].update(camera="rear"), "", "names camera 'rear'"),
         (lambda d: d["autopilot"].update(flavour="inav"), "autopilot.flavour", "px4"),
         (lambda d: d["apertures"].append({"camera": "forward", "direction": "forward"}), "", "exactly one"),
+        (lambda d: d["vehicle"].update(max_speed_m_s=0.2), "", "must be above law.v_star_m_s"),
+        (
+            lambda d: d.setdefault("guard", {}).update(max_velocity_std_m_s=0),
+            "guard.max_velocity_std_m_s",
+            "greater than 0",
+        ),
+        (lambda d: d.setdefault("guard", {}).update(max_tilt_std_deg=95), "guard.max_tilt_std_deg", "90"),
     ],
 )
 def test_that_a_bad_field_is_named(edit, field: str, words: str) -> None:

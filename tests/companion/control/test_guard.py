@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from companion.config import GuardReaction, GuardSection
-from companion.control.guard import Guard, GuardAction, GuardCause, GuardInputs, guard_check
+from companion.control.guard import Guard, GuardAction, GuardCause, GuardInputs, core_refusal, guard_check
 from companion.control.hold import BRAKE_DECEL_M_S2, BRAKE_SETTLE_S, braking_time_s, episode_setpoint
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel, setpoint_to_thrust_vector
 from companion.geometry import E3, GRAVITY_M_S2
@@ -106,6 +106,20 @@ def test_that_a_hold_brakes_the_velocity_it_began_with_then_levels() -> None:
 def test_that_an_untrusted_estimate_is_not_braked() -> None:
     d = Guard(GuardSection()).decide(replace(HEALTHY, estimate_finite=False, v_ned_m_s=(0.5, 0.0, 0.0)))
     assert d.action is GuardAction.HAND_BACK and d.brake_v_ned_m_s is None
+
+
+@pytest.mark.parametrize("reaction", list(GuardReaction))
+def test_that_an_implausible_estimate_is_reacted_to_as_non_finite_and_its_velocity_never_braked(
+    reaction: GuardReaction,
+) -> None:
+    # the core flags it (its telemetry's estimate_implausible): finite, but no airframe flies it
+    why = "implausible estimate: speed 133.0 m/s above the airframe's 20 m/s"
+    bad = replace(HEALTHY, estimate_finite=False, pipeline_reason=why, v_ned_m_s=(0.0, -1.86, -133.0))
+    d = Guard(GuardSection(non_finite=reaction)).decide(bad)
+    assert d.cause is GuardCause.NON_FINITE and d.action is not GuardAction.FLY
+    assert d.brake_v_ned_m_s is None  # braking −133 m/s would be a dive
+    assert d.event is not None and f"non-finite or implausible estimate ({why})" in d.event[1]
+    assert core_refusal(bad, GuardSection()) == f"non-finite or implausible estimate ({why})"
 
 
 def test_that_a_hand_back_comes_after_the_brake_and_a_level_moment() -> None:
