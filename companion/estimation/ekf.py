@@ -42,10 +42,15 @@ Robustness: every input is checked (shape, finiteness, sensor range, timestamps,
 jump from the previous sample that the airframe cannot make); a bad sample is rejected and counted
 and leaves the state untouched; innovations beyond a χ² gate are rejected too. After
 ``gate_override_count`` consecutive rejections of one channel the filter takes it that its own state
-is wrong, not the sensor: it scales up the variance of the states that channel observes most
-directly (velocity for the drag, height for the baro, ...) until the innovation is about one sigma
-(a soft reset of those states to the measurement) and fuses, and keeps doing so for each sample of
-that channel until one passes the gate again, so the filter cannot lock itself out.
+is wrong, not the sensor: it widens the sigma of the states that channel observes most directly
+(velocity for the drag, height for the baro, ...) toward what the innovation asks, but never beyond
+a ceiling of its own (``recovery_*_std``), and if the innovation is still beyond one sigma, fuses
+the sample as if its noise were what the innovation says (``R' = R + (c − 1) S'``, ``c = d²/m``:
+``S'' = c S'``), and keeps doing so for each sample of that channel until one passes the gate again,
+so the filter cannot lock itself out. A forced re-fusion thus moves no state by more than ``√m`` of
+its widened sigma (``|δx_i| ≤ σ_i √(yᵀ S''⁻¹ y)``): a sensor noisier than the filter believes
+cannot throw the state anywhere (a widening without a ceiling, on the drag, which does not observe
+the vertical velocity, once sent v_D to −133 m/s with a sigma of 755 m/s in 40 ms).
 
 Plausibility: finite is not enough. ``implausibility(state, config)`` says when an estimate cannot
 be the vehicle's — faster than ``max_speed_m_s``, or a velocity or tilt sigma above its ceiling (a
@@ -224,6 +229,12 @@ class EkfConfig:
     max_measurement_delay_s: float = 0.5  # baro/autopilot samples older (or newer) than this
     gate_sigma: float = 5.0  # χ² gate with the tail probability of a one-dimensional gate_sigma
     gate_override_count: int = 100  # consecutive gated samples of one channel before recovering
+    # the most a recovery widens a state's sigma to (it never narrows one): within the plausibility
+    # ceilings below, and large enough that a real offset is caught up within a few samples
+    recovery_velocity_std_m_s: float = 1.0
+    recovery_down_std_m: float = 2.0
+    recovery_attitude_std_rad: float = math.radians(5.0)
+    recovery_gyro_bias_std_rad_s: float = 0.02
     # plausibility (``implausibility``): an estimate beyond these is not the vehicle's, finite as it
     # may be, and is never flown. The speed: above anything the law asks (v* is at most 20 m/s, the
     # shipped scenarios fly 0.3-0.5 m/s) and above what the shipped airframe sustains (level at its
@@ -272,6 +283,10 @@ class EkfConfig:
             "max_speed_m_s",
             "max_velocity_std_m_s",
             "max_tilt_std_rad",
+            "recovery_velocity_std_m_s",
+            "recovery_down_std_m",
+            "recovery_attitude_std_rad",
+            "recovery_gyro_bias_std_rad_s",
         }
         for f in fields(self):
             value = getattr(self, f.name)
@@ -555,6 +570,7 @@ class Ekf:
         self._vel = _Fusion(np.eye(3) * c.autopilot_velocity_std_m_s**2)
         self._vel.Hx[:, VEL] = _EYE3
         self._gate = {m: _chi2_threshold(m, c.gate_sigma) for m in (1, 2, 3, 9)}
+        self._recovery_std = recovery_std_ceilings(c)
         # keyed by the enums' (string) values: an Enum's own hash is a Python call, on the hot path
         self._gated_run = {ch._value_: 0 for ch in Channel}
         self._counts = {ch._value_: {o._value_: 0 for o in Outcome} for ch in Channel}
@@ -1026,14 +1042,14 @@ class Ekf:
             self._gated_run[key] += 1
             if self._gated_run[key] <= self.config.gate_override_count:
                 return self._count(ch, Outcome.GATED)
-            # recovery: the state, not the sensor, is off; widen what this channel observes
+            # recovery: the state, not the sensor, is off; widen what this channel observes, within
+            # its ceilings, and take the sample as noisy as its innovation says
             self._gate_overrides += 1
-            scale = np.ones(N_ERR)
-            scale[_RECOVERY_STATES[ch]] = math.sqrt(d2 / m)  # the innovation becomes ≈ 1σ
-            M[:N_ERR, :N_ERR] = P * np.outer(scale, scale)
-            gain = _gain(M, u.Hx, y)
-            if gain is None:
+            widened = recovery_matrices(P, M, u.Hx, y, d2, _RECOVERY_STATES[ch], self._recovery_std)
+            gain = None if widened is None else _gain(widened, u.Hx, y)
+            if widened is None or gain is None:
                 return self._count(ch, Outcome.NUMERICAL)
+            M = widened  # the Joseph form below with P' and R'
             PHt, SiA, _ = gain
         else:
             self._gated_run[key] = 0
@@ -1058,6 +1074,50 @@ class Ekf:
         kf.P = P_new
         self.history._replace_latest(self._q, self._v, self._pd)
         return self._count(ch, Outcome.ACCEPTED)
+
+
+def recovery_std_ceilings(config: EkfConfig) -> NDArray[np.float64]:
+    """Per error state, the most a gate recovery widens its sigma to (``inf``: not a recovery state)."""
+    ceiling = np.full(N_ERR, math.inf)
+    ceiling[TH] = config.recovery_attitude_std_rad
+    ceiling[BG] = config.recovery_gyro_bias_std_rad_s
+    ceiling[VEL] = config.recovery_velocity_std_m_s
+    ceiling[PD] = config.recovery_down_std_m
+    return ceiling
+
+
+def recovery_matrices(
+    P: NDArray[np.float64],
+    M: NDArray[np.float64],
+    Hx: NDArray[np.float64],
+    y: tuple[float, ...],
+    d2: float,
+    states: list[int],
+    ceiling_std: NDArray[np.float64],
+) -> NDArray[np.float64] | None:
+    """``diag(P', R')`` of a forced re-fusion (a new matrix; ``M = diag(P, R)``, ``Hx = [H | I]``).
+
+    ``P'``: ``P`` with the sigmas of ``states`` scaled toward ``√(d²/m)`` of themselves (which would
+    make the innovation ≈ 1σ), each at most its ceiling and never narrowed, correlations kept.
+    ``R'``: ``R``, or if the innovation is still beyond one sigma under ``P'`` (``d'² > m``),
+    ``R + (c − 1) S'`` with ``c = d'²/m``, so that ``S'' = c S'`` and ``yᵀ S''⁻¹ y = m``. None if ``S'``
+    is singular.
+    """
+    m = len(y)
+    out = M.copy()
+    sd = np.sqrt(np.maximum(np.diag(P)[states], 0.0))
+    wanted = np.minimum(sd * math.sqrt(d2 / m), ceiling_std[states])
+    scale = np.ones(N_ERR)
+    scale[states] = np.where(sd > 0.0, np.maximum(sd, wanted) / np.where(sd > 0.0, sd, 1.0), 1.0)
+    out[:N_ERR, :N_ERR] = P * np.outer(scale, scale)
+    gain = _gain(out, Hx, y)
+    if gain is None:
+        return None
+    d2_widened = gain[2]
+    if d2_widened > m:
+        S = Hx @ out @ Hx.T
+        out[N_ERR:, N_ERR:] += (d2_widened / m - 1.0) * S
+    return out
 
 
 def _gain(

@@ -60,13 +60,29 @@ def link_up(t_s: float) -> AutopilotState:
     return AutopilotState(t_s, True, True, "GUIDED_NOGPS", True, t_s, True)
 
 
-def test_that_the_forced_refusion_under_real_airframe_vibration_is_never_flown_and_the_guard_reacts() -> None:
-    pipeline = Pipeline(config(), [1.0, 0.0, 0.0])
+# a forced re-fusion free to widen the sigmas as far as the innovation asks, as before the ceilings
+# (EkfConfig.recovery_*): the finding's filter, which the SIH noise throws to hundreds of m/s
+UNBOUNDED_RECOVERY = EkfConfig(
+    recovery_velocity_std_m_s=1e9,
+    recovery_down_std_m=1e9,
+    recovery_attitude_std_rad=1e9,
+    recovery_gyro_bias_std_rad_s=1e9,
+)
+
+
+def fly_with_sih_vibration(ekf: EkfConfig) -> tuple[float, float, int]:
+    """50 frames of level flight with SIH's accelerometer noise through the core, the supervisor
+    and the guard, checking every step that an implausible estimate is never flown and reacted to.
+
+    The instants of the first forced re-fusion and of the guard's first reaction, and the setpoints
+    flown on a plausible estimate.
+    """
+    pipeline = Pipeline(replace(config(), ekf=ekf), [1.0, 0.0, 0.0])
     supervisor = Supervisor(EngageSection(), GuardSection(), vertical_drag_1_s=0.36, component_id=191)
     guard = Guard(GuardSection())
     rng = np.random.default_rng(1)
     first_override_s = first_reaction_s = math.nan
-    flown_before = 0
+    flown = 0
     for k in range(50):
         inputs = step_inputs(k, rng)
         out = pipeline.step(inputs)
@@ -80,7 +96,7 @@ def test_that_the_forced_refusion_under_real_airframe_vibration_is_never_flown_a
         if pipeline.ekf.counters.gate_overrides and math.isnan(first_override_s):
             first_override_s = t
         if verdict is None:
-            flown_before += out.setpoint is not None
+            flown += out.setpoint is not None
             continue
         # implausible: nothing from the law, flagged, and the guard's non-finite reaction
         assert out.setpoint is None and out.telemetry.estimate_implausible
@@ -89,10 +105,21 @@ def test_that_the_forced_refusion_under_real_airframe_vibration_is_never_flown_a
         assert decision.cause is GuardCause.NON_FINITE and decision.action is GuardAction.HAND_BACK
         assert "implausible" in decision.reason
         first_reaction_s = t if math.isnan(first_reaction_s) else first_reaction_s
-    assert flown_before > 10  # it flew on the estimate while it was plausible
+    return first_override_s, first_reaction_s, flown
+
+
+def test_that_the_forced_refusion_under_real_airframe_vibration_is_never_flown_and_the_guard_reacts() -> None:
+    first_override_s, first_reaction_s, flown = fly_with_sih_vibration(UNBOUNDED_RECOVERY)
+    assert flown > 10  # it flew on the estimate while it was plausible
     assert not math.isnan(first_override_s), "the heavy noise should force a re-fusion"
     # the finding: the forced re-fusion blew the estimate up; the guard reacts in the same step
     assert first_reaction_s - first_override_s <= 1e-9
+
+
+def test_that_under_real_airframe_vibration_the_bounded_refusion_keeps_the_estimate_plausible() -> None:
+    first_override_s, first_reaction_s, flown = fly_with_sih_vibration(EkfConfig())
+    assert not math.isnan(first_override_s), "the heavy noise should force a re-fusion"
+    assert math.isnan(first_reaction_s) and flown == 49  # every step but the first flown
 
 
 @settings(max_examples=40, deadline=None)

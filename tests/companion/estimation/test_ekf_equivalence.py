@@ -293,6 +293,14 @@ class Reference:
         H[:, VEL] = np.eye(3)
         return self.fuse(Channel.AUTOPILOT_VELOCITY, np.asarray(v_meas) - v_past, H, self.r_vel)
 
+    def recovery_ceiling(self, i: int) -> float:
+        """The most a recovery widens error state ``i``'s sigma to."""
+        if i < 3:
+            return self.c.recovery_attitude_std_rad
+        if i < 6:
+            return self.c.recovery_gyro_bias_std_rad_s
+        return self.c.recovery_velocity_std_m_s if i < 9 else self.c.recovery_down_std_m
+
     def fuse(self, ch: Channel, y: Array, H: Array, Rm: Array) -> Outcome:
         """χ² gate (with the lock-out recovery), Joseph-form update, injection and reset."""
         P = self.P
@@ -302,9 +310,19 @@ class Reference:
             if self.run[ch] <= self.c.gate_override_count:
                 return self.count(ch, Outcome.GATED)
             self.overrides += 1
+            # widen the channel's states' sigmas toward √(d²/m) of themselves, within their ceilings,
+            # then, if still beyond 1σ, take the sample as noisy as its innovation: S'' = (d'²/m) S'
+            m = len(y)
+            idx = RECOVERY[ch]
+            ceiling = np.array([self.recovery_ceiling(i) for i in idx])
+            sd = np.sqrt(np.diag(P)[idx])
             scale = np.ones(N)
-            scale[RECOVERY[ch]] = math.sqrt(d2 / len(y))
+            scale[idx] = np.maximum(sd, np.minimum(sd * math.sqrt(d2 / m), ceiling)) / sd
             P = P * np.outer(scale, scale)
+            S = H @ P @ H.T + Rm
+            d2_widened = float(y @ np.linalg.inv(S) @ y)
+            if d2_widened > m:
+                Rm = Rm + (d2_widened / m - 1.0) * S
         else:
             self.run[ch] = 0
         K = P @ H.T @ np.linalg.inv(H @ P @ H.T + Rm)
