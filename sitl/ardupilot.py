@@ -9,7 +9,9 @@ position estimate), RC_CHANNELS (RC_CHANNELS), EXTRA1 (ATTITUDE, SIMSTATE, AHRS2
 (VFR_HUD) and EXTRA3 (SYSTEM_TIME); ATTITUDE_QUATERNION, HIGHRES_IMU, SCALED_IMU and SIM_STATE
 come only through MAV_CMD_SET_MESSAGE_INTERVAL, acknowledged with result 0, with HIGHRES_IMU
 capped at 50 Hz whatever is asked and everything else at the 400 Hz main loop; intervals set
-that way survive later stream requests. TIMESYNC requests are answered with tc1 = boot time in
+that way survive later stream requests; one for a message ArduPilot has no ap_message for (e.g.
+HIL_STATE_QUATERNION) fails (MAV_RESULT_FAILED), followed by the STATUSTEXT "No ap_message for
+mavlink id (N)" that SITL builds send. TIMESYNC requests are answered with tc1 = boot time in
 ns and ts1 echoed. SET_ATTITUDE_TARGET is obeyed in GUIDED and GUIDED_NOGPS only: thrust is a
 climb-rate demand ((t − 0.5)·2·WPNAV_SPEED_UP above 0.5, (0.5 − t)·2·WPNAV_SPEED_DN down below) unless
 GUID_OPTIONS bit 3 makes it throttle; it is dropped when THROTTLE_IGNORE is set, when the
@@ -26,7 +28,8 @@ POSHOLD, BRAKE, RTL and GUIDED without a target hold level at the heading of ent
 rate 0 (no position loop; RTL does not fly home); STABILIZE holds level at MOT_THST_HOVER (centred
 sticks); LAND descends at LAND_SPEED at any height; body-rate-only attitude targets and body-rate
 feed-forward are ignored (the inner loop takes attitude demands only); rejected targets are just
-dropped; no takeoff gating by the land detector; RC_CHANNELS_RAW, SERVO_OUTPUT_RAW (the rest of
+dropped; a message ArduPilot maps but this emulator does not send is refused without a text (real
+ArduCopter accepts it); no takeoff gating by the land detector; RC_CHANNELS_RAW, SERVO_OUTPUT_RAW (the rest of
 the RC_CHANNELS group), RAW_CONTROLLER and most EXTENDED_STATUS/EXTRA3 members are not sent.
 """
 
@@ -163,6 +166,74 @@ _INTERVAL_ONLY = frozenset(
     }
 )
 _STREAMABLE = frozenset(set(_GROUP_OF) | _INTERVAL_ONLY | {_F.MAVLINK_MSG_ID_TIMESYNC})
+# The MAVLink ids GCS_MAVLINK::mavlink_id_to_ap_message_id maps for a copter (master, July 2025):
+# for any other id SET_MESSAGE_INTERVAL fails and a SITL build says so in a STATUSTEXT.
+_AP_MESSAGE_IDS = frozenset(
+    {
+        _F.MAVLINK_MSG_ID_HEARTBEAT,
+        _F.MAVLINK_MSG_ID_HOME_POSITION,
+        _F.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+        _F.MAVLINK_MSG_ID_SYS_STATUS,
+        _F.MAVLINK_MSG_ID_POWER_STATUS,
+        _F.MAVLINK_MSG_ID_MCU_STATUS,
+        _F.MAVLINK_MSG_ID_MEMINFO,
+        _F.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT,
+        _F.MAVLINK_MSG_ID_MISSION_CURRENT,
+        _F.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+        _F.MAVLINK_MSG_ID_RC_CHANNELS,
+        _F.MAVLINK_MSG_ID_RC_CHANNELS_RAW,
+        _F.MAVLINK_MSG_ID_RAW_IMU,
+        _F.MAVLINK_MSG_ID_SCALED_IMU,
+        _F.MAVLINK_MSG_ID_SCALED_IMU2,
+        _F.MAVLINK_MSG_ID_SCALED_IMU3,
+        _F.MAVLINK_MSG_ID_HIGHRES_IMU,
+        _F.MAVLINK_MSG_ID_SCALED_PRESSURE,
+        _F.MAVLINK_MSG_ID_SCALED_PRESSURE2,
+        _F.MAVLINK_MSG_ID_SCALED_PRESSURE3,
+        _F.MAVLINK_MSG_ID_GPS_RAW_INT,
+        _F.MAVLINK_MSG_ID_GPS_RTK,
+        _F.MAVLINK_MSG_ID_GPS2_RAW,
+        _F.MAVLINK_MSG_ID_GPS2_RTK,
+        _F.MAVLINK_MSG_ID_SYSTEM_TIME,
+        _F.MAVLINK_MSG_ID_PARAM_VALUE,
+        _F.MAVLINK_MSG_ID_FENCE_STATUS,
+        _F.MAVLINK_MSG_ID_SIMSTATE,
+        _F.MAVLINK_MSG_ID_SIM_STATE,
+        _F.MAVLINK_MSG_ID_AHRS2,
+        _F.MAVLINK_MSG_ID_AHRS,
+        _F.MAVLINK_MSG_ID_ATTITUDE,
+        _F.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+        _F.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        _F.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+        _F.MAVLINK_MSG_ID_VFR_HUD,
+        _F.MAVLINK_MSG_ID_HWSTATUS,
+        _F.MAVLINK_MSG_ID_WIND,
+        _F.MAVLINK_MSG_ID_RANGEFINDER,
+        _F.MAVLINK_MSG_ID_DISTANCE_SENSOR,
+        _F.MAVLINK_MSG_ID_TERRAIN_REQUEST,
+        _F.MAVLINK_MSG_ID_TERRAIN_REPORT,
+        _F.MAVLINK_MSG_ID_CAMERA_FEEDBACK,
+        _F.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS,
+        _F.MAVLINK_MSG_ID_OPTICAL_FLOW,
+        _F.MAVLINK_MSG_ID_MAG_CAL_PROGRESS,
+        _F.MAVLINK_MSG_ID_MAG_CAL_REPORT,
+        _F.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+        _F.MAVLINK_MSG_ID_PID_TUNING,
+        _F.MAVLINK_MSG_ID_VIBRATION,
+        _F.MAVLINK_MSG_ID_RPM,
+        _F.MAVLINK_MSG_ID_MISSION_ITEM_REACHED,
+        _F.MAVLINK_MSG_ID_ATTITUDE_TARGET,
+        _F.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT,
+        _F.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
+        _F.MAVLINK_MSG_ID_ADSB_VEHICLE,
+        _F.MAVLINK_MSG_ID_BATTERY_STATUS,
+        _F.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+        _F.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+        _F.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4,
+        435,  # AVAILABLE_MODES (common.xml; not in this pymavlink's dialect)
+        437,  # AVAILABLE_MODES_MONITOR
+    }
+)
 _HIGHRES_IMU_MAX_HZ = 50.0
 _LOOP_RATE_HZ = 400.0  # SCHED_LOOP_RATE
 
@@ -423,6 +494,18 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
         super()._refresh_schedule(t_s)
         if new_timesync and mav2.MAVLINK_MSG_ID_TIMESYNC in self._intervals:
             self._next_due_s[mav2.MAVLINK_MSG_ID_TIMESYNC] = self._boot_t_s + TIMESYNC_REQUEST_PERIOD_S
+
+    def _refuse_interval(self, msg_id: int) -> int:
+        """MAV_RESULT_FAILED; for an id without an ap_message, after the ack a STATUSTEXT naming it.
+
+        As GCS_MAVLINK::set_mavlink_message_id_interval in a SITL build: the text goes through the
+        STATUSTEXT queue, so it follows the COMMAND_ACK, which names only the command.
+        """
+        if msg_id not in _AP_MESSAGE_IDS:
+            mavlink_id = msg_id & 0xFFFFFFFF  # ArduPilot takes param1 as uint32_t
+            text = f"No ap_message for mavlink id ({mavlink_id})".encode("ascii")
+            self._after_ack.append(self._enc.statustext_encode(mav2.MAV_SEVERITY_INFO, text))
+        return mav2.MAV_RESULT_FAILED
 
     def _max_rate_hz(self, msg_id: int) -> float:
         """HIGHRES_IMU stays near 50 Hz whatever is asked; the rest at most at the main loop rate."""

@@ -924,8 +924,10 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
     def _cmd_set_message_interval(self, msg_id_f: float, interval_us: float, t_s: float) -> int:
         """MAV_CMD_SET_MESSAGE_INTERVAL: −1 stops, 0 restores the default, > 0 sets (µs)."""
         msg_id = finite_int(msg_id_f)
-        if msg_id is None or msg_id not in self._streamable() or not math.isfinite(interval_us):
+        if msg_id is None or not math.isfinite(interval_us):
             return mav2.MAV_RESULT_FAILED
+        if msg_id not in self._streamable():
+            return self._refuse_interval(msg_id)
         if interval_us < 0.0:
             self._pinned[msg_id] = None
         elif interval_us == 0.0:
@@ -934,6 +936,10 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             self._pinned[msg_id] = interval_us * 1e-6
         self._refresh_schedule(t_s)
         return mav2.MAV_RESULT_ACCEPTED
+
+    def _refuse_interval(self, msg_id: int) -> int:
+        """The MAV_RESULT for a SET_MESSAGE_INTERVAL of a message this flavour does not stream."""
+        return mav2.MAV_RESULT_FAILED
 
     def _cmd_request_message(self, msg_id: int | None, t_s: float) -> int:
         """MAV_CMD_REQUEST_MESSAGE: send one instance of ``msg_id`` after the ack."""
