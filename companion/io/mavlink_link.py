@@ -6,7 +6,11 @@ pyserial) with pymavlink's transports, and encodes and parses MAVLink 2 itself (
 ``ardupilotmega`` dialect), so nothing depends on pymavlink's global dialect. While open it sends
 a HEARTBEAT at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER, TIMESYNC requests at ``timesync_rate_hz``
 (and answers the autopilot's own), and asks for each configured stream with
-MAV_CMD_SET_MESSAGE_INTERVAL, asking again while a stream does not arrive. Only frames from the
+MAV_CMD_SET_MESSAGE_INTERVAL once the link has a peer (at once on ``udpout``/``tcp``/``serial``; on
+``udpin`` when the autopilot's first frame arrives, since before that pymavlink has no address to send
+to and a request would go nowhere). It asks again while a stream does not arrive, and (at most
+``SLOW_STREAM_REQUESTS_MAX`` times, logged) while one runs below ``SLOW_STREAM_FRACTION`` of its
+rate over a window of arrivals after the last request. Only frames from the
 configured autopilot system/component pass; others are counted and dropped, as are malformed
 frames and (with a signing key) unsigned or badly signed ones, with one exception: a COMMAND_LONG
 or COMMAND_INT addressed to the companion's own system and component (a GCS's, routed by the
@@ -64,6 +68,10 @@ Clock = Callable[[], float]
 COMPANION_COMPONENT_ID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 HEARTBEAT_PERIOD_S = 1.0
 STREAM_CHECK_PERIOD_S = 0.5
+SLOW_STREAM_FRACTION = 0.8  # a stream below this share of its requested rate is asked for again
+STREAM_RATE_WINDOW_S = 2.0  # arrivals over (at least) this long after a request measure its rate
+STREAM_RATE_WINDOW_SAMPLES = 10  # ... and over at least this many intervals for slow streams
+SLOW_STREAM_REQUESTS_MAX = 5  # re-requests of a slow stream before it is left at the rate it runs
 SIGNING_EPOCH_UNIX_S = 1420070400  # MAVLink 2 signing timestamps count 10 µs since 2015-01-01
 REJECTION_REPORT_PERIOD_S = 5.0  # at most one rejection report per reason this often
 REJECTION_SENDERS_SHOWN = 4
@@ -249,6 +257,7 @@ class StreamStats:
     rate_hz: float  # over the last couple of seconds; 0 when nothing arrived lately
     requests: int  # SET_MESSAGE_INTERVAL sent (the first and every re-request)
     last_ack_result: int | None
+    slow_requests: int = 0  # re-requests because it ran below SLOW_STREAM_FRACTION of its rate
 
 
 @dataclass(frozen=True)
@@ -294,6 +303,42 @@ class _Stream:
     last_ack: int | None = None
     last_stamp_s: float = -math.inf  # the autopilot time of the last sample decoded from it
     arrivals: deque[float] = field(default_factory=lambda: deque(maxlen=2000))
+    slow_requests: int = 0  # since it last ran at its rate
+    left_slow: bool = False  # SLOW_STREAM_REQUESTS_MAX reached (and logged) while it stays slow
+
+    @property
+    def rate_window_s(self) -> float:
+        """How long after a request its arrivals are counted to judge whether it runs slow."""
+        return max(STREAM_RATE_WINDOW_S, STREAM_RATE_WINDOW_SAMPLES / self.request.rate_hz)
+
+    def rate_hz(self, now_s: float, window_s: float) -> float:
+        """Arrivals per second over the last ``window_s`` (0 with fewer than 3 or all at one instant)."""
+        recent = [t for t in self.arrivals if t >= now_s - window_s]
+        span_s = recent[-1] - recent[0] if len(recent) >= 3 else 0.0
+        return (len(recent) - 1) / span_s if span_s > 0.0 else 0.0
+
+    def measured_rate_hz(self, now_s: float) -> float | None:
+        """The rate since the last request, None until a whole window of arrivals followed it.
+
+        The window starts after the request, so a rate the autopilot has just changed is not judged
+        by arrivals from before; its first and last arrivals span at least half of it, so a stream
+        that has only just started is not judged either.
+        """
+        window_s = self.rate_window_s
+        if now_s - self.last_request_s < window_s:
+            return None
+        recent = [t for t in self.arrivals if t >= now_s - window_s]
+        if len(recent) < 3 or recent[-1] - recent[0] < 0.5 * window_s:
+            return None
+        return (len(recent) - 1) / (recent[-1] - recent[0])
+
+
+class StreamAsk(enum.Enum):
+    """Why the link asks for a stream (again)."""
+
+    FIRST = "first request"
+    SILENT = "not arriving"
+    SLOW = "below its rate"
 
 
 class _MAVLink(mav2.MAVLink):
@@ -404,6 +449,7 @@ class MavlinkLink:
         self._rejection_callbacks: list[Callable[[RejectionReport], None]] = []
         self.timesync = TimesyncEstimator(timesync)
         self._streams = {int(r.message): _Stream(r) for r in streams}
+        self._peer_known = False  # whether a request would reach the autopilot (see open)
         self._queue: asyncio.Queue[Sample] = asyncio.Queue(maxsize=sample_queue_size)
         self._sample_callbacks: list[Callable[[Sample], None]] = []
         self._msg_callbacks: list[Callable[[Msg], None]] = []
@@ -455,6 +501,9 @@ class MavlinkLink:
             self._conn = None
             raise LinkError(f"{self._url_text()}: the transport has no file descriptor to watch")
         self._fd = int(fd)
+        # a udpin socket learns where the autopilot is from its first datagram: until then pymavlink
+        # drops whatever is sent, so the streams are asked for when that frame arrives
+        self._peer_known = self.url.kind is not TransportKind.UDP_IN
         self._loop.add_reader(self._fd, self._on_readable)
         self._runner = asyncio.create_task(self._run(), name=f"mavlink-link {self._url_text()}")
 
@@ -645,14 +694,22 @@ class MavlinkLink:
         )
 
     @staticmethod
-    def _stream_stats(s: _Stream, now_s: float, window_s: float = 2.0) -> StreamStats:
+    def _stream_stats(s: _Stream, now_s: float, window_s: float = STREAM_RATE_WINDOW_S) -> StreamStats:
         """One stream's figures; the rate over the arrivals of the last ``window_s``."""
-        recent = [t for t in s.arrivals if t >= now_s - window_s]
-        span_s = recent[-1] - recent[0] if len(recent) >= 3 else 0.0
-        rate = (len(recent) - 1) / span_s if span_s > 0.0 else 0.0  # a burst read at one instant: no rate
         return StreamStats(
-            s.request.message.name, s.request.rate_hz, s.received, rate, s.requests, s.last_ack
+            s.request.message.name,
+            s.request.rate_hz,
+            s.received,
+            s.rate_hz(now_s, window_s),
+            s.requests,
+            s.last_ack,
+            s.slow_requests,
         )
+
+    @property
+    def has_peer(self) -> bool:
+        """Whether what the link sends reaches the autopilot (udpin: once the autopilot has spoken)."""
+        return self._peer_known
 
     # ------------------------------------------------------------------ periodic senders
 
@@ -661,7 +718,7 @@ class MavlinkLink:
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self._every(HEARTBEAT_PERIOD_S, self._send_heartbeat))
             tg.create_task(self._every(self._timesync_period_s, self._send_timesync_request))
-            tg.create_task(self._every(STREAM_CHECK_PERIOD_S, self._supervise_streams))
+            tg.create_task(self._every(STREAM_CHECK_PERIOD_S, self.check_streams))
             tg.create_task(self._every(1.0, self.flush_rejections))
 
     async def _every(self, period_s: float, action: Callable[[], None]) -> None:
@@ -684,17 +741,65 @@ class MavlinkLink:
         self.timesync.on_request_sent(ts1)
         self.send(self.mav.timesync_encode(0, ts1))
 
-    def _supervise_streams(self) -> None:
-        """Ask for every stream not arriving (at first, then while silent for 3 intervals, ≥ 1.5 s)."""
+    def check_streams(self) -> None:
+        """Ask for each stream that needs it (the link does this every ``STREAM_CHECK_PERIOD_S``).
+
+        Nothing before the link has a peer. A stream is asked
+        for at first, while silent for 3 intervals (≥ 1.5 s), and while it runs below
+        ``SLOW_STREAM_FRACTION`` of its rate (at most ``SLOW_STREAM_REQUESTS_MAX`` times in a row).
+        """
+        if not self._peer_known:
+            return
         now = self._clock()
         for s in self._streams.values():
-            patience_s = max(3.0 / s.request.rate_hz, 1.5)
-            if now - max(s.last_arrival_s, s.last_request_s) < patience_s:
-                continue
-            interval_us = 1e6 / s.request.rate_hz
-            self.command_long(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, float(s.request.message), interval_us)
-            s.requests += 1
-            s.last_request_s = now
+            ask = self._stream_ask(s, now)
+            if ask is not None:
+                self._request_stream(s, ask, now)
+
+    def _stream_ask(self, s: _Stream, now_s: float) -> StreamAsk | None:
+        """Why ``s`` must be asked for now, None if it need not (or must not) be."""
+        if s.requests == 0:
+            return StreamAsk.FIRST
+        patience_s = max(3.0 / s.request.rate_hz, 1.5)
+        if now_s - max(s.last_arrival_s, s.last_request_s) >= patience_s:
+            return StreamAsk.SILENT
+        rate_hz = s.measured_rate_hz(now_s)
+        if rate_hz is None:
+            return None
+        if rate_hz >= SLOW_STREAM_FRACTION * s.request.rate_hz:
+            s.slow_requests, s.left_slow = 0, False  # at its rate: a later slow-down is asked about anew
+            return None
+        if s.slow_requests < SLOW_STREAM_REQUESTS_MAX:
+            return StreamAsk.SLOW
+        if not s.left_slow:
+            s.left_slow = True
+            log.warning(
+                "%s: %s stays at %.1f Hz of the %g Hz asked after %d re-requests; not asking again",
+                self._url_text(),
+                s.request.message.name,
+                rate_hz,
+                s.request.rate_hz,
+                s.slow_requests,
+            )
+        return None
+
+    def _request_stream(self, s: _Stream, ask: StreamAsk, now_s: float) -> None:
+        """Send one SET_MESSAGE_INTERVAL for ``s`` (a slow stream's re-request is logged)."""
+        if ask is StreamAsk.SLOW:
+            s.slow_requests += 1
+            log.info(
+                "%s: %s at %.1f Hz of the %g Hz asked: asking again (%d/%d)",
+                self._url_text(),
+                s.request.message.name,
+                s.rate_hz(now_s, s.rate_window_s),
+                s.request.rate_hz,
+                s.slow_requests,
+                SLOW_STREAM_REQUESTS_MAX,
+            )
+        interval_us = 1e6 / s.request.rate_hz
+        self.command_long(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, float(s.request.message), interval_us)
+        s.requests += 1
+        s.last_request_s = now_s
 
     # ------------------------------------------------------------------ rejections
 
@@ -815,6 +920,9 @@ class MavlinkLink:
             self._n["frames_foreign"] += 1
             return
         self._n["frames_accepted"] += 1
+        if not self._peer_known:  # the autopilot's first frame: now a request reaches it
+            self._peer_known = True
+            self.check_streams()
         now = self._clock()
         msg_id = msg.get_msgId()
         stream = self._streams.get(msg_id)

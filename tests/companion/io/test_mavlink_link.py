@@ -19,10 +19,15 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.errors import ConfigError
 from companion.io.mavlink_link import (
+    PX4_STREAMS,
+    SLOW_STREAM_REQUESTS_MAX,
     AttitudeSample,
     MavlinkLink,
     Rejection,
     RejectionReport,
+    StreamMessage,
+    StreamRequest,
+    StreamStats,
     TransportKind,
     parse_link_url,
 )
@@ -489,3 +494,147 @@ def test_that_a_spoofer_flooding_with_random_ids_yields_bounded_reports() -> Non
         assert "and 252 other(s)" in reports[1].describe()
     finally:
         close(link, loop)
+
+
+# --------------------------------------------------------------------------- stream requests and rates
+
+
+def interval_requests(msgs: list[Any]) -> list[tuple[int, float]]:
+    """(message id, interval µs) of each SET_MESSAGE_INTERVAL among ``msgs``."""
+    return [
+        (round(m.param1), m.param2)
+        for m in msgs
+        if m.get_type() == "COMMAND_LONG" and m.command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL
+    ]
+
+
+async def heard_by(peer: Peer, predicate: Any, timeout_s: float = BACKSTOP_S) -> list[Any]:
+    """What ``peer`` receives until ``predicate(everything so far)`` holds."""
+    got: list[Any] = []
+    deadline = time.monotonic() + timeout_s
+    while not predicate(got):
+        assert time.monotonic() < deadline, [m.get_type() for m in got]
+        await asyncio.sleep(0.01)
+        got += peer.received()
+    return got
+
+
+def stream_of(link: MavlinkLink, name: str) -> StreamStats:
+    """The link's figures of one stream."""
+    (s,) = [s for s in link.stats.streams if s.message == name]
+    return s
+
+
+async def arrive(link: MavlinkLink, peer: Peer, clock: Clock, frames: list[tuple[float, str, bytes]]) -> None:
+    """Each ``(t_s, stream, frame)`` sent over UDP with the link's clock at ``t_s``, once it is read."""
+    for t_s, name, data in frames:
+        clock.t_s = t_s
+        before = stream_of(link, name).received
+        peer.send(data)
+        deadline = time.monotonic() + BACKSTOP_S
+        while stream_of(link, name).received == before:
+            assert time.monotonic() < deadline, f"{name} frame at {t_s} never read"
+            await asyncio.sleep(0)  # one turn of the loop: its selector sees the datagram
+
+
+def imu_and_attitude(peer: Peer, t0_s: float, t1_s: float, imu_hz: float, att_hz: float) -> list[Any]:
+    """HIGHRES_IMU at ``imu_hz`` and ATTITUDE_QUATERNION at ``att_hz`` over [t0, t1), in time order."""
+    frames: list[tuple[float, str, bytes]] = []
+    for k in range(round((t1_s - t0_s) * imu_hz)):
+        t = t0_s + (k + 0.5) / imu_hz
+        msg = peer.mav.highres_imu_encode(round(t * 1e6), 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 1e5, 0, 0, 20, 0)
+        frames.append((t, "HIGHRES_IMU", peer.frame(msg)))
+    for k in range(round((t1_s - t0_s) * att_hz)):
+        t = t0_s + (k + 0.25) / att_hz
+        msg = peer.mav.attitude_quaternion_encode(round(t * 1e3), 1, 0, 0, 0, 0, 0, 0)
+        frames.append((t, "ATTITUDE_QUATERNION", peer.frame(msg)))
+    return sorted(frames, key=lambda f: f[0])
+
+
+PX4_FAST = (
+    StreamRequest(StreamMessage.HIGHRES_IMU, 200.0),
+    StreamRequest(StreamMessage.ATTITUDE_QUATERNION, 200.0),
+)
+
+
+def test_that_on_udpin_the_streams_are_asked_for_at_the_autopilots_first_frame_not_before() -> None:
+    """The first request once went out before any peer (nowhere) and was repeated only for silence."""
+    clock = Clock()  # it stands still: a request lost at the start would never be repeated
+
+    async def body() -> None:
+        async with MavlinkLink("udpin://127.0.0.1:0", streams=PX4_STREAMS, clock=clock) as link:
+            assert link.local_address is not None
+            autopilot = Peer(link.local_address[1])
+            try:
+                await asyncio.sleep(0.6)  # the periodic stream check has run (at open and after 0.5 s)
+                link.check_streams()
+                assert not link.has_peer
+                assert [s.requests for s in link.stats.streams] == [0, 0, 0]
+                autopilot.send(autopilot.heartbeat())
+                got = await heard_by(autopilot, lambda m: len(interval_requests(m)) >= 3)
+                assert sorted(interval_requests(got)) == sorted(
+                    (int(r.message), 1e6 / r.rate_hz) for r in PX4_STREAMS
+                )
+                assert link.has_peer and [s.requests for s in link.stats.streams] == [1, 1, 1]
+            finally:
+                autopilot.close()
+
+    run(body())
+
+
+def test_that_on_udpout_the_streams_are_asked_for_at_once() -> None:
+    async def body() -> None:
+        autopilot = Peer(0)
+        try:
+            port = autopilot.sock.getsockname()[1]
+            async with MavlinkLink(f"udpout://127.0.0.1:{port}", streams=PX4_STREAMS, clock=Clock()) as link:
+                assert link.has_peer
+                got = await heard_by(autopilot, lambda m: len(interval_requests(m)) >= 3)
+                assert {msg_id for msg_id, _ in interval_requests(got)} == {
+                    int(r.message) for r in PX4_STREAMS
+                }
+        finally:
+            autopilot.close()
+
+    run(body())
+
+
+def test_that_a_stream_at_50_hz_of_200_is_asked_for_again_a_bounded_number_of_times_and_one_at_190_is_not(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """PX4 keeps its default 50 Hz until asked; a lost or ignored request left it there for good."""
+    clock = Clock(100.0)
+
+    async def body() -> None:
+        async with MavlinkLink("udpin://127.0.0.1:0", streams=PX4_FAST, clock=clock) as link:
+            assert link.local_address is not None
+            autopilot = Peer(link.local_address[1])
+            try:
+                autopilot.send(autopilot.heartbeat())
+                await heard_by(autopilot, lambda m: len(interval_requests(m)) >= 2)
+                await arrive(link, autopilot, clock, imu_and_attitude(autopilot, 100.0, 102.6, 50.0, 190.0))
+                link.check_streams()
+                got = await heard_by(autopilot, lambda m: len(interval_requests(m)) >= 1)
+                assert interval_requests(got) == [(mav2.MAVLINK_MSG_ID_HIGHRES_IMU, 5000.0)]
+                imu, att = stream_of(link, "HIGHRES_IMU"), stream_of(link, "ATTITUDE_QUATERNION")
+                assert (imu.requests, imu.slow_requests) == (2, 1)
+                assert (att.requests, att.slow_requests) == (1, 0)
+                assert 185.0 < att.rate_hz < 195.0 and 48.0 < imu.rate_hz < 52.0
+                assert "HIGHRES_IMU at 50.0 Hz of the 200 Hz asked: asking again (1/5)" in caplog.text
+                # it stays at 50 Hz: asked again once per window, SLOW_STREAM_REQUESTS_MAX times, then left
+                t = 102.6
+                for _ in range(2 * SLOW_STREAM_REQUESTS_MAX):
+                    await arrive(link, autopilot, clock, imu_and_attitude(autopilot, t, t + 2.1, 50.0, 190.0))
+                    t += 2.1
+                    link.check_streams()
+                await asyncio.sleep(0.1)
+                later = interval_requests(autopilot.received())
+                assert later == [(mav2.MAVLINK_MSG_ID_HIGHRES_IMU, 5000.0)] * (SLOW_STREAM_REQUESTS_MAX - 1)
+                assert stream_of(link, "HIGHRES_IMU").slow_requests == SLOW_STREAM_REQUESTS_MAX
+                assert stream_of(link, "ATTITUDE_QUATERNION").requests == 1
+                assert caplog.text.count("HIGHRES_IMU stays at 50.0 Hz of the 200 Hz asked") == 1
+            finally:
+                autopilot.close()
+
+    with caplog.at_level(logging.INFO, logger="companion.io.mavlink_link"):
+        run(body())
