@@ -10,7 +10,8 @@ MAV_CMD_SET_MESSAGE_INTERVAL once the link has a peer (at once on ``udpout``/``t
 ``udpin`` when the autopilot's first frame arrives, since before that pymavlink has no address to send
 to and a request would go nowhere). It asks again while a stream does not arrive, and (at most
 ``SLOW_STREAM_REQUESTS_MAX`` times, logged) while one runs below ``SLOW_STREAM_FRACTION`` of its
-rate over a window of arrivals after the last request. Only frames from the
+rate over a window of arrivals after the last request; a stream the autopilot refuses (ArduPilot's
+STATUSTEXT "No ap_message for mavlink id (N)") is logged once and never asked for again. Only frames from the
 configured autopilot system/component pass; others are counted and dropped, as are malformed
 frames and (with a signing key) unsigned or badly signed ones, with one exception: a COMMAND_LONG
 or COMMAND_INT addressed to the companion's own system and component (a GCS's, routed by the
@@ -39,6 +40,7 @@ import hashlib
 import hmac
 import logging
 import math
+import re
 import struct
 import time
 from collections import deque
@@ -72,6 +74,9 @@ SLOW_STREAM_FRACTION = 0.8  # a stream below this share of its requested rate is
 STREAM_RATE_WINDOW_S = 2.0  # arrivals over (at least) this long after a request measure its rate
 STREAM_RATE_WINDOW_SAMPLES = 10  # ... and over at least this many intervals for slow streams
 SLOW_STREAM_REQUESTS_MAX = 5  # re-requests of a slow stream before it is left at the rate it runs
+# ArduPilot (SITL builds) answers SET_MESSAGE_INTERVAL for a message it has no ap_message for with
+# this text and a MAV_RESULT_FAILED ack; the ack does not say which message, the text does.
+_REFUSAL_TEXT = re.compile(r"No ap_message for mavlink id \((\d+)\)")
 SIGNING_EPOCH_UNIX_S = 1420070400  # MAVLink 2 signing timestamps count 10 µs since 2015-01-01
 REJECTION_REPORT_PERIOD_S = 5.0  # at most one rejection report per reason this often
 REJECTION_SENDERS_SHOWN = 4
@@ -258,6 +263,7 @@ class StreamStats:
     requests: int  # SET_MESSAGE_INTERVAL sent (the first and every re-request)
     last_ack_result: int | None
     slow_requests: int = 0  # re-requests because it ran below SLOW_STREAM_FRACTION of its rate
+    refused: bool = False  # the autopilot said it cannot send it: not asked for again
 
 
 @dataclass(frozen=True)
@@ -305,6 +311,7 @@ class _Stream:
     arrivals: deque[float] = field(default_factory=lambda: deque(maxlen=2000))
     slow_requests: int = 0  # since it last ran at its rate
     left_slow: bool = False  # SLOW_STREAM_REQUESTS_MAX reached (and logged) while it stays slow
+    refused: bool = False
 
     @property
     def rate_window_s(self) -> float:
@@ -704,6 +711,7 @@ class MavlinkLink:
             s.requests,
             s.last_ack,
             s.slow_requests,
+            s.refused,
         )
 
     @property
@@ -744,7 +752,7 @@ class MavlinkLink:
     def check_streams(self) -> None:
         """Ask for each stream that needs it (the link does this every ``STREAM_CHECK_PERIOD_S``).
 
-        Nothing before the link has a peer. A stream is asked
+        Nothing before the link has a peer; never a stream the autopilot refused. A stream is asked
         for at first, while silent for 3 intervals (≥ 1.5 s), and while it runs below
         ``SLOW_STREAM_FRACTION`` of its rate (at most ``SLOW_STREAM_REQUESTS_MAX`` times in a row).
         """
@@ -758,6 +766,8 @@ class MavlinkLink:
 
     def _stream_ask(self, s: _Stream, now_s: float) -> StreamAsk | None:
         """Why ``s`` must be asked for now, None if it need not (or must not) be."""
+        if s.refused:
+            return None
         if s.requests == 0:
             return StreamAsk.FIRST
         patience_s = max(3.0 / s.request.rate_hz, 1.5)
@@ -800,6 +810,22 @@ class MavlinkLink:
         self.command_long(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, float(s.request.message), interval_us)
         s.requests += 1
         s.last_request_s = now_s
+
+    def _on_statustext(self, msg: Msg) -> None:
+        """A refusal of one of our streams marks it refused (logged once); other texts are not ours."""
+        match = _REFUSAL_TEXT.search(str(msg.text))
+        if match is None:
+            return
+        stream = self._streams.get(int(match.group(1)))
+        if stream is None or stream.refused:
+            return
+        stream.refused = True
+        log.warning(
+            "%s: the autopilot cannot send %s (%r): not asking for it again",
+            self._url_text(),
+            stream.request.message.name,
+            match.group(0),
+        )
 
     # ------------------------------------------------------------------ rejections
 
@@ -939,6 +965,8 @@ class MavlinkLink:
             self._on_timesync(msg, now)
         elif mtype == "COMMAND_ACK" and msg.command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL:
             self._on_interval_ack(msg)
+        elif mtype == "STATUSTEXT":
+            self._on_statustext(msg)
         for predicate, fut in list(self._waiters):
             if not fut.done() and self._matches(predicate, msg):
                 fut.set_result(msg)

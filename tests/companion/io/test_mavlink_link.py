@@ -638,3 +638,44 @@ def test_that_a_stream_at_50_hz_of_200_is_asked_for_again_a_bounded_number_of_ti
 
     with caplog.at_level(logging.INFO, logger="companion.io.mavlink_link"):
         run(body())
+
+
+def test_that_a_stream_the_autopilot_refuses_is_logged_once_and_never_asked_for_again(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """ArduCopter SITL refuses a message it has no ap_message for; asking every few seconds spams it."""
+    clock = Clock(100.0)
+    streams = (StreamRequest(StreamMessage.HIGHRES_IMU, 50.0), StreamRequest(StreamMessage.RAW_IMU, 200.0))
+
+    async def body() -> None:
+        async with MavlinkLink("udpin://127.0.0.1:0", streams=streams, clock=clock) as link:
+            assert link.local_address is not None
+            autopilot = Peer(link.local_address[1])
+            try:
+                autopilot.send(autopilot.heartbeat())
+                await heard_by(autopilot, lambda m: len(interval_requests(m)) >= 2)
+                refusal = autopilot.mav.statustext_encode(
+                    mav2.MAV_SEVERITY_INFO, b"No ap_message for mavlink id (105)"
+                )
+                for _ in range(2):  # a second request crossing the first refusal is refused too
+                    failed = autopilot.mav.command_ack_encode(
+                        mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAV_RESULT_FAILED, 0, 0, 1, 191
+                    )
+                    autopilot.send(autopilot.frame(failed))
+                    autopilot.send(autopilot.frame(refusal))
+                await settle(link, lambda s: s.frames_accepted >= 5)
+                assert stream_of(link, "HIGHRES_IMU").refused and not stream_of(link, "RAW_IMU").refused
+                for _ in range(3):  # both silent for long: only RAW_IMU is asked for again
+                    clock.t_s += 10.0
+                    link.check_streams()
+                await asyncio.sleep(0.1)
+                assert interval_requests(autopilot.received()) == [(mav2.MAVLINK_MSG_ID_RAW_IMU, 5000.0)] * 3
+                assert stream_of(link, "HIGHRES_IMU").requests == 1
+            finally:
+                autopilot.close()
+
+    with caplog.at_level(logging.INFO, logger="companion.io.mavlink_link"):
+        run(body())
+    refusals = [r for r in caplog.records if "cannot send HIGHRES_IMU" in r.getMessage()]
+    assert len(refusals) == 1 and refusals[0].levelno == logging.WARNING
+    assert "No ap_message for mavlink id (105)" in refusals[0].getMessage()
