@@ -262,7 +262,7 @@ class StreamStats:
     rate_hz: float  # over the last couple of seconds; 0 when nothing arrived lately
     requests: int  # SET_MESSAGE_INTERVAL sent (the first and every re-request)
     last_ack_result: int | None
-    slow_requests: int = 0  # re-requests because it ran below SLOW_STREAM_FRACTION of its rate
+    slow_requests: int = 0  # re-requests in a row while it ran below SLOW_STREAM_FRACTION of its rate
     refused: bool = False  # the autopilot said it cannot send it: not asked for again
 
 
@@ -309,6 +309,8 @@ class _Stream:
     last_ack: int | None = None
     last_stamp_s: float = -math.inf  # the autopilot time of the last sample decoded from it
     arrivals: deque[float] = field(default_factory=lambda: deque(maxlen=2000))
+    # (arrival on the companion's clock, stamp on the autopilot's) of each sample newer than the last
+    stamps: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=2000))
     slow_requests: int = 0  # since it last ran at its rate
     left_slow: bool = False  # SLOW_STREAM_REQUESTS_MAX reached (and logged) while it stays slow
     refused: bool = False
@@ -325,19 +327,22 @@ class _Stream:
         return (len(recent) - 1) / span_s if span_s > 0.0 else 0.0
 
     def measured_rate_hz(self, now_s: float) -> float | None:
-        """The rate since the last request, None until a whole window of arrivals followed it.
+        """The rate the autopilot sends at, None until a whole window of arrivals followed the request.
 
+        Counted on the autopilot's own stamps: a SITL slower than real time, or a companion whose
+        reading stalled, does not make a stream look slow (asking again would not change either).
         The window starts after the request, so a rate the autopilot has just changed is not judged
-        by arrivals from before; its first and last arrivals span at least half of it, so a stream
-        that has only just started is not judged either.
+        by samples from before; they must span at least half of it, so a stream that has only just
+        started is not judged either.
         """
         window_s = self.rate_window_s
         if now_s - self.last_request_s < window_s:
             return None
-        recent = [t for t in self.arrivals if t >= now_s - window_s]
-        if len(recent) < 3 or recent[-1] - recent[0] < 0.5 * window_s:
+        recent = [(t_arrival, t_ap) for t_arrival, t_ap in self.stamps if t_arrival >= now_s - window_s]
+        if len(recent) < 3 or recent[-1][0] - recent[0][0] < 0.5 * window_s:
             return None
-        return (len(recent) - 1) / (recent[-1] - recent[0])
+        span_ap_s = recent[-1][1] - recent[0][1]
+        return (len(recent) - 1) / span_ap_s if span_ap_s > 0.0 else None
 
 
 class StreamAsk(enum.Enum):
@@ -1008,7 +1013,10 @@ class MavlinkLink:
         if stream.last_stamp_s - 1.0 < t_ap_s <= stream.last_stamp_s:
             self._n["samples_stale"] += 1
             return False
+        if t_ap_s < stream.last_stamp_s:
+            stream.stamps.clear()  # a reboot: the rate is counted afresh on the new time base
         stream.last_stamp_s = t_ap_s
+        stream.stamps.append((self._clock(), t_ap_s))
         return True
 
     def _decode(self, msg: Msg) -> Sample | None:

@@ -537,16 +537,23 @@ async def arrive(link: MavlinkLink, peer: Peer, clock: Clock, frames: list[tuple
             await asyncio.sleep(0)  # one turn of the loop: its selector sees the datagram
 
 
-def imu_and_attitude(peer: Peer, t0_s: float, t1_s: float, imu_hz: float, att_hz: float) -> list[Any]:
-    """HIGHRES_IMU at ``imu_hz`` and ATTITUDE_QUATERNION at ``att_hz`` over [t0, t1), in time order."""
+def imu_and_attitude(
+    peer: Peer, t0_s: float, t1_s: float, imu_hz: float, att_hz: float, speed: float = 1.0
+) -> list[Any]:
+    """HIGHRES_IMU at ``imu_hz`` and ATTITUDE_QUATERNION at ``att_hz`` over [t0, t1), in time order.
+
+    Rates and times on the companion's clock; the autopilot's stamps run at ``speed`` times it.
+    """
     frames: list[tuple[float, str, bytes]] = []
     for k in range(round((t1_s - t0_s) * imu_hz)):
         t = t0_s + (k + 0.5) / imu_hz
-        msg = peer.mav.highres_imu_encode(round(t * 1e6), 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 1e5, 0, 0, 20, 0)
+        msg = peer.mav.highres_imu_encode(
+            round(t * speed * 1e6), 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 1e5, 0, 0, 20, 0
+        )
         frames.append((t, "HIGHRES_IMU", peer.frame(msg)))
     for k in range(round((t1_s - t0_s) * att_hz)):
         t = t0_s + (k + 0.25) / att_hz
-        msg = peer.mav.attitude_quaternion_encode(round(t * 1e3), 1, 0, 0, 0, 0, 0, 0)
+        msg = peer.mav.attitude_quaternion_encode(round(t * speed * 1e3), 1, 0, 0, 0, 0, 0, 0)
         frames.append((t, "ATTITUDE_QUATERNION", peer.frame(msg)))
     return sorted(frames, key=lambda f: f[0])
 
@@ -638,6 +645,32 @@ def test_that_a_stream_at_50_hz_of_200_is_asked_for_again_a_bounded_number_of_ti
 
     with caplog.at_level(logging.INFO, logger="companion.io.mavlink_link"):
         run(body())
+
+
+def test_that_streams_at_their_rate_on_a_sitl_at_half_real_time_are_not_asked_for_again() -> None:
+    """The rate is the autopilot's: asking a SITL that runs slow for its rate again changes nothing."""
+    clock = Clock(100.0)
+
+    async def body() -> None:
+        async with MavlinkLink("udpin://127.0.0.1:0", streams=PX4_FAST, clock=clock) as link:
+            assert link.local_address is not None
+            autopilot = Peer(link.local_address[1])
+            try:
+                autopilot.send(autopilot.heartbeat())
+                await heard_by(autopilot, lambda m: len(interval_requests(m)) >= 2)
+                half = imu_and_attitude(autopilot, 100.0, 102.6, 100.0, 25.0, speed=0.5)  # 200 and 50 Hz
+                await arrive(link, autopilot, clock, half)
+                link.check_streams()
+                await asyncio.sleep(0.1)
+                assert interval_requests(autopilot.received()) == [
+                    (mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 5000.0)
+                ]
+                assert stream_of(link, "HIGHRES_IMU").slow_requests == 0
+                assert stream_of(link, "ATTITUDE_QUATERNION").slow_requests == 1
+            finally:
+                autopilot.close()
+
+    run(body())
 
 
 def test_that_a_stream_the_autopilot_refuses_is_logged_once_and_never_asked_for_again(
