@@ -573,7 +573,7 @@ def test_that_on_udpin_the_streams_are_asked_for_at_the_autopilots_first_frame_n
             assert link.local_address is not None
             autopilot = Peer(link.local_address[1])
             try:
-                await asyncio.sleep(0.6)  # the periodic stream check has run (at open and after 0.5 s)
+                await asyncio.sleep(0)  # the link's periodic check has run once, at open
                 link.check_streams()
                 assert not link.has_peer
                 assert [s.requests for s in link.stats.streams] == [0, 0, 0]
@@ -634,7 +634,7 @@ def test_that_a_stream_at_50_hz_of_200_is_asked_for_again_a_bounded_number_of_ti
                     await arrive(link, autopilot, clock, imu_and_attitude(autopilot, t, t + 2.1, 50.0, 190.0))
                     t += 2.1
                     link.check_streams()
-                await asyncio.sleep(0.1)
+                # loopback UDP: what check_streams sent is in the peer's socket when it returns
                 later = interval_requests(autopilot.received())
                 assert later == [(mav2.MAVLINK_MSG_ID_HIGHRES_IMU, 5000.0)] * (SLOW_STREAM_REQUESTS_MAX - 1)
                 assert stream_of(link, "HIGHRES_IMU").slow_requests == SLOW_STREAM_REQUESTS_MAX
@@ -661,7 +661,7 @@ def test_that_streams_at_their_rate_on_a_sitl_at_half_real_time_are_not_asked_fo
                 half = imu_and_attitude(autopilot, 100.0, 102.6, 100.0, 25.0, speed=0.5)  # 200 and 50 Hz
                 await arrive(link, autopilot, clock, half)
                 link.check_streams()
-                await asyncio.sleep(0.1)
+                # loopback UDP: what check_streams sent is in the peer's socket when it returns
                 assert interval_requests(autopilot.received()) == [
                     (mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 5000.0)
                 ]
@@ -701,7 +701,7 @@ def test_that_a_stream_the_autopilot_refuses_is_logged_once_and_never_asked_for_
                 for _ in range(3):  # both silent for long: only RAW_IMU is asked for again
                     clock.t_s += 10.0
                     link.check_streams()
-                await asyncio.sleep(0.1)
+                # loopback UDP: what check_streams sent is in the peer's socket when it returns
                 assert interval_requests(autopilot.received()) == [(mav2.MAVLINK_MSG_ID_RAW_IMU, 5000.0)] * 3
                 assert stream_of(link, "HIGHRES_IMU").requests == 1
             finally:
