@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import socket
 import threading
@@ -97,8 +98,9 @@ class RealTimeDriver:
         while not self._stop.is_set():
             t = self.now()
             imu = ImuSample(t, HOVER.omega_frd_rad_s, HOVER.specific_force_frd_m_s2)
+            truth = dataclasses.replace(HOVER, t_s=t)  # its stamps advance, as a real autopilot's do
             with self.lock:
-                self.endpoint.pump(self.ap, t, HOVER, imu, BaroSample(t, 101000.0, 20.0))
+                self.endpoint.pump(self.ap, t, truth, imu, BaroSample(t, 101000.0, 20.0))
                 self.ap.demand(t)
             self.endpoint.wait_readable(0.001)
 
