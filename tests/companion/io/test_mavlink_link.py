@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import socket
 import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Coroutine
+from collections.abc import AsyncIterator, Coroutine
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -519,6 +520,22 @@ async def heard_by(peer: Peer, predicate: Any, timeout_s: float = BACKSTOP_S) ->
     return got
 
 
+@contextlib.asynccontextmanager
+async def asked_for_streams(
+    streams: tuple[StreamRequest, ...], clock: Clock
+) -> AsyncIterator[tuple[MavlinkLink, Peer]]:
+    """A udpin link and the autopilot it heard from, once the link has asked for the first two streams."""
+    async with MavlinkLink("udpin://127.0.0.1:0", streams=streams, clock=clock) as link:
+        assert link.local_address is not None
+        autopilot = Peer(link.local_address[1])
+        try:
+            autopilot.send(autopilot.heartbeat())
+            await heard_by(autopilot, lambda m: len(interval_requests(m)) >= 2)
+            yield link, autopilot
+        finally:
+            autopilot.close()
+
+
 def stream_of(link: MavlinkLink, name: str) -> StreamStats:
     """The link's figures of one stream."""
     (s,) = [s for s in link.stats.streams if s.message == name]
@@ -613,35 +630,28 @@ def test_that_a_stream_at_50_hz_of_200_is_asked_for_again_a_bounded_number_of_ti
     clock = Clock(100.0)
 
     async def body() -> None:
-        async with MavlinkLink("udpin://127.0.0.1:0", streams=PX4_FAST, clock=clock) as link:
-            assert link.local_address is not None
-            autopilot = Peer(link.local_address[1])
-            try:
-                autopilot.send(autopilot.heartbeat())
-                await heard_by(autopilot, lambda m: len(interval_requests(m)) >= 2)
-                await arrive(link, autopilot, clock, imu_and_attitude(autopilot, 100.0, 102.6, 50.0, 190.0))
+        async with asked_for_streams(PX4_FAST, clock) as (link, autopilot):
+            await arrive(link, autopilot, clock, imu_and_attitude(autopilot, 100.0, 102.6, 50.0, 190.0))
+            link.check_streams()
+            got = await heard_by(autopilot, lambda m: len(interval_requests(m)) >= 1)
+            assert interval_requests(got) == [(mav2.MAVLINK_MSG_ID_HIGHRES_IMU, 5000.0)]
+            imu, att = stream_of(link, "HIGHRES_IMU"), stream_of(link, "ATTITUDE_QUATERNION")
+            assert (imu.requests, imu.slow_requests) == (2, 1)
+            assert (att.requests, att.slow_requests) == (1, 0)
+            assert 185.0 < att.rate_hz < 195.0 and 48.0 < imu.rate_hz < 52.0
+            assert "HIGHRES_IMU at 50.0 Hz of the 200 Hz asked: asking again (1/5)" in caplog.text
+            # it stays at 50 Hz: asked again once per window, SLOW_STREAM_REQUESTS_MAX times, then left
+            t = 102.6
+            for _ in range(2 * SLOW_STREAM_REQUESTS_MAX):
+                await arrive(link, autopilot, clock, imu_and_attitude(autopilot, t, t + 2.1, 50.0, 190.0))
+                t += 2.1
                 link.check_streams()
-                got = await heard_by(autopilot, lambda m: len(interval_requests(m)) >= 1)
-                assert interval_requests(got) == [(mav2.MAVLINK_MSG_ID_HIGHRES_IMU, 5000.0)]
-                imu, att = stream_of(link, "HIGHRES_IMU"), stream_of(link, "ATTITUDE_QUATERNION")
-                assert (imu.requests, imu.slow_requests) == (2, 1)
-                assert (att.requests, att.slow_requests) == (1, 0)
-                assert 185.0 < att.rate_hz < 195.0 and 48.0 < imu.rate_hz < 52.0
-                assert "HIGHRES_IMU at 50.0 Hz of the 200 Hz asked: asking again (1/5)" in caplog.text
-                # it stays at 50 Hz: asked again once per window, SLOW_STREAM_REQUESTS_MAX times, then left
-                t = 102.6
-                for _ in range(2 * SLOW_STREAM_REQUESTS_MAX):
-                    await arrive(link, autopilot, clock, imu_and_attitude(autopilot, t, t + 2.1, 50.0, 190.0))
-                    t += 2.1
-                    link.check_streams()
-                # loopback UDP: what check_streams sent is in the peer's socket when it returns
-                later = interval_requests(autopilot.received())
-                assert later == [(mav2.MAVLINK_MSG_ID_HIGHRES_IMU, 5000.0)] * (SLOW_STREAM_REQUESTS_MAX - 1)
-                assert stream_of(link, "HIGHRES_IMU").slow_requests == SLOW_STREAM_REQUESTS_MAX
-                assert stream_of(link, "ATTITUDE_QUATERNION").requests == 1
-                assert caplog.text.count("HIGHRES_IMU stays at 50.0 Hz of the 200 Hz asked") == 1
-            finally:
-                autopilot.close()
+            # loopback UDP: what check_streams sent is in the peer's socket when it returns
+            later = interval_requests(autopilot.received())
+            assert later == [(mav2.MAVLINK_MSG_ID_HIGHRES_IMU, 5000.0)] * (SLOW_STREAM_REQUESTS_MAX - 1)
+            assert stream_of(link, "HIGHRES_IMU").slow_requests == SLOW_STREAM_REQUESTS_MAX
+            assert stream_of(link, "ATTITUDE_QUATERNION").requests == 1
+            assert caplog.text.count("HIGHRES_IMU stays at 50.0 Hz of the 200 Hz asked") == 1
 
     with caplog.at_level(logging.INFO, logger="companion.io.mavlink_link"):
         run(body())
@@ -652,23 +662,16 @@ def test_that_streams_at_their_rate_on_a_sitl_at_half_real_time_are_not_asked_fo
     clock = Clock(100.0)
 
     async def body() -> None:
-        async with MavlinkLink("udpin://127.0.0.1:0", streams=PX4_FAST, clock=clock) as link:
-            assert link.local_address is not None
-            autopilot = Peer(link.local_address[1])
-            try:
-                autopilot.send(autopilot.heartbeat())
-                await heard_by(autopilot, lambda m: len(interval_requests(m)) >= 2)
-                half = imu_and_attitude(autopilot, 100.0, 102.6, 100.0, 25.0, speed=0.5)  # 200 and 50 Hz
-                await arrive(link, autopilot, clock, half)
-                link.check_streams()
-                # loopback UDP: what check_streams sent is in the peer's socket when it returns
-                assert interval_requests(autopilot.received()) == [
-                    (mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 5000.0)
-                ]
-                assert stream_of(link, "HIGHRES_IMU").slow_requests == 0
-                assert stream_of(link, "ATTITUDE_QUATERNION").slow_requests == 1
-            finally:
-                autopilot.close()
+        async with asked_for_streams(PX4_FAST, clock) as (link, autopilot):
+            half = imu_and_attitude(autopilot, 100.0, 102.6, 100.0, 25.0, speed=0.5)  # 200 and 50 Hz
+            await arrive(link, autopilot, clock, half)
+            link.check_streams()
+            # loopback UDP: what check_streams sent is in the peer's socket when it returns
+            assert interval_requests(autopilot.received()) == [
+                (mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 5000.0)
+            ]
+            assert stream_of(link, "HIGHRES_IMU").slow_requests == 0
+            assert stream_of(link, "ATTITUDE_QUATERNION").slow_requests == 1
 
     run(body())
 
@@ -681,31 +684,24 @@ def test_that_a_stream_the_autopilot_refuses_is_logged_once_and_never_asked_for_
     streams = (StreamRequest(StreamMessage.HIGHRES_IMU, 50.0), StreamRequest(StreamMessage.RAW_IMU, 200.0))
 
     async def body() -> None:
-        async with MavlinkLink("udpin://127.0.0.1:0", streams=streams, clock=clock) as link:
-            assert link.local_address is not None
-            autopilot = Peer(link.local_address[1])
-            try:
-                autopilot.send(autopilot.heartbeat())
-                await heard_by(autopilot, lambda m: len(interval_requests(m)) >= 2)
-                refusal = autopilot.mav.statustext_encode(
-                    mav2.MAV_SEVERITY_INFO, b"No ap_message for mavlink id (105)"
+        async with asked_for_streams(streams, clock) as (link, autopilot):
+            refusal = autopilot.mav.statustext_encode(
+                mav2.MAV_SEVERITY_INFO, b"No ap_message for mavlink id (105)"
+            )
+            for _ in range(2):  # a second request crossing the first refusal is refused too
+                failed = autopilot.mav.command_ack_encode(
+                    mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAV_RESULT_FAILED, 0, 0, 1, 191
                 )
-                for _ in range(2):  # a second request crossing the first refusal is refused too
-                    failed = autopilot.mav.command_ack_encode(
-                        mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAV_RESULT_FAILED, 0, 0, 1, 191
-                    )
-                    autopilot.send(autopilot.frame(failed))
-                    autopilot.send(autopilot.frame(refusal))
-                await settle(link, lambda s: s.frames_accepted >= 5)
-                assert stream_of(link, "HIGHRES_IMU").refused and not stream_of(link, "RAW_IMU").refused
-                for _ in range(3):  # both silent for long: only RAW_IMU is asked for again
-                    clock.t_s += 10.0
-                    link.check_streams()
-                # loopback UDP: what check_streams sent is in the peer's socket when it returns
-                assert interval_requests(autopilot.received()) == [(mav2.MAVLINK_MSG_ID_RAW_IMU, 5000.0)] * 3
-                assert stream_of(link, "HIGHRES_IMU").requests == 1
-            finally:
-                autopilot.close()
+                autopilot.send(autopilot.frame(failed))
+                autopilot.send(autopilot.frame(refusal))
+            await settle(link, lambda s: s.frames_accepted >= 5)
+            assert stream_of(link, "HIGHRES_IMU").refused and not stream_of(link, "RAW_IMU").refused
+            for _ in range(3):  # both silent for long: only RAW_IMU is asked for again
+                clock.t_s += 10.0
+                link.check_streams()
+            # loopback UDP: what check_streams sent is in the peer's socket when it returns
+            assert interval_requests(autopilot.received()) == [(mav2.MAVLINK_MSG_ID_RAW_IMU, 5000.0)] * 3
+            assert stream_of(link, "HIGHRES_IMU").requests == 1
 
     with caplog.at_level(logging.INFO, logger="companion.io.mavlink_link"):
         run(body())
