@@ -53,7 +53,8 @@ P_A_LAG, P_C_AVG = 11, 12
 P_N_DELAY = 13
 P_GROUND = 14  # NED down of the floor; NaN: no floor
 P_WEIGHT = 15
-VP_N = 16
+P_KD2, P_KZ2 = 16, 17  # quadratic drag (1/m), in the rotor plane and along body z
+VP_N = 18
 
 # --- wind state (WS_N floats) and constants (WP_N floats)
 W_X = 0  # 3 gust components
@@ -113,6 +114,13 @@ FP_N = Q_AXIS + 3 * AXIS_PARAM_N
 def _clip(x: float, lo: float, hi: float) -> float:
     """``x`` limited to ``[lo, hi]`` (a NaN passes through)."""
     return lo if x < lo else (hi if x > hi else x)
+
+
+@njit(cache=True)
+def _drag(u: float, k_1_s: float, k_1_m: float) -> float:
+    """Drag acceleration along one body axis for air velocity ``u``: momentum ``k·u`` plus
+    quadratic ``k₂·u·|u|`` (ArduPilot SITL's ``SIM_Frame``/``SIM_Motor`` law, per body axis)."""
+    return k_1_s * u + k_1_m * u * abs(u)
 
 
 @njit(cache=True)
@@ -183,10 +191,10 @@ def vehicle_step(
     an = vn - wn
     ae = ve - we
     ad = vd - wd
-    kd = p[P_KD]
-    fx = -kd * (r00 * an + r10 * ae + r20 * ad)
-    fy = -kd * (r01 * an + r11 * ae + r21 * ad)
-    fz = -p[P_KZ] * (r02 * an + r12 * ae + r22 * ad) - thrust / p[P_M]
+    kd, kd2 = p[P_KD], p[P_KD2]
+    fx = -_drag(r00 * an + r10 * ae + r20 * ad, kd, kd2)
+    fy = -_drag(r01 * an + r11 * ae + r21 * ad, kd, kd2)
+    fz = -_drag(r02 * an + r12 * ae + r22 * ad, p[P_KZ], p[P_KZ2]) - thrust / p[P_M]
     acc_n = r00 * fx + r01 * fy + r02 * fz
     acc_e = r10 * fx + r11 * fy + r12 * fz
     acc_d = r20 * fx + r21 * fy + r22 * fz + GRAVITY_M_S2
@@ -270,10 +278,10 @@ def specific_force(s: F64, p: F64, out: F64) -> None:
     an = s[V_VN] - s[V_WIND_N]
     ae = s[V_VE] - s[V_WIND_E]
     ad = s[V_VD] - s[V_WIND_D]
-    kd = p[P_KD]
-    out[0] = -kd * (r00 * an + r10 * ae + r20 * ad)
-    out[1] = -kd * (r01 * an + r11 * ae + r21 * ad)
-    out[2] = -p[P_KZ] * (r02 * an + r12 * ae + r22 * ad) - s[V_THRUST] / p[P_M]
+    kd, kd2 = p[P_KD], p[P_KD2]
+    out[0] = -_drag(r00 * an + r10 * ae + r20 * ad, kd, kd2)
+    out[1] = -_drag(r01 * an + r11 * ae + r21 * ad, kd, kd2)
+    out[2] = -_drag(r02 * an + r12 * ae + r22 * ad, p[P_KZ], p[P_KZ2]) - s[V_THRUST] / p[P_M]
 
 
 @njit(cache=True)

@@ -42,6 +42,7 @@ from companion.errors import ConfigError
 from companion.geometry import quat_to_rotation
 from companion.optics.camera import Mount, mount_rotation
 from sitl.faults import FAULT_KINDS, FaultSpec
+from sitl.vehicle_presets import VehiclePreset
 
 if TYPE_CHECKING:
     from sitl.flight_controller import FlightControllerParams
@@ -63,11 +64,14 @@ class AutopilotSpec(_Strict):
 
 
 class VehicleSpec(_Strict):
-    """Overrides of ``sitl.vehicle.VehicleParams`` (defaults: the measured ArduCopter frame)."""
+    """A named vehicle (``sitl.vehicle_presets.VehiclePreset``) and overrides of its ``VehicleParams``."""
 
+    preset: VehiclePreset = VehiclePreset.PAPER
     mass_kg: float | None = Field(default=None, gt=0.0)
     rotor_drag_1_s: float | None = Field(default=None, ge=0.0)
+    rotor_drag_quadratic_1_m: float | None = Field(default=None, ge=0.0)
     vertical_drag_1_s: float | None = Field(default=None, ge=0.0)
+    vertical_drag_quadratic_1_m: float | None = Field(default=None, ge=0.0)
     radius_m: float = Field(default=0.25, gt=0.0)  # for collision with the terrain
 
 
@@ -202,7 +206,7 @@ def flight_controller_params(scenario: Scenario) -> FlightControllerParams:
 
 def vehicle_params(scenario: Scenario) -> VehicleParams:
     """The vehicle's parameters with the scenario's overrides (the truth)."""
-    from sitl.vehicle import VehicleParams  # the plant's numba kernels: heavy
+    from sitl.vehicle import VehicleParams, preset_params  # the plant's numba kernels: heavy
 
     spec = scenario.vehicle
     overrides = {
@@ -210,7 +214,7 @@ def vehicle_params(scenario: Scenario) -> VehicleParams:
         for k, v in spec.model_dump().items()
         if v is not None and k in VehicleParams.__dataclass_fields__
     }
-    return replace(VehicleParams(), **overrides)
+    return replace(preset_params(spec.preset), **overrides)
 
 
 def told_by_truth(scenario: Scenario) -> dict[str, Any]:

@@ -1,8 +1,12 @@
-"""Rigid-body multirotor dynamics: thrust along body −z, linear rotor drag, motor lag, fixed step.
+"""Rigid-body multirotor dynamics: thrust along body −z, rotor drag, motor lag, fixed step.
 
-The default ``VehicleParams`` reproduce ArduCopter SITL's ``+`` frame as measured (issue 3): 3 kg,
-a linear drag of 0.39 1/s on the air-relative velocity in the rotor plane, 0.36 1/s along the rotor
-axis, and a thrust response that starts 5 ms after the command with a 5 ms time constant. The
+The default ``VehicleParams`` are the 3 kg frame the paper's scenarios fly (issue 3): a linear
+drag of 0.39 1/s on the air-relative velocity in the rotor plane (ArduCopter SITL's drag at
+4.5 m/s), 0.36 1/s along the rotor axis, and a thrust response that starts 5 ms after the command
+with a 5 ms time constant. Drag is momentum (linear) plus quadratic per body axis, as ArduPilot's
+SITL computes it (``SIM_Motor.cpp`` momentum drag, ``SIM_Frame.cpp`` ``areaCd``); the default has
+no quadratic term. ``VehiclePreset.ARDUCOPTER_SITL_PLUS`` is ArduCopter SITL's ``+`` frame with
+that law (issue 19: its drag per m/s is 0.24 1/s at 0.3 m/s, not the 0.39 of 4.5 m/s). The
 state lives in a float64 array stepped by the numba kernels of ``sitl.plant_kernels`` (which also
 run many steps of vehicle, inner loop and wind in one call: ``FlightController.advance``).
 """
@@ -11,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -19,6 +23,11 @@ from companion.errors import ConfigError
 from companion.geometry import GRAVITY_M_S2
 from sitl import plant_kernels as pk
 from sitl.interfaces import TruthState
+from sitl.vehicle_presets import (
+    ARDUCOPTER_SITL_PLUS_ROTOR_DRAG_1_S,
+    ARDUCOPTER_SITL_PLUS_ROTOR_DRAG_QUADRATIC_1_M,
+    VehiclePreset,
+)
 
 DEFAULT_RATE_HZ = 400.0
 MIN_RATE_HZ = 250.0
@@ -39,7 +48,7 @@ def _check_positive(owner: str, name: str, value: float, allow_zero: bool = Fals
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """Physical parameters of the multirotor; defaults: the measured ArduCopter SITL ``+`` frame.
+    """Physical parameters of the multirotor; defaults: the paper's frame (linear drag, issue 3).
 
     ``max_thrust_n`` and ``max_torque_frd_nm`` saturate what the motors can deliver; the throttle →
     thrust curve itself belongs to the flight controller (``sitl.flight_controller.ThrustCurve``).
@@ -57,6 +66,9 @@ class VehicleParams:
     motor_delay_s: float = 0.005  # pure delay before the lag; rounded to whole steps
     max_thrust_n: float = 80.0
     max_torque_frd_nm: Float3 = (11.0, 11.0, 2.2)  # at full actuator demand
+    # quadratic drag: k₂·u·|u| (1/m) on top of the linear term, per rotor-plane axis / along body z
+    rotor_drag_quadratic_1_m: float = 0.0
+    vertical_drag_quadratic_1_m: float = 0.0
 
     def __post_init__(self) -> None:
         """Check every field, naming the bad one."""
@@ -70,6 +82,10 @@ class VehicleParams:
                 _check_positive(owner, f"{name}[{i}]", float(v))
         _check_positive(owner, "rotor_drag_1_s", self.rotor_drag_1_s, allow_zero=True)
         _check_positive(owner, "vertical_drag_1_s", self.vertical_drag_1_s, allow_zero=True)
+        _check_positive(owner, "rotor_drag_quadratic_1_m", self.rotor_drag_quadratic_1_m, allow_zero=True)
+        _check_positive(
+            owner, "vertical_drag_quadratic_1_m", self.vertical_drag_quadratic_1_m, allow_zero=True
+        )
         _check_positive(owner, "motor_time_constant_s", self.motor_time_constant_s, allow_zero=True)
         _check_positive(owner, "motor_delay_s", self.motor_delay_s, allow_zero=True)
         _check_positive(owner, "max_thrust_n", self.max_thrust_n)
@@ -78,6 +94,22 @@ class VehicleParams:
     def weight_n(self) -> float:
         """``m·g`` in newtons."""
         return self.mass_kg * GRAVITY_M_S2
+
+    def rotor_drag_m_s2(self, air_speed_m_s: float) -> float:
+        """The drag deceleration along one rotor-plane axis at ``air_speed_m_s`` (signed)."""
+        u = air_speed_m_s
+        return self.rotor_drag_1_s * u + self.rotor_drag_quadratic_1_m * u * abs(u)
+
+
+def preset_params(preset: VehiclePreset) -> VehicleParams:
+    """The ``VehicleParams`` of a named vehicle."""
+    if preset is VehiclePreset.ARDUCOPTER_SITL_PLUS:
+        return replace(
+            VehicleParams(),
+            rotor_drag_1_s=ARDUCOPTER_SITL_PLUS_ROTOR_DRAG_1_S,
+            rotor_drag_quadratic_1_m=ARDUCOPTER_SITL_PLUS_ROTOR_DRAG_QUADRATIC_1_M,
+        )
+    return VehicleParams()
 
 
 @dataclass(frozen=True)
@@ -171,6 +203,8 @@ class Vehicle:
         c[pk.P_IX : pk.P_IZ + 1] = p.inertia_kg_m2
         c[pk.P_KD] = p.rotor_drag_1_s
         c[pk.P_KZ] = p.vertical_drag_1_s
+        c[pk.P_KD2] = p.rotor_drag_quadratic_1_m
+        c[pk.P_KZ2] = p.vertical_drag_quadratic_1_m
         c[pk.P_MAX_T] = p.max_thrust_n
         c[pk.P_MAX_TX : pk.P_MAX_TZ + 1] = p.max_torque_frd_nm
         tau = p.motor_time_constant_s

@@ -31,8 +31,10 @@ from sitl.flight_controller import (
 from sitl.interfaces import ControlDemand, DemandKind
 from sitl.lockstep import fly
 from sitl.scenario import scenario_from_dict
-from sitl.vehicle import Vehicle, VehicleParams, VehicleState
+from sitl.vehicle import Vehicle, VehicleParams, VehicleState, preset_params
+from sitl.vehicle_presets import VehiclePreset
 from sitl.wind import Wind, WindParams
+from tests import arducopter_sitl
 
 G = GRAVITY_M_S2
 VISIBLE_RAD = math.radians(0.05)
@@ -324,6 +326,51 @@ def test_that_holding_10_degrees_of_pitch_at_constant_altitude_reaches_4_45_m_s(
     assert speed == pytest.approx(4.45, rel=0.2)
     assert speed == pytest.approx(G * math.tan(math.radians(10.0)) / 0.39, rel=0.02)
     assert abs(flight.vehicle.pd + 50.0) < 0.3
+
+
+def _terminal_speed(vp: VehicleParams, pitch_deg: float) -> float:
+    """The forward speed after 40 s (≥ 9 time constants) at a pitch, altitude held by climb rate 0."""
+    q = euler_to_quat(0.0, math.radians(-pitch_deg), 0.0)
+    demands = [(0.0, ControlDemand(DemandKind.ATTITUDE_CLIMB_RATE, q_body_to_ned=q, climb_rate_m_s=0.0))]
+    flight = _fly(FlightControllerParams.ardupilot(), demands, 40.0, vehicle_params=vp)
+    return flight.vehicle.vn
+
+
+@pytest.mark.parametrize("point", arducopter_sitl.DRAG, ids=lambda p: f"{p.speed_m_s}m_s")
+def test_that_the_arducopter_preset_flies_the_measured_drag_at_each_speed(
+    point: arducopter_sitl.DragPoint,
+) -> None:
+    vp = preset_params(VehiclePreset.ARDUCOPTER_SITL_PLUS)
+    speed = _terminal_speed(vp, point.pitch_deg)
+    drag = G * math.tan(math.radians(point.pitch_deg)) / speed
+    print(f"pitch {point.pitch_deg}°: {speed:.3f} m/s (SITL {point.speed_m_s}), a/v {drag:.3f} 1/s")
+    assert speed == pytest.approx(point.speed_m_s, rel=0.2)
+    assert drag == pytest.approx(point.drag_1_s, rel=0.2)
+    # the plant's drag law, read back: the steady state is where drag equals the thrust's tilt
+    assert vp.rotor_drag_m_s2(speed * math.cos(math.radians(point.pitch_deg))) == pytest.approx(
+        G * math.tan(math.radians(point.pitch_deg)), rel=0.02
+    )
+
+
+def test_that_the_paper_vehicle_drag_is_arducopters_only_at_4_5_m_s() -> None:
+    # finding 5 of issue 19: linear 0.39 1/s is SITL's drag at 4.5 m/s, 60 % too much at 0.3 m/s
+    fast, slow = arducopter_sitl.DRAG[2], arducopter_sitl.DRAG[0]
+    vp = VehicleParams()
+    assert _terminal_speed(vp, fast.pitch_deg) == pytest.approx(fast.speed_m_s, rel=0.2)
+    slow_speed = _terminal_speed(vp, slow.pitch_deg)
+    assert G * math.tan(math.radians(slow.pitch_deg)) / slow_speed > 1.5 * slow.drag_1_s
+
+
+def test_that_quadratic_drag_is_odd_and_grows_with_the_square() -> None:
+    vp = VehicleParams(rotor_drag_1_s=0.2, rotor_drag_quadratic_1_m=0.05)
+    for u in (0.1, 1.0, 4.0):
+        assert vp.rotor_drag_m_s2(-u) == -vp.rotor_drag_m_s2(u)
+        assert vp.rotor_drag_m_s2(u) == pytest.approx(0.2 * u + 0.05 * u * u)
+    # the accelerometer reads the same drag the body flies: level, 2 m/s north, no thrust
+    v = Vehicle(vp, VehicleState(p_ned_m=(0.0, 0.0, -50.0), v_ned_m_s=(2.0, 0.0, 0.0)))
+    assert v.specific_force_frd_m_s2()[0] == pytest.approx(-(0.2 * 2.0 + 0.05 * 4.0))
+    v.step(0.0, (0.0, 0.0, 0.0))
+    assert (v.vn - 2.0) / v.dt_s == pytest.approx(-(0.2 * 2.0 + 0.05 * 4.0), rel=1e-3)
 
 
 def test_that_level_hold_levels_holds_the_heading_and_the_altitude() -> None:

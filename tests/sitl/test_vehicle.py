@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from companion.errors import ConfigError
 from companion.geometry import GRAVITY_M_S2, euler_to_quat, quat_to_rotation, rotation_to_euler
 from sitl.interfaces import TruthState
-from sitl.vehicle import DEFAULT_DT_S, Vehicle, VehicleParams, VehicleState
+from sitl.scenario import Scenario, companion_config, scenario_from_dict, vehicle_params
+from sitl.vehicle import DEFAULT_DT_S, Vehicle, VehicleParams, VehicleState, preset_params
+from sitl.vehicle_presets import VehiclePreset
 
 G = GRAVITY_M_S2
 
@@ -203,6 +207,8 @@ def test_that_the_ground_stops_a_falling_vehicle_and_lets_it_take_off() -> None:
         ({"inertia_kg_m2": (0.1, -1.0, 0.1)}, "inertia_kg_m2[1]"),
         ({"rotor_drag_1_s": float("nan")}, "rotor_drag_1_s"),
         ({"motor_delay_s": -0.001}, "motor_delay_s"),
+        ({"rotor_drag_quadratic_1_m": -0.1}, "rotor_drag_quadratic_1_m"),
+        ({"vertical_drag_quadratic_1_m": float("inf")}, "vertical_drag_quadratic_1_m"),
     ],
 )
 def test_that_bad_params_name_the_field(change: dict[str, object], field: str) -> None:
@@ -226,3 +232,34 @@ def test_that_the_state_is_read_only_and_truth_is_a_copy() -> None:
     truth.p_ned_m[:] = 0.0
     truth.q_body_to_ned[:] = 0.0
     assert (v.pn, v.pe, v.pd, v.qw) == (1.0, 2.0, -3.0, 1.0)
+
+
+SHIPPED = Path(__file__).resolve().parents[2] / "sitl" / "configs" / "scenarios" / "exp-flat-floor.yaml"
+
+
+def _scenario(vehicle: dict[str, object]) -> Scenario:
+    """The shipped flat-floor flight with another ``vehicle`` section."""
+    d = yaml.safe_load(SHIPPED.read_text())
+    return scenario_from_dict(d | {"vehicle": vehicle}, "test")
+
+
+def test_that_a_scenario_names_the_arducopter_preset_and_overrides_its_fields() -> None:
+    default = vehicle_params(_scenario({}))
+    assert default == VehicleParams()  # the paper's flights keep their linear drag
+    assert default.rotor_drag_quadratic_1_m == 0.0 and default.rotor_drag_1_s == 0.39
+    plus = vehicle_params(_scenario({"preset": "arducopter-sitl-plus"}))
+    assert plus == preset_params(VehiclePreset.ARDUCOPTER_SITL_PLUS)
+    assert plus.rotor_drag_quadratic_1_m > 0.0
+    heavier = vehicle_params(_scenario({"preset": "arducopter-sitl-plus", "mass_kg": 3.5}))
+    assert heavier == dataclasses.replace(plus, mass_kg=3.5)
+    with pytest.raises(ConfigError) as err:
+        _scenario({"preset": "iris"})
+    assert "vehicle.preset" in str(err.value)
+
+
+def test_that_the_companion_is_not_told_the_presets_drag() -> None:
+    # belief is not truth: the estimator keeps its configured drag, so a preset is a mismatch to fly
+    scenario = _scenario({"preset": "arducopter-sitl-plus"})
+    told = companion_config(scenario)
+    assert told.vehicle.rotor_drag_1_s == companion_config(_scenario({})).vehicle.rotor_drag_1_s
+    assert told.vehicle.rotor_drag_1_s != vehicle_params(scenario).rotor_drag_1_s

@@ -1,0 +1,31 @@
+"""What the real ArduCopter SITL (master of July 2025, ``+`` frame) does, written down as data for
+the ArduPilot flavour's fidelity tests (issue 19, findings 5 and 6).
+
+Flown 2026-12-25 on instance ``-I 3`` with ``copter.parm`` defaults, ``--home
+-35.363262,149.165237,584,0``, no wind: GUIDED_NOGPS, SET_ATTITUDE_TARGET at a fixed pitch with
+thrust 0.5 (climb rate 0: altitude held by ArduCopter). Speeds and attitudes are SIM_STATE's (the
+simulator's truth).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+
+class DragPoint(NamedTuple):
+    """One steady state at constant pitch and altitude: the mean over the last 8 s of 33 s."""
+
+    pitch_deg: float  # SIM_STATE's true pitch, nose down (the demands were ±0.38°, ±1.43°, ±9.6°)
+    speed_m_s: float  # the steady forward speed
+    drag_1_s: float  # a/v = g·tan(pitch)/speed
+
+
+# two flights: forwards (nose down), then backwards (nose up; a/v from the magnitudes)
+DRAG = (
+    DragPoint(pitch_deg=0.428, speed_m_s=0.305, drag_1_s=0.240),
+    DragPoint(pitch_deg=1.466, speed_m_s=0.920, drag_1_s=0.273),
+    DragPoint(pitch_deg=9.654, speed_m_s=4.328, drag_1_s=0.385),
+    DragPoint(pitch_deg=-0.487, speed_m_s=-0.332, drag_1_s=0.252),
+    DragPoint(pitch_deg=-1.528, speed_m_s=-0.956, drag_1_s=0.274),
+    DragPoint(pitch_deg=-9.685, speed_m_s=-4.338, drag_1_s=0.386),
+)
