@@ -42,7 +42,11 @@ from typing import Unpack
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.geometry import quat_normalize, quat_to_rotation, rotation_to_euler
+from companion.geometry import (
+    quat_normalize,
+    quat_to_rotation,
+    rotation_to_euler,
+)
 from companion.io.mavlink.ardupilot import GUID_OPTIONS_THRUST_IS_THROTTLE
 from companion.io.mavlink.ardupilot import ArduCopterMode as CopterMode  # the mode numbers, one table
 from sitl.interfaces import ControlDemand, DemandKind
@@ -57,6 +61,7 @@ from sitl.mavlink_autopilot import (
     ParamType,
     finite_int,
     level_quaternion,
+    ned_to_global,
 )
 
 ARDUPILOT_DEFAULT_HOME = HomePosition(lat_deg=-35.363262, lon_deg=149.165237, alt_amsl_m=584.0)  # CMAC
@@ -294,8 +299,12 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
         self._target_t_s = 0.0
         self._timed_out = False
         self._guided_angle = mode is CopterMode.GUIDED_NOGPS
+        self._arming_home: HomePosition | None = None
+        self._arming_ned_m = np.zeros(3)
+        self._was_armed = False
         super().__init__(mode=mode, **options)
         self._target_t_s = self._boot_t_s
+        self._home_in_flight = self._armed
 
     @property
     def angle_boost_enabled(self) -> bool:
@@ -358,7 +367,8 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
         return max(self._params["GUID_TIMEOUT"], 0.1)
 
     def _update(self, t_s: float) -> None:
-        """GUID_TIMEOUT: a guided attitude target not refreshed in time decays to a level hold."""
+        """Home at arming; GUID_TIMEOUT: a target not refreshed in time decays to a level hold."""
+        self._update_home()
         if (
             self._mode in _GUIDED_MODES
             and self._guided_angle
@@ -375,6 +385,23 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
                 ChangeSource.FAILSAFE,
                 f"no attitude target > GUID_TIMEOUT={self._timeout_s():g} s: level, hold heading, climb 0",
             )
+
+    def _update_home(self) -> None:
+        """ArduCopter sets home where it arms (``AP_Arming_Copter::arm``: set_home_to_current_location).
+
+        Its location is the vehicle's body origin as the EKF has it; SITL's EKF is on the truth to
+        within a centimetre, so the true position stands for it. Armed at boot (the lockstep starts
+        in the air) home is set in flight (``set_home_to_current_location_inflight``): the first
+        position horizontally, the EKF origin's altitude vertically.
+        """
+        if self._armed and not self._was_armed and self._truth is not None:
+            p = np.array(self._truth.p_ned_m, dtype=np.float64)
+            if self._home_in_flight:
+                p[2] = 0.0
+            self._arming_ned_m = p
+            self._arming_home = HomePosition(*ned_to_global(self._home, p))
+            self._home_in_flight = False
+        self._was_armed = self._armed and self._truth is not None
 
     # ------------------------------------------------------------------ modes and arming
 
@@ -451,6 +478,50 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
             q_body_to_ned=target.q_body_to_ned.copy(),
             climb_rate_m_s=target.climb_rate_m_s,
             yaw_rad=yaw,
+        )
+
+    def _msg_home_position(self, t_s: float) -> MavMessage:
+        """HOME_POSITION as ``GCS_MAVLINK::send_home_position``: where it armed, its NED offset from
+        the EKF origin (the NED origin here), no quaternion (NaN). Before arming: the origin."""
+        home = self._home if self._arming_home is None else self._arming_home
+        x, y, z = (float(c) for c in self._arming_ned_m)
+        return self._enc.home_position_encode(
+            round(home.lat_deg * 1e7),
+            round(home.lon_deg * 1e7),
+            round(home.alt_amsl_m * 1e3),
+            x,
+            y,
+            z,
+            [math.nan] * 4,
+            0.0,
+            0.0,
+            0.0,
+            self._boot_us(t_s),
+        )
+
+    def _msg_sim_state(self, t_s: float) -> MavMessage:
+        """SIM_STATE as ``SIM::sim_state_send`` fills it: the ``lat``/``lon`` floats carry degE7
+        (the Location's integers, not degrees as the MAVLink spec says), as do ``lat_int``/``lon_int``."""
+        s = self._state
+        q = quat_normalize(s.q_body_to_ned)
+        roll, pitch, yaw = rotation_to_euler(quat_to_rotation(q))
+        lat, lon, alt = ned_to_global(self._home, s.p_ned_m)
+        lat_e7, lon_e7 = round(lat * 1e7), round(lon * 1e7)
+        return self._enc.sim_state_encode(
+            *(float(c) for c in q),
+            roll,
+            pitch,
+            yaw,
+            *(float(c) for c in s.specific_force_frd_m_s2),
+            *(float(c) for c in s.omega_frd_rad_s),
+            float(lat_e7),
+            float(lon_e7),
+            alt,
+            0.0,
+            0.0,
+            *(float(c) for c in s.v_ned_m_s),
+            lat_e7,
+            lon_e7,
         )
 
     def _heartbeat_message(self) -> MavMessage:

@@ -29,3 +29,24 @@ DRAG = (
     DragPoint(pitch_deg=-1.528, speed_m_s=-0.956, drag_1_s=0.274),
     DragPoint(pitch_deg=-9.685, speed_m_s=-4.338, drag_1_s=0.386),
 )
+
+# SIM_STATE on the ground before arming: the ``lat``/``lon`` floats carry degE7 (float32), the
+# ``lat_int``/``lon_int`` extension the same in integers; the body origin 9 cm above --home's 584 m.
+SIM_STATE_AT_REST = {
+    "lat": -353632608.0,
+    "lon": 1491652352.0,
+    "alt": 584.0900268554688,
+    "lat_int": -353632620,
+    "lon_int": 1491652370,
+}
+
+# HOME_POSITION after arming there: the arming position (the body origin), its NED offset from
+# the EKF origin (0: the EKF origin was set at the same place), no quaternion (NaN).
+HOME_POSITION_AT_ARMING = {
+    "latitude": -353632620,
+    "longitude": 1491652370,
+    "altitude": 584090,
+    "x": 0.0,
+    "y": 0.0,
+    "z": 0.0,
+}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Iterator
@@ -13,10 +14,15 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.errors import ConfigError
 from companion.geometry import euler_to_quat
-from sitl.ardupilot import ARDUPILOT_DEFAULT_HOME, ArduPilotCopter, CopterMode
+from sitl.ardupilot import (
+    ARDUPILOT_DEFAULT_HOME,
+    ArduPilotCopter,
+    CopterMode,
+)
 from sitl.interfaces import DemandKind, TruthState
-from sitl.mavlink_autopilot import ChangeSource, EventKind, PositionNoise, global_to_ned
+from sitl.mavlink_autopilot import ChangeSource, EventKind, PositionNoise, global_to_ned, ned_to_global
 from sitl.udp_transport import UdpEndpoint
+from tests import arducopter_sitl
 from tests.sitl.mavlink_clients import (
     HOVER as HOVER_TRUTH,
 )
@@ -314,10 +320,89 @@ def test_that_simstate_and_sim_state_carry_the_true_pose() -> None:
     assert (simstate.xgyro, simstate.zacc) == pytest.approx((0.01, -9.8), abs=1e-6)
     exact = global_to_ned(home, sim_state.lat_int * 1e-7, sim_state.lon_int * 1e-7, sim_state.alt)
     np.testing.assert_allclose(exact, p, atol=0.02)
-    np.testing.assert_allclose(global_to_ned(home, sim_state.lat, sim_state.lon, sim_state.alt), p, atol=1.0)
+    # the floats carry degE7 as ArduPilot's SIM::sim_state_send fills them (float32: ±32 at 35°)
+    lat_lon = global_to_ned(home, sim_state.lat * 1e-7, sim_state.lon * 1e-7, sim_state.alt)
+    np.testing.assert_allclose(lat_lon, p, atol=1.0)
     np.testing.assert_allclose([sim_state.q1, sim_state.q2, sim_state.q3, sim_state.q4], q, atol=1e-6)
     assert (sim_state.vn, sim_state.vd) == pytest.approx((1.0, -0.5))
     assert (ahrs2.lat, ahrs2.lng, ahrs2.altitude) == (0, 0, pytest.approx(home.alt_amsl_m + 15.0))
+
+
+def test_that_sim_state_fills_lat_and_lon_as_the_real_one() -> None:
+    real = arducopter_sitl.SIM_STATE_AT_REST
+    # the real one: the floats are the integers' float32 (degE7, not degrees)
+    assert real["lat"] == float(np.float32(real["lat_int"]))
+    assert real["lon"] == float(np.float32(real["lon_int"]))
+    ap = ArduPilotCopter(boot_t_s=-10.0)
+    client = Client()
+    ap.receive(client.command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAVLINK_MSG_ID_SIM_STATE, 1e5), 0.0)
+    for t_s, p in ((0.0, [0.0, 0.0, 0.0]), (1.0, [1234.5, -678.9, -3.0])):
+        truth = dataclasses.replace(HOVER_TRUTH, t_s=t_s, p_ned_m=np.array(p))
+        (msg,) = [
+            m for m in client.decode(ap.outgoing(t_s, truth, None, None)) if m.get_type() == "SIM_STATE"
+        ]
+        assert msg.lat == float(np.float32(msg.lat_int))
+        assert msg.lon == float(np.float32(msg.lon_int))
+        lat, lon, _ = ned_to_global(ARDUPILOT_DEFAULT_HOME, np.array(p))
+        assert (msg.lat_int, msg.lon_int) == (round(lat * 1e7), round(lon * 1e7))
+
+
+def _home_position(ap: ArduPilotCopter, client: Client, t_s: float, p_ned_m: list[float]) -> Any:
+    """The HOME_POSITION the autopilot answers MAV_CMD_REQUEST_MESSAGE with, the vehicle at ``p_ned_m``."""
+    truth = dataclasses.replace(HOVER_TRUTH, t_s=t_s, p_ned_m=np.array(p_ned_m))
+    client.decode(ap.outgoing(t_s, truth, None, None))  # the vehicle is there
+    ap.receive(client.command(mav2.MAV_CMD_REQUEST_MESSAGE, mav2.MAVLINK_MSG_ID_HOME_POSITION), t_s)
+    msgs = client.decode(ap.outgoing(t_s, truth, None, None))
+    (home,) = [m for m in msgs if m.get_type() == "HOME_POSITION"]
+    return home
+
+
+def test_that_home_position_is_where_it_armed_as_the_real_one() -> None:
+    real = arducopter_sitl.HOME_POSITION_AT_ARMING
+    gps = PositionNoise(pos_std_m=0.0, vel_std_m_s=0.0)  # HOME_POSITION needs a position estimate
+    ap = ArduPilotCopter(boot_t_s=-10.0, mode=CopterMode.GUIDED_NOGPS, position_noise=gps)
+    client = Client()
+    before = _home_position(ap, client, 0.0, [0.0, 0.0, -0.09])
+    origin = ARDUPILOT_DEFAULT_HOME
+    assert (before.latitude, before.longitude, before.altitude) == (
+        round(origin.lat_deg * 1e7),
+        round(origin.lon_deg * 1e7),
+        round(origin.alt_amsl_m * 1e3),
+    )
+    # armed where the body origin is 9 cm above the ground, as on the real SITL: home is there
+    ap.receive(client.command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0), 0.1)
+    armed = _home_position(ap, client, 0.1, [0.0, 0.0, -0.09])
+    assert armed.altitude == real["altitude"]  # 584.09 m for the ground at 584.00
+    assert (armed.latitude, armed.longitude) == (real["latitude"], real["longitude"])
+    assert (armed.x, armed.y, armed.z) == pytest.approx((real["x"], real["y"], -0.09))
+    assert all(math.isnan(c) for c in armed.q)
+    # it stays there while the vehicle flies away; a new arming moves it
+    flown = _home_position(ap, client, 5.0, [30.0, -20.0, -15.0])
+    assert (flown.latitude, flown.altitude) == (armed.latitude, armed.altitude)
+    ap.receive(client.command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0), 6.0)
+    step(ap, client, 6.0)
+    ap.receive(client.command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0), 7.0)
+    rearmed = _home_position(ap, client, 7.0, [30.0, -20.0, -15.0])
+    lat, lon, alt = ned_to_global(origin, np.array([30.0, -20.0, -15.0]))
+    assert (rearmed.latitude, rearmed.longitude, rearmed.altitude) == (
+        round(lat * 1e7),
+        round(lon * 1e7),
+        round(alt * 1e3),
+    )
+    assert (rearmed.x, rearmed.y, rearmed.z) == pytest.approx((30.0, -20.0, -15.0))
+
+
+def test_that_armed_at_boot_home_is_set_in_flight_at_the_origins_altitude() -> None:
+    gps = PositionNoise(pos_std_m=0.0, vel_std_m_s=0.0)
+    ap = ArduPilotCopter(boot_t_s=-10.0, mode=CopterMode.GUIDED_NOGPS, armed=True, position_noise=gps)
+    client = Client()
+    home = _home_position(ap, client, 0.0, [5.0, -3.0, -12.0])
+    lat, lon, _ = ned_to_global(ARDUPILOT_DEFAULT_HOME, np.array([5.0, -3.0, 0.0]))
+    assert (home.latitude, home.longitude) == (round(lat * 1e7), round(lon * 1e7))
+    assert home.altitude == round(ARDUPILOT_DEFAULT_HOME.alt_amsl_m * 1e3)
+    assert (home.x, home.y, home.z) == pytest.approx((5.0, -3.0, 0.0))
+    later = _home_position(ap, client, 1.0, [50.0, 0.0, -20.0])
+    assert (later.latitude, later.altitude) == (home.latitude, home.altitude)
 
 
 def test_that_parameters_answer_by_name_and_index_and_list() -> None:
