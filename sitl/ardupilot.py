@@ -42,10 +42,13 @@ from typing import Unpack
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from companion.errors import ConfigError
 from companion.geometry import (
     quat_normalize,
     quat_to_rotation,
     rotation_to_euler,
+    rotation_to_quat,
+    rotvec_to_rotation,
 )
 from companion.io.mavlink.ardupilot import GUID_OPTIONS_THRUST_IS_THROTTLE
 from companion.io.mavlink.ardupilot import ArduCopterMode as CopterMode  # the mode numbers, one table
@@ -260,6 +263,47 @@ _CAPABILITIES = (
 
 
 @dataclass(frozen=True)
+class HoverDrift:
+    """ALT_HOLD's centred-stick hover as ArduCopter flies it: level on its AHRS, not on the truth.
+
+    ArduCopter has no position loop in ALT_HOLD; it levels the attitude its EKF estimates, whose
+    tilt is off the true one by a small angle, so the hover drifts at a steady speed (the thrust's
+    tilt against the drag). SITL's altitude stays held, and the drift's direction hardly turns
+    over a minute: the emulation tilts the hold by ``tilt_deg`` towards an azimuth drawn from
+    ``seed`` that walks by ``direction_walk_deg_per_sqrt_s``. ``tilt_deg = 0``: a still hover.
+    """
+
+    tilt_deg: float = 0.0
+    direction_walk_deg_per_sqrt_s: float = 0.3
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        """The tilt and the walk must be finite and ≥ 0, the tilt under 5° (an estimate's error)."""
+        if not (math.isfinite(self.tilt_deg) and 0.0 <= self.tilt_deg < 5.0):
+            raise ConfigError("HoverDrift", "tilt_deg", f"must be in [0, 5) °, got {self.tilt_deg!r}")
+        walk = self.direction_walk_deg_per_sqrt_s
+        if not (math.isfinite(walk) and walk >= 0.0):
+            raise ConfigError("HoverDrift", "direction_walk_deg_per_sqrt_s", f"must be ≥ 0, got {walk!r}")
+
+
+HOVER_DRIFT_SEED_OFFSET = 13  # a scenario's drift azimuth: its own stream of the scenario's seed
+
+
+def hover_drift(tilt_deg: float, scenario_seed: int) -> HoverDrift:
+    """A scenario's ALT_HOLD drift (``autopilot.hover_drift_tilt_deg``), seeded from its seed."""
+    return HoverDrift(tilt_deg=tilt_deg, seed=scenario_seed + HOVER_DRIFT_SEED_OFFSET)
+
+
+def tilted_level_quaternion(yaw_rad: float, tilt_rad: float, azimuth_rad: float) -> np.ndarray:
+    """The level attitude at ``yaw_rad`` tilted by ``tilt_rad`` so that the thrust (body −z) leans
+    towards the NED azimuth ``azimuth_rad`` (0 north, π/2 east)."""
+    # a rotation about the horizontal axis at azimuth + 90° by −tilt moves −z towards the azimuth
+    axis = np.array([-math.sin(azimuth_rad), math.cos(azimuth_rad), 0.0])
+    r = rotvec_to_rotation(-tilt_rad * axis) @ quat_to_rotation(level_quaternion(yaw_rad))
+    return rotation_to_quat(r)
+
+
+@dataclass(frozen=True)
 class _AngleTarget:
     """The guided angle controller's state: a target attitude and a climb rate or a throttle."""
 
@@ -292,8 +336,16 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
     _firmware = (4, 7, 0, mav2.FIRMWARE_VERSION_TYPE_DEV)  # ArduCopter 4.7.0-dev
 
     def __init__(
-        self, *, mode: CopterMode = CopterMode.STABILIZE, **options: Unpack[AutopilotOptions]
+        self,
+        *,
+        mode: CopterMode = CopterMode.STABILIZE,
+        hover_drift: HoverDrift | None = None,
+        **options: Unpack[AutopilotOptions],
     ) -> None:
+        self._drift = HoverDrift() if hover_drift is None else hover_drift
+        self._drift_rng = np.random.default_rng(self._drift.seed)  # its own: the other noise stays
+        self._drift_azimuth_rad = float(self._drift_rng.uniform(-math.pi, math.pi))
+        self._drift_t_s: float | None = None
         self._stream_rate_hz: dict[int, float] = {}
         self._target = _AngleTarget(level_quaternion(0.0), False, 0.0, 0.0, False)
         self._target_t_s = 0.0
@@ -367,8 +419,9 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
         return max(self._params["GUID_TIMEOUT"], 0.1)
 
     def _update(self, t_s: float) -> None:
-        """Home at arming; GUID_TIMEOUT: a target not refreshed in time decays to a level hold."""
+        """Home at arming; the hover drift; GUID_TIMEOUT: a stale target decays to a level hold."""
         self._update_home()
+        self._walk_drift(t_s)
         if (
             self._mode in _GUIDED_MODES
             and self._guided_angle
@@ -402,6 +455,14 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
             self._arming_home = HomePosition(*ned_to_global(self._home, p))
             self._home_in_flight = False
         self._was_armed = self._armed and self._truth is not None
+
+    def _walk_drift(self, t_s: float) -> None:
+        """The drift's azimuth: a random walk in time (nothing drawn without a tilt)."""
+        last, self._drift_t_s = self._drift_t_s, t_s
+        if self._drift.tilt_deg == 0.0 or last is None or t_s <= last:
+            return
+        step = math.radians(self._drift.direction_walk_deg_per_sqrt_s) * math.sqrt(t_s - last)
+        self._drift_azimuth_rad += step * float(self._drift_rng.standard_normal())
 
     # ------------------------------------------------------------------ modes and arming
 
@@ -447,6 +508,11 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
         mode, yaw = self._mode, self._hold_yaw_rad
         if mode in _GUIDED_MODES and self._guided_angle:
             return self._guided_demand()
+        if mode is CopterMode.ALT_HOLD and self._drift.tilt_deg > 0.0:
+            q = tilted_level_quaternion(yaw, math.radians(self._drift.tilt_deg), self._drift_azimuth_rad)
+            return ControlDemand(
+                DemandKind.ATTITUDE_CLIMB_RATE, q_body_to_ned=q, climb_rate_m_s=0.0, yaw_rad=yaw
+            )
         if mode in _HOLDS_LEVEL or mode in _GUIDED_MODES:
             return ControlDemand(DemandKind.LEVEL_HOLD, yaw_rad=yaw)
         if mode is CopterMode.LAND:

@@ -396,7 +396,7 @@ def lockstep_autopilot(scenario: Scenario, rng: np.random.Generator) -> MavlinkA
     """
     from companion.config import DEFAULT_MAX_SETPOINT_TIMEOUT_S
     from companion.io.params import SETPOINT_TIMEOUT_PARAM
-    from sitl.ardupilot import ArduPilotCopter
+    from sitl.ardupilot import ArduPilotCopter, hover_drift
     from sitl.px4 import Px4Autopilot
 
     params = dict(scenario.autopilot.params)
@@ -407,7 +407,12 @@ def lockstep_autopilot(scenario: Scenario, rng: np.random.Generator) -> MavlinkA
         return Px4Autopilot(boot_t_s=boot, params=params, rng=rng, mode=Px4Mode.ALTCTL, armed=True)
     params["GUID_OPTIONS"] = int(params.get("GUID_OPTIONS", 0)) | GUID_OPTIONS_THRUST_IS_THROTTLE
     return ArduPilotCopter(
-        boot_t_s=boot, params=params, rng=rng, mode=ArduPilotCodec.control_mode, armed=True
+        boot_t_s=boot,
+        params=params,
+        rng=rng,
+        mode=ArduPilotCodec.control_mode,
+        armed=True,
+        hover_drift=hover_drift(scenario.autopilot.hover_drift_tilt_deg, scenario.seed),
     )
 
 

@@ -61,6 +61,8 @@ class AutopilotSpec(_Strict):
     believed_hover_throttle: float | None = Field(default=None, gt=0.0, lt=1.0)
     angle_boost: bool | None = None
     params: dict[str, float] = Field(default_factory=dict)  # autopilot parameters, e.g. GUID_OPTIONS
+    # ArduPilot flavour: ALT_HOLD levels on an attitude estimate off by this tilt (sitl.ardupilot.HoverDrift)
+    hover_drift_tilt_deg: float = Field(default=0.0, ge=0.0, lt=5.0)
 
 
 class VehicleSpec(_Strict):

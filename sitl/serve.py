@@ -44,7 +44,7 @@ import numpy as np
 
 from companion.io.frame_stream import FrameStreamServer, StreamFrame
 from companion.measurements import BaroSample, Frame, ImuSample
-from sitl.ardupilot import ArduPilotCopter, CopterMode
+from sitl.ardupilot import ArduPilotCopter, CopterMode, hover_drift
 from sitl.camera_rig import CameraRig
 from sitl.faults import (
     DelayLine,
@@ -81,7 +81,10 @@ def make_autopilot(scenario: Scenario, boot_wall_s: float, rng: np.random.Genera
     params = dict(scenario.autopilot.params)
     if scenario.autopilot.flavour is AutopilotFlavour.PX4:
         return Px4Autopilot(boot_t_s=boot_wall_s, params=params, rng=rng, mode=Px4Mode.ALTCTL, armed=True)
-    return ArduPilotCopter(boot_t_s=boot_wall_s, params=params, rng=rng, mode=CopterMode.ALT_HOLD, armed=True)
+    drift = hover_drift(scenario.autopilot.hover_drift_tilt_deg, scenario.seed)
+    return ArduPilotCopter(
+        boot_t_s=boot_wall_s, params=params, rng=rng, mode=CopterMode.ALT_HOLD, armed=True, hover_drift=drift
+    )
 
 
 @dataclass

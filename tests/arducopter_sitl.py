@@ -3,7 +3,8 @@ the ArduPilot flavour's fidelity tests (issue 19, findings 5 and 6).
 
 Flown 2026-12-25 on instance ``-I 3`` with ``copter.parm`` defaults, ``--home
 -35.363262,149.165237,584,0``, no wind: GUIDED_NOGPS, SET_ATTITUDE_TARGET at a fixed pitch with
-thrust 0.5 (climb rate 0: altitude held by ArduCopter). Speeds and attitudes are SIM_STATE's (the
+thrust 0.5 (climb rate 0: altitude held by ArduCopter), then ALT_HOLD with centred sticks (RC
+override 1500 on channels 1–4). Speeds and attitudes are SIM_STATE's (the
 simulator's truth).
 """
 
@@ -28,6 +29,21 @@ DRAG = (
     DragPoint(pitch_deg=-0.487, speed_m_s=-0.332, drag_1_s=0.252),
     DragPoint(pitch_deg=-1.528, speed_m_s=-0.956, drag_1_s=0.274),
     DragPoint(pitch_deg=-9.685, speed_m_s=-4.338, drag_1_s=0.386),
+)
+
+
+class HoverDrift(NamedTuple):
+    """ALT_HOLD with centred sticks, 30 s after 8 s of settling: speeds of SIM_STATE's position."""
+
+    tilt_deg: float  # how far the true attitude sat off level: its EKF's tilt error
+    horizontal_m_s: float
+    vertical_m_s: float  # the altitude moved by SIM_STATE's 1 cm resolution only
+
+
+# one per flight; in each, the drift's direction turned by < 2° over the whole ALT_HOLD (40–70 s)
+ALT_HOLD = (
+    HoverDrift(tilt_deg=0.103, horizontal_m_s=0.0740, vertical_m_s=0.0003),
+    HoverDrift(tilt_deg=0.139, horizontal_m_s=0.0983, vertical_m_s=0.0003),
 )
 
 # SIM_STATE on the ground before arming: the ``lat``/``lon`` floats carry degE7 (float32), the

@@ -6,21 +6,27 @@ import dataclasses
 import math
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+import yaml
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.errors import ConfigError
-from companion.geometry import euler_to_quat
+from companion.geometry import euler_to_quat, quat_to_rotation, rotation_to_euler
 from sitl.ardupilot import (
     ARDUPILOT_DEFAULT_HOME,
     ArduPilotCopter,
     CopterMode,
+    HoverDrift,
+    tilted_level_quaternion,
 )
 from sitl.interfaces import DemandKind, TruthState
+from sitl.lockstep import lockstep_autopilot
 from sitl.mavlink_autopilot import ChangeSource, EventKind, PositionNoise, global_to_ned, ned_to_global
+from sitl.scenario import scenario_from_dict
 from sitl.udp_transport import UdpEndpoint
 from tests import arducopter_sitl
 from tests.sitl.mavlink_clients import (
@@ -40,6 +46,7 @@ from tests.sitl.mavlink_clients import (
     wait_for,
 )
 
+SHIPPED_FLAT_FLOOR = Path(__file__).resolve().parents[2] / "configs" / "scenarios" / "exp-flat-floor.yaml"
 Q_TARGET = euler_to_quat(math.radians(10.0), math.radians(-5.0), math.radians(40.0))
 CUSTOM = float(mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
 
@@ -403,6 +410,47 @@ def test_that_armed_at_boot_home_is_set_in_flight_at_the_origins_altitude() -> N
     assert (home.x, home.y, home.z) == pytest.approx((5.0, -3.0, 0.0))
     later = _home_position(ap, client, 1.0, [50.0, 0.0, -20.0])
     assert (later.latitude, later.altitude) == (home.latitude, home.altitude)
+
+
+def test_that_the_alt_hold_drift_leans_towards_its_azimuth() -> None:
+    for azimuth in (0.0, 1.0, -2.5):
+        q = tilted_level_quaternion(0.7, math.radians(0.1), azimuth)
+        thrust_ned = quat_to_rotation(q) @ np.array([0.0, 0.0, -1.0])
+        assert math.atan2(thrust_ned[1], thrust_ned[0]) == pytest.approx(azimuth)
+        assert math.hypot(thrust_ned[0], thrust_ned[1]) == pytest.approx(math.sin(math.radians(0.1)))
+        assert rotation_to_euler(quat_to_rotation(q))[2] == pytest.approx(0.7, abs=1e-3)
+    drifting = ArduPilotCopter(
+        boot_t_s=-10.0, mode=CopterMode.ALT_HOLD, armed=True, hover_drift=HoverDrift(0.1)
+    )
+    assert drifting.demand(0.0).kind is DemandKind.ATTITUDE_CLIMB_RATE
+    assert drifting.demand(0.0).climb_rate_m_s == 0.0
+    still = ArduPilotCopter(boot_t_s=-10.0, mode=CopterMode.ALT_HOLD, armed=True)
+    assert still.demand(0.0).kind is DemandKind.LEVEL_HOLD  # today's hover: no drift by default
+    with pytest.raises(ConfigError, match="tilt_deg"):
+        HoverDrift(tilt_deg=-0.1)
+
+
+def _alt_hold_tilt(tilt_deg: float, seed: int) -> tuple[float, float]:
+    """(tilt, azimuth) of the ALT_HOLD demand of a scenario's lockstep autopilot (rad)."""
+    d = yaml.safe_load(SHIPPED_FLAT_FLOOR.read_text())
+    d["seed"] = seed
+    d["autopilot"] = {"flavour": "ardupilot", "hover_drift_tilt_deg": tilt_deg}
+    ap = lockstep_autopilot(scenario_from_dict(d), np.random.default_rng(0))
+    assert isinstance(ap, ArduPilotCopter)
+    assert ap.pilot_set_mode(CopterMode.ALT_HOLD, 0.0)
+    demand = ap.demand(0.0)
+    if demand.kind is DemandKind.LEVEL_HOLD:
+        return 0.0, 0.0
+    thrust_ned = quat_to_rotation(demand.q_body_to_ned) @ np.array([0.0, 0.0, -1.0])
+    return math.asin(math.hypot(thrust_ned[0], thrust_ned[1])), math.atan2(thrust_ned[1], thrust_ned[0])
+
+
+def test_that_a_scenario_sets_the_alt_hold_drift_seeded_by_its_seed() -> None:
+    assert _alt_hold_tilt(0.0, 1) == (0.0, 0.0)  # the default: today's still hover
+    tilt, azimuth = _alt_hold_tilt(0.12, 1)
+    assert tilt == pytest.approx(math.radians(0.12))
+    assert _alt_hold_tilt(0.12, 1)[1] == azimuth  # the same seed, the same drift
+    assert _alt_hold_tilt(0.12, 2)[1] != azimuth
 
 
 def test_that_parameters_answer_by_name_and_index_and_list() -> None:

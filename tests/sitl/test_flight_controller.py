@@ -23,6 +23,7 @@ import pytest
 import yaml
 
 from companion.geometry import GRAVITY_M_S2, euler_to_quat
+from sitl.ardupilot import ArduPilotCopter, CopterMode, HoverDrift
 from sitl.flight_controller import (
     FlightController,
     FlightControllerParams,
@@ -371,6 +372,48 @@ def test_that_quadratic_drag_is_odd_and_grows_with_the_square() -> None:
     assert v.specific_force_frd_m_s2()[0] == pytest.approx(-(0.2 * 2.0 + 0.05 * 4.0))
     v.step(0.0, (0.0, 0.0, 0.0))
     assert (v.vn - 2.0) / v.dt_s == pytest.approx(-(0.2 * 2.0 + 0.05 * 4.0), rel=1e-3)
+
+
+def _alt_hold_drift(
+    drift: HoverDrift, vp: VehicleParams, settle_s: float = 20.0, over_s: float = 30.0
+) -> tuple[float, float]:
+    """(horizontal, vertical) speed (m/s) of the position over ``over_s`` after ``settle_s`` of ALT_HOLD."""
+    ap = ArduPilotCopter(boot_t_s=-10.0, mode=CopterMode.ALT_HOLD, armed=True, hover_drift=drift)
+    v = Vehicle(vp, VehicleState.hovering(vp, (0.0, 0.0, -50.0)))
+    fc = FlightController(FlightControllerParams.ardupilot(), vp, np.random.default_rng(0))
+    ap.outgoing(0.0, v.truth())
+    fc.reset(ap.demand(0.0), v)
+    start = None
+    while v.t_s < settle_s + over_s - 1e-9:
+        if start is None and v.t_s >= settle_s - 1e-9:
+            start = (v.pn, v.pe, v.pd, v.t_s)
+        ap.outgoing(v.t_s, v.truth())
+        fc.command(ap.demand(v.t_s), v.t_s)
+        for _ in range(4):  # the emulator at 100 Hz, the plant at 400 Hz
+            thrust, torque = fc.step(v)
+            v.step(thrust, torque)
+    assert start is not None
+    dt = v.t_s - start[3]
+    return math.hypot(v.pn - start[0], v.pe - start[1]) / dt, (start[2] - v.pd) / dt
+
+
+@pytest.mark.parametrize("real", arducopter_sitl.ALT_HOLD, ids=lambda r: f"{r.tilt_deg}deg")
+def test_that_alt_hold_drifts_as_arducopter_sitl_with_its_tilt_error(
+    real: arducopter_sitl.HoverDrift,
+) -> None:
+    vp = preset_params(VehiclePreset.ARDUCOPTER_SITL_PLUS)
+    horizontal, vertical = _alt_hold_drift(HoverDrift(tilt_deg=real.tilt_deg, seed=3), vp)
+    print(f"ALT_HOLD drift {horizontal * 100:.2f} cm/s horizontal, {vertical * 100:.3f} cm/s vertical")
+    assert horizontal == pytest.approx(real.horizontal_m_s, rel=0.2)
+    # SITL's altitude holds (below its 1 cm resolution over 30 s); ours to what the climb-rate
+    # loop's noise leaves over 30 s
+    assert abs(vertical) < 0.005
+
+
+def test_that_alt_hold_without_a_tilt_error_hovers_still() -> None:
+    horizontal, vertical = _alt_hold_drift(HoverDrift(), VehicleParams(), settle_s=2.0, over_s=10.0)
+    assert horizontal < 1e-6
+    assert abs(vertical) < 0.005
 
 
 def test_that_level_hold_levels_holds_the_heading_and_the_altitude() -> None:

@@ -234,7 +234,7 @@ def test_that_the_state_is_read_only_and_truth_is_a_copy() -> None:
     assert (v.pn, v.pe, v.pd, v.qw) == (1.0, 2.0, -3.0, 1.0)
 
 
-SHIPPED = Path(__file__).resolve().parents[2] / "sitl" / "configs" / "scenarios" / "exp-flat-floor.yaml"
+SHIPPED = Path(__file__).resolve().parents[2] / "configs" / "scenarios" / "exp-flat-floor.yaml"
 
 
 def _scenario(vehicle: dict[str, object]) -> Scenario:
