@@ -12,7 +12,9 @@ capped at 50 Hz whatever is asked and everything else at the 400 Hz main loop; i
 that way survive later stream requests; one for a message ArduPilot has no ap_message for (e.g.
 HIL_STATE_QUATERNION) fails (MAV_RESULT_FAILED), followed by the STATUSTEXT "No ap_message for
 mavlink id (N)" that SITL builds send. TIMESYNC requests are answered with tc1 = boot time in
-ns and ts1 echoed. SET_ATTITUDE_TARGET is obeyed in GUIDED and GUIDED_NOGPS only: thrust is a
+ns and ts1 echoed. HOME_POSITION is where it armed; SIM_STATE's ``lat``/``lon`` floats carry
+degE7 as SITL fills them. ALT_HOLD levels on an attitude estimate that may be tilted
+(``HoverDrift``: the drift real ALT_HOLD has; none by default). SET_ATTITUDE_TARGET is obeyed in GUIDED and GUIDED_NOGPS only: thrust is a
 climb-rate demand ((t − 0.5)·2·WPNAV_SPEED_UP above 0.5, (0.5 − t)·2·WPNAV_SPEED_DN down below) unless
 GUID_OPTIONS bit 3 makes it throttle; it is dropped when THROTTLE_IGNORE is set, when the
 quaternion is not unit length (|‖q‖² − 1| ≥ 1e-3) or when only some body rates are given. After
