@@ -1,22 +1,22 @@
 """The ArduPilot flavour of the emulated autopilot: ArduCopter (master, July 2025) on MAVLink.
 
 Emulated as measured on ArduCopter SITL and read in its source: HEARTBEAT with
-MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_TYPE_QUADROTOR and the copter mode number as custom_mode; with
-no request only HEARTBEAT goes out (plus PARAM_VALUE, STATUSTEXT and its own TIMESYNC request
-every 10 s); REQUEST_DATA_STREAM groups set the rates of RAW_SENSORS (RAW_IMU, SCALED_PRESSURE),
+MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_TYPE_QUADROTOR and the copter mode number as custom_mode; with no
+request only HEARTBEAT goes out (plus PARAM_VALUE, STATUSTEXT and its own TIMESYNC request every 10
+s); REQUEST_DATA_STREAM groups set the rates of RAW_SENSORS (RAW_IMU, SCALED_PRESSURE),
 EXTENDED_STATUS (SYS_STATUS), POSITION (GLOBAL_POSITION_INT, LOCAL_POSITION_NED, only with a
-position estimate), RC_CHANNELS (RC_CHANNELS), EXTRA1 (ATTITUDE, SIMSTATE, AHRS2), EXTRA2
-(VFR_HUD) and EXTRA3 (SYSTEM_TIME); ATTITUDE_QUATERNION, HIGHRES_IMU, SCALED_IMU and SIM_STATE
-come only through MAV_CMD_SET_MESSAGE_INTERVAL, acknowledged with result 0, with HIGHRES_IMU
-capped at 50 Hz whatever is asked and everything else at the 400 Hz main loop; intervals set
-that way survive later stream requests; one for a message ArduPilot has no ap_message for (e.g.
-HIL_STATE_QUATERNION) fails (MAV_RESULT_FAILED), followed by the STATUSTEXT "No ap_message for
-mavlink id (N)" that SITL builds send. TIMESYNC requests are answered with tc1 = boot time in
-ns and ts1 echoed. HOME_POSITION is where it armed; SIM_STATE's ``lat``/``lon`` floats carry
-degE7 as SITL fills them. ALT_HOLD levels on an attitude estimate that may be tilted
-(``HoverDrift``: the drift real ALT_HOLD has; none by default). SET_ATTITUDE_TARGET is obeyed in GUIDED and GUIDED_NOGPS only: thrust is a
-climb-rate demand ((t − 0.5)·2·WPNAV_SPEED_UP above 0.5, (0.5 − t)·2·WPNAV_SPEED_DN down below) unless
-GUID_OPTIONS bit 3 makes it throttle; it is dropped when THROTTLE_IGNORE is set, when the
+position estimate), RC_CHANNELS (RC_CHANNELS), EXTRA1 (ATTITUDE, SIMSTATE, AHRS2), EXTRA2 (VFR_HUD)
+and EXTRA3 (SYSTEM_TIME); ATTITUDE_QUATERNION, HIGHRES_IMU, SCALED_IMU and SIM_STATE come only
+through MAV_CMD_SET_MESSAGE_INTERVAL, acknowledged with result 0, with HIGHRES_IMU capped at 50 Hz
+whatever is asked and everything else at the 400 Hz main loop; intervals set that way survive later
+stream requests; one for a message ArduPilot has no ap_message for (e.g. HIL_STATE_QUATERNION)
+fails (MAV_RESULT_FAILED), followed by the STATUSTEXT "No ap_message for mavlink id (N)" that SITL
+builds send. TIMESYNC requests are answered with tc1 = boot time in ns and ts1 echoed.
+HOME_POSITION is where it armed; SIM_STATE's ``lat``/``lon`` floats carry degE7 as SITL fills them.
+ALT_HOLD levels on an attitude estimate that may be tilted (``HoverDrift``: the drift real ALT_HOLD
+has; none by default). SET_ATTITUDE_TARGET is obeyed in GUIDED and GUIDED_NOGPS only: thrust is a
+climb-rate demand ((t − 0.5)·2·WPNAV_SPEED_UP above 0.5, (0.5 − t)·2·WPNAV_SPEED_DN down below)
+unless GUID_OPTIONS bit 3 makes it throttle; it is dropped when THROTTLE_IGNORE is set, when the
 quaternion is not unit length (|‖q‖² − 1| ≥ 1e-3) or when only some body rates are given. After
 GUID_TIMEOUT without a target the guided angle controller levels at the attitude target's heading
 with climb rate 0 (falling back from throttle to climb-rate control), staying in its mode and
