@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
+import pytest
 from hypothesis import HealthCheck, settings
 
 _PROFILE_ENV = "HYPOTHESIS_PROFILE"
@@ -37,3 +38,16 @@ def fuzz_settings(ci_examples: int, **overrides: Any) -> settings:
     if os.environ.get(_PROFILE_ENV) == "fuzz":
         return settings(settings.get_profile("fuzz"), **overrides)
     return settings(settings.get_profile("ci"), max_examples=ci_examples, **overrides)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Group each test by its module for ``--dist loadgroup`` unless it names its group.
+
+    ``loadgroup`` distributes the tests of a group to one worker as ``loadscope`` does a module, so a
+    module's fixtures (a flight, a wheel) are still made once. The modules that fly the daemon in real
+    time against ``companion-sitl serve`` name the group ``real_time_flights``: each flight is several
+    processes that need a core between them, so two flights never run side by side.
+    """
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))

@@ -38,7 +38,7 @@ from sitl.scenario import scenario_from_dict
 from sitl.serving import start_serve
 from tests.readiness import BACKSTOP_S, Lines
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("real_time_flights")]  # see tests/conftest.py
 
 ROOT = Path(__file__).resolve().parents[2]
 RAMP_X0_M = 1.5  # the ramp starts 1.5 m ahead (the scenario has 6 m: 15 s more of flat floor)

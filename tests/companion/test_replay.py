@@ -38,6 +38,8 @@ from companion.supervisor import EngageRequest
 from tests.companion.test_daemon_e2e import fly_engaged, sitl_running
 from tests.companion.test_daemon_guard import CONFIGS, config, daemon, engage, fresh
 
+pytestmark = pytest.mark.xdist_group("real_time_flights")  # see tests/conftest.py
+
 ENGAGED_S = 12.0  # terrain following, from the engagement on (after ~2 s to connect and 2 s rest)
 
 

@@ -46,7 +46,7 @@ from tests.companion.test_daemon_e2e import daemon_command, free_port, running_d
 from tests.readiness import Lines
 from tests.sitl.mavlink_clients import RealTimeDriver
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("real_time_flights")]  # see tests/conftest.py
 
 ROOT = Path(__file__).resolve().parents[2]
 KEY = bytes.fromhex("5f0c1d7e9a3b2c4d6e8f0a1b2c3d4e5f60718293a4b5c6d7e8f9012345678abc")

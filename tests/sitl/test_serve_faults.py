@@ -34,6 +34,8 @@ from sitl.faults import FAULT_KINDS, Channel, LiveFaults, PacketLoss
 from tests.companion.test_daemon_e2e import free_port
 from tests.readiness import BACKSTOP_S, Lines, wait_for_line
 
+pytestmark = pytest.mark.xdist_group("real_time_flights")  # see tests/conftest.py
+
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "configs" / "scenarios"
 RAW_IMU_RATE_HZ = 200.0
