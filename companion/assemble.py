@@ -127,6 +127,17 @@ def build_pipeline(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: flo
     return Pipeline(pc, np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0]))
 
 
+def reengaged_pipeline(
+    cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: float, previous: Pipeline
+) -> Pipeline:
+    """The core for an engagement at the heading ``yaw_rad``, rebuilt from ``previous``: a fresh law,
+    the estimator, the cameras' last frames and the unchanged apertures' flows kept (``Pipeline.reengaged``).
+
+    Every shell rebuilds here at every engagement, and replay too, so a log replays as it flew."""
+    pc = pipeline_config(cfg, thrust_model, yaw_rad)
+    return previous.reengaged(pc, np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0]))
+
+
 def step_core(
     pipeline: Pipeline,
     attitude: Sequence[tuple[float, np.ndarray]],

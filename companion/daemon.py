@@ -42,8 +42,9 @@ inputs (fresh IMU and camera, a fresh finite setpoint from the core, the autopil
 the vehicle armed, the estimated clearance above the floor); a refusal is an event and a
 STATUSTEXT, and under ``mode`` the daemon hands the mode it cannot fly back to the autopilot's
 hold mode. The forward direction is the heading at the moment of engagement (or the config's
-fixed yaw): the core runs from the moment the inputs are healthy, and is rebuilt at engagement at
-that heading (keeping its estimator) when the heading has moved.
+fixed yaw): the core runs from the moment the inputs are healthy, and is rebuilt at every
+engagement at that heading with a fresh law (keeping its estimator, the cameras' last frames and
+the unchanged apertures' flows), stepped at once; the first setpoint is a level hover.
 
 Control ends the moment the autopilot leaves its companion mode (the pilot, a GCS, a failsafe)
 or disarms: setpoints stop at once, without grace, except that the ArduPilot adapter trusts its
@@ -82,7 +83,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.assemble import build_pipeline, step_core
+from companion.assemble import build_pipeline, reengaged_pipeline, step_core
 from companion.config import AutopilotFlavour, CompanionConfig, EngageTrigger
 from companion.control.setpoint import AttitudeSetpoint
 from companion.errors import CompanionError
@@ -379,11 +380,7 @@ class Daemon:
             elif isinstance(action, StartCore):
                 self.start_core(action)
             elif isinstance(action, RebuildCore):
-                assert self.pipeline is not None
-                rebuilt = self.make_pipeline(action.yaw_rad)
-                rebuilt.ekf = self.pipeline.ekf  # the estimator does not depend on the heading
-                self.pipeline = rebuilt
-                self.record_core_build(CoreBuildReason.ENGAGE)
+                self.rebuild_core(action)
             elif isinstance(action, Engage):
                 assert self.adapter is not None
                 error: str | None = None
@@ -439,6 +436,23 @@ class Daemon:
         self.pipeline = self.make_pipeline(action.yaw_rad)
         self.record_core_build(CoreBuildReason.START)
         log.info("core started at heading %.1f°", math.degrees(action.yaw_rad))
+
+    def rebuild_core(self, action: RebuildCore) -> None:
+        """The core rebuilt for an engagement (a fresh law), logged, and stepped at once."""
+        assert self.pipeline is not None
+        # the old core's steps go in the log before the build, which replay applies in log order
+        self.record_pending()
+        if self.pipeline_factory is not None:
+            rebuilt = self.pipeline_factory(action.yaw_rad)
+            rebuilt.ekf = self.pipeline.ekf
+        else:
+            assert self.supervisor.thrust_model is not None
+            model = self.supervisor.thrust_model
+            rebuilt = reengaged_pipeline(self.cfg, model, action.yaw_rad, self.pipeline)
+        self.pipeline = rebuilt
+        self.record_core_build(CoreBuildReason.ENGAGE)
+        log.info("core rebuilt at heading %.1f°", math.degrees(action.yaw_rad))
+        self.pipeline_step()
 
     def record_core_build(self, reason: CoreBuildReason) -> None:
         """Log that the core was (re)built, for replay: its heading and thrust model."""

@@ -222,6 +222,54 @@ class Pipeline:
         self._unusable: set[int] = set()  # the cameras whose latest frame was not usable
         self._implausible: Implausible | None = None  # this step's estimate, when it cannot be true
 
+    def reengaged(self, config: PipelineConfig, forward_ned: ArrayLike) -> Pipeline:
+        """The core for a new engagement at ``config``'s heading: a fresh law, what is heading-free kept.
+
+        The law starts afresh (its forward integral, reference velocity and eq 28 filter reset): what
+        it integrated before engagement, while the autopilot flew, is no error of the companion's, and
+        flown at once it tilts the vehicle by up to ``atan(vi_max_n / m g)`` in whatever direction it
+        wound up. Kept: the estimator, the cameras' last frames (both heading-free) and the latest
+        flow of each aperture the new config leaves unchanged (a flow is the scene's, not the law's),
+        so that the rebuilt core gives a setpoint at its first step.
+        """
+        if len(config.cameras) != len(self.config.cameras):
+            raise ValueError(
+                f"a re-engaged core keeps the cameras: {len(config.cameras)} given, "
+                f"{len(self.config.cameras)} kept"
+            )
+        new = Pipeline(config, forward_ned)
+        new.ekf = self.ekf
+        new._cameras = self._cameras
+        new._usable_t, new._unusable = self._usable_t, self._unusable
+        new.frames_rejected, new.frozen_frames, new.blank_frames = (
+            self.frames_rejected,
+            self.frozen_frames,
+            self.blank_frames,
+        )
+        for i, a in enumerate(config.apertures):
+            for j, old in enumerate(self.config.apertures):
+                if same_aperture(a, old):
+                    new._flows[i], new._status[i], new._partial[i] = (
+                        self._flows[j],
+                        self._status[j],
+                        self._partial[j],
+                    )
+                    break
+        unkept = [i for i, a in enumerate(config.apertures) if new._flows[i] is None]
+        new._measure(new._retrack(unkept))
+        return new
+
+    def _retrack(self, indices: Sequence[int]) -> list[_Tracked]:
+        """The tracks of the apertures ``indices`` between their cameras' kept frames (oldest, latest)."""
+        tracked: list[_Tracked] = []
+        for camera_id, hosted in self._by_camera.items():
+            memory = self._cameras.get(camera_id)
+            mine = [i for i in hosted if i in indices]
+            if memory is None or len(memory) < 2 or not mine or camera_id in self._unusable:
+                continue
+            tracked += self._track_pair(camera_id, memory[0], memory[-1], mine)
+        return tracked
+
     # -------------------------------------------------------------------------------- estimation
     def _start_ekf(self, first: ImuSample) -> None:
         q0 = attitude_from_gravity(first.accel_frd_m_s2, self.config.yaw_rad)
@@ -277,29 +325,43 @@ class Pipeline:
         prev = memory[0] if memory else None  # the oldest kept: baseline_frames periods back
         k = self._probe_scale[frame.camera_id]
         small = coarse_image(image, k) if k else None
-        memory.append(_CameraMemory(image, t_exp, R1, small))
-        indices = self._by_camera.get(frame.camera_id, [])
-        if prev is None or not indices or not t_exp > prev.t_stamp_s or not history.covers(prev.t_stamp_s):
+        current = _CameraMemory(image, t_exp, R1, small)
+        memory.append(current)
+        if prev is None:
             return []
+        return self._track_pair(frame.camera_id, prev, current, self._by_camera.get(frame.camera_id, []))
+
+    def _track_pair(
+        self, camera_id: int, prev: _CameraMemory, current: _CameraMemory, indices: Sequence[int]
+    ) -> list[_Tracked]:
+        """The tracks of the apertures ``indices`` (hosted by ``camera_id``) from ``prev`` to ``current``."""
+        cfg, history = self.config, self.ekf.history if self.ekf is not None else None
+        if history is None or not indices or not current.t_stamp_s > prev.t_stamp_s:
+            return []
+        if not history.covers(prev.t_stamp_s):
+            return []
+        k = self._probe_scale[camera_id]
         try:
             tracks = track_pair(
-                camera,
+                cfg.cameras[camera_id],
                 [cfg.apertures[i].aperture for i in indices],
                 prev.image,
                 prev.R_body_to_ned,
-                image,
-                R1,
+                current.image,
+                current.R_body_to_ned,
                 t0_s=prev.t_stamp_s,
-                t1_s=t_exp,
-                config=self._tracker[frame.camera_id],
+                t1_s=current.t_stamp_s,
+                config=self._tracker[camera_id],
                 directions_ned=[self._directions[i] for i in indices],
-                coarse=None if prev.coarse is None or small is None else CoarseImages(prev.coarse, small, k),
+                coarse=None
+                if prev.coarse is None or current.coarse is None
+                else CoarseImages(prev.coarse, current.coarse, k),
             )
         except (EstimationError, ValueError):
             self.frames_rejected += 1
             return []
-        dR = history.rotation_between(prev.t_stamp_s, t_exp)
-        return [(i, tr, dR, R1) for i, tr in zip(indices, tracks, strict=True)]
+        dR = history.rotation_between(prev.t_stamp_s, current.t_stamp_s)
+        return [(i, tr, dR, current.R_body_to_ned) for i, tr in zip(indices, tracks, strict=True)]
 
     def _unusable_reason(
         self, image: NDArray[np.uint8], memory: deque[_CameraMemory]
@@ -515,3 +577,12 @@ def axis_from_heading(name: str | Sequence[float], yaw_rad: float) -> Vec3:
         return named[name]
     v = np.asarray(name, dtype=np.float64)
     return np.asarray(v / np.linalg.norm(v))
+
+
+def same_aperture(a: ApertureConfig, b: ApertureConfig) -> bool:
+    """Whether two apertures are the same cap on the same camera (same axis, azimuth and half-angle)."""
+    return (
+        a.camera == b.camera
+        and a.aperture.theta0_rad == b.aperture.theta0_rad
+        and np.array_equal(a.aperture.R_cap_to_ned, b.aperture.R_cap_to_ned)
+    )

@@ -38,7 +38,7 @@ from typing import Any, TextIO
 import numpy as np
 import yaml
 
-from companion.assemble import build_pipeline, step_core
+from companion.assemble import build_pipeline, reengaged_pipeline, step_core
 from companion.config import CompanionConfig, config_from_dict, field_path, read_yaml
 from companion.control.setpoint import AttitudeSetpoint
 from companion.daemon import StepRefs, core_step_record, telemetry_values
@@ -498,10 +498,11 @@ class _Replayer:
     def build(self, record: CoreBuildRecord) -> None:
         """The core (re)built as the daemon built it, from the replay's config."""
         model = self.cfg.thrust_model(record.thrust_model.autopilot_tilt_compensation)
-        rebuilt = build_pipeline(self.cfg, model, record.yaw_rad)
         if record.keep_estimator and self.pipeline is not None:
-            rebuilt.ekf = self.pipeline.ekf  # as at engagement: the estimator does not depend on the heading
-        self.pipeline = rebuilt
+            # as at engagement: a fresh law, what does not depend on the heading kept
+            self.pipeline = reengaged_pipeline(self.cfg, model, record.yaw_rad, self.pipeline)
+        else:
+            self.pipeline = build_pipeline(self.cfg, model, record.yaw_rad)
 
     def step(self, record: CoreStepRecord, raw: bytes, t_ns: int) -> None:
         """One recorded step through the core with its own inputs; compared, and written out."""

@@ -19,8 +19,10 @@ The rules (the daemon's module docstring says them for the operator):
   companion mode selected for us goes back to the hold mode; under ``at_start`` the run stops.
 - ``mode`` and ``rc`` fire on an edge (seen off since the last engagement); ``command`` engages
   on MAV_CMD_NAV_GUIDED_ENABLE param1 = 1 and hands back on 0 (under every trigger).
-- At engagement the core is rebuilt at the forward heading when it moved more than
-  ``RE_HEADING_RAD`` since the core started (keeping its estimator).
+- At every engagement the core is rebuilt at the forward heading (``RebuildCore``): a fresh law
+  (its integrators, reference and filter reset), the estimator, the cameras' last frames and the
+  unchanged apertures' flows kept; the shell steps it at once, and the first setpoint sent is the
+  level hover at that heading (``Engage.first``), the next ones the fresh law's.
 - While engaged, every period: the autopilot leaving its companion mode (or disarming) ends
   control at once; then the trigger going off; then the guard (``Guard``) chooses the core's
   setpoint, a hold, a climb, or a hand-back. A setpoint computed from stale or non-finite data is
@@ -61,7 +63,6 @@ from companion.record import Severity
 ENGAGE_COMMAND = 92  # MAV_CMD_NAV_GUIDED_ENABLE: "hand control over to an external controller"
 RC_STALE_S = 1.0  # an RC_CHANNELS reading older than this counts as the switch off
 RC_NOT_RECEIVED = (0, 0xFFFF)  # chanN_raw of a channel the receiver does not have
-RE_HEADING_RAD = math.radians(2.0)  # the core is rebuilt at engagement when the heading moved more
 START_TIMEOUT_S = 30.0  # at_start: the inputs must be healthy this soon
 FIRST_SETPOINT_TIMEOUT_S = 5.0  # at_start: and the core give a setpoint this soon after its rest
 ENGAGE_TIMEOUT_S = 5.0
@@ -196,7 +197,9 @@ class StartCore:
 
 @dataclass(frozen=True)
 class RebuildCore:
-    """Rebuild the core at ``yaw_rad`` (the heading of engagement), keeping its estimator."""
+    """Rebuild the core at ``yaw_rad`` (the heading of engagement) with a fresh law
+    (``companion.assemble.reengaged_pipeline``), then step it at once on what has arrived, telling
+    ``core_stepped``: the guard then finds the fresh law's setpoint at the first control step."""
 
     yaw_rad: float
 
@@ -573,17 +576,15 @@ class Supervisor:
         self._engaging = request
         if not ok:
             return self._refuse(why, ap)
-        assert self.core_yaw_rad is not None
-        actions: list[Action] = []
+        # every engagement starts a fresh law at the heading now: what it integrated while the
+        # autopilot flew is no error of ours, and flown at once it tilts the vehicle wherever it
+        # wound up; the setpoint it gave is dropped, the rebuilt core's first step gives the next
         yaw = self.forward_yaw()
-        if abs(math.remainder(yaw - self.core_yaw_rad, math.tau)) > RE_HEADING_RAD:
-            self.core_yaw_rad = yaw
-            self.state.setpoint, self.state.setpoint_t_s = None, -math.inf
-            actions.append(RebuildCore(yaw))
-        self.hold = self.level_setpoint(self.core_yaw_rad)  # within RE_HEADING_RAD of the heading now
-        first = self.state.setpoint or self.hold
-        actions.append(Engage(first, request.request_mode))
-        return actions
+        self.core_yaw_rad = yaw
+        self.state.setpoint, self.state.setpoint_t_s = None, -math.inf
+        self.hold = self.level_setpoint(yaw)
+        # the first setpoint is the level hover the autopilot was flying
+        return [RebuildCore(yaw), Engage(self.hold, request.request_mode)]
 
     def engage_result(self, error: str | None, now_s: float, ap: AutopilotState | None) -> list[Action]:
         """The outcome of the ``Engage`` (``error``: why the autopilot refused, None: engaged)."""

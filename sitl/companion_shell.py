@@ -13,7 +13,8 @@ mode request (MAV_CMD_DO_SET_MODE), re-sent every update while a live HEARTBEAT 
 companion mode, for at most the release's timeout.
 
 The lockstep builds its core before the flight and rests it during the pre-roll (the supervisor
-adopts it at the scenario's heading, at rest until ``t = 0``), and its autopilot is engaged before
+adopts it at the scenario's heading, at rest until ``t = 0``; rebuilt with a fresh law at each
+engagement, as the daemon's), and its autopilot is engaged before
 ``t = 0`` (``sitl.lockstep.engage_autopilot``): the supervisor's ``Engage`` is carried out by
 checking that the HEARTBEAT shows the companion mode, armed. ``at_start`` ends the run when
 control ends: from then on the companion sends nothing (after a link loss it does not come back
@@ -33,11 +34,12 @@ import asyncio
 import math
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from companion.assemble import reengaged_pipeline
 from companion.config import EngageTrigger, GuardSection
 from companion.control.guard import GuardAction, GuardCause
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
@@ -206,6 +208,8 @@ class CompanionShell:
         on_update: UpdateObserver | None = None,
     ) -> None:
         self.core = PipelineController(scenario, world, thrust_model)
+        self.told = companion_config(scenario)
+        self._last_obs: Observation | None = None
         self.on_update = on_update
         self.supervisor = lockstep_supervisor(scenario, thrust_model, guard)
         # the core was built at the scenario's heading and rests in the pre-roll, until t = 0
@@ -244,6 +248,7 @@ class CompanionShell:
     def _observe(self, obs: Observation) -> None:
         """What the daemon's input tasks and ``pipeline_step`` feed the supervisor of one update."""
         t, sup = obs.t_s, self.supervisor
+        self._last_obs = obs
         for frame in obs.mavlink:
             self.heartbeats.feed(frame, t)
         if obs.imu:
@@ -270,9 +275,11 @@ class CompanionShell:
                 self.events.append({"t_s": t_s, "event": action.kind.value, "detail": action.message})
             elif isinstance(action, Ack):
                 pass  # no GCS in the lockstep
-            elif isinstance(action, StartCore | RebuildCore):
-                # the core is adopted at the forward heading, which is fixed: never rebuilt
-                raise RuntimeError(f"the lockstep's core cannot be (re)built: {action}")
+            elif isinstance(action, RebuildCore):
+                self._rebuild_core(action, t_s)
+            elif isinstance(action, StartCore):
+                # the core is adopted at the forward heading before the flight: never started here
+                raise RuntimeError(f"the lockstep's core cannot be started: {action}")
             elif isinstance(action, Engage):
                 hb = self.heartbeats.last_heartbeat
                 error = None
@@ -293,6 +300,15 @@ class CompanionShell:
             elif isinstance(action, Stop):
                 self.stopped = True
             todo.extendleft(reversed(more))
+
+    def _rebuild_core(self, action: RebuildCore, t_s: float) -> None:
+        """The daemon's rebuild at engagement: a fresh law, stepped at once on nothing new."""
+        core, obs = self.core, self._last_obs
+        assert obs is not None
+        core.pipeline = reengaged_pipeline(self.told, core.thrust_model, action.yaw_rad, core.pipeline)
+        core.config = core.pipeline.config
+        out = core.step(replace(obs, frames=(), imu=(), baro=(), mavlink=(), attitude=()))
+        self.supervisor.core_stepped(t_s, out.telemetry, out.setpoint, core.pipeline.ekf is not None)
 
     def _progress_release(self, t_s: float, ap: AutopilotState) -> None:
         """Re-send the mode request while a live HEARTBEAT shows the companion mode; report the outcome."""

@@ -27,11 +27,12 @@ from companion.daemon import Daemon
 from companion.geometry import E3, GRAVITY_M_S2, euler_to_quat, quat_to_rotation, rotation_to_euler
 from companion.io.autopilot import AutopilotError, AutopilotState, HoldMode
 from companion.measurements import Frame, ImuSample
-from companion.pipeline import ApertureStatus, PipelineInputs
+from companion.pipeline import ApertureStatus, GuardState, PipelineInputs, PipelineOutput, Telemetry
 from companion.supervisor import Disengagement, Ending, EngageRequest
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 CONFIG = CONFIGS / "sitl-ardupilot.yaml"
+FAKE_CORE_THRUST = load_config(CONFIG).thrust_model(autopilot_tilt_compensation=True)
 T = TypeVar("T")
 
 
@@ -147,11 +148,19 @@ class FakeLink:
 
 
 class FakePipeline:
-    """Stands in for the core: the daemon reads its heading and hands its estimator over."""
+    """Stands in for the core: the daemon reads its heading, hands its estimator over, and steps it
+    (a rebuilt core at once): each step gives a tilted setpoint at its heading, as ``core_setpoint``."""
 
     def __init__(self, yaw_rad: float) -> None:
         self.config = SimpleNamespace(yaw_rad=yaw_rad)
         self.ekf = None
+        self.steps = 0
+
+    def step(self, inputs: PipelineInputs, at_rest: bool = False) -> PipelineOutput:
+        self.steps += 1
+        sp = thrust_vector_to_setpoint([5.0, 0.0, 29.0], self.config.yaw_rad, FAKE_CORE_THRUST)
+        q, v = (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+        return PipelineOutput(sp, Telemetry(inputs.t_s, GuardState.OK, "", (), None, 1.5, q, v, -1.5))
 
 
 def config(path: Path = CONFIG, engage: dict[str, Any] | None = None, **guard: object) -> CompanionConfig:

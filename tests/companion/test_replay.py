@@ -236,7 +236,8 @@ def test_that_a_core_rebuilt_at_engagement_replays_bit_identical_keeping_its_est
     ]
     assert builds[0].yaw_rad == 0.0 and math.degrees(builds[1].yaw_rad) == pytest.approx(30.0)
     summary: ReplaySummary = replay(log)
-    assert summary.complete and summary.identical and summary.steps == 60, summary.format()
+    # the 60 periods' steps and the rebuilt core's own, at once at engagement
+    assert summary.complete and summary.identical and summary.steps == 61, summary.format()
     assert summary.setpoints_compared > 0 and summary.apertures[0].compared > 0, summary.format()
     stiffer = replay(log, settings=["law.k_p=45"])  # the setting reaches both cores, flows as recorded
     assert stiffer.setpoints_identical == 0 and stiffer.setpoints_compared == summary.setpoints_compared

@@ -110,6 +110,9 @@ class Rig:
                     self.mode = "GUIDED_NOGPS"
                 self.obeys = True
                 todo = self.sup.engage_result(None, self.t, self.ap()) + todo
+            elif isinstance(a, RebuildCore):
+                # the shell rebuilds the core and steps it at once (the daemon's ``rebuild_core``)
+                self.sup.core_stepped(self.t, telemetry(self.t), self.core_sp, True)
             elif isinstance(a, Release):
                 self.mode, self.obeys = "ALT_HOLD", False
                 todo = self.sup.release_result(a.hold, None, self.t, self.ap()) + todo
@@ -257,27 +260,25 @@ def test_that_the_command_engages_in_progress_then_accepted_and_says_ready_once(
     assert kinds(actions) == [EventKind.ENGAGED]
 
 
-def test_that_the_core_is_rebuilt_at_engagement_when_the_heading_moved() -> None:
+def test_that_the_core_is_rebuilt_at_every_engagement_at_its_heading_the_first_setpoint_level() -> None:
     rig = Rig("command")
     rig.fresh()
     rig.wait()
-    rig.yaw_deg = 1.0  # within 2°: kept
-    rig.fresh()
-    rig.sup.command_received(EngageCommand(1.0, "255/190", "a"))
-    actions = rig.wait()
-    assert not any(isinstance(a, RebuildCore) for a in actions) and rig.sup.state.engaged
-    ending = rig.sup.control_step(rig.t, replace(rig.ap(), engaged=False))[1]
-    assert ending is not None
-    rig.settle(rig.sup.disengage(ending, rig.t, rig.ap()))
-    rig.yaw_deg = 40.0
-    rig.fresh()
-    rig.sup.command_received(EngageCommand(1.0, "255/190", "b"))
-    actions = rig.wait()
-    (rebuild,) = [a for a in actions if isinstance(a, RebuildCore)]
-    (engage,) = [a for a in actions if isinstance(a, Engage)]
-    assert math.degrees(rebuild.yaw_rad) == pytest.approx(40.0)
-    assert engage.first == rig.sup.hold  # the rebuilt core has no setpoint yet: the hold first
-    assert actions.index(rebuild) < actions.index(engage)
+    for yaw_deg in (1.0, 40.0):  # a heading that barely moved is rebuilt too: the law starts afresh
+        rig.yaw_deg = yaw_deg
+        rig.fresh()
+        rig.sup.command_received(EngageCommand(1.0, "255/190", f"at {yaw_deg}"))
+        actions = rig.wait()
+        (rebuild,) = [a for a in actions if isinstance(a, RebuildCore)]
+        (engage,) = [a for a in actions if isinstance(a, Engage)]
+        assert math.degrees(rebuild.yaw_rad) == pytest.approx(yaw_deg)
+        assert actions.index(rebuild) < actions.index(engage) and rig.sup.state.engaged
+        level = rig.sup.level_setpoint(rebuild.yaw_rad)  # the level hover first
+        assert np.array_equal(engage.first.q_body_to_ned, level.q_body_to_ned)
+        assert engage.first.thrust_norm == level.thrust_norm
+        ending = rig.sup.control_step(rig.t, replace(rig.ap(), engaged=False))[1]
+        assert ending is not None
+        rig.settle(rig.sup.disengage(ending, rig.t, rig.ap()))
 
 
 # --------------------------------------------------------------------------- while engaged
