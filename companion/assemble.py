@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from companion.config import CompanionConfig, GuardSection, LawSection, VehicleConfig
+from companion.config import CompanionConfig, GuardSection, ImuSection, LawSection, VehicleConfig
 from companion.control.law import LawConfig
 from companion.control.setpoint import ThrustModel
 from companion.estimation import EkfConfig
@@ -79,10 +79,20 @@ def aperture_configs(cfg: CompanionConfig, yaw_rad: float) -> list[ApertureConfi
     ]
 
 
-def ekf_config(vehicle: VehicleConfig, guard: GuardSection) -> EkfConfig:
-    """The estimator: the vehicle's drag as believed, the autopilot's attitude fused too, and the
-    limits beyond which its estimate is implausible (the vehicle's speed, the guard's sigmas)."""
+def ekf_config(vehicle: VehicleConfig, guard: GuardSection, imu: ImuSection | None = None) -> EkfConfig:
+    """The estimator: the vehicle's drag as believed, the IMU's noise (measured or fixed) and biases,
+    the autopilot's attitude fused too, and the limits beyond which its estimate is implausible (the
+    vehicle's speed, the guard's sigmas)."""
+    imu = ImuSection() if imu is None else imu
     return EkfConfig(
+        imu_noise=imu.noise,
+        gyro_noise_density_rad_s_rt_hz=imu.gyro_noise_density_rad_s_rt_hz,
+        accel_noise_density_m_s2_rt_hz=imu.accel_noise_density_m_s2_rt_hz,
+        imu_noise_time_constant_s=imu.noise_time_constant_s,
+        max_gyro_noise_std_rad_s=imu.max_gyro_noise_std_rad_s,
+        max_accel_noise_std_m_s2=imu.max_accel_noise_std_m_s2,
+        initial_accel_bias_std_m_s2=imu.initial_accel_bias_std_m_s2,
+        accel_bias_random_walk_m_s3_rt_hz=imu.accel_bias_random_walk_m_s3_rt_hz,
         rotor_drag_1_s=vehicle.rotor_drag_1_s,
         vertical_drag_1_s=vehicle.vertical_drag_1_s,
         fuse_autopilot_attitude=True,
@@ -117,7 +127,7 @@ def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: fl
         law_config(cfg.law, cfg.vehicle),
         thrust_model,
         yaw_rad,
-        ekf=ekf_config(cfg.vehicle, cfg.guard),
+        ekf=ekf_config(cfg.vehicle, cfg.guard, cfg.imu),
     )
 
 

@@ -4,7 +4,8 @@ Sections: ``vehicle`` (what the companion believes of the airframe), ``cameras``
 mount, where frames come from), ``apertures`` (which camera, which direction, half-angle),
 ``law`` (which of the paper's laws, its set points and gains), ``autopilot`` (flavour, link,
 ids, what the adapter may change), ``engage`` (what starts terrain following), ``guard``
-(reactions to bad inputs), ``record`` (the MCAP log). Unknown fields are refused.
+(reactions to bad inputs), ``imu`` (the IMU's noise and biases as the estimator takes them),
+``record`` (the MCAP log). Unknown fields are refused.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from companion.control.guard_settings import GuardReaction
 from companion.control.law import LawKind
 from companion.control.setpoint import ThrustCurve, ThrustModel
 from companion.errors import ConfigError
-from companion.estimation.ekf import EkfConfig
+from companion.estimation.ekf import EkfConfig, ImuNoiseMode
 from companion.io.autopilot import DEFAULT_MAX_SETPOINT_TIMEOUT_S, AutopilotFlavour
 from companion.io.signing import AllowedSender, allowed_senders
 from companion.optics.camera import Mount
@@ -242,6 +243,46 @@ class GuardSection(_Strict):
     hand_back_after_s: float = Field(default=2.0, gt=0.0)  # a hold or climb lasting longer hands back
 
 
+class ImuSection(_Strict):
+    """The IMU's noise and biases as the estimator takes them.
+
+    ``noise: estimated`` (the default) measures each axis's white noise from the samples, at rest and
+    in flight (an airframe's vibration is on no datasheet), and the filter's measurement and process
+    noise follow it, never below the densities given here (a quiet IMU flies as it did before) nor
+    above the ceilings; ``fixed`` takes the densities as given. The accelerometer's bias: its
+    uncertainty when the estimator starts (an autopilot's bias-corrected stream, PX4's HIGHRES_IMU,
+    keeps residual offsets of 0.1–0.3 m/s²) and how fast it may move (raise it for a stream whose
+    correction changes in flight: the bias is then followed faster, the velocity less sure).
+    """
+
+    noise: ImuNoiseMode = _EKF.imu_noise
+    gyro_noise_density_rad_s_rt_hz: float = Field(default=_EKF.gyro_noise_density_rad_s_rt_hz, gt=0.0, le=1.0)
+    accel_noise_density_m_s2_rt_hz: float = Field(
+        default=_EKF.accel_noise_density_m_s2_rt_hz, gt=0.0, le=10.0
+    )
+    noise_time_constant_s: float = Field(default=_EKF.imu_noise_time_constant_s, gt=0.0, le=60.0)
+    max_gyro_noise_std_rad_s: float = Field(default=_EKF.max_gyro_noise_std_rad_s, gt=0.0, le=10.0)
+    max_accel_noise_std_m_s2: float = Field(default=_EKF.max_accel_noise_std_m_s2, gt=0.0, le=100.0)
+    initial_accel_bias_std_m_s2: float = Field(default=_EKF.initial_accel_bias_std_m_s2, gt=0.0, le=5.0)
+    accel_bias_random_walk_m_s3_rt_hz: float = Field(
+        default=_EKF.accel_bias_random_walk_m_s3_rt_hz, ge=0.0, le=1.0
+    )
+
+    @model_validator(mode="after")
+    def _ceilings_above_the_floors(self) -> ImuSection:
+        rate = _EKF.imu_rate_hz
+        for name, density, ceiling in (
+            ("gyro", self.gyro_noise_density_rad_s_rt_hz, self.max_gyro_noise_std_rad_s),
+            ("accel", self.accel_noise_density_m_s2_rt_hz, self.max_accel_noise_std_m_s2),
+        ):
+            if density * math.sqrt(rate) > ceiling:
+                raise ValueError(
+                    f"max_{name}_noise_std is below the {name} noise density's per-sample figure at "
+                    f"{rate:g} Hz ({density * math.sqrt(rate):.3g})"
+                )
+        return self
+
+
 class RecordSection(_Strict):
     """The flight log."""
 
@@ -260,6 +301,7 @@ class CompanionConfig(_Strict):
     autopilot: AutopilotSection
     engage: EngageSection = EngageSection()
     guard: GuardSection = GuardSection()
+    imu: ImuSection = ImuSection()
     record: RecordSection = RecordSection()
 
     @model_validator(mode="after")

@@ -7,9 +7,11 @@ from companion.estimation.ekf import (
     EkfConfig,
     EkfCounters,
     EkfState,
+    ImuNoiseMode,
     Outcome,
     attitude_from_gravity,
 )
+from companion.estimation.imu_noise import ImuNoise, ImuNoiseEstimator
 from companion.estimation.state_history import (
     HistoryState,
     OutsideHistoryError,
@@ -25,6 +27,9 @@ __all__ = [
     "EkfCounters",
     "EkfState",
     "HistoryState",
+    "ImuNoise",
+    "ImuNoiseEstimator",
+    "ImuNoiseMode",
     "Outcome",
     "OutsideHistoryError",
     "StateHistory",

@@ -38,6 +38,15 @@ Observability, what the filter cannot know by itself (see the tests for the figu
   aligned to it); the bias then drifts as the random walk allows;
 - wind: the drag measures the *air-relative* velocity; the filter has no wind state.
 
+The IMU's noise: measured from its samples (``companion.estimation.imu_noise``: per axis, the
+spread about the mean at rest, of the second differences in flight, averaged over
+``imu_noise_time_constant_s``), or taken as configured (``imu_noise``). Measured, each axis's
+variance per sample, bounded below by the configured density's (a quiet IMU is filtered as it was)
+and above by ``max_*_noise_std``, becomes the drag and at-rest updates' ``R`` (plus the drag's model
+error) and the gyro's and the accelerometer z's process noise (``σ² dt``): with an airframe's
+vibration (PX4 SIH armed: 0.5 / 1.7 / 1.4 m/s² per sample, a hundred times the datasheet) the drag
+update passes its gate as a consistent filter's does, instead of being rejected 19 times in 20.
+
 Robustness: every input is checked (shape, finiteness, sensor range, timestamps, and for the IMU a
 jump from the previous sample that the airframe cannot make); a bad sample is rejected and counted
 and leaves the state untouched; innovations beyond a χ² gate are rejected too. After
@@ -73,6 +82,7 @@ from scipy.special import gammainccinv
 
 from companion.atmosphere import ISA_SEA_LEVEL_PRESSURE_PA, ISA_SEA_LEVEL_TEMPERATURE_K, isa_altitude_m
 from companion.errors import ConfigError
+from companion.estimation.imu_noise import ImuNoise, ImuNoiseEstimator
 from companion.estimation.state_history import (
     Float4,
     StateHistory,
@@ -93,6 +103,9 @@ _TIME_EPS_S = 1e-9
 _MAX_SPEED_M_S = 100.0  # an autopilot velocity beyond this is out of range
 _BARO_PA_PER_M = 12.0  # |dp/dh| at sea level (ISA), for the default noise figures below
 _EYE3 = np.eye(3)
+# the measured IMU noise refreshes R and Q at each of the first samples, then every so many
+_NOISE_WARM_UP = 32
+_NOISE_REFRESH = 16
 _NAN3: Float3 = (math.nan, math.nan, math.nan)
 Float9 = tuple[float, float, float, float, float, float, float, float, float]
 
@@ -161,6 +174,13 @@ def _rot(q: Float4) -> Float9:
     )
 
 
+class ImuNoiseMode(enum.Enum):
+    """Where the filter's IMU noise comes from."""
+
+    ESTIMATED = "estimated"  # measured from the samples (``imu_noise``), the configured figures its floor
+    FIXED = "fixed"  # the configured densities, as given
+
+
 def attitude_from_gravity(accel_frd_m_s2: ArrayLike, yaw_rad: float = 0.0) -> Quat:
     """The attitude at rest from the accelerometer (``f = −g Rᵀ e3``: roll, pitch) and a given yaw."""
     f = np.asarray(accel_frd_m_s2, dtype=np.float64).reshape(3)
@@ -184,6 +204,15 @@ class EkfConfig:
     gyro_bias_random_walk_rad_s2_rt_hz: float = 2.0e-5
     accel_noise_density_m_s2_rt_hz: float = 6.9e-4
     accel_bias_random_walk_m_s3_rt_hz: float = 3.0e-4
+    # the IMU's noise as the filter uses it: measured from the samples (the default) or the densities
+    # above as given. Measured, each axis's figure is bounded below by the densities above (no sensor
+    # is quieter than its datasheet; with today's quiet IMU the filter is as it was) and above by the
+    # ceilings below: beyond them it is not noise but a broken sensor, which the gate must still see
+    # (an airframe's vibration is a few m/s² per sample: PX4's SIH 1.7 m/s² at most, its y axis)
+    imu_noise: ImuNoiseMode = ImuNoiseMode.ESTIMATED
+    imu_noise_time_constant_s: float = 1.0  # the averaging of the measured noise (it changes slowly)
+    max_accel_noise_std_m_s2: float = 6.0  # per sample
+    max_gyro_noise_std_rad_s: float = 0.5  # per sample
     # rotor drag: f_xy = −k V_xy, and −k_z V_z along body z (1/s); SITL vehicle: 0.39, 0.36
     rotor_drag_1_s: float = 0.39
     vertical_drag_1_s: float = 0.36
@@ -287,10 +316,15 @@ class EkfConfig:
             "recovery_down_std_m",
             "recovery_attitude_std_rad",
             "recovery_gyro_bias_std_rad_s",
+            "imu_noise_time_constant_s",
+            "max_accel_noise_std_m_s2",
+            "max_gyro_noise_std_rad_s",
         }
+        if not isinstance(self.imu_noise, ImuNoiseMode):
+            raise ConfigError(owner, "imu_noise", f"must be an ImuNoiseMode, got {self.imu_noise!r}")
         for f in fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, bool):
+            if isinstance(value, bool | ImuNoiseMode):
                 continue
             if f.name in ("gate_override_count", "history_capacity"):
                 if not (isinstance(value, int) and value >= 2):
@@ -403,6 +437,9 @@ class EkfState:
     accel_bias_std_frd_m_s2: Vec3
     baro_bias_std_m: float
     covariance: NDArray[np.float64] = field(repr=False)  # the 14×14 error-state covariance
+    # the IMU's white noise per sample as the filter uses it (measured and bounded, or as configured)
+    accel_noise_std_frd_m_s2: Vec3 = field(default_factory=lambda: np.full(3, math.nan))
+    gyro_noise_std_frd_rad_s: Vec3 = field(default_factory=lambda: np.full(3, math.nan))
 
     @property
     def altitude_m(self) -> float:
@@ -569,6 +606,14 @@ class Ekf:
         self._att = _Fusion(np.diag([c.autopilot_tilt_std_rad**2] * 2 + [c.autopilot_yaw_std_rad**2]))
         self._vel = _Fusion(np.eye(3) * c.autopilot_velocity_std_m_s**2)
         self._vel.Hx[:, VEL] = _EYE3
+        # the IMU's noise per sample as the filter uses it; the configured figures are the floor
+        self._accel_var_floor = sigma_f2
+        self._gyro_var_floor = sigma_g2
+        self._accel_var: Float3 = (sigma_f2, sigma_f2, sigma_f2)
+        self._gyro_var: Float3 = (sigma_g2, sigma_g2, sigma_g2)
+        estimated = c.imu_noise is ImuNoiseMode.ESTIMATED
+        self._noise = ImuNoiseEstimator(c.imu_noise_time_constant_s) if estimated else None
+        self._noise_samples = 0
         self._gate = {m: _chi2_threshold(m, c.gate_sigma) for m in (1, 2, 3, 9)}
         self._recovery_std = recovery_std_ceilings(c)
         # keyed by the enums' (string) values: an Enum's own hash is a Python call, on the hot path
@@ -625,7 +670,14 @@ class Ekf:
             accel_bias_std_frd_m_s2=sd[BA].copy(),
             baro_bias_std_m=float(sd[BB]),
             covariance=P,
+            accel_noise_std_frd_m_s2=np.sqrt(self._accel_var),
+            gyro_noise_std_frd_rad_s=np.sqrt(self._gyro_var),
         )
+
+    @property
+    def imu_noise(self) -> ImuNoise | None:
+        """The IMU noise measured so far, as measured (None when the config fixes it)."""
+        return None if self._noise is None else self._noise.estimate()
 
     @property
     def counters(self) -> EkfCounters:
@@ -652,7 +704,7 @@ class Ekf:
         The same as calling the three methods, but the sample is checked once: a sample ``predict``
         accepted passes ``update_*``'s checks (the same checks, and the filter's time is its own).
         """
-        outcome, gyro, accel = self._predict(imu)
+        outcome, gyro, accel = self._predict(imu, at_rest)
         if outcome is Outcome.ACCEPTED:
             if at_rest:
                 self._update_at_rest(gyro, accel)
@@ -883,8 +935,9 @@ class Ekf:
         )
         return Q
 
-    def _predict(self, imu: ImuSample) -> tuple[Outcome, Float3, Float3]:
-        """``predict``, also returning the checked gyro and accel for the update that follows."""
+    def _predict(self, imu: ImuSample, at_rest: bool = False) -> tuple[Outcome, Float3, Float3]:
+        """``predict``, also returning the checked gyro and accel for the update that follows
+        (``at_rest``: the vehicle is landed, for the noise measurement)."""
         outcome, gyro, accel, t = self._check_imu(imu)
         if outcome is not Outcome.ACCEPTED:
             return self._count(Channel.IMU, outcome), gyro, accel
@@ -896,10 +949,55 @@ class Ekf:
         self._jump_t = None
         self._last_gyro = gyro
         self._last_accel = accel
+        if self._noise is not None:
+            self._measure_noise(gyro, accel, dt, at_rest)
         self._propagate(gyro, accel, dt)
         self._t = t
         self.history._record(t, self._q, self._omega, self._v, self._pd)
         return self._count(Channel.IMU, Outcome.ACCEPTED), gyro, accel
+
+    def _measure_noise(self, gyro: Float3, accel: Float3, dt: float, at_rest: bool) -> None:
+        """One sample into the noise measurement, and ``R``, ``Q`` refreshed from it: at each of the
+        first samples (the first figure is there within a few), then every ``_NOISE_REFRESH`` samples
+        (the figure changes slowly; refreshing costs more than measuring)."""
+        noise = self._noise
+        assert noise is not None
+        # across a gap the first difference would hold whatever the vehicle did: restart the measure
+        noise.add(gyro, accel, dt if dt <= 3.0 / self.config.imu_rate_hz else 0.0, at_rest)
+        self._noise_samples += 1
+        n = self._noise_samples
+        if n <= _NOISE_WARM_UP or n % _NOISE_REFRESH == 0:
+            self._follow_noise(noise.estimate())
+
+    def _follow_noise(self, est: ImuNoise) -> None:
+        """``R`` of the drag and at-rest updates and the IMU's process noise from the measured noise:
+        each axis's variance per sample within [the configured figure, the ceiling]; the densities of
+        ``Q`` are ``σ √dt``, never below the configured ones."""
+        if est.samples == 0:
+            return
+        c = self.config
+        a_lo, a_hi = self._accel_var_floor, c.max_accel_noise_std_m_s2**2
+        g_lo, g_hi = self._gyro_var_floor, c.max_gyro_noise_std_rad_s**2
+        va0, va1, va2 = (min(max(s * s, a_lo), a_hi) for s in est.accel_std_frd_m_s2)
+        vg0, vg1, vg2 = (min(max(s * s, g_lo), g_hi) for s in est.gyro_std_frd_rad_s)
+        self._accel_var = (va0, va1, va2)
+        self._gyro_var = (vg0, vg1, vg2)
+        dm2 = c.drag_model_std_m_s2**2
+        n = N_ERR
+        Ma = self._accel.M
+        Ma[n, n] = va0 + dm2
+        Ma[n + 1, n + 1] = va1 + dm2
+        Mr = self._rest.M
+        for i, (vg, va) in enumerate(((vg0, va0), (vg1, va1), (vg2, va2))):
+            Mr[n + 3 + i, n + 3 + i] = vg
+            Mr[n + 6 + i, n + 6 + i] = va + dm2
+        dt = est.sample_interval_s
+        qg = c.gyro_noise_density_rad_s_rt_hz**2
+        for i, vg in enumerate((vg0, vg1, vg2)):
+            self._q_rate[i, i] = max(qg, vg * dt)
+        qh = c.horizontal_accel_noise_m_s2_rt_hz**2
+        self._q_vel_body = (qh, qh, max(c.accel_noise_density_m_s2_rt_hz**2, va2 * dt))
+        self._Q_dt = math.nan  # the diagonal of Q is rebuilt at the next step
 
     def _propagate(self, gyro: Float3, accel: Float3, dt: float) -> None:
         """Nominal state and covariance over ``dt`` (first order; the attitude block exact).

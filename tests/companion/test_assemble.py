@@ -13,7 +13,7 @@ import yaml
 from companion.assemble import build_pipeline, camera_models, law_config
 from companion.config import CompanionConfig, config_from_dict
 from companion.errors import ConfigError
-from companion.estimation import EkfConfig
+from companion.estimation import EkfConfig, ImuNoiseMode
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sitl-ardupilot.yaml"
 
@@ -78,6 +78,34 @@ def test_that_the_estimator_models_the_drag_the_vehicle_is_told() -> None:
     ekf = build_pipeline(cfg, cfg.thrust_model(autopilot_tilt_compensation=True), 0.0).config.ekf
     assert ekf is not None
     assert (ekf.rotor_drag_1_s, ekf.vertical_drag_1_s, ekf.fuse_autopilot_attitude) == (0.5, 0.2, True)
+
+
+def test_that_the_imu_section_reaches_the_estimator_and_defaults_to_measuring_the_noise() -> None:
+    ekf = build_pipeline(told(), told().thrust_model(False), 0.0).config.ekf
+    assert ekf.imu_noise is ImuNoiseMode.ESTIMATED
+    assert ekf.accel_noise_density_m_s2_rt_hz == EkfConfig().accel_noise_density_m_s2_rt_hz
+    imu = {
+        "noise": "fixed",
+        "gyro_noise_density_rad_s_rt_hz": 1e-3,
+        "accel_noise_density_m_s2_rt_hz": 0.1,
+        "noise_time_constant_s": 2.0,
+        "max_gyro_noise_std_rad_s": 0.3,
+        "max_accel_noise_std_m_s2": 4.0,
+        "initial_accel_bias_std_m_s2": 0.3,
+        "accel_bias_random_walk_m_s3_rt_hz": 0.01,
+    }
+    cfg = told(imu=imu)
+    ekf = build_pipeline(cfg, cfg.thrust_model(False), 0.0).config.ekf
+    assert ekf.imu_noise is ImuNoiseMode.FIXED
+    assert (
+        ekf.gyro_noise_density_rad_s_rt_hz,
+        ekf.accel_noise_density_m_s2_rt_hz,
+        ekf.imu_noise_time_constant_s,
+        ekf.max_gyro_noise_std_rad_s,
+        ekf.max_accel_noise_std_m_s2,
+        ekf.initial_accel_bias_std_m_s2,
+        ekf.accel_bias_random_walk_m_s3_rt_hz,
+    ) == (1e-3, 0.1, 2.0, 0.3, 4.0, 0.3, 0.01)
 
 
 def test_that_the_plausibility_limits_reach_the_estimator_and_default_to_its_own() -> None:

@@ -38,6 +38,12 @@ def test_that_every_shipped_config_loads(path: Path) -> None:
             "greater than 0",
         ),
         (lambda d: d.setdefault("guard", {}).update(max_tilt_std_deg=95), "guard.max_tilt_std_deg", "90"),
+        (lambda d: d.setdefault("imu", {}).update(noise="loud"), "imu.noise", "'estimated' or 'fixed'"),
+        (
+            lambda d: d.setdefault("imu", {}).update(max_accel_noise_std_m_s2=0.001),
+            "imu",
+            "max_accel_noise_std is below",
+        ),
     ],
 )
 def test_that_a_bad_field_is_named(edit, field: str, words: str) -> None:

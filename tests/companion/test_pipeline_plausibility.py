@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from companion.config import EngageSection, GuardSection
 from companion.control.guard import Guard, GuardAction, GuardCause
-from companion.estimation import Ekf, EkfConfig
+from companion.estimation import Ekf, EkfConfig, ImuNoiseMode
 from companion.estimation.ekf import implausibility
 from companion.geometry import GRAVITY_M_S2
 from companion.measurements import AutopilotState, BaroSample, Frame, ImuSample
@@ -60,9 +60,12 @@ def link_up(t_s: float) -> AutopilotState:
     return AutopilotState(t_s, True, True, "GUIDED_NOGPS", True, t_s, True)
 
 
-# a forced re-fusion free to widen the sigmas as far as the innovation asks, as before the ceilings
-# (EkfConfig.recovery_*): the finding's filter, which the SIH noise throws to hundreds of m/s
-UNBOUNDED_RECOVERY = EkfConfig(
+# the finding's filter: the IMU noise as the datasheet says (measured, SIH's is no longer gated)
+DATASHEET_NOISE = EkfConfig(imu_noise=ImuNoiseMode.FIXED)
+# and a forced re-fusion free to widen the sigmas as far as the innovation asks, as before the
+# ceilings (EkfConfig.recovery_*): the SIH noise throws it to hundreds of m/s
+UNBOUNDED_RECOVERY = replace(
+    DATASHEET_NOISE,
     recovery_velocity_std_m_s=1e9,
     recovery_down_std_m=1e9,
     recovery_attitude_std_rad=1e9,
@@ -117,9 +120,16 @@ def test_that_the_forced_refusion_under_real_airframe_vibration_is_never_flown_a
 
 
 def test_that_under_real_airframe_vibration_the_bounded_refusion_keeps_the_estimate_plausible() -> None:
-    first_override_s, first_reaction_s, flown = fly_with_sih_vibration(EkfConfig())
+    first_override_s, first_reaction_s, flown = fly_with_sih_vibration(DATASHEET_NOISE)
     assert not math.isnan(first_override_s), "the heavy noise should force a re-fusion"
     assert math.isnan(first_reaction_s) and flown == 49  # every step but the first flown
+
+
+def test_that_with_the_imu_noise_measured_real_airframe_vibration_forces_no_refusion() -> None:
+    """Finding 3's cause: the filter now takes SIH's noise as what it is, the drag update passes its
+    gate (a few of the first samples, before the noise is measured, excepted) and nothing is forced."""
+    first_override_s, first_reaction_s, flown = fly_with_sih_vibration(EkfConfig())
+    assert math.isnan(first_override_s) and math.isnan(first_reaction_s) and flown == 49
 
 
 @settings(max_examples=40, deadline=None)

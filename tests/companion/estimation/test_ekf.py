@@ -33,6 +33,7 @@ from companion.errors import ConfigError
 from companion.estimation import (
     Ekf,
     EkfConfig,
+    ImuNoiseMode,
     Outcome,
     attitude_from_gravity,
     exposure_time_s,
@@ -744,6 +745,24 @@ def test_that_the_gate_cannot_lock_the_filter_out_at_rest(ground_flight: Recordi
     assert ekf.counters.at_rest.gated == 100
     assert ekf.counters.gate_overrides >= 1
     assert float(np.linalg.norm(ekf.state().v_ned_m_s)) < 0.05
+
+
+@pytest.mark.slow
+def test_that_measuring_a_quiet_imus_noise_leaves_the_estimate_as_it_was(
+    ground_flight: Recording, ground_run: Run
+) -> None:
+    """The SITL's IMU has the datasheet's noise, the floor of the measured one: the horizontal
+    velocity and the attitude move by the scatter of the estimate above the floor only. On z the
+    accelerometer reads the emulated climb loop's thrust spikes too (module docstring) as 4× the
+    datasheet's noise: the height trusts the barometer a little more, and is no worse for it."""
+    fixed = run_ekf(ground_flight, EkfConfig(imu_noise=ImuNoiseMode.FIXED))
+    assert len(fixed.t_s) == len(ground_run.t_s)
+    assert float(np.max(np.abs(ground_run.v_ned[:, :2] - fixed.v_ned[:, :2]))) <= 1e-3
+    assert math.degrees(float(np.max(angle_rad(ground_run.q, fixed.q)))) <= 0.05
+    truth = ground_flight.down_m[ground_flight.index(ground_run.t_s)]
+    assert rms(ground_run.down_m - truth) <= rms(fixed.down_m - truth) + 0.01
+    used = ground_run.ekf.state().accel_noise_std_frd_m_s2
+    np.testing.assert_allclose(used[:2], fixed.ekf.state().accel_noise_std_frd_m_s2[:2], rtol=0.1)
 
 
 @pytest.mark.slow

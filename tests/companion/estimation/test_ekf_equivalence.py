@@ -11,6 +11,9 @@ own size (or of its sigma, for values near zero) and every covariance entry to 1
 
 The reference knows no input checks: the faults are made here with the outcome they must have,
 the reference skips them, and the filter must leave its state untouched by them.
+
+Both take the IMU noise as configured (``ImuNoiseMode.FIXED``): measured, it only rewrites diagonal
+entries of ``R`` and ``Q``, which ``test_ekf_noise`` holds to the measurement.
 """
 
 from __future__ import annotations
@@ -26,7 +29,15 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.stats import chi2
 
 from companion.atmosphere import isa_altitude_m, isa_pressure_pa
-from companion.estimation import Channel, Ekf, EkfConfig, Outcome, StateHistory, attitude_from_gravity
+from companion.estimation import (
+    Channel,
+    Ekf,
+    EkfConfig,
+    ImuNoiseMode,
+    Outcome,
+    StateHistory,
+    attitude_from_gravity,
+)
 from companion.geometry import GRAVITY_M_S2
 from companion.measurements import BaroSample, ImuSample
 from tests.companion.estimation.test_ekf import (
@@ -50,6 +61,7 @@ RECOVERY = {
     Channel.AUTOPILOT_VELOCITY: [6, 7, 8],
 }
 STATE_RTOL = 1e-9
+FIXED_NOISE = EkfConfig(imu_noise=ImuNoiseMode.FIXED)
 COV_RTOL = 1e-9
 
 
@@ -524,7 +536,7 @@ def air() -> Recording:
 def test_that_the_filter_matches_the_plain_algebra_through_faults_gates_and_overrides(
     ground: Recording, separate: bool
 ) -> None:
-    config = dataclasses.replace(EkfConfig(), gate_override_count=4)
+    config = dataclasses.replace(FIXED_NOISE, gate_override_count=4)
     steps = ground_steps(ground)
     worst_x, worst_p, ekf, ref = run_both(config, steps, None, separate)
     assert worst_x < STATE_RTOL, worst_x
@@ -542,7 +554,7 @@ def test_that_the_filter_matches_the_plain_algebra_through_faults_gates_and_over
 
 @pytest.mark.slow
 def test_that_the_autopilot_fusions_match_the_plain_algebra(air: Recording) -> None:
-    config = dataclasses.replace(EkfConfig(), fuse_autopilot_attitude=True, fuse_autopilot_velocity=True)
+    config = dataclasses.replace(FIXED_NOISE, fuse_autopilot_attitude=True, fuse_autopilot_velocity=True)
     start = (0.0, air.q[0], air.v_ned[0], float(air.down_m[0]))
     steps = [Step(e) for e in air.events if isinstance(e, ImuEvent | BaroEvent | AutopilotEvent)]
     worst_x, worst_p, ekf, ref = run_both(config, steps, start, separate=False)
@@ -564,7 +576,7 @@ def test_that_the_at_rest_lock_out_recovery_matches_the_plain_algebra(ground: Re
         for e in ground.events
         if isinstance(e, ImuEvent | BaroEvent) and t0 < e.sample.t_s <= t0 + 1.0
     ]
-    worst_x, worst_p, ekf, ref = run_both(EkfConfig(), steps, start, separate=False)
+    worst_x, worst_p, ekf, ref = run_both(FIXED_NOISE, steps, start, separate=False)
     assert worst_x < STATE_RTOL, worst_x
     assert worst_p < COV_RTOL, worst_p
     assert_counters_match(ekf, ref)
@@ -575,7 +587,7 @@ def test_that_the_at_rest_lock_out_recovery_matches_the_plain_algebra(ground: Re
 def test_that_the_filter_starts_with_the_configured_sigmas_on_the_diagonal(align: bool) -> None:
     """θ (tilt, tilt, yaw), b_g, v, p_d, b_baro, b_a: the defaults' sigmas squared, uncorrelated; b_baro's
     is the first sample's to set when aligned on it."""
-    config = EkfConfig(baro_align_on_first_sample=align)
+    config = EkfConfig(baro_align_on_first_sample=align, imu_noise=ImuNoiseMode.FIXED)
     P = Ekf(config, 0.0, np.array([1.0, 0.0, 0.0, 0.0])).state().covariance
     sigmas = [math.radians(2.0)] * 2 + [math.radians(0.1)] + [5e-3] * 3 + [0.05] * 3 + [0.01]
     sigmas += [0.0 if align else 0.5] + [0.05] * 3
@@ -584,7 +596,7 @@ def test_that_the_filter_starts_with_the_configured_sigmas_on_the_diagonal(align
 
 def test_that_a_baro_sample_before_alignment_sets_the_bias_as_the_plain_algebra() -> None:
     """The first baro sample (30 ms old, while climbing) aligns ``b_baro`` and its covariance row."""
-    config = EkfConfig()
+    config = FIXED_NOISE
     q0 = np.array([1.0, 0.0, 0.0, 0.0])
     ekf = Ekf(config, 0.0, q0, v0_ned_m_s=(0.0, 0.0, -1.0), down0_m=-2.0)
     ref = Reference(config, ekf.state().covariance, 0.0, q0, (0.0, 0.0, -1.0), -2.0)
@@ -603,7 +615,7 @@ def test_that_a_baro_sample_before_alignment_sets_the_bias_as_the_plain_algebra(
 
 def test_that_a_non_finite_covariance_makes_every_update_numerical_and_leaves_the_state() -> None:
     """The one path no flight reaches: ``S`` non-finite, so the update is refused and counted."""
-    ekf = Ekf(EkfConfig(), 0.0, np.array([1.0, 0.0, 0.0, 0.0]))
+    ekf = Ekf(FIXED_NOISE, 0.0, np.array([1.0, 0.0, 0.0, 0.0]))
     s = ImuSample(0.005, np.zeros(3), np.array([0.0, 0.0, -GRAVITY_M_S2]))
     baro = BaroSample(0.005, isa_pressure_pa(0.0), 15.0)
     assert ekf.step_imu(s) is Outcome.ACCEPTED

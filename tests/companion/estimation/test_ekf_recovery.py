@@ -14,7 +14,7 @@ import numpy as np
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
-from companion.estimation import Ekf, EkfConfig, EkfState
+from companion.estimation import Ekf, EkfConfig, EkfState, ImuNoiseMode
 from companion.estimation.ekf import implausibility, recovery_std_ceilings
 from companion.estimation.state_history import quat_conj, quat_log, quat_mul
 from companion.geometry import GRAVITY_M_S2
@@ -81,9 +81,10 @@ def test_that_a_forced_refusion_moves_no_state_beyond_root_m_of_its_widened_sigm
 
 
 def test_that_the_finding_replayed_on_the_filter_stays_within_the_airframe() -> None:
-    """Hover with SIH's accelerometer noise and a barometer: many forced re-fusions, none throwing
-    the state (the finding: −133 m/s within 40 ms of the first)."""
-    ekf = Ekf(EkfConfig(), 0.0, (1.0, 0.0, 0.0, 0.0))
+    """Hover with SIH's accelerometer noise and a barometer, the filter believing the datasheet's
+    noise (as in the finding; measured, the noise is no longer gated): many forced re-fusions, none
+    throwing the state (the finding: −133 m/s within 40 ms of the first)."""
+    ekf = Ekf(EkfConfig(imu_noise=ImuNoiseMode.FIXED), 0.0, (1.0, 0.0, 0.0, 0.0))
     rng = np.random.default_rng(0)
     worst_speed = worst_vd_std = 0.0
     for i in range(1, 200 * 20):
