@@ -10,7 +10,9 @@ simulator's truth).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
+
+from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 
 class DragPoint(NamedTuple):
@@ -46,23 +48,24 @@ ALT_HOLD = (
     HoverDrift(tilt_deg=0.139, horizontal_m_s=0.0983, vertical_m_s=0.0003),
 )
 
+# Frames as received (MAVLink 2, system 1, component 1), decoded by ``decode``.
 # SIM_STATE on the ground before arming: the ``lat``/``lon`` floats carry degE7 (float32), the
 # ``lat_int``/``lon_int`` extension the same in integers; the body origin 9 cm above --home's 584 m.
-SIM_STATE_AT_REST = {
-    "lat": -353632608.0,
-    "lon": 1491652352.0,
-    "alt": 584.0900268554688,
-    "lat_int": -353632620,
-    "lon_int": 1491652370,
-}
-
+SIM_STATE_AT_REST = bytes.fromhex(
+    "fd5c00000f01016c00000000803f000000000000000000000000000000000000000000000000000000000000"
+    "00000ae81cc10000000000000000000000000ba0a8cd9ed1b14ec3051244000000000000000000000000000000"
+    "000000000094feebea12cfe858bf6e"
+)
 # HOME_POSITION after arming there: the arming position (the body origin), its NED offset from
-# the EKF origin (0: the EKF origin was set at the same place), no quaternion (NaN).
-HOME_POSITION_AT_ARMING = {
-    "latitude": -353632620,
-    "longitude": 1491652370,
-    "altitude": 584090,
-    "x": 0.0,
-    "y": 0.0,
-    "z": 0.0,
-}
+# the EKF origin (0: SITL's EKF origin is where it first had a position, the same place), no
+# quaternion (NaN).
+HOME_POSITION_AT_ARMING = bytes.fromhex(
+    "fd3800000d0101f2000094feebea12cfe8589ae908000000000000000000000000800000c07f0000c07f0000c0"
+    "7f0000c07f000000000000000000000000e48231013068"
+)
+
+
+def decode(frame: bytes) -> Any:
+    """The one MAVLink message in ``frame``."""
+    (msg,) = mav2.MAVLink(None).parse_buffer(frame) or []
+    return msg

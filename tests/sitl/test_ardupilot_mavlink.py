@@ -336,22 +336,33 @@ def test_that_simstate_and_sim_state_carry_the_true_pose() -> None:
 
 
 def test_that_sim_state_fills_lat_and_lon_as_the_real_one() -> None:
-    real = arducopter_sitl.SIM_STATE_AT_REST
-    # the real one: the floats are the integers' float32 (degE7, not degrees)
-    assert real["lat"] == float(np.float32(real["lat_int"]))
-    assert real["lon"] == float(np.float32(real["lon_int"]))
+    real = arducopter_sitl.decode(arducopter_sitl.SIM_STATE_AT_REST)
+    assert real.lat == float(np.float32(real.lat_int))  # degE7 in a float32, not degrees
     ap = ArduPilotCopter(boot_t_s=-10.0)
     client = Client()
     ap.receive(client.command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAVLINK_MSG_ID_SIM_STATE, 1e5), 0.0)
-    for t_s, p in ((0.0, [0.0, 0.0, 0.0]), (1.0, [1234.5, -678.9, -3.0])):
-        truth = dataclasses.replace(HOVER_TRUTH, t_s=t_s, p_ned_m=np.array(p))
-        (msg,) = [
-            m for m in client.decode(ap.outgoing(t_s, truth, None, None)) if m.get_type() == "SIM_STATE"
-        ]
-        assert msg.lat == float(np.float32(msg.lat_int))
-        assert msg.lon == float(np.float32(msg.lon_int))
-        lat, lon, _ = ned_to_global(ARDUPILOT_DEFAULT_HOME, np.array(p))
-        assert (msg.lat_int, msg.lon_int) == (round(lat * 1e7), round(lon * 1e7))
+    at_rest = dataclasses.replace(
+        HOVER_TRUTH, p_ned_m=np.array([0.0, 0.0, -0.09]), q_body_to_ned=np.array([1.0, 0, 0, 0])
+    )
+    far = dataclasses.replace(HOVER_TRUTH, t_s=1.0, p_ned_m=np.array([1234.5, -678.9, -3.0]))
+    ours = []
+    for truth in (at_rest, far):
+        frames = ap.outgoing(truth.t_s, truth, None, None)
+        ours += [m for m in client.decode(frames) if m.get_type() == "SIM_STATE"]
+    # where the real one stood (SITL started with --home at our default home): the same fields
+    assert (ours[0].lat, ours[0].lon, ours[0].lat_int, ours[0].lon_int) == (
+        real.lat,
+        real.lon,
+        real.lat_int,
+        real.lon_int,
+    )
+    assert ours[0].alt == pytest.approx(real.alt, abs=1e-4)
+    lat, lon, _ = ned_to_global(ARDUPILOT_DEFAULT_HOME, far.p_ned_m)
+    assert (ours[1].lat_int, ours[1].lon_int) == (round(lat * 1e7), round(lon * 1e7))
+    assert (ours[1].lat, ours[1].lon) == (
+        float(np.float32(ours[1].lat_int)),
+        float(np.float32(ours[1].lon_int)),
+    )
 
 
 def _home_position(ap: ArduPilotCopter, client: Client, t_s: float, p_ned_m: list[float]) -> Any:
@@ -365,7 +376,7 @@ def _home_position(ap: ArduPilotCopter, client: Client, t_s: float, p_ned_m: lis
 
 
 def test_that_home_position_is_where_it_armed_as_the_real_one() -> None:
-    real = arducopter_sitl.HOME_POSITION_AT_ARMING
+    real = arducopter_sitl.decode(arducopter_sitl.HOME_POSITION_AT_ARMING)
     gps = PositionNoise(pos_std_m=0.0, vel_std_m_s=0.0)  # HOME_POSITION needs a position estimate
     ap = ArduPilotCopter(boot_t_s=-10.0, mode=CopterMode.GUIDED_NOGPS, position_noise=gps)
     client = Client()
@@ -379,10 +390,10 @@ def test_that_home_position_is_where_it_armed_as_the_real_one() -> None:
     # armed where the body origin is 9 cm above the ground, as on the real SITL: home is there
     ap.receive(client.command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0), 0.1)
     armed = _home_position(ap, client, 0.1, [0.0, 0.0, -0.09])
-    assert armed.altitude == real["altitude"]  # 584.09 m for the ground at 584.00
-    assert (armed.latitude, armed.longitude) == (real["latitude"], real["longitude"])
-    assert (armed.x, armed.y, armed.z) == pytest.approx((real["x"], real["y"], -0.09))
-    assert all(math.isnan(c) for c in armed.q)
+    assert (armed.latitude, armed.longitude, armed.altitude) == (real.latitude, real.longitude, real.altitude)
+    assert all(math.isnan(c) for c in armed.q) and all(math.isnan(c) for c in real.q)
+    # x, y, z: the offset from the EKF origin, which is the ground here and SITL's first position there
+    assert (armed.x, armed.y, armed.z) == pytest.approx((real.x, real.y, real.z - 0.09))
     # it stays there while the vehicle flies away; a new arming moves it
     flown = _home_position(ap, client, 5.0, [30.0, -20.0, -15.0])
     assert (flown.latitude, flown.altitude) == (armed.latitude, armed.altitude)
