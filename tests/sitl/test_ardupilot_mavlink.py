@@ -2,21 +2,33 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+import yaml
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.errors import ConfigError
-from companion.geometry import euler_to_quat
-from sitl.ardupilot import ARDUPILOT_DEFAULT_HOME, ArduPilotCopter, CopterMode
+from companion.geometry import euler_to_quat, quat_to_rotation, rotation_to_euler
+from sitl.ardupilot import (
+    ARDUPILOT_DEFAULT_HOME,
+    ArduPilotCopter,
+    CopterMode,
+    HoverDrift,
+    tilted_level_quaternion,
+)
 from sitl.interfaces import DemandKind, TruthState
-from sitl.mavlink_autopilot import ChangeSource, EventKind, PositionNoise, global_to_ned
+from sitl.lockstep import lockstep_autopilot
+from sitl.mavlink_autopilot import ChangeSource, EventKind, PositionNoise, global_to_ned, ned_to_global
+from sitl.scenario import scenario_from_dict
 from sitl.udp_transport import UdpEndpoint
+from tests import arducopter_sitl
 from tests.sitl.mavlink_clients import (
     HOVER as HOVER_TRUTH,
 )
@@ -34,6 +46,7 @@ from tests.sitl.mavlink_clients import (
     wait_for,
 )
 
+SHIPPED_FLAT_FLOOR = Path(__file__).resolve().parents[2] / "configs" / "scenarios" / "exp-flat-floor.yaml"
 Q_TARGET = euler_to_quat(math.radians(10.0), math.radians(-5.0), math.radians(40.0))
 CUSTOM = float(mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
 
@@ -314,10 +327,141 @@ def test_that_simstate_and_sim_state_carry_the_true_pose() -> None:
     assert (simstate.xgyro, simstate.zacc) == pytest.approx((0.01, -9.8), abs=1e-6)
     exact = global_to_ned(home, sim_state.lat_int * 1e-7, sim_state.lon_int * 1e-7, sim_state.alt)
     np.testing.assert_allclose(exact, p, atol=0.02)
-    np.testing.assert_allclose(global_to_ned(home, sim_state.lat, sim_state.lon, sim_state.alt), p, atol=1.0)
+    # the floats carry degE7 as ArduPilot's SIM::sim_state_send fills them (float32: ±32 at 35°)
+    lat_lon = global_to_ned(home, sim_state.lat * 1e-7, sim_state.lon * 1e-7, sim_state.alt)
+    np.testing.assert_allclose(lat_lon, p, atol=1.0)
     np.testing.assert_allclose([sim_state.q1, sim_state.q2, sim_state.q3, sim_state.q4], q, atol=1e-6)
     assert (sim_state.vn, sim_state.vd) == pytest.approx((1.0, -0.5))
     assert (ahrs2.lat, ahrs2.lng, ahrs2.altitude) == (0, 0, pytest.approx(home.alt_amsl_m + 15.0))
+
+
+def test_that_sim_state_fills_lat_and_lon_as_the_real_one() -> None:
+    real = arducopter_sitl.decode(arducopter_sitl.SIM_STATE_AT_REST)
+    assert real.lat == float(np.float32(real.lat_int))  # degE7 in a float32, not degrees
+    ap = ArduPilotCopter(boot_t_s=-10.0)
+    client = Client()
+    ap.receive(client.command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAVLINK_MSG_ID_SIM_STATE, 1e5), 0.0)
+    at_rest = dataclasses.replace(
+        HOVER_TRUTH, p_ned_m=np.array([0.0, 0.0, -0.09]), q_body_to_ned=np.array([1.0, 0, 0, 0])
+    )
+    far = dataclasses.replace(HOVER_TRUTH, t_s=1.0, p_ned_m=np.array([1234.5, -678.9, -3.0]))
+    ours = []
+    for truth in (at_rest, far):
+        frames = ap.outgoing(truth.t_s, truth, None, None)
+        ours += [m for m in client.decode(frames) if m.get_type() == "SIM_STATE"]
+    # where the real one stood (SITL started with --home at our default home): the same fields
+    assert (ours[0].lat, ours[0].lon, ours[0].lat_int, ours[0].lon_int) == (
+        real.lat,
+        real.lon,
+        real.lat_int,
+        real.lon_int,
+    )
+    assert ours[0].alt == pytest.approx(real.alt, abs=1e-4)
+    lat, lon, _ = ned_to_global(ARDUPILOT_DEFAULT_HOME, far.p_ned_m)
+    assert (ours[1].lat_int, ours[1].lon_int) == (round(lat * 1e7), round(lon * 1e7))
+    assert (ours[1].lat, ours[1].lon) == (
+        float(np.float32(ours[1].lat_int)),
+        float(np.float32(ours[1].lon_int)),
+    )
+
+
+def _home_position(ap: ArduPilotCopter, client: Client, t_s: float, p_ned_m: list[float]) -> Any:
+    """The HOME_POSITION the autopilot answers MAV_CMD_REQUEST_MESSAGE with, the vehicle at ``p_ned_m``."""
+    truth = dataclasses.replace(HOVER_TRUTH, t_s=t_s, p_ned_m=np.array(p_ned_m))
+    client.decode(ap.outgoing(t_s, truth, None, None))  # the vehicle is there
+    ap.receive(client.command(mav2.MAV_CMD_REQUEST_MESSAGE, mav2.MAVLINK_MSG_ID_HOME_POSITION), t_s)
+    msgs = client.decode(ap.outgoing(t_s, truth, None, None))
+    (home,) = [m for m in msgs if m.get_type() == "HOME_POSITION"]
+    return home
+
+
+def test_that_home_position_is_where_it_armed_as_the_real_one() -> None:
+    real = arducopter_sitl.decode(arducopter_sitl.HOME_POSITION_AT_ARMING)
+    gps = PositionNoise(pos_std_m=0.0, vel_std_m_s=0.0)  # HOME_POSITION needs a position estimate
+    ap = ArduPilotCopter(boot_t_s=-10.0, mode=CopterMode.GUIDED_NOGPS, position_noise=gps)
+    client = Client()
+    before = _home_position(ap, client, 0.0, [0.0, 0.0, -0.09])
+    origin = ARDUPILOT_DEFAULT_HOME
+    assert (before.latitude, before.longitude, before.altitude) == (
+        round(origin.lat_deg * 1e7),
+        round(origin.lon_deg * 1e7),
+        round(origin.alt_amsl_m * 1e3),
+    )
+    # armed where the body origin is 9 cm above the ground, as on the real SITL: home is there
+    ap.receive(client.command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0), 0.1)
+    armed = _home_position(ap, client, 0.1, [0.0, 0.0, -0.09])
+    assert (armed.latitude, armed.longitude, armed.altitude) == (real.latitude, real.longitude, real.altitude)
+    assert all(math.isnan(c) for c in armed.q) and all(math.isnan(c) for c in real.q)
+    # x, y, z: the offset from the EKF origin, which is the ground here and SITL's first position there
+    assert (armed.x, armed.y, armed.z) == pytest.approx((real.x, real.y, real.z - 0.09))
+    # it stays there while the vehicle flies away; a new arming moves it
+    flown = _home_position(ap, client, 5.0, [30.0, -20.0, -15.0])
+    assert (flown.latitude, flown.altitude) == (armed.latitude, armed.altitude)
+    ap.receive(client.command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0), 6.0)
+    step(ap, client, 6.0)
+    ap.receive(client.command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0), 7.0)
+    rearmed = _home_position(ap, client, 7.0, [30.0, -20.0, -15.0])
+    lat, lon, alt = ned_to_global(origin, np.array([30.0, -20.0, -15.0]))
+    assert (rearmed.latitude, rearmed.longitude, rearmed.altitude) == (
+        round(lat * 1e7),
+        round(lon * 1e7),
+        round(alt * 1e3),
+    )
+    assert (rearmed.x, rearmed.y, rearmed.z) == pytest.approx((30.0, -20.0, -15.0))
+
+
+def test_that_armed_at_boot_home_is_set_in_flight_at_the_origins_altitude() -> None:
+    gps = PositionNoise(pos_std_m=0.0, vel_std_m_s=0.0)
+    ap = ArduPilotCopter(boot_t_s=-10.0, mode=CopterMode.GUIDED_NOGPS, armed=True, position_noise=gps)
+    client = Client()
+    home = _home_position(ap, client, 0.0, [5.0, -3.0, -12.0])
+    lat, lon, _ = ned_to_global(ARDUPILOT_DEFAULT_HOME, np.array([5.0, -3.0, 0.0]))
+    assert (home.latitude, home.longitude) == (round(lat * 1e7), round(lon * 1e7))
+    assert home.altitude == round(ARDUPILOT_DEFAULT_HOME.alt_amsl_m * 1e3)
+    assert (home.x, home.y, home.z) == pytest.approx((5.0, -3.0, 0.0))
+    later = _home_position(ap, client, 1.0, [50.0, 0.0, -20.0])
+    assert (later.latitude, later.altitude) == (home.latitude, home.altitude)
+
+
+def test_that_the_alt_hold_drift_leans_towards_its_azimuth() -> None:
+    for azimuth in (0.0, 1.0, -2.5):
+        q = tilted_level_quaternion(0.7, math.radians(0.1), azimuth)
+        thrust_ned = quat_to_rotation(q) @ np.array([0.0, 0.0, -1.0])
+        assert math.atan2(thrust_ned[1], thrust_ned[0]) == pytest.approx(azimuth)
+        assert math.hypot(thrust_ned[0], thrust_ned[1]) == pytest.approx(math.sin(math.radians(0.1)))
+        assert rotation_to_euler(quat_to_rotation(q))[2] == pytest.approx(0.7, abs=1e-3)
+    drifting = ArduPilotCopter(
+        boot_t_s=-10.0, mode=CopterMode.ALT_HOLD, armed=True, hover_drift=HoverDrift(0.1)
+    )
+    assert drifting.demand(0.0).kind is DemandKind.ATTITUDE_CLIMB_RATE
+    assert drifting.demand(0.0).climb_rate_m_s == 0.0
+    still = ArduPilotCopter(boot_t_s=-10.0, mode=CopterMode.ALT_HOLD, armed=True)
+    assert still.demand(0.0).kind is DemandKind.LEVEL_HOLD  # today's hover: no drift by default
+    with pytest.raises(ConfigError, match="tilt_deg"):
+        HoverDrift(tilt_deg=-0.1)
+
+
+def _alt_hold_tilt(tilt_deg: float, seed: int) -> tuple[float, float]:
+    """(tilt, azimuth) of the ALT_HOLD demand of a scenario's lockstep autopilot (rad)."""
+    d = yaml.safe_load(SHIPPED_FLAT_FLOOR.read_text())
+    d["seed"] = seed
+    d["autopilot"] = {"flavour": "ardupilot", "hover_drift_tilt_deg": tilt_deg}
+    ap = lockstep_autopilot(scenario_from_dict(d), np.random.default_rng(0))
+    assert isinstance(ap, ArduPilotCopter)
+    assert ap.pilot_set_mode(CopterMode.ALT_HOLD, 0.0)
+    demand = ap.demand(0.0)
+    if demand.kind is DemandKind.LEVEL_HOLD:
+        return 0.0, 0.0
+    thrust_ned = quat_to_rotation(demand.q_body_to_ned) @ np.array([0.0, 0.0, -1.0])
+    return math.asin(math.hypot(thrust_ned[0], thrust_ned[1])), math.atan2(thrust_ned[1], thrust_ned[0])
+
+
+def test_that_a_scenario_sets_the_alt_hold_drift_seeded_by_its_seed() -> None:
+    assert _alt_hold_tilt(0.0, 1) == (0.0, 0.0)  # the default: today's still hover
+    tilt, azimuth = _alt_hold_tilt(0.12, 1)
+    assert tilt == pytest.approx(math.radians(0.12))
+    assert _alt_hold_tilt(0.12, 1)[1] == azimuth  # the same seed, the same drift
+    assert _alt_hold_tilt(0.12, 2)[1] != azimuth
 
 
 def test_that_parameters_answer_by_name_and_index_and_list() -> None:
