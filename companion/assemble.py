@@ -24,6 +24,7 @@ from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel, mount_rotation
 from companion.pipeline import (
     ApertureConfig,
+    InFlightStart,
     Pipeline,
     PipelineConfig,
     PipelineInputs,
@@ -121,10 +122,13 @@ def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: fl
     )
 
 
-def build_pipeline(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: float) -> Pipeline:
-    """The core for this engagement: apertures fixed in NED at the heading of engagement."""
+def build_pipeline(
+    cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: float, in_flight: InFlightStart | None = None
+) -> Pipeline:
+    """The core for this engagement: apertures fixed in NED at the heading of engagement; its
+    estimator started from the autopilot's attitude and velocity when it starts in the air."""
     pc = pipeline_config(cfg, thrust_model, yaw_rad)
-    return Pipeline(pc, np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0]))
+    return Pipeline(pc, np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0]), in_flight)
 
 
 def reengaged_pipeline(

@@ -92,6 +92,7 @@ from companion.io.autopilot import AutopilotAdapter, AutopilotError, AutopilotSt
 from companion.io.camera_source import CameraSource, open_camera_source
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.pipeline import (
+    InFlightStart,
     Pipeline,
     PipelineInputs,
     PipelineOutput,
@@ -220,6 +221,15 @@ def sd_notify(message: str) -> None:
 
 
 RC_STREAM_HZ = 10.0
+# the autopilot's velocity estimate (NED; the factor to m/s): the estimator starts from it in the air
+AUTOPILOT_VELOCITY_MESSAGES = {"LOCAL_POSITION_NED": 1.0, "GLOBAL_POSITION_INT": 0.01}
+# EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE) as on the ground (None: undefined)
+LANDED_STATES: dict[int, bool | None] = {
+    mav2.MAV_LANDED_STATE_ON_GROUND: True,
+    mav2.MAV_LANDED_STATE_IN_AIR: False,
+    mav2.MAV_LANDED_STATE_TAKEOFF: False,
+    mav2.MAV_LANDED_STATE_LANDING: False,
+}
 STEP_TIMEOUT_PERIODS = 1.5  # without a full frame set the core steps this many frame periods apart
 STATUSTEXT_CHUNK = 50  # bytes of text in one STATUSTEXT
 
@@ -330,9 +340,19 @@ class Daemon:
             self.frame_set_ready.set()
 
     def on_message(self, msg: Any) -> None:
-        """A message from the autopilot: the engage switch's channel from RC_CHANNELS."""
+        """A message from the autopilot: its velocity estimate and landed state (the estimator starts
+        from them in the air), the engage switch's channel from RC_CHANNELS."""
+        mtype = msg.get_type()
+        if mtype in AUTOPILOT_VELOCITY_MESSAGES:
+            scale = AUTOPILOT_VELOCITY_MESSAGES[mtype]
+            v = (float(msg.vx) * scale, float(msg.vy) * scale, float(msg.vz) * scale)
+            self.supervisor.velocity_arrived(v, self.clock())
+            return
+        if mtype == "EXTENDED_SYS_STATE":
+            self.supervisor.landed_state_arrived(LANDED_STATES.get(int(msg.landed_state)))
+            return
         channel = self.cfg.engage.rc_channel
-        if channel is None or msg.get_type() != "RC_CHANNELS":
+        if channel is None or mtype != "RC_CHANNELS":
             return
         value = int(getattr(msg, f"chan{channel}_raw"))
         self.supervisor.rc_received(value if channel <= msg.chancount else RC_NOT_RECEIVED[1], self.clock())
@@ -418,24 +438,29 @@ class Daemon:
         return True
 
     # ------------------------------------------------------------------ core
-    def make_pipeline(self, yaw_rad: float) -> Pipeline:
-        """The core with its apertures fixed in NED at ``yaw_rad``."""
+    def make_pipeline(self, yaw_rad: float, in_flight: InFlightStart | None = None) -> Pipeline:
+        """The core with its apertures fixed in NED at ``yaw_rad`` (started in the air: ``in_flight``)."""
         if self.pipeline_factory is not None:
             return self.pipeline_factory(yaw_rad)
         assert self.supervisor.thrust_model is not None
-        return build_pipeline(self.cfg, self.supervisor.thrust_model, yaw_rad)
+        return build_pipeline(self.cfg, self.supervisor.thrust_model, yaw_rad, in_flight)
 
     def start_pipeline_when_healthy(self) -> None:
         """Start the core (at the forward heading now) once the inputs are healthy; it runs from then."""
-        for action in self.supervisor.start_core_when_healthy(self.clock()):
+        for action in self.supervisor.start_core_when_healthy(self.clock(), self.autopilot_state()):
             assert isinstance(action, StartCore)
             self.start_core(action)
 
     def start_core(self, action: StartCore) -> None:
         """Build the core at the supervisor's heading, and log it."""
-        self.pipeline = self.make_pipeline(action.yaw_rad)
-        self.record_core_build(CoreBuildReason.START)
-        log.info("core started at heading %.1f°", math.degrees(action.yaw_rad))
+        self.pipeline = self.make_pipeline(action.yaw_rad, action.in_flight)
+        self.record_core_build(CoreBuildReason.START, action.in_flight)
+        start = action.in_flight
+        where = "on the ground" if start is None else "in the air"
+        if start is not None:
+            v = start.v_ned_m_s
+            where += ", no velocity from the autopilot" if v is None else f", at {math.hypot(*v):.2f} m/s"
+        log.info("core started at heading %.1f° (%s)", math.degrees(action.yaw_rad), where)
 
     def rebuild_core(self, action: RebuildCore) -> None:
         """The core rebuilt for an engagement (a fresh law), logged, and stepped at once."""
@@ -454,13 +479,13 @@ class Daemon:
         log.info("core rebuilt at heading %.1f°", math.degrees(action.yaw_rad))
         self.pipeline_step()
 
-    def record_core_build(self, reason: CoreBuildReason) -> None:
-        """Log that the core was (re)built, for replay: its heading and thrust model."""
+    def record_core_build(self, reason: CoreBuildReason, in_flight: InFlightStart | None = None) -> None:
+        """Log that the core was (re)built, for replay: its heading, thrust model and in-flight start."""
         model = self.supervisor.thrust_model
         if self.recorder is None or self.pipeline is None or model is None:
             return
         record = CoreBuildRecord(
-            reason, float(self.pipeline.config.yaw_rad), model, reason is CoreBuildReason.ENGAGE
+            reason, float(self.pipeline.config.yaw_rad), model, reason is CoreBuildReason.ENGAGE, in_flight
         )
         self.recorder.write_core_build(record, self.t_ns())
 

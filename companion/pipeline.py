@@ -134,6 +134,17 @@ class PipelineConfig:
 
 
 @dataclass(frozen=True)
+class InFlightStart:
+    """What the autopilot said of the vehicle when the core started in the air: the EKF starts from it.
+
+    ``v_ned_m_s`` None: the autopilot sent no velocity (the EKF starts at zero, its sigma that of a
+    velocity it does not know, ``EkfConfig.recovery_velocity_std_m_s``)."""
+
+    q_body_to_ned: tuple[float, float, float, float]
+    v_ned_m_s: tuple[float, float, float] | None
+
+
+@dataclass(frozen=True)
 class ApertureTelemetry:
     """One aperture's latest measurement."""
 
@@ -196,8 +207,11 @@ class _CameraMemory:
 class Pipeline:
     """The companion's core; one instance per engagement."""
 
-    def __init__(self, config: PipelineConfig, forward_ned: ArrayLike) -> None:
+    def __init__(
+        self, config: PipelineConfig, forward_ned: ArrayLike, in_flight: InFlightStart | None = None
+    ) -> None:
         self.config = config
+        self.in_flight = in_flight  # None: started on the ground (levelled from gravity, at rest)
         self.follower = TerrainFollower.engage(config.law, config.thrust_model, forward_ned)
         self._multi_aperture = config.law.kind is LawKind.MULTI_APERTURE and len(config.apertures) > 1
         self.ekf: Ekf | None = None
@@ -272,8 +286,17 @@ class Pipeline:
 
     # -------------------------------------------------------------------------------- estimation
     def _start_ekf(self, first: ImuSample) -> None:
-        q0 = attitude_from_gravity(first.accel_frd_m_s2, self.config.yaw_rad)
-        self.ekf = Ekf(self.config.ekf, first.t_s, q0)
+        """The estimator from the first IMU sample: levelled from gravity on the ground; in the air
+        (where the accelerometer reads thrust, not gravity) from the autopilot's attitude and velocity."""
+        start = self.in_flight
+        if start is None:
+            q0 = attitude_from_gravity(first.accel_frd_m_s2, self.config.yaw_rad)
+            self.ekf = Ekf(self.config.ekf, first.t_s, q0)
+            return
+        c = self.config.ekf
+        v0 = (0.0, 0.0, 0.0) if start.v_ned_m_s is None else start.v_ned_m_s
+        sd = c.recovery_velocity_std_m_s if start.v_ned_m_s is None else None
+        self.ekf = Ekf.seeded_in_flight(c, first.t_s, start.q_body_to_ned, v0, velocity_std_m_s=sd)
 
     def _estimate(self, inputs: PipelineInputs, at_rest: bool) -> None:
         events: list[tuple[float, int, ImuSample | BaroSample]] = [(s.t_s, 0, s) for s in inputs.imu]

@@ -502,7 +502,7 @@ class _Replayer:
             # as at engagement: a fresh law, what does not depend on the heading kept
             self.pipeline = reengaged_pipeline(self.cfg, model, record.yaw_rad, self.pipeline)
         else:
-            self.pipeline = build_pipeline(self.cfg, model, record.yaw_rad)
+            self.pipeline = build_pipeline(self.cfg, model, record.yaw_rad, record.in_flight)
 
     def step(self, record: CoreStepRecord, raw: bytes, t_ns: int) -> None:
         """One recorded step through the core with its own inputs; compared, and written out."""

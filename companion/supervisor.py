@@ -57,7 +57,7 @@ from companion.control.hold import episode_setpoint, level_setpoint
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.geometry import quat_to_rotation, rotation_to_euler
 from companion.io.autopilot import AutopilotState, HoldMode
-from companion.pipeline import Telemetry, estimate_is_finite
+from companion.pipeline import InFlightStart, Telemetry, estimate_is_finite
 from companion.record import Severity
 
 ENGAGE_COMMAND = 92  # MAV_CMD_NAV_GUIDED_ENABLE: "hand control over to an external controller"
@@ -68,6 +68,10 @@ FIRST_SETPOINT_TIMEOUT_S = 5.0  # at_start: and the core give a setpoint this so
 ENGAGE_TIMEOUT_S = 5.0
 RELEASE_TIMEOUT_S = 3.0
 HOLD_MODES = (HoldMode.ALTITUDE_HOLD, HoldMode.LAND)  # a hand-back asks for these in turn
+AUTOPILOT_VELOCITY_MAX_AGE_S = 0.5  # the autopilot's velocity seeds the estimator if fresher than this
+# at or under this speed (the autopilot's) a vehicle in the air hovers still (real ALT_HOLD drifts by
+# 3-8 cm/s): the rest's zero-velocity updates are then about true; faster, there is no rest
+HOVER_STILL_M_S = 0.1
 
 
 class Disengagement(enum.Enum):
@@ -189,10 +193,12 @@ class LogEvent:
 
 @dataclass(frozen=True)
 class StartCore:
-    """Build the core with its apertures fixed in NED at ``yaw_rad``; it rests until ``rest_until_s``."""
+    """Build the core with its apertures fixed in NED at ``yaw_rad``; it rests until ``rest_until_s``;
+    ``in_flight``: started in the air, its estimator starts from what the autopilot said."""
 
     yaw_rad: float
     rest_until_s: float
+    in_flight: InFlightStart | None = None
 
 
 @dataclass(frozen=True)
@@ -240,6 +246,9 @@ class SupervisorState:
     estimate_finite: bool = True
     pseudo_distance_m: float = math.nan
     v_ned_m_s: tuple[float, ...] | None = None  # the core's velocity estimate (None: it has no EKF)
+    autopilot_v_ned_m_s: tuple[float, float, float] | None = None  # the autopilot's velocity estimate
+    autopilot_v_t_s: float = -math.inf  # when it arrived
+    on_ground: bool | None = None  # the autopilot's landed state (EXTENDED_SYS_STATE); None: not said
     rc_us: int | None = None  # the engage switch's channel, as RC_CHANNELS last said
     rc_t_s: float = -math.inf
     engaged: bool = False
@@ -319,6 +328,15 @@ class Supervisor:
     def attitude_arrived(self, q_body_to_ned: np.ndarray) -> None:
         """The autopilot's attitude estimate arrived."""
         self.state.last_attitude_q = q_body_to_ned
+
+    def velocity_arrived(self, v_ned_m_s: tuple[float, float, float], now_s: float) -> None:
+        """The autopilot's NED velocity estimate arrived (non-finite ones are dropped)."""
+        if all(math.isfinite(x) for x in v_ned_m_s):
+            self.state.autopilot_v_ned_m_s, self.state.autopilot_v_t_s = v_ned_m_s, now_s
+
+    def landed_state_arrived(self, on_ground: bool | None) -> None:
+        """The autopilot's landed state: on the ground, in the air, or None (it does not know)."""
+        self.state.on_ground = on_ground
 
     def rc_received(self, channel_us: int, now_s: float) -> None:
         """The engage switch's channel as RC_CHANNELS says it (``RC_NOT_RECEIVED``: the receiver has none)."""
@@ -443,7 +461,7 @@ class Supervisor:
         if self._t0_s is None:
             self._t0_s = now_s
         self._prestream_needed = prestream_needed
-        actions = self.start_core_when_healthy(now_s)
+        actions = self.start_core_when_healthy(now_s, ap)
         failed = self.start_failed(now_s, ap)
         if failed:
             return actions + failed
@@ -459,8 +477,11 @@ class Supervisor:
             return actions + self.prestream(now_s, ap, self._prestream_needed)
         return actions + self.engage(request, now_s, ap)
 
-    def start_core_when_healthy(self, now_s: float) -> list[Action]:
-        """Start the core (at the forward heading now) once the inputs are healthy; it runs from then."""
+    def start_core_when_healthy(self, now_s: float, ap: AutopilotState | None = None) -> list[Action]:
+        """Start the core (at the forward heading now) once the inputs are healthy; it runs from then.
+
+        In the air (``airborne``) its estimator starts from the autopilot's attitude and velocity,
+        and rests only while that velocity says the vehicle hovers still (``rest_at_start``)."""
         if self.core_yaw_rad is not None or self.thrust_model is None:
             return []
         if not self.inputs_fresh(now_s)[0] or self.state.last_attitude_q is None:
@@ -468,8 +489,37 @@ class Supervisor:
         yaw = self.forward_yaw()
         self.core_yaw_rad = yaw
         self.hold = self.level_setpoint(yaw)
-        self.rest_until_s = now_s + self.engage_cfg.rest_s
-        return [StartCore(yaw, self.rest_until_s)]
+        in_flight = self.in_flight_start(now_s, ap)
+        self.rest_until_s = now_s + self.rest_at_start(in_flight)
+        return [StartCore(yaw, self.rest_until_s, in_flight)]
+
+    def airborne(self, ap: AutopilotState | None) -> bool:
+        """Whether the vehicle is taken to be in the air: armed, and the autopilot not saying it is
+        on the ground (disarmed, or said landed: on the ground, the at-rest start)."""
+        return ap is not None and ap.armed and self.state.on_ground is not True
+
+    def autopilot_velocity(self, now_s: float) -> tuple[float, float, float] | None:
+        """The autopilot's velocity if it arrived within ``AUTOPILOT_VELOCITY_MAX_AGE_S``."""
+        s = self.state
+        fresh = now_s - s.autopilot_v_t_s <= AUTOPILOT_VELOCITY_MAX_AGE_S
+        return s.autopilot_v_ned_m_s if fresh else None
+
+    def in_flight_start(self, now_s: float, ap: AutopilotState | None) -> InFlightStart | None:
+        """What the estimator starts from in the air (None: on the ground, the at-rest start)."""
+        q = self.state.last_attitude_q
+        if not self.airborne(ap) or q is None:
+            return None
+        qf = tuple(float(c) for c in q)
+        return InFlightStart((qf[0], qf[1], qf[2], qf[3]), self.autopilot_velocity(now_s))
+
+    def rest_at_start(self, in_flight: InFlightStart | None) -> float:
+        """How long the new core rests: as configured on the ground, and in the air while the
+        autopilot's velocity says it hovers still or says nothing; not at all while it moves (the
+        rest's zero-velocity updates would pull the estimate to zero, and its biases with it)."""
+        v = None if in_flight is None else in_flight.v_ned_m_s
+        if v is not None and math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2) > HOVER_STILL_M_S:
+            return 0.0
+        return self.engage_cfg.rest_s
 
     def start_failed(self, now_s: float, ap: AutopilotState | None) -> list[Action]:
         """``at_start``: the inputs or the core's first setpoint too late: the event and the stop."""

@@ -594,6 +594,37 @@ class Ekf:
         )
         self.history._record(self._t, self._q, (0.0, 0.0, 0.0), self._v, self._pd)
 
+    @classmethod
+    def seeded_in_flight(
+        cls,
+        config: EkfConfig,
+        t0_s: float,
+        q0_body_to_ned: ArrayLike,
+        v0_ned_m_s: ArrayLike,
+        down0_m: float = 0.0,
+        velocity_std_m_s: float | None = None,
+    ) -> Ekf:
+        """A filter started in the air from the autopilot's attitude and velocity.
+
+        In flight there is no rest to start from: zero velocity is wrong by the vehicle's speed,
+        and the drag only pulls it in over seconds (``1/k``, while the law flies it), a levelled
+        attitude is wrong by the tilt that speed takes. The autopilot's own estimate is the best
+        start there is; its sigmas are those the config trusts the autopilot's numbers with
+        (``autopilot_tilt_std_rad``, ``autopilot_yaw_std_rad``, ``autopilot_velocity_std_m_s``).
+        ``velocity_std_m_s`` replaces the velocity's where the autopilot sent none (``v0`` a guess).
+        An initialisation only: fusing the autopilot's velocity after stays as configured.
+        """
+        ekf = cls(config, t0_s, q0_body_to_ned, v0_ned_m_s, down0_m)
+        P = ekf._kf.P
+        for i, std in enumerate(
+            (config.autopilot_tilt_std_rad, config.autopilot_tilt_std_rad, config.autopilot_yaw_std_rad)
+        ):
+            P[i, i] = std**2
+        v_std = config.autopilot_velocity_std_m_s if velocity_std_m_s is None else velocity_std_m_s
+        for i in range(VEL.start, VEL.stop):
+            P[i, i] = v_std**2
+        return ekf
+
     # --- outputs -----------------------------------------------------------------------------------
 
     @property

@@ -49,7 +49,7 @@ from companion.errors import CompanionError
 from companion.measurements import AutopilotState, BaroSample, Frame, ImuSample
 
 if TYPE_CHECKING:
-    from companion.pipeline import Telemetry
+    from companion.pipeline import InFlightStart, Telemetry
 
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
@@ -139,6 +139,7 @@ class CoreBuildRecord:
     yaw_rad: float
     thrust_model: ThrustModel
     keep_estimator: bool
+    in_flight: InFlightStart | None = None  # started in the air: what the estimator started from
 
 
 @dataclass(frozen=True)
@@ -383,6 +384,10 @@ CORE_BUILD_SCHEMA = _object(
         "reason": {"type": "string", "enum": [r.value for r in CoreBuildReason]},
         "yaw_rad": _NUM,
         "keep_estimator": {"type": "boolean"},
+        "in_flight": {
+            "type": ["object", "null"],
+            "properties": {"q_body_to_ned": _QUAT, "v_ned_m_s": {"type": ["array", "null"]}},
+        },
         "thrust_model": {
             "type": "object",
             "properties": {
@@ -639,8 +644,29 @@ def encode_core_build(record: CoreBuildRecord) -> bytes:
             "reason": record.reason.value,
             "yaw_rad": _num(record.yaw_rad),
             "keep_estimator": record.keep_estimator,
+            "in_flight": _in_flight_obj(record.in_flight),
             "thrust_model": _thrust_model_obj(record.thrust_model),
         }
+    )
+
+
+def _in_flight_obj(start: InFlightStart | None) -> dict[str, Any] | None:
+    if start is None:
+        return None
+    v = start.v_ned_m_s
+    return {"q_body_to_ned": _vec(start.q_body_to_ned), "v_ned_m_s": None if v is None else _vec(v)}
+
+
+def _decode_in_flight(obj: Any) -> InFlightStart | None:
+    """A core's in-flight start (absent in logs from before it was recorded: a ground start)."""
+    from companion.pipeline import InFlightStart  # the core's type; the schemas load without it
+
+    if obj is None:
+        return None
+    q = _floats(obj["q_body_to_ned"], 4)
+    v = obj["v_ned_m_s"]
+    return InFlightStart(
+        (q[0], q[1], q[2], q[3]), None if v is None else (float(v[0]), float(v[1]), float(v[2]))
     )
 
 
@@ -808,6 +834,7 @@ def _decode_core_build(obj: Any) -> CoreBuildRecord:
         yaw_rad=float(obj["yaw_rad"]),
         thrust_model=model,
         keep_estimator=bool(obj["keep_estimator"]),
+        in_flight=_decode_in_flight(obj.get("in_flight")),
     )
 
 

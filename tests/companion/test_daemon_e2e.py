@@ -36,6 +36,7 @@ from companion.record import EventRecord, log_info, read_log
 from sitl.perception import fly_rendered
 from sitl.scenario import scenario_from_dict
 from sitl.serving import start_serve
+from tests.companion.test_supervisor_engagement import fresh_law_tilt_bound_deg, tilt_deg
 from tests.readiness import BACKSTOP_S, Lines
 
 pytestmark = pytest.mark.integration
@@ -344,3 +345,32 @@ def test_that_a_gcs_engages_by_mode_and_its_mode_change_mid_flight_disengages_at
     assert rate >= 30.0 and setpoints[-1] - setpoints[0] > 5.0, rate
     x0, x_final = scenario_dict("ardupilot")["initial"]["p_ned_m"][0], report["final_p_ned_m"][0]
     assert x_final - x0 > 1.0  # it flew forward while engaged
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_that_engagement_raises_no_guard_reaction_and_its_first_setpoints_are_near_level(
+    ramp_flights: dict[str, tuple[dict, Path, str]], flavour: str
+) -> None:
+    """The core rebuilt with a fresh law at engagement: no guard event in the 2 s after it, and the
+    setpoints of its first 0.4 s within the fresh law's tilt at hover
+    (``test_supervisor_engagement.fresh_law_tilt_bound_deg``) and 1° for the flow and velocity the
+    vehicle hovering in the SITL has."""
+    _, flight_log, _ = ramp_flights[flavour]
+    records = list(read_log(flight_log))
+    (engaged_ns,) = [
+        r.log_time_ns for r in records if isinstance(r.value, EventRecord) and r.value.kind == "engaged"
+    ]
+    guard = [
+        r.value.message
+        for r in records
+        if isinstance(r.value, EventRecord)
+        and r.value.kind == "guard"
+        and 0 <= r.log_time_ns - engaged_ns < 2_000_000_000
+    ]
+    assert not guard, guard
+    first = [
+        r.value for r in records if r.topic == "/setpoint" and 0 <= r.log_time_ns - engaged_ns < 400_000_000
+    ]
+    assert len(first) >= 5, len(first)
+    tilts = [tilt_deg(sp) for sp in first]  # type: ignore[arg-type]
+    assert max(tilts) <= fresh_law_tilt_bound_deg(0.4) + 1.0, tilts

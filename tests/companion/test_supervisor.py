@@ -171,6 +171,57 @@ def test_that_the_core_starts_once_the_inputs_are_fresh_at_the_forward_heading_a
     assert rig.sup.ready_to_engage(rig.t, rig.ap()) == (True, "")
 
 
+def start_of(rig: Rig) -> StartCore:
+    (start,) = [a for a in rig.wait() if isinstance(a, StartCore)]
+    return start
+
+
+def test_that_a_core_started_in_the_air_starts_from_the_autopilot_and_rests_not_while_it_moves() -> None:
+    rig = Rig(rest_s=2.0)  # armed, ALT_HOLD, not said landed: in the air
+    rig.yaw_deg = 30.0
+    rig.sup.velocity_arrived((0.44, 0.0, -0.01), rig.t)
+    rig.fresh()
+    start = start_of(rig)
+    assert start.in_flight is not None and start.in_flight.v_ned_m_s == (0.44, 0.0, -0.01)
+    np.testing.assert_allclose(start.in_flight.q_body_to_ned, euler_to_quat(0.0, 0.0, math.radians(30.0)))
+    # moving, there is no rest: its zero-velocity updates would pull the estimate to zero
+    assert start.rest_until_s == rig.t and rig.sup.ready_to_engage(rig.t, rig.ap()) == (True, "")
+
+
+@pytest.mark.parametrize(
+    ("situation", "in_flight", "v"),
+    [
+        ("disarmed", False, None),
+        ("said landed", False, None),
+        ("hovering still", True, (0.05, 0.0, 0.0)),
+        ("velocity stale", True, None),
+        ("no velocity", True, None),
+    ],
+)
+def test_that_on_the_ground_or_still_the_core_rests_as_configured(
+    situation: str, in_flight: bool, v: tuple[float, float, float] | None
+) -> None:
+    rig = Rig(rest_s=2.0)
+    if situation == "disarmed":
+        rig.armed = False
+    elif situation == "said landed":
+        rig.sup.landed_state_arrived(True)
+    elif situation == "hovering still":
+        rig.sup.velocity_arrived((0.05, 0.0, 0.0), rig.t)
+    elif situation == "velocity stale":
+        rig.sup.velocity_arrived((0.44, 0.0, 0.0), rig.t - 0.6)
+    rig.fresh()
+    start = start_of(rig)
+    assert (start.in_flight is not None) is in_flight and start.rest_until_s == rig.t + 2.0
+    assert start.in_flight is None or start.in_flight.v_ned_m_s == v
+
+
+def test_that_a_non_finite_autopilot_velocity_is_dropped() -> None:
+    rig = Rig()
+    rig.sup.velocity_arrived((math.nan, 0.0, 0.0), rig.t)
+    assert rig.sup.autopilot_velocity(rig.t) is None
+
+
 @pytest.mark.parametrize(
     ("spoil", "words"),
     [

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from companion.control.setpoint import AttitudeSetpoint, ThrustCurve, ThrustModel
 from companion.measurements import ImuSample
-from companion.pipeline import ApertureStatus, ApertureTelemetry, GuardState, Telemetry
+from companion.pipeline import ApertureStatus, ApertureTelemetry, GuardState, InFlightStart, Telemetry
 from companion.record import (
     AttitudeRecord,
     CoreBuildReason,
@@ -67,9 +67,12 @@ def test_that_the_core_records_round_trip_bit_for_bit_beside_the_old_channels(tm
     path = tmp_path / "core.mcap"
     model = ThrustModel(3.0, 0.365, ThrustCurve.QUADRATIC, 0.05, 0.9, math.radians(35.0), True)
     attitude = AttitudeRecord(T, np.array([0.7, 0.1, -0.1, 0.7]) / 1.0141, np.array([NAN, NAN, NAN]))
+    in_air = InFlightStart((0.998, 0.01, -0.05, 0.0 + 0.1 + 0.2), (0.44, -0.1 + 0.2, -0.0))
     builds = [
         CoreBuildRecord(CoreBuildReason.START, 0.1 + 0.2, model, False),
         CoreBuildRecord(CoreBuildReason.ENGAGE, -math.pi / 7, model, True),
+        CoreBuildRecord(CoreBuildReason.START, 0.1 + 0.2, model, False, in_air),  # started in the air
+        CoreBuildRecord(CoreBuildReason.START, 0.0, model, False, replace(in_air, v_ned_m_s=None)),
     ]
     steps = [core_step(T, flying=False), core_step(T + 0.04, flying=True)]
     with Recorder(path) as rec:
@@ -80,6 +83,8 @@ def test_that_the_core_records_round_trip_bit_for_bit_beside_the_old_channels(tm
         assert rec.write_core_step(steps[0], 5)
         assert rec.write_core_build(builds[1], 6)
         assert rec.write_core_step(steps[1], 7)
+        assert rec.write_core_build(builds[2], 8)
+        assert rec.write_core_build(builds[3], 9)
     records = list(read_log(path))
     assert [r.topic for r in records] == [
         "/config",
@@ -89,6 +94,8 @@ def test_that_the_core_records_round_trip_bit_for_bit_beside_the_old_channels(tm
         "/core/step",
         "/core/build",
         "/core/step",
+        "/core/build",
+        "/core/build",
     ]
     got_att = records[2].value
     assert isinstance(got_att, AttitudeRecord) and got_att.t_s == T  # exact, not via whole ns
@@ -159,3 +166,12 @@ def test_that_a_replay_writes_beside_the_recorded_channels_and_copies_messages_a
     ]
     schemas_by_topic = {m.topic: m.schema_name for m in LogIterator(copy).raw()}
     assert schemas_by_topic["/replay/core/step"] == schemas_by_topic["/core/step"] == "companion.CoreStep"
+
+
+def test_that_a_core_build_recorded_before_in_flight_starts_reads_as_a_ground_start() -> None:
+    model = ThrustModel(3.0, 0.365, ThrustCurve.QUADRATIC, 0.05, 0.9, math.radians(35.0), True)
+    data = schemas.encode_core_build(CoreBuildRecord(CoreBuildReason.START, 0.5, model, False))
+    old = data.replace(b'"in_flight":null,', b"")
+    assert old != data
+    decoded = schemas.decode("companion.CoreBuild", old)
+    assert isinstance(decoded, CoreBuildRecord) and decoded.in_flight is None and decoded.yaw_rad == 0.5
