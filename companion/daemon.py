@@ -44,7 +44,10 @@ STATUSTEXT, and under ``mode`` the daemon hands the mode it cannot fly back to t
 hold mode. The forward direction is the heading at the moment of engagement (or the config's
 fixed yaw): the core runs from the moment the inputs are healthy, and is rebuilt at every
 engagement at that heading with a fresh law (keeping its estimator, the cameras' last frames and
-the unchanged apertures' flows), stepped at once; the first setpoint is a level hover.
+the unchanged apertures' flows), stepped at once; the first setpoint is a level hover. Started in
+the air (armed, and EXTENDED_SYS_STATE not saying landed), the estimator starts from the
+autopilot's attitude and velocity (LOCAL_POSITION_NED or GLOBAL_POSITION_INT, when it sends one),
+and ``engage.rest_s`` is skipped while that velocity says the vehicle moves.
 
 Control ends the moment the autopilot leaves its companion mode (the pilot, a GCS, a failsafe)
 or disarms: setpoints stop at once, without grace, except that the ArduPilot adapter trusts its
