@@ -522,8 +522,15 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             msg = self._builders[msg_id](t_s)
             if msg is not None:
                 frames.append(self._pack(msg))
-            self._next_due_s[msg_id] = _next_due(due_s, interval_s, t_s)
+            self._next_due_s[msg_id] = self._next_send_s(msg_id, due_s, interval_s, t_s)
         return frames
+
+    def _on_interval_changed(self, msg_id: int) -> None:
+        """A stream's interval was set anew (it restarts at once): a flavour's scheduler forgets it."""
+
+    def _next_send_s(self, msg_id: int, due_s: float, interval_s: float, t_s: float) -> float:
+        """When the stream ``msg_id``, due at ``due_s`` and sent at ``t_s``, is due next."""
+        return _next_due(due_s, interval_s, t_s)
 
     def enable_signing(self, key: bytes, link_id: int = 0, unix_time_s: float | None = None) -> None:
         """Sign every frame sent with ``key`` and drop every received frame not signed with it."""
@@ -843,6 +850,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         for msg_id, interval in wanted.items():
             if self._intervals.get(msg_id) != interval:
                 self._next_due_s[msg_id] = start
+                self._on_interval_changed(msg_id)
         self._intervals = wanted
         self._next_due_s = {k: v for k, v in self._next_due_s.items() if k in wanted}
 

@@ -5,7 +5,9 @@ Emulated as PX4 does it: HEARTBEAT with PX4 custom modes (main mode in bits 16�
 PX4 "onboard" MAVLink instance (ATTITUDE 100 Hz, ATTITUDE_QUATERNION and HIGHRES_IMU 50 Hz,
 SYS_STATUS and EXTENDED_SYS_STATE 5 Hz, VFR_HUD 10 Hz, TIMESYNC requests 10 Hz, SYSTEM_TIME
 1 Hz, HOME_POSITION 0.5 Hz, and with a position estimate LOCAL_POSITION_NED 30 Hz and
-GLOBAL_POSITION_INT 50 Hz), changed by MAV_CMD_SET_MESSAGE_INTERVAL; SYS_STATUS sensor bits as
+GLOBAL_POSITION_INT 50 Hz), changed by MAV_CMD_SET_MESSAGE_INTERVAL, the IMU and attitude streams
+sent only on SIH's fresh 4 ms samples as PX4's stream scheduler does (so 200 Hz asked gives 125 Hz,
+as the real SIH sends; 250 Hz gives 250); SYS_STATUS sensor bits as
 PX4 fills them (the attitude estimate and the pre-arm bit MAVSDK reads as ``is_armable`` healthy
 but never present or enabled); a COMMAND_ACK for every COMMAND_LONG (refusals of arming and mode
 changes are MAV_RESULT_TEMPORARILY_REJECTED, as PX4's Commander answers);
@@ -162,7 +164,13 @@ _STREAMABLE = frozenset(
         _F.MAVLINK_MSG_ID_RC_CHANNELS,
     }
 )
-_IMU_RATE_HZ = 200.0  # IMU_INTEG_RATE: sensor_combined and the attitude estimate update at this rate
+# SIH's IMU samples every 4 ms (its 250 Hz loop); VehicleIMU integrates a whole number of samples
+# nearest IMU_INTEG_RATE's 5 ms (UpdateIntegratorConfiguration: roundf(5 / 4) = 1), so vehicle_imu and
+# the attitude estimate publish at 250 Hz. The streams below are sent only on a fresh sample.
+SAMPLE_RATE_HZ = 250.0
+# MavlinkStream::update sends once ``dt > interval − 3/10 of the main loop delay``; the delay is at
+# least MAVLINK_MIN_INTERVAL (1.5 ms), what a fast onboard link runs at
+_SCHEDULER_SLACK_S = 0.3 * 1.5e-3
 _FAST_MESSAGES = frozenset(
     {
         _F.MAVLINK_MSG_ID_HIGHRES_IMU,
@@ -243,6 +251,7 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
         self, *, rc_available: bool = True, mode: Px4Mode | None = None, **options: Unpack[AutopilotOptions]
     ) -> None:
         self._rc_available = rc_available
+        self._last_sent_s: dict[int, float] = {}  # PX4's MavlinkStream::_last_sent of the sampled streams
         self._sp_q = level_quaternion(0.0)
         self._sp_thrust = 0.0
         self._sp_last_t_s: float | None = None
@@ -430,8 +439,39 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
         return None if rate is None else 1.0 / rate
 
     def _max_rate_hz(self, msg_id: int) -> float:
-        """IMU and attitude at most at IMU_INTEG_RATE (200 Hz); others 250 Hz."""
-        return _IMU_RATE_HZ if msg_id in _FAST_MESSAGES else 250.0
+        """IMU and attitude at most at the sample rate (250 Hz); others 250 Hz too."""
+        return SAMPLE_RATE_HZ
+
+    def _on_interval_changed(self, msg_id: int) -> None:
+        """A new interval restarts the stream as PX4 does (its first message goes out at once)."""
+        self._last_sent_s.pop(msg_id, None)
+
+    def _next_send_s(self, msg_id: int, due_s: float, interval_s: float, t_s: float) -> float:
+        """IMU and attitude streams as PX4's MavlinkStream::update schedules them on fresh samples.
+
+        A message goes out on the first sample after more than ``interval − slack`` since the last
+        send; the last send then advances by one interval while it kept up within 1.5 intervals,
+        else it is re-anchored to the sample sent. On SIH's 4 ms samples a 5 ms interval (200 Hz)
+        thus becomes every second sample, 125 Hz, as the real SIH sends; 10 ms stays 100 Hz.
+        """
+        if msg_id not in _FAST_MESSAGES:
+            return super()._next_send_s(msg_id, due_s, interval_s, t_s)
+        sent_s = self._sample_at_or_before(t_s)
+        last_s = self._last_sent_s.get(msg_id)
+        on_time = last_s is not None and sent_s - last_s < 1.5 * interval_s
+        last_s = last_s + interval_s if on_time and last_s is not None else sent_s
+        self._last_sent_s[msg_id] = last_s
+        return self._sample_after(max(last_s + interval_s - _SCHEDULER_SLACK_S, sent_s))
+
+    def _sample_at_or_before(self, t_s: float) -> float:
+        """The instant of the latest IMU sample at or before ``t_s`` (samples tick from boot)."""
+        k = math.floor((t_s - self._boot_t_s) * SAMPLE_RATE_HZ + 1e-6)
+        return self._boot_t_s + k / SAMPLE_RATE_HZ
+
+    def _sample_after(self, t_s: float) -> float:
+        """The instant of the first IMU sample strictly after ``t_s``."""
+        k = math.floor((t_s - self._boot_t_s) * SAMPLE_RATE_HZ + 1e-6) + 1
+        return self._boot_t_s + k / SAMPLE_RATE_HZ
 
     def _streamable(self) -> frozenset[int]:
         """What SET_MESSAGE_INTERVAL and REQUEST_MESSAGE accept."""

@@ -110,7 +110,7 @@ def test_that_set_message_interval_is_acked_capped_and_restorable() -> None:
     hz = mav2.MAVLINK_MSG_ID_HIGHRES_IMU
     ap.receive(client.command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, hz, 1e6 / 500.0), 0.0)
     assert acks(step(ap, client, 0.0), mav2.MAV_CMD_SET_MESSAGE_INTERVAL) == [mav2.MAV_RESULT_ACCEPTED]
-    assert ap.message_interval_s(hz) == pytest.approx(1.0 / 200.0)  # IMU_INTEG_RATE cap
+    assert ap.message_interval_s(hz) == pytest.approx(1.0 / 250.0)  # SIH's IMU sample rate cap
     ap.receive(
         client.command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAVLINK_MSG_ID_SCALED_PRESSURE, 2e4), 0.0
     )
