@@ -10,8 +10,8 @@ position estimate), RC_CHANNELS (RC_CHANNELS), EXTRA1 (ATTITUDE, SIMSTATE, AHRS2
 come only through MAV_CMD_SET_MESSAGE_INTERVAL, acknowledged with result 0, with HIGHRES_IMU
 capped at 50 Hz whatever is asked and everything else at the 400 Hz main loop; intervals set
 that way survive later stream requests; one for a message ArduPilot has no ap_message for (e.g.
-HIL_STATE_QUATERNION) fails (MAV_RESULT_FAILED), followed by the STATUSTEXT "No ap_message for
-mavlink id (N)" that SITL builds send. TIMESYNC requests are answered with tc1 = boot time in
+HIL_STATE_QUATERNION) is told in the STATUSTEXT "No ap_message for mavlink id (N)" that SITL builds
+send, then denied (MAV_RESULT_DENIED). TIMESYNC requests are answered with tc1 = boot time in
 ns and ts1 echoed. SET_ATTITUDE_TARGET is obeyed in GUIDED and GUIDED_NOGPS only: thrust is a
 climb-rate demand ((t − 0.5)·2·WPNAV_SPEED_UP above 0.5, (0.5 − t)·2·WPNAV_SPEED_DN down below) unless
 GUID_OPTIONS bit 3 makes it throttle; it is dropped when THROTTLE_IGNORE is set, when the
@@ -496,16 +496,18 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
             self._next_due_s[mav2.MAVLINK_MSG_ID_TIMESYNC] = self._boot_t_s + TIMESYNC_REQUEST_PERIOD_S
 
     def _refuse_interval(self, msg_id: int) -> int:
-        """MAV_RESULT_FAILED; for an id without an ap_message, after the ack a STATUSTEXT naming it.
+        """For an id without an ap_message, a STATUSTEXT naming it and MAV_RESULT_DENIED; else FAILED.
 
-        As GCS_MAVLINK::set_mavlink_message_id_interval in a SITL build: the text goes through the
-        STATUSTEXT queue, so it follows the COMMAND_ACK, which names only the command.
+        As GCS_MAVLINK::set_message_interval in a SITL build: the text is sent while the command is
+        handled, so it goes out before the COMMAND_ACK (which names only the command), as the real
+        ArduCopter SITL was recorded doing. A message ArduPilot maps but this emulator does not
+        stream is an emulator limit, refused with FAILED.
         """
-        if msg_id not in _AP_MESSAGE_IDS:
-            mavlink_id = msg_id & 0xFFFFFFFF  # ArduPilot takes param1 as uint32_t
-            text = f"No ap_message for mavlink id ({mavlink_id})".encode("ascii")
-            self._after_ack.append(self._enc.statustext_encode(mav2.MAV_SEVERITY_INFO, text))
-        return mav2.MAV_RESULT_FAILED
+        if msg_id in _AP_MESSAGE_IDS:
+            return mav2.MAV_RESULT_FAILED
+        mavlink_id = msg_id & 0xFFFFFFFF  # ArduPilot takes param1 as uint32_t
+        self._statustext(mav2.MAV_SEVERITY_INFO, f"No ap_message for mavlink id ({mavlink_id})")
+        return mav2.MAV_RESULT_DENIED
 
     def _max_rate_hz(self, msg_id: int) -> float:
         """HIGHRES_IMU stays near 50 Hz whatever is asked; the rest at most at the main loop rate."""

@@ -75,7 +75,7 @@ STREAM_RATE_WINDOW_S = 2.0  # arrivals over (at least) this long after a request
 STREAM_RATE_WINDOW_SAMPLES = 10  # ... and over at least this many intervals for slow streams
 SLOW_STREAM_REQUESTS_MAX = 5  # re-requests of a slow stream before it is left at the rate it runs
 # ArduPilot (SITL builds) answers SET_MESSAGE_INTERVAL for a message it has no ap_message for with
-# this text and a MAV_RESULT_FAILED ack; the ack does not say which message, the text does.
+# this text and a MAV_RESULT_DENIED ack; the ack does not say which message, the text does.
 _REFUSAL_TEXT = re.compile(r"No ap_message for mavlink id \((\d+)\)")
 SIGNING_EPOCH_UNIX_S = 1420070400  # MAVLink 2 signing timestamps count 10 µs since 2015-01-01
 REJECTION_REPORT_PERIOD_S = 5.0  # at most one rejection report per reason this often

@@ -136,19 +136,19 @@ def test_that_stream_groups_set_rates_and_message_intervals_survive_them() -> No
     }
     assert c["TIMESYNC"] == 1  # its own request, 10 s after boot
     ap.receive(client.command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1e4), 5.0)
-    assert acks(step(ap, client, 5.0), mav2.MAV_CMD_SET_MESSAGE_INTERVAL) == [mav2.MAV_RESULT_FAILED]
+    assert acks(step(ap, client, 5.0), mav2.MAV_CMD_SET_MESSAGE_INTERVAL) == [mav2.MAV_RESULT_DENIED]
 
 
-def test_that_an_interval_for_a_message_without_an_ap_message_fails_then_says_so_in_a_statustext() -> None:
-    """As ArduCopter SITL answers SET_MESSAGE_INTERVAL for HIL_STATE_QUATERNION (115)."""
+def test_that_an_interval_for_a_message_without_an_ap_message_is_told_in_a_statustext_and_denied() -> None:
+    """As ArduCopter SITL answers SET_MESSAGE_INTERVAL for HIL_STATE_QUATERNION (115) (recorded)."""
     ap = ArduPilotCopter(boot_t_s=-5.0)
     client = Client()
     hil = mav2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
     ap.receive(client.command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, hil, 2e4), 0.0)
     msgs = [m for m in step(ap, client, 0.0) if m.get_type() in ("COMMAND_ACK", "STATUSTEXT")]
-    assert [m.get_type() for m in msgs] == ["COMMAND_ACK", "STATUSTEXT"]  # the text is queued: after
-    assert (msgs[0].command, msgs[0].result) == (mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAV_RESULT_FAILED)
-    assert (msgs[1].severity, msgs[1].text) == (mav2.MAV_SEVERITY_INFO, "No ap_message for mavlink id (115)")
+    assert [m.get_type() for m in msgs] == ["STATUSTEXT", "COMMAND_ACK"]  # the text first, as recorded
+    assert (msgs[1].command, msgs[1].result) == (mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAV_RESULT_DENIED)
+    assert (msgs[0].severity, msgs[0].text) == (mav2.MAV_SEVERITY_INFO, "No ap_message for mavlink id (115)")
     assert ap.message_interval_s(hil) is None
     assert "HIL_STATE_QUATERNION" not in counts_over(ap, client, 0.001, 0.5)
     # a message ArduPilot maps is not answered with that text, whether this emulator streams it or not

@@ -143,6 +143,32 @@ def test_that_the_emulated_px4_sends_its_imu_on_fresh_4_ms_samples_as_px4s_sched
         assert len(late) / 1.0 == pytest.approx(sent_hz, abs=1.0), physics_hz
 
 
+def test_that_the_emulated_arducopter_refuses_a_message_it_has_not_as_the_real_one_did() -> None:
+    """The recorded request for HIL_STATE_QUATERNION (115): real ArduCopter SITL said so in a
+    STATUSTEXT, then acknowledged MAV_RESULT_DENIED; ours must answer the same, in that order."""
+    hil_state = mav2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
+    (request,) = [m for m in companion_requests("ardupilot") if round(m.param1) == hil_state]
+
+    def answer(msgs: list[Any]) -> list[tuple[str, object]]:
+        return [
+            (m.get_type(), str(m.text) if m.get_type() == "STATUSTEXT" else (m.command, m.result))
+            for m in msgs
+            if (m.get_type() == "STATUSTEXT" and "ap_message" in str(m.text))
+            or (m.get_type() == "COMMAND_ACK" and m.result != mav2.MAV_RESULT_ACCEPTED)
+        ]
+
+    real = answer(messages(read_tlog(f"{RECORDINGS['ardupilot']}.tlog"), "STATUSTEXT", "COMMAND_ACK"))
+    assert real == [
+        ("STATUSTEXT", "No ap_message for mavlink id (115)"),
+        ("COMMAND_ACK", (mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAV_RESULT_DENIED)),
+    ]
+    ap = emulator("ardupilot")
+    ap.receive(addressed_to_emulator(request), 0.0)
+    dec = mav2.MAVLink(None)
+    ours = [m for frame in ap.outgoing(0.0, HOVER) for m in dec.parse_buffer(frame) or []]
+    assert answer(ours) == real
+
+
 def test_that_the_companions_requests_in_the_recordings_are_the_ones_the_link_sends() -> None:
     """The requests fed to the emulators are the link's streams: the comparison is at the right rates."""
     from companion.io.mavlink_link import ARDUPILOT_STREAMS, PX4_STREAMS
