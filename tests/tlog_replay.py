@@ -23,7 +23,7 @@ import socket
 import struct
 import threading
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -138,8 +138,8 @@ class LinkReplay:
         target_system: int | None = None,
     ) -> None:
         self.records = list(records)
-        first = self.records[0]
-        self.clock = ReplayClock(first.t_s)
+        self._next = 0  # the first record not fed yet
+        self.clock = ReplayClock(self.records[0].t_s)
         # udpout to a port nobody reads: the link has a peer at once, what it sends is dropped
         self._sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sink.bind(("127.0.0.1", 0))
@@ -174,8 +174,6 @@ class LinkReplay:
         """Feed the whole recording."""
         self.feed_until(self.records[-1].t_s + 1e-6)
 
-    _next = 0
-
 
 def autopilot_system(records: Iterable[Record]) -> int:
     """The system id of the first HEARTBEAT's sender (PX4 SITL instance N is system N + 1)."""
@@ -202,6 +200,7 @@ class RecordedAutopilot:
         self._sock.settimeout(0.05)
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._finished = threading.Event()
         self._system = autopilot_system(self.records)
         self._enc = mav2.MAVLink(None, srcSystem=self._system, srcComponent=1)
         self._tc1_ns = _recorded_autopilot_time_ns(self.records)
@@ -221,11 +220,6 @@ class RecordedAutopilot:
             t.join(timeout=5.0)
         self._sock.close()
 
-    @property
-    def done(self) -> bool:
-        """Whether every record was sent."""
-        return self.sent == len(self.records)
-
     def _sendto(self, frame: bytes, to: tuple[str, int]) -> None:
         with self._lock:
             self._sock.sendto(frame, to)
@@ -238,6 +232,11 @@ class RecordedAutopilot:
                 return
             self._sendto(r.frame, ("127.0.0.1", self.port))
             self.sent += 1
+        self._finished.set()
+
+    def wait_done(self, timeout_s: float) -> bool:
+        """Block until every record was sent (or ``timeout_s``); whether they were."""
+        return self._finished.wait(timeout_s)
 
     def _answer(self) -> None:
         dec = mav2.MAVLink(None)
@@ -283,8 +282,3 @@ def _recorded_autopilot_time_ns(records: Iterable[Record]) -> int:
         if msg.tc1 != 0:
             return int(msg.tc1)
     return 1_000_000_000
-
-
-def tlog_frames(records: Iterable[Record]) -> Iterator[bytes]:
-    """The frames alone."""
-    return (r.frame for r in records)

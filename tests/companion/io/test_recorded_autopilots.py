@@ -14,20 +14,27 @@ import math
 from collections.abc import Coroutine
 from typing import Any, TypeVar
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from companion.geometry import quat_to_rotation
 from companion.io.ardupilot import ArduPilotAdapter
 from companion.io.mavlink_link import (
     ARDUPILOT_STREAMS,
     PX4_STREAMS,
     SLOW_STREAM_FRACTION,
+    AttitudeSample,
     MavlinkLink,
+    Sample,
+    StreamRequest,
     StreamStats,
 )
 from companion.io.px4 import SENSOR_AHRS, SENSOR_PREARM_CHECK, Px4Adapter, Px4Health, Px4Mode
+from companion.measurements import BaroSample, ImuSample
+from tests.readiness import BACKSTOP_S
 from tests.sitl.mavlink_clients import free_udp_port
-from tests.tlog_replay import LinkReplay, Record, RecordedAutopilot, messages, read_tlog
+from tests.tlog_replay import LinkReplay, Record, RecordedAutopilot, autopilot_system, messages, read_tlog
 
 T = TypeVar("T")
 
@@ -241,3 +248,39 @@ def test_that_the_real_imu_and_baro_decode_to_physical_values() -> None:
         assert g == pytest.approx(1.0, abs=0.02)
     for baro in messages(records, "SCALED_PRESSURE"):
         assert baro.press_abs == pytest.approx(945.0, abs=2.0)  # ISA at 584 m: 945.0 hPa
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize(("name", "flavour_streams"), [(PX4, PX4_STREAMS), (ARDUCOPTER, ARDUPILOT_STREAMS)])
+def test_that_the_link_decodes_the_real_imu_attitude_and_baro_into_si_samples(
+    name: str, flavour_streams: tuple[StreamRequest, ...]
+) -> None:
+    """The recorded streams over UDP (TIMESYNC answered as recorded): at rest on the ground the link's
+    samples read |specific force| = g (PX4 HIGHRES_IMU in m/s², ArduPilot RAW_IMU in mG), a level
+    attitude, and the ISA pressure at 584 m."""
+    port = free_udp_port()
+    records = read_tlog(name)
+
+    async def collect() -> list[Sample]:
+        got: list[Sample] = []
+        system = autopilot_system(records)
+        async with MavlinkLink(
+            f"udpin://127.0.0.1:{port}", streams=flavour_streams, target_system=system
+        ) as link:
+            link.on_sample(got.append)
+            with RecordedAutopilot(records, port, speed=2.0) as peer:
+                assert await asyncio.to_thread(peer.wait_done, BACKSTOP_S)
+        return got
+
+    samples = run(collect())
+    imu = [s for s in samples if isinstance(s, ImuSample)]
+    att = [s for s in samples if isinstance(s, AttitudeSample)]
+    baro = [s for s in samples if isinstance(s, BaroSample)]
+    assert len(imu) > 100 and len(att) > 50 and len(baro) > 10
+    for s in imu:
+        assert float(np.linalg.norm(s.accel_frd_m_s2)) == pytest.approx(9.81, abs=0.3)
+        assert float(np.linalg.norm(s.gyro_frd_rad_s)) < 0.05
+    for s in att:
+        assert quat_to_rotation(s.q_body_to_ned)[2, 2] > math.cos(math.radians(2.0))  # level
+    for s in baro:
+        assert s.pressure_pa == pytest.approx(94_500.0, abs=200.0)  # ISA at 584 m: 94 500 Pa
