@@ -413,13 +413,17 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
     def _sensor_words(self, t_s: float) -> SensorWords:
         """PX4's words: the sensors found present; the attitude estimate failing (enabled, not healthy)
         until it settled, then healthy but neither present nor enabled; the pre-arm bit health only.
-        A pilot's transmitter absent is no failure (RC is optional in PX4's default)."""
+        Without a pilot's transmitter PX4's manual-control check warns (arming still passes): the RC
+        receiver is then unhealthy, so enabled ("required, but missing"), as the real SIH reports."""
         present = _SYS_STATUS_FOUND
+        rc_missing = 0
         if self._rc_present():
             present |= _F.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+        else:
+            rc_missing = _F.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
         if self.has_position_estimate:
             present |= _SYS_STATUS_POSITION
-        failing = 0 if self._ekf_settled(t_s) else _SYS_STATUS_ATTITUDE
+        failing = (0 if self._ekf_settled(t_s) else _SYS_STATUS_ATTITUDE) | rc_missing
         health = _SYS_STATUS_MAPPED & ~failing
         if not self._prearm_failing(t_s):
             health |= _F.MAV_SYS_STATUS_PREARM_CHECK

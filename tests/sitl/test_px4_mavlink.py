@@ -297,7 +297,9 @@ def test_that_sys_status_carries_the_bits_real_px4_sends() -> None:
     with_rc = Px4Autopilot(boot_t_s=-10.0, rc_available=True, position_noise=PositionNoise())
     rc = mav2.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
     words = sys_status_words(with_rc, client, 0.0)
-    assert words == px4_sih.SysStatusWords(px4_sih.PRESENT | rc, px4_sih.PRESENT | rc, px4_sih.READY.health)
+    assert words == px4_sih.SysStatusWords(
+        px4_sih.PRESENT | rc, px4_sih.PRESENT | rc, px4_sih.READY.health | rc
+    )
 
 
 def test_that_rc_channels_go_out_only_on_request_and_only_with_an_rc_receiver() -> None:

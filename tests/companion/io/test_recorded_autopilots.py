@@ -32,6 +32,7 @@ from companion.io.mavlink_link import (
 )
 from companion.io.px4 import SENSOR_AHRS, SENSOR_PREARM_CHECK, Px4Adapter, Px4Health, Px4Mode
 from companion.measurements import BaroSample, ImuSample
+from tests import px4_sih
 from tests.readiness import BACKSTOP_S
 from tests.sitl.mavlink_clients import free_udp_port
 from tests.tlog_replay import LinkReplay, Record, RecordedAutopilot, autopilot_system, messages, read_tlog
@@ -100,6 +101,19 @@ def test_that_the_health_rule_judges_every_sys_status_of_the_real_px4_healthy() 
         assert not health.present & (SENSOR_AHRS | SENSOR_PREARM_CHECK)
         assert not health.enabled & (SENSOR_AHRS | SENSOR_PREARM_CHECK)
         assert health.problems(armed=False) == []
+
+
+def test_that_the_px4_sys_status_words_the_tests_use_are_the_ones_real_px4_sent() -> None:
+    """tests.px4_sih.READY (what the adapter's and the emulator's tests take as real PX4) is the recording."""
+    words = {
+        px4_sih.SysStatusWords(
+            st.onboard_control_sensors_present,
+            st.onboard_control_sensors_enabled,
+            st.onboard_control_sensors_health,
+        )
+        for st in messages(read_tlog(PX4), "SYS_STATUS")
+    }
+    assert words == {px4_sih.READY}
 
 
 def test_that_the_real_px4_heartbeat_decodes_to_its_mode() -> None:
