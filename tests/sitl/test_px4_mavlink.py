@@ -110,7 +110,7 @@ def test_that_set_message_interval_is_acked_capped_and_restorable() -> None:
     hz = mav2.MAVLINK_MSG_ID_HIGHRES_IMU
     ap.receive(client.command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, hz, 1e6 / 500.0), 0.0)
     assert acks(step(ap, client, 0.0), mav2.MAV_CMD_SET_MESSAGE_INTERVAL) == [mav2.MAV_RESULT_ACCEPTED]
-    assert ap.message_interval_s(hz) == pytest.approx(1.0 / 200.0)  # IMU_INTEG_RATE cap
+    assert ap.message_interval_s(hz) == pytest.approx(1.0 / 250.0)  # SIH's IMU sample rate cap
     ap.receive(
         client.command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAVLINK_MSG_ID_SCALED_PRESSURE, 2e4), 0.0
     )
@@ -297,7 +297,9 @@ def test_that_sys_status_carries_the_bits_real_px4_sends() -> None:
     with_rc = Px4Autopilot(boot_t_s=-10.0, rc_available=True, position_noise=PositionNoise())
     rc = mav2.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
     words = sys_status_words(with_rc, client, 0.0)
-    assert words == px4_sih.SysStatusWords(px4_sih.PRESENT | rc, px4_sih.PRESENT | rc, px4_sih.READY.health)
+    assert words == px4_sih.SysStatusWords(
+        px4_sih.PRESENT | rc, px4_sih.PRESENT | rc, px4_sih.READY.health | rc
+    )
 
 
 def test_that_rc_channels_go_out_only_on_request_and_only_with_an_rc_receiver() -> None:
