@@ -74,6 +74,10 @@ from sitl.world import World
 
 DEFAULT_COMPANION_PORT = {AutopilotFlavour.PX4: 14540, AutopilotFlavour.ARDUPILOT: 14550}
 FAULT_SEED_OFFSET = 11  # the lockstep's: the same scenario draws the same losses in both shells
+# physics caught up in one go at most, then the loop yields: on a machine too busy to keep real
+# time, frames, MAVLink and signals are still served between bursts, and the physics falls behind
+# the wall clock (counted in late_steps) instead of the loop never yielding
+MAX_CATCH_UP_S = 0.05
 
 
 def make_autopilot(scenario: Scenario, boot_wall_s: float, rng: np.random.Generator) -> MavlinkAutopilot[Any]:
@@ -291,7 +295,8 @@ class RealTimeSitl:
             if duration_s is not None and now >= duration_s:
                 break
             behind = 0
-            while self.vehicle.t_s + self.dt <= now:
+            burst_end = self.vehicle.t_s + MAX_CATCH_UP_S
+            while self.vehicle.t_s + self.dt <= min(now, burst_end):
                 self.step()
                 behind += 1
             if behind > 1:
