@@ -10,6 +10,7 @@ start-up.
 from __future__ import annotations
 
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -61,6 +62,23 @@ def wait_for_line(proc: subprocess.Popen[str], pattern: str, timeout_s: float = 
         said = ("".join(seen) + (proc.stderr.read() if proc.stderr is not None else ""))[-3000:]
         raise NotReadyError(f"{proc.args!r} exited ({proc.returncode}) before saying {pattern!r}:\n{said}")
     return found[0]
+
+
+def stop_process(proc: subprocess.Popen[str], timeout_s: float = 30.0) -> str:
+    """SIGINT ``proc`` (as a person's Ctrl-C) and wait for it to end; what it wrote on stderr.
+
+    A process that has not ended after ``timeout_s`` is killed, so that nothing is left running
+    to load the machine for what comes next, and ``subprocess.TimeoutExpired`` is raised.
+    """
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate(timeout=10.0)
+        raise
+    return err or ""
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.record import EventRecord, log_info, read_log
 from sitl.perception import fly_rendered
 from sitl.scenario import scenario_from_dict
-from sitl.serving import start_serve
+from sitl.serving import start_serve, stop_process
 from tests.companion.test_supervisor_engagement import fresh_law_tilt_bound_deg, tilt_deg
 from tests.readiness import BACKSTOP_S, Lines
 
@@ -125,8 +125,7 @@ def sitl_running(
         rig.config.write_text(yaml.safe_dump(cfg))
         yield rig
     finally:
-        sitl.proc.send_signal(signal.SIGINT)
-        sitl.proc.communicate(timeout=30.0)
+        stop_process(sitl.proc)
 
 
 def daemon_command(config: Path, log: Path) -> list[str]:

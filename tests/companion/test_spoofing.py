@@ -16,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import signal
 import socket
 import time
 from collections.abc import Iterator
@@ -39,7 +38,7 @@ from companion.measurements import ImuSample
 from companion.record import AttitudeRecord, ConfigRecord, EventRecord, read_log
 from sitl.ardupilot import ArduPilotCopter, CopterMode
 from sitl.interfaces import DemandKind
-from sitl.serving import start_serve
+from sitl.serving import start_serve, stop_process
 from sitl.udp_transport import UdpEndpoint
 from tests.companion.io.test_mavlink_link import run
 from tests.companion.test_daemon_e2e import daemon_command, free_port, running_daemon, scenario_dict
@@ -232,8 +231,7 @@ def served(tmp_path: Path, signing: bool) -> Iterator[Served]:
         rig.config.write_text(yaml.safe_dump(cfg))
         yield rig
     finally:
-        sitl.proc.send_signal(signal.SIGINT)
-        _, err = sitl.proc.communicate(timeout=30.0)
+        err = stop_process(sitl.proc)
         assert sitl.proc.returncode == 0, err
 
 

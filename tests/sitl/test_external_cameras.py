@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import signal
 import subprocess
 import sys
 import time
@@ -33,7 +32,7 @@ from sitl.external_cameras import (
 )
 from sitl.mavlink_autopilot import HomePosition, ned_to_global
 from sitl.px4 import PX4_DEFAULT_HOME
-from sitl.serving import start_serve
+from sitl.serving import start_serve, stop_process
 from tests.readiness import BACKSTOP_S, wait_for_line
 from tests.sitl.mavlink_clients import free_udp_port
 
@@ -105,8 +104,7 @@ def test_that_the_cameras_follow_the_external_pose_and_stream(
         _, err = cams.communicate(timeout=BACKSTOP_S)
         assert cams.returncode == 0, err
     finally:
-        serve.send_signal(signal.SIGINT)  # done with it
-        serve.wait(timeout=30.0)
+        stop_process(serve)  # done with it
     r = json.loads(report.read_text())
     # the SITL hovers at (0, 0, -1) over the floor at 0: the tool must see exactly that
     assert r["last_p_ned_m"] == pytest.approx([0.0, 0.0, -1.0], abs=0.05)

@@ -31,6 +31,7 @@ from companion.measurements import Frame
 from companion.record import EventRecord, read_log
 from sitl.cli import main
 from sitl.faults import FAULT_KINDS, Channel, LiveFaults, PacketLoss
+from sitl.serving import stop_process
 from tests.companion.test_daemon_e2e import free_port
 from tests.readiness import BACKSTOP_S, Lines, wait_for_line
 
@@ -69,9 +70,7 @@ def serving(tmp_path: Path, *args: str) -> Iterator[tuple[subprocess.Popen[str],
         assert "autopilot on udp" in line, line + proc.stderr.read() if proc.stderr else line
         yield proc, report
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=30.0)
+        err = stop_process(proc)
         assert proc.returncode == 0, err
 
 
