@@ -203,6 +203,11 @@ def telemetry_values(tel: Telemetry) -> Mapping[str, object]:
         "v_ned_m_s": list(tel.v_ned_m_s),
         "down_m": tel.down_m,
         "apertures": [a.__dict__ for a in tel.apertures],
+        # the IMU's noise as the estimator uses it, its accelerometer bias and the bias's sigma
+        "accel_noise_std_frd_m_s2": list(tel.accel_noise_std_frd_m_s2),
+        "gyro_noise_std_frd_rad_s": list(tel.gyro_noise_std_frd_rad_s),
+        "accel_bias_frd_m_s2": list(tel.accel_bias_frd_m_s2),
+        "accel_bias_std_frd_m_s2": list(tel.accel_bias_std_frd_m_s2),
     }
 
 

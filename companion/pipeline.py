@@ -159,6 +159,12 @@ class Telemetry:
     down_m: float
     law_refused: bool = False  # a non-finite estimate reached the law, which refused it
     estimate_implausible: bool = False  # the estimate cannot be the vehicle's: not given to the law
+    # the IMU's white noise per sample as the estimator uses it (measured and bounded, or as
+    # configured), and its accelerometer bias with the bias's sigma (nan without an estimator)
+    accel_noise_std_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    gyro_noise_std_frd_rad_s: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    accel_bias_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    accel_bias_std_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
 
 
 @dataclass(frozen=True)
@@ -462,8 +468,18 @@ class Pipeline:
             q = tuple(float(c) for c in s.q_body_to_ned)
             v = tuple(float(c) for c in s.v_ned_m_s)
             down = float(s.down_m)
+            imu = tuple(
+                _float3(x)
+                for x in (
+                    s.accel_noise_std_frd_m_s2,
+                    s.gyro_noise_std_frd_rad_s,
+                    s.accel_bias_frd_m_s2,
+                    s.accel_bias_std_frd_m_s2,
+                )
+            )
         else:
             q, v, down = (math.nan,) * 4, (math.nan,) * 3, math.nan
+            imu = ((math.nan, math.nan, math.nan),) * 4
         beta = None if out is None else tuple(float(c) for c in out.combined.beta_ned)
         return Telemetry(
             t_s=t,
@@ -476,7 +492,17 @@ class Pipeline:
             v_ned_m_s=v,  # type: ignore[arg-type]
             down_m=down,
             estimate_implausible=self._implausible is not None,
+            accel_noise_std_frd_m_s2=imu[0],
+            gyro_noise_std_frd_rad_s=imu[1],
+            accel_bias_frd_m_s2=imu[2],
+            accel_bias_std_frd_m_s2=imu[3],
         )
+
+
+def _float3(x: ArrayLike) -> tuple[float, float, float]:
+    """A 3-vector as three floats."""
+    a, b, c = np.asarray(x, dtype=np.float64).tolist()
+    return (a, b, c)
 
 
 def image_is_blank(image: NDArray[np.uint8]) -> bool:

@@ -438,6 +438,10 @@ CORE_STEP_SCHEMA = _object(
                 "down_m": _NUM,
                 "law_refused": {"type": "boolean"},
                 "estimate_implausible": {"type": "boolean"},
+                "accel_noise_std_frd_m_s2": _VEC3,
+                "gyro_noise_std_frd_rad_s": _VEC3,
+                "accel_bias_frd_m_s2": _VEC3,
+                "accel_bias_std_frd_m_s2": _VEC3,
             },
         },
     },
@@ -679,6 +683,7 @@ def _telemetry_obj(tel: Telemetry) -> dict[str, Any]:
         "down_m": _num(tel.down_m),
         "law_refused": tel.law_refused,
         "estimate_implausible": tel.estimate_implausible,
+        **{name: _vec(getattr(tel, name)) for name in _IMU_TELEMETRY},
     }
 
 
@@ -811,6 +816,16 @@ def _decode_core_build(obj: Any) -> CoreBuildRecord:
     )
 
 
+_NAN_VEC3 = ("nan", "nan", "nan")
+# the telemetry's IMU noise and accelerometer bias, 3-vectors each
+_IMU_TELEMETRY = (
+    "accel_noise_std_frd_m_s2",
+    "gyro_noise_std_frd_rad_s",
+    "accel_bias_frd_m_s2",
+    "accel_bias_std_frd_m_s2",
+)
+
+
 def _floats(items: Any, n: int | None = None) -> tuple[float, ...]:
     out = tuple(float(v) for v in items)
     if n is not None and len(out) != n:
@@ -851,6 +866,8 @@ def _decode_telemetry_exact(obj: Any) -> Telemetry:
         down_m=float(obj["down_m"]),
         law_refused=bool(obj.get("law_refused", False)),  # absent from logs written before it
         estimate_implausible=bool(obj.get("estimate_implausible", False)),  # likewise
+        # the IMU's noise and bias: absent from logs written before they were recorded
+        **{name: _floats(obj.get(name, _NAN_VEC3), 3) for name in _IMU_TELEMETRY},  # type: ignore[arg-type]
     )
 
 

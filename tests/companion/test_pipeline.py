@@ -115,6 +115,22 @@ def test_that_rendered_frames_give_the_flow_and_a_setpoint() -> None:
     assert last.telemetry.apertures[0].inliers > 150
 
 
+def test_that_the_telemetry_carries_the_imu_noise_and_the_accel_bias_the_estimator_uses() -> None:
+    p = Pipeline(config(), [1.0, 0.0, 0.0])
+    assert all(math.isnan(x) for x in p.step(PipelineInputs(0.0)).telemetry.accel_bias_std_frd_m_s2)
+    outs = [p.step(i, at_rest=i.t_s < 0.0) for i in flight_inputs(2)]
+    assert p.ekf is not None
+    s = p.ekf.state()
+    tel = outs[-1].telemetry
+    assert tel.accel_noise_std_frd_m_s2 == tuple(s.accel_noise_std_frd_m_s2.tolist())
+    assert tel.gyro_noise_std_frd_rad_s == tuple(s.gyro_noise_std_frd_rad_s.tolist())
+    assert tel.accel_bias_frd_m_s2 == tuple(s.accel_bias_frd_m_s2.tolist())
+    assert tel.accel_bias_std_frd_m_s2 == tuple(s.accel_bias_std_frd_m_s2.tolist())
+    # these samples are exact: the noise is the configured floor, the datasheet's
+    floor = p.config.ekf.accel_noise_density_m_s2_rt_hz * math.sqrt(p.config.ekf.imu_rate_hz)
+    assert tel.accel_noise_std_frd_m_s2 == pytest.approx((floor,) * 3, rel=1e-12)
+
+
 def test_that_black_frames_give_no_flow_and_no_setpoint() -> None:
     last = run(flight_inputs(8, black=True))[-1]
     assert last.setpoint is None and last.telemetry.guard is GuardState.NO_FLOW

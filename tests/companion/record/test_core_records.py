@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -118,6 +119,31 @@ def test_that_a_step_logged_before_the_stamp_was_renamed_reads_the_same() -> Non
     got = schemas.decode("companion.CoreStep", old)
     assert isinstance(got, CoreStepRecord) and got.frames == step.frames
     assert schemas.encode_core_step(got) == data
+
+
+def test_that_the_imu_noise_and_bias_read_back_exactly_and_are_nan_in_a_step_logged_before_them() -> None:
+    imu = {
+        "accel_noise_std_frd_m_s2": (0.5 + 1e-16, 1.7, 1.4),
+        "gyro_noise_std_frd_rad_s": (7e-4, 0.01, 0.1 + 0.2),
+        "accel_bias_frd_m_s2": (-0.27, -0.14, -0.0),
+        "accel_bias_std_frd_m_s2": (0.011, 0.021, 0.3),
+    }
+    step = core_step(T, flying=True)
+    step = replace(step, telemetry=replace(step.telemetry, **imu))
+    data = schemas.encode_core_step(step)
+    got = schemas.decode("companion.CoreStep", data)
+    assert isinstance(got, CoreStepRecord)
+    assert {name: getattr(got.telemetry, name) for name in imu} == imu
+    assert math.copysign(1.0, got.telemetry.accel_bias_frd_m_s2[2]) == -1.0
+    old = schemas.decode("companion.CoreStep", schemas._dumps(_without(json.loads(data), imu)))
+    assert isinstance(old, CoreStepRecord)
+    assert all(math.isnan(x) for name in imu for x in getattr(old.telemetry, name))
+
+
+def _without(obj: dict, names: dict) -> dict:
+    """A core step's JSON without those telemetry fields (as logged before they were)."""
+    obj["telemetry"] = {k: v for k, v in obj["telemetry"].items() if k not in names}
+    return obj
 
 
 @given(st.floats(allow_nan=False), st.floats(width=64))
