@@ -30,10 +30,23 @@ the velocity dynamics ``v̇_xy ≈ g·tilt − k v_xy``.
 Observability, what the filter cannot know by itself (see the tests for the figures):
 - yaw and the gyro's z bias: no heading reference; ``update_at_rest`` (gyro reads its bias) or the
   autopilot's attitude fix them; otherwise yaw drifts with the residual z bias;
-- the accelerometer's x/y bias against a constant velocity: separated by an episode of known
-  velocity (at rest before take-off, ``update_at_rest``), by heading changes, by the autopilot's
-  velocity, or by its attitude (a known tilt pins ``v̇``); a bias ``b`` left unknown biases the
-  velocity by ``b/k`` (0.05 m/s² → 0.13 m/s);
+- the accelerometer's x/y bias, in flight too (an autopilot's bias-corrected stream keeps residual
+  offsets, PX4's 0.1–0.3 m/s², and a start in the air has no rest to learn them at). The drag reads
+  ``f = −k V + b``: the bias is observable against a velocity known otherwise, and only then. Here
+  that is (1) the velocity dynamics with the tilt known absolutely — the autopilot's attitude fused
+  (``fuse_autopilot_attitude``, as the companion always runs): ``v̇ = g·tilt − k v`` gives the
+  velocity the drag is read against, and the bias follows within a few of the drag's time constants
+  ``1/k``; or (2) a known velocity: at rest (``update_at_rest``), the autopilot's
+  (``fuse_autopilot_velocity``), the one the filter was started with (its sigma
+  ``initial_velocity_std_m_s``). Without either, the combination (tilt ``ε``, bias ``g ε``,
+  velocity ``g ε/k``) reads the same in the drag and in the dynamics: it is unobservable, and the
+  filter's sigmas on it stay what its priors allow (a bias ``b`` left unknown biases the velocity by
+  ``b/k``: 0.27 m/s² → 0.69 m/s). What case (1) cannot remove: an error ``e`` of the autopilot's
+  own tilt is taken as a bias ``g e``, and the velocity is off by ``g e/k`` (PX4's 0.8° of roll →
+  0.35 m/s); only a velocity reference of the companion's own — the flow ``w = v/d`` with the
+  height over a known floor, not fused here — would separate it. A bias that changes in flight is
+  followed as fast as ``accel_bias_xy_random_walk_m_s3_rt_hz`` lets it: the time constant is
+  ``σ_b²/q²``, with ``σ_b ≈ k σ_v`` what the drag leaves of it (≈ 5 s with SIH's noise);
 - baro bias against height: separated only by the initial height (the first baro sample is
   aligned to it); the bias then drifts as the random walk allows;
 - wind: the drag measures the *air-relative* velocity; the filter has no wind state.
@@ -103,7 +116,9 @@ _TIME_EPS_S = 1e-9
 _MAX_SPEED_M_S = 100.0  # an autopilot velocity beyond this is out of range
 _BARO_PA_PER_M = 12.0  # |dp/dh| at sea level (ISA), for the default noise figures below
 _EYE3 = np.eye(3)
-# the measured IMU noise refreshes R and Q at each of the first samples, then every so many
+# the measured IMU noise refreshes R and Q at each of the first samples once it rests on a few (until
+# then R is the ceiling's), then every so many
+_NOISE_MIN_SAMPLES = 8
 _NOISE_WARM_UP = 32
 _NOISE_REFRESH = 16
 _NAN3: Float3 = (math.nan, math.nan, math.nan)
@@ -203,7 +218,14 @@ class EkfConfig:
     gyro_noise_density_rad_s_rt_hz: float = 4.9e-5
     gyro_bias_random_walk_rad_s2_rt_hz: float = 2.0e-5
     accel_noise_density_m_s2_rt_hz: float = 6.9e-4
-    accel_bias_random_walk_m_s3_rt_hz: float = 3.0e-4
+    accel_bias_random_walk_m_s3_rt_hz: float = 3.0e-4  # z; x and y below
+    # the x/y accelerometer bias as an autopilot's bias-corrected stream has it (PX4's HIGHRES_IMU:
+    # residual offsets of 0.1–0.3 m/s² remain, and move as the autopilot's own estimate moves):
+    # the prior is PX4 EKF2's switch-on bias (EKF2_ABIAS_INIT, every axis: initial_accel_bias_std_m_s2
+    # below), the walk the most EKF2 lets its own estimate move (EKF2_ACC_B_NOISE's upper limit), so
+    # that a residual that changes in flight is followed within seconds (τ = σ_b²/q², with σ_b ≈ k σ_v
+    # what the drag leaves of it: ~5 s), at the cost of a velocity sigma a few percent larger
+    accel_bias_xy_random_walk_m_s3_rt_hz: float = 1.0e-2
     # the IMU's noise as the filter uses it: measured from the samples (the default) or the densities
     # above as given. Measured, each axis's figure is bounded below by the densities above (no sensor
     # is quieter than its datasheet; with today's quiet IMU the filter is as it was) and above by the
@@ -241,7 +263,7 @@ class EkfConfig:
     initial_gyro_bias_std_rad_s: float = 5.0e-3
     initial_velocity_std_m_s: float = 0.05
     initial_down_std_m: float = 0.01
-    initial_accel_bias_std_m_s2: float = 0.05
+    initial_accel_bias_std_m_s2: float = 0.2  # PX4 EKF2_ABIAS_INIT (the SITL's IMU: 0.05)
     initial_baro_bias_std_m: float = 0.5  # used when baro_align_on_first_sample is off
     # robustness
     gyro_limit_rad_s: float = math.radians(2000.0)
@@ -578,7 +600,11 @@ class Ekf:
         q_diag[TH] = c.gyro_noise_density_rad_s_rt_hz**2
         q_diag[BG] = c.gyro_bias_random_walk_rad_s2_rt_hz**2
         q_diag[BB] = c.baro_bias_random_walk_m_rt_s**2
-        q_diag[BA] = c.accel_bias_random_walk_m_s3_rt_hz**2
+        q_diag[BA] = (
+            c.accel_bias_xy_random_walk_m_s3_rt_hz**2,
+            c.accel_bias_xy_random_walk_m_s3_rt_hz**2,
+            c.accel_bias_random_walk_m_s3_rt_hz**2,
+        )
         self._q_rate = np.diag(q_diag)
         self._q_vel_body = (
             c.horizontal_accel_noise_m_s2_rt_hz**2,
@@ -614,6 +640,12 @@ class Ekf:
         estimated = c.imu_noise is ImuNoiseMode.ESTIMATED
         self._noise = ImuNoiseEstimator(c.imu_noise_time_constant_s) if estimated else None
         self._noise_samples = 0
+        if estimated:
+            # until the noise is measured the sensor may be as noisy as the ceilings allow: an update
+            # is then weighed as one (a sample of SIH's vibration taken at the datasheet's noise
+            # would set the bias to it, and be sure of it)
+            a_hi, g_hi = c.max_accel_noise_std_m_s2**2, c.max_gyro_noise_std_rad_s**2
+            self._use_noise((a_hi, a_hi, a_hi), (g_hi, g_hi, g_hi), 0.0)
         self._gate = {m: _chi2_threshold(m, c.gate_sigma) for m in (1, 2, 3, 9)}
         self._recovery_std = recovery_std_ceilings(c)
         # keyed by the enums' (string) values: an Enum's own hash is a Python call, on the hot path
@@ -967,19 +999,27 @@ class Ekf:
         self._noise_samples += 1
         n = self._noise_samples
         if n <= _NOISE_WARM_UP or n % _NOISE_REFRESH == 0:
-            self._follow_noise(noise.estimate())
+            est = noise.estimate()
+            if est.samples >= _NOISE_MIN_SAMPLES:
+                self._follow_noise(est)
 
     def _follow_noise(self, est: ImuNoise) -> None:
-        """``R`` of the drag and at-rest updates and the IMU's process noise from the measured noise:
-        each axis's variance per sample within [the configured figure, the ceiling]; the densities of
-        ``Q`` are ``σ √dt``, never below the configured ones."""
-        if est.samples == 0:
-            return
+        """The filter's IMU noise from the measured: each axis's variance per sample within [the
+        configured figure, the ceiling]."""
         c = self.config
         a_lo, a_hi = self._accel_var_floor, c.max_accel_noise_std_m_s2**2
         g_lo, g_hi = self._gyro_var_floor, c.max_gyro_noise_std_rad_s**2
-        va0, va1, va2 = (min(max(s * s, a_lo), a_hi) for s in est.accel_std_frd_m_s2)
-        vg0, vg1, vg2 = (min(max(s * s, g_lo), g_hi) for s in est.gyro_std_frd_rad_s)
+        va = tuple(min(max(s * s, a_lo), a_hi) for s in est.accel_std_frd_m_s2)
+        vg = tuple(min(max(s * s, g_lo), g_hi) for s in est.gyro_std_frd_rad_s)
+        self._use_noise(va, vg, est.sample_interval_s)  # type: ignore[arg-type]
+
+    def _use_noise(self, va: Float3, vg: Float3, dt: float) -> None:
+        """``R`` of the drag and at-rest updates and the IMU's process noise from per-sample
+        variances ``va``, ``vg`` at the sample interval ``dt``: the densities of ``Q`` are ``σ √dt``,
+        never below the configured ones."""
+        c = self.config
+        va0, va1, va2 = va
+        vg0, vg1, vg2 = vg
         self._accel_var = (va0, va1, va2)
         self._gyro_var = (vg0, vg1, vg2)
         dm2 = c.drag_model_std_m_s2**2
@@ -988,13 +1028,12 @@ class Ekf:
         Ma[n, n] = va0 + dm2
         Ma[n + 1, n + 1] = va1 + dm2
         Mr = self._rest.M
-        for i, (vg, va) in enumerate(((vg0, va0), (vg1, va1), (vg2, va2))):
-            Mr[n + 3 + i, n + 3 + i] = vg
-            Mr[n + 6 + i, n + 6 + i] = va + dm2
-        dt = est.sample_interval_s
+        for i, (g2, a2) in enumerate(((vg0, va0), (vg1, va1), (vg2, va2))):
+            Mr[n + 3 + i, n + 3 + i] = g2
+            Mr[n + 6 + i, n + 6 + i] = a2 + dm2
         qg = c.gyro_noise_density_rad_s_rt_hz**2
-        for i, vg in enumerate((vg0, vg1, vg2)):
-            self._q_rate[i, i] = max(qg, vg * dt)
+        for i, g2 in enumerate((vg0, vg1, vg2)):
+            self._q_rate[i, i] = max(qg, g2 * dt)
         qh = c.horizontal_accel_noise_m_s2_rt_hz**2
         self._q_vel_body = (qh, qh, max(c.accel_noise_density_m_s2_rt_hz**2, va2 * dt))
         self._Q_dt = math.nan  # the diagonal of Q is rebuilt at the next step

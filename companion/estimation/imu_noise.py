@@ -105,7 +105,8 @@ class ImuNoiseEstimator:
             self._warm += 1
         elif before is not None:
             # in flight: the second difference, E[(x_n − 2x_{n−1} + x_{n−2})²] = 6σ²
-            sample = [(x[i] - 2.0 * last[i] + before[i]) ** 2 / 6.0 for i in range(_AXES)]
+            d = [xi - 2.0 * li + bi for xi, li, bi in zip(x, last, before)]  # noqa: B905 (six each)
+            sample = [di * di * (1.0 / 6.0) for di in d]
             self._mean, self._warm = list(x), 1
         else:
             self._mean, self._warm = list(x), 1
@@ -114,14 +115,13 @@ class ImuNoiseEstimator:
         self._n = n
         w = max(1.0 / n, alpha)
         self._dt += w * (dt - self._dt)
-        clip2 = self._clip2 if 1.0 / n <= alpha else math.inf  # no clipping while it warms up
-        for i in range(_AXES):
-            self._mix(i, sample[i], w, clip2)
-
-    def _mix(self, i: int, sample_var: float, w: float, clip2: float) -> None:
-        """Average one axis's squared residual into its variance, clipped at ``clip_sigma``."""
-        v = self._var[i]
-        self._var[i] = v + w * (min(sample_var, clip2 * v) - v)
+        var = self._var
+        if 1.0 / n > alpha:  # warming up: the plain mean, unclipped
+            self._var = [v + w * (si - v) for v, si in zip(var, sample)]  # noqa: B905
+        else:
+            # a residual clipped at clip_sigma of the estimate: one outlier moves it by α clip² at most
+            clip2 = self._clip2
+            self._var = [v + w * (min(si, clip2 * v) - v) for v, si in zip(var, sample)]  # noqa: B905
 
     def estimate(self) -> ImuNoise:
         """The figures so far (nan before two samples)."""

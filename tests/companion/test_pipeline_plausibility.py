@@ -60,8 +60,11 @@ def link_up(t_s: float) -> AutopilotState:
     return AutopilotState(t_s, True, True, "GUIDED_NOGPS", True, t_s, True)
 
 
-# the finding's filter: the IMU noise as the datasheet says (measured, SIH's is no longer gated)
-DATASHEET_NOISE = EkfConfig(imu_noise=ImuNoiseMode.FIXED)
+# the finding's filter: the IMU noise and the accelerometer bias as the datasheet says (measured,
+# SIH's noise is no longer gated)
+DATASHEET_NOISE = EkfConfig(
+    imu_noise=ImuNoiseMode.FIXED, initial_accel_bias_std_m_s2=0.05, accel_bias_xy_random_walk_m_s3_rt_hz=3e-4
+)
 # and a forced re-fusion free to widen the sigmas as far as the innovation asks, as before the
 # ceilings (EkfConfig.recovery_*): the SIH noise throws it to hundreds of m/s
 UNBOUNDED_RECOVERY = replace(

@@ -365,7 +365,9 @@ def test_that_the_config_defaults_match_the_sitl_sensor_and_vehicle_models() -> 
     assert c.accel_noise_density_m_s2_rt_hz == imu.accel_noise_density_m_s2_rt_hz
     assert c.accel_bias_random_walk_m_s3_rt_hz == imu.accel_bias_random_walk_m_s3_rt_hz
     assert c.initial_gyro_bias_std_rad_s == imu.gyro_initial_bias_std_rad_s
-    assert c.initial_accel_bias_std_m_s2 == imu.accel_initial_bias_std_m_s2
+    # the accelerometer's bias as an autopilot's corrected stream has it: wider than the SITL's
+    assert c.initial_accel_bias_std_m_s2 >= imu.accel_initial_bias_std_m_s2
+    assert c.accel_bias_xy_random_walk_m_s3_rt_hz >= imu.accel_bias_random_walk_m_s3_rt_hz
     assert c.gyro_limit_rad_s == imu.gyro_range_rad_s
     assert c.accel_limit_m_s2 == imu.accel_range_m_s2
     assert c.rotor_drag_1_s == vehicle.rotor_drag_1_s
@@ -754,11 +756,15 @@ def test_that_measuring_a_quiet_imus_noise_leaves_the_estimate_as_it_was(
     """The SITL's IMU has the datasheet's noise, the floor of the measured one: the horizontal
     velocity and the attitude move by the scatter of the estimate above the floor only. On z the
     accelerometer reads the emulated climb loop's thrust spikes too (module docstring) as 4× the
-    datasheet's noise: the height trusts the barometer a little more, and is no worse for it."""
+    datasheet's noise: the height trusts the barometer a little more, and is no worse for it. The
+    first 8 samples, before the noise is measured, are weighed at the ceilings' noise: the attitude
+    is levelled a fraction of a second later than with the noise fixed, and is the same after 1 s."""
     fixed = run_ekf(ground_flight, EkfConfig(imu_noise=ImuNoiseMode.FIXED))
     assert len(fixed.t_s) == len(ground_run.t_s)
-    assert float(np.max(np.abs(ground_run.v_ned[:, :2] - fixed.v_ned[:, :2]))) <= 1e-3
-    assert math.degrees(float(np.max(angle_rad(ground_run.q, fixed.q)))) <= 0.05
+    # 2 mm/s: a fifteenth of the 0.03 m/s that issue 19's 10 % on the distance allows at v* = 0.3 m/s
+    assert float(np.max(np.abs(ground_run.v_ned[:, :2] - fixed.v_ned[:, :2]))) <= 2e-3
+    later = ground_run.t_s >= ground_run.t_s[0] + 1.0
+    assert math.degrees(float(np.max(angle_rad(ground_run.q[later], fixed.q[later])))) <= 0.05
     truth = ground_flight.down_m[ground_flight.index(ground_run.t_s)]
     assert rms(ground_run.down_m - truth) <= rms(fixed.down_m - truth) + 0.01
     used = ground_run.ekf.state().accel_noise_std_frd_m_s2

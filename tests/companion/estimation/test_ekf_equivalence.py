@@ -177,7 +177,7 @@ class Reference:
         q[TH] = c.gyro_noise_density_rad_s_rt_hz**2
         q[BG] = c.gyro_bias_random_walk_rad_s2_rt_hz**2
         q[BB] = c.baro_bias_random_walk_m_rt_s**2
-        q[BA] = c.accel_bias_random_walk_m_s3_rt_hz**2
+        q[BA] = [c.accel_bias_xy_random_walk_m_s3_rt_hz**2] * 2 + [c.accel_bias_random_walk_m_s3_rt_hz**2]
         Q = np.diag(q * dt)
         qv = np.array([c.horizontal_accel_noise_m_s2_rt_hz**2] * 2 + [c.accel_noise_density_m_s2_rt_hz**2])
         Q[VEL, VEL] = R @ np.diag(qv * dt) @ R.T
@@ -590,7 +590,7 @@ def test_that_the_filter_starts_with_the_configured_sigmas_on_the_diagonal(align
     config = EkfConfig(baro_align_on_first_sample=align, imu_noise=ImuNoiseMode.FIXED)
     P = Ekf(config, 0.0, np.array([1.0, 0.0, 0.0, 0.0])).state().covariance
     sigmas = [math.radians(2.0)] * 2 + [math.radians(0.1)] + [5e-3] * 3 + [0.05] * 3 + [0.01]
-    sigmas += [0.0 if align else 0.5] + [0.05] * 3
+    sigmas += [0.0 if align else 0.5] + [0.2] * 3
     np.testing.assert_allclose(P, np.diag(np.square(sigmas)), rtol=1e-15, atol=0.0)
 
 

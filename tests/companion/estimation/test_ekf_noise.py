@@ -33,6 +33,7 @@ RATE_HZ = 250.0
 SIH_ACCEL_STD_M_S2 = np.array([0.5, 1.7, 1.4])
 QUIET_ACCEL_STD_M_S2 = np.full(3, EkfConfig().accel_noise_density_m_s2_rt_hz * math.sqrt(200.0))
 GYRO_STD_RAD_S = 0.01
+QUIET_GYRO_STD_RAD_S = EkfConfig().gyro_noise_density_rad_s_rt_hz * math.sqrt(200.0)
 TONE_SHARE = 0.3
 TONE_HZ = np.array([83.0, 97.0, 71.0])
 PITCH_RAD = -0.03
@@ -85,6 +86,7 @@ def fly(
     autopilot_attitude: bool = True,
     v0_ned_m_s: Array | None = None,
     flight: Steady | None = None,
+    gyro_std_rad_s: float = GYRO_STD_RAD_S,
 ) -> Flown:
     """Fly the steady flight, the EKF started in the air on the true attitude and velocity."""
     rng = np.random.default_rng(seed)
@@ -103,7 +105,7 @@ def fly(
         bias = accel_bias_frd_m_s2 if t[i] >= bias_from_s else NO_BIAS
         vibration = white * rng.normal(size=3) + tone * np.sin(2 * math.pi * TONE_HZ * t[i] + phase)
         accel = s.f_frd_m_s2 + bias + vibration
-        ekf.step_imu(ImuSample(float(t[i]), rng.normal(0.0, GYRO_STD_RAD_S, 3), accel))
+        ekf.step_imu(ImuSample(float(t[i]), rng.normal(0.0, gyro_std_rad_s, 3), accel))
         if (i + 1) % 5 == 0:
             ekf.update_baro(BaroSample(float(t[i]), 101325.0 - 12.0 * 2.0 + rng.normal(0.0, 1.2), 15.0))
             if autopilot_attitude:
@@ -182,11 +184,13 @@ def test_that_a_noise_beyond_the_ceiling_is_not_believed() -> None:
 def test_that_a_quiet_imu_leaves_the_filter_at_its_configured_noise() -> None:
     """The datasheet's noise is the floor: measuring it changes nothing but the sampling scatter of
     the estimate above it (a few percent of the accelerometer's share of R, itself a fifth of R),
-    and the velocity follows the fixed-noise filter's to within a millimetre per second."""
-    estimated = fly(EkfConfig(), 10.0, accel_std=QUIET_ACCEL_STD_M_S2)
-    fixed = fly(EkfConfig(imu_noise=ImuNoiseMode.FIXED), 10.0, accel_std=QUIET_ACCEL_STD_M_S2)
+    and the velocity follows the fixed-noise filter's to within 2 mm/s (a fifteenth of the 0.03 m/s
+    that issue 19's 10 % on the distance allows at v* = 0.3 m/s)."""
+    quiet = {"accel_std": QUIET_ACCEL_STD_M_S2, "gyro_std_rad_s": QUIET_GYRO_STD_RAD_S}
+    estimated = fly(EkfConfig(), 10.0, **quiet)  # type: ignore[arg-type]
+    fixed = fly(EkfConfig(imu_noise=ImuNoiseMode.FIXED), 10.0, **quiet)  # type: ignore[arg-type]
     used = estimated.ekf.state().accel_noise_std_frd_m_s2
     assert ((used >= QUIET_ACCEL_STD_M_S2) & (used <= 1.1 * QUIET_ACCEL_STD_M_S2)).all(), used
     assert (fixed.ekf.state().accel_noise_std_frd_m_s2 == QUIET_ACCEL_STD_M_S2).all()
-    assert float(np.max(np.abs(estimated.v_err_ned_m_s - fixed.v_err_ned_m_s))) <= 1e-3
+    assert float(np.max(np.abs(estimated.v_err_ned_m_s - fixed.v_err_ned_m_s))) <= 2e-3
     assert estimated.ekf.counters.accel.gated == fixed.ekf.counters.accel.gated == 0
