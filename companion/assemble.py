@@ -93,6 +93,7 @@ def ekf_config(vehicle: VehicleConfig, guard: GuardSection, imu: ImuSection | No
         max_accel_noise_std_m_s2=imu.max_accel_noise_std_m_s2,
         initial_accel_bias_std_m_s2=imu.initial_accel_bias_std_m_s2,
         accel_bias_random_walk_m_s3_rt_hz=imu.accel_bias_random_walk_m_s3_rt_hz,
+        accel_bias_xy_random_walk_m_s3_rt_hz=imu.accel_bias_xy_random_walk_m_s3_rt_hz,
         rotor_drag_1_s=vehicle.rotor_drag_1_s,
         vertical_drag_1_s=vehicle.vertical_drag_1_s,
         fuse_autopilot_attitude=True,

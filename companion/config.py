@@ -266,6 +266,9 @@ class ImuSection(_Strict):
     initial_accel_bias_std_m_s2: float = Field(default=_EKF.initial_accel_bias_std_m_s2, gt=0.0, le=5.0)
     accel_bias_random_walk_m_s3_rt_hz: float = Field(
         default=_EKF.accel_bias_random_walk_m_s3_rt_hz, ge=0.0, le=1.0
+    )  # z
+    accel_bias_xy_random_walk_m_s3_rt_hz: float = Field(
+        default=_EKF.accel_bias_xy_random_walk_m_s3_rt_hz, ge=0.0, le=1.0
     )
 
     @model_validator(mode="after")

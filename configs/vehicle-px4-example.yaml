@@ -57,4 +57,8 @@ guard:
   link_loss_s: 2.0
   climb_rate_m_s: 0.5
   hand_back_after_s: 2.0
+imu:
+  noise: estimated  # measured from the samples (the airframe's vibration), the densities its floor
+  gyro_noise_density_rad_s_rt_hz: 4.9e-5  # the IMU's datasheet
+  accel_noise_density_m_s2_rt_hz: 6.9e-4
 record: {directory: /var/lib/companion/logs, max_bytes: 8000000000}

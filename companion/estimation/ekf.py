@@ -994,8 +994,7 @@ class Ekf:
         (the figure changes slowly; refreshing costs more than measuring)."""
         noise = self._noise
         assert noise is not None
-        # across a gap the first difference would hold whatever the vehicle did: restart the measure
-        noise.add(gyro, accel, dt if dt <= 3.0 / self.config.imu_rate_hz else 0.0, at_rest)
+        noise.add(gyro, accel, dt, at_rest)
         self._noise_samples += 1
         n = self._noise_samples
         if n <= _NOISE_WARM_UP or n % _NOISE_REFRESH == 0:

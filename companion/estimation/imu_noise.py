@@ -38,6 +38,8 @@ from dataclasses import dataclass
 from companion.geometry import Float3
 
 _AXES = 6  # gyro x, y, z; accel x, y, z
+_GAP = 3.0  # an interval this many mean intervals long is a gap (a dropped sample or two is not)
+_GAP_WEIGHT = 1.0 / 16.0  # a gap's weight in the mean interval
 
 
 @dataclass(frozen=True)
@@ -81,10 +83,15 @@ class ImuNoiseEstimator:
         self._warm = 0  # how many samples the running mean holds
 
     def add(self, gyro: Float3, accel: Float3, dt: float, at_rest: bool) -> None:
-        """One sample, ``dt`` after the last one added (a first sample, or a gap, only restarts)."""
+        """One sample, ``dt`` after the last one added. A first sample, or one after a gap (``dt``
+        not positive, or over ``_GAP`` of the mean interval: across it the differences would hold
+        whatever the vehicle did), only restarts the differences and the running mean."""
         x = (*gyro, *accel)
         last, before = self._last, self._before
-        if last is None or not (dt > 0.0 and math.isfinite(dt)):
+        if last is None or not (0.0 < dt <= _GAP * self._dt or (self._n == 0 and 0.0 < dt < math.inf)):
+            if self._n > 0 and 0.0 < dt < math.inf:
+                # a slower stream (PX4 falling back to 50 Hz) is a gap only until the mean follows it
+                self._dt += (dt - self._dt) * _GAP_WEIGHT
             self._last, self._before = x, None
             self._mean, self._warm = list(x), 1
             return

@@ -93,6 +93,7 @@ def test_that_the_imu_section_reaches_the_estimator_and_defaults_to_measuring_th
         "max_accel_noise_std_m_s2": 4.0,
         "initial_accel_bias_std_m_s2": 0.3,
         "accel_bias_random_walk_m_s3_rt_hz": 0.01,
+        "accel_bias_xy_random_walk_m_s3_rt_hz": 0.02,
     }
     cfg = told(imu=imu)
     ekf = build_pipeline(cfg, cfg.thrust_model(False), 0.0).config.ekf
@@ -105,7 +106,8 @@ def test_that_the_imu_section_reaches_the_estimator_and_defaults_to_measuring_th
         ekf.max_accel_noise_std_m_s2,
         ekf.initial_accel_bias_std_m_s2,
         ekf.accel_bias_random_walk_m_s3_rt_hz,
-    ) == (1e-3, 0.1, 2.0, 0.3, 4.0, 0.3, 0.01)
+        ekf.accel_bias_xy_random_walk_m_s3_rt_hz,
+    ) == (1e-3, 0.1, 2.0, 0.3, 4.0, 0.3, 0.01, 0.02)
 
 
 def test_that_the_plausibility_limits_reach_the_estimator_and_default_to_its_own() -> None:

@@ -125,3 +125,19 @@ def test_that_a_gap_restarts_the_differences_instead_of_reading_what_moved_acros
 def test_that_a_time_constant_must_be_positive() -> None:
     with pytest.raises(ValueError, match="time_constant_s"):
         ImuNoiseEstimator(time_constant_s=0.0)
+
+
+def test_that_a_slower_stream_is_measured_once_its_interval_is_learnt() -> None:
+    """PX4 streams HIGHRES_IMU at 50 Hz until asked for more: intervals four times the mean are gaps
+    at first, and the mean interval follows them within a few."""
+    est = ImuNoiseEstimator(time_constant_s=1.0)
+    rng = np.random.default_rng(7)
+    feed(est, rng, 2.0, at_rest=False)
+    n = est.estimate().samples
+    for _ in range(500):  # 10 s at 50 Hz
+        a = SIH_ACCEL_STD_M_S2 * rng.normal(size=3) + (0.0, 0.0, -GRAVITY_M_S2)
+        est.add((0.0, 0.0, 0.0), tuple(a.tolist()), 0.02, at_rest=False)  # type: ignore[arg-type]
+    noise = est.estimate()
+    assert noise.samples >= n + 450
+    assert noise.sample_interval_s == pytest.approx(0.02, rel=0.01)
+    np.testing.assert_allclose(noise.accel_std_frd_m_s2, SIH_ACCEL_STD_M_S2, rtol=TOLERANCE)
