@@ -110,6 +110,9 @@ class Rig:
                     self.mode = "GUIDED_NOGPS"
                 self.obeys = True
                 todo = self.sup.engage_result(None, self.t, self.ap()) + todo
+            elif isinstance(a, RebuildCore):
+                # the shell rebuilds the core and steps it at once (the daemon's ``rebuild_core``)
+                self.sup.core_stepped(self.t, telemetry(self.t), self.core_sp, True)
             elif isinstance(a, Release):
                 self.mode, self.obeys = "ALT_HOLD", False
                 todo = self.sup.release_result(a.hold, None, self.t, self.ap()) + todo
@@ -166,6 +169,57 @@ def test_that_the_core_starts_once_the_inputs_are_fresh_at_the_forward_heading_a
     rig.tick(1.0)
     rig.fresh()
     assert rig.sup.ready_to_engage(rig.t, rig.ap()) == (True, "")
+
+
+def start_of(rig: Rig) -> StartCore:
+    (start,) = [a for a in rig.wait() if isinstance(a, StartCore)]
+    return start
+
+
+def test_that_a_core_started_in_the_air_starts_from_the_autopilot_and_rests_not_while_it_moves() -> None:
+    rig = Rig(rest_s=2.0)  # armed, ALT_HOLD, not said landed: in the air
+    rig.yaw_deg = 30.0
+    rig.sup.velocity_arrived((0.44, 0.0, -0.01), rig.t)
+    rig.fresh()
+    start = start_of(rig)
+    assert start.in_flight is not None and start.in_flight.v_ned_m_s == (0.44, 0.0, -0.01)
+    np.testing.assert_allclose(start.in_flight.q_body_to_ned, euler_to_quat(0.0, 0.0, math.radians(30.0)))
+    # moving, there is no rest: its zero-velocity updates would pull the estimate to zero
+    assert start.rest_until_s == rig.t and rig.sup.ready_to_engage(rig.t, rig.ap()) == (True, "")
+
+
+@pytest.mark.parametrize(
+    ("situation", "in_flight", "v"),
+    [
+        ("disarmed", False, None),
+        ("said landed", False, None),
+        ("hovering still", True, (0.05, 0.0, 0.0)),
+        ("velocity stale", True, None),
+        ("no velocity", True, None),
+    ],
+)
+def test_that_on_the_ground_or_still_the_core_rests_as_configured(
+    situation: str, in_flight: bool, v: tuple[float, float, float] | None
+) -> None:
+    rig = Rig(rest_s=2.0)
+    if situation == "disarmed":
+        rig.armed = False
+    elif situation == "said landed":
+        rig.sup.landed_state_arrived(True)
+    elif situation == "hovering still":
+        rig.sup.velocity_arrived((0.05, 0.0, 0.0), rig.t)
+    elif situation == "velocity stale":
+        rig.sup.velocity_arrived((0.44, 0.0, 0.0), rig.t - 0.6)
+    rig.fresh()
+    start = start_of(rig)
+    assert (start.in_flight is not None) is in_flight and start.rest_until_s == rig.t + 2.0
+    assert start.in_flight is None or start.in_flight.v_ned_m_s == v
+
+
+def test_that_a_non_finite_autopilot_velocity_is_dropped() -> None:
+    rig = Rig()
+    rig.sup.velocity_arrived((math.nan, 0.0, 0.0), rig.t)
+    assert rig.sup.autopilot_velocity(rig.t) is None
 
 
 @pytest.mark.parametrize(
@@ -257,27 +311,25 @@ def test_that_the_command_engages_in_progress_then_accepted_and_says_ready_once(
     assert kinds(actions) == [EventKind.ENGAGED]
 
 
-def test_that_the_core_is_rebuilt_at_engagement_when_the_heading_moved() -> None:
+def test_that_the_core_is_rebuilt_at_every_engagement_at_its_heading_the_first_setpoint_level() -> None:
     rig = Rig("command")
     rig.fresh()
     rig.wait()
-    rig.yaw_deg = 1.0  # within 2°: kept
-    rig.fresh()
-    rig.sup.command_received(EngageCommand(1.0, "255/190", "a"))
-    actions = rig.wait()
-    assert not any(isinstance(a, RebuildCore) for a in actions) and rig.sup.state.engaged
-    ending = rig.sup.control_step(rig.t, replace(rig.ap(), engaged=False))[1]
-    assert ending is not None
-    rig.settle(rig.sup.disengage(ending, rig.t, rig.ap()))
-    rig.yaw_deg = 40.0
-    rig.fresh()
-    rig.sup.command_received(EngageCommand(1.0, "255/190", "b"))
-    actions = rig.wait()
-    (rebuild,) = [a for a in actions if isinstance(a, RebuildCore)]
-    (engage,) = [a for a in actions if isinstance(a, Engage)]
-    assert math.degrees(rebuild.yaw_rad) == pytest.approx(40.0)
-    assert engage.first == rig.sup.hold  # the rebuilt core has no setpoint yet: the hold first
-    assert actions.index(rebuild) < actions.index(engage)
+    for yaw_deg in (1.0, 40.0):  # a heading that barely moved is rebuilt too: the law starts afresh
+        rig.yaw_deg = yaw_deg
+        rig.fresh()
+        rig.sup.command_received(EngageCommand(1.0, "255/190", f"at {yaw_deg}"))
+        actions = rig.wait()
+        (rebuild,) = [a for a in actions if isinstance(a, RebuildCore)]
+        (engage,) = [a for a in actions if isinstance(a, Engage)]
+        assert math.degrees(rebuild.yaw_rad) == pytest.approx(yaw_deg)
+        assert actions.index(rebuild) < actions.index(engage) and rig.sup.state.engaged
+        level = rig.sup.level_setpoint(rebuild.yaw_rad)  # the level hover first
+        assert np.array_equal(engage.first.q_body_to_ned, level.q_body_to_ned)
+        assert engage.first.thrust_norm == level.thrust_norm
+        ending = rig.sup.control_step(rig.t, replace(rig.ap(), engaged=False))[1]
+        assert ending is not None
+        rig.settle(rig.sup.disengage(ending, rig.t, rig.ap()))
 
 
 # --------------------------------------------------------------------------- while engaged
