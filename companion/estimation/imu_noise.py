@@ -80,7 +80,7 @@ class ImuNoiseEstimator:
         self._before: tuple[float, ...] | None = None  # the sample before the last
         self._dt = 0.0
         self._n = 0
-        self._warm = 0  # how many samples the running mean holds
+        self._warm = 0  # how many samples the running mean holds (0: none, it starts at the last)
 
     def add(self, gyro: Float3, accel: Float3, dt: float, at_rest: bool) -> None:
         """One sample, ``dt`` after the last one added. A first sample, or one after a gap (``dt``
@@ -93,7 +93,7 @@ class ImuNoiseEstimator:
                 # a slower stream (PX4 falling back to 50 Hz) is a gap only until the mean follows it
                 self._dt += (dt - self._dt) * _GAP_WEIGHT
             self._last, self._before = x, None
-            self._mean, self._warm = list(x), 1
+            self._warm = 0  # the running mean restarts from this sample, if the next is at rest
             return
         self._last, self._before = x, last
         alpha = min(dt * self._alpha_dt, 1.0)
@@ -101,6 +101,8 @@ class ImuNoiseEstimator:
             # the spread about the running mean of the samples before (a plain mean while it warms
             # up): Var(x − m̄) = σ² (1 + 1/k) for a mean of k samples (w = 1/(k + 1): σ² = r² (1 − w)),
             # σ² · 2/(2 − w) for an exponential one
+            if self._warm == 0:
+                self._mean, self._warm = list(last), 1
             wm = max(1.0 / (self._warm + 1), alpha)
             shrink = 1.0 - wm if wm > alpha else 1.0 - 0.5 * wm
             mean = self._mean
@@ -114,9 +116,9 @@ class ImuNoiseEstimator:
             # in flight: the second difference, E[(x_n − 2x_{n−1} + x_{n−2})²] = 6σ²
             d = [xi - 2.0 * li + bi for xi, li, bi in zip(x, last, before)]  # noqa: B905 (six each)
             sample = [di * di * (1.0 / 6.0) for di in d]
-            self._mean, self._warm = list(x), 1
+            self._warm = 0
         else:
-            self._mean, self._warm = list(x), 1
+            self._warm = 0
             return
         n = self._n + 1
         self._n = n
