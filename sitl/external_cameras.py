@@ -58,6 +58,10 @@ POSE_RATE_HZ = 50.0
 HOME_RATE_HZ = 1.0
 ACK_TIMEOUT_S = 0.5  # a SET_MESSAGE_INTERVAL unanswered this long is taken as lost, the next one goes
 HOME_MISMATCH_NOTE_M = 0.05  # HOME_POSITION this far from --home is worth a line
+# a frame whose delivery instant passed this long ago is dropped unrendered: a tool that fell behind
+# (a starved CPU) catches up at once instead of rendering a backlog that keeps it behind
+LATE_FRAME_DROP_S = 0.1
+CLEARANCE_SERIES_PERIOD_S = 0.1  # the report's clearance track: fine enough for a 30 s mean, small
 DEFAULT_RADIUS_M = float(VehicleSpec.model_fields["radius_m"].default)
 
 _NO_AP_MESSAGE = re.compile(r"No ap_message for mavlink id \((\d+)\)")
@@ -347,22 +351,30 @@ class ExternalStats:
 
     poses: int = 0
     frames_sent: int = 0
+    frames_dropped_late: int = 0
     min_clearance_m: float = math.inf  # signed: negative is under a surface
     last_clearance_m: float = math.nan
     collisions: int = 0
     events: list[dict[str, Any]] = field(default_factory=list)
+    # (monotonic s, signed clearance m) every CLEARANCE_SERIES_PERIOD_S: on the clock the companion's
+    # log uses (CLOCK_MONOTONIC) when both run on one machine, so the two can be laid side by side
+    clearance_series: list[tuple[float, float]] = field(default_factory=list)
 
 
 class ContactWatch:
     """Collisions from the signed clearance of the vehicle's centre.
 
     A collision is the centre within ``radius_m`` of a surface after it was clear of every surface
-    (a vehicle resting on the ground before take-off is not one), or the centre behind a surface at
-    any time. One collision lasts until the vehicle is clear again.
+    (a vehicle resting on the ground before take-off is not one), or the centre more than
+    ``behind_tolerance_m`` behind a surface at any time. One collision lasts until the vehicle is
+    clear again. The tolerance is for a vehicle at rest: PX4's SIH holds its point-mass vehicle a
+    hair under its ground altitude (its ground force acts once the altitude is below the reference),
+    and both autopilots report the position in millimetre and 1e-7° (≈ 1 cm) steps.
     """
 
-    def __init__(self, radius_m: float) -> None:
+    def __init__(self, radius_m: float, behind_tolerance_m: float = 0.02) -> None:
         self.radius_m = radius_m
+        self.behind_tolerance_m = behind_tolerance_m
         self._was_clear = False
         self._in_contact = False
 
@@ -371,7 +383,8 @@ class ContactWatch:
         if clearance_m > self.radius_m:
             self._was_clear, self._in_contact = True, False
             return False
-        starts = not self._in_contact and (self._was_clear or clearance_m < 0.0)
+        behind = clearance_m < -self.behind_tolerance_m
+        starts = not self._in_contact and (self._was_clear or behind)
         self._in_contact = self._in_contact or starts
         return starts
 
@@ -527,6 +540,9 @@ class ExternalCameras:
         clearance = signed_clearance(self.world, pose.p_ned_m)
         self.stats.last_clearance_m = clearance
         self.stats.min_clearance_m = min(self.stats.min_clearance_m, clearance)
+        series = self.stats.clearance_series
+        if not series or now - series[-1][0] >= CLEARANCE_SERIES_PERIOD_S:
+            series.append((now, clearance))
         if self.contact.check(clearance):
             self.stats.collisions += 1
             n, e, d = (float(x) for x in pose.p_ned_m)
@@ -553,6 +569,9 @@ class ExternalCameras:
         if self.pose is None or self._t0 is None:
             return
         for index, timing in self.rig.due(now - self._t0):
+            if self._t0 + timing.t_delivery_s < now - LATE_FRAME_DROP_S:
+                self.stats.frames_dropped_late += 1
+                continue
             exposed = self.track.at(self._t0 + timing.t_exposure_s)
             assert exposed is not None
             image = self.rig.render(index, timing, exposed.p_ned_m, exposed.q_body_to_ned).frame.image
@@ -597,6 +616,7 @@ class ExternalCameras:
         return {
             "poses": self.stats.poses,
             "frames_sent": self.stats.frames_sent,
+            "frames_dropped_late": self.stats.frames_dropped_late,
             "min_clearance_m": self.stats.min_clearance_m,
             "last_clearance_m": self.stats.last_clearance_m,
             "vehicle_radius_m": self.contact.radius_m,
@@ -608,6 +628,11 @@ class ExternalCameras:
             "refused_messages": sorted(self.requests.refused),
             "last_p_ned_m": None if self.pose is None else [float(c) for c in self.pose.p_ned_m],
             "messages": dict(self.decoder.messages),
+            "clearance_series": {
+                "clock": "monotonic",
+                "t_s": [round(t, 4) for t, _ in self.stats.clearance_series],
+                "clearance_m": [round(c, 4) for _, c in self.stats.clearance_series],
+            },
         }
 
     def summary_line(self) -> str:

@@ -21,6 +21,7 @@ from companion.errors import CompanionError
 from companion.io.frame_stream import FrameStreamClient, FrameStreamServer
 from sitl.ardupilot import ARDUPILOT_DEFAULT_HOME
 from sitl.external_cameras import (
+    ContactWatch,
     ExternalCameras,
     HomeSource,
     PoseDecoder,
@@ -268,6 +269,47 @@ def test_that_clearance_is_signed_and_a_collision_is_an_event_and_in_the_summary
     assert [round(e["clearance_m"], 2) for e in hits] == [0.1, -0.3]
     assert sum("COLLISION: clearance +0.10 m" in line for line in logs) == 1
     assert "COLLIDED (2×)" in tool.summary_line() and "min clearance -0.650 m" in tool.summary_line()
+
+
+def test_that_a_vehicle_resting_a_hair_under_the_ground_is_no_collision_but_one_behind_it_is() -> None:
+    # PX4 SIH at rest before take-off: the ground holds it at −0.001 m (its altitude in mm)
+    resting = ContactWatch(radius_m=0.25)
+    assert not any(resting.check(c) for c in (-0.001, 0.0, -0.001, 0.3, 1.5))
+    assert resting.check(0.1)  # then down to 0.1 m after flying: a collision
+    sunk = ContactWatch(radius_m=0.25)
+    assert sunk.check(-0.05)  # 5 cm under the floor, flown or not
+
+
+def test_that_a_tool_that_fell_behind_drops_the_late_frames_instead_of_rendering_a_backlog() -> None:
+    port, clock = free_udp_port(), [0.0]
+    tool = _tool(port, clock, [], home=_HOME)
+    peer = _Autopilot(port)
+    peer.send(_ardupilot_sim_state(np.array([0.0, 0.0, -1.0]), np.zeros(3)))
+    _poll_until(tool, lambda: tool.stats.poses == 1)
+    clock[0] = 2.0  # a 2 s stall: 2 s × 25 Hz × 2 cameras fell due meanwhile
+    tool.poll()
+    rendered = tool.stats.frames_sent + len(tool._in_flight)
+    assert tool.stats.frames_dropped_late + rendered >= 100
+    assert rendered <= 2 * 25 * 0.2  # only those still deliverable within LATE_FRAME_DROP_S (and latency)
+    assert tool.report()["frames_dropped_late"] == tool.stats.frames_dropped_late
+
+
+def test_that_the_report_tracks_the_signed_clearance_at_10_hz_on_the_monotonic_clock() -> None:
+    port, clock = free_udp_port(), [100.0]
+    tool = _tool(port, clock, [], home=_HOME)
+    peer = _Autopilot(port)
+    # 50 Hz samples over 1 s, climbing at 0.5 m/s from 1.0 m: a 30 s mean needs the track, not the last
+    for k in range(50):
+        clock[0] = 100.0 + 0.02 * k
+        h = 1.0 + 0.5 * 0.02 * k
+        peer.send(_ardupilot_sim_state(np.array([0.0, 0.0, -h]), np.array([0.0, 0.0, -0.5])))
+        _poll_until(tool, lambda n=k + 1: tool.stats.poses == n)  # type: ignore[misc]
+    series = tool.report()["clearance_series"]
+    assert series["clock"] == "monotonic"
+    t, c = np.array(series["t_s"]), np.array(series["clearance_m"])
+    assert 8 <= len(t) <= 10 and t[0] == pytest.approx(100.0)  # one every 0.1 s of the 1 s
+    assert np.all((np.diff(t) > 0.099) & (np.diff(t) < 0.121))  # on a sample: 50 Hz quantises it
+    assert c == pytest.approx(1.0 + 0.5 * (t - 100.0), abs=0.01)
 
 
 def test_that_the_world_origin_is_home_unless_home_position_is_asked_for() -> None:
