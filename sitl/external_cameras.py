@@ -268,6 +268,11 @@ class PoseTrack:
         self._t_s, self._v = s.t_arrival_s, np.asarray(v, dtype=np.float64)
         self._q, self._omega = s.q_body_to_ned, s.omega_frd_rad_s
 
+    @property
+    def v_ned_m_s(self) -> NDArray[np.float64]:
+        """The velocity the track moves with now (the last sample's, or the positions' slope)."""
+        return self._v
+
     def _slope(self, s: PoseSample) -> NDArray[np.float64]:
         """The velocity of samples that carry none: the slope of the positions over a short window."""
         self._recent.append((s.t_arrival_s, s.p_ned_m))
@@ -359,6 +364,8 @@ class ExternalStats:
     # (monotonic s, signed clearance m) every CLEARANCE_SERIES_PERIOD_S: on the clock the companion's
     # log uses (CLOCK_MONOTONIC) when both run on one machine, so the two can be laid side by side
     clearance_series: list[tuple[float, float]] = field(default_factory=list)
+    # with the true position and velocity at the same instants (NED about the world's origin)
+    truth_series: list[tuple[list[float], list[float]]] = field(default_factory=list)
 
 
 class ContactWatch:
@@ -543,6 +550,11 @@ class ExternalCameras:
         series = self.stats.clearance_series
         if not series or now - series[-1][0] >= CLEARANCE_SERIES_PERIOD_S:
             series.append((now, clearance))
+            p, v = (
+                (round(float(x), 4) for x in pose.p_ned_m),
+                (round(float(x), 4) for x in self.track.v_ned_m_s),
+            )
+            self.stats.truth_series.append((list(p), list(v)))
         if self.contact.check(clearance):
             self.stats.collisions += 1
             n, e, d = (float(x) for x in pose.p_ned_m)
@@ -632,6 +644,8 @@ class ExternalCameras:
                 "clock": "monotonic",
                 "t_s": [round(t, 4) for t, _ in self.stats.clearance_series],
                 "clearance_m": [round(c, 4) for _, c in self.stats.clearance_series],
+                "p_ned_m": [p for p, _ in self.stats.truth_series],
+                "v_ned_m_s": [v for _, v in self.stats.truth_series],
             },
         }
 

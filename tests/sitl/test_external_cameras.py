@@ -310,6 +310,8 @@ def test_that_the_report_tracks_the_signed_clearance_at_10_hz_on_the_monotonic_c
     assert 8 <= len(t) <= 10 and t[0] == pytest.approx(100.0)  # one every 0.1 s of the 1 s
     assert np.all((np.diff(t) > 0.099) & (np.diff(t) < 0.121))  # on a sample: 50 Hz quantises it
     assert c == pytest.approx(1.0 + 0.5 * (t - 100.0), abs=0.01)
+    assert np.array(series["p_ned_m"])[:, 2] == pytest.approx(-c, abs=1e-3)
+    assert np.array(series["v_ned_m_s"]) == pytest.approx(np.tile([0.0, 0.0, -0.5], (len(t), 1)))
 
 
 def test_that_the_world_origin_is_home_unless_home_position_is_asked_for() -> None:
