@@ -38,6 +38,8 @@ from companion.supervisor import EngageRequest
 from tests.companion.test_daemon_e2e import fly_engaged, sitl_running
 from tests.companion.test_daemon_guard import CONFIGS, config, daemon, engage, fresh
 
+pytestmark = pytest.mark.xdist_group("real_time_flights")  # see tests/conftest.py
+
 ENGAGED_S = 12.0  # terrain following, from the engagement on (after ~2 s to connect and 2 s rest)
 
 
@@ -236,7 +238,8 @@ def test_that_a_core_rebuilt_at_engagement_replays_bit_identical_keeping_its_est
     ]
     assert builds[0].yaw_rad == 0.0 and math.degrees(builds[1].yaw_rad) == pytest.approx(30.0)
     summary: ReplaySummary = replay(log)
-    assert summary.complete and summary.identical and summary.steps == 60, summary.format()
+    # the 60 periods' steps and the rebuilt core's own, at once at engagement
+    assert summary.complete and summary.identical and summary.steps == 61, summary.format()
     assert summary.setpoints_compared > 0 and summary.apertures[0].compared > 0, summary.format()
     stiffer = replay(log, settings=["law.k_p=45"])  # the setting reaches both cores, flows as recorded
     assert stiffer.setpoints_identical == 0 and stiffer.setpoints_compared == summary.setpoints_compared
