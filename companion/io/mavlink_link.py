@@ -28,7 +28,7 @@ most one report every ``REJECTION_REPORT_PERIOD_S`` with the count and the sende
 last one when the link closes). The reports name senders and message types, never key material.
 
 Reading never blocks the event loop: a reader on the transport's file descriptor drains what is
-waiting. Units assumed for RAW_IMU/SCALED_IMU are ArduPilot's (mG, mrad/s), for HIGHRES_IMU SI.
+waiting. Units assumed for RAW_IMU/SCALED_IMU are ArduPilot's and PX4's (mG, mrad/s), for HIGHRES_IMU SI.
 """
 
 from __future__ import annotations
@@ -233,8 +233,12 @@ ARDUPILOT_STREAMS = (
     StreamRequest(StreamMessage.ATTITUDE_QUATERNION, 100.0),
     StreamRequest(StreamMessage.SCALED_PRESSURE, 20.0),
 )
+# PX4's HIGHRES_IMU is its IMU minus EKF2's bias estimate (mavlink/streams/HIGHRES_IMU.hpp), a bias
+# that moves as EKF2 learns it, and without GPS learns it wrong (SIH, which has no accelerometer
+# bias: 0.1-0.5 m/s², i.e. 0.1-0.5 m/s of drag velocity): the companion's estimator, which learns a
+# bias of its own, takes the IMU as calibrated, SCALED_IMU (vehicle_imu, in mG and mrad/s as ArduPilot's).
 PX4_STREAMS = (
-    StreamRequest(StreamMessage.HIGHRES_IMU, 200.0),
+    StreamRequest(StreamMessage.SCALED_IMU, 200.0),
     StreamRequest(StreamMessage.ATTITUDE_QUATERNION, 100.0),
     StreamRequest(StreamMessage.SCALED_PRESSURE, 20.0),
 )
