@@ -364,8 +364,8 @@ class ExternalStats:
     # (monotonic s, signed clearance m) every CLEARANCE_SERIES_PERIOD_S: on the clock the companion's
     # log uses (CLOCK_MONOTONIC) when both run on one machine, so the two can be laid side by side
     clearance_series: list[tuple[float, float]] = field(default_factory=list)
-    # with the true position and velocity at the same instants (NED about the world's origin)
-    truth_series: list[tuple[list[float], list[float]]] = field(default_factory=list)
+    # with the true position, velocity and attitude at the same instants (NED about the world's origin)
+    truth_series: list[tuple[list[float], list[float], list[float]]] = field(default_factory=list)
 
 
 class ContactWatch:
@@ -554,7 +554,8 @@ class ExternalCameras:
                 (round(float(x), 4) for x in pose.p_ned_m),
                 (round(float(x), 4) for x in self.track.v_ned_m_s),
             )
-            self.stats.truth_series.append((list(p), list(v)))
+            q = [round(float(x), 6) for x in pose.q_body_to_ned]
+            self.stats.truth_series.append((list(p), list(v), q))
         if self.contact.check(clearance):
             self.stats.collisions += 1
             n, e, d = (float(x) for x in pose.p_ned_m)
@@ -644,8 +645,9 @@ class ExternalCameras:
                 "clock": "monotonic",
                 "t_s": [round(t, 4) for t, _ in self.stats.clearance_series],
                 "clearance_m": [round(c, 4) for _, c in self.stats.clearance_series],
-                "p_ned_m": [p for p, _ in self.stats.truth_series],
-                "v_ned_m_s": [v for _, v in self.stats.truth_series],
+                "p_ned_m": [p for p, _, _ in self.stats.truth_series],
+                "v_ned_m_s": [v for _, v, _ in self.stats.truth_series],
+                "q_body_to_ned": [q for _, _, q in self.stats.truth_series],
             },
         }
 

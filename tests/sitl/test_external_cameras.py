@@ -312,6 +312,7 @@ def test_that_the_report_tracks_the_signed_clearance_at_10_hz_on_the_monotonic_c
     assert c == pytest.approx(1.0 + 0.5 * (t - 100.0), abs=0.01)
     assert np.array(series["p_ned_m"])[:, 2] == pytest.approx(-c, abs=1e-3)
     assert np.array(series["v_ned_m_s"]) == pytest.approx(np.tile([0.0, 0.0, -0.5], (len(t), 1)))
+    assert np.array(series["q_body_to_ned"]) == pytest.approx(np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1)))
 
 
 def test_that_the_world_origin_is_home_unless_home_position_is_asked_for() -> None:
