@@ -16,7 +16,14 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from companion.config import CompanionConfig, GuardSection, ImuSection, LawSection, VehicleConfig
+from companion.config import (
+    AttitudeReference,
+    CompanionConfig,
+    GuardSection,
+    ImuSection,
+    LawSection,
+    VehicleConfig,
+)
 from companion.control.law import LawConfig
 from companion.control.setpoint import ThrustModel
 from companion.estimation import EkfConfig
@@ -79,11 +86,26 @@ def aperture_configs(cfg: CompanionConfig, yaw_rad: float) -> list[ApertureConfi
     ]
 
 
-def ekf_config(vehicle: VehicleConfig, guard: GuardSection, imu: ImuSection | None = None) -> EkfConfig:
+# the autopilot's tilt "fused" this loosely is its heading alone: the estimator's own tilt sigma is
+# a degree or two, so a 90° one moves it by a few ten-thousandths of what it says
+HEADING_ONLY_TILT_STD_RAD = math.radians(90.0)
+
+
+def ekf_config(
+    vehicle: VehicleConfig,
+    guard: GuardSection,
+    imu: ImuSection | None = None,
+    attitude_reference: AttitudeReference = AttitudeReference.TILT_AND_HEADING,
+) -> EkfConfig:
     """The estimator: the vehicle's drag as believed, the IMU's noise (measured or fixed) and biases,
-    the autopilot's attitude fused too, and the limits beyond which its estimate is implausible (the
-    vehicle's speed, the guard's sigmas)."""
+    the autopilot's attitude fused too (its tilt as well unless ``attitude_reference`` is HEADING),
+    and the limits beyond which its estimate is implausible (the vehicle's speed, the guard's sigmas)."""
     imu = ImuSection() if imu is None else imu
+    tilt_std_rad = (
+        EkfConfig.autopilot_tilt_std_rad
+        if attitude_reference is AttitudeReference.TILT_AND_HEADING
+        else HEADING_ONLY_TILT_STD_RAD
+    )
     return EkfConfig(
         imu_noise=imu.noise,
         gyro_noise_density_rad_s_rt_hz=imu.gyro_noise_density_rad_s_rt_hz,
@@ -96,6 +118,7 @@ def ekf_config(vehicle: VehicleConfig, guard: GuardSection, imu: ImuSection | No
         rotor_drag_1_s=vehicle.rotor_drag_1_s,
         vertical_drag_1_s=vehicle.vertical_drag_1_s,
         fuse_autopilot_attitude=True,
+        autopilot_tilt_std_rad=tilt_std_rad,
         max_speed_m_s=vehicle.max_speed_m_s,
         max_velocity_std_m_s=guard.max_velocity_std_m_s,
         max_tilt_std_rad=math.radians(guard.max_tilt_std_deg),
@@ -127,7 +150,7 @@ def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: fl
         law_config(cfg.law, cfg.vehicle),
         thrust_model,
         yaw_rad,
-        ekf=ekf_config(cfg.vehicle, cfg.guard, cfg.imu),
+        ekf=ekf_config(cfg.vehicle, cfg.guard, cfg.imu, cfg.autopilot.attitude_reference),
     )
 
 

@@ -128,6 +128,20 @@ class LawSection(LawGains):
         return vehicle.rotor_drag_1_s if self.drag_1_s is None else self.drag_1_s
 
 
+class AttitudeReference(enum.Enum):
+    """What the estimator takes from the autopilot's attitude estimate (ATTITUDE_QUATERNION).
+
+    An estimator without a drag model reads the rotor drag's specific force as tilt or bias: PX4's
+    EKF2 over SIH was 2.2° (roll) and 1.8° (pitch) off the truth in a drifting flight. Fused to its
+    0.5°, such a tilt error ε biases the drag velocity by g·sin ε / k (0.3-0.4 m/s at SIH's k = 1 1/s),
+    since a tilt error and an accelerometer bias look alike in straight flight. ``heading`` keeps the
+    autopilot's heading (the companion has none of its own) and leaves the tilt to the estimator.
+    """
+
+    TILT_AND_HEADING = "tilt_and_heading"
+    HEADING = "heading"
+
+
 class AutopilotSection(_Strict):
     """The autopilot and the MAVLink link to it."""
 
@@ -146,6 +160,8 @@ class AutopilotSection(_Strict):
     # or $CREDENTIALS_DIRECTORY/NAME for systemd's LoadCredential=NAME:… (companion.io.signing)
     signing_key_file: Path | None = None
     setpoint_rate_hz: float = Field(default=50.0, ge=5.0, le=200.0)
+    # what the estimator fuses of the autopilot's attitude (AttitudeReference says why not its tilt)
+    attitude_reference: AttitudeReference = AttitudeReference.TILT_AND_HEADING
     # who the link hears ("SYSTEM/COMPONENT" or "SYSTEM/*"); None: system_id/* and the GCS's 255/*
     allowed_senders: tuple[str, ...] | None = Field(default=None, min_length=1)
 
