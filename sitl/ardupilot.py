@@ -1,20 +1,22 @@
 """The ArduPilot flavour of the emulated autopilot: ArduCopter (master, July 2025) on MAVLink.
 
 Emulated as measured on ArduCopter SITL and read in its source: HEARTBEAT with
-MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_TYPE_QUADROTOR and the copter mode number as custom_mode; with
-no request only HEARTBEAT goes out (plus PARAM_VALUE, STATUSTEXT and its own TIMESYNC request
-every 10 s); REQUEST_DATA_STREAM groups set the rates of RAW_SENSORS (RAW_IMU, SCALED_PRESSURE),
+MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_TYPE_QUADROTOR and the copter mode number as custom_mode; with no
+request only HEARTBEAT goes out (plus PARAM_VALUE, STATUSTEXT and its own TIMESYNC request every 10
+s); REQUEST_DATA_STREAM groups set the rates of RAW_SENSORS (RAW_IMU, SCALED_PRESSURE),
 EXTENDED_STATUS (SYS_STATUS), POSITION (GLOBAL_POSITION_INT, LOCAL_POSITION_NED, only with a
-position estimate), RC_CHANNELS (RC_CHANNELS), EXTRA1 (ATTITUDE, SIMSTATE, AHRS2), EXTRA2
-(VFR_HUD) and EXTRA3 (SYSTEM_TIME); ATTITUDE_QUATERNION, HIGHRES_IMU, SCALED_IMU and SIM_STATE
-come only through MAV_CMD_SET_MESSAGE_INTERVAL, acknowledged with result 0, with HIGHRES_IMU
-capped at 50 Hz whatever is asked and everything else at the 400 Hz main loop; intervals set
-that way survive later stream requests; one for a message ArduPilot has no ap_message for (e.g.
-HIL_STATE_QUATERNION) fails (MAV_RESULT_FAILED), followed by the STATUSTEXT "No ap_message for
-mavlink id (N)" that SITL builds send. TIMESYNC requests are answered with tc1 = boot time in
-ns and ts1 echoed. SET_ATTITUDE_TARGET is obeyed in GUIDED and GUIDED_NOGPS only: thrust is a
-climb-rate demand ((t − 0.5)·2·WPNAV_SPEED_UP above 0.5, (0.5 − t)·2·WPNAV_SPEED_DN down below) unless
-GUID_OPTIONS bit 3 makes it throttle; it is dropped when THROTTLE_IGNORE is set, when the
+position estimate), RC_CHANNELS (RC_CHANNELS), EXTRA1 (ATTITUDE, SIMSTATE, AHRS2), EXTRA2 (VFR_HUD)
+and EXTRA3 (SYSTEM_TIME); ATTITUDE_QUATERNION, HIGHRES_IMU, SCALED_IMU and SIM_STATE come only
+through MAV_CMD_SET_MESSAGE_INTERVAL, acknowledged with result 0, with HIGHRES_IMU capped at 50 Hz
+whatever is asked and everything else at the 400 Hz main loop; intervals set that way survive later
+stream requests; one for a message ArduPilot has no ap_message for (e.g. HIL_STATE_QUATERNION)
+fails (MAV_RESULT_FAILED), followed by the STATUSTEXT "No ap_message for mavlink id (N)" that SITL
+builds send. TIMESYNC requests are answered with tc1 = boot time in ns and ts1 echoed.
+HOME_POSITION is where it armed; SIM_STATE's ``lat``/``lon`` floats carry degE7 as SITL fills them.
+ALT_HOLD levels on an attitude estimate that may be tilted (``HoverDrift``: the drift real ALT_HOLD
+has; none by default). SET_ATTITUDE_TARGET is obeyed in GUIDED and GUIDED_NOGPS only: thrust is a
+climb-rate demand ((t − 0.5)·2·WPNAV_SPEED_UP above 0.5, (0.5 − t)·2·WPNAV_SPEED_DN down below)
+unless GUID_OPTIONS bit 3 makes it throttle; it is dropped when THROTTLE_IGNORE is set, when the
 quaternion is not unit length (|‖q‖² − 1| ≥ 1e-3) or when only some body rates are given. After
 GUID_TIMEOUT without a target the guided angle controller levels at the attitude target's heading
 with climb rate 0 (falling back from throttle to climb-rate control), staying in its mode and
@@ -42,7 +44,14 @@ from typing import Unpack
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.geometry import quat_normalize, quat_to_rotation, rotation_to_euler
+from companion.errors import ConfigError
+from companion.geometry import (
+    quat_normalize,
+    quat_to_rotation,
+    rotation_to_euler,
+    rotation_to_quat,
+    rotvec_to_rotation,
+)
 from companion.io.mavlink.ardupilot import GUID_OPTIONS_THRUST_IS_THROTTLE
 from companion.io.mavlink.ardupilot import ArduCopterMode as CopterMode  # the mode numbers, one table
 from sitl.interfaces import ControlDemand, DemandKind
@@ -57,6 +66,7 @@ from sitl.mavlink_autopilot import (
     ParamType,
     finite_int,
     level_quaternion,
+    ned_to_global,
 )
 
 ARDUPILOT_DEFAULT_HOME = HomePosition(lat_deg=-35.363262, lon_deg=149.165237, alt_amsl_m=584.0)  # CMAC
@@ -255,6 +265,47 @@ _CAPABILITIES = (
 
 
 @dataclass(frozen=True)
+class HoverDrift:
+    """ALT_HOLD's centred-stick hover as ArduCopter flies it: level on its AHRS, not on the truth.
+
+    ArduCopter has no position loop in ALT_HOLD; it levels the attitude its EKF estimates, whose
+    tilt is off the true one by a small angle, so the hover drifts at a steady speed (the thrust's
+    tilt against the drag). SITL's altitude stays held, and the drift's direction hardly turns
+    over a minute: the emulation tilts the hold by ``tilt_deg`` towards an azimuth drawn from
+    ``seed`` that walks by ``direction_walk_deg_per_sqrt_s``. ``tilt_deg = 0``: a still hover.
+    """
+
+    tilt_deg: float = 0.0
+    direction_walk_deg_per_sqrt_s: float = 0.3
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        """The tilt and the walk must be finite and ≥ 0, the tilt under 5° (an estimate's error)."""
+        if not (math.isfinite(self.tilt_deg) and 0.0 <= self.tilt_deg < 5.0):
+            raise ConfigError("HoverDrift", "tilt_deg", f"must be in [0, 5) °, got {self.tilt_deg!r}")
+        walk = self.direction_walk_deg_per_sqrt_s
+        if not (math.isfinite(walk) and walk >= 0.0):
+            raise ConfigError("HoverDrift", "direction_walk_deg_per_sqrt_s", f"must be ≥ 0, got {walk!r}")
+
+
+HOVER_DRIFT_SEED_OFFSET = 13  # a scenario's drift azimuth: its own stream of the scenario's seed
+
+
+def hover_drift(tilt_deg: float, scenario_seed: int) -> HoverDrift:
+    """A scenario's ALT_HOLD drift (``autopilot.hover_drift_tilt_deg``), seeded from its seed."""
+    return HoverDrift(tilt_deg=tilt_deg, seed=scenario_seed + HOVER_DRIFT_SEED_OFFSET)
+
+
+def tilted_level_quaternion(yaw_rad: float, tilt_rad: float, azimuth_rad: float) -> np.ndarray:
+    """The level attitude at ``yaw_rad`` tilted by ``tilt_rad`` so that the thrust (body −z) leans
+    towards the NED azimuth ``azimuth_rad`` (0 north, π/2 east)."""
+    # a rotation about the horizontal axis at azimuth + 90° by −tilt moves −z towards the azimuth
+    axis = np.array([-math.sin(azimuth_rad), math.cos(azimuth_rad), 0.0])
+    r = rotvec_to_rotation(-tilt_rad * axis) @ quat_to_rotation(level_quaternion(yaw_rad))
+    return rotation_to_quat(r)
+
+
+@dataclass(frozen=True)
 class _AngleTarget:
     """The guided angle controller's state: a target attitude and a climb rate or a throttle."""
 
@@ -287,15 +338,27 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
     _firmware = (4, 7, 0, mav2.FIRMWARE_VERSION_TYPE_DEV)  # ArduCopter 4.7.0-dev
 
     def __init__(
-        self, *, mode: CopterMode = CopterMode.STABILIZE, **options: Unpack[AutopilotOptions]
+        self,
+        *,
+        mode: CopterMode = CopterMode.STABILIZE,
+        hover_drift: HoverDrift | None = None,
+        **options: Unpack[AutopilotOptions],
     ) -> None:
+        self._drift = HoverDrift() if hover_drift is None else hover_drift
+        self._drift_rng = np.random.default_rng(self._drift.seed)  # its own: the other noise stays
+        self._drift_azimuth_rad = float(self._drift_rng.uniform(-math.pi, math.pi))
+        self._drift_t_s: float | None = None
         self._stream_rate_hz: dict[int, float] = {}
         self._target = _AngleTarget(level_quaternion(0.0), False, 0.0, 0.0, False)
         self._target_t_s = 0.0
         self._timed_out = False
         self._guided_angle = mode is CopterMode.GUIDED_NOGPS
+        self._arming_home: HomePosition | None = None
+        self._arming_ned_m = np.zeros(3)
+        self._was_armed = False
         super().__init__(mode=mode, **options)
         self._target_t_s = self._boot_t_s
+        self._home_in_flight = self._armed
 
     @property
     def angle_boost_enabled(self) -> bool:
@@ -358,7 +421,9 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
         return max(self._params["GUID_TIMEOUT"], 0.1)
 
     def _update(self, t_s: float) -> None:
-        """GUID_TIMEOUT: a guided attitude target not refreshed in time decays to a level hold."""
+        """Home at arming; the hover drift; GUID_TIMEOUT: a stale target decays to a level hold."""
+        self._update_home()
+        self._walk_drift(t_s)
         if (
             self._mode in _GUIDED_MODES
             and self._guided_angle
@@ -375,6 +440,31 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
                 ChangeSource.FAILSAFE,
                 f"no attitude target > GUID_TIMEOUT={self._timeout_s():g} s: level, hold heading, climb 0",
             )
+
+    def _update_home(self) -> None:
+        """ArduCopter sets home where it arms (``AP_Arming_Copter::arm``: set_home_to_current_location).
+
+        Its location is the vehicle's body origin as the EKF has it; SITL's EKF is on the truth to
+        within a centimetre, so the true position stands for it. Armed at boot (the lockstep starts
+        in the air) home is set in flight (``set_home_to_current_location_inflight``): the first
+        position horizontally, the EKF origin's altitude vertically.
+        """
+        if self._armed and not self._was_armed and self._truth is not None:
+            p = np.array(self._truth.p_ned_m, dtype=np.float64)
+            if self._home_in_flight:
+                p[2] = 0.0
+            self._arming_ned_m = p
+            self._arming_home = HomePosition(*ned_to_global(self._home, p))
+            self._home_in_flight = False
+        self._was_armed = self._armed and self._truth is not None
+
+    def _walk_drift(self, t_s: float) -> None:
+        """The drift's azimuth: a random walk in time (nothing drawn without a tilt)."""
+        last, self._drift_t_s = self._drift_t_s, t_s
+        if self._drift.tilt_deg == 0.0 or last is None or t_s <= last:
+            return
+        step = math.radians(self._drift.direction_walk_deg_per_sqrt_s) * math.sqrt(t_s - last)
+        self._drift_azimuth_rad += step * float(self._drift_rng.standard_normal())
 
     # ------------------------------------------------------------------ modes and arming
 
@@ -420,6 +510,11 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
         mode, yaw = self._mode, self._hold_yaw_rad
         if mode in _GUIDED_MODES and self._guided_angle:
             return self._guided_demand()
+        if mode is CopterMode.ALT_HOLD and self._drift.tilt_deg > 0.0:
+            q = tilted_level_quaternion(yaw, math.radians(self._drift.tilt_deg), self._drift_azimuth_rad)
+            return ControlDemand(
+                DemandKind.ATTITUDE_CLIMB_RATE, q_body_to_ned=q, climb_rate_m_s=0.0, yaw_rad=yaw
+            )
         if mode in _HOLDS_LEVEL or mode in _GUIDED_MODES:
             return ControlDemand(DemandKind.LEVEL_HOLD, yaw_rad=yaw)
         if mode is CopterMode.LAND:
@@ -451,6 +546,50 @@ class ArduPilotCopter(MavlinkAutopilot[CopterMode]):
             q_body_to_ned=target.q_body_to_ned.copy(),
             climb_rate_m_s=target.climb_rate_m_s,
             yaw_rad=yaw,
+        )
+
+    def _msg_home_position(self, t_s: float) -> MavMessage:
+        """HOME_POSITION as ``GCS_MAVLINK::send_home_position``: where it armed, its NED offset from
+        the EKF origin (the NED origin here), no quaternion (NaN). Before arming: the origin."""
+        home = self._home if self._arming_home is None else self._arming_home
+        x, y, z = (float(c) for c in self._arming_ned_m)
+        return self._enc.home_position_encode(
+            round(home.lat_deg * 1e7),
+            round(home.lon_deg * 1e7),
+            round(home.alt_amsl_m * 1e3),
+            x,
+            y,
+            z,
+            [math.nan] * 4,
+            0.0,
+            0.0,
+            0.0,
+            self._boot_us(t_s),
+        )
+
+    def _msg_sim_state(self, t_s: float) -> MavMessage:
+        """SIM_STATE as ``SIM::sim_state_send`` fills it: the ``lat``/``lon`` floats carry degE7
+        (the Location's integers, not degrees as the MAVLink spec says), as do ``lat_int``/``lon_int``."""
+        s = self._state
+        q = quat_normalize(s.q_body_to_ned)
+        roll, pitch, yaw = rotation_to_euler(quat_to_rotation(q))
+        lat, lon, alt = ned_to_global(self._home, s.p_ned_m)
+        lat_e7, lon_e7 = round(lat * 1e7), round(lon * 1e7)
+        return self._enc.sim_state_encode(
+            *(float(c) for c in q),
+            roll,
+            pitch,
+            yaw,
+            *(float(c) for c in s.specific_force_frd_m_s2),
+            *(float(c) for c in s.omega_frd_rad_s),
+            float(lat_e7),
+            float(lon_e7),
+            alt,
+            0.0,
+            0.0,
+            *(float(c) for c in s.v_ned_m_s),
+            lat_e7,
+            lon_e7,
         )
 
     def _heartbeat_message(self) -> MavMessage:
