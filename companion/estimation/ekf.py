@@ -661,9 +661,10 @@ class Ekf:
         """
         ekf = cls(config, t0_s, q0_body_to_ned, v0_ned_m_s, down0_m)
         P = ekf._kf.P
-        for i, std in enumerate(
-            (config.autopilot_tilt_std_rad, config.autopilot_tilt_std_rad, config.autopilot_yaw_std_rad)
-        ):
+        # a tilt fused only loosely (its heading alone, ``autopilot_tilt_std_rad`` of tens of degrees)
+        # is still a start as good as a start on the ground: no wider than ``initial_tilt_std_rad``
+        tilt_std = min(config.autopilot_tilt_std_rad, config.initial_tilt_std_rad)
+        for i, std in enumerate((tilt_std, tilt_std, config.autopilot_yaw_std_rad)):
             P[i, i] = std**2
         v_std = config.autopilot_velocity_std_m_s if velocity_std_m_s is None else velocity_std_m_s
         for i in range(VEL.start, VEL.stop):

@@ -50,3 +50,16 @@ def test_that_the_autopilots_tilt_error_fused_biases_the_drag_velocity_by_g_sin_
 def test_that_the_autopilots_heading_alone_leaves_the_hover_still() -> None:
     v = _hover_lateral_velocity(AttitudeReference.HEADING)
     assert v == pytest.approx(0.0, abs=0.05)  # a tenth of g·sin ε / k
+
+
+def test_that_started_in_the_air_on_the_heading_alone_the_tilt_starts_as_sure_as_on_the_ground() -> None:
+    """The in-air start takes the autopilot's attitude with the sigmas it is fused with: a tilt
+    fused loosely (90°) must not start 90° unsure, which let the filter run off to 98 m/s in 5 s."""
+    cfg = ekf_config(VEHICLE, GuardSection(), None, AttitudeReference.HEADING)
+    ekf = Ekf.seeded_in_flight(cfg, 0.0, euler_to_quat(TILT_ERROR_RAD, 0.0, 0.0), (0.0, 0.0, 0.0))
+    assert max(ekf.state().attitude_std_rad[:2]) <= cfg.initial_tilt_std_rad + 1e-12
+    rng = np.random.default_rng(5)
+    for k in range(1, 10 * 200 + 1):
+        accel = np.array([0.0, 0.0, -GRAVITY_M_S2]) + rng.normal(0.0, 0.5, 3)  # SIH-like noise
+        ekf.step_imu(ImuSample(k / 200, rng.normal(0.0, 0.02, 3), accel))
+    assert float(np.linalg.norm(ekf.state().v_ned_m_s)) < 0.3
