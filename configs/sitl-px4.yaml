@@ -1,5 +1,8 @@
 # The companion against the SITL substitute's emulated px4 (companion-sitl serve ... --frames-port 5600).
 # The vehicle is the SITL's default 3 kg frame; the law and gains are those of configs/scenarios/exp-ramp-25.yaml.
+# Against the real PX4 SITL (SIH) and the bridge, README "### PX4 SITL (SIH)" says what to change: the
+# links (url, mavsdk_url, system_id, allowed_senders), the cameras' port, the airframe (mass, drag,
+# hover throttle), the gains scaled by the mass, and attitude_reference: heading.
 vehicle:
   mass_kg: 3.0
   hover_throttle: 0.5
