@@ -248,6 +248,9 @@ class GuardSection(_Strict):
     # clearance_confirm_s, not on the first reading above it
     clearance_margin_m: float = Field(default=0.15, ge=0.0, le=5.0)
     clearance_confirm_s: float = Field(default=0.25, ge=0.0, le=2.0)
+    # the pseudo-distance ‖π_β v‖/‖w∥β‖ is a distance only while the vehicle moves along the terrain:
+    # slower than this (at hover, at engagement) the low-clearance rule does not read it (0: always)
+    clearance_min_speed_m_s: float = Field(default=0.1, ge=0.0, le=5.0)
     non_finite: GuardReaction = GuardReaction.HAND_BACK  # NaN/inf in the estimate or the setpoint
     # an estimate whose velocity or tilt sigma exceeds these has blown up: implausible, it is treated
     # as non-finite (so is one faster than vehicle.max_speed_m_s). The defaults sit above the most a

@@ -246,6 +246,7 @@ class SupervisorState:
     estimate_finite: bool = True
     pseudo_distance_m: float = math.nan
     v_ned_m_s: tuple[float, ...] | None = None  # the core's velocity estimate (None: it has no EKF)
+    parallel_speed_m_s: float = math.inf  # ‖π_β v‖ of that estimate (inf: no EKF, or no β yet)
     autopilot_v_ned_m_s: tuple[float, float, float] | None = None  # the autopilot's velocity estimate
     autopilot_v_t_s: float = -math.inf  # when it arrived
     on_ground: bool | None = None  # the autopilot's landed state (EXTENDED_SYS_STATE); None: not said
@@ -254,6 +255,15 @@ class SupervisorState:
     engaged: bool = False
     exit_reason: str = ""
     failed: bool = False  # stopped by a failure (not a signal or a deliberate hand-back): exit 3
+
+
+def parallel_speed(telemetry: Telemetry) -> float:
+    """``‖π_β v‖``: the estimated speed along the terrain the pseudo-distance is measured with (inf: no β)."""
+    if telemetry.beta_ned is None:
+        return math.inf
+    v = np.asarray(telemetry.v_ned_m_s, dtype=np.float64)
+    beta = np.asarray(telemetry.beta_ned, dtype=np.float64)
+    return float(np.linalg.norm(v - float(v @ beta) * beta))
 
 
 def heading_rad(q_body_to_ned: np.ndarray) -> float:
@@ -354,6 +364,7 @@ class Supervisor:
         s.pseudo_distance_m = telemetry.pseudo_distance_m
         s.pipeline_reason = telemetry.reason
         s.v_ned_m_s = tuple(float(x) for x in telemetry.v_ned_m_s) if has_ekf else None
+        s.parallel_speed_m_s = parallel_speed(telemetry) if has_ekf else math.inf
         s.estimate_finite = estimate_is_finite(telemetry, has_ekf)
         if setpoint is not None:
             s.setpoint, s.setpoint_t_s = setpoint, now_s
@@ -403,6 +414,7 @@ class Supervisor:
             setpoint_age_s=now_s - s.setpoint_t_s,
             engaged_for_s=now_s - self.engaged_at_s,
             v_ned_m_s=s.v_ned_m_s,
+            parallel_speed_m_s=s.parallel_speed_m_s,
         )
 
     def ready_to_engage(self, now_s: float, ap: AutopilotState | None) -> tuple[bool, str]:

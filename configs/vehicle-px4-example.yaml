@@ -49,6 +49,7 @@ engage: {trigger: mode}
 # with hand_back stops the setpoints so that the autopilot's own failsafe acts.
 guard:
   min_clearance_m: 0.3
+  clearance_min_speed_m_s: 0.1  # slower along the terrain, the pseudo-distance measures nothing
   no_flow: hold  # no texture, too few inliers, out of view
   stale_input: hand_back  # IMU older than stale_imu_s (0.1 s), camera than stale_camera_s (0.3 s)
   low_clearance: climb

@@ -75,6 +75,8 @@ class GuardInputs:
     setpoint_age_s: float
     engaged_for_s: float
     v_ned_m_s: tuple[float, ...] | None = None  # the core's velocity estimate (None: none)
+    # ‖π_β v‖: the speed along the terrain the pseudo-distance is measured with (inf: not known)
+    parallel_speed_m_s: float = math.inf
 
 
 @dataclass(frozen=True)
@@ -115,6 +117,17 @@ def _bad_estimate(inp: GuardInputs) -> str:
     return "non-finite or implausible estimate" + (f" ({inp.pipeline_reason})" if inp.pipeline_reason else "")
 
 
+def too_low(inp: GuardInputs, cfg: GuardSettings) -> bool:
+    """The pseudo-distance below ``min_clearance_m`` while the speed along the terrain measures it.
+
+    ``‖π_β v‖ / ‖w∥β‖`` (section 7.2.3) is a ratio of two figures that both go to zero at hover, where
+    it reads anything: below ``clearance_min_speed_m_s`` it is no measurement of the distance, and
+    no approach is under way that the flow could show (the normal loop, eq 35, acts on the flow).
+    """
+    measured = inp.parallel_speed_m_s >= cfg.clearance_min_speed_m_s
+    return measured and inp.pseudo_distance_m < cfg.min_clearance_m  # nan compares False
+
+
 def guard_check(inp: GuardInputs, cfg: GuardSettings) -> tuple[GuardCause, str] | None:
     """The first thing wrong, in the guard's order; None when the core's setpoint may be flown."""
     if not inp.link_alive:
@@ -127,7 +140,7 @@ def guard_check(inp: GuardInputs, cfg: GuardSettings) -> tuple[GuardCause, str] 
         return GuardCause.NON_FINITE, _bad_estimate(inp)
     if sp is not None and not setpoint_is_finite(sp):
         return GuardCause.NON_FINITE, "non-finite setpoint"
-    if inp.pseudo_distance_m < cfg.min_clearance_m:  # nan compares False
+    if too_low(inp, cfg):
         return GuardCause.LOW_CLEARANCE, (
             f"estimated distance {inp.pseudo_distance_m:.2f} m below the floor {cfg.min_clearance_m} m"
         )
@@ -145,7 +158,7 @@ def core_refusal(inp: GuardInputs, cfg: GuardSettings) -> str | None:
         return _bad_estimate(inp)
     if not setpoint_is_finite(sp):
         return "non-finite setpoint"
-    if inp.pseudo_distance_m < cfg.min_clearance_m:
+    if too_low(inp, cfg):
         return f"estimated distance {inp.pseudo_distance_m:.2f} m below the floor {cfg.min_clearance_m} m"
     return None
 

@@ -473,3 +473,21 @@ def test_that_no_setpoint_is_ever_sent_from_stale_or_non_finite_data(
         if ending is not None:
             assert sent(actions) == []
             rig.settle(s.disengage(ending, t, rig.ap()))
+
+
+@pytest.mark.parametrize(
+    ("v_ned_m_s", "refused"),
+    [((0.02, -0.01, 0.0), False), ((0.0, 0.0, 0.3), False), ((0.3, 0.0, 0.0), True)],
+)
+def test_that_a_low_pseudo_distance_at_hover_is_no_reason_to_refuse_engagement(
+    v_ned_m_s: tuple[float, float, float], refused: bool
+) -> None:
+    """Over a floor (β down) a hover's 0.23 m is noise; so is a climb's (no speed along the floor)."""
+    rig = Rig("command")
+    rig.fresh()
+    rig.wait()
+    tel = replace(telemetry(rig.t, 0.23), beta_ned=(0.0, 0.0, 1.0), v_ned_m_s=v_ned_m_s)
+    rig.sup.core_stepped(rig.t, tel, rig.core_sp, True)
+    rig.sup.command_received(EngageCommand(1.0, "255/190", "cmd"))
+    rig.wait()
+    assert rig.sup.state.engaged is not refused

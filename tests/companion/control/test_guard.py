@@ -196,3 +196,25 @@ def test_that_a_low_clearance_climb_goes_on_without_flow_and_yields_to_a_worse_c
     assert worse.action is GuardAction.HOLD and worse.cause is GuardCause.STALE_IMU
     # and a later all-clear after the worse cause is an ordinary one: nothing left of the climb
     assert guard.decide(replace(HEALTHY, now_s=10.3)).action is GuardAction.FLY
+
+
+@pytest.mark.parametrize(
+    ("speed_m_s", "reacts"),
+    [(0.0, False), (0.02, False), (0.099, False), (0.1, True), (0.3, True), (math.inf, True)],
+)
+def test_that_a_low_pseudo_distance_is_reacted_to_only_when_the_speed_along_the_terrain_measures_it(
+    speed_m_s: float, reacts: bool
+) -> None:
+    """‖π_β v‖/‖w∥β‖ at hover is the ratio of two figures near zero: 0.23 m was read at 1.5 m (real PX4)."""
+    cfg = GuardSection(min_clearance_m=0.3, clearance_min_speed_m_s=0.1)
+    inp = replace(HEALTHY, pseudo_distance_m=0.23, parallel_speed_m_s=speed_m_s)
+    found = guard_check(inp, cfg)
+    assert (found is not None and found[0] is GuardCause.LOW_CLEARANCE) is reacts
+    assert (core_refusal(inp, cfg) is not None) is reacts
+    assert Guard(cfg).decide(inp).action is (GuardAction.CLIMB if reacts else GuardAction.FLY)
+
+
+def test_that_a_zero_speed_floor_trusts_the_pseudo_distance_as_it_reads() -> None:
+    cfg = GuardSection(min_clearance_m=0.3, clearance_min_speed_m_s=0.0)
+    found = guard_check(replace(HEALTHY, pseudo_distance_m=0.23, parallel_speed_m_s=0.0), cfg)
+    assert found is not None and found[0] is GuardCause.LOW_CLEARANCE
