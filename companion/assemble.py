@@ -85,6 +85,7 @@ def ekf_config(vehicle: VehicleConfig, guard: GuardSection) -> EkfConfig:
     return EkfConfig(
         rotor_drag_1_s=vehicle.rotor_drag_1_s,
         vertical_drag_1_s=vehicle.vertical_drag_1_s,
+        drag_ballistic_coef_kg_m2=vehicle.drag_ballistic_coef_kg_m2,
         fuse_autopilot_attitude=True,
         max_speed_m_s=vehicle.max_speed_m_s,
         max_velocity_std_m_s=guard.max_velocity_std_m_s,

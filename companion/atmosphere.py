@@ -42,3 +42,14 @@ def isa_temperature_k(
 ) -> float:
     """Air temperature at geopotential ``altitude_m`` above mean sea level (ISA troposphere)."""
     return sea_level_temperature_k - ISA_LAPSE_RATE_K_M * altitude_m
+
+
+def isa_density_kg_m3(
+    pressure_pa: float,
+    sea_level_pressure_pa: float = ISA_SEA_LEVEL_PRESSURE_PA,
+    sea_level_temperature_k: float = ISA_SEA_LEVEL_TEMPERATURE_K,
+) -> float:
+    """Air density ``ρ = p / (R T)`` at a measured static pressure, ``T`` the ISA's at its altitude."""
+    altitude_m = isa_altitude_m(pressure_pa, sea_level_pressure_pa, sea_level_temperature_k)
+    temperature_k = isa_temperature_k(altitude_m, sea_level_temperature_k)
+    return pressure_pa / (ISA_AIR_GAS_CONSTANT_J_KG_K * temperature_k)

@@ -48,6 +48,11 @@ class VehicleConfig(_Strict):
     tilt_max_deg: float = Field(default=35.0, gt=0.0, lt=90.0)
     rotor_drag_1_s: float = Field(default=0.39, ge=0.0, le=5.0)
     vertical_drag_1_s: float = Field(default=0.36, ge=0.0, le=5.0)
+    # the body's quadratic drag on x and y, −(ρ/2B) V|V| (ρ from the barometer): the ballistic
+    # coefficient B = mass/(C_d A) in kg/m², ArduPilot's EK3_DRAG_BCOEF_X/Y (ArduCopter SITL prints the
+    # one it flies); 0: none, the linear rotor_drag_1_s alone. rotor_drag_1_s is then the rotors'
+    # momentum drag (EK3_DRAG_MCOEF)
+    drag_ballistic_coef_kg_m2: float = Field(default=0.0, ge=0.0, le=1000.0)
     # faster than this the airframe cannot fly: an estimate beyond it is implausible and never flown
     # (the guard's non_finite reaction). 20 m/s by default: above the law's largest v* and above what
     # the shipped airframe sustains at its tilt limit (g tan 35° / 0.39 1/s ≈ 17.6 m/s), far below a
@@ -276,6 +281,11 @@ class CompanionConfig(_Strict):
             )
         if not self.vehicle.throttle_min < self.vehicle.hover_throttle < self.vehicle.throttle_max:
             raise ValueError("vehicle: need throttle_min < hover_throttle < throttle_max")
+        if 0.0 < self.vehicle.drag_ballistic_coef_kg_m2 < 1.0:
+            raise ValueError(
+                "vehicle.drag_ballistic_coef_kg_m2 must be 0 (no quadratic drag) or at least 1 kg/m², "
+                f"got {self.vehicle.drag_ballistic_coef_kg_m2:g}"
+            )
         if self.vehicle.max_speed_m_s <= self.law.v_star_m_s:
             raise ValueError(
                 f"vehicle.max_speed_m_s ({self.vehicle.max_speed_m_s:g} m/s) must be above law.v_star_m_s "

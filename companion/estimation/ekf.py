@@ -17,15 +17,20 @@ reset ``P ← G P Gᵀ`` folded into it. The nominal state is kept as floats. Th
 Process model, at IMU rate (the rotor-drag model of the paper's experiments, §7; Leishman, Macdonald,
 Beard & McLain 2014, "Quadrotors and accelerometers"):
 
-    Ṙ = R (ω_m − b_g)×,   v̇ = R a_b + g e3,   a_b = (−k V_x, −k V_y, f_z − b_az),   V = Rᵀ v,
-    ṗ_d = v_d,   ḃ_g, ḃ_a, ḃ_baro: random walks.
+    Ṙ = R (ω_m − b_g)×,   v̇ = R a_b + g e3,   a_b = (D(V_x), D(V_y), f_z − b_az),   V = Rᵀ v,
+    ṗ_d = v_d,   ḃ_g, ḃ_a, ḃ_baro: random walks,
+
+with the rotor-plane drag per body axis ``D(V) = −k V − (ρ / 2B) V |V|``: the rotors' momentum drag
+(linear, ``k``) and the body's bluff drag (quadratic, ballistic coefficient ``B`` = mass / (C_d A),
+ArduPilot's ``EK3_DRAG_BCOEF``; ``ρ`` the air density from the barometer, ISA temperature). ``B``
+off (0, the default) leaves the linear model of the paper's experiments.
 
 The accelerometer's body z axis is the collective-thrust input: ``f_z = −T/m − k_z V_z`` with the
 thrust unknown, so ``f_z − b_az`` is integrated as measured (``T/m`` is reported as
 ``thrust_accel_m_s2``, using the vertical drag ``k_z``). Its x and y axes are *not* integrated:
-they are the drag measurement ``f_xy = −k V_xy + b_a,xy``, which makes the body-frame horizontal
+they are the drag measurement ``f_xy = D(V_xy) + b_a,xy``, which makes the body-frame horizontal
 velocity observable without GPS, and the roll/pitch (and their gyro biases) observable through
-the velocity dynamics ``v̇_xy ≈ g·tilt − k v_xy``.
+the velocity dynamics ``v̇_xy ≈ g·tilt + D(v_xy)``.
 
 Observability, what the filter cannot know by itself (see the tests for the figures):
 - yaw and the gyro's z bias: no heading reference; ``update_at_rest`` (gyro reads its bias) or the
@@ -71,7 +76,13 @@ from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import gammainccinv
 
-from companion.atmosphere import ISA_SEA_LEVEL_PRESSURE_PA, ISA_SEA_LEVEL_TEMPERATURE_K, isa_altitude_m
+from companion.atmosphere import (
+    ISA_SEA_LEVEL_PRESSURE_PA,
+    ISA_SEA_LEVEL_TEMPERATURE_K,
+    isa_altitude_m,
+    isa_density_kg_m3,
+    isa_pressure_pa,
+)
 from companion.errors import ConfigError
 from companion.estimation.state_history import (
     Float4,
@@ -94,6 +105,7 @@ _MAX_SPEED_M_S = 100.0  # an autopilot velocity beyond this is out of range
 _BARO_PA_PER_M = 12.0  # |dp/dh| at sea level (ISA), for the default noise figures below
 _EYE3 = np.eye(3)
 _NAN3: Float3 = (math.nan, math.nan, math.nan)
+Float2 = tuple[float, float]
 Float9 = tuple[float, float, float, float, float, float, float, float, float]
 
 
@@ -187,6 +199,9 @@ class EkfConfig:
     # rotor drag: f_xy = −k V_xy, and −k_z V_z along body z (1/s); SITL vehicle: 0.39, 0.36
     rotor_drag_1_s: float = 0.39
     vertical_drag_1_s: float = 0.36
+    # bluff-body drag −(ρ/2B) V|V| on body x and y: the ballistic coefficient B = m/(C_d A) (kg/m²,
+    # ArduPilot's EK3_DRAG_BCOEF_X/Y); 0: none (the linear model alone)
+    drag_ballistic_coef_kg_m2: float = 0.0
     drag_model_std_m_s2: float = 0.02  # per-sample model error of f_xy (vibration, drag misfit)
     horizontal_accel_noise_m_s2_rt_hz: float = 0.05  # unmodelled horizontal forces (gusts)
     # barometer: altitude = ISA(pressure) − origin_altitude_m = −p_d + b_baro
@@ -306,6 +321,13 @@ class EkfConfig:
                 raise ConfigError(owner, f.name, f"must be >= 0, got {value!r}")
         if self.baro_max_pressure_pa <= self.baro_min_pressure_pa:
             raise ConfigError(owner, "baro_max_pressure_pa", "must be above baro_min_pressure_pa")
+        if 0.0 < self.drag_ballistic_coef_kg_m2 < 1.0:
+            # as ArduPilot's EK3_DRAG_BCOEF: below 1 kg/m² no airframe flies (a typo, not a body)
+            raise ConfigError(
+                owner,
+                "drag_ballistic_coef_kg_m2",
+                f"must be 0 (no quadratic drag) or at least 1 kg/m², got {self.drag_ballistic_coef_kg_m2!r}",
+            )
 
 
 class Outcome(enum.Enum):
@@ -516,6 +538,12 @@ class Ekf:
         self._omega: Float3 = (0.0, 0.0, 0.0)
         self._fz = -GRAVITY_M_S2
         self._k = float(c.rotor_drag_1_s)
+        # the quadratic drag's ρ/2B: the ISA's ρ at the origin until the barometer measures it
+        self._kq = 0.0
+        if c.drag_ballistic_coef_kg_m2 > 0.0:
+            self._set_air_pressure(
+                isa_pressure_pa(c.origin_altitude_m, c.sea_level_pressure_pa, c.sea_level_temperature_k)
+            )
         self._baro_aligned = not c.baro_align_on_first_sample
         self._jump_t: float | None = None
         self._last_gyro: Float3 | None = None
@@ -665,7 +693,7 @@ class Ekf:
         return self._predict(imu)[0]
 
     def update_accel(self, imu: ImuSample) -> Outcome:
-        """Rotor drag: ``f_xy = −k (Rᵀ v)_xy + b_a,xy`` with the sample just predicted."""
+        """Rotor drag: ``f_xy = D((Rᵀ v)_xy) + b_a,xy`` with the sample just predicted."""
         checked = self._just_predicted(Channel.ACCEL, imu)
         return checked if isinstance(checked, Outcome) else self._update_accel(checked[1])
 
@@ -702,6 +730,7 @@ class Ekf:
         lag = self._t - t_b
         if abs(lag) > c.max_measurement_delay_s:
             return self._count(ch, Outcome.BAD_TIME)
+        self._set_air_pressure(pressure)  # the drag's air density, whatever the height update makes of it
         z = isa_altitude_m(pressure, c.sea_level_pressure_pa, c.sea_level_temperature_k) - c.origin_altitude_m
         vd = self._v[2]
         if not self._baro_aligned:
@@ -910,9 +939,13 @@ class Ekf:
             F[θ,θ] = exp(ω dt)ᵀ,  F[θ,b_g] = −dt I,  F[v,θ] = −dt (R a_b× + k R_xy V×),
             F[v,v] = I − k dt R_xy Rᵀ,  F[v,b_az] = −dt R e3,  F[p_d,v_d] = dt,
 
-        ``R_xy``: ``R`` with its third column zeroed (the drag acts on body x and y only).
+        ``R_xy``: ``R`` with its third column zeroed (the drag acts on body x and y only). With the
+        quadratic drag the linear ``k`` of each body axis becomes its slope ``−∂D/∂V = k + 2 (ρ/2B) |V|``
+        in ``F[v,θ]`` and ``F[v,v]`` (``k R_xy`` → ``R diag(k_x, k_y, 0)``); its part beyond ``k`` is
+        added last, so that without it (``B`` off) every entry is computed exactly as the linear model's.
         """
         k = self._k
+        kq = self._kq
         bg = self._bg
         wx, wy, wz = gyro[0] - bg[0], gyro[1] - bg[1], gyro[2] - bg[2]
         self._omega = (wx, wy, wz)
@@ -924,7 +957,7 @@ class Ekf:
         V0 = r00 * v0 + r10 * v1 + r20 * v2
         V1 = r01 * v0 + r11 * v1 + r21 * v2
         V2 = r02 * v0 + r12 * v1 + r22 * v2
-        a0, a1, a2 = -k * V0, -k * V1, fz - self._ba[2]  # a_b
+        a0, a1, a2 = -k * V0 - kq * V0 * abs(V0), -k * V1 - kq * V1 * abs(V1), fz - self._ba[2]  # a_b
         acc_z = r20 * a0 + r21 * a1 + r22 * a2 + GRAVITY_M_S2
         self._pd += v2 * dt + 0.5 * acc_z * dt * dt
         self._v = (
@@ -936,31 +969,36 @@ class Ekf:
         self._q = quat_unit(quat_mul(self._q, e))
         e00, e01, e02, e10, e11, e12, e20, e21, e22 = _rot(e)
         kdt = k * dt
-        kV0, kV1, kV2 = k * V0, k * V1, k * V2
-        # row i of F[v,θ]: −dt (R_i × a_b + k R_xy,i × V), R_xy,i × V = (R_i1 V2, −R_i0 V2, R_i0 V1 − R_i1 V0)
+        # the quadratic drag's extra slope per body axis (0 without it), and the axes' slopes
+        q0, q1 = 2.0 * kq * abs(V0), 2.0 * kq * abs(V1)
+        k0, k1 = k + q0, k + q1
+        q0dt, q1dt = q0 * dt, q1 * dt
+        k0V1, k0V2, k1V0, k1V2 = k0 * V1, k0 * V2, k1 * V0, k1 * V2
+        # row i of F[v,θ]: −dt (R_i × a_b + (R_i0 k_x, R_i1 k_y, 0) × V), the latter
+        # (R_i1 k_y V2, −R_i0 k_x V2, R_i0 k_x V1 − R_i1 k_y V0); of F[v,v]: I − dt R diag(k_x, k_y, 0) Rᵀ
         self._F_flat[_F_IDX] = (
             e00, e10, e20, e01, e11, e21, e02, e12, e22,
             -dt, -dt, -dt,
-            -dt * (r01 * a2 - r02 * a1 + r01 * kV2),
-            -dt * (r02 * a0 - r00 * a2 - r00 * kV2),
-            -dt * (r00 * a1 - r01 * a0 + (r00 * kV1 - r01 * kV0)),
-            1.0 - kdt * (r00 * r00 + r01 * r01),
-            -kdt * (r00 * r10 + r01 * r11),
-            -kdt * (r00 * r20 + r01 * r21),
+            -dt * (r01 * a2 - r02 * a1 + r01 * k1V2),
+            -dt * (r02 * a0 - r00 * a2 - r00 * k0V2),
+            -dt * (r00 * a1 - r01 * a0 + (r00 * k0V1 - r01 * k1V0)),
+            1.0 - (kdt * (r00 * r00 + r01 * r01) + (q0dt * r00 * r00 + q1dt * r01 * r01)),
+            -(kdt * (r00 * r10 + r01 * r11) + (q0dt * r00 * r10 + q1dt * r01 * r11)),
+            -(kdt * (r00 * r20 + r01 * r21) + (q0dt * r00 * r20 + q1dt * r01 * r21)),
             -dt * r02,
-            -dt * (r11 * a2 - r12 * a1 + r11 * kV2),
-            -dt * (r12 * a0 - r10 * a2 - r10 * kV2),
-            -dt * (r10 * a1 - r11 * a0 + (r10 * kV1 - r11 * kV0)),
-            -kdt * (r10 * r00 + r11 * r01),
-            1.0 - kdt * (r10 * r10 + r11 * r11),
-            -kdt * (r10 * r20 + r11 * r21),
+            -dt * (r11 * a2 - r12 * a1 + r11 * k1V2),
+            -dt * (r12 * a0 - r10 * a2 - r10 * k0V2),
+            -dt * (r10 * a1 - r11 * a0 + (r10 * k0V1 - r11 * k1V0)),
+            -(kdt * (r10 * r00 + r11 * r01) + (q0dt * r10 * r00 + q1dt * r11 * r01)),
+            1.0 - (kdt * (r10 * r10 + r11 * r11) + (q0dt * r10 * r10 + q1dt * r11 * r11)),
+            -(kdt * (r10 * r20 + r11 * r21) + (q0dt * r10 * r20 + q1dt * r11 * r21)),
             -dt * r12,
-            -dt * (r21 * a2 - r22 * a1 + r21 * kV2),
-            -dt * (r22 * a0 - r20 * a2 - r20 * kV2),
-            -dt * (r20 * a1 - r21 * a0 + (r20 * kV1 - r21 * kV0)),
-            -kdt * (r20 * r00 + r21 * r01),
-            -kdt * (r20 * r10 + r21 * r11),
-            1.0 - kdt * (r20 * r20 + r21 * r21),
+            -dt * (r21 * a2 - r22 * a1 + r21 * k1V2),
+            -dt * (r22 * a0 - r20 * a2 - r20 * k0V2),
+            -dt * (r20 * a1 - r21 * a0 + (r20 * k0V1 - r21 * k1V0)),
+            -(kdt * (r20 * r00 + r21 * r01) + (q0dt * r20 * r00 + q1dt * r21 * r01)),
+            -(kdt * (r20 * r10 + r21 * r11) + (q0dt * r20 * r10 + q1dt * r21 * r11)),
+            1.0 - (kdt * (r20 * r20 + r21 * r21) + (q0dt * r20 * r20 + q1dt * r21 * r21)),
             -dt * r22,
             dt,
         )  # fmt: skip
@@ -972,31 +1010,55 @@ class Ekf:
         P *= 0.5
         kf.P = P
 
-    def _update_accel(self, accel: Float3) -> Outcome:
-        """The drag update on a checked sample of the instant just predicted."""
-        k = self._k
+    def drag_prediction(self) -> tuple[Float2, NDArray[np.float64]]:
+        """The drag measurement the state predicts, ``f_xy = D(V_xy) + b_a,xy``, and its Jacobian
+        ``∂f_xy/∂δx`` (2 × 14) in the error state: what ``update_accel`` fuses a sample against."""
+        f, entries = self._drag_model()
+        H = np.zeros((2, N_ERR + 2))
+        H.reshape(-1)[_HACCEL_IDX] = entries
+        H[0, 11] = H[1, 12] = 1.0
+        return f, H[:, :N_ERR]
+
+    def _drag_model(self) -> tuple[Float2, tuple[float, ...]]:
+        """``D(V_xy) + b_a,xy`` and the entries ``_HACCEL_IDX`` of its Jacobian: with the slope
+        ``k_i = −∂D/∂V_i = k + 2 (ρ/2B) |V_i|`` of each axis, ``H[:, θ] = −diag(k_i) (V×)[:2]``,
+        ``H[:, v] = −diag(k_i) Rᵀ[:2]``, ``H[:, b_a,xy] = I``."""
+        k, kq = self._k, self._kq
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rot(self._q)
         v0, v1, v2 = self._v
         V0 = r00 * v0 + r10 * v1 + r20 * v2
         V1 = r01 * v0 + r11 * v1 + r21 * v2
         V2 = r02 * v0 + r12 * v1 + r22 * v2
         ba = self._ba
-        y = (accel[0] - (-k * V0 + ba[0]), accel[1] - (-k * V1 + ba[1]))
-        # H[:, θ] = −k (V×)[:2], H[:, v] = −k Rᵀ[:2], H[:, b_a,xy] = I
-        u = self._accel
-        u.Hx_flat[_HACCEL_IDX] = (
-            k * V2,
-            -k * V1,
-            -k * r00,
-            -k * r10,
-            -k * r20,
-            -k * V2,
-            k * V0,
-            -k * r01,
-            -k * r11,
-            -k * r21,
+        f = (-k * V0 - kq * V0 * abs(V0) + ba[0], -k * V1 - kq * V1 * abs(V1) + ba[1])
+        k0, k1 = k + 2.0 * kq * abs(V0), k + 2.0 * kq * abs(V1)
+        return f, (
+            k0 * V2,
+            -k0 * V1,
+            -k0 * r00,
+            -k0 * r10,
+            -k0 * r20,
+            -k1 * V2,
+            k1 * V0,
+            -k1 * r01,
+            -k1 * r11,
+            -k1 * r21,
         )
+
+    def _update_accel(self, accel: Float3) -> Outcome:
+        """The drag update on a checked sample of the instant just predicted."""
+        f, entries = self._drag_model()
+        y = (accel[0] - f[0], accel[1] - f[1])
+        u = self._accel
+        u.Hx_flat[_HACCEL_IDX] = entries
         return self._fuse(Channel.ACCEL, y, u)
+
+    def _set_air_pressure(self, pressure_pa: float) -> None:
+        """The quadratic drag's ``ρ/2B`` at this static pressure (ISA temperature), if it has one."""
+        c = self.config
+        if c.drag_ballistic_coef_kg_m2 > 0.0:
+            rho = isa_density_kg_m3(pressure_pa, c.sea_level_pressure_pa, c.sea_level_temperature_k)
+            self._kq = 0.5 * rho / c.drag_ballistic_coef_kg_m2
 
     def _update_at_rest(self, gyro: Float3, accel: Float3) -> Outcome:
         """The at-rest update on a checked sample of the instant just predicted."""

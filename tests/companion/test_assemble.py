@@ -78,6 +78,20 @@ def test_that_the_estimator_models_the_drag_the_vehicle_is_told() -> None:
     ekf = build_pipeline(cfg, cfg.thrust_model(autopilot_tilt_compensation=True), 0.0).config.ekf
     assert ekf is not None
     assert (ekf.rotor_drag_1_s, ekf.vertical_drag_1_s, ekf.fuse_autopilot_attitude) == (0.5, 0.2, True)
+    assert ekf.drag_ballistic_coef_kg_m2 == 0.0  # no quadratic drag unless told
+
+
+def test_that_the_estimator_models_the_quadratic_drag_the_vehicle_is_told() -> None:
+    cfg = told(vehicle={"rotor_drag_1_s": 0.209, "drag_ballistic_coef_kg_m2": 17.209})
+    ekf = build_pipeline(cfg, cfg.thrust_model(autopilot_tilt_compensation=True), 0.0).config.ekf
+    assert ekf is not None
+    assert (ekf.rotor_drag_1_s, ekf.drag_ballistic_coef_kg_m2) == (0.209, 17.209)
+
+
+@pytest.mark.parametrize("value", [0.5, -1.0])
+def test_that_a_ballistic_coefficient_no_airframe_has_is_refused_naming_the_field(value: float) -> None:
+    with pytest.raises(ConfigError, match="drag_ballistic_coef_kg_m2"):
+        told(vehicle={"drag_ballistic_coef_kg_m2": value})
 
 
 def test_that_the_plausibility_limits_reach_the_estimator_and_default_to_its_own() -> None:

@@ -127,6 +127,10 @@ class Reference:
         self.w = np.zeros(3)  # the last bias-corrected rate
         self.aligned = not c.baro_align_on_first_sample
         self.P = np.array(P0)
+        self.kq = 0.0  # the quadratic drag's ρ/2B: ρ of the ISA at the origin until a baro sample
+        if c.drag_ballistic_coef_kg_m2 > 0.0:
+            p0 = isa_pressure_pa(c.origin_altitude_m, c.sea_level_pressure_pa, c.sea_level_temperature_k)
+            self.set_density(p0)
         sigma_f2 = c.accel_noise_density_m_s2_rt_hz**2 * c.imu_rate_hz
         sigma_g2 = c.gyro_noise_density_rad_s_rt_hz**2 * c.imu_rate_hz
         self.r_accel = np.eye(2) * (sigma_f2 + c.drag_model_std_m_s2**2)
@@ -148,6 +152,20 @@ class Reference:
             max_gap_s=c.max_imu_gap_s,
         )
         self.history.record(self.t, self.q, np.zeros(3), self.v, self.pd)
+
+    def set_density(self, pressure_pa: float) -> None:
+        """``ρ = p / (R T)``, ``T`` the ISA's at the pressure's altitude; ``ρ/2B`` for the drag."""
+        c = self.c
+        if c.drag_ballistic_coef_kg_m2 > 0.0:
+            h = isa_altitude_m(pressure_pa, c.sea_level_pressure_pa, c.sea_level_temperature_k)
+            rho = pressure_pa / (287.05287 * (c.sea_level_temperature_k - 0.0065 * h))
+            self.kq = 0.5 * rho / c.drag_ballistic_coef_kg_m2
+
+    def drag(self, V: Array) -> tuple[Array, Array]:
+        """``D(V_x), D(V_y)`` (``−k V − (ρ/2B) V|V|``) and the slopes ``−∂D/∂V`` of body x and y."""
+        k = self.c.rotor_drag_1_s
+        D = -k * V[:2] - self.kq * V[:2] * np.abs(V[:2])
+        return D, k + 2.0 * self.kq * np.abs(V[:2])
 
     def vector(self) -> Array:
         """The nominal state as one vector."""
@@ -173,13 +191,13 @@ class Reference:
 
     def predict(self, s: ImuSample) -> Outcome:
         """Nominal propagation and ``P ← F P Fᵀ + Q`` (the sample is known good)."""
-        k = self.c.rotor_drag_1_s
         gyro, accel = np.asarray(s.gyro_frd_rad_s), np.asarray(s.accel_frd_m_s2)
         dt = s.t_s - self.t
         w = self.w = gyro - self.bg
         R = rot(self.q)
         V = R.T @ self.v
-        ab = np.array([-k * V[0], -k * V[1], accel[2] - self.ba[2]])
+        D, slope = self.drag(V)
+        ab = np.array([D[0], D[1], accel[2] - self.ba[2]])
         acc = R @ ab + np.array([0.0, 0.0, GRAVITY_M_S2])
         self.pd += self.v[2] * dt + 0.5 * acc[2] * dt * dt
         self.v = self.v + acc * dt
@@ -187,10 +205,9 @@ class Reference:
         F = np.eye(N)
         F[TH, TH] = rot(qexp(w * dt)).T
         F[TH, BG] = -dt * np.eye(3)
-        RP = R.copy()
-        RP[:, 2] = 0.0
-        F[VEL, TH] = -dt * (R @ skew(ab) + k * RP @ skew(V))
-        F[VEL, VEL] -= k * dt * RP @ R.T
+        RK = R @ np.diag([slope[0], slope[1], 0.0])  # ∂(R a_b)/∂V: the drag's slope per body axis
+        F[VEL, TH] = -dt * (R @ skew(ab) + RK @ skew(V))
+        F[VEL, VEL] -= dt * RK @ R.T
         F[VEL, 13] = -dt * R[:, 2]
         F[PD, 8] = dt
         P = F @ self.P @ F.T + self.process_noise(R, dt)
@@ -214,14 +231,14 @@ class Reference:
         return self.count(Channel.IMU, Outcome.TIME_RESET)
 
     def update_accel(self, s: ImuSample) -> Outcome:
-        """Drag: ``f_xy = −k (Rᵀ v)_xy + b_a,xy``."""
-        k = self.c.rotor_drag_1_s
+        """Drag: ``f_xy = D((Rᵀ v)_xy) + b_a,xy``."""
         Rt = rot(self.q).T
         V = Rt @ self.v
-        y = np.asarray(s.accel_frd_m_s2)[:2] - (-k * V[:2] + self.ba[:2])
+        D, slope = self.drag(V)
+        y = np.asarray(s.accel_frd_m_s2)[:2] - (D + self.ba[:2])
         H = np.zeros((2, N))
-        H[:, TH] = -k * skew(V)[:2]
-        H[:, VEL] = -k * Rt[:2]
+        H[:, TH] = -slope[:, None] * skew(V)[:2]
+        H[:, VEL] = -slope[:, None] * Rt[:2]
         H[0, 11] = H[1, 12] = 1.0
         return self.fuse(Channel.ACCEL, y, H, self.r_accel)
 
@@ -243,6 +260,7 @@ class Reference:
         lag = self.t - b.t_s
         if abs(lag) > c.max_measurement_delay_s:
             return self.count(Channel.BARO, Outcome.BAD_TIME)
+        self.set_density(b.pressure_pa)
         z = isa_altitude_m(b.pressure_pa, c.sea_level_pressure_pa, c.sea_level_temperature_k)
         z -= c.origin_altitude_m
         if not self.aligned:
@@ -541,8 +559,14 @@ def test_that_the_filter_matches_the_plain_algebra_through_faults_gates_and_over
 
 
 @pytest.mark.slow
-def test_that_the_autopilot_fusions_match_the_plain_algebra(air: Recording) -> None:
-    config = dataclasses.replace(EkfConfig(), fuse_autopilot_attitude=True, fuse_autopilot_velocity=True)
+@pytest.mark.parametrize("ballistic_coef", [0.0, 17.209], ids=["linear_drag", "quadratic_drag"])
+def test_that_the_autopilot_fusions_match_the_plain_algebra(air: Recording, ballistic_coef: float) -> None:
+    config = dataclasses.replace(
+        EkfConfig(),
+        fuse_autopilot_attitude=True,
+        fuse_autopilot_velocity=True,
+        drag_ballistic_coef_kg_m2=ballistic_coef,
+    )
     start = (0.0, air.q[0], air.v_ned[0], float(air.down_m[0]))
     steps = [Step(e) for e in air.events if isinstance(e, ImuEvent | BaroEvent | AutopilotEvent)]
     worst_x, worst_p, ekf, ref = run_both(config, steps, start, separate=False)
