@@ -161,11 +161,17 @@ class PoseDecoder:
 
     With ``home_source`` ARGUMENT the origin is ``home`` and HOME_POSITION is only remembered
     (``autopilot_home``); with AUTOPILOT the origin is the last HOME_POSITION.
+
+    SIMSTATE (with AHRS2's altitude) stands in for SIM_STATE only once the autopilot refused
+    SIM_STATE (``simstate_fallback``): ArduCopter streams SIMSTATE and AHRS2 before the SIM_STATE
+    asked for arrives, and AHRS2's altitude reads 0 m AMSL until its EKF has an origin, which put
+    the vehicle hundreds of metres under the ground at start.
     """
 
     home: HomePosition | None = None
     home_source: HomeSource = HomeSource.ARGUMENT
     autopilot_home: HomePosition | None = None
+    simstate_fallback: bool = False
     _ahrs2_alt_m: float | None = None
     messages: dict[str, int] = field(default_factory=dict)
 
@@ -194,7 +200,12 @@ class PoseDecoder:
             v = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64) / 100.0
             w = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=np.float64)
             return self._sample(t_arrival_s, msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3, q, v, w)
-        if kind == "SIMSTATE" and self._ahrs2_alt_m is not None and not self.messages.get("SIM_STATE"):
+        if (
+            kind == "SIMSTATE"
+            and self.simstate_fallback
+            and self._ahrs2_alt_m is not None
+            and not self.messages.get("SIM_STATE")
+        ):
             q = euler_to_quat(float(msg.roll), float(msg.pitch), float(msg.yaw))
             w = np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=np.float64)
             return self._sample(t_arrival_s, msg.lat / 1e7, msg.lng / 1e7, self._ahrs2_alt_m, q, None, w)
@@ -479,6 +490,8 @@ class ExternalCameras:
                 msg_id=msg_id,
                 name=name,
             )
+            if msg_id == mav2.MAVLINK_MSG_ID_SIM_STATE:
+                self.decoder.simstate_fallback = True
 
     def _handle(self, msg: Any, now: float) -> None:
         """Refusals and the home check; pose samples into the track."""
