@@ -59,7 +59,7 @@ def test_that_the_drag_jacobian_is_the_derivative_of_the_predicted_drag(
     config = dataclasses.replace(EkfConfig(), rotor_drag_1_s=max(k, 1e-3), drag_ballistic_coef_kg_m2=b)
     q = euler_to_quat(roll, pitch, yaw)
     f0, H = Ekf(config, 0.0, q, v).drag_prediction()
-    h = 1e-6
+    h = 1e-7
     numeric = np.zeros((2, 6))
     for j in range(3):
         d = np.zeros(3)
@@ -72,10 +72,10 @@ def test_that_the_drag_jacobian_is_the_derivative_of_the_predicted_drag(
         numeric[:, 3 + j] = (np.array(plus) - np.array(minus)) / (2 * h)
     analytic = np.hstack([H[:, 0:3], H[:, 6:9]])
     # central differences of a function with a continuous slope: the error is the rounding of f
-    # (≈ 1e-16 · 50 / h ≈ 5e-9) plus, where a body speed crosses 0 within the step, the kink of V|V|:
-    # 2 (ρ/2B) |∂V/∂x|² h ≤ 2 · 0.62 · 3² · 1e-6 ≈ 1.1e-5. A slope missing its quadratic part is
-    # off by (ρ/B)|V|, up to 5 here
-    assert np.allclose(analytic, numeric, rtol=1e-6, atol=2e-5), (analytic, numeric)
+    # (≈ 1e-16 · 50 / h ≈ 5e-8) plus, where a body speed crosses 0 within the step, the kink of V|V|:
+    # 2 (ρ/2B) |∂V/∂x|² h ≤ 2 · 0.62 · 8² · 1e-7 ≈ 8e-6. A slope missing its quadratic part is off
+    # by (ρ/B)|V|, up to 10 here
+    assert np.allclose(analytic, numeric, rtol=1e-6, atol=1e-5), (analytic, numeric)
     assert np.array_equal(H[:, 11:13], np.eye(2))
     assert np.all(np.isfinite(f0))
 
