@@ -6,6 +6,9 @@ vehicle:
   tilt_max_deg: 35
   rotor_drag_1_s: 0.39
   vertical_drag_1_s: 0.36
+  # against the real ArduCopter SITL (README "### ArduCopter SITL"): hover_throttle from its
+  # MOT_THST_HOVER after a minute aloft, rotor_drag_1_s its EK3_DRAG_MCOEF (0.209) and
+  # drag_ballistic_coef_kg_m2 its EK3_DRAG_BCOEF (17.209), the pair it prints at start
 cameras:
   - {name: down, source: "sitl://127.0.0.1:5600", width_px: 160, height_px: 120, hfov_deg: 70, mount: down, rate_hz: 25}
   - {name: forward, source: "sitl://127.0.0.1:5600", width_px: 160, height_px: 120, hfov_deg: 70, mount: forward, rate_hz: 25}
