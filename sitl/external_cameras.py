@@ -162,16 +162,16 @@ class PoseDecoder:
     With ``home_source`` ARGUMENT the origin is ``home`` and HOME_POSITION is only remembered
     (``autopilot_home``); with AUTOPILOT the origin is the last HOME_POSITION.
 
-    SIMSTATE (with AHRS2's altitude) stands in for SIM_STATE only once the autopilot refused
-    SIM_STATE (``simstate_fallback``): ArduCopter streams SIMSTATE and AHRS2 before the SIM_STATE
-    asked for arrives, and AHRS2's altitude reads 0 m AMSL until its EKF has an origin, which put
-    the vehicle hundreds of metres under the ground at start.
+    SIMSTATE takes its altitude from AHRS2, and only from an AHRS2 that carries a position:
+    ArduPilot sends AHRS2 with latitude, longitude and altitude all 0 while its AHRS has no
+    position (``GCS_MAVLINK::send_ahrs2`` fills a zeroed ``Location``), and ArduCopter SITL streams
+    SIMSTATE and such an AHRS2 at boot, before the SIM_STATE asked for arrives: taken as an
+    altitude, that 0 m AMSL put the vehicle 584 m under the SITL's ground.
     """
 
     home: HomePosition | None = None
     home_source: HomeSource = HomeSource.ARGUMENT
     autopilot_home: HomePosition | None = None
-    simstate_fallback: bool = False
     _ahrs2_alt_m: float | None = None
     messages: dict[str, int] = field(default_factory=dict)
 
@@ -185,7 +185,9 @@ class PoseDecoder:
                 self.home = self.autopilot_home
             return None
         if kind == "AHRS2":
-            self._ahrs2_alt_m = float(msg.altitude)
+            # all three 0: the zeroed Location of an AHRS without a position, not a place
+            has_position = msg.lat != 0 or msg.lng != 0 or msg.altitude != 0.0
+            self._ahrs2_alt_m = float(msg.altitude) if has_position else None
             return None
         if self.home is None:
             return None
@@ -200,12 +202,7 @@ class PoseDecoder:
             v = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64) / 100.0
             w = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=np.float64)
             return self._sample(t_arrival_s, msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3, q, v, w)
-        if (
-            kind == "SIMSTATE"
-            and self.simstate_fallback
-            and self._ahrs2_alt_m is not None
-            and not self.messages.get("SIM_STATE")
-        ):
+        if kind == "SIMSTATE" and self._ahrs2_alt_m is not None and not self.messages.get("SIM_STATE"):
             q = euler_to_quat(float(msg.roll), float(msg.pitch), float(msg.yaw))
             w = np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=np.float64)
             return self._sample(t_arrival_s, msg.lat / 1e7, msg.lng / 1e7, self._ahrs2_alt_m, q, None, w)
@@ -490,8 +487,6 @@ class ExternalCameras:
                 msg_id=msg_id,
                 name=name,
             )
-            if msg_id == mav2.MAVLINK_MSG_ID_SIM_STATE:
-                self.decoder.simstate_fallback = True
 
     def _handle(self, msg: Any, now: float) -> None:
         """Refusals and the home check; pose samples into the track."""

@@ -197,17 +197,15 @@ def test_that_sim_state_floats_are_read_in_the_unit_the_sender_used(scale: float
     assert sample.p_ned_m == pytest.approx(p, abs=1.5)
 
 
-def test_that_simstate_stands_in_for_sim_state_only_once_sim_state_is_refused() -> None:
-    """ArduCopter streams SIMSTATE and AHRS2 before the SIM_STATE asked for arrives, AHRS2 at 0 m
-    AMSL until its EKF has an origin: taken as a pose, that is 584 m under the SITL's ground."""
+def test_that_simstate_takes_no_altitude_from_an_ahrs2_without_a_position() -> None:
+    """ArduPilot sends AHRS2 with latitude, longitude and altitude 0 while its AHRS has no position,
+    and ArduCopter SITL streams it with SIMSTATE at boot: 0 m AMSL is 584 m under the SITL's ground."""
     enc = mav2.MAVLink(None)
     lat, lon = round(_HOME.lat_deg * 1e7), round(_HOME.lon_deg * 1e7)
-    ahrs2_at_boot = _wire(enc.ahrs2_encode(0.0, 0.0, 0.0, 0.0, lat, lon))
     simstate = _wire(enc.simstate_encode(0.0, 0.0, 0.0, 0.0, 0.0, -9.81, 0.0, 0.0, 0.0, lat, lon))
     decoder = PoseDecoder(home=_HOME)
-    decoder.feed(ahrs2_at_boot, 0.0)
-    assert decoder.feed(simstate, 0.0) is None  # SIM_STATE is asked for: wait for it
-    decoder.simstate_fallback = True  # the autopilot refused SIM_STATE: SIMSTATE is all there is
+    decoder.feed(_wire(enc.ahrs2_encode(0.0, 0.0, 0.0, 0.0, 0, 0)), 0.0)  # attitude, no position
+    assert decoder.feed(simstate, 0.0) is None
     decoder.feed(_wire(enc.ahrs2_encode(0.0, 0.0, 0.0, _HOME.alt_amsl_m + 1.5, lat, lon)), 0.1)
     sample = decoder.feed(simstate, 0.1)
     assert sample is not None and sample.p_ned_m == pytest.approx([0.0, 0.0, -1.5], abs=0.01)
@@ -339,8 +337,6 @@ def test_that_a_refused_message_is_asked_for_once_and_said_once(refused: int, by
     assert peer.asked.count(refused) == 1  # asked once, refused, never again
     assert tool.report()["refused_messages"] == [refused]
     assert sum(f"refuses {message_name(refused)}" in line for line in logs) == 1
-    # SIMSTATE stands in for a refused SIM_STATE, and only for it
-    assert tool.decoder.simstate_fallback is (refused == mav2.MAVLINK_MSG_ID_SIM_STATE)
 
 
 def test_that_a_refusal_never_stops_a_message_that_flows() -> None:
