@@ -134,6 +134,17 @@ class PipelineConfig:
 
 
 @dataclass(frozen=True)
+class InFlightStart:
+    """What the autopilot said of the vehicle when the core started in the air: the EKF starts from it.
+
+    ``v_ned_m_s`` None: the autopilot sent no velocity (the EKF starts at zero, its sigma that of a
+    velocity it does not know, ``EkfConfig.recovery_velocity_std_m_s``)."""
+
+    q_body_to_ned: tuple[float, float, float, float]
+    v_ned_m_s: tuple[float, float, float] | None
+
+
+@dataclass(frozen=True)
 class ApertureTelemetry:
     """One aperture's latest measurement."""
 
@@ -159,6 +170,12 @@ class Telemetry:
     down_m: float
     law_refused: bool = False  # a non-finite estimate reached the law, which refused it
     estimate_implausible: bool = False  # the estimate cannot be the vehicle's: not given to the law
+    # the IMU's white noise per sample as the estimator uses it (measured and bounded, or as
+    # configured), and its accelerometer bias with the bias's sigma (nan without an estimator)
+    accel_noise_std_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    gyro_noise_std_frd_rad_s: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    accel_bias_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    accel_bias_std_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
 
 
 @dataclass(frozen=True)
@@ -196,8 +213,11 @@ class _CameraMemory:
 class Pipeline:
     """The companion's core; one instance per engagement."""
 
-    def __init__(self, config: PipelineConfig, forward_ned: ArrayLike) -> None:
+    def __init__(
+        self, config: PipelineConfig, forward_ned: ArrayLike, in_flight: InFlightStart | None = None
+    ) -> None:
         self.config = config
+        self.in_flight = in_flight  # None: started on the ground (levelled from gravity, at rest)
         self.follower = TerrainFollower.engage(config.law, config.thrust_model, forward_ned)
         self._multi_aperture = config.law.kind is LawKind.MULTI_APERTURE and len(config.apertures) > 1
         self.ekf: Ekf | None = None
@@ -272,8 +292,17 @@ class Pipeline:
 
     # -------------------------------------------------------------------------------- estimation
     def _start_ekf(self, first: ImuSample) -> None:
-        q0 = attitude_from_gravity(first.accel_frd_m_s2, self.config.yaw_rad)
-        self.ekf = Ekf(self.config.ekf, first.t_s, q0)
+        """The estimator from the first IMU sample: levelled from gravity on the ground; in the air
+        (where the accelerometer reads thrust, not gravity) from the autopilot's attitude and velocity."""
+        start = self.in_flight
+        if start is None:
+            q0 = attitude_from_gravity(first.accel_frd_m_s2, self.config.yaw_rad)
+            self.ekf = Ekf(self.config.ekf, first.t_s, q0)
+            return
+        c = self.config.ekf
+        v0 = (0.0, 0.0, 0.0) if start.v_ned_m_s is None else start.v_ned_m_s
+        sd = c.recovery_velocity_std_m_s if start.v_ned_m_s is None else None
+        self.ekf = Ekf.seeded_in_flight(c, first.t_s, start.q_body_to_ned, v0, velocity_std_m_s=sd)
 
     def _estimate(self, inputs: PipelineInputs, at_rest: bool) -> None:
         events: list[tuple[float, int, ImuSample | BaroSample]] = [(s.t_s, 0, s) for s in inputs.imu]
@@ -524,8 +553,18 @@ class Pipeline:
             q = tuple(float(c) for c in s.q_body_to_ned)
             v = tuple(float(c) for c in s.v_ned_m_s)
             down = float(s.down_m)
+            imu = tuple(
+                _float3(x)
+                for x in (
+                    s.accel_noise_std_frd_m_s2,
+                    s.gyro_noise_std_frd_rad_s,
+                    s.accel_bias_frd_m_s2,
+                    s.accel_bias_std_frd_m_s2,
+                )
+            )
         else:
             q, v, down = (math.nan,) * 4, (math.nan,) * 3, math.nan
+            imu = ((math.nan, math.nan, math.nan),) * 4
         beta = None if out is None else tuple(float(c) for c in out.combined.beta_ned)
         return Telemetry(
             t_s=t,
@@ -538,7 +577,17 @@ class Pipeline:
             v_ned_m_s=v,  # type: ignore[arg-type]
             down_m=down,
             estimate_implausible=self._implausible is not None,
+            accel_noise_std_frd_m_s2=imu[0],
+            gyro_noise_std_frd_rad_s=imu[1],
+            accel_bias_frd_m_s2=imu[2],
+            accel_bias_std_frd_m_s2=imu[3],
         )
+
+
+def _float3(x: ArrayLike) -> tuple[float, float, float]:
+    """A 3-vector as three floats."""
+    a, b, c = np.asarray(x, dtype=np.float64).tolist()
+    return (a, b, c)
 
 
 def image_is_blank(image: NDArray[np.uint8]) -> bool:

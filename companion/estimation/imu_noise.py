@@ -38,6 +38,8 @@ from dataclasses import dataclass
 from companion.geometry import Float3
 
 _AXES = 6  # gyro x, y, z; accel x, y, z
+_GAP = 3.0  # an interval this many mean intervals long is a gap (a dropped sample or two is not)
+_GAP_WEIGHT = 1.0 / 16.0  # a gap's weight in the mean interval
 
 
 @dataclass(frozen=True)
@@ -78,15 +80,20 @@ class ImuNoiseEstimator:
         self._before: tuple[float, ...] | None = None  # the sample before the last
         self._dt = 0.0
         self._n = 0
-        self._warm = 0  # how many samples the running mean holds
+        self._warm = 0  # how many samples the running mean holds (0: none, it starts at the last)
 
     def add(self, gyro: Float3, accel: Float3, dt: float, at_rest: bool) -> None:
-        """One sample, ``dt`` after the last one added (a first sample, or a gap, only restarts)."""
+        """One sample, ``dt`` after the last one added. A first sample, or one after a gap (``dt``
+        not positive, or over ``_GAP`` of the mean interval: across it the differences would hold
+        whatever the vehicle did), only restarts the differences and the running mean."""
         x = (*gyro, *accel)
         last, before = self._last, self._before
-        if last is None or not (dt > 0.0 and math.isfinite(dt)):
+        if last is None or not (0.0 < dt <= _GAP * self._dt or (self._n == 0 and 0.0 < dt < math.inf)):
+            if self._n > 0 and 0.0 < dt < math.inf:
+                # a slower stream (PX4 falling back to 50 Hz) is a gap only until the mean follows it
+                self._dt += (dt - self._dt) * _GAP_WEIGHT
             self._last, self._before = x, None
-            self._mean, self._warm = list(x), 1
+            self._warm = 0  # the running mean restarts from this sample, if the next is at rest
             return
         self._last, self._before = x, last
         alpha = min(dt * self._alpha_dt, 1.0)
@@ -94,6 +101,8 @@ class ImuNoiseEstimator:
             # the spread about the running mean of the samples before (a plain mean while it warms
             # up): Var(x − m̄) = σ² (1 + 1/k) for a mean of k samples (w = 1/(k + 1): σ² = r² (1 − w)),
             # σ² · 2/(2 − w) for an exponential one
+            if self._warm == 0:
+                self._mean, self._warm = list(last), 1
             wm = max(1.0 / (self._warm + 1), alpha)
             shrink = 1.0 - wm if wm > alpha else 1.0 - 0.5 * wm
             mean = self._mean
@@ -105,23 +114,23 @@ class ImuNoiseEstimator:
             self._warm += 1
         elif before is not None:
             # in flight: the second difference, E[(x_n − 2x_{n−1} + x_{n−2})²] = 6σ²
-            sample = [(x[i] - 2.0 * last[i] + before[i]) ** 2 / 6.0 for i in range(_AXES)]
-            self._mean, self._warm = list(x), 1
+            d = [xi - 2.0 * li + bi for xi, li, bi in zip(x, last, before)]  # noqa: B905 (six each)
+            sample = [di * di * (1.0 / 6.0) for di in d]
+            self._warm = 0
         else:
-            self._mean, self._warm = list(x), 1
+            self._warm = 0
             return
         n = self._n + 1
         self._n = n
         w = max(1.0 / n, alpha)
         self._dt += w * (dt - self._dt)
-        clip2 = self._clip2 if 1.0 / n <= alpha else math.inf  # no clipping while it warms up
-        for i in range(_AXES):
-            self._mix(i, sample[i], w, clip2)
-
-    def _mix(self, i: int, sample_var: float, w: float, clip2: float) -> None:
-        """Average one axis's squared residual into its variance, clipped at ``clip_sigma``."""
-        v = self._var[i]
-        self._var[i] = v + w * (min(sample_var, clip2 * v) - v)
+        var = self._var
+        if 1.0 / n > alpha:  # warming up: the plain mean, unclipped
+            self._var = [v + w * (si - v) for v, si in zip(var, sample)]  # noqa: B905
+        else:
+            # a residual clipped at clip_sigma of the estimate: one outlier moves it by α clip² at most
+            clip2 = self._clip2
+            self._var = [v + w * (min(si, clip2 * v) - v) for v, si in zip(var, sample)]  # noqa: B905
 
     def estimate(self) -> ImuNoise:
         """The figures so far (nan before two samples)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -12,7 +13,7 @@ from hypothesis import strategies as st
 
 from companion.control.setpoint import AttitudeSetpoint, ThrustCurve, ThrustModel
 from companion.measurements import ImuSample
-from companion.pipeline import ApertureStatus, ApertureTelemetry, GuardState, Telemetry
+from companion.pipeline import ApertureStatus, ApertureTelemetry, GuardState, InFlightStart, Telemetry
 from companion.record import (
     AttitudeRecord,
     CoreBuildReason,
@@ -67,9 +68,12 @@ def test_that_the_core_records_round_trip_bit_for_bit_beside_the_old_channels(tm
     path = tmp_path / "core.mcap"
     model = ThrustModel(3.0, 0.365, ThrustCurve.QUADRATIC, 0.05, 0.9, math.radians(35.0), True)
     attitude = AttitudeRecord(T, np.array([0.7, 0.1, -0.1, 0.7]) / 1.0141, np.array([NAN, NAN, NAN]))
+    in_air = InFlightStart((0.998, 0.01, -0.05, 0.0 + 0.1 + 0.2), (0.44, -0.1 + 0.2, -0.0))
     builds = [
         CoreBuildRecord(CoreBuildReason.START, 0.1 + 0.2, model, False),
         CoreBuildRecord(CoreBuildReason.ENGAGE, -math.pi / 7, model, True),
+        CoreBuildRecord(CoreBuildReason.START, 0.1 + 0.2, model, False, in_air),  # started in the air
+        CoreBuildRecord(CoreBuildReason.START, 0.0, model, False, replace(in_air, v_ned_m_s=None)),
     ]
     steps = [core_step(T, flying=False), core_step(T + 0.04, flying=True)]
     with Recorder(path) as rec:
@@ -80,6 +84,8 @@ def test_that_the_core_records_round_trip_bit_for_bit_beside_the_old_channels(tm
         assert rec.write_core_step(steps[0], 5)
         assert rec.write_core_build(builds[1], 6)
         assert rec.write_core_step(steps[1], 7)
+        assert rec.write_core_build(builds[2], 8)
+        assert rec.write_core_build(builds[3], 9)
     records = list(read_log(path))
     assert [r.topic for r in records] == [
         "/config",
@@ -89,6 +95,8 @@ def test_that_the_core_records_round_trip_bit_for_bit_beside_the_old_channels(tm
         "/core/step",
         "/core/build",
         "/core/step",
+        "/core/build",
+        "/core/build",
     ]
     got_att = records[2].value
     assert isinstance(got_att, AttitudeRecord) and got_att.t_s == T  # exact, not via whole ns
@@ -118,6 +126,31 @@ def test_that_a_step_logged_before_the_stamp_was_renamed_reads_the_same() -> Non
     got = schemas.decode("companion.CoreStep", old)
     assert isinstance(got, CoreStepRecord) and got.frames == step.frames
     assert schemas.encode_core_step(got) == data
+
+
+def test_that_the_imu_noise_and_bias_read_back_exactly_and_are_nan_in_a_step_logged_before_them() -> None:
+    imu = {
+        "accel_noise_std_frd_m_s2": (0.5 + 1e-16, 1.7, 1.4),
+        "gyro_noise_std_frd_rad_s": (7e-4, 0.01, 0.1 + 0.2),
+        "accel_bias_frd_m_s2": (-0.27, -0.14, -0.0),
+        "accel_bias_std_frd_m_s2": (0.011, 0.021, 0.3),
+    }
+    step = core_step(T, flying=True)
+    step = replace(step, telemetry=replace(step.telemetry, **imu))
+    data = schemas.encode_core_step(step)
+    got = schemas.decode("companion.CoreStep", data)
+    assert isinstance(got, CoreStepRecord)
+    assert {name: getattr(got.telemetry, name) for name in imu} == imu
+    assert math.copysign(1.0, got.telemetry.accel_bias_frd_m_s2[2]) == -1.0
+    old = schemas.decode("companion.CoreStep", schemas._dumps(_without(json.loads(data), imu)))
+    assert isinstance(old, CoreStepRecord)
+    assert all(math.isnan(x) for name in imu for x in getattr(old.telemetry, name))
+
+
+def _without(obj: dict, names: dict) -> dict:
+    """A core step's JSON without those telemetry fields (as logged before they were)."""
+    obj["telemetry"] = {k: v for k, v in obj["telemetry"].items() if k not in names}
+    return obj
 
 
 @given(st.floats(allow_nan=False), st.floats(width=64))
@@ -159,3 +192,12 @@ def test_that_a_replay_writes_beside_the_recorded_channels_and_copies_messages_a
     ]
     schemas_by_topic = {m.topic: m.schema_name for m in LogIterator(copy).raw()}
     assert schemas_by_topic["/replay/core/step"] == schemas_by_topic["/core/step"] == "companion.CoreStep"
+
+
+def test_that_a_core_build_recorded_before_in_flight_starts_reads_as_a_ground_start() -> None:
+    model = ThrustModel(3.0, 0.365, ThrustCurve.QUADRATIC, 0.05, 0.9, math.radians(35.0), True)
+    data = schemas.encode_core_build(CoreBuildRecord(CoreBuildReason.START, 0.5, model, False))
+    old = data.replace(b'"in_flight":null,', b"")
+    assert old != data
+    decoded = schemas.decode("companion.CoreBuild", old)
+    assert isinstance(decoded, CoreBuildRecord) and decoded.in_flight is None and decoded.yaw_rad == 0.5
