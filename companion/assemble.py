@@ -119,6 +119,7 @@ def ekf_config(
         accel_bias_xy_random_walk_m_s3_rt_hz=imu.accel_bias_xy_random_walk_m_s3_rt_hz,
         rotor_drag_1_s=vehicle.rotor_drag_1_s,
         vertical_drag_1_s=vehicle.vertical_drag_1_s,
+        drag_ballistic_coef_kg_m2=vehicle.drag_ballistic_coef_kg_m2,
         fuse_autopilot_attitude=True,
         autopilot_tilt_std_rad=tilt_std_rad,
         max_speed_m_s=vehicle.max_speed_m_s,

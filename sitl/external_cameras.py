@@ -165,6 +165,12 @@ class PoseDecoder:
 
     With ``home_source`` ARGUMENT the origin is ``home`` and HOME_POSITION is only remembered
     (``autopilot_home``); with AUTOPILOT the origin is the last HOME_POSITION.
+
+    SIMSTATE takes its altitude from AHRS2, and only from an AHRS2 that carries a position:
+    ArduPilot sends AHRS2 with latitude, longitude and altitude all 0 while its AHRS has no
+    position (``GCS_MAVLINK::send_ahrs2`` fills a zeroed ``Location``), and ArduCopter SITL streams
+    SIMSTATE and such an AHRS2 at boot, before the SIM_STATE asked for arrives: taken as an
+    altitude, that 0 m AMSL put the vehicle 584 m under the SITL's ground.
     """
 
     home: HomePosition | None = None
@@ -183,7 +189,9 @@ class PoseDecoder:
                 self.home = self.autopilot_home
             return None
         if kind == "AHRS2":
-            self._ahrs2_alt_m = float(msg.altitude)
+            # all three 0: the zeroed Location of an AHRS without a position, not a place
+            has_position = msg.lat != 0 or msg.lng != 0 or msg.altitude != 0.0
+            self._ahrs2_alt_m = float(msg.altitude) if has_position else None
             return None
         if self.home is None:
             return None

@@ -196,6 +196,20 @@ def test_that_sim_state_floats_are_read_in_the_unit_the_sender_used(scale: float
     assert sample.p_ned_m == pytest.approx(p, abs=1.5)
 
 
+def test_that_simstate_takes_no_altitude_from_an_ahrs2_without_a_position() -> None:
+    """ArduPilot sends AHRS2 with latitude, longitude and altitude 0 while its AHRS has no position,
+    and ArduCopter SITL streams it with SIMSTATE at boot: 0 m AMSL is 584 m under the SITL's ground."""
+    enc = mav2.MAVLink(None)
+    lat, lon = round(_HOME.lat_deg * 1e7), round(_HOME.lon_deg * 1e7)
+    simstate = _wire(enc.simstate_encode(0.0, 0.0, 0.0, 0.0, 0.0, -9.81, 0.0, 0.0, 0.0, lat, lon))
+    decoder = PoseDecoder(home=_HOME)
+    decoder.feed(_wire(enc.ahrs2_encode(0.0, 0.0, 0.0, 0.0, 0, 0)), 0.0)  # attitude, no position
+    assert decoder.feed(simstate, 0.0) is None
+    decoder.feed(_wire(enc.ahrs2_encode(0.0, 0.0, 0.0, _HOME.alt_amsl_m + 1.5, lat, lon)), 0.1)
+    sample = decoder.feed(simstate, 0.1)
+    assert sample is not None and sample.p_ned_m == pytest.approx([0.0, 0.0, -1.5], abs=0.01)
+
+
 # --------------------------------------------------------------------------- the tool on a link
 
 _FLOOR = SCENARIOS / "exp-flat-floor.yaml"
