@@ -70,11 +70,13 @@ from sitl.report import FlightReport
 from sitl.scenario import (
     AutopilotFlavour,
     Scenario,
+    attitude_params,
     companion_config,
     flight_controller_params,
+    imu_params,
     vehicle_params,
 )
-from sitl.sensors import AutopilotAttitude, Barometer, BaroParams, Imu, ImuParams
+from sitl.sensors import AutopilotAttitude, Barometer, BaroParams, Imu
 from sitl.vehicle import Float3, Vehicle, VehicleParams, VehicleState
 from sitl.wind import Wind, WindParams
 from sitl.world import World
@@ -404,7 +406,14 @@ def lockstep_autopilot(scenario: Scenario, rng: np.random.Generator) -> MavlinkA
     params.setdefault(timeout_param, DEFAULT_MAX_SETPOINT_TIMEOUT_S)
     boot = -AUTOPILOT_BOOT_S
     if scenario.autopilot.flavour is AutopilotFlavour.PX4:
-        return Px4Autopilot(boot_t_s=boot, params=params, rng=rng, mode=Px4Mode.ALTCTL, armed=True)
+        return Px4Autopilot(
+            boot_t_s=boot,
+            params=params,
+            rng=rng,
+            mode=Px4Mode.ALTCTL,
+            armed=True,
+            attitude_error_rpy_rad=attitude_params(scenario).error_rpy_rad,
+        )
     params["GUID_OPTIONS"] = int(params.get("GUID_OPTIONS", 0)) | GUID_OPTIONS_THRUST_IS_THROTTLE
     return ArduPilotCopter(
         boot_t_s=boot, params=params, rng=rng, mode=ArduPilotCodec.control_mode, armed=True
@@ -561,9 +570,10 @@ def fly(
     setpoints = 0
     last_pseudo = float("nan")
     rig = CameraRig.for_scenario(scenario, world) if render else None
-    imu = Imu(ImuParams(), np.random.default_rng(scenario.seed + 3)) if sensors else None
+    imu = Imu(imu_params(scenario), np.random.default_rng(scenario.seed + 3)) if sensors else None
     baro = Barometer(BaroParams(), np.random.default_rng(scenario.seed + 4)) if sensors else None
-    attitude = AutopilotAttitude() if sensors else None
+    attitude = AutopilotAttitude(attitude_params(scenario)) if sensors else None
+    weight_n = vp.weight_n  # the IMU's vibration follows the motors' thrust
     # cameras and sensors sample the truth every step; without them the plant runs in chunks
     step_by_step = rig is not None or imu is not None
     in_flight: list[tuple[float, int, Frame]] = []  # (delivery time, order, frame)
@@ -684,7 +694,7 @@ def fly(
                     heapq.heappush(in_flight, (delivery, frames_rendered, frame))
         if imu is not None and baro is not None:
             truth_now = truth_now or vehicle.truth()
-            imu.push(truth_now)
+            imu.push(truth_now, vehicle.thrust_n / weight_n)
             baro.push(truth_now)
             assert attitude is not None
             attitude.push(truth_now)

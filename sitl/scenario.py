@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,6 +42,7 @@ from companion.errors import ConfigError
 from companion.geometry import quat_to_rotation
 from companion.optics.camera import Mount, mount_rotation
 from sitl.faults import FAULT_KINDS, FaultSpec
+from sitl.sensors import AttitudeParams, ImuParams, ImuPreset, imu_preset
 
 if TYPE_CHECKING:
     from sitl.flight_controller import FlightControllerParams
@@ -52,10 +53,19 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+# an estimator's attitude error: beyond this it is no estimate any autopilot would fly on
+AttitudeErrorDeg = Annotated[float, Field(ge=-30.0, le=30.0, allow_inf_nan=False)]
+
+
 class AutopilotSpec(_Strict):
     """The emulated autopilot: flavour and the parameters a scenario may vary."""
 
     flavour: AutopilotFlavour = AutopilotFlavour.ARDUPILOT
+    # how far its attitude estimate (ATTITUDE, ATTITUDE_QUATERNION) is off the truth: roll, pitch,
+    # yaw of a rotation of the NED frame (real PX4 SIH: see tests/px4_sih.py); none by default
+    attitude_error_deg: tuple[AttitudeErrorDeg, AttitudeErrorDeg, AttitudeErrorDeg] = (0.0, 0.0, 0.0)
     true_hover_throttle: float | None = Field(default=None, gt=0.0, lt=1.0)
     believed_hover_throttle: float | None = Field(default=None, gt=0.0, lt=1.0)
     angle_boost: bool | None = None
@@ -69,6 +79,22 @@ class VehicleSpec(_Strict):
     rotor_drag_1_s: float | None = Field(default=None, ge=0.0)
     vertical_drag_1_s: float | None = Field(default=None, ge=0.0)
     radius_m: float = Field(default=0.25, gt=0.0)  # for collision with the terrain
+
+
+class ImuSpec(_Strict):
+    """The IMU stream the companion gets, as the autopilot sends it: a preset, and fields over it.
+
+    ``quiet_mems`` (the default) is a datasheet MEMS IMU on an airframe that does not vibrate;
+    ``px4_sih`` the HIGHRES_IMU of PX4's SIH as measured (vibration whenever the motors turn, and
+    the residual PX4's bias correction leaves). Each other field replaces the preset's.
+    """
+
+    preset: ImuPreset = ImuPreset.QUIET_MEMS
+    accel_offset_frd_m_s2: tuple[Finite, Finite, Finite] | None = None
+    gyro_offset_frd_rad_s: tuple[Finite, Finite, Finite] | None = None
+    vibration_accel_std_frd_m_s2: tuple[NonNegative, NonNegative, NonNegative] | None = None
+    vibration_gyro_std_frd_rad_s: tuple[NonNegative, NonNegative, NonNegative] | None = None
+    vibration_exponent: float | None = Field(default=None, ge=0.0, le=4.0, allow_inf_nan=False)
 
 
 class WindSpec(_Strict):
@@ -136,6 +162,7 @@ class Scenario(_Strict):
     world: dict[str, Any]
     vehicle: VehicleSpec = VehicleSpec()
     autopilot: AutopilotSpec = AutopilotSpec()
+    imu: ImuSpec = ImuSpec()
     wind: WindSpec = WindSpec()
     initial: InitialState
     controller: ControllerSpec
@@ -198,6 +225,26 @@ def flight_controller_params(scenario: Scenario) -> FlightControllerParams:
     if ap.angle_boost is not None:
         base = replace(base, angle_boost=ap.angle_boost)
     return base
+
+
+def imu_params(scenario: Scenario) -> ImuParams:
+    """The IMU stream's parameters: the scenario's preset with its overrides (the truth)."""
+    spec = scenario.imu
+    overrides = {k: v for k, v in spec.model_dump(exclude={"preset"}).items() if v is not None}
+    return replace(imu_preset(spec.preset), **overrides)
+
+
+def attitude_params(scenario: Scenario) -> AttitudeParams:
+    """The autopilot's attitude stream: its error from the scenario (the truth)."""
+    error = tuple(math.radians(a) for a in scenario.autopilot.attitude_error_deg)
+    return AttitudeParams(error_rpy_rad=(error[0], error[1], error[2]))
+
+
+def with_imu(scenario: Scenario, preset: ImuPreset | None) -> Scenario:
+    """``scenario`` flown with the IMU of ``preset`` instead of its own (itself for None)."""
+    if preset is None:
+        return scenario
+    return scenario.model_copy(update={"imu": ImuSpec(preset=preset)})
 
 
 def vehicle_params(scenario: Scenario) -> VehicleParams:

@@ -66,8 +66,8 @@ from sitl.lockstep import (
 )
 from sitl.mavlink_autopilot import MavlinkAutopilot
 from sitl.px4 import Px4Autopilot, Px4Mode
-from sitl.scenario import AutopilotFlavour, Scenario
-from sitl.sensors import Barometer, BaroParams, Imu, ImuParams
+from sitl.scenario import AutopilotFlavour, Scenario, attitude_params, imu_params
+from sitl.sensors import Barometer, BaroParams, Imu
 from sitl.udp_transport import Address, UdpEndpoint
 from sitl.vehicle import VehicleParams
 from sitl.world import World
@@ -80,7 +80,14 @@ def make_autopilot(scenario: Scenario, boot_wall_s: float, rng: np.random.Genera
     """The scenario's emulated autopilot, armed and airborne in its altitude-hold mode."""
     params = dict(scenario.autopilot.params)
     if scenario.autopilot.flavour is AutopilotFlavour.PX4:
-        return Px4Autopilot(boot_t_s=boot_wall_s, params=params, rng=rng, mode=Px4Mode.ALTCTL, armed=True)
+        return Px4Autopilot(
+            boot_t_s=boot_wall_s,
+            params=params,
+            rng=rng,
+            mode=Px4Mode.ALTCTL,
+            armed=True,
+            attitude_error_rpy_rad=attitude_params(scenario).error_rpy_rad,
+        )
     return ArduPilotCopter(boot_t_s=boot_wall_s, params=params, rng=rng, mode=CopterMode.ALT_HOLD, armed=True)
 
 
@@ -152,7 +159,8 @@ class RealTimeSitl:
                     self.faults.record(f, "true_hover_throttle", round(true_hover, 4))
         self.vehicle, self.fc, self.wind = build_plant(scenario, vp, fcp, rng, self.dt)
         self.mean_wind_ned_m_s = np.asarray(scenario.wind.mean_ned_m_s, dtype=np.float64)
-        self.imu = Imu(ImuParams(), rng)
+        self.imu = Imu(imu_params(scenario), rng)
+        self._weight_n = vp.weight_n  # the IMU's vibration follows the motors' thrust
         self.baro = Barometer(BaroParams(), rng)
         self.radius = scenario.vehicle.radius_m
         self.stats = ServeStats()
@@ -187,7 +195,7 @@ class RealTimeSitl:
         """One physics step with the autopilot's MAVLink round at its start."""
         t = self.vehicle.t_s
         truth = self.vehicle.truth()
-        self.imu.push(truth)
+        self.imu.push(truth, self.vehicle.thrust_n / self._weight_n)
         self.baro.push(truth)
         self._deliver_samples(t)
         # the autopilot's clock is the wall clock; physics time is offset by the run's start
