@@ -1047,16 +1047,20 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         """Whether SYS_STATUS shows the pre-arm check failing: disarmed and arming would be refused."""
         return not self._armed and bool(self._arm_refusal(False, t_s))
 
+    def _estimated_attitude(self) -> NDArray[np.float64]:
+        """The attitude estimate the autopilot reports (body → NED, w x y z): the truth here."""
+        return quat_normalize(self._state.q_body_to_ned)
+
     def _msg_attitude(self, t_s: float) -> MavMessage:
         """ATTITUDE (Euler angles and body rates of the estimate)."""
         s = self._state
-        roll, pitch, yaw = rotation_to_euler(quat_to_rotation(s.q_body_to_ned))
+        roll, pitch, yaw = rotation_to_euler(quat_to_rotation(self._estimated_attitude()))
         return self._enc.attitude_encode(self._boot_ms(s.t_s), roll, pitch, yaw, *_floats(s.omega_frd_rad_s))
 
     def _msg_attitude_quaternion(self, t_s: float) -> MavMessage:
-        """ATTITUDE_QUATERNION (body → NED, w x y z)."""
+        """ATTITUDE_QUATERNION (body → NED, w x y z) of the estimate."""
         s = self._state
-        q = quat_normalize(s.q_body_to_ned)
+        q = self._estimated_attitude()
         return self._enc.attitude_quaternion_encode(self._boot_ms(s.t_s), *_floats(q, s.omega_frd_rad_s))
 
     def _msg_highres_imu(self, t_s: float) -> MavMessage:

@@ -38,6 +38,7 @@ import math
 from typing import Unpack
 
 import numpy as np
+from numpy.typing import NDArray
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.geometry import quat_normalize
@@ -57,6 +58,7 @@ from sitl.mavlink_autopilot import (
     finite_int,
     level_quaternion,
 )
+from sitl.sensors import attitude_with_error
 
 PX4_DEFAULT_HOME = HomePosition(lat_deg=47.397742, lon_deg=8.545594, alt_amsl_m=488.0)  # PX4 SITL
 OFFBOARD_MIN_RATE_HZ = 2.0  # setpoints must stream faster than this ...
@@ -223,7 +225,8 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
     ``rc_available`` models the pilot's transmitter (centred sticks): manual modes need it;
     ``position_noise`` enables a GPS-like position estimate (modes needing a position, and the
     LOCAL_POSITION_NED/GLOBAL_POSITION_INT streams); ``boot_t_s`` is the boot instant on the
-    caller's clock and ``ekf_settle_s`` how long after boot the pre-arm checks pass.
+    caller's clock and ``ekf_settle_s`` how long after boot the pre-arm checks pass;
+    ``attitude_error_rpy_rad`` how far the attitude it reports is off the truth (none by default).
     """
 
     _refused_result = mav2.MAV_RESULT_TEMPORARILY_REJECTED
@@ -240,9 +243,15 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
     _firmware = (1, 15, 0, mav2.FIRMWARE_VERSION_TYPE_OFFICIAL)  # PX4 v1.15.0, official release
 
     def __init__(
-        self, *, rc_available: bool = True, mode: Px4Mode | None = None, **options: Unpack[AutopilotOptions]
+        self,
+        *,
+        rc_available: bool = True,
+        mode: Px4Mode | None = None,
+        attitude_error_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        **options: Unpack[AutopilotOptions],
     ) -> None:
         self._rc_available = rc_available
+        self._attitude_error_rpy_rad = attitude_error_rpy_rad
         self._sp_q = level_quaternion(0.0)
         self._sp_thrust = 0.0
         self._sp_last_t_s: float | None = None
@@ -252,6 +261,11 @@ class Px4Autopilot(MavlinkAutopilot[Px4Mode]):
             with_position = options.get("position_noise") is not None
             mode = Px4Mode.POSCTL if with_position and rc_available else Px4Mode.ALTCTL
         super().__init__(mode=mode, **options)
+
+    def _estimated_attitude(self) -> NDArray[np.float64]:
+        """EKF2's attitude, off the truth by ``attitude_error_rpy_rad`` (real SIH's is off by degrees in
+        yaw: its heading comes from a simulated magnetometer)."""
+        return quat_normalize(attitude_with_error(self._state.q_body_to_ned, self._attitude_error_rpy_rad))
 
     # ------------------------------------------------------------------ offboard signal
 
