@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from sitl.mavlink_autopilot import HomePosition
     from sitl.report import FlightReport
+    from sitl.sensors import ImuPreset
 
 from companion.errors import CompanionError
 from sitl.companion_commands import GAINS_DESCRIPTION, add_demo_arguments, add_gains_arguments, tune_gains
@@ -52,17 +53,24 @@ class _Progress:
             print(file=sys.stderr)
 
 
+def _imu_preset(args: argparse.Namespace) -> ImuPreset | None:
+    """The IMU preset ``--imu`` names, None without."""
+    from sitl.sensors import ImuPreset
+
+    return None if args.imu is None else ImuPreset(args.imu)
+
+
 def _fly(args: argparse.Namespace) -> int:
     from sitl.lockstep import baseline_controller, fly
     from sitl.plot import plot_flight
-    from sitl.scenario import load_scenario
+    from sitl.scenario import load_scenario, with_imu
 
     if not args.lockstep:
         raise CompanionError(
             "real-time flight against a daemon is `companion-sitl serve` with the daemon; "
             "use --lockstep to fly in one process as fast as the CPU allows"
         )
-    scenario = load_scenario(resolve_scenario(args.scenario))
+    scenario = with_imu(load_scenario(resolve_scenario(args.scenario)), _imu_preset(args))
     progress = _Progress(scenario.name, enabled=not args.quiet and sys.stderr.isatty())
     if args.measurement == "rendered":
         if args.controller == "baseline":
@@ -308,7 +316,7 @@ def _check(args: argparse.Namespace) -> int:
 
 def _table(args: argparse.Namespace) -> int:
     from sitl.lockstep import baseline_controller, fly
-    from sitl.scenario import load_scenario
+    from sitl.scenario import load_scenario, with_imu
 
     paths = sorted(SCENARIO_DIR.glob("*.yaml"))
     groups = ["oracle", "baseline"] + (["rendered"] if args.rendered else [])
@@ -322,7 +330,7 @@ def _table(args: argparse.Namespace) -> int:
         return f" {final} | {rep['min_clearance_m']:.3f} | {rep['rms_d_err_m']:.3f} |"
 
     for k, path in enumerate(paths):
-        scenario = load_scenario(path)
+        scenario = with_imu(load_scenario(path), _imu_preset(args))
         if not args.quiet and sys.stderr.isatty():
             print(f"\r[{k + 1}/{len(paths)}] {scenario.name:32s}", end="", file=sys.stderr, flush=True)
         reports = {
@@ -361,7 +369,7 @@ def _fault_matrix(args: argparse.Namespace) -> int:
     from sitl.fault_matrix import FLAVOURS, fly_row, rows, summary, table
 
     try:
-        specs = rows(args.faults, args.scenarios, FLAVOURS)
+        specs = rows(args.faults, args.scenarios, FLAVOURS, _imu_preset(args))
     except KeyError as exc:
         raise CompanionError(str(exc.args[0])) from None
     for name in {s.scenario for s in specs}:
@@ -460,6 +468,18 @@ def _warm_up(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_imu_option(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--imu PRESET``: fly with a named IMU instead of the scenario's own."""
+    from sitl.sensors import ImuPreset  # numpy and the sensor models: light
+
+    parser.add_argument(
+        "--imu",
+        choices=[p.value for p in ImuPreset],
+        help=f"fly {what} with this IMU instead of the scenario's (px4_sih: PX4 SIH's vibration and "
+        "bias residual, as measured)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``companion-sitl``."""
     parser = argparse.ArgumentParser(
@@ -487,6 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--report", metavar="OUT.json", help="write the JSON report here")
     fly.add_argument("--plot", metavar="OUT.png", help="write a plot of the flight here")
     fly.add_argument("--quiet", action="store_true", help="no progress line")
+    _add_imu_option(fly, "the flight")
     fly.set_defaults(func=_fly)
     serve = sub.add_parser(
         "serve",
@@ -590,6 +611,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="also fly each scenario on rendered images (the product pipeline)",
     )
     table.add_argument("--quiet", action="store_true", help="no progress line")
+    _add_imu_option(table, "every flight")
     table.set_defaults(func=_table)
     matrix = sub.add_parser(
         "fault-matrix",
@@ -605,6 +627,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     matrix.add_argument("--scenarios", nargs="+", metavar="NAME", help="only these shipped scenarios")
     matrix.add_argument("--quiet", action="store_true", help="no progress lines")
+    _add_imu_option(matrix, "every row")
     matrix.set_defaults(func=_fault_matrix)
     soak = sub.add_parser(
         "soak",

@@ -50,7 +50,8 @@ from sitl.faults import (
     WindGust,
     WrongHoverThrottle,
 )
-from sitl.scenario import AutopilotFlavour, Scenario, load_scenario
+from sitl.scenario import AutopilotFlavour, Scenario, load_scenario, with_imu
+from sitl.sensors import ImuPreset
 from sitl.shipped import scenario_path
 
 FAULT_START_S = 2.0
@@ -165,12 +166,14 @@ class RowSpec:
     fault: str
     scenario: str
     flavour: AutopilotFlavour
+    imu: ImuPreset | None = None  # the scenario's own IMU without
 
 
 def rows(
     faults: Sequence[str] | None = None,
     scenarios: Sequence[str] | None = None,
     flavours: Sequence[AutopilotFlavour] = FLAVOURS,
+    imu: ImuPreset | None = None,
 ) -> list[RowSpec]:
     """The matrix's rows (all by default), in table order; unknown names raise ``KeyError``."""
     names = list(faults) if faults else list(FAULTS)
@@ -178,7 +181,7 @@ def rows(
         if n not in FAULTS:
             raise KeyError(f"unknown fault {n!r}; known: {', '.join(FAULTS)}")
     return [
-        RowSpec(f, s, fl)
+        RowSpec(f, s, fl, imu)
         for s in (scenarios or SCENARIOS)
         for f in names
         for fl in flavours
@@ -188,7 +191,7 @@ def rows(
 
 def row_scenario(spec: RowSpec, base: Scenario | None = None) -> Scenario:
     """The row's scenario: the base one shortened, its feature moved, the flavour and the fault set."""
-    s = base or load_scenario(scenario_path(spec.scenario))
+    s = with_imu(base or load_scenario(scenario_path(spec.scenario)), spec.imu)
     data = s.model_dump(mode="json")
     data["duration_s"] = FLIGHT_S
     data["settle_after_s"] = 0.0
