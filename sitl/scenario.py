@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from companion.config import (
     ApertureSpec,
@@ -66,6 +66,18 @@ class AutopilotSpec(_Strict):
     # how far its attitude estimate (ATTITUDE, ATTITUDE_QUATERNION) is off the truth: roll, pitch,
     # yaw of a rotation of the NED frame (real PX4 SIH: see tests/px4_sih.py); none by default
     attitude_error_deg: tuple[AttitudeErrorDeg, AttitudeErrorDeg, AttitudeErrorDeg] = (0.0, 0.0, 0.0)
+
+    @model_validator(mode="after")
+    def _attitude_error_is_px4s(self) -> AutopilotSpec:
+        # only the emulated PX4 sends its estimate off the truth: the companion's two attitude
+        # sources (the stream in lockstep, the MAVLink messages) must not disagree
+        if any(self.attitude_error_deg) and self.flavour is not AutopilotFlavour.PX4:
+            raise ValueError(
+                "attitude_error_deg is emulated for the px4 flavour only (the emulated ArduPilot "
+                "reports the true attitude)"
+            )
+        return self
+
     true_hover_throttle: float | None = Field(default=None, gt=0.0, lt=1.0)
     believed_hover_throttle: float | None = Field(default=None, gt=0.0, lt=1.0)
     angle_boost: bool | None = None

@@ -44,7 +44,7 @@ def test_that_a_preset_is_taken_and_fields_replace_the_preset_s() -> None:
 
 
 def test_that_the_attitude_error_is_read_in_degrees() -> None:
-    s = scenario_from_dict(flat_floor(autopilot={"attitude_error_deg": [0.8, -0.2, 6.0]}))
+    s = scenario_from_dict(flat_floor(autopilot={"flavour": "px4", "attitude_error_deg": [0.8, -0.2, 6.0]}))
     assert attitude_params(s).error_rpy_rad == pytest.approx(tuple(math.radians(a) for a in (0.8, -0.2, 6.0)))
 
 
