@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -17,7 +17,7 @@ from tests.sitl.test_scenario_imu import flat_floor
 class Recording(OracleController):
     """The oracle law, keeping every IMU sample it was handed."""
 
-    samples: list[ImuSample] = []
+    samples: ClassVar[list[ImuSample]] = []
 
     def update(self, obs: Any) -> Any:
         Recording.samples.extend(obs.imu)
