@@ -24,11 +24,10 @@ def messages(ap: Px4Autopilot, imu: Imu | None, duration_s: float, mtype: str) -
     """The ``mtype`` messages the hovering autopilot sends over ``duration_s``, fed ``imu``'s samples."""
     client = Client()
     out: list[Any] = []
-    n = round(duration_s * 1000)
-    for k in range(n):
-        t = k / 1000.0
+    for k in range(round(duration_s * 200.0)):  # the autopilot's loop at the IMU's 200 Hz
+        t = k / 200.0
         truth = replace(HOVER, t_s=t)
-        sample = imu.sample(truth, 1.0) if imu is not None and k % 5 == 0 else None  # a 200 Hz IMU
+        sample = imu.sample(truth, 1.0) if imu is not None else None
         out += [m for m in client.decode(ap.outgoing(t, truth, sample, None)) if m.get_type() == mtype]
     return out
 
@@ -93,3 +92,22 @@ def test_that_the_attitude_streams_are_off_the_truth_by_ekf2s_error(
     for m in eulers:
         R_err = euler_to_rotation(m.roll, m.pitch, m.yaw) @ R_true.T
         assert rotation_to_euler(R_err) == pytest.approx(error_rad, abs=1e-6)
+
+
+def test_that_both_shells_build_the_emulated_px4_with_the_scenario_s_attitude_error() -> None:
+    from sitl.lockstep import lockstep_autopilot
+    from sitl.scenario import scenario_from_dict
+    from sitl.serve import make_autopilot
+    from tests.sitl.test_scenario_imu import flat_floor
+
+    error_deg = px4_sih.HOVER_ATTITUDE_ERROR_DEG[0]
+    scenario = scenario_from_dict(
+        flat_floor(autopilot={"flavour": "px4", "attitude_error_deg": list(error_deg)})
+    )
+    rng = np.random.default_rng(0)
+    R_true = quat_to_rotation(HOVER.q_body_to_ned)
+    for ap in (lockstep_autopilot(scenario, rng), make_autopilot(scenario, -10.0, rng)):
+        assert isinstance(ap, Px4Autopilot)
+        [m, *_] = messages(ap, None, 0.1, "ATTITUDE_QUATERNION")
+        R_err = quat_to_rotation(np.array([m.q1, m.q2, m.q3, m.q4])) @ R_true.T
+        assert rotation_to_euler(R_err) == pytest.approx(SIH_ERROR_RAD, abs=1e-6)
