@@ -24,6 +24,7 @@ from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel, mount_rotation
 from companion.pipeline import (
     ApertureConfig,
+    InFlightStart,
     Pipeline,
     PipelineConfig,
     PipelineInputs,
@@ -93,6 +94,7 @@ def ekf_config(vehicle: VehicleConfig, guard: GuardSection, imu: ImuSection | No
         max_accel_noise_std_m_s2=imu.max_accel_noise_std_m_s2,
         initial_accel_bias_std_m_s2=imu.initial_accel_bias_std_m_s2,
         accel_bias_random_walk_m_s3_rt_hz=imu.accel_bias_random_walk_m_s3_rt_hz,
+        accel_bias_xy_random_walk_m_s3_rt_hz=imu.accel_bias_xy_random_walk_m_s3_rt_hz,
         rotor_drag_1_s=vehicle.rotor_drag_1_s,
         vertical_drag_1_s=vehicle.vertical_drag_1_s,
         fuse_autopilot_attitude=True,
@@ -131,10 +133,13 @@ def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: fl
     )
 
 
-def build_pipeline(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: float) -> Pipeline:
-    """The core for this engagement: apertures fixed in NED at the heading of engagement."""
+def build_pipeline(
+    cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: float, in_flight: InFlightStart | None = None
+) -> Pipeline:
+    """The core for this engagement: apertures fixed in NED at the heading of engagement; its
+    estimator started from the autopilot's attitude and velocity when it starts in the air."""
     pc = pipeline_config(cfg, thrust_model, yaw_rad)
-    return Pipeline(pc, np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0]))
+    return Pipeline(pc, np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0]), in_flight)
 
 
 def reengaged_pipeline(

@@ -49,7 +49,7 @@ from companion.errors import CompanionError
 from companion.measurements import AutopilotState, BaroSample, Frame, ImuSample
 
 if TYPE_CHECKING:
-    from companion.pipeline import Telemetry
+    from companion.pipeline import InFlightStart, Telemetry
 
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
@@ -139,6 +139,7 @@ class CoreBuildRecord:
     yaw_rad: float
     thrust_model: ThrustModel
     keep_estimator: bool
+    in_flight: InFlightStart | None = None  # started in the air: what the estimator started from
 
 
 @dataclass(frozen=True)
@@ -383,6 +384,10 @@ CORE_BUILD_SCHEMA = _object(
         "reason": {"type": "string", "enum": [r.value for r in CoreBuildReason]},
         "yaw_rad": _NUM,
         "keep_estimator": {"type": "boolean"},
+        "in_flight": {
+            "type": ["object", "null"],
+            "properties": {"q_body_to_ned": _QUAT, "v_ned_m_s": {"type": ["array", "null"]}},
+        },
         "thrust_model": {
             "type": "object",
             "properties": {
@@ -438,6 +443,10 @@ CORE_STEP_SCHEMA = _object(
                 "down_m": _NUM,
                 "law_refused": {"type": "boolean"},
                 "estimate_implausible": {"type": "boolean"},
+                "accel_noise_std_frd_m_s2": _VEC3,
+                "gyro_noise_std_frd_rad_s": _VEC3,
+                "accel_bias_frd_m_s2": _VEC3,
+                "accel_bias_std_frd_m_s2": _VEC3,
             },
         },
     },
@@ -639,8 +648,29 @@ def encode_core_build(record: CoreBuildRecord) -> bytes:
             "reason": record.reason.value,
             "yaw_rad": _num(record.yaw_rad),
             "keep_estimator": record.keep_estimator,
+            "in_flight": _in_flight_obj(record.in_flight),
             "thrust_model": _thrust_model_obj(record.thrust_model),
         }
+    )
+
+
+def _in_flight_obj(start: InFlightStart | None) -> dict[str, Any] | None:
+    if start is None:
+        return None
+    v = start.v_ned_m_s
+    return {"q_body_to_ned": _vec(start.q_body_to_ned), "v_ned_m_s": None if v is None else _vec(v)}
+
+
+def _decode_in_flight(obj: Any) -> InFlightStart | None:
+    """A core's in-flight start (absent in logs from before it was recorded: a ground start)."""
+    from companion.pipeline import InFlightStart  # the core's type; the schemas load without it
+
+    if obj is None:
+        return None
+    q = _floats(obj["q_body_to_ned"], 4)
+    v = obj["v_ned_m_s"]
+    return InFlightStart(
+        (q[0], q[1], q[2], q[3]), None if v is None else (float(v[0]), float(v[1]), float(v[2]))
     )
 
 
@@ -679,6 +709,7 @@ def _telemetry_obj(tel: Telemetry) -> dict[str, Any]:
         "down_m": _num(tel.down_m),
         "law_refused": tel.law_refused,
         "estimate_implausible": tel.estimate_implausible,
+        **{name: _vec(getattr(tel, name)) for name in _IMU_TELEMETRY},
     }
 
 
@@ -808,7 +839,18 @@ def _decode_core_build(obj: Any) -> CoreBuildRecord:
         yaw_rad=float(obj["yaw_rad"]),
         thrust_model=model,
         keep_estimator=bool(obj["keep_estimator"]),
+        in_flight=_decode_in_flight(obj.get("in_flight")),
     )
+
+
+_NAN_VEC3 = ("nan", "nan", "nan")
+# the telemetry's IMU noise and accelerometer bias, 3-vectors each
+_IMU_TELEMETRY = (
+    "accel_noise_std_frd_m_s2",
+    "gyro_noise_std_frd_rad_s",
+    "accel_bias_frd_m_s2",
+    "accel_bias_std_frd_m_s2",
+)
 
 
 def _floats(items: Any, n: int | None = None) -> tuple[float, ...]:
@@ -851,6 +893,8 @@ def _decode_telemetry_exact(obj: Any) -> Telemetry:
         down_m=float(obj["down_m"]),
         law_refused=bool(obj.get("law_refused", False)),  # absent from logs written before it
         estimate_implausible=bool(obj.get("estimate_implausible", False)),  # likewise
+        # the IMU's noise and bias: absent from logs written before they were recorded
+        **{name: _floats(obj.get(name, _NAN_VEC3), 3) for name in _IMU_TELEMETRY},  # type: ignore[arg-type]
     )
 
 
