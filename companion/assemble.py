@@ -90,6 +90,9 @@ def aperture_configs(cfg: CompanionConfig, yaw_rad: float) -> list[ApertureConfi
 # the autopilot's tilt "fused" this loosely is its heading alone: the estimator's own tilt sigma is
 # a degree or two, so a 90° one moves it by a few ten-thousandths of what it says
 HEADING_ONLY_TILT_STD_RAD = math.radians(90.0)
+# under the heading alone, tilt, x/y accelerometer bias and velocity trade off unseen in flight: the
+# bias starts as sure as after a rest and is held there instead of wandering with the velocity
+HEADING_ONLY_ACCEL_BIAS_STD_M_S2 = 0.05
 
 
 def ekf_config(
@@ -107,6 +110,16 @@ def ekf_config(
         if attitude_reference is AttitudeReference.TILT_AND_HEADING
         else HEADING_ONLY_TILT_STD_RAD
     )
+    # the x/y accelerometer bias is observable in flight only against a tilt reference (the
+    # estimation package's docstring): with the autopilot's heading alone it is held, not learnt
+    tilt_fused = attitude_reference is AttitudeReference.TILT_AND_HEADING
+    bias_std = imu.initial_accel_bias_std_m_s2
+    if bias_std is None:
+        bias_std = EkfConfig.initial_accel_bias_std_m_s2 if tilt_fused else HEADING_ONLY_ACCEL_BIAS_STD_M_S2
+    bias_xy_walk = imu.accel_bias_xy_random_walk_m_s3_rt_hz
+    if bias_xy_walk is None:
+        walk_z = imu.accel_bias_random_walk_m_s3_rt_hz
+        bias_xy_walk = EkfConfig.accel_bias_xy_random_walk_m_s3_rt_hz if tilt_fused else walk_z
     return EkfConfig(
         imu_noise=imu.noise,
         gyro_noise_density_rad_s_rt_hz=imu.gyro_noise_density_rad_s_rt_hz,
@@ -114,9 +127,9 @@ def ekf_config(
         imu_noise_time_constant_s=imu.noise_time_constant_s,
         max_gyro_noise_std_rad_s=imu.max_gyro_noise_std_rad_s,
         max_accel_noise_std_m_s2=imu.max_accel_noise_std_m_s2,
-        initial_accel_bias_std_m_s2=imu.initial_accel_bias_std_m_s2,
+        initial_accel_bias_std_m_s2=bias_std,
         accel_bias_random_walk_m_s3_rt_hz=imu.accel_bias_random_walk_m_s3_rt_hz,
-        accel_bias_xy_random_walk_m_s3_rt_hz=imu.accel_bias_xy_random_walk_m_s3_rt_hz,
+        accel_bias_xy_random_walk_m_s3_rt_hz=bias_xy_walk,
         rotor_drag_1_s=vehicle.rotor_drag_1_s,
         vertical_drag_1_s=vehicle.vertical_drag_1_s,
         drag_ballistic_coef_kg_m2=vehicle.drag_ballistic_coef_kg_m2,

@@ -287,13 +287,14 @@ class ImuSection(_Strict):
     noise_time_constant_s: float = Field(default=_EKF.imu_noise_time_constant_s, gt=0.0, le=60.0)
     max_gyro_noise_std_rad_s: float = Field(default=_EKF.max_gyro_noise_std_rad_s, gt=0.0, le=10.0)
     max_accel_noise_std_m_s2: float = Field(default=_EKF.max_accel_noise_std_m_s2, gt=0.0, le=100.0)
-    initial_accel_bias_std_m_s2: float = Field(default=_EKF.initial_accel_bias_std_m_s2, gt=0.0, le=5.0)
     accel_bias_random_walk_m_s3_rt_hz: float = Field(
         default=_EKF.accel_bias_random_walk_m_s3_rt_hz, ge=0.0, le=1.0
     )  # z
-    accel_bias_xy_random_walk_m_s3_rt_hz: float = Field(
-        default=_EKF.accel_bias_xy_random_walk_m_s3_rt_hz, ge=0.0, le=1.0
-    )
+    # None: by what makes the x/y bias observable in flight (companion.assemble.ekf_config): learnt
+    # (a wide start, a fast walk) while the autopilot's tilt is fused, held (narrow, z's slow walk)
+    # under autopilot.attitude_reference heading, where tilt, bias and velocity trade off unseen
+    initial_accel_bias_std_m_s2: float | None = Field(default=None, gt=0.0, le=5.0)
+    accel_bias_xy_random_walk_m_s3_rt_hz: float | None = Field(default=None, ge=0.0, le=1.0)
 
     @model_validator(mode="after")
     def _ceilings_above_the_floors(self) -> ImuSection:
