@@ -30,11 +30,19 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.io.mavlink_link import MavlinkLink, StreamRequest
+from companion.io.mavlink_link import PX4_STREAMS, MavlinkLink, StreamMessage, StreamRequest
 
 DATA = Path(__file__).resolve().parent / "data" / "autopilots"
 _STAMP = struct.Struct(">Q")
 _V2_HEADER, _V1_HEADER, _CRC, _SIGNATURE = 10, 6, 2, 13
+
+# the recorded PX4 traffic answers the link of its day, which asked for HIGHRES_IMU; the link now asks
+# for SCALED_IMU (calibrated, without EKF2's bias estimate), which PX4 sends on the same 4 ms samples
+# at the same rate: the replays ask as the recording's link asked
+RECORDED_PX4_STREAMS = tuple(
+    StreamRequest(StreamMessage.HIGHRES_IMU, s.rate_hz) if s.message is StreamMessage.SCALED_IMU else s
+    for s in PX4_STREAMS
+)
 
 
 @dataclass(frozen=True)

@@ -171,9 +171,10 @@ def test_that_the_emulated_arducopter_refuses_a_message_it_has_not_as_the_real_o
 
 def test_that_the_companions_requests_in_the_recordings_are_the_ones_the_link_sends() -> None:
     """The requests fed to the emulators are the link's streams: the comparison is at the right rates."""
-    from companion.io.mavlink_link import ARDUPILOT_STREAMS, PX4_STREAMS
+    from companion.io.mavlink_link import ARDUPILOT_STREAMS
+    from tests.tlog_replay import RECORDED_PX4_STREAMS
 
-    for flavour, streams in (("px4", PX4_STREAMS), ("ardupilot", ARDUPILOT_STREAMS)):
+    for flavour, streams in (("px4", RECORDED_PX4_STREAMS), ("ardupilot", ARDUPILOT_STREAMS)):
         asked = {(round(m.param1), m.param2) for m in companion_requests(flavour)}
         assert {(int(s.message), 1e6 / s.rate_hz) for s in streams} <= asked
 

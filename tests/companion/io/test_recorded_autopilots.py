@@ -22,7 +22,6 @@ from companion.geometry import quat_to_rotation
 from companion.io.ardupilot import ArduPilotAdapter
 from companion.io.mavlink_link import (
     ARDUPILOT_STREAMS,
-    PX4_STREAMS,
     SLOW_STREAM_FRACTION,
     AttitudeSample,
     MavlinkLink,
@@ -35,7 +34,15 @@ from companion.measurements import BaroSample, ImuSample
 from tests import px4_sih
 from tests.readiness import BACKSTOP_S
 from tests.sitl.mavlink_clients import free_udp_port
-from tests.tlog_replay import LinkReplay, Record, RecordedAutopilot, autopilot_system, messages, read_tlog
+from tests.tlog_replay import (
+    RECORDED_PX4_STREAMS,
+    LinkReplay,
+    Record,
+    RecordedAutopilot,
+    autopilot_system,
+    messages,
+    read_tlog,
+)
 
 T = TypeVar("T")
 
@@ -143,7 +150,7 @@ def test_that_the_link_measures_the_rates_real_px4_sends_and_asks_again_for_the_
     records = read_tlog(PX4)
 
     async def replay() -> tuple[StreamStats, ...]:
-        async with LinkReplay(records, streams=PX4_STREAMS) as rp:
+        async with LinkReplay(records, streams=RECORDED_PX4_STREAMS) as rp:
             rp.feed_until(messages(records, "HIGHRES_IMU")[-1]._timestamp + 1e-6)
             return rp.link.stats.streams
 
@@ -265,7 +272,9 @@ def test_that_the_real_imu_and_baro_decode_to_physical_values() -> None:
 
 
 @pytest.mark.integration
-@pytest.mark.parametrize(("name", "flavour_streams"), [(PX4, PX4_STREAMS), (ARDUCOPTER, ARDUPILOT_STREAMS)])
+@pytest.mark.parametrize(
+    ("name", "flavour_streams"), [(PX4, RECORDED_PX4_STREAMS), (ARDUCOPTER, ARDUPILOT_STREAMS)]
+)
 def test_that_the_link_decodes_the_real_imu_attitude_and_baro_into_si_samples(
     name: str, flavour_streams: tuple[StreamRequest, ...]
 ) -> None:
