@@ -129,7 +129,10 @@ def test_that_serve_streams_both_cameras_at_rate_with_their_latency(tmp_path: Pa
         proc.wait(timeout=30.0)
     for cam in (0, 1):
         mine = [f for f in frames if f[1] == cam]
-        assert 40 <= len(mine) <= 56, len(mine)  # 25 Hz over 2 s (±3 frames of start/stop slack)
+        assert len(mine) >= 40, len(mine)  # about 2 s of them
+        stamps = [f[4] for f in mine]  # the rate on serve's exposure stamps, not on arrival: frames
+        rate_hz = (len(stamps) - 1) / (stamps[-1] - stamps[0])  # queued before the client read come at once
+        assert rate_hz == pytest.approx(25.0, rel=0.05), rate_hz
         assert all(f[3] == (120, 160) for f in mine)
         seqs = [f[2] for f in mine]
         assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
