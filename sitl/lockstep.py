@@ -398,28 +398,42 @@ def lockstep_autopilot(scenario: Scenario, rng: np.random.Generator) -> MavlinkA
     """
     from companion.config import DEFAULT_MAX_SETPOINT_TIMEOUT_S
     from companion.io.params import SETPOINT_TIMEOUT_PARAM
-    from sitl.ardupilot import ArduPilotCopter, hover_drift
-    from sitl.px4 import Px4Autopilot
 
     params = dict(scenario.autopilot.params)
     timeout_param = SETPOINT_TIMEOUT_PARAM[scenario.autopilot.flavour.value]
     params.setdefault(timeout_param, DEFAULT_MAX_SETPOINT_TIMEOUT_S)
-    boot = -AUTOPILOT_BOOT_S
+    if scenario.autopilot.flavour is AutopilotFlavour.ARDUPILOT:
+        params["GUID_OPTIONS"] = int(params.get("GUID_OPTIONS", 0)) | GUID_OPTIONS_THRUST_IS_THROTTLE
+    return emulated_autopilot(scenario, -AUTOPILOT_BOOT_S, rng, params, ArduPilotCodec.control_mode)
+
+
+def emulated_autopilot(
+    scenario: Scenario,
+    boot_t_s: float,
+    rng: np.random.Generator,
+    params: dict[str, float],
+    ardupilot_mode: ArduCopterMode,
+) -> MavlinkAutopilot[Any]:
+    """The scenario's emulated autopilot with ``params``, armed: PX4 in ALTCTL, ArduCopter in
+    ``ardupilot_mode``; the attitude error and hover drift the scenario gives it (the lockstep's and
+    serve's alike)."""
+    from sitl.ardupilot import ArduPilotCopter, hover_drift
+    from sitl.px4 import Px4Autopilot
+
     if scenario.autopilot.flavour is AutopilotFlavour.PX4:
         return Px4Autopilot(
-            boot_t_s=boot,
+            boot_t_s=boot_t_s,
             params=params,
             rng=rng,
             mode=Px4Mode.ALTCTL,
             armed=True,
             attitude_error_rpy_rad=attitude_params(scenario).error_rpy_rad,
         )
-    params["GUID_OPTIONS"] = int(params.get("GUID_OPTIONS", 0)) | GUID_OPTIONS_THRUST_IS_THROTTLE
     return ArduPilotCopter(
-        boot_t_s=boot,
+        boot_t_s=boot_t_s,
         params=params,
         rng=rng,
-        mode=ArduPilotCodec.control_mode,
+        mode=ardupilot_mode,
         armed=True,
         hover_drift=hover_drift(scenario.autopilot.hover_drift_tilt_deg, scenario.seed),
     )

@@ -44,7 +44,7 @@ import numpy as np
 
 from companion.io.frame_stream import FrameStreamServer, StreamFrame
 from companion.measurements import BaroSample, Frame, ImuSample
-from sitl.ardupilot import ArduPilotCopter, CopterMode, hover_drift
+from sitl.ardupilot import ArduPilotCopter, CopterMode
 from sitl.camera_rig import CameraRig
 from sitl.faults import (
     DelayLine,
@@ -58,6 +58,7 @@ from sitl.interfaces import TruthState
 from sitl.lockstep import (
     PHYSICS_RATE_HZ,
     build_plant,
+    emulated_autopilot,
     flight_controller_params,
     heartbeat_spoofers,
     hold_mode,
@@ -65,8 +66,7 @@ from sitl.lockstep import (
     vehicle_params,
 )
 from sitl.mavlink_autopilot import MavlinkAutopilot
-from sitl.px4 import Px4Autopilot, Px4Mode
-from sitl.scenario import AutopilotFlavour, Scenario, attitude_params, imu_params
+from sitl.scenario import AutopilotFlavour, Scenario, imu_params
 from sitl.sensors import Barometer, BaroParams, Imu
 from sitl.udp_transport import Address, UdpEndpoint
 from sitl.vehicle import VehicleParams
@@ -82,19 +82,8 @@ MAX_CATCH_UP_S = 0.05
 
 def make_autopilot(scenario: Scenario, boot_wall_s: float, rng: np.random.Generator) -> MavlinkAutopilot[Any]:
     """The scenario's emulated autopilot, armed and airborne in its altitude-hold mode."""
-    params = dict(scenario.autopilot.params)
-    if scenario.autopilot.flavour is AutopilotFlavour.PX4:
-        return Px4Autopilot(
-            boot_t_s=boot_wall_s,
-            params=params,
-            rng=rng,
-            mode=Px4Mode.ALTCTL,
-            armed=True,
-            attitude_error_rpy_rad=attitude_params(scenario).error_rpy_rad,
-        )
-    drift = hover_drift(scenario.autopilot.hover_drift_tilt_deg, scenario.seed)
-    return ArduPilotCopter(
-        boot_t_s=boot_wall_s, params=params, rng=rng, mode=CopterMode.ALT_HOLD, armed=True, hover_drift=drift
+    return emulated_autopilot(
+        scenario, boot_wall_s, rng, dict(scenario.autopilot.params), CopterMode.ALT_HOLD
     )
 
 
