@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out
 
-.PHONY: help setup prepare vehicle check test lint typecheck unit systemd-tools demo bench scenarios fault-matrix soak campaign fuzz clean
+.PHONY: help setup prepare vehicle check test lint typecheck unit systemd-tools gstreamer demo bench scenarios fault-matrix soak campaign fuzz clean
 
 help:
 	@echo "make demo   - fly a scenario and write its report, log and plot under $(OUT)/"
@@ -64,7 +64,7 @@ typecheck: $(STAMP)
 # that a module's fixtures (a flight, a wheel) are made once; the real-time flights share one group. The integration tests run against the wall clock and assert rates and
 # latencies: they run after the others, never beside a CPU-bound test that would starve them
 PYTEST := $(BIN)/python -m pytest -q -n 2 --dist loadgroup
-unit: $(WARM) systemd-tools
+unit: $(WARM) systemd-tools gstreamer
 	$(PYTEST) --durations=15 -m "not integration"
 	$(PYTEST) --durations=15 -m integration
 
@@ -72,11 +72,25 @@ unit: $(WARM) systemd-tools
 systemd-tools:
 	@command -v systemd-analyze >/dev/null || (apt-get update -qq && apt-get install -y -qq systemd >/dev/null)
 
+# the gst:// camera tests need GStreamer and PyGObject (the `gst` extra, pyproject.toml). The venv's
+# CPython is not Debian's, so Debian's python3-gi is not on its path: PyGObject is built from PyPI
+# into the venv, against Debian's GStreamer and introspection data. Nothing is done where it works
+GST_DEBS := gir1.2-gstreamer-1.0 gir1.2-gst-plugins-base-1.0 gstreamer1.0-plugins-base \
+	libgirepository1.0-dev libcairo2-dev pkg-config gcc
+gstreamer: $(STAMP) systemd-tools
+	@$(BIN)/python -c "from companion.io.gstreamer import gstreamer_unavailable as u; raise SystemExit(u())" \
+		2>/dev/null || { \
+		missing=$$(for p in $(GST_DEBS); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null \
+			| grep -q 'ok installed' || echo $$p; done); \
+		if [ -n "$$missing" ]; then apt-get update -qq && \
+			apt-get install -y -qq --no-install-recommends -o DPkg::Lock::Timeout=600 $$missing >/dev/null; fi; \
+		$(BIN)/python -m pip install --quiet -e '.[gst]'; }
+
 test: prepare
 	@$(MAKE) --no-print-directory unit
 
 # the inner loop: what `make test` runs but the tests marked slow or integration (pyproject.toml)
-check: prepare
+check: prepare gstreamer
 	$(PYTEST) -m "not slow and not integration"
 
 demo: $(WARM)

@@ -1,11 +1,12 @@
 """Camera sources: frames of one or more cameras, stamped on the companion's clock, behind one contract.
 
-Three implementations, picked by the camera's ``source`` URL (``open_camera_source``):
+Four implementations, picked by the camera's ``source`` URL (``open_camera_source``):
 
 ===================== ======================= ===================================================
 URL                   class                   frames from
 ===================== ======================= ===================================================
 ``v4l2:///dev/videoN`` ``V4l2CameraSource``   a V4L2 device through OpenCV (``cv2.CAP_V4L2``)
+``gst://PIPELINE``    ``GstCameraSource``     a GStreamer pipeline's appsink (``companion.io.gstreamer``)
 ``sitl://HOST:PORT``  ``SitlCameraSource``    the SITL's loopback frame stream (several cameras)
 ``mcap://PATH.mcap``  ``McapCameraSource``    the frames recorded in a flight log (replay)
 ===================== ======================= ===================================================
@@ -38,7 +39,7 @@ from numpy.typing import NDArray
 from companion.errors import CompanionError
 from companion.measurements import Frame
 
-URL_FORMS = "v4l2:///dev/videoN, sitl://HOST:PORT or mcap://PATH.mcap"
+URL_FORMS = "v4l2:///dev/videoN, gst://PIPELINE, sitl://HOST:PORT or mcap://PATH.mcap"
 _CLOSE_WAIT_S = 2.0  # how long close() waits for a read still running in a worker thread
 _MAX_DELIVERY_S = 1.0  # a recorded log time later than this after the exposure is not a delivery time
 _READ_STALL_S = 30.0  # reading the next frame of a log taking longer than this is an error
@@ -426,7 +427,7 @@ def open_camera_source(
     """The source of ``cameras`` (their config index and settings), all of which name ``url``.
 
     ``sitl://HOST:PORT`` carries several cameras (stream camera ``k`` is ``cameras[k]``);
-    ``v4l2:///dev/videoN`` one; ``mcap://PATH`` (relative to the working directory, or
+    ``v4l2:///dev/videoN`` and ``gst://PIPELINE`` one; ``mcap://PATH`` (relative to the working directory, or
     ``mcap:///abs/path``) the recorded ones, paced on ``clock`` unless ``realtime`` is false.
     """
     cameras = list(cameras)
@@ -450,6 +451,14 @@ def open_camera_source(
             raise CameraError(url, f"a V4L2 device is one camera, but cameras {names} all name it")
         index, camera = cameras[0]
         return V4l2CameraSource(rest, index, camera, clock)
+    if scheme == "gst" and sep:
+        from companion.io.gstreamer import GstCameraSource
+
+        if len(cameras) > 1:
+            names = ", ".join(repr(c.name) for _, c in cameras)
+            raise CameraError(url, f"a GStreamer pipeline is one camera, but cameras {names} all name it")
+        index, camera = cameras[0]
+        return GstCameraSource(rest, index, camera, clock)
     if scheme == "mcap" and sep:
         if not rest:
             raise CameraError(url, "expected mcap://PATH.mcap")
