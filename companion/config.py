@@ -65,7 +65,7 @@ class CameraConfig(_Strict):
     """One camera: calibration, mount, latency, and the source of its frames."""
 
     name: str
-    source: str  # v4l2:///dev/video0, sitl://127.0.0.1:PORT, mcap://LOG.mcap
+    source: str  # v4l2:///dev/video0, gst://PIPELINE, sitl://127.0.0.1:PORT, mcap://LOG.mcap
     width_px: int = Field(ge=16, le=4096)
     height_px: int = Field(ge=16, le=4096)
     hfov_deg: float | None = Field(default=None, gt=1.0, lt=170.0)

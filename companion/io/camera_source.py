@@ -18,9 +18,11 @@ goes back per camera; ``close()`` releases the device, connection or file and ma
 A source that cannot be opened or read raises ``CameraError`` (a ``CompanionError``) naming it.
 
 Timestamps and latency: a frame's ``t_stamp_s`` is its *stamp*. The SITL stream and a replayed
-log carry exposure instants; a V4L2 frame is stamped when OpenCV hands it over (the capture
-instant). The camera's configured ``latency_s`` (stamp minus exposure) is applied in one place
-only, the core (``Pipeline`` through ``CameraModel.exposure_time_s``), so no source subtracts it.
+log carry exposure instants; a V4L2 frame carries the kernel's buffer timestamp (when the driver
+took the frame: ``kernel_stamp_s``), or its hand-over by OpenCV where the backend gives none; a
+GStreamer frame its PTS on the pipeline's clock (``companion.io.gstreamer``). The camera's
+configured ``latency_s`` (stamp minus exposure) is applied in one place only, the core
+(``Pipeline`` through ``CameraModel.exposure_time_s``), so no source subtracts it.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import asyncio
 import enum
 import math
 import os
+import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from typing import Any, Protocol
 from urllib.parse import urlsplit
@@ -43,6 +46,8 @@ URL_FORMS = "v4l2:///dev/videoN, gst://PIPELINE, sitl://HOST:PORT or mcap://PATH
 _CLOSE_WAIT_S = 2.0  # how long close() waits for a read still running in a worker thread
 _MAX_DELIVERY_S = 1.0  # a recorded log time later than this after the exposure is not a delivery time
 _READ_STALL_S = 30.0  # reading the next frame of a log taking longer than this is an error
+_MAX_KERNEL_AGE_S = 1.0  # a kernel timestamp older than this at the hand-over is not believed
+_KERNEL_RESOLUTION_S = 1e-6  # a V4L2 timestamp is a timeval: in µs
 
 
 class CameraError(CompanionError):
@@ -207,14 +212,34 @@ class CaptureBackend(enum.Enum):
     ANY = "any"  # cv2.CAP_ANY: OpenCV picks (e.g. a video file through FFmpeg, to test without a device)
 
 
+def kernel_stamp_s(pos_msec: float, t_handed_s: float, monotonic_handed_s: float) -> float | None:
+    """A V4L2 frame's kernel timestamp on the companion's clock, or None where it is not believable.
+
+    OpenCV's V4L2 backend gives the dequeued buffer's ``timestamp`` as ``CAP_PROP_POS_MSEC`` (0
+    before the first frame). Drivers stamp it on ``CLOCK_MONOTONIC`` (``V4L2_BUF_FLAG_TIMESTAMP_
+    MONOTONIC``: uvcvideo, the Pi's unicam, Tegra's VI), so its age at the hand-over is
+    ``monotonic_handed_s`` (``time.monotonic()`` then) minus it, and the stamp is ``t_handed_s``
+    (the companion's clock then) minus that age. A zero, future or more than 1 s old timestamp
+    (a driver on another clock) gives None: the caller stamps the hand-over instead.
+    """
+    if not math.isfinite(pos_msec) or pos_msec <= 0.0:
+        return None
+    age_s = monotonic_handed_s - pos_msec / 1e3
+    if not -_KERNEL_RESOLUTION_S <= age_s <= _MAX_KERNEL_AGE_S:
+        return None
+    return t_handed_s - max(age_s, 0.0)
+
+
 class V4l2CameraSource:
     """One camera through OpenCV's ``VideoCapture``; each read runs off the event loop, bounded in time.
 
     ``target`` is a V4L2 device (``/dev/video0``, with ``CaptureBackend.V4L2``, what ``v4l2://``
-    opens) or anything OpenCV can capture from with ``CaptureBackend.ANY`` (a video file). Frames
-    are stamped with ``clock()`` (called in the reading thread) as soon as OpenCV returns them: the
-    capture instant; the camera's ``latency_s`` maps it to the exposure in the core. Colour images
-    are converted to grey. A device that cannot deliver the configured size is a ``CameraError``.
+    opens) or anything OpenCV can capture from with ``CaptureBackend.ANY`` (a video file). A V4L2
+    frame is stamped with its kernel buffer timestamp mapped onto ``clock`` (``kernel_stamp_s``);
+    where there is none (another backend, a driver on another clock) with ``clock()`` read in the
+    reading thread as soon as OpenCV returns it (counted in ``arrival_stamped``). The camera's
+    ``latency_s`` maps the stamp to the exposure in the core. Colour images are converted to grey.
+    A device that cannot deliver the configured size is a ``CameraError``.
     """
 
     def __init__(
@@ -236,6 +261,8 @@ class V4l2CameraSource:
         self._seq = 0
         self._closed = False
         self._pending: asyncio.Future[tuple[float, NDArray[np.uint8]]] | None = None
+        self._kernel_stamps = backend is CaptureBackend.V4L2  # elsewhere POS_MSEC is a media position
+        self.arrival_stamped = 0  # frames stamped at the hand-over, for want of a kernel timestamp
         if isinstance(target, str) and not os.path.exists(target):
             raise CameraError(self.url, "no such device or file (is the camera connected?)")
         api = cv2.CAP_V4L2 if backend is CaptureBackend.V4L2 else cv2.CAP_ANY
@@ -268,8 +295,16 @@ class V4l2CameraSource:
         except cv2.error as exc:
             raise CameraError(self.url, f"read failed ({exc})") from exc
         t = self._clock()
+        monotonic_t = time.monotonic()
         if not ok or image is None:
             raise CameraError(self.url, "read failed (camera unplugged or stopped, or end of the video)")
+        kernel_t = None
+        if self._kernel_stamps:
+            kernel_t = kernel_stamp_s(self._cap.get(cv2.CAP_PROP_POS_MSEC), t, monotonic_t)
+        if kernel_t is None:
+            self.arrival_stamped += 1
+        else:
+            t = kernel_t
         if image.ndim == 3 and image.shape[2] == 1:
             image = image[:, :, 0]
         elif image.ndim == 3 and image.shape[2] in (3, 4):

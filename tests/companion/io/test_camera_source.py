@@ -27,6 +27,8 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from hypothesis import given
+from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from companion.config import CameraConfig, config_from_dict
@@ -39,6 +41,7 @@ from companion.io.camera_source import (
     McapCameraSource,
     SitlCameraSource,
     V4l2CameraSource,
+    kernel_stamp_s,
     open_camera_source,
 )
 from companion.io.frame_stream import FrameStreamServer, StreamFrame
@@ -497,6 +500,37 @@ def test_that_the_end_of_a_video_is_a_clear_error_after_its_frames(tmp_path: Pat
         run(scenario())
     assert [f.seq for f in got] == [1, 2, 3, 4, 5]
     assert float(np.abs(got[0].image.astype(float) - pattern(0)).mean()) < 8.0, "the picture, in grey"
+    assert source.arrival_stamped == 5, "a video's POS_MSEC is a media position, not a kernel timestamp"
+
+
+@given(
+    age_s=st.floats(0.0, 1.0),
+    monotonic_s=st.floats(2.0, 1e6),
+    clock_offset_s=st.floats(-1e6, 1e6),
+)
+def test_that_a_kernel_timestamp_is_moved_onto_the_companion_clock_by_its_age(
+    age_s: float, monotonic_s: float, clock_offset_s: float
+) -> None:
+    """A frame the driver stamped ``age_s`` before the hand-over is ``age_s`` before it on any clock."""
+    t_handed_s = monotonic_s + clock_offset_s
+    pos_msec = (monotonic_s - age_s) * 1e3
+    stamp = kernel_stamp_s(pos_msec, t_handed_s, monotonic_s)
+    assert stamp is not None
+    assert stamp == pytest.approx(t_handed_s - age_s, abs=1e-6 + 1e-12 * abs(t_handed_s))
+
+
+@pytest.mark.parametrize(
+    ("pos_msec", "why"),
+    [
+        (0.0, "OpenCV's value before the first frame"),
+        (float("nan"), "not a number"),
+        (101_000.5, "after the hand-over: a clock that is not CLOCK_MONOTONIC"),
+        (98_000.0, "2 s old: a driver stamping on another clock, or a stale buffer"),
+        (1.7e12, "CLOCK_REALTIME in ms: a driver without V4L2_BUF_FLAG_TIMESTAMP_MONOTONIC"),
+    ],
+)
+def test_that_an_unbelievable_kernel_timestamp_leaves_the_hand_over_stamp(pos_msec: float, why: str) -> None:
+    assert kernel_stamp_s(pos_msec, 5.0, 100.0) is None, why
 
 
 def _device_size(device: str) -> tuple[int, int] | None:
