@@ -214,6 +214,59 @@ def _tune_latency(args: argparse.Namespace) -> int:
     return 0 if report.ok else 2
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from companion.calibrate import (
+        Chessboard,
+        calibrate,
+        images_in_folder,
+        views_from_source,
+        write_calibration,
+    )
+    from companion.config import load_config
+
+    board = Chessboard.parse(args.board, args.square_mm)
+    cfg = load_config(args.config)
+    cameras = {c.name: c for c in cfg.cameras}
+    if args.camera not in cameras:
+        raise CompanionError(
+            f"{args.config}: no camera named {args.camera!r}; the cameras are {list(cameras)}"
+        )
+    camera = cameras[args.camera]
+    if args.images:
+        images = list(images_in_folder(args.images))
+    else:
+        url = args.source or camera.source
+        tty = sys.stderr.isatty()
+
+        def progress(taken: int, seen: int) -> None:
+            print(f"\r{url}: {taken}/{args.views} views ({seen} frames)", end="", file=sys.stderr, flush=True)
+
+        images = asyncio.run(
+            views_from_source(
+                url,
+                camera,
+                board,
+                views=args.views,
+                min_interval_s=args.interval_s,
+                timeout_s=args.timeout_s,
+                progress=progress if tty else None,
+            )
+        )
+        if tty:
+            print(file=sys.stderr)
+    result = calibrate(images, board, fit_k3=args.k3)
+    lines = [f"camera {camera.name!r}: {result.summary()}"]
+    if args.dry_run:
+        lines.append(f"  not written (--dry-run): {result.config_fields()}")
+    else:
+        backup = write_calibration(args.config, camera.name, result)
+        lines.append(f"  wrote {args.config} (the previous one kept as {backup})")
+    _emit("\n".join(lines))
+    return 0
+
+
 def _positive_factor(text: str) -> float:
     try:
         value = float(text)
@@ -311,6 +364,46 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("log", help="the damaged flight log (MCAP)")
     rec.add_argument("out", help="the complete MCAP to write")
     rec.set_defaults(func=_log_recover)
+    cal = sub.add_parser(
+        "calibrate",
+        help="a camera's intrinsics and distortion from views of a chessboard, written into the config",
+        description="Find a chessboard in views of the camera (a folder of images, or its live source),\n"
+        "fit the pinhole camera and its distortion (OpenCV), print the reprojection error and write\n"
+        "fx_px, fy_px, cx_px, cy_px, distortion and calibration_rms_px into the camera's entry of the\n"
+        "config (the old file kept as CONFIG.bak). Move the board over the whole field, near and far,\n"
+        "tilted up to ~45° each way; the whole board in every view, sharp.",
+        epilog="examples:\n"
+        "  companion calibrate --config vehicle.yaml --camera down --board 9x6 --square-mm 25\n"
+        "  companion calibrate --config vehicle.yaml --camera down --board 9x6 --square-mm 25 --images DIR",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    cal.add_argument("--config", required=True, help="the companion's YAML configuration (written)")
+    cal.add_argument("--camera", required=True, help="the camera's name in the config")
+    cal.add_argument(
+        "--board", required=True, metavar="COLSxROWS", help="the chessboard's inner corners, e.g. 9x6"
+    )
+    cal.add_argument("--square-mm", type=float, required=True, help="the side of one square, in mm")
+    cal.add_argument(
+        "--images", metavar="DIR", help="calibrate from this folder's images, not the live source"
+    )
+    cal.add_argument(
+        "--source", metavar="URL", help="a camera source other than the config's (v4l2://, gst://, …)"
+    )
+    cal.add_argument("--views", type=int, default=20, help="live: the views to take (default 20)")
+    cal.add_argument(
+        "--interval-s", type=float, default=1.0, help="live: at least this long between views (default 1 s)"
+    )
+    cal.add_argument(
+        "--timeout-s",
+        type=float,
+        default=120.0,
+        help="live: give up taking views after this long (default 120)",
+    )
+    cal.add_argument(
+        "--k3", action="store_true", help="also fit k3 (wide-angle lenses; views up to the image's corners)"
+    )
+    cal.add_argument("--dry-run", action="store_true", help="print the result, do not write the config")
+    cal.set_defaults(func=_calibrate)
     tune = sub.add_parser("tune", help="camera latency from a log, gains from SITL campaigns")
     tune_sub = tune.add_subparsers(dest="tune_command", metavar="TUNE_COMMAND", required=True)
     latency = tune_sub.add_parser(

@@ -77,6 +77,9 @@ class CameraConfig(_Strict):
     mount: Mount = "down"
     latency_s: float = Field(default=0.0, ge=0.0, le=1.0)  # stamp minus exposure
     rate_hz: float = Field(default=25.0, gt=0.0, le=500.0)
+    # the reprojection error (RMS, px) of the calibration that gave fx..cy and distortion, as
+    # `companion calibrate` writes it: what the intrinsics are worth, for the record
+    calibration_rms_px: float | None = Field(default=None, ge=0.0)
 
     @model_validator(mode="after")
     def _focal_length_given_once(self) -> CameraConfig:
