@@ -50,6 +50,8 @@ SINK_TAIL = (
 _MAX_PIPELINE_DELAY_S = 1.0  # a PTS stamp more than this before its arrival is not believed
 _STALL_FLOOR_S = 0.15  # no frame for this long (or three periods, if longer) is a lost camera
 _CLOCK_NONE = 2**64 - 1  # GST_CLOCK_TIME_NONE
+_CLOCK_READ_TRIES = 3
+_CLOCK_READ_SPREAD_S = 20e-6  # two readings of the companion's clock this close bracket the other well
 
 
 @functools.cache
@@ -148,6 +150,20 @@ class GstCameraSource:
         )  # the last: what, not where
         return f"{where}: {err.message}" + (f" ({detail})" if detail else "")
 
+    def _clock_offset_s(self, pipeline_clock: Any) -> float:
+        """The companion's clock minus the pipeline's, from readings side by side: of up to three
+        tries the one least spread (a thread pre-empted between its readings would skew it)."""
+        best_spread_s, offset_s = math.inf, 0.0
+        for _ in range(_CLOCK_READ_TRIES):
+            before = self._clock()
+            now_ns = pipeline_clock.get_time()
+            after = self._clock()
+            if after - before < best_spread_s:
+                best_spread_s, offset_s = after - before, 0.5 * (before + after) - now_ns / 1e9
+            if best_spread_s < _CLOCK_READ_SPREAD_S:
+                break
+        return offset_s
+
     def _capture_time_s(self, sample: Any, t_arrival_s: float) -> float:
         """The buffer's capture instant on the companion's clock (its arrival if no PTS is believable)."""
         Gst = self._Gst
@@ -157,10 +173,7 @@ class GstCameraSource:
         if buffer.pts != _CLOCK_NONE and pipeline_clock is not None and segment.format == Gst.Format.TIME:
             running_ns = segment.to_running_time(Gst.Format.TIME, buffer.pts)
             if running_ns != _CLOCK_NONE:
-                before = self._clock()
-                now_ns = pipeline_clock.get_time()
-                after = self._clock()
-                offset_s = 0.5 * (before + after) - now_ns / 1e9
+                offset_s = self._clock_offset_s(pipeline_clock)
                 t_s = (self.pipeline.get_base_time() + running_ns) / 1e9 + offset_s
                 if t_arrival_s - _MAX_PIPELINE_DELAY_S <= t_s <= t_arrival_s:
                     return t_s

@@ -73,21 +73,24 @@ def test_that_a_live_source_gives_frames_at_its_rate_stamped_from_their_pts() ->
     got, t_open_s, arrival_stamped = run(scenario())
     check_frames(got, [(2, camera("down"))], t_open_s)
     stamps = np.array([f.t_stamp_s for f, _ in got])
-    seqs = np.array([f.seq for f, _ in got])
+    arrivals = np.array([t for _, t in got])
     late_ms = np.array(delays_s) * 1e3
     assert arrival_stamped == 0
-    # PTS-derived: the stamps are the source's frame clock, one period per frame (a frame dropped
-    # under load is two), untouched by the jitter of the hand-over
-    steps = np.diff(stamps) / np.diff(seqs)
-    assert np.allclose(steps, 1.0 / RATE_HZ, atol=50e-6), steps
+    # PTS-derived: the stamps are the source's frame clock, a whole number of periods apart (one; two
+    # where the appsink dropped a frame the reader was too late for), untouched by the hand-over's
+    # jitter; and the frames come at that rate
+    periods = np.diff(stamps) * RATE_HZ
+    assert np.all(np.abs(periods - np.round(periods)) / RATE_HZ < 50e-6), periods  # measured ±5 µs
+    assert np.all(np.round(periods) >= 1) and np.round(periods).sum() <= len(periods) + 2
+    assert (arrivals[-1] - arrivals[0]) == pytest.approx(stamps[-1] - stamps[0], abs=0.04)
     # a live videotestsrc pushes each frame when the clock reaches its PTS, so a frame's arrival at
     # the appsink is its stamp plus the scheduling delay of two threads, never less: no stamp is
-    # after its arrival, and the promptest frames arrive within 2 ms of their stamps (an offset in
-    # the clock mapping would move them all). Not every frame: this machine's other jobs delay a
-    # wake-up by up to tens of ms now and then
+    # after its arrival, and the promptest frame arrives within 2 ms of its stamp (an offset in the
+    # clock mapping would move them all; measured 0.1-0.2 ms). Not every frame: on this machine,
+    # shared by other jobs, a wake-up is late by 2-4 ms typically and up to ~20 ms now and then
     assert all(f.t_stamp_s <= t for f, t in got)
     assert late_ms.min() >= 0.0
-    assert np.percentile(late_ms, 10) <= 2.0, sorted(late_ms)
+    assert late_ms.min() <= 2.0, sorted(late_ms)
     assert statistics.median(late_ms) <= 20.0, sorted(late_ms)
 
 
