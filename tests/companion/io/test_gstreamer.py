@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import logging
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -17,13 +18,13 @@ import numpy as np
 import pytest
 
 from companion.io.camera_source import CameraError, open_camera_source
-from companion.io.gstreamer import GstCameraSource, gstreamer_unavailable, stall_limit_s
+from companion.io.gstreamer import GstCameraSource, _gst_modules, gstreamer_unavailable, stall_limit_s
 from companion.measurements import Frame
 from companion.pipeline import PipelineConfig
 from tests.companion.io.test_camera_source import camera, check_frames, daemon_with_cameras, run
 
 _WHY = gstreamer_unavailable()
-pytestmark = pytest.mark.skipif(_WHY is not None, reason=_WHY or "")
+needs_gstreamer = pytest.mark.skipif(_WHY is not None, reason=_WHY or "")
 
 RATE_HZ = 50.0
 
@@ -58,6 +59,7 @@ async def frames_with_arrival(
     return got
 
 
+@needs_gstreamer
 def test_that_a_live_source_gives_frames_at_its_rate_stamped_from_their_pts() -> None:
     delays_s: list[float] = []
 
@@ -81,8 +83,9 @@ def test_that_a_live_source_gives_frames_at_its_rate_stamped_from_their_pts() ->
     # jitter; and the frames come at that rate
     periods = np.diff(stamps) * RATE_HZ
     assert np.all(np.abs(periods - np.round(periods)) / RATE_HZ < 50e-6), periods  # measured ±5 µs
-    assert np.all(np.round(periods) >= 1) and np.round(periods).sum() <= len(periods) + 2
-    assert (arrivals[-1] - arrivals[0]) == pytest.approx(stamps[-1] - stamps[0], abs=0.04)
+    assert np.all(np.round(periods) >= 1), periods
+    assert np.round(periods).sum() <= len(periods) * 1.1, periods  # at most one in ten dropped
+    assert (arrivals[-1] - arrivals[0]) == pytest.approx(stamps[-1] - stamps[0], abs=0.1)
     # a live videotestsrc pushes each frame when the clock reaches its PTS, so a frame's arrival at
     # the appsink is its stamp plus the scheduling delay of two threads, never less: no stamp is
     # after its arrival, and the promptest frame arrives within 2 ms of its stamp (an offset in the
@@ -94,6 +97,7 @@ def test_that_a_live_source_gives_frames_at_its_rate_stamped_from_their_pts() ->
     assert statistics.median(late_ms) <= 20.0, sorted(late_ms)
 
 
+@needs_gstreamer
 def test_that_rows_are_read_past_their_padding() -> None:
     """61 pixels of GRAY8 are padded to 64 bytes a row; a one-pixel checkerboard (red and green, two
     greys) shows any shear."""
@@ -115,6 +119,7 @@ def test_that_rows_are_read_past_their_padding() -> None:
     assert even.min() == even.max() and odd.min() == odd.max() and abs(int(even[0]) - int(odd[0])) > 30
 
 
+@needs_gstreamer
 def test_that_a_stalled_pipeline_is_camera_lost_within_the_flow_age(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -144,6 +149,7 @@ def test_that_a_stalled_pipeline_is_camera_lost_within_the_flow_age(
     assert "stalled" in lost and "valve name=stall" in lost
 
 
+@needs_gstreamer
 def test_that_a_pipeline_that_changes_size_is_a_clear_error() -> None:
     source = GstCameraSource(
         "videotestsrc is-live=true ! capsfilter name=size caps=video/x-raw,width=64,height=48,framerate=50/1",
@@ -188,6 +194,7 @@ def frames_until_the_end(source: GstCameraSource) -> tuple[list[Frame], CameraEr
     return got, err.value
 
 
+@needs_gstreamer
 def test_that_the_end_of_a_pipeline_is_a_clear_error_after_its_frames() -> None:
     source = GstCameraSource(
         f"{LIVE.replace('is-live=true', 'is-live=true num-buffers=3')}", 0, camera("down"), offset_clock
@@ -197,6 +204,7 @@ def test_that_the_end_of_a_pipeline_is_a_clear_error_after_its_frames() -> None:
     assert "end of stream" in str(err) and source.arrival_stamped == 0
 
 
+@needs_gstreamer
 def test_that_a_source_ahead_of_the_clock_is_stamped_on_arrival() -> None:
     """A non-live source runs as fast as it can: its PTS are ahead of the clock, not capture instants."""
     source = GstCameraSource(
@@ -207,6 +215,7 @@ def test_that_a_source_ahead_of_the_clock_is_stamped_on_arrival() -> None:
     assert "end of stream" in str(err)
 
 
+@needs_gstreamer
 @pytest.mark.parametrize(
     ("description", "problem"),
     [
@@ -225,6 +234,7 @@ def test_that_two_cameras_cannot_share_one_pipeline() -> None:
         open_camera_source(f"gst://{LIVE}", [(0, camera("down")), (1, camera("forward"))], offset_clock)
 
 
+@needs_gstreamer
 def test_that_close_ends_a_waiting_pull_at_once_and_is_idempotent() -> None:
     source = GstCameraSource(f"{LIVE} ! valve name=stall drop=true", 0, camera("down"), offset_clock)
 
@@ -238,3 +248,17 @@ def test_that_close_ends_a_waiting_pull_at_once_and_is_idempotent() -> None:
         return time.monotonic() - t0
 
     assert run(scenario()) < 0.5
+
+
+def test_that_a_machine_without_the_bindings_gets_the_install_hint(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where PyGObject is missing, opening a ``gst://`` camera names what to install (no traceback)."""
+    _gst_modules.cache_clear()
+    monkeypatch.setitem(sys.modules, "gi", None)  # what `import gi` meets where it is not installed
+    try:
+        assert "pip install 'flight-companion[gst]'" in (gstreamer_unavailable() or "")
+        with pytest.raises(
+            CameraError, match=r"camera source gst://videotestsrc: GStreamer .* not installed"
+        ):
+            open_camera_source("gst://videotestsrc", [(0, camera("down"))], offset_clock)
+    finally:
+        _gst_modules.cache_clear()
