@@ -24,6 +24,7 @@ of another size than configured (a renegotiation) and no frame for ``stall_s`` a
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import math
 from collections.abc import AsyncIterator, Callable
@@ -57,6 +58,14 @@ _CLOCK_READ_SPREAD_S = 20e-6  # two readings of the companion's clock this close
 @functools.cache
 def _gst_modules() -> tuple[ModuleType, ModuleType, ModuleType]:
     """``Gst``, ``GstVideo`` and ``GLib``, GStreamer initialised; ImportError or ValueError if absent."""
+    import ctypes
+
+    # libgstreamer links libunwind (Debian 12), and GModule loads it into the global symbol scope,
+    # where its _Unwind_Resume then answers every C++ exception thrown later (cv2.error, pybind11's
+    # errors in matplotlib): unwinding through it aborts the process. GCC's own unwinder, made
+    # global first, is found first
+    with contextlib.suppress(OSError):
+        ctypes.CDLL("libgcc_s.so.1", mode=ctypes.RTLD_GLOBAL)
     import gi
 
     gi.require_version("Gst", "1.0")

@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import logging
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -262,3 +263,25 @@ def test_that_a_machine_without_the_bindings_gets_the_install_hint(monkeypatch: 
             open_camera_source("gst://videotestsrc", [(0, camera("down"))], offset_clock)
     finally:
         _gst_modules.cache_clear()
+
+
+@needs_gstreamer
+def test_that_cpp_exceptions_still_unwind_once_gstreamer_is_loaded() -> None:
+    """GStreamer's libunwind must not take over C++ unwinding: a cv2.error raised after it is loaded
+    is an exception, not an abort (matplotlib's ft2font throws one on import, too)."""
+    code = (
+        "from companion.io.gstreamer import gstreamer_unavailable\n"
+        "assert gstreamer_unavailable() is None\n"
+        "import cv2, numpy as np\n"
+        "try:\n"
+        "    cv2.cvtColor(np.zeros((4, 4, 2), np.uint8), cv2.COLOR_BGR2GRAY)\n"
+        "except cv2.error:\n"
+        "    print('cv2.error caught')\n"
+        "import matplotlib.ft2font\n"
+        "print('ft2font imported')\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split("\n")[:2] == ["cv2.error caught", "ft2font imported"]
