@@ -23,10 +23,12 @@ from companion.config import (
     ImuSection,
     LawSection,
     VehicleConfig,
+    VelocitySection,
 )
 from companion.control.law import LawConfig
 from companion.control.setpoint import ThrustModel
 from companion.estimation import EkfConfig
+from companion.estimation.velocity_source import VelocitySource
 from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel, mount_rotation
 from companion.pipeline import (
@@ -100,6 +102,7 @@ def ekf_config(
     guard: GuardSection,
     imu: ImuSection | None = None,
     attitude_reference: AttitudeReference = AttitudeReference.TILT_AND_HEADING,
+    velocity: VelocitySection | None = None,
 ) -> EkfConfig:
     """The estimator: the vehicle's drag as believed, the IMU's noise (measured or fixed) and biases,
     the autopilot's attitude fused too (its tilt as well unless ``attitude_reference`` is HEADING),
@@ -135,6 +138,8 @@ def ekf_config(
         drag_ballistic_coef_kg_m2=vehicle.drag_ballistic_coef_kg_m2,
         fuse_autopilot_attitude=True,
         autopilot_tilt_std_rad=tilt_std_rad,
+        # fused only where the config names the autopilot's velocity (the selector decides when)
+        fuse_autopilot_velocity=velocity is not None and velocity.source is not VelocitySource.DRAG,
         max_speed_m_s=vehicle.max_speed_m_s,
         max_velocity_std_m_s=guard.max_velocity_std_m_s,
         max_tilt_std_rad=math.radians(guard.max_tilt_std_deg),
@@ -166,7 +171,8 @@ def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: fl
         law_config(cfg.law, cfg.vehicle),
         thrust_model,
         yaw_rad,
-        ekf=ekf_config(cfg.vehicle, cfg.guard, cfg.imu, cfg.autopilot.attitude_reference),
+        ekf=ekf_config(cfg.vehicle, cfg.guard, cfg.imu, cfg.autopilot.attitude_reference, cfg.velocity),
+        velocity=cfg.velocity.selector_config(),
     )
 
 
@@ -196,7 +202,8 @@ def step_core(
     inputs: PipelineInputs,
     at_rest: bool,
 ) -> PipelineOutput:
-    """One step of the core as every shell takes it: the autopilot's attitude, then ``Pipeline.step``."""
+    """One step of the core as every shell takes it: the autopilot's attitude, then ``Pipeline.step``
+    (which fuses the autopilot's velocity, ``inputs.velocity``, where the config says)."""
     if pipeline.ekf is not None:
         for t_att, q in attitude:
             pipeline.ekf.update_autopilot_attitude(t_att, q)

@@ -5,7 +5,7 @@ mount, where frames come from), ``apertures`` (which camera, which direction, ha
 ``law`` (which of the paper's laws, its set points and gains), ``autopilot`` (flavour, link,
 ids, what the adapter may change), ``engage`` (what starts terrain following), ``guard``
 (reactions to bad inputs), ``imu`` (the IMU's noise and biases as the estimator takes them),
-``record`` (the MCAP log). Unknown fields are refused.
+``record`` (the MCAP log), ``velocity`` (the drag's or the autopilot's). Unknown fields are refused.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from companion.control.law import LawKind
 from companion.control.setpoint import ThrustCurve, ThrustModel
 from companion.errors import ConfigError
 from companion.estimation.ekf import EkfConfig, ImuNoiseMode
+from companion.estimation.velocity_source import VelocitySource, VelocitySourceConfig
 from companion.io.autopilot import DEFAULT_MAX_SETPOINT_TIMEOUT_S, AutopilotFlavour
 from companion.io.signing import AllowedSender, allowed_senders
 from companion.optics.camera import Mount
@@ -311,6 +312,24 @@ class ImuSection(_Strict):
         return self
 
 
+class VelocitySection(_Strict):
+    """Where the estimator's horizontal velocity comes from (``companion.estimation.velocity_source``).
+
+    ``drag`` (the default): the rotor drag, air-relative (wrong by the wind). ``autopilot``: the
+    autopilot's own estimate, fused only while its estimator reports it GPS- or vision-aided, and
+    no setpoint without it. ``auto``: the autopilot's while aided, else the drag's, each switch logged.
+    """
+
+    source: VelocitySource = VelocitySource.DRAG
+    max_age_s: float = Field(default=VelocitySourceConfig.max_age_s, gt=0.0, le=2.0)
+    std_m_s: float = Field(default=VelocitySourceConfig.std_m_s, gt=0.0, le=5.0)  # when none is reported
+    min_std_m_s: float = Field(default=VelocitySourceConfig.min_std_m_s, gt=0.0, le=5.0)
+
+    def selector_config(self) -> VelocitySourceConfig:
+        """The core's configuration of the velocity source."""
+        return VelocitySourceConfig(self.source, self.max_age_s, self.std_m_s, self.min_std_m_s)
+
+
 class RecordSection(_Strict):
     """The flight log."""
 
@@ -331,6 +350,7 @@ class CompanionConfig(_Strict):
     guard: GuardSection = GuardSection()
     imu: ImuSection = ImuSection()
     record: RecordSection = RecordSection()
+    velocity: VelocitySection = VelocitySection()
 
     @model_validator(mode="after")
     def _cross_checks(self) -> CompanionConfig:

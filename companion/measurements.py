@@ -6,6 +6,7 @@ camera clocks to it.
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,3 +58,32 @@ class AutopilotState:
     last_heartbeat_s: float | None
     in_control_mode: bool = False  # in its companion mode (OFFBOARD, GUIDED_NOGPS), whoever chose it
     disengage_reason: str = ""  # why the adapter last stopped obeying the companion ("": it has not said)
+
+
+class VelocityAiding(enum.Enum):
+    """Whether the autopilot's horizontal velocity is aided (GPS, vision), and if not, why not."""
+
+    AIDED = "aided"  # a GPS or vision velocity/position reference is being fused by its estimator
+    NOT_AIDED = "not_aided"  # its estimator says so: dead reckoning, drag or no horizontal reference
+    GLITCH = "glitch"  # aided, but its estimator flags the reference (GPS glitch) or itself as bad
+    NO_STATUS = "no_status"  # no estimator status heard lately: aiding unknown, so not trusted
+
+
+@dataclass(frozen=True)
+class AutopilotVelocitySample:
+    """The autopilot's own NED velocity estimate at ``t_s`` (its stamp on the companion's clock).
+
+    ``std_m_s``: the sigma the autopilot reports for it per axis (PX4's ODOMETRY covariance), None
+    where it reports none (ArduPilot's LOCAL_POSITION_NED); ``aiding`` from its estimator's flags
+    as they stood when the sample arrived.
+    """
+
+    t_s: float
+    v_ned_m_s: tuple[float, float, float]
+    std_m_s: float | None
+    aiding: VelocityAiding
+
+    @property
+    def aided(self) -> bool:
+        """Whether the sample may be fused as a ground-relative velocity."""
+        return self.aiding is VelocityAiding.AIDED

@@ -2,7 +2,10 @@
 
 ``Pipeline.step`` is synchronous, deterministic and does no I/O: time comes in with the samples.
 Per step, in time order:
-1. the IMU and barometer samples go to the EKF (``companion.estimation``);
+1. the IMU and barometer samples go to the EKF (``companion.estimation``), then the autopilot's
+   velocity samples that the configured source passes (``companion.estimation.velocity_source``:
+   none for ``drag``; while aided for ``autopilot`` and ``auto``), each compared with the EKF's
+   history at its own instant; with ``autopilot`` and no aided sample there is no setpoint;
 2. each camera's new frame is tracked against that camera's frame ``baseline_frames`` periods
    back, for every aperture it hosts (``companion.optics.tracker``), with the attitudes at the
    two exposure instants taken from the EKF's state history (latency compensated by the stamps);
@@ -40,8 +43,14 @@ from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.errors import EstimationError
 from companion.estimation import Ekf, EkfConfig, EkfState, attitude_from_gravity
 from companion.estimation.ekf import Implausible, implausibility
+from companion.estimation.velocity_source import (
+    VelocityInUse,
+    VelocitySelector,
+    VelocitySource,
+    VelocitySourceConfig,
+)
 from companion.geometry import Vec3, quat_to_rotation
-from companion.measurements import BaroSample, Frame, ImuSample
+from companion.measurements import AutopilotVelocitySample, BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from companion.optics.average_flow import AverageFlow, FlowPoints, average_flows
 from companion.optics.camera import CameraModel
@@ -124,6 +133,8 @@ class PipelineConfig:
     # track against the frame this many periods back (0.16 s at 25 Hz): at d* = 5 m on 160×120 images a
     # frame moves ~0.5 px, so LK's ~0.05 px error is 10 % a point; four periods make it a few %
     baseline_frames: int = 4
+    # the estimator's velocity: the drag's, or the autopilot's while aided (``velocity_source``)
+    velocity: VelocitySourceConfig = field(default_factory=VelocitySourceConfig)
 
     def __post_init__(self) -> None:
         for a in self.apertures:
@@ -131,6 +142,11 @@ class PipelineConfig:
                 raise ValueError(f"an aperture names camera {a.camera}, but there are {len(self.cameras)}")
         if not self.apertures:
             raise ValueError("the pipeline needs at least one aperture")
+        fuses = self.velocity.source is not VelocitySource.DRAG
+        if fuses != self.ekf.fuse_autopilot_velocity:
+            raise ValueError(
+                f"velocity source {self.velocity.source.value} needs ekf.fuse_autopilot_velocity {fuses}"
+            )
 
 
 @dataclass(frozen=True)
@@ -176,6 +192,10 @@ class Telemetry:
     gyro_noise_std_frd_rad_s: tuple[float, float, float] = (math.nan, math.nan, math.nan)
     accel_bias_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
     accel_bias_std_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    # what the estimator's velocity came from at this step, and how sure it is of it: the larger of
+    # its north and east sigmas (nan without an estimator)
+    velocity_source: VelocityInUse = VelocityInUse.DRAG
+    velocity_std_m_s: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -187,6 +207,7 @@ class PipelineInputs:
     imu: Sequence[ImuSample] = ()
     baro: Sequence[BaroSample] = ()
     known_normal_ned: Vec3 | None = None  # the terrain's normal, for the known-normal law (eq 15)
+    velocity: Sequence[AutopilotVelocitySample] = ()  # the autopilot's velocity estimates
 
 
 @dataclass(frozen=True)
@@ -241,6 +262,7 @@ class Pipeline:
         self._usable_t: dict[int, float] = {}  # each camera's last usable exposure
         self._unusable: set[int] = set()  # the cameras whose latest frame was not usable
         self._implausible: Implausible | None = None  # this step's estimate, when it cannot be true
+        self.velocity = VelocitySelector(config.velocity)
 
     def reengaged(self, config: PipelineConfig, forward_ned: ArrayLike) -> Pipeline:
         """The core for a new engagement at ``config``'s heading: a fresh law, what is heading-free kept.
@@ -259,6 +281,7 @@ class Pipeline:
             )
         new = Pipeline(config, forward_ned)
         new.ekf = self.ekf
+        new.velocity = self.velocity
         new._cameras = self._cameras
         new._usable_t, new._unusable = self._usable_t, self._unusable
         new.frames_rejected, new.frozen_frames, new.blank_frames = (
@@ -320,6 +343,18 @@ class Pipeline:
             elif self.ekf is not None:
                 assert isinstance(sample, BaroSample)
                 self.ekf.update_baro(sample)
+        self._fuse_velocity(inputs.velocity, inputs.t_s)
+
+    def _fuse_velocity(self, samples: Sequence[AutopilotVelocitySample], t: float) -> None:
+        """The autopilot's velocity samples the selector passes, fused (compared with the estimator's
+        history at their own instants), and the estimator's prediction set to match the velocity in use."""
+        fused = self.velocity.select(samples, t)
+        ekf = self.ekf
+        if ekf is None:
+            return
+        for f in fused:
+            ekf.update_autopilot_velocity(f.sample.t_s, f.sample.v_ned_m_s, f.std_m_s)
+        ekf.set_velocity_aided(self.velocity.in_use is VelocityInUse.AUTOPILOT)
 
     # -------------------------------------------------------------------------------- perception
     def _track(self, frame: Frame) -> list[_Tracked]:
@@ -468,6 +503,9 @@ class Pipeline:
             return PipelineOutput(
                 None, self._telemetry(t, GuardState.NO_FLOW, f"{IMPLAUSIBLE}: {bad.detail}", None, state)
             )
+        if self.velocity.in_use is VelocityInUse.NONE:  # told to fly on the autopilot's, which it lacks
+            why = f"velocity source autopilot: {self.velocity.why_not(t)}"
+            return PipelineOutput(None, self._telemetry(t, GuardState.NO_FLOW, why, None, state))
         fresh = [
             (i, f)
             for i, f in enumerate(self._flows)
@@ -553,6 +591,7 @@ class Pipeline:
             q = tuple(float(c) for c in s.q_body_to_ned)
             v = tuple(float(c) for c in s.v_ned_m_s)
             down = float(s.down_m)
+            v_std = float(max(s.v_std_ned_m_s[0], s.v_std_ned_m_s[1]))
             imu = tuple(
                 _float3(x)
                 for x in (
@@ -563,7 +602,7 @@ class Pipeline:
                 )
             )
         else:
-            q, v, down = (math.nan,) * 4, (math.nan,) * 3, math.nan
+            q, v, down, v_std = (math.nan,) * 4, (math.nan,) * 3, math.nan, math.nan
             imu = ((math.nan, math.nan, math.nan),) * 4
         beta = None if out is None else tuple(float(c) for c in out.combined.beta_ned)
         return Telemetry(
@@ -581,6 +620,8 @@ class Pipeline:
             gyro_noise_std_frd_rad_s=imu[1],
             accel_bias_frd_m_s2=imu[2],
             accel_bias_std_frd_m_s2=imu[3],
+            velocity_source=self.velocity.in_use,
+            velocity_std_m_s=v_std,
         )
 
 

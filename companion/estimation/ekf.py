@@ -150,6 +150,14 @@ _F_IDX = _flat_indices(
     + [(6 + i, j) for i in range(3) for j in (0, 1, 2, 6, 7, 8, 13)]
     + [(PD, 8)]
 )
+# the entries of the aided prediction's F (``Ekf.set_velocity_aided``), in the order
+# ``_propagate_aided`` lists them: F[θ,θ], F[θ,b_g], per velocity row F[v,θ] and F[v,b_a]; F[p_d,v_d]
+_F_AIDED_IDX = _flat_indices(
+    [(i, j) for i in range(3) for j in range(3)]
+    + [(0, 3), (1, 4), (2, 5)]
+    + [(6 + i, j) for i in range(3) for j in (0, 1, 2, 11, 12, 13)]
+    + [(PD, 8)]
+)
 _QVEL_IDX = _flat_indices([(6 + i, 6 + j) for i in range(3) for j in range(3)])  # Q[v,v]
 _G_IDX = _flat_indices([(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)])  # G[θ,θ] off the diagonal
 # in the channels' [H | I] (N_ERR + rows columns): the drag's H[:, θ] and H[:, v]; at rest H[6:9, θ]
@@ -691,6 +699,13 @@ class Ekf:
         self._G = np.eye(N_ERR)
         self._G_flat = self._G.reshape(-1)
 
+        # the aided prediction (``set_velocity_aided``): off until a velocity reference is fused
+        self._velocity_aided = False
+        self._F_aided = np.eye(N_ERR)
+        self._F_aided_flat = self._F_aided.reshape(-1)
+        qa = c.accel_noise_density_m_s2_rt_hz**2
+        self._q_vel_body_aided: Float3 = (qa, qa, qa)
+
         self.history = StateHistory(
             capacity=c.history_capacity,
             max_extrapolation_s=2.0 / c.imu_rate_hz,
@@ -800,7 +815,7 @@ class Ekf:
         if outcome is Outcome.ACCEPTED:
             if at_rest:
                 self._update_at_rest(gyro, accel)
-            else:
+            elif not self._velocity_aided:  # aided, the accelerometer's x/y is the prediction's input
                 self._update_accel(accel)
         return outcome
 
@@ -882,14 +897,22 @@ class Ekf:
         self._att.Hx[:, TH] = R_rel
         return self._fuse(ch, quat_log(quat_mul(quat_conj(q_past), q_meas)), self._att)
 
-    def update_autopilot_velocity(self, t_s: float, v_ned_m_s: ArrayLike) -> Outcome:
-        """The autopilot's NED velocity at ``t_s`` against the history's velocity at that instant."""
+    def update_autopilot_velocity(
+        self, t_s: float, v_ned_m_s: ArrayLike, std_m_s: float | None = None
+    ) -> Outcome:
+        """The autopilot's NED velocity at ``t_s`` against the history's velocity at that instant
+        (``std_m_s``: its sigma per axis, if the autopilot said it; else ``autopilot_velocity_std_m_s``)."""
         ch = Channel.AUTOPILOT_VELOCITY
         checked = self._delayed(
             ch, self.config.fuse_autopilot_velocity, t_s, v_ned_m_s, 3, 0.0, _MAX_SPEED_M_S**2
         )
         if isinstance(checked, Outcome):
             return checked
+        sd = self.config.autopilot_velocity_std_m_s if std_m_s is None else float(std_m_s)
+        if not (math.isfinite(sd) and sd > 0.0):
+            return self._count(ch, Outcome.MALFORMED)
+        M = self._vel.M
+        M[N_ERR, N_ERR] = M[N_ERR + 1, N_ERR + 1] = M[N_ERR + 2, N_ERR + 2] = sd * sd
         v_meas, past = checked
         v_past = self._v if past == self._t else float3(self.history.state_at(past).v_ned_m_s)
         m0, m1, m2 = v_meas.tolist()
@@ -1000,16 +1023,17 @@ class Ekf:
         self._jump_t = t
         return Outcome.BAD_TIME
 
-    def _process_noise(self, r: Float9, dt: float) -> NDArray[np.float64]:
+    def _process_noise(self, r: Float9, dt: float, q_vel_body: Float3 | None = None) -> NDArray[np.float64]:
         """``Q`` over ``dt`` (in ``self._Q``): white gyro noise, bias walks, velocity noise in body axes.
 
-        The velocity block is ``R diag(q_vel_body dt) Rᵀ`` (``r``: ``R`` row by row).
+        The velocity block is ``R diag(q_vel_body dt) Rᵀ`` (``r``: ``R`` row by row; ``q_vel_body``
+        None: the drag model's).
         """
         Q = self._Q
         if dt != self._Q_dt:  # the diagonal (the velocity block is overwritten below)
             np.multiply(self._q_rate, dt, out=Q)
             self._Q_dt = dt
-        qx, qy, qz = self._q_vel_body
+        qx, qy, qz = self._q_vel_body if q_vel_body is None else q_vel_body
         qx, qy, qz = qx * dt, qy * dt, qz * dt
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
         q01 = r00 * qx * r10 + r01 * qy * r11 + r02 * qz * r12
@@ -1096,6 +1120,8 @@ class Ekf:
             self._q_rate[i, i] = max(qg, g2 * dt)
         qh = c.horizontal_accel_noise_m_s2_rt_hz**2
         self._q_vel_body = (qh, qh, max(c.accel_noise_density_m_s2_rt_hz**2, va2 * dt))
+        qa = c.accel_noise_density_m_s2_rt_hz**2
+        self._q_vel_body_aided = (max(qa, va0 * dt), max(qa, va1 * dt), max(qa, va2 * dt))
         self._Q_dt = math.nan  # the diagonal of Q is rebuilt at the next step
 
     def _propagate(self, gyro: Float3, accel: Float3, dt: float) -> None:
@@ -1112,6 +1138,9 @@ class Ekf:
         in ``F[v,θ]`` and ``F[v,v]`` (``k R_xy`` → ``R diag(k_x, k_y, 0)``); its part beyond ``k`` is
         added last, so that without it (``B`` off) every entry is computed exactly as the linear model's.
         """
+        if self._velocity_aided:
+            self._propagate_aided(gyro, accel, dt)
+            return
         k = self._k
         kq = self._kq
         bg = self._bg
@@ -1174,6 +1203,68 @@ class Ekf:
         kf = self._kf
         P = np.dot(np.dot(F, kf.P), F.T)
         P += self._process_noise(r, dt)
+        P = P + P.T
+        P *= 0.5
+        kf.P = P
+
+    def set_velocity_aided(self, aided: bool) -> None:
+        """Predict with the accelerometer's x/y (an aided INS) while a velocity reference is fused.
+
+        The drag model reads the *air*-relative velocity: against a ground-relative reference (the
+        autopilot's GPS- or vision-aided velocity) it is off by the wind, in the prediction
+        (``−k v`` for ``−k (v − w)``) and in the drag update alike, and the two fight. While aided
+        the measured specific force is integrated instead (``v̇ = R (f − b_a) + g e3``), the drag
+        update is not made, and the reference alone observes the velocity and the x/y bias; off,
+        the drag model is back at the next sample. The shell turns it on only while the reference
+        is fresh: integrated with nothing to pull it in, the accelerometer's error walks away.
+        """
+        self._velocity_aided = bool(aided)
+
+    @property
+    def velocity_aided(self) -> bool:
+        """Whether the prediction integrates the accelerometer's x/y (``set_velocity_aided``)."""
+        return self._velocity_aided
+
+    def _propagate_aided(self, gyro: Float3, accel: Float3, dt: float) -> None:
+        """``_propagate`` with the accelerometer integrated on every axis: ``a_b = f − b_a``.
+
+        ``F`` is the identity but for ``F[θ,θ] = exp(ω dt)ᵀ``, ``F[θ,b_g] = −dt I``,
+        ``F[v,θ] = −dt R a_b×``, ``F[v,b_a] = −dt R``, ``F[p_d,v_d] = dt``.
+        """
+        bg = self._bg
+        wx, wy, wz = gyro[0] - bg[0], gyro[1] - bg[1], gyro[2] - bg[2]
+        self._omega = (wx, wy, wz)
+        self._fz = accel[2]
+        r = _rot(self._q)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
+        ba = self._ba
+        a0, a1, a2 = accel[0] - ba[0], accel[1] - ba[1], accel[2] - ba[2]
+        v0, v1, v2 = self._v
+        acc_z = r20 * a0 + r21 * a1 + r22 * a2 + GRAVITY_M_S2
+        self._pd += v2 * dt + 0.5 * acc_z * dt * dt
+        self._v = (
+            v0 + (r00 * a0 + r01 * a1 + r02 * a2) * dt,
+            v1 + (r10 * a0 + r11 * a1 + r12 * a2) * dt,
+            v2 + acc_z * dt,
+        )
+        e = quat_exp(wx * dt, wy * dt, wz * dt)
+        self._q = quat_unit(quat_mul(self._q, e))
+        e00, e01, e02, e10, e11, e12, e20, e21, e22 = _rot(e)
+        self._F_aided_flat[_F_AIDED_IDX] = (
+            e00, e10, e20, e01, e11, e21, e02, e12, e22,
+            -dt, -dt, -dt,
+            -dt * (r01 * a2 - r02 * a1), -dt * (r02 * a0 - r00 * a2), -dt * (r00 * a1 - r01 * a0),
+            -dt * r00, -dt * r01, -dt * r02,
+            -dt * (r11 * a2 - r12 * a1), -dt * (r12 * a0 - r10 * a2), -dt * (r10 * a1 - r11 * a0),
+            -dt * r10, -dt * r11, -dt * r12,
+            -dt * (r21 * a2 - r22 * a1), -dt * (r22 * a0 - r20 * a2), -dt * (r20 * a1 - r21 * a0),
+            -dt * r20, -dt * r21, -dt * r22,
+            dt,
+        )  # fmt: skip
+        F = self._F_aided
+        kf = self._kf
+        P = np.dot(np.dot(F, kf.P), F.T)
+        P += self._process_noise(r, dt, self._q_vel_body_aided)
         P = P + P.T
         P *= 0.5
         kf.P = P
