@@ -90,10 +90,11 @@ from companion.assemble import build_pipeline, reengaged_pipeline, step_core
 from companion.config import AutopilotFlavour, CompanionConfig, EngageTrigger
 from companion.control.setpoint import AttitudeSetpoint
 from companion.errors import CompanionError
+from companion.estimation.velocity_source import VelocitySource
 from companion.heap import freeze_startup_heap
 from companion.io.autopilot import AutopilotAdapter, AutopilotError, AutopilotState
 from companion.io.camera_source import CameraSource, open_camera_source
-from companion.measurements import BaroSample, Frame, ImuSample
+from companion.measurements import AutopilotVelocitySample, BaroSample, Frame, ImuSample
 from companion.pipeline import (
     InFlightStart,
     Pipeline,
@@ -111,6 +112,7 @@ from companion.record import (
     SampleRefs,
     Severity,
 )
+from companion.record.schemas import NO_SAMPLES
 from companion.supervisor import (
     ENGAGE_COMMAND,
     RC_NOT_RECEIVED,
@@ -144,6 +146,7 @@ class StepRefs:
     baro: SampleRefs
     attitude: SampleRefs
     frames: tuple[FrameRef, ...]
+    velocity: SampleRefs = NO_SAMPLES
 
 
 @dataclass
@@ -158,6 +161,7 @@ class InputCursor:
     baro: int = 0
     attitude: int = 0
     frames: dict[int, int] = field(default_factory=dict)
+    velocity: int = 0
 
     def take(
         self,
@@ -165,6 +169,7 @@ class InputCursor:
         baro: Sequence[BaroSample],
         attitude: Sequence[tuple[float, np.ndarray]],
         frames: Sequence[Frame],
+        velocity: Sequence[AutopilotVelocitySample] = (),
     ) -> StepRefs:
         """The references of one drain, and the cursor moved past them."""
         refs_imu = SampleRefs(self.imu, tuple(float(x.t_s) for x in imu))
@@ -178,7 +183,9 @@ class InputCursor:
             index = self.frames.get(f.camera_id, 0)
             self.frames[f.camera_id] = index + 1
             refs_frames.append(FrameRef(f.camera_id, index, float(f.t_stamp_s)))
-        return StepRefs(refs_imu, refs_baro, refs_att, tuple(refs_frames))
+        refs_vel = SampleRefs(self.velocity, tuple(float(x.t_s) for x in velocity))
+        self.velocity += len(velocity)
+        return StepRefs(refs_imu, refs_baro, refs_att, tuple(refs_frames), refs_vel)
 
 
 def core_step_record(
@@ -196,6 +203,7 @@ def core_step_record(
         setpoint=out.setpoint,
         u_ned_n=u,  # type: ignore[arg-type]
         telemetry=out.telemetry,
+        velocity=refs.velocity,
     )
 
 
@@ -213,6 +221,9 @@ def telemetry_values(tel: Telemetry) -> Mapping[str, object]:
         "gyro_noise_std_frd_rad_s": list(tel.gyro_noise_std_frd_rad_s),
         "accel_bias_frd_m_s2": list(tel.accel_bias_frd_m_s2),
         "accel_bias_std_frd_m_s2": list(tel.accel_bias_std_frd_m_s2),
+        # what the estimator's velocity comes from, and its horizontal sigma (how much it is trusted)
+        "velocity_source": tel.velocity_source.value,
+        "velocity_std_m_s": tel.velocity_std_m_s,
     }
 
 
@@ -255,6 +266,7 @@ class DaemonState(SupervisorState):
     attitude: list[tuple[float, np.ndarray]] = field(default_factory=list)
     frames: list[Frame] = field(default_factory=list)
     setpoints_sent: int = 0
+    velocity: list[AutopilotVelocitySample] = field(default_factory=list)  # the autopilot's estimate
 
 
 class Daemon:
@@ -329,6 +341,10 @@ class Daemon:
             self.state.baro.append(sample)
             if self.recorder is not None:
                 self.recorder.write_baro(sample, self.t_ns())
+        elif isinstance(sample, AutopilotVelocitySample):
+            self.state.velocity.append(sample)
+            if self.recorder is not None:
+                self.recorder.write_velocity(sample, self.t_ns())
         elif hasattr(sample, "q_body_to_ned"):
             q = np.asarray(sample.q_body_to_ned, dtype=np.float64)
             self.state.attitude.append((float(sample.t_s), q))
@@ -544,17 +560,19 @@ class Daemon:
         False (then ``record_pending()`` writes them, after the step's setpoint went out).
         """
         s = self.state
-        imu, baro, frames, att = s.imu, s.baro, s.frames, s.attitude
-        s.imu, s.baro, s.frames, s.attitude = [], [], [], []
-        refs = self.consumed.take(imu, baro, att, frames)
+        imu, baro, frames, att, vel = s.imu, s.baro, s.frames, s.attitude, s.velocity
+        s.imu, s.baro, s.frames, s.attitude, s.velocity = [], [], [], [], []
+        refs = self.consumed.take(imu, baro, att, frames, vel)
         pipeline = self.pipeline
         if pipeline is None:
             if record_now:
                 self.record_pending()
             return
         at_rest = self.supervisor.at_rest(self.clock())
-        inputs = PipelineInputs(self.clock(), frames, imu, baro)
+        inputs = PipelineInputs(self.clock(), frames, imu, baro, velocity=vel)
         out = step_core(pipeline, att, inputs, at_rest)
+        for switch in pipeline.velocity.drain_switches():
+            self.event("velocity_source", switch.describe())
         self.supervisor.core_stepped(self.clock(), out.telemetry, out.setpoint, pipeline.ekf is not None)
         if self.recorder is not None:
             self.unrecorded_steps.append((inputs, at_rest, refs, out, self.t_ns()))
@@ -622,7 +640,9 @@ class Daemon:
         from companion.io.ardupilot import ArduPilotAdapter, ArduPilotConfig
         from companion.io.mavlink_link import (
             ARDUPILOT_STREAMS,
+            ARDUPILOT_VELOCITY_STREAMS,
             PX4_STREAMS,
+            PX4_VELOCITY_STREAMS,
             MavlinkLink,
             StreamMessage,
             StreamRequest,
@@ -649,6 +669,9 @@ class Daemon:
         )
         if cfg.engage.trigger is EngageTrigger.RC:
             streams = (*streams, StreamRequest(StreamMessage.RC_CHANNELS, RC_STREAM_HZ))
+        if cfg.velocity.source is not VelocitySource.DRAG:  # its velocity and whether it is aided
+            px4 = ap.flavour is AutopilotFlavour.PX4
+            streams = (*streams, *(PX4_VELOCITY_STREAMS if px4 else ARDUPILOT_VELOCITY_STREAMS))
         try:
             async with MavlinkLink(
                 ap.url,

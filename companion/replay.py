@@ -43,7 +43,7 @@ from companion.config import CompanionConfig, config_from_dict, field_path, read
 from companion.control.setpoint import AttitudeSetpoint
 from companion.daemon import StepRefs, core_step_record, telemetry_values
 from companion.errors import CompanionError, ConfigError
-from companion.measurements import BaroSample, Frame, ImuSample
+from companion.measurements import AutopilotVelocitySample, BaroSample, Frame, ImuSample
 from companion.pipeline import Pipeline, PipelineInputs, Telemetry
 from companion.record import (
     AttitudeRecord,
@@ -424,6 +424,7 @@ class _Replayer:
         self.imu = _Channel(schemas.IMU.topic)
         self.baro = _Channel(schemas.BARO.topic)
         self.attitude = _Channel(schemas.AUTOPILOT_ATTITUDE.topic)
+        self.velocity = _Channel(schemas.AUTOPILOT_VELOCITY.topic)
         self.cameras: dict[int, _Channel] = {}
         self.departure = _Departure()
         self.saw_core = False
@@ -449,7 +450,7 @@ class _Replayer:
         if channel is None:
             return
         value = schemas.decode_or_none(schema_name, data)
-        if isinstance(value, ImuSample | BaroSample | AttitudeRecord):
+        if isinstance(value, ImuSample | BaroSample | AttitudeRecord | AutopilotVelocitySample):
             channel.add(t_ns_from_s(value.t_s), value)
         elif isinstance(value, Frame):
             channel.add(t_ns_from_s(value.t_stamp_s), value)
@@ -484,6 +485,8 @@ class _Replayer:
             return self.baro
         if topic == self.attitude.topic:
             return self.attitude
+        if topic == self.velocity.topic:
+            return self.velocity
         m = _CAMERA_TOPIC.match(topic)
         if m is not None and schema_name == schemas.camera_channel(0).schema_name:
             return self.camera(int(m.group(1)))
@@ -511,6 +514,9 @@ class _Replayer:
         imu: list[ImuSample] = self.imu.take(record.imu.first, record.imu.t_s)
         baro: list[BaroSample] = self.baro.take(record.baro.first, record.baro.t_s)
         attitude: list[AttitudeRecord] = self.attitude.take(record.attitude.first, record.attitude.t_s)
+        velocity: list[AutopilotVelocitySample] = self.velocity.take(
+            record.velocity.first, record.velocity.t_s
+        )
         frames: list[Frame] = []
         for ref in record.frames:
             (frame,) = self.camera(ref.camera_id).take(ref.index, (ref.t_stamp_s,))
@@ -526,10 +532,14 @@ class _Replayer:
                 BaroSample(t, x.pressure_pa, x.temperature_c)
                 for t, x in zip(record.baro.t_s, baro, strict=True)
             ],
+            velocity=[
+                AutopilotVelocitySample(t, x.v_ned_m_s, x.std_m_s, x.aiding)
+                for t, x in zip(record.velocity.t_s, velocity, strict=True)
+            ],
         )
         samples = [(t, a.q_body_to_ned) for t, a in zip(record.attitude.t_s, attitude, strict=True)]
         out = step_core(self.pipeline, samples, inputs, record.at_rest)
-        refs = StepRefs(record.imu, record.baro, record.attitude, record.frames)
+        refs = StepRefs(record.imu, record.baro, record.attitude, record.frames, record.velocity)
         replayed = core_step_record(inputs, record.at_rest, refs, out)
         self.departure.add(record, replayed, schemas.encode_core_step(replayed) == raw)
         if self.recorder is not None:

@@ -57,9 +57,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.errors import CompanionError, ConfigError
 from companion.geometry import GRAVITY_M_S2, euler_to_quat
 from companion.io.mavlink.messages import COMPANION_HEARTBEAT
+from companion.io.mavlink.velocity import VelocityDecoder, decode_velocity
 from companion.io.signing import AllowedSender, default_senders
 from companion.io.timesync import NS_PER_S, TimesyncConfig, TimesyncEstimator, TimesyncStats
-from companion.measurements import BaroSample, ImuSample
+from companion.measurements import AutopilotVelocitySample, BaroSample, ImuSample
 
 log = logging.getLogger(__name__)
 
@@ -212,6 +213,11 @@ class StreamMessage(enum.IntEnum):
     ATTITUDE_QUATERNION = mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
     HIGHRES_IMU = mav2.MAVLINK_MSG_ID_HIGHRES_IMU
     RC_CHANNELS = mav2.MAVLINK_MSG_ID_RC_CHANNELS  # the pilot's switches (no sample is decoded)
+    # the autopilot's velocity estimate and its estimator's status (``companion.io.mavlink.velocity``)
+    LOCAL_POSITION_NED = mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    ODOMETRY = mav2.MAVLINK_MSG_ID_ODOMETRY
+    EKF_STATUS_REPORT = mav2.MAVLINK_MSG_ID_EKF_STATUS_REPORT  # ArduPilot (no sample: the aiding)
+    ESTIMATOR_STATUS = mav2.MAVLINK_MSG_ID_ESTIMATOR_STATUS  # PX4 (no sample: the aiding)
 
 
 @dataclass(frozen=True)
@@ -244,6 +250,20 @@ PX4_STREAMS = (
 )
 
 
+# the autopilot's velocity and the status that says whether it is aided, asked for when the config
+# fuses it (``velocity.source`` autopilot or auto): ArduPilot's LOCAL_POSITION_NED (it has no
+# ODOMETRY stream) and EKF_STATUS_REPORT; PX4's ODOMETRY (it carries EKF2's velocity variance) and
+# ESTIMATOR_STATUS (1 Hz by default on the onboard link: asked faster, a loss is seen sooner)
+ARDUPILOT_VELOCITY_STREAMS = (
+    StreamRequest(StreamMessage.LOCAL_POSITION_NED, 30.0),
+    StreamRequest(StreamMessage.EKF_STATUS_REPORT, 5.0),
+)
+PX4_VELOCITY_STREAMS = (
+    StreamRequest(StreamMessage.ODOMETRY, 30.0),
+    StreamRequest(StreamMessage.ESTIMATOR_STATUS, 5.0),
+)
+
+
 @dataclass(frozen=True)
 class AttitudeSample:
     """The autopilot's attitude estimate (body → NED, w x y z) and body rates (FRD)."""
@@ -253,7 +273,7 @@ class AttitudeSample:
     omega_frd_rad_s: NDArray[np.float64]
 
 
-Sample = ImuSample | BaroSample | AttitudeSample
+Sample = ImuSample | BaroSample | AttitudeSample | AutopilotVelocitySample
 
 
 @dataclass(frozen=True)
@@ -465,6 +485,7 @@ class MavlinkLink:
         self._rejection_callbacks: list[Callable[[RejectionReport], None]] = []
         self.timesync = TimesyncEstimator(timesync)
         self._streams = {int(r.message): _Stream(r) for r in streams}
+        self.velocity = VelocityDecoder()  # the estimator's status: whether its velocity is aided
         self._peer_known = False  # whether a request would reach the autopilot (see open)
         self._queue: asyncio.Queue[Sample] = asyncio.Queue(maxsize=sample_queue_size)
         self._sample_callbacks: list[Callable[[Sample], None]] = []
@@ -976,6 +997,8 @@ class MavlinkLink:
             self._on_interval_ack(msg)
         elif mtype == "STATUSTEXT":
             self._on_statustext(msg)
+        elif mtype in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
+            self.velocity.status(msg, now)
         for predicate, fut in list(self._waiters):
             if not fut.done() and self._matches(predicate, msg):
                 fut.set_result(msg)
@@ -1013,7 +1036,14 @@ class MavlinkLink:
 
     def _advances(self, stream: _Stream, msg: Msg) -> bool:
         """Whether the stamp is newer than the stream's last (a jump back > 1 s, a reboot, is taken)."""
-        t_ap_s = msg.time_usec * 1e-6 if hasattr(msg, "time_usec") else msg.time_boot_ms * 1e-3
+        if hasattr(msg, "time_usec"):
+            t_ap_s = msg.time_usec * 1e-6
+        elif hasattr(msg, "time_boot_ms"):
+            t_ap_s = msg.time_boot_ms * 1e-3
+        else:  # no stamp (EKF_STATUS_REPORT): counted on its arrivals
+            now = self._clock()
+            stream.stamps.append((now, now))
+            return True
         if stream.last_stamp_s - 1.0 < t_ap_s <= stream.last_stamp_s:
             self._n["samples_stale"] += 1
             return False
@@ -1053,6 +1083,13 @@ class MavlinkLink:
             q = euler_to_quat(float(msg.roll), float(msg.pitch), float(msg.yaw))
             omega = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=np.float64)
             return self._attitude(msg.time_boot_ms * 1e-3, q, omega)
+        if mtype in ("LOCAL_POSITION_NED", "ODOMETRY"):
+            decoded = decode_velocity(msg)
+            if decoded is None:
+                self._n["samples_invalid"] += 1
+                return None
+            t = self._stamp(decoded.t_autopilot_s)
+            return None if t is None else self.velocity.sample(decoded, t, self._clock())
         return None
 
     def _stamp(self, t_autopilot_s: float) -> float | None:

@@ -22,6 +22,8 @@ float64 seconds as JSON numbers, which round-trip exactly (Python writes the sho
 reads back to the same double):
 
 - ``/autopilot/attitude``: each autopilot attitude sample fed to the EKF;
+- ``/autopilot/velocity``: each autopilot velocity sample given to the core (its aiding too), when the
+  config fuses it (``velocity.source`` autopilot or auto); a step's ``velocity`` refs name them;
 - ``/core/build``: the core (re)built — at a heading, with a thrust model, keeping the estimator or not;
 - ``/core/step``: one ``Pipeline.step``: its time, ``at_rest``, which inputs it consumed (the
   position of the first on its channel and the exact time of each; a frame by its camera and
@@ -46,7 +48,14 @@ from numpy.typing import NDArray
 
 from companion.control.setpoint import AttitudeSetpoint, ThrustCurve, ThrustModel
 from companion.errors import CompanionError
-from companion.measurements import AutopilotState, BaroSample, Frame, ImuSample
+from companion.measurements import (
+    AutopilotState,
+    AutopilotVelocitySample,
+    BaroSample,
+    Frame,
+    ImuSample,
+    VelocityAiding,
+)
 
 if TYPE_CHECKING:
     from companion.pipeline import InFlightStart, Telemetry
@@ -155,6 +164,9 @@ class SampleRefs:
         return len(self.t_s)
 
 
+NO_SAMPLES = SampleRefs(0, ())  # a channel a step took nothing from
+
+
 @dataclass(frozen=True)
 class FrameRef:
     """A frame one step consumed: message ``index`` on its camera's channel, with its exact stamp."""
@@ -177,6 +189,7 @@ class CoreStepRecord:
     setpoint: AttitudeSetpoint | None
     u_ned_n: tuple[float, float, float] | None  # the law's thrust vector, when the law flew
     telemetry: Telemetry
+    velocity: SampleRefs = NO_SAMPLES  # the autopilot's velocity samples given to the step
 
 
 RecordValue = (
@@ -190,6 +203,7 @@ RecordValue = (
     | EventRecord
     | ConfigRecord
     | AttitudeRecord
+    | AutopilotVelocitySample
     | CoreBuildRecord
     | CoreStepRecord
 )
@@ -377,6 +391,17 @@ ATTITUDE_SCHEMA = _object(
     "The autopilot's attitude estimate fed to the EKF (t_s: exact float64 seconds)",
     {"t_s": _NUM, "q_body_to_ned": _QUAT, "omega_frd_rad_s": _VEC3},
 )
+VELOCITY_SCHEMA = _object(
+    "companion.AutopilotVelocitySample",
+    "The autopilot's velocity estimate given to the core (t_s: exact float64 seconds; std_m_s: null when "
+    "the autopilot reports none; aiding: aided, not_aided, glitch or no_status)",
+    {
+        "t_s": _NUM,
+        "v_ned_m_s": _VEC3,
+        "std_m_s": {"type": ["number", "string", "null"]},
+        "aiding": {"type": "string", "enum": [a.value for a in VelocityAiding]},
+    },
+)
 CORE_BUILD_SCHEMA = _object(
     "companion.CoreBuild",
     "The core (re)built: heading, thrust model, whether the estimator was kept",
@@ -416,6 +441,7 @@ CORE_STEP_SCHEMA = _object(
         "imu": _SAMPLE_REFS,
         "baro": _SAMPLE_REFS,
         "attitude": _SAMPLE_REFS,
+        "velocity": _SAMPLE_REFS,
         "frames": {
             "type": "array",
             "items": {
@@ -447,6 +473,8 @@ CORE_STEP_SCHEMA = _object(
                 "gyro_noise_std_frd_rad_s": _VEC3,
                 "accel_bias_frd_m_s2": _VEC3,
                 "accel_bias_std_frd_m_s2": _VEC3,
+                "velocity_source": {"type": "string"},
+                "velocity_std_m_s": _NUM,
             },
         },
     },
@@ -472,6 +500,7 @@ CONFIG = ChannelSpec("/config", "companion.Config", CONFIG_SCHEMA)
 TELEMETRY = ChannelSpec("/telemetry", "companion.Telemetry", TELEMETRY_SCHEMA)
 EVENTS = ChannelSpec("/events", "foxglove.Log", LOG_SCHEMA)
 AUTOPILOT_ATTITUDE = ChannelSpec("/autopilot/attitude", "companion.AttitudeSample", ATTITUDE_SCHEMA)
+AUTOPILOT_VELOCITY = ChannelSpec("/autopilot/velocity", "companion.AutopilotVelocitySample", VELOCITY_SCHEMA)
 CORE_BUILD = ChannelSpec("/core/build", "companion.CoreBuild", CORE_BUILD_SCHEMA)
 CORE_STEP = ChannelSpec("/core/step", "companion.CoreStep", CORE_STEP_SCHEMA)
 REPLAY_PREFIX = "/replay"  # a replay's own outputs: /replay/setpoint, /replay/telemetry, /replay/core/step
@@ -494,6 +523,7 @@ SCHEMAS_BY_NAME: dict[str, bytes] = {
         TELEMETRY,
         EVENTS,
         AUTOPILOT_ATTITUDE,
+        AUTOPILOT_VELOCITY,
         CORE_BUILD,
         CORE_STEP,
     )
@@ -629,6 +659,18 @@ def encode_attitude(record: AttitudeRecord) -> bytes:
     )
 
 
+def encode_velocity(sample: AutopilotVelocitySample) -> bytes:
+    """AutopilotVelocitySample → JSON (exact seconds)."""
+    return _dumps(
+        {
+            "t_s": _num(sample.t_s),
+            "v_ned_m_s": _vec(sample.v_ned_m_s),
+            "std_m_s": None if sample.std_m_s is None else _num(sample.std_m_s),
+            "aiding": sample.aiding.value,
+        }
+    )
+
+
 def _thrust_model_obj(model: ThrustModel) -> dict[str, Any]:
     return {
         "mass_kg": _num(model.mass_kg),
@@ -710,6 +752,8 @@ def _telemetry_obj(tel: Telemetry) -> dict[str, Any]:
         "law_refused": tel.law_refused,
         "estimate_implausible": tel.estimate_implausible,
         **{name: _vec(getattr(tel, name)) for name in _IMU_TELEMETRY},
+        "velocity_source": tel.velocity_source.value,
+        "velocity_std_m_s": _num(tel.velocity_std_m_s),
     }
 
 
@@ -729,6 +773,8 @@ def encode_core_step(record: CoreStepRecord) -> bytes:
             "setpoint": None if record.setpoint is None else _setpoint_obj(record.setpoint),
             "u_ned_n": None if record.u_ned_n is None else _vec(record.u_ned_n),
             "telemetry": _telemetry_obj(record.telemetry),
+            # only where the step was given any: a drag flight's steps read as before
+            **({"velocity": _refs_obj(record.velocity)} if record.velocity.count else {}),
         }
     )
 
@@ -823,6 +869,17 @@ def _decode_attitude(obj: Any) -> AttitudeRecord:
     )
 
 
+def _decode_velocity(obj: Any) -> AutopilotVelocitySample:
+    v = _floats(obj["v_ned_m_s"], 3)
+    std = obj["std_m_s"]
+    return AutopilotVelocitySample(
+        float(obj["t_s"]),
+        (v[0], v[1], v[2]),
+        None if std is None else float(std),
+        VelocityAiding(obj["aiding"]),
+    )
+
+
 def _decode_core_build(obj: Any) -> CoreBuildRecord:
     m = obj["thrust_model"]
     model = ThrustModel(
@@ -869,6 +926,7 @@ def _decode_refs(obj: Any) -> SampleRefs:
 
 def _decode_telemetry_exact(obj: Any) -> Telemetry:
     # imported here: the core's imports (OpenCV, filterpy) are heavy, and only this record needs them
+    from companion.estimation.velocity_source import VelocityInUse
     from companion.pipeline import ApertureStatus, ApertureTelemetry, GuardState, Telemetry
 
     beta = obj["beta_ned"]
@@ -895,6 +953,9 @@ def _decode_telemetry_exact(obj: Any) -> Telemetry:
         estimate_implausible=bool(obj.get("estimate_implausible", False)),  # likewise
         # the IMU's noise and bias: absent from logs written before they were recorded
         **{name: _floats(obj.get(name, _NAN_VEC3), 3) for name in _IMU_TELEMETRY},  # type: ignore[arg-type]
+        # the velocity's source and sigma: absent from logs written before they were recorded
+        velocity_source=VelocityInUse(obj.get("velocity_source", VelocityInUse.DRAG.value)),
+        velocity_std_m_s=float(obj.get("velocity_std_m_s", "nan")),
     )
 
 
@@ -914,6 +975,7 @@ def _decode_core_step(obj: Any) -> CoreStepRecord:
         setpoint=None if sp is None else _decode_setpoint(sp),
         u_ned_n=None if u is None else _floats(u, 3),  # type: ignore[arg-type]
         telemetry=_decode_telemetry_exact(obj["telemetry"]),
+        velocity=_decode_refs(obj["velocity"]) if "velocity" in obj else NO_SAMPLES,
     )
 
 
@@ -928,6 +990,7 @@ DECODERS: dict[str, Callable[[Any], RecordValue]] = {
     "companion.Config": _decode_config,
     "companion.Telemetry": _decode_telemetry,
     "companion.AttitudeSample": _decode_attitude,
+    "companion.AutopilotVelocitySample": _decode_velocity,
     "companion.CoreBuild": _decode_core_build,
     "companion.CoreStep": _decode_core_step,
 }

@@ -48,7 +48,7 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 
 from companion.control.setpoint import AttitudeSetpoint
-from companion.measurements import AutopilotState, BaroSample, Frame, ImuSample
+from companion.measurements import AutopilotState, AutopilotVelocitySample, BaroSample, Frame, ImuSample
 from companion.record import schemas
 from companion.record.background import DROP_EVENT_KIND, WriterThread, copyable
 from companion.record.schemas import (
@@ -477,6 +477,10 @@ class Recorder:
         """Record one setpoint sent to the autopilot (``replayed``: one a replay computed, on /replay/…)."""
         spec = schemas.replayed(schemas.SETPOINT) if replayed else schemas.SETPOINT
         return self._write(spec, t_ns, lambda: schemas.encode_setpoint(setpoint))
+
+    def write_velocity(self, sample: AutopilotVelocitySample, t_ns: int) -> bool:
+        """Record one autopilot velocity sample given to the core."""
+        return self._write(schemas.AUTOPILOT_VELOCITY, t_ns, lambda: schemas.encode_velocity(sample))
 
     def write_attitude(self, record: AttitudeRecord, t_ns: int) -> bool:
         """Record one autopilot attitude sample fed to the EKF."""
