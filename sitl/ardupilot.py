@@ -163,7 +163,7 @@ STREAM_GROUPS: dict[int, tuple[int, ...]] = {
         _F.MAVLINK_MSG_ID_AHRS2,
     ),
     _F.MAV_DATA_STREAM_EXTRA2: (_F.MAVLINK_MSG_ID_VFR_HUD,),
-    _F.MAV_DATA_STREAM_EXTRA3: (_F.MAVLINK_MSG_ID_SYSTEM_TIME,),
+    _F.MAV_DATA_STREAM_EXTRA3: (_F.MAVLINK_MSG_ID_SYSTEM_TIME, _F.MAVLINK_MSG_ID_EKF_STATUS_REPORT),
 }
 _GROUP_OF = {msg_id: group for group, members in STREAM_GROUPS.items() for msg_id in members}
 _INTERVAL_ONLY = frozenset(

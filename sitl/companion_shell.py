@@ -260,6 +260,8 @@ class CompanionShell:
         out = self.core.step(obs)
         sup.core_stepped(t, out.telemetry, out.setpoint, self.core.pipeline.ekf is not None)
         self._core_state = out.telemetry.guard
+        self.events += self.core.events
+        self.core.events.clear()
 
     def _carry_out(self, actions: Sequence[Action], t_s: float) -> None:
         """Do what the supervisor says, in order; an engagement's outcome is fed back at once, a

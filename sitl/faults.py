@@ -18,7 +18,7 @@ lockstep runner (``sitl.lockstep``) and a real-time shell apply the very same fa
 - the link (``LinkLoss``, on every channel of ``PacketFaults``): nothing either way for a while;
 - a second sender spoofing the autopilot's HEARTBEAT (``SpoofHeartbeat``), a mode change by the
   pilot (``ModeChange``), a wrong hover throttle believed by the companion, wind gusts (a 1 − cos
-  gust added to the mean wind).
+  gust added to the mean wind), the autopilot's estimator losing its GPS aiding (``AidingLoss``).
 
 Every spec is strict (unknown fields refused); a bad one in a scenario file gives one
 ``ConfigError`` naming the file and the field (``sitl.scenario``), and so does one on the command
@@ -259,6 +259,12 @@ class WindGust(_Fault):
         return np.asarray(self.peak_ned_m_s, dtype=np.float64) * 0.5 * (1.0 - math.cos(2.0 * math.pi * phase))
 
 
+class AidingLoss(_Fault):
+    """The autopilot's estimator loses its GPS/vision aiding: its velocity goes out flagged not aided."""
+
+    kind: Literal["aiding_loss"] = "aiding_loss"
+
+
 FaultSpec = Annotated[
     CameraDropout
     | FrozenFrames
@@ -278,7 +284,8 @@ FaultSpec = Annotated[
     | SpoofHeartbeat
     | ModeChange
     | WrongHoverThrottle
-    | WindGust,
+    | WindGust
+    | AidingLoss,
     Field(discriminator="kind"),
 ]
 FAULT_MODELS: dict[str, type[_Fault]] = {  # in the order of ``FaultSpec``: camera, sensors, link, rest
@@ -483,6 +490,10 @@ class FaultSet:
         for g in self.gusts:
             total += g.wind_ned_m_s(t_s)
         return total
+
+    def velocity_aided(self, t_s: float) -> bool:
+        """Whether no ``AidingLoss`` acts at ``t_s`` (the scenario's own aiding is the autopilot's)."""
+        return not any(isinstance(f, AidingLoss) and f.active(t_s) for f in self.faults)
 
     def hover_throttle_factor(self) -> float:
         """How wrong the companion's hover throttle is (1: right)."""

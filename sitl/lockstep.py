@@ -47,7 +47,7 @@ from companion.geometry import GRAVITY_M_S2, Vec3, euler_to_quat, float3
 from companion.io.autopilot import HoldMode
 from companion.io.mavlink import ArduCopterMode, ArduPilotCodec, AutopilotCodec, Px4Codec, Px4Mode
 from companion.io.mavlink.ardupilot import GUID_OPTIONS_THRUST_IS_THROTTLE
-from companion.measurements import BaroSample, Frame, ImuSample
+from companion.measurements import AutopilotVelocitySample, BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from companion.pipeline import axis_from_heading
 from sitl import plant_kernels as pk
@@ -64,7 +64,12 @@ from sitl.faults import (
 )
 from sitl.flight_controller import FlightController, FlightControllerParams
 from sitl.interfaces import ControlDemand, DemandKind, TruthState
-from sitl.mavlink_autopilot import AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID, MavlinkAutopilot
+from sitl.mavlink_autopilot import (
+    AUTOPILOT_COMPONENT_ID,
+    AUTOPILOT_SYSTEM_ID,
+    MavlinkAutopilot,
+    PositionNoise,
+)
 from sitl.oracle import OracleFlow
 from sitl.report import FlightReport
 from sitl.scenario import (
@@ -75,8 +80,9 @@ from sitl.scenario import (
     flight_controller_params,
     imu_params,
     vehicle_params,
+    velocity_estimate_params,
 )
-from sitl.sensors import AutopilotAttitude, Barometer, BaroParams, Imu
+from sitl.sensors import AutopilotAttitude, AutopilotVelocityEstimate, Barometer, BaroParams, Imu
 from sitl.vehicle import Float3, Vehicle, VehicleParams, VehicleState
 from sitl.wind import Wind, WindParams
 from sitl.world import World
@@ -101,6 +107,8 @@ class Observation:
     mavlink: tuple[bytes, ...] = ()  # with the emulated autopilot: its frames since the last update
     # with sensors: the autopilot's attitude estimate (ATTITUDE_QUATERNION), (t_s, q_body_to_ned)
     attitude: tuple[tuple[float, NDArray[np.float64]], ...] = ()
+    # with sensors: the autopilot's velocity estimate (LOCAL_POSITION_NED / ODOMETRY and its aiding)
+    velocity: tuple[AutopilotVelocitySample, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -420,6 +428,9 @@ def emulated_autopilot(
     from sitl.ardupilot import ArduPilotCopter, hover_drift
     from sitl.px4 import Px4Autopilot
 
+    # GPS-aided: a position estimate, its velocity noise the scenario's (none: today's GPS-denied one)
+    aided = scenario.autopilot.velocity_aided
+    noise = PositionNoise(vel_std_m_s=scenario.autopilot.velocity_std_m_s) if aided else None
     if scenario.autopilot.flavour is AutopilotFlavour.PX4:
         return Px4Autopilot(
             boot_t_s=boot_t_s,
@@ -428,6 +439,7 @@ def emulated_autopilot(
             mode=Px4Mode.ALTCTL,
             armed=True,
             attitude_error_rpy_rad=attitude_params(scenario).error_rpy_rad,
+            position_noise=noise,
         )
     return ArduPilotCopter(
         boot_t_s=boot_t_s,
@@ -436,6 +448,7 @@ def emulated_autopilot(
         mode=ardupilot_mode,
         armed=True,
         hover_drift=hover_drift(scenario.autopilot.hover_drift_tilt_deg, scenario.seed),
+        position_noise=noise,
     )
 
 
@@ -592,6 +605,17 @@ def fly(
     imu = Imu(imu_params(scenario), np.random.default_rng(scenario.seed + 3)) if sensors else None
     baro = Barometer(BaroParams(), np.random.default_rng(scenario.seed + 4)) if sensors else None
     attitude = AutopilotAttitude(attitude_params(scenario)) if sensors else None
+    velocity = (
+        AutopilotVelocityEstimate(
+            velocity_estimate_params(scenario), np.random.default_rng(scenario.seed + 6)
+        )
+        if sensors
+        else None
+    )
+
+    def velocity_aided(t: float) -> bool:
+        return scenario.autopilot.velocity_aided and (faults is None or faults.velocity_aided(t))
+
     weight_n = vp.weight_n  # the IMU's vibration follows the motors' thrust
     # cameras and sensors sample the truth every step; without them the plant runs in chunks
     step_by_step = rig is not None or imu is not None
@@ -619,8 +643,9 @@ def fly(
             truth_k = replace(rest, t_s=t)
             imu.push(truth_k)
             baro.push(truth_k)
-            assert attitude is not None
+            assert attitude is not None and velocity is not None
             attitude.push(truth_k)
+            velocity.push(truth_k, velocity_aided(t))
             if t + 1e-9 >= t_pre_ctrl:
                 controller.update(
                     Observation(
@@ -631,6 +656,7 @@ def fly(
                         tuple(baro.ready(t)),
                         True,
                         attitude=tuple(attitude.ready(t)),
+                        velocity=tuple(velocity.ready(t)),
                     )
                 )
                 t_pre_ctrl += ctrl_period
@@ -715,8 +741,9 @@ def fly(
             truth_now = truth_now or vehicle.truth()
             imu.push(truth_now, vehicle.thrust_n / weight_n)
             baro.push(truth_now)
-            assert attitude is not None
+            assert attitude is not None and velocity is not None
             attitude.push(truth_now)
+            velocity.push(truth_now, velocity_aided(t))
         if t + 1e-9 >= t_next_ctrl:
             truth = truth_now or vehicle.truth()
             arrived = []
@@ -729,8 +756,19 @@ def fly(
                     pending_modes.remove(change)
                     accepted = ap.pilot_set_mode(hold_mode(flavour, change.mode), t)
                     events.append({"t_s": t, "event": "pilot_mode_change", "accepted": accepted})
+                ap.set_velocity_aided(velocity_aided(t))
                 downlink = from_autopilot(t, truth)
-            obs = Observation(t, truth, tuple(arrived), got_imu, got_baro, mavlink=downlink, attitude=got_att)
+            got_vel = tuple(velocity.ready(t)) if velocity is not None else ()
+            obs = Observation(
+                t,
+                truth,
+                tuple(arrived),
+                got_imu,
+                got_baro,
+                mavlink=downlink,
+                attitude=got_att,
+                velocity=got_vel,
+            )
             out = controller.update(obs)
             sp = out.setpoint if out.send else None
             if ap is not None:

@@ -400,6 +400,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         self._ekf_settle_s = float(ekf_settle_s)
         self._home = self._default_home if home is None else home
         self._noise = position_noise
+        self._aiding_lost = False  # the GPS-like aiding dropped (``set_velocity_aided``)
         self._rng = rng if rng is not None else np.random.default_rng(0)
         self._events: list[AutopilotEvent] = []
         self._enc = mav2.MAVLink(None, srcSystem=AUTOPILOT_SYSTEM_ID, srcComponent=AUTOPILOT_COMPONENT_ID)
@@ -447,6 +448,9 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             mav2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: self._msg_hil_state_quaternion,
             mav2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._msg_autopilot_version,
             mav2.MAVLINK_MSG_ID_RC_CHANNELS: self._msg_rc_channels,
+            mav2.MAVLINK_MSG_ID_ODOMETRY: self._msg_odometry,
+            mav2.MAVLINK_MSG_ID_EKF_STATUS_REPORT: self._msg_ekf_status_report,
+            mav2.MAVLINK_MSG_ID_ESTIMATOR_STATUS: self._msg_estimator_status,
         }
         self._handlers: dict[str, Callable[[MavMessage, float], None]] = {
             "COMMAND_LONG": self._on_command_long,
@@ -589,6 +593,16 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
     def has_position_estimate(self) -> bool:
         """Whether the autopilot has a horizontal position (GPS-like LOCAL_POSITION_NED enabled)."""
         return self._noise is not None
+
+    @property
+    def velocity_aided(self) -> bool:
+        """Whether its estimator's horizontal velocity is GPS-aided now (a position estimate, not lost)."""
+        return self._noise is not None and not self._aiding_lost
+
+    def set_velocity_aided(self, aided: bool) -> None:
+        """Lose (False) or regain the GPS-like aiding: while lost, no position or velocity estimate is
+        sent and the estimator's status says not aided (as a real one's does once GPS is gone)."""
+        self._aiding_lost = not aided
 
     def param(self, name: str) -> float:
         """The current value of parameter ``name`` (KeyError if the flavour has none of that name)."""
@@ -795,7 +809,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
 
     def _position_estimate(self, t_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """GPS-like ``(p_ned, v_ned)`` or None without a position estimate (advances the noise)."""
-        if self._noise is None or self._truth is None:
+        if self._noise is None or self._truth is None or self._aiding_lost:
             return None
         noise = self._noise
         dt = 0.0 if self._pos_err_t_s is None else max(t_s - self._pos_err_t_s, 0.0)
@@ -1139,6 +1153,60 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             round(-float(p[2]) * 1e3),
             *_cm_s(v),
             heading_cdeg,
+        )
+
+    def _msg_odometry(self, t_s: float) -> MavMessage | None:
+        """ODOMETRY as PX4's EKF2 sends it: NED pose and velocity, their variances, quality 0 (unset)."""
+        est = self._position_estimate(t_s)
+        if est is None or self._noise is None:
+            return None
+        p, v = est
+        pos_var, vel_var = self._noise.pos_std_m**2, max(self._noise.vel_std_m_s, 1e-3) ** 2
+        pose_cov = [0.0] * 21
+        vel_cov = [0.0] * 21
+        for i in (0, 6, 11):
+            pose_cov[i], vel_cov[i] = pos_var, vel_var
+        q = self._state.q_body_to_ned
+        return self._enc.odometry_encode(
+            self._boot_us(t_s),
+            mav2.MAV_FRAME_LOCAL_NED,
+            mav2.MAV_FRAME_LOCAL_NED,
+            *_floats(p),
+            _floats(q),
+            *_floats(v),
+            *_floats(self._state.omega_frd_rad_s),
+            pose_cov,
+            vel_cov,
+            0,
+            mav2.MAV_ESTIMATOR_TYPE_AUTOPILOT,
+            0,
+        )
+
+    def _estimator_flags(self) -> int:
+        """ESTIMATOR_STATUS_FLAGS of the estimate: attitude and height always, horizontal while aided."""
+        flags = mav2.ESTIMATOR_ATTITUDE | mav2.ESTIMATOR_VELOCITY_VERT | mav2.ESTIMATOR_POS_VERT_ABS
+        if self.velocity_aided:
+            flags |= (
+                mav2.ESTIMATOR_VELOCITY_HORIZ
+                | mav2.ESTIMATOR_POS_HORIZ_REL
+                | mav2.ESTIMATOR_POS_HORIZ_ABS
+                | mav2.ESTIMATOR_PRED_POS_HORIZ_REL
+                | mav2.ESTIMATOR_PRED_POS_HORIZ_ABS
+            )
+        return flags
+
+    def _msg_ekf_status_report(self, t_s: float) -> MavMessage:
+        """EKF_STATUS_REPORT (ArduPilot): the estimator's flags (EKF_STATUS_FLAGS share the bits of
+        ESTIMATOR_STATUS_FLAGS 1-512); without aiding EKF3 is in constant-position mode."""
+        flags = self._estimator_flags()
+        if not self.velocity_aided:
+            flags |= mav2.EKF_CONST_POS_MODE
+        return self._enc.ekf_status_report_encode(flags, 0.1, 0.1, 0.1, 0.0, 0.0, 0.0)
+
+    def _msg_estimator_status(self, t_s: float) -> MavMessage:
+        """ESTIMATOR_STATUS (PX4): the flags and test ratios well inside their gates."""
+        return self._enc.estimator_status_encode(
+            self._boot_us(t_s), self._estimator_flags(), 0.1, 0.1, 0.1, 0.1, 0.1, 0.0, 0.5, 0.5
         )
 
     def _msg_home_position(self, t_s: float) -> MavMessage:

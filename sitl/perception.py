@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any
 
 from companion.assemble import build_pipeline, step_core
 from companion.control.hold import level_setpoint
@@ -46,6 +47,7 @@ class PipelineController:
         self.world = world
         self.known_normal = told.law.kind is LawKind.KNOWN_NORMAL
         self.last_telemetry: Telemetry | None = None
+        self.events: list[dict[str, Any]] = []  # the core's own: each switch of the velocity source
 
     def step(self, obs: Observation) -> PipelineOutput:
         """Frames and samples in, the pipeline's output (setpoint or None, and telemetry) out."""
@@ -54,8 +56,10 @@ class PipelineController:
             # the paper's premise for eq 15: the terrain's profile is known (here, from the world)
             facet = self.world.facet_along(obs.truth.p_ned_m, self.config.apertures[0].aperture.axis_ned)
             normal = None if facet is None else -self.world.facets[facet].normal_ned
-        inputs = PipelineInputs(obs.t_s, obs.frames, obs.imu, obs.baro, normal)
+        inputs = PipelineInputs(obs.t_s, obs.frames, obs.imu, obs.baro, normal, obs.velocity)
         out = step_core(self.pipeline, obs.attitude, inputs, obs.at_rest)
+        for switch in self.pipeline.velocity.drain_switches():
+            self.events.append({"t_s": switch.t_s, "event": "velocity_source", "detail": switch.describe()})
         self.last_telemetry = out.telemetry
         key = out.telemetry.guard.value
         self.guard_counts[key] = self.guard_counts.get(key, 0) + 1

@@ -42,7 +42,7 @@ from companion.errors import ConfigError
 from companion.geometry import quat_to_rotation
 from companion.optics.camera import Mount, mount_rotation
 from sitl.faults import FAULT_KINDS, FaultSpec
-from sitl.sensors import AttitudeParams, ImuParams, ImuPreset, imu_preset
+from sitl.sensors import AttitudeParams, ImuParams, ImuPreset, VelocityEstimateParams, imu_preset
 from sitl.vehicle_presets import VehiclePreset
 
 if TYPE_CHECKING:
@@ -85,6 +85,11 @@ class AutopilotSpec(_Strict):
     params: dict[str, float] = Field(default_factory=dict)  # autopilot parameters, e.g. GUID_OPTIONS
     # ArduPilot flavour: ALT_HOLD levels on an attitude estimate off by this tilt (sitl.ardupilot.HoverDrift)
     hover_drift_tilt_deg: float = Field(default=0.0, ge=0.0, lt=5.0)
+    # its estimator's horizontal velocity aided by GPS or vision: off (the default: no GPS, as the
+    # paper's flights), or on: its velocity estimate (LOCAL_POSITION_NED, ODOMETRY) is the ground
+    # velocity plus white noise of velocity_std_m_s per axis, and its estimator status says aided
+    velocity_aided: bool = False
+    velocity_std_m_s: float = Field(default=0.05, ge=0.0, le=2.0)
 
 
 class VehicleSpec(_Strict):
@@ -256,6 +261,16 @@ def attitude_params(scenario: Scenario) -> AttitudeParams:
     """The autopilot's attitude stream: its error from the scenario (the truth)."""
     error = tuple(math.radians(a) for a in scenario.autopilot.attitude_error_deg)
     return AttitudeParams(error_rpy_rad=(error[0], error[1], error[2]))
+
+
+def velocity_estimate_params(scenario: Scenario) -> VelocityEstimateParams:
+    """The autopilot's velocity estimate: aided or not, its noise, whether it reports its sigma (truth)."""
+    ap = scenario.autopilot
+    return VelocityEstimateParams(
+        aided=ap.velocity_aided,
+        std_m_s=ap.velocity_std_m_s,
+        reports_std=ap.flavour is AutopilotFlavour.PX4,  # ODOMETRY's covariance; ArduPilot sends none
+    )
 
 
 def with_imu(scenario: Scenario, preset: ImuPreset | None) -> Scenario:

@@ -46,7 +46,7 @@ from companion.atmosphere import (
     isa_temperature_k,
 )
 from companion.geometry import GRAVITY_M_S2, euler_to_rotation, quat_to_rotation, rotation_to_quat
-from companion.measurements import BaroSample, ImuSample
+from companion.measurements import AutopilotVelocitySample, BaroSample, ImuSample, VelocityAiding
 from sitl.interfaces import TruthState
 
 _T = TypeVar("_T")
@@ -520,5 +520,59 @@ class AutopilotAttitude:
                 sched.advance()
 
     def ready(self, t_s: float) -> list[tuple[float, NDArray[np.float64]]]:
+        """The queued samples whose delivery time is ≤ ``t_s``, oldest first."""
+        return self._sched.pop_ready(t_s)
+
+
+@dataclass(frozen=True)
+class VelocityEstimateParams:
+    """The autopilot's own velocity estimate as its stream reaches the companion (the truth).
+
+    ``aided``: its estimator fuses GPS (or vision), so the estimate is the ground velocity plus
+    white noise of ``std_m_s`` per axis, and its status says aided; not aided, the same values go
+    out flagged as not aided (a dead-reckoning estimate the companion must not fly on).
+    ``reports_std``: the estimate carries its sigma (PX4's ODOMETRY covariance; ArduPilot's
+    LOCAL_POSITION_NED carries none).
+    """
+
+    aided: bool = False
+    std_m_s: float = 0.05
+    rate_hz: float = 30.0  # PX4's ODOMETRY and LOCAL_POSITION_NED on the onboard link
+    latency_s: float = 0.01  # the estimator's output and the link
+    reports_std: bool = False
+
+    def __post_init__(self) -> None:
+        _check_fields(self, positive=("rate_hz",))
+
+
+class AutopilotVelocityEstimate:
+    """The emulated autopilot's velocity estimate at its rate: the truth plus its noise, with the
+    aiding its estimator reports at each sample (``push``'s ``aided``: the scenario's, less faults)."""
+
+    def __init__(self, params: VelocityEstimateParams, rng: np.random.Generator) -> None:
+        self.params = params
+        self._rng = rng
+        self._sched: _Scheduler[AutopilotVelocitySample] = _Scheduler(params.rate_hz, params.latency_s)
+
+    def push(self, truth: TruthState, aided: bool | None = None) -> None:
+        """Offer the truth at one physics step (``aided`` None: the params'); a sample due is queued."""
+        sched, p = self._sched, self.params
+        t = truth.t_s
+        if sched.t0_s is None:
+            sched.start(t)
+        if sched.t_next_s <= t + TIME_EPS_S:
+            v = np.asarray(truth.v_ned_m_s, dtype=np.float64) + self._rng.normal(0.0, 1.0, 3) * p.std_m_s
+            now_aided = p.aided if aided is None else aided
+            sample = AutopilotVelocitySample(
+                t,
+                (float(v[0]), float(v[1]), float(v[2])),
+                p.std_m_s if p.reports_std else None,
+                VelocityAiding.AIDED if now_aided else VelocityAiding.NOT_AIDED,
+            )
+            sched.queue.append((t + sched.latency_s, sample))
+            while sched.t_next_s <= t + TIME_EPS_S:
+                sched.advance()
+
+    def ready(self, t_s: float) -> list[AutopilotVelocitySample]:
         """The queued samples whose delivery time is ≤ ``t_s``, oldest first."""
         return self._sched.pop_ready(t_s)
