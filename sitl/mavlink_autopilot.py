@@ -600,8 +600,9 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
         return self._noise is not None and not self._aiding_lost
 
     def set_velocity_aided(self, aided: bool) -> None:
-        """Lose (False) or regain the GPS-like aiding: while lost, no position or velocity estimate is
-        sent and the estimator's status says not aided (as a real one's does once GPS is gone)."""
+        """Lose (False) or regain the GPS-like aiding: while lost the estimator's status says not aided
+        at once, and the estimate goes on (as PX4's EKF2 sends ODOMETRY, and ArduCopter's EKF3
+        LOCAL_POSITION_NED for 15 s, dead-reckoned; here the truth with its noise, not to be fused)."""
         self._aiding_lost = not aided
 
     def param(self, name: str) -> float:
@@ -809,7 +810,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
 
     def _position_estimate(self, t_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """GPS-like ``(p_ned, v_ned)`` or None without a position estimate (advances the noise)."""
-        if self._noise is None or self._truth is None or self._aiding_lost:
+        if self._noise is None or self._truth is None:
             return None
         noise = self._noise
         dt = 0.0 if self._pos_err_t_s is None else max(t_s - self._pos_err_t_s, 0.0)

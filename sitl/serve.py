@@ -26,6 +26,7 @@ the kernels' warm-up, just before serve prints where it listens; ``t0_wall_s`` i
   datagrams received are the uplink's packets;
 - a spoofed HEARTBEAT from a second UDP socket to the same peers (not through the link's faults);
 - the pilot's mode change through the autopilot's RC path (``pilot_set_mode``) at ``start_s``;
+- the autopilot's estimator losing its GPS aiding (``aiding_loss``: ``set_velocity_aided``);
 - a wrong hover throttle on the vehicle: its true hover throttle is the scenario's divided by
   ``factor``, so that a companion configured with the scenario's believes ``factor`` times the truth;
 - wind gusts added to the mean wind.
@@ -245,6 +246,7 @@ class RealTimeSitl:
         """The autopilot's MAVLink round through the link's faults, the pilot's and a spoofer's doings."""
         lf = self.faults
         assert lf is not None
+        self.autopilot.set_velocity_aided(lf.set.velocity_aided(t))  # an aiding_loss acting now
         for change in lf.due_mode_changes(t):
             accepted = self.autopilot.pilot_set_mode(
                 hold_mode(self.scenario.autopilot.flavour, change.mode), t_ap

@@ -3,7 +3,8 @@
 A scenario's ``autopilot.velocity_aided`` gives the emulators a GPS-like estimate: ArduCopter's
 LOCAL_POSITION_NED and EKF_STATUS_REPORT, PX4's ODOMETRY and ESTIMATOR_STATUS, at the rates the companion
 asks for (``companion.io.mavlink_link.*_VELOCITY_STREAMS``); losing the aiding (the ``aiding_loss``
-fault, ``set_velocity_aided``) stops the estimate and flips the status, as a real estimator's.
+fault, ``set_velocity_aided``) flips the status at once while the estimate goes on, as the real
+ones' do (``tests/companion/io/test_recorded_velocity.py``).
 """
 
 from __future__ import annotations
@@ -88,7 +89,7 @@ def test_that_an_aided_emulator_sends_the_truth_with_its_noise_and_says_aided(
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
-def test_that_losing_the_aiding_stops_the_estimate_and_flips_the_status(flavour: str) -> None:
+def test_that_losing_the_aiding_flips_the_status_and_the_estimate_goes_on(flavour: str) -> None:
     msgs = fly_emulator(flavour, True, 2.0, lose_at_s=1.0)
     status_type = "ESTIMATOR_STATUS" if flavour == "px4" else "EKF_STATUS_REPORT"
     velocity_type = "ODOMETRY" if flavour == "px4" else "LOCAL_POSITION_NED"
@@ -96,7 +97,7 @@ def test_that_losing_the_aiding_stops_the_estimate_and_flips_the_status(flavour:
     aiding = [(t, dec.aiding(t)) for t, m in msgs if dec.status(m, t) and m.get_type() == status_type]
     assert {a for t, a in aiding if t < 1.0} == {VelocityAiding.AIDED}
     assert {a for t, a in aiding if t >= 1.0} == {VelocityAiding.NOT_AIDED}
-    assert not [t for t, m in msgs if m.get_type() == velocity_type and t >= 1.0]
+    assert len([t for t, m in msgs if m.get_type() == velocity_type and t >= 1.0]) == pytest.approx(30, abs=2)
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
