@@ -571,7 +571,7 @@ class Daemon:
         at_rest = self.supervisor.at_rest(self.clock())
         inputs = PipelineInputs(self.clock(), frames, imu, baro, velocity=vel)
         out = step_core(pipeline, att, inputs, at_rest)
-        for switch in pipeline.velocity.drain_switches():
+        for switch in out.velocity_switches:
             self.event("velocity_source", switch.describe())
         self.supervisor.core_stepped(self.clock(), out.telemetry, out.setpoint, pipeline.ekf is not None)
         if self.recorder is not None:

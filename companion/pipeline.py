@@ -48,6 +48,7 @@ from companion.estimation.velocity_source import (
     VelocitySelector,
     VelocitySource,
     VelocitySourceConfig,
+    VelocitySwitch,
 )
 from companion.geometry import Vec3, quat_to_rotation
 from companion.measurements import AutopilotVelocitySample, BaroSample, Frame, ImuSample
@@ -217,6 +218,7 @@ class PipelineOutput:
     setpoint: AttitudeSetpoint | None
     telemetry: Telemetry
     law: LawOutput | None = None
+    velocity_switches: tuple[VelocitySwitch, ...] = ()  # the velocity source changed in this step: log them
 
 
 # one aperture's tracks of a step: (aperture, tracks, rotation between the exposures, attitude at the later)
@@ -487,6 +489,12 @@ class Pipeline:
     # -------------------------------------------------------------------------------- the core
     def step(self, inputs: PipelineInputs, at_rest: bool = False) -> PipelineOutput:
         """Fold in what arrived, and compute the setpoint for ``inputs.t_s`` if it is safe to."""
+        out = self._step(inputs, at_rest)
+        switches = self.velocity.drain_switches()
+        return replace(out, velocity_switches=tuple(switches)) if switches else out
+
+    def _step(self, inputs: PipelineInputs, at_rest: bool) -> PipelineOutput:
+        """``step`` but for the velocity source's switches."""
         self._estimate(inputs, at_rest)
         tracked: list[_Tracked] = []
         for frame in sorted(inputs.frames, key=lambda f: f.t_stamp_s):

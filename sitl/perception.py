@@ -58,7 +58,7 @@ class PipelineController:
             normal = None if facet is None else -self.world.facets[facet].normal_ned
         inputs = PipelineInputs(obs.t_s, obs.frames, obs.imu, obs.baro, normal, obs.velocity)
         out = step_core(self.pipeline, obs.attitude, inputs, obs.at_rest)
-        for switch in self.pipeline.velocity.drain_switches():
+        for switch in out.velocity_switches:
             self.events.append({"t_s": switch.t_s, "event": "velocity_source", "detail": switch.describe()})
         self.last_telemetry = out.telemetry
         key = out.telemetry.guard.value

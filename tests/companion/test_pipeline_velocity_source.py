@@ -83,7 +83,8 @@ def test_that_auto_falls_back_to_the_drag_when_the_aiding_is_lost_and_logs_the_s
     assert [o.telemetry.velocity_source for o in outs[-1:]] == [VelocityInUse.DRAG]
     assert outs[-1].setpoint is not None  # flown on the drag
     assert p.ekf is not None and not p.ekf.velocity_aided
-    switches = p.velocity.drain_switches()
+    switches = [s for o in outs for s in o.velocity_switches]  # each step's output says its own
+    assert not p.velocity.switches  # drained into them
     assert [(s.was, s.now) for s in switches] == [
         (VelocityInUse.DRAG, VelocityInUse.AUTOPILOT),
         (VelocityInUse.AUTOPILOT, VelocityInUse.DRAG),
