@@ -67,6 +67,7 @@ class VelocityAiding(enum.Enum):
     NOT_AIDED = "not_aided"  # its estimator says so: dead reckoning, drag or no horizontal reference
     GLITCH = "glitch"  # aided, but its estimator flags the reference (GPS glitch) or itself as bad
     NO_STATUS = "no_status"  # no estimator status heard lately: aiding unknown, so not trusted
+    GPS_LOST = "gps_lost"  # its GPS lost the fix it had: the estimator dead-reckons until its timeout
 
 
 @dataclass(frozen=True)

@@ -451,6 +451,7 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             mav2.MAVLINK_MSG_ID_ODOMETRY: self._msg_odometry,
             mav2.MAVLINK_MSG_ID_EKF_STATUS_REPORT: self._msg_ekf_status_report,
             mav2.MAVLINK_MSG_ID_ESTIMATOR_STATUS: self._msg_estimator_status,
+            mav2.MAVLINK_MSG_ID_GPS_RAW_INT: self._msg_gps_raw_int,
         }
         self._handlers: dict[str, Callable[[MavMessage, float], None]] = {
             "COMMAND_LONG": self._on_command_long,
@@ -1181,6 +1182,16 @@ class MavlinkAutopilot(abc.ABC, Generic[ModeT]):
             0,
             mav2.MAV_ESTIMATOR_TYPE_AUTOPILOT,
             0,
+        )
+
+    def _msg_gps_raw_int(self, t_s: float) -> MavMessage | None:
+        """GPS_RAW_INT of the GPS-like receiver (only with one): a 3D fix while aided, none while lost."""
+        if self._noise is None:
+            return None
+        lat, lon, alt = ned_to_global(self._home, self._state.p_ned_m)
+        fix, sats = (mav2.GPS_FIX_TYPE_3D_FIX, 10) if self.velocity_aided else (mav2.GPS_FIX_TYPE_NO_FIX, 0)
+        return self._enc.gps_raw_int_encode(
+            self._boot_us(t_s), fix, _e7(lat), _e7(lon), round(alt * 1e3), 121, 200, 0, 0, sats
         )
 
     def _estimator_flags(self) -> int:

@@ -166,6 +166,7 @@ _STREAMABLE = frozenset(
         _F.MAVLINK_MSG_ID_SCALED_PRESSURE,
         _F.MAVLINK_MSG_ID_HIL_STATE_QUATERNION,
         _F.MAVLINK_MSG_ID_RC_CHANNELS,
+        _F.MAVLINK_MSG_ID_GPS_RAW_INT,  # sent only with a position estimate (a GPS)
     }
 )
 # SIH's IMU samples every 4 ms (its 250 Hz loop); VehicleIMU integrates a whole number of samples

@@ -164,5 +164,6 @@ _NOT_AIDED = {
     VelocityAiding.NOT_AIDED: "the autopilot's estimator reports its horizontal velocity not aided",
     VelocityAiding.GLITCH: "the autopilot's estimator flags its GPS or itself as bad",
     VelocityAiding.NO_STATUS: "no estimator status from the autopilot lately",
+    VelocityAiding.GPS_LOST: "the autopilot's GPS lost its fix (its estimator dead-reckons, not aided)",
     VelocityAiding.AIDED: "",
 }

@@ -218,6 +218,7 @@ class StreamMessage(enum.IntEnum):
     ODOMETRY = mav2.MAVLINK_MSG_ID_ODOMETRY
     EKF_STATUS_REPORT = mav2.MAVLINK_MSG_ID_EKF_STATUS_REPORT  # ArduPilot (no sample: the aiding)
     ESTIMATOR_STATUS = mav2.MAVLINK_MSG_ID_ESTIMATOR_STATUS  # PX4 (no sample: the aiding)
+    GPS_RAW_INT = mav2.MAVLINK_MSG_ID_GPS_RAW_INT  # the GPS's fix (no sample: a lost fix ends the aiding)
 
 
 @dataclass(frozen=True)
@@ -253,14 +254,17 @@ PX4_STREAMS = (
 # the autopilot's velocity and the status that says whether it is aided, asked for when the config
 # fuses it (``velocity.source`` autopilot or auto): ArduPilot's LOCAL_POSITION_NED (it has no
 # ODOMETRY stream) and EKF_STATUS_REPORT; PX4's ODOMETRY (it carries EKF2's velocity variance) and
-# ESTIMATOR_STATUS (1 Hz by default on the onboard link: asked faster, a loss is seen sooner)
+# ESTIMATOR_STATUS (1 Hz by default on the onboard link: asked faster, a loss is seen sooner); both
+# GPS_RAW_INT, whose lost fix ends the aiding before the estimators' GPS timeouts do
 ARDUPILOT_VELOCITY_STREAMS = (
     StreamRequest(StreamMessage.LOCAL_POSITION_NED, 30.0),
     StreamRequest(StreamMessage.EKF_STATUS_REPORT, 5.0),
+    StreamRequest(StreamMessage.GPS_RAW_INT, 5.0),
 )
 PX4_VELOCITY_STREAMS = (
     StreamRequest(StreamMessage.ODOMETRY, 30.0),
     StreamRequest(StreamMessage.ESTIMATOR_STATUS, 5.0),
+    StreamRequest(StreamMessage.GPS_RAW_INT, 5.0),
 )
 
 
@@ -999,6 +1003,8 @@ class MavlinkLink:
             self._on_statustext(msg)
         elif mtype in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
             self.velocity.status(msg, now)
+        elif mtype == "GPS_RAW_INT":
+            self.velocity.gps(msg, now)
         for predicate, fut in list(self._waiters):
             if not fut.done() and self._matches(predicate, msg):
                 fut.set_result(msg)

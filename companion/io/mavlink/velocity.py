@@ -25,6 +25,13 @@ it is taken as standing for ``status_timeout_s`` after its arrival, then unknown
   ``isHorizontalAidingActive()`` — a GNSS, vision, flow or airspeed source being fused now. Aided:
   VELOCITY_HORIZ and PRED_POS_HORIZ_REL, without GPS_GLITCH or ACCEL_ERROR (CONST_POS_MODE is also set
   while EKF2 detects rest on the ground, and is not read).
+
+Both estimators go on saying aided for their GPS timeout after the GPS is gone, on a velocity that
+dead-reckons meanwhile (the recordings: EKF3 7.3 s, the velocity drifting 0.15 m/s at rest; EKF2
+5.3 s): ``GPS_RAW_INT`` is read too, and once a GPS that had a 3D fix reports less, the velocity is
+GPS_LOST (not aided) until the fix is back, whatever the flags say. A vehicle aided by vision with a
+GPS that loses its fix falls back too (the flags do not say which source aids); one whose GPS never
+had a fix (none fitted, indoors) is judged by its flags alone.
 """
 
 from __future__ import annotations
@@ -136,6 +143,8 @@ class VelocityDecoder:
         self._aiding = VelocityAiding.NO_STATUS
         self._status_s = -math.inf
         self.flags: int | None = None  # the last status's flags, as sent
+        self._had_fix = False  # a GPS_RAW_INT with a 3D fix (or better) has been heard
+        self._fix_lost_s: float | None = None  # when a GPS that had a fix last reported less
 
     def status(self, msg: object, now_s: float) -> bool:
         """Take an estimator status message; whether it was one."""
@@ -153,10 +162,32 @@ class VelocityDecoder:
         self.flags, self._status_s = flags, now_s
         return True
 
+    def gps(self, msg: object, now_s: float) -> bool:
+        """Take a GPS_RAW_INT (its fix type); whether it was one."""
+        if msg.get_type() != "GPS_RAW_INT":  # type: ignore[attr-defined]
+            return False
+        try:
+            fix = int(msg.fix_type)  # type: ignore[attr-defined]
+        except (AttributeError, TypeError, ValueError):
+            return False
+        if fix >= mav2.GPS_FIX_TYPE_3D_FIX:
+            self._had_fix, self._fix_lost_s = True, None
+        elif self._had_fix:
+            self._fix_lost_s = now_s
+        return True
+
     def aiding(self, now_s: float) -> VelocityAiding:
-        """The aiding the last status reported, or NO_STATUS once it is older than ``status_timeout_s``."""
+        """The aiding the last status reported, or NO_STATUS once it is older than ``status_timeout_s``;
+        GPS_LOST while a GPS that had a fix reports less (within ``status_timeout_s`` of its last word)."""
         if now_s - self._status_s > self.status_timeout_s:
             return VelocityAiding.NO_STATUS
+        lost = self._fix_lost_s
+        if (
+            self._aiding is VelocityAiding.AIDED
+            and lost is not None
+            and now_s - lost <= self.status_timeout_s
+        ):
+            return VelocityAiding.GPS_LOST
         return self._aiding
 
     def sample(self, decoded: DecodedVelocity, t_s: float, now_s: float) -> AutopilotVelocitySample:

@@ -159,6 +159,30 @@ def test_that_the_status_stands_for_its_timeout_then_is_unknown() -> None:
     assert not dec.status(ENC.heartbeat_encode(2, 3, 0, 0, 0), 12.0)
 
 
+def gps(fix: int) -> Any:
+    return ENC.gps_raw_int_encode(1, fix, 0, 0, 0, 100, 100, 0, 0, 10 if fix >= 3 else 0)
+
+
+def test_that_a_gps_that_loses_its_fix_ends_the_aiding_before_the_estimator_says_so() -> None:
+    dec = VelocityDecoder(status_timeout_s=1.5)
+    dec.status(ENC.ekf_status_report_encode(AP_GPS_NAV, 0.1, 0.1, 0.1, 0, 0, 0), 10.0)
+    assert dec.gps(gps(mav2.GPS_FIX_TYPE_3D_FIX), 10.0)
+    assert dec.aiding(10.1) is VelocityAiding.AIDED
+    dec.gps(gps(mav2.GPS_FIX_TYPE_NO_FIX), 10.2)
+    dec.status(ENC.ekf_status_report_encode(AP_GPS_NAV, 0.1, 0.1, 0.1, 0, 0, 0), 10.3)  # EKF3 still says GPS
+    assert dec.aiding(10.3) is VelocityAiding.GPS_LOST
+    dec.gps(gps(mav2.GPS_FIX_TYPE_3D_FIX), 11.0)
+    assert dec.aiding(11.0) is VelocityAiding.AIDED
+
+
+def test_that_a_gps_that_never_had_a_fix_leaves_the_flags_to_judge() -> None:
+    dec = VelocityDecoder()
+    dec.status(ENC.estimator_status_encode(1, PX4_GNSS, 0.1, 0.1, 0.1, 0, 0, 0, 0.5, 0.5), 1.0)
+    dec.gps(gps(mav2.GPS_FIX_TYPE_NO_GPS), 1.0)  # none fitted, or indoors: aided by vision, say
+    assert dec.aiding(1.1) is VelocityAiding.AIDED
+    assert not dec.gps(ENC.heartbeat_encode(2, 3, 0, 0, 0), 1.2)
+
+
 def synced(link: MavlinkLink, companion_s: float, autopilot_s: float) -> None:
     """One TIMESYNC round trip: autopilot time ``autopilot_s`` at companion time ``companion_s``."""
     ts1 = round(companion_s * 1e9)

@@ -5,14 +5,15 @@ Recorded with the product's MavlinkLink asking for ``ARDUPILOT_VELOCITY_STREAMS`
 simulated GPS, then GPS denied by a parameter (ArduCopter ``SIM_GPS1_ENABLE 0``, PX4 SIH
 ``SIM_GPS_USED 0``) and 15–20 s more. What they show, and what the decoder must make of it:
 
-- ArduCopter's EKF3 keeps POS_HORIZ_ABS (GPS navigation) for 7.3 s after the GPS is gone (its GPS
-  timeout), then drops it; VELOCITY_HORIZ stays set in the constant-position mode after, and
-  LOCAL_POSITION_NED stops 15 s after the denial ("EKF3 IMU0 stopped aiding"); its velocity, at rest,
-  drifts to 0.15 m/s in the 7.3 s it is still flagged aided;
+- the GPS_RAW_INT fix drops 0.3 s after the denial (ArduCopter's SITL GPS: RTK fixed, 6, to none, 1);
+- ArduCopter's EKF3 keeps POS_HORIZ_ABS (GPS navigation) for 7.3 s after it (its GPS timeout), then
+  drops it; VELOCITY_HORIZ stays set in the constant-position mode after, and LOCAL_POSITION_NED
+  stops 15 s after the denial ("EKF3 IMU0 stopped aiding"); its velocity, at rest, drifts to 0.15 m/s
+  in the 7.3 s it is still flagged aided: the decoder reads GPS_LOST there, from the fix;
 - PX4's EKF2 drops VELOCITY_HORIZ 5.3 s after (EKF2's GNSS timeout) and PRED_POS_HORIZ_REL 2 s later;
   meanwhile the ODOMETRY velocity sigma it reports grows from 0.12 to 0.5 m/s, and once it is in its
   constant-position mode that sigma is small again (0.03 m/s: the velocity is held at zero), quality 0
-  throughout: the sigma alone would mislead, the flags do not.
+  throughout: the sigma alone would mislead, the flags and the fix do not.
 """
 
 from __future__ import annotations
@@ -76,34 +77,36 @@ def aided_span(samples: list[AutopilotVelocitySample]) -> tuple[float, float]:
     return aided[0], aided[-1]
 
 
-def test_that_real_arducopter_is_aided_in_gps_navigation_until_ekf3_drops_it(
+def test_that_real_arducopter_is_not_aided_once_its_gps_loses_the_fix_though_ekf3_still_says_so(
     arducopter: tuple[list[AutopilotVelocitySample], float],
 ) -> None:
     samples, t_deny = arducopter
     first, last = aided_span(samples)
-    assert last - t_deny == pytest.approx(7.3, abs=0.5)  # EKF3's GPS timeout: dead-reckoned meanwhile
-    after = [s for s in samples if s.t_s > last]
-    assert after and all(s.aiding is VelocityAiding.NOT_AIDED for s in after)
+    assert 0.0 < last - t_deny < 0.5  # GPS_RAW_INT: RTK fix (6) to none (1) 0.3 s after the denial
     assert all(s.aided for s in samples if first <= s.t_s <= last)
     assert all(s.std_m_s is None for s in samples)  # LOCAL_POSITION_NED carries no sigma
-    # at rest on the ground: still while the GPS is fused; dead-reckoned after the denial, still flagged
-    # aided, it drifts (0.15 m/s north and east by the time EKF3 drops the flag): the companion fuses
-    # that for EKF3's GPS timeout, a limit of reading the flags
-    assert all(abs(v) < 0.05 for s in samples if s.t_s < t_deny for v in s.v_ned_m_s)
-    drift = max(abs(v) for s in samples if t_deny < s.t_s <= last for v in s.v_ned_m_s[:2])
+    assert all(abs(v) < 0.05 for s in samples if s.aided for v in s.v_ned_m_s)  # at rest on the ground
+    # EKF3 keeps POS_HORIZ_ABS (GPS navigation) for its GPS timeout, dead-reckoning a velocity that
+    # drifts to 0.15 m/s at rest: without GPS_RAW_INT that would be fused as aided
+    lost = [s for s in samples if s.aiding is VelocityAiding.GPS_LOST]
+    assert lost[-1].t_s - t_deny == pytest.approx(7.3, abs=0.5)
+    drift = max(abs(v) for s in lost for v in s.v_ned_m_s[:2])
     assert 0.1 < drift < 0.2
-    assert samples[-1].t_s - t_deny == pytest.approx(15.1, abs=0.5)  # then LOCAL_POSITION_NED stops
+    after = [s for s in samples if s.t_s > lost[-1].t_s]
+    assert after and all(s.aiding is VelocityAiding.NOT_AIDED for s in after)  # then the flags too
+    assert samples[-1].t_s - t_deny == pytest.approx(15.1, abs=0.5)  # and LOCAL_POSITION_NED stops
 
 
-def test_that_real_px4_is_aided_until_ekf2_stops_fusing_gnss_and_its_sigma_alone_would_mislead(
+def test_that_real_px4_is_not_aided_once_its_gps_loses_the_fix_and_its_sigma_alone_would_mislead(
     px4: tuple[list[AutopilotVelocitySample], float],
 ) -> None:
     samples, t_deny = px4
     _, last = aided_span(samples)
-    assert last - t_deny == pytest.approx(5.3, abs=0.5)  # EKF2's GNSS timeout
-    dead_reckoning = [s.std_m_s for s in samples if t_deny < s.t_s <= last]
-    assert max(s for s in dead_reckoning if s is not None) > 0.3  # the sigma grew as it dead-reckoned
-    held = [s for s in samples if s.t_s > last + 3.0]  # EKF2 holding the velocity at zero
+    assert 0.0 < last - t_deny < 1.0  # GPS_RAW_INT lost the fix within a second
+    lost = [s for s in samples if s.aiding is VelocityAiding.GPS_LOST]
+    assert lost[-1].t_s - t_deny == pytest.approx(5.3, abs=0.7)  # EKF2's GNSS timeout: then the flags
+    assert max(s.std_m_s for s in lost if s.std_m_s is not None) > 0.3  # its sigma grew, dead-reckoning
+    held = [s for s in samples if s.t_s > lost[-1].t_s + 3.0]  # EKF2 holding the velocity at zero
     assert held and all(not s.aided for s in held)
     assert all(s.std_m_s is not None and s.std_m_s < 0.05 for s in held)  # small sigma, not aided
 
@@ -121,4 +124,4 @@ def test_that_auto_follows_the_real_autopilots_aiding_with_one_switch_each_way(
         (VelocityInUse.DRAG, VelocityInUse.AUTOPILOT),
         (VelocityInUse.AUTOPILOT, VelocityInUse.DRAG),
     ]
-    assert switches[1].t_s > t_deny and "not aided" in switches[1].why
+    assert 0.0 < switches[1].t_s - t_deny < 1.0 and "lost its fix" in switches[1].why
