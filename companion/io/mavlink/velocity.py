@@ -26,9 +26,9 @@ it is taken as standing for ``status_timeout_s`` after its arrival, then unknown
   VELOCITY_HORIZ and PRED_POS_HORIZ_REL, without GPS_GLITCH or ACCEL_ERROR (CONST_POS_MODE is also set
   while EKF2 detects rest on the ground, and is not read).
 
-Both estimators go on saying aided for their GPS timeout after the GPS is gone, on a velocity that
-dead-reckons meanwhile (the recordings: EKF3 7.3 s, the velocity drifting 0.15 m/s at rest; EKF2
-5.3 s): ``GPS_RAW_INT`` is read too, and once a GPS that had a 3D fix reports less, the velocity is
+Both estimators go on saying aided for their GPS timeout after the GPS is gone, seconds of a
+velocity that dead-reckons meanwhile (``tests/companion/io/test_recorded_velocity.py``): ``GPS_RAW_INT``
+is read too, and once a GPS that had a 3D fix reports less, the velocity is
 GPS_LOST (not aided) until the fix is back, whatever the flags say. A vehicle aided by vision with a
 GPS that loses its fix falls back too (the flags do not say which source aids); one whose GPS never
 had a fix (none fitted, indoors) is judged by its flags alone.
