@@ -12,7 +12,7 @@ true attitude, body rate (through the gyro low-pass) and vertical velocity (plus
 where the real ones read their EKF; the attitude error is one rotation vector (no separate
 tilt/heading priority, no PX4 yaw weight); ArduPilot's vertical position/acceleration cascade is
 folded into one velocity PI loop with a feed-forward from the believed hover throttle; no hover
-throttle learning (``MOT_HOVER_LEARN``), no battery sag, no motor mixing or saturation priority
+throttle learning (``MOT_HOVER_LEARN``), no motor mixing or saturation priority
 beyond clipping each axis. The loop's state lives in a float64 array stepped by the numba kernels
 of ``sitl.plant_kernels``; ``FlightController.advance`` runs many steps of inner loop, wind and
 vehicle in one kernel call between the events that need Python.
@@ -81,7 +81,8 @@ class ThrustCurve:
     ``true_hover_throttle`` is what the vehicle really needs to hover (a scenario parameter);
     the ArduPilot default ``expo = −0.0383`` makes the slope at 0.365 the measured 26.5 m/s² per
     unit throttle (a linear curve would give 26.9). The real chain (ArduPilot's thrust
-    linearisation ``MOT_THST_EXPO`` against the SITL's ``propExpo``, battery sag) is folded into it.
+    linearisation ``MOT_THST_EXPO`` against the SITL's ``propExpo``) is folded into it; the battery's
+    sag over a flight (``VehicleParams.battery_sag_fraction``) scales it in the inner loop's step.
     """
 
     true_hover_throttle: float = 0.365
@@ -320,6 +321,8 @@ class FlightController:
         c[pk.Q_CLIMB_KP] = params.climb_p_1_s
         c[pk.Q_CLIMB_KI] = params.climb_i_1_s2
         c[pk.Q_LAND_DETECT] = params.land_detect_s
+        c[pk.Q_SAG_RATE] = vehicle.battery_sag_fraction / vehicle.battery_sag_duration_s
+        c[pk.Q_SAG_MAX] = vehicle.battery_sag_fraction
         for i, pid in enumerate((params.rate_roll, params.rate_pitch, params.rate_yaw)):
             start = pk.Q_AXIS + i * pk.AXIS_PARAM_N
             c[start : start + pk.AXIS_PARAM_N] = _axis_params(pid, dt_s)

@@ -107,7 +107,10 @@ Q_LAND_DETECT = 27
 Q_AXIS = 28  # 3 × AXIS_PARAM_N
 AP_P, AP_I, AP_D, AP_FF, AP_IMAX, AP_A_T, AP_A_E, AP_A_D, AP_DM = 0, 1, 2, 3, 4, 5, 6, 7, 8
 AXIS_PARAM_N = 9
-FP_N = Q_AXIS + 3 * AXIS_PARAM_N
+# the battery's sag: thrust per unit throttle falls by Q_SAG_RATE (fraction/s) from t = 0, to Q_SAG_MAX
+Q_SAG_RATE = Q_AXIS + 3 * AXIS_PARAM_N
+Q_SAG_MAX = Q_SAG_RATE + 1
+FP_N = Q_SAG_MAX + 1
 
 
 @njit(cache=True)
@@ -524,8 +527,15 @@ def fc_step(s: F64, p: F64, body: F64, noise: F64) -> tuple[float, float, float,
     thr = 0.0 if thr < 0.0 else (1.0 if thr > 1.0 else thr)
     s[F_THROTTLE_OUT] = thr
     e = p[Q_EXPO]
-    thrust = p[Q_THR_SCALE] * ((1.0 - e) * thr + e * thr * thr)
+    thrust = p[Q_THR_SCALE] * ((1.0 - e) * thr + e * thr * thr) * battery_factor(p, body[V_T])
     return thrust, torque_x, torque_y, torque_z
+
+
+@njit(cache=True)
+def battery_factor(p: F64, t_s: float) -> float:
+    """The thrust per unit throttle at ``t_s`` as a fraction of the fresh pack's (1 before t = 0)."""
+    sag = p[Q_SAG_RATE] * t_s if t_s > 0.0 else 0.0
+    return 1.0 - (sag if sag < p[Q_SAG_MAX] else p[Q_SAG_MAX])
 
 
 @njit(cache=True)

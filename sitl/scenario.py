@@ -97,6 +97,10 @@ class VehicleSpec(_Strict):
     vertical_drag_1_s: float | None = Field(default=None, ge=0.0)
     vertical_drag_quadratic_1_m: float | None = Field(default=None, ge=0.0)
     radius_m: float = Field(default=0.25, gt=0.0)  # for collision with the terrain
+    # the battery: thrust per unit throttle falls linearly by this fraction over the duration (from
+    # t = 0), then stays there; 0 keeps a fresh pack
+    battery_sag_fraction: float = Field(default=0.0, ge=0.0, lt=1.0, allow_inf_nan=False)
+    battery_sag_duration_s: float = Field(default=600.0, gt=0.0, allow_inf_nan=False)
 
 
 class ImuSpec(_Strict):

@@ -69,6 +69,10 @@ class VehicleParams:
     # quadratic drag: k₂·u·|u| (1/m) on top of the linear term, per rotor-plane axis / along body z
     rotor_drag_quadratic_1_m: float = 0.0
     vertical_drag_quadratic_1_m: float = 0.0
+    # the battery: thrust per unit throttle falls linearly by this fraction from t = 0 until
+    # battery_sag_duration_s, then stays there (the flight controller's throttle → thrust applies it)
+    battery_sag_fraction: float = 0.0
+    battery_sag_duration_s: float = 600.0
 
     def __post_init__(self) -> None:
         """Check every field, naming the bad one."""
@@ -89,6 +93,16 @@ class VehicleParams:
         _check_positive(owner, "motor_time_constant_s", self.motor_time_constant_s, allow_zero=True)
         _check_positive(owner, "motor_delay_s", self.motor_delay_s, allow_zero=True)
         _check_positive(owner, "max_thrust_n", self.max_thrust_n)
+        if not (math.isfinite(self.battery_sag_fraction) and 0.0 <= self.battery_sag_fraction < 1.0):
+            raise ConfigError(
+                owner, "battery_sag_fraction", f"must be in [0, 1), got {self.battery_sag_fraction!r}"
+            )
+        _check_positive(owner, "battery_sag_duration_s", self.battery_sag_duration_s)
+
+    def battery_factor(self, t_s: float) -> float:
+        """Thrust per unit throttle at ``t_s`` as a fraction of the fresh pack's."""
+        sag = self.battery_sag_fraction * min(max(t_s, 0.0) / self.battery_sag_duration_s, 1.0)
+        return 1.0 - sag
 
     @property
     def weight_n(self) -> float:

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 import yaml
 
+from companion.errors import ConfigError
 from companion.geometry import GRAVITY_M_S2, euler_to_quat
 from sitl.ardupilot import ArduPilotCopter, CopterMode, HoverDrift
 from sitl.flight_controller import (
@@ -580,3 +581,55 @@ def test_that_a_lockstep_flight_in_chunks_is_the_flight_stepped_one_at_a_time() 
     np.testing.assert_array_equal(chunked.log.v_ned_m_s, stepped.log.v_ned_m_s)
     for key in ("duration_s", "min_clearance_m", "final_d_m", "setpoints", "collided"):
         assert chunked.report[key] == stepped.report[key], key
+
+
+@pytest.mark.parametrize(
+    ("t_s", "factor"), [(-5.0, 1.0), (0.0, 1.0), (300.0, 0.925), (600.0, 0.85), (900.0, 0.85)]
+)
+def test_that_a_sagging_battery_gives_less_thrust_at_the_same_throttle(t_s: float, factor: float) -> None:
+    # 15 % over 600 s, linear from t = 0, then held: the thrust at the true hover throttle, after the
+    # motors' lag has settled on it, is that fraction of the weight
+    vp = dataclasses.replace(VehicleParams(), battery_sag_fraction=0.15, battery_sag_duration_s=600.0)
+    params = FlightControllerParams.ardupilot()
+    hover = params.thrust_curve.true_hover_throttle
+    v = Vehicle(vp, dataclasses.replace(VehicleState.hovering(vp, (0.0, 0.0, -50.0)), t_s=t_s))
+    fc = FlightController(params, vp, np.random.default_rng(0))
+    fc.reset(ControlDemand(DemandKind.ATTITUDE_THROTTLE, throttle=hover), v)
+    thrust, _ = fc.step(v)
+    # the sag over the step itself (2.5 ms) is far below the tolerance
+    assert thrust == pytest.approx(factor * vp.weight_n, rel=1e-6)
+    assert vp.battery_factor(t_s) == pytest.approx(factor)
+
+
+def test_that_a_fresh_battery_flies_bit_for_bit_as_before() -> None:
+    demands = [(0.0, ControlDemand(DemandKind.ATTITUDE_THROTTLE, throttle=0.37))]
+    fresh = _fly(FlightControllerParams.ardupilot(), demands, 1.0, record=lambda v, fc: v.vd)
+    none = dataclasses.replace(VehicleParams(), battery_sag_fraction=0.0, battery_sag_duration_s=1.0)
+    same = _fly(
+        FlightControllerParams.ardupilot(), demands, 1.0, record=lambda v, fc: v.vd, vehicle_params=none
+    )
+    assert fresh.values == same.values
+
+
+def test_that_a_sagging_battery_sinks_a_vehicle_held_at_a_fixed_throttle() -> None:
+    # 15 % in 10 s at the true hover throttle: by 2 s the thrust is 3 % short, a sink of ~0.3 m/s²
+    vp = dataclasses.replace(VehicleParams(), battery_sag_fraction=0.15, battery_sag_duration_s=10.0)
+    params = FlightControllerParams.ardupilot()
+    demands = [
+        (0.0, ControlDemand(DemandKind.ATTITUDE_THROTTLE, throttle=params.thrust_curve.true_hover_throttle))
+    ]
+    flight = _fly(params, demands, 2.0, vehicle_params=vp)
+    assert flight.vehicle.vd > 0.15
+
+
+def test_that_a_scenario_s_battery_sag_reaches_the_vehicle() -> None:
+    from sitl.scenario import vehicle_params
+
+    base = yaml.safe_load((Path(__file__).parents[2] / "configs/scenarios/exp-flat-floor.yaml").read_text())
+    assert vehicle_params(scenario_from_dict(base)).battery_sag_fraction == 0.0
+    base.setdefault("vehicle", {}).update(battery_sag_fraction=0.15, battery_sag_duration_s=600.0)
+    vp = vehicle_params(scenario_from_dict(base))
+    assert (vp.battery_sag_fraction, vp.battery_sag_duration_s) == (0.15, 600.0)
+    base["vehicle"]["battery_sag_fraction"] = 1.0
+    with pytest.raises(ConfigError, match="battery_sag_fraction"):
+        scenario_from_dict(base)
