@@ -48,7 +48,11 @@ class HoverEstimatorConfig:
     enabled: bool = True
     initial_std: float = 0.1  # throttle: the seed's sigma
     process_std_per_rt_s: float = 3.0e-4  # throttle/√s: the hover throttle's random walk
-    accel_noise_std_m_s2: float = 0.5  # per IMU sample: vibration and the motors' unmodelled lag
+    # per IMU sample (vibration, the motors' unmodelled lag): the start, then learnt from the residuals
+    # (PX4's updateMeasurementNoise) within [min, max]
+    accel_noise_std_m_s2: float = 0.5
+    min_accel_noise_std_m_s2: float = 0.05
+    max_accel_noise_std_m_s2: float = 20.0
     gate_sd: float = 3.0
     max_rate_per_s: float = 0.03  # throttle/s: the most the flown estimate moves
     range_fraction: float = 0.5  # the estimate stays within seed·(1 ± this)
@@ -59,6 +63,8 @@ class HoverEstimatorConfig:
             "initial_std",
             "process_std_per_rt_s",
             "accel_noise_std_m_s2",
+            "min_accel_noise_std_m_s2",
+            "max_accel_noise_std_m_s2",
             "gate_sd",
             "max_rate_per_s",
         ):
@@ -69,6 +75,8 @@ class HoverEstimatorConfig:
             raise ValueError(
                 f"hover estimation range_fraction must be in (0, 1), got {self.range_fraction!r}"
             )
+        if not self.min_accel_noise_std_m_s2 <= self.accel_noise_std_m_s2 <= self.max_accel_noise_std_m_s2:
+            raise ValueError("hover estimation accel_noise_std_m_s2 must be within its min and max")
         if not (math.isfinite(self.latency_s) and 0.0 <= self.latency_s <= 1.0):
             raise ValueError(f"hover estimation latency_s must be in [0, 1] s, got {self.latency_s!r}")
 
@@ -80,12 +88,14 @@ class HoverEstimate:
     hover_throttle: float
     filter_hover_throttle: float
     std: float
+    accel_noise_std_m_s2: float  # the measurement noise as learnt
     learning: bool
     samples_fused: int
     samples_rejected: int
 
 
-_LPF_TIME_CONSTANT_S = 1.0  # PX4's low-pass of the signed test ratio
+_LPF_TIME_CONSTANT_S = 1.0  # PX4's low-pass of the signed test ratio and of the residual
+_NOISE_TIME_CONSTANT_S = 2.0  # PX4's learning of the measurement noise
 _LARGE_OFFSET_RATIO = 0.2  # PX4's: a run of rejections on one side
 
 
@@ -105,6 +115,8 @@ class HoverThrottleEstimator:
         self._out = self.seed  # the rate-bounded estimate the law flies
         self._t: float | None = None  # the last sample's time
         self._ratio_lpf = 0.0
+        self._residual_lpf = 0.0
+        self._r = config.accel_noise_std_m_s2**2
         # (instant, throttle, flown) of the core's setpoints, oldest first
         self._sent: deque[tuple[float, float, bool]] = deque(maxlen=64)
         self._learning = False
@@ -161,15 +173,16 @@ class HoverThrottleEstimator:
             predicted, H = GRAVITY_M_S2 * x, -GRAVITY_M_S2 * x / h
         else:
             predicted, H = GRAVITY_M_S2 * x * x, -2.0 * GRAVITY_M_S2 * x * x / h
-        r = cfg.accel_noise_std_m_s2**2
-        s = H * H * self._p + r
+        s = H * H * self._p + self._r
         innov = y - predicted
+        residual = innov
         ratio = innov * innov / (cfg.gate_sd * cfg.gate_sd * s)
         if ratio < 1.0:
             k = self._p * H / s
             self._h = min(max(h + k * innov, self.bounds[0]), self.bounds[1])
             self._p = max((1.0 - k * H) * self._p, 1e-12)
             self.fused += 1
+            residual = innov - H * (self._h - h)  # the innovation the new state leaves
         else:
             self.rejected += 1
             if abs(self._ratio_lpf) > _LARGE_OFFSET_RATIO:
@@ -178,6 +191,12 @@ class HoverThrottleEstimator:
         alpha = dt / (_LPF_TIME_CONSTANT_S + dt) if dt > 0.0 else 0.0
         signed = math.copysign(min(ratio, 1.0), innov)
         self._ratio_lpf += alpha * (signed - self._ratio_lpf)
+        self._residual_lpf += alpha * (residual - self._residual_lpf)
+        # the measurement noise from the residuals about their mean (PX4's updateMeasurementNoise)
+        beta = dt / (_NOISE_TIME_CONSTANT_S + dt) if dt > 0.0 else 0.0
+        unbiased = residual - self._residual_lpf
+        r = self._r + beta * (unbiased * unbiased + H * H * self._p - self._r)
+        self._r = min(max(r, cfg.min_accel_noise_std_m_s2**2), cfg.max_accel_noise_std_m_s2**2)
 
     def _follow(self, dt: float) -> None:
         """The flown estimate toward the filter's, at the bounded rate."""
@@ -194,7 +213,13 @@ class HoverThrottleEstimator:
     def estimate(self) -> HoverEstimate:
         """The estimate flown and the filter's state."""
         return HoverEstimate(
-            self._out, self._h, math.sqrt(self._p), self._learning, self.fused, self.rejected
+            self._out,
+            self._h,
+            math.sqrt(self._p),
+            math.sqrt(self._r),
+            self._learning,
+            self.fused,
+            self.rejected,
         )
 
     def thrust_model(self) -> ThrustModel:
