@@ -20,6 +20,7 @@ from companion.config import (
     AttitudeReference,
     CompanionConfig,
     GuardSection,
+    HoverEstimationSection,
     ImuSection,
     LawSection,
     VehicleConfig,
@@ -27,6 +28,7 @@ from companion.config import (
 from companion.control.law import LawConfig
 from companion.control.setpoint import ThrustModel
 from companion.estimation import EkfConfig
+from companion.estimation.hover_throttle import HoverEstimatorConfig
 from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel, mount_rotation
 from companion.pipeline import (
@@ -167,6 +169,22 @@ def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: fl
         thrust_model,
         yaw_rad,
         ekf=ekf_config(cfg.vehicle, cfg.guard, cfg.imu, cfg.autopilot.attitude_reference),
+        hover=hover_estimator_config(cfg.hover_estimation),
+    )
+
+
+def hover_estimator_config(section: HoverEstimationSection) -> HoverEstimatorConfig:
+    """The hover throttle estimator's tuning from its config section."""
+    return HoverEstimatorConfig(
+        enabled=section.enabled,
+        initial_std=section.initial_std,
+        process_std_per_rt_s=section.process_std_per_rt_s,
+        accel_noise_std_m_s2=max(section.accel_noise_std_m_s2, section.min_accel_noise_std_m_s2),
+        min_accel_noise_std_m_s2=section.min_accel_noise_std_m_s2,
+        gate_sd=section.gate_sd,
+        max_rate_per_s=section.max_rate_per_s,
+        range_fraction=section.range_fraction,
+        latency_s=section.latency_s,
     )
 
 

@@ -5,7 +5,8 @@ mount, where frames come from), ``apertures`` (which camera, which direction, ha
 ``law`` (which of the paper's laws, its set points and gains), ``autopilot`` (flavour, link,
 ids, what the adapter may change), ``engage`` (what starts terrain following), ``guard``
 (reactions to bad inputs), ``imu`` (the IMU's noise and biases as the estimator takes them),
-``record`` (the MCAP log). Unknown fields are refused.
+``record`` (the MCAP log), ``hover_estimation`` (the hover throttle learnt in flight). Unknown
+fields are refused.
 """
 
 from __future__ import annotations
@@ -319,6 +320,28 @@ class RecordSection(_Strict):
     chunk_duration_s: float = Field(default=0.5, gt=0.0, le=5.0)
 
 
+class HoverEstimationSection(_Strict):
+    """The hover throttle learnt in flight (``companion.estimation.hover_throttle``), and its seed.
+
+    Seeded at connection from the autopilot's own value (PX4 ``MPC_THR_HOVER``, ArduCopter
+    ``MOT_THST_HOVER``) when ``seed_from_autopilot``, else from ``vehicle.hover_throttle``; a seed
+    that differs from ``vehicle.hover_throttle`` by more than ``warn_fraction`` is a warning event.
+    """
+
+    enabled: bool = True
+    seed_from_autopilot: bool = True
+    warn_fraction: float = Field(default=0.10, gt=0.0, lt=1.0)
+    initial_std: float = Field(default=0.1, gt=0.0, le=0.5)  # throttle
+    process_std_per_rt_s: float = Field(default=3.0e-4, gt=0.0, le=0.1)  # throttle/√s
+    # per IMU sample: the start, then learnt from the residuals, never below the floor
+    accel_noise_std_m_s2: float = Field(default=0.5, gt=0.0, le=20.0)
+    min_accel_noise_std_m_s2: float = Field(default=0.05, gt=0.0, le=20.0)
+    gate_sd: float = Field(default=3.0, ge=1.0, le=10.0)
+    max_rate_per_s: float = Field(default=0.03, gt=0.0, le=1.0)  # throttle/s
+    range_fraction: float = Field(default=0.5, gt=0.0, lt=1.0)  # around the seed
+    latency_s: float = Field(default=0.02, ge=0.0, le=1.0)  # setpoint → thrust
+
+
 class CompanionConfig(_Strict):
     """The whole configuration."""
 
@@ -331,6 +354,7 @@ class CompanionConfig(_Strict):
     guard: GuardSection = GuardSection()
     imu: ImuSection = ImuSection()
     record: RecordSection = RecordSection()
+    hover_estimation: HoverEstimationSection = HoverEstimationSection()
 
     @model_validator(mode="after")
     def _cross_checks(self) -> CompanionConfig:

@@ -196,6 +196,7 @@ def core_step_record(
         setpoint=out.setpoint,
         u_ned_n=u,  # type: ignore[arg-type]
         telemetry=out.telemetry,
+        setpoint_flown=inputs.setpoint_flown,
     )
 
 
@@ -213,6 +214,10 @@ def telemetry_values(tel: Telemetry) -> Mapping[str, object]:
         "gyro_noise_std_frd_rad_s": list(tel.gyro_noise_std_frd_rad_s),
         "accel_bias_frd_m_s2": list(tel.accel_bias_frd_m_s2),
         "accel_bias_std_frd_m_s2": list(tel.accel_bias_std_frd_m_s2),
+        # the hover throttle the law flies (learnt in flight) and the estimator's sigma
+        "hover_throttle": tel.hover_throttle,
+        "hover_throttle_std": tel.hover_throttle_std,
+        "hover_learning": tel.hover_learning,
     }
 
 
@@ -553,7 +558,8 @@ class Daemon:
                 self.record_pending()
             return
         at_rest = self.supervisor.at_rest(self.clock())
-        inputs = PipelineInputs(self.clock(), frames, imu, baro)
+        flown = self.supervisor.core_setpoints_flown()
+        inputs = PipelineInputs(self.clock(), frames, imu, baro, setpoint_flown=flown)
         out = step_core(pipeline, att, inputs, at_rest)
         self.supervisor.core_stepped(self.clock(), out.telemetry, out.setpoint, pipeline.ekf is not None)
         if self.recorder is not None:

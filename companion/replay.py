@@ -526,6 +526,7 @@ class _Replayer:
                 BaroSample(t, x.pressure_pa, x.temperature_c)
                 for t, x in zip(record.baro.t_s, baro, strict=True)
             ],
+            setpoint_flown=record.setpoint_flown,
         )
         samples = [(t, a.q_body_to_ned) for t, a in zip(record.attitude.t_s, attitude, strict=True)]
         out = step_core(self.pipeline, samples, inputs, record.at_rest)

@@ -308,6 +308,8 @@ class Supervisor:
         self._release_holds: list[HoldMode] = []
         self._after_release = _AfterRelease.NOTHING
         self._ending: Ending | None = None
+        # since the core's last step: None nothing sent; True only the core's setpoints, flown
+        self._core_flown: bool | None = None
 
     @classmethod
     def for_config(
@@ -368,6 +370,13 @@ class Supervisor:
         s.estimate_finite = estimate_is_finite(telemetry, has_ekf)
         if setpoint is not None:
             s.setpoint, s.setpoint_t_s = setpoint, now_s
+
+    def core_setpoints_flown(self) -> bool:
+        """Whether, since the core's last step, control was engaged and every setpoint sent was the
+        core's (the guard flying it); asked once per step, for the core's next inputs
+        (``PipelineInputs.setpoint_flown``: the hover throttle is learnt only then)."""
+        flown, self._core_flown = self._core_flown is True, None
+        return flown
 
     def adopt_core(self, yaw_rad: float, rest_until_s: float) -> None:
         """A core the shell built itself at ``yaw_rad``, resting until ``rest_until_s`` (the lockstep's)."""
@@ -724,7 +733,10 @@ class Supervisor:
         if decision.action is GuardAction.FLY:
             assert self.state.setpoint is not None
             actions.append(SendSetpoint(self.state.setpoint, SetpointSource.CORE))
+            if self._core_flown is None:
+                self._core_flown = True
             return actions, None
+        self._core_flown = False  # the guard reacts: what is flown is not the core's
         assert self.hold is not None
         if decision.action is GuardAction.HAND_BACK:
             lost = self.guard.cause is GuardCause.LINK_LOSS
@@ -767,6 +779,7 @@ class Supervisor:
         """Log the end, hand back where the trigger or the guard asked, and wait for the trigger again."""
         why, detail = ending
         self.state.engaged = False
+        self._core_flown = False
         self.guard.reset()
         self.engaged_at_s = math.inf
         self.trigger_seen_off, self.ready_announced = False, False

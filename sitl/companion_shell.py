@@ -257,7 +257,7 @@ class CompanionShell:
             sup.frame_arrived(t)
         for _, q in obs.attitude:
             sup.attitude_arrived(q)
-        out = self.core.step(obs)
+        out = self.core.step(obs, setpoint_flown=sup.core_setpoints_flown())
         sup.core_stepped(t, out.telemetry, out.setpoint, self.core.pipeline.ekf is not None)
         self._core_state = out.telemetry.guard
 
@@ -307,7 +307,9 @@ class CompanionShell:
         assert obs is not None
         core.pipeline = reengaged_pipeline(self.told, core.thrust_model, action.yaw_rad, core.pipeline)
         core.config = core.pipeline.config
-        out = core.step(replace(obs, frames=(), imu=(), baro=(), mavlink=(), attitude=()))
+        out = core.step(
+            replace(obs, frames=(), imu=(), baro=(), mavlink=(), attitude=()), setpoint_flown=False
+        )
         self.supervisor.core_stepped(t_s, out.telemetry, out.setpoint, core.pipeline.ekf is not None)
 
     def _progress_release(self, t_s: float, ap: AutopilotState) -> None:

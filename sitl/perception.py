@@ -41,21 +41,27 @@ class PipelineController:
         self.pipeline = build_pipeline(told, thrust_model, scenario.yaw_rad)
         self.config = self.pipeline.config
         self.thrust_model = thrust_model
-        self.hold = level_setpoint(thrust_model, scenario.yaw_rad)
+        self.scenario_yaw = scenario.yaw_rad
         self.guard_counts: dict[str, int] = {}
         self.world = world
         self.known_normal = told.law.kind is LawKind.KNOWN_NORMAL
         self.last_telemetry: Telemetry | None = None
+        self.flying_core = False  # the last update flew the pipeline's setpoint (not the level hold)
 
-    def step(self, obs: Observation) -> PipelineOutput:
-        """Frames and samples in, the pipeline's output (setpoint or None, and telemetry) out."""
+    def step(self, obs: Observation, setpoint_flown: bool | None = None) -> PipelineOutput:
+        """Frames and samples in, the pipeline's output (setpoint or None, and telemetry) out.
+
+        ``setpoint_flown``: whether the pipeline's last setpoint was flown since (a shell with a
+        guard says; None: it was whenever there was one, as ``update`` flies it)."""
         normal = None
         if self.known_normal:
             # the paper's premise for eq 15: the terrain's profile is known (here, from the world)
             facet = self.world.facet_along(obs.truth.p_ned_m, self.config.apertures[0].aperture.axis_ned)
             normal = None if facet is None else -self.world.facets[facet].normal_ned
-        inputs = PipelineInputs(obs.t_s, obs.frames, obs.imu, obs.baro, normal)
+        flown = self.flying_core if setpoint_flown is None else setpoint_flown
+        inputs = PipelineInputs(obs.t_s, obs.frames, obs.imu, obs.baro, normal, setpoint_flown=flown)
         out = step_core(self.pipeline, obs.attitude, inputs, obs.at_rest)
+        self.flying_core = out.setpoint is not None and not obs.at_rest
         self.last_telemetry = out.telemetry
         key = out.telemetry.guard.value
         self.guard_counts[key] = self.guard_counts.get(key, 0) + 1
@@ -65,7 +71,8 @@ class PipelineController:
         """Frames and samples in, the pipeline's setpoint out (a level hold when it has none)."""
         out = self.step(obs)
         if out.setpoint is None:
-            return ControllerOutput(self.hold, math.nan)
+            # the level hold at the hover throttle learnt so far (the configured one without learning)
+            return ControllerOutput(level_setpoint(self.pipeline.thrust_model, self.scenario_yaw), math.nan)
         return ControllerOutput(out.setpoint, out.telemetry.pseudo_distance_m)
 
 

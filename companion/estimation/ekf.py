@@ -738,6 +738,14 @@ class Ekf:
         """The filter's time: that of the last IMU sample predicted."""
         return self._t
 
+    def thrust_accel_and_tilt(self) -> tuple[float, float]:
+        """``T/m`` from the last accelerometer z sample (as ``EkfState.thrust_accel_m_s2``) and the
+        cosine of the tilt, without the snapshot's copies (for an estimator fed at IMU rate)."""
+        r = _rot(self._q)
+        v0, v1, v2 = self._v
+        V_z = r[2] * v0 + r[5] * v1 + r[8] * v2
+        return -(self._fz - self._ba[2]) - self.config.vertical_drag_1_s * V_z, r[8]
+
     def state(self) -> EkfState:
         """A snapshot of the estimate."""
         P = np.array(self._kf.P, dtype=np.float64)

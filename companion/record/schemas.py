@@ -177,6 +177,7 @@ class CoreStepRecord:
     setpoint: AttitudeSetpoint | None
     u_ned_n: tuple[float, float, float] | None  # the law's thrust vector, when the law flew
     telemetry: Telemetry
+    setpoint_flown: bool = False  # PipelineInputs.setpoint_flown: the core's last setpoint was flown
 
 
 RecordValue = (
@@ -413,6 +414,7 @@ CORE_STEP_SCHEMA = _object(
     {
         "t_s": _NUM,
         "at_rest": {"type": "boolean"},
+        "setpoint_flown": {"type": "boolean"},
         "imu": _SAMPLE_REFS,
         "baro": _SAMPLE_REFS,
         "attitude": _SAMPLE_REFS,
@@ -447,6 +449,9 @@ CORE_STEP_SCHEMA = _object(
                 "gyro_noise_std_frd_rad_s": _VEC3,
                 "accel_bias_frd_m_s2": _VEC3,
                 "accel_bias_std_frd_m_s2": _VEC3,
+                "hover_throttle": _NUM,
+                "hover_throttle_std": _NUM,
+                "hover_learning": {"type": "boolean"},
             },
         },
     },
@@ -710,6 +715,9 @@ def _telemetry_obj(tel: Telemetry) -> dict[str, Any]:
         "law_refused": tel.law_refused,
         "estimate_implausible": tel.estimate_implausible,
         **{name: _vec(getattr(tel, name)) for name in _IMU_TELEMETRY},
+        "hover_throttle": _num(tel.hover_throttle),
+        "hover_throttle_std": _num(tel.hover_throttle_std),
+        "hover_learning": tel.hover_learning,
     }
 
 
@@ -719,6 +727,7 @@ def encode_core_step(record: CoreStepRecord) -> bytes:
         {
             "t_s": _num(record.t_s),
             "at_rest": record.at_rest,
+            "setpoint_flown": record.setpoint_flown,
             "imu": _refs_obj(record.imu),
             "baro": _refs_obj(record.baro),
             "attitude": _refs_obj(record.attitude),
@@ -895,6 +904,10 @@ def _decode_telemetry_exact(obj: Any) -> Telemetry:
         estimate_implausible=bool(obj.get("estimate_implausible", False)),  # likewise
         # the IMU's noise and bias: absent from logs written before they were recorded
         **{name: _floats(obj.get(name, _NAN_VEC3), 3) for name in _IMU_TELEMETRY},  # type: ignore[arg-type]
+        # the hover throttle estimate: absent from logs written before it was learnt
+        hover_throttle=float(obj.get("hover_throttle", math.nan)),
+        hover_throttle_std=float(obj.get("hover_throttle_std", math.nan)),
+        hover_learning=bool(obj.get("hover_learning", False)),
     )
 
 
@@ -903,6 +916,7 @@ def _decode_core_step(obj: Any) -> CoreStepRecord:
     return CoreStepRecord(
         t_s=float(obj["t_s"]),
         at_rest=bool(obj["at_rest"]),
+        setpoint_flown=bool(obj.get("setpoint_flown", False)),  # absent from logs written before it
         imu=_decode_refs(obj["imu"]),
         baro=_decode_refs(obj["baro"]),
         attitude=_decode_refs(obj["attitude"]),

@@ -132,3 +132,15 @@ def test_that_the_plausibility_limits_reach_the_estimator_and_default_to_its_own
     ekf = build_pipeline(cfg, cfg.thrust_model(False), 0.0).config.ekf
     assert (ekf.max_speed_m_s, ekf.max_velocity_std_m_s) == (8.0, 2.0)
     assert ekf.max_tilt_std_rad == pytest.approx(math.radians(7.0))
+
+
+def test_that_the_hover_estimation_section_reaches_the_core() -> None:
+    d = yaml.safe_load((Path(__file__).resolve().parents[2] / "configs" / "sitl-ardupilot.yaml").read_text())
+    cfg = config_from_dict(d)
+    model = cfg.thrust_model(autopilot_tilt_compensation=True)
+    core = build_pipeline(cfg, model, 0.0)
+    assert core.hover is not None and core.config.hover.max_rate_per_s == 0.03  # on by default
+    assert core.hover_estimate is not None and core.hover_estimate.hover_throttle == model.hover_throttle
+    d["hover_estimation"] = {"enabled": False, "latency_s": 0.05}
+    off = build_pipeline(config_from_dict(d), model, 0.0)
+    assert off.hover is None and off.config.hover.latency_s == 0.05 and off.thrust_model is model

@@ -44,6 +44,16 @@ def test_that_every_shipped_config_loads(path: Path) -> None:
             "imu",
             "max_accel_noise_std is below",
         ),
+        (
+            lambda d: d.setdefault("hover_estimation", {}).update(max_rate_per_s=0),
+            "hover_estimation.max_rate_per_s",
+            "greater than 0",
+        ),
+        (
+            lambda d: d.setdefault("hover_estimation", {}).update(range_fraction=1.5),
+            "hover_estimation.range_fraction",
+            "less than 1",
+        ),
     ],
 )
 def test_that_a_bad_field_is_named(edit, field: str, words: str) -> None:

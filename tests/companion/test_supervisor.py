@@ -491,3 +491,26 @@ def test_that_a_low_pseudo_distance_at_hover_is_no_reason_to_refuse_engagement(
     rig.sup.command_received(EngageCommand(1.0, "255/190", "cmd"))
     rig.wait()
     assert rig.sup.state.engaged is not refused
+
+
+def test_that_the_core_s_setpoints_are_said_flown_only_while_the_guard_flies_them_alone() -> None:
+    waiting = Rig()
+    waiting.fresh()
+    waiting.wait()
+    assert not waiting.sup.core_setpoints_flown()  # before engagement the autopilot flies itself
+    rig = engaged_rig()  # its last step sent the core's setpoint
+    assert rig.sup.core_setpoints_flown()
+    assert not rig.sup.core_setpoints_flown()  # asked once per step: nothing sent since
+    rig.tick()
+    rig.fresh()
+    rig.step()
+    rig.tick()
+    rig.sup.imu_arrived(rig.t - 0.2)  # stale: the guard holds within the same period
+    actions, _ = rig.step()
+    assert [a.source for a in sent(actions)] == [SetpointSource.HOLD]
+    assert not rig.sup.core_setpoints_flown()  # a hold among them: the hover is not learnt
+    rig.tick()
+    rig.fresh()
+    actions, _ = rig.step()
+    assert [a.source for a in sent(actions)] == [SetpointSource.CORE]
+    assert rig.sup.core_setpoints_flown()

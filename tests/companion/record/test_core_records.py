@@ -147,6 +147,26 @@ def test_that_the_imu_noise_and_bias_read_back_exactly_and_are_nan_in_a_step_log
     assert all(math.isnan(x) for name in imu for x in getattr(old.telemetry, name))
 
 
+def test_that_the_hover_estimate_and_the_flown_flag_read_back_exactly_and_default_in_older_steps() -> None:
+    hover = {
+        "hover_throttle": 0.365_000_000_000_000_04,
+        "hover_throttle_std": 1e-3 + 1e-19,
+        "hover_learning": True,
+    }
+    step = core_step(T, flying=True)
+    step = replace(step, setpoint_flown=True, telemetry=replace(step.telemetry, **hover))
+    data = schemas.encode_core_step(step)
+    got = schemas.decode("companion.CoreStep", data)
+    assert isinstance(got, CoreStepRecord) and got.setpoint_flown
+    assert {name: getattr(got.telemetry, name) for name in hover} == hover
+    obj = _without(json.loads(data), hover)
+    del obj["setpoint_flown"]
+    old = schemas.decode("companion.CoreStep", schemas._dumps(obj))
+    assert isinstance(old, CoreStepRecord) and not old.setpoint_flown
+    assert math.isnan(old.telemetry.hover_throttle) and math.isnan(old.telemetry.hover_throttle_std)
+    assert not old.telemetry.hover_learning
+
+
 def _without(obj: dict, names: dict) -> dict:
     """A core step's JSON without those telemetry fields (as logged before they were)."""
     obj["telemetry"] = {k: v for k, v in obj["telemetry"].items() if k not in names}
