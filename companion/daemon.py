@@ -79,7 +79,7 @@ import socket
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -88,8 +88,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.assemble import build_pipeline, reengaged_pipeline, step_core
 from companion.config import AutopilotFlavour, CompanionConfig, EngageTrigger
-from companion.control.setpoint import AttitudeSetpoint
+from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.errors import CompanionError
+from companion.estimation.hover_throttle import hover_seed
 from companion.heap import freeze_startup_heap
 from companion.io.autopilot import AutopilotAdapter, AutopilotError, AutopilotState
 from companion.io.camera_source import CameraSource, open_camera_source
@@ -687,7 +688,8 @@ class Daemon:
                 await self.adapter.connect(timeout_s=15.0)
                 await self.check_setpoint_timeout(link)
                 boost = bool(getattr(self.adapter, "angle_boost_enabled", False))
-                self.supervisor.thrust_model = cfg.thrust_model(autopilot_tilt_compensation=boost)
+                model = cfg.thrust_model(autopilot_tilt_compensation=boost)
+                self.supervisor.thrust_model = await self.seeded_thrust_model(link, model)
                 self.event(
                     "connected", f"{ap.flavour.value} on {ap.url}; angle boost {'on' if boost else 'off'}"
                 )
@@ -721,6 +723,36 @@ class Daemon:
             self.event("autopilot_param_set", f"{name} {was:g} -> {now:g} s (allow_set_setpoint_timeout)")
         else:
             self.event("autopilot_param", f"{name} is {now:g} s (at most {ap.max_setpoint_timeout_s:g} s)")
+
+    async def seeded_thrust_model(self, link: Any, model: ThrustModel) -> ThrustModel:
+        """The thrust model with the autopilot's own hover throttle (PX4 MPC_THR_HOVER, ArduCopter
+        MOT_THST_HOVER) as the estimator's seed, said in the log; the configured one when it is not
+        read, not answered, or not a hover throttle (``hover_seed``)."""
+        from companion.io.params import HOVER_THROTTLE_PARAM, read_hover_throttle
+
+        section = self.cfg.hover_estimation
+        if not section.seed_from_autopilot:
+            return model
+        name = HOVER_THROTTLE_PARAM[self.cfg.autopilot.flavour.value]
+        reported: float | None = None
+        why = ""
+        try:
+            reported = await read_hover_throttle(link, self.cfg.autopilot.flavour, timeout_s=1.0)
+        except AutopilotError as exc:
+            why = str(exc)
+        seed = hover_seed(
+            model.hover_throttle,
+            reported,
+            name,
+            section.warn_fraction,
+            (model.throttle_min, model.throttle_max),
+            why_missing=why,
+        )
+        if not section.enabled:
+            self.event("hover_throttle_seed", f"{seed.message}; not used: hover_estimation is off")
+            return model
+        self.event("hover_throttle_seed", seed.message, Severity.WARNING if seed.warning else Severity.INFO)
+        return replace(model, hover_throttle=seed.hover_throttle)
 
     async def fly(self, link: Any) -> None:
         """Run the tasks until told to stop, and hand back if still engaged."""

@@ -415,11 +415,16 @@ def emulated_autopilot(
     ardupilot_mode: ArduCopterMode,
 ) -> MavlinkAutopilot[Any]:
     """The scenario's emulated autopilot with ``params``, armed: PX4 in ALTCTL, ArduCopter in
-    ``ardupilot_mode``; the attitude error and hover drift the scenario gives it (the lockstep's and
-    serve's alike)."""
+    ``ardupilot_mode``; the attitude error and hover drift the scenario gives it, and the hover
+    throttle its inner loop believes as its parameter (the lockstep's and serve's alike)."""
+    from companion.io.params import HOVER_THROTTLE_PARAM
     from sitl.ardupilot import ArduPilotCopter, hover_drift
     from sitl.px4 import Px4Autopilot
 
+    # it answers the hover throttle it believes (MPC_THR_HOVER, MOT_THST_HOVER), unless told a value
+    params = dict(params)
+    believed = flight_controller_params(scenario).believed_hover_throttle
+    params.setdefault(HOVER_THROTTLE_PARAM[scenario.autopilot.flavour.value], believed)
     if scenario.autopilot.flavour is AutopilotFlavour.PX4:
         return Px4Autopilot(
             boot_t_s=boot_t_s,

@@ -25,15 +25,21 @@ from companion.io.mavlink_link import LinkError, LinkTimeoutError, MavlinkLink, 
 
 __all__ = [
     "DEFAULT_MAX_SETPOINT_TIMEOUT_S",
+    "HOVER_THROTTLE_PARAM",
     "SETPOINT_TIMEOUT_PARAM",
     "ensure_setpoint_timeout",
     "exchange",
+    "read_hover_throttle",
     "read_param",
     "set_param",
 ]
 
 # by flavour name (the SITL's scenarios have their own flavour enum)
 SETPOINT_TIMEOUT_PARAM = {"px4": "COM_OF_LOSS_T", "ardupilot": "GUID_TIMEOUT"}
+# the hover throttle each autopilot keeps: ArduCopter learns MOT_THST_HOVER in flight (MOT_HOVER_LEARN,
+# saved at disarm by default); PX4's MPC_THR_HOVER is set by the user, and its own hover thrust
+# estimator starts from it without writing it back
+HOVER_THROTTLE_PARAM = {"px4": "MPC_THR_HOVER", "ardupilot": "MOT_THST_HOVER"}
 
 
 def _value_of(name: str) -> Callable[[Msg], bool]:
@@ -109,3 +115,15 @@ async def ensure_setpoint_timeout(
     if not echoed <= max_s + 1e-6:
         raise AutopilotError(f"the autopilot did not take {name} = {max_s:g} s (it reads {echoed:g} s)")
     return echoed, current
+
+
+async def read_hover_throttle(
+    link: MavlinkLink, flavour: AutopilotFlavour, timeout_s: float, attempts: int = 2
+) -> float:
+    """The autopilot's hover throttle (``HOVER_THROTTLE_PARAM``); AutopilotError when it does not
+    answer, or answers a value no hover throttle can be (not within (0, 1))."""
+    name = HOVER_THROTTLE_PARAM[flavour.value]
+    value = await read_param(link, name, timeout_s, attempts)
+    if not 0.0 < value < 1.0:
+        raise AutopilotError(f"the autopilot's {name} is {value:g}, not a hover throttle in (0, 1)")
+    return value
