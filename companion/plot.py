@@ -139,6 +139,8 @@ class FlightLog:
     events: tuple[tuple[float, EventRecord], ...]
     end_s: float  # the last message read, from the log start
     notes: list[str] = field(default_factory=list)
+    # the hover throttle the law flew, learnt in flight (telemetry steps; nan before it was recorded)
+    hover_throttle: FloatArray = field(default_factory=lambda: np.empty(0))
 
 
 @dataclass(frozen=True)
@@ -240,6 +242,7 @@ def load_flight(path: str | os.PathLike[str]) -> FlightLog:
     v: list[list[float]] = []
     pseudo: list[float] = []
     down: list[float] = []
+    hover: list[float] = []
     guard: list[str] = []
     aps: list[list[Any]] = []
     beta: list[list[float]] = []
@@ -264,6 +267,7 @@ def load_flight(path: str | os.PathLike[str]) -> FlightLog:
             v.append(_vector(m.get("v_ned_m_s"), 3))
             pseudo.append(_float(m.get("pseudo_distance_m")))
             down.append(_float(m.get("down_m")))
+            hover.append(_float(m.get("hover_throttle")))
             guard.append(str(m.get("guard", "")))
             raw_aps = m.get("apertures")
             aps.append(list(raw_aps) if isinstance(raw_aps, list) else [])
@@ -310,6 +314,7 @@ def load_flight(path: str | os.PathLike[str]) -> FlightLog:
         sp_thrust_limited=np.array(sp_limit, dtype=bool),
         events=tuple(((t - t0) / 1e9, e) for t, e in events),
         end_s=(last - t0) / 1e9,
+        hover_throttle=np.array(hover, dtype=np.float64),
     )
     if ref.note:
         flight.notes.append(ref.note)
@@ -605,6 +610,8 @@ def flight_figure(flight: FlightLog) -> Any:
     if lim.any():
         ax.plot(flight.sp_t_s[lim], flight.sp_thrust[lim], ".", ms=3, color="tab:red", label="thrust limited")
     _ref_line(ax, ref.hover_throttle, "hover throttle (config)")
+    if len(flight.hover_throttle) == len(t) and np.isfinite(flight.hover_throttle).any():
+        ax.plot(t, flight.hover_throttle, lw=0.9, color="tab:green", label="hover throttle (learnt)")
     _finish(ax, "normalized 0–1", bool(len(flight.sp_t_s)))
 
     ax = axes[9]

@@ -46,6 +46,9 @@ def _config_text() -> str:
     return yaml.safe_dump(cfg)
 
 
+HOVER_AT_0, HOVER_RATE = 0.36, 0.001
+
+
 def _telemetry(t_s: float, v_ned: np.ndarray, stale_forward: bool) -> dict[str, object]:
     """What ``Daemon.pipeline_step`` records for one step (ŵi = v/ρi along each aperture)."""
     t_flow = T0_NS / 1e9 + t_s - 0.08
@@ -64,6 +67,7 @@ def _telemetry(t_s: float, v_ned: np.ndarray, stale_forward: bool) -> dict[str, 
         "v_ned_m_s": list(v_ned),
         "down_m": -D_STAR,
         "apertures": [down, forward],
+        "hover_throttle": HOVER_AT_0 + HOVER_RATE * t_s,  # learnt in flight, rising as a battery sags
     }
 
 
@@ -168,6 +172,16 @@ def test_that_beta_and_the_forward_flow_follow_eq_30_from_the_current_recorded_f
     assert alone.any()
     assert np.allclose(d.beta_ned[alone], e_down)
     assert np.allclose(d.w_par_1_s[alone], V_STAR / RHO_DOWN)
+
+
+def test_that_the_thrust_panel_shows_the_hover_throttle_learnt_in_flight(flight_log: Path) -> None:
+    flight = load_flight(flight_log)
+    assert len(flight.hover_throttle) == len(flight.t_s)
+    t_step = flight.t_s - flight.t_s[0]  # the steps' own times, the first at 0
+    np.testing.assert_allclose(flight.hover_throttle, HOVER_AT_0 + HOVER_RATE * t_step, atol=1e-9)
+    ax = flight_figure(flight).axes[8]
+    (line,) = [ln for ln in ax.get_lines() if ln.get_label() == "hover throttle (learnt)"]
+    np.testing.assert_allclose(line.get_ydata(), flight.hover_throttle)
 
 
 def test_that_engaged_and_guard_intervals_come_from_the_events(flight_log: Path) -> None:
