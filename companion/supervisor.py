@@ -37,7 +37,7 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -370,6 +370,16 @@ class Supervisor:
         s.estimate_finite = estimate_is_finite(telemetry, has_ekf)
         if setpoint is not None:
             s.setpoint, s.setpoint_t_s = setpoint, now_s
+        self._adopt_hover_throttle(telemetry.hover_throttle)
+
+    def _adopt_hover_throttle(self, hover_throttle: float) -> None:
+        """The guard's holds and climbs fly the hover throttle the core learnt (a sagging battery's,
+        not the config's), once it is one the thrust model can fly."""
+        m = self.thrust_model
+        if m is None or not math.isfinite(hover_throttle) or hover_throttle == m.hover_throttle:
+            return
+        if m.throttle_min < hover_throttle < m.throttle_max:
+            self.thrust_model = replace(m, hover_throttle=hover_throttle)
 
     def core_setpoints_flown(self) -> bool:
         """Whether, since the core's last step, control was engaged and every setpoint sent was the

@@ -514,3 +514,19 @@ def test_that_the_core_s_setpoints_are_said_flown_only_while_the_guard_flies_the
     actions, _ = rig.step()
     assert [a.source for a in sent(actions)] == [SetpointSource.CORE]
     assert rig.sup.core_setpoints_flown()
+
+
+def test_that_the_guard_s_hold_flies_the_hover_throttle_the_core_learnt() -> None:
+    rig = engaged_rig()
+    configured = rig.sup.thrust_model.hover_throttle if rig.sup.thrust_model else math.nan
+    for learnt in (math.nan, 0.95):  # none yet, or none the thrust model can fly: the config's kept
+        rig.sup.core_stepped(rig.t, replace(telemetry(rig.t), hover_throttle=learnt), rig.core_sp, True)
+        assert rig.sup.thrust_model is not None and rig.sup.thrust_model.hover_throttle == configured
+    rig.tick()
+    rig.fresh()
+    rig.sup.core_stepped(rig.t, replace(telemetry(rig.t), hover_throttle=0.42), rig.core_sp, True)
+    rig.sup.imu_arrived(rig.t - 0.2)  # stale: the guard holds, level at rest
+    actions, _ = rig.step()
+    (hold,) = sent(actions)
+    assert hold.source is SetpointSource.HOLD
+    assert hold.setpoint.thrust_norm == pytest.approx(0.42, rel=1e-9) and configured != 0.42
