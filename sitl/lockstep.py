@@ -415,16 +415,19 @@ def emulated_autopilot(
     ardupilot_mode: ArduCopterMode,
 ) -> MavlinkAutopilot[Any]:
     """The scenario's emulated autopilot with ``params``, armed: PX4 in ALTCTL, ArduCopter in
-    ``ardupilot_mode``; the attitude error and hover drift the scenario gives it, and the hover
-    throttle its inner loop believes as its parameter (the lockstep's and serve's alike)."""
+    ``ardupilot_mode``; the attitude error and hover drift the scenario gives it, and its hover
+    throttle parameter (the lockstep's and serve's alike)."""
     from companion.io.params import HOVER_THROTTLE_PARAM
     from sitl.ardupilot import ArduPilotCopter, hover_drift
     from sitl.px4 import Px4Autopilot
 
-    # it answers the hover throttle it believes (MPC_THR_HOVER, MOT_THST_HOVER), unless told a value
+    # its hover throttle parameter (MPC_THR_HOVER, MOT_THST_HOVER) is the true one, as a tuned PX4's
+    # and an ArduCopter's after a minute in the air (MOT_HOVER_LEARN: its real SITL's 0.39 default
+    # reads 0.366-0.369 then, README), unless the scenario says what it believes or sets the parameter
     params = dict(params)
-    believed = flight_controller_params(scenario).believed_hover_throttle
-    params.setdefault(HOVER_THROTTLE_PARAM[scenario.autopilot.flavour.value], believed)
+    told = scenario.autopilot.believed_hover_throttle
+    hover = flight_controller_params(scenario).thrust_curve.true_hover_throttle if told is None else told
+    params.setdefault(HOVER_THROTTLE_PARAM[scenario.autopilot.flavour.value], hover)
     if scenario.autopilot.flavour is AutopilotFlavour.PX4:
         return Px4Autopilot(
             boot_t_s=boot_t_s,

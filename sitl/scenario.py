@@ -80,8 +80,8 @@ class AutopilotSpec(_Strict):
         return self
 
     true_hover_throttle: float | None = Field(default=None, gt=0.0, lt=1.0)
-    # the hover throttle the autopilot believes (its climb-rate loop's, and the MOT_THST_HOVER /
-    # MPC_THR_HOVER it answers); default: the flavour's, following true_hover_throttle
+    # the hover throttle the autopilot believes: its climb-rate loop's (default the flavour's), and the
+    # MOT_THST_HOVER / MPC_THR_HOVER it answers (default the true one: learnt, or tuned)
     believed_hover_throttle: float | None = Field(default=None, gt=0.0, lt=1.0)
     angle_boost: bool | None = None
     params: dict[str, float] = Field(default_factory=dict)  # autopilot parameters, e.g. GUID_OPTIONS
@@ -241,13 +241,8 @@ def flight_controller_params(scenario: Scenario) -> FlightControllerParams:
         else FlightControllerParams.ardupilot()
     )
     if ap.true_hover_throttle is not None:
-        # what the autopilot believes follows the truth (ArduCopter learns it in flight, MOT_HOVER_LEARN
-        # 2, with the offset its real SITL shows: 0.39 at a true 0.365; a tuned PX4 MPC_THR_HOVER is it)
-        ratio = base.believed_hover_throttle / base.thrust_curve.true_hover_throttle
         base = replace(
-            base,
-            thrust_curve=replace(base.thrust_curve, true_hover_throttle=ap.true_hover_throttle),
-            believed_hover_throttle=min(ratio * ap.true_hover_throttle, 0.95),
+            base, thrust_curve=replace(base.thrust_curve, true_hover_throttle=ap.true_hover_throttle)
         )
     if ap.believed_hover_throttle is not None:
         base = replace(base, believed_hover_throttle=ap.believed_hover_throttle)

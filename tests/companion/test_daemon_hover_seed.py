@@ -2,7 +2,7 @@
 
 Against a link with no autopilot behind it the parameter is not answered: the config's value is
 kept, said in the log; against the emulated ArduCopter (``companion-sitl serve``) whose hover
-throttle is 12 % below the config's, the autopilot's value is taken and the gap is a warning.
+throttle is 18 % below the config's, the autopilot's value is taken and the gap is a warning.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def test_that_an_unanswered_hover_throttle_keeps_the_config_s_and_says_so(
 
 
 @pytest.mark.integration
-def test_that_the_autopilot_s_hover_throttle_seeds_the_core_and_a_12_percent_gap_is_a_warning(
+def test_that_the_autopilot_s_hover_throttle_seeds_the_core_and_an_18_percent_gap_is_a_warning(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     async def body() -> tuple[float, float]:
@@ -63,12 +63,12 @@ def test_that_the_autopilot_s_hover_throttle_seeds_the_core_and_a_12_percent_gap
 
     with caplog.at_level(logging.INFO, logger="companion"):
         seeded, kept = run(body())
-    learnt = 0.3 * 0.39 / 0.365  # what the emulated ArduCopter answers (MOT_HOVER_LEARN)
+    learnt = 0.3  # what the emulated ArduCopter answers: its true hover throttle (MOT_HOVER_LEARN)
     assert seeded == pytest.approx(learnt, abs=1e-6)
     assert kept == config().vehicle.hover_throttle  # estimation off: read and said, not used
     said = [r for r in caplog.records if "hover_throttle_seed" in r.getMessage()]
     assert (
         said[0].levelno == logging.WARNING
-        and "-12 % from the configured vehicle.hover_throttle" in said[0].getMessage()
+        and "-18 % from the configured vehicle.hover_throttle" in said[0].getMessage()
     )
     assert "not used: hover_estimation is off" in said[1].getMessage()

@@ -1,9 +1,9 @@
-"""The emulated autopilots answer their hover throttle parameter as the real ones keep it.
+"""The emulated autopilots answer their hover throttle parameter as the real ones keep it in flight.
 
-ArduCopter learns ``MOT_THST_HOVER`` in flight (``MOT_HOVER_LEARN``; its real SITL read 0.39 where
-the throttle that holds it is 0.365), PX4's ``MPC_THR_HOVER`` is the tuned value its own estimator
-starts from: both answer the hover throttle their inner loop believes, which follows the
-scenario's true one unless the scenario says otherwise.
+ArduCopter learns ``MOT_THST_HOVER`` (``MOT_HOVER_LEARN``: its real SITL's 0.39 default reads
+0.366-0.369 after a minute in the air, where 0.365 holds it), PX4's ``MPC_THR_HOVER`` is the
+tuned value its own estimator starts from: both answer the scenario's true hover throttle unless
+the scenario says what the autopilot believes or sets the parameter.
 """
 
 from __future__ import annotations
@@ -35,15 +35,15 @@ def _answer(autopilot: dict[str, Any], name: str) -> list[Any]:
 @pytest.mark.parametrize(
     ("autopilot", "name", "value"),
     [
-        ({"flavour": "ardupilot"}, "MOT_THST_HOVER", 0.39),
-        ({"flavour": "ardupilot", "true_hover_throttle": 0.3}, "MOT_THST_HOVER", 0.3 * 0.39 / 0.365),
+        ({"flavour": "ardupilot"}, "MOT_THST_HOVER", 0.365),
+        ({"flavour": "ardupilot", "true_hover_throttle": 0.3}, "MOT_THST_HOVER", 0.3),
         ({"flavour": "ardupilot", "believed_hover_throttle": 0.45}, "MOT_THST_HOVER", 0.45),
         ({"flavour": "px4"}, "MPC_THR_HOVER", 0.5),
         ({"flavour": "px4", "true_hover_throttle": 0.42}, "MPC_THR_HOVER", 0.42),
         ({"flavour": "px4", "params": {"MPC_THR_HOVER": 0.6}}, "MPC_THR_HOVER", 0.6),
     ],
 )
-def test_that_param_request_read_of_the_hover_throttle_is_answered_with_the_believed_one(
+def test_that_param_request_read_of_the_hover_throttle_is_answered_with_the_true_one(
     autopilot: dict[str, Any], name: str, value: float
 ) -> None:
     (answer,) = _answer(autopilot, name)

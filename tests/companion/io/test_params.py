@@ -79,8 +79,8 @@ def test_that_a_short_enough_setpoint_timeout_is_left_alone(tmp_path: Path) -> N
 @pytest.mark.parametrize(
     ("flavour", "more", "params", "expected"),
     [
-        # ArduCopter's learnt MOT_THST_HOVER follows the truth, with its real SITL's offset (0.39 at 0.365)
-        (AutopilotFlavour.ARDUPILOT, "true_hover_throttle: 0.3", "", 0.3 * 0.39 / 0.365),
+        # ArduCopter's MOT_THST_HOVER as learnt in flight: the true one
+        (AutopilotFlavour.ARDUPILOT, "true_hover_throttle: 0.3", "", 0.3),
         (AutopilotFlavour.PX4, "", "", 0.5),  # MPC_THR_HOVER: the emulated PX4's true hover
         (AutopilotFlavour.ARDUPILOT, "", "MOT_THST_HOVER: 1.5", "not a hover throttle in (0, 1)"),
     ],
