@@ -536,6 +536,7 @@ class _Replayer:
                 AutopilotVelocitySample(t, x.v_ned_m_s, x.std_m_s, x.aiding)
                 for t, x in zip(record.velocity.t_s, velocity, strict=True)
             ],
+            setpoint_flown=record.setpoint_flown,
         )
         samples = [(t, a.q_body_to_ned) for t, a in zip(record.attitude.t_s, attitude, strict=True)]
         out = step_core(self.pipeline, samples, inputs, record.at_rest)

@@ -190,6 +190,7 @@ class CoreStepRecord:
     u_ned_n: tuple[float, float, float] | None  # the law's thrust vector, when the law flew
     telemetry: Telemetry
     velocity: SampleRefs = NO_SAMPLES  # the autopilot's velocity samples given to the step
+    setpoint_flown: bool = False  # PipelineInputs.setpoint_flown: the core's last setpoint was flown
 
 
 RecordValue = (
@@ -438,6 +439,7 @@ CORE_STEP_SCHEMA = _object(
     {
         "t_s": _NUM,
         "at_rest": {"type": "boolean"},
+        "setpoint_flown": {"type": "boolean"},
         "imu": _SAMPLE_REFS,
         "baro": _SAMPLE_REFS,
         "attitude": _SAMPLE_REFS,
@@ -475,6 +477,9 @@ CORE_STEP_SCHEMA = _object(
                 "accel_bias_std_frd_m_s2": _VEC3,
                 "velocity_source": {"type": "string"},
                 "velocity_std_m_s": _NUM,
+                "hover_throttle": _NUM,
+                "hover_throttle_std": _NUM,
+                "hover_learning": {"type": "boolean"},
             },
         },
     },
@@ -754,6 +759,9 @@ def _telemetry_obj(tel: Telemetry) -> dict[str, Any]:
         **{name: _vec(getattr(tel, name)) for name in _IMU_TELEMETRY},
         "velocity_source": tel.velocity_source.value,
         "velocity_std_m_s": _num(tel.velocity_std_m_s),
+        "hover_throttle": _num(tel.hover_throttle),
+        "hover_throttle_std": _num(tel.hover_throttle_std),
+        "hover_learning": tel.hover_learning,
     }
 
 
@@ -763,6 +771,7 @@ def encode_core_step(record: CoreStepRecord) -> bytes:
         {
             "t_s": _num(record.t_s),
             "at_rest": record.at_rest,
+            "setpoint_flown": record.setpoint_flown,
             "imu": _refs_obj(record.imu),
             "baro": _refs_obj(record.baro),
             "attitude": _refs_obj(record.attitude),
@@ -956,6 +965,10 @@ def _decode_telemetry_exact(obj: Any) -> Telemetry:
         # the velocity's source and sigma: absent from logs written before they were recorded
         velocity_source=VelocityInUse(obj.get("velocity_source", VelocityInUse.DRAG.value)),
         velocity_std_m_s=float(obj.get("velocity_std_m_s", "nan")),
+        # the hover throttle estimate: absent from logs written before it was learnt
+        hover_throttle=float(obj.get("hover_throttle", math.nan)),
+        hover_throttle_std=float(obj.get("hover_throttle_std", math.nan)),
+        hover_learning=bool(obj.get("hover_learning", False)),
     )
 
 
@@ -964,6 +977,7 @@ def _decode_core_step(obj: Any) -> CoreStepRecord:
     return CoreStepRecord(
         t_s=float(obj["t_s"]),
         at_rest=bool(obj["at_rest"]),
+        setpoint_flown=bool(obj.get("setpoint_flown", False)),  # absent from logs written before it
         imu=_decode_refs(obj["imu"]),
         baro=_decode_refs(obj["baro"]),
         attitude=_decode_refs(obj["attitude"]),
