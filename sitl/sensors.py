@@ -245,6 +245,21 @@ class _Scheduler(Generic[_S]):
         self.k += 1
         self.t_next_s = self.t0_s + self.k * self.period_s
 
+    def due(self, t_s: float) -> list[float]:
+        """The sample instants that fall due by the physics step at ``t_s``, oldest first, each passed
+        once returned (the first instant of all is the first step's)."""
+        if self.t0_s is None:
+            self.start(t_s)
+        instants = []
+        while self.t_next_s <= t_s + TIME_EPS_S:
+            instants.append(self.t_next_s)
+            self.advance()
+        return instants
+
+    def deliver(self, t_s: float, sample: _S) -> None:
+        """Queue ``sample``, taken at ``t_s``, for delivery after the latency."""
+        self.queue.append((t_s + self.latency_s, sample))
+
     def pop_ready(self, t_s: float) -> list[_S]:
         """Remove and return the queued samples whose delivery time is ≤ ``t_s``."""
         out: list[_S] = []
@@ -255,7 +270,17 @@ class _Scheduler(Generic[_S]):
         return out
 
 
-class Imu:
+class _ScheduledSensor(Generic[_S]):
+    """A sensor whose samples wait in a ``_Scheduler``'s queue for their delivery time."""
+
+    _sched: _Scheduler[_S]
+
+    def ready(self, t_s: float) -> list[_S]:
+        """The queued samples whose delivery time is ≤ ``t_s``, oldest first."""
+        return self._sched.pop_ready(t_s)
+
+
+class Imu(_ScheduledSensor[ImuSample]):
     """Gyroscope and accelerometer (FRD) with white noise, bias random walk, clipping and latency."""
 
     def __init__(self, params: ImuParams, rng: np.random.Generator) -> None:
@@ -364,12 +389,8 @@ class Imu:
     def push(self, truth: TruthState, thrust_per_weight: float = 0.0) -> None:
         """Offer the truth at one physics step, the motors giving this thrust in weights (0: stopped);
         samples falling due are taken and queued."""
-        sched = self._sched
         t = truth.t_s
-        if sched.t0_s is None:
-            sched.start(t)
-        while sched.t_next_s <= t + TIME_EPS_S:
-            t_k = sched.t_next_s
+        for t_k in self._sched.due(t):
             prev = self._prev
             if t - t_k <= TIME_EPS_S or prev is None or t - prev.t_s <= TIME_EPS_S:
                 s = self._measure(
@@ -383,17 +404,12 @@ class Imu:
                 )
                 load = self._prev_load + w * (thrust_per_weight - self._prev_load)
                 s = self._measure(t_k, omega, f, load)
-            sched.queue.append((t_k + sched.latency_s, s))
-            sched.advance()
+            self._sched.deliver(t_k, s)
         self._prev = truth
         self._prev_load = thrust_per_weight
 
-    def ready(self, t_s: float) -> list[ImuSample]:
-        """The queued samples whose delivery time is ≤ ``t_s``, oldest first."""
-        return self._sched.pop_ready(t_s)
 
-
-class Barometer:
+class Barometer(_ScheduledSensor[BaroSample]):
     """ISA pressure at the true altitude with white noise and Gauss–Markov drift; ISA air temperature."""
 
     def __init__(self, params: BaroParams, rng: np.random.Generator) -> None:
@@ -447,25 +463,16 @@ class Barometer:
 
     def push(self, truth: TruthState) -> None:
         """Offer the truth at one physics step; samples falling due are taken and queued."""
-        sched = self._sched
         t = truth.t_s
-        if sched.t0_s is None:
-            sched.start(t)
-        while sched.t_next_s <= t + TIME_EPS_S:
-            t_k = sched.t_next_s
+        for t_k in self._sched.due(t):
             h = -float(truth.p_ned_m[2])
             prev = self._prev
             if not (t - t_k <= TIME_EPS_S or prev is None or t - prev.t_s <= TIME_EPS_S):
                 w = (t_k - prev.t_s) / (t - prev.t_s)
                 h_prev = -float(prev.p_ned_m[2])
                 h = h_prev + w * (h - h_prev)
-            sched.queue.append((t_k + sched.latency_s, self._measure(t_k, h)))
-            sched.advance()
+            self._sched.deliver(t_k, self._measure(t_k, h))
         self._prev = truth
-
-    def ready(self, t_s: float) -> list[BaroSample]:
-        """The queued samples whose delivery time is ≤ ``t_s``, oldest first."""
-        return self._sched.pop_ready(t_s)
 
 
 @dataclass(frozen=True)
@@ -493,7 +500,7 @@ def attitude_with_error(q_body_to_ned: ArrayLike, error_rpy_rad: Float3) -> NDAr
     return rotation_to_quat(R_err @ quat_to_rotation(q_body_to_ned))
 
 
-class AutopilotAttitude:
+class AutopilotAttitude(_ScheduledSensor[tuple[float, NDArray[np.float64]]]):
     """The emulated autopilot's attitude estimate: the truth (as ``sitl.mavlink_autopilot``'s) turned by
     its ``error_rpy_rad``, at its rate.
 
@@ -509,16 +516,7 @@ class AutopilotAttitude:
 
     def push(self, truth: TruthState) -> None:
         """Offer the truth at one physics step; a sample falling due is taken and queued."""
-        sched = self._sched
         t = truth.t_s
-        if sched.t0_s is None:
-            sched.start(t)
-        if sched.t_next_s <= t + TIME_EPS_S:
+        if self._sched.due(t):  # one sample however many instants the step passed
             q = attitude_with_error(truth.q_body_to_ned, self.params.error_rpy_rad)
-            sched.queue.append((t + sched.latency_s, (t, q)))
-            while sched.t_next_s <= t + TIME_EPS_S:
-                sched.advance()
-
-    def ready(self, t_s: float) -> list[tuple[float, NDArray[np.float64]]]:
-        """The queued samples whose delivery time is ≤ ``t_s``, oldest first."""
-        return self._sched.pop_ready(t_s)
+            self._sched.deliver(t, (t, q))
