@@ -14,12 +14,11 @@ config), towards the forward heading; the wound-up law asks for up to
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 
 from companion.assemble import build_pipeline, reengaged_pipeline
-from companion.config import EngageSection, GuardSection, load_config
+from companion.config import EngageSection, GuardSection
 from companion.control.setpoint import AttitudeSetpoint
 from companion.geometry import GRAVITY_M_S2, euler_to_quat, quat_to_rotation
 from companion.io.autopilot import AutopilotState
@@ -35,10 +34,8 @@ from companion.supervisor import (
     StartCore,
     Supervisor,
 )
+from tests.companion.test_supervisor import CFG, THRUST
 
-CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sitl-ardupilot.yaml"
-CFG = load_config(CONFIG)
-THRUST = CFG.thrust_model(autopilot_tilt_compensation=True)
 DOWN = np.array([0.0, 0.0, 1.0])
 PERIOD_S = 0.04  # the cameras' 25 Hz: one core step
 

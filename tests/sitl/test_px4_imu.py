@@ -12,9 +12,10 @@ import pytest
 
 from companion.geometry import euler_to_rotation, quat_to_rotation, rotation_to_euler
 from sitl.px4 import Px4Autopilot
-from sitl.sensors import Imu, ImuParams, ImuPreset, imu_preset
+from sitl.sensors import Imu, ImuPreset, imu_preset
 from tests import px4_sih
 from tests.sitl.mavlink_clients import HOVER, Client
+from tests.sitl.test_sensors import noiseless
 
 # the first SIH flight's EKF2 attitude error (roll, pitch, yaw)
 SIH_ERROR_RAD = tuple(math.radians(a) for a in px4_sih.HOVER_ATTITUDE_ERROR_DEG[0])
@@ -30,21 +31,6 @@ def messages(ap: Px4Autopilot, imu: Imu | None, duration_s: float, mtype: str) -
         sample = imu.sample(truth, 1.0) if imu is not None else None
         out += [m for m in client.decode(ap.outgoing(t, truth, sample, None)) if m.get_type() == mtype]
     return out
-
-
-def noiseless(params: ImuParams) -> ImuParams:
-    """``params`` without any random error: what is left is the offset."""
-    return replace(
-        params,
-        gyro_noise_density_rad_s_rt_hz=0.0,
-        accel_noise_density_m_s2_rt_hz=0.0,
-        gyro_bias_random_walk_rad_s2_rt_hz=0.0,
-        accel_bias_random_walk_m_s3_rt_hz=0.0,
-        gyro_initial_bias_std_rad_s=0.0,
-        accel_initial_bias_std_m_s2=0.0,
-        vibration_accel_std_frd_m_s2=(0.0, 0.0, 0.0),
-        vibration_gyro_std_frd_rad_s=(0.0, 0.0, 0.0),
-    )
 
 
 def test_that_highres_imu_carries_the_residual_offset_of_px4s_bias_correction() -> None:

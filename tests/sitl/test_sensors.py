@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import replace
 from typing import TypeVar
 
 import numpy as np
@@ -35,6 +36,28 @@ def truth_at(
 ) -> TruthState:
     """A truth state at rest except for the given rates, specific force and altitude."""
     return TruthState(t_s, np.array([0.0, 0.0, -altitude_m]), Z3, Q_LEVEL, omega, f)
+
+
+def without_bias(params: ImuParams) -> ImuParams:
+    """``params`` with no bias (initial or walking), so that the sample std is the noise's alone."""
+    return replace(
+        params,
+        gyro_initial_bias_std_rad_s=0.0,
+        accel_initial_bias_std_m_s2=0.0,
+        gyro_bias_random_walk_rad_s2_rt_hz=0.0,
+        accel_bias_random_walk_m_s3_rt_hz=0.0,
+    )
+
+
+def noiseless(params: ImuParams) -> ImuParams:
+    """``params`` without any random error (bias, noise, vibration): what is left is the offset."""
+    return replace(
+        without_bias(params),
+        gyro_noise_density_rad_s_rt_hz=0.0,
+        accel_noise_density_m_s2_rt_hz=0.0,
+        vibration_accel_std_frd_m_s2=(0.0, 0.0, 0.0),
+        vibration_gyro_std_frd_rad_s=(0.0, 0.0, 0.0),
+    )
 
 
 def drive(
@@ -165,16 +188,7 @@ def test_that_outputs_clip_at_the_range() -> None:
 def test_that_imu_samples_come_at_exactly_the_configured_rate(physics_hz: float) -> None:
     # Noiseless, with rates and specific force ramping in time: interpolated samples read the ramp
     # at their own stamp, so the stamps are the measurement times.
-    params = ImuParams(
-        rate_hz=200.0,
-        gyro_noise_density_rad_s_rt_hz=0.0,
-        gyro_bias_random_walk_rad_s2_rt_hz=0.0,
-        gyro_initial_bias_std_rad_s=0.0,
-        accel_noise_density_m_s2_rt_hz=0.0,
-        accel_bias_random_walk_m_s3_rt_hz=0.0,
-        accel_initial_bias_std_m_s2=0.0,
-        latency_s=0.0,
-    )
+    params = noiseless(ImuParams(rate_hz=200.0, latency_s=0.0))
     slope = np.array([0.1, -0.2, 0.3])
     imu = Imu(params, np.random.default_rng(0))
     pairs = drive(imu, 10.0, physics_hz, lambda t: truth_at(t, omega=slope * t, f=F_HOVER + slope * t))

@@ -19,7 +19,7 @@ from sitl.sensors import (
     imu_preset,
 )
 from tests import px4_sih
-from tests.sitl.test_sensors import F_HOVER, truth_at
+from tests.sitl.test_sensors import F_HOVER, truth_at, without_bias
 
 N_SAMPLES = 20_000  # a std to 1/√(2N) = 0.5 %
 
@@ -35,17 +35,6 @@ def errors(
         out[k, :3] = s.gyro_frd_rad_s
         out[k, 3:] = s.accel_frd_m_s2 - F_HOVER
     return out
-
-
-def without_bias(params: ImuParams) -> ImuParams:
-    """``params`` with no bias (initial or walking), so that the sample std is the noise's alone."""
-    return replace(
-        params,
-        gyro_initial_bias_std_rad_s=0.0,
-        accel_initial_bias_std_m_s2=0.0,
-        gyro_bias_random_walk_rad_s2_rt_hz=0.0,
-        accel_bias_random_walk_m_s3_rt_hz=0.0,
-    )
 
 
 def within_sampling_error(measured: NDArray[np.float64], expected: NDArray[np.float64], n: int) -> bool:
