@@ -13,13 +13,29 @@ happens once ready, where that is the product's promise, the tests measure and a
 
 from __future__ import annotations
 
+import asyncio
 import subprocess
 import threading
 import time
+from collections.abc import Coroutine
+from typing import Any, TypeVar
 
 from sitl.serving import BACKSTOP_S, wait_for_line
 
-__all__ = ["BACKSTOP_S", "Lines", "wait_for_line"]
+__all__ = ["BACKSTOP_S", "Lines", "run", "wait_for_line"]
+
+T = TypeVar("T")
+
+
+def run(coro: Coroutine[Any, Any, T], timeout_s: float = BACKSTOP_S) -> T:
+    """Run a test's coroutine to its end in a fresh event loop; still running after ``timeout_s``, it
+    hangs, and fails with ``TimeoutError`` (a bound on a hang, not a figure the test asserts)."""
+
+    async def bounded() -> T:
+        async with asyncio.timeout(timeout_s):
+            return await coro
+
+    return asyncio.run(bounded())
 
 
 class Lines:

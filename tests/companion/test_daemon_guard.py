@@ -8,12 +8,11 @@ link that records STATUSTEXT and COMMAND_ACK; the engagement triggers are in
 
 from __future__ import annotations
 
-import asyncio
 import math
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 import pytest
@@ -29,16 +28,11 @@ from companion.io.autopilot import AutopilotError, AutopilotState, HoldMode
 from companion.measurements import Frame, ImuSample
 from companion.pipeline import ApertureStatus, GuardState, PipelineInputs, PipelineOutput, Telemetry
 from companion.supervisor import Disengagement, Ending, EngageRequest
+from tests.readiness import run
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 CONFIG = CONFIGS / "sitl-ardupilot.yaml"
 FAKE_CORE_THRUST = load_config(CONFIG).thrust_model(autopilot_tilt_compensation=True)
-T = TypeVar("T")
-
-
-def run(coro: Coroutine[Any, Any, T]) -> T:
-    """One coroutine of the daemon, to completion."""
-    return asyncio.run(asyncio.wait_for(coro, timeout=10.0))
 
 
 class Clock:

@@ -42,7 +42,7 @@ from sitl.serving import start_serve, stop_process
 from sitl.udp_transport import UdpEndpoint
 from tests.companion.io.test_mavlink_link import run
 from tests.companion.test_daemon_e2e import daemon_command, free_port, running_daemon, scenario_dict
-from tests.readiness import Lines
+from tests.readiness import BACKSTOP_S, Lines
 from tests.sitl.mavlink_clients import RealTimeDriver
 
 pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("real_time_flights")]  # see tests/conftest.py
@@ -149,7 +149,7 @@ def test_that_the_adapter_keeps_control_and_sees_no_spoofed_data_only_when_signi
                 link.on_command(commands.append)
                 link.on_rejection(reports.append)
                 adapter = ArduPilotAdapter(link)
-                await adapter.connect(timeout_s=3.0)
+                await adapter.connect(timeout_s=BACKSTOP_S)
                 await adapter.engage(LEVEL_SP, timeout_s=2.0)
                 await asyncio.sleep(0.5)
                 samples.clear()
@@ -185,7 +185,7 @@ def test_that_the_adapter_keeps_control_and_sees_no_spoofed_data_only_when_signi
                 spoofer.close()
                 driver.stop()
 
-    run(body(), timeout_s=30.0)
+    run(body())
 
 
 # --------------------------------------------------------------------------- the daemon over UDP

@@ -20,6 +20,7 @@ from companion.measurements import BaroSample, ImuSample
 from sitl.interfaces import ControlDemand, TruthState
 from sitl.mavlink_autopilot import MavlinkAutopilot
 from sitl.udp_transport import UdpEndpoint
+from tests.readiness import BACKSTOP_S
 
 YAW0 = 0.3
 
@@ -127,7 +128,7 @@ def gcs_connection(address: str) -> Any:
 def heard(driver: RealTimeDriver, conn: Any) -> Iterator[tuple[RealTimeDriver, Any]]:
     """``driver`` and a pymavlink ``conn`` that has heard its HEARTBEAT; both stopped and closed after."""
     try:
-        assert conn.wait_heartbeat(timeout=3.0) is not None
+        assert conn.wait_heartbeat(timeout=BACKSTOP_S) is not None, "no HEARTBEAT"
         yield driver, conn
     finally:
         driver.stop()

@@ -25,6 +25,7 @@ from sitl.mavlink_autopilot import (
 from sitl.px4 import Px4Autopilot, Px4Mode
 from sitl.udp_transport import UdpEndpoint
 from tests import px4_sih
+from tests.readiness import BACKSTOP_S
 from tests.sitl.mavlink_clients import (
     Q_SP,
     YAW0,
@@ -465,7 +466,7 @@ def test_that_mavsdk_connects_arms_runs_offboard_and_stops_cleanly() -> None:
         config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         async with Mavsdk(config) as mavsdk:
             await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-            system = await mavsdk.first_autopilot(timeout_s=10.0)
+            system = await mavsdk.first_autopilot(timeout_s=BACKSTOP_S)
             assert system is not None
             telemetry, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
             for _ in range(50):
@@ -488,7 +489,7 @@ def test_that_mavsdk_connects_arms_runs_offboard_and_stops_cleanly() -> None:
             await offboard.stop()
 
     try:
-        asyncio.run(asyncio.wait_for(fly(), timeout=30.0))
+        asyncio.run(asyncio.wait_for(fly(), timeout=BACKSTOP_S + 30.0))
         time.sleep(1.3)  # longer than COM_OF_LOSS_T: no failsafe after a clean stop
         with driver.lock:
             kinds = [(e.kind, e.mode) for e in ap.events]

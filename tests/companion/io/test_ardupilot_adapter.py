@@ -52,7 +52,7 @@ def test_that_the_adapter_refuses_without_guid_options_bit_3_then_sets_it_engage
             await strict.close()
 
             adapter = ArduPilotAdapter(link, ArduPilotConfig(allow_set_guid_options=True))
-            await adapter.connect(timeout_s=5.0)
+            await adapter.connect(timeout_s=BACKSTOP_S)
             t_engage = time.monotonic()
             await adapter.engage(LEVEL, timeout_s=3.0)
             engage_ms = (time.monotonic() - t_engage) * 1e3
@@ -100,7 +100,7 @@ def in_process(ap: object, body: object) -> None:
             finally:
                 driver.stop()
 
-    run(main(), timeout_s=30.0)
+    run(main())
 
 
 def test_that_a_px4_autopilot_is_refused_with_a_clear_message() -> None:
@@ -123,7 +123,7 @@ def test_that_setting_guid_options_is_told_for_the_log_and_an_already_set_bit_is
     async def body(link: MavlinkLink, driver: RealTimeDriver) -> None:
         config = ArduPilotConfig(allow_set_guid_options=True)
         adapter = ArduPilotAdapter(link, config, on_param_set=heard.append)
-        await adapter.connect(timeout_s=3.0)
+        await adapter.connect(timeout_s=BACKSTOP_S)
         await adapter.engage(LEVEL, timeout_s=3.0)
         assert adapter.guid_options == guid_options | 8
         await adapter.close()
@@ -138,7 +138,7 @@ def test_that_setting_guid_options_is_told_for_the_log_and_an_already_set_bit_is
 def test_that_engaging_a_disarmed_vehicle_is_refused_and_bad_setpoints_never_go_out() -> None:
     async def body(link: MavlinkLink, driver: RealTimeDriver) -> None:
         adapter = ArduPilotAdapter(link, ArduPilotConfig(allow_set_guid_options=True))
-        await adapter.connect(timeout_s=3.0)
+        await adapter.connect(timeout_s=BACKSTOP_S)
         with pytest.raises(AutopilotError, match="not armed"):
             await adapter.engage(LEVEL, timeout_s=2.0)
         for bad in (
@@ -160,7 +160,7 @@ def test_that_a_mode_change_by_the_pilot_disengages_and_a_silent_autopilot_times
 
     async def body(link: MavlinkLink, driver: RealTimeDriver) -> None:
         adapter = ArduPilotAdapter(link)
-        await adapter.connect(timeout_s=3.0)
+        await adapter.connect(timeout_s=BACKSTOP_S)
         await adapter.engage(LEVEL, timeout_s=2.0)
         for _ in range(60):
             await adapter.send_setpoint(LEVEL)
@@ -193,7 +193,7 @@ def test_that_a_guided_nogps_the_pilot_selected_is_taken_over_without_a_mode_req
 
     async def body(link: MavlinkLink, driver: RealTimeDriver) -> None:
         adapter = ArduPilotAdapter(link)
-        await adapter.connect(timeout_s=3.0)
+        await adapter.connect(timeout_s=BACKSTOP_S)
         assert not adapter.state().in_control_mode
         with pytest.raises(AutopilotError, match="cannot take over: the autopilot is in ALT_HOLD"):
             await adapter.engage(LEVEL, timeout_s=2.0, request_mode=False)
@@ -224,7 +224,7 @@ def test_that_a_gcs_command_reaches_the_companion_through_the_autopilot_and_its_
     async def body(link: MavlinkLink, driver: RealTimeDriver) -> None:
         got: list[object] = []
         link.on_command(lambda m: (got.append(m), link.ack_command(m, mav2.MAV_RESULT_ACCEPTED)))
-        await ArduPilotAdapter(link).connect(timeout_s=3.0)
+        await ArduPilotAdapter(link).connect(timeout_s=BACKSTOP_S)
         sitl_port = driver.endpoint.local_address[1]
         gcs = mavutil.mavlink_connection(
             f"udpout:127.0.0.1:{sitl_port}", source_system=255, source_component=190, dialect="ardupilotmega"

@@ -17,11 +17,11 @@ import os
 import re
 import socket
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
+from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import cv2
 import numpy as np
@@ -44,23 +44,13 @@ from companion.io.camera_source import (
 from companion.io.frame_stream import FrameStreamServer, StreamFrame
 from companion.measurements import Frame, ImuSample
 from companion.record import Recorder
+from tests.readiness import run
 
-T = TypeVar("T")
 ROOT = Path(__file__).resolve().parents[3]
 W, H = 64, 48
 FRAME_PERIOD_S = 0.01
 LATENCY_S = 0.004  # recorded arrival minus exposure in the test logs
 EPS_S = 1e-3
-
-
-def run(coro: Coroutine[Any, Any, T], timeout_s: float = 5.0) -> T:
-    """Run ``coro`` in a fresh event loop, failing after ``timeout_s``."""
-
-    async def bounded() -> T:
-        async with asyncio.timeout(timeout_s):
-            return await coro
-
-    return asyncio.run(bounded())
 
 
 def camera(name: str, width: int = W, height: int = H, rate_hz: float = 50.0) -> CameraConfig:

@@ -11,9 +11,8 @@ import sys
 import time
 import tracemalloc
 import zlib
-from collections.abc import Coroutine
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 import pytest
@@ -33,21 +32,10 @@ from companion.io.frame_stream import (
     encode_frame,
 )
 from companion.measurements import Frame
-from tests.readiness import BACKSTOP_S
+from tests.readiness import BACKSTOP_S, run
 
-T = TypeVar("T")
 ROOT = Path(__file__).resolve().parents[3]
 FAST = settings(deadline=None, suppress_health_check=[HealthCheck.too_slow])
-
-
-def run(coro: Coroutine[Any, Any, T], timeout_s: float) -> T:
-    """Run ``coro`` in a fresh event loop, failing after ``timeout_s``."""
-
-    async def bounded() -> T:
-        async with asyncio.timeout(timeout_s):
-            return await coro
-
-    return asyncio.run(bounded())
 
 
 async def take(client: FrameStreamClient, n: int, frames: list[Frame]) -> None:

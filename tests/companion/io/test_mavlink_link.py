@@ -10,9 +10,9 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import AsyncIterator, Coroutine
+from collections.abc import AsyncIterator
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 import pytest
@@ -36,22 +36,12 @@ from companion.io.signing import AllowedSender
 from companion.measurements import BaroSample, ImuSample
 from sitl.ardupilot import ArduPilotCopter, CopterMode
 from sitl.udp_transport import UdpEndpoint
-from tests.readiness import BACKSTOP_S
+from tests.readiness import BACKSTOP_S, run
 from tests.sitl.mavlink_clients import RealTimeDriver
 
-T = TypeVar("T")
 ROOT = Path(__file__).resolve().parents[3]
 SCENARIO = ROOT / "configs" / "scenarios" / "exp-flat-floor.yaml"
 KEY = bytes(range(32))
-
-
-def run(coro: Coroutine[Any, Any, T], timeout_s: float = 60.0) -> T:
-    """Run a test coroutine under a hard timeout."""
-
-    async def bounded() -> T:
-        return await asyncio.wait_for(coro, timeout_s)
-
-    return asyncio.run(bounded())
 
 
 def start_sitl(
@@ -321,7 +311,10 @@ def test_that_on_the_sitl_streams_arrive_at_their_rates_timesync_settles_and_spo
                     lambda m: heartbeats.append(time.monotonic()) if m.get_type() == "HEARTBEAT" else None
                 )
                 await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", BACKSTOP_S, "SITL heartbeat")
-                await asyncio.sleep(1.5)  # streams requested and running
+                t_heard = time.monotonic()
+                # the first TIMESYNC round trip is what the offsets wait on, on a busy machine too
+                await link.wait_for(lambda _: link.stats.timesync_offset_s is not None, BACKSTOP_S, "offset")
+                await asyncio.sleep(max(t_heard + 1.5 - time.monotonic(), 0.0))  # streams running
                 offsets = []
                 rng = np.random.default_rng(3)
                 for _ in range(30):  # 3 s of measurement, with a spoofer and a fuzzer talking too

@@ -31,7 +31,7 @@ from sitl.scenario import load_scenario
 from sitl.serving import start_serve
 from sitl.udp_transport import UdpEndpoint
 from tests import px4_sih
-from tests.readiness import BACKSTOP_S
+from tests.readiness import BACKSTOP_S, run
 from tests.sitl.mavlink_clients import RealTimeDriver, free_udp_port
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "configs" / "scenarios"
@@ -51,6 +51,20 @@ async def stream(adapter: Px4Adapter, setpoint: AttitudeSetpoint, seconds: float
         await adapter.send_setpoint(setpoint)
         n += 1
         await asyncio.sleep(max(start + n / RATE_HZ - now, 0.0))
+
+
+async def connect_once_heard(adapter: Px4Adapter, timeout_s: float) -> None:
+    """``adapter.connect(timeout_s)`` again while it fails for having heard nothing of PX4 yet (MAVSDK's
+    server starting on a busy machine), up to ``BACKSTOP_S``: a verdict on what PX4 said, not on start-up."""
+    deadline = time.monotonic() + BACKSTOP_S
+    while True:
+        try:
+            await adapter.connect(timeout_s=timeout_s)
+            return
+        except AutopilotError as e:
+            unheard = "no autopilot heartbeat" in str(e) or "sent no HEARTBEAT and SYS_STATUS" in str(e)
+            if not unheard or time.monotonic() > deadline:
+                raise
 
 
 def serve_px4(tmp_path: Path, port: int) -> tuple[subprocess.Popen[str], Path, Path]:
@@ -129,11 +143,13 @@ def test_that_the_adapter_connects_to_the_sys_status_real_px4_sends() -> None:
 
     async def connect() -> None:
         async with Px4Adapter(f"udpin://127.0.0.1:{port}") as adapter:
-            await adapter.connect(timeout_s=10.0)  # returns once healthy: the heartbeat is the readiness
+            await adapter.connect(
+                timeout_s=BACKSTOP_S
+            )  # returns once healthy: the heartbeat is the readiness
             assert adapter.state().connected and not adapter.state().armed
 
     with px4_replaying(port, px4_sih.READY, armed=False):
-        asyncio.run(asyncio.wait_for(connect(), timeout=20.0))
+        run(connect())
 
 
 @pytest.mark.integration
@@ -145,10 +161,10 @@ def test_that_the_adapter_refuses_an_attitude_estimate_real_px4_reports_failing(
             with pytest.raises(
                 AutopilotError, match=r"PX4 is not healthy \(not healthy: attitude estimate failing\)"
             ):
-                await adapter.connect(timeout_s=5.0)  # a refusal can only be seen at the deadline
+                await connect_once_heard(adapter, timeout_s=5.0)  # a refusal is seen at the deadline
 
     with px4_replaying(port, px4_sih.ATTITUDE_FAILING, armed=True):
-        asyncio.run(asyncio.wait_for(connect(), timeout=15.0))
+        run(connect())
 
 
 def test_that_px4_adapter_is_an_autopilot_adapter() -> None:
@@ -229,7 +245,7 @@ def test_that_the_emulator_gets_the_exact_quaternion_at_our_rate_only_and_land_h
 
     async def fly() -> None:
         async with Px4Adapter(f"udpin://127.0.0.1:{port}") as adapter:
-            await adapter.connect(timeout_s=5.0)
+            await adapter.connect(timeout_s=BACKSTOP_S)
             assert adapter.connect_time_s is not None
             got["connect_s"] = adapter.connect_time_s
             await adapter.engage(sp, timeout_s=4.0)
@@ -254,7 +270,7 @@ def test_that_the_emulator_gets_the_exact_quaternion_at_our_rate_only_and_land_h
             assert adapter.mode is Px4Mode.AUTO_LAND and not adapter.state().engaged
 
     try:
-        asyncio.run(asyncio.wait_for(fly(), timeout=20.0))
+        run(fly())
         with driver.lock:
             events = [(e.kind, e.mode) for e in ap.events]
     finally:
@@ -276,7 +292,7 @@ def test_that_refusals_carry_what_px4_said() -> None:
 
     async def fly() -> None:
         async with Px4Adapter(f"udpin://127.0.0.1:{port}") as adapter:
-            await adapter.connect(timeout_s=5.0)
+            await adapter.connect(timeout_s=BACKSTOP_S)
             adapter._prestream_s = 0.0  # too short on purpose: PX4 must refuse
             with pytest.raises(AutopilotError, match="TEMPORARILY_REJECTED: Offboard rejected: no offboard"):
                 await adapter.engage(sp, timeout_s=3.0)
@@ -289,7 +305,7 @@ def test_that_refusals_carry_what_px4_said() -> None:
             assert adapter.mode is Px4Mode.AUTO_LAND
 
     try:
-        asyncio.run(asyncio.wait_for(fly(), timeout=25.0))
+        run(fly())
     finally:
         driver.stop()
 
@@ -358,7 +374,7 @@ def test_that_an_offboard_the_pilot_selects_after_our_prestream_is_taken_over_an
 
     async def fly() -> None:
         async with Px4Adapter(f"udpin://127.0.0.1:{port}") as adapter:
-            await adapter.connect(timeout_s=5.0)
+            await adapter.connect(timeout_s=BACKSTOP_S)
             assert adapter.mode_needs_setpoints_first
             with driver.lock:
                 assert not ap.pilot_set_mode(SitlMode.OFFBOARD, driver.now())  # nothing streams yet
@@ -388,7 +404,7 @@ def test_that_an_offboard_the_pilot_selects_after_our_prestream_is_taken_over_an
             assert not adapter.state().engaged  # ... but it is not ours until engage() again
 
     try:
-        asyncio.run(asyncio.wait_for(fly(), timeout=20.0))
+        run(fly())
         with driver.lock:
             events = [(e.kind, e.mode, e.source) for e in ap.events]
     finally:

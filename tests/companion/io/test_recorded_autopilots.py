@@ -11,8 +11,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import math
-from collections.abc import Coroutine
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 import pytest
@@ -32,7 +31,7 @@ from companion.io.mavlink_link import (
 from companion.io.px4 import SENSOR_AHRS, SENSOR_PREARM_CHECK, Px4Adapter, Px4Health, Px4Mode
 from companion.measurements import BaroSample, ImuSample
 from tests import px4_sih
-from tests.readiness import BACKSTOP_S
+from tests.readiness import BACKSTOP_S, run
 from tests.sitl.mavlink_clients import free_udp_port
 from tests.tlog_replay import (
     RECORDED_PX4_STREAMS,
@@ -44,20 +43,9 @@ from tests.tlog_replay import (
     read_tlog,
 )
 
-T = TypeVar("T")
-
 PX4 = "px4_sih_onboard_connect.tlog"
 ARDUCOPTER = "arducopter_plus_connect.tlog"
 PX4_SYSTEM = 3  # PX4 SITL instance 2 (``px4 -i 2``) is system 3
-
-
-def run(coro: Coroutine[Any, Any, T], timeout_s: float = 30.0) -> T:
-    """Run a test coroutine under a hard timeout."""
-
-    async def bounded() -> T:
-        return await asyncio.wait_for(coro, timeout_s)
-
-    return asyncio.run(bounded())
 
 
 def rate_on_autopilot_clock(records: list[Record], name: str) -> float:
@@ -137,7 +125,7 @@ def test_that_the_px4_adapter_connects_through_mavsdk_to_the_recorded_real_px4()
     async def connect() -> None:
         async with Px4Adapter(f"udpin://127.0.0.1:{port}") as adapter:
             with RecordedAutopilot(read_tlog(PX4), port):
-                await adapter.connect(timeout_s=10.0)  # returns once healthy (exit 3 before the fix)
+                await adapter.connect(timeout_s=BACKSTOP_S)  # returns once healthy (exit 3 before the fix)
                 state = adapter.state()
                 assert state.connected and not state.armed and adapter.mode is Px4Mode.AUTO_LOITER
 
@@ -218,7 +206,7 @@ def test_that_the_ardupilot_adapter_connects_to_the_recorded_real_arducopter() -
         async with MavlinkLink(f"udpin://127.0.0.1:{port}", streams=ARDUPILOT_STREAMS) as link:
             adapter = ArduPilotAdapter(link)
             with RecordedAutopilot(read_tlog(ARDUCOPTER), port) as peer:
-                await adapter.connect(timeout_s=10.0)
+                await adapter.connect(timeout_s=BACKSTOP_S)
                 assert {"PARAM_REQUEST_READ", "TIMESYNC"} <= set(peer.answered)
                 return adapter.state(), adapter.angle_boost_enabled, adapter.guid_options
 
