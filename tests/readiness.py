@@ -14,6 +14,7 @@ happens once ready, where that is the product's promise, the tests measure and a
 from __future__ import annotations
 
 import asyncio
+import os
 import subprocess
 import threading
 import time
@@ -22,7 +23,7 @@ from typing import Any, TypeVar
 
 from sitl.serving import BACKSTOP_S, wait_for_line
 
-__all__ = ["BACKSTOP_S", "Lines", "run", "wait_for_line"]
+__all__ = ["BACKSTOP_S", "Lines", "run", "spare_cores", "wait_for_line"]
 
 T = TypeVar("T")
 
@@ -76,3 +77,31 @@ class Lines:
     def text(self) -> str:
         self._thread.join(timeout=10.0)
         return "".join(self.lines)
+
+
+def _cpu_ticks() -> tuple[int, int] | None:
+    """(idle, total) jiffies of all cores since boot, from ``/proc/stat`` (None where there is none)."""
+    try:
+        with open("/proc/stat", encoding="ascii") as f:
+            fields = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return fields[3] + fields[4], sum(fields[:8])  # idle + iowait; user … steal (guests are in user)
+
+
+def spare_cores(sample_s: float = 1.0) -> float:
+    """How many cores stood idle over the next ``sample_s`` (whoever was busy, niced or not).
+
+    What the machine has to spare now, not the one-minute load average, which still counts the work
+    that ended a minute ago (the tier that ran before). Where ``/proc/stat`` is missing: the cores
+    the load average leaves.
+    """
+    cores = os.cpu_count() or 1
+    before = _cpu_ticks()
+    if before is None:
+        return max(cores - os.getloadavg()[0], 0.0)
+    time.sleep(sample_s)
+    after = _cpu_ticks()
+    assert after is not None
+    idle, total = after[0] - before[0], after[1] - before[1]
+    return cores * idle / total if total > 0 else 0.0

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import re
 import signal
 import socket
@@ -37,7 +36,7 @@ from sitl.perception import fly_rendered
 from sitl.scenario import scenario_from_dict
 from sitl.serving import start_serve, stop_process
 from tests.companion.test_supervisor_engagement import fresh_law_tilt_bound_deg, tilt_deg
-from tests.readiness import BACKSTOP_S, Lines
+from tests.readiness import BACKSTOP_S, Lines, spare_cores
 
 pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("real_time_flights")]  # see tests/conftest.py
 
@@ -175,9 +174,10 @@ def ramp_flights(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[di
     """Both flavours' flights, at once when the machine has a core to spare for them: each waits on
     the clock for 47 s, and the SITL and the daemon of one take about a third of a core. On a machine
     whose other core is busy the two at once would starve each other of real time, and the test would
-    measure the starvation, so they fly one after the other."""
+    measure the starvation, so they fly one after the other. The spare core is measured as the
+    flights start (``spare_cores``): the load average still counts the tier that ran before."""
     flavours = ("ardupilot", "px4")
-    if os.getloadavg()[0] > (os.cpu_count() or 1) - 0.5:
+    if spare_cores() < 1.0:
         return {f: fly_daemon(tmp_path_factory.mktemp(f), f) for f in flavours}
     with ThreadPoolExecutor(2) as pool:
         flights = {f: pool.submit(fly_daemon, tmp_path_factory.mktemp(f), f) for f in flavours}
