@@ -44,9 +44,11 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Group each test by its module for ``--dist loadgroup`` unless it names its group.
 
     ``loadgroup`` distributes the tests of a group to one worker as ``loadscope`` does a module, so a
-    module's fixtures (a flight, a wheel) are still made once. The modules that fly the daemon in real
-    time against ``companion-sitl serve`` name the group ``real_time_flights``: each flight is several
-    processes that need a core between them, so two flights never run side by side.
+    module's fixtures (a flight, a wheel) are still made once. The tests that fly the daemon in real
+    time against ``companion-sitl serve`` (a module, or a test of a module) name the group
+    ``real_time_flights``: each flight is several processes that need a core between them, so two
+    flights never run side by side unless a fixture finds a core to spare for both. The rest of
+    those modules (serve alone, a link in the test's process) run beside them, as ``test_serve`` does.
     """
     for item in items:
         if item.get_closest_marker("xdist_group") is None:

@@ -260,6 +260,7 @@ def test_that_kill_9_mid_flight_leaves_the_autopilot_in_charge_and_a_readable_lo
     ],
     ids=["ardupilot-without-guid-options", "px4-holding-a-lost-setpoint-1-s"],
 )
+@pytest.mark.xdist_group("daemon_refusals")  # no flight: the daemon exits before control, beside one
 def test_that_an_autopilot_it_cannot_fly_safely_is_refused_clearly(
     tmp_path: Path, flavour: str, refusal: dict[str, bool], reason: str
 ) -> None:

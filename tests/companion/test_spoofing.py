@@ -45,7 +45,8 @@ from tests.companion.test_daemon_e2e import daemon_command, free_port, running_d
 from tests.readiness import BACKSTOP_S, Lines
 from tests.sitl.mavlink_clients import RealTimeDriver
 
-pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("real_time_flights")]  # see tests/conftest.py
+pytestmark = pytest.mark.integration
+DAEMON_FLIGHT = pytest.mark.xdist_group("real_time_flights")  # see tests/conftest.py
 
 ROOT = Path(__file__).resolve().parents[2]
 KEY = bytes.fromhex("5f0c1d7e9a3b2c4d6e8f0a1b2c3d4e5f60718293a4b5c6d7e8f9012345678abc")
@@ -246,6 +247,7 @@ def spoof_for(rig: Served, spoofer: Spoofer, duration_s: float, lines: Lines | N
         time.sleep(0.05)
 
 
+@DAEMON_FLIGHT
 def test_that_with_signing_a_spoofer_cannot_change_what_the_daemon_does_and_no_secret_is_logged(
     tmp_path: Path,
 ) -> None:
@@ -311,6 +313,7 @@ def test_that_with_signing_a_spoofer_cannot_change_what_the_daemon_does_and_no_s
     assert configs and all(str(rig.key) in c and KEY.hex() not in c for c in configs)  # the path only
 
 
+@DAEMON_FLIGHT
 def test_that_without_signing_the_same_spoof_takes_control_away(tmp_path: Path) -> None:
     """The contrast: what the signed flight shrugs off disengages an unsigned one within seconds."""
     with closing(Spoofer()) as spoofer, served(tmp_path, signing=False) as rig:

@@ -35,8 +35,6 @@ from sitl.serving import stop_process
 from tests.companion.test_daemon_e2e import free_port
 from tests.readiness import BACKSTOP_S, Lines, wait_for_line
 
-pytestmark = pytest.mark.xdist_group("real_time_flights")  # see tests/conftest.py
-
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "configs" / "scenarios"
 RAW_IMU_RATE_HZ = 200.0
@@ -311,6 +309,7 @@ DROPOUT_START_S = 15.0
 
 
 @pytest.mark.integration
+@pytest.mark.xdist_group("real_time_flights")  # a daemon flight: see tests/conftest.py
 def test_that_the_daemon_holds_through_a_served_camera_dropout_and_flies_on(tmp_path: Path) -> None:
     """ArduPilot, ``at_start``: the guard holds on stale_camera, clears after, and never hands back."""
     udp, tcp = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
