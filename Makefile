@@ -61,9 +61,11 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 # two workers (pytest-xdist), each taking whole modules (tests/conftest.py groups by module), so
-# that a module's fixtures (a flight, a wheel) are made once; the real-time flights share one group. The integration tests run against the wall clock and assert rates and
-# latencies: they run after the others, never beside a CPU-bound test that would starve them
-PYTEST := $(BIN)/python -m pytest -q -n 2 --dist loadgroup
+# that a module's fixtures (a flight, a wheel) are made once; the real-time flights share one group.
+# The groups go out longest first as tests/conftest.py orders them (not by xdist's test count). The
+# integration tests run against the wall clock and assert rates and latencies: they run after the
+# others, never beside a CPU-bound test that would starve them
+PYTEST := $(BIN)/python -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder
 unit: $(WARM) systemd-tools
 	$(PYTEST) --durations=15 -m "not integration"
 	$(PYTEST) --durations=15 -m integration

@@ -16,6 +16,7 @@ import pytest
 from hypothesis import HealthCheck, settings
 
 _PROFILE_ENV = "HYPOTHESIS_PROFILE"
+REAL_TIME_GROUP = "real_time_flights"
 _SUPPRESSED = (HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much)
 
 # a fuzz example taking this long is a hang, not a slow machine (each takes milliseconds)
@@ -53,3 +54,35 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+    items[:] = longest_groups_first(items)
+
+
+def _group(item: pytest.Item) -> str:
+    marker = item.get_closest_marker("xdist_group")
+    assert marker is not None
+    return str(marker.args[0])
+
+
+def longest_groups_first(items: list[pytest.Item]) -> list[pytest.Item]:
+    """The tests, the groups that take longest first, each group's tests in their order.
+
+    A worker takes the next group when it is done, so a long group taken last keeps one worker busy
+    while the other has nothing left. xdist's own order (``--loadscope-reorder``) is by the number of
+    tests, which puts a module of one long test (the warm-up from an empty cache, a soak) at the
+    end; the Makefile turns it off for this one. The time of a group is not known before it runs:
+    the real-time flights, then the groups with tests marked ``slow`` (by how many), then the rest
+    by their number of tests stand for it.
+    """
+    order: dict[str, int] = {}
+    count: dict[str, int] = {}
+    slow: dict[str, int] = {}
+    for item in items:
+        group = _group(item)
+        order.setdefault(group, len(order))
+        count[group] = count.get(group, 0) + 1
+        slow[group] = slow.get(group, 0) + (item.get_closest_marker("slow") is not None)
+
+    def rank(group: str) -> tuple[bool, int, int, int]:
+        return (group != REAL_TIME_GROUP, -slow[group], -count[group], order[group])
+
+    return sorted(items, key=lambda item: rank(_group(item)))  # stable: a group's order is kept
