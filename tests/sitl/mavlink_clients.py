@@ -170,6 +170,16 @@ def wait_ack(conn: Any, command: int, timeout_s: float = 2.0) -> int:
     )
 
 
+def timesync_round_trip(conn: Any) -> tuple[Any, float, float]:
+    """A TIMESYNC request and the autopilot's answer: (the answer, the round trip in s, the
+    ``time.monotonic`` instant it was sent)."""
+    ts1 = time.monotonic_ns()
+    sent = time.monotonic()
+    conn.mav.timesync_send(0, ts1)
+    reply = wait_for(conn, lambda m: m.get_type() == "TIMESYNC" and m.ts1 == ts1 and m.tc1 != 0)
+    return reply, time.monotonic() - sent, sent
+
+
 def rate_hz(samples: list[tuple[float, Any]], mtype: str) -> float:
     """Mean arrival rate of ``mtype`` over the sample window."""
     times = [t for t, m in samples if m.get_type() == mtype]

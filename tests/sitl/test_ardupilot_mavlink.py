@@ -29,9 +29,7 @@ from sitl.mavlink_autopilot import ChangeSource, EventKind, PositionNoise, globa
 from sitl.scenario import scenario_from_dict
 from sitl.udp_transport import UdpEndpoint
 from tests import arducopter_sitl
-from tests.sitl.mavlink_clients import (
-    HOVER as HOVER_TRUTH,
-)
+from tests.sitl.mavlink_clients import HOVER as HOVER_TRUTH
 from tests.sitl.mavlink_clients import (
     YAW0,
     Client,
@@ -42,6 +40,7 @@ from tests.sitl.mavlink_clients import (
     heard,
     rate_hz,
     step,
+    timesync_round_trip,
     wait_ack,
     wait_for,
 )
@@ -610,11 +609,7 @@ def test_that_a_pymavlink_client_sees_heartbeats_streams_intervals_and_timesync_
         assert want * 0.9 <= measured[mtype] <= want * 1.1, mtype
     heartbeat_rate = rate_hz(quiet + samples, "HEARTBEAT")
     assert 0.9 <= heartbeat_rate <= 1.1
-    ts1 = time.monotonic_ns()
-    sent = time.monotonic()
-    conn.mav.timesync_send(0, ts1)
-    reply = wait_for(conn, lambda m: m.get_type() == "TIMESYNC" and m.ts1 == ts1 and m.tc1 != 0)
-    rtt = time.monotonic() - sent
+    reply, rtt, sent = timesync_round_trip(conn)
     print(f"ArduPilot heartbeat {heartbeat_rate:.3f} Hz, TIMESYNC round trip {rtt * 1e3:.2f} ms")
     assert rtt < 0.05 and reply.tc1 * 1e-9 == pytest.approx(sent - driver.t0 + 5.0, abs=0.05)
 

@@ -38,6 +38,7 @@ from tests.sitl.mavlink_clients import (
     heard,
     rate_hz,
     step,
+    timesync_round_trip,
     wait_ack,
     wait_for,
 )
@@ -390,11 +391,7 @@ def test_that_a_pymavlink_client_sees_heartbeats_rates_and_timesync_over_udp(
     print(f"PX4 over UDP, measured rates (Hz): {measured}")
     for mtype, want in wanted.items():
         assert want * 0.9 <= measured[mtype] <= want * 1.1, mtype
-    ts1 = time.monotonic_ns()
-    sent = time.monotonic()
-    conn.mav.timesync_send(0, ts1)
-    reply = wait_for(conn, lambda m: m.get_type() == "TIMESYNC" and m.ts1 == ts1 and m.tc1 != 0)
-    rtt = time.monotonic() - sent
+    reply, rtt, sent = timesync_round_trip(conn)
     offset_s = reply.tc1 * 1e-9 - (sent - driver.t0 + 10.0)
     print(f"PX4 TIMESYNC round trip {rtt * 1e3:.2f} ms, tc1 {offset_s:+.4f} s from the send instant")
     assert rtt < 0.05
