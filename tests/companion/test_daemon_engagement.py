@@ -447,6 +447,7 @@ def test_that_a_bad_engage_or_guard_field_is_named(
     assert exc.value.field == field and words in str(exc.value), str(exc.value)
 
 
+@pytest.mark.integration  # steps within 2 ms of the frames, on the wall clock: not beside a CPU-bound test
 def test_that_the_core_steps_when_each_frame_set_arrives_whatever_a_step_costs() -> None:
     """25 Hz cameras give 25 steps a second with a 15 ms step, each within 2 ms of its frames."""
     cfg = config()
@@ -524,6 +525,7 @@ def test_that_a_steps_setpoint_goes_out_before_the_step_and_its_frames_are_recor
     assert calls[n:] == step * (len(calls[n:]) // 3), calls  # the steps on the IMU alone, before the stop
 
 
+@pytest.mark.integration  # counts steps against the wall clock: not beside a CPU-bound test
 def test_that_without_frames_the_core_still_steps_on_the_imu() -> None:
     """A camera out: the core steps every 1.5 frame periods, so the estimator and the guard run on."""
     cfg = config()
