@@ -61,6 +61,7 @@ def scenario_dict(flavour: str) -> dict:
     return d
 
 
+SPARE_CORES_FOR_BOTH = 1.2  # idle cores for the two ramp flights at once (they take ~2/3 of one)
 SETTLED_WINDOW_S = 5.0  # the settled clearance: its mean over the last 5 s of terrain following
 
 
@@ -174,10 +175,12 @@ def ramp_flights(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[di
     """Both flavours' flights, at once when the machine has a core to spare for them: each waits on
     the clock for 47 s, and the SITL and the daemon of one take about a third of a core. On a machine
     whose other core is busy the two at once would starve each other of real time, and the test would
-    measure the starvation, so they fly one after the other. The spare core is measured as the
-    flights start (``spare_cores``): the load average still counts the tier that ran before."""
+    measure the starvation, so they fly one after the other. The spare cores are measured as the
+    flights start (``spare_cores``; the load average still counts the tier that ran before): a busy
+    core leaves at most one, so both fly at once only with more than ``SPARE_CORES_FOR_BOTH``, seen
+    in the best of four half-second looks (a process of the other worker starting is a burst)."""
     flavours = ("ardupilot", "px4")
-    if spare_cores() < 1.0:
+    if max(spare_cores(0.5) for _ in range(4)) < SPARE_CORES_FOR_BOTH:
         return {f: fly_daemon(tmp_path_factory.mktemp(f), f) for f in flavours}
     with ThreadPoolExecutor(2) as pool:
         flights = {f: pool.submit(fly_daemon, tmp_path_factory.mktemp(f), f) for f in flavours}
