@@ -151,10 +151,12 @@ _DEFAULT_RATES_HZ: dict[int, float] = {
     _F.MAVLINK_MSG_ID_TIMESYNC: 10.0,
     _F.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
     _F.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    _F.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 1.0,
 }
 _POSITION_RATES_HZ: dict[int, float] = {
     _F.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
     _F.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 50.0,
+    _F.MAVLINK_MSG_ID_ODOMETRY: 30.0,
 }
 _STREAMABLE = frozenset(
     set(_DEFAULT_RATES_HZ)
@@ -164,6 +166,7 @@ _STREAMABLE = frozenset(
         _F.MAVLINK_MSG_ID_SCALED_PRESSURE,
         _F.MAVLINK_MSG_ID_HIL_STATE_QUATERNION,
         _F.MAVLINK_MSG_ID_RC_CHANNELS,
+        _F.MAVLINK_MSG_ID_GPS_RAW_INT,  # sent only with a position estimate (a GPS)
     }
 )
 # SIH's IMU samples every 4 ms (its 250 Hz loop); VehicleIMU integrates a whole number of samples
