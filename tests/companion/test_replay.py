@@ -1,7 +1,7 @@
 """``companion replay``: a real daemon flight's log through the same core again.
 
 One SITL flight of the daemon (``companion-sitl serve`` and ``companion run`` over loopback, as in
-``test_daemon_e2e.py``, ~12 s) is recorded once for the module; then: replayed with its own
+``test_daemon_e2e.py``, ~16 s) is recorded once for the module; then: replayed with its own
 settings every step's output is bit for bit the recorded one; a larger ``d*`` asks, at every
 step, for exactly ``kP·v*·(1/d*₀ − 1/d*)`` more thrust along β and leaves the estimation alone
 (replay is open loop: the same inputs); a log cut at a random byte replays up to the cut and
@@ -40,7 +40,7 @@ from tests.companion.test_daemon_guard import CONFIGS, config, daemon, engage, f
 
 pytestmark = pytest.mark.xdist_group("real_time_flights")  # see tests/conftest.py
 
-ENGAGED_S = 8.0  # from the engagement on (after ~2 s to connect): 2 s rest, then 6 s of the law
+ENGAGED_S = 12.0  # terrain following, from the engagement on (after ~2 s to connect and 2 s rest)
 
 
 @pytest.fixture(scope="module")
