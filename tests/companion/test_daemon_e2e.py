@@ -238,7 +238,7 @@ def test_that_kill_9_mid_flight_leaves_the_autopilot_in_charge_and_a_readable_lo
     with sitl_running(tmp_path, "ardupilot", rest_s=3.0) as rig:
         with running_daemon(daemon_command(rig.config, rig.log)) as (daemon, lines):
             lines.wait_for("engaged: at start")
-            time.sleep(5.0)  # flying: the log has closed chunks and an open one, as at any later kill
+            time.sleep(10.0)  # flying
             t_kill = time.monotonic()
             daemon.kill()
             daemon.wait(timeout=10.0)
