@@ -25,6 +25,7 @@ from sitl.mavlink_autopilot import (
 from sitl.px4 import Px4Autopilot, Px4Mode
 from sitl.udp_transport import UdpEndpoint
 from tests import px4_sih
+from tests.readiness import BACKSTOP_S
 from tests.sitl.mavlink_clients import (
     Q_SP,
     YAW0,
@@ -37,6 +38,7 @@ from tests.sitl.mavlink_clients import (
     heard,
     rate_hz,
     step,
+    timesync_round_trip,
     wait_ack,
     wait_for,
 )
@@ -389,11 +391,7 @@ def test_that_a_pymavlink_client_sees_heartbeats_rates_and_timesync_over_udp(
     print(f"PX4 over UDP, measured rates (Hz): {measured}")
     for mtype, want in wanted.items():
         assert want * 0.9 <= measured[mtype] <= want * 1.1, mtype
-    ts1 = time.monotonic_ns()
-    sent = time.monotonic()
-    conn.mav.timesync_send(0, ts1)
-    reply = wait_for(conn, lambda m: m.get_type() == "TIMESYNC" and m.ts1 == ts1 and m.tc1 != 0)
-    rtt = time.monotonic() - sent
+    reply, rtt, sent = timesync_round_trip(conn)
     offset_s = reply.tc1 * 1e-9 - (sent - driver.t0 + 10.0)
     print(f"PX4 TIMESYNC round trip {rtt * 1e3:.2f} ms, tc1 {offset_s:+.4f} s from the send instant")
     assert rtt < 0.05
@@ -465,7 +463,7 @@ def test_that_mavsdk_connects_arms_runs_offboard_and_stops_cleanly() -> None:
         config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         async with Mavsdk(config) as mavsdk:
             await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-            system = await mavsdk.first_autopilot(timeout_s=10.0)
+            system = await mavsdk.first_autopilot(timeout_s=BACKSTOP_S)
             assert system is not None
             telemetry, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
             for _ in range(50):
@@ -488,7 +486,7 @@ def test_that_mavsdk_connects_arms_runs_offboard_and_stops_cleanly() -> None:
             await offboard.stop()
 
     try:
-        asyncio.run(asyncio.wait_for(fly(), timeout=30.0))
+        asyncio.run(asyncio.wait_for(fly(), timeout=BACKSTOP_S + 30.0))
         time.sleep(1.3)  # longer than COM_OF_LOSS_T: no failsafe after a clean stop
         with driver.lock:
             kinds = [(e.kind, e.mode) for e in ap.events]
