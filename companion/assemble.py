@@ -22,11 +22,14 @@ from companion.config import (
     GuardSection,
     ImuSection,
     LawSection,
+    SlopeSection,
     VehicleConfig,
 )
 from companion.control.law import LawConfig
 from companion.control.setpoint import ThrustModel
+from companion.control.slope_schedule import SlopeLimits, SlopeSettings
 from companion.estimation import EkfConfig
+from companion.estimation.slope import SlopeEstimatorConfig
 from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel, mount_rotation
 from companion.pipeline import (
@@ -158,6 +161,27 @@ def law_config(law: LawSection, vehicle: VehicleConfig) -> LawConfig:
     )
 
 
+def slope_settings(slope: SlopeSection, guard: GuardSection) -> SlopeSettings:
+    """The slope's estimator and schedule: the floor it keeps is the radius plus the guard's own."""
+    return SlopeSettings(
+        estimator=SlopeEstimatorConfig(
+            flow_noise_1_s=slope.flow_noise_1_s,
+            velocity_noise_m_s=slope.velocity_noise_m_s,
+            time_constant_s=slope.time_constant_s,
+        ),
+        limits=SlopeLimits(
+            floor_m=slope.vehicle_radius_m + guard.min_clearance_m,
+            floor_margin=slope.floor_margin,
+            damping_margin=slope.damping_margin,
+            sigmas=slope.sigmas,
+            max_sigma_rad=math.radians(slope.max_sigma_deg),
+            max_d_star_factor=slope.max_d_star_factor,
+        ),
+        schedule=slope.schedule,
+        vehicle_radius_m=slope.vehicle_radius_m,
+    )
+
+
 def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: float) -> PipelineConfig:
     """The core's configuration for an engagement at the heading ``yaw_rad``."""
     return PipelineConfig(
@@ -167,6 +191,7 @@ def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: fl
         thrust_model,
         yaw_rad,
         ekf=ekf_config(cfg.vehicle, cfg.guard, cfg.imu, cfg.autopilot.attitude_reference),
+        slope=slope_settings(cfg.slope, cfg.guard),
     )
 
 

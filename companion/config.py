@@ -267,6 +267,25 @@ class GuardSection(_Strict):
     hand_back_after_s: float = Field(default=2.0, gt=0.0)  # a hold or climb lasting longer hands back
 
 
+class SlopeSection(_Strict):
+    """The terrain's tilt under each aperture, estimated in flight, and what is done when the law's
+    gains do not cover it (Lemma 1, ``companion.control.slope_schedule``): ``kD/kP`` lowered inside
+    (25), then ``d*`` raised, so that ``χ d*`` stays above the vehicle's radius plus the guard's floor.
+    ``vehicle_radius_m`` is also what the low-clearance guard subtracts from the estimated orthogonal
+    distance (0: it reads the distance of the centre, as before)."""
+
+    schedule: bool = True  # false: estimate and report, never change the gains
+    vehicle_radius_m: float = Field(default=0.0, ge=0.0, le=5.0)
+    flow_noise_1_s: float = Field(default=0.02, gt=0.0, le=1.0)  # per component of an aperture's flow
+    velocity_noise_m_s: float = Field(default=0.05, gt=0.0, le=2.0)  # per component of the estimate
+    time_constant_s: float = Field(default=1.0, gt=0.0, le=30.0)
+    sigmas: float = Field(default=1.0, ge=0.0, le=5.0)  # the worst plausible slope: estimate + this σ
+    max_sigma_deg: float = Field(default=10.0, gt=0.0, le=45.0)  # a vaguer estimate is not acted on
+    floor_margin: float = Field(default=0.2, ge=0.0, le=2.0)
+    damping_margin: float = Field(default=0.75, ge=0.0, lt=1.0)
+    max_d_star_factor: float = Field(default=3.0, ge=1.0, le=10.0)
+
+
 class ImuSection(_Strict):
     """The IMU's noise and biases as the estimator takes them.
 
@@ -331,6 +350,7 @@ class CompanionConfig(_Strict):
     guard: GuardSection = GuardSection()
     imu: ImuSection = ImuSection()
     record: RecordSection = RecordSection()
+    slope: SlopeSection = SlopeSection()
 
     @model_validator(mode="after")
     def _cross_checks(self) -> CompanionConfig:

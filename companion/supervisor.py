@@ -57,7 +57,7 @@ from companion.control.hold import episode_setpoint, level_setpoint
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.geometry import quat_to_rotation, rotation_to_euler
 from companion.io.autopilot import AutopilotState, HoldMode
-from companion.pipeline import InFlightStart, Telemetry, estimate_is_finite
+from companion.pipeline import InFlightStart, SlopeEvent, Telemetry, estimate_is_finite
 from companion.record import Severity
 
 ENGAGE_COMMAND = 92  # MAV_CMD_NAV_GUIDED_ENABLE: "hand control over to an external controller"
@@ -102,6 +102,8 @@ class EventKind(enum.Enum):
     DISENGAGED = "disengaged"
     GUARD = "guard"
     GUARD_CLEARED = "guard_cleared"
+    SLOPE_BEYOND_GAINS = "slope_beyond_gains"  # the core's gains do not cover the slope: what it does
+    SLOPE_COVERED = "slope_covered"  # they do again
     LINK_LOST = "link_lost"
     LINK_BACK = "link_back"
     RELEASED = "released"
@@ -247,6 +249,7 @@ class SupervisorState:
     pseudo_distance_m: float = math.nan
     v_ned_m_s: tuple[float, ...] | None = None  # the core's velocity estimate (None: it has no EKF)
     parallel_speed_m_s: float = math.inf  # ‖π_β v‖ of that estimate (inf: no EKF, or no β yet)
+    clearance_m: float = math.nan  # the core's clearance to the tilted surface (nan: none)
     autopilot_v_ned_m_s: tuple[float, float, float] | None = None  # the autopilot's velocity estimate
     autopilot_v_t_s: float = -math.inf  # when it arrived
     on_ground: bool | None = None  # the autopilot's landed state (EXTENDED_SYS_STATE); None: not said
@@ -302,6 +305,7 @@ class Supervisor:
         self.ready_announced = False
         self.release_after_link_loss = False
         self.last_decision: GuardDecision | None = None  # the guard's, in the last control step
+        self.pending_events: list[LogEvent] = []  # the core's events, logged at the next control step
         self._t0_s: float | None = None  # the first waiting step
         self._prestream_needed = False
         self._engaging: EngageRequest | None = None
@@ -366,6 +370,12 @@ class Supervisor:
         s.v_ned_m_s = tuple(float(x) for x in telemetry.v_ned_m_s) if has_ekf else None
         s.parallel_speed_m_s = parallel_speed(telemetry) if has_ekf else math.inf
         s.estimate_finite = estimate_is_finite(telemetry, has_ekf)
+        slope = telemetry.slope
+        s.clearance_m = math.nan if slope is None else slope.clearance_m
+        if slope is not None and slope.event is not None and self.state.engaged:
+            kind, message = slope.event
+            severity = Severity.WARNING if kind is SlopeEvent.BEYOND_GAINS else Severity.INFO
+            self.pending_events.append(LogEvent(EventKind(kind.value), message, severity))
         if setpoint is not None:
             s.setpoint, s.setpoint_t_s = setpoint, now_s
 
@@ -415,6 +425,7 @@ class Supervisor:
             engaged_for_s=now_s - self.engaged_at_s,
             v_ned_m_s=s.v_ned_m_s,
             parallel_speed_m_s=s.parallel_speed_m_s,
+            clearance_m=s.clearance_m,
         )
 
     def ready_to_engage(self, now_s: float, ap: AutopilotState | None) -> tuple[bool, str]:
@@ -713,6 +724,8 @@ class Supervisor:
             )
             return [], Ending(Disengagement.MODE_TAKEN, detail)
         actions, off = self._trigger_off(now_s)
+        actions = [*self.pending_events, *actions]
+        self.pending_events = []
         if off:
             return actions, Ending(Disengagement.TRIGGER_OFF, off)
         decision = self.guard.decide(self.guard_inputs(now_s, ap))
@@ -767,6 +780,7 @@ class Supervisor:
         """Log the end, hand back where the trigger or the guard asked, and wait for the trigger again."""
         why, detail = ending
         self.state.engaged = False
+        self.pending_events = []
         self.guard.reset()
         self.engaged_at_s = math.inf
         self.trigger_seen_off, self.ready_announced = False, False

@@ -839,7 +839,7 @@ def fly(
         }
     if ap is not None:
         report["autopilot_mode"] = ap.mode.name
-    if companion is not None:
+    if companion is not None and "timeline" in companion:  # a guarded shell's, not the bare core's
         report["companion"] = {
             "ended": companion["ended"],
             "guard_updates": companion["guard_updates"],

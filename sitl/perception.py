@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any
 
 from companion.assemble import build_pipeline, step_core
 from companion.control.hold import level_setpoint
@@ -46,6 +47,7 @@ class PipelineController:
         self.world = world
         self.known_normal = told.law.kind is LawKind.KNOWN_NORMAL
         self.last_telemetry: Telemetry | None = None
+        self.events: list[dict[str, Any]] = []  # the core's own (its slope schedule's), for the report
 
     def step(self, obs: Observation) -> PipelineOutput:
         """Frames and samples in, the pipeline's output (setpoint or None, and telemetry) out."""
@@ -57,9 +59,17 @@ class PipelineController:
         inputs = PipelineInputs(obs.t_s, obs.frames, obs.imu, obs.baro, normal)
         out = step_core(self.pipeline, obs.attitude, inputs, obs.at_rest)
         self.last_telemetry = out.telemetry
+        slope = out.telemetry.slope
+        if slope is not None and slope.event is not None:
+            kind, message = slope.event
+            self.events.append({"t_s": obs.t_s, "event": kind.value, "message": message})
         key = out.telemetry.guard.value
         self.guard_counts[key] = self.guard_counts.get(key, 0) + 1
         return out
+
+    def summary(self) -> dict[str, Any]:
+        """The core's events (the slope schedule's starts and ends) for the flight report."""
+        return {"events": self.events}
 
     def update(self, obs: Observation) -> ControllerOutput:
         """Frames and samples in, the pipeline's setpoint out (a level hold when it has none)."""

@@ -77,6 +77,9 @@ class GuardInputs:
     v_ned_m_s: tuple[float, ...] | None = None  # the core's velocity estimate (None: none)
     # ‖π_β v‖: the speed along the terrain the pseudo-distance is measured with (inf: not known)
     parallel_speed_m_s: float = math.inf
+    # the core's estimated clearance: the orthogonal distance to the surface as tilted as estimated,
+    # less the vehicle's radius (nan: none, the pseudo-distance is read instead)
+    clearance_m: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -117,15 +120,25 @@ def _bad_estimate(inp: GuardInputs) -> str:
     return "non-finite or implausible estimate" + (f" ({inp.pipeline_reason})" if inp.pipeline_reason else "")
 
 
+def estimated_clearance_m(inp: GuardInputs) -> float:
+    """What the low-clearance rule reads: the core's clearance (orthogonal distance to the tilted
+    surface less the radius) when it has one, else the pseudo-distance along the apertures.
+
+    On a slope the pseudo-distance ``‖π_β v‖/‖ŵ∥‖`` reads long, by ``1/(cos α (1 + λ tan²α))`` in the
+    steady climb (1.8× at 60°): the vehicle's edge would touch before it crossed the floor.
+    """
+    return inp.clearance_m if math.isfinite(inp.clearance_m) else inp.pseudo_distance_m
+
+
 def too_low(inp: GuardInputs, cfg: GuardSettings) -> bool:
-    """The pseudo-distance below ``min_clearance_m`` while the speed along the terrain measures it.
+    """The estimated clearance below ``min_clearance_m`` while the speed along the terrain measures it.
 
     ``‖π_β v‖ / ‖w∥β‖`` (section 7.2.3) is a ratio of two figures that both go to zero at hover, where
     it reads anything: below ``clearance_min_speed_m_s`` it is no measurement of the distance, and
     no approach is under way that the flow could show (the normal loop, eq 35, acts on the flow).
     """
     measured = inp.parallel_speed_m_s >= cfg.clearance_min_speed_m_s
-    return measured and inp.pseudo_distance_m < cfg.min_clearance_m  # nan compares False
+    return measured and estimated_clearance_m(inp) < cfg.min_clearance_m  # nan compares False
 
 
 def guard_check(inp: GuardInputs, cfg: GuardSettings) -> tuple[GuardCause, str] | None:
@@ -142,7 +155,7 @@ def guard_check(inp: GuardInputs, cfg: GuardSettings) -> tuple[GuardCause, str] 
         return GuardCause.NON_FINITE, "non-finite setpoint"
     if too_low(inp, cfg):
         return GuardCause.LOW_CLEARANCE, (
-            f"estimated distance {inp.pseudo_distance_m:.2f} m below the floor {cfg.min_clearance_m} m"
+            f"estimated distance {estimated_clearance_m(inp):.2f} m below the floor {cfg.min_clearance_m} m"
         )
     if sp is None or inp.setpoint_age_s > cfg.stale_camera_s:
         return GuardCause.NO_FLOW, f"no fresh setpoint from the core ({inp.pipeline_reason or 'no flow'})"
@@ -159,7 +172,9 @@ def core_refusal(inp: GuardInputs, cfg: GuardSettings) -> str | None:
     if not setpoint_is_finite(sp):
         return "non-finite setpoint"
     if too_low(inp, cfg):
-        return f"estimated distance {inp.pseudo_distance_m:.2f} m below the floor {cfg.min_clearance_m} m"
+        return (
+            f"estimated distance {estimated_clearance_m(inp):.2f} m below the floor {cfg.min_clearance_m} m"
+        )
     return None
 
 
@@ -195,7 +210,7 @@ class Guard:
 
         Only where nothing worse is wrong: with no flow at all (no estimate) the climb goes on.
         """
-        g, now, d = self.cfg, inp.now_s, inp.pseudo_distance_m
+        g, now, d = self.cfg, inp.now_s, estimated_clearance_m(inp)
         clear_m = g.min_clearance_m + g.clearance_margin_m
         if d >= clear_m:  # nan compares False
             self.clear_since_s = now if self.clear_since_s is None else self.clear_since_s

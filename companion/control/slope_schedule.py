@@ -27,6 +27,7 @@ import math
 from dataclasses import dataclass
 
 from companion.control.terrain import lemma1_chi, lemma1_gain_bounds, lemma1_holds
+from companion.estimation.slope import SlopeEstimatorConfig
 from companion.optics.aperture import aperture_lambda
 
 
@@ -146,3 +147,14 @@ def schedule_for_slope(
     d_star_max = limits.max_d_star_factor * d_star_m
     d_star_s = min(floor / chi, d_star_max) if chi > 0.0 else d_star_max
     return SlopeSchedule(SlopeAction.CLIMB, k_p, k_d_s, d_star_s, a, chi)
+
+
+@dataclass(frozen=True)
+class SlopeSettings:
+    """What the core is told for the slope (``slope:`` of the config): the estimator, the schedule's
+    limits, whether it schedules at all, and the vehicle's radius the guard's clearance subtracts."""
+
+    estimator: SlopeEstimatorConfig
+    limits: SlopeLimits
+    schedule: bool = True
+    vehicle_radius_m: float = 0.0

@@ -141,3 +141,23 @@ class SlopeEstimate:
             k = 1.0 / (s.sigma_rad * s.sigma_rad)
             weight, weighted = weight + k, weighted + k * s.alpha_rad
         return SlopeEstimate(c, self.theta0_rad, t_s, weight, weighted, s.distance_m)
+
+
+def distance_at_slope(
+    w_hat_ned_1_s: ArrayLike, v_ned_m_s: ArrayLike, axis_ned: ArrayLike, theta0_rad: float, alpha_rad: float
+) -> float:
+    """The orthogonal distance to a plane tilted by ``alpha_rad`` along the direction of travel that
+    the flow ``ŵ`` and velocity say (the least-squares ``d`` of ``ŵ d = M(α) v``); nan at hover."""
+    w, v, z = float3(w_hat_ned_1_s), float3(v_ned_m_s), unit3f(float3(axis_ned))
+    vz = dot3f(v, z)
+    along = (v[0] - vz * z[0], v[1] - vz * z[1], v[2] - vz * z[2])
+    vx = norm3f(along)
+    if not (vx >= _STILL_M_S and all(math.isfinite(c) for c in w)):
+        return math.nan
+    x = (along[0] / vx, along[1] / vx, along[2] / vx)
+    wx, wz = dot3f(w, x), dot3f(w, z)
+    lam, c, s = aperture_lambda(theta0_rad), math.cos(alpha_rad), math.sin(alpha_rad)
+    mx, mz = c * vx - lam * s * vz, -0.5 * s * vx + c * vz
+    w2 = wx * wx + wz * wz
+    d = (mx * wx + mz * wz) / w2 if w2 > 0.0 else math.nan
+    return d if d > 0.0 else math.nan

@@ -22,9 +22,10 @@ from hypothesis import strategies as st
 from companion.config import EngageSection, GuardReaction, GuardSection, load_config
 from companion.control.guard import setpoint_is_finite
 from companion.control.setpoint import AttitudeSetpoint, thrust_vector_to_setpoint
+from companion.control.slope_schedule import SlopeAction
 from companion.geometry import euler_to_quat
 from companion.io.autopilot import AutopilotState, HoldMode
-from companion.pipeline import GuardState, Telemetry
+from companion.pipeline import GuardState, SlopeEvent, SlopeTelemetry, Telemetry
 from companion.supervisor import (
     ENGAGE_COMMAND,
     RC_NOT_RECEIVED,
@@ -491,3 +492,35 @@ def test_that_a_low_pseudo_distance_at_hover_is_no_reason_to_refuse_engagement(
     rig.sup.command_received(EngageCommand(1.0, "255/190", "cmd"))
     rig.wait()
     assert rig.sup.state.engaged is not refused
+
+
+def test_that_the_cores_slope_schedule_is_logged_and_its_clearance_guarded() -> None:
+    """A ``slope_beyond_gains`` from the core is an event at the next control step; its clearance
+    (to the tilted surface, less the radius) is what the low-clearance rule reads."""
+    rig = engaged_rig()
+    rig.tick()
+    rig.fresh()
+    slope = SlopeTelemetry(
+        alpha_rad=(math.radians(60.0),),
+        sigma_rad=(math.radians(4.0),),
+        covered_rad=math.radians(42.0),
+        action=SlopeAction.CLIMB,
+        k_d=3.5,
+        d_star_m=3.0,
+        clearance_m=0.2,
+        event=(SlopeEvent.BEYOND_GAINS, "slope 60.0° ± 4.0° beyond the 42.0° the gains cover: d* → 3.00 m"),
+    )
+    tel = replace(telemetry(rig.t, 0.82), beta_ned=(0.0, 0.0, 1.0), v_ned_m_s=(0.3, 0.0, -0.52), slope=slope)
+    rig.sup.core_stepped(rig.t, tel, rig.core_sp, True)
+    actions, ending = rig.step()
+    assert ending is None
+    events = [a for a in actions if isinstance(a, LogEvent)]
+    assert [e.kind for e in events] == [EventKind.SLOPE_BEYOND_GAINS, EventKind.GUARD]
+    assert "60.0°" in events[0].message and "d* → 3.00 m" in events[0].message
+    assert "low_clearance" in events[1].message and "0.20 m" in events[1].message
+    assert sent(actions)[0].source is SetpointSource.CLIMB
+    rig.tick()
+    rig.sup.core_stepped(
+        rig.t, replace(tel, slope=replace(slope, event=None, clearance_m=0.2)), rig.core_sp, True
+    )
+    assert EventKind.SLOPE_BEYOND_GAINS not in kinds(rig.step()[0])  # told once

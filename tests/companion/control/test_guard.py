@@ -218,3 +218,21 @@ def test_that_a_zero_speed_floor_trusts_the_pseudo_distance_as_it_reads() -> Non
     cfg = GuardSection(min_clearance_m=0.3, clearance_min_speed_m_s=0.0)
     found = guard_check(replace(HEALTHY, pseudo_distance_m=0.23, parallel_speed_m_s=0.0), cfg)
     assert found is not None and found[0] is GuardCause.LOW_CLEARANCE
+
+
+def test_that_on_a_slope_the_low_clearance_rule_reads_the_clearance_to_the_tilted_surface() -> None:
+    """60° climb, 0.25 m radius, centre 0.45 m off the plane: the pseudo-distance reads 0.82 m (long by
+    1/(cos α (1 + λ tan²α))); the core's clearance, 0.20 m, is what is below the 0.3 m floor."""
+    cfg = GuardSection(min_clearance_m=0.3)
+    inp = replace(HEALTHY, pseudo_distance_m=0.82, parallel_speed_m_s=0.3)
+    assert guard_check(inp, cfg) is None  # what it read before: no reaction before contact
+    low = replace(inp, clearance_m=0.20)
+    found = guard_check(low, cfg)
+    assert found is not None and found[0] is GuardCause.LOW_CLEARANCE and "0.20 m" in found[1]
+    guard = Guard(cfg)
+    assert guard.decide(low).action is GuardAction.CLIMB
+    # the climb ends on the clearance too, not on the pseudo-distance that reads long
+    for t in (0.1, 0.2, 0.3, 0.4):
+        assert guard.decide(replace(low, now_s=10.0 + t, clearance_m=0.35)).action is GuardAction.CLIMB
+    assert guard.decide(replace(low, now_s=10.5, clearance_m=0.5)).action is GuardAction.CLIMB
+    assert guard.decide(replace(low, now_s=10.8, clearance_m=0.5)).action is GuardAction.FLY

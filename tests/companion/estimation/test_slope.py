@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.control.terrain import FlowGains
-from companion.estimation.slope import SlopeEstimate, SlopeEstimatorConfig, sample_slope
+from companion.estimation.slope import SlopeEstimate, SlopeEstimatorConfig, distance_at_slope, sample_slope
 from companion.geometry import E3
 from companion.optics.aperture import Aperture, aperture_lambda
 from tests.companion.control.closed_loop import simulate_slope, slope_normal
@@ -111,3 +111,16 @@ def test_that_the_law_in_flight_over_a_slope_is_read_at_every_instant() -> None:
         s = sample_slope(gain @ v / d, v, E3, THETA0, 0.02, 0.05)
         assert s.alpha_rad == pytest.approx(a, abs=1e-6)
         assert s.distance_m == pytest.approx(d, rel=1e-6)
+
+
+def test_that_on_a_steep_climb_the_distance_at_the_slope_is_the_orthogonal_one() -> None:
+    """The pseudo-distance ‖π_η̂ v‖/‖ŵ∥‖ reads d / (cos α (1 + λ tan²α)): 1.83 d at 60°."""
+    a, d = math.radians(60.0), 0.45
+    v = np.array([0.3, 0.0, -0.3 * math.tan(a)])
+    w = DOWN.flow_gain_ned(slope_normal(a)) @ v / d
+    pseudo = 0.3 / math.hypot(w[0], w[1])
+    lam = aperture_lambda(THETA0)
+    assert pseudo == pytest.approx(d / (math.cos(a) * (1 + lam * math.tan(a) ** 2)), rel=1e-9)
+    assert pseudo > 1.8 * d
+    assert distance_at_slope(w, v, E3, THETA0, a) == pytest.approx(d, rel=1e-9)
+    assert math.isnan(distance_at_slope(w, (0.0, 0.0, 0.0), E3, THETA0, a))
