@@ -37,17 +37,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
-from companion.control.slope_schedule import (
-    SlopeAction,
-    SlopeSchedule,
-    SlopeSettings,
-    covered_slope_rad,
-    schedule_for_slope,
-)
+from companion.control.slope_schedule import SlopeSettings
+from companion.control.slope_watch import SlopeTelemetry, SlopeWatch
 from companion.errors import EstimationError
 from companion.estimation import Ekf, EkfConfig, EkfState, attitude_from_gravity
 from companion.estimation.ekf import Implausible, implausibility
-from companion.estimation.slope import SlopeEstimate, distance_at_slope
 from companion.geometry import Vec3, quat_to_rotation
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
@@ -164,29 +158,6 @@ class ApertureTelemetry:
     inliers: int
 
 
-class SlopeEvent(enum.Enum):
-    """What the core says when its slope schedule starts, changes or ends (the log's event kinds)."""
-
-    BEYOND_GAINS = "slope_beyond_gains"  # the configured gains do not cover the slope: what is done
-    COVERED = "slope_covered"  # they do again: the configured gains fly
-
-
-@dataclass(frozen=True)
-class SlopeTelemetry:
-    """The tilt under each aperture (rad, + rising ahead, along the travel; sigma inf: unknown yet),
-    the slope the configured gains cover, the schedule flown and the clearance the guard reads."""
-
-    alpha_rad: tuple[float, ...]
-    sigma_rad: tuple[float, ...]
-    covered_rad: float
-    action: SlopeAction
-    k_d: float  # as flown
-    d_star_m: float  # as flown
-    # the estimated orthogonal distance to the surface less the vehicle's radius (nan: none)
-    clearance_m: float
-    event: tuple[SlopeEvent, str] | None = None  # when the schedule's action changed this step
-
-
 @dataclass(frozen=True)
 class Telemetry:
     """What explains a setpoint: per-aperture flows, β, pseudo-distance, EKF state, guard state."""
@@ -274,30 +245,16 @@ class Pipeline:
         self._usable_t: dict[int, float] = {}  # each camera's last usable exposure
         self._unusable: set[int] = set()  # the cameras whose latest frame was not usable
         self._implausible: Implausible | None = None  # this step's estimate, when it cannot be true
-        slope = config.slope
-        est = (
+        self.slope: SlopeWatch | None = (
             None
-            if slope is None
-            else replace(slope.estimator, correlated_samples=float(config.baseline_frames))
-        )
-        self._slopes: list[SlopeEstimate] | None = (
-            None if est is None else [SlopeEstimate(est, a.aperture.theta0_rad) for a in config.apertures]
-        )
-        self._slope_action = SlopeAction.NONE
-        self._last_schedule: SlopeSchedule | None = None
-        self._covered_slope_rad = (
-            math.nan
-            if slope is None
-            else covered_slope_rad(
-                config.apertures[0].aperture.theta0_rad,
-                config.law.k_p,
-                config.law.k_d,
-                config.law.d_star_m,
-                _schedule_floor(slope, config.law.d_star_m),
+            if config.slope is None
+            else SlopeWatch(
+                config.slope,
+                config.law,
+                [a.aperture for a in config.apertures],
+                correlated_samples=float(config.baseline_frames),
             )
         )
-        # Lemma 1 is the single-aperture law's around its observation direction (eq 21)
-        self._schedules = slope is not None and slope.schedule and config.law.kind is LawKind.UNKNOWN_NORMAL
 
     def reengaged(self, config: PipelineConfig, forward_ned: ArrayLike) -> Pipeline:
         """The core for a new engagement at ``config``'s heading: a fresh law, what is heading-free kept.
@@ -331,8 +288,9 @@ class Pipeline:
                         self._status[j],
                         self._partial[j],
                     )
-                    if new._slopes is not None and self._slopes is not None:
-                        new._slopes[i] = replace(self._slopes[j], config=new._slopes[i].config)
+                    if new.slope is not None and self.slope is not None:
+                        kept = self.slope.estimates[j]
+                        new.slope.estimates[i] = replace(kept, config=new.slope.estimates[i].config)
                     break
         unkept = [i for i, a in enumerate(config.apertures) if new._flows[i] is None]
         new._measure(new._retrack(unkept))
@@ -549,11 +507,13 @@ class Pipeline:
             # eq 10 around the known normal, from the flow model fitted on the observed cap
             around = Aperture.around(normal, self.config.apertures[0].aperture.theta0_rad)
             w, axes = [fresh[0][1][1].around(around)], [around.axis_ned]
-        schedule = self._fold_slopes(fresh, state.v_ned_m_s)
         law = self.config.law
-        flown = self.follower
-        if schedule is not None and schedule.action is not SlopeAction.NONE:
-            flown = replace(flown, config=replace(law, k_d=schedule.k_d, d_star_m=schedule.d_star_m))
+        if self.slope is not None:
+            for i, (t_f, flow) in fresh:
+                self.slope.fold(i, t_f, flow.w_ned_1_s, state.v_ned_m_s)
+            flown = replace(self.follower, config=self.slope.law_to_fly())
+        else:
+            flown = self.follower
         try:
             follower, out = flown.step(t, w, axes, state.v_ned_m_s, self.config.yaw_rad)
         except ValueError as exc:  # a non-finite estimate reached the law: fly nothing on it
@@ -571,98 +531,10 @@ class Pipeline:
         guard = GuardState.DEGRADED if reasons else GuardState.OK
         reason = "; ".join(reasons)
         tel = self._telemetry(t, guard, reason, out, state)
-        tel = replace(tel, slope=self._slope_telemetry(schedule, fresh, state.v_ned_m_s, out))
+        if self.slope is not None:
+            first = next((f[1].w_ned_1_s for i, f in fresh if i == 0), None)
+            tel = replace(tel, slope=self.slope.telemetry(out.pseudo_distance_m, first, state.v_ned_m_s))
         return PipelineOutput(out.setpoint, tel, out)
-
-    # -------------------------------------------------------------------------------- the slope
-    def _fold_slopes(
-        self, fresh: Sequence[tuple[int, tuple[float, AverageFlow]]], v_ned_m_s: ArrayLike
-    ) -> SlopeSchedule | None:
-        """Each aperture's new flow folded into its slope estimate; the schedule for this step (None:
-        no slope settings; under Lemma 1's law only, the others fly their gains as configured)."""
-        if self._slopes is None or self.config.slope is None:
-            return None
-        for i, (t_f, flow) in fresh:
-            est = self._slopes[i]
-            if est.t_s is None or t_f > est.t_s:
-                axis = self.config.apertures[i].aperture.axis_ned
-                self._slopes[i] = est.update(t_f, flow.w_ned_1_s, v_ned_m_s, axis)
-        if not self._schedules:
-            return None
-        law, est, limits = self.config.law, self._slopes[0], self.config.slope.limits
-        schedule = schedule_for_slope(
-            est.alpha_rad,
-            est.sigma_rad,
-            self.config.apertures[0].aperture.theta0_rad,
-            law.k_p,
-            law.k_d,
-            law.d_star_m,
-            limits,
-        )
-        last = self._last_schedule
-        if (
-            not est.sigma_rad <= limits.max_sigma_rad
-            and last is not None
-            and last.action is not SlopeAction.NONE
-        ):
-            # an estimate gone vague (the cap over an edge, a slowdown) is no sign the slope is behind:
-            # the schedule holds until a sure one says the configured gains cover it
-            schedule = last
-        self._last_schedule = schedule
-        return schedule
-
-    def _slope_telemetry(
-        self,
-        schedule: SlopeSchedule | None,
-        fresh: Sequence[tuple[int, tuple[float, AverageFlow]]],
-        v_ned_m_s: ArrayLike,
-        out: LawOutput,
-    ) -> SlopeTelemetry | None:
-        """The step's slope telemetry, and the event when the schedule's action changed."""
-        settings, slopes = self.config.slope, self._slopes
-        if settings is None or slopes is None:
-            return None
-        law, a0 = self.config.law, self.config.apertures[0].aperture
-        clearance = out.pseudo_distance_m
-        if len(self.config.apertures) == 1 and fresh:
-            # the orthogonal distance to the plane as tilted as estimated: on a slope the pseudo-distance
-            # along the aperture reads long (by 1/(cos α (1 + λ tan²α)) in the steady climb)
-            est = slopes[0]
-            if est.sigma_rad <= settings.limits.max_sigma_rad:
-                flow = fresh[0][1][1]
-                d = distance_at_slope(flow.w_ned_1_s, v_ned_m_s, a0.axis_ned, a0.theta0_rad, est.alpha_rad)
-                clearance = min(clearance, d) if math.isfinite(d) else clearance
-        action = SlopeAction.NONE if schedule is None else schedule.action
-        event = None
-        if action is not self._slope_action and schedule is not None:
-            configured = f"kD/kP {law.k_d / law.k_p:.3f}, d* {law.d_star_m:.2f} m"
-            said = (
-                f"slope {math.degrees(slopes[0].alpha_rad):.1f}° ± {math.degrees(slopes[0].sigma_rad):.1f}°"
-            )
-            if action is not SlopeAction.NONE:
-                said += f" ({math.degrees(schedule.alpha_worst_rad):.1f}° at worst)"
-            if action is SlopeAction.NONE:
-                event = (SlopeEvent.COVERED, f"{said} covered again: {configured}")
-            else:
-                covered = math.degrees(self._covered_slope_rad)
-                event = (
-                    SlopeEvent.BEYOND_GAINS,
-                    f"{said} beyond the {covered:.1f}° the gains cover ({configured}): "
-                    + schedule.describe(law.k_d, law.d_star_m),
-                )
-            self._slope_action = action
-        flown_k_d = law.k_d if schedule is None else schedule.k_d
-        flown_d = law.d_star_m if schedule is None else schedule.d_star_m
-        return SlopeTelemetry(
-            alpha_rad=tuple(e.alpha_rad for e in slopes),
-            sigma_rad=tuple(e.sigma_rad for e in slopes),
-            covered_rad=self._covered_slope_rad,
-            action=action,
-            k_d=flown_k_d,
-            d_star_m=flown_d,
-            clearance_m=clearance - settings.vehicle_radius_m,
-            event=event,
-        )
 
     def _blind_cameras(self, t: float) -> list[str]:
         """Each camera hosting apertures whose latest frame was unusable, or that sent none usable for
@@ -738,12 +610,6 @@ class Pipeline:
             accel_bias_frd_m_s2=imu[2],
             accel_bias_std_frd_m_s2=imu[3],
         )
-
-
-def _schedule_floor(settings: SlopeSettings, d_star_m: float) -> float:
-    """The ``χ d*`` the schedule keeps (``schedule_for_slope``'s floor with its margin)."""
-    lim = settings.limits
-    return min(lim.floor_m * (1.0 + lim.floor_margin), d_star_m)
 
 
 def _float3(x: ArrayLike) -> tuple[float, float, float]:

@@ -55,9 +55,10 @@ from companion.control.guard import (
 )
 from companion.control.hold import episode_setpoint, level_setpoint
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
+from companion.control.slope_watch import SlopeEvent
 from companion.geometry import quat_to_rotation, rotation_to_euler
 from companion.io.autopilot import AutopilotState, HoldMode
-from companion.pipeline import InFlightStart, SlopeEvent, Telemetry, estimate_is_finite
+from companion.pipeline import InFlightStart, Telemetry, estimate_is_finite
 from companion.record import Severity
 
 ENGAGE_COMMAND = 92  # MAV_CMD_NAV_GUIDED_ENABLE: "hand control over to an external controller"

@@ -37,12 +37,13 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.assemble import law_config
+from companion.assemble import law_config, slope_settings
 from companion.control.baseline import LinearBaseline
 from companion.control.hold import level_setpoint
 from companion.control.law import LawKind, LawOutput, TerrainFollower
 from companion.control.multi_aperture import pseudo_distance
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
+from companion.control.slope_watch import SlopeWatch
 from companion.geometry import GRAVITY_M_S2, Vec3, euler_to_quat, float3
 from companion.io.autopilot import HoldMode
 from companion.io.mavlink import ArduCopterMode, ArduPilotCodec, AutopilotCodec, Px4Codec, Px4Mode
@@ -152,7 +153,9 @@ class OracleController:
     Velocity and position are the true ones. For the known-normal law the aperture is realigned
     each update on the true normal of the facet its nominal direction sees (the paper's "the
     profile of the terrain η(t) is known"). With ``baseline`` the linear height PD of
-    ``companion.control.baseline`` flies instead, on the first aperture.
+    ``companion.control.baseline`` flies instead, on the first aperture. The law's slope schedule
+    (``companion.control.slope_watch``) is the product's, its estimate on the exact flows and the
+    true velocity (their noise: the scenario's flow noise, the truth's none).
     """
 
     def __init__(
@@ -174,6 +177,22 @@ class OracleController:
         self.last: LawOutput | None = None
         self._known: dict[int | None, tuple[Aperture, OracleFlow]] = {}
         self._facet = world.facet_along(np.asarray(scenario.initial.p_ned_m, dtype=np.float64), self.axes[0])
+        settings = slope_settings(told.slope, told.guard)
+        exact = replace(
+            settings.estimator,
+            flow_noise_1_s=max(scenario.controller.flow_noise_max_1_s / math.sqrt(3.0), 1e-4),
+            velocity_noise_m_s=1e-4,
+        )
+        self.slope: SlopeWatch | None = (
+            None
+            if baseline
+            else SlopeWatch(replace(settings, estimator=exact), self.config, self.apertures, 1.0)
+        )
+        self.events: list[dict[str, Any]] = []
+
+    def summary(self) -> dict[str, Any]:
+        """The law's events (the slope schedule's starts and ends) for the flight report."""
+        return {"events": self.events}
 
     def _known_normal_oracle(self, facet: int | None) -> tuple[Aperture, OracleFlow]:
         """The aperture realigned on ``facet``'s true normal (the nominal one off the terrain)."""
@@ -207,7 +226,17 @@ class OracleController:
             v_star = self.config.v_star_m_s + c.forward_speed_swing_m_s * math.sin(
                 2 * math.pi * obs.t_s / c.forward_speed_period_s
             )
-        self.follower, out = self.follower.step(obs.t_s, flows, axes, v, self.scenario.yaw_rad, v_star)
+        follower = self.follower
+        if self.slope is not None and self.config.kind is not LawKind.KNOWN_NORMAL:
+            for i, w in enumerate(flows):
+                self.slope.fold(i, obs.t_s, w, v)
+            follower = replace(follower, config=self.slope.law_to_fly())
+        follower, out = follower.step(obs.t_s, flows, axes, v, self.scenario.yaw_rad, v_star)
+        self.follower = replace(follower, config=self.config)
+        if self.slope is not None and self.config.kind is not LawKind.KNOWN_NORMAL:
+            event = self.slope.telemetry(out.pseudo_distance_m, flows[0], v).event
+            if event is not None:
+                self.events.append({"t_s": obs.t_s, "event": event[0].value, "message": event[1]})
         self.last = out
         return ControllerOutput(out.setpoint, out.pseudo_distance_m, axis_hits=(facets, ranges))
 

@@ -114,6 +114,13 @@ class SlopeEstimate:
     weight: float = 0.0  # Σ decayed 1/σi²
     weighted_alpha: float = 0.0  # Σ decayed αi/σi²
     distance_m: float = math.nan  # the latest sample's orthogonal distance
+    informed_since_s: float | None = None  # the first informative sample's instant
+
+    @property
+    def settled(self) -> bool:
+        """Informed for a time constant at least: what it says is more than its first few samples."""
+        since, t = self.informed_since_s, self.t_s
+        return since is not None and t is not None and t - since >= self.config.time_constant_s
 
     @property
     def alpha_rad(self) -> float:
@@ -137,10 +144,12 @@ class SlopeEstimate:
         )
         decay = 1.0 if self.t_s is None else math.exp(-max(t_s - self.t_s, 0.0) / c.time_constant_s)
         weight, weighted = self.weight * decay, self.weighted_alpha * decay
+        since = self.informed_since_s
         if math.isfinite(s.sigma_rad) and s.sigma_rad > 0.0:
             k = 1.0 / (s.sigma_rad * s.sigma_rad)
             weight, weighted = weight + k, weighted + k * s.alpha_rad
-        return SlopeEstimate(c, self.theta0_rad, t_s, weight, weighted, s.distance_m)
+            since = t_s if since is None else since
+        return SlopeEstimate(c, self.theta0_rad, t_s, weight, weighted, s.distance_m, since)
 
 
 def distance_at_slope(

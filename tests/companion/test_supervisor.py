@@ -23,9 +23,10 @@ from companion.config import EngageSection, GuardReaction, GuardSection, load_co
 from companion.control.guard import setpoint_is_finite
 from companion.control.setpoint import AttitudeSetpoint, thrust_vector_to_setpoint
 from companion.control.slope_schedule import SlopeAction
+from companion.control.slope_watch import SlopeEvent, SlopeTelemetry
 from companion.geometry import euler_to_quat
 from companion.io.autopilot import AutopilotState, HoldMode
-from companion.pipeline import GuardState, SlopeEvent, SlopeTelemetry, Telemetry
+from companion.pipeline import GuardState, Telemetry
 from companion.supervisor import (
     ENGAGE_COMMAND,
     RC_NOT_RECEIVED,
