@@ -120,6 +120,22 @@ def _bad_estimate(inp: GuardInputs) -> str:
     return "non-finite or implausible estimate" + (f" ({inp.pipeline_reason})" if inp.pipeline_reason else "")
 
 
+def measuring_speed_m_s(
+    floor_m: float, distance_m: float, flow_noise_1_s: float, velocity_noise_m_s: float, sigmas: float = 3.0
+) -> float:
+    """The speed along the terrain from which a pseudo-distance read at ``distance_m`` falls below
+    ``floor_m`` by noise alone less often than ``sigmas`` sigmas.
+
+    ``ρ̂ = (v + n_v)/(v/d + n_w)`` reads below the floor ``f`` when ``v (1 − f/d) < f n_w − n_v``, a
+    Gaussian of sigma ``√(f² σ_w² + σ_v²)``: the rule may read ``ρ̂`` once
+    ``v ≥ k √(f² σ_w² + σ_v²) / (1 − f/d)``. Below, the ratio is the two noises' (at hover the
+    issue's 0.17–0.3 m read at 1.5 m: ``σ_v ≈ 0.25 m · σ_w``).
+    """
+    if not distance_m > floor_m:
+        return math.inf
+    return sigmas * math.hypot(floor_m * flow_noise_1_s, velocity_noise_m_s) / (1.0 - floor_m / distance_m)
+
+
 def estimated_clearance_m(inp: GuardInputs) -> float:
     """What the low-clearance rule reads: the core's clearance (orthogonal distance to the tilted
     surface less the radius) when it has one, else the pseudo-distance along the apertures.

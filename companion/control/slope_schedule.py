@@ -11,8 +11,8 @@ Beyond it, at the worst plausible slope ``α_w = α̂ + k σ``, the schedule cha
 - ``χ = cos α (1 + λ tan²α) − (3/2)(kD/kP) sin α`` falls as ``kD/kP`` grows, so ``kD/kP`` is lowered
   (``kP`` kept: the thrust per unit of flow error, hence the noise flown, stays the configured one)
   to the ratio at which ``χ d*`` is the floor again, never below ``λ tan α_w / (1 − δ_margin)``, which
-  keeps ``δ ≥ δ_margin cos α_w`` (a part of the damping the known normal would give), and never
-  above half (25)'s upper bound (``χ`` half its most);
+  keeps ``δ ≥ δ_margin cos α_w`` (a part of the damping the known normal would give) unless that
+  is above half (25)'s upper bound (``χ`` half its most);
 - if that ratio cannot reach the floor, ``d*`` is raised (``ω* = v*/d*`` lowered at the same ``v*``):
   the vehicle climbs to ``χ d* = floor``. Slowing down alone would not help: at a fixed ``ω*`` the
   distance settles at ``χ v*/ω*``, nearer for a slower vehicle.
@@ -137,9 +137,9 @@ def schedule_for_slope(
     level = math.cos(a) * (1.0 + lam * math.tan(a) ** 2)  # χ at kD/kP = 0
     # the ratio at which χ d* is the floor (χ is affine in kD/kP with slope −1.5 sin α)
     ratio_floor = (level - floor / d_star_m) / (1.5 * s)
-    # at most half (25)'s upper bound, where χ is half its value at kD/kP = 0: near the edge of
-    # visibility the damping margin gives way to χ > 0
-    ratio = min(max(min(k_d / k_p, ratio_floor), ratio_min), 0.5 * high)
+    # the damping margin at most half (25)'s upper bound, where χ is half its value at kD/kP = 0:
+    # near the edge of visibility it gives way to χ > 0
+    ratio = max(min(k_d / k_p, ratio_floor), min(ratio_min, 0.5 * high))
     k_d_s = ratio * k_p
     chi = lemma1_chi(a, theta0_rad, k_p, k_d_s)
     if chi * d_star_m >= floor * (1.0 - 1e-9):

@@ -27,6 +27,9 @@ from companion.control.slope_schedule import (
 from companion.estimation.slope import SlopeEstimate, distance_at_slope
 from companion.optics.aperture import Aperture
 
+# the schedule ends once the worst plausible slope is this far inside the gains' cover
+HYSTERESIS_RAD = math.radians(3.0)
+
 
 class SlopeEvent(enum.Enum):
     """What is said when the slope schedule starts, changes or ends (the log's event kinds)."""
@@ -107,6 +110,14 @@ class SlopeWatch:
             # an estimate gone vague (the cap over an edge, a slowdown) is no sign the slope is behind:
             # the schedule holds until a sure one says the configured gains cover it
             schedule = last
+        elif (
+            acting
+            and schedule.action is SlopeAction.NONE
+            and schedule.alpha_worst_rad > self.covered_rad - HYSTERESIS_RAD
+        ):
+            # just inside the cover the schedule is the configured gains already (it is continuous):
+            # it ends only clear of the bound, not on every wobble of the estimate across it
+            schedule = replace(schedule, action=SlopeAction.GAINS)
         self.schedule = schedule
         if schedule.action is SlopeAction.NONE:
             return law

@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 from companion.config import GuardReaction, GuardSection
-from companion.control.guard import Guard, GuardAction, GuardCause, GuardInputs, core_refusal, guard_check
+from companion.control.guard import (
+    Guard,
+    GuardAction,
+    GuardCause,
+    GuardInputs,
+    core_refusal,
+    guard_check,
+    measuring_speed_m_s,
+)
 from companion.control.hold import BRAKE_DECEL_M_S2, BRAKE_SETTLE_S, braking_time_s, episode_setpoint
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel, setpoint_to_thrust_vector
 from companion.geometry import E3, GRAVITY_M_S2
@@ -236,3 +244,24 @@ def test_that_on_a_slope_the_low_clearance_rule_reads_the_clearance_to_the_tilte
         assert guard.decide(replace(low, now_s=10.0 + t, clearance_m=0.35)).action is GuardAction.CLIMB
     assert guard.decide(replace(low, now_s=10.5, clearance_m=0.5)).action is GuardAction.CLIMB
     assert guard.decide(replace(low, now_s=10.8, clearance_m=0.5)).action is GuardAction.FLY
+
+
+def test_that_the_speed_gate_of_the_low_clearance_rule_is_above_what_the_flow_noise_asks() -> None:
+    """At the measuring speed a reading at d* falls below the floor 0.13 % of the time (3 σ), at
+    hover most of the time; the shipped gate (0.1 m/s) is above it for the shipped floor and d*, with
+    the flow noise the slope estimator assumes and the hover's velocity-to-flow noise of 0.25 m."""
+    floor, d, sw = 0.3, 1.5, 0.02
+    sv = 0.25 * sw
+    v_min = measuring_speed_m_s(floor, d, sw, sv)
+    assert GuardSection().clearance_min_speed_m_s > 3.0 * v_min
+    rng = np.random.default_rng(16)
+    n = 200_000
+
+    def false_low(v: float) -> float:
+        read = (v + rng.normal(0.0, sv, n)) / np.abs(v / d + rng.normal(0.0, sw, n))
+        return float(np.mean(read < floor))
+
+    assert false_low(v_min) == pytest.approx(0.00135, abs=0.0004)
+    assert false_low(0.001) > 0.5
+    assert false_low(GuardSection().clearance_min_speed_m_s) == 0.0
+    assert measuring_speed_m_s(0.3, 0.3, sw, sv) == math.inf

@@ -50,7 +50,7 @@ def test_that_the_schedule_keeps_25_and_the_floor_at_the_worst_plausible_slope(
         assert (s.k_d, s.d_star_m) == (10.0 * ratio, d_star_m)
     else:
         damped = lemma1_delta(a, THETA0, s.k_p, s.k_d) >= limits.damping_margin * math.cos(a) - 1e-9
-        assert damped or s.k_d / s.k_p == pytest.approx(0.5 * lemma1_gain_bounds(a, THETA0)[1])
+        assert damped or s.k_d / s.k_p >= 0.5 * lemma1_gain_bounds(a, THETA0)[1] * (1 - 1e-9)
         # kD is raised only where the configured one gives less than the damping margin
         under_damped = lemma1_delta(a, THETA0, 10.0, 10.0 * ratio) < limits.damping_margin * math.cos(a)
         assert s.k_d <= 10.0 * ratio * (1 + 1e-12) or under_damped

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -75,3 +76,22 @@ def test_that_the_known_normal_law_is_never_scheduled() -> None:
     law = LawConfig(LawKind.KNOWN_NORMAL, 0.3, 1.5, 22.5, 7.2, 10.0)
     watch = SlopeWatch(SETTINGS, law, [DOWN], correlated_samples=4.0)
     assert all(flown == law for _, flown in fly(watch, 60.0, 0.0, 3.0))
+
+
+def test_that_an_estimate_wobbling_across_the_cover_is_told_once() -> None:
+    """Near the bound the schedule is the configured gains already: it ends only 3° inside the cover."""
+    exact = SlopeEstimatorConfig(flow_noise_1_s=1e-4, velocity_noise_m_s=1e-4)  # σ: the 1° floor
+    watch = SlopeWatch(replace(SETTINGS, estimator=exact), LAW, [DOWN], correlated_samples=4.0)
+    covered = math.degrees(watch.covered_rad)
+    events = []
+    t = 0.0
+    for alpha in (covered - 10.0, covered + 1.0, covered - 0.5, covered + 0.5, covered - 1.0, covered - 6.0):
+        for _ in range(75):
+            t += 0.04
+            w, v = climb(alpha)
+            watch.fold(0, t, w, v)
+            watch.law_to_fly()
+            tel = watch.telemetry(1.0, w, v)
+            if tel.event is not None:
+                events.append(tel.event[0])
+    assert events == [SlopeEvent.BEYOND_GAINS, SlopeEvent.COVERED]
