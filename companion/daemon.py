@@ -89,6 +89,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.assemble import build_pipeline, reengaged_pipeline, step_core
 from companion.config import AutopilotFlavour, CompanionConfig, EngageTrigger
 from companion.control.setpoint import AttitudeSetpoint
+from companion.control.slope_watch import SlopeTelemetry
 from companion.errors import CompanionError
 from companion.heap import freeze_startup_heap
 from companion.io.autopilot import AutopilotAdapter, AutopilotError, AutopilotState
@@ -213,6 +214,24 @@ def telemetry_values(tel: Telemetry) -> Mapping[str, object]:
         "gyro_noise_std_frd_rad_s": list(tel.gyro_noise_std_frd_rad_s),
         "accel_bias_frd_m_s2": list(tel.accel_bias_frd_m_s2),
         "accel_bias_std_frd_m_s2": list(tel.accel_bias_std_frd_m_s2),
+        "slope": None if tel.slope is None else slope_values(tel.slope),
+    }
+
+
+def slope_values(slope: SlopeTelemetry) -> Mapping[str, object]:
+    """The slope part of ``/telemetry`` (degrees; None where unknown): estimate, cover, schedule."""
+
+    def deg(x: float) -> float | None:
+        return round(math.degrees(x), 3) if math.isfinite(x) else None
+
+    return {
+        "alpha_deg": [deg(a) for a in slope.alpha_rad],
+        "sigma_deg": [deg(a) for a in slope.sigma_rad],
+        "covered_deg": deg(slope.covered_rad),
+        "action": slope.action.value,
+        "k_d": slope.k_d,
+        "d_star_m": slope.d_star_m,
+        "clearance_m": slope.clearance_m if math.isfinite(slope.clearance_m) else None,
     }
 
 
