@@ -87,11 +87,11 @@ def test_that_a_vague_estimate_is_not_acted_on() -> None:
 def test_that_the_law_on_60_degrees_touches_with_the_shipped_gains_and_clears_with_the_schedule() -> None:
     """Eq 21 in closed loop (point mass, exact flows): d → χ d*, 0.19 m configured, the floor scheduled."""
     a = math.radians(60.0)
-    configured = simulate_slope(a, E3, FlowGains(K_P, K_D, V_STAR / D_STAR), V_STAR, 10.0, 3.0, 1.5, 40.0)
+    configured = simulate_slope(a, E3, FlowGains(K_P, K_D, V_STAR / D_STAR), V_STAR, 10.0, 3.0, 1.5, 25.0)
     assert configured.d_m[-1] == pytest.approx(lemma1_chi(a, THETA0, K_P, K_D) * D_STAR, rel=0.02)
     assert configured.d_m[-1] < RADIUS
     s = schedule_for_slope(a, 0.0, THETA0, K_P, K_D, D_STAR, LIMITS)
-    flown = simulate_slope(a, E3, FlowGains(s.k_p, s.k_d, V_STAR / s.d_star_m), V_STAR, 10.0, 3.0, 1.5, 40.0)
+    flown = simulate_slope(a, E3, FlowGains(s.k_p, s.k_d, V_STAR / s.d_star_m), V_STAR, 10.0, 3.0, 1.5, 25.0)
     assert flown.d_m[-1] == pytest.approx(s.chi * s.d_star_m, rel=0.02)
     # flown level into the slope from d*, the transient dips below the settled χ d*, keeps most of the floor
     assert flown.d_m.min() > RADIUS + 0.8 * MIN_CLEARANCE
