@@ -532,8 +532,7 @@ class Pipeline:
         reason = "; ".join(reasons)
         tel = self._telemetry(t, guard, reason, out, state)
         if self.slope is not None:
-            first = next((f[1].w_ned_1_s for i, f in fresh if i == 0), None)
-            tel = replace(tel, slope=self.slope.telemetry(out.pseudo_distance_m, first, state.v_ned_m_s))
+            tel = replace(tel, slope=self.slope.telemetry(out.pseudo_distance_m))
         return PipelineOutput(out.setpoint, tel, out)
 
     def _blind_cameras(self, t: float) -> list[str]:

@@ -234,7 +234,7 @@ class OracleController:
         follower, out = follower.step(obs.t_s, flows, axes, v, self.scenario.yaw_rad, v_star)
         self.follower = replace(follower, config=self.config)
         if self.slope is not None and self.config.kind is not LawKind.KNOWN_NORMAL:
-            event = self.slope.telemetry(out.pseudo_distance_m, flows[0], v).event
+            event = self.slope.telemetry(out.pseudo_distance_m).event
             if event is not None:
                 self.events.append({"t_s": obs.t_s, "event": event[0].value, "message": event[1]})
         self.last = out

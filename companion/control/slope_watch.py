@@ -24,7 +24,7 @@ from companion.control.slope_schedule import (
     covered_slope_rad,
     schedule_for_slope,
 )
-from companion.estimation.slope import SlopeEstimate, distance_at_slope
+from companion.estimation.slope import SlopeEstimate, steady_distance_ratio
 from companion.optics.aperture import Aperture
 
 # the schedule ends once the worst plausible slope is this far inside the gains' cover
@@ -83,6 +83,10 @@ class SlopeWatch:
         )
         # Lemma 1 is the single-aperture law's around its observation direction (eq 21)
         self.schedules = settings.schedule and law.kind is LawKind.UNKNOWN_NORMAL and len(self.apertures) == 1
+        # the pseudo-distance is along the aperture's axis under eq 21 alone: the known-normal law's flow
+        # is realigned on the normal (its pseudo-distance is the orthogonal distance), the multi-aperture
+        # law's is the combination's, which no one aperture's slope corrects
+        self.tilted = law.kind is LawKind.UNKNOWN_NORMAL and len(self.apertures) == 1
 
     def fold(self, i: int, t_s: float, w_hat_ned_1_s: ArrayLike, v_ned_m_s: ArrayLike) -> None:
         """Aperture ``i``'s flow of instant ``t_s`` folded in (once: a flow already folded is skipped)."""
@@ -123,20 +127,19 @@ class SlopeWatch:
             return law
         return replace(law, k_d=schedule.k_d, d_star_m=schedule.d_star_m)
 
-    def telemetry(
-        self, pseudo_distance_m: float, w_hat_ned_1_s: ArrayLike | None, v_ned_m_s: ArrayLike
-    ) -> SlopeTelemetry:
-        """This update's telemetry (``w_hat_ned_1_s``: the first aperture's flow, None if not fresh),
-        and the event when the schedule's action changed since the last."""
+    def telemetry(self, pseudo_distance_m: float) -> SlopeTelemetry:
+        """This update's telemetry (the clearance from the law's pseudo-distance), and the event when
+        the schedule's action changed since the last."""
         law, est = self.law, self.estimates[0]
         a0, schedule = self.apertures[0], self.schedule
         clearance = pseudo_distance_m
         sure = est.sigma_rad <= self.settings.limits.max_sigma_rad
-        if len(self.apertures) == 1 and w_hat_ned_1_s is not None and sure:
+        if self.tilted and sure and math.isfinite(clearance):
             # the orthogonal distance to the plane as tilted as estimated: on a slope the pseudo-distance
-            # along the aperture reads long (by 1/(cos α (1 + λ tan²α)) in the steady climb)
-            d = distance_at_slope(w_hat_ned_1_s, v_ned_m_s, a0.axis_ned, a0.theta0_rad, est.alpha_rad)
-            clearance = min(clearance, d) if math.isfinite(d) else clearance
+            # along the aperture reads long, by 1/(cos α (1 + λ tan²α)) in the steady climb. That ratio,
+            # not the instantaneous fit (``distance_at_slope``), which takes the vertical velocity too:
+            # the estimator's is the first to go wrong (IMU spikes read 0.14 m at 1.5 m)
+            clearance *= steady_distance_ratio(est.alpha_rad, a0.theta0_rad)
         action = SlopeAction.NONE if schedule is None else schedule.action
         event = None
         if action is not self.action and schedule is not None:

@@ -170,3 +170,11 @@ def distance_at_slope(
     w2 = wx * wx + wz * wz
     d = (mx * wx + mz * wz) / w2 if w2 > 0.0 else math.nan
     return d if d > 0.0 else math.nan
+
+
+def steady_distance_ratio(alpha_rad: float, theta0_rad: float) -> float:
+    """``d / ρ = cos α (1 + λ tan²α)``: the orthogonal distance over the pseudo-distance ``‖π_η̂ v‖/‖ŵ∥‖``
+    in the steady climb along a plane tilted by ``α`` (eq 12, ``v`` along the plane); at most 1 while
+    the plane is in view."""
+    c = math.cos(alpha_rad)
+    return c + aperture_lambda(theta0_rad) * math.sin(alpha_rad) ** 2 / c if c > 0.0 else 0.0

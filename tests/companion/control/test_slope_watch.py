@@ -10,7 +10,7 @@ import numpy as np
 from companion.control.law import LawConfig, LawKind
 from companion.control.slope_schedule import SlopeAction, SlopeLimits, SlopeSettings
 from companion.control.slope_watch import SlopeEvent, SlopeWatch
-from companion.estimation.slope import SlopeEstimatorConfig
+from companion.estimation.slope import SlopeEstimatorConfig, steady_distance_ratio
 from companion.geometry import E3
 from companion.optics.aperture import Aperture
 from tests.companion.control.closed_loop import slope_normal
@@ -45,16 +45,17 @@ def test_that_the_configured_gains_fly_until_a_time_constant_of_samples_says_oth
     assert 1.0 <= first <= 1.1  # τ = 1 s after the first informative sample at 0.04 s
     law = flown[-1][1]
     assert law.k_p == LAW.k_p and law.k_d < LAW.k_d and law.d_star_m > LAW.d_star_m
-    tel = watch.telemetry(0.9, climb(60.0)[0], climb(60.0)[1])
+    tel = watch.telemetry(0.9)
     assert tel.action is SlopeAction.CLIMB and tel.event is not None
     kind, message = tel.event
     assert kind is SlopeEvent.BEYOND_GAINS
     assert "beyond the 42.0° the gains cover" in message and "(climb)" in message
-    # the clearance: the orthogonal distance (1 m) less the radius, not the pseudo-distance's 0.9 m
-    assert math.isclose(tel.clearance_m, 0.9 - 0.25)
-    again = watch.telemetry(1.9, climb(60.0)[0], climb(60.0)[1])
+    # the clearance: the pseudo-distance times cos α (1 + λ tan²α) (0.545 at 60°), less the radius
+    ratio = steady_distance_ratio(math.radians(60.0), THETA0)
+    assert math.isclose(ratio, 0.545, abs_tol=0.001)
+    assert math.isclose(tel.clearance_m, 0.9 * ratio - 0.25, rel_tol=1e-3)
+    again = watch.telemetry(1.9)
     assert again.event is None  # told once
-    assert math.isclose(again.clearance_m, 1.0 - 0.25, rel_tol=1e-6)
 
 
 def test_that_the_schedule_holds_while_the_estimate_is_vague_and_ends_on_a_sure_gentle_one() -> None:
@@ -65,10 +66,10 @@ def test_that_the_schedule_holds_while_the_estimate_is_vague_and_ends_on_a_sure_
     for k in range(50):
         watch.fold(0, 3.0 + 0.04 * (k + 1), (0.01, 0.0, 0.0), (0.0, 0.0, 0.0))
     assert watch.law_to_fly() == scheduled
-    watch.telemetry(1.0, None, (0.0, 0.0, 0.0))
+    watch.telemetry(1.0)
     flown = fly(watch, 5.0, 5.0, 8.0)
     assert flown[-1][1] == LAW
-    tel = watch.telemetry(1.5, *climb(5.0))
+    tel = watch.telemetry(1.5)
     assert tel.event is not None and tel.event[0] is SlopeEvent.COVERED
 
 
@@ -91,7 +92,7 @@ def test_that_an_estimate_wobbling_across_the_cover_is_told_once() -> None:
             w, v = climb(alpha)
             watch.fold(0, t, w, v)
             watch.law_to_fly()
-            tel = watch.telemetry(1.0, w, v)
+            tel = watch.telemetry(1.0)
             if tel.event is not None:
                 events.append(tel.event[0])
     assert events == [SlopeEvent.BEYOND_GAINS, SlopeEvent.COVERED]

@@ -10,7 +10,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.control.terrain import FlowGains
-from companion.estimation.slope import SlopeEstimate, SlopeEstimatorConfig, distance_at_slope, sample_slope
+from companion.estimation.slope import (
+    SlopeEstimate,
+    SlopeEstimatorConfig,
+    distance_at_slope,
+    sample_slope,
+    steady_distance_ratio,
+)
 from companion.geometry import E3
 from companion.optics.aperture import Aperture, aperture_lambda
 from tests.companion.control.closed_loop import simulate_slope, slope_normal
@@ -124,3 +130,11 @@ def test_that_on_a_steep_climb_the_distance_at_the_slope_is_the_orthogonal_one()
     assert pseudo > 1.8 * d
     assert distance_at_slope(w, v, E3, THETA0, a) == pytest.approx(d, rel=1e-9)
     assert math.isnan(distance_at_slope(w, (0.0, 0.0, 0.0), E3, THETA0, a))
+
+
+def test_that_the_steady_distance_ratio_is_the_pseudo_distance_s_shortfall() -> None:
+    lam = aperture_lambda(THETA0)
+    for alpha_deg in (0.0, 14.0, 45.0, 60.0):
+        a = math.radians(alpha_deg)
+        assert steady_distance_ratio(a, THETA0) == pytest.approx(math.cos(a) * (1 + lam * math.tan(a) ** 2))
+    assert steady_distance_ratio(0.0, THETA0) == 1.0
