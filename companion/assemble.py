@@ -23,13 +23,16 @@ from companion.config import (
     HoverEstimationSection,
     ImuSection,
     LawSection,
+    SlopeSection,
     VehicleConfig,
     VelocitySection,
 )
 from companion.control.law import LawConfig
 from companion.control.setpoint import ThrustModel
+from companion.control.slope_schedule import SlopeLimits, SlopeSettings
 from companion.estimation import EkfConfig
 from companion.estimation.hover_throttle import HoverEstimatorConfig
+from companion.estimation.slope import SlopeEstimatorConfig
 from companion.estimation.velocity_source import VelocitySource
 from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel, mount_rotation
@@ -165,6 +168,27 @@ def law_config(law: LawSection, vehicle: VehicleConfig) -> LawConfig:
     )
 
 
+def slope_settings(slope: SlopeSection, guard: GuardSection) -> SlopeSettings:
+    """The slope's estimator and schedule: the floor it keeps is the radius plus the guard's own."""
+    return SlopeSettings(
+        estimator=SlopeEstimatorConfig(
+            flow_noise_1_s=slope.flow_noise_1_s,
+            velocity_noise_m_s=slope.velocity_noise_m_s,
+            time_constant_s=slope.time_constant_s,
+        ),
+        limits=SlopeLimits(
+            floor_m=slope.vehicle_radius_m + guard.min_clearance_m,
+            floor_margin=slope.floor_margin,
+            damping_margin=slope.damping_margin,
+            sigmas=slope.sigmas,
+            max_sigma_rad=math.radians(slope.max_sigma_deg),
+            max_d_star_factor=slope.max_d_star_factor,
+        ),
+        schedule=slope.schedule,
+        vehicle_radius_m=slope.vehicle_radius_m,
+    )
+
+
 def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: float) -> PipelineConfig:
     """The core's configuration for an engagement at the heading ``yaw_rad``."""
     return PipelineConfig(
@@ -176,6 +200,7 @@ def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: fl
         ekf=ekf_config(cfg.vehicle, cfg.guard, cfg.imu, cfg.autopilot.attitude_reference, cfg.velocity),
         velocity=cfg.velocity.selector_config(),
         hover=hover_estimator_config(cfg.hover_estimation),
+        slope=slope_settings(cfg.slope, cfg.guard),
     )
 
 

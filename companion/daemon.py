@@ -89,6 +89,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.assemble import build_pipeline, reengaged_pipeline, step_core
 from companion.config import AutopilotFlavour, CompanionConfig, EngageTrigger
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
+from companion.control.slope_watch import SlopeTelemetry
 from companion.errors import CompanionError
 from companion.estimation.hover_throttle import hover_seed
 from companion.estimation.velocity_source import VelocitySource
@@ -230,6 +231,24 @@ def telemetry_values(tel: Telemetry) -> Mapping[str, object]:
         "hover_throttle": tel.hover_throttle,
         "hover_throttle_std": tel.hover_throttle_std,
         "hover_learning": tel.hover_learning,
+        "slope": None if tel.slope is None else slope_values(tel.slope),
+    }
+
+
+def slope_values(slope: SlopeTelemetry) -> Mapping[str, object]:
+    """The slope part of ``/telemetry`` (degrees; None where unknown): estimate, cover, schedule."""
+
+    def deg(x: float) -> float | None:
+        return round(math.degrees(x), 3) if math.isfinite(x) else None
+
+    return {
+        "alpha_deg": [deg(a) for a in slope.alpha_rad],
+        "sigma_deg": [deg(a) for a in slope.sigma_rad],
+        "covered_deg": deg(slope.covered_rad),
+        "action": slope.action.value,
+        "k_d": slope.k_d,
+        "d_star_m": slope.d_star_m,
+        "clearance_m": slope.clearance_m if math.isfinite(slope.clearance_m) else None,
     }
 
 

@@ -40,6 +40,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
+from companion.control.slope_schedule import SlopeSettings
+from companion.control.slope_watch import SlopeTelemetry, SlopeWatch
 from companion.errors import EstimationError
 from companion.estimation import Ekf, EkfConfig, EkfState, attitude_from_gravity
 from companion.estimation.ekf import Implausible, Outcome, implausibility
@@ -135,6 +137,7 @@ class PipelineConfig:
     # track against the frame this many periods back (0.16 s at 25 Hz): at d* = 5 m on 160×120 images a
     # frame moves ~0.5 px, so LK's ~0.05 px error is 10 % a point; four periods make it a few %
     baseline_frames: int = 4
+    slope: SlopeSettings | None = None  # the terrain's tilt estimated, and the gains scheduled on it
     # the estimator's velocity: the drag's, or the autopilot's while aided (``velocity_source``)
     velocity: VelocitySourceConfig = field(default_factory=VelocitySourceConfig)
     # the hover throttle learnt in flight, seeded from ``thrust_model`` (off unless the config says)
@@ -196,6 +199,7 @@ class Telemetry:
     gyro_noise_std_frd_rad_s: tuple[float, float, float] = (math.nan, math.nan, math.nan)
     accel_bias_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
     accel_bias_std_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    slope: SlopeTelemetry | None = None  # None: no slope settings, or no setpoint this step
     # what the estimator's velocity came from at this step, and how sure it is of it: the larger of
     # its north and east sigmas (nan without an estimator)
     velocity_source: VelocityInUse = VelocityInUse.DRAG
@@ -275,6 +279,16 @@ class Pipeline:
         self._usable_t: dict[int, float] = {}  # each camera's last usable exposure
         self._unusable: set[int] = set()  # the cameras whose latest frame was not usable
         self._implausible: Implausible | None = None  # this step's estimate, when it cannot be true
+        self.slope: SlopeWatch | None = (
+            None
+            if config.slope is None
+            else SlopeWatch(
+                config.slope,
+                config.law,
+                [a.aperture for a in config.apertures],
+                correlated_samples=float(config.baseline_frames),
+            )
+        )
         self.velocity = VelocitySelector(config.velocity)
         self.hover = (
             HoverThrottleEstimator(config.hover, config.thrust_model) if config.hover.enabled else None
@@ -316,6 +330,9 @@ class Pipeline:
                         self._status[j],
                         self._partial[j],
                     )
+                    if new.slope is not None and self.slope is not None:
+                        kept = self.slope.estimates[j]
+                        new.slope.estimates[i] = replace(kept, config=new.slope.estimates[i].config)
                     break
         unkept = [i for i, a in enumerate(config.apertures) if new._flows[i] is None]
         new._measure(new._retrack(unkept))
@@ -588,12 +605,19 @@ class Pipeline:
             w, axes = [fresh[0][1][1].around(around)], [around.axis_ned]
         if self.hover is not None:
             self.follower = replace(self.follower, thrust_model=self.hover.thrust_model())
+        law = self.config.law
+        if self.slope is not None:
+            for i, (t_f, flow) in fresh:
+                self.slope.fold(i, t_f, flow.w_ned_1_s, state.v_ned_m_s)
+            flown = replace(self.follower, config=self.slope.law_to_fly())
+        else:
+            flown = self.follower
         try:
-            follower, out = self.follower.step(t, w, axes, state.v_ned_m_s, self.config.yaw_rad)
+            follower, out = flown.step(t, w, axes, state.v_ned_m_s, self.config.yaw_rad)
         except ValueError as exc:  # a non-finite estimate reached the law: fly nothing on it
             tel = self._telemetry(t, GuardState.NO_FLOW, f"{LAW_REFUSED}: {exc}", None, state)
             return PipelineOutput(None, replace(tel, law_refused=True))
-        self.follower = follower
+        self.follower = replace(follower, config=law)
         used = {i for i, _ in fresh}
         missing = [str(i) for i in range(len(self._flows)) if i not in used]
         partial = [str(i) for i in sorted(used) if self._partial[i]]
@@ -604,7 +628,10 @@ class Pipeline:
             reasons.append("apertures seen in part: " + ", ".join(partial))
         guard = GuardState.DEGRADED if reasons else GuardState.OK
         reason = "; ".join(reasons)
-        return PipelineOutput(out.setpoint, self._telemetry(t, guard, reason, out, state), out)
+        tel = self._telemetry(t, guard, reason, out, state)
+        if self.slope is not None:
+            tel = replace(tel, slope=self.slope.telemetry(out.pseudo_distance_m))
+        return PipelineOutput(out.setpoint, tel, out)
 
     def _blind_cameras(self, t: float) -> list[str]:
         """Each camera hosting apertures whose latest frame was unusable, or that sent none usable for

@@ -47,7 +47,7 @@ class PipelineController:
         self.world = world
         self.known_normal = told.law.kind is LawKind.KNOWN_NORMAL
         self.last_telemetry: Telemetry | None = None
-        self.events: list[dict[str, Any]] = []  # the core's own: each switch of the velocity source
+        self.events: list[dict[str, Any]] = []  # the core's own: velocity-source switches, slope schedule
         self.flying_core = False  # the last update flew the pipeline's setpoint (not the level hold)
 
     def step(self, obs: Observation, setpoint_flown: bool | None = None) -> PipelineOutput:
@@ -69,9 +69,17 @@ class PipelineController:
         for switch in out.velocity_switches:
             self.events.append({"t_s": switch.t_s, "event": "velocity_source", "detail": switch.describe()})
         self.last_telemetry = out.telemetry
+        slope = out.telemetry.slope
+        if slope is not None and slope.event is not None:
+            kind, message = slope.event
+            self.events.append({"t_s": obs.t_s, "event": kind.value, "message": message})
         key = out.telemetry.guard.value
         self.guard_counts[key] = self.guard_counts.get(key, 0) + 1
         return out
+
+    def summary(self) -> dict[str, Any]:
+        """The core's events (the slope schedule's starts and ends) for the flight report."""
+        return {"events": self.events}
 
     def update(self, obs: Observation) -> ControllerOutput:
         """Frames and samples in, the pipeline's setpoint out (a level hold when it has none)."""
