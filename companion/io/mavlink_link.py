@@ -1,11 +1,12 @@
 """The companion's MAVLink link: pymavlink transports chosen by URL, driven by asyncio.
 
 ``MavlinkLink(url)`` opens ``udpin://HOST:PORT`` (listen; answer whoever speaks),
-``udpout://HOST:PORT`` (send there), ``tcp://HOST:PORT`` or ``serial:///dev/ttyX:BAUD`` (needs
-pyserial) with pymavlink's transports, and encodes and parses MAVLink 2 itself (the
-``ardupilotmega`` dialect), so nothing depends on pymavlink's global dialect. While open it sends
-a HEARTBEAT at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER, TIMESYNC requests at ``timesync_rate_hz``
-(and answers the autopilot's own), and asks for each configured stream with
+``udpout://HOST:PORT`` (send there), ``tcp://HOST:PORT``, ``serial:///dev/ttyX:BAUD`` or
+``serial_flowcontrol:///dev/ttyX:BAUD`` (RTS/CTS; MAVSDK's spelling, so that one URL means the same
+to both) with pymavlink's transports (pyserial for the serial ones), and encodes and parses
+MAVLink 2 itself (the ``ardupilotmega`` dialect), so nothing depends on pymavlink's global
+dialect. While open it sends a HEARTBEAT at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER, TIMESYNC
+requests at ``timesync_rate_hz`` (and answers the autopilot's own), and asks for each configured stream with
 MAV_CMD_SET_MESSAGE_INTERVAL once the link has a peer (at once on ``udpout``/``tcp``/``serial``; on
 ``udpin`` when the autopilot's first frame arrives, since before that pymavlink has no address to send
 to and a request would go nowhere). It asks again while a stream does not arrive, and (at most
@@ -84,6 +85,16 @@ _REJECTION_SENDERS_KEPT = 256  # distinct senders counted per report (a spoofer 
 _MAX_READS_PER_WAKE = 256
 _READ_BYTES = 65535
 _ENCODE_ERRORS = (struct.error, mav2.MAVError, TypeError, ValueError, OverflowError)
+# the termios rates (Linux B50..B4000000 from 9600 up): what PX4's SER_TELn_BAUD and ArduPilot's
+# SERIALn_BAUD offer for a companion UART; another number is a typo more often than a custom clock
+SERIAL_BAUDS = (
+    9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 576000, 921600,
+    1000000, 1152000, 1500000, 2000000, 2500000, 3000000, 3500000, 4000000,
+)  # fmt: skip
+# a write to a UART that does not drain (RTS/CTS held, a device gone) gives up after this long
+# rather than holding the event loop; the frame is counted as a send error
+SERIAL_WRITE_TIMEOUT_S = 0.05
+_SERIAL_FLOW_CONTROL_SCHEME = "serial_flowcontrol"
 
 
 class LinkError(CompanionError):
@@ -112,6 +123,14 @@ class LinkUrl:
     port: int = 0
     device: str = ""
     baud: int = 0
+    flow_control: bool = False  # RTS/CTS on a serial link
+
+    def __str__(self) -> str:
+        if self.kind is TransportKind.SERIAL:
+            scheme = _SERIAL_FLOW_CONTROL_SCHEME if self.flow_control else self.kind.value
+            return f"{scheme}://{self.device}:{self.baud}"
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"{self.kind.value}://{host}:{self.port}"
 
     @property
     def is_datagram(self) -> bool:
@@ -120,19 +139,32 @@ class LinkUrl:
 
 
 def parse_link_url(url: str) -> LinkUrl:
-    """``udpin://H:P``, ``udpout://H:P``, ``tcp://H:P`` or ``serial:///dev/X:BAUD``; ConfigError otherwise."""
+    """``udpin://H:P``, ``udpout://H:P``, ``tcp://H:P``, ``serial[_flowcontrol]:///dev/X:BAUD``, else
+    ConfigError."""
     scheme, sep, rest = url.partition("://")
+    flow_control = scheme == _SERIAL_FLOW_CONTROL_SCHEME
     try:
-        kind = TransportKind(scheme)
+        kind = TransportKind.SERIAL if flow_control else TransportKind(scheme)
     except ValueError:
         kind = None
+    if not sep and url.startswith("/"):
+        raise ConfigError("link url", url, f"no scheme: a serial port is serial://{url}")
     if not sep or kind is None:
-        raise ConfigError("link url", url, "expected udpin://, udpout://, tcp:// or serial://")
+        raise ConfigError(
+            "link url", url, "expected udpin://, udpout://, tcp://, serial:// or serial_flowcontrol://"
+        )
     if kind is TransportKind.SERIAL:
         device, _, baud = rest.rpartition(":")
         if not device.startswith("/") or not baud.isdigit() or int(baud) <= 0:
-            raise ConfigError("link url", url, "expected serial:///dev/DEVICE:BAUD")
-        return LinkUrl(kind, device=device, baud=int(baud))
+            raise ConfigError("link url", url, f"expected {scheme}:///dev/DEVICE:BAUD")
+        if int(baud) not in SERIAL_BAUDS:
+            raise ConfigError(
+                "link url",
+                url,
+                f"baud {baud} is not a UART rate (the autopilot's SERIALn_BAUD or SER_TELn_BAUD: "
+                "57600, 115200, 460800, 921600, 1500000, …)",
+            )
+        return LinkUrl(kind, device=device, baud=int(baud), flow_control=flow_control)
     try:
         parts = urlsplit(f"//{rest}")
         host, port = parts.hostname, parts.port
@@ -141,6 +173,26 @@ def parse_link_url(url: str) -> LinkUrl:
     if not host or port is None or parts.path or (port == 0 and kind is not TransportKind.UDP_IN):
         raise ConfigError("link url", url, f"expected {scheme}://HOST:PORT")
     return LinkUrl(kind, host=host, port=port)
+
+
+def open_serial_port(url: LinkUrl, source_system: int, source_component: int) -> Any:
+    """pymavlink's serial transport on ``url``'s device at its baud, RTS/CTS as it says (blocking).
+
+    pymavlink opens the port without flow control and with writes that wait for ever; a UART
+    that stops draining would then stall the event loop, so writes are bounded in time.
+    """
+    from pymavlink import mavutil
+
+    conn = mavutil.mavserial(
+        url.device, baud=url.baud, source_system=source_system, source_component=source_component
+    )
+    try:
+        conn.set_rtscts(url.flow_control)
+        conn.port.write_timeout = SERIAL_WRITE_TIMEOUT_S
+    except (OSError, ValueError):
+        conn.close()
+        raise
+    return conn
 
 
 class Rejection(enum.Enum):
@@ -546,9 +598,7 @@ class MavlinkLink:
 
     def _url_text(self) -> str:
         """The URL for messages."""
-        u = self.url
-        where = f"{u.device}:{u.baud}" if u.kind is TransportKind.SERIAL else f"{u.host}:{u.port}"
-        return f"{u.kind.value}://{where}"
+        return str(self.url)
 
     def _open_transport(self) -> Any:
         """pymavlink's transport for the URL (blocking: runs in a thread)."""
@@ -564,7 +614,7 @@ class MavlinkLink:
             return mavutil.mavtcp(
                 f"{u.host}:{u.port}", source_system=sys_id, source_component=comp, retries=0
             )
-        return mavutil.mavserial(u.device, baud=u.baud, source_system=sys_id, source_component=comp)
+        return open_serial_port(u, sys_id, comp)
 
     @property
     def local_address(self) -> tuple[str, int] | None:
@@ -884,6 +934,15 @@ class MavlinkLink:
                 data = conn.recv(_READ_BYTES)
             except Exception as exc:  # a transport failing on hostile or vanished peers
                 self._n["send_errors"] += 1
+                if self.url.kind is TransportKind.SERIAL and self._fd is not None and self._loop is not None:
+                    # an unplugged UART (a USB ttyACM) stays readable with nothing to read: stop
+                    # watching it, so that the loop does not spin; the heartbeat's loss is the guard's
+                    self._loop.remove_reader(self._fd)
+                    self._fd = None
+                    log.error(
+                        "%s: the serial device failed (%s); no longer reading it", self._url_text(), exc
+                    )
+                    return
                 log.debug("%s: read failed: %s", self._url_text(), exc)
                 return
             if not data:
