@@ -20,9 +20,12 @@ def _check_config(args: argparse.Namespace) -> int:
 
     from companion.config import load_config
     from companion.control.terrain import lemma1_gain_bounds, steepest_guaranteed_slope_rad
+    from companion.endpoints import check_endpoints, open_devices
 
     cfg = load_config(args.file)
+    endpoints = check_endpoints(cfg, args.file)
     signing = _check_signing(cfg.autopilot)
+    opened = open_devices(cfg, endpoints, args.file) if args.on_vehicle else ()
     law = cfg.law
     print(f"{args.file}: ok")
     print(
@@ -34,6 +37,9 @@ def _check_config(args: argparse.Namespace) -> int:
         f"{len(cfg.apertures)} aperture(s); engage {cfg.engage.trigger.value}"
     )
     print(f"  {signing}")
+    print("  " + "; ".join(endpoints.describe()))
+    if args.on_vehicle:
+        print("  on the vehicle: " + ("; ".join(r.describe() for r in opened) or "no device to open"))
     for i, a in enumerate(cfg.apertures):
         theta0 = math.radians(a.theta0_deg)
         steepest = steepest_guaranteed_slope_rad(theta0, law.k_p, law.k_d)
@@ -103,16 +109,16 @@ def _run(args: argparse.Namespace) -> int:
 
     from companion.config import load_config
     from companion.daemon import Daemon
+    from companion.journal import LogLevel, configure_logging, journal_line
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s", stream=sys.stderr)
+    configure_logging(LogLevel(args.log_level))
     cfg = load_config(args.config)
     daemon = Daemon(cfg, Path(args.config).read_text(), log_path=Path(args.log) if args.log else None)
     code = asyncio.run(daemon.run())
-    print(
-        f"log: {daemon.log_path}; {daemon.state.setpoints_sent} setpoints sent"
-        + (f"; stopped: {daemon.state.exit_reason}" if daemon.state.exit_reason else ""),
-        file=sys.stderr,
+    summary = f"log: {daemon.log_path}; {daemon.state.setpoints_sent} setpoints sent" + (
+        f"; stopped: {daemon.state.exit_reason}" if daemon.state.exit_reason else ""
     )
+    print(journal_line(logging.INFO, summary), file=sys.stderr)
     return code
 
 
@@ -138,14 +144,20 @@ def _replay(args: argparse.Namespace) -> int:
     return 1 if as_recorded and not summary.identical else 0
 
 
-def _emit(text: str) -> None:
-    """Print for ``plot`` and ``log``; a reader that went away (``| head``) ends the output quietly."""
+def silence_closed_stdout() -> None:
+    """After a reader went away (``| head``): point stdout at /dev/null, so that nothing more written
+    (the interpreter's last flush included) raises BrokenPipeError."""
     import os
 
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def _emit(text: str) -> None:
+    """Print for ``plot`` and ``log``; a reader that went away (``| head``) ends the output quietly."""
     try:
         print(text, flush=True)
     except BrokenPipeError:
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        silence_closed_stdout()
 
 
 def _plot(args: argparse.Namespace) -> int:
@@ -226,6 +238,8 @@ def _positive_factor(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``companion``."""
+    from companion.journal import LogLevel
+
     parser = argparse.ArgumentParser(
         prog="companion",
         description="Terrain following by average optical flow: the onboard companion and its tools.",
@@ -239,9 +253,23 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run the companion: connect, engage, follow the terrain, hand back")
     run.add_argument("--config", required=True, help="the companion's YAML configuration")
     run.add_argument("--log", help="the flight log (default: record.directory/flight-DATE.mcap)")
+    run.add_argument(
+        "--log-level",
+        choices=[level.value for level in LogLevel],
+        default=LogLevel.INFO.value,
+        help="the least severe line written to stderr (the journal under systemd; default info)",
+    )
     run.set_defaults(func=_run)
-    check = sub.add_parser("check-config", help="validate a configuration and report its guarantees")
+    check = sub.add_parser(
+        "check-config",
+        help="validate a configuration, its URLs and devices as run would, and report its guarantees",
+    )
     check.add_argument("file", help="the companion's YAML configuration")
+    check.add_argument(
+        "--on-vehicle",
+        action="store_true",
+        help="also open (and close) the serial ports and cameras, and bind the UDP ports, once",
+    )
     check.set_defaults(func=_check_config)
     keys = sub.add_parser("signing-key", help="MAVLink 2 signing keys: new")
     key_sub = keys.add_subparsers(dest="key_command", metavar="KEY_COMMAND", required=True)
@@ -371,11 +399,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     if rest and plugin is None:
         parser.error(f"unrecognized arguments: {' '.join(rest)}")
     try:
-        if plugin is not None:
-            return int(plugin_command(plugin)(rest))
-        return int(args.func(args))
+        code = int(plugin_command(plugin)(rest)) if plugin is not None else int(args.func(args))
+        sys.stdout.flush()  # here, where a closed pipe is caught, not at the interpreter's exit
+        return code
+    except BrokenPipeError:  # the reader went away (`| head`): what it wanted, it has
+        silence_closed_stdout()
+        return 0
     except CompanionError as exc:
-        print(f"companion: error: {exc}", file=sys.stderr)
+        import logging
+
+        from companion.journal import journal_line
+
+        print(journal_line(logging.ERROR, f"companion: error: {exc}"), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -32,7 +32,11 @@ law:
   k_vi: 1.5
 autopilot:
   flavour: px4
-  url: "serial:///dev/ttyAMA0:921600"
+  # MAVSDK and the companion's own link cannot share the UART: mavlink-router splits /dev/ttyAMA0
+  # into two UDP endpoints, one each (README, "One UART, two endpoints"); check-config refuses a
+  # PX4 config whose two would open one serial port
+  url: "udpin://127.0.0.1:14540"
+  mavsdk_url: "udpin://127.0.0.1:14541"
   signing_key_file: $CREDENTIALS_DIRECTORY/signing-key  # the unit's LoadCredential of /etc/companion/mavlink.key
   # how long PX4 flies the last setpoint alone after a link loss: set COM_OF_LOSS_T = 0.5 yourself;
   # the companion refuses to fly with a longer one (or lowers it with allow_set_setpoint_timeout: true)

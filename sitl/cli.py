@@ -16,6 +16,8 @@ if TYPE_CHECKING:
     from sitl.report import FlightReport
     from sitl.sensors import ImuPreset
 
+from companion import __version__
+from companion.cli import silence_closed_stdout
 from companion.errors import CompanionError
 from sitl.companion_commands import GAINS_DESCRIPTION, add_demo_arguments, add_gains_arguments, tune_gains
 from sitl.companion_commands import demo as run_demo_command
@@ -486,6 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="companion-sitl",
         description="The lightweight physics SITL: fly the companion's laws over textured terrain.",
     )
+    parser.add_argument("--version", action="version", version=f"companion-sitl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     fly = sub.add_parser("fly", help="fly one scenario and report how it went")
     fly.add_argument("scenario", help="a scenario YAML file, or the name of one in configs/scenarios/")
@@ -679,7 +682,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         require_sitl_extra()
-        return int(args.func(args))
+        code = int(args.func(args))
+        sys.stdout.flush()  # here, where a closed pipe is caught, not at the interpreter's exit
+        return code
+    except BrokenPipeError:  # the reader went away (`companion-sitl list | head`)
+        silence_closed_stdout()
+        return 0
     except CompanionError as exc:
         print(f"companion-sitl: error: {exc}", file=sys.stderr)
         return 2
