@@ -93,6 +93,7 @@ from companion.errors import CompanionError
 from companion.heap import freeze_startup_heap
 from companion.io.autopilot import AutopilotAdapter, AutopilotError, AutopilotState
 from companion.io.camera_source import CameraSource, open_camera_source
+from companion.journal import SEVERITY_LEVEL
 from companion.measurements import BaroSample, Frame, ImuSample
 from companion.pipeline import (
     InFlightStart,
@@ -300,7 +301,7 @@ class Daemon:
 
     def event(self, kind: str, message: str, severity: Severity = Severity.INFO) -> None:
         """Log an event to the journal and the flight log, and tell the GCS (STATUSTEXT)."""
-        log.log(logging.WARNING if severity >= Severity.WARNING else logging.INFO, "%s: %s", kind, message)
+        log.log(SEVERITY_LEVEL.get(int(severity), logging.WARNING), "%s: %s", kind, message)
         if self.recorder is not None:
             self.recorder.write_event(kind, message, self.t_ns(), severity)
         if self.link is not None:
