@@ -82,7 +82,9 @@ REQUIRED_LINES = {
     # what the service needs stays open: the cameras, the UART, the notify socket, the state dir
     "what-it-needs-stays-open": (
         "DeviceAllow=char-video4linux rw",
-        "DeviceAllow=/dev/ttyAMA0 rw",
+        "DeviceAllow=char-ttyAMA rw",
+        "DeviceAllow=char-ttyTHS rw",
+        "DeviceAllow=char-ttyACM rw",
         "NotifyAccess=main",
         "StateDirectory=companion",
         "SupplementaryGroups=video dialout",
@@ -95,3 +97,39 @@ def test_that_the_unit_says(lines: tuple[str, ...]) -> None:
     text = UNIT.read_text()
     missing = [line for line in lines if line not in text]
     assert not missing
+
+
+ENV_FILE = UNIT.with_name("companion.env")
+
+
+def env_settings() -> dict[str, str]:
+    """The variables systemd/companion.env sets (systemd's EnvironmentFile syntax: KEY=VALUE lines)."""
+    lines = [line for line in ENV_FILE.read_text().splitlines() if line and not line.startswith("#")]
+    return dict(line.split("=", 1) for line in lines)
+
+
+def test_that_the_environment_file_sets_what_the_commands_read() -> None:
+    from companion.journal import LogLevel
+
+    text = UNIT.read_text()
+    assert "EnvironmentFile=-/etc/companion/companion.env\n" in text
+    settings = env_settings()
+    for name in ("COMPANION_CONFIG", "COMPANION_LOG_LEVEL"):
+        assert f"${{{name}}}" in text and name in settings  # read whole (${X}), never split ($X)
+    assert LogLevel(settings["COMPANION_LOG_LEVEL"])
+    assert settings["COMPANION_CONFIG"] == "/etc/companion/companion.yaml"
+    assert "check-config --on-vehicle ${COMPANION_CONFIG}" in text
+
+
+def test_that_each_documented_uart_parses_and_the_unit_allows_its_kind() -> None:
+    """The env file's URLs for a Pi, a Jetson and a USB flight controller: each a URL the link takes,
+    on a device whose /proc/devices group the unit's DeviceAllow lets the service open."""
+    from companion.io.mavlink_link import parse_link_url
+
+    urls = re.findall(r'url: "(serial[^"]*)"', ENV_FILE.read_text())
+    devices = [parse_link_url(url).device for url in urls]
+    assert devices == ["/dev/ttyAMA0", "/dev/ttyTHS1", "/dev/ttyACM0"]
+    allowed = set(re.findall(r"^DeviceAllow=char-(\S+) rw$", UNIT.read_text(), re.MULTILINE))
+    for device in devices:
+        group = re.sub(r"\d+$", "", Path(device).name)
+        assert group in allowed, (device, allowed)
