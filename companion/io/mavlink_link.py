@@ -37,6 +37,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import enum
+import errno
 import hashlib
 import hmac
 import logging
@@ -93,7 +94,7 @@ SERIAL_BAUDS = (
 )  # fmt: skip
 # a write to a UART that does not drain (RTS/CTS held, a device gone) gives up after this long
 # rather than holding the event loop; the frame is counted as a send error
-SERIAL_WRITE_TIMEOUT_S = 0.05
+SERIAL_WRITE_TIMEOUT_S = 0.02
 _SERIAL_FLOW_CONTROL_SCHEME = "serial_flowcontrol"
 
 
@@ -179,19 +180,31 @@ def open_serial_port(url: LinkUrl, source_system: int, source_component: int) ->
     """pymavlink's serial transport on ``url``'s device at its baud, RTS/CTS as it says (blocking).
 
     pymavlink opens the port without flow control and with writes that wait for ever; a UART
-    that stops draining would then stall the event loop, so writes are bounded in time.
+    that stops draining (CTS held, a radio gone) would then stall the event loop. So a frame is
+    dropped at once (an OSError, counted by ``send``) while the port's buffer has no room, and a
+    write that started waits at most ``SERIAL_WRITE_TIMEOUT_S`` for the rest to fit.
     """
+    import select
+
     from pymavlink import mavutil
 
     conn = mavutil.mavserial(
         url.device, baud=url.baud, source_system=source_system, source_component=source_component
     )
+    port = conn.port
     try:
         conn.set_rtscts(url.flow_control)
-        conn.port.write_timeout = SERIAL_WRITE_TIMEOUT_S
+        port.write_timeout = SERIAL_WRITE_TIMEOUT_S
     except (OSError, ValueError):
         conn.close()
         raise
+
+    def write(buf: bytes | bytearray) -> int:
+        if not select.select([], [port.fd], [], 0.0)[1]:
+            raise BlockingIOError(errno.EAGAIN, f"{url}: the port's buffer is full; frame dropped")
+        return int(port.write(bytes(buf)))  # pyserial's: SerialTimeoutException is an OSError
+
+    conn.write = write  # mavserial's catches every error, prints and returns -1: send would not know
     return conn
 
 
