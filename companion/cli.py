@@ -152,6 +152,19 @@ def silence_closed_stdout() -> None:
     os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
+def stdout_reader_gone() -> bool:
+    """Whether stdout is a pipe whose reader has closed it (poll says POLLERR on its write end):
+    a BrokenPipeError from it is the reader's choice, one from a socket is a fault to report."""
+    import select
+
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poll.poll(0))
+    except (OSError, ValueError):
+        return False
+
+
 def _emit(text: str) -> None:
     """Print for ``plot`` and ``log``; a reader that went away (``| head``) ends the output quietly."""
     try:
@@ -402,8 +415,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         code = int(plugin_command(plugin)(rest)) if plugin is not None else int(args.func(args))
         sys.stdout.flush()  # here, where a closed pipe is caught, not at the interpreter's exit
         return code
-    except BrokenPipeError:  # the reader went away (`| head`): what it wanted, it has
-        silence_closed_stdout()
+    except BrokenPipeError:
+        if not stdout_reader_gone():
+            raise
+        silence_closed_stdout()  # the reader went away (`| head`): what it wanted, it has
         return 0
     except CompanionError as exc:
         import logging

@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from sitl.sensors import ImuPreset
 
 from companion import __version__
-from companion.cli import silence_closed_stdout
+from companion.cli import silence_closed_stdout, stdout_reader_gone
 from companion.errors import CompanionError
 from sitl.companion_commands import GAINS_DESCRIPTION, add_demo_arguments, add_gains_arguments, tune_gains
 from sitl.companion_commands import demo as run_demo_command
@@ -685,8 +685,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         code = int(args.func(args))
         sys.stdout.flush()  # here, where a closed pipe is caught, not at the interpreter's exit
         return code
-    except BrokenPipeError:  # the reader went away (`companion-sitl list | head`)
-        silence_closed_stdout()
+    except BrokenPipeError:
+        if not stdout_reader_gone():
+            raise
+        silence_closed_stdout()  # the reader went away (`companion-sitl list | head`)
         return 0
     except CompanionError as exc:
         print(f"companion-sitl: error: {exc}", file=sys.stderr)

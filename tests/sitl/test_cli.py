@@ -43,3 +43,19 @@ def test_that_a_reader_that_went_away_ends_the_output_without_a_traceback(comman
     proc.stdout.close()  # the reader is gone before anything was written
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 0 and err == b"", err.decode()
+
+
+def test_that_only_a_pipe_whose_reader_closed_counts_as_the_reader_gone(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A BrokenPipeError with stdout still read (a socket's, mid-command) is a fault, raised as such."""
+    import os
+
+    from companion.cli import stdout_reader_gone
+
+    read, write = os.pipe()
+    with os.fdopen(write, "w") as out:
+        monkeypatch.setattr(sys, "stdout", out)
+        assert not stdout_reader_gone()  # read end open: not gone
+        os.close(read)
+        assert stdout_reader_gone()
