@@ -116,7 +116,7 @@ def parse_mavsdk_url(url: str) -> LinkUrl:
         raise ConfigError("mavsdk url", url, f"bad host:port ({exc})") from None
     if not host and kind is TransportKind.UDP_IN:
         host = "0.0.0.0"  # MAVSDK's udp://:14540 (PX4's guides write it so): every interface
-    if not host or port is None or parts.path:
+    if not host or port is None or parts.path or (port == 0 and kind is not TransportKind.UDP_IN):
         raise ConfigError("mavsdk url", url, f"expected {scheme}://HOST:PORT")
     return LinkUrl(kind, host=host, port=port)
 

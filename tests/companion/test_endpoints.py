@@ -141,6 +141,8 @@ def test_that_flow_control_is_spelled_as_mavsdk_spells_it() -> None:
         ("udpin://0.0.0.0:14541", TransportKind.UDP_IN),
         ("udp://:14540", TransportKind.UDP_IN),  # PX4's guides' spelling: every interface
         ("udpout://:14540", None),  # nowhere to send to
+        ("tcpout://127.0.0.1:0", None),
+        ("udpin://127.0.0.1:99999", None),
         ("udpout://127.0.0.1:14580", TransportKind.UDP_OUT),
         ("tcpout://127.0.0.1:5760", TransportKind.TCP),
         ("serial:///dev/ttyACM0:57600", TransportKind.SERIAL),
