@@ -52,7 +52,9 @@ def wait_until(condition: object, what: str) -> None:
 def serial_flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SerialFlight]:
     tmp = tmp_path_factory.mktemp("serial")
     scenario = tmp / "ramp.yaml"
-    scenario.write_text(yaml.safe_dump(scenario_dict("ardupilot")))
+    flight = scenario_dict("ardupilot")
+    flight["cameras"] = [{"name": "down", "mount": "down"}]  # the one the law uses: the link is on test
+    scenario.write_text(yaml.safe_dump(flight))
     report = tmp / "sitl.json"
     sitl = start_serve(
         scenario, "--frames-port", "0", "--companion", "127.0.0.1:9", "--report", str(report), frames=True
@@ -60,8 +62,7 @@ def serial_flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SerialFl
     relay = PtyUdpRelay(sitl.udp_port, baud=BAUD)
     try:
         cfg = yaml.safe_load((ROOT / "configs" / "sitl-ardupilot.yaml").read_text())
-        for cam in cfg["cameras"]:
-            cam["source"] = f"sitl://127.0.0.1:{sitl.frames_port}"
+        cfg["cameras"] = [dict(cfg["cameras"][0], source=f"sitl://127.0.0.1:{sitl.frames_port}")]
         cfg["autopilot"]["url"] = f"serial://{relay.device}:{BAUD}"
         cfg["engage"] = {"trigger": "at_start", "rest_s": 1.0}
         config = tmp / "companion.yaml"
