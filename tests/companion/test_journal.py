@@ -114,7 +114,6 @@ def test_that_on_a_terminal_lines_carry_a_timestamp_and_the_level_filters(
     assert TIMESTAMP.match(line) and line.endswith(" WARNING hold: no flow"), line
 
 
-@pytest.mark.slow  # the daemon's start: 2-7 s
 def test_that_run_under_journald_reports_its_end_as_an_error_without_a_timestamp(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, root_logger: None
 ) -> None:
