@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import pytest
@@ -18,7 +18,7 @@ import yaml
 
 from sitl.serving import start_serve, stop_process
 from tests.companion.test_daemon_e2e import ROOT, daemon_command, running_daemon, scenario_dict
-from tests.readiness import BACKSTOP_S
+from tests.readiness import BACKSTOP_S, Lines
 from tests.serial_relay import BITS_PER_BYTE, PtyUdpRelay
 
 pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("real_time_flights")]  # see tests/conftest.py
@@ -41,10 +41,13 @@ class SerialFlight:
     device: str
 
 
-def wait_until(condition: object, what: str) -> None:
+def wait_until(condition: Callable[[], bool], what: str, lines: Lines, relay: PtyUdpRelay) -> None:
     deadline = time.monotonic() + BACKSTOP_S
-    while not condition():  # type: ignore[operator]
-        assert time.monotonic() < deadline, f"never: {what}"
+    while not condition():
+        said = "".join(lines.lines[-40:])
+        assert time.monotonic() < deadline, (
+            f"never: {what}; relayed {dict(relay.to_autopilot)}; daemon: {said}"
+        )
         time.sleep(0.05)
 
 
@@ -73,6 +76,8 @@ def serial_flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SerialFl
             wait_until(
                 lambda: relay.to_autopilot[SET_ATTITUDE_TARGET] >= SETPOINTS_FLOWN,
                 f"{SETPOINTS_FLOWN} setpoints over the pty",
+                lines,
+                relay,
             )
             load = (relay.to_companion_bytes - bytes0) / ((time.monotonic() - t0) * BAUD / BITS_PER_BYTE)
         err = lines.text()
