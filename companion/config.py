@@ -5,7 +5,8 @@ mount, where frames come from), ``apertures`` (which camera, which direction, ha
 ``law`` (which of the paper's laws, its set points and gains), ``autopilot`` (flavour, link,
 ids, what the adapter may change), ``engage`` (what starts terrain following), ``guard``
 (reactions to bad inputs), ``imu`` (the IMU's noise and biases as the estimator takes them),
-``record`` (the MCAP log). Unknown fields are refused.
+``record`` (the MCAP log), ``velocity`` (the drag's or the autopilot's), ``hover_estimation`` (the
+hover throttle learnt in flight). Unknown fields are refused.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from companion.control.law import LawKind
 from companion.control.setpoint import ThrustCurve, ThrustModel
 from companion.errors import ConfigError
 from companion.estimation.ekf import EkfConfig, ImuNoiseMode
+from companion.estimation.velocity_source import VelocitySource, VelocitySourceConfig
 from companion.io.autopilot import DEFAULT_MAX_SETPOINT_TIMEOUT_S, AutopilotFlavour
 from companion.io.signing import AllowedSender, allowed_senders
 from companion.optics.camera import Mount
@@ -65,7 +67,7 @@ class CameraConfig(_Strict):
     """One camera: calibration, mount, latency, and the source of its frames."""
 
     name: str
-    source: str  # v4l2:///dev/video0, sitl://127.0.0.1:PORT, mcap://LOG.mcap
+    source: str  # v4l2:///dev/video0, gst://PIPELINE, sitl://127.0.0.1:PORT, mcap://LOG.mcap
     width_px: int = Field(ge=16, le=4096)
     height_px: int = Field(ge=16, le=4096)
     hfov_deg: float | None = Field(default=None, gt=1.0, lt=170.0)
@@ -77,6 +79,9 @@ class CameraConfig(_Strict):
     mount: Mount = "down"
     latency_s: float = Field(default=0.0, ge=0.0, le=1.0)  # stamp minus exposure
     rate_hz: float = Field(default=25.0, gt=0.0, le=500.0)
+    # the reprojection error (RMS, px) of the calibration that gave fx..cy and distortion, as
+    # `companion calibrate` writes it: what the intrinsics are worth, for the record
+    calibration_rms_px: float | None = Field(default=None, ge=0.0)
 
     @model_validator(mode="after")
     def _focal_length_given_once(self) -> CameraConfig:
@@ -311,12 +316,52 @@ class ImuSection(_Strict):
         return self
 
 
+class VelocitySection(_Strict):
+    """Where the estimator's horizontal velocity comes from (``companion.estimation.velocity_source``).
+
+    ``drag`` (the default): the rotor drag, air-relative (wrong by the wind). ``autopilot``: the
+    autopilot's own estimate, fused only while its estimator reports it GPS- or vision-aided, and
+    no setpoint without it. ``auto``: the autopilot's while aided, else the drag's, each switch logged.
+    """
+
+    source: VelocitySource = VelocitySource.DRAG
+    max_age_s: float = Field(default=VelocitySourceConfig.max_age_s, gt=0.0, le=2.0)
+    std_m_s: float = Field(default=VelocitySourceConfig.std_m_s, gt=0.0, le=5.0)  # when none is reported
+    min_std_m_s: float = Field(default=VelocitySourceConfig.min_std_m_s, gt=0.0, le=5.0)
+
+    def selector_config(self) -> VelocitySourceConfig:
+        """The core's configuration of the velocity source."""
+        return VelocitySourceConfig(self.source, self.max_age_s, self.std_m_s, self.min_std_m_s)
+
+
 class RecordSection(_Strict):
     """The flight log."""
 
     directory: Path = Path("logs")
     max_bytes: int = Field(default=2_000_000_000, ge=1_000_000)
     chunk_duration_s: float = Field(default=0.5, gt=0.0, le=5.0)
+
+
+class HoverEstimationSection(_Strict):
+    """The hover throttle learnt in flight (``companion.estimation.hover_throttle``), and its seed.
+
+    Seeded at connection from the autopilot's own value (PX4 ``MPC_THR_HOVER``, ArduCopter
+    ``MOT_THST_HOVER``) when ``seed_from_autopilot``, else from ``vehicle.hover_throttle``; a seed
+    that differs from ``vehicle.hover_throttle`` by more than ``warn_fraction`` is a warning event.
+    """
+
+    enabled: bool = True
+    seed_from_autopilot: bool = True
+    warn_fraction: float = Field(default=0.10, gt=0.0, lt=1.0)
+    initial_std: float = Field(default=0.1, gt=0.0, le=0.5)  # throttle
+    process_std_per_rt_s: float = Field(default=3.0e-4, gt=0.0, le=0.1)  # throttle/√s
+    # per IMU sample: the start, then learnt from the residuals, never below the floor
+    accel_noise_std_m_s2: float = Field(default=0.5, gt=0.0, le=20.0)
+    min_accel_noise_std_m_s2: float = Field(default=0.05, gt=0.0, le=20.0)
+    gate_sd: float = Field(default=3.0, ge=1.0, le=10.0)
+    max_rate_per_s: float = Field(default=0.03, gt=0.0, le=1.0)  # throttle/s
+    range_fraction: float = Field(default=0.5, gt=0.0, lt=1.0)  # around the seed
+    latency_s: float = Field(default=0.02, ge=0.0, le=1.0)  # setpoint → thrust
 
 
 class CompanionConfig(_Strict):
@@ -331,6 +376,8 @@ class CompanionConfig(_Strict):
     guard: GuardSection = GuardSection()
     imu: ImuSection = ImuSection()
     record: RecordSection = RecordSection()
+    velocity: VelocitySection = VelocitySection()
+    hover_estimation: HoverEstimationSection = HoverEstimationSection()
 
     @model_validator(mode="after")
     def _cross_checks(self) -> CompanionConfig:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import re
 import signal
 import socket
@@ -37,7 +36,7 @@ from sitl.perception import fly_rendered
 from sitl.scenario import scenario_from_dict
 from sitl.serving import start_serve, stop_process
 from tests.companion.test_supervisor_engagement import fresh_law_tilt_bound_deg, tilt_deg
-from tests.readiness import BACKSTOP_S, Lines
+from tests.readiness import BACKSTOP_S, Lines, spare_cores
 
 pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("real_time_flights")]  # see tests/conftest.py
 
@@ -62,6 +61,7 @@ def scenario_dict(flavour: str) -> dict:
     return d
 
 
+SPARE_CORES_FOR_BOTH = 1.2  # idle cores for the two ramp flights at once (they take ~2/3 of one)
 SETTLED_WINDOW_S = 5.0  # the settled clearance: its mean over the last 5 s of terrain following
 
 
@@ -175,9 +175,12 @@ def ramp_flights(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[di
     """Both flavours' flights, at once when the machine has a core to spare for them: each waits on
     the clock for 47 s, and the SITL and the daemon of one take about a third of a core. On a machine
     whose other core is busy the two at once would starve each other of real time, and the test would
-    measure the starvation, so they fly one after the other."""
+    measure the starvation, so they fly one after the other. The spare cores are measured as the
+    flights start (``spare_cores``; the load average still counts the tier that ran before): a busy
+    core leaves at most one, so both fly at once only with more than ``SPARE_CORES_FOR_BOTH``, seen
+    in the best of four half-second looks (a process of the other worker starting is a burst)."""
     flavours = ("ardupilot", "px4")
-    if os.getloadavg()[0] > (os.cpu_count() or 1) - 0.5:
+    if max(spare_cores(0.5) for _ in range(4)) < SPARE_CORES_FOR_BOTH:
         return {f: fly_daemon(tmp_path_factory.mktemp(f), f) for f in flavours}
     with ThreadPoolExecutor(2) as pool:
         flights = {f: pool.submit(fly_daemon, tmp_path_factory.mktemp(f), f) for f in flavours}
@@ -260,6 +263,7 @@ def test_that_kill_9_mid_flight_leaves_the_autopilot_in_charge_and_a_readable_lo
     ],
     ids=["ardupilot-without-guid-options", "px4-holding-a-lost-setpoint-1-s"],
 )
+@pytest.mark.xdist_group("daemon_refusals")  # no flight: the daemon exits before control, beside one
 def test_that_an_autopilot_it_cannot_fly_safely_is_refused_clearly(
     tmp_path: Path, flavour: str, refusal: dict[str, bool], reason: str
 ) -> None:

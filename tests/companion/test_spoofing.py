@@ -42,10 +42,11 @@ from sitl.serving import start_serve, stop_process
 from sitl.udp_transport import UdpEndpoint
 from tests.companion.io.test_mavlink_link import run
 from tests.companion.test_daemon_e2e import daemon_command, free_port, running_daemon, scenario_dict
-from tests.readiness import Lines
+from tests.readiness import BACKSTOP_S, Lines
 from tests.sitl.mavlink_clients import RealTimeDriver
 
-pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("real_time_flights")]  # see tests/conftest.py
+pytestmark = pytest.mark.integration
+DAEMON_FLIGHT = pytest.mark.xdist_group("real_time_flights")  # see tests/conftest.py
 
 ROOT = Path(__file__).resolve().parents[2]
 KEY = bytes.fromhex("5f0c1d7e9a3b2c4d6e8f0a1b2c3d4e5f60718293a4b5c6d7e8f9012345678abc")
@@ -149,7 +150,7 @@ def test_that_the_adapter_keeps_control_and_sees_no_spoofed_data_only_when_signi
                 link.on_command(commands.append)
                 link.on_rejection(reports.append)
                 adapter = ArduPilotAdapter(link)
-                await adapter.connect(timeout_s=3.0)
+                await adapter.connect(timeout_s=BACKSTOP_S)
                 await adapter.engage(LEVEL_SP, timeout_s=2.0)
                 await asyncio.sleep(0.5)
                 samples.clear()
@@ -185,7 +186,7 @@ def test_that_the_adapter_keeps_control_and_sees_no_spoofed_data_only_when_signi
                 spoofer.close()
                 driver.stop()
 
-    run(body(), timeout_s=30.0)
+    run(body())
 
 
 # --------------------------------------------------------------------------- the daemon over UDP
@@ -246,6 +247,7 @@ def spoof_for(rig: Served, spoofer: Spoofer, duration_s: float, lines: Lines | N
         time.sleep(0.05)
 
 
+@DAEMON_FLIGHT
 def test_that_with_signing_a_spoofer_cannot_change_what_the_daemon_does_and_no_secret_is_logged(
     tmp_path: Path,
 ) -> None:
@@ -311,6 +313,7 @@ def test_that_with_signing_a_spoofer_cannot_change_what_the_daemon_does_and_no_s
     assert configs and all(str(rig.key) in c and KEY.hex() not in c for c in configs)  # the path only
 
 
+@DAEMON_FLIGHT
 def test_that_without_signing_the_same_spoof_takes_control_away(tmp_path: Path) -> None:
     """The contrast: what the signed flight shrugs off disengages an unsigned one within seconds."""
     with closing(Spoofer()) as spoofer, served(tmp_path, signing=False) as rig:

@@ -20,6 +20,7 @@ from companion.measurements import BaroSample, ImuSample
 from sitl.interfaces import ControlDemand, TruthState
 from sitl.mavlink_autopilot import MavlinkAutopilot
 from sitl.udp_transport import UdpEndpoint
+from tests.readiness import BACKSTOP_S
 
 YAW0 = 0.3
 
@@ -127,7 +128,7 @@ def gcs_connection(address: str) -> Any:
 def heard(driver: RealTimeDriver, conn: Any) -> Iterator[tuple[RealTimeDriver, Any]]:
     """``driver`` and a pymavlink ``conn`` that has heard its HEARTBEAT; both stopped and closed after."""
     try:
-        assert conn.wait_heartbeat(timeout=3.0) is not None
+        assert conn.wait_heartbeat(timeout=BACKSTOP_S) is not None, "no HEARTBEAT"
         yield driver, conn
     finally:
         driver.stop()
@@ -167,6 +168,16 @@ def wait_ack(conn: Any, command: int, timeout_s: float = 2.0) -> int:
     return int(
         wait_for(conn, lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, timeout_s).result
     )
+
+
+def timesync_round_trip(conn: Any) -> tuple[Any, float, float]:
+    """A TIMESYNC request and the autopilot's answer: (the answer, the round trip in s, the
+    ``time.monotonic`` instant it was sent)."""
+    ts1 = time.monotonic_ns()
+    sent = time.monotonic()
+    conn.mav.timesync_send(0, ts1)
+    reply = wait_for(conn, lambda m: m.get_type() == "TIMESYNC" and m.ts1 == ts1 and m.tc1 != 0)
+    return reply, time.monotonic() - sent, sent
 
 
 def rate_hz(samples: list[tuple[float, Any]], mtype: str) -> float:
