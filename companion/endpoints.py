@@ -46,10 +46,11 @@ class CameraKind(enum.Enum):
 
     SITL = "sitl"  # the SITL's loopback frame stream: several cameras
     V4L2 = "v4l2"  # a V4L2 device through OpenCV: one camera
+    GST = "gst"  # a GStreamer pipeline ending in the companion's appsink: one camera
     MCAP = "mcap"  # a flight log's frames (replay)
 
 
-CAMERA_FORMS = "v4l2:///dev/videoN, sitl://HOST:PORT or mcap://PATH.mcap"
+CAMERA_FORMS = "v4l2:///dev/videoN, gst://PIPELINE, sitl://HOST:PORT or mcap://PATH.mcap"
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,10 @@ def parse_camera_url(url: str) -> CameraUrl:
     if kind is CameraKind.V4L2:
         if not rest.startswith("/") or "?" in rest or "#" in rest:
             raise ConfigError("camera source", url, "expected v4l2:///dev/videoN (an absolute device path)")
+        return CameraUrl(kind, target=rest)
+    if kind is CameraKind.GST:
+        if not rest.strip():
+            raise ConfigError("camera source", url, "expected gst://PIPELINE (a gst-launch-1.0 description)")
         return CameraUrl(kind, target=rest)
     if not rest:
         raise ConfigError("camera source", url, "expected mcap://PATH.mcap")
@@ -185,6 +190,11 @@ def check_endpoints(cfg: CompanionConfig, source: str = "<config>") -> Endpoints
             parsed = parse_camera_url(url)
         except ConfigError as exc:
             raise ConfigError(source, field, exc.problem) from None
+        if parsed.kind is CameraKind.GST and len(names) > 1:
+            shown = ", ".join(repr(n) for n in names)
+            raise ConfigError(
+                source, field, f"a GStreamer pipeline is one camera, but cameras {shown} all name it"
+            )
         if parsed.kind is CameraKind.V4L2:
             shared = [f"{n!r}" for n in names]
             real = os.path.realpath(parsed.target)
@@ -203,6 +213,7 @@ class DeviceCheck(enum.Enum):
 
     OPENED = "opened and closed"
     BOUND = "bound and released"
+    BUILT = "pipeline built"
 
 
 @dataclass(frozen=True)
@@ -263,6 +274,23 @@ def _open_v4l2(device: str, source: str, field: str) -> DeviceResult:
     return DeviceResult(f"camera v4l2://{device}", DeviceCheck.OPENED)
 
 
+def _build_gst(description: str, source: str, field: str) -> DeviceResult:
+    """The pipeline built as the camera source builds it (its elements found, its syntax right), not
+    started: the camera it reads is opened by ``run``."""
+    from companion.io.gstreamer import SINK_TAIL, _gst_modules, gstreamer_unavailable
+
+    why = gstreamer_unavailable()
+    if why is not None:
+        raise ConfigError(source, field, f"gst://{description}: {why}")
+    Gst = _gst_modules()[0]
+    try:
+        pipeline = Gst.parse_launch(f"{description} ! {SINK_TAIL}")
+    except Exception as exc:  # GLib.Error: an unknown element, a bad property, bad syntax
+        raise ConfigError(source, field, f"gst://{description}: cannot build the pipeline: {exc}") from None
+    pipeline.set_state(Gst.State.NULL)
+    return DeviceResult(f"camera gst://{description}", DeviceCheck.BUILT)
+
+
 def open_devices(
     cfg: CompanionConfig, endpoints: Endpoints, source: str = "<config>"
 ) -> Sequence[DeviceResult]:
@@ -285,6 +313,8 @@ def open_devices(
         field = f"cameras[{names.index(url)}].source"
         if parsed.kind is CameraKind.V4L2:
             results.append(_open_v4l2(parsed.target, source, field))
+        elif parsed.kind is CameraKind.GST:
+            results.append(_build_gst(parsed.target, source, field))
         elif parsed.kind is CameraKind.MCAP and not os.path.isfile(parsed.target):
             raise ConfigError(source, field, f"{url}: no such log file")
     return results

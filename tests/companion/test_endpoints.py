@@ -163,6 +163,7 @@ def test_that_mavsdk_urls_are_parsed_as_mavsdk_reads_them(url: str, kind: Transp
         ("v4l2:///dev/video0", CameraKind.V4L2),
         ("sitl://127.0.0.1:5600", CameraKind.SITL),
         ("mcap://out/flight.mcap", CameraKind.MCAP),
+        ("gst://videotestsrc is-live=true ! videoconvert", CameraKind.GST),
     ],
 )
 def test_that_each_camera_kind_parses(url: str, kind: CameraKind) -> None:
@@ -176,6 +177,7 @@ def test_that_each_camera_kind_parses(url: str, kind: CameraKind) -> None:
         ("v4l2://video0", "an absolute device path"),
         ("sitl://127.0.0.1", "expected sitl://HOST:PORT"),
         ("mcap://", "expected mcap://PATH.mcap"),
+        ("gst:// ", "expected gst://PIPELINE"),
         ("rtsp://cam/0", "unknown kind of source 'rtsp'"),
     ],
 )
@@ -232,3 +234,25 @@ def test_that_on_the_vehicle_a_udp_port_taken_is_refused(
         code, said = check(cfg, tmp_path, "--on-vehicle", capsys=capsys)
     assert code == 2
     assert f"autopilot.url: udpin://127.0.0.1:{port}: cannot listen there" in said, said
+
+
+def test_that_on_the_vehicle_a_gst_pipeline_that_cannot_be_built_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Without GStreamer the message says what to install; with it, the unknown element fails the build."""
+    cfg = sitl_config("ardupilot")
+    cfg["autopilot"]["url"] = "udpin://127.0.0.1:0"
+    cfg["cameras"] = [dict(cfg["cameras"][0], source="gst://nosuchelement0 ! videoconvert")]
+    assert check(cfg, tmp_path, capsys=capsys)[0] == 0  # parsed: a pipeline
+    code, said = check(cfg, tmp_path, "--on-vehicle", capsys=capsys)
+    assert code == 2
+    assert "cameras[0].source: gst://nosuchelement0 ! videoconvert: " in said, said
+    assert "cannot build the pipeline" in said or "is not installed" in said, said
+
+
+def test_that_two_cameras_on_one_gst_pipeline_are_refused() -> None:
+    cfg = sitl_config("ardupilot")
+    for cam in cfg["cameras"]:
+        cam["source"] = "gst://videotestsrc ! videoconvert"
+    with pytest.raises(ConfigError, match="a GStreamer pipeline is one camera"):
+        check_endpoints(config_from_dict(cfg))
