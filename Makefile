@@ -14,7 +14,7 @@ help:
 	@echo "make vehicle - install the companion alone into $(VENV) (on the vehicle: no test or tuning tools)"
 	@echo "make fuzz   - the fuzzers (MAVLink, frame stream, config, log reader) with FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) examples each"
 	@echo "make bench  - run the performance benchmarks (writes bench-results.json)"
-	@echo "make scenarios - fly every shipped scenario (oracle, baseline, rendered), write $(OUT)/scenarios.md and reports"
+	@echo "make scenarios - fly every shipped scenario (oracle, baseline, rendered), write $(OUT)/scenarios.md and reports, then the robustness table ($(OUT)/robustness.md)"
 	@echo "make fault-matrix - every fault on three scenarios, both flavours: $(OUT)/fault-matrix.md and .json"
 	@echo "make soak   - a one-hour lockstep flight with faults every 1-2 min: memory, timing, log ($(OUT)/soak.json, .mcap; ~10 min)"
 	@echo "make campaign - the gain search of configs/tune/ramp-gains.yaml (400 SITL flights), ranked under $(OUT)/tune/"
@@ -87,6 +87,7 @@ bench: $(WARM)
 
 scenarios: $(WARM)
 	$(BIN)/companion-sitl table --rendered --out $(OUT)/scenarios.md --reports $(OUT)/reports
+	$(BIN)/companion-sitl robustness --jobs 2 --out $(OUT)/robustness.md --report $(OUT)/robustness.json
 
 FUZZ_EXAMPLES ?= 20000
 FUZZ_TESTS := tests/companion/io/test_mavlink_link_fuzz.py tests/companion/io/test_frame_stream_fuzz.py \

@@ -414,6 +414,54 @@ def _fault_matrix(args: argparse.Namespace) -> int:
     return 0 if all(r["ok"] for r in results) else 1
 
 
+def _robustness(args: argparse.Namespace) -> int:
+    from sitl.robustness import cells, fly_cells, summary, table
+
+    try:
+        todo = cells(args.scenarios, args.conditions)
+    except KeyError as exc:
+        raise CompanionError(str(exc.args[0])) from None
+    for name in {c.scenario for c in todo}:
+        if not scenario_path(name).exists():
+            raise CompanionError(f"no shipped scenario {name!r} in {SCENARIO_DIR}")
+    t0 = time.perf_counter()
+    done: list[dict[str, Any]] = []
+
+    def note(r: dict[str, Any]) -> None:
+        done.append(r)
+        if args.quiet:
+            return
+        if r.get("skipped"):
+            what = f"skipped: {r['skipped']}"
+        else:
+            final = (
+                "COLLIDED"
+                if r["collided"]
+                else f"final d {r['final_d_m']:.3f} m ({100 * r['final_d_rel_err']:+.1f} %)"
+            )
+            what = f"{final}, min clearance {r['min_clearance_m']:.3f} m"
+        print(
+            f"[{len(done)}/{len(todo)} {time.perf_counter() - t0:6.1f} s] "
+            f"{r['scenario']} / {r['condition']}: {what}",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    results = fly_cells(todo, args.jobs, note)
+    text = table(results)
+    line = summary(results)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text + "\n" + line + "\n")
+        print(f"table: {args.out}")
+    else:
+        print(text, end="")
+    if args.report:
+        _write_report(args.report, results)
+    print(line)
+    return 1 if any(r.get("collided") for r in results) else 0
+
+
 def _soak(args: argparse.Namespace) -> int:
     import tempfile
 
@@ -629,6 +677,25 @@ def build_parser() -> argparse.ArgumentParser:
     matrix.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_imu_option(matrix, "every row")
     matrix.set_defaults(func=_fault_matrix)
+    robust = sub.add_parser(
+        "robustness",
+        help="fly the paper's flights in wind, with wrong beliefs, a sagging battery, latency, a steep slope",
+        description="The robustness table (sitl/robustness.py): the flat floor, the 25 % ramp, the steps and "
+        "the corner climb, each under every condition (truth and the companion's belief stated apart), "
+        "flown rendered in lockstep for the scenario's duration. Each cell: the final d against d* "
+        "(χ d* over an unknown slope) and the minimum clearance. Exits 1 if a cell collided.",
+    )
+    robust.add_argument(
+        "--out", metavar="FILE.md", help="write the markdown table here instead of printing it"
+    )
+    robust.add_argument("--report", metavar="OUT.json", help="write the cells as JSON here")
+    robust.add_argument("--jobs", type=int, default=2, metavar="N", help="flights in parallel (default 2)")
+    robust.add_argument("--scenarios", nargs="+", metavar="NAME", help="only these shipped scenarios (rows)")
+    robust.add_argument(
+        "--conditions", nargs="+", metavar="CONDITION", help="only these columns (names as in the table)"
+    )
+    robust.add_argument("--quiet", action="store_true", help="no progress lines")
+    robust.set_defaults(func=_robustness)
     soak = sub.add_parser(
         "soak",
         help="a long lockstep flight of the guarded pipeline with faults sprinkled in: memory, timing, log",

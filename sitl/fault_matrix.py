@@ -15,8 +15,17 @@ Outcome of a row, from the fault's start on (the engagement transient before it 
   updates: a single held update is one late frame);
 - ``continued``: neither.
 
-``EXPECTED_ALL`` declares the outcome of each fault, ``EXPECTED_BY_ROW`` the exceptions for one
-scenario (and flavour); ``NOT_MODELLED`` the rows left out.
+``CONDITIONS`` are rows of another sort: not a fault starting at ``FAULT_START_S`` but the
+conditions people fly in (issue 16), stated from the start of the row's flight as truth apart from
+belief by ``sitl.robustness.Condition`` — a steady wind, a sagging battery (15 % over the row's
+9 s), the drag and the hover throttle believed off the truth, a slope beyond the gains' bound
+moved under the path like the scenarios' features.
+
+``EXPECTED_ALL`` declares the outcome of each fault and condition, ``EXPECTED_BY_ROW`` the
+exceptions for one scenario (and flavour); ``NOT_MODELLED`` the rows left out.
+
+The air gap (``with_air_gaps``): a row's minimum clearance less the vehicle's radius, against the
+same scenario's and flavour's no-fault row; the figure asks every row to keep at least half of it.
 """
 
 from __future__ import annotations
@@ -50,7 +59,8 @@ from sitl.faults import (
     WindGust,
     WrongHoverThrottle,
 )
-from sitl.scenario import AutopilotFlavour, Scenario, load_scenario, with_imu
+from sitl.robustness import Condition, ConditionKind
+from sitl.scenario import AutopilotFlavour, Scenario, load_scenario, scenario_from_dict, with_imu
 from sitl.sensors import ImuPreset
 from sitl.shipped import scenario_path
 
@@ -91,6 +101,26 @@ FAULTS: dict[str, FaultSpec | None] = {
     "hover throttle believed +15 %": WrongHoverThrottle(factor=1.15),
     "wind gust 3 m/s": WindGust(start_s=S, duration_s=2.0, peak_ned_m_s=(2.5, 1.5, 0.5)),
 }
+_W, _SAG, _DRAG, _HOVER, _SLOPE = (
+    ConditionKind.STEADY_WIND,
+    ConditionKind.BATTERY_SAG,
+    ConditionKind.DRAG_ERROR,
+    ConditionKind.HOVER_ERROR,
+    ConditionKind.SLOPE_BEYOND_GAINS,
+)
+CONDITIONS: dict[str, Condition] = {
+    "steady wind 3 m/s from ahead": Condition(_W, 3.0, 0.0),
+    "steady wind 3 m/s from behind": Condition(_W, 3.0, 180.0),
+    "steady wind 3 m/s from 90°": Condition(_W, 3.0, 90.0),
+    "battery sag 15 %": Condition(_SAG, 0.15),
+    "drag believed +40 %": Condition(_DRAG, 0.4),
+    "drag believed −40 %": Condition(_DRAG, -0.4),
+    "hover throttle believed +20 %": Condition(_HOVER, 0.2),
+    "hover throttle believed −20 %": Condition(_HOVER, -0.2),
+    "slope 10° beyond the gains": Condition(_SLOPE, 10.0),
+}
+SLOPE_AHEAD_M = 1.0  # the slope's foot, ahead of the start: under the path from ~3 s on
+HALF = 0.5  # the figure: every row keeps at least this fraction of its no-fault air gap
 
 
 class Outcome(enum.Enum):
@@ -132,6 +162,16 @@ EXPECTED_ALL: dict[str, Outcome] = {
     "hover throttle believed +15 %": C,  # the law's integral (k_vi) takes the thrust error
     # the gust's flow reads for 2-3 updates as a pseudo-distance under the floor: climb, resume
     "wind gust 3 m/s": D,
+    # the conditions (CONDITIONS), measured on today's product: what each does, and why
+    "steady wind 3 m/s from ahead": C,
+    "steady wind 3 m/s from behind": C,
+    "steady wind 3 m/s from 90°": C,
+    "battery sag 15 %": C,
+    "drag believed +40 %": C,
+    "drag believed −40 %": C,
+    "hover throttle believed +20 %": C,
+    "hover throttle believed −20 %": C,
+    "slope 10° beyond the gains": C,
 }
 # the exceptions, per (fault, scenario, flavour or None for both)
 CORNER = "exp-corner-climb"
@@ -176,10 +216,11 @@ def rows(
     imu: ImuPreset | None = None,
 ) -> list[RowSpec]:
     """The matrix's rows (all by default), in table order; unknown names raise ``KeyError``."""
-    names = list(faults) if faults else list(FAULTS)
+    known = [*FAULTS, *CONDITIONS]
+    names = list(faults) if faults else known
     for n in names:
-        if n not in FAULTS:
-            raise KeyError(f"unknown fault {n!r}; known: {', '.join(FAULTS)}")
+        if n not in known:
+            raise KeyError(f"unknown fault {n!r}; known: {', '.join(known)}")
     return [
         RowSpec(f, s, fl, imu)
         for s in (scenarios or SCENARIOS)
@@ -199,6 +240,10 @@ def row_scenario(spec: RowSpec, base: Scenario | None = None) -> Scenario:
     if spec.scenario in FEATURE_AT_M:
         key, value = FEATURE_AT_M[spec.scenario]
         data["world"]["shapes"][0][key] = value
+    if spec.fault in CONDITIONS:
+        data["faults"] = []
+        data = CONDITIONS[spec.fault].apply(data, slope_ahead_m=SLOPE_AHEAD_M)
+        return scenario_from_dict(data, f"{spec.scenario} ({spec.fault})")
     fault = FAULTS[spec.fault]
     data["faults"] = [] if fault is None else [fault.model_dump(mode="json")]
     return Scenario.model_validate(data)
@@ -247,6 +292,7 @@ def fly_row(spec: RowSpec) -> dict[str, Any]:
         "expected": want.value,
         "outcome": outcome.value,
         "min_clearance_m": report["min_clearance_m"],
+        "vehicle_radius_m": report["vehicle_radius_m"],
         "collided": report["collided"],
         "events": events,
         "guard_s": round(guard_s, 3),
@@ -257,29 +303,60 @@ def fly_row(spec: RowSpec) -> dict[str, Any]:
         "final_d_m": report["final_d_m"],
         "d_star_m": report["d_star_m"],
         "fault_spec": report["faults"],
+        "condition": CONDITIONS[spec.fault].truth_and_belief if spec.fault in CONDITIONS else None,
         "duration_s": report["duration_s"],
         "ok": outcome is want and not report["collided"],
     }
 
 
-def table(results: Sequence[dict[str, Any]]) -> str:
-    """The matrix as markdown: one line per (scenario, fault), the two flavours side by side."""
-    by: dict[tuple[str, str], dict[str, dict[str, Any]]] = {}
+def with_air_gaps(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows with their air gap (min clearance less the vehicle's radius), the fraction of the
+    same scenario's and flavour's no-fault air gap it keeps (None without a ``none`` row, or when
+    that gap is not positive) and whether that is at least ``HALF``."""
+    nominal = {
+        (r["scenario"], r["flavour"]): r["min_clearance_m"] - r["vehicle_radius_m"]
+        for r in results
+        if r["fault"] == "none"
+    }
+    out = []
     for r in results:
+        gap = r["min_clearance_m"] - r["vehicle_radius_m"]
+        base = nominal.get((r["scenario"], r["flavour"]))
+        kept = gap / base if base is not None and base > 0.0 else None
+        out.append(
+            r
+            | {
+                "air_gap_m": gap,
+                "air_gap_kept": kept,
+                "keeps_half_air_gap": None if kept is None else bool(kept >= HALF and not r["collided"]),
+            }
+        )
+    return out
+
+
+def table(results: Sequence[dict[str, Any]]) -> str:
+    """The matrix as markdown: one line per (scenario, fault), the two flavours side by side; each
+    flavour's outcome, minimum clearance and the share of its no-fault air gap kept (bold: under half)."""
+    by: dict[tuple[str, str], dict[str, dict[str, Any]]] = {}
+    for r in with_air_gaps(results):
         by.setdefault((r["scenario"], r["fault"]), {})[r["flavour"]] = r
     head = (
-        "| scenario | fault | PX4: outcome | PX4: min clearance (m) "
-        "| ArduPilot: outcome | ArduPilot: min clearance (m) |"
+        "| scenario | fault | PX4: outcome | PX4: min clearance (m) | PX4: air gap kept "
+        "| ArduPilot: outcome | ArduPilot: min clearance (m) | ArduPilot: air gap kept |"
     )
-    lines = [head, "|---|---|---|---|---|---|"]
+    lines = [head, "|---|---|---|---|---|---|---|---|"]
 
     def cell(r: dict[str, Any] | None) -> str:
         if r is None:
-            return " not modelled | – |"
+            return " not modelled | – | – |"
         mark = "" if r["outcome"] == r["expected"] else f" **(expected {r['expected']})**"
         coll = " **collided**" if r["collided"] else ""
         back = f" at {r['handed_back_at_s']:.1f} s" if r["handed_back_at_s"] is not None else ""
-        return f" {r['outcome']}{back}{mark}{coll} | {r['min_clearance_m']:.2f} |"
+        kept = r["air_gap_kept"]
+        share = "–" if kept is None else f"{100 * kept:.0f} %"
+        if r["keeps_half_air_gap"] is False:
+            share = f"**{share}**"
+        return f" {r['outcome']}{back}{mark}{coll} | {r['min_clearance_m']:.2f} | {share} |"
 
     for (scenario, fault), flav in by.items():
         lines.append(f"| {scenario} | {fault} |" + cell(flav.get("px4")) + cell(flav.get("ardupilot")))
@@ -287,10 +364,21 @@ def table(results: Sequence[dict[str, Any]]) -> str:
 
 
 def summary(results: Sequence[dict[str, Any]]) -> str:
-    """One line: rows, mismatches, collisions, the smallest clearance."""
+    """One line: rows, mismatches, collisions, the smallest clearance, the rows keeping half their air gap."""
     matched = sum(r["outcome"] == r["expected"] for r in results)
     collided = sum(r["collided"] for r in results)
     low = min((r["min_clearance_m"] for r in results), default=math.nan)
+    gaps = [r for r in with_air_gaps(results) if r["keeps_half_air_gap"] is not None]
+    worst = min(gaps, key=lambda r: r["air_gap_kept"], default=None)
+    worst_text = (
+        ""
+        if worst is None
+        else f" (worst: {worst['scenario']} / {worst['flavour']} / {worst['fault']}, "
+        f"{1000 * worst['air_gap_m']:.1f} mm, {100 * worst['air_gap_kept']:.0f} %)"
+    )
     return (
-        f"{len(results)} rows, {matched} outcomes as expected, {collided} collided, min clearance {low:.2f} m"
+        f"{len(results)} rows, {matched} outcomes as expected, {collided} collided, "
+        f"min clearance {low:.2f} m, "
+        f"{sum(r['keeps_half_air_gap'] for r in gaps)} of {len(gaps)} keep half their no-fault air gap"
+        + worst_text
     )
