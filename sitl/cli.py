@@ -427,8 +427,19 @@ def _robustness(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     done: list[dict[str, Any]] = []
 
+    def write(results: list[dict[str, Any]], partial: bool) -> None:
+        note = f"\n{len(results)} of {len(todo)} cells so far\n" if partial else ""
+        if args.out:
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.out).write_text(table(results) + "\n" + summary(results) + "\n" + note)
+        if args.report:
+            Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.report).write_text(json.dumps(results, indent=2) + "\n")
+
     def note(r: dict[str, Any]) -> None:
         done.append(r)
+        if len(done) < len(todo):
+            write(done, partial=True)  # a long grid: what is flown so far is on disk
         if args.quiet:
             return
         if r.get("skipped"):
@@ -448,17 +459,14 @@ def _robustness(args: argparse.Namespace) -> int:
         )
 
     results = fly_cells(todo, args.jobs, note)
-    text = table(results)
-    line = summary(results)
+    write(results, partial=False)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text + "\n" + line + "\n")
         print(f"table: {args.out}")
     else:
-        print(text, end="")
+        print(table(results), end="")
     if args.report:
-        _write_report(args.report, results)
-    print(line)
+        print(f"report: {args.report}")
+    print(summary(results))
     return 1 if any(r.get("collided") for r in results) else 0
 
 

@@ -300,15 +300,15 @@ def fly_cell(cell: Cell, duration_s: float | None = None) -> dict[str, Any]:
         "value": cell.condition.value,
         "states": cell.condition.truth_and_belief,
     }
+    base = load_scenario(scenario_path(cell.scenario))
+    slope = cell.condition.slope_rad(base)
+    target = target_d_m(base, shipped_slope_rad(base) if slope is None else slope)
     reason = cell.condition.skipped_because()
     if reason is not None:
-        return row | {"skipped": reason}
+        return row | {"skipped": reason, "target_d_m": target}
     from sitl.perception import fly_rendered
 
-    base = load_scenario(scenario_path(cell.scenario))
     scenario = cell_scenario(cell, base, duration_s)
-    slope = cell.condition.slope_rad(base)
-    target = target_d_m(scenario, shipped_slope_rad(base) if slope is None else slope)
     t0 = time.perf_counter()
     r = fly_rendered(scenario).report
     return row | {
@@ -368,8 +368,9 @@ def table(results: Sequence[dict[str, Any]]) -> str:
         "|---|---|" + "---|" * len(labels),
     ]
     for s in scenarios:
-        calm = next((by[s, lab] for lab in labels if (s, lab) in by and not by[s, lab].get("skipped")), None)
-        target = "–" if calm is None else f"{calm['target_d_m']:.3f}"
+        # the scenario's own target (a slope condition has its own, in the legend)
+        own = [by[s, lab] for lab in labels if (s, lab) in by and by[s, lab].get("slope_deg") is None]
+        target = f"{own[0]['target_d_m']:.3f}" if own else "–"
         lines.append(
             f"| {s} | {target} |"
             + "".join(f" {cell_text(by[s, lab]) if (s, lab) in by else '–'} |" for lab in labels)

@@ -6,7 +6,9 @@ The whole grid (72 rendered flights of 60-90 s) runs with ``make scenarios`` or
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -196,3 +198,16 @@ def test_that_the_command_says_what_it_knows(capsys: pytest.CaptureFixture[str])
     assert "unknown condition 'fog'" in capsys.readouterr().err
     assert main(["robustness", "--scenarios", "nowhere", "--quiet"]) == 2
     assert "no shipped scenario 'nowhere'" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(battery_sag_modelled(), reason="the SITL models the battery's sag: a cell would fly")
+def test_that_the_command_writes_its_table_and_report(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out, report = tmp_path / "r.md", tmp_path / "r.json"
+    argv = ["robustness", "--scenarios", FLAT, "exp-ramp-25", "--conditions", "battery sag 15 %"]
+    assert main([*argv, "--jobs", "1", "--out", str(out), "--report", str(report)]) == 0
+    assert "[2/2 " in capsys.readouterr().err  # a progress line per cell
+    assert "| exp-ramp-25 | 1.283 | skipped |" in out.read_text()
+    rows = json.loads(report.read_text())
+    assert [(r["scenario"], r["skipped"] is not None) for r in rows] == [(FLAT, True), ("exp-ramp-25", True)]
