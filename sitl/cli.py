@@ -445,11 +445,12 @@ def _robustness(args: argparse.Namespace) -> int:
         if r.get("skipped"):
             what = f"skipped: {r['skipped']}"
         else:
-            final = (
-                "COLLIDED"
-                if r["collided"]
-                else f"final d {r['final_d_m']:.3f} m ({100 * r['final_d_rel_err']:+.1f} %)"
-            )
+            if r["collided"]:
+                final = "COLLIDED"
+            elif r["final_d_m"] is None:
+                final = "no surface under the aperture"
+            else:
+                final = f"final d {r['final_d_m']:.3f} m ({100 * r['final_d_rel_err']:+.1f} %)"
             what = f"{final}, min clearance {r['min_clearance_m']:.3f} m"
         print(
             f"[{len(done)}/{len(todo)} {time.perf_counter() - t0:6.1f} s] "

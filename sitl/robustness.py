@@ -311,13 +311,14 @@ def fly_cell(cell: Cell, duration_s: float | None = None) -> dict[str, Any]:
     scenario = cell_scenario(cell, base, duration_s)
     t0 = time.perf_counter()
     r = fly_rendered(scenario).report
+    final = r["final_d_m"] if math.isfinite(r["final_d_m"]) else None  # JSON has no infinity
     return row | {
         "skipped": None,
         "d_star_m": r["d_star_m"],
         "target_d_m": target,
         "slope_deg": None if slope is None else math.degrees(slope),
-        "final_d_m": r["final_d_m"],
-        "final_d_rel_err": r["final_d_m"] / target - 1.0,
+        "final_d_m": final,  # None: no surface along the first aperture at the end
+        "final_d_rel_err": None if final is None else final / target - 1.0,
         "min_clearance_m": r["min_clearance_m"],
         "vehicle_radius_m": r["vehicle_radius_m"],
         "collided": r["collided"],
@@ -355,6 +356,8 @@ def cell_text(r: dict[str, Any]) -> str:
     clearance = f"{r['min_clearance_m']:.3f}"
     if r["collided"]:
         return f"**collided** / {clearance}"
+    if r["final_d_m"] is None:
+        return f"no surface under the aperture / {clearance}"
     return f"{r['final_d_m']:.3f} ({100 * r['final_d_rel_err']:+.1f} %) / {clearance}"
 
 
@@ -392,7 +395,10 @@ def summary(results: Sequence[dict[str, Any]]) -> str:
     """One line: cells flown, collisions, within 10 % of the target, the smallest air gap."""
     flown = [r for r in results if not r.get("skipped")]
     collided = sum(r["collided"] for r in flown)
-    within = sum(not r["collided"] and abs(r["final_d_rel_err"]) <= 0.10 for r in flown)
+    within = sum(
+        not r["collided"] and r["final_d_rel_err"] is not None and abs(r["final_d_rel_err"]) <= 0.10
+        for r in flown
+    )
     gap = min((r["min_clearance_m"] - r["vehicle_radius_m"] for r in flown), default=math.nan)
     return (
         f"{len(flown)} cells flown ({len(results) - len(flown)} skipped), {collided} collided, "

@@ -211,3 +211,22 @@ def test_that_the_command_writes_its_table_and_report(
     assert "| exp-ramp-25 | 1.283 | skipped |" in out.read_text()
     rows = json.loads(report.read_text())
     assert [(r["scenario"], r["skipped"] is not None) for r in rows] == [(FLAT, True), ("exp-ramp-25", True)]
+
+
+def test_that_a_cell_without_a_surface_under_its_aperture_says_so() -> None:
+    lost = {
+        "scenario": FLAT,
+        "condition": "wind 2 m/s from ahead",
+        "skipped": None,
+        "target_d_m": 1.5,
+        "slope_deg": None,
+        "final_d_m": None,
+        "final_d_rel_err": None,
+        "min_clearance_m": 0.851,
+        "vehicle_radius_m": 0.25,
+        "collided": False,
+    }
+    assert "| exp-flat-floor | 1.500 | no surface under the aperture / 0.851 |" in table([lost])
+    assert summary([lost]) == (
+        "1 cells flown (0 skipped), 0 collided, 0 within 10 % of the target d, smallest air gap 0.601 m"
+    )
