@@ -366,7 +366,7 @@ def table(results: Sequence[dict[str, Any]]) -> str:
         coll = " **collided**" if r["collided"] else ""
         back = f" at {r['handed_back_at_s']:.1f} s" if r["handed_back_at_s"] is not None else ""
         kept = r["air_gap_kept"]
-        share = "–" if kept is None else f"{100 * kept:.0f} %"
+        share = "–" if kept is None else f"{100 * max(kept, 0.0):.0f} %"  # at contact: none left
         if r["keeps_half_air_gap"] is False:
             share = f"**{share}**"
         return f" {r['outcome']}{back}{mark}{coll} | {r['min_clearance_m']:.2f} | {share} |"
