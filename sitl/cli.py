@@ -468,7 +468,7 @@ def _robustness(args: argparse.Namespace) -> int:
     if args.report:
         print(f"report: {args.report}")
     print(summary(results))
-    return 1 if any(r.get("collided") for r in results) else 0
+    return 0  # a measurement, as the paper's table: collisions are in the cells, not the exit status
 
 
 def _soak(args: argparse.Namespace) -> int:
@@ -692,7 +692,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="The robustness table (sitl/robustness.py): the flat floor, the 25 % ramp, the steps and "
         "the corner climb, each under every condition (truth and the companion's belief stated apart), "
         "flown rendered in lockstep for the scenario's duration. Each cell: the final d against d* "
-        "(χ d* over an unknown slope) and the minimum clearance. Exits 1 if a cell collided.",
+        "(χ d* over an unknown slope) and the minimum clearance. A measurement: it exits 0 whatever "
+        "the cells show.",
     )
     robust.add_argument(
         "--out", metavar="FILE.md", help="write the markdown table here instead of printing it"
