@@ -310,7 +310,11 @@ def fly_cell(cell: Cell, duration_s: float | None = None) -> dict[str, Any]:
 
     scenario = cell_scenario(cell, base, duration_s)
     t0 = time.perf_counter()
-    r = fly_rendered(scenario).report
+    result = fly_rendered(scenario)
+    r = result.report
+    # where it ended, and how fast over the ground: what explains a final d far off, or none
+    p_end = [round(float(x), 3) for x in result.log.p_ned_m[-1]] if len(result.log) else None
+    v_end = [round(float(x), 3) for x in result.log.v_ned_m_s[-1]] if len(result.log) else None
     final = r["final_d_m"] if math.isfinite(r["final_d_m"]) else None  # JSON has no infinity
     return row | {
         "skipped": None,
@@ -322,6 +326,8 @@ def fly_cell(cell: Cell, duration_s: float | None = None) -> dict[str, Any]:
         "min_clearance_m": r["min_clearance_m"],
         "vehicle_radius_m": r["vehicle_radius_m"],
         "collided": r["collided"],
+        "final_p_ned_m": p_end,
+        "final_v_ned_m_s": v_end,
         "duration_s": r["duration_s"],
         "wall_s": round(time.perf_counter() - t0, 1),
         "events": [e.get("event") for e in r["events"]],

@@ -184,6 +184,11 @@ def test_that_a_flown_cell_reports_its_distance_against_the_target(calm_short: d
     assert r["final_d_rel_err"] == pytest.approx(r["final_d_m"] / 1.5 - 1.0)
     # it engages at 1.0 m below d* and climbs: 12 s in, within 20 % of d*, never nearer than 0.7 m
     assert abs(r["final_d_rel_err"]) < 0.2
+    # at about v* = 0.3 m/s north for 12 s, about d above the floor
+    assert 2.0 < r["final_p_ned_m"][0] < 5.0 and -r["final_p_ned_m"][2] == pytest.approx(
+        r["final_d_m"], abs=0.05
+    )
+    assert r["final_v_ned_m_s"][0] == pytest.approx(0.3, abs=0.1)
     assert r["min_clearance_m"] > 0.7
     text = table([r])
     assert f"| exp-flat-floor | 1.500 | {r['final_d_m']:.3f} (" in text
