@@ -79,7 +79,7 @@ import socket
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -88,12 +88,14 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.assemble import build_pipeline, reengaged_pipeline, step_core
 from companion.config import AutopilotFlavour, CompanionConfig, EngageTrigger
-from companion.control.setpoint import AttitudeSetpoint
+from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.errors import CompanionError
+from companion.estimation.hover_throttle import hover_seed
+from companion.estimation.velocity_source import VelocitySource
 from companion.heap import freeze_startup_heap
 from companion.io.autopilot import AutopilotAdapter, AutopilotError, AutopilotState
 from companion.io.camera_source import CameraSource, open_camera_source
-from companion.measurements import BaroSample, Frame, ImuSample
+from companion.measurements import AutopilotVelocitySample, BaroSample, Frame, ImuSample
 from companion.pipeline import (
     InFlightStart,
     Pipeline,
@@ -111,6 +113,7 @@ from companion.record import (
     SampleRefs,
     Severity,
 )
+from companion.record.schemas import NO_SAMPLES
 from companion.supervisor import (
     ENGAGE_COMMAND,
     RC_NOT_RECEIVED,
@@ -144,6 +147,7 @@ class StepRefs:
     baro: SampleRefs
     attitude: SampleRefs
     frames: tuple[FrameRef, ...]
+    velocity: SampleRefs = NO_SAMPLES
 
 
 @dataclass
@@ -158,6 +162,7 @@ class InputCursor:
     baro: int = 0
     attitude: int = 0
     frames: dict[int, int] = field(default_factory=dict)
+    velocity: int = 0
 
     def take(
         self,
@@ -165,6 +170,7 @@ class InputCursor:
         baro: Sequence[BaroSample],
         attitude: Sequence[tuple[float, np.ndarray]],
         frames: Sequence[Frame],
+        velocity: Sequence[AutopilotVelocitySample] = (),
     ) -> StepRefs:
         """The references of one drain, and the cursor moved past them."""
         refs_imu = SampleRefs(self.imu, tuple(float(x.t_s) for x in imu))
@@ -178,7 +184,9 @@ class InputCursor:
             index = self.frames.get(f.camera_id, 0)
             self.frames[f.camera_id] = index + 1
             refs_frames.append(FrameRef(f.camera_id, index, float(f.t_stamp_s)))
-        return StepRefs(refs_imu, refs_baro, refs_att, tuple(refs_frames))
+        refs_vel = SampleRefs(self.velocity, tuple(float(x.t_s) for x in velocity))
+        self.velocity += len(velocity)
+        return StepRefs(refs_imu, refs_baro, refs_att, tuple(refs_frames), refs_vel)
 
 
 def core_step_record(
@@ -196,6 +204,8 @@ def core_step_record(
         setpoint=out.setpoint,
         u_ned_n=u,  # type: ignore[arg-type]
         telemetry=out.telemetry,
+        velocity=refs.velocity,
+        setpoint_flown=inputs.setpoint_flown,
     )
 
 
@@ -213,6 +223,13 @@ def telemetry_values(tel: Telemetry) -> Mapping[str, object]:
         "gyro_noise_std_frd_rad_s": list(tel.gyro_noise_std_frd_rad_s),
         "accel_bias_frd_m_s2": list(tel.accel_bias_frd_m_s2),
         "accel_bias_std_frd_m_s2": list(tel.accel_bias_std_frd_m_s2),
+        # what the estimator's velocity comes from, and its horizontal sigma (how much it is trusted)
+        "velocity_source": tel.velocity_source.value,
+        "velocity_std_m_s": tel.velocity_std_m_s,
+        # the hover throttle the law flies (learnt in flight) and the estimator's sigma
+        "hover_throttle": tel.hover_throttle,
+        "hover_throttle_std": tel.hover_throttle_std,
+        "hover_learning": tel.hover_learning,
     }
 
 
@@ -255,6 +272,7 @@ class DaemonState(SupervisorState):
     attitude: list[tuple[float, np.ndarray]] = field(default_factory=list)
     frames: list[Frame] = field(default_factory=list)
     setpoints_sent: int = 0
+    velocity: list[AutopilotVelocitySample] = field(default_factory=list)  # the autopilot's estimate
 
 
 class Daemon:
@@ -329,6 +347,10 @@ class Daemon:
             self.state.baro.append(sample)
             if self.recorder is not None:
                 self.recorder.write_baro(sample, self.t_ns())
+        elif isinstance(sample, AutopilotVelocitySample):
+            self.state.velocity.append(sample)
+            if self.recorder is not None:
+                self.recorder.write_velocity(sample, self.t_ns())
         elif hasattr(sample, "q_body_to_ned"):
             q = np.asarray(sample.q_body_to_ned, dtype=np.float64)
             self.state.attitude.append((float(sample.t_s), q))
@@ -544,17 +566,20 @@ class Daemon:
         False (then ``record_pending()`` writes them, after the step's setpoint went out).
         """
         s = self.state
-        imu, baro, frames, att = s.imu, s.baro, s.frames, s.attitude
-        s.imu, s.baro, s.frames, s.attitude = [], [], [], []
-        refs = self.consumed.take(imu, baro, att, frames)
+        imu, baro, frames, att, vel = s.imu, s.baro, s.frames, s.attitude, s.velocity
+        s.imu, s.baro, s.frames, s.attitude, s.velocity = [], [], [], [], []
+        refs = self.consumed.take(imu, baro, att, frames, vel)
         pipeline = self.pipeline
         if pipeline is None:
             if record_now:
                 self.record_pending()
             return
         at_rest = self.supervisor.at_rest(self.clock())
-        inputs = PipelineInputs(self.clock(), frames, imu, baro)
+        flown = self.supervisor.core_setpoints_flown()
+        inputs = PipelineInputs(self.clock(), frames, imu, baro, velocity=vel, setpoint_flown=flown)
         out = step_core(pipeline, att, inputs, at_rest)
+        for switch in out.velocity_switches:
+            self.event("velocity_source", switch.describe())
         self.supervisor.core_stepped(self.clock(), out.telemetry, out.setpoint, pipeline.ekf is not None)
         if self.recorder is not None:
             self.unrecorded_steps.append((inputs, at_rest, refs, out, self.t_ns()))
@@ -622,7 +647,9 @@ class Daemon:
         from companion.io.ardupilot import ArduPilotAdapter, ArduPilotConfig
         from companion.io.mavlink_link import (
             ARDUPILOT_STREAMS,
+            ARDUPILOT_VELOCITY_STREAMS,
             PX4_STREAMS,
+            PX4_VELOCITY_STREAMS,
             MavlinkLink,
             StreamMessage,
             StreamRequest,
@@ -649,6 +676,9 @@ class Daemon:
         )
         if cfg.engage.trigger is EngageTrigger.RC:
             streams = (*streams, StreamRequest(StreamMessage.RC_CHANNELS, RC_STREAM_HZ))
+        if cfg.velocity.source is not VelocitySource.DRAG:  # its velocity and whether it is aided
+            px4 = ap.flavour is AutopilotFlavour.PX4
+            streams = (*streams, *(PX4_VELOCITY_STREAMS if px4 else ARDUPILOT_VELOCITY_STREAMS))
         try:
             async with MavlinkLink(
                 ap.url,
@@ -681,7 +711,8 @@ class Daemon:
                 await self.adapter.connect(timeout_s=15.0)
                 await self.check_setpoint_timeout(link)
                 boost = bool(getattr(self.adapter, "angle_boost_enabled", False))
-                self.supervisor.thrust_model = cfg.thrust_model(autopilot_tilt_compensation=boost)
+                model = cfg.thrust_model(autopilot_tilt_compensation=boost)
+                self.supervisor.thrust_model = await self.seeded_thrust_model(link, model)
                 self.event(
                     "connected", f"{ap.flavour.value} on {ap.url}; angle boost {'on' if boost else 'off'}"
                 )
@@ -715,6 +746,36 @@ class Daemon:
             self.event("autopilot_param_set", f"{name} {was:g} -> {now:g} s (allow_set_setpoint_timeout)")
         else:
             self.event("autopilot_param", f"{name} is {now:g} s (at most {ap.max_setpoint_timeout_s:g} s)")
+
+    async def seeded_thrust_model(self, link: Any, model: ThrustModel) -> ThrustModel:
+        """The thrust model with the autopilot's own hover throttle (PX4 MPC_THR_HOVER, ArduCopter
+        MOT_THST_HOVER) as the estimator's seed, said in the log; the configured one when it is not
+        read, not answered, or not a hover throttle (``hover_seed``)."""
+        from companion.io.params import HOVER_THROTTLE_PARAM, read_hover_throttle
+
+        section = self.cfg.hover_estimation
+        if not section.seed_from_autopilot:
+            return model
+        name = HOVER_THROTTLE_PARAM[self.cfg.autopilot.flavour.value]
+        reported: float | None = None
+        why = ""
+        try:
+            reported = await read_hover_throttle(link, self.cfg.autopilot.flavour, timeout_s=1.0)
+        except AutopilotError as exc:
+            why = str(exc)
+        seed = hover_seed(
+            model.hover_throttle,
+            reported,
+            name,
+            section.warn_fraction,
+            (model.throttle_min, model.throttle_max),
+            why_missing=why,
+        )
+        if not section.enabled:
+            self.event("hover_throttle_seed", f"{seed.message}; not used: hover_estimation is off")
+            return model
+        self.event("hover_throttle_seed", seed.message, Severity.WARNING if seed.warning else Severity.INFO)
+        return replace(model, hover_throttle=seed.hover_throttle)
 
     async def fly(self, link: Any) -> None:
         """Run the tasks until told to stop, and hand back if still engaged."""

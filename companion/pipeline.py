@@ -2,7 +2,10 @@
 
 ``Pipeline.step`` is synchronous, deterministic and does no I/O: time comes in with the samples.
 Per step, in time order:
-1. the IMU and barometer samples go to the EKF (``companion.estimation``);
+1. the IMU and barometer samples go to the EKF (``companion.estimation``), then the autopilot's
+   velocity samples that the configured source passes (``companion.estimation.velocity_source``:
+   none for ``drag``; while aided for ``autopilot`` and ``auto``), each compared with the EKF's
+   history at its own instant; with ``autopilot`` and no aided sample there is no setpoint;
 2. each camera's new frame is tracked against that camera's frame ``baseline_frames`` periods
    back, for every aperture it hosts (``companion.optics.tracker``), with the attitudes at the
    two exposure instants taken from the EKF's state history (latency compensated by the stamps);
@@ -39,9 +42,17 @@ from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.errors import EstimationError
 from companion.estimation import Ekf, EkfConfig, EkfState, attitude_from_gravity
-from companion.estimation.ekf import Implausible, implausibility
+from companion.estimation.ekf import Implausible, Outcome, implausibility
+from companion.estimation.hover_throttle import HoverEstimate, HoverEstimatorConfig, HoverThrottleEstimator
+from companion.estimation.velocity_source import (
+    VelocityInUse,
+    VelocitySelector,
+    VelocitySource,
+    VelocitySourceConfig,
+    VelocitySwitch,
+)
 from companion.geometry import Vec3, quat_to_rotation
-from companion.measurements import BaroSample, Frame, ImuSample
+from companion.measurements import AutopilotVelocitySample, BaroSample, Frame, ImuSample
 from companion.optics.aperture import Aperture
 from companion.optics.average_flow import AverageFlow, FlowPoints, average_flows
 from companion.optics.camera import CameraModel
@@ -124,6 +135,10 @@ class PipelineConfig:
     # track against the frame this many periods back (0.16 s at 25 Hz): at d* = 5 m on 160×120 images a
     # frame moves ~0.5 px, so LK's ~0.05 px error is 10 % a point; four periods make it a few %
     baseline_frames: int = 4
+    # the estimator's velocity: the drag's, or the autopilot's while aided (``velocity_source``)
+    velocity: VelocitySourceConfig = field(default_factory=VelocitySourceConfig)
+    # the hover throttle learnt in flight, seeded from ``thrust_model`` (off unless the config says)
+    hover: HoverEstimatorConfig = field(default_factory=lambda: HoverEstimatorConfig(enabled=False))
 
     def __post_init__(self) -> None:
         for a in self.apertures:
@@ -131,6 +146,11 @@ class PipelineConfig:
                 raise ValueError(f"an aperture names camera {a.camera}, but there are {len(self.cameras)}")
         if not self.apertures:
             raise ValueError("the pipeline needs at least one aperture")
+        fuses = self.velocity.source is not VelocitySource.DRAG
+        if fuses != self.ekf.fuse_autopilot_velocity:
+            raise ValueError(
+                f"velocity source {self.velocity.source.value} needs ekf.fuse_autopilot_velocity {fuses}"
+            )
 
 
 @dataclass(frozen=True)
@@ -176,6 +196,15 @@ class Telemetry:
     gyro_noise_std_frd_rad_s: tuple[float, float, float] = (math.nan, math.nan, math.nan)
     accel_bias_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
     accel_bias_std_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    # what the estimator's velocity came from at this step, and how sure it is of it: the larger of
+    # its north and east sigmas (nan without an estimator)
+    velocity_source: VelocityInUse = VelocityInUse.DRAG
+    velocity_std_m_s: float = math.nan
+    # the hover throttle the law flies, the estimator's sigma, and whether it learnt this step (nan
+    # and False with the estimation off)
+    hover_throttle: float = math.nan
+    hover_throttle_std: float = math.nan
+    hover_learning: bool = False
 
 
 @dataclass(frozen=True)
@@ -187,6 +216,10 @@ class PipelineInputs:
     imu: Sequence[ImuSample] = ()
     baro: Sequence[BaroSample] = ()
     known_normal_ned: Vec3 | None = None  # the terrain's normal, for the known-normal law (eq 15)
+    velocity: Sequence[AutopilotVelocitySample] = ()  # the autopilot's velocity estimates
+    # the shell flew the core's last setpoint for the whole period since it (not a guard's hold,
+    # climb or hand-back, nor before engagement): only then does the hover throttle estimator learn
+    setpoint_flown: bool = False
 
 
 @dataclass(frozen=True)
@@ -196,6 +229,7 @@ class PipelineOutput:
     setpoint: AttitudeSetpoint | None
     telemetry: Telemetry
     law: LawOutput | None = None
+    velocity_switches: tuple[VelocitySwitch, ...] = ()  # the velocity source changed in this step: log them
 
 
 # one aperture's tracks of a step: (aperture, tracks, rotation between the exposures, attitude at the later)
@@ -241,6 +275,11 @@ class Pipeline:
         self._usable_t: dict[int, float] = {}  # each camera's last usable exposure
         self._unusable: set[int] = set()  # the cameras whose latest frame was not usable
         self._implausible: Implausible | None = None  # this step's estimate, when it cannot be true
+        self.velocity = VelocitySelector(config.velocity)
+        self.hover = (
+            HoverThrottleEstimator(config.hover, config.thrust_model) if config.hover.enabled else None
+        )
+        self._hover_learnt = False  # the hover estimator fused a sample this step
 
     def reengaged(self, config: PipelineConfig, forward_ned: ArrayLike) -> Pipeline:
         """The core for a new engagement at ``config``'s heading: a fresh law, what is heading-free kept.
@@ -259,6 +298,9 @@ class Pipeline:
             )
         new = Pipeline(config, forward_ned)
         new.ekf = self.ekf
+        new.velocity = self.velocity
+        if new.hover is not None and self.hover is not None:
+            new.hover = self.hover  # what it learnt is the airframe's, not the engagement's
         new._cameras = self._cameras
         new._usable_t, new._unusable = self._usable_t, self._unusable
         new.frames_rejected, new.frozen_frames, new.blank_frames = (
@@ -305,6 +347,10 @@ class Pipeline:
         self.ekf = Ekf.seeded_in_flight(c, first.t_s, start.q_body_to_ned, v0, velocity_std_m_s=sd)
 
     def _estimate(self, inputs: PipelineInputs, at_rest: bool) -> None:
+        hover = self.hover
+        if hover is not None and not (inputs.setpoint_flown and not at_rest):
+            hover.last_not_flown()
+        self._hover_learnt = False
         events: list[tuple[float, int, ImuSample | BaroSample]] = [(s.t_s, 0, s) for s in inputs.imu]
         events += [(b.t_s, 1, b) for b in inputs.baro]
         events.sort(key=lambda e: (e[0], e[1]))
@@ -316,10 +362,25 @@ class Pipeline:
                         continue
                     self._start_ekf(sample)
                     continue
-                self.ekf.step_imu(sample, at_rest=at_rest)
+                outcome = self.ekf.step_imu(sample, at_rest=at_rest)
+                if hover is not None and outcome is Outcome.ACCEPTED and not at_rest:
+                    hover.imu(sample.t_s, *self.ekf.thrust_accel_and_tilt())
+                    self._hover_learnt = self._hover_learnt or hover.learning
             elif self.ekf is not None:
                 assert isinstance(sample, BaroSample)
                 self.ekf.update_baro(sample)
+        self._fuse_velocity(inputs.velocity, inputs.t_s)
+
+    def _fuse_velocity(self, samples: Sequence[AutopilotVelocitySample], t: float) -> None:
+        """The autopilot's velocity samples the selector passes, fused (compared with the estimator's
+        history at their own instants), and the estimator's prediction set to match the velocity in use."""
+        fused = self.velocity.select(samples, t)
+        ekf = self.ekf
+        if ekf is None:
+            return
+        for f in fused:
+            ekf.update_autopilot_velocity(f.sample.t_s, f.sample.v_ned_m_s, f.std_m_s)
+        ekf.set_velocity_aided(self.velocity.in_use is VelocityInUse.AUTOPILOT)
 
     # -------------------------------------------------------------------------------- perception
     def _track(self, frame: Frame) -> list[_Tracked]:
@@ -452,6 +513,38 @@ class Pipeline:
     # -------------------------------------------------------------------------------- the core
     def step(self, inputs: PipelineInputs, at_rest: bool = False) -> PipelineOutput:
         """Fold in what arrived, and compute the setpoint for ``inputs.t_s`` if it is safe to."""
+        out = self._step(inputs, at_rest)
+        switches = self.velocity.drain_switches()
+        if switches:
+            out = replace(out, velocity_switches=tuple(switches))
+        hover = self.hover
+        if hover is None:
+            return out
+        if out.setpoint is None:
+            hover.no_setpoint(inputs.t_s)
+        else:
+            hover.setpoint_sent(inputs.t_s, out.setpoint.thrust_norm)
+        est = hover.estimate
+        tel = replace(
+            out.telemetry,
+            hover_throttle=est.hover_throttle,
+            hover_throttle_std=est.std,
+            hover_learning=self._hover_learnt,
+        )
+        return replace(out, telemetry=tel)
+
+    @property
+    def thrust_model(self) -> ThrustModel:
+        """The thrust model the law flies: the configured one with the hover throttle learnt so far."""
+        return self.config.thrust_model if self.hover is None else self.hover.thrust_model()
+
+    @property
+    def hover_estimate(self) -> HoverEstimate | None:
+        """The hover throttle estimator's state (None with the estimation off)."""
+        return None if self.hover is None else self.hover.estimate
+
+    def _step(self, inputs: PipelineInputs, at_rest: bool) -> PipelineOutput:
+        """``step`` but for the velocity source's switches and the hover throttle's learning."""
         self._estimate(inputs, at_rest)
         tracked: list[_Tracked] = []
         for frame in sorted(inputs.frames, key=lambda f: f.t_stamp_s):
@@ -468,6 +561,9 @@ class Pipeline:
             return PipelineOutput(
                 None, self._telemetry(t, GuardState.NO_FLOW, f"{IMPLAUSIBLE}: {bad.detail}", None, state)
             )
+        if self.velocity.in_use is VelocityInUse.NONE:  # told to fly on the autopilot's, which it lacks
+            why = f"velocity source autopilot: {self.velocity.why_not(t)}"
+            return PipelineOutput(None, self._telemetry(t, GuardState.NO_FLOW, why, None, state))
         fresh = [
             (i, f)
             for i, f in enumerate(self._flows)
@@ -490,6 +586,8 @@ class Pipeline:
             # eq 10 around the known normal, from the flow model fitted on the observed cap
             around = Aperture.around(normal, self.config.apertures[0].aperture.theta0_rad)
             w, axes = [fresh[0][1][1].around(around)], [around.axis_ned]
+        if self.hover is not None:
+            self.follower = replace(self.follower, thrust_model=self.hover.thrust_model())
         try:
             follower, out = self.follower.step(t, w, axes, state.v_ned_m_s, self.config.yaw_rad)
         except ValueError as exc:  # a non-finite estimate reached the law: fly nothing on it
@@ -553,6 +651,7 @@ class Pipeline:
             q = tuple(float(c) for c in s.q_body_to_ned)
             v = tuple(float(c) for c in s.v_ned_m_s)
             down = float(s.down_m)
+            v_std = float(max(s.v_std_ned_m_s[0], s.v_std_ned_m_s[1]))
             imu = tuple(
                 _float3(x)
                 for x in (
@@ -563,7 +662,7 @@ class Pipeline:
                 )
             )
         else:
-            q, v, down = (math.nan,) * 4, (math.nan,) * 3, math.nan
+            q, v, down, v_std = (math.nan,) * 4, (math.nan,) * 3, math.nan, math.nan
             imu = ((math.nan, math.nan, math.nan),) * 4
         beta = None if out is None else tuple(float(c) for c in out.combined.beta_ned)
         return Telemetry(
@@ -581,6 +680,8 @@ class Pipeline:
             gyro_noise_std_frd_rad_s=imu[1],
             accel_bias_frd_m_s2=imu[2],
             accel_bias_std_frd_m_s2=imu[3],
+            velocity_source=self.velocity.in_use,
+            velocity_std_m_s=v_std,
         )
 
 
