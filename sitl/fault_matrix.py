@@ -162,17 +162,21 @@ EXPECTED_ALL: dict[str, Outcome] = {
     "hover throttle believed +15 %": C,  # the law's integral (k_vi) takes the thrust error
     # the gust's flow reads for 2-3 updates as a pseudo-distance under the floor: climb, resume
     "wind gust 3 m/s": D,
-    # the conditions (CONDITIONS), as the product flies them before issue 16's fixes. A steady
+    # the conditions (CONDITIONS) as measured: the winds, the drag and the slope on main at
+    # cb0f6e8, the sag and the hover throttle at ed0fe56 (the hover throttle learnt). A steady
     # wind: the drag's velocity is air-relative, so the wind reads as speed and the
     # pseudo-distance ‖v‖/‖w‖ falls under the guard's floor within ~1 s: 2 s of climb, hand back
     "steady wind 3 m/s from ahead": H,
     "steady wind 3 m/s from behind": H,
     "steady wind 3 m/s from 90°": H,
-    "battery sag 15 %": C,  # not flown until the SITL models the sag
+    # the hover throttle learnt in flight (companion/estimation) follows a sag of 15 % in 9 s
+    "battery sag 15 %": C,
     "drag believed +40 %": C,  # d off d* by about the error, no guard reaction in 9 s
     "drag believed −40 %": C,
-    "hover throttle believed +20 %": C,  # the thrust error is a flow error Δu/kP: d high
-    "hover throttle believed −20 %": C,  # and low, far under half the air gap, unguarded
+    # learnt from the believed one: the first seconds' thrust error (a flow error Δu/kP) sends
+    # d up, or down to under half the air gap, unguarded
+    "hover throttle believed +20 %": C,
+    "hover throttle believed −20 %": C,
     # the guard reads the pseudo-distance along the aperture: contact comes first (collides)
     "slope 10° beyond the gains": C,
 }
@@ -184,11 +188,12 @@ EXPECTED_BY_ROW: dict[tuple[str, str, AutopilotFlavour | None], Outcome] = {
     **{(f, CORNER, None): D for f, o in EXPECTED_ALL.items() if o is C},
     # seeded: no two HEARTBEATs lost in a row here (probability 1/4 at each HEARTBEAT)
     ("packet loss 50 %", "exp-ramp-25", AutopilotFlavour.ARDUPILOT): C,
-    # the corner's conditions before issue 16's fixes: a 3 m/s headwind and a thrust 20 % short
-    # put it on the floor within 1.2 s, before the guard acts (collides); from 1 m ahead the
+    # the corner's conditions: a 3 m/s headwind and a thrust 20 % short put it on the floor
+    # within 1.2 s, before the guard acts (collides), and so does the sag; from 1 m ahead the
     # 62.8° slope is climbed on both apertures without a held update
     ("steady wind 3 m/s from ahead", CORNER, None): C,
     ("hover throttle believed −20 %", CORNER, None): C,
+    ("hover throttle believed −20 %", CORNER, AutopilotFlavour.ARDUPILOT): D,  # a held update first
     ("slope 10° beyond the gains", CORNER, None): C,
 }
 # PX4's adapter reads the HEARTBEAT through MAVSDK: how it takes a second sender is not modelled
