@@ -2,7 +2,8 @@
 
 Nominal state ``(q, b_g, v, p_d, b_baro, b_a)``: attitude (body → NED), gyro bias (FRD), NED
 velocity, down position of the NED origin frame, barometer altitude bias, accelerometer bias (FRD).
-Error state (14): ``δx = (δθ, δb_g, δv, δp_d, δb_baro, δb_a)`` with the multiplicative, body-frame
+Error state (14; 16 with the horizontal wind ``w``, ``estimate_wind``, see "Observability"):
+``δx = (δθ, δb_g, δv, δp_d, δb_baro, δb_a[, δw])`` with the multiplicative, body-frame
 attitude error ``R_true = R · exp(δθ×)``; after every correction the error is injected into the
 nominal state and reset to zero (Solà 2017, "Quaternion kinematics for the error-state Kalman
 filter", §6–7). ``filterpy.kalman.ExtendedKalmanFilter`` holds the error state ``x`` (zero between
@@ -17,8 +18,8 @@ reset ``P ← G P Gᵀ`` folded into it. The nominal state is kept as floats. Th
 Process model, at IMU rate (the rotor-drag model of the paper's experiments, §7; Leishman, Macdonald,
 Beard & McLain 2014, "Quadrotors and accelerometers"):
 
-    Ṙ = R (ω_m − b_g)×,   v̇ = R a_b + g e3,   a_b = (D(V_x), D(V_y), f_z − b_az),   V = Rᵀ v,
-    ṗ_d = v_d,   ḃ_g, ḃ_a, ḃ_baro: random walks,
+    Ṙ = R (ω_m − b_g)×,   v̇ = R a_b + g e3,   a_b = (D(V_x), D(V_y), f_z − b_az),   V = Rᵀ (v − w),
+    ṗ_d = v_d,   ḃ_g, ḃ_a, ḃ_baro, ẇ: random walks   (w = 0 without the wind state),
 
 with the rotor-plane drag per body axis ``D(V) = −k V − (ρ / 2B) V |V|``: the rotors' momentum drag
 (linear, ``k``) and the body's bluff drag (quadratic, ballistic coefficient ``B`` = mass / (C_d A),
@@ -54,7 +55,36 @@ Observability, what the filter cannot know by itself (see the tests for the figu
   ``σ_b²/q²``, with ``σ_b ≈ k σ_v`` what the drag leaves of it (≈ 5 s with SIH's noise);
 - baro bias against height: separated only by the initial height (the first baro sample is
   aligned to it); the bias then drifts as the random walk allows;
-- wind: the drag measures the *air-relative* velocity; the filter has no wind state.
+- wind: the drag measures the *air-relative* velocity ``Rᵀ(v − w)``. Without the wind state
+  (``estimate_wind`` off, the default) the filter's ``v`` is that air velocity, and a law flown on
+  it in a steady wind misses its distance by ``(v* − w_along)/v*``. With it, ``w`` (NED x, y, a
+  random walk; no vertical wind) is a state, ``v`` is over the ground, and what observes ``w`` is
+  whatever fixes the ground velocity: the autopilot's (``fuse_autopilot_velocity``), or without GPS
+  the average flows (``update_flow``). An aperture's flow is ``v/d`` with ``d`` unknown: its
+  *direction* is the ground velocity's, ``E v = 0`` for the two directions ``E`` across it, whatever
+  ``d``. With the vertical velocity known from the barometer, that fixes the ground velocity
+  when, and only when, the flow has a component along the vertical that the noise does not drown:
+  - across the track (the wind component normal to the ground velocity): observed in level flight
+    too, by the horizontal direction of the flow (``σ ≈ d σ_w`` per flow);
+  - along the track: only through the flow's elevation, ``v_along = v_d · w_along / w_d``, i.e.
+    with vertical motion; per flow ``σ ≈ d σ_w |v_along| / |v_d|``: at ``d`` = 1.5 m, ``σ_w`` =
+    0.02 1/s, 0.3 m/s forward, a climb of 0.05 m/s gives 0.18 m/s a flow. In a steady level cruise
+    over a flat floor there is none: the along-track wind's sigma then grows as its random walk
+    says and the estimate stays where the last excitation left it (nothing diverges: the drag
+    still fixes the air velocity, the flow the direction). The excitation is the law's own
+    transients (engagement, a step, a gust's height error) or a deliberate one,
+    ``companion.pipeline.HeightExcitation`` (the set-point distance ``d* (1 + a sin 2πt/T)``);
+  - the surface: the flow is parallel to ``v`` only when the aperture is centred on the surface's
+    normal (eq 10); a downward aperture over a flat floor, or the known-normal flow. Over a ramp of
+    unknown tilt ``α̃`` (eq 12) ``ŵ = R̂t Λ⁻¹ Λ̂ R̂tᵀ v/d`` turns ``v`` by about ``α̃`` in the vertical
+    plane of the track: the elevation the along-track wind is read from is then off by that, and
+    the wind along the track off by ``≈ v_d / tan`` of it — on a ramp or a wall the wind along the
+    track is not observed, only the cross-track component of a downward aperture (which the ramp
+    does not turn); ``flow_direction_model_std_m_s`` is the floor of its noise, not a model of it;
+  - a flow whose direction is reversed against the estimate (``v·w < 0``) reads as consistent: a
+    wind estimate wrong by more than the speed along the track is not corrected by the flows alone
+    (a start within ``initial_wind_std_m_s`` of a calm start, and the engagement's own climb at
+    small ground speed, where the flow's direction is the vertical, keep it from there).
 
 The IMU's noise: measured from its samples (``companion.estimation.imu_noise``: per axis, the
 spread about the mean at rest, of the second differences in flight, averaged over
@@ -121,10 +151,16 @@ from companion.estimation.state_history import (
 from companion.geometry import GRAVITY_M_S2, Float3, Mat3, Quat, Vec3, euler_to_quat, float3
 from companion.measurements import BaroSample, ImuSample
 
-N_ERR = 14
+N_ERR = 14  # without the wind state; with it (``estimate_wind``) two more, WIND
 TH, BG, VEL, PD, BB, BA = slice(0, 3), slice(3, 6), slice(6, 9), 9, 10, slice(11, 14)
+WIND = slice(14, 16)
+N_ERR_WIND = 16
 _TIME_EPS_S = 1e-9
 _MAX_SPEED_M_S = 100.0  # an autopilot velocity beyond this is out of range
+_MAX_FLOW_1_S = 50.0  # an average flow beyond this is out of range (the tracker's own bound is lower)
+# the distance a flow direction's noise is scaled with (|v|/|w|), bounded: at hover |v| says nothing
+_FLOW_MIN_DISTANCE_M = 0.3
+_FLOW_MAX_DISTANCE_M = 50.0
 _BARO_PA_PER_M = 12.0  # |dp/dh| at sea level (ISA), for the default noise figures below
 _EYE3 = np.eye(3)
 # the measured IMU noise refreshes R and Q at each of the first samples once it rests on a few (until
@@ -144,19 +180,29 @@ def _flat_indices(entries: list[tuple[int, int]], columns: int = N_ERR) -> NDArr
 
 # the entries of F the IMU step writes, in the order _propagate lists them: F[θ,θ], F[θ,b_g], then
 # per velocity row F[v,θ], F[v,v], F[v,b_az]; last F[p_d,v_d]
-_F_IDX = _flat_indices(
+_F_ENTRIES = (
     [(i, j) for i in range(3) for j in range(3)]
     + [(0, 3), (1, 4), (2, 5)]
     + [(6 + i, j) for i in range(3) for j in (0, 1, 2, 6, 7, 8, 13)]
     + [(PD, 8)]
 )
-_QVEL_IDX = _flat_indices([(6 + i, 6 + j) for i in range(3) for j in range(3)])  # Q[v,v]
-_G_IDX = _flat_indices([(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)])  # G[θ,θ] off the diagonal
+_F_IDX = _flat_indices(_F_ENTRIES)
+_QVEL_ENTRIES = [(6 + i, 6 + j) for i in range(3) for j in range(3)]
+_QVEL_IDX = _flat_indices(_QVEL_ENTRIES)  # Q[v,v]
+_G_ENTRIES = [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)]
+_G_IDX = _flat_indices(_G_ENTRIES)  # G[θ,θ] off the diagonal
 # in the channels' [H | I] (N_ERR + rows columns): the drag's H[:, θ] and H[:, v]; at rest H[6:9, θ]
-_HACCEL_IDX = _flat_indices(
-    [(0, 1), (0, 2), (0, 6), (0, 7), (0, 8), (1, 0), (1, 2), (1, 6), (1, 7), (1, 8)], N_ERR + 2
-)
-_HREST_IDX = _flat_indices([(6, 1), (6, 2), (7, 0), (7, 2), (8, 0), (8, 1)], N_ERR + 9)
+_HACCEL_ENTRIES = [(0, 1), (0, 2), (0, 6), (0, 7), (0, 8), (1, 0), (1, 2), (1, 6), (1, 7), (1, 8)]
+_HACCEL_IDX = _flat_indices(_HACCEL_ENTRIES, N_ERR + 2)
+_HREST_ENTRIES = [(6, 1), (6, 2), (7, 0), (7, 2), (8, 0), (8, 1)]
+_HREST_IDX = _flat_indices(_HREST_ENTRIES, N_ERR + 9)
+# the same with the wind state (N_ERR_WIND columns), and the wind's own entries: F[v,w] (velocity
+# rows, wind columns) and the drag's H[:, w]
+_F_IDX_W = _flat_indices(_F_ENTRIES + [(6 + i, 14 + j) for i in range(3) for j in range(2)], N_ERR_WIND)
+_QVEL_IDX_W = _flat_indices(_QVEL_ENTRIES, N_ERR_WIND)
+_G_IDX_W = _flat_indices(_G_ENTRIES, N_ERR_WIND)
+_HACCEL_IDX_W = _flat_indices([*_HACCEL_ENTRIES, (0, 14), (0, 15), (1, 14), (1, 15)], N_ERR_WIND + 2)
+_HREST_IDX_W = _flat_indices(_HREST_ENTRIES, N_ERR_WIND + 9)
 
 
 class _Fusion:
@@ -170,16 +216,16 @@ class _Fusion:
 
     __slots__ = ("E", "Hx", "Hx_flat", "M", "m")
 
-    def __init__(self, R: NDArray[np.float64]) -> None:
+    def __init__(self, R: NDArray[np.float64], n_err: int = N_ERR) -> None:
         m = R.shape[0]
-        n = N_ERR + m
+        n = n_err + m
         self.m = m
         self.Hx = np.zeros((m, n))
-        self.Hx[:, N_ERR:] = np.eye(m)
+        self.Hx[:, n_err:] = np.eye(m)
         self.Hx_flat = self.Hx.reshape(-1)  # a view: Hx is contiguous
         self.M = np.zeros((n, n))
-        self.M[N_ERR:, N_ERR:] = R
-        self.E = np.eye(N_ERR, n)
+        self.M[n_err:, n_err:] = R
+        self.E = np.eye(n_err, n)
 
 
 def _rot(q: Float4) -> Float9:
@@ -315,6 +361,28 @@ class EkfConfig:
     # state history (for exposure instants, derotation, prediction to the setpoint's time)
     history_capacity: int = 512
     history_max_prediction_s: float = 0.5
+    # wind: the horizontal wind (NED x, y) as a random-walk state, the drag then reading the air
+    # velocity Rᵀ(v − w) and v being over the ground; observed through ``update_flow`` (the ground
+    # velocity lies along an aperture's average flow, see "Observability"). Off: no wind state, and
+    # the filter is the 14-state one, v the air-relative velocity in a wind
+    estimate_wind: bool = False
+    initial_wind_std_m_s: float = 3.0  # a calm start in a breeze of up to ~2σ
+    # slow: the along-track wind is observed only now and then (with vertical motion), and in between
+    # a wide walk lets the track's direction alone drive it (see update_flow); gusts are followed
+    # late (the sitl's σ 0.5 m/s over 2 s would ask ≈ 0.3 m/s/√s)
+    wind_random_walk_m_s2_rt_hz: float = 0.05
+    # the average flow's noise per axis (1/s), and the direction model's error (m/s at the vehicle's
+    # speed): the flow across the ground velocity reads 0 within √(σ_w² + (σ_model/d)²)
+    flow_noise_std_1_s: float = 0.02
+    flow_direction_model_std_m_s: float = 0.05
+    min_flow_1_s: float = 0.1  # a flow below this (5 of its noise) has no direction worth fusing
+    min_flow_speed_m_s: float = 0.1  # an estimated ground speed below this has no direction either
+    # the flow's elevation (the speed along the track) is fused only while its vertical part and the
+    # estimated vertical velocity are beyond this many of their sigmas (a ratio error under 1/k)
+    flow_elevation_sigmas: float = 3.0
+    # the track's direction alone (level) is fused only while the speed along it is known to this
+    flow_track_max_along_std_m_s: float = 0.15
+    recovery_wind_std_m_s: float = 3.0
 
     def __post_init__(self) -> None:
         """Check every numeric field, naming the bad one."""
@@ -356,6 +424,13 @@ class EkfConfig:
             "imu_noise_time_constant_s",
             "max_accel_noise_std_m_s2",
             "max_gyro_noise_std_rad_s",
+            "initial_wind_std_m_s",
+            "flow_noise_std_1_s",
+            "min_flow_1_s",
+            "min_flow_speed_m_s",
+            "flow_elevation_sigmas",
+            "flow_track_max_along_std_m_s",
+            "recovery_wind_std_m_s",
         }
         if not isinstance(self.imu_noise, ImuNoiseMode):
             raise ConfigError(owner, "imu_noise", f"must be an ImuNoiseMode, got {self.imu_noise!r}")
@@ -409,6 +484,7 @@ class Channel(enum.Enum):
     BARO = "baro"
     AUTOPILOT_ATTITUDE = "autopilot_attitude"
     AUTOPILOT_VELOCITY = "autopilot_velocity"
+    FLOW = "flow"  # an aperture's flow direction (the wind's observation)
 
 
 @dataclass(frozen=True)
@@ -444,6 +520,7 @@ class EkfCounters:
     autopilot_attitude: ChannelCounts
     autopilot_velocity: ChannelCounts
     gate_overrides: int
+    flow: ChannelCounts = ChannelCounts()
 
     @property
     def rejected(self) -> int:
@@ -457,6 +534,7 @@ class EkfCounters:
                 self.baro,
                 self.autopilot_attitude,
                 self.autopilot_velocity,
+                self.flow,
             )
         )
 
@@ -480,10 +558,14 @@ class EkfState:
     down_std_m: float
     accel_bias_std_frd_m_s2: Vec3
     baro_bias_std_m: float
-    covariance: NDArray[np.float64] = field(repr=False)  # the 14×14 error-state covariance
+    covariance: NDArray[np.float64] = field(repr=False)  # the 14×14 (16×16 with wind) error covariance
     # the IMU's white noise per sample as the filter uses it (measured and bounded, or as configured)
     accel_noise_std_frd_m_s2: Vec3 = field(default_factory=lambda: np.full(3, math.nan))
     gyro_noise_std_frd_rad_s: Vec3 = field(default_factory=lambda: np.full(3, math.nan))
+    # the horizontal wind (NED x, y: the air's velocity over the ground) and its sigma; nan without
+    # the wind state
+    wind_ned_m_s: tuple[float, float] = (math.nan, math.nan)
+    wind_std_ned_m_s: tuple[float, float] = (math.nan, math.nan)
 
     @property
     def altitude_m(self) -> float:
@@ -547,6 +629,7 @@ _RECOVERY_STATES: dict[Channel, list[int]] = {
     Channel.BARO: [PD],
     Channel.AUTOPILOT_ATTITUDE: [0, 1, 2],
     Channel.AUTOPILOT_VELOCITY: [6, 7, 8],
+    Channel.FLOW: [6, 7, 8, 14, 15],
 }
 
 
@@ -610,9 +693,19 @@ class Ekf:
         self._glitch_run = 0
 
         # filterpy holds the error state x (zero between corrections: injected and reset) and P
-        kf = ExtendedKalmanFilter(dim_x=N_ERR, dim_z=1)
-        kf.x = np.zeros(N_ERR)
-        p0 = np.zeros(N_ERR)
+        n = N_ERR_WIND if c.estimate_wind else N_ERR
+        self._n = n
+        self._wind = c.estimate_wind
+        self._w: Float2 = (0.0, 0.0)
+        if self._wind:
+            self._f_idx, self._qvel_idx, self._g_idx = _F_IDX_W, _QVEL_IDX_W, _G_IDX_W
+            self._haccel_idx, self._hrest_idx = _HACCEL_IDX_W, _HREST_IDX_W
+        else:
+            self._f_idx, self._qvel_idx, self._g_idx = _F_IDX, _QVEL_IDX, _G_IDX
+            self._haccel_idx, self._hrest_idx = _HACCEL_IDX, _HREST_IDX
+        kf = ExtendedKalmanFilter(dim_x=n, dim_z=1)
+        kf.x = np.zeros(n)
+        p0 = np.zeros(n)
         p0[0:2] = c.initial_tilt_std_rad**2
         p0[2] = c.initial_yaw_std_rad**2
         p0[BG] = c.initial_gyro_bias_std_rad_s**2
@@ -620,11 +713,13 @@ class Ekf:
         p0[PD] = c.initial_down_std_m**2
         p0[BB] = c.initial_baro_bias_std_m**2 if self._baro_aligned else 0.0
         p0[BA] = c.initial_accel_bias_std_m_s2**2
+        if self._wind:
+            p0[WIND] = c.initial_wind_std_m_s**2
         kf.P = np.diag(p0)
         self._kf = kf
 
         # the process noise per second: diagonal, and the velocity's in body axes (rotated each step)
-        q_diag = np.zeros(N_ERR)
+        q_diag = np.zeros(n)
         q_diag[TH] = c.gyro_noise_density_rad_s_rt_hz**2
         q_diag[BG] = c.gyro_bias_random_walk_rad_s2_rt_hz**2
         q_diag[BB] = c.baro_bias_random_walk_m_rt_s**2
@@ -633,6 +728,8 @@ class Ekf:
             c.accel_bias_xy_random_walk_m_s3_rt_hz**2,
             c.accel_bias_random_walk_m_s3_rt_hz**2,
         )
+        if self._wind:
+            q_diag[WIND] = c.wind_random_walk_m_s2_rt_hz**2
         self._q_rate = np.diag(q_diag)
         self._q_vel_body = (
             c.horizontal_accel_noise_m_s2_rt_hz**2,
@@ -642,23 +739,27 @@ class Ekf:
         sigma_f2 = c.accel_noise_density_m_s2_rt_hz**2 * c.imu_rate_hz
         sigma_g2 = c.gyro_noise_density_rad_s_rt_hz**2 * c.imu_rate_hz
         # each channel's update matrices: H's constant entries here, the others at each update
-        self._accel = _Fusion(np.eye(2) * (sigma_f2 + c.drag_model_std_m_s2**2))
+        self._accel = _Fusion(np.eye(2) * (sigma_f2 + c.drag_model_std_m_s2**2), n)
         self._accel.Hx[0, 11] = self._accel.Hx[1, 12] = 1.0
         self._rest = _Fusion(
             np.diag(
                 [c.at_rest_velocity_std_m_s**2] * 3
                 + [sigma_g2] * 3
                 + [sigma_f2 + c.drag_model_std_m_s2**2] * 3
-            )
+            ),
+            n,
         )
         self._rest.Hx[0:3, VEL] = _EYE3
         self._rest.Hx[3:6, BG] = _EYE3
         self._rest.Hx[6:9, BA] = _EYE3
-        self._baro = _Fusion(np.array([[c.baro_noise_std_m**2]]))
+        self._baro = _Fusion(np.array([[c.baro_noise_std_m**2]]), n)
         self._baro.Hx[0, PD] = -1.0
         self._baro.Hx[0, BB] = 1.0
-        self._att = _Fusion(np.diag([c.autopilot_tilt_std_rad**2] * 2 + [c.autopilot_yaw_std_rad**2]))
-        self._vel = _Fusion(np.eye(3) * c.autopilot_velocity_std_m_s**2)
+        self._att = _Fusion(np.diag([c.autopilot_tilt_std_rad**2] * 2 + [c.autopilot_yaw_std_rad**2]), n)
+        self._vel = _Fusion(np.eye(3) * c.autopilot_velocity_std_m_s**2, n)
+        # the flow's direction, with its elevation and without (R set at each update)
+        self._flow = _Fusion(np.eye(2), n)
+        self._flow_track = _Fusion(np.eye(1), n)
         self._vel.Hx[:, VEL] = _EYE3
         # the IMU's noise per sample as the filter uses it; the configured figures are the floor
         self._accel_var_floor = sigma_f2
@@ -676,6 +777,7 @@ class Ekf:
             self._use_noise((a_hi, a_hi, a_hi), (g_hi, g_hi, g_hi), 0.0)
         self._gate = {m: _chi2_threshold(m, c.gate_sigma) for m in (1, 2, 3, 9)}
         self._recovery_std = recovery_std_ceilings(c)
+        self._recovery_states = {ch: [i for i in states if i < n] for ch, states in _RECOVERY_STATES.items()}
         # keyed by the enums' (string) values: an Enum's own hash is a Python call, on the hot path
         self._gated_run = {ch._value_: 0 for ch in Channel}
         self._counts = {ch._value_: {o._value_: 0 for o in Outcome} for ch in Channel}
@@ -683,12 +785,12 @@ class Ekf:
 
         # the transition (identity but for _F_IDX), the process noise, the reset Jacobian (identity
         # but for _G_IDX), preallocated; *_flat: their flat views, for writing the entries by index
-        self._F = np.eye(N_ERR)
+        self._F = np.eye(n)
         self._F_flat = self._F.reshape(-1)
-        self._Q = np.zeros((N_ERR, N_ERR))
+        self._Q = np.zeros((n, n))
         self._Q_flat = self._Q.reshape(-1)
         self._Q_dt = math.nan  # the dt of the diagonal now in _Q
-        self._G = np.eye(N_ERR)
+        self._G = np.eye(n)
         self._G_flat = self._G.reshape(-1)
 
         self.history = StateHistory(
@@ -744,7 +846,10 @@ class Ekf:
         sd = np.sqrt(np.maximum(np.diag(P), 0.0))
         r = _rot(self._q)
         v0, v1, v2 = self._v
-        V_z = r[2] * v0 + r[5] * v1 + r[8] * v2
+        w0, w1 = self._w
+        V_z = r[2] * (v0 - w0) + r[5] * (v1 - w1) + r[8] * v2  # the air's: the drag's
+        wind = (w0, w1) if self._wind else (math.nan, math.nan)
+        wind_sd = (float(sd[14]), float(sd[15])) if self._wind else (math.nan, math.nan)
         return EkfState(
             t_s=self._t,
             q_body_to_ned=np.array(self._q),
@@ -764,6 +869,8 @@ class Ekf:
             covariance=P,
             accel_noise_std_frd_m_s2=np.sqrt(self._accel_var),
             gyro_noise_std_frd_rad_s=np.sqrt(self._gyro_var),
+            wind_ned_m_s=wind,
+            wind_std_ned_m_s=wind_sd,
         )
 
     @property
@@ -786,6 +893,7 @@ class Ekf:
             autopilot_attitude=counts(Channel.AUTOPILOT_ATTITUDE),
             autopilot_velocity=counts(Channel.AUTOPILOT_VELOCITY),
             gate_overrides=self._gate_overrides,
+            flow=counts(Channel.FLOW),
         )
 
     # --- IMU: prediction and the accelerometer updates ---------------------------------------------
@@ -853,7 +961,7 @@ class Ekf:
             # b_baro = z + p_d(t_baro): a measurement of b_baro alone, given the height as initialised
             self._bb = z + self._pd - vd * lag
             P = self._kf.P
-            J = np.zeros(N_ERR)
+            J = np.zeros(self._n)
             J[PD] = 1.0
             J[VEL.start + 2] = -lag
             row = J @ P
@@ -894,6 +1002,68 @@ class Ekf:
         v_past = self._v if past == self._t else float3(self.history.state_at(past).v_ned_m_s)
         m0, m1, m2 = v_meas.tolist()
         return self._fuse(ch, (m0 - v_past[0], m1 - v_past[1], m2 - v_past[2]), self._vel)
+
+    def update_flow(self, t_s: float, w_ned_1_s: ArrayLike) -> Outcome:
+        """An aperture's average flow ``w = v/d`` at ``t_s``: the ground velocity lies along it.
+
+        The distance is unknown, the direction is not: across the estimated ground velocity
+        (``û = v̂/|v̂|``; ``e_h`` horizontal across it, ``e_v = û × e_h`` in its vertical plane) the
+        flow is zero: ``e·w = e·v/d + n``, ``n`` the flow's own noise (``flow_noise_std_1_s``), so
+        ``y = e·w`` and ``H = eᵀ/d̂`` (``d̂ = |v̂|/(û·w)``). The noise is in the measurement, not in
+        ``H``: written the other way, ``E(w) v = 0``, the noise of the flow's direction would sit in
+        ``H`` and bias the speed toward zero (errors in variables). ``e_h`` (the track's direction)
+        is fused always; ``e_v`` (the speed along the track, through the flow's elevation) only while
+        the flow's vertical part and the estimated vertical velocity are both beyond
+        ``flow_elevation_sigmas`` of their noise: level, the elevation is a ratio of two noises, and
+        fused it drives the speed along the track away without bound. Refused as out of range: a
+        flow under ``min_flow_1_s`` (hover: no direction), a ground speed estimated under
+        ``min_flow_speed_m_s`` (no ``û``), a flow against the estimate (``û·w ≤ 0``). Fused only
+        with the wind state (else disabled).
+        """
+        ch = Channel.FLOW
+        c = self.config
+        checked = self._delayed(ch, c.estimate_wind, t_s, w_ned_1_s, 3, c.min_flow_1_s**2, _MAX_FLOW_1_S**2)
+        if isinstance(checked, Outcome):
+            return checked
+        w, past = checked
+        v_past = np.array(self._v if past == self._t else self.history.state_at(past).v_ned_m_s)
+        speed = float(np.sqrt(v_past @ v_past))
+        if not speed >= c.min_flow_speed_m_s:
+            return self._count(ch, Outcome.OUT_OF_RANGE)
+        u_hat = v_past / speed
+        along = float(u_hat @ w)
+        if not along > 0.0:
+            return self._count(ch, Outcome.OUT_OF_RANGE)
+        distance = min(max(speed / along, _FLOW_MIN_DISTANCE_M), _FLOW_MAX_DISTANCE_M)
+        e_h = np.array([-u_hat[1], u_hat[0], 0.0])
+        norm_h = float(np.sqrt(e_h @ e_h))
+        if norm_h < 0.1:  # a climb almost straight up or down: any two directions across it
+            e_h, e_v = _across(u_hat)
+        else:
+            e_h /= norm_h
+            e_v = np.cross(u_hat, e_h)
+        k = c.flow_elevation_sigmas
+        P_v = self._kf.P[VEL, VEL]
+        sd_vd = math.sqrt(max(float(P_v[2, 2]), 0.0))
+        elevation = abs(float(w[2])) >= k * c.flow_noise_std_1_s and abs(float(v_past[2])) >= k * sd_vd
+        var = c.flow_noise_std_1_s**2 + (c.flow_direction_model_std_m_s / distance) ** 2
+        n = self._n
+        if elevation:
+            u = self._flow
+            u.Hx[0, VEL] = e_h / distance
+            u.Hx[1, VEL] = e_v / distance
+            u.M[n, n] = u.M[n + 1, n + 1] = var
+            return self._fuse(ch, (float(e_h @ w), float(e_v @ w)), u)
+        # the track's direction alone only while the speed along it is known: its update moves v across
+        # the track, and to second order along it, by as much as the speed along it is unsure (a
+        # bearing-only filter's range drift): with the along-track sigma wide it drives it away
+        u_h = np.array([u_hat[0], u_hat[1], 0.0])
+        if not float(u_h @ P_v @ u_h) <= (c.flow_track_max_along_std_m_s * norm_h) ** 2:
+            return self._count(ch, Outcome.OUT_OF_RANGE)
+        u = self._flow_track
+        u.Hx[0, VEL] = e_h / distance
+        u.M[n, n] = var
+        return self._fuse(ch, (float(e_h @ w),), u)
 
     # --- internals ---------------------------------------------------------------------------------
 
@@ -1015,7 +1185,7 @@ class Ekf:
         q01 = r00 * qx * r10 + r01 * qy * r11 + r02 * qz * r12
         q02 = r00 * qx * r20 + r01 * qy * r21 + r02 * qz * r22
         q12 = r10 * qx * r20 + r11 * qy * r21 + r12 * qz * r22
-        self._Q_flat[_QVEL_IDX] = (
+        self._Q_flat[self._qvel_idx] = (
             r00 * qx * r00 + r01 * qy * r01 + r02 * qz * r02,
             q01,
             q02,
@@ -1083,7 +1253,7 @@ class Ekf:
         self._accel_var = (va0, va1, va2)
         self._gyro_var = (vg0, vg1, vg2)
         dm2 = c.drag_model_std_m_s2**2
-        n = N_ERR
+        n = self._n
         Ma = self._accel.M
         Ma[n, n] = va0 + dm2
         Ma[n + 1, n + 1] = va1 + dm2
@@ -1122,9 +1292,11 @@ class Ekf:
         r = _rot(self._q)
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
         v0, v1, v2 = self._v
-        V0 = r00 * v0 + r10 * v1 + r20 * v2
-        V1 = r01 * v0 + r11 * v1 + r21 * v2
-        V2 = r02 * v0 + r12 * v1 + r22 * v2
+        w0, w1 = self._w  # (0, 0) without the wind state: x − 0.0 is x, to the bit
+        u0, u1 = v0 - w0, v1 - w1  # the air velocity
+        V0 = r00 * u0 + r10 * u1 + r20 * v2
+        V1 = r01 * u0 + r11 * u1 + r21 * v2
+        V2 = r02 * u0 + r12 * u1 + r22 * v2
         a0, a1, a2 = -k * V0 - kq * V0 * abs(V0), -k * V1 - kq * V1 * abs(V1), fz - self._ba[2]  # a_b
         acc_z = r20 * a0 + r21 * a1 + r22 * a2 + GRAVITY_M_S2
         self._pd += v2 * dt + 0.5 * acc_z * dt * dt
@@ -1144,7 +1316,7 @@ class Ekf:
         k0V1, k0V2, k1V0, k1V2 = k0 * V1, k0 * V2, k1 * V0, k1 * V2
         # row i of F[v,θ]: −dt (R_i × a_b + (R_i0 k_x, R_i1 k_y, 0) × V), the latter
         # (R_i1 k_y V2, −R_i0 k_x V2, R_i0 k_x V1 − R_i1 k_y V0); of F[v,v]: I − dt R diag(k_x, k_y, 0) Rᵀ
-        self._F_flat[_F_IDX] = (
+        entries: tuple[float, ...] = (
             e00, e10, e20, e01, e11, e21, e02, e12, e22,
             -dt, -dt, -dt,
             -dt * (r01 * a2 - r02 * a1 + r01 * k1V2),
@@ -1170,6 +1342,14 @@ class Ekf:
             -dt * r22,
             dt,
         )  # fmt: skip
+        if self._wind:
+            # the drag reads v − w: F[v,w] = −(F[v,v] − I) over the wind's (x, y) columns
+            entries += (
+                1.0 - entries[15], -entries[16],
+                -entries[22], 1.0 - entries[23],
+                -entries[29], -entries[30],
+            )  # fmt: skip
+        self._F_flat[self._f_idx] = entries
         F = self._F
         kf = self._kf
         P = np.dot(np.dot(F, kf.P), F.T)
@@ -1182,10 +1362,11 @@ class Ekf:
         """The drag measurement the state predicts, ``f_xy = D(V_xy) + b_a,xy``, and its Jacobian
         ``∂f_xy/∂δx`` (2 × 14) in the error state: what ``update_accel`` fuses a sample against."""
         f, entries = self._drag_model()
-        H = np.zeros((2, N_ERR + 2))
-        H.reshape(-1)[_HACCEL_IDX] = entries
+        n = self._n
+        H = np.zeros((2, n + 2))
+        H.reshape(-1)[self._haccel_idx] = entries
         H[0, 11] = H[1, 12] = 1.0
-        return f, H[:, :N_ERR]
+        return f, H[:, :n]
 
     def _drag_model(self) -> tuple[Float2, tuple[float, ...]]:
         """``D(V_xy) + b_a,xy`` and the entries ``_HACCEL_IDX`` of its Jacobian: with the slope
@@ -1194,13 +1375,15 @@ class Ekf:
         k, kq = self._k, self._kq
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rot(self._q)
         v0, v1, v2 = self._v
-        V0 = r00 * v0 + r10 * v1 + r20 * v2
-        V1 = r01 * v0 + r11 * v1 + r21 * v2
-        V2 = r02 * v0 + r12 * v1 + r22 * v2
+        w0, w1 = self._w
+        u0, u1 = v0 - w0, v1 - w1  # the air velocity (the ground's without the wind state)
+        V0 = r00 * u0 + r10 * u1 + r20 * v2
+        V1 = r01 * u0 + r11 * u1 + r21 * v2
+        V2 = r02 * u0 + r12 * u1 + r22 * v2
         ba = self._ba
         f = (-k * V0 - kq * V0 * abs(V0) + ba[0], -k * V1 - kq * V1 * abs(V1) + ba[1])
         k0, k1 = k + 2.0 * kq * abs(V0), k + 2.0 * kq * abs(V1)
-        return f, (
+        entries: tuple[float, ...] = (
             k0 * V2,
             -k0 * V1,
             -k0 * r00,
@@ -1212,13 +1395,16 @@ class Ekf:
             -k1 * r11,
             -k1 * r21,
         )
+        if self._wind:  # H[:, w] = −H[:, v_xy]
+            entries += (k0 * r00, k0 * r10, k1 * r01, k1 * r11)
+        return f, entries
 
     def _update_accel(self, accel: Float3) -> Outcome:
         """The drag update on a checked sample of the instant just predicted."""
         f, entries = self._drag_model()
         y = (accel[0] - f[0], accel[1] - f[1])
         u = self._accel
-        u.Hx_flat[_HACCEL_IDX] = entries
+        u.Hx_flat[self._haccel_idx] = entries
         return self._fuse(Channel.ACCEL, y, u)
 
     def _set_air_pressure(self, pressure_pa: float) -> None:
@@ -1248,7 +1434,7 @@ class Ekf:
             accel[2] - (-g * d2 + ba[2]),
         )
         u = self._rest  # H[6:9, θ] = −g (Rᵀ e3)×, the rest constant
-        u.Hx_flat[_HREST_IDX] = (g * d2, -g * d1, -g * d2, g * d0, g * d1, -g * d0)
+        u.Hx_flat[self._hrest_idx] = (g * d2, -g * d1, -g * d2, g * d0, g * d1, -g * d0)
         return self._fuse(Channel.AT_REST, y, u)
 
     def _fuse(self, ch: Channel, y: tuple[float, ...], u: _Fusion) -> Outcome:
@@ -1261,7 +1447,7 @@ class Ekf:
         kf = self._kf
         P = kf.P
         M = u.M
-        M[:N_ERR, :N_ERR] = P
+        M[: self._n, : self._n] = P
         gain = _gain(M, u.Hx, y)
         if gain is None or not math.isfinite(gain[2]):
             return self._count(ch, Outcome.NUMERICAL)
@@ -1275,7 +1461,7 @@ class Ekf:
             # recovery: the state, not the sensor, is off; widen what this channel observes, within
             # its ceilings, and take the sample as noisy as its innovation says
             self._gate_overrides += 1
-            widened = recovery_matrices(P, M, u.Hx, y, d2, _RECOVERY_STATES[ch], self._recovery_std)
+            widened = recovery_matrices(P, M, u.Hx, y, d2, self._recovery_states[ch], self._recovery_std)
             gain = None if widened is None else _gain(widened, u.Hx, y)
             if widened is None or gain is None:
                 return self._count(ch, Outcome.NUMERICAL)
@@ -1289,7 +1475,7 @@ class Ekf:
             return self._count(ch, Outcome.NUMERICAL)
         t0, t1, t2 = dx[0], dx[1], dx[2]
         G = self._G
-        self._G_flat[_G_IDX] = (0.5 * t2, -0.5 * t1, -0.5 * t2, 0.5 * t0, 0.5 * t1, -0.5 * t0)
+        self._G_flat[self._g_idx] = (0.5 * t2, -0.5 * t1, -0.5 * t2, 0.5 * t0, 0.5 * t1, -0.5 * t0)
         W = np.dot(G, u.E - np.dot(KD[:, :m], u.Hx))
         P_new = np.dot(np.dot(W, M), W.T)
         if not np.isfinite(P_new).all():
@@ -1301,18 +1487,31 @@ class Ekf:
         self._pd += dx[9]
         self._bb += dx[10]
         self._ba = (ba[0] + dx[11], ba[1] + dx[12], ba[2] + dx[13])
+        if self._wind:
+            w = self._w
+            self._w = (w[0] + dx[14], w[1] + dx[15])
         kf.P = P_new
         self.history._replace_latest(self._q, self._v, self._pd)
         return self._count(ch, Outcome.ACCEPTED)
 
 
+def _across(u: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Two unit vectors orthogonal to the unit vector ``u`` and to each other."""
+    other = _EYE3[int(np.argmin(np.abs(u)))]
+    e1 = np.cross(u, other)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(u, e1)
+
+
 def recovery_std_ceilings(config: EkfConfig) -> NDArray[np.float64]:
     """Per error state, the most a gate recovery widens its sigma to (``inf``: not a recovery state)."""
-    ceiling = np.full(N_ERR, math.inf)
+    ceiling = np.full(N_ERR_WIND if config.estimate_wind else N_ERR, math.inf)
     ceiling[TH] = config.recovery_attitude_std_rad
     ceiling[BG] = config.recovery_gyro_bias_std_rad_s
     ceiling[VEL] = config.recovery_velocity_std_m_s
     ceiling[PD] = config.recovery_down_std_m
+    if config.estimate_wind:
+        ceiling[WIND] = config.recovery_wind_std_m_s
     return ceiling
 
 
@@ -1334,19 +1533,20 @@ def recovery_matrices(
     is singular.
     """
     m = len(y)
+    n = P.shape[0]
     out = M.copy()
     sd = np.sqrt(np.maximum(np.diag(P)[states], 0.0))
     wanted = np.minimum(sd * math.sqrt(d2 / m), ceiling_std[states])
-    scale = np.ones(N_ERR)
+    scale = np.ones(n)
     scale[states] = np.where(sd > 0.0, np.maximum(sd, wanted) / np.where(sd > 0.0, sd, 1.0), 1.0)
-    out[:N_ERR, :N_ERR] = P * np.outer(scale, scale)
+    out[:n, :n] = P * np.outer(scale, scale)
     gain = _gain(out, Hx, y)
     if gain is None:
         return None
     d2_widened = gain[2]
     if d2_widened > m:
         S = Hx @ out @ Hx.T
-        out[N_ERR:, N_ERR:] += (d2_widened / m - 1.0) * S
+        out[n:, n:] += (d2_widened / m - 1.0) * S
     return out
 
 
@@ -1360,8 +1560,8 @@ def _gain(
     """
     MHt = np.dot(M, Hx.T)  # [P Hᵀ; R]
     S = np.dot(Hx, MHt)
-    PHt = MHt[:N_ERR]
     m = len(y)
+    PHt = MHt[: M.shape[0] - m]
     if m == 1:
         s = float(S[0, 0])
         if s == 0.0:
