@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
@@ -23,6 +24,7 @@ from companion.config import (
     ImuSection,
     LawSection,
     VehicleConfig,
+    WindSection,
 )
 from companion.control.law import LawConfig
 from companion.control.setpoint import ThrustModel
@@ -31,6 +33,7 @@ from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel, mount_rotation
 from companion.pipeline import (
     ApertureConfig,
+    HeightExcitation,
     InFlightStart,
     Pipeline,
     PipelineConfig,
@@ -166,8 +169,31 @@ def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: fl
         law_config(cfg.law, cfg.vehicle),
         thrust_model,
         yaw_rad,
-        ekf=ekf_config(cfg.vehicle, cfg.guard, cfg.imu, cfg.autopilot.attitude_reference),
+        ekf=with_wind(
+            ekf_config(cfg.vehicle, cfg.guard, cfg.imu, cfg.autopilot.attitude_reference), cfg.wind
+        ),
+        height_excitation=height_excitation(cfg.wind),
     )
+
+
+def with_wind(ekf: EkfConfig, wind: WindSection) -> EkfConfig:
+    """The estimator with the ``wind`` section's state (as it is when the section is off)."""
+    if not wind.estimate:
+        return ekf
+    return replace(
+        ekf,
+        estimate_wind=True,
+        initial_wind_std_m_s=wind.initial_std_m_s,
+        wind_random_walk_m_s2_rt_hz=wind.random_walk_m_s2_rt_hz,
+        flow_noise_std_1_s=wind.flow_noise_std_1_s,
+    )
+
+
+def height_excitation(wind: WindSection) -> HeightExcitation | None:
+    """The set-point's excitation the ``wind`` section asks for (None: none)."""
+    if not (wind.estimate and wind.excitation_amplitude > 0.0):
+        return None
+    return HeightExcitation(wind.excitation_amplitude, wind.excitation_period_s)
 
 
 def build_pipeline(

@@ -311,6 +311,27 @@ class ImuSection(_Strict):
         return self
 
 
+class WindSection(_Strict):
+    """Wind estimation without GPS (``companion.estimation.ekf``, "Observability: wind").
+
+    ``estimate`` adds the horizontal wind to the estimator's state: the rotor drag then reads the
+    air velocity, the law is flown on the ground velocity, and each aperture's average flow, whose
+    direction is the ground velocity's, observes it. Off (the default): the 14-state filter of
+    today to the bit, the law flown on the air velocity (in a wind the distance is off by
+    ``(v* − w_along)/v*``). The wind along the track is seen only while the vehicle moves
+    vertically: ``excitation_amplitude`` > 0 flies the law's set-point distance at
+    ``d* (1 + a sin 2πt/T)`` for that (the distance never below ``(1 − a) d*`` in the quasi-static
+    limit; ``a`` at most 0.3).
+    """
+
+    estimate: bool = False
+    initial_std_m_s: float = Field(default=_EKF.initial_wind_std_m_s, gt=0.0, le=30.0)
+    random_walk_m_s2_rt_hz: float = Field(default=_EKF.wind_random_walk_m_s2_rt_hz, ge=0.0, le=10.0)
+    flow_noise_std_1_s: float = Field(default=_EKF.flow_noise_std_1_s, gt=0.0, le=5.0)
+    excitation_amplitude: float = Field(default=0.0, ge=0.0, le=0.3)
+    excitation_period_s: float = Field(default=6.0, gt=0.0, le=120.0)
+
+
 class RecordSection(_Strict):
     """The flight log."""
 
@@ -331,6 +352,7 @@ class CompanionConfig(_Strict):
     guard: GuardSection = GuardSection()
     imu: ImuSection = ImuSection()
     record: RecordSection = RecordSection()
+    wind: WindSection = WindSection()
 
     @model_validator(mode="after")
     def _cross_checks(self) -> CompanionConfig:

@@ -106,6 +106,29 @@ class ApertureConfig:
 
 
 @dataclass(frozen=True)
+class HeightExcitation:
+    """The law flown at a set-point distance ``d* s(t)``, ``s = 1 + a sin(2π t / T)``: vertical motion
+    for the wind's observation (``companion.estimation.ekf``, "Observability: wind").
+
+    Done by scaling the flows the law reads by ``1/s`` (so the pseudo-distance it regulates is
+    ``d/s``): for a frozen ``s`` this is Proposition 1's law with ``d*`` → ``s d*`` and ``kP, kD`` →
+    ``kP/s, kD/s``, so the guarantee (``d > 0``, ``d → s d*``) holds for each; slow against the
+    loop (``T`` several times ``2π/ωn``) the distance follows ``s d* ≥ (1 − a) d*``.
+    """
+
+    amplitude: float
+    period_s: float
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.amplitude <= 0.3 and self.period_s > 0.0):
+            raise ValueError(f"need 0 <= amplitude <= 0.3 and period_s > 0, got {self}")
+
+    def scale(self, t_s: float) -> float:
+        """``s(t)``: the set-point distance over ``d*``."""
+        return 1.0 + self.amplitude * math.sin(2.0 * math.pi * t_s / self.period_s)
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """Everything the core needs, fixed at engagement (axes are inertial: set from the heading then)."""
 
@@ -124,6 +147,7 @@ class PipelineConfig:
     # track against the frame this many periods back (0.16 s at 25 Hz): at d* = 5 m on 160×120 images a
     # frame moves ~0.5 px, so LK's ~0.05 px error is 10 % a point; four periods make it a few %
     baseline_frames: int = 4
+    height_excitation: HeightExcitation | None = None  # for the wind's observation (None: none)
 
     def __post_init__(self) -> None:
         for a in self.apertures:
@@ -176,6 +200,9 @@ class Telemetry:
     gyro_noise_std_frd_rad_s: tuple[float, float, float] = (math.nan, math.nan, math.nan)
     accel_bias_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
     accel_bias_std_frd_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    # the horizontal wind (NED x, y) the estimator holds and its sigma (nan without the wind state)
+    wind_ned_m_s: tuple[float, float] = (math.nan, math.nan)
+    wind_std_ned_m_s: tuple[float, float] = (math.nan, math.nan)
 
 
 @dataclass(frozen=True)
@@ -456,7 +483,9 @@ class Pipeline:
         tracked: list[_Tracked] = []
         for frame in sorted(inputs.frames, key=lambda f: f.t_stamp_s):
             tracked += self._track(frame)
+        before = list(self._flows)
         self._measure(tracked)
+        self._fuse_flows(before)
         t = inputs.t_s
         state = None if self.ekf is None else self.ekf.state()
         bad = None if state is None else implausibility(state, self.config.ekf)
@@ -490,12 +519,18 @@ class Pipeline:
             # eq 10 around the known normal, from the flow model fitted on the observed cap
             around = Aperture.around(normal, self.config.apertures[0].aperture.theta0_rad)
             w, axes = [fresh[0][1][1].around(around)], [around.axis_ned]
+        excitation = self.config.height_excitation
+        s = 1.0 if excitation is None else excitation.scale(t)
+        if excitation is not None:
+            w = [np.asarray(x) / s for x in w]
         try:
             follower, out = self.follower.step(t, w, axes, state.v_ned_m_s, self.config.yaw_rad)
         except ValueError as exc:  # a non-finite estimate reached the law: fly nothing on it
             tel = self._telemetry(t, GuardState.NO_FLOW, f"{LAW_REFUSED}: {exc}", None, state)
             return PipelineOutput(None, replace(tel, law_refused=True))
         self.follower = follower
+        if excitation is not None:  # the telemetry's pseudo-distance is the vehicle's, not the set-point's
+            out = replace(out, pseudo_distance_m=out.pseudo_distance_m * s)
         used = {i for i, _ in fresh}
         missing = [str(i) for i in range(len(self._flows)) if i not in used]
         partial = [str(i) for i in sorted(used) if self._partial[i]]
@@ -507,6 +542,16 @@ class Pipeline:
         guard = GuardState.DEGRADED if reasons else GuardState.OK
         reason = "; ".join(reasons)
         return PipelineOutput(out.setpoint, self._telemetry(t, guard, reason, out, state), out)
+
+    def _fuse_flows(self, before: Sequence[tuple[float, AverageFlow] | None]) -> None:
+        """Each aperture's new flow seen whole into the estimator's wind observation (the ground
+        velocity lies along it), when it has a wind state."""
+        ekf = self.ekf
+        if ekf is None or not ekf.config.estimate_wind:
+            return
+        for i, f in enumerate(self._flows):
+            if f is not None and f is not before[i] and self._status[i] is ApertureStatus.OK:
+                ekf.update_flow(f[0], f[1].w_ned_1_s)
 
     def _blind_cameras(self, t: float) -> list[str]:
         """Each camera hosting apertures whose latest frame was unusable, or that sent none usable for
@@ -553,6 +598,7 @@ class Pipeline:
             q = tuple(float(c) for c in s.q_body_to_ned)
             v = tuple(float(c) for c in s.v_ned_m_s)
             down = float(s.down_m)
+            wind, wind_sd = s.wind_ned_m_s, s.wind_std_ned_m_s
             imu = tuple(
                 _float3(x)
                 for x in (
@@ -565,6 +611,7 @@ class Pipeline:
         else:
             q, v, down = (math.nan,) * 4, (math.nan,) * 3, math.nan
             imu = ((math.nan, math.nan, math.nan),) * 4
+            wind = wind_sd = (math.nan, math.nan)
         beta = None if out is None else tuple(float(c) for c in out.combined.beta_ned)
         return Telemetry(
             t_s=t,
@@ -581,6 +628,8 @@ class Pipeline:
             gyro_noise_std_frd_rad_s=imu[1],
             accel_bias_frd_m_s2=imu[2],
             accel_bias_std_frd_m_s2=imu[3],
+            wind_ned_m_s=wind,
+            wind_std_ned_m_s=wind_sd,
         )
 
 
