@@ -213,6 +213,9 @@ def telemetry_values(tel: Telemetry) -> Mapping[str, object]:
         "gyro_noise_std_frd_rad_s": list(tel.gyro_noise_std_frd_rad_s),
         "accel_bias_frd_m_s2": list(tel.accel_bias_frd_m_s2),
         "accel_bias_std_frd_m_s2": list(tel.accel_bias_std_frd_m_s2),
+        # the wind the estimator holds (NED x, y) and its sigma (nan without its wind state)
+        "wind_ned_m_s": list(tel.wind_ned_m_s),
+        "wind_std_ned_m_s": list(tel.wind_std_ned_m_s),
     }
 
 

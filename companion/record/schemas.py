@@ -447,6 +447,8 @@ CORE_STEP_SCHEMA = _object(
                 "gyro_noise_std_frd_rad_s": _VEC3,
                 "accel_bias_frd_m_s2": _VEC3,
                 "accel_bias_std_frd_m_s2": _VEC3,
+                "wind_ned_m_s": {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2},
+                "wind_std_ned_m_s": {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2},
             },
         },
     },
@@ -710,6 +712,7 @@ def _telemetry_obj(tel: Telemetry) -> dict[str, Any]:
         "law_refused": tel.law_refused,
         "estimate_implausible": tel.estimate_implausible,
         **{name: _vec(getattr(tel, name)) for name in _IMU_TELEMETRY},
+        **{name: _vec(getattr(tel, name)) for name in _WIND_TELEMETRY},
     }
 
 
@@ -853,6 +856,11 @@ _IMU_TELEMETRY = (
 )
 
 
+_NAN_VEC2 = ("nan", "nan")
+# the telemetry's wind (NED x, y) and its sigma, 2-vectors each
+_WIND_TELEMETRY = ("wind_ned_m_s", "wind_std_ned_m_s")
+
+
 def _floats(items: Any, n: int | None = None) -> tuple[float, ...]:
     out = tuple(float(v) for v in items)
     if n is not None and len(out) != n:
@@ -895,6 +903,8 @@ def _decode_telemetry_exact(obj: Any) -> Telemetry:
         estimate_implausible=bool(obj.get("estimate_implausible", False)),  # likewise
         # the IMU's noise and bias: absent from logs written before they were recorded
         **{name: _floats(obj.get(name, _NAN_VEC3), 3) for name in _IMU_TELEMETRY},  # type: ignore[arg-type]
+        # the wind and its sigma: absent from logs written before they were recorded
+        **{name: _floats(obj.get(name, _NAN_VEC2), 2) for name in _WIND_TELEMETRY},  # type: ignore[arg-type]
     )
 
 

@@ -147,6 +147,19 @@ def test_that_the_imu_noise_and_bias_read_back_exactly_and_are_nan_in_a_step_log
     assert all(math.isnan(x) for name in imu for x in getattr(old.telemetry, name))
 
 
+def test_that_the_wind_and_its_sigma_read_back_exactly_and_are_nan_in_a_step_logged_before_them() -> None:
+    wind = {"wind_ned_m_s": (-1.0 + 1e-16, 0.1 + 0.2), "wind_std_ned_m_s": (0.077, 0.06)}
+    step = core_step(T, flying=True)
+    step = replace(step, telemetry=replace(step.telemetry, **wind))
+    data = schemas.encode_core_step(step)
+    got = schemas.decode("companion.CoreStep", data)
+    assert isinstance(got, CoreStepRecord)
+    assert {name: getattr(got.telemetry, name) for name in wind} == wind
+    old = schemas.decode("companion.CoreStep", schemas._dumps(_without(json.loads(data), wind)))
+    assert isinstance(old, CoreStepRecord)
+    assert all(math.isnan(x) for name in wind for x in getattr(old.telemetry, name))
+
+
 def _without(obj: dict, names: dict) -> dict:
     """A core step's JSON without those telemetry fields (as logged before they were)."""
     obj["telemetry"] = {k: v for k, v in obj["telemetry"].items() if k not in names}
