@@ -30,7 +30,7 @@ def test_that_the_wind_section_reaches_the_estimator_and_the_excitation() -> Non
 
 @pytest.mark.parametrize("amplitude", [-0.1, 0.31, math.nan])
 def test_that_an_excitation_beyond_its_bound_is_refused_naming_the_field(amplitude: float) -> None:
-    with pytest.raises(ConfigError, match="wind.excitation_amplitude"):
+    with pytest.raises(ConfigError, match=r"wind\.excitation_amplitude"):
         told(wind={"estimate": True, "excitation_amplitude": amplitude})
 
 
