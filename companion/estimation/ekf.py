@@ -624,7 +624,9 @@ def implausibility(state: EkfState, config: EkfConfig) -> Implausible | None:
 
 # the states whose variance a channel's gate recovery widens: what it observes most directly
 _RECOVERY_STATES: dict[Channel, list[int]] = {
-    Channel.ACCEL: [6, 7, 8],
+    # the drag reads v − w: a wind the filter was sure of and is not (a take-off from rest, where the
+    # first samples read no drag: the ground still held the vehicle) is reopened with the velocity
+    Channel.ACCEL: [6, 7, 8, 14, 15],
     Channel.AT_REST: [6, 7, 8, 3, 4, 5],
     Channel.BARO: [PD],
     Channel.AUTOPILOT_ATTITUDE: [0, 1, 2],
@@ -697,6 +699,7 @@ class Ekf:
         self._n = n
         self._wind = c.estimate_wind
         self._w: Float2 = (0.0, 0.0)
+        self._resting = False  # the sample being predicted is one at rest (landed)
         if self._wind:
             self._f_idx, self._qvel_idx, self._g_idx = _F_IDX_W, _QVEL_IDX_W, _G_IDX_W
             self._haccel_idx, self._hrest_idx = _HACCEL_IDX_W, _HREST_IDX_W
@@ -1214,6 +1217,7 @@ class Ekf:
         self._last_accel = accel
         if self._noise is not None:
             self._measure_noise(gyro, accel, dt, at_rest)
+        self._resting = at_rest
         self._propagate(gyro, accel, dt)
         self._t = t
         self.history._record(t, self._q, self._omega, self._v, self._pd)
@@ -1292,7 +1296,9 @@ class Ekf:
         r = _rot(self._q)
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
         v0, v1, v2 = self._v
-        w0, w1 = self._w  # (0, 0) without the wind state: x − 0.0 is x, to the bit
+        # (0, 0) without the wind state: x − 0.0 is x, to the bit; landed, the ground holds the vehicle
+        # and the rotors are still: the wind pushes nothing, and its state is left as it was
+        w0, w1 = (0.0, 0.0) if self._resting else self._w
         u0, u1 = v0 - w0, v1 - w1  # the air velocity
         V0 = r00 * u0 + r10 * u1 + r20 * v2
         V1 = r01 * u0 + r11 * u1 + r21 * v2
@@ -1342,7 +1348,9 @@ class Ekf:
             -dt * r22,
             dt,
         )  # fmt: skip
-        if self._wind:
+        if self._wind and self._resting:
+            entries += (0.0,) * 6
+        elif self._wind:
             # the drag reads v − w: F[v,w] = −(F[v,v] − I) over the wind's (x, y) columns
             entries += (
                 1.0 - entries[15], -entries[16],
