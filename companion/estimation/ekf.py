@@ -62,29 +62,36 @@ Observability, what the filter cannot know by itself (see the tests for the figu
   whatever fixes the ground velocity: the autopilot's (``fuse_autopilot_velocity``), or without GPS
   the average flows (``update_flow``). An aperture's flow is ``v/d`` with ``d`` unknown: its
   *direction* is the ground velocity's, ``E v = 0`` for the two directions ``E`` across it, whatever
-  ``d``. With the vertical velocity known from the barometer, that fixes the ground velocity
+  ``d``. A known ground velocity fixes the wind at once through the drag: a start at rest
+  (``update_at_rest``: v = 0) reads the wind in the first flight samples' drag (landed, the
+  wind is decoupled: the ground holds the vehicle; samples that still read no drag after the rest
+  pin it to calm, and the gate recovery of the drag reopens it). From there the flows keep it.
+  With the vertical velocity known from the barometer, the flows fix the ground velocity
   when, and only when, the flow has a component along the vertical that the noise does not drown:
-  - across the track (the wind component normal to the ground velocity): observed in level flight
-    too, by the horizontal direction of the flow (``σ ≈ d σ_w`` per flow);
+  - across the track (the wind component normal to the ground velocity): by the horizontal
+    direction of the flow (``σ ≈ d σ_w`` per flow), fused only while the speed along the track is
+    known (``flow_track_max_along_std_m_s``): otherwise its update drives that speed, to second
+    order, away without bound (a bearing-only filter's range drift);
   - along the track: only through the flow's elevation, ``v_along = v_d · w_along / w_d``, i.e.
     with vertical motion; per flow ``σ ≈ d σ_w |v_along| / |v_d|``: at ``d`` = 1.5 m, ``σ_w`` =
-    0.02 1/s, 0.3 m/s forward, a climb of 0.05 m/s gives 0.18 m/s a flow. In a steady level cruise
-    over a flat floor there is none: the along-track wind's sigma then grows as its random walk
-    says and the estimate stays where the last excitation left it (nothing diverges: the drag
-    still fixes the air velocity, the flow the direction). The excitation is the law's own
+    0.02 1/s, 0.3 m/s forward, a climb of 0.1 m/s gives 0.09 m/s a flow; fused only while the
+    flow's vertical part and the estimated climb rate are beyond ``flow_elevation_sigmas`` of
+    their noise (level, the elevation is a ratio of two noises). In a steady level cruise over a
+    flat floor there is none: the along-track wind's sigma then grows as its random walk says and
+    the estimate stays where the last excitation left it (nothing diverges: the drag still fixes
+    the air velocity; ``test_ekf_wind``). The excitation is the law's own
     transients (engagement, a step, a gust's height error) or a deliberate one,
     ``companion.pipeline.HeightExcitation`` (the set-point distance ``d* (1 + a sin 2πt/T)``);
   - the surface: the flow is parallel to ``v`` only when the aperture is centred on the surface's
-    normal (eq 10); a downward aperture over a flat floor, or the known-normal flow. Over a ramp of
-    unknown tilt ``α̃`` (eq 12) ``ŵ = R̂t Λ⁻¹ Λ̂ R̂tᵀ v/d`` turns ``v`` by about ``α̃`` in the vertical
-    plane of the track: the elevation the along-track wind is read from is then off by that, and
-    the wind along the track off by ``≈ v_d / tan`` of it — on a ramp or a wall the wind along the
-    track is not observed, only the cross-track component of a downward aperture (which the ramp
-    does not turn); ``flow_direction_model_std_m_s`` is the floor of its noise, not a model of it;
-  - a flow whose direction is reversed against the estimate (``v·w < 0``) reads as consistent: a
-    wind estimate wrong by more than the speed along the track is not corrected by the flows alone
-    (a start within ``initial_wind_std_m_s`` of a calm start, and the engagement's own climb at
-    small ground speed, where the flow's direction is the vertical, keep it from there).
+    normal (eq 10): a downward aperture over a flat floor. Over a surface tilted by ``α̃`` against
+    the aperture's axis (a ramp under a downward aperture, a wall beside it: eq 12)
+    ``ŵ = R̂t Λ⁻¹ Λ̂ R̂tᵀ v/d`` is not along ``v``: its elevation is off by an angle of the order of
+    ``α̃``, which the along-track speed is read from, so the along-track wind is biased there by a
+    good part of the speed (the cross-track part of a downward aperture over a ramp along the
+    track is not turned). Not handled: every full-view flow is fused (``companion.pipeline``);
+  - a flow against the estimate (``û·w ≤ 0``) is refused: a wind estimate wrong by more than the
+    speed along the track is not corrected by the flows alone (the start at rest, or within
+    ``initial_wind_std_m_s`` of a calm start, keeps it from there).
 
 The IMU's noise: measured from its samples (``companion.estimation.imu_noise``: per axis, the
 spread about the mean at rest, of the second differences in flight, averaged over
