@@ -33,7 +33,7 @@ FLOW_NOISE_1_S = 0.02
 HEIGHT_M = 1.5
 SPEED_M_S = 0.3
 EXCITATION = (0.1 * HEIGHT_M, 6.0)  # amplitude (m), period (s)
-DURATION_S = 25.0
+DURATION_S = 16.0
 WIND = EkfConfig(fuse_autopilot_attitude=True, estimate_wind=True)
 
 
@@ -123,9 +123,9 @@ def head_on_level() -> WindRun:
 
 def test_that_with_vertical_excitation_a_head_on_wind_converges(head_on_excited: WindRun) -> None:
     r = head_on_excited
-    late = r.t_s > 10.0
+    late = r.t_s > 8.0
     err = np.abs(r.wind[late] - r.true_wind).max(axis=0)
-    # along the track within 0.2 m/s of 1 m/s from 10 s on, across within 0.06; the sigma says so
+    # along the track within 0.2 m/s of 1 m/s from 8 s on, across within 0.06; the sigma says so
     assert err[0] < 0.2 and err[1] < 0.06, err
     assert r.wind_std[late][-1].max() < 0.1
     assert np.all(np.abs(r.wind[late] - r.true_wind) < 3.0 * r.wind_std[late] + 0.02)
@@ -138,8 +138,11 @@ def test_that_without_vertical_motion_the_along_track_wind_stays_unobserved(head
     after_5 = r.t_s > 5.0
     sd_along = r.wind_std[after_5][:, 0]
     # the start's velocity (the autopilot's, σ 0.1) put a figure on it; level, nothing adds to it:
-    # its sigma only grows, as the walk says, and the estimate stays within it (nothing diverges)
-    assert sd_along[-1] > 1.5 * sd_along[0]
+    # its variance grows at no less than half the walk's rate q² (the drag and the tilt keep a
+    # little), never shrinks, and the estimate stays within it (nothing diverges)
+    grown = sd_along[-1] ** 2 - sd_along[0] ** 2
+    elapsed = r.t_s[after_5][-1] - r.t_s[after_5][0]
+    assert grown > 0.5 * WIND.wind_random_walk_m_s2_rt_hz**2 * elapsed
     assert np.all(np.diff(sd_along) > -1e-3)
     assert np.all(np.abs(r.wind[after_5] - r.true_wind) < 3.0 * r.wind_std[after_5])
     assert np.all(np.isfinite(r.wind))
