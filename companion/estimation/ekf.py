@@ -631,11 +631,9 @@ def implausibility(state: EkfState, config: EkfConfig) -> Implausible | None:
 
 # the states whose variance a channel's gate recovery widens: what it observes most directly
 _RECOVERY_STATES: dict[Channel, list[int]] = {
-    # the drag reads v − w: with the wind state, a drag the state cannot explain is taken as wind
-    # (Ekf.__init__: a take-off from rest, whose first samples read no drag while the ground still
-    # held the vehicle, pins the wind to calm; widened with it, the ground velocity took a share of
-    # the air's and kept it, the flows then reversed against it); without it, the velocity is widened
-    Channel.ACCEL: [6, 7, 8],
+    # the drag reads v − w: a wind the filter was sure of and is not (a take-off from rest, where the
+    # first samples read no drag: the ground still held the vehicle) is reopened with the velocity
+    Channel.ACCEL: [6, 7, 8, 14, 15],
     Channel.AT_REST: [6, 7, 8, 3, 4, 5],
     Channel.BARO: [PD],
     Channel.AUTOPILOT_ATTITUDE: [0, 1, 2],
@@ -790,8 +788,6 @@ class Ekf:
         self._gate = {m: _chi2_threshold(m, c.gate_sigma) for m in (1, 2, 3, 9)}
         self._recovery_std = recovery_std_ceilings(c)
         self._recovery_states = {ch: [i for i in states if i < n] for ch, states in _RECOVERY_STATES.items()}
-        if self._wind:
-            self._recovery_states[Channel.ACCEL] = [WIND.start, WIND.start + 1]
         # keyed by the enums' (string) values: an Enum's own hash is a Python call, on the hot path
         self._gated_run = {ch._value_: 0 for ch in Channel}
         self._counts = {ch._value_: {o._value_: 0 for o in Outcome} for ch in Channel}
