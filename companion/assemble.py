@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
@@ -26,6 +27,7 @@ from companion.config import (
     SlopeSection,
     VehicleConfig,
     VelocitySection,
+    WindSection,
 )
 from companion.control.law import LawConfig
 from companion.control.setpoint import ThrustModel
@@ -38,6 +40,7 @@ from companion.optics.aperture import Aperture
 from companion.optics.camera import CameraModel, mount_rotation
 from companion.pipeline import (
     ApertureConfig,
+    HeightExcitation,
     InFlightStart,
     Pipeline,
     PipelineConfig,
@@ -197,10 +200,14 @@ def pipeline_config(cfg: CompanionConfig, thrust_model: ThrustModel, yaw_rad: fl
         law_config(cfg.law, cfg.vehicle),
         thrust_model,
         yaw_rad,
-        ekf=ekf_config(cfg.vehicle, cfg.guard, cfg.imu, cfg.autopilot.attitude_reference, cfg.velocity),
+        ekf=with_wind(
+            ekf_config(cfg.vehicle, cfg.guard, cfg.imu, cfg.autopilot.attitude_reference, cfg.velocity),
+            cfg.wind,
+        ),
         velocity=cfg.velocity.selector_config(),
         hover=hover_estimator_config(cfg.hover_estimation),
         slope=slope_settings(cfg.slope, cfg.guard),
+        height_excitation=height_excitation(cfg.wind),
     )
 
 
@@ -217,6 +224,26 @@ def hover_estimator_config(section: HoverEstimationSection) -> HoverEstimatorCon
         range_fraction=section.range_fraction,
         latency_s=section.latency_s,
     )
+
+
+def with_wind(ekf: EkfConfig, wind: WindSection) -> EkfConfig:
+    """The estimator with the ``wind`` section's state (as it is when the section is off)."""
+    if not wind.estimate:
+        return ekf
+    return replace(
+        ekf,
+        estimate_wind=True,
+        initial_wind_std_m_s=wind.initial_std_m_s,
+        wind_random_walk_m_s2_rt_hz=wind.random_walk_m_s2_rt_hz,
+        flow_noise_std_1_s=wind.flow_noise_std_1_s,
+    )
+
+
+def height_excitation(wind: WindSection) -> HeightExcitation | None:
+    """The set-point's excitation the ``wind`` section asks for (None: none)."""
+    if not (wind.estimate and wind.excitation_amplitude > 0.0):
+        return None
+    return HeightExcitation(wind.excitation_amplitude, wind.excitation_period_s)
 
 
 def build_pipeline(

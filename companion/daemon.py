@@ -232,6 +232,9 @@ def telemetry_values(tel: Telemetry) -> Mapping[str, object]:
         "hover_throttle": tel.hover_throttle,
         "hover_throttle_std": tel.hover_throttle_std,
         "hover_learning": tel.hover_learning,
+        # the wind the estimator holds (NED x, y) and its sigma (nan without its wind state)
+        "wind_ned_m_s": list(tel.wind_ned_m_s),
+        "wind_std_ned_m_s": list(tel.wind_std_ned_m_s),
         "slope": None if tel.slope is None else slope_values(tel.slope),
     }
 

@@ -119,6 +119,29 @@ class ApertureConfig:
 
 
 @dataclass(frozen=True)
+class HeightExcitation:
+    """The law flown at a set-point distance ``d* s(t)``, ``s = 1 + a sin(2π t / T)``: vertical motion
+    for the wind's observation (``companion.estimation.ekf``, "Observability: wind").
+
+    Done by scaling the flows the law reads by ``1/s`` (so the pseudo-distance it regulates is
+    ``d/s``): for a frozen ``s`` this is Proposition 1's law with ``d*`` → ``s d*`` and ``kP, kD`` →
+    ``kP/s, kD/s``, so the guarantee (``d > 0``, ``d → s d*``) holds for each; slow against the
+    loop (``T`` several times ``2π/ωn``) the distance follows ``s d* ≥ (1 − a) d*``.
+    """
+
+    amplitude: float
+    period_s: float
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.amplitude <= 0.3 and self.period_s > 0.0):
+            raise ValueError(f"need 0 <= amplitude <= 0.3 and period_s > 0, got {self}")
+
+    def scale(self, t_s: float) -> float:
+        """``s(t)``: the set-point distance over ``d*``."""
+        return 1.0 + self.amplitude * math.sin(2.0 * math.pi * t_s / self.period_s)
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """Everything the core needs, fixed at engagement (axes are inertial: set from the heading then)."""
 
@@ -142,6 +165,7 @@ class PipelineConfig:
     velocity: VelocitySourceConfig = field(default_factory=VelocitySourceConfig)
     # the hover throttle learnt in flight, seeded from ``thrust_model`` (off unless the config says)
     hover: HoverEstimatorConfig = field(default_factory=lambda: HoverEstimatorConfig(enabled=False))
+    height_excitation: HeightExcitation | None = None  # for the wind's observation (None: none)
 
     def __post_init__(self) -> None:
         for a in self.apertures:
@@ -209,6 +233,9 @@ class Telemetry:
     hover_throttle: float = math.nan
     hover_throttle_std: float = math.nan
     hover_learning: bool = False
+    # the horizontal wind (NED x, y) the estimator holds and its sigma (nan without the wind state)
+    wind_ned_m_s: tuple[float, float] = (math.nan, math.nan)
+    wind_std_ned_m_s: tuple[float, float] = (math.nan, math.nan)
 
 
 @dataclass(frozen=True)
@@ -566,7 +593,9 @@ class Pipeline:
         tracked: list[_Tracked] = []
         for frame in sorted(inputs.frames, key=lambda f: f.t_stamp_s):
             tracked += self._track(frame)
+        before = list(self._flows)
         self._measure(tracked)
+        self._fuse_flows(before)
         t = inputs.t_s
         state = None if self.ekf is None else self.ekf.state()
         bad = None if state is None else implausibility(state, self.config.ekf)
@@ -612,12 +641,18 @@ class Pipeline:
             flown = replace(self.follower, config=self.slope.law_to_fly())
         else:
             flown = self.follower
+        excitation = self.config.height_excitation
+        s = 1.0 if excitation is None else excitation.scale(t)
+        if excitation is not None:
+            w = [np.asarray(x) / s for x in w]
         try:
             follower, out = flown.step(t, w, axes, state.v_ned_m_s, self.config.yaw_rad)
         except ValueError as exc:  # a non-finite estimate reached the law: fly nothing on it
             tel = self._telemetry(t, GuardState.NO_FLOW, f"{LAW_REFUSED}: {exc}", None, state)
             return PipelineOutput(None, replace(tel, law_refused=True))
         self.follower = replace(follower, config=law)
+        if excitation is not None:  # the telemetry's pseudo-distance is the vehicle's, not the set-point's
+            out = replace(out, pseudo_distance_m=out.pseudo_distance_m * s)
         used = {i for i, _ in fresh}
         missing = [str(i) for i in range(len(self._flows)) if i not in used]
         partial = [str(i) for i in sorted(used) if self._partial[i]]
@@ -632,6 +667,16 @@ class Pipeline:
         if self.slope is not None:
             tel = replace(tel, slope=self.slope.telemetry(out.pseudo_distance_m))
         return PipelineOutput(out.setpoint, tel, out)
+
+    def _fuse_flows(self, before: Sequence[tuple[float, AverageFlow] | None]) -> None:
+        """Each aperture's new flow seen whole into the estimator's wind observation (the ground
+        velocity lies along it), when it has a wind state."""
+        ekf = self.ekf
+        if ekf is None or not ekf.config.estimate_wind:
+            return
+        for i, f in enumerate(self._flows):
+            if f is not None and f is not before[i] and self._status[i] is ApertureStatus.OK:
+                ekf.update_flow(f[0], f[1].w_ned_1_s)
 
     def _blind_cameras(self, t: float) -> list[str]:
         """Each camera hosting apertures whose latest frame was unusable, or that sent none usable for
@@ -679,6 +724,7 @@ class Pipeline:
             v = tuple(float(c) for c in s.v_ned_m_s)
             down = float(s.down_m)
             v_std = float(max(s.v_std_ned_m_s[0], s.v_std_ned_m_s[1]))
+            wind, wind_sd = s.wind_ned_m_s, s.wind_std_ned_m_s
             imu = tuple(
                 _float3(x)
                 for x in (
@@ -691,6 +737,7 @@ class Pipeline:
         else:
             q, v, down, v_std = (math.nan,) * 4, (math.nan,) * 3, math.nan, math.nan
             imu = ((math.nan, math.nan, math.nan),) * 4
+            wind = wind_sd = (math.nan, math.nan)
         beta = None if out is None else tuple(float(c) for c in out.combined.beta_ned)
         return Telemetry(
             t_s=t,
@@ -709,6 +756,8 @@ class Pipeline:
             accel_bias_std_frd_m_s2=imu[3],
             velocity_source=self.velocity.in_use,
             velocity_std_m_s=v_std,
+            wind_ned_m_s=wind,
+            wind_std_ned_m_s=wind_sd,
         )
 
 

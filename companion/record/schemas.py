@@ -480,6 +480,8 @@ CORE_STEP_SCHEMA = _object(
                 "hover_throttle": _NUM,
                 "hover_throttle_std": _NUM,
                 "hover_learning": {"type": "boolean"},
+                "wind_ned_m_s": {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2},
+                "wind_std_ned_m_s": {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2},
             },
         },
     },
@@ -762,6 +764,7 @@ def _telemetry_obj(tel: Telemetry) -> dict[str, Any]:
         "hover_throttle": _num(tel.hover_throttle),
         "hover_throttle_std": _num(tel.hover_throttle_std),
         "hover_learning": tel.hover_learning,
+        **{name: _vec(getattr(tel, name)) for name in _WIND_TELEMETRY},
     }
 
 
@@ -919,6 +922,11 @@ _IMU_TELEMETRY = (
 )
 
 
+_NAN_VEC2 = ("nan", "nan")
+# the telemetry's wind (NED x, y) and its sigma, 2-vectors each
+_WIND_TELEMETRY = ("wind_ned_m_s", "wind_std_ned_m_s")
+
+
 def _floats(items: Any, n: int | None = None) -> tuple[float, ...]:
     out = tuple(float(v) for v in items)
     if n is not None and len(out) != n:
@@ -969,6 +977,8 @@ def _decode_telemetry_exact(obj: Any) -> Telemetry:
         hover_throttle=float(obj.get("hover_throttle", math.nan)),
         hover_throttle_std=float(obj.get("hover_throttle_std", math.nan)),
         hover_learning=bool(obj.get("hover_learning", False)),
+        # the wind and its sigma: absent from logs written before they were recorded
+        **{name: _floats(obj.get(name, _NAN_VEC2), 2) for name in _WIND_TELEMETRY},  # type: ignore[arg-type]
     )
 
 
