@@ -29,11 +29,11 @@ from companion.config import (
     VelocitySection,
     WindSection,
 )
+from companion.control.hover_throttle import HoverEstimatorConfig
 from companion.control.law import LawConfig
 from companion.control.setpoint import ThrustModel
 from companion.control.slope_schedule import SlopeLimits, SlopeSettings
 from companion.estimation import EkfConfig
-from companion.estimation.hover_throttle import HoverEstimatorConfig
 from companion.estimation.slope import SlopeEstimatorConfig
 from companion.estimation.velocity_source import VelocitySource
 from companion.optics.aperture import Aperture

@@ -383,7 +383,7 @@ class RecordSection(_Strict):
 
 
 class HoverEstimationSection(_Strict):
-    """The hover throttle learnt in flight (``companion.estimation.hover_throttle``), and its seed.
+    """The hover throttle learnt in flight (``companion.control.hover_throttle``), and its seed.
 
     Seeded at connection from the autopilot's own value (PX4 ``MPC_THR_HOVER``, ArduCopter
     ``MOT_THST_HOVER``) when ``seed_from_autopilot``, else from ``vehicle.hover_throttle``; a seed

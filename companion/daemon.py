@@ -88,10 +88,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.assemble import build_pipeline, reengaged_pipeline, step_core
 from companion.config import AutopilotFlavour, CompanionConfig, EngageTrigger
+from companion.control.hover_throttle import hover_seed
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.control.slope_watch import SlopeTelemetry
 from companion.errors import CompanionError
-from companion.estimation.hover_throttle import hover_seed
 from companion.estimation.velocity_source import VelocitySource
 from companion.heap import freeze_startup_heap
 from companion.io.autopilot import AutopilotAdapter, AutopilotError, AutopilotState

@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from companion.control.hover_throttle import HoverEstimate, HoverEstimatorConfig, HoverThrottleEstimator
 from companion.control.law import LawConfig, LawKind, LawOutput, TerrainFollower
 from companion.control.setpoint import AttitudeSetpoint, ThrustModel
 from companion.control.slope_schedule import SlopeSettings
@@ -45,7 +46,6 @@ from companion.control.slope_watch import SlopeTelemetry, SlopeWatch
 from companion.errors import EstimationError
 from companion.estimation import Ekf, EkfConfig, EkfState, attitude_from_gravity
 from companion.estimation.ekf import Implausible, Outcome, implausibility
-from companion.estimation.hover_throttle import HoverEstimate, HoverEstimatorConfig, HoverThrottleEstimator
 from companion.estimation.velocity_source import (
     VelocityInUse,
     VelocitySelector,

@@ -17,8 +17,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from companion.control.hover_throttle import HoverEstimatorConfig, HoverThrottleEstimator, hover_seed
 from companion.control.setpoint import ThrustCurve, ThrustModel
-from companion.estimation.hover_throttle import HoverEstimatorConfig, HoverThrottleEstimator, hover_seed
 from companion.geometry import GRAVITY_M_S2
 
 G = GRAVITY_M_S2
