@@ -357,6 +357,13 @@ def varied_scenario(
             )
         d.setdefault("autopilot", {})["true_hover_throttle"] = true_hover
         c["hover_throttle"] = believed
+    # the gains are judged as they are, not as the product's slope schedule lowers them where they do
+    # not cover the slope: it rescues a candidate beyond Lemma 1's bounds, which the ranking must see
+    told = d.get("companion")
+    if told is None or isinstance(told, dict):
+        told = dict(told or {})
+        told["slope"] = {**told.get("slope", {}), "schedule": False}
+        d["companion"] = told
     return scenario_from_dict(d, f"{source} ({variation.label})")
 
 
