@@ -111,12 +111,13 @@ def cruise_in_wind(
     aided: bool,
     gps_rate_hz: float = 30.0,
     gps_delay_s: float = 0.05,
+    wind_state: bool = False,
 ) -> Ekf:
     """A vehicle cruising north at ``v_ground`` in a north wind ``wind``: level flight at constant ground
     speed, its drag ``−k (v − w)`` balanced by the pitch that tilts its thrust. The accelerometer reads the
     specific force, whose body x is that drag; the autopilot's attitude is fused (as the companion always
     does), and its velocity (the truth plus 0.05 m/s of noise)
-    arrives ``gps_delay_s`` late when ``aided``."""
+    arrives ``gps_delay_s`` late when ``aided``; ``wind_state``: the filter with its wind state."""
     v_air = v_ground - wind
     pitch = math.asin(-K * v_air / GRAVITY_M_S2)  # nose down to fly forward against the drag
     q = euler_to_quat(0.0, pitch, 0.0)
@@ -126,6 +127,7 @@ def cruise_in_wind(
         imu_noise=ImuNoiseMode.FIXED,
         fuse_autopilot_attitude=True,
         fuse_autopilot_velocity=aided,
+        estimate_wind=wind_state,
     )
     ekf = Ekf.seeded_in_flight(cfg, 0.0, q, (v_ground, 0.0, 0.0), velocity_std_m_s=1.0)
     ekf.set_velocity_aided(aided)
@@ -149,9 +151,12 @@ def test_that_the_drag_alone_reads_the_air_velocity_in_wind() -> None:
     assert s.v_ned_m_s[0] == pytest.approx(0.5 - wind, abs=0.15)  # off the ground speed by the wind
 
 
+@pytest.mark.parametrize("wind_state", [False, True], ids=["14-state", "with-wind-state"])
 @pytest.mark.parametrize("wind", [-3.0, 3.0])
-def test_that_aided_by_a_late_autopilot_velocity_the_estimate_is_the_ground_velocity(wind: float) -> None:
-    ekf = cruise_in_wind(0.5, wind, 10.0, aided=True)
+def test_that_aided_by_a_late_autopilot_velocity_the_estimate_is_the_ground_velocity(
+    wind: float, wind_state: bool
+) -> None:
+    ekf = cruise_in_wind(0.5, wind, 10.0, aided=True, wind_state=wind_state)
     s = ekf.state()
     # within 3 sigmas of the truth, and the sigma that of 30 Hz samples of 0.05 m/s, not the drag's
     assert abs(s.v_ned_m_s[0] - 0.5) < 3.0 * s.v_std_ned_m_s[0]
