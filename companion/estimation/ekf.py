@@ -1318,6 +1318,24 @@ class Ekf:
         self._q_vel_body_aided = (max(qa, va0 * dt), max(qa, va1 * dt), max(qa, va2 * dt))
         self._Q_dt = math.nan  # the diagonal of Q is rebuilt at the next step
 
+    def _integrate(self, r: Float9, a_b: Float3, omega: Float3, dt: float) -> Float9:
+        """The nominal state over ``dt``: height and velocity by the body acceleration ``a_b`` (plus
+        gravity) at the attitude ``r`` (row by row), the attitude by ``omega``; the rotation it turned."""
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
+        a0, a1, a2 = a_b
+        v0, v1, v2 = self._v
+        acc_z = r20 * a0 + r21 * a1 + r22 * a2 + GRAVITY_M_S2
+        self._pd += v2 * dt + 0.5 * acc_z * dt * dt
+        self._v = (
+            v0 + (r00 * a0 + r01 * a1 + r02 * a2) * dt,
+            v1 + (r10 * a0 + r11 * a1 + r12 * a2) * dt,
+            v2 + acc_z * dt,
+        )
+        wx, wy, wz = omega
+        e = quat_exp(wx * dt, wy * dt, wz * dt)
+        self._q = quat_unit(quat_mul(self._q, e))
+        return _rot(e)
+
     def _propagate(self, gyro: Float3, accel: Float3, dt: float) -> None:
         """Nominal state and covariance over ``dt`` (first order; the attitude block exact).
 
@@ -1353,16 +1371,7 @@ class Ekf:
         V1 = r01 * u0 + r11 * u1 + r21 * v2
         V2 = r02 * u0 + r12 * u1 + r22 * v2
         a0, a1, a2 = -k * V0 - kq * V0 * abs(V0), -k * V1 - kq * V1 * abs(V1), fz - self._ba[2]  # a_b
-        acc_z = r20 * a0 + r21 * a1 + r22 * a2 + GRAVITY_M_S2
-        self._pd += v2 * dt + 0.5 * acc_z * dt * dt
-        self._v = (
-            v0 + (r00 * a0 + r01 * a1 + r02 * a2) * dt,
-            v1 + (r10 * a0 + r11 * a1 + r12 * a2) * dt,
-            v2 + acc_z * dt,
-        )
-        e = quat_exp(wx * dt, wy * dt, wz * dt)
-        self._q = quat_unit(quat_mul(self._q, e))
-        e00, e01, e02, e10, e11, e12, e20, e21, e22 = _rot(e)
+        e00, e01, e02, e10, e11, e12, e20, e21, e22 = self._integrate(r, (a0, a1, a2), (wx, wy, wz), dt)
         kdt = k * dt
         # the quadratic drag's extra slope per body axis (0 without it), and the axes' slopes
         q0, q1 = 2.0 * kq * abs(V0), 2.0 * kq * abs(V1)
@@ -1447,17 +1456,7 @@ class Ekf:
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
         ba = self._ba
         a0, a1, a2 = accel[0] - ba[0], accel[1] - ba[1], accel[2] - ba[2]
-        v0, v1, v2 = self._v
-        acc_z = r20 * a0 + r21 * a1 + r22 * a2 + GRAVITY_M_S2
-        self._pd += v2 * dt + 0.5 * acc_z * dt * dt
-        self._v = (
-            v0 + (r00 * a0 + r01 * a1 + r02 * a2) * dt,
-            v1 + (r10 * a0 + r11 * a1 + r12 * a2) * dt,
-            v2 + acc_z * dt,
-        )
-        e = quat_exp(wx * dt, wy * dt, wz * dt)
-        self._q = quat_unit(quat_mul(self._q, e))
-        e00, e01, e02, e10, e11, e12, e20, e21, e22 = _rot(e)
+        e00, e01, e02, e10, e11, e12, e20, e21, e22 = self._integrate(r, (a0, a1, a2), (wx, wy, wz), dt)
         self._F_aided_flat[self._f_aided_idx] = (
             e00, e10, e20, e01, e11, e21, e02, e12, e22,
             -dt, -dt, -dt,
