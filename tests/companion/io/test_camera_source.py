@@ -494,7 +494,8 @@ def test_that_the_end_of_a_video_is_a_clear_error_after_its_frames(tmp_path: Pat
 
 
 @given(
-    age_s=st.floats(0.0, 1.0),
+    # below the 1 s bound by more than the rounding of a stamp in milliseconds 10⁶ s after boot
+    age_s=st.floats(0.0, 0.99),
     monotonic_s=st.floats(2.0, 1e6),
     clock_offset_s=st.floats(-1e6, 1e6),
 )
