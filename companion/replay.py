@@ -31,7 +31,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -501,6 +501,11 @@ class _Replayer:
     def build(self, record: CoreBuildRecord) -> None:
         """The core (re)built as the daemon built it, from the replay's config."""
         model = self.cfg.thrust_model(record.thrust_model.autopilot_tilt_compensation)
+        hover = self.cfg.hover_estimation
+        if hover.enabled and hover.seed_from_autopilot:
+            # the daemon seeded the hover throttle with the autopilot's parameter, read at connection:
+            # the log's build record holds the model it flew (the config's where none was read)
+            model = replace(model, hover_throttle=record.thrust_model.hover_throttle)
         if record.keep_estimator and self.pipeline is not None:
             # as at engagement: a fresh law, what does not depend on the heading kept
             self.pipeline = reengaged_pipeline(self.cfg, model, record.yaw_rad, self.pipeline)
