@@ -131,8 +131,13 @@ def test_that_a_larger_d_star_asks_for_exactly_kp_times_the_drop_in_omega_star_m
         assert a is not None and b is not None
         if not (a.thrust_limited or b.thrust_limited):
             compared += 1
-            expected = model.hover_throttle * extra_n * beta[2] / (model.mass_kg * GRAVITY_M_S2)
-            assert b.thrust_norm - a.thrust_norm == pytest.approx(expected, rel=1e-9)
+            # the throttle is the hover throttle the law flew at that step (learnt in flight, so the
+            # replay's own, which its larger thrusts taught) times the vertical thrust over m g
+            h_a, h_b = recorded.telemetry.hover_throttle, replayed.telemetry.hover_throttle
+            assert math.isfinite(h_a) and math.isfinite(h_b)
+            weight = model.mass_kg * GRAVITY_M_S2
+            expected = h_b * (a.thrust_norm / h_a + extra_n * beta[2] / weight)
+            assert b.thrust_norm == pytest.approx(expected, rel=1e-9)
             assert b.thrust_norm > a.thrust_norm
     assert compared > 80
 
