@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import textwrap
 import time
@@ -416,6 +417,17 @@ def _fault_matrix(args: argparse.Namespace) -> int:
     return 0 if all(r["ok"] for r in results) else 1
 
 
+def _positive_seconds(text: str) -> float:
+    """An argparse type: a finite, positive number of seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"{text!r}: seconds must be positive")
+    return value
+
+
 def _robustness(args: argparse.Namespace) -> int:
     from sitl.robustness import cells, fly_cells, summary, table
 
@@ -444,16 +456,13 @@ def _robustness(args: argparse.Namespace) -> int:
             write(done, partial=True)  # a long grid: what is flown so far is on disk
         if args.quiet:
             return
-        if r.get("skipped"):
-            what = f"skipped: {r['skipped']}"
+        if r["collided"]:
+            final = "COLLIDED"
+        elif r["final_d_m"] is None:
+            final = "no surface under the aperture"
         else:
-            if r["collided"]:
-                final = "COLLIDED"
-            elif r["final_d_m"] is None:
-                final = "no surface under the aperture"
-            else:
-                final = f"final d {r['final_d_m']:.3f} m ({100 * r['final_d_rel_err']:+.1f} %)"
-            what = f"{final}, min clearance {r['min_clearance_m']:.3f} m"
+            final = f"final d {r['final_d_m']:.3f} m ({100 * r['final_d_rel_err']:+.1f} %)"
+        what = f"{final}, min clearance {r['min_clearance_m']:.3f} m"
         print(
             f"[{len(done)}/{len(todo)} {time.perf_counter() - t0:6.1f} s] "
             f"{r['scenario']} / {r['condition']}: {what}",
@@ -461,7 +470,7 @@ def _robustness(args: argparse.Namespace) -> int:
             flush=True,
         )
 
-    results = fly_cells(todo, args.jobs, note)
+    results = fly_cells(todo, args.jobs, note, args.duration)
     write(results, partial=False)
     if args.out:
         print(f"table: {args.out}")
@@ -706,6 +715,12 @@ def build_parser() -> argparse.ArgumentParser:
     robust.add_argument("--scenarios", nargs="+", metavar="NAME", help="only these shipped scenarios (rows)")
     robust.add_argument(
         "--conditions", nargs="+", metavar="CONDITION", help="only these columns (names as in the table)"
+    )
+    robust.add_argument(
+        "--duration",
+        type=_positive_seconds,
+        metavar="S",
+        help="fly each cell S seconds instead of its scenario's duration (a quick look, not the table)",
     )
     robust.add_argument("--quiet", action="store_true", help="no progress lines")
     robust.set_defaults(func=_robustness)

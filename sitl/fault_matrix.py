@@ -231,14 +231,10 @@ def rows(
 ) -> list[RowSpec]:
     """The matrix's rows (all by default), in table order; unknown names raise ``KeyError``."""
     known = [*FAULTS, *CONDITIONS]
-    # a condition the SITL cannot state yet (the battery's sag) is left out, and refused by name
-    flyable = [n for n in known if n not in CONDITIONS or CONDITIONS[n].skipped_because() is None]
-    names = list(faults) if faults else flyable
+    names = list(faults) if faults else known
     for n in names:
         if n not in known:
             raise KeyError(f"unknown fault {n!r}; known: {', '.join(known)}")
-        if n not in flyable:
-            raise KeyError(f"{n!r} cannot be flown: {CONDITIONS[n].skipped_because()}")
     return [
         RowSpec(f, s, fl, imu)
         for s in (scenarios or SCENARIOS)

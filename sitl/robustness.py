@@ -37,7 +37,6 @@ from companion.control.terrain import lemma1_chi, steepest_guaranteed_slope_rad
 from sitl.faults import Sensor, TimestampJump
 from sitl.scenario import (
     Scenario,
-    VehicleSpec,
     flight_controller_params,
     load_scenario,
     overlaid,
@@ -63,11 +62,6 @@ class ConditionKind(enum.Enum):
     BATTERY_SAG = "battery_sag"
     UNMODELLED_LATENCY = "unmodelled_latency"
     SLOPE_BEYOND_GAINS = "slope_beyond_gains"
-
-
-def battery_sag_modelled() -> bool:
-    """Whether the SITL's vehicle has a battery whose thrust sags (``vehicle.battery_sag_fraction``)."""
-    return "battery_sag_fraction" in VehicleSpec.model_fields
 
 
 def guaranteed_slope_rad(scenario: Scenario) -> float:
@@ -152,12 +146,6 @@ class Condition:
             return f"truth: frames stamped {1000 * v:g} ms after exposure; belief: stamped at exposure"
         return f"truth: a slope {v:g}° steeper than the steepest (25) covers with the gains"
 
-    def skipped_because(self) -> str | None:
-        """Why the condition cannot be flown in this SITL (None: it can)."""
-        if self.kind is ConditionKind.BATTERY_SAG and not battery_sag_modelled():
-            return "the SITL has no battery sag yet (vehicle.battery_sag_fraction)"
-        return None
-
     def apply(self, data: dict[str, Any], slope_ahead_m: float = SLOPE_AHEAD_M) -> dict[str, Any]:
         """``data`` (a scenario dumped as JSON) with the condition stated in it; the truth it is
         relative to (hover throttle, drag, cameras, gains) is ``data``'s own."""
@@ -185,9 +173,6 @@ class Condition:
                 d, {"vehicle": {"rotor_drag_1_s": believed}, "law": {"drag_1_s": believed}}
             )
         elif k is ConditionKind.BATTERY_SAG:
-            reason = self.skipped_because()
-            if reason is not None:
-                raise ValueError(reason)
             d["vehicle"] = {
                 **d.get("vehicle", {}),
                 "battery_sag_fraction": v,
@@ -291,8 +276,7 @@ def cell_scenario(cell: Cell, base: Scenario | None = None, duration_s: float | 
 
 
 def fly_cell(cell: Cell, duration_s: float | None = None) -> dict[str, Any]:
-    """Fly one cell rendered in lockstep (for the shipped duration unless ``duration_s``); its JSON
-    row (``skipped`` with a reason when it cannot be flown)."""
+    """Fly one cell rendered in lockstep (for the shipped duration unless ``duration_s``); its JSON row."""
     row: dict[str, Any] = {
         "scenario": cell.scenario,
         "condition": cell.condition.label,
@@ -303,9 +287,6 @@ def fly_cell(cell: Cell, duration_s: float | None = None) -> dict[str, Any]:
     base = load_scenario(scenario_path(cell.scenario))
     slope = cell.condition.slope_rad(base)
     target = target_d_m(base, shipped_slope_rad(base) if slope is None else slope)
-    reason = cell.condition.skipped_because()
-    if reason is not None:
-        return row | {"skipped": reason, "target_d_m": target}
     from sitl.perception import fly_rendered
 
     scenario = cell_scenario(cell, base, duration_s)
@@ -317,7 +298,6 @@ def fly_cell(cell: Cell, duration_s: float | None = None) -> dict[str, Any]:
     v_end = [round(float(x), 3) for x in result.log.v_ned_m_s[-1]] if len(result.log) else None
     final = r["final_d_m"] if math.isfinite(r["final_d_m"]) else None  # JSON has no infinity
     return row | {
-        "skipped": None,
         "d_star_m": r["d_star_m"],
         "target_d_m": target,
         "slope_deg": None if slope is None else math.degrees(slope),
@@ -335,20 +315,24 @@ def fly_cell(cell: Cell, duration_s: float | None = None) -> dict[str, Any]:
 
 
 def fly_cells(
-    todo: Sequence[Cell], jobs: int = 1, note: Callable[[dict[str, Any]], None] | None = None
+    todo: Sequence[Cell],
+    jobs: int = 1,
+    note: Callable[[dict[str, Any]], None] | None = None,
+    duration_s: float | None = None,
 ) -> list[dict[str, Any]]:
-    """Every cell flown (``jobs`` at a time on a process pool), in ``todo``'s order."""
+    """Every cell flown (``jobs`` at a time on a process pool), in ``todo``'s order, each for the
+    shipped scenario's duration or ``duration_s``."""
     results: list[dict[str, Any]] = []
     if jobs <= 1:
         for c in todo:
-            results.append(fly_cell(c))
+            results.append(fly_cell(c, duration_s))
             if note:
                 note(results[-1])
         return results
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(max_workers=jobs) as pool:
-        for r in pool.map(fly_cell, todo):
+        for r in pool.map(fly_cell, todo, [duration_s] * len(todo)):
             results.append(r)
             if note:
                 note(r)
@@ -357,8 +341,6 @@ def fly_cells(
 
 def cell_text(r: dict[str, Any]) -> str:
     """A cell as the table shows it: ``1.506 (+0.4 %) / 0.823``, or why there is none."""
-    if r.get("skipped"):
-        return "skipped"
     clearance = f"{r['min_clearance_m']:.3f}"
     if r["collided"]:
         return f"**collided** / {clearance}"
@@ -392,14 +374,12 @@ def table(results: Sequence[dict[str, Any]]) -> str:
             "- slope flown (target χ d* for the unknown-normal law): "
             + ", ".join(f"{s} {a:.1f}°" for s, a in slopes.items())
         )
-    skipped = {r["condition"]: r["skipped"] for r in results if r.get("skipped")}
-    lines += [f"- {lab} skipped: {why}" for lab, why in skipped.items()]
     return "\n".join(lines) + "\n"
 
 
 def summary(results: Sequence[dict[str, Any]]) -> str:
     """One line: cells flown, collisions, within 10 % of the target, the smallest air gap."""
-    flown = [r for r in results if not r.get("skipped")]
+    flown = list(results)
     collided = sum(r["collided"] for r in flown)
     within = sum(
         not r["collided"] and r["final_d_rel_err"] is not None and abs(r["final_d_rel_err"]) <= 0.10
@@ -407,6 +387,6 @@ def summary(results: Sequence[dict[str, Any]]) -> str:
     )
     gap = min((r["min_clearance_m"] - r["vehicle_radius_m"] for r in flown), default=math.nan)
     return (
-        f"{len(flown)} cells flown ({len(results) - len(flown)} skipped), {collided} collided, "
+        f"{len(flown)} cells flown, {collided} collided, "
         f"{within} within 10 % of the target d, smallest air gap {gap:.3f} m"
     )

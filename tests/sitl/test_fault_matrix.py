@@ -26,7 +26,6 @@ from sitl.fault_matrix import (
     table,
     with_air_gaps,
 )
-from sitl.robustness import battery_sag_modelled
 from sitl.scenario import AutopilotFlavour, companion_config, flight_controller_params
 
 FLAT = rows(list(FAULTS), scenarios=["exp-flat-floor"])  # the conditions' rows: make fault-matrix
@@ -81,13 +80,6 @@ def test_that_the_condition_rows_state_truth_and_belief_from_the_start() -> None
     (slope,) = row("slope 10° beyond the gains", "exp-corner-climb").world["shapes"]
     assert (slope["kind"], slope["x0_m"]) == ("ramp", 1.0)
     assert math.degrees(slope["angle_rad"]) == pytest.approx(62.75, abs=0.01)
-
-
-@pytest.mark.skipif(battery_sag_modelled(), reason="the SITL models the battery's sag")
-def test_that_a_condition_the_sitl_cannot_state_is_left_out_and_refused_by_name() -> None:
-    assert "battery sag 15 %" not in {r.fault for r in rows()}
-    with pytest.raises(KeyError, match="cannot be flown: the SITL has no battery sag yet"):
-        rows(["battery sag 15 %"])
 
 
 def _row(fault: str, clearance: float, flavour: str = "px4", collided: bool = False) -> dict[str, Any]:

@@ -20,7 +20,6 @@ from sitl.robustness import (
     CONDITIONS,
     ROWS,
     Cell,
-    battery_sag_modelled,
     cell_scenario,
     cells,
     fly_cell,
@@ -155,14 +154,6 @@ def test_that_the_ramps_target_is_lemma_1s_chi_d_star() -> None:
     assert target_d_m(load_scenario(scenario_path(FLAT)), 0.3) == 1.5  # known normal: d*
 
 
-@pytest.mark.skipif(battery_sag_modelled(), reason="the SITL models the battery's sag")
-def test_that_battery_sag_is_skipped_with_its_reason_until_the_sitl_models_it() -> None:
-    row = fly_cell(Cell(FLAT, BY_LABEL["battery sag 15 %"]))
-    assert row["skipped"] == "the SITL has no battery sag yet (vehicle.battery_sag_fraction)"
-    assert "battery sag 15 % skipped: the SITL has no battery sag yet" in table([row])
-
-
-@pytest.mark.skipif(not battery_sag_modelled(), reason="the SITL has no battery sag yet")
 def test_that_battery_sag_is_truth_over_the_whole_flight() -> None:
     base, s = built("battery sag 15 %")
     assert s.vehicle.battery_sag_fraction == 0.15  # type: ignore[attr-defined]
@@ -179,7 +170,7 @@ def calm_short() -> dict[str, Any]:
 @pytest.mark.slow  # a 12 s rendered flight with its 5 s rest: ~6 s of CPU
 def test_that_a_flown_cell_reports_its_distance_against_the_target(calm_short: dict[str, Any]) -> None:
     r = calm_short
-    assert r["skipped"] is None and r["collided"] is False and r["duration_s"] == pytest.approx(12.0)
+    assert r["collided"] is False and r["duration_s"] == pytest.approx(12.0)
     assert r["target_d_m"] == 1.5 and r["vehicle_radius_m"] == 0.25
     assert r["final_d_rel_err"] == pytest.approx(r["final_d_m"] / 1.5 - 1.0)
     # it engages at 1.0 m below d* and climbs: 12 s in, within 20 % of d*, never nearer than 0.7 m
@@ -192,7 +183,7 @@ def test_that_a_flown_cell_reports_its_distance_against_the_target(calm_short: d
     assert r["min_clearance_m"] > 0.7
     text = table([r])
     assert f"| exp-flat-floor | 1.500 | {r['final_d_m']:.3f} (" in text
-    assert summary([r]).startswith("1 cells flown (0 skipped), 0 collided")
+    assert summary([r]).startswith("1 cells flown, 0 collided")
 
 
 def test_that_the_command_says_what_it_knows(capsys: pytest.CaptureFixture[str]) -> None:
@@ -205,24 +196,31 @@ def test_that_the_command_says_what_it_knows(capsys: pytest.CaptureFixture[str])
     assert "no shipped scenario 'nowhere'" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(battery_sag_modelled(), reason="the SITL models the battery's sag: a cell would fly")
+@pytest.mark.slow  # two 12 s rendered flights with their rest: ~12 s of CPU
 def test_that_the_command_writes_its_table_and_report(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out, report = tmp_path / "r.md", tmp_path / "r.json"
-    argv = ["robustness", "--scenarios", FLAT, "exp-ramp-25", "--conditions", "battery sag 15 %"]
+    argv = ["robustness", "--scenarios", FLAT, "--conditions", "calm", "battery sag 15 %", "--duration", "12"]
     assert main([*argv, "--jobs", "1", "--out", str(out), "--report", str(report)]) == 0
-    assert "[2/2 " in capsys.readouterr().err  # a progress line per cell
-    assert "| exp-ramp-25 | 1.283 | skipped |" in out.read_text()
+    err = capsys.readouterr().err
+    assert "[1/2 " in err and "[2/2 " in err  # a progress line per cell
+    assert f"{FLAT} / battery sag 15 %: final d" in err
+    text = out.read_text()
+    assert text.startswith("| scenario | target d (m) | calm | battery sag 15 % |")
+    assert "2 cells flown, 0 collided" in text
     rows = json.loads(report.read_text())
-    assert [(r["scenario"], r["skipped"] is not None) for r in rows] == [(FLAT, True), ("exp-ramp-25", True)]
+    assert [r["condition"] for r in rows] == ["calm", "battery sag 15 %"]
+    assert [r["duration_s"] for r in rows] == pytest.approx([12.0, 12.0])  # the flown time, summed in steps
+    with pytest.raises(SystemExit):
+        main(["robustness", "--duration", "-1", "--quiet"])
+    assert "seconds must be positive" in capsys.readouterr().err
 
 
 def test_that_a_cell_without_a_surface_under_its_aperture_says_so() -> None:
     lost = {
         "scenario": FLAT,
         "condition": "wind 2 m/s from ahead",
-        "skipped": None,
         "target_d_m": 1.5,
         "slope_deg": None,
         "final_d_m": None,
@@ -233,5 +231,5 @@ def test_that_a_cell_without_a_surface_under_its_aperture_says_so() -> None:
     }
     assert "| exp-flat-floor | 1.500 | no surface under the aperture / 0.851 |" in table([lost])
     assert summary([lost]) == (
-        "1 cells flown (0 skipped), 0 collided, 0 within 10 % of the target d, smallest air gap 0.601 m"
+        "1 cells flown, 0 collided, 0 within 10 % of the target d, smallest air gap 0.601 m"
     )
