@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from companion.control.setpoint import ThrustCurve, ThrustModel
 from companion.geometry import GRAVITY_M_S2
@@ -226,16 +226,7 @@ class HoverThrottleEstimator:
         """The configured thrust model with the estimated hover throttle."""
         if self._out == self._model.hover_throttle:
             return self._model
-        m = self._model
-        return ThrustModel(
-            mass_kg=m.mass_kg,
-            hover_throttle=self._out,
-            curve=m.curve,
-            throttle_min=m.throttle_min,
-            throttle_max=m.throttle_max,
-            tilt_max_rad=m.tilt_max_rad,
-            autopilot_tilt_compensation=m.autopilot_tilt_compensation,
-        )
+        return replace(self._model, hover_throttle=self._out)
 
 
 @dataclass(frozen=True)
